@@ -1,0 +1,2 @@
+//! telearm firmware core (see README).
+#![no_std]

@@ -1,0 +1,1 @@
+//! telearm motion math.

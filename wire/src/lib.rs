@@ -1,0 +1,1 @@
+//! Agent <-> server messages.
