@@ -1,1 +1,39 @@
-fn main() {}
+//! `telearm-agent`: the patient-side program.
+//!
+//! Each subcommand lives in its own module; this file only parses the command line.
+
+use clap::{Parser, Subcommand};
+
+mod angles;
+mod csv_input;
+mod fuse;
+
+#[derive(Parser)]
+#[command(name = "telearm-agent", version, about = "telearm patient-side agent: reads the sensor board, computes joint angles and uploads sessions")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Offline orientation of one sensor from an IMU CSV (the live agent's filter).
+    Fuse(fuse::FuseArgs),
+    /// Offline joint angles from a four-sensor recording CSV (the live agent's code).
+    Angles(angles::AnglesArgs),
+}
+
+fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Fuse(args) => fuse::run(&args),
+        Command::Angles(args) => angles::run(&args),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(err) => {
+            eprintln!("telearm-agent: error: {err:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,1 @@
+//! Sensor calibration: gyroscope bias, accelerometer six-orientation fit, magnetometer ellipsoid fit.

@@ -1,0 +1,1 @@
+//! Orientation filter (multiplicative EKF) for one IMU.

@@ -1,0 +1,1 @@
+//! The seven clinical joint angles from segment orientations (docs/joint-angles.md).

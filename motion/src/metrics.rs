@@ -1,0 +1,1 @@
+//! Orientation error metrics of the BROAD benchmark (total, heading, inclination).

@@ -1,0 +1,1 @@
+//! Repetition detection and per-repetition peaks.

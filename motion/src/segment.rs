@@ -1,0 +1,1 @@
+//! Sensor-to-segment calibration from the calibration pose and the forward raise.
