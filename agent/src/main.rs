@@ -7,9 +7,15 @@ use clap::{Parser, Subcommand};
 mod angles;
 mod csv_input;
 mod fuse;
+mod ports;
+mod spool;
 
 #[derive(Parser)]
-#[command(name = "telearm-agent", version, about = "telearm patient-side agent: reads the sensor board, computes joint angles and uploads sessions")]
+#[command(
+    name = "telearm-agent",
+    version,
+    about = "telearm patient-side agent: reads the sensor board, computes joint angles and uploads sessions"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,

@@ -1,0 +1,350 @@
+//! Durable store-and-forward spool for upload batches.
+//!
+//! Every batch is written here (and fsync'ed) before it is sent, and removed only after
+//! the server has acknowledged it, so a crash, a reboot or a dropped connection loses
+//! nothing: on restart the agent resends whatever is still here, in order.
+//!
+//! Layout: one file per batch in the spool directory, named
+//! `{order:016}-{session}-{seq:010}.batch`; `order` is a spool-wide counter, so sorting the
+//! names gives the sending order across sessions. A file is
+//! `MAGIC (8 bytes) | payload length (u32 LE) | CRC-32 of the payload (u32 LE) | payload`.
+//! Files are written to a `.tmp` name, fsync'ed, renamed, and the directory fsync'ed, so a
+//! file either exists whole or not at all; a `.tmp` left by a crash is deleted on open.
+
+use std::fs::{self, File};
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
+
+const MAGIC: &[u8; 8] = b"TLSPOOL1";
+const HEADER_LEN: usize = 16;
+
+#[derive(Debug, thiserror::Error)]
+pub enum SpoolError {
+    #[error("spool directory {path}: {source} (check that the disk is mounted and writable)")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error(
+        "spool is full ({used_bytes} of {limit_bytes} bytes queued): this batch was not stored; \
+         connect to the internet so the queue can drain, or raise --spool-limit-mb"
+    )]
+    Full { used_bytes: u64, limit_bytes: u64 },
+}
+
+/// A batch waiting in the spool.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SpooledBatch {
+    pub session: String,
+    pub seq: u64,
+    pub payload: Vec<u8>,
+    file: PathBuf,
+}
+
+/// What [`Spool::open`] found on disk.
+#[derive(Debug, Default, Clone, PartialEq, Eq)]
+pub struct OpenReport {
+    /// Batches found intact (resent before anything new).
+    pub intact: usize,
+    /// Files that failed their checksum or were cut short; moved to `corrupt/`.
+    pub corrupt: Vec<PathBuf>,
+}
+
+pub struct Spool {
+    dir: PathBuf,
+    limit_bytes: u64,
+    used_bytes: u64,
+    next_order: u64,
+}
+
+impl Spool {
+    /// Opens (creating if needed) the spool in `dir`, removing half-written temp files and
+    /// setting aside corrupt batches (reported, never sent, never silently deleted).
+    pub fn open(dir: &Path, limit_bytes: u64) -> Result<(Self, OpenReport), SpoolError> {
+        let io = |source| SpoolError::Io {
+            path: dir.to_path_buf(),
+            source,
+        };
+        fs::create_dir_all(dir).map_err(io)?;
+        let mut report = OpenReport::default();
+        let mut spool = Spool {
+            dir: dir.to_path_buf(),
+            limit_bytes,
+            used_bytes: 0,
+            next_order: 0,
+        };
+        for name in spool.file_names()? {
+            let path = dir.join(&name);
+            if name.ends_with(".tmp") {
+                fs::remove_file(&path).map_err(io)?;
+                continue;
+            }
+            let Some((order, _, _)) = parse_name(&name) else {
+                continue;
+            };
+            spool.next_order = spool.next_order.max(order + 1);
+            match read_batch_file(&path) {
+                Ok(payload) => {
+                    report.intact += 1;
+                    spool.used_bytes += (payload.len() + HEADER_LEN) as u64;
+                }
+                Err(_) => {
+                    let corrupt_dir = dir.join("corrupt");
+                    fs::create_dir_all(&corrupt_dir).map_err(io)?;
+                    let dest = corrupt_dir.join(&name);
+                    fs::rename(&path, &dest).map_err(io)?;
+                    report.corrupt.push(dest);
+                }
+            }
+        }
+        Ok((spool, report))
+    }
+
+    /// Bytes currently queued (headers included).
+    pub fn used_bytes(&self) -> u64 {
+        self.used_bytes
+    }
+
+    pub fn limit_bytes(&self) -> u64 {
+        self.limit_bytes
+    }
+
+    /// True when the queue holds more than 80 % of its limit: time to warn the patient.
+    pub fn nearly_full(&self) -> bool {
+        self.used_bytes.saturating_mul(5) > self.limit_bytes.saturating_mul(4)
+    }
+
+    /// Stores a batch durably. Returns only after the batch is on disk.
+    pub fn push(&mut self, session: &str, seq: u64, payload: &[u8]) -> Result<(), SpoolError> {
+        let size = (payload.len() + HEADER_LEN) as u64;
+        if self.used_bytes + size > self.limit_bytes {
+            return Err(SpoolError::Full {
+                used_bytes: self.used_bytes,
+                limit_bytes: self.limit_bytes,
+            });
+        }
+        let name = format!(
+            "{:016}-{}-{:010}.batch",
+            self.next_order,
+            sanitize(session),
+            seq
+        );
+        let path = self.dir.join(&name);
+        let tmp = self.dir.join(format!("{name}.tmp"));
+        let io = |source| SpoolError::Io {
+            path: path.clone(),
+            source,
+        };
+        let mut file = File::create(&tmp).map_err(io)?;
+        let mut header = [0u8; HEADER_LEN];
+        header[..8].copy_from_slice(MAGIC);
+        header[8..12].copy_from_slice(&(payload.len() as u32).to_le_bytes());
+        header[12..16].copy_from_slice(&crc32fast::hash(payload).to_le_bytes());
+        file.write_all(&header).map_err(io)?;
+        file.write_all(payload).map_err(io)?;
+        file.sync_all().map_err(io)?;
+        drop(file);
+        fs::rename(&tmp, &path).map_err(io)?;
+        sync_dir(&self.dir).map_err(io)?;
+        self.next_order += 1;
+        self.used_bytes += size;
+        Ok(())
+    }
+
+    /// All queued batches in sending order.
+    pub fn pending(&self) -> Result<Vec<SpooledBatch>, SpoolError> {
+        let mut out = Vec::new();
+        for name in self.file_names()? {
+            let Some((_, session, seq)) = parse_name(&name) else {
+                continue;
+            };
+            let file = self.dir.join(&name);
+            // A file that went bad since open() is skipped here and set aside at next open.
+            if let Ok(payload) = read_batch_file(&file) {
+                out.push(SpooledBatch {
+                    session,
+                    seq,
+                    payload,
+                    file,
+                });
+            }
+        }
+        Ok(out)
+    }
+
+    /// Removes a batch after the server acknowledged it.
+    pub fn remove(&mut self, batch: &SpooledBatch) -> Result<(), SpoolError> {
+        let io = |source| SpoolError::Io {
+            path: batch.file.clone(),
+            source,
+        };
+        match fs::remove_file(&batch.file) {
+            Ok(()) => {
+                self.used_bytes = self
+                    .used_bytes
+                    .saturating_sub((batch.payload.len() + HEADER_LEN) as u64);
+                sync_dir(&self.dir).map_err(io)
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
+            Err(e) => Err(io(e)),
+        }
+    }
+
+    fn file_names(&self) -> Result<Vec<String>, SpoolError> {
+        let io = |source| SpoolError::Io {
+            path: self.dir.clone(),
+            source,
+        };
+        let mut names: Vec<String> = fs::read_dir(&self.dir)
+            .map_err(io)?
+            .filter_map(Result::ok)
+            .filter(|e| e.file_type().map(|t| t.is_file()).unwrap_or(false))
+            .filter_map(|e| e.file_name().into_string().ok())
+            .collect();
+        names.sort();
+        Ok(names)
+    }
+}
+
+/// Session ids are UUIDs; anything else is made file-name safe (and still unique enough
+/// together with the order counter).
+fn sanitize(session: &str) -> String {
+    session
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect()
+}
+
+/// `{order}-{session}-{seq}.batch` -> (order, session, seq). The session itself contains
+/// dashes, so split off the first and last fields.
+fn parse_name(name: &str) -> Option<(u64, String, u64)> {
+    let stem = name.strip_suffix(".batch")?;
+    let (order, rest) = stem.split_once('-')?;
+    let (session, seq) = rest.rsplit_once('-')?;
+    Some((order.parse().ok()?, session.to_string(), seq.parse().ok()?))
+}
+
+fn read_batch_file(path: &Path) -> std::io::Result<Vec<u8>> {
+    let mut bytes = Vec::new();
+    File::open(path)?.read_to_end(&mut bytes)?;
+    let bad = |what: &str| std::io::Error::new(std::io::ErrorKind::InvalidData, what.to_string());
+    let header = bytes.get(..HEADER_LEN).ok_or_else(|| bad("cut short"))?;
+    if &header[..8] != MAGIC {
+        return Err(bad("bad magic"));
+    }
+    let len = u32::from_le_bytes([header[8], header[9], header[10], header[11]]) as usize;
+    let crc = u32::from_le_bytes([header[12], header[13], header[14], header[15]]);
+    let payload = bytes.get(HEADER_LEN..).ok_or_else(|| bad("cut short"))?;
+    if payload.len() != len {
+        return Err(bad("length mismatch"));
+    }
+    if crc32fast::hash(payload) != crc {
+        return Err(bad("checksum mismatch"));
+    }
+    Ok(payload.to_vec())
+}
+
+fn sync_dir(dir: &Path) -> std::io::Result<()> {
+    File::open(dir)?.sync_all()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const SESSION: &str = "6f1c2a52-9d4e-4c59-8f41-3a0f0d3e2b11";
+
+    #[test]
+    fn batches_survive_reopen_in_order_and_leave_after_ack() {
+        let tmp = tempfile::tempdir().unwrap();
+        {
+            let (mut spool, report) = Spool::open(tmp.path(), 1 << 20).unwrap();
+            assert_eq!(report, OpenReport::default());
+            for seq in 0..12u64 {
+                spool
+                    .push(SESSION, seq, format!("batch {seq}").as_bytes())
+                    .unwrap();
+            }
+            spool.push("second-session", 0, b"other").unwrap();
+        } // dropped as a crash would: nothing flushed after push returned
+        let (mut spool, report) = Spool::open(tmp.path(), 1 << 20).unwrap();
+        assert_eq!(report.intact, 13);
+        let pending = spool.pending().unwrap();
+        let seqs: Vec<u64> = pending
+            .iter()
+            .filter(|b| b.session == SESSION)
+            .map(|b| b.seq)
+            .collect();
+        assert_eq!(seqs, (0..12).collect::<Vec<_>>());
+        assert_eq!(pending.last().unwrap().session, "second-session");
+        assert_eq!(pending[3].payload, b"batch 3");
+        for b in &pending[..5] {
+            spool.remove(b).unwrap();
+        }
+        spool.push(SESSION, 12, b"batch 12").unwrap();
+        let after = Spool::open(tmp.path(), 1 << 20)
+            .unwrap()
+            .0
+            .pending()
+            .unwrap();
+        assert_eq!(after.len(), 13 - 5 + 1);
+        assert_eq!(after[0].seq, 5);
+        assert_eq!(
+            after.last().unwrap().seq,
+            12,
+            "new batches queue after the old ones"
+        );
+    }
+
+    #[test]
+    fn corrupt_and_half_written_files_are_set_aside_and_the_rest_is_kept() {
+        let tmp = tempfile::tempdir().unwrap();
+        let (mut spool, _) = Spool::open(tmp.path(), 1 << 20).unwrap();
+        for seq in 0..4u64 {
+            spool.push(SESSION, seq, &[seq as u8; 100]).unwrap();
+        }
+        let pending = spool.pending().unwrap();
+        // Flip one payload byte of batch 1, cut batch 2 short, leave a crash's temp file.
+        let mut bytes = fs::read(&pending[1].file).unwrap();
+        bytes[HEADER_LEN + 10] ^= 0x40;
+        fs::write(&pending[1].file, bytes).unwrap();
+        let bytes = fs::read(&pending[2].file).unwrap();
+        fs::write(&pending[2].file, &bytes[..50]).unwrap();
+        fs::write(
+            tmp.path().join("0000000000000009-x-0000000001.batch.tmp"),
+            b"half",
+        )
+        .unwrap();
+
+        let (spool, report) = Spool::open(tmp.path(), 1 << 20).unwrap();
+        assert_eq!(report.intact, 2);
+        assert_eq!(report.corrupt.len(), 2);
+        let seqs: Vec<u64> = spool.pending().unwrap().iter().map(|b| b.seq).collect();
+        assert_eq!(seqs, vec![0, 3]);
+        assert!(
+            !tmp.path()
+                .join("0000000000000009-x-0000000001.batch.tmp")
+                .exists()
+        );
+        assert_eq!(spool.used_bytes(), 2 * (100 + HEADER_LEN as u64));
+    }
+
+    #[test]
+    fn full_spool_refuses_with_a_clear_reason() {
+        let tmp = tempfile::tempdir().unwrap();
+        let (mut spool, _) = Spool::open(tmp.path(), 1000).unwrap();
+        for seq in 0..7u64 {
+            spool.push(SESSION, seq, &[0u8; 100]).unwrap();
+        }
+        assert!(spool.nearly_full());
+        let err = spool.push(SESSION, 7, &[0u8; 200]).unwrap_err();
+        assert!(err.to_string().contains("spool is full"), "{err}");
+        assert_eq!(spool.pending().unwrap().len(), 7);
+    }
+}
