@@ -5,6 +5,7 @@
 use clap::{Parser, Subcommand};
 
 mod angles;
+mod board;
 mod csv_input;
 mod fuse;
 mod ports;
