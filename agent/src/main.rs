@@ -9,6 +9,7 @@ mod board;
 mod csv_input;
 mod fuse;
 mod ports;
+mod serial;
 mod spool;
 
 #[derive(Parser)]

@@ -1,0 +1,191 @@
+//! The serial link to the board: a reader thread that owns the port, reconnects when the
+//! board is unplugged and plugged back, and hands decoded events to the pipeline.
+
+use std::io::Read;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{Receiver, Sender, channel};
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use crate::board::{BoardEvent, BoardStream};
+
+/// Baud rate for UART boards (Arduino Nano: 500 kbaud, 0 % error at 16 MHz); USB CDC
+/// boards and pseudo-terminals ignore it.
+pub const BOARD_BAUD: u32 = 500_000;
+
+/// What the reader thread tells the pipeline.
+#[derive(Debug)]
+pub enum LinkEvent {
+    Connected {
+        path: PathBuf,
+    },
+    /// The port went away (unplugged, board reset, simulator stopped); retrying.
+    Disconnected {
+        path: PathBuf,
+        reason: String,
+    },
+    Board(BoardEvent),
+}
+
+/// Handle of the reader thread; stops it when dropped.
+pub struct SerialLink {
+    stop: Arc<AtomicBool>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl SerialLink {
+    /// Starts reading `path`. Events arrive on the returned channel; the thread retries
+    /// opening the port every `retry` until stopped.
+    pub fn spawn(path: PathBuf, retry: Duration) -> (Self, Receiver<LinkEvent>) {
+        let (tx, rx) = channel();
+        let stop = Arc::new(AtomicBool::new(false));
+        let stop_thread = Arc::clone(&stop);
+        let thread = std::thread::Builder::new()
+            .name("serial-reader".into())
+            .spawn(move || reader_loop(&path, retry, &stop_thread, &tx))
+            .ok();
+        (SerialLink { stop, thread }, rx)
+    }
+}
+
+impl Drop for SerialLink {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(thread) = self.thread.take() {
+            // The read timeout bounds how long this takes.
+            let _ = thread.join();
+        }
+    }
+}
+
+fn reader_loop(path: &PathBuf, retry: Duration, stop: &AtomicBool, tx: &Sender<LinkEvent>) {
+    let mut announced_failure = false;
+    while !stop.load(Ordering::Relaxed) {
+        let port = serialport::new(path.to_string_lossy(), BOARD_BAUD)
+            .timeout(Duration::from_millis(100))
+            .open();
+        let mut port = match port {
+            Ok(port) => port,
+            Err(err) => {
+                if !announced_failure {
+                    let reason = format!("cannot open {}: {err}", path.display());
+                    if tx
+                        .send(LinkEvent::Disconnected {
+                            path: path.clone(),
+                            reason,
+                        })
+                        .is_err()
+                    {
+                        return;
+                    }
+                    announced_failure = true;
+                }
+                std::thread::sleep(retry);
+                continue;
+            }
+        };
+        announced_failure = false;
+        if tx
+            .send(LinkEvent::Connected { path: path.clone() })
+            .is_err()
+        {
+            return;
+        }
+        // A fresh stream per connection: a re-plugged board restarts its clock and counters.
+        let mut stream = BoardStream::new();
+        let mut buf = [0u8; 4096];
+        let mut events = Vec::new();
+        let reason = loop {
+            if stop.load(Ordering::Relaxed) {
+                return;
+            }
+            match port.read(&mut buf) {
+                Ok(0) => break "end of stream".to_string(),
+                Ok(n) => {
+                    stream.push_bytes(&buf[..n], &mut events);
+                    for event in events.drain(..) {
+                        if tx.send(LinkEvent::Board(event)).is_err() {
+                            return;
+                        }
+                    }
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::TimedOut => {}
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                Err(e) => break e.to_string(),
+            }
+        };
+        if tx
+            .send(LinkEvent::Disconnected {
+                path: path.clone(),
+                reason,
+            })
+            .is_err()
+        {
+            return;
+        }
+        std::thread::sleep(retry);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::io::Write;
+    use telearm_protocol::{BoardKind, HelloHeader, Sample, encode_hello, encode_sample};
+
+    fn frames() -> Vec<u8> {
+        let header = HelloHeader {
+            firmware_version: [0, 1, 0],
+            board: BoardKind::Simulator,
+            device_id: 7,
+            gyro_full_scale_dps: 2000,
+            accel_full_scale_g: 16,
+            mag_bits: 16,
+            sample_rate_hz: 100,
+            mag_rate_hz: 100,
+            dlpf_cfg: 2,
+        };
+        let mut buf = [0u8; telearm_protocol::MAX_FRAME_LEN];
+        let n = encode_hello(&header, &[], &mut buf).unwrap();
+        let mut bytes = buf[..n].to_vec();
+        for seq in 0..50u32 {
+            let s = Sample {
+                seq,
+                t_us: seq * 10_000,
+                ..Sample::default()
+            };
+            let n = encode_sample(&s, &mut buf).unwrap();
+            bytes.extend_from_slice(&buf[..n]);
+        }
+        bytes
+    }
+
+    /// A real pseudo-terminal: the agent opens the slave by path, as it would a board.
+    #[test]
+    fn reads_a_pseudo_terminal_and_reports_when_it_goes_away() {
+        let (mut master, slave) = serialport::TTYPort::pair().unwrap();
+        let path = PathBuf::from(serialport::SerialPort::name(&slave).unwrap());
+        let (link, rx) = SerialLink::spawn(path.clone(), Duration::from_millis(50));
+        let first = rx.recv_timeout(Duration::from_secs(5)).unwrap();
+        assert!(matches!(first, LinkEvent::Connected { .. }), "{first:?}");
+        master.write_all(&frames()).unwrap();
+        let mut readings = 0;
+        while readings < 50 {
+            match rx.recv_timeout(Duration::from_secs(5)).unwrap() {
+                LinkEvent::Board(BoardEvent::Reading(r)) => {
+                    assert_eq!(r.raw.seq, readings);
+                    readings += 1;
+                }
+                LinkEvent::Board(_) => {}
+                other => panic!("unexpected {other:?}"),
+            }
+        }
+        drop(slave);
+        drop(master);
+        let gone = rx.recv_timeout(Duration::from_secs(5)).unwrap();
+        assert!(matches!(gone, LinkEvent::Disconnected { .. }), "{gone:?}");
+        drop(link);
+    }
+}
