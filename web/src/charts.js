@@ -1,0 +1,114 @@
+// Static charts (uPlot): ROM per joint over weeks with the target line and the normal
+// range band, and a session's angle curves with the repetitions marked.
+import uPlot from 'uplot';
+import 'uplot/dist/uPlot.min.css';
+import { SERIES_COLOURS } from './stripchart.js';
+
+const AXIS = { stroke: '#1f2933', grid: { stroke: '#d9dee4' } };
+
+/** Draws a horizontal band [lo, hi] in y units and a dashed line at `target` behind the series. */
+function bandsPlugin(getBands) {
+  return {
+    hooks: {
+      drawClear: [
+        (u) => {
+          const { ctx } = u;
+          const { left, top, width, height } = u.bbox;
+          ctx.save();
+          ctx.beginPath();
+          ctx.rect(left, top, width, height);
+          ctx.clip();
+          for (const b of getBands()) {
+            if (b.lo !== undefined) {
+              const y0 = u.valToPos(b.hi, 'y', true), y1 = u.valToPos(b.lo, 'y', true);
+              ctx.fillStyle = b.fill;
+              ctx.fillRect(left, y0, width, y1 - y0);
+            } else {
+              const y = u.valToPos(b.y, 'y', true);
+              ctx.strokeStyle = b.stroke;
+              ctx.lineWidth = 2 * devicePixelRatio;
+              ctx.setLineDash([8 * devicePixelRatio, 5 * devicePixelRatio]);
+              ctx.beginPath();
+              ctx.moveTo(left, y);
+              ctx.lineTo(left + width, y);
+              ctx.stroke();
+            }
+          }
+          ctx.restore();
+        },
+      ],
+    },
+  };
+}
+
+/**
+ * ROM of one joint over time.
+ * @param {HTMLElement} el
+ * @param {{t:number[] (unix s), rom:number[], target:number|null, normal:[number,number]|null, title:string, width?:number}} d
+ */
+export function progressChart(el, d) {
+  const ys = [...d.rom.filter(Number.isFinite), d.target ?? 0, ...(d.normal || [])];
+  const yMax = Math.max(10, ...ys) * 1.1;
+  const yMin = Math.min(0, ...ys);
+  const bands = [];
+  if (d.normal) bands.push({ lo: d.normal[0], hi: d.normal[1], fill: 'rgba(46, 160, 67, 0.12)' });
+  if (Number.isFinite(d.target)) bands.push({ y: d.target, stroke: '#b35c00' });
+  return new uPlot(
+    {
+      title: d.title,
+      width: d.width || Math.max(280, el.clientWidth || 420),
+      height: 220,
+      plugins: [bandsPlugin(() => bands)],
+      scales: { x: { time: true }, y: { range: [yMin, yMax] } },
+      axes: [AXIS, { ...AXIS, label: 'ROM (deg)' }],
+      series: [{}, { label: 'ROM', stroke: '#1d4ed8', width: 2, points: { show: true, size: 7 } }],
+      legend: { show: false },
+    },
+    [d.t, d.rom],
+    el,
+  );
+}
+
+/**
+ * A session's seven angle curves, repetitions marked as vertical lines.
+ * @param {HTMLElement} el
+ * @param {{t:number[] (s from start), series:{label:string, values:number[]}[], reps:number[] (s), cursor?:(t:number)=>void}} d
+ */
+export function sessionChart(el, d) {
+  const reps = d.reps || [];
+  const marker = {
+    hooks: {
+      draw: [
+        (u) => {
+          const { ctx } = u;
+          const { top, height } = u.bbox;
+          ctx.save();
+          ctx.strokeStyle = 'rgba(120, 50, 160, 0.6)';
+          ctx.lineWidth = 1 * devicePixelRatio;
+          for (const r of reps) {
+            const x = u.valToPos(r, 'x', true);
+            ctx.beginPath();
+            ctx.moveTo(x, top);
+            ctx.lineTo(x, top + height);
+            ctx.stroke();
+          }
+          ctx.restore();
+        },
+      ],
+    },
+  };
+  return new uPlot(
+    {
+      width: Math.max(300, el.clientWidth || 800),
+      height: 300,
+      plugins: [marker],
+      scales: { x: { time: false } },
+      axes: [{ ...AXIS, label: 'time (s)' }, { ...AXIS, label: 'angle (deg)' }],
+      series: [{ label: 't (s)' }, ...d.series.map((s, i) => ({ label: s.label, stroke: SERIES_COLOURS[i % 7], width: 1.5 }))],
+      cursor: { drag: { x: true, y: false } },
+      hooks: d.cursor ? { setCursor: [(u) => { if (u.cursor.idx != null) d.cursor(u.data[0][u.cursor.idx]); }] } : {},
+    },
+    [d.t, ...d.series.map((s) => s.values)],
+    el,
+  );
+}

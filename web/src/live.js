@@ -1,0 +1,213 @@
+// Live view: a WebSocket to the server's live relay, the 3D arm, readouts of the seven
+// joint angles, the rolling strip chart, the repetition counter and the target range.
+// One controller serves both the physician's page and the patient's own view.
+import { liveUrl, parseLiveMessage } from './api.js';
+import { ArmView } from './arm3d.js';
+import { StripChart } from './stripchart.js';
+import { StatWindow } from './ring.js';
+import { JOINTS, formatDeg, describeAngle, jointLabel } from './joints.js';
+import { h } from './dom.js';
+import { LiveConnection } from './live-connection.js';
+
+/** A sample older than this with the socket open means the patient's agent is silent. */
+const OFFLINE_AFTER_MS = 2000;
+const READOUT_INTERVAL_MS = 100;
+
+/**
+ * Builds the live panel into `root` and runs it until dispose().
+ * @param {HTMLElement} root
+ * @param {{patientId:string, side?:string, mode?:'physician'|'patient', exercise?:{joint:string,min:number,max:number}|null}} opts
+ */
+export function mountLive(root, opts) {
+  const mode = opts.mode || 'physician';
+  let exercise = opts.exercise || null;
+  const state = { conn: 'connecting', lastSampleAt: 0, latest: null, applied: null, reps: null };
+  const stats = { frames: 0, samples: 0, fps: 0, latency: new StatWindow(6000), frameMs: new StatWindow(3600) };
+
+  const banner = h('p.live-state', { role: 'status', 'aria-live': 'polite', 'data-state': 'connecting' }, 'Connecting…');
+  const stage = h('div.arm-stage');
+  const repsEl = h('output.reps', { 'aria-label': 'Repetitions' }, '0');
+  const targetEl = h('span.target', '');
+  const readouts = {};
+  const rows = JOINTS.map((j) => {
+    const v = h('td.num', { 'data-joint': j.key }, '–');
+    readouts[j.key] = v;
+    return h('tr', h('th', { scope: 'row' }, j.label), v);
+  });
+  const faceBtn = h('button', { type: 'button', onclick: () => arm.faceCamera() }, 'Face the patient');
+
+  let chartBox = null;
+  let gauge = null;
+  if (mode === 'physician') {
+    chartBox = h('div.strip', { 'aria-label': 'Joint angles, last 10 seconds' });
+    root.append(
+      h('div.live-grid',
+        h('section.live-3d', { 'aria-label': '3D arm' }, banner, stage, h('p.hint', 'Drag to orbit, wheel to zoom; arrow keys pan when the view has focus. ', faceBtn)),
+        h('section.live-side', { 'aria-label': 'Readouts' },
+          h('div.counter', h('span', 'Repetitions '), repsEl),
+          h('p', 'Target: ', targetEl),
+          h('table.readouts', h('caption', 'Joint angles now'), h('tbody', rows)))),
+      chartBox,
+    );
+  } else {
+    gauge = h('div.gauge', { role: 'img' });
+    const plain = h('p.plain-now', '');
+    gauge.plain = plain;
+    root.append(
+      h('div.patient-live',
+        banner,
+        h('div.patient-stage', stage),
+        h('div.patient-side',
+          h('div.counter.big', h('span', 'Repetitions'), repsEl),
+          h('p.big-target', 'Aim: ', targetEl),
+          gauge, plain,
+          h('details', h('summary', 'All joint angles'), h('table.readouts', h('tbody', rows))))),
+    );
+  }
+
+  const arm = new ArmView(stage, { side: opts.side });
+  const chart = chartBox ? new StripChart(chartBox, JOINTS, { seconds: 10, rateHz: 100 }) : null;
+  const chartVals = new Float64Array(JOINTS.length);
+
+  const setExercise = (ex) => {
+    exercise = ex;
+    targetEl.textContent = ex ? `${jointLabel(ex.joint)} ${formatDeg(ex.min)} to ${formatDeg(ex.max)}` : 'none set';
+  };
+  setExercise(exercise);
+
+  const conn = new LiveConnection(liveUrl(opts.patientId), {
+    onState: (s) => {
+      state.conn = s;
+      updateBanner(performance.now());
+    },
+    onMessage: (text) => {
+      const m = parseLiveMessage(text);
+      if (!m) return;
+      if (m.type === 'status') {
+        state.online = m.online;
+        if (m.exercise) setExercise(m.exercise);
+        updateBanner(performance.now());
+        return;
+      }
+      stats.samples++;
+      state.latest = m;
+      state.lastSampleAt = performance.now();
+      state.online = true;
+      if (m.reps !== null) state.reps = m.reps;
+      if (chart) {
+        for (let i = 0; i < JOINTS.length; i++) {
+          const x = m.angles[JOINTS[i].key];
+          chartVals[i] = typeof x === 'number' ? x : NaN;
+        }
+        chart.push(m.t, chartVals);
+      }
+    },
+  });
+
+  let shown = '';
+  function updateBanner(now) {
+    let s;
+    if (state.conn === 'reconnecting') s = 'reconnecting';
+    else if (state.conn === 'connecting') s = 'connecting';
+    else if (state.conn === 'closed') s = 'closed';
+    else if (state.online === false || !state.lastSampleAt || now - state.lastSampleAt > OFFLINE_AFTER_MS) s = 'offline';
+    else s = 'live';
+    if (s === shown) return;
+    shown = s;
+    banner.dataset.state = s;
+    banner.textContent = {
+      connecting: 'Connecting…',
+      reconnecting: 'Connection lost: reconnecting…',
+      offline: mode === 'patient' ? 'Waiting for your sensors… Is the telearm program running?' : 'Patient offline: no data from the patient’s computer.',
+      live: mode === 'patient' ? 'Live' : 'Live: receiving data',
+      closed: 'Stopped',
+    }[s];
+    arm.setOffline(s !== 'live');
+  }
+
+  let lastReadout = 0;
+  let fpsWindowStart = performance.now();
+  let fpsFrames = 0;
+  let lastFrame = 0;
+  let raf = 0;
+  function frame(now) {
+    raf = requestAnimationFrame(frame);
+    updateBanner(now);
+    const m = state.latest;
+    if (m && m !== state.applied && m.segments) {
+      arm.setSegments(m.segments);
+    }
+    const drawn = arm.render();
+    if (drawn) {
+      stats.frames++;
+      fpsFrames++;
+      if (lastFrame) stats.frameMs.add(now - lastFrame);
+      lastFrame = now;
+      if (m && m !== state.applied && m.sentAtMs) {
+        // Wall clock at the end of this frame's render call minus the agent's wall clock at
+        // send: both clocks are the same machine's in the tests, so this is agent -> frame.
+        stats.latency.add(performance.timeOrigin + performance.now() - m.sentAtMs);
+      }
+    }
+    if (m) state.applied = m;
+    if (now - fpsWindowStart >= 1000) {
+      stats.fps = (fpsFrames * 1000) / (now - fpsWindowStart);
+      fpsWindowStart = now;
+      fpsFrames = 0;
+    }
+    if (m && now - lastReadout >= READOUT_INTERVAL_MS) {
+      lastReadout = now;
+      for (const j of JOINTS) {
+        const x = m.angles[j.key];
+        const el = readouts[j.key];
+        const txt = mode === 'patient' ? describeAngle(j.key, x) : formatDeg(x);
+        if (el.textContent !== txt) el.textContent = txt;
+        el.dataset.deg = typeof x === 'number' ? x.toFixed(2) : '';
+      }
+      if (state.reps !== null && repsEl.textContent !== String(state.reps)) repsEl.textContent = String(state.reps);
+      if (gauge) drawGauge(gauge, exercise, m.angles);
+    }
+    if (chart) chart.tick(now);
+  }
+  raf = requestAnimationFrame(frame);
+  conn.start();
+
+  const api = {
+    stats,
+    dispose() {
+      cancelAnimationFrame(raf);
+      conn.stop();
+      arm.dispose();
+      if (chart) chart.dispose();
+    },
+  };
+  window.__telearm = window.__telearm || {};
+  window.__telearm.live = api;
+  return api;
+}
+
+/** Patient view: a horizontal bar with the target zone and the current angle, in words. */
+function drawGauge(el, exercise, angles) {
+  if (!exercise) {
+    el.textContent = '';
+    el.plain.textContent = 'No exercise set yet. Your physiotherapist will add one.';
+    return;
+  }
+  const x = angles[exercise.joint];
+  const lo = Math.min(-20, exercise.min - 20), hi = Math.max(160, exercise.max + 20);
+  const pct = (v) => `${(100 * (Math.min(hi, Math.max(lo, v)) - lo)) / (hi - lo)}%`;
+  if (!el.firstChild) {
+    el.append(h('div.zone'), h('div.needle'));
+  }
+  const zone = el.children[0], needle = el.children[1];
+  zone.style.left = pct(exercise.min);
+  zone.style.width = `calc(${pct(exercise.max)} - ${pct(exercise.min)})`;
+  if (typeof x === 'number') needle.style.left = pct(x);
+  const inZone = typeof x === 'number' && x >= exercise.min && x <= exercise.max;
+  el.dataset.inzone = inZone ? 'yes' : 'no';
+  el.setAttribute('aria-label', `${jointLabel(exercise.joint)}: ${formatDeg(x)}, target ${formatDeg(exercise.min)} to ${formatDeg(exercise.max)}`);
+  const words = typeof x !== 'number' ? 'Waiting for your arm…'
+    : inZone ? 'Well done: you are in the target zone. Hold it.'
+      : x < exercise.min ? `A little further: ${Math.round(exercise.min - x)}° to go.` : 'A little less: you have gone past the zone.';
+  if (el.plain.textContent !== words) el.plain.textContent = words;
+}

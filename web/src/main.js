@@ -1,0 +1,111 @@
+// App shell: who is logged in, the navigation, and the routes.
+import './style.css';
+import * as api from './api.js';
+import { h, errorBox } from './dom.js';
+import { matchRoute, currentPath, go } from './router.js';
+import { loginPage } from './pages/login.js';
+import { patientsPage } from './pages/patients.js';
+import { patientPage } from './pages/patient.js';
+import { livePage } from './pages/live.js';
+import { sessionPage } from './pages/session.js';
+import { reportPage } from './pages/report.js';
+import { selfPage } from './pages/self.js';
+
+const ROUTES = [
+  ['/login', loginPage, null],
+  ['/patients', patientsPage, 'physician'],
+  ['/patients/:id', patientPage, 'physician'],
+  ['/patients/:id/live', livePage, 'physician'],
+  ['/patients/:id/report', reportPage, 'physician'],
+  ['/sessions/:id', sessionPage, 'physician'],
+  ['/me', selfPage, 'patient'],
+];
+
+const ctx = { user: null, cleanup: null };
+window.__telearm = window.__telearm || {};
+
+api.setUnauthorizedHandler(() => {
+  ctx.user = null;
+  if (!currentPath().startsWith('/login')) go('/login');
+});
+
+function home(user) {
+  return user && user.role === 'patient' ? '/me' : '/patients';
+}
+
+function renderNav() {
+  const nav = document.getElementById('nav');
+  nav.replaceChildren();
+  if (!ctx.user) return;
+  const items = [];
+  if (ctx.user.role !== 'patient') items.push(h('a', { href: '#/patients' }, 'Patients'));
+  items.push(h('span.who', ctx.user.name));
+  items.push(
+    h('button.link', {
+      type: 'button',
+      onclick: async () => {
+        try {
+          await api.logout();
+        } finally {
+          ctx.user = null;
+          renderNav();
+          go('/login');
+        }
+      },
+    }, 'Log out'),
+  );
+  nav.append(...items);
+}
+
+async function route() {
+  const main = document.getElementById('main');
+  if (ctx.cleanup) {
+    try {
+      ctx.cleanup();
+    } catch (e) {
+      console.warn('cleanup failed', e);
+    }
+    ctx.cleanup = null;
+  }
+  const path = currentPath();
+  if (path === '/') return go(ctx.user ? home(ctx.user) : '/login');
+  for (const [pattern, page, role] of ROUTES) {
+    const params = matchRoute(pattern, path);
+    if (!params) continue;
+    if (role && !ctx.user) return go('/login');
+    if (role === 'physician' && ctx.user.role === 'patient') return go('/me');
+    main.replaceChildren();
+    document.body.dataset.page = pattern;
+    document.body.dataset.ready = 'no';
+    try {
+      const cleanup = await page(main, params, ctx);
+      ctx.cleanup = typeof cleanup === 'function' ? cleanup : null;
+    } catch (e) {
+      if (e.status === 401) return;
+      main.replaceChildren(h('h1', e.status === 404 || e.status === 403 ? 'Not found' : 'Something went wrong'), errorBox(e));
+      document.body.dataset.error = String(e.status ?? 'client');
+    }
+    document.body.dataset.ready = 'yes';
+    renderNav();
+    return;
+  }
+  main.replaceChildren(h('h1', 'Not found'), h('p', h('a', { href: '#/' }, 'Back to the start page')));
+}
+
+ctx.onLogin = (user) => {
+  ctx.user = user;
+  renderNav();
+  go(home(user));
+};
+
+async function start() {
+  try {
+    ctx.user = await api.me();
+  } catch (e) {
+    ctx.user = null;
+  }
+  window.addEventListener('hashchange', route);
+  await route();
+}
+
+start();

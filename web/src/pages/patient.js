@@ -1,0 +1,148 @@
+import * as api from '../api.js';
+import { h, errorBox, fmtDateTime, announce } from '../dom.js';
+import { JOINTS, formatDeg, formatPercent, jointLabel } from '../joints.js';
+import { progressChart } from '../charts.js';
+
+export function patientHeader(p, active) {
+  const id = encodeURIComponent(p.id);
+  const tab = (href, label, key) => h('a', { href, 'aria-current': active === key ? 'page' : false }, label);
+  return h('header.patient-head',
+    h('h1', p.name),
+    h('p.muted', `Sensors on the ${p.side} arm`),
+    h('nav.tabs', { 'aria-label': 'Patient' },
+      tab(`#/patients/${id}`, 'Overview', 'overview'),
+      tab(`#/patients/${id}/live`, 'Live view', 'live'),
+      tab(`#/patients/${id}/report`, 'Progress report', 'report')),
+    h('div.exports', { role: 'group', 'aria-label': 'Export' },
+      h('a.button', { href: api.exportUrl(p.id, 'csv'), download: '' }, 'Export CSV'),
+      h('a.button', { href: api.exportUrl(p.id, 'fhir'), download: '' }, 'Export FHIR')));
+}
+
+export async function patientPage(main, { id }) {
+  const p = await api.getPatient(id);
+  document.title = `${p.name} · telearm`;
+  main.append(patientHeader(p, 'overview'));
+  const charts = [];
+  const [progress, sessions, prescription] = await Promise.all([
+    api.getProgress(id).catch((e) => e),
+    api.listSessions(id).catch((e) => e),
+    api.getPrescription(id).catch((e) => e),
+  ]);
+
+  // progress charts
+  const prog = h('section.card', { 'aria-labelledby': 'h-progress' }, h('h2', { id: 'h-progress' }, 'Progress per joint'));
+  main.append(prog);
+  if (progress instanceof Error) prog.append(errorBox(progress));
+  else {
+    if (progress.adherence) prog.append(adherenceLine(progress.adherence));
+    const grid = h('div.chart-grid');
+    prog.append(grid);
+    const shown = progress.joints.filter((j) => j.rom.some(Number.isFinite) || j.target !== null);
+    if (!shown.length) grid.append(h('p', 'No sessions recorded yet.'));
+    for (const j of shown) {
+      const box = h('figure.chart', { 'data-joint': j.key });
+      const latest = j.rom.filter(Number.isFinite).at(-1);
+      box.append(h('figcaption',
+        h('b', jointLabel(j.key)), ' latest ', h('span.latest', { 'data-deg': latest ?? '' }, formatDeg(latest)),
+        j.target !== null ? ` · target ${formatDeg(j.target)}` : '',
+        j.normal ? ` · normal ${formatDeg(j.normal[0])} to ${formatDeg(j.normal[1])}` : ''));
+      grid.append(box);
+      charts.push(progressChart(box, { t: j.t, rom: j.rom, target: j.target, normal: j.normal, title: '' }));
+    }
+  }
+
+  // sessions
+  const sess = h('section.card', { 'aria-labelledby': 'h-sessions' }, h('h2', { id: 'h-sessions' }, 'Sessions'));
+  main.append(sess);
+  if (sessions instanceof Error) sess.append(errorBox(sessions));
+  else if (!sessions.length) sess.append(h('p', 'No sessions yet.'));
+  else {
+    sess.append(h('table.sessions',
+      h('thead', h('tr', ['Started', 'Duration', 'Exercise', 'Repetitions', 'ROM'].map((c) => h('th', { scope: 'col' }, c)))),
+      h('tbody', sessions.map((s) => h('tr', { 'data-session': s.id },
+        h('td', h('a', { href: `#/sessions/${encodeURIComponent(s.id)}` }, fmtDateTime(s.startedAt))),
+        h('td.num', s.durationS !== null ? `${Math.round(s.durationS / 60)} min` : '–'),
+        h('td', s.exercise ? jointLabel(s.exercise) : '–'),
+        h('td.num', s.reps ?? '–'),
+        h('td', Object.entries(s.rom || {}).map(([k, v]) => h('span.chip', `${jointLabel(k)} ${formatDeg(v)}`))))))));
+  }
+
+  main.append(prescriptionEditor(id, prescription));
+  main.append(pairingCard(id));
+  return () => charts.forEach((c) => c.destroy());
+}
+
+function adherenceLine(a) {
+  return h('p.adherence', 'Adherence this week: ', h('b', { 'data-adherence': a.week ?? '' }, formatPercent(a.week)),
+    a.sessionsThisWeek !== null ? ` (${a.sessionsThisWeek} of ${a.plannedPerWeek ?? '?'} planned sessions)` : '');
+}
+
+function prescriptionEditor(patientId, pres) {
+  const card = h('section.card', { 'aria-labelledby': 'h-rx' }, h('h2', { id: 'h-rx' }, 'Prescription'));
+  if (pres instanceof Error && pres.status !== 404) {
+    card.append(errorBox(pres));
+    return card;
+  }
+  const cur = pres instanceof Error ? { exercises: [], sessionsPerWeek: 5 } : pres;
+  const byJoint = Object.fromEntries(cur.exercises.map((e) => [e.joint, e]));
+  const rows = JOINTS.map((j) => {
+    const e = byJoint[j.key];
+    const on = h('input', { type: 'checkbox', id: `rx-on-${j.key}`, checked: !!e });
+    const target = h('input', { type: 'number', id: `rx-target-${j.key}`, min: -180, max: 180, step: 1, value: e ? e.targetDeg : '', 'aria-label': `${j.label} target (degrees)` });
+    const reps = h('input', { type: 'number', id: `rx-reps-${j.key}`, min: 1, max: 200, step: 1, value: e ? e.reps : 10, 'aria-label': `${j.label} repetitions per session` });
+    return { j, on, target, reps, el: h('tr', h('td', h('label', { for: `rx-on-${j.key}` }, on, ' ', j.label)), h('td', target), h('td', reps)) };
+  });
+  const perWeek = h('input', { type: 'number', id: 'rx-per-week', min: 1, max: 21, step: 1, value: cur.sessionsPerWeek ?? 5 });
+  const msg = h('p', { role: 'status' });
+  card.append(h('form.rx', {
+    onsubmit: async (ev) => {
+      ev.preventDefault();
+      const exercises = rows.filter((r) => r.on.checked).map((r) => ({
+        joint: r.j.key, targetDeg: Number(r.target.value), reps: Number(r.reps.value),
+      }));
+      const bad = exercises.find((e) => !Number.isFinite(e.targetDeg) || e.targetDeg === 0 || !(e.reps >= 1));
+      if (bad) {
+        msg.textContent = `Give ${jointLabel(bad.joint)} a target in degrees and at least one repetition.`;
+        msg.className = 'error';
+        return;
+      }
+      try {
+        await api.putPrescription(patientId, { exercises, sessionsPerWeek: Number(perWeek.value) });
+        msg.textContent = 'Prescription saved.';
+        msg.className = 'ok';
+        announce('Prescription saved');
+      } catch (e) {
+        msg.textContent = e.message;
+        msg.className = 'error';
+      }
+    },
+  },
+  h('table', h('thead', h('tr', h('th', { scope: 'col' }, 'Exercise (joint)'), h('th', { scope: 'col' }, 'Target ROM (deg)'), h('th', { scope: 'col' }, 'Repetitions'))),
+    h('tbody', rows.map((r) => r.el))),
+  h('label', { for: 'rx-per-week' }, 'Sessions per week '), perWeek,
+  h('div', h('button', { type: 'submit' }, 'Save prescription')), msg));
+  return card;
+}
+
+function pairingCard(patientId) {
+  const out = h('div.pairing', { 'aria-live': 'polite' });
+  const btn = h('button', {
+    type: 'button',
+    onclick: async () => {
+      btn.disabled = true;
+      try {
+        const p = await api.createPairing(patientId);
+        out.replaceChildren(
+          h('p', 'Type this one-time code into the telearm program on the patient’s computer (telearm-agent pair):'),
+          h('p.code', { 'data-code': p.code }, p.code),
+          p.expiresAt ? h('p.muted', `Valid until ${fmtDateTime(p.expiresAt)}.`) : '');
+      } catch (e) {
+        out.replaceChildren(errorBox(e));
+      } finally {
+        btn.disabled = false;
+      }
+    },
+  }, 'Pair a device');
+  return h('section.card', { 'aria-labelledby': 'h-pair' }, h('h2', { id: 'h-pair' }, 'Device pairing'),
+    h('p', 'Pairing links the patient’s sensor kit to this patient. A new code replaces any earlier unused one.'), btn, out);
+}

@@ -1,0 +1,96 @@
+import * as api from '../api.js';
+import { h, fmtDateTime, errorBox } from '../dom.js';
+import { JOINTS, formatDeg, jointLabel } from '../joints.js';
+import { sessionChart } from '../charts.js';
+import { ArmView } from '../arm3d.js';
+import { segmentsFromAngles } from '../fk.js';
+import { indexAt } from '../timeline.js';
+
+export async function sessionPage(main, { id }) {
+  const s = await api.getSession(id);
+  document.title = `Session ${fmtDateTime(s.startedAt)} · telearm`;
+  main.append(h('p', h('a', { href: `#/patients/${encodeURIComponent(s.patientId)}` }, `← ${s.patientName || 'Patient'}`)));
+  main.append(h('h1', `Session of ${fmtDateTime(s.startedAt)}`));
+  main.append(h('p.muted', [
+    s.durationS !== null ? `${Math.round(s.durationS)} s` : '',
+    s.exercise ? ` · exercise: ${jointLabel(s.exercise)}` : '',
+    s.reps !== null ? ` · ${s.reps} repetitions` : '',
+  ].join('')));
+
+  main.append(h('section.card', { 'aria-labelledby': 'h-rom' }, h('h2', { id: 'h-rom' }, 'Range of motion'),
+    h('table.rom',
+      h('thead', h('tr', ['Joint', 'Minimum', 'Maximum', 'ROM'].map((c) => h('th', { scope: 'col' }, c)))),
+      h('tbody', JOINTS.filter((j) => s.romTable[j.key]).map((j) => {
+        const r = s.romTable[j.key];
+        return h('tr', { 'data-joint': j.key }, h('th', { scope: 'row' }, j.label),
+          h('td.num', formatDeg(r.min)), h('td.num', formatDeg(r.max)), h('td.num', h('b', formatDeg(r.rom))));
+      })))));
+
+  let samples;
+  try {
+    samples = await api.getSessionSamples(id);
+  } catch (e) {
+    main.append(errorBox(e));
+    return;
+  }
+  const chartBox = h('div.session-chart');
+  const stage = h('div.arm-stage.replay');
+  const scrub = h('input', { type: 'range', id: 'scrub', min: 0, max: Math.max(0, samples.t.length - 1), step: 1, value: 0 });
+  const timeEl = h('output', { for: 'scrub' }, '0.0 s');
+  const playBtn = h('button', { type: 'button' }, 'Play');
+  const readout = h('p.replay-angles');
+  main.append(h('section.card', { 'aria-labelledby': 'h-curves' }, h('h2', { id: 'h-curves' }, 'Angles over time'),
+    h('p.muted', 'Vertical lines mark repetitions. Drag across the chart to zoom; double-click to reset.'), chartBox));
+  main.append(h('section.card', { 'aria-labelledby': 'h-replay' }, h('h2', { id: 'h-replay' }, '3D replay'), stage,
+    h('div.scrubber', playBtn, h('label', { for: 'scrub' }, 'Time '), scrub, timeEl), readout));
+
+  const t0 = samples.t.length ? samples.t[0] : 0;
+  const rel = Array.from(samples.t, (t) => t - t0);
+  const chart = sessionChart(chartBox, {
+    t: rel,
+    series: JOINTS.map((j) => ({ label: j.label, values: samples.angles[j.key] || rel.map(() => null) })),
+    reps: (s.repTimes || []).map((t) => t - t0),
+  });
+  const arm = new ArmView(stage, { side: s.side, label: '3D replay of the session' });
+  const show = (i) => {
+    const angles = {};
+    for (const j of JOINTS) angles[j.key] = samples.angles[j.key] ? samples.angles[j.key][i] : NaN;
+    arm.setSegments(samples.segments ? samples.segments[i] : segmentsFromAngles(angles, s.side));
+    arm.render();
+    timeEl.textContent = `${(rel[i] ?? 0).toFixed(1)} s`;
+    readout.textContent = JOINTS.filter((j) => Number.isFinite(angles[j.key])).map((j) => `${j.label} ${formatDeg(angles[j.key])}`).join(' · ');
+  };
+  scrub.addEventListener('input', () => show(Number(scrub.value)));
+  let playing = false, raf = 0, playStart = 0, playFrom = 0;
+  const step = (now) => {
+    if (!playing) return;
+    const t = rel[playFrom] + (now - playStart) / 1000;
+    const i = indexAt(rel, t);
+    scrub.value = String(i);
+    show(i);
+    if (i >= rel.length - 1) stop();
+    else raf = requestAnimationFrame(step);
+  };
+  const stop = () => {
+    playing = false;
+    cancelAnimationFrame(raf);
+    playBtn.textContent = 'Play';
+  };
+  playBtn.addEventListener('click', () => {
+    if (playing) return stop();
+    playing = true;
+    playBtn.textContent = 'Pause';
+    playFrom = Number(scrub.value) >= rel.length - 1 ? 0 : Number(scrub.value);
+    playStart = performance.now();
+    raf = requestAnimationFrame(step);
+  });
+  const render = () => { if (arm.dirty) arm.render(); raf2 = requestAnimationFrame(render); };
+  let raf2 = requestAnimationFrame(render); // orbiting redraws
+  if (rel.length) show(0);
+  return () => {
+    stop();
+    cancelAnimationFrame(raf2);
+    chart.destroy();
+    arm.dispose();
+  };
+}

@@ -1,0 +1,19 @@
+import { defineConfig } from 'vite';
+
+// The built app lands in web/dist, which telearm-server serves (and embeds in a release
+// build). Relative asset URLs keep it working under any mount point.
+export default defineConfig({
+  base: './',
+  build: {
+    outDir: 'dist',
+    emptyOutDir: true,
+    sourcemap: false,
+    chunkSizeWarningLimit: 800,
+  },
+  server: {
+    // `npm run dev` proxies the API to a server on :8080 (TELEARM_SERVER overrides).
+    proxy: {
+      '/api': { target: process.env.TELEARM_SERVER || 'http://127.0.0.1:8080', ws: true, changeOrigin: false },
+    },
+  },
+});
