@@ -18,7 +18,7 @@ export class ArmView {
     this.side = opts.side === 'left' ? 'left' : 'right';
     this.container = container;
     this.heading = null; // fixed on the first sample of a stream, reset by faceCamera()
-    this.renderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
+    this.renderer = new THREE.WebGLRenderer({ antialias: true });
     this.renderer.setPixelRatio(Math.min(window.devicePixelRatio || 1, 2));
     this.renderer.setClearColor(0x10151c);
     const canvas = this.renderer.domElement;
@@ -37,9 +37,9 @@ export class ArmView {
     this.scene.add(grid);
 
     this.camera = new THREE.PerspectiveCamera(40, 1, 0.05, 20);
-    this.camera.position.set(0, 1.35, 2.4);
+    this.camera.position.set(0.3, 1.35, 1.9);
     this.controls = new OrbitControls(this.camera, canvas);
-    this.controls.target.set(0, 1.15, 0);
+    this.controls.target.set(0, 1.1, 0);
     this.controls.enableDamping = false;
     this.controls.listenToKeyEvents(canvas);
     this.controls.update();
@@ -128,8 +128,8 @@ export class ArmView {
   /** Turn the body so the patient faces the default camera again (next sample). */
   faceCamera() {
     this.heading = null;
-    this.camera.position.set(0, 1.35, 2.4);
-    this.controls.target.set(0, 1.15, 0);
+    this.camera.position.set(0.3, 1.35, 1.9);
+    this.controls.target.set(0, 1.1, 0);
     this.controls.update();
   }
 

@@ -6,6 +6,22 @@ import { SERIES_COLOURS } from './stripchart.js';
 
 const AXIS = { stroke: '#1f2933', grid: { stroke: '#d9dee4' } };
 
+/** Keeps a plot as wide as its container (print layout included); destroy() stops it. */
+function fitWidth(plot, el, fixed) {
+  if (fixed) return plot;
+  const ro = new ResizeObserver(() => {
+    const w = Math.floor(el.clientWidth);
+    if (w > 100 && Math.abs(w - plot.width) > 2) plot.setSize({ width: w, height: plot.height });
+  });
+  ro.observe(el);
+  const destroy = plot.destroy.bind(plot);
+  plot.destroy = () => {
+    ro.disconnect();
+    destroy();
+  };
+  return plot;
+}
+
 /** Draws a horizontal band [lo, hi] in y units and a dashed line at `target` behind the series. */
 function bandsPlugin(getBands) {
   return {
@@ -53,7 +69,7 @@ export function progressChart(el, d) {
   const bands = [];
   if (d.normal) bands.push({ lo: d.normal[0], hi: d.normal[1], fill: 'rgba(46, 160, 67, 0.12)' });
   if (Number.isFinite(d.target)) bands.push({ y: d.target, stroke: '#b35c00' });
-  return new uPlot(
+  const plot = new uPlot(
     {
       title: d.title,
       width: d.width || Math.max(280, el.clientWidth || 420),
@@ -67,6 +83,7 @@ export function progressChart(el, d) {
     [d.t, d.rom],
     el,
   );
+  return fitWidth(plot, el, d.width);
 }
 
 /**
@@ -97,7 +114,7 @@ export function sessionChart(el, d) {
       ],
     },
   };
-  return new uPlot(
+  const plot = new uPlot(
     {
       width: Math.max(300, el.clientWidth || 800),
       height: 300,
@@ -111,4 +128,5 @@ export function sessionChart(el, d) {
     [d.t, ...d.series.map((s) => s.values)],
     el,
   );
+  return fitWidth(plot, el);
 }
