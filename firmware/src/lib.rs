@@ -4,11 +4,22 @@
 //! a [`MicrosClock`] and a [`FrameSink`], so the same code runs on a board and in the
 //! host simulator. See `firmware/README.md` for the timing and memory budget.
 //!
-//! ```ignore
-//! let config = Config::new(BoardKind::Pico, device_id);
-//! let mut scheduler: Scheduler<_, _, 8> = Scheduler::new(i2c, timer, config)?;
-//! loop {
-//!     scheduler.poll(&mut usb_sink);
+//! A board's main loop (the simulator's is the same with a virtual bus and clock):
+//!
+//! ```
+//! use telearm_firmware::{BoardKind, Config, ConfigError, FrameSink, MicrosClock, Scheduler};
+//!
+//! fn run<I2C, C, S>(i2c: I2C, timer: C, usb: &mut S, device_id: u64) -> Result<(), ConfigError>
+//! where
+//!     I2C: embedded_hal::i2c::I2c,
+//!     C: MicrosClock,
+//!     S: FrameSink,
+//! {
+//!     let config = Config::new(BoardKind::Pico, device_id);
+//!     let mut scheduler: Scheduler<I2C, C, 8> = Scheduler::new(i2c, timer, config)?;
+//!     loop {
+//!         let _next_due_us = scheduler.poll(usb);
+//!     }
 //! }
 //! ```
 #![no_std]

@@ -974,8 +974,13 @@ impl<I2C: I2c, C: MicrosClock, const N: usize, const FRAME_BUF: usize>
             };
             self.next_hello_us = if sent {
                 self.counters.hello_sent = self.counters.hello_sent.wrapping_add(1);
-                self.first_hello_sent = true;
-                now.wrapping_add(self.config.hello_period_us)
+                let period_us = self.config.hello_period_us;
+                if core::mem::replace(&mut self.first_hello_sent, true) {
+                    next_period(self.next_hello_us, now, period_us)
+                } else {
+                    // The first one went out after bring-up: count periods from it.
+                    now.wrapping_add(period_us)
+                }
             } else {
                 now.wrapping_add(REFUSED_RETRY_US)
             };
