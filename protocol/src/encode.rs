@@ -254,3 +254,89 @@ pub fn encode(frame: &Frame, out: &mut [u8]) -> Result<usize, EncodeError> {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// COBS as written in Cheshire & Baker (1999), minimal form: a frame that ends exactly
+    /// on a full 254-byte block gets no trailing empty block.
+    fn reference_cobs(raw: &[u8], out: &mut [u8]) -> usize {
+        let mut n = 0;
+        let mut block: [u8; 254] = [0; 254];
+        let mut blen = 0;
+        let mut ended_full = false;
+        for &b in raw {
+            ended_full = false;
+            if b == 0 {
+                out[n] = blen as u8 + 1;
+                out[n + 1..n + 1 + blen].copy_from_slice(&block[..blen]);
+                n += 1 + blen;
+                blen = 0;
+            } else {
+                block[blen] = b;
+                blen += 1;
+                if blen == 254 {
+                    out[n] = 0xFF;
+                    out[n + 1..n + 255].copy_from_slice(&block);
+                    n += 255;
+                    blen = 0;
+                    ended_full = true;
+                }
+            }
+        }
+        if !ended_full {
+            out[n] = blen as u8 + 1;
+            out[n + 1..n + 1 + blen].copy_from_slice(&block[..blen]);
+            n += 1 + blen;
+        }
+        out[n] = 0;
+        n + 1
+    }
+
+    fn writer_cobs(raw: &[u8], out: &mut [u8]) -> usize {
+        let mut w = FrameWriter {
+            out,
+            pos: 1,
+            code_idx: 0,
+            code: 1,
+            after_full_block: false,
+            crc: CRC_INIT,
+        };
+        for &b in raw {
+            w.stuff(b);
+        }
+        // finish() stuffs the CRC first; close the blocks the same way without it.
+        if w.after_full_block {
+            w.pos -= 1;
+        } else {
+            w.set(w.code_idx, w.code);
+        }
+        w.set(w.pos, 0);
+        w.pos + 1
+    }
+
+    #[test]
+    fn stuffing_matches_reference_around_block_boundaries() {
+        let mut a = [0u8; 2048];
+        let mut b = [0u8; 2048];
+        for len in 1..=800usize {
+            // All non-zero (full blocks at 254, 508, 762), a zero at the end, a zero
+            // right after each full block, and every 7th byte zero.
+            let patterns: [&dyn Fn(usize) -> u8; 4] = [
+                &|i| (i % 255 + 1) as u8,
+                &|i| if i + 1 == len { 0 } else { 0x42 },
+                &|i| if i % 255 == 254 { 0 } else { 0x42 },
+                &|i| if i % 7 == 0 { 0 } else { i as u8 | 1 },
+            ];
+            for p in patterns {
+                let raw: [u8; 800] = core::array::from_fn(p);
+                let raw = &raw[..len];
+                let na = reference_cobs(raw, &mut a);
+                let nb = writer_cobs(raw, &mut b);
+                assert_eq!(&a[..na], &b[..nb], "len {len}");
+                assert!(nb <= crate::cobs_max_len(len) + 1);
+            }
+        }
+    }
+}

@@ -336,6 +336,9 @@ pub struct Status {
 }
 
 /// A decoded frame.
+// The hello variant is ~470 bytes (a fixed 64-slot sensor map): without alloc there is no
+// Box to shrink it, and a frame is short-lived (passed to the decoder's callback).
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Frame {
     Hello(Hello),

@@ -5,8 +5,8 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use telearm_protocol::{
-    BoardKind, DecodeError, Decoder, Frame, Hello, HelloHeader, MAX_FRAME_LEN, Sample,
-    SensorSlot, Status, StatusEvent, encode,
+    BoardKind, DecodeError, Decoder, Frame, Hello, HelloHeader, MAX_FRAME_LEN, Sample, SensorSlot,
+    Status, StatusEvent, encode,
 };
 
 const VECTORS: &str = include_str!("vectors.txt");
