@@ -1,1 +1,1074 @@
-//! Sensor-to-segment calibration from the calibration pose and the forward raise.
+//! Sensor-to-segment calibration from the calibration pose and the forward raise, and the
+//! streaming pipeline (four sensor orientations in, joint angles out) the agent runs.
+//!
+//! A sensor sits on its segment at an unknown constant orientation, `q_W,seg = q_W,S q_S,seg`
+//! (docs/joint-angles.md, "Frames"). Calibration finds each `q_S,seg` from the start of
+//! every recording (BRIEF.md, `angles`):
+//!
+//! 1. Calibration pose (the first `static_duration_s`, 2 s): every segment frame equals the
+//!    body frame B, whose Y axis is up. Each sensor's own inclination gives Y_B in its
+//!    frame: `y_S = q_W,S^-1 z_W` (averaged). Everybody must be still: each arm sensor
+//!    relative to the thorax sensor, and the thorax sensor in the world.
+//! 2. Forward raise (within the next `raise_window_s`, 5 s): the straight arm turns about
+//!    Z_B (shoulder flexion is `Rz` in the thorax frame, the elbow's flexion axis is the same
+//!    Z, docs/joint-angles.md). The rotation of an arm sensor relative to the thorax sensor
+//!    since the pose is `q_S,seg Rz(theta) q_S,seg^-1`, whose axis is Z_B in that sensor's
+//!    frame, whatever the trunk does. The upper-arm and forearm axes, expressed in the
+//!    thorax sensor's frame, are averaged into one Z_B, then mapped into every sensor's
+//!    frame and made perpendicular to that sensor's vertical; X = Y x Z completes the frame.
+//!
+//! Mapping one common Z_B into every sensor makes all segment frames coincide in the pose
+//! (every angle exactly 0 there) and absorbs constant heading offsets between sensors into
+//! the mounting.
+//!
+//! What cannot be detected: the pose and the raise are the only anatomical references, so
+//! a straight raise in any vertical plane (sideways, or backward) is indistinguishable from
+//! a forward raise by a patient facing another way. Detected: movement during the pose, a
+//! missing, too small or too large raise, a raise whose rotation axis is not horizontal
+//! (plane not vertical) or wanders (not one plane), and a bent elbow or wrist.
+
+use crate::joints::{ArmPose, SegmentOrientations, Side, arm_pose};
+use nalgebra::{Matrix3, Quaternion, Rotation3, UnitQuaternion, Vector3};
+
+/// Body segments carrying one sensor each, in the order of every `[_; 4]` array here.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Segment {
+    Thorax,
+    UpperArm,
+    Forearm,
+    Hand,
+}
+
+impl Segment {
+    pub const ALL: [Segment; 4] = [
+        Segment::Thorax,
+        Segment::UpperArm,
+        Segment::Forearm,
+        Segment::Hand,
+    ];
+
+    /// The name used in the `angles` input CSV.
+    pub fn name(self) -> &'static str {
+        match self {
+            Segment::Thorax => "thorax",
+            Segment::UpperArm => "upper_arm",
+            Segment::Forearm => "forearm",
+            Segment::Hand => "hand",
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<Segment> {
+        Segment::ALL.into_iter().find(|s| s.name() == name)
+    }
+
+    /// Position in [`Segment::ALL`].
+    pub fn index(self) -> usize {
+        self as usize
+    }
+}
+
+impl std::fmt::Display for Segment {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// Thresholds of the calibration protocol. Defaults follow BRIEF.md (>= 2 s pose, raise
+/// to about 90 deg within the next 5 s).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SegmentCalibrationConfig {
+    /// Length of the calibration pose used, from the first sample, s.
+    pub static_duration_s: f64,
+    /// Start of the pose excluded from the stillness check and the averages: the
+    /// orientation filter's initial transient, s.
+    pub settle_s: f64,
+    /// Largest orientation excursion from the pose average allowed in the pose, deg.
+    pub still_max_deg: f64,
+    /// The raise must start within this time after the pose and end within this time
+    /// after it starts, s.
+    pub raise_window_s: f64,
+    /// Upper-arm rotation (relative to the thorax) that marks the start of the raise, deg.
+    pub onset_deg: f64,
+    /// Smallest and largest accepted peak of the raise, deg.
+    pub min_raise_deg: f64,
+    pub max_raise_deg: f64,
+    /// Below this upper-arm rotation after the peak the arm counts as lowered, deg.
+    pub lowered_deg: f64,
+    /// Largest angle between the raise's rotation axis and the horizontal plane, deg.
+    pub max_axis_tilt_deg: f64,
+    /// Largest wander of the upper arm's rotation axis during the raise (planarity), deg.
+    pub max_axis_wander_deg: f64,
+    /// Largest disagreement of forearm and hand with the upper arm (rotation angle; for
+    /// the forearm also the axis), deg: elbow and wrist straight.
+    pub max_bend_deg: f64,
+}
+
+impl Default for SegmentCalibrationConfig {
+    fn default() -> Self {
+        SegmentCalibrationConfig {
+            static_duration_s: 2.0,
+            settle_s: 0.5,
+            still_max_deg: 5.0,
+            raise_window_s: 5.0,
+            onset_deg: 10.0,
+            min_raise_deg: 45.0,
+            max_raise_deg: 150.0,
+            lowered_deg: 20.0,
+            max_axis_tilt_deg: 20.0,
+            max_axis_wander_deg: 15.0,
+            max_bend_deg: 25.0,
+        }
+    }
+}
+
+/// Why a calibration failed, with what the patient should do. Times are seconds from the
+/// first sample.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum CalibrationError {
+    #[error(
+        "the {segment} moved {moved_deg:.1} deg during the calibration pose (t = {from_s:.1}..{to_s:.1} s): stand still with the arms hanging for the first {to_s:.0} s"
+    )]
+    MovedDuringPose {
+        segment: Segment,
+        moved_deg: f64,
+        from_s: f64,
+        to_s: f64,
+    },
+    #[error(
+        "the recording ended {duration_s:.1} s after its start, inside the calibration (pose and forward raise need about 7 s)"
+    )]
+    EndedDuringCalibration { duration_s: f64 },
+    #[error(
+        "no forward raise of the arm between t = {from_s:.1} and {to_s:.1} s: after the pose, raise the straight arm forward to shoulder height and lower it"
+    )]
+    RaiseMissing { from_s: f64, to_s: f64 },
+    #[error(
+        "the forward raise reached only {peak_deg:.0} deg (at least {min_deg:.0} needed): raise the straight arm forward to shoulder height"
+    )]
+    RaiseTooSmall { peak_deg: f64, min_deg: f64 },
+    #[error(
+        "the forward raise went to {peak_deg:.0} deg (at most {max_deg:.0}): raise the arm to shoulder height only"
+    )]
+    RaiseTooLarge { peak_deg: f64, max_deg: f64 },
+    #[error(
+        "the raise was not in a vertical plane (its rotation axis is {tilt_deg:.0} deg from horizontal): raise the arm straight forward, not across or twisting"
+    )]
+    RaiseNotSagittal { tilt_deg: f64 },
+    #[error(
+        "the raise did not stay in one plane (its rotation axis wandered {wander_deg:.0} deg): raise the arm straight forward and lower it the same way"
+    )]
+    RaiseNotPlanar { wander_deg: f64 },
+    #[error(
+        "the {segment} did not move with the upper arm during the raise ({bend_deg:.0} deg apart): keep the elbow and wrist straight"
+    )]
+    ArmNotStraight { segment: Segment, bend_deg: f64 },
+    #[error("time does not increase at t = {t_s} s (previous {previous_s} s)")]
+    TimeNotIncreasing { t_s: f64, previous_s: f64 },
+}
+
+/// The calibration result: each sensor's constant mounting `q_S,seg` (segment frame to
+/// sensor frame), in [`Segment::ALL`] order.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SegmentMounting {
+    pub sensor_to_segment: [UnitQuaternion<f64>; 4],
+    /// Peak upper-arm rotation of the forward raise, deg (for the calibration report).
+    pub raise_peak_deg: f64,
+}
+
+impl SegmentMounting {
+    /// Segment orientations `q_W,seg = q_W,S q_S,seg` from the four sensor orientations.
+    pub fn segments(&self, sensors: &[UnitQuaternion<f64>; 4]) -> SegmentOrientations {
+        let m = &self.sensor_to_segment;
+        SegmentOrientations {
+            thorax: sensors[0] * m[0],
+            upper_arm: sensors[1] * m[1],
+            forearm: sensors[2] * m[2],
+            hand: sensors[3] * m[3],
+        }
+    }
+}
+
+/// Where the calibration stands after a sample.
+#[derive(Debug, Clone, PartialEq)]
+pub enum CalibrationProgress {
+    /// Hold the calibration pose for this many more seconds.
+    HoldStill {
+        remaining_s: f64,
+    },
+    /// Pose accepted; waiting for the forward raise (this many seconds left).
+    RaiseArm {
+        remaining_s: f64,
+    },
+    /// Raise under way; its largest rotation so far.
+    Raising {
+        peak_deg: f64,
+    },
+    Done(SegmentMounting),
+    Failed(CalibrationError),
+}
+
+/// Per arm sensor (upper arm, forearm, hand), relative to the thorax sensor at time t
+/// since the pose: rotation angle (rad) and axis in the thorax sensor's pose frame.
+#[derive(Debug, Clone, Copy)]
+struct RaiseSample {
+    angle_rad: [f64; 3],
+    axis_t: [Vector3<f64>; 3],
+    /// Change since the pose of the elbow (forearm relative to upper arm) and of the
+    /// wrist (hand relative to forearm), rad.
+    bend_rad: [f64; 2],
+}
+
+#[derive(Debug, Clone)]
+enum State {
+    Pose {
+        samples: Vec<(f64, [UnitQuaternion<f64>; 4])>,
+    },
+    Raise {
+        reference: PoseReference,
+        onset_s: Option<f64>,
+        peak_rad: f64,
+        samples: Vec<RaiseSample>,
+    },
+    Finished(Result<SegmentMounting, CalibrationError>),
+}
+
+/// Averages over the calibration pose.
+#[derive(Debug, Clone)]
+struct PoseReference {
+    /// Each sensor's vertical (Y_B) in its own frame.
+    vertical_s: [Vector3<f64>; 4],
+    /// Orientation of each arm sensor relative to the thorax sensor, `q_T,S` (index 0
+    /// unused: identity).
+    relative: [UnitQuaternion<f64>; 4],
+}
+
+/// The calibration state machine: feed it the four sensor orientations `q_W,S` of each
+/// time step (from the first sample of the recording) until it reports `Done` or `Failed`.
+#[derive(Debug, Clone)]
+pub struct SegmentCalibrator {
+    config: SegmentCalibrationConfig,
+    t0_s: Option<f64>,
+    last_t_s: Option<f64>,
+    state: State,
+}
+
+/// Sign-aligned normalised mean: adequate for the tightly clustered orientations of a
+/// still pose (the chordal L2 mean).
+fn mean_quaternion<'a>(
+    qs: impl Iterator<Item = &'a UnitQuaternion<f64>>,
+) -> Option<UnitQuaternion<f64>> {
+    let mut sum = Quaternion::new(0.0, 0.0, 0.0, 0.0);
+    let mut first: Option<Quaternion<f64>> = None;
+    for q in qs {
+        let q = q.into_inner();
+        let reference = *first.get_or_insert(q);
+        sum += if q.dot(&reference) < 0.0 { -q } else { q };
+    }
+    (sum.norm() > 1e-12).then(|| UnitQuaternion::new_normalize(sum))
+}
+
+/// Rotation angle (rad, in [0, pi]) and axis (unit; zero for no rotation) of a rotation.
+fn angle_axis(q: &UnitQuaternion<f64>) -> (f64, Vector3<f64>) {
+    let angle = q.angle();
+    let axis = q
+        .axis()
+        .map(|a| a.into_inner())
+        .unwrap_or_else(Vector3::zeros);
+    (angle, axis)
+}
+
+fn angle_between(a: &Vector3<f64>, b: &Vector3<f64>) -> f64 {
+    a.cross(b).norm().atan2(a.dot(b))
+}
+
+/// A segment frame in a sensor frame from its Y (vertical in the pose) and an approximate
+/// Z: Z is made perpendicular to Y, X = Y x Z. The columns of R_S,seg are the segment
+/// axes written in the sensor frame.
+fn frame_from_y_z(y: &Vector3<f64>, z_approx: &Vector3<f64>) -> Option<UnitQuaternion<f64>> {
+    let y = y.try_normalize(1e-9)?;
+    let z = (z_approx - y * y.dot(z_approx)).try_normalize(1e-6)?;
+    let x = y.cross(&z);
+    let m = Matrix3::from_columns(&[x, y, z]);
+    Some(UnitQuaternion::from_rotation_matrix(
+        &Rotation3::from_matrix_unchecked(m),
+    ))
+}
+
+impl SegmentCalibrator {
+    pub fn new(config: SegmentCalibrationConfig) -> Self {
+        SegmentCalibrator {
+            config,
+            t0_s: None,
+            last_t_s: None,
+            state: State::Pose {
+                samples: Vec::new(),
+            },
+        }
+    }
+
+    pub fn config(&self) -> &SegmentCalibrationConfig {
+        &self.config
+    }
+
+    /// The result, once the calibration has finished.
+    pub fn result(&self) -> Option<&Result<SegmentMounting, CalibrationError>> {
+        match &self.state {
+            State::Finished(r) => Some(r),
+            _ => None,
+        }
+    }
+
+    fn progress_of_result(
+        result: &Result<SegmentMounting, CalibrationError>,
+    ) -> CalibrationProgress {
+        match result {
+            Ok(m) => CalibrationProgress::Done(*m),
+            Err(e) => CalibrationProgress::Failed(e.clone()),
+        }
+    }
+
+    fn finish(&mut self, result: Result<SegmentMounting, CalibrationError>) -> CalibrationProgress {
+        let progress = Self::progress_of_result(&result);
+        self.state = State::Finished(result);
+        progress
+    }
+
+    /// One time step: `t_s` seconds (increasing) and the sensor orientations `q_W,S` in
+    /// [`Segment::ALL`] order. After `Done`/`Failed` it keeps returning that result.
+    pub fn push(&mut self, t_s: f64, sensors: &[UnitQuaternion<f64>; 4]) -> CalibrationProgress {
+        if let State::Finished(result) = &self.state {
+            return Self::progress_of_result(result);
+        }
+        if let Some(previous_s) = self.last_t_s
+            && t_s.partial_cmp(&previous_s) != Some(std::cmp::Ordering::Greater)
+        {
+            return self.finish(Err(CalibrationError::TimeNotIncreasing { t_s, previous_s }));
+        }
+        self.last_t_s = Some(t_s);
+        let t0 = *self.t0_s.get_or_insert(t_s);
+        let t = t_s - t0;
+        let cfg = self.config.clone();
+
+        match &mut self.state {
+            State::Pose { samples } => {
+                samples.push((t, *sensors));
+                if t < cfg.static_duration_s {
+                    return CalibrationProgress::HoldStill {
+                        remaining_s: cfg.static_duration_s - t,
+                    };
+                }
+                let samples = std::mem::take(samples);
+                match pose_reference(&samples, &cfg) {
+                    Ok(reference) => {
+                        self.state = State::Raise {
+                            reference,
+                            onset_s: None,
+                            peak_rad: 0.0,
+                            samples: Vec::new(),
+                        };
+                        CalibrationProgress::RaiseArm {
+                            remaining_s: cfg.raise_window_s,
+                        }
+                    }
+                    Err(e) => self.finish(Err(e)),
+                }
+            }
+            State::Raise {
+                reference,
+                onset_s,
+                peak_rad,
+                samples,
+            } => {
+                let sample = raise_sample(reference, sensors);
+                let angle = sample.angle_rad[0];
+                let raise_deadline = cfg.static_duration_s + cfg.raise_window_s;
+                match *onset_s {
+                    None => {
+                        if angle.to_degrees() > cfg.onset_deg {
+                            *onset_s = Some(t);
+                        } else if t > raise_deadline {
+                            return self.finish(Err(CalibrationError::RaiseMissing {
+                                from_s: cfg.static_duration_s,
+                                to_s: raise_deadline,
+                            }));
+                        } else {
+                            return CalibrationProgress::RaiseArm {
+                                remaining_s: raise_deadline - t,
+                            };
+                        }
+                    }
+                    Some(onset) => {
+                        let peak_deg = peak_rad.to_degrees();
+                        let lowered =
+                            peak_deg >= cfg.min_raise_deg && angle.to_degrees() < cfg.lowered_deg;
+                        if lowered || t > onset + cfg.raise_window_s {
+                            let result = evaluate_raise(reference, *peak_rad, samples, &cfg);
+                            return self.finish(result);
+                        }
+                    }
+                }
+                *peak_rad = peak_rad.max(angle);
+                samples.push(sample);
+                CalibrationProgress::Raising {
+                    peak_deg: peak_rad.to_degrees(),
+                }
+            }
+            State::Finished(result) => Self::progress_of_result(result),
+        }
+    }
+
+    /// The data ended: finish with what was seen (a raise that reached its peak counts).
+    pub fn finish_at_end(&mut self) -> Result<SegmentMounting, CalibrationError> {
+        let duration_s = match (self.t0_s, self.last_t_s) {
+            (Some(t0), Some(t1)) => t1 - t0,
+            _ => 0.0,
+        };
+        let result = match &self.state {
+            State::Finished(result) => result.clone(),
+            State::Raise {
+                reference,
+                onset_s: Some(_),
+                peak_rad,
+                samples,
+            } => evaluate_raise(reference, *peak_rad, samples, &self.config),
+            _ => Err(CalibrationError::EndedDuringCalibration { duration_s }),
+        };
+        self.state = State::Finished(result.clone());
+        result
+    }
+}
+
+fn relative_to_thorax(sensors: &[UnitQuaternion<f64>; 4], i: usize) -> UnitQuaternion<f64> {
+    sensors[0].inverse() * sensors[i]
+}
+
+fn pose_reference(
+    samples: &[(f64, [UnitQuaternion<f64>; 4])],
+    cfg: &SegmentCalibrationConfig,
+) -> Result<PoseReference, CalibrationError> {
+    let window: Vec<&[UnitQuaternion<f64>; 4]> = samples
+        .iter()
+        .filter(|(t, _)| *t >= cfg.settle_s)
+        .map(|(_, q)| q)
+        .collect();
+    let from_s = cfg.settle_s;
+    let to_s = samples.last().map(|(t, _)| *t).unwrap_or(0.0);
+    let mut vertical_s = [Vector3::y(); 4];
+    let mut relative = [UnitQuaternion::identity(); 4];
+    for (i, segment) in Segment::ALL.into_iter().enumerate() {
+        // Thorax: still in the world; arm sensors: still relative to the thorax.
+        let track: Vec<UnitQuaternion<f64>> = window
+            .iter()
+            .map(|q| {
+                if i == 0 {
+                    q[0]
+                } else {
+                    relative_to_thorax(q, i)
+                }
+            })
+            .collect();
+        let mean = mean_quaternion(track.iter())
+            .ok_or(CalibrationError::EndedDuringCalibration { duration_s: to_s })?;
+        let moved_rad = track.iter().map(|q| q.angle_to(&mean)).fold(0.0, f64::max);
+        if moved_rad.to_degrees() > cfg.still_max_deg {
+            return Err(CalibrationError::MovedDuringPose {
+                segment,
+                moved_deg: moved_rad.to_degrees(),
+                from_s,
+                to_s,
+            });
+        }
+        if i > 0 {
+            relative[i] = mean;
+        }
+        let up_sum: Vector3<f64> = window
+            .iter()
+            .map(|q| q[i].inverse_transform_vector(&Vector3::z()))
+            .sum();
+        vertical_s[i] = up_sum.try_normalize(1e-9).unwrap_or_else(Vector3::y);
+    }
+    Ok(PoseReference {
+        vertical_s,
+        relative,
+    })
+}
+
+fn raise_sample(reference: &PoseReference, sensors: &[UnitQuaternion<f64>; 4]) -> RaiseSample {
+    let mut angle_rad = [0.0; 3];
+    let mut axis_t = [Vector3::zeros(); 3];
+    let mut bend_rad = [0.0; 2];
+    for i in 2..4 {
+        let reference_joint = reference.relative[i - 1].inverse() * reference.relative[i];
+        let joint = sensors[i - 1].inverse() * sensors[i];
+        bend_rad[i - 2] = joint.angle_to(&reference_joint);
+    }
+    for i in 1..4 {
+        // Rotation since the pose, in the sensor's frame: q_S,seg Rz(theta) q_S,seg^-1.
+        let delta = reference.relative[i].inverse() * relative_to_thorax(sensors, i);
+        let (angle, axis_s) = angle_axis(&delta);
+        angle_rad[i - 1] = angle;
+        // The same axis in the thorax sensor's pose frame.
+        axis_t[i - 1] = reference.relative[i] * axis_s;
+    }
+    RaiseSample {
+        angle_rad,
+        axis_t,
+        bend_rad,
+    }
+}
+
+fn evaluate_raise(
+    reference: &PoseReference,
+    peak_rad: f64,
+    samples: &[RaiseSample],
+    cfg: &SegmentCalibrationConfig,
+) -> Result<SegmentMounting, CalibrationError> {
+    let peak_deg = peak_rad.to_degrees();
+    if peak_deg < cfg.min_raise_deg {
+        return Err(CalibrationError::RaiseTooSmall {
+            peak_deg,
+            min_deg: cfg.min_raise_deg,
+        });
+    }
+    if peak_deg > cfg.max_raise_deg {
+        return Err(CalibrationError::RaiseTooLarge {
+            peak_deg,
+            max_deg: cfg.max_raise_deg,
+        });
+    }
+    // The upper half of the raise: well-defined axes (the axis of a small rotation is
+    // dominated by noise).
+    let top: Vec<&RaiseSample> = samples
+        .iter()
+        .filter(|s| s.angle_rad[0] >= 0.5 * peak_rad)
+        .collect();
+    let mean_axis = |k: usize| -> Vector3<f64> {
+        top.iter()
+            .map(|s| s.axis_t[k])
+            .sum::<Vector3<f64>>()
+            .try_normalize(1e-9)
+            .unwrap_or_else(Vector3::zeros)
+    };
+    let upper_axis = mean_axis(0);
+    let forearm_axis = mean_axis(1);
+
+    let wander_deg = top
+        .iter()
+        .map(|s| angle_between(&s.axis_t[0], &upper_axis))
+        .fold(0.0, f64::max)
+        .to_degrees();
+    if wander_deg > cfg.max_axis_wander_deg {
+        return Err(CalibrationError::RaiseNotPlanar { wander_deg });
+    }
+    // Elbow and wrist straight: neither joint moved since the pose, and the forearm turned
+    // about the upper arm's axis.
+    for (k, segment) in [(0, Segment::Forearm), (1, Segment::Hand)] {
+        let mut bend_deg = samples
+            .iter()
+            .map(|s| s.bend_rad[k])
+            .fold(0.0, f64::max)
+            .to_degrees();
+        if k == 0 {
+            bend_deg = bend_deg.max(angle_between(&forearm_axis, &upper_axis).to_degrees());
+        }
+        if bend_deg > cfg.max_bend_deg {
+            return Err(CalibrationError::ArmNotStraight { segment, bend_deg });
+        }
+    }
+
+    let z_t = (upper_axis + forearm_axis)
+        .try_normalize(1e-9)
+        .unwrap_or(upper_axis);
+    let up_t = reference.vertical_s[0];
+    let tilt_deg = z_t.dot(&up_t).clamp(-1.0, 1.0).asin().abs().to_degrees();
+    if tilt_deg > cfg.max_axis_tilt_deg {
+        return Err(CalibrationError::RaiseNotSagittal { tilt_deg });
+    }
+
+    let mut sensor_to_segment = [UnitQuaternion::identity(); 4];
+    for (mount, (relative, vertical)) in sensor_to_segment
+        .iter_mut()
+        .zip(reference.relative.iter().zip(&reference.vertical_s))
+    {
+        let z_s = relative.inverse_transform_vector(&z_t);
+        *mount = frame_from_y_z(vertical, &z_s)
+            .ok_or(CalibrationError::RaiseNotSagittal { tilt_deg: 90.0 })?;
+    }
+    Ok(SegmentMounting {
+        sensor_to_segment,
+        raise_peak_deg: peak_deg,
+    })
+}
+
+/// What the streaming pipeline produced for one time step.
+#[derive(Debug, Clone, PartialEq)]
+pub enum PipelineOutput {
+    /// Still calibrating (no angles yet).
+    Calibrating(CalibrationProgress),
+    /// The calibration just failed; call [`AnglePipeline::restart_calibration`] to retry.
+    CalibrationFailed(CalibrationError),
+    /// Joint angles of this time step.
+    Angles(ArmPose),
+}
+
+/// The live chain after the orientation filters: four sensor orientations per time step
+/// in, calibration state machine, then joint angles out. The offline `angles` command
+/// runs the same pieces through [`offline_arm_poses`].
+#[derive(Debug, Clone)]
+pub struct AnglePipeline {
+    side: Side,
+    calibrator: SegmentCalibrator,
+    mounting: Option<SegmentMounting>,
+}
+
+impl AnglePipeline {
+    pub fn new(side: Side, config: SegmentCalibrationConfig) -> Self {
+        AnglePipeline {
+            side,
+            calibrator: SegmentCalibrator::new(config),
+            mounting: None,
+        }
+    }
+
+    pub fn side(&self) -> Side {
+        self.side
+    }
+
+    pub fn mounting(&self) -> Option<&SegmentMounting> {
+        self.mounting.as_ref()
+    }
+
+    /// Forget the calibration and start a new one with the next sample.
+    pub fn restart_calibration(&mut self) {
+        self.calibrator = SegmentCalibrator::new(self.calibrator.config().clone());
+        self.mounting = None;
+    }
+
+    /// One time step (`t_s` increasing, sensor orientations `q_W,S` in [`Segment::ALL`]
+    /// order). Angles start with the sample that completes the calibration.
+    pub fn push(&mut self, t_s: f64, sensors: &[UnitQuaternion<f64>; 4]) -> PipelineOutput {
+        if let Some(mounting) = &self.mounting {
+            return PipelineOutput::Angles(arm_pose(&mounting.segments(sensors), self.side));
+        }
+        match self.calibrator.push(t_s, sensors) {
+            CalibrationProgress::Done(mounting) => {
+                self.mounting = Some(mounting);
+                PipelineOutput::Angles(arm_pose(&mounting.segments(sensors), self.side))
+            }
+            CalibrationProgress::Failed(e) => PipelineOutput::CalibrationFailed(e),
+            progress => PipelineOutput::Calibrating(progress),
+        }
+    }
+}
+
+/// Offline: calibrate on the start of a whole recording, then compute the posture of
+/// every time step with that calibration, the calibration part included (retroactively:
+/// the whole file is available, so every row gets angles). `sensors[k]` are the sensor
+/// orientations `q_W,S` at `t_s[k]` in [`Segment::ALL`] order.
+pub fn offline_arm_poses(
+    t_s: &[f64],
+    sensors: &[[UnitQuaternion<f64>; 4]],
+    side: Side,
+    config: SegmentCalibrationConfig,
+) -> Result<(SegmentMounting, Vec<ArmPose>), CalibrationError> {
+    let mut calibrator = SegmentCalibrator::new(config);
+    let mut mounting = None;
+    for (t, q) in t_s.iter().zip(sensors) {
+        match calibrator.push(*t, q) {
+            CalibrationProgress::Done(m) => {
+                mounting = Some(m);
+                break;
+            }
+            CalibrationProgress::Failed(e) => return Err(e),
+            _ => {}
+        }
+    }
+    let mounting = match mounting {
+        Some(m) => m,
+        None => calibrator.finish_at_end()?,
+    };
+    let poses = sensors
+        .iter()
+        .map(|q| arm_pose(&mounting.segments(q), side))
+        .collect();
+    Ok((mounting, poses))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::joints::{JointAngles, forward_kinematics};
+
+    struct Rng(u64);
+    impl Rng {
+        fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
+            self.0 ^= self.0 >> 12;
+            self.0 ^= self.0 << 25;
+            self.0 ^= self.0 >> 27;
+            let u = (self.0.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 / (1u64 << 53) as f64;
+            lo + (hi - lo) * u
+        }
+        fn rotation(&mut self) -> UnitQuaternion<f64> {
+            UnitQuaternion::new_normalize(Quaternion::new(
+                self.uniform(-1.0, 1.0),
+                self.uniform(-1.0, 1.0),
+                self.uniform(-1.0, 1.0),
+                self.uniform(-1.0, 1.0),
+            ))
+        }
+    }
+
+    /// Raised-cosine 0 -> 1 over [t0, t1].
+    fn ramp(t: f64, t0: f64, t1: f64) -> f64 {
+        let u = ((t - t0) / (t1 - t0)).clamp(0.0, 1.0);
+        0.5 - 0.5 * (std::f64::consts::PI * u).cos()
+    }
+
+    /// Body frame B in ENU for a facing direction (angle of X_B from east toward north):
+    /// columns X_B, Y_B = z_W, Z_B = X_B x Y_B.
+    fn body_frame(facing_rad: f64) -> UnitQuaternion<f64> {
+        let x = Vector3::new(facing_rad.cos(), facing_rad.sin(), 0.0);
+        let y = Vector3::z();
+        let m = Matrix3::from_columns(&[x, y, x.cross(&y)]);
+        UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(m))
+    }
+
+    /// A synthetic recording at 100 Hz: `pose(t)` gives the arm posture and the thorax
+    /// orientation relative to B; sensors sit at `mounts` (q_S,seg).
+    struct Recording {
+        t: Vec<f64>,
+        sensors: Vec<[UnitQuaternion<f64>; 4]>,
+        truth: Vec<ArmPose>,
+    }
+
+    fn record(
+        duration_s: f64,
+        side: Side,
+        facing_rad: f64,
+        mounts: &[UnitQuaternion<f64>; 4],
+        pose: impl Fn(f64) -> (ArmPose, UnitQuaternion<f64>),
+    ) -> Recording {
+        let body = body_frame(facing_rad);
+        let mut rec = Recording {
+            t: Vec::new(),
+            sensors: Vec::new(),
+            truth: Vec::new(),
+        };
+        let n = (duration_s * 100.0) as usize;
+        for k in 0..n {
+            let t = k as f64 / 100.0;
+            let (p, sway) = pose(t);
+            let seg = forward_kinematics(&p, &(body * sway), side);
+            let s = [seg.thorax, seg.upper_arm, seg.forearm, seg.hand];
+            let sensors: [UnitQuaternion<f64>; 4] =
+                std::array::from_fn(|i| s[i] * mounts[i].inverse());
+            rec.t.push(t);
+            rec.sensors.push(sensors);
+            rec.truth.push(p);
+        }
+        rec
+    }
+
+    /// The BRIEF protocol: pose 0..2.5 s, forward raise to `raise_deg` 2.5..4.5, down
+    /// 4.5..6.5, then `exercise(t)` from 7 s.
+    fn protocol(
+        raise_deg: f64,
+        exercise: impl Fn(f64) -> JointAngles,
+    ) -> impl Fn(f64) -> JointAngles {
+        move |t| {
+            if t < 7.0 {
+                let f = raise_deg * (ramp(t, 2.5, 4.5) - ramp(t, 4.5, 6.5));
+                JointAngles {
+                    shoulder_flexion_deg: f,
+                    ..JointAngles::default()
+                }
+            } else {
+                exercise(t)
+            }
+        }
+    }
+
+    fn elbow_and_shoulder_exercise(t: f64) -> JointAngles {
+        let u = ramp((t - 7.0) % 4.0, 0.0, 2.0) - ramp((t - 7.0) % 4.0, 2.0, 4.0);
+        JointAngles {
+            shoulder_flexion_deg: 40.0 * u,
+            shoulder_abduction_deg: 30.0 * u,
+            shoulder_rotation_deg: -20.0 * u,
+            elbow_flexion_deg: 120.0 * u,
+            forearm_pronation_deg: 60.0 * u,
+            wrist_flexion_deg: -30.0 * u,
+            wrist_deviation_deg: 15.0 * u,
+        }
+    }
+
+    fn max_error_deg(rec: &Recording, poses: &[ArmPose]) -> f64 {
+        rec.truth
+            .iter()
+            .zip(poses)
+            .flat_map(|(t, p)| {
+                t.angles
+                    .to_array()
+                    .into_iter()
+                    .zip(p.angles.to_array())
+                    .map(|(a, b)| (a - b).abs())
+            })
+            .fold(0.0, f64::max)
+    }
+
+    /// Exact synthetic orientations with random mounting and facing, both arms, with
+    /// trunk sway: the calibration recovers every mounting and the angles match the
+    /// postures that made the recording.
+    #[test]
+    fn recovers_random_mounting_and_angles() {
+        let mut rng = Rng(7);
+        for case in 0..12 {
+            let side = if case % 2 == 0 {
+                Side::Right
+            } else {
+                Side::Left
+            };
+            let mounts: [UnitQuaternion<f64>; 4] = std::array::from_fn(|_| rng.rotation());
+            let facing = rng.uniform(-3.1, 3.1);
+            let angles = protocol(90.0, elbow_and_shoulder_exercise);
+            // Sway: the thorax leans forward by up to 6 deg and yaws during the exercise
+            // (still during the pose).
+            let sway = |t: f64| {
+                let a = if t < 2.5 { 0.0 } else { (0.7 * t).sin() };
+                UnitQuaternion::from_scaled_axis(Vector3::new(0.02 * a, 0.08 * a, 0.1 * a))
+            };
+            let rec = record(15.0, side, facing, &mounts, |t| {
+                (ArmPose::from_angles(angles(t)), sway(t))
+            });
+            let (mounting, poses) = offline_arm_poses(
+                &rec.t,
+                &rec.sensors,
+                side,
+                SegmentCalibrationConfig::default(),
+            )
+            .unwrap();
+            for (i, (got, want)) in mounting.sensor_to_segment.iter().zip(&mounts).enumerate() {
+                let err = got.angle_to(want).to_degrees();
+                assert!(
+                    err < 1e-6,
+                    "case {case} segment {i}: mounting off by {err} deg"
+                );
+            }
+            assert!((mounting.raise_peak_deg - 90.0).abs() < 1e-6);
+            let err = max_error_deg(&rec, &poses);
+            assert!(err < 1e-6, "case {case}: angle error {err} deg");
+        }
+    }
+
+    /// The live pipeline reports progress through the protocol, then angles from the
+    /// sample that completes the calibration, equal to the offline ones.
+    #[test]
+    fn streaming_pipeline_follows_the_protocol() {
+        let mut rng = Rng(99);
+        let mounts: [UnitQuaternion<f64>; 4] = std::array::from_fn(|_| rng.rotation());
+        let angles = protocol(85.0, elbow_and_shoulder_exercise);
+        let rec = record(12.0, Side::Right, 1.0, &mounts, |t| {
+            (ArmPose::from_angles(angles(t)), UnitQuaternion::identity())
+        });
+        let mut pipeline = AnglePipeline::new(Side::Right, SegmentCalibrationConfig::default());
+        let mut first_angles_t = None;
+        let mut saw = [false; 3];
+        for (k, (t, q)) in rec.t.iter().zip(&rec.sensors).enumerate() {
+            match pipeline.push(*t, q) {
+                PipelineOutput::Calibrating(CalibrationProgress::HoldStill { .. }) => {
+                    assert!(*t < 2.0);
+                    saw[0] = true;
+                }
+                PipelineOutput::Calibrating(CalibrationProgress::RaiseArm { .. }) => {
+                    saw[1] = true;
+                }
+                PipelineOutput::Calibrating(CalibrationProgress::Raising { .. }) => {
+                    saw[2] = true;
+                }
+                PipelineOutput::Calibrating(other) => panic!("unexpected {other:?}"),
+                PipelineOutput::CalibrationFailed(e) => panic!("{e}"),
+                PipelineOutput::Angles(p) => {
+                    first_angles_t.get_or_insert(*t);
+                    let err = p
+                        .angles
+                        .to_array()
+                        .iter()
+                        .zip(rec.truth[k].angles.to_array())
+                        .map(|(a, b)| (a - b).abs())
+                        .fold(0.0, f64::max);
+                    assert!(err < 1e-6, "t = {t}: {err}");
+                }
+            }
+        }
+        assert_eq!(saw, [true; 3]);
+        // Lowered below 20 deg on the way down: 85 (1 - u) < 20 with the raised cosine.
+        let t_done = first_angles_t.unwrap();
+        assert!(t_done > 5.5 && t_done < 6.5, "calibration done at {t_done}");
+    }
+
+    fn calibrate(
+        angles: impl Fn(f64) -> JointAngles,
+        duration_s: f64,
+    ) -> Result<SegmentMounting, CalibrationError> {
+        let mut rng = Rng(3);
+        let mounts: [UnitQuaternion<f64>; 4] = std::array::from_fn(|_| rng.rotation());
+        let rec = record(duration_s, Side::Right, 0.3, &mounts, |t| {
+            (ArmPose::from_angles(angles(t)), UnitQuaternion::identity())
+        });
+        offline_arm_poses(
+            &rec.t,
+            &rec.sensors,
+            Side::Right,
+            SegmentCalibrationConfig::default(),
+        )
+        .map(|(m, _)| m)
+    }
+
+    fn still(_: f64) -> JointAngles {
+        JointAngles::default()
+    }
+
+    #[test]
+    fn movement_during_the_pose_is_reported() {
+        // The elbow bends 15 deg around t = 1.2 s.
+        let angles = move |t: f64| {
+            let mut a = protocol(90.0, still)(t);
+            a.elbow_flexion_deg = 15.0 * (ramp(t, 1.0, 1.2) - ramp(t, 1.2, 1.4));
+            a
+        };
+        match calibrate(angles, 10.0) {
+            Err(CalibrationError::MovedDuringPose {
+                segment, moved_deg, ..
+            }) => {
+                assert_eq!(segment, Segment::Forearm);
+                assert!((moved_deg - 15.0).abs() < 3.0, "{moved_deg}");
+            }
+            other => panic!("{other:?}"),
+        }
+        // The thorax turning (the patient walks off) is reported too.
+        let mut rng = Rng(5);
+        let mounts: [UnitQuaternion<f64>; 4] = std::array::from_fn(|_| rng.rotation());
+        let rec = record(10.0, Side::Right, 0.3, &mounts, |t| {
+            let turn = UnitQuaternion::from_scaled_axis(Vector3::y() * 0.3 * ramp(t, 1.0, 1.5));
+            (ArmPose::from_angles(protocol(90.0, still)(t)), turn)
+        });
+        let got = offline_arm_poses(&rec.t, &rec.sensors, Side::Right, Default::default());
+        assert!(
+            matches!(
+                got,
+                Err(CalibrationError::MovedDuringPose {
+                    segment: Segment::Thorax,
+                    ..
+                })
+            ),
+            "{got:?}"
+        );
+    }
+
+    #[test]
+    fn missing_or_small_or_large_raise_is_reported() {
+        assert!(matches!(
+            calibrate(still, 12.0),
+            Err(CalibrationError::RaiseMissing { .. })
+        ));
+        match calibrate(protocol(30.0, still), 12.0) {
+            Err(CalibrationError::RaiseTooSmall { peak_deg, .. }) => {
+                assert!((peak_deg - 30.0).abs() < 1e-6)
+            }
+            other => panic!("{other:?}"),
+        }
+        assert!(matches!(
+            calibrate(protocol(165.0, still), 12.0),
+            Err(CalibrationError::RaiseTooLarge { .. })
+        ));
+        // The recording stops inside the pose.
+        assert!(matches!(
+            calibrate(still, 1.5),
+            Err(CalibrationError::EndedDuringCalibration { .. })
+        ));
+    }
+
+    #[test]
+    fn raise_out_of_a_vertical_plane_is_reported() {
+        // Flexion with a simultaneous 50 deg twist about the humerus: the rotation axis
+        // tilts out of the horizontal plane.
+        let twisted = |t: f64| {
+            let mut a = protocol(90.0, still)(t);
+            a.shoulder_rotation_deg = a.shoulder_flexion_deg * 0.8;
+            a
+        };
+        assert!(
+            matches!(
+                calibrate(twisted, 10.0),
+                Err(CalibrationError::RaiseNotSagittal { .. })
+            ),
+            "{:?}",
+            calibrate(twisted, 10.0)
+        );
+        // Forward up to 90, then swept sideways while lowering: not one plane.
+        let swept = |t: f64| {
+            let mut a = protocol(90.0, still)(t);
+            let u = ramp(t, 4.5, 5.5);
+            let f = a.shoulder_flexion_deg;
+            a.shoulder_flexion_deg = f * (1.0 - u) + f * u * 0.3;
+            a.shoulder_abduction_deg = f * u * 0.9;
+            a
+        };
+        assert!(
+            matches!(
+                calibrate(swept, 10.0),
+                Err(CalibrationError::RaiseNotPlanar { .. })
+            ),
+            "{:?}",
+            calibrate(swept, 10.0)
+        );
+    }
+
+    #[test]
+    fn bent_elbow_or_wrist_is_reported() {
+        let elbow = |t: f64| {
+            let mut a = protocol(90.0, still)(t);
+            a.elbow_flexion_deg = a.shoulder_flexion_deg * 0.5;
+            a
+        };
+        match calibrate(elbow, 10.0) {
+            Err(CalibrationError::ArmNotStraight { segment, bend_deg }) => {
+                assert_eq!(segment, Segment::Forearm);
+                assert!(bend_deg > 40.0, "{bend_deg}");
+            }
+            other => panic!("{other:?}"),
+        }
+        let wrist = |t: f64| {
+            let mut a = protocol(90.0, still)(t);
+            a.wrist_flexion_deg = a.shoulder_flexion_deg * 0.6;
+            a
+        };
+        assert!(matches!(
+            calibrate(wrist, 10.0),
+            Err(CalibrationError::ArmNotStraight {
+                segment: Segment::Hand,
+                ..
+            })
+        ));
+    }
+
+    #[test]
+    fn decreasing_time_is_reported() {
+        let mut cal = SegmentCalibrator::new(SegmentCalibrationConfig::default());
+        let q = [UnitQuaternion::identity(); 4];
+        cal.push(0.0, &q);
+        cal.push(0.01, &q);
+        assert!(matches!(
+            cal.push(0.005, &q),
+            CalibrationProgress::Failed(CalibrationError::TimeNotIncreasing { .. })
+        ));
+    }
+
+    #[test]
+    fn segment_names_parse() {
+        for s in Segment::ALL {
+            assert_eq!(Segment::from_name(s.name()), Some(s));
+            assert_eq!(Segment::ALL[s.index()], s);
+        }
+        assert_eq!(Segment::from_name("pelvis"), None);
+    }
+}
