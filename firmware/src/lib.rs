@@ -32,7 +32,7 @@ pub mod tca9548a;
 pub use ak8963::{Ak8963, MagRate, MagReading};
 pub use mpu9250::{AccelDlpf, AccelRange, GyroDlpf, GyroRange, ImuConfig, Mpu9250, RawMotion};
 pub use scheduler::{
-    Config, ConfigError, Counters, FIRMWARE_VERSION, FrameSink, MAX_PERIOD_US, MicrosClock,
+    Config, ConfigError, Counters, FIRMWARE_VERSION, FrameSink, MAX_PERIOD_US, MicrosClock, Period,
     REFUSED_RETRY_US, Scheduler, SensorState, frame_buffer_len, is_supported_rate,
 };
 pub use tca9548a::Tca9548a;

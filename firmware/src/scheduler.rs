@@ -139,13 +139,13 @@ impl Config {
                 rate_hz: self.sample_rate_hz,
             });
         }
-        for (name, period_us) in [
-            ("hello_period_us", self.hello_period_us),
-            ("status_period_us", self.status_period_us),
-            ("reprobe_period_us", self.reprobe_period_us),
+        for (period, period_us) in [
+            (Period::Hello, self.hello_period_us),
+            (Period::Status, self.status_period_us),
+            (Period::Reprobe, self.reprobe_period_us),
         ] {
             if period_us == 0 || period_us > MAX_PERIOD_US {
-                return Err(ConfigError::PeriodOutOfRange { name, period_us });
+                return Err(ConfigError::PeriodOutOfRange { period, period_us });
             }
         }
         if self.lost_after_failures == 0 {
@@ -186,13 +186,25 @@ impl Config {
 /// wrapping comparison.
 pub const MAX_PERIOD_US: u32 = 60_000_000;
 
+/// Which period of [`Config`] an error is about. (An enum, not the field name as a
+/// string: on an AVR every string constant occupies SRAM.)
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Period {
+    /// [`Config::hello_period_us`].
+    Hello,
+    /// [`Config::status_period_us`].
+    Status,
+    /// [`Config::reprobe_period_us`].
+    Reprobe,
+}
+
 /// A configuration [`Scheduler::new`] refuses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ConfigError {
     /// Rate outside 4..=200 Hz or not a divisor of 1000.
     UnsupportedSampleRate { rate_hz: u16 },
     /// A period is 0 or longer than [`MAX_PERIOD_US`].
-    PeriodOutOfRange { name: &'static str, period_us: u32 },
+    PeriodOutOfRange { period: Period, period_us: u32 },
     /// `lost_after_failures` must be at least 1.
     ZeroLostAfterFailures,
 }
@@ -205,10 +217,17 @@ impl core::fmt::Display for ConfigError {
                 "sample rate {rate_hz} Hz unsupported: use 4..=200 Hz dividing 1000 \
                  (e.g. 50, 100, 125, 200)"
             ),
-            ConfigError::PeriodOutOfRange { name, period_us } => write!(
-                f,
-                "{name} = {period_us} us out of range: use 1..={MAX_PERIOD_US} us"
-            ),
+            ConfigError::PeriodOutOfRange { period, period_us } => {
+                let name = match period {
+                    Period::Hello => "hello_period_us",
+                    Period::Status => "status_period_us",
+                    Period::Reprobe => "reprobe_period_us",
+                };
+                write!(
+                    f,
+                    "{name} = {period_us} us out of range: use 1..={MAX_PERIOD_US} us"
+                )
+            }
             ConfigError::ZeroLostAfterFailures => {
                 write!(f, "lost_after_failures must be at least 1")
             }
@@ -259,6 +278,9 @@ struct SensorRuntime {
     /// This sensor is the first MPU found on its channel, so its AK8963 may be bypassed
     /// onto the bus.
     mag_allowed: bool,
+    /// A lost/recovered status frame still to be sent (kept per sensor rather than as a
+    /// 64-bit mask: 64-bit arithmetic is costly on an 8-bit MCU).
+    pending: Option<StatusEvent>,
 }
 
 impl SensorRuntime {
@@ -268,6 +290,7 @@ impl SensorRuntime {
         has_mag: false,
         was_lost: false,
         mag_allowed: false,
+        pending: None,
     };
 }
 
@@ -331,8 +354,6 @@ pub struct Scheduler<I2C, C, const N: usize, const FRAME_BUF: usize = MAX_FRAME_
     cursor: u8,
     next_hello_us: u32,
     next_status_us: u32,
-    pending_lost: u64,
-    pending_recovered: u64,
     counters: Counters,
     buf: [u8; FRAME_BUF],
 }
@@ -382,8 +403,6 @@ impl<I2C: I2c, C: MicrosClock, const N: usize, const FRAME_BUF: usize>
             cursor: 0,
             next_hello_us: 0,
             next_status_us: 0,
-            pending_lost: 0,
-            pending_recovered: 0,
             counters: Counters::default(),
             buf: [0; FRAME_BUF],
         })
@@ -420,8 +439,6 @@ impl<I2C: I2c, C: MicrosClock, const N: usize, const FRAME_BUF: usize>
     /// passed, so the first samples come about 100 ms after the scan.
     pub fn discover(&mut self) {
         self.sensor_count = 0;
-        self.pending_lost = 0;
-        self.pending_recovered = 0;
         self.first_hello_sent = false;
         for k in 0..tca9548a::CHANNELS {
             let address = tca9548a::BASE_ADDRESS + k;
@@ -484,6 +501,7 @@ impl<I2C: I2c, C: MicrosClock, const N: usize, const FRAME_BUF: usize>
                             has_mag: !mag_taken,
                             was_lost: false,
                             mag_allowed: !mag_taken,
+                            pending: None,
                         };
                         mag_taken = true;
                         self.sensor_count += 1;
@@ -518,15 +536,12 @@ impl<I2C: I2c, C: MicrosClock, const N: usize, const FRAME_BUF: usize>
     /// Bit n set = sensor n is being sampled (as in the status frame).
     pub fn present_mask(&self) -> u64 {
         let mut mask = 0u64;
-        for (i, rt) in self
-            .runtime
-            .iter()
-            .take(usize::from(self.sensor_count))
-            .enumerate()
-        {
+        let mut bit = 1u64;
+        for rt in self.runtime.iter().take(usize::from(self.sensor_count)) {
             if rt.state == SensorState::Active {
-                mask |= 1u64 << i;
+                mask |= bit;
             }
+            bit <<= 1;
         }
         mask
     }
@@ -652,7 +667,12 @@ impl<I2C: I2c, C: MicrosClock, const N: usize, const FRAME_BUF: usize>
             return;
         }
         let cycles = late_us as u32 / self.period_us;
-        let active = self.present_mask().count_ones();
+        let active = self
+            .runtime
+            .iter()
+            .take(usize::from(self.sensor_count))
+            .filter(|rt| rt.state == SensorState::Active)
+            .count() as u32;
         self.counters.dropped_samples = self
             .counters
             .dropped_samples
@@ -689,9 +709,7 @@ impl<I2C: I2c, C: MicrosClock, const N: usize, const FRAME_BUF: usize>
             SensorState::MagFuseRom { at_us } if reached(now, at_us) => {
                 self.read_fuse(index, &slot, rt, now)
             }
-            SensorState::MagStart { at_us } if reached(now, at_us) => {
-                self.start_mag(index, &slot, rt)
-            }
+            SensorState::MagStart { at_us } if reached(now, at_us) => self.start_mag(&slot, rt),
             _ => rt,
         };
         if let Some(r) = self.runtime.get_mut(usize::from(index)) {
@@ -759,7 +777,7 @@ impl<I2C: I2c, C: MicrosClock, const N: usize, const FRAME_BUF: usize>
             return self.init_failed(slot, rt, now);
         }
         if !rt.has_mag {
-            return self.activate(slot.sensor_index, rt);
+            return Self::activate(rt);
         }
         let mut mag = Ak8963::new(&mut self.i2c);
         match mag.check_wia() {
@@ -767,13 +785,10 @@ impl<I2C: I2c, C: MicrosClock, const N: usize, const FRAME_BUF: usize>
             // Something else answers at 0x0C: run without magnetometer rather than lose
             // the gyro and accelerometer.
             Err(ak8963::Error::UnexpectedWia(_)) => {
-                return self.activate(
-                    slot.sensor_index,
-                    SensorRuntime {
-                        has_mag: false,
-                        ..rt
-                    },
-                );
+                return Self::activate(SensorRuntime {
+                    has_mag: false,
+                    ..rt
+                });
             }
             Err(ak8963::Error::I2c(_)) => return self.init_failed(slot, rt, now),
         }
@@ -823,27 +838,28 @@ impl<I2C: I2c, C: MicrosClock, const N: usize, const FRAME_BUF: usize>
         }
     }
 
-    fn start_mag(&mut self, index: u8, slot: &SensorSlot, rt: SensorRuntime) -> SensorRuntime {
+    fn start_mag(&mut self, slot: &SensorSlot, rt: SensorRuntime) -> SensorRuntime {
         let now = self.clock.now_us();
         if self.select_sensor(slot).is_err() {
             return self.init_failed(slot, rt, now);
         }
         match Ak8963::new(&mut self.i2c).start_continuous(self.config.mag_rate) {
-            Ok(()) => self.activate(index, rt),
+            Ok(()) => Self::activate(rt),
             Err(_) => self.init_failed(slot, rt, now),
         }
     }
 
-    fn activate(&mut self, index: u8, rt: SensorRuntime) -> SensorRuntime {
-        let bit = 1u64 << (index & 63);
-        if rt.was_lost {
-            self.pending_recovered |= bit;
-            self.pending_lost &= !bit;
-        }
+    fn activate(rt: SensorRuntime) -> SensorRuntime {
         SensorRuntime {
             state: SensorState::Active,
             failures: 0,
             was_lost: false,
+            // A lost report not yet sent is replaced by the recovery (present_mask tells).
+            pending: if rt.was_lost {
+                Some(StatusEvent::SensorRecovered)
+            } else {
+                rt.pending
+            },
             ..rt
         }
     }
@@ -871,9 +887,6 @@ impl<I2C: I2c, C: MicrosClock, const N: usize, const FRAME_BUF: usize>
             if failures < self.config.lost_after_failures {
                 return SensorRuntime { failures, ..rt };
             }
-            let bit = 1u64 << (slot.sensor_index & 63);
-            self.pending_lost |= bit;
-            self.pending_recovered &= !bit;
             let now = self.clock.now_us();
             return SensorRuntime {
                 state: SensorState::Lost {
@@ -881,6 +894,7 @@ impl<I2C: I2c, C: MicrosClock, const N: usize, const FRAME_BUF: usize>
                 },
                 failures: 0,
                 was_lost: true,
+                pending: Some(StatusEvent::SensorLost),
                 ..rt
             };
         };
@@ -945,20 +959,20 @@ impl<I2C: I2c, C: MicrosClock, const N: usize, const FRAME_BUF: usize>
     /// event, the hello, the periodic status. A refused frame stays pending for a later
     /// poll.
     fn emit_one_frame(&mut self, now: u32, sink: &mut impl FrameSink) {
-        if self.pending_lost | self.pending_recovered != 0 {
-            let (event, bits) = if self.pending_lost != 0 {
-                (StatusEvent::SensorLost, self.pending_lost)
-            } else {
-                (StatusEvent::SensorRecovered, self.pending_recovered)
-            };
-            let index = bits.trailing_zeros() as u8;
-            let status = self.status(now, event, index);
-            if self.send_status(&status, sink) {
-                let bit = !(1u64 << index);
-                match event {
-                    StatusEvent::SensorLost => self.pending_lost &= bit,
-                    _ => self.pending_recovered &= bit,
-                }
+        let count = usize::from(self.sensor_count);
+        let pending = self
+            .runtime
+            .iter()
+            .take(count)
+            .enumerate()
+            .find_map(|(i, rt)| rt.pending.map(|event| (i, event)));
+        if let Some((i, event)) = pending {
+            // i < sensor_count <= 64: fits in u8.
+            let status = self.status(now, event, i as u8);
+            if self.send_status(&status, sink)
+                && let Some(rt) = self.runtime.get_mut(i)
+            {
+                rt.pending = None;
             }
             return;
         }

@@ -11,7 +11,7 @@ use std::rc::Rc;
 
 use embedded_hal::i2c::{ErrorKind, ErrorType, I2c, NoAcknowledgeSource, Operation};
 use telearm_firmware::{
-    BoardKind, Config, ConfigError, FrameSink, MicrosClock, Scheduler, SensorState,
+    BoardKind, Config, ConfigError, FrameSink, MicrosClock, Period, Scheduler, SensorState,
     frame_buffer_len,
 };
 use telearm_protocol::sample_flags::{MAG_FRESH, MAG_OVERFLOW};
@@ -941,14 +941,14 @@ fn config_is_validated() {
     assert!(matches!(
         make(|c| c.reprobe_period_us = 0),
         Err(ConfigError::PeriodOutOfRange {
-            name: "reprobe_period_us",
+            period: Period::Reprobe,
             ..
         })
     ));
     assert!(matches!(
         make(|c| c.hello_period_us = 61_000_000),
         Err(ConfigError::PeriodOutOfRange {
-            name: "hello_period_us",
+            period: Period::Hello,
             ..
         })
     ));
