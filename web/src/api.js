@@ -251,8 +251,9 @@ export function liveUrl(patientId) {
 
 /**
  * Normalises one live message into one of
- *   {type:'sample', t:number (s), sentAtMs:number|null, angles:{...}, segments:{...}|null, reps:number|null}
- *   {type:'status', online:boolean, exercise?:{joint, min, max, reps}}
+ *   {type:'samples', samples:[{t (s since session start), wallMs (agent wall clock, ms)|null,
+ *     angles:{joint:deg}, segments:{thorax,upper_arm,forearm,hand}|null, reps:number|null}]}
+ *   {type:'status', online:boolean, exercise:{joint,min,max}|null}
  * or null for messages the view ignores.
  */
 export function parseLiveMessage(text) {
@@ -264,14 +265,7 @@ export function parseLiveMessage(text) {
   }
   if (!m || typeof m !== 'object') return null;
   if (m.type === 'sample') {
-    return {
-      type: 'sample',
-      t: m.t,
-      sentAtMs: m.sent_at_ms ?? null,
-      angles: m.angles || {},
-      segments: m.segments || null,
-      reps: m.reps ?? null,
-    };
+    return { type: 'samples', samples: [{ t: m.t, wallMs: m.sent_at_ms ?? null, angles: m.angles || {}, segments: m.segments || null, reps: m.reps ?? null }] };
   }
   if (m.type === 'status') return { type: 'status', online: !!m.online, exercise: m.exercise || null };
   return null;

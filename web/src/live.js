@@ -5,9 +5,11 @@ import { liveUrl, parseLiveMessage } from './api.js';
 import { ArmView } from './arm3d.js';
 import { StripChart } from './stripchart.js';
 import { StatWindow } from './ring.js';
+import { Playout } from './playout.js';
 import { JOINTS, formatDeg, describeAngle, jointLabel } from './joints.js';
 import { h } from './dom.js';
 import { LiveConnection } from './live-connection.js';
+import { segmentsFromAngles } from './fk.js';
 
 /** A sample older than this with the socket open means the patient's agent is silent. */
 const OFFLINE_AFTER_MS = 2000;
@@ -21,8 +23,9 @@ const READOUT_INTERVAL_MS = 100;
 export function mountLive(root, opts) {
   const mode = opts.mode || 'physician';
   let exercise = opts.exercise || null;
-  const state = { conn: 'connecting', lastSampleAt: 0, latest: null, applied: null, reps: null };
-  const stats = { frames: 0, samples: 0, fps: 0, latency: new StatWindow(6000), frameMs: new StatWindow(3600) };
+  const state = { conn: 'connecting', lastSampleAt: 0, applied: null };
+  const playout = new Playout(1024, 300);
+  const stats = { playout, frames: 0, samples: 0, fps: 0, latency: new StatWindow(6000), frameMs: new StatWindow(3600) };
 
   const banner = h('p.live-state', { role: 'status', 'aria-live': 'polite', 'data-state': 'connecting' }, 'Connecting…');
   const stage = h('div.arm-stage');
@@ -89,17 +92,19 @@ export function mountLive(root, opts) {
         updateBanner(performance.now());
         return;
       }
-      stats.samples++;
-      state.latest = m;
-      state.lastSampleAt = performance.now();
       state.online = true;
-      if (m.reps !== null) state.reps = m.reps;
-      if (chart) {
-        for (let i = 0; i < JOINTS.length; i++) {
-          const x = m.angles[JOINTS[i].key];
-          chartVals[i] = typeof x === 'number' ? x : NaN;
+      const arrival = performance.now();
+      for (const smp of m.samples) {
+        stats.samples++;
+        playout.push(smp.t * 1000, smp, arrival);
+        state.lastSampleAt = arrival;
+        if (chart) {
+          for (let i = 0; i < JOINTS.length; i++) {
+            const x = smp.angles[JOINTS[i].key];
+            chartVals[i] = typeof x === 'number' ? x : NaN;
+          }
+          chart.push(smp.t, chartVals);
         }
-        chart.push(m.t, chartVals);
       }
     },
   });
@@ -133,20 +138,18 @@ export function mountLive(root, opts) {
   function frame(now) {
     raf = requestAnimationFrame(frame);
     updateBanner(now);
-    const m = state.latest;
-    if (m && m !== state.applied && m.segments) {
-      arm.setSegments(m.segments);
-    }
+    const m = playout.at(now);
+    if (m && m !== state.applied) arm.setSegments(m.segments || segmentsFromAngles(m.angles, opts.side));
     const drawn = arm.render();
     if (drawn) {
       stats.frames++;
       fpsFrames++;
       if (lastFrame) stats.frameMs.add(now - lastFrame);
       lastFrame = now;
-      if (m && m !== state.applied && m.sentAtMs) {
+      if (m && m !== state.applied && m.wallMs) {
         // Wall clock at the end of this frame's render call minus the agent's wall clock at
         // send: both clocks are the same machine's in the tests, so this is agent -> frame.
-        stats.latency.add(performance.timeOrigin + performance.now() - m.sentAtMs);
+        stats.latency.add(performance.timeOrigin + performance.now() - m.wallMs);
       }
     }
     if (m) state.applied = m;
@@ -164,7 +167,7 @@ export function mountLive(root, opts) {
         if (el.textContent !== txt) el.textContent = txt;
         el.dataset.deg = typeof x === 'number' ? x.toFixed(2) : '';
       }
-      if (state.reps !== null && repsEl.textContent !== String(state.reps)) repsEl.textContent = String(state.reps);
+      if (m.reps !== null && m.reps !== undefined && repsEl.textContent !== String(m.reps)) repsEl.textContent = String(m.reps);
       if (gauge) drawGauge(gauge, exercise, m.angles);
     }
     if (chart) chart.tick(now);
