@@ -1,1 +1,627 @@
 //! Orientation filter (multiplicative EKF) for one IMU.
+//!
+//! The thesis filter (BRIEF.md: state quaternion + gyro bias, accelerometer and
+//! magnetometer updates, magnetometer for heading only) rebuilt as an error-state
+//! ("multiplicative") EKF, after Markley 2003 (J. Guid. Control Dyn. 26(2)) and Sola 2017
+//! ("Quaternion kinematics for the error-state Kalman filter", arXiv:1711.02508):
+//!
+//! * nominal state: unit quaternion `q` (sensor -> ENU world, Hamilton, scalar first) and
+//!   gyroscope bias `b` (rad/s);
+//! * error state `dx = [dtheta, db]` (6), `q_true = q (x) Exp(dtheta)` with `dtheta` in the
+//!   sensor frame, `b_true = b + db`; covariance `P` (6x6) of `dx`;
+//! * after every update the error is injected into the nominal state and reset to zero,
+//!   so the quaternion stays a unit quaternion by construction.
+//!
+//! Equations, Jacobians, the noise model and the disturbance logic are written out in
+//! docs/orientation-filter.md; the comments below cite the numbered equations there.
+
+use nalgebra::{
+    Matrix3, Matrix6, Quaternion, Rotation3, RowVector6, UnitQuaternion, Vector3, Vector6,
+};
+
+/// Standard gravity (m/s^2), used to normalise accelerometer noise to direction noise.
+pub const GRAVITY_M_S2: f64 = 9.80665;
+
+const DEG: f64 = std::f64::consts::PI / 180.0;
+
+/// One IMU reading (already scaled to SI units; not necessarily calibrated).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ImuSample {
+    /// Sample time (s); increasing, not necessarily uniform.
+    pub t_s: f64,
+    /// Angular rate in the sensor frame (rad/s), bias included.
+    pub gyro_rad_s: Vector3<f64>,
+    /// Specific force in the sensor frame (m/s^2): +g on the up axis at rest.
+    pub accel_m_s2: Vector3<f64>,
+    /// Magnetic field in the sensor frame (any consistent unit), `None` when the
+    /// magnetometer gave no reading at this step (it runs slower than the gyroscope).
+    pub mag: Option<Vector3<f64>>,
+}
+
+/// Tuning of the filter. Every field has a physical unit; [`FilterSettings::default`]
+/// is the one set used for every recording (no per-trial tuning).
+#[derive(Debug, Clone, PartialEq)]
+pub struct FilterSettings {
+    /// Use the magnetometer (9D). `false`: 6D, heading is free (starts at 0).
+    pub use_magnetometer: bool,
+    /// Gyroscope white noise density (rad/s/sqrt(Hz)). Default: 0.01 dps/sqrt(Hz), the
+    /// MPU-9250 datasheet rate noise spectral density.
+    pub gyro_noise_rad_s_sqrt_hz: f64,
+    /// Relative gyroscope scale-factor / cross-axis error (1 = 100 %) modelled as extra
+    /// angle noise proportional to the rotation angle of each step. Default 0.01 (the
+    /// datasheet allows +-3 % sensitivity tolerance and +-2 % cross-axis sensitivity;
+    /// a factory-trimmed or calibrated part is near 1 %).
+    pub gyro_scale_error: f64,
+    /// Initial gyroscope bias uncertainty, 1 sigma (rad/s). Default 1 dps.
+    pub gyro_bias_sigma_init_rad_s: f64,
+    /// Gyroscope bias random walk (rad/s/sqrt(s)). Default 0.1 dps over 100 s
+    /// (0.01 dps/sqrt(s)), the bias drift VQF assumes (Laidig & Seel 2023).
+    pub gyro_bias_random_walk_rad_s_sqrt_s: f64,
+    /// Largest bias the filter will believe (rad/s); estimates are clipped to it.
+    /// Default 5 dps (MPU-9250 zero-rate output tolerance).
+    pub gyro_bias_clip_rad_s: f64,
+    /// Accelerometer direction noise when the sensor is not accelerating, 1 sigma (rad).
+    pub accel_direction_noise_rad: f64,
+    /// Time constant of the accelerometer correction during motion (s): the gravity
+    /// direction is low-pass filtered over this time in a quasi-inertial frame, which
+    /// averages out the arm's (zero-mean) linear accelerations. Default 3 s.
+    pub accel_tau_s: f64,
+    /// Extra direction noise per m/s^2 of | |a| - g | (rad per m/s^2).
+    pub accel_norm_noise_rad_per_m_s2: f64,
+    /// Innovation gate of the accelerometer update, Mahalanobis distance squared
+    /// (chi-squared, 2 degrees of freedom). Default 16.
+    pub accel_gate_chi2: f64,
+    /// Accelerometer update skipped when | |a| - g | exceeds this (m/s^2). Default 3.
+    pub accel_max_norm_error_m_s2: f64,
+    /// Heading noise of one magnetometer reading, 1 sigma (rad). Default 5 deg.
+    pub mag_heading_noise_rad: f64,
+    /// Innovation gate of the magnetometer heading update (chi-squared, 1 dof).
+    pub mag_gate_chi2: f64,
+    /// Relative field-norm tolerance against the learned reference. Default 0.1.
+    pub mag_norm_tolerance: f64,
+    /// Dip-angle tolerance against the learned reference (rad). Default 10 deg.
+    pub mag_dip_tolerance_rad: f64,
+    /// Time constant with which the reference norm/dip follow an undisturbed field (s).
+    pub mag_ref_tau_s: f64,
+    /// After this long disturbed (s), the magnetometer is used again with
+    /// `mag_rejection_factor` times the heading noise. Default 60 s.
+    pub mag_max_rejection_s: f64,
+    /// Noise multiplier for updates past `mag_max_rejection_s`. Default 2.
+    pub mag_rejection_factor: f64,
+    /// A disturbed but consistent field (within the tolerances of a new candidate
+    /// reference) seen for this long while moving becomes the new reference (s).
+    /// Default 20 s.
+    pub mag_new_reference_s: f64,
+    /// Minimum rotation rate for time to count towards a new reference (rad/s): a field
+    /// that is consistent while the sensor turns is homogeneous. Default 20 dps.
+    pub mag_new_min_rate_rad_s: f64,
+    /// Rest detection: max deviation of the gyroscope from its low-pass value (rad/s).
+    pub rest_gyro_threshold_rad_s: f64,
+    /// Rest detection: max deviation of the accelerometer from its low-pass (m/s^2).
+    pub rest_accel_threshold_m_s2: f64,
+    /// Rest detection: how long both must hold (s). Default 1.5 s.
+    pub rest_min_duration_s: f64,
+    /// Time constant of the rest-detection low-pass filters (s). Default 0.5 s.
+    pub rest_filter_tau_s: f64,
+    /// Noise of the bias measurement at rest, 1 sigma (rad/s). Default 0.03 dps.
+    pub rest_bias_noise_rad_s: f64,
+    /// Longest time step integrated in one go (s); larger gaps are integrated as this.
+    pub max_dt_s: f64,
+}
+
+impl Default for FilterSettings {
+    fn default() -> Self {
+        FilterSettings {
+            use_magnetometer: true,
+            gyro_noise_rad_s_sqrt_hz: 0.01 * DEG,
+            gyro_scale_error: 0.01,
+            gyro_bias_sigma_init_rad_s: 1.0 * DEG,
+            gyro_bias_random_walk_rad_s_sqrt_s: 0.01 * DEG,
+            gyro_bias_clip_rad_s: 5.0 * DEG,
+            accel_direction_noise_rad: 0.5 * DEG,
+            accel_tau_s: 3.0,
+            accel_norm_noise_rad_per_m_s2: 0.5,
+            accel_gate_chi2: 16.0,
+            accel_max_norm_error_m_s2: 3.0,
+            mag_heading_noise_rad: 5.0 * DEG,
+            mag_gate_chi2: 25.0,
+            mag_norm_tolerance: 0.1,
+            mag_dip_tolerance_rad: 10.0 * DEG,
+            mag_ref_tau_s: 20.0,
+            mag_max_rejection_s: 60.0,
+            mag_rejection_factor: 2.0,
+            mag_new_reference_s: 20.0,
+            mag_new_min_rate_rad_s: 20.0 * DEG,
+            rest_gyro_threshold_rad_s: 2.0 * DEG,
+            rest_accel_threshold_m_s2: 0.5,
+            rest_min_duration_s: 1.5,
+            rest_filter_tau_s: 0.5,
+            rest_bias_noise_rad_s: 0.03 * DEG,
+            max_dt_s: 0.1,
+        }
+    }
+}
+
+/// State of the magnetic-disturbance detector.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MagState {
+    /// No magnetometer reading used yet (or 6D mode).
+    NoReference,
+    /// The field matches the learned reference: heading updates are applied.
+    Undisturbed,
+    /// The field differs from the reference: heading updates are suspended.
+    Disturbed,
+    /// Disturbed for longer than `mag_max_rejection_s`: updates with inflated noise.
+    DisturbedLong,
+}
+
+/// First-order low-pass with a time constant, tolerant of irregular steps.
+#[derive(Debug, Clone, Copy)]
+struct LowPass3 {
+    value: Vector3<f64>,
+    initialised: bool,
+}
+
+impl LowPass3 {
+    fn new() -> Self {
+        LowPass3 {
+            value: Vector3::zeros(),
+            initialised: false,
+        }
+    }
+    fn update(&mut self, x: &Vector3<f64>, dt: f64, tau: f64) -> Vector3<f64> {
+        if !self.initialised {
+            self.value = *x;
+            self.initialised = true;
+        } else {
+            let alpha = dt / (tau + dt);
+            self.value += alpha * (x - self.value);
+        }
+        self.value
+    }
+}
+
+/// Skew-symmetric cross-product matrix, `skew(a) b = a x b`.
+fn skew(a: &Vector3<f64>) -> Matrix3<f64> {
+    Matrix3::new(0.0, -a.z, a.y, a.z, 0.0, -a.x, -a.y, a.x, 0.0)
+}
+
+/// The per-sensor orientation filter.
+#[derive(Debug, Clone)]
+pub struct OrientationFilter {
+    settings: FilterSettings,
+    q: UnitQuaternion<f64>,
+    bias: Vector3<f64>,
+    p: Matrix6<f64>,
+    last_t_s: Option<f64>,
+    initialised: bool,
+    heading_initialised: bool,
+    // rest detection
+    rest_gyro_lp: LowPass3,
+    rest_accel_lp: LowPass3,
+    rest_time_s: f64,
+    at_rest: bool,
+    // accelerometer low-pass in the quasi-inertial frame
+    accel_world_lp: LowPass3,
+    // magnetic disturbance
+    mag_state: MagState,
+    mag_ref_norm: f64,
+    mag_ref_dip_rad: f64,
+    mag_disturbed_s: f64,
+    mag_candidate_norm: f64,
+    mag_candidate_dip_rad: f64,
+    mag_candidate_s: f64,
+    last_mag_t_s: Option<f64>,
+    rate_lp: f64,
+}
+
+impl OrientationFilter {
+    /// A filter that initialises itself from the first sample.
+    pub fn new(settings: FilterSettings) -> Self {
+        OrientationFilter {
+            settings,
+            q: UnitQuaternion::identity(),
+            bias: Vector3::zeros(),
+            p: Matrix6::zeros(),
+            last_t_s: None,
+            initialised: false,
+            heading_initialised: false,
+            rest_gyro_lp: LowPass3::new(),
+            rest_accel_lp: LowPass3::new(),
+            rest_time_s: 0.0,
+            at_rest: false,
+            accel_world_lp: LowPass3::new(),
+            mag_state: MagState::NoReference,
+            mag_ref_norm: 0.0,
+            mag_ref_dip_rad: 0.0,
+            mag_disturbed_s: 0.0,
+            mag_candidate_norm: 0.0,
+            mag_candidate_dip_rad: 0.0,
+            mag_candidate_s: 0.0,
+            last_mag_t_s: None,
+            rate_lp: 0.0,
+        }
+    }
+
+    /// The settings in use.
+    pub fn settings(&self) -> &FilterSettings {
+        &self.settings
+    }
+
+    /// Current orientation (sensor -> ENU world).
+    pub fn orientation(&self) -> UnitQuaternion<f64> {
+        self.q
+    }
+
+    /// Current gyroscope bias estimate (rad/s, sensor frame).
+    pub fn gyro_bias_rad_s(&self) -> Vector3<f64> {
+        self.bias
+    }
+
+    /// 1-sigma uncertainty of the bias estimate per axis (rad/s).
+    pub fn gyro_bias_sigma_rad_s(&self) -> Vector3<f64> {
+        Vector3::new(
+            self.p[(3, 3)].sqrt(),
+            self.p[(4, 4)].sqrt(),
+            self.p[(5, 5)].sqrt(),
+        )
+    }
+
+    /// 1-sigma uncertainty of the orientation per sensor axis (rad).
+    pub fn attitude_sigma_rad(&self) -> Vector3<f64> {
+        Vector3::new(
+            self.p[(0, 0)].sqrt(),
+            self.p[(1, 1)].sqrt(),
+            self.p[(2, 2)].sqrt(),
+        )
+    }
+
+    /// Whether the sensor is currently detected at rest.
+    pub fn is_at_rest(&self) -> bool {
+        self.at_rest
+    }
+
+    /// State of the magnetic-disturbance detector.
+    pub fn mag_state(&self) -> MagState {
+        self.mag_state
+    }
+
+    /// The learned magnetic reference: (norm in input units, dip angle in rad, positive
+    /// when the field points down as in the northern hemisphere).
+    pub fn mag_reference(&self) -> Option<(f64, f64)> {
+        (self.mag_state != MagState::NoReference)
+            .then_some((self.mag_ref_norm, self.mag_ref_dip_rad))
+    }
+
+    /// Processes one sample and returns the orientation after it.
+    ///
+    /// Non-finite gyroscope or accelerometer values skip the corresponding step (the
+    /// estimate is held); a time that does not advance skips the prediction.
+    pub fn update(&mut self, s: &ImuSample) -> UnitQuaternion<f64> {
+        let gyro_ok = s.gyro_rad_s.iter().all(|v| v.is_finite());
+        let accel_ok = s.accel_m_s2.iter().all(|v| v.is_finite()) && s.accel_m_s2.norm() > 1e-6;
+        let mag = if self.settings.use_magnetometer {
+            s.mag
+                .filter(|m| m.iter().all(|v| v.is_finite()) && m.norm() > 0.0)
+        } else {
+            None
+        };
+
+        if !self.initialised {
+            if accel_ok {
+                self.initialise(&s.accel_m_s2, mag.as_ref());
+                self.last_t_s = Some(s.t_s);
+            }
+            return self.q;
+        }
+
+        let dt = match self.last_t_s {
+            Some(t0) if s.t_s.is_finite() => (s.t_s - t0).clamp(0.0, self.settings.max_dt_s),
+            _ => 0.0,
+        };
+        if s.t_s.is_finite() {
+            self.last_t_s = Some(s.t_s);
+        }
+
+        if gyro_ok && dt > 0.0 {
+            self.detect_rest(&s.gyro_rad_s, accel_ok.then_some(&s.accel_m_s2), dt);
+            self.predict(&s.gyro_rad_s, dt);
+            if self.at_rest {
+                self.update_bias_at_rest();
+            }
+        }
+        if accel_ok && dt > 0.0 {
+            self.update_accel(&s.accel_m_s2, dt);
+        }
+        if let Some(m) = mag {
+            self.update_mag(&m, s.t_s);
+        }
+        self.q
+    }
+
+    /// Orientation from one accelerometer reading (inclination) and, when given, one
+    /// magnetometer reading (heading), eq. (1) of the docs.
+    fn initialise(&mut self, accel: &Vector3<f64>, mag: Option<&Vector3<f64>>) {
+        let up = accel.normalize();
+        let heading_from_mag = mag.and_then(|m| {
+            let east = m.cross(&up);
+            (east.norm() > 1e-6 * m.norm()).then(|| east.normalize())
+        });
+        let rot = match heading_from_mag {
+            Some(east) => {
+                let north = up.cross(&east);
+                // Rows are the world axes expressed in the sensor frame, so R maps
+                // sensor vectors to world vectors.
+                Rotation3::from_matrix_unchecked(Matrix3::from_rows(&[
+                    east.transpose(),
+                    north.transpose(),
+                    up.transpose(),
+                ]))
+            }
+            None => UnitQuaternion::rotation_between(&up, &Vector3::z())
+                .unwrap_or_else(|| {
+                    UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI)
+                })
+                .to_rotation_matrix(),
+        };
+        self.q = UnitQuaternion::from_rotation_matrix(&rot);
+        self.heading_initialised = heading_from_mag.is_some();
+        let sa = self.settings.accel_direction_noise_rad * 4.0;
+        let sb = self.settings.gyro_bias_sigma_init_rad_s;
+        self.p = Matrix6::from_diagonal(&Vector6::new(
+            sa * sa,
+            sa * sa,
+            sa * sa,
+            sb * sb,
+            sb * sb,
+            sb * sb,
+        ));
+        if let Some(m) = mag {
+            self.mag_ref_norm = m.norm();
+            self.mag_ref_dip_rad = (-m.dot(&up) / m.norm()).clamp(-1.0, 1.0).asin();
+            self.mag_state = MagState::Undisturbed;
+        }
+        self.initialised = true;
+    }
+
+    /// VQF-style rest detection (Laidig & Seel 2023, sec. IV-B): gyroscope and
+    /// accelerometer stay close to their low-pass values for `rest_min_duration_s`.
+    fn detect_rest(&mut self, gyro: &Vector3<f64>, accel: Option<&Vector3<f64>>, dt: f64) {
+        let st = &self.settings;
+        let g_lp = self.rest_gyro_lp.update(gyro, dt, st.rest_filter_tau_s);
+        let mut still = (gyro - g_lp).norm() < st.rest_gyro_threshold_rad_s
+            && g_lp.norm() < st.gyro_bias_clip_rad_s;
+        if let Some(a) = accel {
+            let a_lp = self.rest_accel_lp.update(a, dt, st.rest_filter_tau_s);
+            still &= (a - a_lp).norm() < st.rest_accel_threshold_m_s2;
+        }
+        if still {
+            self.rest_time_s += dt;
+        } else {
+            self.rest_time_s = 0.0;
+        }
+        self.at_rest = self.rest_time_s >= st.rest_min_duration_s;
+    }
+
+    /// Prediction, eqs. (2)-(4): q <- q (x) Exp((w - b) dt),
+    /// P <- F P F^T + Q with F = [[Exp(-(w-b)dt), -I dt], [0, I]].
+    fn predict(&mut self, gyro: &Vector3<f64>, dt: f64) {
+        let st = &self.settings;
+        let omega = gyro - self.bias;
+        let angle = omega * dt;
+        let dq = UnitQuaternion::from_scaled_axis(angle);
+        self.q *= dq;
+        let alpha = dt / (1.0 + dt);
+        self.rate_lp += alpha * (omega.norm() - self.rate_lp);
+
+        // F P F^T exploiting the block structure: F = [[A, -dt I], [0, I]].
+        let a = dq.to_rotation_matrix().into_inner().transpose();
+        let p11 = self.p.fixed_view::<3, 3>(0, 0).into_owned();
+        let p12 = self.p.fixed_view::<3, 3>(0, 3).into_owned();
+        let p22 = self.p.fixed_view::<3, 3>(3, 3).into_owned();
+        let ap12 = a * p12;
+        let m12 = ap12 - p22 * dt; // first block row times the second column block
+        let n11 = a * p11 * a.transpose() - (ap12 + ap12.transpose()) * dt + p22 * (dt * dt);
+
+        // Q: white rate noise, scale-factor error proportional to the step's angle,
+        // bias random walk (eq. 4).
+        let q_theta =
+            st.gyro_noise_rad_s_sqrt_hz.powi(2) * dt + (st.gyro_scale_error * angle.norm()).powi(2);
+        let q_bias = st.gyro_bias_random_walk_rad_s_sqrt_s.powi(2) * dt;
+
+        self.p
+            .fixed_view_mut::<3, 3>(0, 0)
+            .copy_from(&(n11 + Matrix3::identity() * q_theta));
+        self.p.fixed_view_mut::<3, 3>(0, 3).copy_from(&m12);
+        self.p
+            .fixed_view_mut::<3, 3>(3, 0)
+            .copy_from(&m12.transpose());
+        self.p
+            .fixed_view_mut::<3, 3>(3, 3)
+            .copy_from(&(p22 + Matrix3::identity() * q_bias));
+    }
+
+    /// Injects an error-state correction into the nominal state and resets it (eq. 8).
+    fn inject(&mut self, dx: &Vector6<f64>) {
+        let dtheta = Vector3::new(dx[0], dx[1], dx[2]);
+        self.q *= UnitQuaternion::from_scaled_axis(dtheta);
+        let clip = self.settings.gyro_bias_clip_rad_s;
+        for i in 0..3 {
+            self.bias[i] = (self.bias[i] + dx[3 + i]).clamp(-clip, clip);
+        }
+        // Reset Jacobian G = blockdiag(I - [dtheta/2]x, I) (Sola 2017, eq. 287).
+        if dtheta.norm_squared() > 1e-12 {
+            let g = Matrix3::identity() - skew(&(dtheta * 0.5));
+            let p11 = self.p.fixed_view::<3, 3>(0, 0).into_owned();
+            let p12 = self.p.fixed_view::<3, 3>(0, 3).into_owned();
+            self.p
+                .fixed_view_mut::<3, 3>(0, 0)
+                .copy_from(&(g * p11 * g.transpose()));
+            let gp12 = g * p12;
+            self.p.fixed_view_mut::<3, 3>(0, 3).copy_from(&gp12);
+            self.p
+                .fixed_view_mut::<3, 3>(3, 0)
+                .copy_from(&gp12.transpose());
+        }
+    }
+
+    /// Scalar measurement update with row Jacobian `h`, innovation `nu`, variance `r`;
+    /// Joseph form (eq. 7). Returns false when gated out.
+    fn update_scalar(&mut self, h: &RowVector6<f64>, nu: f64, r: f64, gate_chi2: f64) -> bool {
+        let ph = self.p * h.transpose();
+        let s = (h * ph)[0] + r;
+        if s.is_nan() || s <= 0.0 || nu * nu / s > gate_chi2 {
+            return false;
+        }
+        let k = ph / s;
+        let ikh = Matrix6::identity() - k * h;
+        self.p = ikh * self.p * ikh.transpose() + k * k.transpose() * r;
+        let dx = k * nu;
+        self.inject(&dx);
+        true
+    }
+
+    /// Bias measurement at rest, eq. (11): the low-passed gyroscope reads the bias.
+    fn update_bias_at_rest(&mut self) {
+        let z = self.rest_gyro_lp.value;
+        let r = self.settings.rest_bias_noise_rad_s.powi(2);
+        for i in 0..3 {
+            let mut h = RowVector6::zeros();
+            h[3 + i] = 1.0;
+            let nu = z[i] - self.bias[i];
+            self.update_scalar(&h, nu, r, f64::INFINITY);
+        }
+    }
+
+    /// Accelerometer update, eqs. (5)-(6): measured up direction y = a/|a| against the
+    /// predicted h = R^T e_z; H = [[h]x, 0].
+    fn update_accel(&mut self, accel: &Vector3<f64>, dt: f64) {
+        let st = self.settings.clone();
+        let norm_err = (accel.norm() - GRAVITY_M_S2).abs();
+        if norm_err > st.accel_max_norm_error_m_s2 && !self.at_rest {
+            return;
+        }
+        // Low-pass the specific force in the world frame (quasi-inertial over the
+        // filter's time constant): zero-mean linear accelerations of the arm average out,
+        // gravity does not. The filtered world vector is rotated back with the current
+        // estimate to give the measured up direction.
+        let a_world = self.q * accel;
+        let tau = if self.at_rest { 0.0 } else { st.accel_tau_s };
+        let lp = self.accel_world_lp.update(&a_world, dt, tau);
+        let y_world = lp.normalize();
+        let y = self.q.inverse() * y_world;
+        let h = self.q.inverse() * Vector3::z();
+        let nu = y - h;
+        let hm = skew(&h);
+        let sigma2 = st.accel_direction_noise_rad.powi(2)
+            + (st.accel_norm_noise_rad_per_m_s2 * norm_err).powi(2);
+        // Two independent directions orthogonal to h carry the information; update along
+        // them as two scalar measurements (the component along h is second order).
+        let (u1, u2) = orthonormal_pair(&h);
+        for u in [u1, u2] {
+            let row3 = u.transpose() * hm;
+            let hrow = RowVector6::new(row3[0], row3[1], row3[2], 0.0, 0.0, 0.0);
+            let innov = u.dot(&nu);
+            self.update_scalar(&hrow, innov, sigma2, st.accel_gate_chi2);
+        }
+    }
+
+    /// Magnetometer heading update, eqs. (9)-(10): the field rotated to the world frame
+    /// should have no east component; innovation = atan2(m_e, m_n), H = [h^T, 0]
+    /// (heading error about world z, expressed in the sensor frame).
+    fn update_mag(&mut self, mag: &Vector3<f64>, t_s: f64) {
+        let st = self.settings.clone();
+        let dt = match self.last_mag_t_s {
+            Some(t0) => (t_s - t0).clamp(0.0, st.max_dt_s.max(1.0)),
+            None => 0.0,
+        };
+        self.last_mag_t_s = Some(t_s);
+        let up = self.q.inverse() * Vector3::z();
+        let norm = mag.norm();
+        let dip = (-mag.dot(&up) / norm).clamp(-1.0, 1.0).asin();
+        if self.mag_state == MagState::NoReference {
+            self.mag_ref_norm = norm;
+            self.mag_ref_dip_rad = dip;
+            self.mag_state = MagState::Undisturbed;
+        }
+        let matches = |ref_norm: f64, ref_dip: f64| {
+            (norm - ref_norm).abs() < st.mag_norm_tolerance * ref_norm
+                && (dip - ref_dip).abs() < st.mag_dip_tolerance_rad
+        };
+        let mut noise_factor = 1.0;
+        if matches(self.mag_ref_norm, self.mag_ref_dip_rad) {
+            self.mag_state = MagState::Undisturbed;
+            self.mag_disturbed_s = 0.0;
+            self.mag_candidate_s = 0.0;
+            if dt > 0.0 {
+                let alpha = dt / (st.mag_ref_tau_s + dt);
+                self.mag_ref_norm += alpha * (norm - self.mag_ref_norm);
+                self.mag_ref_dip_rad += alpha * (dip - self.mag_ref_dip_rad);
+            }
+        } else {
+            self.mag_disturbed_s += dt;
+            // Track a candidate new reference: a field that stays consistent while the
+            // sensor turns is homogeneous (e.g. the user moved to another room).
+            if self.mag_candidate_s > 0.0
+                && matches(self.mag_candidate_norm, self.mag_candidate_dip_rad)
+            {
+                if self.rate_lp > st.mag_new_min_rate_rad_s {
+                    self.mag_candidate_s += dt;
+                }
+                let alpha = dt / (1.0 + dt);
+                self.mag_candidate_norm += alpha * (norm - self.mag_candidate_norm);
+                self.mag_candidate_dip_rad += alpha * (dip - self.mag_candidate_dip_rad);
+            } else {
+                self.mag_candidate_norm = norm;
+                self.mag_candidate_dip_rad = dip;
+                self.mag_candidate_s = 1e-9;
+            }
+            if self.mag_candidate_s >= st.mag_new_reference_s {
+                self.mag_ref_norm = self.mag_candidate_norm;
+                self.mag_ref_dip_rad = self.mag_candidate_dip_rad;
+                self.mag_state = MagState::Undisturbed;
+                self.mag_disturbed_s = 0.0;
+                self.mag_candidate_s = 0.0;
+            } else if self.mag_disturbed_s >= st.mag_max_rejection_s {
+                self.mag_state = MagState::DisturbedLong;
+                noise_factor = st.mag_rejection_factor;
+            } else {
+                self.mag_state = MagState::Disturbed;
+                return;
+            }
+        }
+
+        let m_world = self.q * mag;
+        let horizontal = (m_world.x * m_world.x + m_world.y * m_world.y).sqrt();
+        if horizontal < 0.05 * norm {
+            return; // field nearly vertical: heading unobservable
+        }
+        let nu = m_world.x.atan2(m_world.y);
+        if !self.heading_initialised {
+            // First usable reading (the first samples had none): set the heading directly.
+            self.q = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), nu) * self.q;
+            self.heading_initialised = true;
+            return;
+        }
+        let hrow = RowVector6::new(up.x, up.y, up.z, 0.0, 0.0, 0.0);
+        let r = (st.mag_heading_noise_rad * noise_factor).powi(2);
+        self.update_scalar(&hrow, nu, r, st.mag_gate_chi2);
+    }
+}
+
+/// Two unit vectors orthogonal to unit `h` and to each other.
+fn orthonormal_pair(h: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
+    let seed = if h.x.abs() < 0.9 {
+        Vector3::x()
+    } else {
+        Vector3::y()
+    };
+    let u1 = h.cross(&seed).normalize();
+    let u2 = h.cross(&u1);
+    (u1, u2)
+}
+
+/// Quaternion from (w, x, y, z) components, normalised.
+pub fn quat_wxyz(w: f64, x: f64, y: f64, z: f64) -> UnitQuaternion<f64> {
+    UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z))
+}

@@ -1,0 +1,150 @@
+//! BROAD comparison: our MEKF (9D and 6D) against VQF (vqf-rs 0.3, defaults) and a
+//! textbook Madgwick on the same input, all trials, the official metric.
+//!
+//! `cargo run --release -p telearm-motion --example broad [-- --mpu]`
+//! (`--mpu`: also the MPU-9250-like downsampled run: 142.9 Hz gyro/accel, 100 Hz mag).
+//! Data: BROAD (Laidig, Caruso, Cereatti, Seel 2021, CC BY 4.0), see docs/orientation-filter.md.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+#[path = "../tests/broad_support/mod.rs"]
+mod broad_support;
+
+use broad_support::*;
+use telearm_motion::ekf::FilterSettings;
+
+/// VQF 2.1.2 per-trial total RMSE from the data README (for the cross-check of vqf-rs).
+const VQF_README_TOTAL: [(&str, f64); 20] = [
+    ("01_undisturbed_slow_rotation_A", 1.986),
+    ("02_undisturbed_slow_rotation_B", 1.382),
+    ("04_undisturbed_slow_rotation_with_breaks_A", 1.075),
+    ("05_undisturbed_slow_rotation_with_breaks_B", 0.986),
+    ("06_undisturbed_fast_rotation_A", 4.034),
+    ("08_undisturbed_fast_rotation_with_breaks_A", 3.344),
+    ("10_undisturbed_slow_translation_A", 1.802),
+    ("12_undisturbed_slow_translation_C", 1.355),
+    ("14_undisturbed_slow_translation_with_breaks_B", 0.733),
+    ("15_undisturbed_fast_translation_A", 2.309),
+    ("18_undisturbed_fast_translation_with_breaks_B", 0.812),
+    ("21_undisturbed_fast_combined", 4.077),
+    ("24_disturbed_tapping_A", 1.546),
+    ("26_disturbed_phone_vibration_A", 1.754),
+    ("28_disturbed_stationary_magnet_A", 4.042),
+    ("29_disturbed_stationary_magnet_B", 2.382),
+    ("31_disturbed_stationary_magnet_D", 3.207),
+    ("32_disturbed_attached_magnet_1cm", 7.673),
+    ("34_disturbed_attached_magnet_3cm", 3.350),
+    ("35_disturbed_attached_magnet_4cm", 1.086),
+];
+
+/// Madgwick gain: the paper's MARG value (sec. 7, beta = 0.041).
+const MADGWICK_BETA: f64 = 0.041;
+
+fn main() {
+    let mpu = std::env::args().any(|a| a == "--mpu");
+    let only: Option<String> = std::env::args().skip_while(|a| a != "--only").nth(1);
+    let Some(dir) = broad_dir() else {
+        eprintln!(
+            "BROAD data not found: set TELEARM_BROAD_DIR or place it at ../shared/data/broad"
+        );
+        std::process::exit(2);
+    };
+    let names: Vec<String> = trial_names(&dir)
+        .into_iter()
+        .filter(|n| only.as_ref().is_none_or(|o| n.contains(o.as_str())))
+        .collect();
+    let nine = FilterSettings::default();
+    let six = FilterSettings {
+        use_magnetometer: false,
+        ..FilterSettings::default()
+    };
+
+    let mut runs: Vec<(&str, RunFn)> = vec![(
+        "BROAD at 285.7 Hz (gyro, accel and mag every sample)",
+        Box::new(|t: &Trial| vec![compare(t, &nine, &six, t.dt_s)]),
+    )];
+    if mpu {
+        runs.push((
+            "MPU-9250-like: 142.9 Hz gyro/accel (2-sample mean), mag at 100 Hz (empty between)",
+            Box::new(|t: &Trial| {
+                let d = downsample(t, 2, 100.0);
+                vec![compare(&d, &nine, &six, 0.01)]
+            }),
+        ));
+    }
+    for (title, run) in &runs {
+        println!("\n## {title}\n");
+        println!(
+            "| trial | ours 9D total | heading | incl | VQF total | heading | incl | VQF/README | ours 6D incl | VQF 6D incl | Madgwick total | incl |"
+        );
+        println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
+        let mut all = Vec::new();
+        for name in &names {
+            let trial = load_trial(&dir, name);
+            for r in run(&trial) {
+                let readme = VQF_README_TOTAL
+                    .iter()
+                    .find(|(n, _)| n == name)
+                    .map(|x| x.1);
+                println!(
+                    "| {name} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {} | {:.3} | {:.3} | {:.3} | {:.3} |",
+                    r.ours.total,
+                    r.ours.heading,
+                    r.ours.inclination,
+                    r.vqf.total,
+                    r.vqf.heading,
+                    r.vqf.inclination,
+                    readme.map_or("-".into(), |v| format!("{:.3}", r.vqf.total / v)),
+                    r.ours6.inclination,
+                    r.vqf6.inclination,
+                    r.madg.total,
+                    r.madg.inclination,
+                );
+                all.push(r);
+            }
+        }
+        let n = all.len() as f64;
+        let mean = |f: &dyn Fn(&Row) -> f64| all.iter().map(f).sum::<f64>() / n;
+        let worst = all
+            .iter()
+            .map(|r| r.ours.total / r.vqf.total)
+            .fold(0.0f64, f64::max);
+        println!(
+            "| **mean** | **{:.3}** | **{:.3}** | **{:.3}** | **{:.3}** | **{:.3}** | **{:.3}** | | **{:.3}** | **{:.3}** | **{:.3}** | **{:.3}** |",
+            mean(&|r| r.ours.total),
+            mean(&|r| r.ours.heading),
+            mean(&|r| r.ours.inclination),
+            mean(&|r| r.vqf.total),
+            mean(&|r| r.vqf.heading),
+            mean(&|r| r.vqf.inclination),
+            mean(&|r| r.ours6.inclination),
+            mean(&|r| r.vqf6.inclination),
+            mean(&|r| r.madg.total),
+            mean(&|r| r.madg.inclination),
+        );
+        println!("\nworst trial ratio ours/VQF (total): {worst:.3}");
+    }
+    println!("\n6D: no heading alignment is applied; only inclination is compared.");
+    println!(
+        "Madgwick: textbook MARG, beta = {MADGWICK_BETA}, started from our first-sample orientation."
+    );
+}
+
+type RunFn<'a> = Box<dyn Fn(&Trial) -> Vec<Row> + 'a>;
+
+struct Row {
+    ours: telearm_motion::metrics::RmseDeg,
+    ours6: telearm_motion::metrics::RmseDeg,
+    vqf: telearm_motion::metrics::RmseDeg,
+    vqf6: telearm_motion::metrics::RmseDeg,
+    madg: telearm_motion::metrics::RmseDeg,
+}
+
+fn compare(t: &Trial, nine: &FilterSettings, six: &FilterSettings, mag_dt_s: f64) -> Row {
+    Row {
+        ours: score(t, &run_ours(t, nine)),
+        ours6: score(t, &run_ours(t, six)),
+        vqf: score(t, &run_vqf(t, true, mag_dt_s)),
+        vqf6: score(t, &run_vqf(t, false, mag_dt_s)),
+        madg: score(t, &run_madgwick(t, true, MADGWICK_BETA)),
+    }
+}
