@@ -1,0 +1,311 @@
+//! The arm: segment geometry, sensor mounting, and the true kinematics of each sensor
+//! (orientation, angular rate, specific force, magnetic field in the sensor frame).
+
+use crate::exercise::{Exercise, Trajectory};
+use crate::imu::Environment;
+use crate::kinematics::{JointAngles, Segment, Side, body_frame, segment_orientations};
+use crate::rng::SimRng;
+use nalgebra::{UnitQuaternion, Vector3};
+
+/// Segment lengths and the shoulder position (metres).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Geometry {
+    /// Shoulder joint centre to elbow joint centre.
+    pub upper_arm_m: f64,
+    /// Elbow to wrist.
+    pub forearm_m: f64,
+    /// Wrist to the hand sensor, along the hand.
+    pub hand_sensor_m: f64,
+    /// Right shoulder joint centre in the thorax frame (X anterior, Y up, Z right), with
+    /// the thorax frame's origin at the trunk's sway pivot (lumbar spine). The left
+    /// shoulder is the mirror image (Z negated).
+    pub right_shoulder_in_thorax_m: Vector3<f64>,
+    /// World position of the sway pivot.
+    pub pivot_world_m: Vector3<f64>,
+}
+
+impl Default for Geometry {
+    fn default() -> Self {
+        Self {
+            upper_arm_m: 0.30,
+            forearm_m: 0.26,
+            hand_sensor_m: 0.08,
+            right_shoulder_in_thorax_m: Vector3::new(0.0, 0.45, 0.18),
+            pivot_world_m: Vector3::new(0.0, 0.0, 1.0),
+        }
+    }
+}
+
+/// How one sensor is strapped to its segment.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Mount {
+    pub segment: Segment,
+    /// Orientation of the sensor in the segment frame (q_seg,S); q_W,S = q_W,seg q_seg,S.
+    /// The agent's segment calibration estimates its inverse R_S,seg.
+    pub q_seg_sensor: UnitQuaternion<f64>,
+    /// Sensor position in the segment frame, from the segment's proximal joint centre
+    /// (thorax: from the sway pivot).
+    pub offset_m: Vector3<f64>,
+}
+
+impl Mount {
+    /// A random mount on `segment`: any orientation, a plausible place on the skin.
+    pub fn random(rng: &mut SimRng, segment: Segment, side: Side, geometry: &Geometry) -> Self {
+        let q_seg_sensor = rng.rotation();
+        let around = rng.range(0.0, 2.0 * core::f64::consts::PI);
+        let offset_m = match segment {
+            // On the sternum, a little off-centre.
+            Segment::Thorax => Vector3::new(
+                0.11 + rng.symmetric(0.01),
+                0.33 + rng.symmetric(0.04),
+                rng.symmetric(0.03),
+            ),
+            Segment::UpperArm => {
+                let along = geometry.upper_arm_m * rng.range(0.35, 0.65);
+                let r = 0.045;
+                Vector3::new(r * around.cos(), -along, r * around.sin())
+            }
+            Segment::Forearm => {
+                let along = geometry.forearm_m * rng.range(0.55, 0.85);
+                let r = 0.032;
+                Vector3::new(r * around.cos(), -along, r * around.sin())
+            }
+            // On the back of the hand: lateral (+Z) for the right arm in the
+            // calibration pose (the palm faces the thigh), medial... mirrored for the left.
+            Segment::Hand => Vector3::new(
+                rng.symmetric(0.01),
+                -geometry.hand_sensor_m,
+                side.sign() * 0.02,
+            ),
+        };
+        Self {
+            segment,
+            q_seg_sensor,
+            offset_m,
+        }
+    }
+}
+
+/// World orientations and joint centres of all segments at one instant.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Pose {
+    /// q_W,seg for [thorax, upper arm, forearm, hand].
+    pub q_w_seg: [UnitQuaternion<f64>; 4],
+    /// Proximal joint centre of each segment in the world: [pivot, shoulder, elbow, wrist].
+    pub origin_m: [Vector3<f64>; 4],
+    pub angles: JointAngles,
+}
+
+/// Ideal (error-free) inertial and magnetic signals in the sensor frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IdealImu {
+    /// Angular rate, rad/s, sensor (MPU-9250 accel/gyro) frame.
+    pub gyro_rad_s: Vector3<f64>,
+    /// Specific force f = R^T (a - g), m/s^2, sensor frame (at rest: +g up).
+    pub specific_force_mps2: Vector3<f64>,
+    /// Magnetic field, uT, sensor frame (MPU-9250 axes).
+    pub mag_ut: Vector3<f64>,
+}
+
+/// Central-difference step of the orientation and position trajectories (seconds).
+pub const DIFF_STEP_S: f64 = 1e-3;
+
+/// The patient: arm side, facing direction, trajectory and the sensors on the segments.
+#[derive(Debug, Clone)]
+pub struct Arm {
+    pub side: Side,
+    /// Facing direction, radians counter-clockwise from east.
+    pub heading_rad: f64,
+    pub geometry: Geometry,
+    pub trajectory: Trajectory,
+    /// One per sensor; sensor k sits on `mounts[k].segment`.
+    pub mounts: Vec<Mount>,
+}
+
+impl Arm {
+    /// A random patient (facing direction and mounts drawn from `seed`). Sensor k sits on
+    /// segment k % 4 (thorax, upper arm, forearm, hand, thorax, ...).
+    pub fn new(
+        exercise: Exercise,
+        side: Side,
+        seed: u64,
+        sensor_count: usize,
+        repetitions: Option<u32>,
+        duration_s: Option<f64>,
+    ) -> Self {
+        let mut rng = SimRng::new(seed, 0x0061_726d);
+        let geometry = Geometry::default();
+        let heading_rad = rng.range(0.0, 2.0 * core::f64::consts::PI);
+        let mounts = (0..sensor_count)
+            .map(|k| Mount::random(&mut rng, Segment::ALL[k % 4], side, &geometry))
+            .collect();
+        Self {
+            side,
+            heading_rad,
+            geometry,
+            trajectory: Trajectory::new(exercise, seed, repetitions, duration_s),
+            mounts,
+        }
+    }
+
+    /// Orientation of the thorax in the world: facing direction times trunk sway.
+    pub fn thorax(&self, t: f64) -> UnitQuaternion<f64> {
+        body_frame(self.heading_rad) * self.trajectory.sway(t)
+    }
+
+    /// True pose at time t.
+    pub fn pose(&self, t: f64) -> Pose {
+        let angles = self.trajectory.angles(t);
+        let q_w_seg = segment_orientations(&self.thorax(t), &angles, self.side);
+        let g = &self.geometry;
+        let mut shoulder = g.right_shoulder_in_thorax_m;
+        shoulder.z *= self.side.sign();
+        let down = |len: f64| Vector3::new(0.0, -len, 0.0);
+        let pivot = g.pivot_world_m;
+        let shoulder_w = pivot + q_w_seg[0] * shoulder;
+        let elbow_w = shoulder_w + q_w_seg[1] * down(g.upper_arm_m);
+        let wrist_w = elbow_w + q_w_seg[2] * down(g.forearm_m);
+        Pose {
+            q_w_seg,
+            origin_m: [pivot, shoulder_w, elbow_w, wrist_w],
+            angles,
+        }
+    }
+
+    /// q_W,S of sensor k at time t.
+    pub fn sensor_orientation(&self, t: f64, k: usize) -> UnitQuaternion<f64> {
+        let m = &self.mounts[k];
+        self.pose(t).q_w_seg[m.segment.index()] * m.q_seg_sensor
+    }
+
+    /// World position of sensor k at time t.
+    pub fn sensor_position(&self, t: f64, k: usize) -> Vector3<f64> {
+        let m = &self.mounts[k];
+        let p = self.pose(t);
+        let s = m.segment.index();
+        p.origin_m[s] + p.q_w_seg[s] * m.offset_m
+    }
+
+    /// Ideal IMU signals of sensor k at time t.
+    ///
+    /// Angular rate: q(t+h) = q(t-h) exp(w_S 2h / 2) for a body-frame rate, so
+    /// w_S = log(q(t-h)^-1 q(t+h)) / (2h) (central difference, error O(h^2)).
+    /// Specific force: f_S = R_WS^T (a_W - g_W), a_W the central second difference of the
+    /// sensor's world position, g_W = (0, 0, -g). Field: m_S = R_WS^T m_W(t).
+    pub fn ideal_imu(&self, t: f64, k: usize, env: &Environment) -> IdealImu {
+        let h = DIFF_STEP_S;
+        let q0 = self.sensor_orientation(t, k);
+        let qm = self.sensor_orientation(t - h, k);
+        let qp = self.sensor_orientation(t + h, k);
+        let gyro_rad_s = (qm.inverse() * qp).scaled_axis() / (2.0 * h);
+        let p0 = self.sensor_position(t, k);
+        let pm = self.sensor_position(t - h, k);
+        let pp = self.sensor_position(t + h, k);
+        let a = (pp - 2.0 * p0 + pm) / (h * h);
+        let g = Vector3::new(0.0, 0.0, -env.gravity_mps2);
+        let r_inv = q0.inverse();
+        IdealImu {
+            gyro_rad_s,
+            specific_force_mps2: r_inv * (a - g),
+            mag_ut: r_inv * env.field_world_ut(t),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn integrating_the_gyro_reproduces_the_true_orientation() {
+        let env = Environment::default();
+        for ex in [Exercise::CombHair, Exercise::ShoulderRotation] {
+            let arm = Arm::new(ex, Side::Left, 11, 4, Some(1), None);
+            for k in 0..4 {
+                // Midpoint integration at 1 kHz over the calibration raise and the first
+                // repetition.
+                let dt = 1e-3;
+                let (t0, t1) = (2.5, 16.0);
+                let mut q = arm.sensor_orientation(t0, k);
+                let n = ((t1 - t0) / dt).round() as usize;
+                for i in 0..n {
+                    let tm = t0 + (i as f64 + 0.5) * dt;
+                    let w = arm.ideal_imu(tm, k, &env).gyro_rad_s;
+                    q *= UnitQuaternion::from_scaled_axis(w * dt);
+                }
+                let truth = arm.sensor_orientation(t0 + n as f64 * dt, k);
+                let err = (q.inverse() * truth).angle().to_degrees();
+                assert!(err < 0.05, "{ex:?} sensor {k}: {err} deg");
+            }
+        }
+    }
+
+    #[test]
+    fn accelerometer_at_rest_reads_g_up_and_field_has_configured_dip() {
+        let env = Environment::default();
+        let arm = Arm::new(Exercise::Still, Side::Right, 2, 4, None, None);
+        for k in 0..4 {
+            let s = arm.ideal_imu(1.0, k, &env);
+            let q = arm.sensor_orientation(1.0, k);
+            let up = q * s.specific_force_mps2;
+            // Only sway (< 1 deg/s^2-scale motion) moves the sensor: up within 0.05 m/s^2.
+            assert!(
+                (up - Vector3::new(0.0, 0.0, 9.81)).norm() < 0.05,
+                "{k}: {up}"
+            );
+            let m = q * s.mag_ut;
+            assert!((m.norm() - 48.0).abs() < 1e-9);
+            let dip = (-m.z).atan2((m.x * m.x + m.y * m.y).sqrt()).to_degrees();
+            assert!((dip - 60.0).abs() < 1e-9, "dip {dip}");
+            assert!(m.x.abs() < 1e-9 && m.y > 0.0, "north is +y: {m}");
+        }
+    }
+
+    #[test]
+    fn forward_raise_puts_the_hand_in_front_at_shoulder_height() {
+        let arm = Arm::new(Exercise::Still, Side::Right, 4, 4, None, None);
+        // Peak of the calibration raise.
+        let p = arm.pose(3.0 + 1.8 + 0.3);
+        let fwd = body_frame(arm.heading_rad) * Vector3::x();
+        let reach = p.origin_m[3] - p.origin_m[1];
+        // Humerus + forearm = 0.56 m forward (within the sway and co-movement).
+        assert!((reach.dot(&fwd) - 0.56).abs() < 0.02, "{}", reach.dot(&fwd));
+        assert!(reach.z.abs() < 0.05, "{}", reach.z);
+    }
+
+    #[test]
+    fn double_integrating_the_specific_force_reproduces_the_sensor_path() {
+        // a_W = R_WS f_S + g_W; integrating it twice from the true initial velocity must
+        // land on the true position (elbow flexion: forearm and hand sensors swing).
+        let env = Environment::default();
+        let arm = Arm::new(Exercise::ElbowFlexion, Side::Right, 8, 4, Some(1), None);
+        let g = Vector3::new(0.0, 0.0, -9.81);
+        for k in [2, 3] {
+            let (t0, dt, n) = (8.5, 1e-3, 2000);
+            let mut p = arm.sensor_position(t0, k);
+            let mut v =
+                (arm.sensor_position(t0 + 1e-4, k) - arm.sensor_position(t0 - 1e-4, k)) / 2e-4;
+            let acc = |t: f64| {
+                arm.sensor_orientation(t, k) * arm.ideal_imu(t, k, &env).specific_force_mps2 + g
+            };
+            let mut peak: f64 = 0.0;
+            for i in 0..n {
+                let t = t0 + i as f64 * dt;
+                let (a0, am, a1) = (acc(t), acc(t + 0.5 * dt), acc(t + dt));
+                peak = peak.max((a0 - g).norm() - 9.81);
+                // Simpson on each step for velocity and position.
+                let v_mid = v + (a0 + am) * (0.25 * dt);
+                let v1 = v + (a0 + 4.0 * am + a1) * (dt / 6.0);
+                p += (v + 4.0 * v_mid + v1) * (dt / 6.0);
+                v = v1;
+            }
+            let truth = arm.sensor_position(t0 + n as f64 * dt, k);
+            assert!(
+                (p - truth).norm() < 1e-3,
+                "sensor {k}: {} m",
+                (p - truth).norm()
+            );
+            assert!(peak > 0.1, "the motion must accelerate the sensor: {peak}");
+        }
+    }
+}

@@ -1,0 +1,644 @@
+//! Joint-angle trajectories: the calibration prefix of BRIEF.md, then an exercise of the
+//! thesis table (or a daily-life motion) as smooth repetitions with known counts and
+//! amplitudes, plus small natural co-movement of the other joints and trunk sway.
+
+use crate::kinematics::{JointAngles, joint};
+use crate::rng::SimRng;
+use nalgebra::{UnitQuaternion, Vector3};
+
+/// Seconds still in the calibration pose at the start of every recording (BRIEF: >= 2 s).
+pub const CALIBRATION_STILL_S: f64 = 3.0;
+/// The forward raise (to [`CALIBRATION_RAISE_DEG`] and back) runs from
+/// [`CALIBRATION_STILL_S`] to this time (BRIEF: within the next 5 s).
+pub const CALIBRATION_RAISE_END_S: f64 = 7.2;
+/// Peak shoulder flexion of the calibration raise.
+pub const CALIBRATION_RAISE_DEG: f64 = 90.0;
+/// The exercise part starts here (after a short rest in the calibration pose).
+pub const EXERCISE_START_S: f64 = 8.0;
+
+const RAISE_UP_S: f64 = 1.8;
+const RAISE_HOLD_S: f64 = 0.6;
+const SETUP_RAMP_S: f64 = 1.5;
+const FINAL_REST_S: f64 = 1.0;
+
+/// Exercises the simulator can perform.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Exercise {
+    /// Calibration prefix, then standing still.
+    Still,
+    ShoulderFlexion,
+    ShoulderExtension,
+    ShoulderAbduction,
+    ShoulderRotation,
+    ElbowFlexion,
+    ForearmPronation,
+    WristFlexion,
+    WristDeviation,
+    Reach,
+    Drink,
+    CombHair,
+}
+
+/// What one exercise does, for documentation and tests.
+#[derive(Debug, Clone)]
+pub struct ExerciseSpec {
+    /// Posture held during the repetitions (reached from the calibration pose).
+    pub setup_deg: [f64; 7],
+    /// One repetition: (duration s, target angles deg) pieces, from and back to setup.
+    pub rep: Vec<(f64, [f64; 7])>,
+    /// Joint whose repetitions are counted (None for `still` and daily-life motions,
+    /// whose repetitions are still counted in `ExerciseTruth::rep_windows_s`).
+    pub primary: Option<usize>,
+    /// Co-movement: other joint j moves by `coupling[j] * (primary - setup[primary])`.
+    pub coupling: [f64; 7],
+}
+
+const Z: [f64; 7] = [0.0; 7];
+
+fn with(base: [f64; 7], changes: &[(usize, f64)]) -> [f64; 7] {
+    let mut a = base;
+    for &(i, v) in changes {
+        a[i] = v;
+    }
+    a
+}
+
+impl Exercise {
+    pub const ALL: [Exercise; 12] = [
+        Exercise::Still,
+        Exercise::ShoulderFlexion,
+        Exercise::ShoulderExtension,
+        Exercise::ShoulderAbduction,
+        Exercise::ShoulderRotation,
+        Exercise::ElbowFlexion,
+        Exercise::ForearmPronation,
+        Exercise::WristFlexion,
+        Exercise::WristDeviation,
+        Exercise::Reach,
+        Exercise::Drink,
+        Exercise::CombHair,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Exercise::Still => "still",
+            Exercise::ShoulderFlexion => "shoulder_flexion",
+            Exercise::ShoulderExtension => "shoulder_extension",
+            Exercise::ShoulderAbduction => "shoulder_abduction",
+            Exercise::ShoulderRotation => "shoulder_rotation",
+            Exercise::ElbowFlexion => "elbow_flexion",
+            Exercise::ForearmPronation => "forearm_pronation",
+            Exercise::WristFlexion => "wrist_flexion",
+            Exercise::WristDeviation => "wrist_deviation",
+            Exercise::Reach => "reach",
+            Exercise::Drink => "drink",
+            Exercise::CombHair => "comb_hair",
+        }
+    }
+
+    pub fn from_name(s: &str) -> Option<Exercise> {
+        Exercise::ALL.into_iter().find(|e| e.name() == s)
+    }
+
+    /// One line for `telearm-sim list`.
+    pub fn description(self) -> &'static str {
+        match self {
+            Exercise::Still => "calibration prefix, then standing still in the calibration pose",
+            Exercise::ShoulderFlexion => "arm raised forward to 90 deg and lowered",
+            Exercise::ShoulderExtension => "arm moved backward to -45 deg (extension) and back",
+            Exercise::ShoulderAbduction => "arm raised sideways to 90 deg and lowered",
+            Exercise::ShoulderRotation => {
+                "elbow at 90, arm at the side: internal rotation +90, external rotation -90"
+            }
+            Exercise::ElbowFlexion => "elbow flexed from straight to 140 deg and back",
+            Exercise::ForearmPronation => "elbow at 90: pronation +85, supination -85",
+            Exercise::WristFlexion => "elbow at 90: wrist flexion +60, extension -45",
+            Exercise::WristDeviation => {
+                "elbow at 90, palm down: ulnar deviation +30, radial deviation -15"
+            }
+            Exercise::Reach => "reach forward to a shelf and back",
+            Exercise::Drink => "bring a cup from the table to the mouth and back",
+            Exercise::CombHair => "raise the hand to the head and comb the hair",
+        }
+    }
+
+    /// The exercise's definition (angles in degrees, BRIEF.md signs).
+    pub fn spec(self) -> ExerciseSpec {
+        use joint::*;
+        let single = |j: usize, hi: f64, up: f64, hold: f64, rest: f64| {
+            vec![
+                (up, with(Z, &[(j, hi)])),
+                (hold, with(Z, &[(j, hi)])),
+                (up, Z),
+                (rest, Z),
+            ]
+        };
+        // Two-sided repetition around a setup posture: setup -> hi -> setup -> lo -> setup.
+        let two_sided = |setup: [f64; 7], j: usize, hi: f64, lo: f64, t: f64| {
+            vec![
+                (t, with(setup, &[(j, hi)])),
+                (0.3, with(setup, &[(j, hi)])),
+                (t, setup),
+                (t, with(setup, &[(j, lo)])),
+                (0.3, with(setup, &[(j, lo)])),
+                (t, setup),
+                (0.5, setup),
+            ]
+        };
+        let elbow90 = with(Z, &[(ELBOW_FLEXION, 90.0)]);
+        let mut c = Z;
+        match self {
+            Exercise::Still => ExerciseSpec {
+                setup_deg: Z,
+                rep: Vec::new(),
+                primary: None,
+                coupling: Z,
+            },
+            Exercise::ShoulderFlexion => {
+                c[SHOULDER_ABDUCTION] = 0.05;
+                c[SHOULDER_ROTATION] = 0.06;
+                c[ELBOW_FLEXION] = 0.07;
+                c[WRIST_FLEXION] = -0.04;
+                ExerciseSpec {
+                    setup_deg: Z,
+                    rep: single(SHOULDER_FLEXION, 90.0, 2.0, 0.5, 0.8),
+                    primary: Some(SHOULDER_FLEXION),
+                    coupling: c,
+                }
+            }
+            Exercise::ShoulderExtension => {
+                c[SHOULDER_ABDUCTION] = -0.06;
+                c[ELBOW_FLEXION] = -0.08;
+                ExerciseSpec {
+                    setup_deg: Z,
+                    rep: single(SHOULDER_FLEXION, -45.0, 1.5, 0.5, 0.8),
+                    primary: Some(SHOULDER_FLEXION),
+                    coupling: c,
+                }
+            }
+            Exercise::ShoulderAbduction => {
+                c[SHOULDER_FLEXION] = 0.08;
+                c[SHOULDER_ROTATION] = -0.10;
+                c[ELBOW_FLEXION] = 0.05;
+                ExerciseSpec {
+                    setup_deg: Z,
+                    rep: single(SHOULDER_ABDUCTION, 90.0, 2.0, 0.5, 0.8),
+                    primary: Some(SHOULDER_ABDUCTION),
+                    coupling: c,
+                }
+            }
+            Exercise::ShoulderRotation => {
+                c[SHOULDER_ABDUCTION] = 0.05;
+                c[FOREARM_PRONATION] = 0.05;
+                ExerciseSpec {
+                    setup_deg: elbow90,
+                    rep: two_sided(elbow90, SHOULDER_ROTATION, 90.0, -90.0, 1.5),
+                    primary: Some(SHOULDER_ROTATION),
+                    coupling: c,
+                }
+            }
+            Exercise::ElbowFlexion => {
+                c[SHOULDER_FLEXION] = 0.06;
+                c[FOREARM_PRONATION] = -0.08;
+                c[WRIST_FLEXION] = 0.03;
+                ExerciseSpec {
+                    setup_deg: Z,
+                    rep: single(ELBOW_FLEXION, 140.0, 1.8, 0.4, 0.8),
+                    primary: Some(ELBOW_FLEXION),
+                    coupling: c,
+                }
+            }
+            Exercise::ForearmPronation => {
+                c[SHOULDER_ROTATION] = 0.06;
+                c[SHOULDER_ABDUCTION] = 0.04;
+                ExerciseSpec {
+                    setup_deg: elbow90,
+                    rep: two_sided(elbow90, FOREARM_PRONATION, 85.0, -85.0, 1.3),
+                    primary: Some(FOREARM_PRONATION),
+                    coupling: c,
+                }
+            }
+            Exercise::WristFlexion => {
+                c[WRIST_DEVIATION] = 0.06;
+                c[FOREARM_PRONATION] = 0.03;
+                ExerciseSpec {
+                    setup_deg: elbow90,
+                    rep: two_sided(elbow90, WRIST_FLEXION, 60.0, -45.0, 1.0),
+                    primary: Some(WRIST_FLEXION),
+                    coupling: c,
+                }
+            }
+            Exercise::WristDeviation => {
+                let palm_down = with(elbow90, &[(FOREARM_PRONATION, 80.0)]);
+                c[WRIST_FLEXION] = 0.08;
+                ExerciseSpec {
+                    setup_deg: palm_down,
+                    rep: two_sided(palm_down, WRIST_DEVIATION, 30.0, -15.0, 0.9),
+                    primary: Some(WRIST_DEVIATION),
+                    coupling: c,
+                }
+            }
+            Exercise::Reach => {
+                let lift = [35.0, 10.0, 10.0, 95.0, 10.0, -10.0, 0.0];
+                let reach = [85.0, 5.0, 0.0, 15.0, 30.0, -20.0, 5.0];
+                ExerciseSpec {
+                    setup_deg: Z,
+                    rep: vec![
+                        (1.0, lift),
+                        (1.2, reach),
+                        (0.5, reach),
+                        (1.2, lift),
+                        (1.0, Z),
+                        (0.6, Z),
+                    ],
+                    primary: None,
+                    coupling: Z,
+                }
+            }
+            Exercise::Drink => {
+                let grasp = [25.0, 5.0, 5.0, 70.0, 0.0, -15.0, 0.0];
+                let mouth = [45.0, 25.0, 20.0, 135.0, -20.0, 10.0, -5.0];
+                let sip = [48.0, 28.0, 20.0, 135.0, -25.0, 25.0, -5.0];
+                ExerciseSpec {
+                    setup_deg: Z,
+                    rep: vec![
+                        (1.2, grasp),
+                        (0.3, grasp),
+                        (1.3, mouth),
+                        (0.4, sip),
+                        (0.4, mouth),
+                        (1.3, grasp),
+                        (1.0, Z),
+                        (0.5, Z),
+                    ],
+                    primary: None,
+                    coupling: Z,
+                }
+            }
+            Exercise::CombHair => {
+                let head = [60.0, 90.0, -40.0, 125.0, 20.0, -10.0, 10.0];
+                let back = [55.0, 95.0, -50.0, 115.0, 20.0, -20.0, 15.0];
+                ExerciseSpec {
+                    setup_deg: Z,
+                    rep: vec![
+                        (1.5, head),
+                        (0.6, back),
+                        (0.6, head),
+                        (0.6, back),
+                        (0.6, head),
+                        (1.5, Z),
+                        (0.6, Z),
+                    ],
+                    primary: None,
+                    coupling: Z,
+                }
+            }
+        }
+    }
+}
+
+/// One smooth piece: from `from` at t0 to `to` at t1 with a raised-cosine profile (zero
+/// angular velocity at both ends, so the gyro signal is continuous).
+#[derive(Debug, Clone)]
+struct Piece {
+    t0: f64,
+    t1: f64,
+    from: [f64; 7],
+    to: [f64; 7],
+}
+
+fn ramp(u: f64) -> f64 {
+    let u = u.clamp(0.0, 1.0);
+    0.5 * (1.0 - (core::f64::consts::PI * u).cos())
+}
+
+/// A sum of sinusoids: smooth, seeded, zero-mean "natural" wander.
+#[derive(Debug, Clone)]
+struct Wander {
+    /// (amplitude, angular frequency rad/s, phase rad)
+    terms: Vec<(f64, f64, f64)>,
+}
+
+impl Wander {
+    fn new(rng: &mut SimRng, amplitude: f64, n: usize, f_lo_hz: f64, f_hi_hz: f64) -> Self {
+        let terms = (0..n)
+            .map(|_| {
+                (
+                    amplitude * rng.range(0.5, 1.0),
+                    2.0 * core::f64::consts::PI * rng.range(f_lo_hz, f_hi_hz),
+                    rng.range(0.0, 2.0 * core::f64::consts::PI),
+                )
+            })
+            .collect();
+        Self { terms }
+    }
+
+    fn at(&self, t: f64) -> f64 {
+        self.terms
+            .iter()
+            .map(|&(a, w, p)| a * (w * t + p).sin())
+            .sum()
+    }
+}
+
+/// Where the repetitions are, for tests of repetition counting and ROM.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ExerciseTruth {
+    pub exercise: Exercise,
+    /// Complete repetitions inside the recording.
+    pub repetitions: u32,
+    /// (start, end) of each complete repetition, seconds.
+    pub rep_windows_s: Vec<(f64, f64)>,
+    /// Counted joint (index into the seven angles), if any.
+    pub primary: Option<usize>,
+    /// Per repetition: the primary joint's commanded extremes (max, min) in degrees,
+    /// before co-movement and wander (which add at most ~2 deg).
+    pub rep_extremes_deg: Vec<(f64, f64)>,
+}
+
+/// The full joint-angle and trunk trajectory of one recording.
+#[derive(Debug, Clone)]
+pub struct Trajectory {
+    pieces: Vec<Piece>,
+    raise_coupling: [f64; 7],
+    spec: ExerciseSpec,
+    wander: Vec<Wander>,
+    sway: [Wander; 3],
+    duration_s: f64,
+    truth: ExerciseTruth,
+}
+
+impl Trajectory {
+    /// Build the trajectory. `repetitions`: None = as many as fit in `duration_s`, or 5
+    /// when no duration is given. `duration_s`: None = calibration + repetitions + rest.
+    pub fn new(
+        exercise: Exercise,
+        seed: u64,
+        repetitions: Option<u32>,
+        duration_s: Option<f64>,
+    ) -> Self {
+        let spec = exercise.spec();
+        let mut rng = SimRng::new(seed, 0x7472_616a);
+        let rep_s: f64 = spec.rep.iter().map(|p| p.0).sum();
+        let has_setup = spec.setup_deg.iter().any(|a| *a != 0.0);
+        let setup_s = if has_setup { SETUP_RAMP_S } else { 0.0 };
+        let fixed_s = EXERCISE_START_S + 2.0 * setup_s + FINAL_REST_S;
+        let reps = match (repetitions, duration_s) {
+            _ if spec.rep.is_empty() => 0,
+            (Some(n), _) => n,
+            (None, Some(d)) => (((d - fixed_s) / rep_s).floor()).max(1.0) as u32,
+            (None, None) => 5,
+        };
+        let natural_s = if spec.rep.is_empty() {
+            EXERCISE_START_S + 10.0
+        } else {
+            fixed_s + reps as f64 * rep_s
+        };
+        let duration_s = duration_s.unwrap_or(natural_s);
+
+        let mut pieces = Vec::new();
+        let push = |pieces: &mut Vec<Piece>, t0: f64, dur: f64, from: [f64; 7], to: [f64; 7]| {
+            pieces.push(Piece {
+                t0,
+                t1: t0 + dur,
+                from,
+                to,
+            });
+            t0 + dur
+        };
+        // Calibration raise: straight forward to 90 and back.
+        let raise = with(Z, &[(joint::SHOULDER_FLEXION, CALIBRATION_RAISE_DEG)]);
+        let mut t = CALIBRATION_STILL_S;
+        t = push(&mut pieces, t, RAISE_UP_S, Z, raise);
+        t = push(&mut pieces, t, RAISE_HOLD_S, raise, raise);
+        t = push(&mut pieces, t, RAISE_UP_S, raise, Z);
+        debug_assert!((t - CALIBRATION_RAISE_END_S).abs() < 1e-9);
+        t = EXERCISE_START_S;
+        let setup = spec.setup_deg;
+        if has_setup {
+            t = push(&mut pieces, t, SETUP_RAMP_S, Z, setup);
+        }
+        let mut windows = Vec::new();
+        let mut extremes = Vec::new();
+        for _ in 0..reps {
+            // Natural variation of each repetition's amplitude, +-4 %.
+            let scale = 1.0 + rng.symmetric(0.04);
+            let start = t;
+            let mut prev = setup;
+            let (mut hi, mut lo) = (f64::NEG_INFINITY, f64::INFINITY);
+            for &(dur, target) in &spec.rep {
+                let mut tgt = [0.0; 7];
+                for j in 0..7 {
+                    tgt[j] = setup[j] + (target[j] - setup[j]) * scale;
+                }
+                if let Some(p) = spec.primary {
+                    hi = hi.max(tgt[p]);
+                    lo = lo.min(tgt[p]);
+                }
+                t = push(&mut pieces, t, dur, prev, tgt);
+                prev = tgt;
+            }
+            if t <= duration_s + 1e-9 {
+                windows.push((start, t));
+                if spec.primary.is_some() {
+                    extremes.push((hi, lo));
+                }
+            }
+        }
+        if has_setup {
+            push(&mut pieces, t, SETUP_RAMP_S, setup, Z);
+        }
+        let mut raise_coupling = Exercise::ShoulderFlexion.spec().coupling;
+        for c in &mut raise_coupling {
+            *c *= 0.5;
+        }
+        let wander = (0..7)
+            .map(|_| Wander::new(&mut rng, 0.5, 3, 0.05, 0.4))
+            .collect();
+        // Trunk sway, degrees about X_B (lateral lean), Y_B (yaw), Z_B (forward lean).
+        let sway = [
+            Wander::new(&mut rng, 0.5, 2, 0.05, 0.3),
+            Wander::new(&mut rng, 0.8, 2, 0.05, 0.3),
+            Wander::new(&mut rng, 0.8, 2, 0.05, 0.3),
+        ];
+        let truth = ExerciseTruth {
+            exercise,
+            repetitions: windows.len() as u32,
+            rep_windows_s: windows,
+            primary: spec.primary,
+            rep_extremes_deg: extremes,
+        };
+        Self {
+            pieces,
+            raise_coupling,
+            spec,
+            wander,
+            sway,
+            duration_s,
+            truth,
+        }
+    }
+
+    pub fn duration_s(&self) -> f64 {
+        self.duration_s
+    }
+
+    pub fn truth(&self) -> &ExerciseTruth {
+        &self.truth
+    }
+
+    fn commanded(&self, t: f64) -> [f64; 7] {
+        let i = self.pieces.partition_point(|p| p.t1 <= t);
+        match self.pieces.get(i) {
+            Some(p) if t >= p.t0 => {
+                let u = ramp((t - p.t0) / (p.t1 - p.t0).max(1e-12));
+                let mut a = [0.0; 7];
+                for j in 0..7 {
+                    a[j] = p.from[j] + (p.to[j] - p.from[j]) * u;
+                }
+                a
+            }
+            Some(_) => {
+                if i == 0 {
+                    Z
+                } else {
+                    self.pieces[i - 1].to
+                }
+            }
+            None => self.pieces.last().map(|p| p.to).unwrap_or(Z),
+        }
+    }
+
+    /// Joint angles at time t (seconds), degrees.
+    pub fn angles(&self, t: f64) -> JointAngles {
+        let base = self.commanded(t);
+        let mut a = base;
+        // Co-movement proportional to the excursion of the moving joint.
+        let (primary, coupling, setup) = if t < EXERCISE_START_S {
+            (joint::SHOULDER_FLEXION, &self.raise_coupling, 0.0)
+        } else {
+            match self.spec.primary {
+                Some(p) => (p, &self.spec.coupling, self.spec.setup_deg[p]),
+                None => (0, &self.spec.coupling, base[0]),
+            }
+        };
+        let excursion = base[primary] - setup;
+        // Wander is smaller while the patient stands still for calibration.
+        let envelope = 0.3 + 0.7 * ramp((t - (CALIBRATION_STILL_S - 0.3)) / 0.3);
+        for j in 0..7 {
+            if j != primary {
+                a[j] += coupling[j] * excursion;
+            }
+            a[j] += envelope * self.wander[j].at(t);
+        }
+        JointAngles::from_deg(a)
+    }
+
+    /// Trunk sway rotation (thorax relative to the body frame B) at time t.
+    pub fn sway(&self, t: f64) -> UnitQuaternion<f64> {
+        let envelope = 0.5 + 0.5 * ramp((t - (CALIBRATION_STILL_S - 0.3)) / 0.3);
+        let v = Vector3::new(self.sway[0].at(t), self.sway[1].at(t), self.sway[2].at(t));
+        UnitQuaternion::from_scaled_axis(v.map(|d| (envelope * d).to_radians()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn calibration_prefix_is_still_then_raises_forward_to_90() {
+        for ex in Exercise::ALL {
+            let tr = Trajectory::new(ex, 5, None, None);
+            for k in 0..30 {
+                let a = tr.angles(k as f64 * 0.1);
+                for j in 0..7 {
+                    assert!(a.deg[j].abs() < 1.0, "{ex:?} t={} {:?}", k as f64 * 0.1, a);
+                }
+            }
+            let peak = tr.angles(CALIBRATION_STILL_S + RAISE_UP_S + 0.3);
+            assert!(
+                (peak.deg[joint::SHOULDER_FLEXION] - 90.0).abs() < 2.0,
+                "{peak:?}"
+            );
+            assert!(peak.deg[joint::SHOULDER_ABDUCTION].abs() < 5.0, "{peak:?}");
+            let after = tr.angles(CALIBRATION_RAISE_END_S + 0.3);
+            assert!(after.deg[joint::SHOULDER_FLEXION].abs() < 2.0);
+        }
+    }
+
+    #[test]
+    fn repetitions_reach_the_thesis_amplitudes() {
+        let cases = [
+            (
+                Exercise::ShoulderFlexion,
+                joint::SHOULDER_FLEXION,
+                90.0,
+                0.0,
+            ),
+            (
+                Exercise::ShoulderExtension,
+                joint::SHOULDER_FLEXION,
+                0.0,
+                -45.0,
+            ),
+            (
+                Exercise::ShoulderAbduction,
+                joint::SHOULDER_ABDUCTION,
+                90.0,
+                0.0,
+            ),
+            (
+                Exercise::ShoulderRotation,
+                joint::SHOULDER_ROTATION,
+                90.0,
+                -90.0,
+            ),
+            (Exercise::ElbowFlexion, joint::ELBOW_FLEXION, 140.0, 0.0),
+            (
+                Exercise::ForearmPronation,
+                joint::FOREARM_PRONATION,
+                85.0,
+                -85.0,
+            ),
+            (Exercise::WristFlexion, joint::WRIST_FLEXION, 60.0, -45.0),
+            (
+                Exercise::WristDeviation,
+                joint::WRIST_DEVIATION,
+                30.0,
+                -15.0,
+            ),
+        ];
+        for (ex, j, hi, lo) in cases {
+            let tr = Trajectory::new(ex, 9, Some(4), None);
+            assert_eq!(tr.truth().repetitions, 4);
+            for (w, (max, min)) in tr
+                .truth()
+                .rep_windows_s
+                .iter()
+                .zip(&tr.truth().rep_extremes_deg)
+            {
+                assert!((max - hi).abs() <= 0.04 * hi.abs() + 1e-9, "{ex:?} {max}");
+                assert!((min - lo).abs() <= 0.04 * lo.abs() + 1e-9, "{ex:?} {min}");
+                // The simulated angle reaches the commanded extremes within wander.
+                let n = 200;
+                let samples: Vec<f64> = (0..=n)
+                    .map(|k| tr.angles(w.0 + (w.1 - w.0) * k as f64 / n as f64).deg[j])
+                    .collect();
+                let smax = samples.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                let smin = samples.iter().cloned().fold(f64::INFINITY, f64::min);
+                assert!((smax - max).abs() < 2.0, "{ex:?} {smax} vs {max}");
+                assert!((smin - min).abs() < 2.0, "{ex:?} {smin} vs {min}");
+            }
+        }
+    }
+
+    #[test]
+    fn duration_fixes_the_repetition_count() {
+        let tr = Trajectory::new(Exercise::ShoulderFlexion, 1, None, Some(60.0));
+        assert_eq!(tr.duration_s(), 60.0);
+        // 8 s prefix + 1 s rest, 5.3 s per repetition: 9 repetitions fit in 60 s.
+        assert_eq!(tr.truth().repetitions, 9);
+        assert!(tr.truth().rep_windows_s.last().is_some_and(|w| w.1 <= 60.0));
+    }
+}
