@@ -19,7 +19,11 @@ export function setUnauthorizedHandler(fn) {
   onUnauthorized = fn;
 }
 
+/** Everything of the server's JSON API lives under this prefix (server/src/lib.rs). */
+export const API = '/api/v1';
+
 async function request(method, path, body) {
+  path = API + path;
   const headers = { Accept: 'application/json' };
   if (body !== undefined) headers['Content-Type'] = 'application/json';
   if (method !== 'GET' && csrfToken) headers['X-CSRF-Token'] = csrfToken;
@@ -44,7 +48,7 @@ async function request(method, path, body) {
     }
   }
   if (!res.ok) {
-    if (res.status === 401 && path !== '/api/login') onUnauthorized();
+    if (res.status === 401 && !path.endsWith('/auth/login')) onUnauthorized();
     const msg = (data && (data.error || data.message)) || `${res.status} ${res.statusText}`;
     throw new ApiError(res.status, msg);
   }
@@ -55,19 +59,19 @@ async function request(method, path, body) {
 
 /** @returns {Promise<{id:string, name:string, role:'physician'|'patient'|'admin', patientId?:string}>} */
 export async function login(username, password) {
-  const d = await request('POST', '/api/login', { username, password });
+  const d = await request('POST', '/auth/login', { username, password });
   return normaliseMe(d);
 }
 
 export async function logout() {
-  await request('POST', '/api/logout', {});
+  await request('POST', '/auth/logout', {});
   csrfToken = null;
 }
 
 /** The logged-in user, or null when not logged in. */
 export async function me() {
   try {
-    return normaliseMe(await request('GET', '/api/me'));
+    return normaliseMe(await request('GET', '/auth/me'));
   } catch (e) {
     if (e.status === 401) return null;
     throw e;
@@ -77,7 +81,7 @@ export async function me() {
 function normaliseMe(d) {
   const u = d.user || d;
   if (d.csrf_token || d.csrf) csrfToken = d.csrf_token || d.csrf;
-  return { id: String(u.id), name: u.name || u.username, role: u.role, patientId: u.patient_id ?? null };
+  return { id: String(u.id), name: u.display_name || u.username, username: u.username, role: u.role, patientId: u.patient_id ?? null };
 }
 
 // ---- patients --------------------------------------------------------------------------
@@ -88,23 +92,28 @@ function normaliseMe(d) {
  *   flags:Array<{kind:string, text:string}>}>>}
  */
 export async function listPatients() {
-  const d = await request('GET', '/api/patients');
+  const d = await request('GET', '/patients');
   return (d.patients || d).map(normalisePatient);
 }
 
 export async function getPatient(id) {
-  return normalisePatient(await request('GET', `/api/patients/${enc(id)}`));
+  return normalisePatient(await request('GET', `/patients/${enc(id)}`));
 }
 
+/** fields: {name, birthYear?, notes?} */
 export async function createPatient(fields) {
-  return normalisePatient(await request('POST', '/api/patients', fields));
+  const body = { display_name: fields.name };
+  if (fields.birthYear) body.birth_year = fields.birthYear;
+  if (fields.notes) body.notes = fields.notes;
+  return normalisePatient(await request('POST', '/patients', body));
 }
 
 function normalisePatient(p) {
   return {
     id: String(p.id),
-    name: p.name || p.display_name || `Patient ${p.id}`,
-    side: p.side || p.arm || 'right',
+    name: p.display_name || p.name || `Patient ${p.id}`,
+    birthYear: p.birth_year ?? null,
+    side: p.side || null,
     lastSessionAt: p.last_session_at ?? null,
     adherenceWeek: p.adherence_week ?? null,
     joints: p.latest_rom || p.joints || {},
@@ -115,7 +124,7 @@ function normalisePatient(p) {
 
 /** Clinic name etc. for the report header: {name}. */
 export async function getClinic() {
-  const d = await request('GET', '/api/clinic');
+  const d = await request('GET', '/clinic');
   return { name: d.name || d.clinic_name || null };
 }
 
@@ -124,7 +133,7 @@ export async function getClinic() {
  * [{id, startedAt (ISO), durationS|null, exercise|null, reps|null, rom:{joint: deg}}]
  */
 export async function listSessions(patientId) {
-  const d = await request('GET', `/api/patients/${enc(patientId)}/sessions`);
+  const d = await request('GET', `/patients/${enc(patientId)}/sessions`);
   return (d.sessions || d).map(normaliseSessionSummary);
 }
 
@@ -133,8 +142,9 @@ function normaliseSessionSummary(s) {
   for (const [k, v] of Object.entries(s.rom || {})) rom[k] = typeof v === 'number' ? v : v && (v.rom ?? v.range);
   return {
     id: String(s.id),
-    startedAt: s.started_at,
-    durationS: s.duration_s ?? null,
+    side: s.side || null,
+    startedAt: s.started_at_ms ? new Date(s.started_at_ms).toISOString() : s.started_at,
+    durationS: s.ended_at_ms && s.started_at_ms ? (s.ended_at_ms - s.started_at_ms) / 1000 : s.duration_s ?? null,
     exercise: s.exercise ?? null,
     reps: s.reps ?? s.repetitions ?? null,
     rom,
@@ -148,7 +158,7 @@ function normaliseSessionSummary(s) {
  *             weeks:[{start, sessions, adherence}]}|null}
  */
 export async function getProgress(patientId) {
-  const d = await request('GET', `/api/patients/${enc(patientId)}/progress`);
+  const d = await request('GET', `/patients/${enc(patientId)}/progress`);
   return normaliseProgress(d);
 }
 
@@ -179,30 +189,46 @@ export function normaliseProgress(d) {
   };
 }
 
-/** {exercises:[{joint, targetDeg, reps}], sessionsPerWeek} */
+/**
+ * The prescription in force (the newest), or null if none:
+ * {exercises:string[], targetRepetitions:number, sessionsPerWeek:number,
+ *  targets:{joint:{min:number, max:number}}, createdAtMs:number}
+ */
 export async function getPrescription(patientId) {
-  return normalisePrescription(await request('GET', `/api/patients/${enc(patientId)}/prescription`));
+  const d = await request('GET', `/patients/${enc(patientId)}/prescriptions`);
+  const list = (Array.isArray(d) ? d : d.prescriptions || []).slice().sort((x, y) => y.created_at_ms - x.created_at_ms);
+  return list.length ? normalisePrescription(list[0]) : null;
 }
 
+/** Writes a new prescription (it replaces the one in force from now on). */
 export async function putPrescription(patientId, p) {
   const body = {
+    exercises: p.exercises,
+    target_repetitions: p.targetRepetitions,
     sessions_per_week: p.sessionsPerWeek,
-    exercises: p.exercises.map((e) => ({ joint: e.joint, target_deg: e.targetDeg, reps: e.reps })),
+    targets: Object.entries(p.targets).map(([joint, t]) => ({ joint, min_deg: t.min, max_deg: t.max })),
   };
-  return normalisePrescription(await request('PUT', `/api/patients/${enc(patientId)}/prescription`, body));
+  const d = await request('POST', `/patients/${enc(patientId)}/prescriptions`, body);
+  return d && d.id ? normalisePrescription(d) : null;
 }
 
 function normalisePrescription(d) {
+  const targets = {};
+  for (const t of d.targets || []) targets[t.joint] = { min: t.min_deg, max: t.max_deg };
   return {
+    exercises: d.exercises || [],
+    targetRepetitions: d.target_repetitions ?? null,
     sessionsPerWeek: d.sessions_per_week ?? null,
-    exercises: (d.exercises || []).map((e) => ({ joint: e.joint, targetDeg: e.target_deg, reps: e.reps ?? null })),
+    targets,
+    createdAtMs: d.created_at_ms ?? null,
   };
 }
 
 /** @returns {Promise<{code:string, expiresAt:string|null}>} */
 export async function createPairing(patientId) {
-  const d = await request('POST', `/api/patients/${enc(patientId)}/pairing`, {});
-  return { code: d.code, expiresAt: d.expires_at ?? null };
+  const d = await request('POST', `/patients/${enc(patientId)}/pairing-codes`, {});
+  const exp = d.expires_at_ms ? new Date(d.expires_at_ms).toISOString() : d.expires_at ?? null;
+  return { code: d.code, expiresAt: exp };
 }
 
 /**
@@ -210,7 +236,7 @@ export async function createPairing(patientId) {
  *  romTable:{joint:{min,max,rom}}}
  */
 export async function getSession(sessionId) {
-  const s = await request('GET', `/api/sessions/${enc(sessionId)}`);
+  const s = await request('GET', `/sessions/${enc(sessionId)}`);
   const romTable = {};
   for (const [k, v] of Object.entries(s.rom || {})) {
     romTable[k] = typeof v === 'number' ? { min: null, max: null, rom: v } : { min: v.min ?? null, max: v.max ?? null, rom: v.rom ?? v.range ?? null };
@@ -230,7 +256,7 @@ export async function getSession(sessionId) {
  * {t: number[] (s), angles:{joint:number[]}, segments: Array<{thorax,upper_arm,forearm,hand}>|null}
  */
 export async function getSessionSamples(sessionId) {
-  const d = await request('GET', `/api/sessions/${enc(sessionId)}/samples`);
+  const d = await request('GET', `/sessions/${enc(sessionId)}/samples`);
   if (Array.isArray(d.t)) return { t: d.t, angles: d.angles || {}, segments: d.segments || null };
   const rows = d.samples || d;
   const angles = Object.fromEntries(JOINT_ORDER.map((k) => [k, rows.map((r) => (r.angles ? r.angles[k] : r[k]) ?? null)]));
@@ -239,14 +265,14 @@ export async function getSessionSamples(sessionId) {
 }
 
 export function exportUrl(patientId, kind) {
-  return kind === 'fhir' ? `/api/patients/${enc(patientId)}/export.fhir.json` : `/api/patients/${enc(patientId)}/export.csv`;
+  return `${API}/patients/${enc(patientId)}/${kind === 'fhir' ? 'fhir' : 'rom.csv'}`;
 }
 
 // ---- live ------------------------------------------------------------------------------
 
 export function liveUrl(patientId) {
   const proto = location.protocol === 'https:' ? 'wss:' : 'ws:';
-  return `${proto}//${location.host}/api/patients/${enc(patientId)}/live`;
+  return `${proto}//${location.host}${API}/patients/${enc(patientId)}/live`;
 }
 
 /**

@@ -8,7 +8,7 @@ export function patientHeader(p, active) {
   const tab = (href, label, key) => h('a', { href, 'aria-current': active === key ? 'page' : false }, label);
   return h('header.patient-head',
     h('h1', p.name),
-    h('p.muted', `Sensors on the ${p.side} arm`),
+    h('p.muted', p.birthYear ? `Born ${p.birthYear}` : ''),
     h('nav.tabs', { 'aria-label': 'Patient' },
       tab(`#/patients/${id}`, 'Overview', 'overview'),
       tab(`#/patients/${id}/live`, 'Live view', 'live'),
@@ -79,47 +79,58 @@ function adherenceLine(a) {
 
 function prescriptionEditor(patientId, pres) {
   const card = h('section.card', { 'aria-labelledby': 'h-rx' }, h('h2', { id: 'h-rx' }, 'Prescription'));
-  if (pres instanceof Error && pres.status !== 404) {
+  if (pres instanceof Error) {
     card.append(errorBox(pres));
     return card;
   }
-  const cur = pres instanceof Error ? { exercises: [], sessionsPerWeek: 5 } : pres;
-  const byJoint = Object.fromEntries(cur.exercises.map((e) => [e.joint, e]));
+  const cur = pres || { exercises: [], targets: {}, targetRepetitions: 10, sessionsPerWeek: 5 };
+  card.append(h('p.muted', pres && pres.createdAtMs ? `In force since ${fmtDateTime(new Date(pres.createdAtMs).toISOString())}. Saving writes a new prescription from now on.` : 'No prescription yet.'));
+  const num = (id, value, label) => h('input', { type: 'number', id, min: -180, max: 180, step: 1, value: value ?? '', 'aria-label': label });
   const rows = JOINTS.map((j) => {
-    const e = byJoint[j.key];
-    const on = h('input', { type: 'checkbox', id: `rx-on-${j.key}`, checked: !!e });
-    const target = h('input', { type: 'number', id: `rx-target-${j.key}`, min: -180, max: 180, step: 1, value: e ? e.targetDeg : '', 'aria-label': `${j.label} target (degrees)` });
-    const reps = h('input', { type: 'number', id: `rx-reps-${j.key}`, min: 1, max: 200, step: 1, value: e ? e.reps : 10, 'aria-label': `${j.label} repetitions per session` });
-    return { j, on, target, reps, el: h('tr', h('td', h('label', { for: `rx-on-${j.key}` }, on, ' ', j.label)), h('td', target), h('td', reps)) };
+    const t = cur.targets[j.key];
+    const on = h('input', { type: 'checkbox', id: `rx-on-${j.key}`, checked: cur.exercises.includes(j.key) });
+    const min = num(`rx-min-${j.key}`, t ? t.min : '', `${j.label} target from (degrees)`);
+    const max = num(`rx-max-${j.key}`, t ? t.max : '', `${j.label} target to (degrees)`);
+    return { j, on, min, max, el: h('tr', h('td', h('label.inline', { for: `rx-on-${j.key}` }, on, ' ', j.label)), h('td', min), h('td', max)) };
   });
+  const reps = h('input', { type: 'number', id: 'rx-reps', min: 1, max: 500, step: 1, value: cur.targetRepetitions ?? 10 });
   const perWeek = h('input', { type: 'number', id: 'rx-per-week', min: 1, max: 21, step: 1, value: cur.sessionsPerWeek ?? 5 });
   const msg = h('p', { role: 'status' });
+  const fail = (text) => {
+    msg.textContent = text;
+    msg.className = 'error';
+  };
   card.append(h('form.rx', {
     onsubmit: async (ev) => {
       ev.preventDefault();
-      const exercises = rows.filter((r) => r.on.checked).map((r) => ({
-        joint: r.j.key, targetDeg: Number(r.target.value), reps: Number(r.reps.value),
-      }));
-      const bad = exercises.find((e) => !Number.isFinite(e.targetDeg) || e.targetDeg === 0 || !(e.reps >= 1));
-      if (bad) {
-        msg.textContent = `Give ${jointLabel(bad.joint)} a target in degrees and at least one repetition.`;
-        msg.className = 'error';
-        return;
+      const exercises = rows.filter((r) => r.on.checked).map((r) => r.j.key);
+      const targets = {};
+      for (const r of rows) {
+        if (r.min.value === '' && r.max.value === '') {
+          if (r.on.checked) return fail(`Give ${r.j.label} a target range in degrees.`);
+          continue;
+        }
+        const lo = Number(r.min.value), hi = Number(r.max.value);
+        if (r.min.value === '' || r.max.value === '' || !(lo < hi)) return fail(`${r.j.label}: the target needs a "from" lower than its "to".`);
+        targets[r.j.key] = { min: lo, max: hi };
       }
+      if (!exercises.length) return fail('Tick at least one exercise.');
       try {
-        await api.putPrescription(patientId, { exercises, sessionsPerWeek: Number(perWeek.value) });
+        await api.putPrescription(patientId, {
+          exercises, targets, targetRepetitions: Number(reps.value), sessionsPerWeek: Number(perWeek.value),
+        });
         msg.textContent = 'Prescription saved.';
         msg.className = 'ok';
         announce('Prescription saved');
       } catch (e) {
-        msg.textContent = e.message;
-        msg.className = 'error';
+        fail(e.message);
       }
     },
   },
-  h('table', h('thead', h('tr', h('th', { scope: 'col' }, 'Exercise (joint)'), h('th', { scope: 'col' }, 'Target ROM (deg)'), h('th', { scope: 'col' }, 'Repetitions'))),
+  h('table', h('thead', h('tr', h('th', { scope: 'col' }, 'Exercise (joint)'), h('th', { scope: 'col' }, 'Target from (deg)'), h('th', { scope: 'col' }, 'Target to (deg)'))),
     h('tbody', rows.map((r) => r.el))),
-  h('label', { for: 'rx-per-week' }, 'Sessions per week '), perWeek,
+  h('div.row', h('label', { for: 'rx-reps' }, 'Repetitions per session'), reps,
+    h('label', { for: 'rx-per-week' }, 'Sessions per week'), perWeek),
   h('div', h('button', { type: 'submit' }, 'Save prescription')), msg));
   return card;
 }

@@ -45,7 +45,7 @@ function row(p) {
 
 function newPatientForm() {
   const name = h('input', { id: 'np-name', required: true, autocomplete: 'off' });
-  const side = h('select', { id: 'np-side' }, h('option', { value: 'right' }, 'right'), h('option', { value: 'left' }, 'left'));
+  const year = h('input', { id: 'np-year', type: 'number', min: 1900, max: 2030, step: 1 });
   const err = h('p.error', { role: 'alert', hidden: true });
   return h('details.card',
     h('summary', 'Add a patient'),
@@ -54,7 +54,7 @@ function newPatientForm() {
         ev.preventDefault();
         err.hidden = true;
         try {
-          const p = await api.createPatient({ name: name.value.trim(), side: side.value });
+          const p = await api.createPatient({ name: name.value.trim(), birthYear: year.value ? Number(year.value) : null });
           location.hash = `#/patients/${encodeURIComponent(p.id)}`;
         } catch (e) {
           err.textContent = e.message;
@@ -63,6 +63,6 @@ function newPatientForm() {
       },
     },
     h('label', { for: 'np-name' }, 'Name'), name,
-    h('label', { for: 'np-side' }, 'Arm with sensors'), side,
+    h('label', { for: 'np-year' }, 'Year of birth (optional)'), year,
     err, h('button', { type: 'submit' }, 'Add patient')));
 }

@@ -35,7 +35,7 @@ export async function selfPage(main, _params, ctx) {
   ]);
   const root = h('section.self-live', { 'aria-label': 'Your arm now' });
   main.append(root);
-  const live = mountLive(root, { patientId: pid, side: p ? p.side : 'right', mode: 'patient', exercise: exerciseFromPrescription(pres) });
+  const live = mountLive(root, { patientId: pid, side: (p && p.side) || 'right', mode: 'patient', exercise: exerciseFromPrescription(pres) });
   const words = h('section.self-progress', { 'aria-labelledby': 'h-myprog' }, h('h2', { id: 'h-myprog' }, 'How you are doing'));
   if (progress) {
     if (progress.adherence && progress.adherence.week !== null) {
