@@ -8,6 +8,7 @@ mod angles;
 mod board;
 mod csv_input;
 mod fuse;
+mod pipeline;
 mod ports;
 mod serial;
 mod spool;

@@ -1,0 +1,252 @@
+//! The live chain on the patient's computer, per reading: sensor calibration ->
+//! orientation filter (one per sensor) -> time steps of four orientations -> segment
+//! calibration and joint angles (telearm-motion's `AnglePipeline`, the same code as the
+//! offline `angles` command).
+
+use nalgebra::UnitQuaternion;
+use telearm_motion::ekf::{FilterSettings, ImuSample, OrientationFilter};
+use telearm_motion::joints::{ArmPose, Side};
+use telearm_motion::segment::{AnglePipeline, PipelineOutput, SegmentCalibrationConfig};
+
+use crate::board::Reading;
+
+/// Sensors of the board in hello order: the board is wired so that multiplexer channels
+/// 0..3 carry thorax, upper arm, forearm and hand (docs/simulator.md, firmware/boards/README.md).
+pub const SEGMENT_COUNT: usize = 4;
+
+/// A sensor is considered dropped out when it has not delivered for this long (s): ten
+/// sample periods at 100 Hz.
+pub const STALE_AFTER_S: f64 = 0.1;
+
+/// Which joints depend on which sensors: a joint angle is missing (NaN) while one of its
+/// two segments' sensors is out. Index = sensor, value = mask over the seven joints in
+/// `Joint::ALL` order (shoulder x3 need thorax + upper arm; elbow and forearm need upper
+/// arm + forearm; wrist x2 need forearm + hand).
+const JOINTS_USING_SENSOR: [[bool; 7]; SEGMENT_COUNT] = [
+    [true, true, true, false, false, false, false],
+    [true, true, true, true, true, false, false],
+    [false, false, false, true, true, true, true],
+    [false, false, false, false, false, true, true],
+];
+
+/// Maps a reading (SI, uncalibrated) to the filter's input. The per-sensor calibration
+/// (gyro bias, accel offsets/scale, mag hard/soft iron) plugs in here.
+pub trait SensorCorrection {
+    fn correct(&self, sensor_index: usize, reading: &Reading) -> ImuSample;
+}
+
+/// No stored calibration: the filter's online bias estimate and its magnetic
+/// disturbance rejection do what they can.
+pub struct Uncorrected;
+
+impl SensorCorrection for Uncorrected {
+    fn correct(&self, _sensor_index: usize, r: &Reading) -> ImuSample {
+        ImuSample {
+            t_s: r.t_s,
+            gyro_rad_s: r.gyro_rad_s,
+            accel_m_s2: r.accel_m_s2,
+            mag: r.mag_ut,
+        }
+    }
+}
+
+/// One time step of the live stream.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Step {
+    pub t_s: f64,
+    /// Sensor orientations q_W,S in segment order (the last estimate for a sensor that
+    /// is out).
+    pub sensors: [UnitQuaternion<f64>; SEGMENT_COUNT],
+    pub output: StepOutput,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum StepOutput {
+    Calibrating(String),
+    CalibrationFailed(String),
+    /// Joint angles; angles whose sensors are out are NaN.
+    Angles {
+        pose: ArmPose,
+        segments: [UnitQuaternion<f64>; SEGMENT_COUNT],
+    },
+}
+
+pub struct LivePipeline<C: SensorCorrection> {
+    correction: C,
+    filters: Vec<OrientationFilter>,
+    last_t_s: [Option<f64>; SEGMENT_COUNT],
+    fresh: [bool; SEGMENT_COUNT],
+    /// Time of the first reading since (re)start: a sensor never heard from counts as
+    /// out only once it had [`STALE_AFTER_S`] to show up.
+    first_t_s: Option<f64>,
+    angles: AnglePipeline,
+}
+
+impl<C: SensorCorrection> LivePipeline<C> {
+    pub fn new(side: Side, settings: FilterSettings, correction: C) -> Self {
+        LivePipeline {
+            correction,
+            filters: (0..SEGMENT_COUNT)
+                .map(|_| OrientationFilter::new(settings.clone()))
+                .collect(),
+            last_t_s: [None; SEGMENT_COUNT],
+            fresh: [false; SEGMENT_COUNT],
+            first_t_s: None,
+            angles: AnglePipeline::new(side, SegmentCalibrationConfig::default()),
+        }
+    }
+
+    /// Starts over (new session, board re-plugged): new filters, new segment calibration.
+    pub fn restart(&mut self) {
+        for f in &mut self.filters {
+            *f = OrientationFilter::new(f.settings().clone());
+        }
+        self.last_t_s = [None; SEGMENT_COUNT];
+        self.fresh = [false; SEGMENT_COUNT];
+        self.first_t_s = None;
+        self.angles.restart_calibration();
+    }
+
+    /// True for sensors that have not delivered for [`STALE_AFTER_S`] at time `t_s`.
+    pub fn sensors_out(&self, t_s: f64) -> [bool; SEGMENT_COUNT] {
+        std::array::from_fn(|k| match self.last_t_s[k] {
+            Some(last) => t_s - last > STALE_AFTER_S,
+            None => self
+                .first_t_s
+                .is_none_or(|first| t_s - first > STALE_AFTER_S),
+        })
+    }
+
+    /// Feeds one reading; returns a step when it completes one (every live sensor has a
+    /// new orientation since the last step).
+    pub fn push(&mut self, reading: &Reading) -> Option<Step> {
+        let k = usize::from(reading.sensor_index);
+        let filter = self.filters.get_mut(k)?;
+        if self.last_t_s[k].is_some_and(|last| reading.t_s <= last) {
+            return None; // not after the last one of this sensor: a duplicate
+        }
+        self.first_t_s.get_or_insert(reading.t_s);
+        let sample = self.correction.correct(k, reading);
+        filter.update(&sample);
+        self.last_t_s[k] = Some(reading.t_s);
+        self.fresh[k] = true;
+
+        let out = self.sensors_out(reading.t_s);
+        if (0..SEGMENT_COUNT).any(|j| !out[j] && !self.fresh[j]) {
+            return None;
+        }
+        if out.iter().all(|&o| o) {
+            return None;
+        }
+        self.fresh = [false; SEGMENT_COUNT];
+        let sensors: [UnitQuaternion<f64>; SEGMENT_COUNT] =
+            std::array::from_fn(|j| self.filters[j].orientation());
+        let output = if out.iter().any(|&o| o) && self.angles.mounting().is_none() {
+            StepOutput::Calibrating("waiting for all four sensors".into())
+        } else {
+            match self.angles.push(reading.t_s, &sensors) {
+                PipelineOutput::Calibrating(p) => StepOutput::Calibrating(describe_progress(&p)),
+                PipelineOutput::CalibrationFailed(e) => {
+                    self.angles.restart_calibration();
+                    StepOutput::CalibrationFailed(e.to_string())
+                }
+                PipelineOutput::Angles(mut pose) => {
+                    let mut a = pose.angles.to_array();
+                    for (sensor, joints) in JOINTS_USING_SENSOR.iter().enumerate() {
+                        if out[sensor] {
+                            for (angle, used) in a.iter_mut().zip(joints) {
+                                if *used {
+                                    *angle = f64::NAN;
+                                }
+                            }
+                        }
+                    }
+                    pose.angles = telearm_motion::joints::JointAngles::from_array(a);
+                    let segments = match self.angles.mounting() {
+                        Some(m) => {
+                            let s = m.segments(&sensors);
+                            [s.thorax, s.upper_arm, s.forearm, s.hand]
+                        }
+                        None => sensors,
+                    };
+                    StepOutput::Angles { pose, segments }
+                }
+            }
+        };
+        Some(Step {
+            t_s: reading.t_s,
+            sensors,
+            output,
+        })
+    }
+}
+
+fn describe_progress(p: &telearm_motion::segment::CalibrationProgress) -> String {
+    use telearm_motion::segment::CalibrationProgress as P;
+    match p {
+        P::HoldStill { remaining_s } => {
+            format!("stand still, arms hanging, palms facing the thighs ({remaining_s:.1} s)")
+        }
+        P::RaiseArm { remaining_s } => {
+            format!(
+                "now raise the straight arm forward to shoulder height and lower it ({remaining_s:.1} s left)"
+            )
+        }
+        P::Raising { peak_deg } => format!("raising: {peak_deg:.0} deg"),
+        P::Done(_) => "calibrated".into(),
+        P::Failed(e) => e.to_string(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Vector3;
+    use telearm_protocol::Sample;
+
+    fn reading(sensor_index: u8, t_s: f64) -> Reading {
+        Reading {
+            sensor_index,
+            t_s,
+            gyro_rad_s: Vector3::zeros(),
+            accel_m_s2: Vector3::new(0.0, 0.0, 9.81),
+            mag_ut: Some(Vector3::new(0.0, 24.0, -41.0)),
+            raw: Sample::default(),
+        }
+    }
+
+    #[test]
+    fn one_step_per_round_and_dropouts_are_reported() {
+        let mut p = LivePipeline::new(Side::Right, FilterSettings::default(), Uncorrected);
+        let mut steps = 0;
+        for i in 0..100 {
+            for k in 0..4u8 {
+                let t = f64::from(i) * 0.01 + f64::from(k) * 0.001;
+                if let Some(step) = p.push(&reading(k, t)) {
+                    assert_eq!(k, 3, "a step completes with the last sensor of the round");
+                    assert!(
+                        matches!(step.output, StepOutput::Calibrating(_)),
+                        "{step:?}"
+                    );
+                    steps += 1;
+                }
+            }
+        }
+        assert_eq!(steps, 100);
+        // The hand sensor stops: after STALE_AFTER_S the others complete steps alone.
+        let mut late_steps = 0;
+        for i in 100..200 {
+            for k in 0..3u8 {
+                if p.push(&reading(k, f64::from(i) * 0.01 + f64::from(k) * 0.001))
+                    .is_some()
+                {
+                    late_steps += 1;
+                }
+            }
+        }
+        assert!(late_steps >= 85, "{late_steps}");
+        assert_eq!(p.sensors_out(2.0), [false, false, false, true]);
+        // A duplicate (same time again) is ignored.
+        assert!(p.push(&reading(0, 1.99)).is_none());
+    }
+}
