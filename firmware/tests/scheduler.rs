@@ -428,12 +428,14 @@ impl<const N: usize, const B: usize> Rig<N, B> {
             }
             let before = self.sched.i2c_mut().log.len();
             let first = before == 0;
-            let due = u64::from(self.sched.poll(&mut self.sink));
+            let due_us = self.sched.poll(&mut self.sink);
             if !first {
                 max_tx = max_tx.max(self.sched.i2c_mut().log.len() - before);
             }
             let now = self.now_us();
-            let target = due.min(end_us);
+            // The deadline is on the wrapping 32-bit clock: take it relative to now.
+            let ahead_us = due_us.wrapping_sub(now as u32) as i32;
+            let target = (now + ahead_us.max(0) as u64).min(end_us);
             if target > now {
                 self.time.set(target * 1000);
             }
@@ -973,4 +975,27 @@ fn magnetometer_overflow_is_flagged() {
     let after = &r.sink.samples()[n..];
     assert!(!after.is_empty());
     assert!(after.iter().all(|s| s.flags == MAG_FRESH | MAG_OVERFLOW));
+}
+
+#[test]
+fn schedule_survives_the_32_bit_clock_wrap() {
+    let mut r: DefaultRig<2> = rig(
+        |b| b.mux(0x70).imu(0x70, 0, 0x68).imu(0x70, 2, 0x69),
+        config(),
+    );
+    // Start 0.5 s before the microsecond clock wraps (about 71.6 min after boot).
+    let start_us = (1u64 << 32) - 500_000;
+    r.time.set(start_us * 1000);
+    r.run_until(start_us + 2_000_000);
+    let samples = r.sink.samples();
+    assert!(samples.iter().any(|s| s.t_us > 0xFFF0_0000));
+    assert!(samples.iter().any(|s| s.t_us < 1_000_000));
+    for i in 0..2 {
+        let s = samples_of(&samples, i);
+        assert_spacing(&s, 10_000);
+        assert!(s.len() >= 185, "sensor {i}: {} samples", s.len());
+    }
+    let c = r.sched.counters();
+    assert_eq!((c.dropped_samples, c.i2c_errors), (0, 0));
+    assert_eq!(r.sink.hellos().len(), 2);
 }
