@@ -43,8 +43,10 @@ struct FakeImu {
     plugged: bool,
     who_am_i: u8,
     regs: [u8; 128],
-    /// Next N transactions to this chip fail (NACK).
+    /// Next N transactions to this MPU fail (NACK).
     nack_next: u32,
+    /// Next N transactions to its AK8963 fail (NACK).
+    ak_nack_next: u32,
     reads: u16,
     ak_mode: u8,
     ak_mode_since_ns: u64,
@@ -63,6 +65,7 @@ impl FakeImu {
             who_am_i: 0x71,
             regs: [0; 128],
             nack_next: 0,
+            ak_nack_next: 0,
             reads: 0,
             ak_mode: 0,
             ak_mode_since_ns: 0,
@@ -295,8 +298,12 @@ impl I2c for FakeBus {
             }
         };
         let target = match target {
-            Some(Target::Imu(i) | Target::Ak(i)) if self.imus[i].nack_next > 0 => {
+            Some(Target::Imu(i)) if self.imus[i].nack_next > 0 => {
                 self.imus[i].nack_next -= 1;
+                None
+            }
+            Some(Target::Ak(i)) if self.imus[i].ak_nack_next > 0 => {
+                self.imus[i].ak_nack_next -= 1;
                 None
             }
             t => t,
@@ -998,4 +1005,75 @@ fn schedule_survives_the_32_bit_clock_wrap() {
     let c = r.sched.counters();
     assert_eq!((c.dropped_samples, c.i2c_errors), (0, 0));
     assert_eq!(r.sink.hellos().len(), 2);
+}
+
+#[test]
+fn failed_magnetometer_read_still_sends_gyro_and_accel() {
+    let mut r: DefaultRig<1> = rig(|b| b.mux(0x70).imu(0x70, 0, 0x68), config());
+    r.run_until(300_000);
+    let n = r.sink.samples().len();
+    r.bus().imus[0].ak_nack_next = 1;
+    r.run_until(400_000);
+    let after = r.sink.samples()[n..].to_vec();
+    assert_eq!(after.len(), 10, "no sample lost");
+    let failed: Vec<_> = after.iter().filter(|s| s.flags & MAG_FRESH == 0).collect();
+    assert_eq!(failed.len(), 1);
+    assert_eq!(failed[0].mag, [0; 3]);
+    assert_eq!(failed[0].accel[2], 2048, "IMU data of that sample intact");
+    assert_eq!(r.sched.counters().i2c_errors, 1);
+    assert_eq!(r.sched.present_mask(), 1);
+}
+
+#[test]
+fn mpu9255_is_a_sensor_and_mpu6500_is_not() {
+    let mut r: DefaultRig<4> = rig(
+        |mut b| {
+            b = b.mux(0x70).imu(0x70, 0, 0x68).imu(0x70, 1, 0x68);
+            b.imus[0].who_am_i = 0x73; // MPU-9255
+            b.imus[1].who_am_i = 0x70; // MPU-6500: no magnetometer, not supported
+            for imu in &mut b.imus {
+                imu.power_on();
+            }
+            b
+        },
+        config(),
+    );
+    r.run_until(300_000);
+    let found: Vec<_> = r.sched.sensors().iter().map(|s| s.mux_channel).collect();
+    assert_eq!(found, vec![0]);
+    assert_eq!(r.sched.present_mask(), 1);
+}
+
+#[test]
+fn sensor_failing_bring_up_is_retried_until_it_works() {
+    let mut r: DefaultRig<2> = rig(
+        |b| b.mux(0x70).imu(0x70, 0, 0x68).imu(0x70, 1, 0x68),
+        config(),
+    );
+    // Discovery: WHO_AM_I and H_RESET succeed; then the first configuration write fails.
+    r.sched.poll(&mut r.sink);
+    r.bus().imu_at(0x70, 1, 0x68).nack_next = 1;
+    r.run_until(300_000);
+    assert!(matches!(
+        r.sched.sensor_state(1),
+        Some(SensorState::Lost { .. })
+    ));
+    assert_eq!(r.sched.counters().i2c_errors, 1);
+    // The first hello does not wait for it (it is not initialising any more).
+    assert_eq!(r.sink.hellos().len(), 1);
+    // Re-probed 500 ms later, reset, configured: sampled from then on.
+    r.run_until(1_000_000);
+    assert_eq!(r.sched.present_mask(), 0b11);
+    assert_eq!(r.bus().imu_at(0x70, 1, 0x68).regs[0x1B], 0x18);
+    // It was never reported present, so neither lost nor recovered.
+    assert!(
+        r.sink
+            .statuses()
+            .iter()
+            .all(|s| s.event == StatusEvent::Periodic)
+    );
+    // Active from about 730 ms: failed configure at ~100 ms, probe +500 ms, reset +100 ms,
+    // two magnetometer steps of 10 ms.
+    let n1 = samples_of(&r.sink.samples(), 1).len();
+    assert!((20..=30).contains(&n1), "{n1} samples");
 }
