@@ -630,7 +630,7 @@ impl<I2C: I2c, C: MicrosClock, const N: usize, const FRAME_BUF: usize>
         }
     }
 
-    /// Selects the mux channel of sensor `index`. On failure the caller counts the error.
+    /// Selects the mux channel of the sensor in `slot`. On failure the caller counts the error.
     fn select_sensor(&mut self, slot: &SensorSlot) -> Result<(), ()> {
         let k = slot.mux_address.wrapping_sub(tca9548a::BASE_ADDRESS);
         self.select(k, slot.mux_channel)
