@@ -4,9 +4,9 @@
 //! the server has acknowledged it, so a crash, a reboot or a dropped connection loses
 //! nothing: on restart the agent resends whatever is still here, in order.
 //!
-//! Layout: one file per batch in the spool directory, named
-//! `{order:016}-{session}-{seq:010}.batch`; `order` is a spool-wide counter, so sorting the
-//! names gives the sending order across sessions. A file is
+//! Layout: one file per entry in the spool directory, named `{order:016}-{label}.batch`;
+//! `order` is a spool-wide counter, so sorting the names gives the sending order across
+//! sessions, and `label` (e.g. `SESSION-b000042`) is for humans and logs. A file is
 //! `MAGIC (8 bytes) | payload length (u32 LE) | CRC-32 of the payload (u32 LE) | payload`.
 //! Files are written to a `.tmp` name, fsync'ed, renamed, and the directory fsync'ed, so a
 //! file either exists whole or not at all; a `.tmp` left by a crash is deleted on open.
@@ -35,8 +35,7 @@ pub enum SpoolError {
 /// A batch waiting in the spool.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct SpooledBatch {
-    pub session: String,
-    pub seq: u64,
+    pub label: String,
     pub payload: Vec<u8>,
     file: PathBuf,
 }
@@ -79,7 +78,7 @@ impl Spool {
                 fs::remove_file(&path).map_err(io)?;
                 continue;
             }
-            let Some((order, _, _)) = parse_name(&name) else {
+            let Some((order, _)) = parse_name(&name) else {
                 continue;
             };
             spool.next_order = spool.next_order.max(order + 1);
@@ -115,7 +114,7 @@ impl Spool {
     }
 
     /// Stores a batch durably. Returns only after the batch is on disk.
-    pub fn push(&mut self, session: &str, seq: u64, payload: &[u8]) -> Result<(), SpoolError> {
+    pub fn push(&mut self, label: &str, payload: &[u8]) -> Result<(), SpoolError> {
         let size = (payload.len() + HEADER_LEN) as u64;
         if self.used_bytes + size > self.limit_bytes {
             return Err(SpoolError::Full {
@@ -123,12 +122,7 @@ impl Spool {
                 limit_bytes: self.limit_bytes,
             });
         }
-        let name = format!(
-            "{:016}-{}-{:010}.batch",
-            self.next_order,
-            sanitize(session),
-            seq
-        );
+        let name = format!("{:016}-{}.batch", self.next_order, sanitize(label));
         let path = self.dir.join(&name);
         let tmp = self.dir.join(format!("{name}.tmp"));
         let io = |source| SpoolError::Io {
@@ -155,15 +149,14 @@ impl Spool {
     pub fn pending(&self) -> Result<Vec<SpooledBatch>, SpoolError> {
         let mut out = Vec::new();
         for name in self.file_names()? {
-            let Some((_, session, seq)) = parse_name(&name) else {
+            let Some((_, label)) = parse_name(&name) else {
                 continue;
             };
             let file = self.dir.join(&name);
             // A file that went bad since open() is skipped here and set aside at next open.
             if let Ok(payload) = read_batch_file(&file) {
                 out.push(SpooledBatch {
-                    session,
-                    seq,
+                    label,
                     payload,
                     file,
                 });
@@ -221,13 +214,11 @@ fn sanitize(session: &str) -> String {
         .collect()
 }
 
-/// `{order}-{session}-{seq}.batch` -> (order, session, seq). The session itself contains
-/// dashes, so split off the first and last fields.
-fn parse_name(name: &str) -> Option<(u64, String, u64)> {
+/// `{order}-{label}.batch` -> (order, label).
+fn parse_name(name: &str) -> Option<(u64, String)> {
     let stem = name.strip_suffix(".batch")?;
-    let (order, rest) = stem.split_once('-')?;
-    let (session, seq) = rest.rsplit_once('-')?;
-    Some((order.parse().ok()?, session.to_string(), seq.parse().ok()?))
+    let (order, label) = stem.split_once('-')?;
+    Some((order.parse().ok()?, label.to_string()))
 }
 
 fn read_batch_file(path: &Path) -> std::io::Result<Vec<u8>> {
@@ -260,6 +251,10 @@ mod tests {
 
     const SESSION: &str = "6f1c2a52-9d4e-4c59-8f41-3a0f0d3e2b11";
 
+    fn label(seq: u64) -> String {
+        format!("{SESSION}-b{seq}")
+    }
+
     #[test]
     fn batches_survive_reopen_in_order_and_leave_after_ack() {
         let tmp = tempfile::tempdir().unwrap();
@@ -268,37 +263,34 @@ mod tests {
             assert_eq!(report, OpenReport::default());
             for seq in 0..12u64 {
                 spool
-                    .push(SESSION, seq, format!("batch {seq}").as_bytes())
+                    .push(&label(seq), format!("batch {seq}").as_bytes())
                     .unwrap();
             }
-            spool.push("second-session", 0, b"other").unwrap();
+            spool.push("second-session-b0", b"other").unwrap();
         } // dropped as a crash would: nothing flushed after push returned
         let (mut spool, report) = Spool::open(tmp.path(), 1 << 20).unwrap();
         assert_eq!(report.intact, 13);
         let pending = spool.pending().unwrap();
-        let seqs: Vec<u64> = pending
-            .iter()
-            .filter(|b| b.session == SESSION)
-            .map(|b| b.seq)
-            .collect();
-        assert_eq!(seqs, (0..12).collect::<Vec<_>>());
-        assert_eq!(pending.last().unwrap().session, "second-session");
+        let labels: Vec<String> = pending.iter().map(|b| b.label.clone()).collect();
+        let mut expected: Vec<String> = (0..12).map(label).collect();
+        expected.push("second-session-b0".into());
+        assert_eq!(labels, expected);
         assert_eq!(pending[3].payload, b"batch 3");
         for b in &pending[..5] {
             spool.remove(b).unwrap();
         }
-        spool.push(SESSION, 12, b"batch 12").unwrap();
+        spool.push(&label(12), b"batch 12").unwrap();
         let after = Spool::open(tmp.path(), 1 << 20)
             .unwrap()
             .0
             .pending()
             .unwrap();
         assert_eq!(after.len(), 13 - 5 + 1);
-        assert_eq!(after[0].seq, 5);
+        assert_eq!(after[0].payload, b"batch 5");
         assert_eq!(
-            after.last().unwrap().seq,
-            12,
-            "new batches queue after the old ones"
+            after.last().unwrap().payload,
+            b"batch 12",
+            "new entries queue last"
         );
     }
 
@@ -307,7 +299,7 @@ mod tests {
         let tmp = tempfile::tempdir().unwrap();
         let (mut spool, _) = Spool::open(tmp.path(), 1 << 20).unwrap();
         for seq in 0..4u64 {
-            spool.push(SESSION, seq, &[seq as u8; 100]).unwrap();
+            spool.push(&label(seq), &[seq as u8; 100]).unwrap();
         }
         let pending = spool.pending().unwrap();
         // Flip one payload byte of batch 1, cut batch 2 short, leave a crash's temp file.
@@ -316,22 +308,20 @@ mod tests {
         fs::write(&pending[1].file, bytes).unwrap();
         let bytes = fs::read(&pending[2].file).unwrap();
         fs::write(&pending[2].file, &bytes[..50]).unwrap();
-        fs::write(
-            tmp.path().join("0000000000000009-x-0000000001.batch.tmp"),
-            b"half",
-        )
-        .unwrap();
+        let tmp_file = tmp.path().join("0000000000000009-x.batch.tmp");
+        fs::write(&tmp_file, b"half").unwrap();
 
         let (spool, report) = Spool::open(tmp.path(), 1 << 20).unwrap();
         assert_eq!(report.intact, 2);
         assert_eq!(report.corrupt.len(), 2);
-        let seqs: Vec<u64> = spool.pending().unwrap().iter().map(|b| b.seq).collect();
-        assert_eq!(seqs, vec![0, 3]);
-        assert!(
-            !tmp.path()
-                .join("0000000000000009-x-0000000001.batch.tmp")
-                .exists()
-        );
+        let kept: Vec<u8> = spool
+            .pending()
+            .unwrap()
+            .iter()
+            .map(|b| b.payload[0])
+            .collect();
+        assert_eq!(kept, vec![0, 3]);
+        assert!(!tmp_file.exists());
         assert_eq!(spool.used_bytes(), 2 * (100 + HEADER_LEN as u64));
     }
 
@@ -340,10 +330,10 @@ mod tests {
         let tmp = tempfile::tempdir().unwrap();
         let (mut spool, _) = Spool::open(tmp.path(), 1000).unwrap();
         for seq in 0..7u64 {
-            spool.push(SESSION, seq, &[0u8; 100]).unwrap();
+            spool.push(&label(seq), &[0u8; 100]).unwrap();
         }
         assert!(spool.nearly_full());
-        let err = spool.push(SESSION, 7, &[0u8; 200]).unwrap_err();
+        let err = spool.push(&label(7), &[0u8; 200]).unwrap_err();
         assert!(err.to_string().contains("spool is full"), "{err}");
         assert_eq!(spool.pending().unwrap().len(), 7);
     }
