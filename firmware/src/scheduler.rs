@@ -348,9 +348,15 @@ pub struct Scheduler<I2C, C, const N: usize, const FRAME_BUF: usize = MAX_FRAME_
     muxes: [MuxState; tca9548a::CHANNELS as usize],
     discovered: bool,
     first_hello_sent: bool,
-    /// Start of the current round-robin cycle; slot k is due at
-    /// `cycle_start_us + period_us * k / sensor_count`.
-    cycle_start_us: u32,
+    /// When the slot at `cursor` is due. Slot k of a cycle starting at c is due at
+    /// `c + floor(period_us * k / sensor_count)`, kept incrementally (Bresenham) so that a
+    /// poll does no 32-bit division, which costs ~700 cycles on an AVR.
+    slot_due_us: u32,
+    /// floor(period_us / sensor_count) and period_us mod sensor_count.
+    slot_step_us: u32,
+    slot_step_rem: u8,
+    /// (period_us * cursor) mod sensor_count.
+    slot_acc: u8,
     cursor: u8,
     next_hello_us: u32,
     next_status_us: u32,
@@ -399,7 +405,10 @@ impl<I2C: I2c, C: MicrosClock, const N: usize, const FRAME_BUF: usize>
             muxes: [MuxState::Absent; tca9548a::CHANNELS as usize],
             discovered: false,
             first_hello_sent: false,
-            cycle_start_us: 0,
+            slot_due_us: 0,
+            slot_step_us: 0,
+            slot_step_rem: 0,
+            slot_acc: 0,
             cursor: 0,
             next_hello_us: 0,
             next_status_us: 0,
@@ -419,7 +428,7 @@ impl<I2C: I2c, C: MicrosClock, const N: usize, const FRAME_BUF: usize>
         }
         let now = self.clock.now_us();
         self.skip_missed_cycles(now);
-        if self.sensor_count > 0 && reached(now, self.slot_due_us()) {
+        if self.sensor_count > 0 && reached(now, self.slot_due_us) {
             self.run_slot(sink);
         }
         let now = self.clock.now_us();
@@ -511,7 +520,12 @@ impl<I2C: I2c, C: MicrosClock, const N: usize, const FRAME_BUF: usize>
         }
         let now = self.clock.now_us();
         self.discovered = true;
-        self.cycle_start_us = now;
+        let n = u32::from(self.sensor_count.max(1));
+        self.slot_due_us = now;
+        self.slot_step_us = self.period_us / n;
+        // Less than n <= 64.
+        self.slot_step_rem = (self.period_us % n) as u8;
+        self.slot_acc = 0;
         self.cursor = 0;
         self.next_hello_us = now;
         self.next_status_us = now.wrapping_add(self.config.status_period_us);
@@ -648,11 +662,16 @@ impl<I2C: I2c, C: MicrosClock, const N: usize, const FRAME_BUF: usize>
         self.counters.i2c_errors = self.counters.i2c_errors.wrapping_add(1);
     }
 
-    fn slot_due_us(&self) -> u32 {
-        let n = u32::from(self.sensor_count.max(1));
-        // period_us <= 250_000 and cursor < 64: the product fits in u32.
-        self.cycle_start_us
-            .wrapping_add(self.period_us * u32::from(self.cursor) / n)
+    /// Moves `slot_due_us` to the next slot: by floor(P / n), plus 1 whenever the
+    /// accumulated remainder reaches n, so n steps add exactly P.
+    fn advance_slot(&mut self) {
+        let mut step = self.slot_step_us;
+        self.slot_acc += self.slot_step_rem;
+        if self.slot_acc >= self.sensor_count {
+            self.slot_acc -= self.sensor_count;
+            step += 1;
+        }
+        self.slot_due_us = self.slot_due_us.wrapping_add(step);
     }
 
     /// When `poll` comes more than a whole period late (a stalled main loop, a debugger),
@@ -662,7 +681,7 @@ impl<I2C: I2c, C: MicrosClock, const N: usize, const FRAME_BUF: usize>
         if self.sensor_count == 0 {
             return;
         }
-        let late_us = now.wrapping_sub(self.slot_due_us()) as i32;
+        let late_us = now.wrapping_sub(self.slot_due_us) as i32;
         if late_us <= self.period_us as i32 {
             return;
         }
@@ -677,8 +696,8 @@ impl<I2C: I2c, C: MicrosClock, const N: usize, const FRAME_BUF: usize>
             .counters
             .dropped_samples
             .wrapping_add(cycles.saturating_mul(active));
-        self.cycle_start_us = self
-            .cycle_start_us
+        self.slot_due_us = self
+            .slot_due_us
             .wrapping_add(cycles.wrapping_mul(self.period_us));
     }
 
@@ -689,8 +708,8 @@ impl<I2C: I2c, C: MicrosClock, const N: usize, const FRAME_BUF: usize>
         self.cursor += 1;
         if self.cursor >= self.sensor_count {
             self.cursor = 0;
-            self.cycle_start_us = self.cycle_start_us.wrapping_add(self.period_us);
         }
+        self.advance_slot();
         let (Some(slot), Some(rt)) = (
             self.slots.get(usize::from(index)).copied(),
             self.runtime.get(usize::from(index)).copied(),
@@ -1036,7 +1055,7 @@ impl<I2C: I2c, C: MicrosClock, const N: usize, const FRAME_BUF: usize>
             consider(self.next_hello_us);
         }
         if self.sensor_count > 0 {
-            consider(self.slot_due_us());
+            consider(self.slot_due_us);
         }
         match due {
             Some(t) if !reached(now, t) => t,
