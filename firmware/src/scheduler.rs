@@ -35,6 +35,8 @@ pub trait FrameSink {
     /// Queues one complete frame (COBS body and 0x00 delimiter). Returns `false` when there
     /// is no room for the whole frame; then nothing of it may have been sent. Must not
     /// block: a full link drops samples (counted), it does not stall the sensor bus.
+    /// The very first call after start is a single 0x00 (idle filler that resynchronises
+    /// a receiver), not a frame.
     fn send(&mut self, frame: &[u8]) -> bool;
 }
 
@@ -424,6 +426,9 @@ impl<I2C: I2c, C: MicrosClock, const N: usize, const FRAME_BUF: usize>
     /// The first call scans the bus ([`Scheduler::discover`]).
     pub fn poll(&mut self, sink: &mut impl FrameSink) -> u32 {
         if !self.discovered {
+            // A lone delimiter first, so that a frame cut short by the reset is not glued
+            // to the first new one (docs/serial-protocol.md, "Delimiter"). Best effort.
+            let _ = sink.send(&[0x00]);
             self.discover();
         }
         let now = self.clock.now_us();

@@ -342,12 +342,21 @@ struct Sink {
     time: Time,
     open: bool,
     frames: Vec<(u64, Frame)>,
+    sends: usize,
+    leading_zero: bool,
 }
 
 impl FrameSink for Sink {
     fn send(&mut self, frame: &[u8]) -> bool {
         if !self.open {
             return false;
+        }
+        self.sends += 1;
+        if frame == [0x00] {
+            // The resynchronising delimiter, allowed only as the very first send.
+            assert_eq!(self.sends, 1, "lone 0x00 after the first send");
+            self.leading_zero = true;
+            return true;
         }
         assert_eq!(
             frame.last(),
@@ -409,6 +418,8 @@ fn rig<const N: usize, const B: usize>(
         time: time.clone(),
         open: true,
         frames: Vec::new(),
+        sends: 0,
+        leading_zero: false,
     };
     Rig { time, sched, sink }
 }
@@ -500,6 +511,7 @@ fn discovery_assigns_dense_indices_across_muxes_and_channels() {
         config(),
     );
     r.run_until(400_000);
+    assert!(r.sink.leading_zero, "no 0x00 sent before the first frame");
 
     let sensors: Vec<_> = r
         .sched
