@@ -2,7 +2,7 @@
 // the functions below and receive the normalised shapes documented on each; when the
 // server's API changes, this file changes and the pages do not.
 
-import { JOINT_KEYS as JOINT_ORDER, NORMAL_RANGE_DEG } from './joints.js';
+import { JOINT_KEYS as JOINT_ORDER } from './joints.js';
 
 /** Error from the API with the HTTP status and the server's message. */
 export class ApiError extends Error {
@@ -86,14 +86,64 @@ function normaliseMe(d) {
 
 // ---- patients --------------------------------------------------------------------------
 
+/** Days without a session after which the patient list flags a patient. */
+export const NO_SESSION_FLAG_DAYS = 4;
+/** A ROM trend falling faster than this (deg/week, server's least-squares slope) is flagged. */
+export const RANGE_DROP_FLAG_DEG_PER_WEEK = -3;
+
 /**
- * @returns {Promise<Array<{id:string, name:string, side:string, lastSessionAt:string|null,
- *   adherenceWeek:number|null, joints:Object<string,{rom:number|null,target:number|null}>,
- *   flags:Array<{kind:string, text:string}>}>>}
+ * The physician's patients with a summary each:
+ * [{id, name, birthYear, lastSessionAt (ISO)|null, adherenceWeek (0..1)|null,
+ *   joints:{joint:{rom, min, max, target:[lo,hi]|null, reached:boolean|null}},
+ *   flags:[{kind:'no_session'|'range_dropping', text}]}]
+ * The server's list has no summary (docs/web.md, Server requirements), so this asks each
+ * patient's progress; fine for a physician's few dozen patients.
  */
-export async function listPatients() {
-  const d = await request('GET', '/patients');
-  return (d.patients || d).map(normalisePatient);
+export async function listPatients(nowMs = Date.now()) {
+  const list = await request('GET', '/patients');
+  return Promise.all(
+    list.map(async (p) => {
+      const base = normalisePatient(p);
+      try {
+        return { ...base, ...summarise(await getProgress(base.id), nowMs) };
+      } catch {
+        return { ...base, lastSessionAt: null, adherenceWeek: null, joints: {}, flags: [] };
+      }
+    }),
+  );
+}
+
+/** Summary of a patient from its normalised progress (pure; unit-tested). */
+export function summarise(progress, nowMs) {
+  const joints = {};
+  let lastMs = null;
+  const flags = [];
+  for (const j of progress.joints) {
+    for (const t of j.t) lastMs = lastMs === null ? t * 1000 : Math.max(lastMs, t * 1000);
+    if (j.latest === null && !j.target) continue;
+    const li = j.countedIndex.at(-1);
+    joints[j.key] = {
+      rom: j.latest,
+      min: li === undefined ? null : j.min[li],
+      max: li === undefined ? null : j.max[li],
+      target: j.target,
+      reached: j.targetReached,
+    };
+    if (j.slope !== null && j.slope <= RANGE_DROP_FLAG_DEG_PER_WEEK && j.countedIndex.length >= 3) {
+      flags.push({ kind: 'range_dropping', joint: j.key, text: `${j.key.replace(/_/g, ' ')} range dropping (${Math.round(j.slope)}°/week)` });
+    }
+  }
+  if (lastMs === null) flags.unshift({ kind: 'no_session', text: 'no session yet' });
+  else {
+    const days = Math.floor((nowMs - lastMs) / 86400000);
+    if (days >= NO_SESSION_FLAG_DAYS) flags.unshift({ kind: 'no_session', text: `no session in ${days} days` });
+  }
+  return {
+    lastSessionAt: lastMs === null ? null : new Date(lastMs).toISOString(),
+    adherenceWeek: progress.adherence ? progress.adherence.week : null,
+    joints,
+    flags,
+  };
 }
 
 export async function getPatient(id) {
@@ -111,80 +161,88 @@ export async function createPatient(fields) {
 function normalisePatient(p) {
   return {
     id: String(p.id),
-    name: p.display_name || p.name || `Patient ${p.id}`,
+    name: p.display_name || `Patient ${p.id}`,
     birthYear: p.birth_year ?? null,
-    side: p.side || null,
-    lastSessionAt: p.last_session_at ?? null,
-    adherenceWeek: p.adherence_week ?? null,
-    joints: p.latest_rom || p.joints || {},
-    flags: (p.flags || []).map((f) => (typeof f === 'string' ? { kind: f, text: f } : f)),
-    raw: p,
+    notes: p.notes || '',
+    side: null,
   };
 }
 
-/** Clinic name etc. for the report header: {name}. */
+/** Clinic name for the report header, or null (the server has none yet). */
 export async function getClinic() {
-  const d = await request('GET', '/clinic');
-  return { name: d.name || d.clinic_name || null };
+  return null;
 }
 
-/**
- * Sessions of a patient, newest first:
- * [{id, startedAt (ISO), durationS|null, exercise|null, reps|null, rom:{joint: deg}}]
- */
+/** Sessions of a patient, newest first: [{id, side, exercise, startedAt (ISO), startedAtMs, durationS|null, live}] */
 export async function listSessions(patientId) {
   const d = await request('GET', `/patients/${enc(patientId)}/sessions`);
-  return (d.sessions || d).map(normaliseSessionSummary);
+  return d.map(normaliseSession).sort((x, y) => y.startedAtMs - x.startedAtMs);
 }
 
-function normaliseSessionSummary(s) {
-  const rom = {};
-  for (const [k, v] of Object.entries(s.rom || {})) rom[k] = typeof v === 'number' ? v : v && (v.rom ?? v.range);
+function normaliseSession(s) {
   return {
     id: String(s.id),
-    side: s.side || null,
-    startedAt: s.started_at_ms ? new Date(s.started_at_ms).toISOString() : s.started_at,
-    durationS: s.ended_at_ms && s.started_at_ms ? (s.ended_at_ms - s.started_at_ms) / 1000 : s.duration_s ?? null,
-    exercise: s.exercise ?? null,
-    reps: s.reps ?? s.repetitions ?? null,
-    rom,
+    patientId: String(s.patient_id),
+    side: s.side,
+    exercise: s.exercise,
+    startedAtMs: s.started_at_ms,
+    startedAt: new Date(s.started_at_ms).toISOString(),
+    durationS: s.ended_at_ms ? (s.ended_at_ms - s.started_at_ms) / 1000 : null,
+    live: s.ended_at_ms === null || s.ended_at_ms === undefined,
+    sampleRateHz: s.sample_rate_hz,
+    calibrationQuality: s.calibration_quality,
   };
 }
 
 /**
- * Per-joint ROM over time, targets and normal ranges:
- * {joints:[{key, t:number[] (unix s), rom:number[], target:number|null, normal:[lo,hi]|null}],
- *  adherence:{week:number|null, sessionsThisWeek:number|null, plannedPerWeek:number|null,
- *             weeks:[{start, sessions, adherence}]}|null}
+ * Progress per joint (server/src/progress.rs), column-wise per joint:
+ * {sessionCount, joints:[{key, t:number[] (unix s), min[], max[], range[], reps[], quality[],
+ *   countedIndex:number[] (points not flagged poor), first, latest, best, change, slope,
+ *   target:[lo,hi]|null, targetReached:boolean|null, normal:[-negative, positive],
+ *   normalWords:{positive, negative}}],
+ *  adherence:{ratio, week (this week's done/prescribed)|null, done, prescribed, weeks:[{start, done, prescribed}]}}
  */
 export async function getProgress(patientId) {
-  const d = await request('GET', `/patients/${enc(patientId)}/progress`);
-  return normaliseProgress(d);
+  return normaliseProgress(await request('GET', `/patients/${enc(patientId)}/progress`));
 }
 
 export function normaliseProgress(d) {
-  const src = d.joints || {};
-  const entries = Array.isArray(src) ? src.map((j) => [j.joint || j.key, j]) : Object.entries(src);
-  const byKey = Object.fromEntries(entries);
+  const byKey = Object.fromEntries((d.joints || []).map((j) => [j.joint, j]));
   const joints = JOINT_ORDER.map((key) => {
-    const j = byKey[key] || {};
-    const pts = j.points || j.sessions || [];
+    const j = byKey[key] || { points: [] };
+    const pts = j.points || [];
     return {
       key,
-      t: pts.map((p) => (typeof p.t === 'number' ? p.t : Date.parse(p.date || p.started_at) / 1000)),
-      rom: pts.map((p) => (typeof p.rom === 'number' ? p.rom : p.rom_deg ?? null)),
-      target: j.target ?? j.target_deg ?? null,
-      normal: j.normal || j.normal_range || NORMAL_RANGE_DEG[key] || null,
+      t: pts.map((p) => p.started_at_ms / 1000),
+      min: pts.map((p) => p.min_deg),
+      max: pts.map((p) => p.max_deg),
+      range: pts.map((p) => p.range_deg),
+      reps: pts.map((p) => p.repetitions),
+      quality: pts.map((p) => p.quality),
+      sessionIds: pts.map((p) => String(p.session_id)),
+      countedIndex: pts.map((p, i) => (p.quality === 'poor' ? -1 : i)).filter((i) => i >= 0),
+      first: j.first_range_deg ?? null,
+      latest: j.latest_range_deg ?? null,
+      best: j.best_range_deg ?? null,
+      change: j.change_since_baseline_deg ?? null,
+      slope: j.slope_deg_per_week ?? null,
+      target: Array.isArray(j.target) ? [j.target[0], j.target[1]] : null,
+      targetReached: j.target_reached ?? null,
+      normal: j.normal ? [-j.normal.negative_deg, j.normal.positive_deg] : null,
+      normalWords: j.normal ? { positive: j.normal.positive, negative: j.normal.negative } : null,
     };
   });
-  const a = d.adherence || null;
+  const weeks = ((d.adherence && d.adherence.weeks) || []).map((w) => ({ start: w.week_start, done: w.done, prescribed: w.prescribed }));
+  const cur = weeks.at(-1);
   return {
+    sessionCount: d.session_count ?? 0,
     joints,
-    adherence: a && {
-      week: a.week ?? a.this_week ?? null,
-      sessionsThisWeek: a.sessions_this_week ?? null,
-      plannedPerWeek: a.planned_per_week ?? null,
-      weeks: (a.weeks || []).map((w) => ({ start: w.start, sessions: w.sessions, adherence: w.adherence })),
+    adherence: {
+      ratio: d.adherence ? d.adherence.ratio ?? null : null,
+      week: cur && cur.prescribed > 0 ? Math.min(1, cur.done / cur.prescribed) : null,
+      done: cur ? cur.done : null,
+      prescribed: cur ? cur.prescribed : null,
+      weeks,
     },
   };
 }
@@ -195,12 +253,12 @@ export function normaliseProgress(d) {
  *  targets:{joint:{min:number, max:number}}, createdAtMs:number}
  */
 export async function getPrescription(patientId) {
-  const d = await request('GET', `/patients/${enc(patientId)}/prescriptions`);
-  const list = (Array.isArray(d) ? d : d.prescriptions || []).slice().sort((x, y) => y.created_at_ms - x.created_at_ms);
-  return list.length ? normalisePrescription(list[0]) : null;
+  const list = await request('GET', `/patients/${enc(patientId)}/prescriptions`);
+  const newest = list.slice().sort((x, y) => y.created_at_ms - x.created_at_ms)[0];
+  return newest ? normalisePrescription(newest) : null;
 }
 
-/** Writes a new prescription (it replaces the one in force from now on). */
+/** Writes a new prescription (it is in force from now on). */
 export async function putPrescription(patientId, p) {
   const body = {
     exercises: p.exercises,
@@ -208,8 +266,7 @@ export async function putPrescription(patientId, p) {
     sessions_per_week: p.sessionsPerWeek,
     targets: Object.entries(p.targets).map(([joint, t]) => ({ joint, min_deg: t.min, max_deg: t.max })),
   };
-  const d = await request('POST', `/patients/${enc(patientId)}/prescriptions`, body);
-  return d && d.id ? normalisePrescription(d) : null;
+  return normalisePrescription(await request('POST', `/patients/${enc(patientId)}/prescriptions`, body));
 }
 
 function normalisePrescription(d) {
@@ -224,44 +281,60 @@ function normalisePrescription(d) {
   };
 }
 
-/** @returns {Promise<{code:string, expiresAt:string|null}>} */
+/** @returns {Promise<{code:string, expiresAt:string}>} */
 export async function createPairing(patientId) {
   const d = await request('POST', `/patients/${enc(patientId)}/pairing-codes`, {});
-  const exp = d.expires_at_ms ? new Date(d.expires_at_ms).toISOString() : d.expires_at ?? null;
-  return { code: d.code, expiresAt: exp };
+  return { code: d.code, expiresAt: new Date(d.expires_at_ms).toISOString() };
 }
 
 /**
- * {id, patientId, patientName, side, startedAt, durationS, exercise, reps, repTimes:number[] (s),
- *  romTable:{joint:{min,max,rom}}}
+ * A session with its ROM (GET /sessions/{id}/rom):
+ * {...session, durationS, sampleCount, quality:{flag, reasons[]},
+ *  rom:{joint:{min, max, range, rawMin, rawMax, reps, peaks[], target, timeInTargetS}}}
  */
 export async function getSession(sessionId) {
-  const s = await request('GET', `/sessions/${enc(sessionId)}`);
-  const romTable = {};
-  for (const [k, v] of Object.entries(s.rom || {})) {
-    romTable[k] = typeof v === 'number' ? { min: null, max: null, rom: v } : { min: v.min ?? null, max: v.max ?? null, rom: v.rom ?? v.range ?? null };
+  const d = await request('GET', `/sessions/${enc(sessionId)}/rom`);
+  const rom = {};
+  for (const j of d.rom.joints || []) {
+    rom[j.joint] = {
+      min: j.min_deg, max: j.max_deg, range: j.range_deg, rawMin: j.raw_min_deg, rawMax: j.raw_max_deg,
+      reps: j.repetitions, peaks: j.repetition_peaks_deg || [], target: j.target ?? null, timeInTargetS: j.time_in_target_s ?? null,
+    };
   }
   return {
-    ...normaliseSessionSummary(s),
-    patientId: String(s.patient_id),
-    patientName: s.patient_name ?? null,
-    side: s.side || 'right',
-    repTimes: (s.repetitions_at || s.rep_times || []).map(Number),
-    romTable,
+    ...normaliseSession(d.session),
+    durationS: d.rom.duration_s,
+    sampleCount: d.rom.sample_count,
+    quality: { flag: d.rom.quality.flag, reasons: d.rom.quality.reasons || [], calibration: d.rom.quality.calibration_quality },
+    rom,
   };
 }
 
 /**
  * Samples of a session, column-wise:
- * {t: number[] (s), angles:{joint:number[]}, segments: Array<{thorax,upper_arm,forearm,hand}>|null}
+ * {t: number[] (s since start), angles:{joint:number[]}, segments:[{thorax,upper_arm,forearm,hand}]}
  */
 export async function getSessionSamples(sessionId) {
-  const d = await request('GET', `/sessions/${enc(sessionId)}/samples`);
-  if (Array.isArray(d.t)) return { t: d.t, angles: d.angles || {}, segments: d.segments || null };
-  const rows = d.samples || d;
-  const angles = Object.fromEntries(JOINT_ORDER.map((k) => [k, rows.map((r) => (r.angles ? r.angles[k] : r[k]) ?? null)]));
-  const segments = rows.length && rows[0].segments ? rows.map((r) => r.segments) : null;
-  return { t: rows.map((r) => r.t), angles, segments };
+  const rows = await request('GET', `/sessions/${enc(sessionId)}/samples`);
+  return samplesToColumns(rows);
+}
+
+export function samplesToColumns(rows) {
+  const angles = Object.fromEntries(JOINT_ORDER.map((k) => [k, new Float64Array(rows.length)]));
+  const t = new Float64Array(rows.length);
+  const segments = new Array(rows.length);
+  rows.forEach((r, i) => {
+    t[i] = r.t_us / 1e6;
+    JOINT_ORDER.forEach((k, j) => {
+      angles[k][i] = r.angles_deg[j];
+    });
+    segments[i] = orientationsToSegments(r.orientations);
+  });
+  return { t, angles, segments };
+}
+
+function orientationsToSegments(o) {
+  return o ? { thorax: o[0], upper_arm: o[1], forearm: o[2], hand: o[3] } : null;
 }
 
 export function exportUrl(patientId, kind) {
@@ -276,11 +349,13 @@ export function liveUrl(patientId) {
 }
 
 /**
- * Normalises one live message into one of
- *   {type:'samples', samples:[{t (s since session start), wallMs (agent wall clock, ms)|null,
- *     angles:{joint:deg}, segments:{thorax,upper_arm,forearm,hand}|null, reps:number|null}]}
- *   {type:'status', online:boolean, exercise:{joint,min,max}|null}
- * or null for messages the view ignores.
+ * Normalises one live message (server/src/live.rs) into one of
+ *   {type:'samples', sessionId, samples:[{t (s since session start), angles:{joint:deg},
+ *     segments:{thorax,upper_arm,forearm,hand}}]}
+ *   {type:'session_started', sessionId, side, exercise, startedAtMs|null}
+ *   {type:'session_ended', sessionId}
+ *   {type:'skipped', messages}
+ * or null for anything else.
  */
 export function parseLiveMessage(text) {
   let m;
@@ -290,11 +365,28 @@ export function parseLiveMessage(text) {
     return null;
   }
   if (!m || typeof m !== 'object') return null;
-  if (m.type === 'sample') {
-    return { type: 'samples', samples: [{ t: m.t, wallMs: m.sent_at_ms ?? null, angles: m.angles || {}, segments: m.segments || null, reps: m.reps ?? null }] };
+  switch (m.type) {
+    case 'samples':
+      return {
+        type: 'samples',
+        sessionId: String(m.session_id),
+        samples: (m.samples || []).map((s) => {
+          const angles = {};
+          JOINT_ORDER.forEach((k, j) => {
+            angles[k] = s.angles_deg[j];
+          });
+          return { t: s.t_us / 1e6, angles, segments: orientationsToSegments(s.orientations) };
+        }),
+      };
+    case 'session_started':
+      return { type: 'session_started', sessionId: String(m.session_id), side: m.side, exercise: m.exercise, startedAtMs: m.started_at_unix_ms ?? null };
+    case 'session_ended':
+      return { type: 'session_ended', sessionId: String(m.session_id) };
+    case 'skipped':
+      return { type: 'skipped', messages: m.messages };
+    default:
+      return null;
   }
-  if (m.type === 'status') return { type: 'status', online: !!m.online, exercise: m.exercise || null };
-  return null;
 }
 
 function enc(x) {

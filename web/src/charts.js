@@ -58,29 +58,43 @@ function bandsPlugin(getBands) {
 }
 
 /**
- * ROM of one joint over time.
+ * One joint over the sessions: the robust maximum and minimum reached in each session (the
+ * ROM is the gap between the two lines), the prescribed target range as an orange band
+ * with dashed edges, and the normal range (AAOS, from the server) as a green band.
  * @param {HTMLElement} el
- * @param {{t:number[] (unix s), rom:number[], target:number|null, normal:[number,number]|null, title:string, width?:number}} d
+ * @param {{t:number[] (unix s), min:number[], max:number[], target:[number,number]|null,
+ *   normal:[number,number]|null, width?:number}} d
  */
 export function progressChart(el, d) {
-  const ys = [...d.rom.filter(Number.isFinite), d.target ?? 0, ...(d.normal || [])];
-  const yMax = Math.max(10, ...ys) * 1.1;
-  const yMin = Math.min(0, ...ys);
+  const vals = [...d.min, ...d.max, ...(d.target || []), ...(d.normal || [])].filter(Number.isFinite);
+  const yMin = Math.min(-10, ...vals) - 5;
+  const yMax = Math.max(30, ...vals) + 5;
   const bands = [];
-  if (d.normal) bands.push({ lo: d.normal[0], hi: d.normal[1], fill: 'rgba(46, 160, 67, 0.12)' });
-  if (Number.isFinite(d.target)) bands.push({ y: d.target, stroke: '#b35c00' });
+  if (d.normal) bands.push({ lo: d.normal[0], hi: d.normal[1], fill: 'rgba(46, 160, 67, 0.13)' });
+  if (d.target) {
+    bands.push({ lo: d.target[0], hi: d.target[1], fill: 'rgba(179, 92, 0, 0.12)' });
+    bands.push({ y: d.target[0], stroke: '#b35c00' }, { y: d.target[1], stroke: '#b35c00' });
+  }
+  // a single session still shows its points: pad the time axis by a day each side
+  const t0 = d.t.length ? d.t[0] : Date.now() / 1000;
+  const t1 = d.t.length ? d.t[d.t.length - 1] : t0;
+  const pad = t1 - t0 < 86400 ? 86400 : 0;
   const plot = new uPlot(
     {
-      title: d.title,
       width: d.width || Math.max(280, el.clientWidth || 420),
       height: 220,
       plugins: [bandsPlugin(() => bands)],
-      scales: { x: { time: true }, y: { range: [yMin, yMax] } },
-      axes: [AXIS, { ...AXIS, label: 'ROM (deg)' }],
-      series: [{}, { label: 'ROM', stroke: '#1d4ed8', width: 2, points: { show: true, size: 7 } }],
-      legend: { show: false },
+      scales: { x: { time: true, range: () => [t0 - pad, t1 + pad] }, y: { range: [yMin, yMax] } },
+      axes: [AXIS, { ...AXIS, label: 'angle (deg)' }],
+      series: [
+        {},
+        { label: 'max', stroke: '#1d4ed8', width: 2, points: { show: true, size: 7 } },
+        { label: 'min', stroke: '#7c3aed', width: 2, dash: [4, 3], points: { show: true, size: 6 } },
+      ],
+      legend: { show: true },
+      cursor: { drag: { x: false, y: false } },
     },
-    [d.t, d.rom],
+    [d.t, d.max, d.min],
     el,
   );
   return fitWidth(plot, el, d.width);

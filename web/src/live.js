@@ -10,6 +10,7 @@ import { JOINTS, formatDeg, describeAngle, jointLabel } from './joints.js';
 import { h } from './dom.js';
 import { LiveConnection } from './live-connection.js';
 import { segmentsFromAngles } from './fk.js';
+import { LiveRepCounter } from './reps.js';
 
 /** A sample older than this with the socket open means the patient's agent is silent. */
 const OFFLINE_AFTER_MS = 2000;
@@ -23,7 +24,8 @@ const READOUT_INTERVAL_MS = 100;
 export function mountLive(root, opts) {
   const mode = opts.mode || 'physician';
   let exercise = opts.exercise || null;
-  const state = { conn: 'connecting', lastSampleAt: 0, applied: null };
+  const state = { conn: 'connecting', lastSampleAt: 0, applied: null, sessionId: null, startedAtMs: null, ended: null };
+  const reps = new LiveRepCounter();
   const playout = new Playout(1024, 300);
   const stats = { playout, frames: 0, samples: 0, fps: 0, latency: new StatWindow(6000), frameMs: new StatWindow(3600) };
 
@@ -74,7 +76,8 @@ export function mountLive(root, opts) {
 
   const setExercise = (ex) => {
     exercise = ex;
-    targetEl.textContent = ex ? `${jointLabel(ex.joint)} ${formatDeg(ex.min)} to ${formatDeg(ex.max)}` : 'none set';
+    const range = ex && Number.isFinite(ex.min) && Number.isFinite(ex.max) ? ` ${formatDeg(ex.min)} to ${formatDeg(ex.max)}` : '';
+    targetEl.textContent = ex ? `${jointLabel(ex.joint)}${range}` : 'none set';
   };
   setExercise(exercise);
 
@@ -86,16 +89,22 @@ export function mountLive(root, opts) {
     onMessage: (text) => {
       const m = parseLiveMessage(text);
       if (!m) return;
-      if (m.type === 'status') {
-        state.online = m.online;
-        if (m.exercise) setExercise(m.exercise);
+      if (m.type === 'session_started') {
+        startSession(m.sessionId, m);
+        return;
+      }
+      if (m.type === 'session_ended') {
+        state.ended = m.sessionId;
         updateBanner(performance.now());
         return;
       }
-      state.online = true;
+      if (m.type !== 'samples') return; // 'skipped': the play-out buffer jumps ahead by itself
+      if (m.sessionId !== state.sessionId) startSession(m.sessionId, null);
       const arrival = performance.now();
       for (const smp of m.samples) {
         stats.samples++;
+        smp.wallMs = state.startedAtMs === null ? null : state.startedAtMs + smp.t * 1000;
+        smp.reps = exercise ? reps.push(smp.angles[exercise.joint]) : null;
         playout.push(smp.t * 1000, smp, arrival);
         state.lastSampleAt = arrival;
         if (chart) {
@@ -109,13 +118,40 @@ export function mountLive(root, opts) {
     },
   });
 
+  /** A new session on the stream: reset the counter and chart, learn its start time. */
+  function startSession(sessionId, started) {
+    if (state.sessionId === sessionId && !started) return;
+    const isNew = state.sessionId !== sessionId;
+    state.sessionId = sessionId;
+    state.ended = null;
+    if (isNew) {
+      reps.reset();
+      playout.reset();
+      if (chart) chart.clear();
+      state.startedAtMs = null;
+    }
+    if (started && started.startedAtMs) state.startedAtMs = started.startedAtMs;
+    if (started && started.exercise && JOINTS.some((j) => j.key === started.exercise) && (!exercise || exercise.joint !== started.exercise)) {
+      setExercise({ joint: started.exercise, min: exercise ? exercise.min : null, max: exercise ? exercise.max : null, fromSession: true });
+    }
+    if (state.startedAtMs === null && opts.resolveSessionStart) {
+      // The relay's session_started carries no wall-clock start (and a browser that joins
+      // mid-session never sees it): the session list has it.
+      opts.resolveSessionStart(sessionId).then((ms) => {
+        if (state.sessionId === sessionId && ms) state.startedAtMs = ms;
+      }, () => {});
+    }
+    updateBanner(performance.now());
+  }
+
   let shown = '';
   function updateBanner(now) {
     let s;
     if (state.conn === 'reconnecting') s = 'reconnecting';
     else if (state.conn === 'connecting') s = 'connecting';
     else if (state.conn === 'closed') s = 'closed';
-    else if (state.online === false || !state.lastSampleAt || now - state.lastSampleAt > OFFLINE_AFTER_MS) s = 'offline';
+    else if (state.ended && now - state.lastSampleAt > OFFLINE_AFTER_MS) s = 'ended';
+    else if (!state.lastSampleAt || now - state.lastSampleAt > OFFLINE_AFTER_MS) s = 'offline';
     else s = 'live';
     if (s === shown) return;
     shown = s;
@@ -126,6 +162,7 @@ export function mountLive(root, opts) {
       offline: mode === 'patient' ? 'Waiting for your sensors… Is the telearm program running?' : 'Patient offline: no data from the patient’s computer.',
       live: mode === 'patient' ? 'Live' : 'Live: receiving data',
       closed: 'Stopped',
+      ended: mode === 'patient' ? 'Session finished. Well done!' : 'Session ended: waiting for the next one.',
     }[s];
     arm.setOffline(s !== 'live');
   }
@@ -197,6 +234,10 @@ function drawGauge(el, exercise, angles) {
     return;
   }
   const x = angles[exercise.joint];
+  if (!Number.isFinite(exercise.min) || !Number.isFinite(exercise.max)) {
+    el.plain.textContent = typeof x === 'number' ? `${jointLabel(exercise.joint)}: ${Math.round(x)} degrees.` : 'Waiting for your arm…';
+    return;
+  }
   const lo = Math.min(-20, exercise.min - 20), hi = Math.max(160, exercise.max + 20);
   const pct = (v) => `${(100 * (Math.min(hi, Math.max(lo, v)) - lo)) / (hi - lo)}%`;
   if (!el.firstChild) {

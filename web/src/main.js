@@ -17,6 +17,7 @@ const ROUTES = [
   ['/patients/:id', patientPage, 'physician'],
   ['/patients/:id/live', livePage, 'physician'],
   ['/patients/:id/report', reportPage, 'physician'],
+  ['/patients/:id/tablet', selfPage, 'physician'],
   ['/sessions/:id', sessionPage, 'physician'],
   ['/me', selfPage, 'patient'],
 ];

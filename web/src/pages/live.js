@@ -14,6 +14,15 @@ export function exerciseFromPrescription(pres) {
   return joint ? { joint, min: t.min, max: t.max } : null;
 }
 
+/** Finds a session's wall-clock start in the patient's session list (for latency). */
+export function sessionStartResolver(patientId) {
+  return async (sessionId) => {
+    const list = await api.listSessions(patientId);
+    const s = list.find((x) => x.id === sessionId);
+    return s ? s.startedAtMs : null;
+  };
+}
+
 export async function livePage(main, { id }) {
   const p = await api.getPatient(id);
   document.title = `Live: ${p.name} · telearm`;
@@ -22,6 +31,8 @@ export async function livePage(main, { id }) {
   main.append(patientHeader(p, 'live'));
   const root = h('div.live');
   main.append(root);
-  const live = mountLive(root, { patientId: id, side, mode: 'physician', exercise: exerciseFromPrescription(pres) });
+  const live = mountLive(root, {
+    patientId: id, side, mode: 'physician', exercise: exerciseFromPrescription(pres), resolveSessionStart: sessionStartResolver(id),
+  });
   return () => live.dispose();
 }

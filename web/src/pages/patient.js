@@ -12,7 +12,8 @@ export function patientHeader(p, active) {
     h('nav.tabs', { 'aria-label': 'Patient' },
       tab(`#/patients/${id}`, 'Overview', 'overview'),
       tab(`#/patients/${id}/live`, 'Live view', 'live'),
-      tab(`#/patients/${id}/report`, 'Progress report', 'report')),
+      tab(`#/patients/${id}/report`, 'Progress report', 'report'),
+      tab(`#/patients/${id}/tablet`, 'Patient view', 'tablet')),
     h('div.exports', { role: 'group', 'aria-label': 'Export' },
       h('a.button', { href: api.exportUrl(p.id, 'csv'), download: '' }, 'Export CSV'),
       h('a.button', { href: api.exportUrl(p.id, 'fhir'), download: '' }, 'Export FHIR')));
@@ -34,20 +35,21 @@ export async function patientPage(main, { id }) {
   main.append(prog);
   if (progress instanceof Error) prog.append(errorBox(progress));
   else {
-    if (progress.adherence) prog.append(adherenceLine(progress.adherence));
+    prog.append(adherenceLine(progress.adherence));
+    prog.append(h('p.muted', 'Per session: the highest (solid) and lowest (dashed) angle reached; the range of motion (ROM) is the gap. Orange band: target; green band: normal range.'));
     const grid = h('div.chart-grid');
     prog.append(grid);
-    const shown = progress.joints.filter((j) => j.rom.some(Number.isFinite) || j.target !== null);
+    const shown = progress.joints.filter((j) => j.t.length || j.target);
     if (!shown.length) grid.append(h('p', 'No sessions recorded yet.'));
     for (const j of shown) {
       const box = h('figure.chart', { 'data-joint': j.key });
-      const latest = j.rom.filter(Number.isFinite).at(-1);
       box.append(h('figcaption',
-        h('b', jointLabel(j.key)), ' latest ', h('span.latest', { 'data-deg': latest ?? '' }, formatDeg(latest)),
-        j.target !== null ? ` · target ${formatDeg(j.target)}` : '',
-        j.normal ? ` · normal ${formatDeg(j.normal[0])} to ${formatDeg(j.normal[1])}` : ''));
+        h('b', jointLabel(j.key)), ' · ROM latest ', h('span.latest', { 'data-deg': j.latest ?? '' }, formatDeg(j.latest)),
+        j.first !== null && j.t.length > 1 ? ` (first ${formatDeg(j.first)}, best ${formatDeg(j.best)})` : '',
+        j.target ? ` · target ${formatDeg(j.target[0])} to ${formatDeg(j.target[1])}${j.targetReached ? ' ✓' : ''}` : '',
+        j.slope !== null ? ` · trend ${j.slope >= 0 ? '+' : '−'}${Math.abs(j.slope).toFixed(1)}°/week` : ''));
       grid.append(box);
-      charts.push(progressChart(box, { t: j.t, rom: j.rom, target: j.target, normal: j.normal, title: '' }));
+      charts.push(progressChart(box, { t: j.t, min: j.min, max: j.max, target: j.target, normal: j.normal }));
     }
   }
 
@@ -57,14 +59,26 @@ export async function patientPage(main, { id }) {
   if (sessions instanceof Error) sess.append(errorBox(sessions));
   else if (!sessions.length) sess.append(h('p', 'No sessions yet.'));
   else {
+    // ROM per session from the progress trend points (one request for all sessions)
+    const romOf = {};
+    if (!(progress instanceof Error)) {
+      for (const j of progress.joints) j.sessionIds.forEach((sid, i) => { (romOf[sid] ||= []).push([j.key, j.range[i], j.reps[i], j.quality[i]]); });
+    }
+    const ex = (sid) => (romOf[sid] || []);
     sess.append(h('table.sessions',
-      h('thead', h('tr', ['Started', 'Duration', 'Exercise', 'Repetitions', 'ROM'].map((c) => h('th', { scope: 'col' }, c)))),
-      h('tbody', sessions.map((s) => h('tr', { 'data-session': s.id },
-        h('td', h('a', { href: `#/sessions/${encodeURIComponent(s.id)}` }, fmtDateTime(s.startedAt))),
-        h('td.num', s.durationS !== null ? `${Math.round(s.durationS / 60)} min` : '–'),
-        h('td', s.exercise ? jointLabel(s.exercise) : '–'),
-        h('td.num', s.reps ?? '–'),
-        h('td', Object.entries(s.rom || {}).map(([k, v]) => h('span.chip', `${jointLabel(k)} ${formatDeg(v)}`))))))));
+      h('thead', h('tr', ['Started', 'Duration', 'Exercise', 'Arm', 'Repetitions', 'ROM (exercise joint)', 'Quality'].map((c) => h('th', { scope: 'col' }, c)))),
+      h('tbody', sessions.map((s) => {
+        const rows = ex(s.id);
+        const main = rows.find((r) => r[0] === s.exercise) || rows.slice().sort((a, b) => b[1] - a[1])[0];
+        return h('tr', { 'data-session': s.id },
+          h('td', h('a', { href: `#/sessions/${encodeURIComponent(s.id)}` }, fmtDateTime(s.startedAt))),
+          h('td.num', s.live ? 'live' : s.durationS !== null ? `${Math.max(1, Math.round(s.durationS / 60))} min` : '–'),
+          h('td', jointLabel(s.exercise)),
+          h('td', s.side),
+          h('td.num', main ? String(main[2]) : '–'),
+          h('td.num', main ? `${formatDeg(main[1])} ${jointLabel(main[0]).toLowerCase()}` : '–'),
+          h('td', main ? main[3] : '–'));
+      }))));
   }
 
   main.append(prescriptionEditor(id, prescription));
@@ -74,7 +88,8 @@ export async function patientPage(main, { id }) {
 
 function adherenceLine(a) {
   return h('p.adherence', 'Adherence this week: ', h('b', { 'data-adherence': a.week ?? '' }, formatPercent(a.week)),
-    a.sessionsThisWeek !== null ? ` (${a.sessionsThisWeek} of ${a.plannedPerWeek ?? '?'} planned sessions)` : '');
+    a.prescribed ? ` (${a.done} of ${a.prescribed} prescribed sessions)` : a.done !== null ? ` (${a.done} sessions, none prescribed)` : ' (no prescription yet)',
+    a.ratio !== null ? ` · since the first prescription: ${formatPercent(a.ratio)}` : '');
 }
 
 function prescriptionEditor(patientId, pres) {

@@ -27,18 +27,25 @@ export async function patientsPage(main) {
   main.append(newPatientForm());
 }
 
+/** "0° to 90°" for a target range. */
+export function rangeText(r) {
+  return r ? `${formatDeg(r[0])} to ${formatDeg(r[1])}` : '–';
+}
+
 function row(p) {
-  const joints = Object.entries(p.joints || {}).filter(([, v]) => v && (v.rom !== null || v.target !== null));
+  const joints = Object.entries(p.joints || {});
   return h('tr', { 'data-patient': p.id },
     h('th', { scope: 'row' }, h('a', { href: `#/patients/${encodeURIComponent(p.id)}` }, p.name)),
     h('td', p.lastSessionAt ? daysAgo(p.lastSessionAt) : 'never'),
-    h('td.num', formatPercent(p.adherenceWeek)),
+    h('td.num', { 'data-adherence': p.adherenceWeek ?? '' }, formatPercent(p.adherenceWeek)),
     h('td', joints.length
-      ? h('ul.romlist', joints.map(([k, v]) => h('li', { 'data-joint': k },
+      ? h('ul.romlist', joints.map(([k, v]) => h('li', { 'data-joint': k, 'data-rom': v.rom ?? '' },
         h('span', jointLabel(k)), ' ',
-        h('b', formatDeg(v.rom)), v.target !== null && v.target !== undefined ? ` / ${formatDeg(v.target)}` : '',
-        v.target && v.rom !== null && v.rom >= v.target ? h('span.ok', { title: 'target reached' }, ' ✓') : '')))
-      : '–'),
+        h('b', formatDeg(v.rom)),
+        v.min !== null ? ` (${formatDeg(v.min)} to ${formatDeg(v.max)})` : '',
+        v.target ? ` · target ${rangeText(v.target)}` : '',
+        v.reached === true ? h('span.ok', ' ✓ reached') : v.reached === false ? h('span.muted', ' not yet') : '')))
+      : h('span.muted', 'no data')),
     h('td', p.flags.length ? p.flags.map((f) => h('span.flag', { 'data-flag': f.kind }, f.text)) : h('span.muted', 'none')),
   );
 }

@@ -1,0 +1,90 @@
+// The API module's normalisers against JSON shaped exactly like the server's structs
+// (server/src/progress.rs Progress, live.rs messages, wire Sample).
+import test from 'node:test';
+import assert from 'node:assert/strict';
+import { normaliseProgress, summarise, parseLiveMessage, samplesToColumns, RANGE_DROP_FLAG_DEG_PER_WEEK } from '../src/api.js';
+
+const DAY = 86400000;
+const NOW = Date.parse('2026-12-13T12:00:00Z');
+const pt = (days, min, max, quality = 'good') => ({
+  session_id: `s${days}`, started_at_ms: NOW - days * DAY, min_deg: min, max_deg: max, range_deg: max - min, repetitions: 10, quality,
+});
+const normal = { positive_deg: 150, positive: 'flexion', negative_deg: 0, negative: 'hyperextension' };
+const server = {
+  patient_id: 'p1',
+  session_count: 3,
+  joints: [
+    {
+      joint: 'elbow_flexion', points: [pt(9, 5, 85), pt(5, 4, 95, 'poor'), pt(6, 2, 100)],
+      first_range_deg: 80, latest_range_deg: 98, best_range_deg: 98, change_since_baseline_deg: 18, slope_deg_per_week: 42,
+      normal, target: [0, 120], target_reached: false,
+    },
+    {
+      joint: 'shoulder_flexion', points: [pt(20, 0, 120), pt(13, 0, 110), pt(6, 0, 90)],
+      first_range_deg: 120, latest_range_deg: 90, best_range_deg: 120, change_since_baseline_deg: -30, slope_deg_per_week: -15,
+      normal: { positive_deg: 180, positive: 'flexion', negative_deg: 60, negative: 'extension' }, target: null, target_reached: null,
+    },
+  ],
+  adherence: { weeks: [{ week_start: '2026-11-30', done: 5, prescribed: 5 }, { week_start: '2026-12-07', done: 2, prescribed: 4 }], ratio: 7 / 9 },
+};
+
+test('progress is normalised per joint in the brief order, poor sessions not counted', () => {
+  const p = normaliseProgress(server);
+  assert.equal(p.joints.length, 7);
+  assert.equal(p.joints[0].key, 'shoulder_flexion');
+  const e = p.joints.find((j) => j.key === 'elbow_flexion');
+  assert.deepEqual(e.max, [85, 95, 100]);
+  assert.deepEqual(e.countedIndex, [0, 2]);
+  assert.deepEqual(e.normal, [-0, 150]);
+  assert.deepEqual(e.target, [0, 120]);
+  assert.equal(e.t[0], (NOW - 9 * DAY) / 1000);
+  assert.equal(p.adherence.week, 0.5); // 2 of 4 this week
+  assert.equal(p.adherence.ratio, 7 / 9);
+  assert.equal(p.joints.find((j) => j.key === 'wrist_flexion').t.length, 0);
+});
+
+test('patient summary: latest counted ROM and range, flags for silence and falling range', () => {
+  const s = summarise(normaliseProgress(server), NOW);
+  assert.deepEqual(s.joints.elbow_flexion, { rom: 98, min: 2, max: 100, target: [0, 120], reached: false });
+  assert.equal(s.adherenceWeek, 0.5);
+  assert.equal(s.lastSessionAt, new Date(NOW - 5 * DAY).toISOString());
+  assert.deepEqual(s.flags.map((f) => f.kind), ['no_session', 'range_dropping']);
+  assert.match(s.flags[0].text, /no session in 5 days/);
+  assert.ok(-15 <= RANGE_DROP_FLAG_DEG_PER_WEEK);
+  // a recent session and a rising trend: no flags
+  const fresh = structuredClone(server);
+  fresh.joints[0].points.push(pt(1, 0, 101));
+  fresh.joints[1].slope_deg_per_week = 2;
+  assert.deepEqual(summarise(normaliseProgress(fresh), NOW).flags, []);
+  // no session at all
+  assert.equal(summarise(normaliseProgress({ joints: [], adherence: { weeks: [], ratio: null } }), NOW).flags[0].kind, 'no_session');
+});
+
+test('live samples message: angles by name, orientations by segment, t in seconds', () => {
+  const q = [[1, 0, 0, 0], [0.5, 0.5, 0.5, 0.5], [0, 1, 0, 0], [0, 0, 1, 0]];
+  const m = parseLiveMessage(JSON.stringify({
+    type: 'samples', session_id: 'abc', seq: 4,
+    samples: [{ t_us: 1500000, angles_deg: [10, -5, 0, 90, 45, -20, 15], orientations: q }],
+  }));
+  assert.equal(m.type, 'samples');
+  assert.equal(m.sessionId, 'abc');
+  const s = m.samples[0];
+  assert.equal(s.t, 1.5);
+  assert.deepEqual(s.angles, { shoulder_flexion: 10, shoulder_abduction: -5, shoulder_rotation: 0, elbow_flexion: 90, forearm_pronation: 45, wrist_flexion: -20, wrist_deviation: 15 });
+  assert.deepEqual(s.segments.upper_arm, [0.5, 0.5, 0.5, 0.5]);
+  assert.deepEqual(s.segments.hand, [0, 0, 1, 0]);
+  assert.deepEqual(parseLiveMessage('{"type":"session_started","session_id":"x","side":"left","exercise":"elbow_flexion","sample_rate_hz":100}'),
+    { type: 'session_started', sessionId: 'x', side: 'left', exercise: 'elbow_flexion', startedAtMs: null });
+  assert.equal(parseLiveMessage('not json'), null);
+  assert.equal(parseLiveMessage('{"type":"other"}'), null);
+});
+
+test('stored samples become columns', () => {
+  const c = samplesToColumns([
+    { t_us: 0, angles_deg: [1, 2, 3, 4, 5, 6, 7], orientations: [[1, 0, 0, 0], [1, 0, 0, 0], [1, 0, 0, 0], [1, 0, 0, 0]] },
+    { t_us: 10000, angles_deg: [8, 9, 10, 11, 12, 13, 14], orientations: [[1, 0, 0, 0], [1, 0, 0, 0], [1, 0, 0, 0], [0, 1, 0, 0]] },
+  ]);
+  assert.deepEqual([...c.t], [0, 0.01]);
+  assert.deepEqual([...c.angles.elbow_flexion], [4, 11]);
+  assert.deepEqual(c.segments[1].hand, [0, 1, 0, 0]);
+});
