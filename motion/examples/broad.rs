@@ -41,6 +41,8 @@ const MADGWICK_BETA: f64 = 0.041;
 
 fn main() {
     let mpu = std::env::args().any(|a| a == "--mpu");
+    // `--ours-only`: skip the peers (faster, for development runs).
+    let peers = !std::env::args().any(|a| a == "--ours-only");
     let only: Option<String> = std::env::args().skip_while(|a| a != "--only").nth(1);
     let Some(dir) = broad_dir() else {
         eprintln!(
@@ -52,22 +54,29 @@ fn main() {
         .into_iter()
         .filter(|n| only.as_ref().is_none_or(|o| n.contains(o.as_str())))
         .collect();
-    let nine = FilterSettings::default();
+    let mut nine = FilterSettings::default();
+    // Development aid: `--set field=value` (SI units) overrides one default for a run.
+    let args: Vec<String> = std::env::args().collect();
+    for w in args.windows(2).filter(|w| w[0] == "--set") {
+        let (k, v) = w[1].split_once('=').expect("--set field=value");
+        let v: f64 = v.parse().expect("number");
+        set_field(&mut nine, k, v);
+    }
     let six = FilterSettings {
         use_magnetometer: false,
-        ..FilterSettings::default()
+        ..nine.clone()
     };
 
     let mut runs: Vec<(&str, RunFn)> = vec![(
         "BROAD at 285.7 Hz (gyro, accel and mag every sample)",
-        Box::new(|t: &Trial| vec![compare(t, &nine, &six, t.dt_s)]),
+        Box::new(|t: &Trial| vec![compare(t, &nine, &six, t.dt_s, peers)]),
     )];
     if mpu {
         runs.push((
             "MPU-9250-like: 142.9 Hz gyro/accel (2-sample mean), mag at 100 Hz (empty between)",
             Box::new(|t: &Trial| {
                 let d = downsample(t, 2, 100.0);
-                vec![compare(&d, &nine, &six, 0.01)]
+                vec![compare(&d, &nine, &six, 0.01, peers)]
             }),
         ));
     }
@@ -129,6 +138,29 @@ fn main() {
     );
 }
 
+fn set_field(s: &mut FilterSettings, k: &str, v: f64) {
+    match k {
+        "gyro_scale_error" => s.gyro_scale_error = v,
+        "gyro_noise" => s.gyro_noise_rad_s_sqrt_hz = v,
+        "bias_rw" => s.gyro_bias_random_walk_rad_s_sqrt_s = v,
+        "bias_clip" => s.gyro_bias_clip_rad_s = v,
+        "accel_noise" => s.accel_direction_noise_rad_sqrt_s = v,
+        "accel_tau" => s.accel_tau_s = v,
+        "accel_norm_noise" => s.accel_norm_noise_rad_sqrt_s_per_m_s2 = v,
+        "accel_gate" => s.accel_gate_chi2 = v,
+        "accel_max_norm" => s.accel_max_norm_error_m_s2 = v,
+        "mag_noise" => s.mag_heading_noise_rad_sqrt_s = v,
+        "mag_gate" => s.mag_gate_chi2 = v,
+        "mag_norm_tol" => s.mag_norm_tolerance = v,
+        "mag_dip_tol" => s.mag_dip_tolerance_rad = v,
+        "mag_max_rej" => s.mag_max_rejection_s = v,
+        "mag_rej_factor" => s.mag_rejection_factor = v,
+        "mag_new_ref" => s.mag_new_reference_s = v,
+        "rest_bias_noise" => s.rest_bias_noise_rad_s = v,
+        _ => panic!("unknown field {k}"),
+    }
+}
+
 type RunFn<'a> = Box<dyn Fn(&Trial) -> Vec<Row> + 'a>;
 
 struct Row {
@@ -139,12 +171,36 @@ struct Row {
     madg: telearm_motion::metrics::RmseDeg,
 }
 
-fn compare(t: &Trial, nine: &FilterSettings, six: &FilterSettings, mag_dt_s: f64) -> Row {
+fn compare(
+    t: &Trial,
+    nine: &FilterSettings,
+    six: &FilterSettings,
+    mag_dt_s: f64,
+    peers: bool,
+) -> Row {
+    let none = telearm_motion::metrics::RmseDeg {
+        total: f64::NAN,
+        heading: f64::NAN,
+        inclination: f64::NAN,
+        samples: 0,
+    };
     Row {
         ours: score(t, &run_ours(t, nine)),
         ours6: score(t, &run_ours(t, six)),
-        vqf: score(t, &run_vqf(t, true, mag_dt_s)),
-        vqf6: score(t, &run_vqf(t, false, mag_dt_s)),
-        madg: score(t, &run_madgwick(t, true, MADGWICK_BETA)),
+        vqf: if peers {
+            score(t, &run_vqf(t, true, mag_dt_s))
+        } else {
+            none
+        },
+        vqf6: if peers {
+            score(t, &run_vqf(t, false, mag_dt_s))
+        } else {
+            none
+        },
+        madg: if peers {
+            score(t, &run_madgwick(t, true, MADGWICK_BETA))
+        } else {
+            none
+        },
     }
 }

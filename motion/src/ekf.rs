@@ -40,7 +40,7 @@ pub struct ImuSample {
 
 /// Tuning of the filter. Every field has a physical unit; [`FilterSettings::default`]
 /// is the one set used for every recording (no per-trial tuning).
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FilterSettings {
     /// Use the magnetometer (9D). `false`: 6D, heading is free (starts at 0).
     pub use_magnetometer: bool,
@@ -60,21 +60,29 @@ pub struct FilterSettings {
     /// Largest bias the filter will believe (rad/s); estimates are clipped to it.
     /// Default 5 dps (MPU-9250 zero-rate output tolerance).
     pub gyro_bias_clip_rad_s: f64,
-    /// Accelerometer direction noise when the sensor is not accelerating, 1 sigma (rad).
-    pub accel_direction_noise_rad: f64,
+    /// Noise density of the measured up direction (rad*sqrt(s)): one reading taken
+    /// `dt` after the previous one has 1-sigma noise `value / sqrt(dt)`, so the filter
+    /// behaves the same at any sampling rate. It models the residual of the low-passed
+    /// gravity direction (what is left of linear acceleration, vibration), far above the
+    /// datasheet's white noise (300 ug/sqrt(Hz) = 3e-4 rad*sqrt(s)), which alone would make
+    /// the filter trust the accelerometer too much.
+    pub accel_direction_noise_rad_sqrt_s: f64,
     /// Time constant of the accelerometer correction during motion (s): the gravity
     /// direction is low-pass filtered over this time in a quasi-inertial frame, which
     /// averages out the arm's (zero-mean) linear accelerations. Default 3 s.
     pub accel_tau_s: f64,
-    /// Extra direction noise per m/s^2 of | |a| - g | (rad per m/s^2).
-    pub accel_norm_noise_rad_per_m_s2: f64,
+    /// Extra direction noise density per m/s^2 of | |a| - g | (rad*sqrt(s) per m/s^2):
+    /// a sensor that accelerates gives less trustworthy gravity.
+    pub accel_norm_noise_rad_sqrt_s_per_m_s2: f64,
     /// Innovation gate of the accelerometer update, Mahalanobis distance squared
     /// (chi-squared, 2 degrees of freedom). Default 16.
     pub accel_gate_chi2: f64,
     /// Accelerometer update skipped when | |a| - g | exceeds this (m/s^2). Default 3.
     pub accel_max_norm_error_m_s2: f64,
-    /// Heading noise of one magnetometer reading, 1 sigma (rad). Default 5 deg.
-    pub mag_heading_noise_rad: f64,
+    /// Noise density of the magnetometer heading (rad*sqrt(s)); one reading `dt` after
+    /// the previous has 1-sigma `value / sqrt(dt)`. Models residual soft/hard iron and
+    /// small field inhomogeneity, which dominate the AK8963's 0.15-0.6 uT LSB noise.
+    pub mag_heading_noise_rad_sqrt_s: f64,
     /// Innovation gate of the magnetometer heading update (chi-squared, 1 dof).
     pub mag_gate_chi2: f64,
     /// Relative field-norm tolerance against the learned reference. Default 0.1.
@@ -116,14 +124,14 @@ impl Default for FilterSettings {
             gyro_noise_rad_s_sqrt_hz: 0.01 * DEG,
             gyro_scale_error: 0.01,
             gyro_bias_sigma_init_rad_s: 1.0 * DEG,
-            gyro_bias_random_walk_rad_s_sqrt_s: 0.01 * DEG,
+            gyro_bias_random_walk_rad_s_sqrt_s: 1e-5,
             gyro_bias_clip_rad_s: 5.0 * DEG,
-            accel_direction_noise_rad: 0.5 * DEG,
+            accel_direction_noise_rad_sqrt_s: 5e-4,
             accel_tau_s: 3.0,
-            accel_norm_noise_rad_per_m_s2: 0.5,
+            accel_norm_noise_rad_sqrt_s_per_m_s2: 0.03,
             accel_gate_chi2: 16.0,
-            accel_max_norm_error_m_s2: 3.0,
-            mag_heading_noise_rad: 5.0 * DEG,
+            accel_max_norm_error_m_s2: 100.0,
+            mag_heading_noise_rad_sqrt_s: 0.04,
             mag_gate_chi2: 25.0,
             mag_norm_tolerance: 0.1,
             mag_dip_tolerance_rad: 10.0 * DEG,
@@ -181,6 +189,87 @@ impl LowPass3 {
     }
 }
 
+/// Second-order Butterworth low-pass, three channels, direct form II transposed.
+/// Bilinear transform with pre-warping; cut-off `fc = sqrt(2) / (2 pi tau)` so that `tau`
+/// is the time constant of the non-oscillating part of the step response (the
+/// parametrisation of VQF, Laidig & Seel 2023, eq. 12).
+#[derive(Debug, Clone, Copy)]
+struct Butterworth3 {
+    b: [f64; 3],
+    a: [f64; 2],
+    state: [[f64; 2]; 3],
+    coeff_dt_s: f64,
+    coeff_tau_s: f64,
+    last: Vector3<f64>,
+    initialised: bool,
+}
+
+impl Butterworth3 {
+    fn new() -> Self {
+        Butterworth3 {
+            b: [0.0; 3],
+            a: [0.0; 2],
+            state: [[0.0; 2]; 3],
+            coeff_dt_s: 0.0,
+            coeff_tau_s: 0.0,
+            last: Vector3::zeros(),
+            initialised: false,
+        }
+    }
+
+    fn set_coefficients(&mut self, dt: f64, tau: f64) {
+        let fc = std::f64::consts::SQRT_2 / (2.0 * std::f64::consts::PI * tau);
+        let c = (std::f64::consts::PI * fc * dt).tan();
+        let d = c * c + std::f64::consts::SQRT_2 * c + 1.0;
+        let b0 = c * c / d;
+        self.b = [b0, 2.0 * b0, b0];
+        self.a = [
+            2.0 * (c * c - 1.0) / d,
+            (1.0 - std::f64::consts::SQRT_2 * c + c * c) / d,
+        ];
+        self.coeff_dt_s = dt;
+        self.coeff_tau_s = tau;
+    }
+
+    /// Steady state at `x` (output = input = x).
+    fn reset(&mut self, x: &Vector3<f64>) {
+        for i in 0..3 {
+            self.state[i] = [x[i] * (1.0 - self.b[0]), x[i] * (self.b[2] - self.a[1])];
+        }
+        self.last = *x;
+        self.initialised = true;
+    }
+
+    fn update(&mut self, x: &Vector3<f64>, dt: f64, tau: f64) -> Vector3<f64> {
+        if tau <= 0.0 || dt <= 0.0 {
+            self.last = *x;
+            return *x;
+        }
+        // Recompute for a new (nominal) step; the state is re-seated at the last output
+        // so the output stays continuous.
+        if (dt - self.coeff_dt_s).abs() > 0.05 * self.coeff_dt_s || tau != self.coeff_tau_s {
+            self.set_coefficients(dt, tau);
+            if self.initialised {
+                let last = self.last;
+                self.reset(&last);
+            }
+        }
+        if !self.initialised {
+            self.reset(x);
+            return *x;
+        }
+        let mut y = Vector3::zeros();
+        for i in 0..3 {
+            let yi = self.b[0] * x[i] + self.state[i][0];
+            self.state[i][0] = self.b[1] * x[i] - self.a[0] * yi + self.state[i][1];
+            self.state[i][1] = self.b[2] * x[i] - self.a[1] * yi;
+            y[i] = yi;
+        }
+        self.last = y;
+        y
+    }
+}
+
 /// Skew-symmetric cross-product matrix, `skew(a) b = a x b`.
 fn skew(a: &Vector3<f64>) -> Matrix3<f64> {
     Matrix3::new(0.0, -a.z, a.y, a.z, 0.0, -a.x, -a.y, a.x, 0.0)
@@ -202,7 +291,9 @@ pub struct OrientationFilter {
     rest_time_s: f64,
     at_rest: bool,
     // accelerometer low-pass in the quasi-inertial frame
-    accel_world_lp: LowPass3,
+    q_inertial: UnitQuaternion<f64>,
+    accel_inertial_lp: Butterworth3,
+    dt_nominal_s: f64,
     // magnetic disturbance
     mag_state: MagState,
     mag_ref_norm: f64,
@@ -230,7 +321,9 @@ impl OrientationFilter {
             rest_accel_lp: LowPass3::new(),
             rest_time_s: 0.0,
             at_rest: false,
-            accel_world_lp: LowPass3::new(),
+            q_inertial: UnitQuaternion::identity(),
+            accel_inertial_lp: Butterworth3::new(),
+            dt_nominal_s: 0.0,
             mag_state: MagState::NoReference,
             mag_ref_norm: 0.0,
             mag_ref_dip_rad: 0.0,
@@ -366,7 +459,7 @@ impl OrientationFilter {
         };
         self.q = UnitQuaternion::from_rotation_matrix(&rot);
         self.heading_initialised = heading_from_mag.is_some();
-        let sa = self.settings.accel_direction_noise_rad * 4.0;
+        let sa = 2.0 * DEG;
         let sb = self.settings.gyro_bias_sigma_init_rad_s;
         self.p = Matrix6::from_diagonal(&Vector6::new(
             sa * sa,
@@ -411,6 +504,9 @@ impl OrientationFilter {
         let angle = omega * dt;
         let dq = UnitQuaternion::from_scaled_axis(angle);
         self.q *= dq;
+        self.q_inertial *= dq;
+        self.q_inertial.renormalize_fast();
+        self.q.renormalize_fast();
         let alpha = dt / (1.0 + dt);
         self.rate_lp += alpha * (omega.norm() - self.rate_lp);
 
@@ -466,19 +562,27 @@ impl OrientationFilter {
     }
 
     /// Scalar measurement update with row Jacobian `h`, innovation `nu`, variance `r`;
-    /// Joseph form (eq. 7). Returns false when gated out.
-    fn update_scalar(&mut self, h: &RowVector6<f64>, nu: f64, r: f64, gate_chi2: f64) -> bool {
+    /// Joseph form (eq. 7). An innovation beyond the gate (normalised squared innovation
+    /// `nu^2 / s > gate_chi2`) is not thrown away but down-weighted: `r` is inflated so
+    /// that it sits exactly on the gate (a Huber-type bounded-influence update, eq. 12).
+    /// This bounds the damage of an outlier without ever locking the filter out.
+    fn update_scalar(&mut self, h: &RowVector6<f64>, nu: f64, r: f64, gate_chi2: f64) {
         let ph = self.p * h.transpose();
-        let s = (h * ph)[0] + r;
-        if s.is_nan() || s <= 0.0 || nu * nu / s > gate_chi2 {
-            return false;
+        let hph = (h * ph)[0];
+        let mut s = hph + r;
+        if s.is_nan() || s <= 0.0 || !nu.is_finite() {
+            return;
+        }
+        let mut r = r;
+        if nu * nu / s > gate_chi2 {
+            s = nu * nu / gate_chi2;
+            r = s - hph;
         }
         let k = ph / s;
         let ikh = Matrix6::identity() - k * h;
         self.p = ikh * self.p * ikh.transpose() + k * k.transpose() * r;
         let dx = k * nu;
         self.inject(&dx);
-        true
     }
 
     /// Bias measurement at rest, eq. (11): the low-passed gyroscope reads the bias.
@@ -496,25 +600,37 @@ impl OrientationFilter {
     /// Accelerometer update, eqs. (5)-(6): measured up direction y = a/|a| against the
     /// predicted h = R^T e_z; H = [[h]x, 0].
     fn update_accel(&mut self, accel: &Vector3<f64>, dt: f64) {
-        let st = self.settings.clone();
+        let st = self.settings;
         let norm_err = (accel.norm() - GRAVITY_M_S2).abs();
         if norm_err > st.accel_max_norm_error_m_s2 && !self.at_rest {
             return;
         }
-        // Low-pass the specific force in the world frame (quasi-inertial over the
-        // filter's time constant): zero-mean linear accelerations of the arm average out,
-        // gravity does not. The filtered world vector is rotated back with the current
-        // estimate to give the measured up direction.
-        let a_world = self.q * accel;
-        let tau = if self.at_rest { 0.0 } else { st.accel_tau_s };
-        let lp = self.accel_world_lp.update(&a_world, dt, tau);
-        let y_world = lp.normalize();
-        let y = self.q.inverse() * y_world;
+        // Low-pass the specific force in a quasi-inertial frame I (the bias-corrected
+        // gyroscope integrated without any correction, VQF's I_i frame, Laidig & Seel 2023
+        // sec. IV-A): over the filter's time constant the arm's linear accelerations are
+        // zero-mean (its position is bounded) and average out, while gravity, fixed in I
+        // up to the slow gyro drift, passes with no lag. The filtered vector rotated back
+        // to the sensor frame is the measured up direction (eq. 5).
+        if self.dt_nominal_s <= 0.0 {
+            self.dt_nominal_s = dt;
+        } else {
+            self.dt_nominal_s += 0.01 * (dt - self.dt_nominal_s);
+        }
+        let a_inertial = self.q_inertial * accel;
+        let lp = if self.at_rest {
+            self.accel_inertial_lp.reset(&a_inertial);
+            a_inertial
+        } else {
+            self.accel_inertial_lp
+                .update(&a_inertial, self.dt_nominal_s, st.accel_tau_s)
+        };
+        let y = (self.q_inertial.inverse() * lp).normalize();
         let h = self.q.inverse() * Vector3::z();
         let nu = y - h;
         let hm = skew(&h);
-        let sigma2 = st.accel_direction_noise_rad.powi(2)
-            + (st.accel_norm_noise_rad_per_m_s2 * norm_err).powi(2);
+        let sigma2 = (st.accel_direction_noise_rad_sqrt_s.powi(2)
+            + (st.accel_norm_noise_rad_sqrt_s_per_m_s2 * norm_err).powi(2))
+            / dt;
         // Two independent directions orthogonal to h carry the information; update along
         // them as two scalar measurements (the component along h is second order).
         let (u1, u2) = orthonormal_pair(&h);
@@ -530,7 +646,7 @@ impl OrientationFilter {
     /// should have no east component; innovation = atan2(m_e, m_n), H = [h^T, 0]
     /// (heading error about world z, expressed in the sensor frame).
     fn update_mag(&mut self, mag: &Vector3<f64>, t_s: f64) {
-        let st = self.settings.clone();
+        let st = self.settings;
         let dt = match self.last_mag_t_s {
             Some(t0) => (t_s - t0).clamp(0.0, st.max_dt_s.max(1.0)),
             None => 0.0,
@@ -604,7 +720,12 @@ impl OrientationFilter {
             return;
         }
         let hrow = RowVector6::new(up.x, up.y, up.z, 0.0, 0.0, 0.0);
-        let r = (st.mag_heading_noise_rad * noise_factor).powi(2);
+        let dt_reading = if dt > 0.0 {
+            dt
+        } else {
+            self.dt_nominal_s.max(1e-3)
+        };
+        let r = (st.mag_heading_noise_rad_sqrt_s * noise_factor).powi(2) / dt_reading;
         self.update_scalar(&hrow, nu, r, st.mag_gate_chi2);
     }
 }
