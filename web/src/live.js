@@ -39,6 +39,7 @@ export function mountLive(root, opts) {
     readouts[j.key] = v;
     return h('tr', h('th', { scope: 'row' }, j.label), v);
   });
+  const readoutTables = [];
   const faceBtn = h('button', { type: 'button', onclick: () => arm.faceCamera() }, 'Face the patient');
 
   let chartBox = null;
@@ -51,7 +52,7 @@ export function mountLive(root, opts) {
         h('section.live-side', { 'aria-label': 'Readouts' },
           h('div.counter', h('span', 'Repetitions '), repsEl),
           h('p', 'Target: ', targetEl),
-          h('table.readouts', h('caption', 'Joint angles now'), h('tbody', rows)))),
+          readoutTables[readoutTables.push(h('table.readouts', h('caption', 'Joint angles now'), h('tbody', rows))) - 1])),
       chartBox,
     );
   } else {
@@ -66,10 +67,11 @@ export function mountLive(root, opts) {
           h('div.counter.big', h('span', 'Repetitions'), repsEl),
           h('p.big-target', 'Aim: ', targetEl),
           gauge, plain,
-          h('details', h('summary', 'All joint angles'), h('table.readouts', h('tbody', rows))))),
+          h('details', h('summary', 'All joint angles'), readoutTables[readoutTables.push(h('table.readouts', h('tbody', rows))) - 1]))),
     );
   }
 
+  const readoutTable = readoutTables[0];
   const arm = new ArmView(stage, { side: opts.side });
   const chart = chartBox ? new StripChart(chartBox, JOINTS, { seconds: 10, rateHz: 100 }) : null;
   const chartVals = new Float64Array(JOINTS.length);
@@ -197,6 +199,7 @@ export function mountLive(root, opts) {
     }
     if (m && now - lastReadout >= READOUT_INTERVAL_MS) {
       lastReadout = now;
+      readoutTable.dataset.t = String(m.t); // stream time of the values shown (tests read it)
       for (const j of JOINTS) {
         const x = m.angles[j.key];
         const el = readouts[j.key];

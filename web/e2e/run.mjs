@@ -1,0 +1,443 @@
+// End-to-end test of the web app in headless Chromium against the real telearm-server
+// binary: a fresh database, two physician accounts made with the server's admin CLI, a
+// patient, a pairing and an agent-like client that uploads sessions with known angles
+// over the real ingest protocol. Screenshots go to web/test-artifacts/ (not committed);
+// the measured figures to web/test-artifacts/metrics.json.
+//
+// Usage: node e2e/run.mjs   (env TELEARM_SERVER_BIN, CHROMIUM, E2E_ARTIFACTS override)
+import { spawn, spawnSync } from 'node:child_process';
+import crypto from 'node:crypto';
+import fs from 'node:fs';
+import os from 'node:os';
+import path from 'node:path';
+import { fileURLToPath } from 'node:url';
+import { Http, FakeAgent, wireSample, launchBrowser, makeRunner } from './lib.mjs';
+import { formatDeg, parseDeg, JOINT_KEYS } from '../src/joints.js';
+
+const WEB = path.resolve(path.dirname(fileURLToPath(import.meta.url)), '..');
+const REPO = path.resolve(WEB, '..');
+const ART = process.env.E2E_ARTIFACTS || path.join(WEB, 'test-artifacts');
+const BIN = process.env.TELEARM_SERVER_BIN || path.join(process.env.CARGO_TARGET_DIR || path.join(REPO, 'target'), 'debug', 'telearm-server');
+const DIST = path.join(WEB, 'dist');
+const PASSWORD = 'e2e-Password-1';
+const DAY = 86400000;
+const metrics = {};
+const problems = []; // console errors and page errors, across all pages
+
+fs.mkdirSync(ART, { recursive: true });
+const { test, results } = makeRunner();
+const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
+
+function assert(cond, msg) {
+  if (!cond) throw new Error(msg);
+}
+
+// ---- server --------------------------------------------------------------------------
+
+function createUser(db, username, displayName) {
+  const r = spawnSync(BIN, ['--database', db, 'create-user', '--username', username, '--display-name', displayName], { input: `${PASSWORD}\n`, encoding: 'utf8' });
+  if (r.status !== 0) throw new Error(`create-user ${username} failed: ${r.stderr}`);
+}
+
+async function startServer(db) {
+  const proc = spawn(BIN, ['--database', db, '--listen', '127.0.0.1:0', '--web-dir', DIST, '--log', 'warn'], { stdio: ['ignore', 'pipe', 'pipe'] });
+  let stderr = '';
+  proc.stderr.on('data', (d) => { stderr += d; });
+  const addr = await new Promise((resolve, reject) => {
+    let out = '';
+    const timer = setTimeout(() => reject(new Error(`server did not start in 30 s: ${stderr}`)), 30000);
+    proc.stdout.on('data', (d) => {
+      out += d;
+      const m = out.match(/listening on (http:\/\/[\d.:]+)/);
+      if (m) {
+        clearTimeout(timer);
+        resolve(m[1]);
+      }
+    });
+    proc.on('exit', (code) => reject(new Error(`server exited with ${code}: ${stderr}`)));
+  });
+  return { proc, base: addr, stderr: () => stderr };
+}
+
+// ---- demo data through the real API ------------------------------------------------------
+
+/** Elbow flexion cycles of amplitude `amp` (0..amp, period 4 s) with a little shoulder flexion. */
+function exerciseAngles(tS, amp) {
+  const e = (amp / 2) * (1 - Math.cos((2 * Math.PI * tS) / 4));
+  return { shoulder_flexion: 10 + 0.1 * e, shoulder_abduction: 5, shoulder_rotation: 0, elbow_flexion: e, forearm_pronation: 20, wrist_flexion: 0, wrist_deviation: 0 };
+}
+
+async function uploadSession(agent, startedAtMs, seconds, anglesAt) {
+  const sid = crypto.randomUUID();
+  await agent.startSession({ session_id: sid, side: 'right', exercise: 'elbow_flexion', started_at_unix_ms: startedAtMs });
+  const n = Math.round(seconds * 100);
+  for (let k = 0; k < n; k += 1000) {
+    const samples = [];
+    for (let i = k; i < Math.min(n, k + 1000); i++) samples.push(wireSample(i * 10000, anglesAt(i / 100)));
+    await agent.batch(samples);
+  }
+  await agent.end(startedAtMs + seconds * 1000);
+  return sid;
+}
+
+// ---- browser helpers -------------------------------------------------------------------
+
+function watch(page, name) {
+  page.on('console', (m) => {
+    if (m.type() === 'error') problems.push(`${name}: console error: ${m.text()}`);
+  });
+  page.on('pageerror', (e) => problems.push(`${name}: page error: ${e.message}`));
+  page.on('requestfailed', (r) => {
+    if (!r.url().includes('/live')) problems.push(`${name}: request failed: ${r.url()} ${r.failure()?.errorText}`);
+  });
+}
+
+async function ready(page) {
+  await page.waitForFunction(() => document.body.dataset.ready === 'yes', null, { timeout: 20000 });
+}
+
+async function shot(page, name) {
+  await page.screenshot({ path: path.join(ART, `${name}.png`), fullPage: true });
+}
+
+async function login(page, base, username) {
+  await page.goto(`${base}/#/login`);
+  await page.waitForSelector('#username');
+  // keyboard only: the login form must work without a mouse
+  await page.focus('#username');
+  await page.keyboard.type(username);
+  await page.keyboard.press('Tab');
+  await page.keyboard.type(PASSWORD);
+  await page.keyboard.press('Enter');
+  await page.waitForFunction(() => location.hash.startsWith('#/patients') && document.body.dataset.ready === 'yes', null, { timeout: 20000 });
+}
+
+async function readouts(page) {
+  return page.$$eval('td[data-joint]', (tds) => Object.fromEntries(tds.map((td) => [td.dataset.joint, Number(td.dataset.deg)])));
+}
+
+async function canvasShot(page) {
+  return page.locator('.arm-stage canvas').first().screenshot();
+}
+
+function differingPixels(a, b) {
+  // PNG bytes differ if and only if the pixels differ (same encoder, same size); count
+  // differing bytes as a cheap proxy for how much changed.
+  if (a.length !== b.length) return Math.max(a.length, b.length);
+  let n = 0;
+  for (let i = 0; i < a.length; i++) if (a[i] !== b[i]) n++;
+  return n;
+}
+
+// ---- the run -----------------------------------------------------------------------------
+
+async function main() {
+  assert(fs.existsSync(BIN), `server binary ${BIN} missing: cargo build -p telearm-server`);
+  assert(fs.existsSync(path.join(DIST, 'index.html')), 'web/dist missing: npm run build');
+  const tmp = fs.mkdtempSync(path.join(os.tmpdir(), 'telearm-e2e-'));
+  const db = path.join(tmp, 'telearm.db');
+  createUser(db, 'dr_alvarez', 'Dr. Alvarez');
+  createUser(db, 'dr_berg', 'Dr. Berg');
+  const server = await startServer(db);
+  const { base } = server;
+  const wsBase = base.replace('http', 'ws');
+  let browser;
+  let agent;
+  try {
+    // demo data: a patient of dr_alvarez with a prescription and three past sessions
+    const a = new Http(base);
+    const me = await a.req('POST', '/api/v1/auth/login', { username: 'dr_alvarez', password: PASSWORD });
+    a.csrf = me.csrf_token;
+    const patient = await a.req('POST', '/api/v1/patients', { display_name: 'Demo Patient', birth_year: 1956 });
+    await a.req('POST', `/api/v1/patients/${patient.id}/prescriptions`, {
+      exercises: ['elbow_flexion'], target_repetitions: 10, sessions_per_week: 4,
+      targets: [{ joint: 'elbow_flexion', min_deg: 0, max_deg: 120 }],
+    });
+    const { code } = await a.req('POST', `/api/v1/patients/${patient.id}/pairing-codes`);
+    const paired = await new Http(base).req('POST', '/api/v1/pair', { code, device_name: 'e2e agent' });
+    agent = new FakeAgent(`${wsBase}/api/v1/ingest`, paired.device_token);
+    const welcome = await agent.connect();
+    assert(welcome.type === 'welcome', `ingest hello refused: ${JSON.stringify(welcome)}`);
+    const now = Date.now();
+    for (const [daysAgo, amp] of [[15, 70], [8, 85], [2, 100]]) {
+      await uploadSession(agent, now - daysAgo * DAY, 20, (t) => exerciseAngles(t, amp));
+    }
+    const progress = await a.req('GET', `/api/v1/patients/${patient.id}/progress`);
+    const elbow = progress.joints.find((j) => j.joint === 'elbow_flexion');
+    assert(elbow.points.length === 3, `server has ${elbow.points.length} elbow sessions, expected 3`);
+
+    ({ browser } = await launchBrowser());
+    const ctxA = await browser.newContext({ viewport: { width: 1280, height: 900 } });
+    const page = await ctxA.newPage();
+    watch(page, 'physician A');
+
+    await test('login page renders and logs in with the keyboard', async () => {
+      await page.goto(`${base}/`);
+      await page.waitForSelector('#username');
+      await shot(page, '01-login');
+      const t0 = Date.now();
+      await login(page, base, 'dr_alvarez');
+      metrics.login_to_patient_list_ms = Date.now() - t0;
+      await page.waitForSelector(`tr[data-patient="${patient.id}"]`);
+      await shot(page, '02-patients');
+    });
+
+    await test('patient list shows the latest ROM vs target and adherence from the server', async () => {
+      const li = page.locator(`tr[data-patient="${patient.id}"] li[data-joint="elbow_flexion"]`);
+      const txt = await li.textContent();
+      assert(txt.includes(formatDeg(elbow.latest_range_deg)), `list shows "${txt}", server latest ROM ${elbow.latest_range_deg}`);
+      assert(txt.includes('target 0° to 120°'), `target missing in "${txt}"`);
+    });
+
+    await test('patient page: progress charts with the server numbers', async () => {
+      const t0 = Date.now();
+      await page.click(`tr[data-patient="${patient.id}"] a`);
+      await ready(page);
+      await page.waitForSelector('figure.chart[data-joint="elbow_flexion"] canvas');
+      metrics.patient_page_load_ms = Date.now() - t0;
+      const latest = await page.textContent('figure.chart[data-joint="elbow_flexion"] .latest');
+      assert(parseDeg(latest) === Math.round(elbow.latest_range_deg), `chart caption ${latest}, server ${elbow.latest_range_deg}`);
+      const cap = await page.textContent('figure.chart[data-joint="elbow_flexion"] figcaption');
+      assert(cap.includes(`first ${formatDeg(elbow.first_range_deg)}`) && cap.includes(`best ${formatDeg(elbow.best_range_deg)}`), `caption "${cap}"`);
+      const sessions = await page.$$('tr[data-session]');
+      assert(sessions.length === 3, `${sessions.length} session rows`);
+      await shot(page, '03-patient');
+    });
+
+    await test('device pairing shows a one-time code', async () => {
+      await page.click('text=Pair a device');
+      await page.waitForSelector('.code[data-code]');
+      const c = await page.getAttribute('.code', 'data-code');
+      assert(/^[0-9A-Z]{4}-[0-9A-Z]{4}$/.test(c), `code ${c}`);
+    });
+
+    await test('prescription editor saves a new prescription the server returns', async () => {
+      await page.fill('#rx-max-elbow_flexion', '125');
+      await page.click('text=Save prescription');
+      await page.waitForSelector('form.rx p.ok');
+      const list = await a.req('GET', `/api/v1/patients/${patient.id}/prescriptions`);
+      const last = list.at(-1);
+      assert(last.targets.find((t) => t.joint === 'elbow_flexion').max_deg === 125, JSON.stringify(last));
+    });
+
+    let sessionId;
+    await test('session page: ROM table from the server, curves, 3D replay scrubber', async () => {
+      const first = page.locator('tr[data-session] a').first();
+      sessionId = (await first.getAttribute('href')).split('/').pop();
+      await first.click();
+      await ready(page);
+      const rom = await a.req('GET', `/api/v1/sessions/${sessionId}/rom`);
+      const ej = rom.rom.joints.find((j) => j.joint === 'elbow_flexion');
+      const cell = await page.getAttribute('tr[data-joint="elbow_flexion"] b[data-deg]', 'data-deg');
+      assert(Math.abs(Number(cell) - ej.range_deg) < 1e-6, `table ${cell}, server ${ej.range_deg}`);
+      await page.waitForSelector('.session-chart canvas');
+      const before = await canvasShot(page);
+      await page.focus('#scrub');
+      for (let i = 0; i < 20; i++) await page.keyboard.press('PageUp');
+      await page.$eval('#scrub', (el) => { el.value = String(Math.floor(Number(el.max) / 2) + 200); el.dispatchEvent(new Event('input')); });
+      await sleep(200);
+      const after = await canvasShot(page);
+      assert(differingPixels(before, after) > 100, 'replay canvas did not change when scrubbing');
+      await shot(page, '04-session');
+    });
+
+    let live;
+    await test('live view: offline state before any data', async () => {
+      await page.goto(`${base}/#/patients/${patient.id}/live`);
+      await ready(page);
+      await page.waitForFunction(() => document.querySelector('.live-state')?.dataset.state === 'offline', null, { timeout: 10000 });
+      await shot(page, '05-live-offline');
+    });
+
+    await test('live view: the 3D arm moves and the readouts follow the simulator', async () => {
+      const sid = crypto.randomUUID();
+      const startedAt = Date.now();
+      await agent.startSession({ session_id: sid, side: 'right', exercise: 'elbow_flexion', started_at_unix_ms: startedAt });
+      // stream at 100 Hz in 100 ms batches, like the agent, with the wall clock as t
+      const sent = [];
+      let stop = false;
+      live = { sid, startedAt, sent, pose: { shoulder_flexion: 10, shoulder_abduction: 5, shoulder_rotation: 0, elbow_flexion: 20, forearm_pronation: 0, wrist_flexion: 0, wrist_deviation: 0 } };
+      let k = 0;
+      const pump = (async () => {
+        while (!stop) {
+          const samples = [];
+          const target = Date.now() - startedAt;
+          while (k * 10 <= target) {
+            const ang = typeof live.pose === 'function' ? live.pose(k / 100) : live.pose;
+            samples.push(wireSample(k * 10000, ang));
+            sent.push([k * 10, ang]);
+            k++;
+          }
+          if (samples.length) await agent.batch(samples, false);
+          await sleep(100 - ((Date.now() - startedAt) % 100));
+        }
+      })();
+      live.stopStream = async () => { stop = true; await pump; };
+      const settle = async () => {
+        await sleep(1500);
+        return readouts(page);
+      };
+      await page.waitForFunction(() => document.querySelector('.live-state')?.dataset.state === 'live', null, { timeout: 10000 });
+      const rA = await settle();
+      const imgA = await canvasShot(page);
+      let pose = live.pose;
+      for (const key of JOINT_KEYS) assert(Math.abs(rA[key] - pose[key]) < 2, `pose A ${key}: readout ${rA[key]}, sent ${pose[key]}`);
+      pose = live.pose = { shoulder_flexion: 70, shoulder_abduction: 30, shoulder_rotation: 20, elbow_flexion: 95, forearm_pronation: 60, wrist_flexion: 25, wrist_deviation: 10 };
+      const rB = await settle();
+      const imgB = await canvasShot(page);
+      for (const key of JOINT_KEYS) assert(Math.abs(rB[key] - pose[key]) < 2, `pose B ${key}: readout ${rB[key]}, sent ${pose[key]}`);
+      const changed = differingPixels(imgA, imgB);
+      metrics.live_canvas_bytes_changed = changed;
+      assert(changed > 500, `the 3D canvas hardly changed between the poses (${changed} bytes)`);
+      await shot(page, '06-live');
+    });
+
+    await test('live view: moving arm, frame rate, latency, repetitions, no memory growth', async () => {
+      assert(live, 'live stream not running');
+      // elbow cycles 0..100 deg, period 4 s, from now on
+      const t0 = live.sent.length / 100;
+      const cdp = await page.context().newCDPSession(page);
+      await page.evaluate(() => {
+        const s = window.__telearm.live.stats;
+        s.latency.n = 0;
+        s.frames = 0;
+        window.__e2eStart = performance.now();
+      });
+      live.pose = (t) => exerciseAngles(t - t0, 100);
+      const checks = [];
+      const stale = [];
+      const heap = [];
+      for (let i = 0; i < 12; i++) {
+        await sleep(1000);
+        if (i === 2 || i === 11) {
+          await cdp.send('HeapProfiler.collectGarbage');
+          heap.push((await cdp.send('Runtime.getHeapUsage')).usedSize);
+        }
+        // the readouts show one sample: all seven must equal what the agent sent for that
+        // sample's time (f32 on the wire), and that sample must be recent
+        const { r, tS } = await page.evaluate(() => ({
+          tS: Number(document.querySelector('table.readouts').dataset.t),
+          r: Object.fromEntries([...document.querySelectorAll('td[data-joint]')].map((td) => [td.dataset.joint, Number(td.dataset.deg)])),
+        }));
+        const nowMs = Date.now() - live.startedAt;
+        const sentAt = live.sent[Math.round(tS * 100)];
+        assert(sentAt && Math.abs(sentAt[0] - tS * 1000) < 1, `no sent sample at t = ${tS}`);
+        const err = Math.max(...JOINT_KEYS.map((key) => Math.abs(sentAt[1][key] - r[key])));
+        checks.push(err);
+        stale.push(nowMs - tS * 1000);
+      }
+      const stats = await page.evaluate(() => {
+        const s = window.__telearm.live.stats;
+        const secs = (performance.now() - window.__e2eStart) / 1000;
+        return { fps: s.frames / secs, p50: s.latency.percentile(50), p99: s.latency.percentile(99), n: s.latency.n, frameP99: s.frameMs.percentile(99), delay: s.playout.lagMs };
+      });
+      const reps = Number(await page.textContent('output.reps'));
+      Object.assign(metrics, {
+        live_fps: Number(stats.fps.toFixed(1)), live_latency_p50_ms: Math.round(stats.p50), live_latency_p99_ms: Math.round(stats.p99),
+        live_latency_samples: stats.n, live_frame_interval_p99_ms: Math.round(stats.frameP99), live_playout_delay_ms: Math.round(stats.delay),
+        live_heap_growth_bytes_9s: heap[1] - heap[0], live_repetitions_shown: reps,
+      });
+      metrics.live_readout_max_error_deg = Number(Math.max(...checks).toFixed(3));
+      metrics.live_readout_staleness_max_ms = Math.round(Math.max(...stale));
+      assert(Math.max(...checks) < 0.05, `readouts off the sent angles by up to ${Math.max(...checks).toFixed(2)} deg (shown to 0.01)`);
+      assert(Math.max(...stale) < 1500, `readouts up to ${Math.max(...stale)} ms behind the stream`);
+      assert(stats.n > 100, `only ${stats.n} latency samples`);
+      assert(reps >= 2, `repetition counter shows ${reps} after 12 s of 4 s cycles`);
+      assert(heap[1] - heap[0] < 3e6, `JS heap grew by ${heap[1] - heap[0]} bytes in 9 s of streaming`);
+    });
+
+    await test('live view: patient offline after the stream stops', async () => {
+      await live.stopStream();
+      await agent.end(Date.now());
+      await page.waitForFunction(() => ['ended', 'offline'].includes(document.querySelector('.live-state')?.dataset.state), null, { timeout: 10000 });
+      await shot(page, '07-live-ended');
+    });
+
+    await test('patient tablet view renders large and high contrast', async () => {
+      await page.goto(`${base}/#/patients/${patient.id}/tablet`);
+      await ready(page);
+      await page.setViewportSize({ width: 1024, height: 768 });
+      await page.waitForSelector('.self-progress p.big');
+      const words = await page.textContent('.self-progress');
+      assert(words.includes(`${Math.round(elbow.latest_range_deg)} degrees`), `plain words: ${words}`);
+      const size = await page.$eval('.self-progress p.big', (el) => parseFloat(getComputedStyle(el).fontSize));
+      assert(size >= 24, `patient text is ${size}px`);
+      await shot(page, '08-patient-view');
+      await page.setViewportSize({ width: 1280, height: 900 });
+    });
+
+    await test('progress report prints to PDF with the ROM numbers', async () => {
+      await page.goto(`${base}/#/patients/${patient.id}/report`);
+      await ready(page);
+      await page.waitForSelector('.report-charts canvas');
+      await shot(page, '09-report');
+      const pdf = path.join(ART, 'report.pdf');
+      await page.emulateMedia({ media: 'print' });
+      await page.pdf({ path: pdf, format: 'A4', printBackground: true });
+      await page.emulateMedia({ media: 'screen' });
+      const txt = spawnSync('pdftotext', ['-layout', pdf, '-'], { encoding: 'utf8' });
+      assert(txt.status === 0, `pdftotext failed: ${txt.stderr} (apt-get install -y poppler-utils)`);
+      const text = txt.stdout;
+      fs.writeFileSync(path.join(ART, 'report.txt'), text);
+      const line = text.split('\n').find((l) => l.includes('Elbow flexion') && l.includes('°'));
+      assert(line, 'no elbow row in the PDF');
+      for (const v of [elbow.first_range_deg, elbow.latest_range_deg, elbow.best_range_deg]) {
+        assert(line.includes(formatDeg(v)), `PDF row "${line.trim()}" lacks ${formatDeg(v)}`);
+      }
+      assert(text.includes('Demo Patient'), 'patient name missing from the PDF');
+    });
+
+    await test('exports: CSV and FHIR links download from the server', async () => {
+      await page.goto(`${base}/#/patients/${patient.id}`);
+      await ready(page);
+      for (const label of ['Export CSV', 'Export FHIR']) {
+        const href = await page.getAttribute(`a.button:has-text("${label}")`, 'href');
+        const res = await page.request.get(base + href);
+        assert(res.ok(), `${label}: HTTP ${res.status()}`);
+        const body = await res.text();
+        assert(body.length > 20, `${label}: empty`);
+      }
+    });
+
+    await test('a second physician cannot open the first one\'s patient', async () => {
+      const ctxB = await browser.newContext({ viewport: { width: 1280, height: 900 } });
+      const pb = await ctxB.newPage();
+      watch(pb, 'physician B');
+      await login(pb, base, 'dr_berg');
+      assert((await pb.$(`tr[data-patient="${patient.id}"]`)) === null, 'B sees A\'s patient in the list');
+      await pb.goto(`${base}/#/patients/${patient.id}`);
+      await pb.waitForFunction(() => document.body.dataset.ready === 'yes', null, { timeout: 20000 });
+      const h1 = await pb.textContent('main h1');
+      assert(h1 === 'Not found', `B's page shows "${h1}"`);
+      const body = await pb.textContent('main');
+      assert(!body.includes('Demo Patient'), 'patient name leaked to B');
+      await shot(pb, '10-other-physician');
+      await ctxB.close();
+    });
+
+    await test('no console errors, page errors or failed requests', async () => {
+      // the 401 of /auth/me before login is expected and not a console error in the app
+      const real = problems.filter((p) => !/401 \(Unauthorized\)/.test(p));
+      assert(real.length === 0, real.join('\n'));
+    });
+  } finally {
+    if (agent) agent.close();
+    if (browser) await browser.close();
+    server.proc.kill('SIGTERM');
+    await new Promise((r) => server.proc.once('exit', r));
+    fs.rmSync(tmp, { recursive: true, force: true });
+  }
+}
+
+try {
+  await main();
+} catch (e) {
+  results.push({ name: 'setup', ok: false, error: e });
+  console.log(`not ok - setup\n  ${e.stack}`);
+}
+fs.writeFileSync(path.join(ART, 'metrics.json'), JSON.stringify(metrics, null, 2));
+console.log('\nmetrics:', JSON.stringify(metrics));
+const passed = results.filter((r) => r.ok).length;
+const failed = results.length - passed;
+console.log(`e2e: ${passed} passed, ${failed} failed`);
+process.exit(failed ? 1 : 0);

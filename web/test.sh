@@ -1,0 +1,57 @@
+#!/usr/bin/env bash
+# The web app's tests: npm ci, production build, unit tests (node --test) and the
+# end-to-end tests in headless Chromium against the real telearm-server binary.
+# Prints one closing line "web: N passed, M failed". Called from scripts/test.sh.
+# Env: TELEARM_SERVER_BIN (skip the cargo build), CARGO_TARGET_DIR, CHROMIUM.
+set -uo pipefail
+cd "$(dirname "$0")"
+
+# Debian packages the e2e test drives: chromium (the browser, never a downloaded build)
+# and poppler-utils (pdftotext reads the printed report back).
+need=()
+command -v "${CHROMIUM:-/usr/bin/chromium}" >/dev/null 2>&1 || need+=(chromium)
+command -v pdftotext >/dev/null 2>&1 || need+=(poppler-utils)
+if [ ${#need[@]} -gt 0 ]; then
+  if [ "$(id -u)" = 0 ]; then
+    echo "== apt-get install ${need[*]}"
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need[@]}" >/dev/null
+  else
+    echo "missing Debian packages: ${need[*]} (run as root or install them)" >&2
+    exit 1
+  fi
+fi
+
+echo "== npm ci"
+npm ci --no-audit --no-fund --loglevel=error || { echo "web: 0 passed, 1 failed"; exit 1; }
+echo "== npm run build"
+npm run build --silent || { echo "web: 0 passed, 1 failed"; exit 1; }
+
+echo "== unit tests (node --test)"
+unit_out=$(node --test test/ 2>&1)
+unit_rc=$?
+echo "$unit_out" | grep -E '^(not ok|# (pass|fail))' || true
+[ $unit_rc -ne 0 ] && echo "$unit_out" | grep -A20 '^not ok' | head -60
+unit_pass=$(echo "$unit_out" | sed -n 's/^# pass \([0-9]*\)/\1/p' | tail -1)
+unit_fail=$(echo "$unit_out" | sed -n 's/^# fail \([0-9]*\)/\1/p' | tail -1)
+unit_pass=${unit_pass:-0}
+unit_fail=${unit_fail:-1}
+
+echo "== server binary"
+if [ -z "${TELEARM_SERVER_BIN:-}" ]; then
+  (cd .. && cargo build -q -p telearm-server) || { echo "web: $unit_pass passed, $((unit_fail + 1)) failed"; exit 1; }
+  export TELEARM_SERVER_BIN="${CARGO_TARGET_DIR:-$(cd .. && pwd)/target}/debug/telearm-server"
+fi
+
+echo "== end-to-end tests (headless Chromium, real server)"
+e2e_out=$(node e2e/run.mjs 2>&1)
+echo "$e2e_out"
+e2e_pass=$(echo "$e2e_out" | sed -n 's/^e2e: \([0-9]*\) passed, \([0-9]*\) failed$/\1/p' | tail -1)
+e2e_fail=$(echo "$e2e_out" | sed -n 's/^e2e: \([0-9]*\) passed, \([0-9]*\) failed$/\2/p' | tail -1)
+e2e_pass=${e2e_pass:-0}
+e2e_fail=${e2e_fail:-1}
+
+passed=$((unit_pass + e2e_pass))
+failed=$((unit_fail + e2e_fail))
+echo "screenshots, report.pdf and metrics.json: web/test-artifacts/"
+echo "web: $passed passed, $failed failed"
+[ "$failed" -eq 0 ]
