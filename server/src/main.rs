@@ -1,1 +1,190 @@
-fn main() {}
+//! `telearm-server`: runs the server (default) or an admin subcommand.
+
+use std::io::{BufRead, IsTerminal};
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+use anyhow::{Context, bail};
+use clap::{Parser, Subcommand};
+use telearm_server::store::{Db, Role};
+use telearm_server::{Config, admin};
+
+#[derive(Parser, Debug)]
+#[command(name = "telearm-server", version, about = "telearm server: sessions, range of motion, progress, live relay")]
+struct Cli {
+    /// SQLite database file (created if missing).
+    #[arg(long, env = "TELEARM_DATABASE", default_value = "telearm.db", global = true)]
+    database: PathBuf,
+    /// Log filter (tracing env-filter syntax, e.g. `info` or `telearm_server=debug`).
+    #[arg(long, env = "TELEARM_LOG", default_value = "info", global = true)]
+    log: String,
+    #[command(subcommand)]
+    command: Option<Command>,
+    #[command(flatten)]
+    serve: ServeArgs,
+}
+
+#[derive(clap::Args, Debug)]
+struct ServeArgs {
+    /// Address to listen on.
+    #[arg(long, env = "TELEARM_LISTEN", default_value = "127.0.0.1:8080")]
+    listen: SocketAddr,
+    /// URL under which browsers reach the server (https:// makes cookies Secure).
+    #[arg(long, env = "TELEARM_PUBLIC_URL")]
+    public_url: Option<String>,
+    /// TLS certificate chain, PEM (with --tls-key).
+    #[arg(long, env = "TELEARM_TLS_CERT", requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// TLS private key, PEM (with --tls-cert).
+    #[arg(long, env = "TELEARM_TLS_KEY", requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
+    /// Directory of the built web app, served at /.
+    #[arg(long, env = "TELEARM_WEB_DIR")]
+    web_dir: Option<PathBuf>,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Run the server (the default).
+    Serve,
+    /// Create an account; the password is read from the terminal (twice) or one line of stdin.
+    CreateUser {
+        /// Login name.
+        #[arg(long)]
+        username: String,
+        /// Name shown in the app (defaults to the login name).
+        #[arg(long)]
+        display_name: Option<String>,
+        /// Make it an admin account instead of a physician.
+        #[arg(long)]
+        admin: bool,
+    },
+    /// Set a new password (read like create-user) and end the user's login sessions.
+    ResetPassword {
+        /// Login name.
+        #[arg(long)]
+        username: String,
+    },
+    /// List accounts.
+    ListUsers,
+    /// Online backup of the database into a new file (safe while the server runs).
+    Backup {
+        /// Destination file (must not exist).
+        #[arg(long)]
+        output: PathBuf,
+    },
+}
+
+fn read_password() -> anyhow::Result<String> {
+    if std::io::stdin().is_terminal() {
+        let a = rpassword::prompt_password("Password: ").context("cannot read password")?;
+        let b = rpassword::prompt_password("Repeat password: ").context("cannot read password")?;
+        if a != b {
+            bail!("the two passwords differ; nothing changed");
+        }
+        Ok(a)
+    } else {
+        let mut line = String::new();
+        std::io::stdin()
+            .lock()
+            .read_line(&mut line)
+            .context("cannot read the password from stdin")?;
+        Ok(line.trim_end_matches(['\r', '\n']).to_owned())
+    }
+}
+
+async fn open(path: &std::path::Path) -> anyhow::Result<Db> {
+    Db::open(path)
+        .await
+        .with_context(|| format!("cannot open database {}", path.display()))
+}
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    let filter = tracing_subscriber::EnvFilter::try_new(&cli.log)
+        .with_context(|| format!("bad --log filter {:?}", cli.log))?;
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .init();
+    match cli.command.unwrap_or(Command::Serve) {
+        Command::Serve => {
+            let mut config = Config::new(cli.database);
+            config.listen = cli.serve.listen;
+            config.public_url = cli.serve.public_url;
+            config.web_dir = cli.serve.web_dir;
+            config.tls = cli.serve.tls_cert.zip(cli.serve.tls_key);
+            let server = telearm_server::spawn(config).await?;
+            println!("telearm-server listening on http://{}", server.addr);
+            wait_for_signal().await;
+            tracing::info!("shutting down: finishing in-flight writes");
+            server.shutdown().await?;
+        }
+        Command::CreateUser {
+            username,
+            display_name,
+            admin: is_admin,
+        } => {
+            let password = read_password()?;
+            let db = open(&cli.database).await?;
+            let role = if is_admin { Role::Admin } else { Role::Physician };
+            let display = display_name.unwrap_or_else(|| username.clone());
+            admin::create_account(&db, &username, &display, role, &password)
+                .await
+                .with_context(|| format!("cannot create user {username:?}"))?;
+            db.close().await;
+            println!("created {} {username}", role.as_str());
+        }
+        Command::ResetPassword { username } => {
+            let password = read_password()?;
+            let db = open(&cli.database).await?;
+            admin::reset_password(&db, &username, &password)
+                .await
+                .with_context(|| format!("cannot reset the password of {username:?}"))?;
+            db.close().await;
+            println!("password of {username} changed; their sessions were logged out");
+        }
+        Command::ListUsers => {
+            let db = open(&cli.database).await?;
+            println!("{:<24} {:<10} {:<30} created_at_ms", "username", "role", "display_name");
+            for u in db.list_users().await? {
+                println!(
+                    "{:<24} {:<10} {:<30} {}",
+                    u.username,
+                    u.role.as_str(),
+                    u.display_name,
+                    u.created_at_ms
+                );
+            }
+            db.close().await;
+        }
+        Command::Backup { output } => {
+            if output.exists() {
+                bail!("{} exists; choose a new file name", output.display());
+            }
+            let db = open(&cli.database).await?;
+            db.backup(&output)
+                .await
+                .with_context(|| format!("backup to {} failed", output.display()))?;
+            db.close().await;
+            println!("backup written to {}", output.display());
+        }
+    }
+    Ok(())
+}
+
+async fn wait_for_signal() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{SignalKind, signal};
+        if let Ok(mut term) = signal(SignalKind::terminate()) {
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = term.recv() => {}
+            }
+            return;
+        }
+    }
+    let _ = tokio::signal::ctrl_c().await;
+}

@@ -1,0 +1,74 @@
+//! One error type for every HTTP handler; `?` converts storage errors into it.
+
+use axum::Json;
+use axum::http::{HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+
+use crate::store::StoreError;
+
+/// Errors a handler can return; each maps to one status code and a JSON body
+/// `{"error": "..."}` that says what to do.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// 401: not logged in (or the session expired).
+    #[error("not logged in or session expired; log in again")]
+    Unauthorized,
+    /// 401 on the agent endpoints: bad device token.
+    #[error("device token missing, unknown or revoked; pair the device again")]
+    DeviceUnauthorized,
+    /// 401 on login: deliberately the same text whether the user exists or not.
+    #[error("invalid user name or password")]
+    BadCredentials,
+    /// 403: logged in but not allowed (admin-only routes, missing CSRF token).
+    #[error("{0}")]
+    Forbidden(&'static str),
+    /// 404: missing, or belongs to another physician (never revealed which).
+    #[error("not found")]
+    NotFound,
+    /// 400: invalid input.
+    #[error("{0}")]
+    BadRequest(String),
+    /// 409: conflicts with existing data.
+    #[error("{0}")]
+    Conflict(String),
+    /// 429: too many attempts; retry after the given seconds.
+    #[error("too many attempts; try again in {0} s")]
+    TooManyRequests(u64),
+    /// 500: storage failure (details logged, not sent).
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    /// 500: other internal failure.
+    #[error("internal error: {0}")]
+    Internal(String),
+}
+
+impl IntoResponse for Error {
+    fn into_response(self) -> Response {
+        let status = match &self {
+            Error::Unauthorized | Error::BadCredentials | Error::DeviceUnauthorized => StatusCode::UNAUTHORIZED,
+            Error::Forbidden(_) => StatusCode::FORBIDDEN,
+            Error::NotFound => StatusCode::NOT_FOUND,
+            Error::BadRequest(_) => StatusCode::BAD_REQUEST,
+            Error::Conflict(_) => StatusCode::CONFLICT,
+            Error::TooManyRequests(_) => StatusCode::TOO_MANY_REQUESTS,
+            Error::Store(StoreError::Conflict(_)) => StatusCode::CONFLICT,
+            Error::Store(_) | Error::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+        };
+        let message = if status == StatusCode::INTERNAL_SERVER_ERROR {
+            tracing::error!(error = %self, "request failed");
+            "internal server error; see the server log".to_owned()
+        } else {
+            self.to_string()
+        };
+        let mut resp = (status, Json(serde_json::json!({ "error": message }))).into_response();
+        if let Error::TooManyRequests(s) = self
+            && let Ok(v) = HeaderValue::from_str(&s.to_string())
+        {
+            resp.headers_mut().insert(header::RETRY_AFTER, v);
+        }
+        resp
+    }
+}
+
+/// Handler result.
+pub type Result<T, E = Error> = std::result::Result<T, E>;

@@ -1,0 +1,141 @@
+//! Live fan-out of committed batches to physicians' browsers.
+//!
+//! One `tokio::sync::broadcast` channel per patient with a bounded buffer of
+//! [`LIVE_BUFFER`] messages. Publishing never waits: a browser that falls behind loses the
+//! oldest messages and is told how many it skipped (`{"type":"skipped","messages":n}`); a
+//! browser whose socket does not accept a message within [`SEND_TIMEOUT`] is dropped. So a
+//! slow browser can never slow ingestion.
+//!
+//! Messages (JSON text frames) to the browser:
+//! `{"type":"session_started","session_id":..,"side":..,"exercise":..,"sample_rate_hz":..}`,
+//! `{"type":"samples","session_id":..,"seq":..,"samples":[Sample...]}`,
+//! `{"type":"session_ended","session_id":..}`, `{"type":"skipped","messages":n}`.
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
+use axum::extract::{Path, State};
+use axum::http::HeaderMap;
+use axum::response::Response;
+use telearm_wire::Sample;
+use tokio::sync::broadcast;
+use uuid::Uuid;
+
+use crate::AppState;
+use crate::auth::CurrentUser;
+use crate::error::{Error, Result};
+use crate::patients::authorized_patient;
+
+/// Messages buffered per patient for slow browsers.
+pub const LIVE_BUFFER: usize = 64;
+/// A browser that does not take a message within this time is dropped.
+pub const SEND_TIMEOUT: Duration = Duration::from_secs(2);
+
+/// Per-patient broadcast channels.
+#[derive(Debug, Default)]
+pub struct LiveHub {
+    channels: Mutex<HashMap<Uuid, broadcast::Sender<Arc<str>>>>,
+}
+
+impl LiveHub {
+    /// Subscribes to a patient's live messages.
+    pub fn subscribe(&self, patient: Uuid) -> broadcast::Receiver<Arc<str>> {
+        let mut map = self.channels.lock().unwrap_or_else(|p| p.into_inner());
+        map.entry(patient)
+            .or_insert_with(|| broadcast::channel(LIVE_BUFFER).0)
+            .subscribe()
+    }
+
+    /// Whether anybody watches this patient (so the caller can skip serialising).
+    pub fn has_viewers(&self, patient: Uuid) -> bool {
+        let map = self.channels.lock().unwrap_or_else(|p| p.into_inner());
+        map.get(&patient).is_some_and(|s| s.receiver_count() > 0)
+    }
+
+    /// Publishes a message; drops the channel when nobody listens any more.
+    pub fn publish(&self, patient: Uuid, message: impl FnOnce() -> String) {
+        let mut map = self.channels.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(tx) = map.get(&patient) {
+            if tx.receiver_count() == 0 {
+                map.remove(&patient);
+            } else {
+                let _ = tx.send(Arc::from(message()));
+            }
+        }
+    }
+
+    /// Publishes a committed batch.
+    pub fn publish_samples(&self, patient: Uuid, session: Uuid, seq: u64, samples: &[Sample]) {
+        self.publish(patient, || {
+            serde_json::json!({"type": "samples", "session_id": session, "seq": seq, "samples": samples})
+                .to_string()
+        });
+    }
+}
+
+/// `GET /api/v1/patients/{id}/live` (WebSocket, cookie auth). Cross-site WebSocket
+/// hijacking is prevented by the SameSite=Strict cookie and by refusing an `Origin` whose
+/// host differs from `Host`.
+pub async fn live_ws(
+    State(state): State<AppState>,
+    me: CurrentUser,
+    Path(id): Path<Uuid>,
+    headers: HeaderMap,
+    ws: WebSocketUpgrade,
+) -> Result<Response> {
+    if let (Some(origin), Some(host)) = (
+        headers.get("origin").and_then(|v| v.to_str().ok()),
+        headers.get("host").and_then(|v| v.to_str().ok()),
+    ) {
+        let origin_host = origin.split("://").nth(1).unwrap_or(origin);
+        if origin_host != host {
+            return Err(Error::Forbidden("cross-origin live stream refused"));
+        }
+    }
+    authorized_patient(&state, &me, id).await?;
+    state
+        .db
+        .audit(me.id(), "view_live", Some(id), None, "")
+        .await?;
+    let rx = state.live.subscribe(id);
+    let shutdown = state.shutdown.clone();
+    let token = state.connections.clone();
+    Ok(ws.on_upgrade(move |socket| async move {
+        relay(socket, rx, shutdown).await;
+        drop(token);
+    }))
+}
+
+async fn relay(
+    mut socket: WebSocket,
+    mut rx: broadcast::Receiver<Arc<str>>,
+    mut shutdown: tokio::sync::watch::Receiver<bool>,
+) {
+    loop {
+        tokio::select! {
+            msg = rx.recv() => {
+                let text: String = match msg {
+                    Ok(t) => t.to_string(),
+                    Err(broadcast::error::RecvError::Lagged(n)) => {
+                        format!(r#"{{"type":"skipped","messages":{n}}}"#)
+                    }
+                    Err(broadcast::error::RecvError::Closed) => break,
+                };
+                match tokio::time::timeout(SEND_TIMEOUT, socket.send(Message::Text(text.into()))).await {
+                    Ok(Ok(())) => {}
+                    _ => break,
+                }
+            }
+            incoming = socket.recv() => {
+                match incoming {
+                    Some(Ok(Message::Close(_))) | None | Some(Err(_)) => break,
+                    Some(Ok(_)) => {}
+                }
+            }
+            _ = crate::until_shutdown(&mut shutdown) => break,
+        }
+    }
+    let _ = tokio::time::timeout(SEND_TIMEOUT, socket.send(Message::Close(None))).await;
+}

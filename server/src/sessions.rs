@@ -1,0 +1,128 @@
+//! Sessions: lists, metadata, computed ROM and the stored stream.
+
+use axum::Json;
+use axum::extract::{Path, State};
+use serde::Serialize;
+use telearm_wire::Sample;
+use uuid::Uuid;
+
+use crate::AppState;
+use crate::auth::CurrentUser;
+use crate::error::{Error, Result};
+use crate::patients::authorized_patient;
+use crate::rom::{self, SessionRom};
+use crate::store::{Db, JointTarget, Prescription, SessionRow, StoreError};
+
+/// The session if the current physician cares for its patient, else 404.
+pub async fn authorized_session(
+    state: &AppState,
+    me: &CurrentUser,
+    id: Uuid,
+) -> Result<SessionRow> {
+    state
+        .db
+        .session_of(me.id(), id)
+        .await?
+        .ok_or(Error::NotFound)
+}
+
+/// Targets of the prescription in force at `at_ms` (the latest written before it).
+pub fn targets_at(prescriptions: &[Prescription], at_ms: i64) -> Vec<JointTarget> {
+    prescriptions
+        .iter()
+        .rev()
+        .find(|p| p.created_at_ms <= at_ms)
+        .map(|p| p.targets.clone())
+        .unwrap_or_default()
+}
+
+/// ROM of a session: cached for ended sessions, computed afresh for live ones. The time in
+/// target uses the prescription in force when the session started.
+pub async fn session_rom(db: &Db, s: &SessionRow) -> Result<SessionRom, StoreError> {
+    if s.ended_at_ms.is_some()
+        && let Some(json) = db.session_result(s.id).await?
+        && let Ok(r) = serde_json::from_str::<SessionRom>(&json)
+    {
+        return Ok(r);
+    }
+    let samples = db.samples(s.id).await?;
+    let prescriptions = db.prescriptions_of(s.patient_id).await?;
+    let targets = targets_at(&prescriptions, s.started_at_ms);
+    let rate = s.sample_rate_hz;
+    let cal = s.calibration_quality;
+    let r = tokio::task::spawn_blocking(move || rom::compute(&samples, rate, cal, &targets))
+        .await
+        .map_err(|_| StoreError::Corrupt("rom computation panicked"))?;
+    if s.ended_at_ms.is_some()
+        && let Ok(json) = serde_json::to_string(&r)
+    {
+        db.put_session_result(s.id, &json).await?;
+    }
+    Ok(r)
+}
+
+/// `GET /api/v1/patients/{id}/sessions`.
+pub async fn list_sessions(
+    State(state): State<AppState>,
+    me: CurrentUser,
+    Path(id): Path<Uuid>,
+) -> Result<Json<Vec<SessionRow>>> {
+    authorized_patient(&state, &me, id).await?;
+    state
+        .db
+        .audit(me.id(), "list_sessions", Some(id), None, "")
+        .await?;
+    Ok(Json(state.db.sessions_of(id).await?))
+}
+
+/// `GET /api/v1/sessions/{id}`.
+pub async fn get_session(
+    State(state): State<AppState>,
+    me: CurrentUser,
+    Path(id): Path<Uuid>,
+) -> Result<Json<SessionRow>> {
+    let s = authorized_session(&state, &me, id).await?;
+    state
+        .db
+        .audit(me.id(), "view_session", Some(s.patient_id), Some(id), "")
+        .await?;
+    Ok(Json(s))
+}
+
+/// Session metadata with its ROM.
+#[derive(Debug, Serialize)]
+pub struct SessionWithRom {
+    /// Metadata.
+    pub session: SessionRow,
+    /// Results.
+    pub rom: SessionRom,
+}
+
+/// `GET /api/v1/sessions/{id}/rom`.
+pub async fn get_session_rom(
+    State(state): State<AppState>,
+    me: CurrentUser,
+    Path(id): Path<Uuid>,
+) -> Result<Json<SessionWithRom>> {
+    let s = authorized_session(&state, &me, id).await?;
+    state
+        .db
+        .audit(me.id(), "view_session_rom", Some(s.patient_id), Some(id), "")
+        .await?;
+    let rom = session_rom(&state.db, &s).await?;
+    Ok(Json(SessionWithRom { session: s, rom }))
+}
+
+/// `GET /api/v1/sessions/{id}/samples`: the whole stream as JSON (for replay).
+pub async fn get_samples(
+    State(state): State<AppState>,
+    me: CurrentUser,
+    Path(id): Path<Uuid>,
+) -> Result<Json<Vec<Sample>>> {
+    let s = authorized_session(&state, &me, id).await?;
+    state
+        .db
+        .audit(me.id(), "view_session_stream", Some(s.patient_id), Some(id), "")
+        .await?;
+    Ok(Json(state.db.samples(id).await?))
+}

@@ -1,0 +1,1323 @@
+//! The storage layer: every SQL statement of the server lives in this module.
+//!
+//! SQLite in WAL mode with foreign keys on and `synchronous = FULL` (a commit is on disk
+//! before it returns, which is what "acknowledged only after it is durably committed"
+//! needs). Two pools: many readers, and exactly one writer connection so that writers queue
+//! in the pool instead of failing with SQLITE_BUSY. The SQL itself is portable (no SQLite
+//! functions; `ON CONFLICT DO NOTHING` exists in PostgreSQL too) so that a PostgreSQL
+//! backend can be added behind the same functions; the pool types are the only SQLite
+//! specific part of the interface.
+//!
+//! Ingestion goes through [`IngestWriter`], a task that groups the batches of all
+//! connections into one transaction ("group commit"): one fsync acknowledges many batches.
+
+use std::path::Path;
+use std::str::FromStr;
+use std::time::Duration;
+
+use serde::Serialize;
+use sqlx::Row;
+use sqlx::sqlite::{
+    SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteRow,
+    SqliteSynchronous,
+};
+use telearm_wire::{JointName, Sample, SessionStart, Side};
+use tokio::sync::{mpsc, oneshot};
+use uuid::Uuid;
+
+use crate::chunk;
+
+/// Embedded migrations (top-level `migrations/`).
+pub static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrations");
+
+/// Storage failures.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    /// Database error.
+    #[error("database error: {0}")]
+    Db(#[from] sqlx::Error),
+    /// Migration failed (the database is from a newer or modified version).
+    #[error("database migration failed: {0}; is this database from a newer telearm-server?")]
+    Migrate(#[from] sqlx::migrate::MigrateError),
+    /// A stored chunk does not decode.
+    #[error(transparent)]
+    Chunk(#[from] chunk::ChunkError),
+    /// A stored value is not what the schema says.
+    #[error("corrupt stored value in {0}")]
+    Corrupt(&'static str),
+    /// Unique constraint (e.g. user name taken).
+    #[error("{0} already exists")]
+    Conflict(&'static str),
+    /// The ingest writer has stopped (server shutting down).
+    #[error("ingest writer stopped")]
+    WriterStopped,
+}
+
+type Result<T, E = StoreError> = std::result::Result<T, E>;
+
+/// Current wall-clock time in Unix milliseconds.
+pub fn now_ms() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_millis() as i64)
+        .unwrap_or(0)
+}
+
+fn parse_uuid(s: &str, what: &'static str) -> Result<Uuid> {
+    Uuid::parse_str(s).map_err(|_| StoreError::Corrupt(what))
+}
+
+/// User roles.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Role {
+    /// Sees own patients.
+    Physician,
+    /// Manages users, reads the audit log.
+    Admin,
+}
+
+impl Role {
+    /// Stored name.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Role::Physician => "physician",
+            Role::Admin => "admin",
+        }
+    }
+    fn parse(s: &str) -> Result<Role> {
+        match s {
+            "physician" => Ok(Role::Physician),
+            "admin" => Ok(Role::Admin),
+            _ => Err(StoreError::Corrupt("users.role")),
+        }
+    }
+}
+
+/// A user account.
+#[derive(Debug, Clone, Serialize)]
+pub struct User {
+    /// Id.
+    pub id: Uuid,
+    /// Login name.
+    pub username: String,
+    /// Shown name.
+    pub display_name: String,
+    /// Role.
+    pub role: Role,
+    /// Argon2id PHC string (never serialised to clients).
+    #[serde(skip)]
+    pub password_hash: String,
+    /// Creation time.
+    pub created_at_ms: i64,
+}
+
+fn user_from_row(r: &SqliteRow) -> Result<User> {
+    Ok(User {
+        id: parse_uuid(r.try_get("id")?, "users.id")?,
+        username: r.try_get("username")?,
+        display_name: r.try_get("display_name")?,
+        role: Role::parse(r.try_get("role")?)?,
+        password_hash: r.try_get("password_hash")?,
+        created_at_ms: r.try_get("created_at_ms")?,
+    })
+}
+
+/// A patient.
+#[derive(Debug, Clone, Serialize)]
+pub struct Patient {
+    /// Id.
+    pub id: Uuid,
+    /// Name shown to physicians.
+    pub display_name: String,
+    /// Optional year of birth.
+    pub birth_year: Option<i64>,
+    /// Free text.
+    pub notes: String,
+    /// Creation time.
+    pub created_at_ms: i64,
+}
+
+fn patient_from_row(r: &SqliteRow) -> Result<Patient> {
+    Ok(Patient {
+        id: parse_uuid(r.try_get("id")?, "patients.id")?,
+        display_name: r.try_get("display_name")?,
+        birth_year: r.try_get("birth_year")?,
+        notes: r.try_get("notes")?,
+        created_at_ms: r.try_get("created_at_ms")?,
+    })
+}
+
+/// A paired device.
+#[derive(Debug, Clone, Serialize)]
+pub struct Device {
+    /// Id.
+    pub id: Uuid,
+    /// Patient it writes for.
+    pub patient_id: Uuid,
+    /// Name given at pairing.
+    pub name: String,
+    /// Pairing time.
+    pub created_at_ms: i64,
+    /// Revocation time, if revoked.
+    pub revoked_at_ms: Option<i64>,
+}
+
+fn device_from_row(r: &SqliteRow) -> Result<Device> {
+    Ok(Device {
+        id: parse_uuid(r.try_get("id")?, "devices.id")?,
+        patient_id: parse_uuid(r.try_get("patient_id")?, "devices.patient_id")?,
+        name: r.try_get("name")?,
+        created_at_ms: r.try_get("created_at_ms")?,
+        revoked_at_ms: r.try_get("revoked_at_ms")?,
+    })
+}
+
+/// Target range for one joint in a prescription.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, serde::Deserialize)]
+pub struct JointTarget {
+    /// Joint.
+    pub joint: JointName,
+    /// Lower end, degrees.
+    pub min_deg: f64,
+    /// Upper end, degrees.
+    pub max_deg: f64,
+}
+
+/// An exercise prescription (the latest one is in force).
+#[derive(Debug, Clone, Serialize)]
+pub struct Prescription {
+    /// Id.
+    pub id: Uuid,
+    /// Patient.
+    pub patient_id: Uuid,
+    /// Prescribing physician.
+    pub created_by: Uuid,
+    /// When it was written (it applies from then on).
+    pub created_at_ms: i64,
+    /// Exercise names.
+    pub exercises: Vec<String>,
+    /// Target repetitions per session.
+    pub target_repetitions: i64,
+    /// Sessions per week.
+    pub sessions_per_week: i64,
+    /// Target range per joint.
+    pub targets: Vec<JointTarget>,
+}
+
+/// Session metadata.
+#[derive(Debug, Clone, Serialize)]
+pub struct SessionRow {
+    /// Id (made by the agent).
+    pub id: Uuid,
+    /// Patient.
+    pub patient_id: Uuid,
+    /// Device that recorded it.
+    pub device_id: Uuid,
+    /// Arm.
+    pub side: Side,
+    /// Exercise.
+    pub exercise: String,
+    /// Wall-clock start.
+    pub started_at_ms: i64,
+    /// Wall-clock end (None while live).
+    pub ended_at_ms: Option<i64>,
+    /// Nominal rate.
+    pub sample_rate_hz: f64,
+    /// Agent's calibration quality 0..1.
+    pub calibration_quality: f64,
+}
+
+fn session_from_row(r: &SqliteRow) -> Result<SessionRow> {
+    let side: String = r.try_get("side")?;
+    Ok(SessionRow {
+        id: parse_uuid(r.try_get("id")?, "sessions.id")?,
+        patient_id: parse_uuid(r.try_get("patient_id")?, "sessions.patient_id")?,
+        device_id: parse_uuid(r.try_get("device_id")?, "sessions.device_id")?,
+        side: Side::from_str(&side).map_err(|_| StoreError::Corrupt("sessions.side"))?,
+        exercise: r.try_get("exercise")?,
+        started_at_ms: r.try_get("started_at_ms")?,
+        ended_at_ms: r.try_get("ended_at_ms")?,
+        sample_rate_hz: r.try_get("sample_rate_hz")?,
+        calibration_quality: r.try_get("calibration_quality")?,
+    })
+}
+
+/// An audit log entry.
+#[derive(Debug, Clone, Serialize)]
+pub struct AuditEntry {
+    /// Sequence.
+    pub id: i64,
+    /// When.
+    pub at_ms: i64,
+    /// Who.
+    pub user_id: String,
+    /// User name at read time (None if the user was deleted).
+    pub username: Option<String>,
+    /// What ("view_patient", "export_session_csv", ...).
+    pub action: String,
+    /// Whose data.
+    pub patient_id: Option<String>,
+    /// Which session.
+    pub session_id: Option<String>,
+    /// Extra detail.
+    pub detail: String,
+}
+
+const SESSION_COLS: &str = "id, patient_id, device_id, side, exercise, started_at_ms, ended_at_ms, sample_rate_hz, calibration_quality";
+
+/// Handle to the database (cheap to clone).
+#[derive(Clone, Debug)]
+pub struct Db {
+    read: SqlitePool,
+    write: SqlitePool,
+}
+
+impl Db {
+    /// Opens (creating if missing) the database file and applies the migrations.
+    pub async fn open(path: &Path) -> Result<Db> {
+        let opts = SqliteConnectOptions::new()
+            .filename(path)
+            .create_if_missing(true)
+            .journal_mode(SqliteJournalMode::Wal)
+            .synchronous(SqliteSynchronous::Full)
+            .foreign_keys(true)
+            .busy_timeout(Duration::from_secs(10));
+        let write = SqlitePoolOptions::new()
+            .max_connections(1)
+            .connect_with(opts.clone())
+            .await?;
+        MIGRATOR.run(&write).await?;
+        let read = SqlitePoolOptions::new()
+            .max_connections(8)
+            .connect_with(opts.read_only(true))
+            .await?;
+        Ok(Db { read, write })
+    }
+
+    /// Closes both pools (waits for connections to be returned).
+    pub async fn close(&self) {
+        self.write.close().await;
+        self.read.close().await;
+    }
+
+    /// Online backup into a new file (`VACUUM INTO`): consistent while the server runs.
+    pub async fn backup(&self, dest: &Path) -> Result<()> {
+        let dest = dest.to_string_lossy().into_owned();
+        sqlx::query("VACUUM INTO ?")
+            .bind(dest)
+            .execute(&self.read)
+            .await?;
+        Ok(())
+    }
+
+    // ----- users -----
+
+    /// Creates a user; `Conflict` if the name is taken.
+    pub async fn create_user(
+        &self,
+        username: &str,
+        display_name: &str,
+        role: Role,
+        password_hash: &str,
+    ) -> Result<Uuid> {
+        let id = Uuid::new_v4();
+        let res = sqlx::query(
+            "INSERT INTO users (id, username, display_name, role, password_hash, created_at_ms)
+             VALUES (?, ?, ?, ?, ?, ?) ON CONFLICT (username) DO NOTHING",
+        )
+        .bind(id.to_string())
+        .bind(username)
+        .bind(display_name)
+        .bind(role.as_str())
+        .bind(password_hash)
+        .bind(now_ms())
+        .execute(&self.write)
+        .await?;
+        if res.rows_affected() == 0 {
+            return Err(StoreError::Conflict("user name"));
+        }
+        Ok(id)
+    }
+
+    /// Looks a user up by login name.
+    pub async fn user_by_username(&self, username: &str) -> Result<Option<User>> {
+        let row = sqlx::query("SELECT * FROM users WHERE username = ?")
+            .bind(username)
+            .fetch_optional(&self.read)
+            .await?;
+        row.as_ref().map(user_from_row).transpose()
+    }
+
+    /// All users by name.
+    pub async fn list_users(&self) -> Result<Vec<User>> {
+        let rows = sqlx::query("SELECT * FROM users ORDER BY username")
+            .fetch_all(&self.read)
+            .await?;
+        rows.iter().map(user_from_row).collect()
+    }
+
+    /// Replaces a password hash and ends all the user's login sessions. False if no such user.
+    pub async fn set_password_hash(&self, username: &str, hash: &str) -> Result<bool> {
+        let mut tx = self.write.begin().await?;
+        let res = sqlx::query("UPDATE users SET password_hash = ? WHERE username = ?")
+            .bind(hash)
+            .bind(username)
+            .execute(&mut *tx)
+            .await?;
+        sqlx::query(
+            "DELETE FROM web_sessions WHERE user_id IN (SELECT id FROM users WHERE username = ?)",
+        )
+        .bind(username)
+        .execute(&mut *tx)
+        .await?;
+        tx.commit().await?;
+        Ok(res.rows_affected() == 1)
+    }
+
+    // ----- login sessions -----
+
+    /// Stores a login session.
+    pub async fn create_web_session(
+        &self,
+        token_hash: &str,
+        user_id: Uuid,
+        csrf_token: &str,
+        expires_at_ms: i64,
+    ) -> Result<()> {
+        let now = now_ms();
+        sqlx::query("DELETE FROM web_sessions WHERE expires_at_ms < ?")
+            .bind(now)
+            .execute(&self.write)
+            .await?;
+        sqlx::query(
+            "INSERT INTO web_sessions (token_hash, user_id, csrf_token, created_at_ms, expires_at_ms)
+             VALUES (?, ?, ?, ?, ?)",
+        )
+        .bind(token_hash)
+        .bind(user_id.to_string())
+        .bind(csrf_token)
+        .bind(now)
+        .bind(expires_at_ms)
+        .execute(&self.write)
+        .await?;
+        Ok(())
+    }
+
+    /// The user and CSRF token of an unexpired login session.
+    pub async fn web_session(&self, token_hash: &str) -> Result<Option<(User, String)>> {
+        let row = sqlx::query(
+            "SELECT u.*, s.csrf_token FROM web_sessions s JOIN users u ON u.id = s.user_id
+             WHERE s.token_hash = ? AND s.expires_at_ms > ?",
+        )
+        .bind(token_hash)
+        .bind(now_ms())
+        .fetch_optional(&self.read)
+        .await?;
+        match row {
+            None => Ok(None),
+            Some(r) => Ok(Some((user_from_row(&r)?, r.try_get("csrf_token")?))),
+        }
+    }
+
+    /// Ends a login session.
+    pub async fn delete_web_session(&self, token_hash: &str) -> Result<()> {
+        sqlx::query("DELETE FROM web_sessions WHERE token_hash = ?")
+            .bind(token_hash)
+            .execute(&self.write)
+            .await?;
+        Ok(())
+    }
+
+    // ----- patients -----
+
+    /// Creates a patient cared for by `physician`.
+    pub async fn create_patient(
+        &self,
+        physician: Uuid,
+        display_name: &str,
+        birth_year: Option<i64>,
+        notes: &str,
+    ) -> Result<Patient> {
+        let p = Patient {
+            id: Uuid::new_v4(),
+            display_name: display_name.to_owned(),
+            birth_year,
+            notes: notes.to_owned(),
+            created_at_ms: now_ms(),
+        };
+        let mut tx = self.write.begin().await?;
+        sqlx::query(
+            "INSERT INTO patients (id, display_name, birth_year, notes, created_at_ms) VALUES (?, ?, ?, ?, ?)",
+        )
+        .bind(p.id.to_string())
+        .bind(&p.display_name)
+        .bind(p.birth_year)
+        .bind(&p.notes)
+        .bind(p.created_at_ms)
+        .execute(&mut *tx)
+        .await?;
+        sqlx::query("INSERT INTO care_team (patient_id, user_id) VALUES (?, ?)")
+            .bind(p.id.to_string())
+            .bind(physician.to_string())
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        Ok(p)
+    }
+
+    /// Patients in the care of `user`.
+    pub async fn patients_of(&self, user: Uuid) -> Result<Vec<Patient>> {
+        let rows = sqlx::query(
+            "SELECT p.* FROM patients p JOIN care_team c ON c.patient_id = p.id
+             WHERE c.user_id = ? ORDER BY p.display_name",
+        )
+        .bind(user.to_string())
+        .fetch_all(&self.read)
+        .await?;
+        rows.iter().map(patient_from_row).collect()
+    }
+
+    /// The patient if `user` cares for them (the authorisation check for patient data).
+    pub async fn patient_of(&self, user: Uuid, patient: Uuid) -> Result<Option<Patient>> {
+        let row = sqlx::query(
+            "SELECT p.* FROM patients p JOIN care_team c ON c.patient_id = p.id
+             WHERE c.user_id = ? AND p.id = ?",
+        )
+        .bind(user.to_string())
+        .bind(patient.to_string())
+        .fetch_optional(&self.read)
+        .await?;
+        row.as_ref().map(patient_from_row).transpose()
+    }
+
+    /// Adds a physician to a patient's care team (idempotent).
+    pub async fn add_to_care_team(&self, patient: Uuid, user: Uuid) -> Result<()> {
+        sqlx::query(
+            "INSERT INTO care_team (patient_id, user_id) VALUES (?, ?) ON CONFLICT DO NOTHING",
+        )
+        .bind(patient.to_string())
+        .bind(user.to_string())
+        .execute(&self.write)
+        .await?;
+        Ok(())
+    }
+
+    // ----- pairing and devices -----
+
+    /// Stores a pairing code hash.
+    pub async fn create_pairing_code(
+        &self,
+        code_hash: &str,
+        patient: Uuid,
+        created_by: Uuid,
+        expires_at_ms: i64,
+    ) -> Result<()> {
+        sqlx::query(
+            "INSERT INTO pairing_codes (code_hash, patient_id, created_by, created_at_ms, expires_at_ms)
+             VALUES (?, ?, ?, ?, ?)",
+        )
+        .bind(code_hash)
+        .bind(patient.to_string())
+        .bind(created_by.to_string())
+        .bind(now_ms())
+        .bind(expires_at_ms)
+        .execute(&self.write)
+        .await?;
+        Ok(())
+    }
+
+    /// Redeems an unused, unexpired code and creates the device, atomically. None if the
+    /// code is unknown, used or expired.
+    pub async fn redeem_pairing_code(
+        &self,
+        code_hash: &str,
+        device_name: &str,
+        token_hash: &str,
+    ) -> Result<Option<Device>> {
+        let now = now_ms();
+        let mut tx = self.write.begin().await?;
+        let row = sqlx::query(
+            "UPDATE pairing_codes SET used_at_ms = ?
+             WHERE code_hash = ? AND used_at_ms IS NULL AND expires_at_ms > ?
+             RETURNING patient_id",
+        )
+        .bind(now)
+        .bind(code_hash)
+        .bind(now)
+        .fetch_optional(&mut *tx)
+        .await?;
+        let Some(row) = row else {
+            return Ok(None);
+        };
+        let patient_id = parse_uuid(row.try_get("patient_id")?, "pairing_codes.patient_id")?;
+        let dev = Device {
+            id: Uuid::new_v4(),
+            patient_id,
+            name: device_name.to_owned(),
+            created_at_ms: now,
+            revoked_at_ms: None,
+        };
+        sqlx::query(
+            "INSERT INTO devices (id, patient_id, name, token_hash, created_at_ms) VALUES (?, ?, ?, ?, ?)",
+        )
+        .bind(dev.id.to_string())
+        .bind(patient_id.to_string())
+        .bind(device_name)
+        .bind(token_hash)
+        .bind(now)
+        .execute(&mut *tx)
+        .await?;
+        tx.commit().await?;
+        Ok(Some(dev))
+    }
+
+    /// The unrevoked device holding this token.
+    pub async fn device_by_token_hash(&self, token_hash: &str) -> Result<Option<Device>> {
+        let row = sqlx::query(
+            "SELECT * FROM devices WHERE token_hash = ? AND revoked_at_ms IS NULL",
+        )
+        .bind(token_hash)
+        .fetch_optional(&self.read)
+        .await?;
+        row.as_ref().map(device_from_row).transpose()
+    }
+
+    /// Whether the device is still unrevoked (checked on each ingest connection message
+    /// group so a revocation takes effect on live connections).
+    pub async fn device_active(&self, device: Uuid) -> Result<bool> {
+        let row = sqlx::query("SELECT 1 AS one FROM devices WHERE id = ? AND revoked_at_ms IS NULL")
+            .bind(device.to_string())
+            .fetch_optional(&self.read)
+            .await?;
+        Ok(row.is_some())
+    }
+
+    /// Devices of a patient.
+    pub async fn devices_of(&self, patient: Uuid) -> Result<Vec<Device>> {
+        let rows = sqlx::query("SELECT * FROM devices WHERE patient_id = ? ORDER BY created_at_ms")
+            .bind(patient.to_string())
+            .fetch_all(&self.read)
+            .await?;
+        rows.iter().map(device_from_row).collect()
+    }
+
+    /// Revokes a device of this patient. False if no such device.
+    pub async fn revoke_device(&self, patient: Uuid, device: Uuid) -> Result<bool> {
+        let res = sqlx::query(
+            "UPDATE devices SET revoked_at_ms = ? WHERE id = ? AND patient_id = ? AND revoked_at_ms IS NULL",
+        )
+        .bind(now_ms())
+        .bind(device.to_string())
+        .bind(patient.to_string())
+        .execute(&self.write)
+        .await?;
+        Ok(res.rows_affected() == 1)
+    }
+
+    // ----- prescriptions -----
+
+    /// Stores a new prescription (it replaces the previous one from now on).
+    pub async fn create_prescription(&self, p: &Prescription) -> Result<()> {
+        let exercises =
+            serde_json::to_string(&p.exercises).map_err(|_| StoreError::Corrupt("exercises"))?;
+        let mut tx = self.write.begin().await?;
+        sqlx::query(
+            "INSERT INTO prescriptions (id, patient_id, created_by, created_at_ms, exercises, target_repetitions, sessions_per_week)
+             VALUES (?, ?, ?, ?, ?, ?, ?)",
+        )
+        .bind(p.id.to_string())
+        .bind(p.patient_id.to_string())
+        .bind(p.created_by.to_string())
+        .bind(p.created_at_ms)
+        .bind(exercises)
+        .bind(p.target_repetitions)
+        .bind(p.sessions_per_week)
+        .execute(&mut *tx)
+        .await?;
+        for t in &p.targets {
+            sqlx::query(
+                "INSERT INTO prescription_targets (prescription_id, joint, min_deg, max_deg) VALUES (?, ?, ?, ?)",
+            )
+            .bind(p.id.to_string())
+            .bind(t.joint.as_str())
+            .bind(t.min_deg)
+            .bind(t.max_deg)
+            .execute(&mut *tx)
+            .await?;
+        }
+        tx.commit().await?;
+        Ok(())
+    }
+
+    /// All prescriptions of a patient, oldest first.
+    pub async fn prescriptions_of(&self, patient: Uuid) -> Result<Vec<Prescription>> {
+        let rows = sqlx::query(
+            "SELECT * FROM prescriptions WHERE patient_id = ? ORDER BY created_at_ms, id",
+        )
+        .bind(patient.to_string())
+        .fetch_all(&self.read)
+        .await?;
+        let mut out = Vec::with_capacity(rows.len());
+        for r in &rows {
+            let id: String = r.try_get("id")?;
+            let exercises: String = r.try_get("exercises")?;
+            let targets = sqlx::query(
+                "SELECT joint, min_deg, max_deg FROM prescription_targets WHERE prescription_id = ? ORDER BY joint",
+            )
+            .bind(&id)
+            .fetch_all(&self.read)
+            .await?
+            .iter()
+            .map(|t| {
+                let joint: String = t.try_get("joint")?;
+                Ok(JointTarget {
+                    joint: joint
+                        .parse()
+                        .map_err(|_| StoreError::Corrupt("prescription_targets.joint"))?,
+                    min_deg: t.try_get("min_deg")?,
+                    max_deg: t.try_get("max_deg")?,
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+            out.push(Prescription {
+                id: parse_uuid(&id, "prescriptions.id")?,
+                patient_id: patient,
+                created_by: parse_uuid(r.try_get("created_by")?, "prescriptions.created_by")?,
+                created_at_ms: r.try_get("created_at_ms")?,
+                exercises: serde_json::from_str(&exercises)
+                    .map_err(|_| StoreError::Corrupt("prescriptions.exercises"))?,
+                target_repetitions: r.try_get("target_repetitions")?,
+                sessions_per_week: r.try_get("sessions_per_week")?,
+                targets,
+            });
+        }
+        Ok(out)
+    }
+
+    // ----- sessions and streams -----
+
+    /// Sessions of a patient, oldest first.
+    pub async fn sessions_of(&self, patient: Uuid) -> Result<Vec<SessionRow>> {
+        let sql = format!(
+            "SELECT {SESSION_COLS} FROM sessions WHERE patient_id = ? ORDER BY started_at_ms, id"
+        );
+        let rows = sqlx::query(sqlx::AssertSqlSafe(sql))
+            .bind(patient.to_string())
+            .fetch_all(&self.read)
+            .await?;
+        rows.iter().map(session_from_row).collect()
+    }
+
+    /// The session if `user` cares for its patient.
+    pub async fn session_of(&self, user: Uuid, session: Uuid) -> Result<Option<SessionRow>> {
+        let sql = format!(
+            "SELECT {SESSION_COLS} FROM sessions s WHERE s.id = ? AND EXISTS
+             (SELECT 1 FROM care_team c WHERE c.patient_id = s.patient_id AND c.user_id = ?)"
+        );
+        let row = sqlx::query(sqlx::AssertSqlSafe(sql))
+            .bind(session.to_string())
+            .bind(user.to_string())
+            .fetch_optional(&self.read)
+            .await?;
+        row.as_ref().map(session_from_row).transpose()
+    }
+
+    /// A session by id (no authorisation; internal use).
+    pub async fn session(&self, session: Uuid) -> Result<Option<SessionRow>> {
+        let sql = format!("SELECT {SESSION_COLS} FROM sessions WHERE id = ?");
+        let row = sqlx::query(sqlx::AssertSqlSafe(sql))
+            .bind(session.to_string())
+            .fetch_optional(&self.read)
+            .await?;
+        row.as_ref().map(session_from_row).transpose()
+    }
+
+    /// The whole stream of a session in time order.
+    pub async fn samples(&self, session: Uuid) -> Result<Vec<Sample>> {
+        let rows = sqlx::query(
+            "SELECT data, n_samples FROM session_chunks WHERE session_id = ? ORDER BY seq_first",
+        )
+        .bind(session.to_string())
+        .fetch_all(&self.read)
+        .await?;
+        let total: i64 = rows
+            .iter()
+            .map(|r| r.try_get::<i64, _>("n_samples").unwrap_or(0))
+            .sum();
+        let mut out = Vec::with_capacity(usize::try_from(total).unwrap_or(0));
+        for r in &rows {
+            let data: &[u8] = r.try_get("data")?;
+            out.extend(chunk::decode(data)?);
+        }
+        Ok(out)
+    }
+
+    /// Sequence numbers in `0..=last_seq` that are not stored (at most `limit` listed).
+    pub async fn missing_seqs(&self, session: Uuid, last_seq: u64, limit: usize) -> Result<Vec<u64>> {
+        let rows = sqlx::query(
+            "SELECT seq_first, seq_last FROM session_chunks WHERE session_id = ? ORDER BY seq_first",
+        )
+        .bind(session.to_string())
+        .fetch_all(&self.read)
+        .await?;
+        let mut missing = Vec::new();
+        let mut next: u64 = 0;
+        for r in &rows {
+            let first = r.try_get::<i64, _>("seq_first")? as u64;
+            let last = r.try_get::<i64, _>("seq_last")? as u64;
+            while next < first && next <= last_seq && missing.len() < limit {
+                missing.push(next);
+                next += 1;
+            }
+            next = next.max(last.saturating_add(1));
+        }
+        while next <= last_seq && missing.len() < limit {
+            missing.push(next);
+            next += 1;
+        }
+        Ok(missing)
+    }
+
+    /// Marks a session ended and merges its batch chunks into compressed chunks of at most
+    /// `MERGED_CHUNK_SAMPLES` samples (only runs of consecutive sequence numbers are merged,
+    /// so a missing batch can still be stored later). Idempotent.
+    pub async fn finish_session(&self, session: Uuid, ended_at_ms: i64) -> Result<()> {
+        let rows = sqlx::query(
+            "SELECT seq_first, seq_last, t_first_us, t_last_us, n_samples, data FROM session_chunks
+             WHERE session_id = ? ORDER BY seq_first",
+        )
+        .bind(session.to_string())
+        .fetch_all(&self.read)
+        .await?;
+        // Group runs of consecutive seqs into merged chunks.
+        struct Merged {
+            seq_first: i64,
+            seq_last: i64,
+            samples: Vec<Sample>,
+            parts: Vec<i64>,
+        }
+        let mut merged: Vec<Merged> = Vec::new();
+        for r in &rows {
+            let seq_first: i64 = r.try_get("seq_first")?;
+            let seq_last: i64 = r.try_get("seq_last")?;
+            let n: i64 = r.try_get("n_samples")?;
+            let data: &[u8] = r.try_get("data")?;
+            let extend = merged.last().is_some_and(|m| {
+                m.seq_last + 1 == seq_first
+                    && m.samples.len() as i64 + n <= MERGED_CHUNK_SAMPLES as i64
+            });
+            let samples = chunk::decode(data)?;
+            if extend && let Some(m) = merged.last_mut() {
+                m.seq_last = seq_last;
+                m.samples.extend(samples);
+                m.parts.push(seq_first);
+            } else {
+                merged.push(Merged {
+                    seq_first,
+                    seq_last,
+                    samples,
+                    parts: vec![seq_first],
+                });
+            }
+        }
+        let sid = session.to_string();
+        let mut tx = self.write.begin().await?;
+        for m in merged.iter().filter(|m| m.parts.len() > 1) {
+            for p in &m.parts {
+                sqlx::query("DELETE FROM session_chunks WHERE session_id = ? AND seq_first = ?")
+                    .bind(&sid)
+                    .bind(p)
+                    .execute(&mut *tx)
+                    .await?;
+            }
+            let (Some(first), Some(last)) = (m.samples.first(), m.samples.last()) else {
+                continue;
+            };
+            sqlx::query(
+                "INSERT INTO session_chunks (session_id, seq_first, seq_last, t_first_us, t_last_us, n_samples, data)
+                 VALUES (?, ?, ?, ?, ?, ?, ?)",
+            )
+            .bind(&sid)
+            .bind(m.seq_first)
+            .bind(m.seq_last)
+            .bind(first.t_us)
+            .bind(last.t_us)
+            .bind(m.samples.len() as i64)
+            .bind(chunk::encode(&m.samples, true))
+            .execute(&mut *tx)
+            .await?;
+        }
+        sqlx::query("UPDATE sessions SET ended_at_ms = ? WHERE id = ? AND ended_at_ms IS NULL")
+            .bind(ended_at_ms)
+            .bind(&sid)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        Ok(())
+    }
+
+    /// Cached results JSON of a session.
+    pub async fn session_result(&self, session: Uuid) -> Result<Option<String>> {
+        let row = sqlx::query("SELECT result_json FROM session_results WHERE session_id = ?")
+            .bind(session.to_string())
+            .fetch_optional(&self.read)
+            .await?;
+        Ok(row.map(|r| r.try_get("result_json")).transpose()?)
+    }
+
+    /// Stores (replaces) a session's results JSON.
+    pub async fn put_session_result(&self, session: Uuid, json: &str) -> Result<()> {
+        sqlx::query(
+            "INSERT INTO session_results (session_id, computed_at_ms, result_json) VALUES (?, ?, ?)
+             ON CONFLICT (session_id) DO UPDATE SET computed_at_ms = excluded.computed_at_ms, result_json = excluded.result_json",
+        )
+        .bind(session.to_string())
+        .bind(now_ms())
+        .bind(json)
+        .execute(&self.write)
+        .await?;
+        Ok(())
+    }
+
+    /// Bytes the database file uses (page_count * page_size), for the load benchmark.
+    pub async fn size_bytes(&self) -> Result<i64> {
+        let pages: i64 = sqlx::query_scalar("PRAGMA page_count")
+            .fetch_one(&self.read)
+            .await?;
+        let size: i64 = sqlx::query_scalar("PRAGMA page_size")
+            .fetch_one(&self.read)
+            .await?;
+        Ok(pages * size)
+    }
+
+    // ----- audit -----
+
+    /// Appends to the audit log.
+    pub async fn audit(
+        &self,
+        user: Uuid,
+        action: &str,
+        patient: Option<Uuid>,
+        session: Option<Uuid>,
+        detail: &str,
+    ) -> Result<()> {
+        sqlx::query(
+            "INSERT INTO audit_log (at_ms, user_id, action, patient_id, session_id, detail) VALUES (?, ?, ?, ?, ?, ?)",
+        )
+        .bind(now_ms())
+        .bind(user.to_string())
+        .bind(action)
+        .bind(patient.map(|p| p.to_string()))
+        .bind(session.map(|s| s.to_string()))
+        .bind(detail)
+        .execute(&self.write)
+        .await?;
+        Ok(())
+    }
+
+    /// Latest audit entries, newest first.
+    pub async fn audit_log(&self, limit: i64) -> Result<Vec<AuditEntry>> {
+        let rows = sqlx::query(
+            "SELECT a.*, u.username FROM audit_log a LEFT JOIN users u ON u.id = a.user_id
+             ORDER BY a.id DESC LIMIT ?",
+        )
+        .bind(limit)
+        .fetch_all(&self.read)
+        .await?;
+        rows.iter()
+            .map(|r| {
+                Ok(AuditEntry {
+                    id: r.try_get("id")?,
+                    at_ms: r.try_get("at_ms")?,
+                    user_id: r.try_get("user_id")?,
+                    username: r.try_get("username")?,
+                    action: r.try_get("action")?,
+                    patient_id: r.try_get("patient_id")?,
+                    session_id: r.try_get("session_id")?,
+                    detail: r.try_get("detail")?,
+                })
+            })
+            .collect()
+    }
+}
+
+/// Samples per merged chunk (30 s at 100 Hz): large enough that per-row overhead is small,
+/// small enough that a live read of part of a session stays cheap.
+pub const MERGED_CHUNK_SAMPLES: usize = 3000;
+
+/// Result of storing a batch.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BatchOutcome {
+    /// Newly committed.
+    Stored,
+    /// Already stored earlier; nothing written.
+    Duplicate,
+    /// A different batch with the same `(session, seq)` is stored.
+    Conflict,
+    /// The session does not exist, is another device's, or has ended.
+    NotWritable,
+}
+
+/// Result of a session start.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StartOutcome {
+    /// Created or already existing for this device.
+    Open,
+    /// The id belongs to another device's session (or differs in patient).
+    Foreign,
+}
+
+enum WriteOp {
+    Start {
+        start: SessionStart,
+        device: Uuid,
+        patient: Uuid,
+        reply: oneshot::Sender<Result<StartOutcome>>,
+    },
+    Batch {
+        session: Uuid,
+        device: Uuid,
+        seq: u64,
+        n: i64,
+        t_first_us: i64,
+        t_last_us: i64,
+        data: Vec<u8>,
+        reply: oneshot::Sender<Result<BatchOutcome>>,
+    },
+    Stop,
+}
+
+/// Group-commit writer for ingestion (cheap to clone).
+#[derive(Clone, Debug)]
+pub struct IngestWriter {
+    tx: mpsc::Sender<WriteOp>,
+}
+
+impl std::fmt::Debug for WriteOp {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("WriteOp")
+    }
+}
+
+/// Most operations committed in one transaction.
+const MAX_GROUP: usize = 1024;
+
+impl IngestWriter {
+    /// Starts the writer task on `db`'s write pool.
+    pub fn start(db: Db) -> (IngestWriter, tokio::task::JoinHandle<()>) {
+        let (tx, rx) = mpsc::channel(4 * MAX_GROUP);
+        let handle = tokio::spawn(writer_loop(db, rx));
+        (IngestWriter { tx }, handle)
+    }
+
+    /// Opens a session (idempotent for the same device).
+    pub async fn start_session(
+        &self,
+        start: SessionStart,
+        device: Uuid,
+        patient: Uuid,
+    ) -> Result<oneshot::Receiver<Result<StartOutcome>>> {
+        let (reply, rx) = oneshot::channel();
+        self.tx
+            .send(WriteOp::Start {
+                start,
+                device,
+                patient,
+                reply,
+            })
+            .await
+            .map_err(|_| StoreError::WriterStopped)?;
+        Ok(rx)
+    }
+
+    /// Queues a batch; the receiver resolves after the commit.
+    pub async fn store_batch(
+        &self,
+        session: Uuid,
+        device: Uuid,
+        seq: u64,
+        samples: &[Sample],
+    ) -> Result<oneshot::Receiver<Result<BatchOutcome>>> {
+        let (reply, rx) = oneshot::channel();
+        let (Some(first), Some(last)) = (samples.first(), samples.last()) else {
+            let _ = reply.send(Ok(BatchOutcome::NotWritable));
+            return Ok(rx);
+        };
+        self.tx
+            .send(WriteOp::Batch {
+                session,
+                device,
+                seq,
+                n: samples.len() as i64,
+                t_first_us: first.t_us,
+                t_last_us: last.t_us,
+                data: chunk::encode(samples, false),
+                reply,
+            })
+            .await
+            .map_err(|_| StoreError::WriterStopped)?;
+        Ok(rx)
+    }
+
+    /// Asks the writer to finish what is queued and stop.
+    pub async fn stop(&self) {
+        let _ = self.tx.send(WriteOp::Stop).await;
+    }
+}
+
+enum Reply {
+    Start(oneshot::Sender<Result<StartOutcome>>, StartOutcome),
+    Batch(oneshot::Sender<Result<BatchOutcome>>, BatchOutcome),
+}
+
+async fn writer_loop(db: Db, mut rx: mpsc::Receiver<WriteOp>) {
+    let mut ops: Vec<WriteOp> = Vec::with_capacity(MAX_GROUP);
+    let mut stopping = false;
+    while !stopping {
+        match rx.recv().await {
+            None => break,
+            Some(op) => ops.push(op),
+        }
+        while ops.len() < MAX_GROUP {
+            match rx.try_recv() {
+                Ok(op) => ops.push(op),
+                Err(_) => break,
+            }
+        }
+        if let Some(pos) = ops.iter().position(|o| matches!(o, WriteOp::Stop)) {
+            stopping = true;
+            ops.truncate(pos);
+        }
+        let group: Vec<WriteOp> = std::mem::take(&mut ops);
+        if group.is_empty() {
+            continue;
+        }
+        match commit_group(&db, group).await {
+            Ok(replies) => {
+                for r in replies {
+                    match r {
+                        Reply::Start(tx, o) => {
+                            let _ = tx.send(Ok(o));
+                        }
+                        Reply::Batch(tx, o) => {
+                            let _ = tx.send(Ok(o));
+                        }
+                    }
+                }
+            }
+            Err((e, replies)) => {
+                tracing::error!(error = %e, "ingest commit failed; batches not acknowledged");
+                for r in replies {
+                    match r {
+                        Reply::Start(tx, _) => {
+                            let _ = tx.send(Err(StoreError::WriterStopped));
+                        }
+                        Reply::Batch(tx, _) => {
+                            let _ = tx.send(Err(StoreError::WriterStopped));
+                        }
+                    }
+                }
+            }
+        }
+    }
+    // Ops queued after Stop are dropped: their senders see a closed channel (not acked).
+    rx.close();
+}
+
+type GroupResult = std::result::Result<Vec<Reply>, (StoreError, Vec<Reply>)>;
+
+async fn commit_group(db: &Db, group: Vec<WriteOp>) -> GroupResult {
+    let mut replies = Vec::with_capacity(group.len());
+    let mut pending: Vec<WriteOp> = group;
+    let mut tx = match db.write.begin_with("BEGIN IMMEDIATE").await {
+        Ok(tx) => tx,
+        Err(e) => return Err((e.into(), fail_all(pending))),
+    };
+    let mut err: Option<StoreError> = None;
+    for op in pending.drain(..) {
+        if err.is_some() {
+            replies.push(placeholder(op));
+            continue;
+        }
+        match op {
+            WriteOp::Start {
+                start,
+                device,
+                patient,
+                reply,
+            } => match apply_start(&mut tx, &start, device, patient).await {
+                Ok(o) => replies.push(Reply::Start(reply, o)),
+                Err(e) => {
+                    err = Some(e);
+                    replies.push(Reply::Start(reply, StartOutcome::Foreign));
+                }
+            },
+            WriteOp::Batch {
+                session,
+                device,
+                seq,
+                n,
+                t_first_us,
+                t_last_us,
+                data,
+                reply,
+            } => {
+                match apply_batch(
+                    &mut tx, session, device, seq, n, t_first_us, t_last_us, data,
+                )
+                .await
+                {
+                    Ok(o) => replies.push(Reply::Batch(reply, o)),
+                    Err(e) => {
+                        err = Some(e);
+                        replies.push(Reply::Batch(reply, BatchOutcome::NotWritable));
+                    }
+                }
+            }
+            WriteOp::Stop => {}
+        }
+    }
+    if let Some(e) = err {
+        let _ = tx.rollback().await;
+        return Err((e, replies));
+    }
+    match tx.commit().await {
+        Ok(()) => Ok(replies),
+        Err(e) => Err((e.into(), replies)),
+    }
+}
+
+fn placeholder(op: WriteOp) -> Reply {
+    match op {
+        WriteOp::Start { reply, .. } => Reply::Start(reply, StartOutcome::Foreign),
+        WriteOp::Batch { reply, .. } => Reply::Batch(reply, BatchOutcome::NotWritable),
+        // Stop never reaches a group; give it some reply type that is discarded.
+        WriteOp::Stop => {
+            let (tx, _rx) = oneshot::channel();
+            Reply::Batch(tx, BatchOutcome::NotWritable)
+        }
+    }
+}
+
+fn fail_all(ops: Vec<WriteOp>) -> Vec<Reply> {
+    ops.into_iter().map(placeholder).collect()
+}
+
+type Tx = sqlx::Transaction<'static, sqlx::Sqlite>;
+
+async fn apply_start(
+    tx: &mut Tx,
+    s: &SessionStart,
+    device: Uuid,
+    patient: Uuid,
+) -> Result<StartOutcome> {
+    let row = sqlx::query("SELECT device_id, patient_id FROM sessions WHERE id = ?")
+        .bind(s.session_id.to_string())
+        .fetch_optional(&mut **tx)
+        .await?;
+    if let Some(r) = row {
+        let d: String = r.try_get("device_id")?;
+        let p: String = r.try_get("patient_id")?;
+        let same = d == device.to_string() && p == patient.to_string();
+        return Ok(if same {
+            StartOutcome::Open
+        } else {
+            StartOutcome::Foreign
+        });
+    }
+    sqlx::query(
+        "INSERT INTO sessions (id, patient_id, device_id, side, exercise, started_at_ms, sample_rate_hz, calibration_quality)
+         VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+    )
+    .bind(s.session_id.to_string())
+    .bind(patient.to_string())
+    .bind(device.to_string())
+    .bind(s.side.as_str())
+    .bind(&s.exercise)
+    .bind(s.started_at_unix_ms)
+    .bind(f64::from(s.sample_rate_hz))
+    .bind(f64::from(s.calibration_quality))
+    .execute(&mut **tx)
+    .await?;
+    Ok(StartOutcome::Open)
+}
+
+#[allow(clippy::too_many_arguments)]
+async fn apply_batch(
+    tx: &mut Tx,
+    session: Uuid,
+    device: Uuid,
+    seq: u64,
+    n: i64,
+    t_first_us: i64,
+    t_last_us: i64,
+    data: Vec<u8>,
+) -> Result<BatchOutcome> {
+    let sid = session.to_string();
+    let Ok(seq) = i64::try_from(seq) else {
+        return Ok(BatchOutcome::NotWritable);
+    };
+    let owner = sqlx::query("SELECT device_id, ended_at_ms FROM sessions WHERE id = ?")
+        .bind(&sid)
+        .fetch_optional(&mut **tx)
+        .await?;
+    let Some(owner) = owner else {
+        return Ok(BatchOutcome::NotWritable);
+    };
+    let owner_device: String = owner.try_get("device_id")?;
+    if owner_device != device.to_string() {
+        return Ok(BatchOutcome::NotWritable);
+    }
+    let ended: Option<i64> = owner.try_get("ended_at_ms")?;
+    let existing = sqlx::query(
+        "SELECT seq_first, seq_last, n_samples, t_first_us, t_last_us FROM session_chunks
+         WHERE session_id = ? AND seq_first <= ? ORDER BY seq_first DESC LIMIT 1",
+    )
+    .bind(&sid)
+    .bind(seq)
+    .fetch_optional(&mut **tx)
+    .await?;
+    if let Some(e) = existing {
+        let first: i64 = e.try_get("seq_first")?;
+        let last: i64 = e.try_get("seq_last")?;
+        if seq <= last {
+            if first < last {
+                // Inside a merged chunk: the batch was stored before merging. Its time range
+                // must lie within the chunk's.
+                let cf: i64 = e.try_get("t_first_us")?;
+                let cl: i64 = e.try_get("t_last_us")?;
+                return Ok(if t_first_us >= cf && t_last_us <= cl {
+                    BatchOutcome::Duplicate
+                } else {
+                    BatchOutcome::Conflict
+                });
+            }
+            let same = e.try_get::<i64, _>("n_samples")? == n
+                && e.try_get::<i64, _>("t_first_us")? == t_first_us
+                && e.try_get::<i64, _>("t_last_us")? == t_last_us;
+            return Ok(if same {
+                BatchOutcome::Duplicate
+            } else {
+                BatchOutcome::Conflict
+            });
+        }
+    }
+    if ended.is_some() {
+        return Ok(BatchOutcome::NotWritable);
+    }
+    sqlx::query(
+        "INSERT INTO session_chunks (session_id, seq_first, seq_last, t_first_us, t_last_us, n_samples, data)
+         VALUES (?, ?, ?, ?, ?, ?, ?)",
+    )
+    .bind(&sid)
+    .bind(seq)
+    .bind(seq)
+    .bind(t_first_us)
+    .bind(t_last_us)
+    .bind(n)
+    .bind(data)
+    .execute(&mut **tx)
+    .await?;
+    Ok(BatchOutcome::Stored)
+}
