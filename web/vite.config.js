@@ -9,6 +9,12 @@ export default defineConfig({
     emptyOutDir: true,
     sourcemap: false,
     chunkSizeWarningLimit: 800,
+    rollupOptions: {
+      output: {
+        // three.js in its own long-cached chunk, loaded only by the 3D pages
+        manualChunks: (id) => (id.includes('node_modules/three/') ? 'three' : undefined),
+      },
+    },
   },
   server: {
     // `npm run dev` proxies the API to a server on :8080 (TELEARM_SERVER overrides).

@@ -341,6 +341,11 @@ export function exportUrl(patientId, kind) {
   return `${API}/patients/${enc(patientId)}/${kind === 'fhir' ? 'fhir' : 'rom.csv'}`;
 }
 
+/** Per-session downloads: 'stream' (every sample) or 'rom' (the ROM table), CSV. */
+export function sessionExportUrl(sessionId, kind) {
+  return `${API}/sessions/${enc(sessionId)}/${kind === 'stream' ? 'stream.csv' : 'rom.csv'}`;
+}
+
 // ---- live ------------------------------------------------------------------------------
 
 export function liveUrl(patientId) {

@@ -6,10 +6,16 @@ import { matchRoute, currentPath, go } from './router.js';
 import { loginPage } from './pages/login.js';
 import { patientsPage } from './pages/patients.js';
 import { patientPage } from './pages/patient.js';
-import { livePage } from './pages/live.js';
-import { sessionPage } from './pages/session.js';
-import { reportPage } from './pages/report.js';
-import { selfPage } from './pages/self.js';
+
+// Pages with the 3D view load three.js on demand (a separate chunk), so the login page and
+// the patient list stay small and fast.
+const livePage = lazy(() => import('./pages/live.js'), 'livePage');
+const sessionPage = lazy(() => import('./pages/session.js'), 'sessionPage');
+const selfPage = lazy(() => import('./pages/self.js'), 'selfPage');
+
+function lazy(load, name) {
+  return async (...args) => (await load())[name](...args);
+}
 
 const ROUTES = [
   ['/login', loginPage, null],

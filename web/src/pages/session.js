@@ -21,6 +21,9 @@ export async function sessionPage(main, { id }) {
   main.append(h('p.muted', `${Math.round(s.durationS)} s · ${s.sampleCount} samples · exercise: ${jointLabel(s.exercise)} · ${s.side} arm · data quality: `,
     h('b', { class: `q-${s.quality.flag}` }, s.quality.flag), s.quality.reasons.length ? ` (${s.quality.reasons.join('; ')})` : ''));
 
+  main.append(h('div.exports', { role: 'group', 'aria-label': 'Export this session' },
+    h('a.button', { href: api.sessionExportUrl(s.id, 'stream'), download: '' }, 'Samples CSV'),
+    h('a.button', { href: api.sessionExportUrl(s.id, 'rom'), download: '' }, 'ROM CSV')));
   main.append(h('section.card', { 'aria-labelledby': 'h-rom' }, h('h2', { id: 'h-rom' }, 'Range of motion'),
     h('p.muted', 'Minimum and maximum are robust (2nd and 98th percentile of the samples); the raw extremes are in brackets.'),
     h('table.rom',
