@@ -17,13 +17,19 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod arm;
+pub mod board;
+pub mod bus;
+pub mod chips;
 pub mod exercise;
 pub mod imu;
 pub mod kinematics;
 pub mod record;
 pub mod rng;
+pub mod signals;
 
 pub use arm::{Arm, Geometry, IdealImu, Mount, Pose};
+pub use board::{BoardConfig, BoardError, BoardSummary, Pace, RunningBoard, SimBoard};
+pub use bus::{Fault, SimBus, SimClock};
 pub use exercise::{Exercise, ExerciseTruth, Trajectory};
 pub use imu::{Environment, ErrorModel, MagDisturbance, SensorErrors};
 pub use kinematics::{JOINT_NAMES, JointAngles, Segment, Side};

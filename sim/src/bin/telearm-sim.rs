@@ -5,7 +5,11 @@ use clap::{Parser, Subcommand, ValueEnum};
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::PathBuf;
-use telearm_sim::{ErrorModel, Exercise, MagDisturbance, RecordConfig, Segment, Side, record};
+use std::time::Duration;
+use telearm_sim::{
+    BoardConfig, ErrorModel, Exercise, Fault, MagDisturbance, Pace, RecordConfig, Segment, Side,
+    SimBoard, record,
+};
 
 #[derive(Parser)]
 #[command(
@@ -66,6 +70,12 @@ struct MotionArgs {
     disturbances: usize,
 }
 
+impl MotionArgs {
+    fn side_name(&self) -> &'static str {
+        Side::from(self.side).name()
+    }
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// List the exercises.
@@ -87,6 +97,60 @@ enum Command {
         #[arg(long)]
         single: Option<String>,
     },
+    /// Run the simulated board on a pseudo-terminal (prints its path) until Ctrl-C.
+    Board {
+        #[command(flatten)]
+        motion: MotionArgs,
+        /// Sensors on the bus (1..=64); sensor k sits on segment k % 4.
+        #[arg(long, default_value_t = 4)]
+        sensors: usize,
+        /// Virtual time runs N times faster than real time.
+        #[arg(long, conflicts_with = "fast")]
+        speed: Option<f64>,
+        /// As fast as the reader takes the data.
+        #[arg(long)]
+        fast: bool,
+        /// Stop after this much virtual time (s).
+        #[arg(long)]
+        stop_after: Option<f64>,
+        /// Also make this symlink to the pty (replaced if it exists).
+        #[arg(long)]
+        link: Option<PathBuf>,
+        /// Serial link rate (baud) with a small TX buffer, as the Nano's UART (default: USB).
+        #[arg(long)]
+        link_baud: Option<u32>,
+        /// Unplug sensor K at T s: `K@T` (repeatable).
+        #[arg(long, value_parser = parse_at)]
+        unplug: Vec<(usize, f64)>,
+        /// Plug sensor K back in at T s: `K@T` (repeatable).
+        #[arg(long, value_parser = parse_at)]
+        replug: Vec<(usize, f64)>,
+        /// Make sensor K flap (100 ms period) for 2 s from T s: `K@T` (repeatable).
+        #[arg(long, value_parser = parse_at)]
+        flap: Vec<(usize, f64)>,
+        /// Write N garbage bytes into the stream at T s: `N@T` (repeatable).
+        #[arg(long, value_parser = parse_at)]
+        garbage: Vec<(usize, f64)>,
+        /// No periodic progress line on stderr.
+        #[arg(long)]
+        quiet: bool,
+    },
+}
+
+fn parse_at(s: &str) -> Result<(usize, f64), String> {
+    let (k, t) = s
+        .split_once('@')
+        .ok_or_else(|| format!("{s:?}: expected K@SECONDS, e.g. 2@20"))?;
+    let k = k
+        .parse()
+        .map_err(|_| format!("{s:?}: {k:?} is not a whole number"))?;
+    let t: f64 = t
+        .parse()
+        .map_err(|_| format!("{s:?}: {t:?} is not a time in seconds"))?;
+    if !(t >= 0.0 && t.is_finite()) {
+        return Err(format!("{s:?}: time must be >= 0"));
+    }
+    Ok((k, t))
 }
 
 fn parse_exercise(name: &str) -> Result<Exercise> {
@@ -139,6 +203,50 @@ fn main() -> Result<()> {
                 writeln!(out, "{:<20} {}", e.name(), e.description())?;
             }
         }
+        Command::Board {
+            motion,
+            sensors,
+            speed,
+            fast,
+            stop_after,
+            link,
+            link_baud,
+            unplug,
+            replug,
+            flap,
+            garbage,
+            quiet,
+        } => {
+            let pace = match (speed, fast) {
+                (_, true) => Pace::AsFastAsPossible,
+                (Some(s), _) if s > 0.0 && s.is_finite() => Pace::Speed(s),
+                (Some(s), _) => bail!("--speed {s}: use a factor > 0"),
+                (None, false) => Pace::RealTime,
+            };
+            if !(1..=64).contains(&sensors) {
+                bail!("--sensors {sensors}: use 1..=64");
+            }
+            let mut faults = Vec::new();
+            for (k, t) in unplug {
+                faults.push((t, Fault::Unplug { sensor: k }));
+            }
+            for (k, t) in replug {
+                faults.push((t, Fault::Replug { sensor: k }));
+            }
+            for (k, t) in flap {
+                faults.push((
+                    t,
+                    Fault::Flap {
+                        sensor: k,
+                        period_us: 100_000,
+                        duration_us: 2_000_000,
+                    },
+                ));
+            }
+            run_board(
+                &motion, sensors, pace, stop_after, link, link_baud, faults, garbage, quiet,
+            )?;
+        }
         Command::Record {
             motion,
             rate,
@@ -186,6 +294,86 @@ fn main() -> Result<()> {
                 rec.exercise.repetitions
             );
         }
+    }
+    Ok(())
+}
+
+#[allow(clippy::too_many_arguments)]
+fn run_board(
+    motion: &MotionArgs,
+    sensors: usize,
+    pace: Pace,
+    stop_after: Option<f64>,
+    link: Option<PathBuf>,
+    link_baud: Option<u32>,
+    faults: Vec<(f64, Fault)>,
+    mut garbage: Vec<(usize, f64)>,
+    quiet: bool,
+) -> Result<()> {
+    let exercise = parse_exercise(&motion.exercise)?;
+    let base = record_config(motion, 100.0)?;
+    let mut cfg = BoardConfig::new(exercise, motion.side.into(), motion.seed);
+    cfg.sensors = sensors;
+    cfg.repetitions = motion.reps;
+    if let Some(d) = motion.duration {
+        cfg.motion_s = d;
+    }
+    cfg.errors = base.errors;
+    cfg.environment = base.environment;
+    cfg.pace = pace;
+    cfg.stop_after_s = stop_after;
+    cfg.link_baud = link_baud;
+    cfg.faults = faults;
+    let board = SimBoard::spawn(cfg).context("cannot start the simulated board")?;
+    if let Some(l) = &link {
+        let _ = std::fs::remove_file(l);
+        std::os::unix::fs::symlink(board.port_path(), l)
+            .with_context(|| format!("cannot create the symlink {}", l.display()))?;
+    }
+    let mut out = std::io::stdout().lock();
+    writeln!(out, "{}", board.port_path())?;
+    out.flush()?;
+    drop(out);
+    if !quiet {
+        eprintln!(
+            "telearm-sim board: {} sensors, exercise {}, side {}, seed {}, device id {:#018x}",
+            sensors,
+            exercise.name(),
+            motion.side_name(),
+            motion.seed,
+            telearm_sim::board::device_id(motion.seed)
+        );
+    }
+    garbage.sort_by(|a, b| a.1.total_cmp(&b.1));
+    let mut next_report = 5.0;
+    while !board.finished() {
+        std::thread::sleep(Duration::from_millis(20));
+        let now = board.now_s();
+        while garbage.first().is_some_and(|g| g.1 <= now) {
+            let (n, _) = garbage.remove(0);
+            board.inject_garbage(n);
+        }
+        if !quiet && now >= next_report {
+            let c = board.firmware_counters();
+            eprintln!(
+                "t = {now:.1} s: {} samples sent, {} dropped, {} I2C errors",
+                c.samples_sent, c.dropped_samples, c.i2c_errors
+            );
+            next_report += 5.0;
+        }
+    }
+    let summary = board.stop();
+    if let Some(l) = &link {
+        let _ = std::fs::remove_file(l);
+    }
+    if let Some(e) = summary.error {
+        bail!("{e}");
+    }
+    if !quiet {
+        eprintln!(
+            "stopped at t = {:.1} s: {} frames, {} bytes",
+            summary.virtual_s, summary.frames_sent, summary.bytes_written
+        );
     }
     Ok(())
 }

@@ -1,0 +1,593 @@
+//! The simulated board as a serial device: the unchanged firmware core
+//! (`telearm_firmware::Scheduler`) runs on the simulated bus with a virtual clock and
+//! writes its frames to a pseudo-terminal whose slave end opens by path like a real port.
+//!
+//! Sensor index = discovery order = multiplexer address, then channel: sensor k is on
+//! multiplexer 0x70 + k / 8, channel k % 8, MPU-9250 at 0x68, and on segment k % 4
+//! (0 thorax, 1 upper arm, 2 forearm, 3 hand; sensors 4.. repeat the cycle with their own
+//! mounts).
+
+use crate::arm::Arm;
+use crate::bus::{BusStats, Fault, SimBus, SimClock};
+use crate::exercise::Exercise;
+use crate::imu::{Environment, ErrorModel, SensorErrors};
+use crate::kinematics::Side;
+use crate::record::Truth;
+use crate::rng::SimRng;
+use crate::signals::{ArmSignals, PhysicalLog, PhysicalRecord};
+use nalgebra::UnitQuaternion;
+use serialport::{SerialPort, TTYPort};
+use std::io::{Read, Write};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
+use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError, sync_channel};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+use telearm_firmware::{
+    BoardKind, Config as FirmwareConfig, Counters, FrameSink, MicrosClock, Scheduler,
+};
+
+/// How fast virtual time runs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Pace {
+    /// Virtual time follows the wall clock (a real board).
+    RealTime,
+    /// Virtual time runs this many times faster than the wall clock.
+    Speed(f64),
+    /// As fast as the reader takes the bytes (the pty applies back-pressure, nothing is
+    /// dropped for a slow reader).
+    AsFastAsPossible,
+}
+
+/// What to simulate. Build with [`BoardConfig::new`] and adjust the public fields.
+#[derive(Debug, Clone)]
+pub struct BoardConfig {
+    pub exercise: Exercise,
+    pub side: Side,
+    pub seed: u64,
+    /// Sensors on the bus (1..=64). 4 = the thesis board.
+    pub sensors: usize,
+    pub repetitions: Option<u32>,
+    /// Length of the motion (s); after it the patient stands still. Default 1 h.
+    pub motion_s: f64,
+    pub errors: ErrorModel,
+    pub environment: Environment,
+    pub pace: Pace,
+    /// The firmware's configuration (board kind Simulator, device id from the seed).
+    pub firmware: FirmwareConfig,
+    /// I2C clock for transaction durations (None: transactions take no time).
+    pub i2c_hz: Option<u32>,
+    /// Serial link rate in baud (10 bits per byte) with a `link_buffer_bytes` transmit
+    /// buffer; None = USB CDC, no limit.
+    pub link_baud: Option<u32>,
+    pub link_buffer_bytes: usize,
+    /// Faults applied at virtual times (seconds).
+    pub faults: Vec<(f64, Fault)>,
+    /// Keep every value handed to a chip (see [`RunningBoard::physical_log`]).
+    pub log_physical: bool,
+    /// The firmware's microsecond clock = virtual time + this (to exercise wrapping).
+    pub clock_offset_us: u32,
+    /// Stop by itself at this virtual time (s).
+    pub stop_after_s: Option<f64>,
+}
+
+impl BoardConfig {
+    pub fn new(exercise: Exercise, side: Side, seed: u64) -> Self {
+        Self {
+            exercise,
+            side,
+            seed,
+            sensors: 4,
+            repetitions: None,
+            motion_s: 3600.0,
+            errors: ErrorModel::mpu9250(),
+            environment: Environment::default(),
+            pace: Pace::RealTime,
+            firmware: FirmwareConfig::new(BoardKind::Simulator, device_id(seed)),
+            i2c_hz: Some(400_000),
+            link_baud: None,
+            link_buffer_bytes: 256,
+            faults: Vec::new(),
+            log_physical: false,
+            clock_offset_us: 0,
+            stop_after_s: None,
+        }
+    }
+}
+
+/// Device id the simulator announces for a seed ("SIM" + seed).
+pub fn device_id(seed: u64) -> u64 {
+    0x5349_4D00_0000_0000 | (seed & 0x00FF_FFFF_FFFF)
+}
+
+/// Why the board could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum BoardError {
+    #[error("cannot create a pseudo-terminal: {0} (the simulator needs /dev/ptmx)")]
+    Pty(#[from] serialport::Error),
+    #[error("firmware configuration refused: {0}")]
+    Firmware(String),
+    #[error("{0} sensors requested: use 1..=64")]
+    SensorCount(usize),
+    #[error("cannot start the board thread: {0}")]
+    Thread(#[from] std::io::Error),
+}
+
+/// The firmware's clock: virtual time plus an offset, wrapping at 2^32 us.
+struct FirmwareClock {
+    clock: SimClock,
+    offset_us: u32,
+}
+
+impl MicrosClock for FirmwareClock {
+    fn now_us(&mut self) -> u32 {
+        (self.clock.now_us() as u32).wrapping_add(self.offset_us)
+    }
+}
+
+/// Serial link model: a transmit buffer drained at the baud rate (virtual time).
+struct Link {
+    bytes_per_s: f64,
+    capacity: usize,
+    level: f64,
+    last_us: u64,
+}
+
+struct PtySink {
+    tx: SyncSender<Vec<u8>>,
+    blocking: bool,
+    link: Option<Link>,
+    clock: SimClock,
+    frames: Arc<AtomicU64>,
+}
+
+impl FrameSink for PtySink {
+    fn send(&mut self, frame: &[u8]) -> bool {
+        if let Some(l) = &mut self.link {
+            let now = self.clock.now_us();
+            let dt = now.saturating_sub(l.last_us) as f64 * 1e-6;
+            l.last_us = now;
+            l.level = (l.level - dt * l.bytes_per_s).max(0.0);
+            if l.level + frame.len() as f64 > l.capacity as f64 {
+                return false;
+            }
+            l.level += frame.len() as f64;
+        }
+        let ok = if self.blocking {
+            self.tx.send(frame.to_vec()).is_ok()
+        } else {
+            match self.tx.try_send(frame.to_vec()) {
+                Ok(()) => true,
+                Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) => false,
+            }
+        };
+        if ok {
+            self.frames.fetch_add(1, Ordering::Relaxed);
+        }
+        ok
+    }
+}
+
+/// Shared between the caller and the board's threads.
+struct Control {
+    stop: AtomicBool,
+    finished: AtomicBool,
+    garbage_bytes: AtomicUsize,
+    bytes_written: AtomicU64,
+    frames_sent: Arc<AtomicU64>,
+    counters: Mutex<Counters>,
+    error: Mutex<Option<String>>,
+}
+
+/// What a stopped board did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BoardSummary {
+    pub virtual_s: f64,
+    pub firmware: Counters,
+    pub bus: BusStats,
+    pub frames_sent: u64,
+    pub bytes_written: u64,
+    /// An I/O error that ended the writer, if any.
+    pub error: Option<String>,
+}
+
+/// Entry point: `SimBoard::spawn(config)`.
+pub struct SimBoard;
+
+impl SimBoard {
+    /// Starts the board: creates the pseudo-terminal and runs the firmware in a thread.
+    /// Open [`RunningBoard::port_path`] with `serialport` (any baud rate) to read frames.
+    pub fn spawn(config: BoardConfig) -> Result<RunningBoard, BoardError> {
+        if config.sensors == 0 || config.sensors > 64 {
+            return Err(BoardError::SensorCount(config.sensors));
+        }
+        config
+            .firmware
+            .validate()
+            .map_err(|e| BoardError::Firmware(e.to_string()))?;
+        let (master, slave) = TTYPort::pair()?;
+        let port_path = slave.name().unwrap_or_default();
+        let arm = Arm::new(
+            config.exercise,
+            config.side,
+            config.seed,
+            config.sensors,
+            config.repetitions,
+            Some(config.motion_s),
+        );
+        let log: Option<PhysicalLog> = config
+            .log_physical
+            .then(|| Arc::new(Mutex::new(Vec::new())));
+        let signals = ArmSignals::new(
+            arm.clone(),
+            config.environment.clone(),
+            &config.errors,
+            config.seed,
+            log.clone(),
+        );
+        let sensor_errors = signals.sensor_errors();
+        let asa: Vec<[u8; 3]> = sensor_errors.iter().map(|e| e.mag_asa).collect();
+        let clock = SimClock::new();
+        let bus = SimBus::board(clock.clone(), Box::new(signals), &asa);
+        bus.with_state(|s| s.i2c_hz = config.i2c_hz);
+        for &(at_s, fault) in &config.faults {
+            bus.schedule((at_s.max(0.0) * 1e6) as u64, fault);
+        }
+        let control = Arc::new(Control {
+            stop: AtomicBool::new(false),
+            finished: AtomicBool::new(false),
+            garbage_bytes: AtomicUsize::new(0),
+            bytes_written: AtomicU64::new(0),
+            frames_sent: Arc::new(AtomicU64::new(0)),
+            counters: Mutex::new(Counters::default()),
+            error: Mutex::new(None),
+        });
+        let blocking = config.pace == Pace::AsFastAsPossible;
+        let (tx, rx) = sync_channel::<Vec<u8>>(if blocking { 1024 } else { 64 });
+        // The writer gets its own handle; `master` stays open until the board is dropped so
+        // that a reader still gets the tail of the stream after the firmware stopped (a
+        // closed master hangs the slave up at once).
+        let mut writer_master = master.try_clone_native()?;
+        let writer = {
+            let control = control.clone();
+            let seed = config.seed;
+            std::thread::Builder::new()
+                .name("telearm-sim-pty".into())
+                .spawn(move || writer_loop(&mut writer_master, rx, &control, seed))?
+        };
+        let sink = PtySink {
+            tx,
+            blocking,
+            link: config.link_baud.map(|b| Link {
+                bytes_per_s: f64::from(b) / 10.0,
+                capacity: config.link_buffer_bytes.max(64),
+                level: 0.0,
+                last_us: 0,
+            }),
+            clock: clock.clone(),
+            frames: control.frames_sent.clone(),
+        };
+        let scheduler: Scheduler<SimBus, FirmwareClock, 64> = Scheduler::new(
+            bus.clone(),
+            FirmwareClock {
+                clock: clock.clone(),
+                offset_us: config.clock_offset_us,
+            },
+            config.firmware,
+        )
+        .map_err(|e| BoardError::Firmware(e.to_string()))?;
+        let board = {
+            let control = control.clone();
+            let clock = clock.clone();
+            let pace = config.pace;
+            let stop_after_us = config.stop_after_s.map(|s| (s.max(0.0) * 1e6) as u64);
+            std::thread::Builder::new()
+                .name("telearm-sim-board".into())
+                .spawn(move || board_loop(scheduler, sink, &clock, pace, stop_after_us, &control))?
+        };
+        Ok(RunningBoard {
+            port_path,
+            clock,
+            bus,
+            arm,
+            env: config.environment.clone(),
+            sensor_errors,
+            clock_offset_us: config.clock_offset_us,
+            control,
+            board: Some(board),
+            writer: Some(writer),
+            slave,
+            _master: master,
+            log,
+        })
+    }
+}
+
+fn board_loop(
+    mut scheduler: Scheduler<SimBus, FirmwareClock, 64>,
+    mut sink: PtySink,
+    clock: &SimClock,
+    pace: Pace,
+    stop_after_us: Option<u64>,
+    control: &Control,
+) {
+    let wall0 = Instant::now();
+    let speed = match pace {
+        Pace::RealTime => Some(1.0),
+        Pace::Speed(s) if s > 0.0 => Some(s),
+        _ => None,
+    };
+    let mut idle_polls = 0u32;
+    let mut polls = 0u64;
+    while !control.stop.load(Ordering::Relaxed) {
+        if stop_after_us.is_some_and(|end| clock.now_us() >= end) {
+            break;
+        }
+        let next_due = scheduler.poll(&mut sink);
+        polls += 1;
+        if polls.is_multiple_of(64) {
+            *control.counters.lock().unwrap_or_else(|e| e.into_inner()) = scheduler.counters();
+        }
+        let now32 = scheduler.clock_mut().now_us();
+        let wait = next_due.wrapping_sub(now32) as i32;
+        if wait <= 0 {
+            // Work was due at once; if polls stop moving time, nudge it (a poll that did
+            // bus work already advanced the clock by the transactions' duration).
+            idle_polls += 1;
+            if idle_polls > 100 {
+                clock.advance_by(10);
+                idle_polls = 0;
+            }
+            continue;
+        }
+        idle_polls = 0;
+        let mut target = clock.now_us() + wait as u64;
+        if let Some(end) = stop_after_us {
+            target = target.min(end);
+        }
+        if let Some(speed) = speed {
+            // Sleep until the wall clock catches up, in short steps to notice `stop`.
+            loop {
+                let due = Duration::from_secs_f64(target as f64 * 1e-6 / speed);
+                let elapsed = wall0.elapsed();
+                if elapsed >= due || control.stop.load(Ordering::Relaxed) {
+                    break;
+                }
+                std::thread::sleep((due - elapsed).min(Duration::from_millis(20)));
+            }
+        }
+        clock.advance_to(target);
+    }
+    *control.counters.lock().unwrap_or_else(|e| e.into_inner()) = scheduler.counters();
+    control.finished.store(true, Ordering::SeqCst);
+}
+
+fn writer_loop(master: &mut TTYPort, rx: Receiver<Vec<u8>>, control: &Control, seed: u64) {
+    let mut rng = SimRng::new(seed, 0x6761_7262);
+    // A full pty (nobody reading) makes the write time out: keep trying until stopped,
+    // like a USB device whose host is not polling.
+    let mut write = |bytes: &[u8]| -> bool {
+        let mut off = 0;
+        while off < bytes.len() {
+            match master.write(&bytes[off..]) {
+                Ok(n) => {
+                    off += n;
+                    control.bytes_written.fetch_add(n as u64, Ordering::Relaxed);
+                }
+                Err(e)
+                    if matches!(
+                        e.kind(),
+                        std::io::ErrorKind::TimedOut
+                            | std::io::ErrorKind::WouldBlock
+                            | std::io::ErrorKind::Interrupted
+                    ) =>
+                {
+                    if control.stop.load(Ordering::SeqCst) {
+                        return false;
+                    }
+                }
+                Err(e) => {
+                    *control.error.lock().unwrap_or_else(|e| e.into_inner()) =
+                        Some(format!("writing to the pseudo-terminal failed: {e}"));
+                    return false;
+                }
+            }
+        }
+        true
+    };
+    loop {
+        let garbage = control.garbage_bytes.swap(0, Ordering::SeqCst);
+        if garbage > 0 {
+            let junk: Vec<u8> = (0..garbage)
+                .map(|_| (rng.next_u64() & 0xFF) as u8)
+                .collect();
+            if !write(&junk) {
+                return;
+            }
+        }
+        match rx.recv_timeout(Duration::from_millis(20)) {
+            Ok(frame) => {
+                if !write(&frame) {
+                    return;
+                }
+            }
+            Err(RecvTimeoutError::Timeout) => {
+                if control.finished.load(Ordering::SeqCst) {
+                    return;
+                }
+            }
+            Err(RecvTimeoutError::Disconnected) => return,
+        }
+    }
+}
+
+/// A running simulated board. Dropping it stops it.
+pub struct RunningBoard {
+    port_path: String,
+    clock: SimClock,
+    bus: SimBus,
+    arm: Arm,
+    env: Environment,
+    sensor_errors: Vec<SensorErrors>,
+    clock_offset_us: u32,
+    control: Arc<Control>,
+    board: Option<JoinHandle<()>>,
+    writer: Option<JoinHandle<()>>,
+    /// Kept open so the pty stays usable while no client has it open.
+    slave: TTYPort,
+    _master: TTYPort,
+    log: Option<PhysicalLog>,
+}
+
+impl RunningBoard {
+    /// Path of the pseudo-terminal's slave end (e.g. `/dev/pts/3`).
+    pub fn port_path(&self) -> &str {
+        &self.port_path
+    }
+
+    /// Virtual time since start, seconds (the truth's time axis).
+    pub fn now_s(&self) -> f64 {
+        self.clock.now_s()
+    }
+
+    /// Virtual time of a board timestamp `t_us` (as in sample frames) in seconds, taking
+    /// the clock offset and wrap-around into account (the latest such time not after now).
+    pub fn board_us_to_s(&self, t_us: u32) -> f64 {
+        let now = self.clock.now_us();
+        let now_board = (now as u32).wrapping_add(self.clock_offset_us);
+        let back = u64::from(now_board.wrapping_sub(t_us));
+        now.saturating_sub(back) as f64 * 1e-6
+    }
+
+    /// The simulated patient (mounts, trajectory, facing direction).
+    pub fn arm(&self) -> &Arm {
+        &self.arm
+    }
+
+    pub fn environment(&self) -> &Environment {
+        &self.env
+    }
+
+    /// Each sensor's drawn errors (index = sensor index).
+    pub fn sensor_errors(&self) -> &[SensorErrors] {
+        &self.sensor_errors
+    }
+
+    /// Ground truth at virtual time `t_s`: joint angles, segment orientations, and the
+    /// orientations of sensors 0..4 (one per segment).
+    pub fn truth_at(&self, t_s: f64) -> Truth {
+        let pose = self.arm.pose(t_s);
+        let mut q_w_sensor = [UnitQuaternion::identity(); 4];
+        for (k, m) in self.arm.mounts.iter().take(4).enumerate() {
+            q_w_sensor[k] = pose.q_w_seg[m.segment.index()] * m.q_seg_sensor;
+        }
+        Truth {
+            t_s,
+            angles: pose.angles,
+            q_w_segment: pose.q_w_seg,
+            q_w_sensor,
+        }
+    }
+
+    /// Orientation q_W,S of sensor k at virtual time t_s.
+    pub fn sensor_orientation(&self, t_s: f64, k: usize) -> UnitQuaternion<f64> {
+        self.arm.sensor_orientation(t_s, k)
+    }
+
+    /// Unplugs sensor k now.
+    pub fn unplug(&self, k: usize) {
+        self.bus.inject(Fault::Unplug { sensor: k });
+    }
+
+    /// Plugs sensor k back in (a fresh power-up).
+    pub fn replug(&self, k: usize) {
+        self.bus.inject(Fault::Replug { sensor: k });
+    }
+
+    /// Any fault, now.
+    pub fn inject(&self, fault: Fault) {
+        self.bus.inject(fault);
+    }
+
+    /// A fault at virtual time `at_s`.
+    pub fn schedule(&self, at_s: f64, fault: Fault) {
+        self.bus.schedule((at_s.max(0.0) * 1e6) as u64, fault);
+    }
+
+    /// Writes `n` random bytes into the serial stream between two frames.
+    pub fn inject_garbage(&self, n: usize) {
+        self.control.garbage_bytes.fetch_add(n, Ordering::SeqCst);
+    }
+
+    /// The simulated bus (inspect chips, more faults).
+    pub fn bus(&self) -> &SimBus {
+        &self.bus
+    }
+
+    /// Firmware counters (updated every few polls).
+    pub fn firmware_counters(&self) -> Counters {
+        *self
+            .control
+            .counters
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// The board stopped by itself (`stop_after_s` reached).
+    pub fn finished(&self) -> bool {
+        self.control.finished.load(Ordering::SeqCst)
+    }
+
+    /// Everything handed to the chips so far (empty unless `log_physical`).
+    pub fn physical_log(&self) -> Vec<PhysicalRecord> {
+        match &self.log {
+            Some(l) => l.lock().unwrap_or_else(|e| e.into_inner()).clone(),
+            None => Vec::new(),
+        }
+    }
+
+    /// Stops the firmware and the writer and returns what they did.
+    pub fn stop(mut self) -> BoardSummary {
+        self.shutdown()
+    }
+
+    fn shutdown(&mut self) -> BoardSummary {
+        self.control.stop.store(true, Ordering::SeqCst);
+        // The writer may be blocked on a full pty nobody reads: drain it through our own
+        // slave handle until both threads are done.
+        let mut buf = [0u8; 4096];
+        let _ = self.slave.set_timeout(Duration::from_millis(10));
+        while self.board.as_ref().is_some_and(|h| !h.is_finished())
+            || self.writer.as_ref().is_some_and(|h| !h.is_finished())
+        {
+            let _ = self.slave.read(&mut buf);
+        }
+        if let Some(h) = self.board.take() {
+            let _ = h.join();
+        }
+        if let Some(h) = self.writer.take() {
+            let _ = h.join();
+        }
+        BoardSummary {
+            virtual_s: self.clock.now_s(),
+            firmware: self.firmware_counters(),
+            bus: self.bus.stats(),
+            frames_sent: self.control.frames_sent.load(Ordering::SeqCst),
+            bytes_written: self.control.bytes_written.load(Ordering::SeqCst),
+            error: self
+                .control
+                .error
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .clone(),
+        }
+    }
+}
+
+impl Drop for RunningBoard {
+    fn drop(&mut self) {
+        if self.board.is_some() || self.writer.is_some() {
+            self.shutdown();
+        }
+    }
+}

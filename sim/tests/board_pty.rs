@@ -1,0 +1,233 @@
+//! End to end: the simulated board on a pseudo-terminal, read with `serialport` like a
+//! real port, decoded with the protocol crate.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::collections::HashMap;
+use std::io::Read;
+use std::time::{Duration, Instant};
+use telearm_protocol::{Decoder, Frame, Sample, StatusEvent, sample_flags};
+use telearm_sim::imu::raw_mag_to_ut;
+use telearm_sim::signals::Physical;
+use telearm_sim::{BoardConfig, Exercise, Pace, RunningBoard, Side, SimBoard};
+
+/// Reads the port until the board has finished and the port stays quiet.
+fn read_all(
+    board: &RunningBoard,
+    wall_limit: Duration,
+) -> (Vec<Frame>, telearm_protocol::DecoderStats) {
+    let mut port = serialport::new(board.port_path(), 115_200)
+        .timeout(Duration::from_millis(100))
+        .open_native()
+        .expect("open the simulated board's pty");
+    let mut dec = Decoder::new();
+    let mut frames = Vec::new();
+    let mut buf = [0u8; 8192];
+    let t0 = Instant::now();
+    let mut quiet = 0;
+    while t0.elapsed() < wall_limit {
+        match port.read(&mut buf) {
+            Ok(n) if n > 0 => {
+                quiet = 0;
+                dec.push(&buf[..n], |f| {
+                    if let Ok(f) = f {
+                        frames.push(f)
+                    }
+                });
+            }
+            _ => {
+                if board.finished() {
+                    quiet += 1;
+                    if quiet >= 3 {
+                        break;
+                    }
+                }
+            }
+        }
+    }
+    (frames, *dec.stats())
+}
+
+#[test]
+fn eight_sensors_at_100_hz_arrive_complete_in_order_and_match_the_physics() {
+    let mut cfg = BoardConfig::new(Exercise::ShoulderFlexion, Side::Right, 21);
+    cfg.sensors = 8;
+    cfg.pace = Pace::AsFastAsPossible;
+    cfg.stop_after_s = Some(4.0);
+    cfg.log_physical = true;
+    // Exercise the 32-bit wrap of the board clock inside the run.
+    cfg.clock_offset_us = u32::MAX - 2_000_000;
+    let board = SimBoard::spawn(cfg).unwrap();
+    let wall = Instant::now();
+    let (frames, stats) = read_all(&board, Duration::from_secs(60));
+    let wall_s = wall.elapsed().as_secs_f64();
+    let log = board.physical_log();
+    let errors = board.sensor_errors().to_vec();
+    let summary = board.stop();
+    assert!(summary.error.is_none(), "{:?}", summary.error);
+    assert_eq!(stats.rejected(), 0, "{stats:?}");
+    assert!(wall_s < 4.0, "faster than real time: {wall_s} s for 4 s");
+
+    let hello = frames
+        .iter()
+        .find_map(|f| {
+            if let Frame::Hello(h) = f {
+                Some(*h)
+            } else {
+                None
+            }
+        })
+        .expect("a hello frame");
+    assert_eq!(hello.sensor_count, 8);
+    let samples: Vec<&Sample> = frames
+        .iter()
+        .filter_map(|f| {
+            if let Frame::Sample(s) = f {
+                Some(s)
+            } else {
+                None
+            }
+        })
+        .collect();
+    // No sample lost or reordered: sequence numbers count up by one.
+    for w in samples.windows(2) {
+        assert_eq!(w[1].seq, w[0].seq.wrapping_add(1));
+    }
+    assert_eq!(summary.firmware.dropped_samples, 0);
+    // Every sensor streams at 100 Hz from about 0.1 s (reset wait) to 4 s.
+    let mut per: HashMap<u8, Vec<&Sample>> = HashMap::new();
+    for s in &samples {
+        per.entry(s.sensor_index).or_default().push(s);
+    }
+    assert_eq!(per.len(), 8);
+    for (k, v) in &per {
+        assert!(
+            (385..=392).contains(&v.len()),
+            "sensor {k}: {} samples",
+            v.len()
+        );
+        for w in v.windows(2) {
+            // Wrapping board clock: consecutive samples 10 ms apart.
+            assert_eq!(w[1].t_us.wrapping_sub(w[0].t_us), 10_000, "sensor {k}");
+        }
+    }
+    // The latest hello carries each sensor's ASA.
+    let hello = frames
+        .iter()
+        .rev()
+        .find_map(|f| {
+            if let Frame::Hello(h) = f {
+                Some(*h)
+            } else {
+                None
+            }
+        })
+        .unwrap();
+    for (k, slot) in hello.sensors().iter().enumerate() {
+        assert_eq!(slot.mag_asa, errors[k].mag_asa, "sensor {k}");
+        assert_eq!((slot.mux_address, slot.mux_channel), (0x70, k as u8));
+    }
+    assert!(
+        !frames
+            .iter()
+            .any(|f| matches!(f, Frame::Status(s) if s.event != StatusEvent::Periodic))
+    );
+
+    // Decoded raw values convert back to what the chips measured, within quantisation.
+    let offset = u32::MAX - 2_000_000;
+    let gyro_lsb = match hello.gyro_full_scale_dps {
+        2000 => 16.4,
+        1000 => 32.8,
+        500 => 65.5,
+        _ => 131.0,
+    };
+    let accel_lsb = 32768.0 / f64::from(hello.accel_full_scale_g);
+    let mut by_sensor: HashMap<usize, Vec<(u64, Physical)>> = HashMap::new();
+    for r in &log {
+        by_sensor
+            .entry(r.sensor)
+            .or_default()
+            .push((r.t_us, r.value));
+    }
+    let mut mag_checked = 0;
+    for s in &samples {
+        let k = usize::from(s.sensor_index);
+        let t_virtual = u64::from(s.t_us.wrapping_sub(offset));
+        let entries = &by_sensor[&k];
+        let inertial = entries
+            .iter()
+            .rev()
+            .find_map(|(t, v)| match v {
+                Physical::Inertial(p) if *t <= t_virtual => Some(*p),
+                _ => None,
+            })
+            .unwrap();
+        for i in 0..3 {
+            let g = f64::from(s.gyro[i]) / gyro_lsb;
+            assert!(
+                (g - inertial.gyro_dps[i]).abs() <= 0.5 / gyro_lsb + 1e-9,
+                "gyro {k} {i}"
+            );
+            let a = f64::from(s.accel[i]) / accel_lsb;
+            assert!(
+                (a - inertial.accel_g[i]).abs() <= 0.5 / accel_lsb + 1e-9,
+                "accel {k} {i}"
+            );
+        }
+        if s.flags & sample_flags::MAG_FRESH != 0 {
+            let mag = entries
+                .iter()
+                .rev()
+                .find_map(|(t, v)| match v {
+                    Physical::Mag(m) if *t <= t_virtual => Some(*m),
+                    _ => None,
+                })
+                .unwrap();
+            let asa = errors[k].mag_asa;
+            let back = raw_mag_to_ut(s.mag, asa, true);
+            for i in 0..3 {
+                // Half an LSB of 0.15 uT, times the ASA factor of that axis (<= 1.29).
+                assert!(
+                    (back[i] - mag[i]).abs() <= 0.5 * 0.15 * 1.3,
+                    "mag {k} {i}: {back} vs {mag}"
+                );
+            }
+            mag_checked += 1;
+        }
+    }
+    // At 100 Hz both, nearly every sample carries a fresh magnetometer reading.
+    assert!(
+        mag_checked as f64 > 0.95 * samples.len() as f64,
+        "{mag_checked} of {}",
+        samples.len()
+    );
+}
+
+#[test]
+fn unplugged_sensor_is_reported_and_garbage_is_skipped() {
+    let mut cfg = BoardConfig::new(Exercise::Still, Side::Left, 3);
+    cfg.pace = Pace::Speed(10.0);
+    cfg.stop_after_s = Some(3.0);
+    let board = SimBoard::spawn(cfg).unwrap();
+    board.schedule(1.0, telearm_sim::Fault::Unplug { sensor: 1 });
+    board.schedule(1.8, telearm_sim::Fault::Replug { sensor: 1 });
+    board.inject_garbage(500);
+    let (frames, stats) = read_all(&board, Duration::from_secs(30));
+    let summary = board.stop();
+    assert!(summary.error.is_none());
+    assert!(
+        stats.rejected() >= 1,
+        "the garbage burst is rejected: {stats:?}"
+    );
+    let lost = frames
+        .iter()
+        .any(|f| matches!(f, Frame::Status(s) if s.event == StatusEvent::SensorLost && s.sensor_index == 1));
+    let back = frames
+        .iter()
+        .any(|f| matches!(f, Frame::Status(s) if s.event == StatusEvent::SensorRecovered && s.sensor_index == 1));
+    assert!(lost && back, "lost {lost}, recovered {back}");
+    let sensor0 = frames
+        .iter()
+        .filter(|f| matches!(f, Frame::Sample(s) if s.sensor_index == 0))
+        .count();
+    assert!(sensor0 >= 280, "sensor 0 keeps streaming: {sensor0}");
+}
