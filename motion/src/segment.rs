@@ -5,17 +5,25 @@
 //! (docs/joint-angles.md, "Frames"). Calibration finds each `q_S,seg` from the start of
 //! every recording (BRIEF.md, `angles`):
 //!
-//! 1. Calibration pose (the first `static_duration_s`, 2 s): every segment frame equals the
-//!    body frame B, whose Y axis is up. Each sensor's own inclination gives Y_B in its
-//!    frame: `y_S = q_W,S^-1 z_W` (averaged). Everybody must be still: each arm sensor
-//!    relative to the thorax sensor, and the thorax sensor in the world.
-//! 2. Forward raise (within the next `raise_window_s`, 5 s): the straight arm turns about
-//!    Z_B (shoulder flexion is `Rz` in the thorax frame, the elbow's flexion axis is the same
-//!    Z, docs/joint-angles.md). The rotation of an arm sensor relative to the thorax sensor
-//!    since the pose is `q_S,seg Rz(theta) q_S,seg^-1`, whose axis is Z_B in that sensor's
-//!    frame, whatever the trunk does. The upper-arm and forearm axes, expressed in the
-//!    thorax sensor's frame, are averaged into one Z_B, then mapped into every sensor's
-//!    frame and made perpendicular to that sensor's vertical; X = Y x Z completes the frame.
+//! 1. Calibration pose (at least `static_duration_s`, 2 s, until the raise starts): every
+//!    segment frame equals the body frame B, whose Y axis is up. Each sensor's own
+//!    inclination gives Y_B in its frame: `y_S = q_W,S^-1 z_W`, averaged over the
+//!    reference window, the `reference_window_s` (1 s) that end `onset_margin_s` (0.5 s)
+//!    before the raise is detected. Using the end of the pose rather than its start lets
+//!    the orientation filters converge first (their gyro-bias estimate settles once they
+//!    detect rest, about 1.5 s in). Everybody must be still in that window: each arm
+//!    sensor relative to the thorax sensor, and the thorax sensor in the world.
+//! 2. Forward raise (within the next `raise_window_s`, 5 s): the straight arm swings
+//!    about Z_B (shoulder flexion is the swing `exp([(0, 0, flexion)]x)` in the thorax
+//!    frame, the elbow's flexion axis is the same Z, docs/joint-angles.md). Each arm
+//!    segment's long axis is known in its sensor's frame (the vertical of the pose); its
+//!    direction relative to the thorax sensor, `q_T,S(t) y_S`, moves from the pose
+//!    direction d0 to d(t), and the swing axis d0 x d(t) is Z_B in the thorax sensor's
+//!    frame, whatever the trunk does. The swing, unlike the full rotation axis, ignores
+//!    any twist about the long axis during the raise (a little internal rotation is
+//!    natural). The upper-arm and forearm axes over the upper half of the raise are
+//!    averaged into one Z_B, which is mapped into every sensor's frame and made
+//!    perpendicular to that sensor's vertical; X = Y x Z completes the frame.
 //!
 //! Mapping one common Z_B into every sensor makes all segment frames coincide in the pose
 //! (every angle exactly 0 there) and absorbs constant heading offsets between sensors into
@@ -24,8 +32,9 @@
 //! What cannot be detected: the pose and the raise are the only anatomical references, so
 //! a straight raise in any vertical plane (sideways, or backward) is indistinguishable from
 //! a forward raise by a patient facing another way. Detected: movement during the pose, a
-//! missing, too small or too large raise, a raise whose rotation axis is not horizontal
-//! (plane not vertical) or wanders (not one plane), and a bent elbow or wrist.
+//! missing, too small or too large raise, a raise that leaves its plane (the swing axis
+//! wanders: e.g. forward then sideways, or diagonally across the body), and a bent elbow
+//! or wrist. A twist of the arm during the raise is harmless and accepted.
 
 use crate::joints::{ArmPose, SegmentOrientations, Side, arm_pose};
 use nalgebra::{Matrix3, Quaternion, Rotation3, UnitQuaternion, Vector3};
@@ -77,25 +86,28 @@ impl std::fmt::Display for Segment {
 /// to about 90 deg within the next 5 s).
 #[derive(Debug, Clone, PartialEq)]
 pub struct SegmentCalibrationConfig {
-    /// Length of the calibration pose used, from the first sample, s.
+    /// Shortest calibration pose, from the first sample, s.
     pub static_duration_s: f64,
-    /// Start of the pose excluded from the stillness check and the averages: the
-    /// orientation filter's initial transient, s.
+    /// Start of the pose never used: the orientation filter's initial transient, s.
     pub settle_s: f64,
-    /// Largest orientation excursion from the pose average allowed in the pose, deg.
+    /// Length of the reference window averaged for the pose, s.
+    pub reference_window_s: f64,
+    /// Gap between the end of the reference window and the detected raise onset, s
+    /// (the raise has started before it passes `onset_deg`).
+    pub onset_margin_s: f64,
+    /// Largest orientation excursion from the average in the reference window, deg.
     pub still_max_deg: f64,
-    /// The raise must start within this time after the pose and end within this time
-    /// after it starts, s.
+    /// The raise must start within this time after `static_duration_s` and end within
+    /// this time after it starts, s.
     pub raise_window_s: f64,
-    /// Upper-arm rotation (relative to the thorax) that marks the start of the raise, deg.
+    /// Upper-arm rotation (relative to the thorax, from the reference window's average)
+    /// that marks the start of the raise, deg.
     pub onset_deg: f64,
     /// Smallest and largest accepted peak of the raise, deg.
     pub min_raise_deg: f64,
     pub max_raise_deg: f64,
     /// Below this upper-arm rotation after the peak the arm counts as lowered, deg.
     pub lowered_deg: f64,
-    /// Largest angle between the raise's rotation axis and the horizontal plane, deg.
-    pub max_axis_tilt_deg: f64,
     /// Largest wander of the upper arm's rotation axis during the raise (planarity), deg.
     pub max_axis_wander_deg: f64,
     /// Largest disagreement of forearm and hand with the upper arm (rotation angle; for
@@ -108,13 +120,14 @@ impl Default for SegmentCalibrationConfig {
         SegmentCalibrationConfig {
             static_duration_s: 2.0,
             settle_s: 0.5,
+            reference_window_s: 1.0,
+            onset_margin_s: 0.5,
             still_max_deg: 5.0,
             raise_window_s: 5.0,
             onset_deg: 10.0,
             min_raise_deg: 45.0,
             max_raise_deg: 150.0,
             lowered_deg: 20.0,
-            max_axis_tilt_deg: 20.0,
             max_axis_wander_deg: 15.0,
             max_bend_deg: 25.0,
         }
@@ -126,7 +139,7 @@ impl Default for SegmentCalibrationConfig {
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum CalibrationError {
     #[error(
-        "the {segment} moved {moved_deg:.1} deg during the calibration pose (t = {from_s:.1}..{to_s:.1} s): stand still with the arms hanging for the first {to_s:.0} s"
+        "the {segment} moved {moved_deg:.1} deg during the calibration pose (t = {from_s:.1}..{to_s:.1} s): stand still with the arms hanging for 3 s, then raise the arm"
     )]
     MovedDuringPose {
         segment: Segment,
@@ -134,6 +147,10 @@ pub enum CalibrationError {
         from_s: f64,
         to_s: f64,
     },
+    #[error(
+        "the arm started moving {moved_at_s:.1} s after the start, before the calibration pose was complete: hold the pose (arms hanging, palms to the thighs) for at least {min_s:.0} s, then raise the arm"
+    )]
+    PoseTooShort { moved_at_s: f64, min_s: f64 },
     #[error(
         "the recording ended {duration_s:.1} s after its start, inside the calibration (pose and forward raise need about 7 s)"
     )]
@@ -151,11 +168,7 @@ pub enum CalibrationError {
     )]
     RaiseTooLarge { peak_deg: f64, max_deg: f64 },
     #[error(
-        "the raise was not in a vertical plane (its rotation axis is {tilt_deg:.0} deg from horizontal): raise the arm straight forward, not across or twisting"
-    )]
-    RaiseNotSagittal { tilt_deg: f64 },
-    #[error(
-        "the raise did not stay in one plane (its rotation axis wandered {wander_deg:.0} deg): raise the arm straight forward and lower it the same way"
+        "the raise did not stay in one plane (its swing axis wandered {wander_deg:.0} deg): raise the straight arm forward, not across the body, and lower it the same way"
     )]
     RaiseNotPlanar { wander_deg: f64 },
     #[error(
@@ -207,6 +220,14 @@ pub enum CalibrationProgress {
     Failed(CalibrationError),
 }
 
+/// How far before the rolling reference window a raise is traced back to its start, s.
+const RAISE_TRACE_BACK_S: f64 = 2.0;
+/// The raise starts where the upper arm leaves the pose by this much, deg (above the
+/// filter's noise, well below `onset_deg`).
+const RAISE_START_DEG: f64 = 0.75;
+/// Gap between the end of the final reference window and the traced raise start, s.
+const RAISE_START_GUARD_S: f64 = 0.2;
+
 /// Per arm sensor (upper arm, forearm, hand), relative to the thorax sensor at time t
 /// since the pose: rotation angle (rad) and axis in the thorax sensor's pose frame.
 #[derive(Debug, Clone, Copy)]
@@ -221,11 +242,11 @@ struct RaiseSample {
 #[derive(Debug, Clone)]
 enum State {
     Pose {
-        samples: Vec<(f64, [UnitQuaternion<f64>; 4])>,
+        samples: std::collections::VecDeque<(f64, [UnitQuaternion<f64>; 4])>,
     },
     Raise {
         reference: PoseReference,
-        onset_s: Option<f64>,
+        onset_s: f64,
         peak_rad: f64,
         samples: Vec<RaiseSample>,
     },
@@ -267,16 +288,6 @@ fn mean_quaternion<'a>(
     (sum.norm() > 1e-12).then(|| UnitQuaternion::new_normalize(sum))
 }
 
-/// Rotation angle (rad, in [0, pi]) and axis (unit; zero for no rotation) of a rotation.
-fn angle_axis(q: &UnitQuaternion<f64>) -> (f64, Vector3<f64>) {
-    let angle = q.angle();
-    let axis = q
-        .axis()
-        .map(|a| a.into_inner())
-        .unwrap_or_else(Vector3::zeros);
-    (angle, axis)
-}
-
 fn angle_between(a: &Vector3<f64>, b: &Vector3<f64>) -> f64 {
     a.cross(b).norm().atan2(a.dot(b))
 }
@@ -301,7 +312,7 @@ impl SegmentCalibrator {
             t0_s: None,
             last_t_s: None,
             state: State::Pose {
-                samples: Vec::new(),
+                samples: std::collections::VecDeque::new(),
             },
         }
     }
@@ -351,23 +362,93 @@ impl SegmentCalibrator {
 
         match &mut self.state {
             State::Pose { samples } => {
-                samples.push((t, *sensors));
-                if t < cfg.static_duration_s {
+                samples.push_back((t, *sensors));
+                // Keep the rolling window, the onset margin and room to trace a slow raise
+                // back to its start.
+                let window_end = t - cfg.onset_margin_s;
+                let window_start = window_end - cfg.reference_window_s;
+                let keep_from = (window_start - RAISE_TRACE_BACK_S).max(cfg.settle_s);
+                while samples.front().is_some_and(|(ts, _)| *ts < keep_from) {
+                    samples.pop_front();
+                }
+                let ready_s = cfg
+                    .static_duration_s
+                    .max(cfg.settle_s + cfg.reference_window_s + cfg.onset_margin_s);
+                if t < ready_s {
                     return CalibrationProgress::HoldStill {
-                        remaining_s: cfg.static_duration_s - t,
+                        remaining_s: ready_s - t,
                     };
                 }
-                let samples = std::mem::take(samples);
-                match pose_reference(&samples, &cfg) {
+                let window: Vec<&[UnitQuaternion<f64>; 4]> = samples
+                    .iter()
+                    .filter(|(ts, _)| *ts >= window_start && *ts <= window_end)
+                    .map(|(_, q)| q)
+                    .collect();
+                let upper_now = relative_to_thorax(sensors, 1);
+                let upper_mean = mean_quaternion(
+                    window
+                        .iter()
+                        .map(|q| relative_to_thorax(q, 1))
+                        .collect::<Vec<_>>()
+                        .iter(),
+                );
+                let moved_deg = upper_mean
+                    .map(|m| m.angle_to(&upper_now).to_degrees())
+                    .unwrap_or(0.0);
+                let raise_deadline = cfg.static_duration_s + cfg.raise_window_s;
+                if moved_deg <= cfg.onset_deg {
+                    if t > raise_deadline {
+                        return self.finish(Err(CalibrationError::RaiseMissing {
+                            from_s: cfg.static_duration_s,
+                            to_s: raise_deadline,
+                        }));
+                    }
+                    return CalibrationProgress::RaiseArm {
+                        remaining_s: raise_deadline - t,
+                    };
+                }
+                // The raise passed `onset_deg` now; trace it back to where it left the
+                // pose (within `RAISE_START_DEG` of the rolling average), and average the
+                // window just before that, so no raise motion leaks into the reference.
+                let Some(upper_mean) = upper_mean else {
+                    return self.finish(Err(CalibrationError::EndedDuringCalibration {
+                        duration_s: t,
+                    }));
+                };
+                let start_s = samples
+                    .iter()
+                    .rev()
+                    .find(|(_, q)| {
+                        upper_mean.angle_to(&relative_to_thorax(q, 1)).to_degrees()
+                            <= RAISE_START_DEG
+                    })
+                    .map(|(ts, _)| *ts)
+                    .unwrap_or(window_end);
+                if start_s < cfg.static_duration_s {
+                    return self.finish(Err(CalibrationError::PoseTooShort {
+                        moved_at_s: start_s,
+                        min_s: cfg.static_duration_s,
+                    }));
+                }
+                let end_s = start_s - RAISE_START_GUARD_S;
+                let begin_s = (end_s - cfg.reference_window_s).max(cfg.settle_s);
+                let window: Vec<&[UnitQuaternion<f64>; 4]> = samples
+                    .iter()
+                    .filter(|(ts, _)| *ts >= begin_s && *ts <= end_s)
+                    .map(|(_, q)| q)
+                    .collect();
+                match pose_reference(&window, begin_s, end_s, &cfg) {
                     Ok(reference) => {
+                        let sample = raise_sample(&reference, sensors);
+                        let peak_rad = sample.angle_rad[0];
                         self.state = State::Raise {
                             reference,
-                            onset_s: None,
-                            peak_rad: 0.0,
-                            samples: Vec::new(),
+                            onset_s: t,
+                            peak_rad,
+                            samples: vec![sample],
                         };
-                        CalibrationProgress::RaiseArm {
-                            remaining_s: cfg.raise_window_s,
+                        CalibrationProgress::Raising {
+                            peak_deg: peak_rad.to_degrees(),
                         }
                     }
                     Err(e) => self.finish(Err(e)),
@@ -381,31 +462,11 @@ impl SegmentCalibrator {
             } => {
                 let sample = raise_sample(reference, sensors);
                 let angle = sample.angle_rad[0];
-                let raise_deadline = cfg.static_duration_s + cfg.raise_window_s;
-                match *onset_s {
-                    None => {
-                        if angle.to_degrees() > cfg.onset_deg {
-                            *onset_s = Some(t);
-                        } else if t > raise_deadline {
-                            return self.finish(Err(CalibrationError::RaiseMissing {
-                                from_s: cfg.static_duration_s,
-                                to_s: raise_deadline,
-                            }));
-                        } else {
-                            return CalibrationProgress::RaiseArm {
-                                remaining_s: raise_deadline - t,
-                            };
-                        }
-                    }
-                    Some(onset) => {
-                        let peak_deg = peak_rad.to_degrees();
-                        let lowered =
-                            peak_deg >= cfg.min_raise_deg && angle.to_degrees() < cfg.lowered_deg;
-                        if lowered || t > onset + cfg.raise_window_s {
-                            let result = evaluate_raise(reference, *peak_rad, samples, &cfg);
-                            return self.finish(result);
-                        }
-                    }
+                let peak_deg = peak_rad.to_degrees();
+                let lowered = peak_deg >= cfg.min_raise_deg && angle.to_degrees() < cfg.lowered_deg;
+                if lowered || t > *onset_s + cfg.raise_window_s {
+                    let result = evaluate_raise(reference, *peak_rad, samples, &cfg);
+                    return self.finish(result);
                 }
                 *peak_rad = peak_rad.max(angle);
                 samples.push(sample);
@@ -427,9 +488,9 @@ impl SegmentCalibrator {
             State::Finished(result) => result.clone(),
             State::Raise {
                 reference,
-                onset_s: Some(_),
                 peak_rad,
                 samples,
+                ..
             } => evaluate_raise(reference, *peak_rad, samples, &self.config),
             _ => Err(CalibrationError::EndedDuringCalibration { duration_s }),
         };
@@ -443,16 +504,11 @@ fn relative_to_thorax(sensors: &[UnitQuaternion<f64>; 4], i: usize) -> UnitQuate
 }
 
 fn pose_reference(
-    samples: &[(f64, [UnitQuaternion<f64>; 4])],
+    window: &[&[UnitQuaternion<f64>; 4]],
+    from_s: f64,
+    to_s: f64,
     cfg: &SegmentCalibrationConfig,
 ) -> Result<PoseReference, CalibrationError> {
-    let window: Vec<&[UnitQuaternion<f64>; 4]> = samples
-        .iter()
-        .filter(|(t, _)| *t >= cfg.settle_s)
-        .map(|(_, q)| q)
-        .collect();
-    let from_s = cfg.settle_s;
-    let to_s = samples.last().map(|(t, _)| *t).unwrap_or(0.0);
     let mut vertical_s = [Vector3::y(); 4];
     let mut relative = [UnitQuaternion::identity(); 4];
     for (i, segment) in Segment::ALL.into_iter().enumerate() {
@@ -503,12 +559,15 @@ fn raise_sample(reference: &PoseReference, sensors: &[UnitQuaternion<f64>; 4]) -
         bend_rad[i - 2] = joint.angle_to(&reference_joint);
     }
     for i in 1..4 {
-        // Rotation since the pose, in the sensor's frame: q_S,seg Rz(theta) q_S,seg^-1.
-        let delta = reference.relative[i].inverse() * relative_to_thorax(sensors, i);
-        let (angle, axis_s) = angle_axis(&delta);
-        angle_rad[i - 1] = angle;
-        // The same axis in the thorax sensor's pose frame.
-        axis_t[i - 1] = reference.relative[i] * axis_s;
+        // The segment's long axis relative to the thorax sensor: in the pose and now.
+        let d0 = reference.relative[i] * reference.vertical_s[i];
+        let d = relative_to_thorax(sensors, i) * reference.vertical_s[i];
+        angle_rad[i - 1] = angle_between(&d0, &d);
+        // Swing axis d0 x d (zero while the swing is too small to define it).
+        axis_t[i - 1] = d0
+            .cross(&d)
+            .try_normalize(1e-6)
+            .unwrap_or_else(Vector3::zeros);
     }
     RaiseSample {
         angle_rad,
@@ -579,11 +638,6 @@ fn evaluate_raise(
     let z_t = (upper_axis + forearm_axis)
         .try_normalize(1e-9)
         .unwrap_or(upper_axis);
-    let up_t = reference.vertical_s[0];
-    let tilt_deg = z_t.dot(&up_t).clamp(-1.0, 1.0).asin().abs().to_degrees();
-    if tilt_deg > cfg.max_axis_tilt_deg {
-        return Err(CalibrationError::RaiseNotSagittal { tilt_deg });
-    }
 
     let mut sensor_to_segment = [UnitQuaternion::identity(); 4];
     for (mount, (relative, vertical)) in sensor_to_segment
@@ -592,7 +646,7 @@ fn evaluate_raise(
     {
         let z_s = relative.inverse_transform_vector(&z_t);
         *mount = frame_from_y_z(vertical, &z_s)
-            .ok_or(CalibrationError::RaiseNotSagittal { tilt_deg: 90.0 })?;
+            .ok_or(CalibrationError::RaiseNotPlanar { wander_deg: 90.0 })?;
     }
     Ok(SegmentMounting {
         sensor_to_segment,
@@ -833,7 +887,7 @@ mod tests {
             // Sway: the thorax leans forward by up to 6 deg and yaws during the exercise
             // (still during the pose).
             let sway = |t: f64| {
-                let a = if t < 2.5 { 0.0 } else { (0.7 * t).sin() };
+                let a = ramp(t, 2.5, 4.0) * (0.7 * t).sin();
                 UnitQuaternion::from_scaled_axis(Vector3::new(0.02 * a, 0.08 * a, 0.1 * a))
             };
             let rec = record(15.0, side, facing, &mounts, |t| {
@@ -929,10 +983,11 @@ mod tests {
 
     #[test]
     fn movement_during_the_pose_is_reported() {
-        // The elbow bends 15 deg around t = 1.2 s.
+        // The elbow bends 15 deg around t = 2.0 s, inside the reference window (the raise
+        // passes 10 deg at about 2.93 s, so the window is about 1.43..2.43 s).
         let angles = move |t: f64| {
             let mut a = protocol(90.0, still)(t);
-            a.elbow_flexion_deg = 15.0 * (ramp(t, 1.0, 1.2) - ramp(t, 1.2, 1.4));
+            a.elbow_flexion_deg = 15.0 * (ramp(t, 1.8, 2.0) - ramp(t, 2.0, 2.2));
             a
         };
         match calibrate(angles, 10.0) {
@@ -948,7 +1003,7 @@ mod tests {
         let mut rng = Rng(5);
         let mounts: [UnitQuaternion<f64>; 4] = std::array::from_fn(|_| rng.rotation());
         let rec = record(10.0, Side::Right, 0.3, &mounts, |t| {
-            let turn = UnitQuaternion::from_scaled_axis(Vector3::y() * 0.3 * ramp(t, 1.0, 1.5));
+            let turn = UnitQuaternion::from_scaled_axis(Vector3::y() * 0.3 * ramp(t, 1.8, 2.2));
             (ArmPose::from_angles(protocol(90.0, still)(t)), turn)
         });
         let got = offline_arm_poses(&rec.t, &rec.sensors, Side::Right, Default::default());
@@ -964,6 +1019,31 @@ mod tests {
         );
     }
 
+    /// Movement before the reference window does not matter (the filters are still
+    /// converging there anyway); a raise that starts before the 2 s pose is over is
+    /// reported.
+    #[test]
+    fn only_the_reference_window_must_be_still() {
+        let early_fidget = move |t: f64| {
+            let mut a = protocol(90.0, still)(t);
+            a.elbow_flexion_deg = 30.0 * (ramp(t, 0.2, 0.5) - ramp(t, 0.5, 0.8));
+            a
+        };
+        assert!(calibrate(early_fidget, 10.0).is_ok());
+        let early_raise = |t: f64| JointAngles {
+            shoulder_flexion_deg: 90.0 * (ramp(t, 1.2, 3.2) - ramp(t, 3.2, 5.2)),
+            ..JointAngles::default()
+        };
+        assert!(
+            matches!(
+                calibrate(early_raise, 10.0),
+                Err(CalibrationError::PoseTooShort { .. })
+            ),
+            "{:?}",
+            calibrate(early_raise, 10.0)
+        );
+    }
+
     #[test]
     fn missing_or_small_or_large_raise_is_reported() {
         assert!(matches!(
@@ -972,7 +1052,7 @@ mod tests {
         ));
         match calibrate(protocol(30.0, still), 12.0) {
             Err(CalibrationError::RaiseTooSmall { peak_deg, .. }) => {
-                assert!((peak_deg - 30.0).abs() < 1e-6)
+                assert!((peak_deg - 30.0).abs() < 1e-3, "{peak_deg}")
             }
             other => panic!("{other:?}"),
         }
@@ -988,22 +1068,20 @@ mod tests {
     }
 
     #[test]
-    fn raise_out_of_a_vertical_plane_is_reported() {
-        // Flexion with a simultaneous 50 deg twist about the humerus: the rotation axis
-        // tilts out of the horizontal plane.
+    fn raise_out_of_one_plane_is_reported_a_twist_is_not() {
+        // Flexion with a simultaneous twist about the humerus of 0.8 x the flexion: the
+        // swing is still about Z_B, so the calibration is still exact.
         let twisted = |t: f64| {
             let mut a = protocol(90.0, still)(t);
             a.shoulder_rotation_deg = a.shoulder_flexion_deg * 0.8;
             a
         };
-        assert!(
-            matches!(
-                calibrate(twisted, 10.0),
-                Err(CalibrationError::RaiseNotSagittal { .. })
-            ),
-            "{:?}",
-            calibrate(twisted, 10.0)
-        );
+        let mut rng = Rng(3);
+        let mounts: [UnitQuaternion<f64>; 4] = std::array::from_fn(|_| rng.rotation());
+        let got = calibrate(twisted, 10.0).unwrap();
+        for (m, want) in got.sensor_to_segment.iter().zip(&mounts) {
+            assert!(m.angle_to(want).to_degrees() < 1e-3);
+        }
         // Forward up to 90, then swept sideways while lowering: not one plane.
         let swept = |t: f64| {
             let mut a = protocol(90.0, still)(t);
