@@ -1,0 +1,406 @@
+//! End-to-end flow against the real server on a random port with a fresh database.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod common;
+
+use common::*;
+use telearm_server::store::Role;
+use telearm_wire::{ErrorCode, ServerMessage, close_code};
+use uuid::Uuid;
+
+#[tokio::test]
+async fn accounts_login_csrf_logout_and_rate_limit() {
+    let app = TestApp::spawn().await;
+    let health = Client::new(app.addr()).get("/healthz").await;
+    assert_eq!(health.status, 200);
+
+    let mut alice = app.user("alice", Role::Physician).await;
+    let cookie = alice.cookie.clone().unwrap();
+    assert!(cookie.starts_with("telearm_session="));
+    let me = alice.get("/api/v1/auth/me").await;
+    assert_eq!(me.json()["user"]["username"], "alice");
+    assert!(me.json()["user"].get("password_hash").is_none());
+
+    // No user enumeration: unknown user and wrong password get the same answer.
+    let mut anon = Client::new(app.addr());
+    let wrong_pw = anon
+        .post_json("/api/v1/auth/login", &serde_json::json!({"username": "alice", "password": "nope-nope-nope"}))
+        .await;
+    let no_user = anon
+        .post_json("/api/v1/auth/login", &serde_json::json!({"username": "mallory", "password": "nope-nope-nope"}))
+        .await;
+    assert_eq!((wrong_pw.status, no_user.status), (401, 401));
+    assert_eq!(wrong_pw.body, no_user.body);
+
+    // CSRF: a state-changing request with the cookie but without the token is refused.
+    let token = alice.csrf.take();
+    let r = alice.post_json("/api/v1/patients", &serde_json::json!({"display_name": "P"})).await;
+    assert_eq!(r.status, 403, "{}", r.body);
+    alice.csrf = Some("wrong".into());
+    let r = alice.post_json("/api/v1/patients", &serde_json::json!({"display_name": "P"})).await;
+    assert_eq!(r.status, 403);
+    alice.csrf = token;
+    assert_eq!(alice.create_patient("P").await.to_string().len(), 36);
+
+    // Logout ends the session server-side: the old cookie no longer works.
+    let r = alice.post_json("/api/v1/auth/logout", &serde_json::json!({})).await;
+    assert_eq!(r.status, 200);
+    let mut replay = Client::new(app.addr());
+    replay.cookie = Some(cookie);
+    assert_eq!(replay.get("/api/v1/auth/me").await.status, 401);
+
+    // Rate limit: after 5 failures for a user even the right password is refused (429).
+    let mut c = Client::new(app.addr());
+    for _ in 0..4 {
+        let r = c
+            .post_json("/api/v1/auth/login", &serde_json::json!({"username": "alice", "password": "bad-password-x"}))
+            .await;
+        assert_eq!(r.status, 401);
+    }
+    let r = c
+        .post_json("/api/v1/auth/login", &serde_json::json!({"username": "alice", "password": PASSWORD}))
+        .await;
+    assert_eq!(r.status, 429, "{}", r.body);
+    assert!(r.header("retry-after").is_some());
+    app.server.shutdown().await.unwrap();
+}
+
+#[tokio::test]
+async fn pairing_ingestion_duplicates_out_of_order_and_rom() {
+    let app = TestApp::spawn().await;
+    let mut doc = app.user("doc", Role::Physician).await;
+    let patient = doc.create_patient("Ana").await;
+    // Prescription with a target for the elbow: time in target is computed against it.
+    let r = doc
+        .post_json(
+            &format!("/api/v1/patients/{patient}/prescriptions"),
+            &serde_json::json!({"exercises": ["elbow_flexion"], "target_repetitions": 10, "sessions_per_week": 3,
+                "targets": [{"joint": "elbow_flexion", "min_deg": 45.0, "max_deg": 180.0}]}),
+        )
+        .await;
+    assert_eq!(r.status, 200, "{}", r.body);
+
+    // Pairing: a code works once.
+    let r = doc.post_json(&format!("/api/v1/patients/{patient}/pairing-codes"), &serde_json::json!({})).await;
+    let code = r.json()["code"].as_str().unwrap().to_owned();
+    let mut anon = Client::new(app.addr());
+    let ok = anon.post_json("/api/v1/pair", &serde_json::json!({"code": code, "device_name": "pc"})).await;
+    assert_eq!(ok.status, 200);
+    let token = ok.json()["device_token"].as_str().unwrap().to_owned();
+    let again = anon.post_json("/api/v1/pair", &serde_json::json!({"code": code, "device_name": "pc"})).await;
+    assert_eq!(again.status, 400);
+
+    // Bad token: refused before the upgrade.
+    assert!(connect_agent(app.addr(), "not-a-token").await.is_err());
+
+    // Unknown protocol version: clear error then close 4001.
+    let mut ws = connect_agent(app.addr(), &token).await.unwrap();
+    send_raw(&mut ws, r#"{"type":"hello","protocol_version":99,"agent_version":"x"}"#).await;
+    match recv(&mut ws).await {
+        Ok(ServerMessage::Error { code, message, .. }) => {
+            assert_eq!(code, ErrorCode::UnsupportedVersion);
+            assert!(message.contains("99"), "{message}");
+        }
+        other => panic!("{other:?}"),
+    }
+    assert_eq!(recv(&mut ws).await.unwrap_err(), Some(close_code::UNSUPPORTED_VERSION));
+
+    // A session of 50 s (5000 samples, 10 repetitions of 0..90 deg) in batches of 100 sent
+    // out of order, with duplicates.
+    let samples = elbow_stream(5000, 90.0);
+    let sid = Uuid::new_v4();
+    let mut ws = agent(app.addr(), &token).await;
+    // Started after the prescription was written, so its targets apply.
+    send(&mut ws, &start(sid, telearm_server::store::now_ms() + 1000)).await;
+    assert!(matches!(recv(&mut ws).await, Ok(ServerMessage::SessionStarted { .. })));
+    let chunks: Vec<_> = samples.chunks(100).collect();
+    let mut order: Vec<u64> = (0..50).collect();
+    order.swap(3, 7);
+    order.swap(10, 30);
+    order.retain(|s| *s != 42); // held back: the end must report it missing
+    for s in &order {
+        send(&mut ws, &batch(sid, *s, chunks[*s as usize])).await;
+    }
+    // Duplicates of already sent batches.
+    send(&mut ws, &batch(sid, 7, chunks[7])).await;
+    send(&mut ws, &batch(sid, 0, chunks[0])).await;
+    let mut acks = Vec::new();
+    for _ in 0..order.len() + 2 {
+        match recv(&mut ws).await {
+            Ok(ServerMessage::BatchAck { seq, duplicate, .. }) => acks.push((seq, duplicate)),
+            other => panic!("{other:?}"),
+        }
+    }
+    assert_eq!(acks.iter().filter(|a| a.1).count(), 2);
+    assert_eq!(acks[acks.len() - 2..], [(7, true), (0, true)]);
+    // Same seq with other content: refused, connection stays open.
+    send(&mut ws, &batch(sid, 5, chunks[6])).await;
+    assert!(matches!(recv(&mut ws).await, Ok(ServerMessage::Error { code: ErrorCode::ConflictingBatch, seq: Some(5), .. })));
+    send(&mut ws, &end(sid, Some(49))).await;
+    match recv(&mut ws).await {
+        Ok(ServerMessage::SessionIncomplete { missing, .. }) => assert_eq!(missing, vec![42]),
+        other => panic!("{other:?}"),
+    }
+    send(&mut ws, &batch(sid, 42, chunks[42])).await;
+    assert!(matches!(recv(&mut ws).await, Ok(ServerMessage::BatchAck { seq: 42, duplicate: false, .. })));
+    send(&mut ws, &end(sid, Some(49))).await;
+    assert!(matches!(recv(&mut ws).await, Ok(ServerMessage::SessionEnded { .. })));
+    // After the merge, a resent batch is still recognised.
+    send(&mut ws, &batch(sid, 13, chunks[13])).await;
+    assert!(matches!(recv(&mut ws).await, Ok(ServerMessage::BatchAck { seq: 13, duplicate: true, .. })));
+
+    // The stream reads back complete, in order, within the stored precision.
+    let r = doc.get(&format!("/api/v1/sessions/{sid}/samples")).await;
+    let back: Vec<telearm_wire::Sample> = serde_json::from_str(&r.body).unwrap();
+    assert_eq!(back.len(), 5000);
+    for (a, b) in samples.iter().zip(&back) {
+        assert_eq!(a.t_us, b.t_us);
+        assert!((a.angles_deg[3] - b.angles_deg[3]).abs() <= 0.006);
+    }
+
+    // ROM with known answers: p98 of 45 (1 - cos) is 45 (1 + cos(0.02 pi)) = 89.91 deg.
+    let r = doc.get(&format!("/api/v1/sessions/{sid}/rom")).await;
+    assert_eq!(r.status, 200, "{}", r.body);
+    let elbow = &r.json()["rom"]["joints"][3];
+    assert_eq!(elbow["joint"], "elbow_flexion");
+    assert!((elbow["max_deg"].as_f64().unwrap() - 89.911).abs() < 0.05, "{elbow}");
+    assert_eq!(elbow["repetitions"], 10);
+    let tit = elbow["time_in_target_s"].as_f64().unwrap();
+    assert!((tit - 25.0).abs() <= 0.2, "{tit}");
+    assert_eq!(r.json()["rom"]["quality"]["flag"], "good");
+    app.server.shutdown().await.unwrap();
+}
+
+#[tokio::test]
+async fn malformed_oversized_and_out_of_sequence_messages_close_cleanly() {
+    let app = TestApp::spawn().await;
+    let mut doc = app.user("doc", Role::Physician).await;
+    let patient = doc.create_patient("Ana").await;
+    let (_, token) = doc.pair(patient).await;
+
+    let mut ws = connect_agent(app.addr(), &token).await.unwrap();
+    send_raw(&mut ws, "{not json").await;
+    assert!(matches!(recv(&mut ws).await, Ok(ServerMessage::Error { code: ErrorCode::Malformed, .. })));
+    assert_eq!(recv(&mut ws).await.unwrap_err(), Some(close_code::MALFORMED));
+
+    let mut ws = connect_agent(app.addr(), &token).await.unwrap();
+    send(&mut ws, &start(Uuid::new_v4(), 0)).await;
+    assert!(matches!(recv(&mut ws).await, Ok(ServerMessage::Error { code: ErrorCode::ProtocolViolation, .. })));
+
+    // Batch for a session never started.
+    let mut ws = agent(app.addr(), &token).await;
+    send(&mut ws, &batch(Uuid::new_v4(), 0, &elbow_stream(10, 90.0))).await;
+    assert!(matches!(recv(&mut ws).await, Ok(ServerMessage::Error { code: ErrorCode::ProtocolViolation, .. })));
+    assert_eq!(recv(&mut ws).await.unwrap_err(), Some(close_code::PROTOCOL_VIOLATION));
+
+    // Larger than the message limit.
+    let mut ws = agent(app.addr(), &token).await;
+    let big = format!(r#"{{"type":"hello","protocol_version":1,"agent_version":"{}"}}"#, "x".repeat(telearm_wire::limits::MAX_MESSAGE_BYTES + 10));
+    let _ = futures_util::SinkExt::send(&mut ws, tokio_tungstenite::tungstenite::Message::Text(big.into())).await;
+    let r = recv(&mut ws).await;
+    assert!(
+        matches!(r, Ok(ServerMessage::Error { code: ErrorCode::TooBig, .. }) | Err(_)),
+        "{r:?}"
+    );
+    // The server is still healthy.
+    assert_eq!(Client::new(app.addr()).get("/healthz").await.status, 200);
+    app.server.shutdown().await.unwrap();
+}
+
+#[tokio::test]
+async fn another_physicians_data_is_refused_everywhere() {
+    let app = TestApp::spawn().await;
+    let mut alice = app.user("alice", Role::Physician).await;
+    let mut bob = app.user("bob", Role::Physician).await;
+    let mut admin = app.user("root", Role::Admin).await;
+    let pa = alice.create_patient("Alice's patient").await;
+    let pb = bob.create_patient("Bob's patient").await;
+    let (_, token_a) = alice.pair(pa).await;
+    let (_, token_b) = bob.pair(pb).await;
+    let sid = stream_session(app.addr(), &token_a, &elbow_stream(1000, 60.0), 1_700_000_000_000).await;
+
+    // Bob sees only his own patient.
+    let list = bob.get("/api/v1/patients").await.json();
+    assert_eq!(list.as_array().unwrap().len(), 1);
+    assert_eq!(list[0]["id"], pb.to_string());
+    for path in [
+        format!("/api/v1/patients/{pa}"),
+        format!("/api/v1/patients/{pa}/sessions"),
+        format!("/api/v1/patients/{pa}/progress"),
+        format!("/api/v1/patients/{pa}/devices"),
+        format!("/api/v1/patients/{pa}/prescriptions"),
+        format!("/api/v1/patients/{pa}/rom.csv"),
+        format!("/api/v1/patients/{pa}/fhir"),
+        format!("/api/v1/sessions/{sid}"),
+        format!("/api/v1/sessions/{sid}/rom"),
+        format!("/api/v1/sessions/{sid}/samples"),
+        format!("/api/v1/sessions/{sid}/stream.csv"),
+        format!("/api/v1/sessions/{sid}/rom.csv"),
+    ] {
+        let r = bob.get(&path).await;
+        assert_eq!(r.status, 404, "{path}: {}", r.body);
+        assert_eq!(alice.get(&path).await.status, 200, "{path}");
+    }
+    for (path, body) in [
+        (format!("/api/v1/patients/{pa}/pairing-codes"), serde_json::json!({})),
+        (
+            format!("/api/v1/patients/{pa}/prescriptions"),
+            serde_json::json!({"exercises": [], "target_repetitions": 1, "sessions_per_week": 1}),
+        ),
+        (format!("/api/v1/patients/{pa}/care-team"), serde_json::json!({"username": "bob"})),
+    ] {
+        let r = bob.post_json(&path, &body).await;
+        assert_eq!(r.status, 404, "{path}: {}", r.body);
+    }
+    // Live stream of another physician's patient: refused at the handshake.
+    let mut req = tokio_tungstenite::tungstenite::client::IntoClientRequest::into_client_request(
+        format!("ws://{}/api/v1/patients/{pa}/live", app.addr()),
+    )
+    .unwrap();
+    req.headers_mut().insert("cookie", bob.cookie.clone().unwrap().parse().unwrap());
+    assert!(tokio_tungstenite::connect_async(req).await.is_err());
+    // Not logged in at all.
+    assert_eq!(Client::new(app.addr()).get(&format!("/api/v1/patients/{pa}")).await.status, 401);
+
+    // Bob's device cannot write into Alice's patient's session, nor claim its id.
+    let mut ws = agent(app.addr(), &token_b).await;
+    send(&mut ws, &batch(sid, 999, &elbow_stream(10, 10.0))).await;
+    assert!(matches!(recv(&mut ws).await, Ok(ServerMessage::Error { code: ErrorCode::ProtocolViolation, .. })));
+    let mut ws = agent(app.addr(), &token_b).await;
+    send(&mut ws, &start(sid, 0)).await;
+    assert!(matches!(recv(&mut ws).await, Ok(ServerMessage::Error { code: ErrorCode::ProtocolViolation, .. })));
+    // Alice's session still has exactly its 1000 samples.
+    let back: Vec<serde_json::Value> = serde_json::from_str(&alice.get(&format!("/api/v1/sessions/{sid}/samples")).await.body).unwrap();
+    assert_eq!(back.len(), 1000);
+
+    // A revoked device can no longer connect.
+    let devices = alice.get(&format!("/api/v1/patients/{pa}/devices")).await.json();
+    let dev = devices[0]["id"].as_str().unwrap().to_owned();
+    let r = alice.post_json(&format!("/api/v1/patients/{pa}/devices/{dev}/revoke"), &serde_json::json!({})).await;
+    assert_eq!(r.status, 200);
+    assert!(connect_agent(app.addr(), &token_a).await.is_err());
+
+    // Audit log: admins only; it shows Alice's views and exports of her patient.
+    assert_eq!(alice.get("/api/v1/admin/audit").await.status, 403);
+    let log = admin.get("/api/v1/admin/audit?limit=1000").await.json();
+    let actions: Vec<String> = log
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|e| e["username"] == "alice" && e["patient_id"] == pa.to_string())
+        .map(|e| e["action"].as_str().unwrap().to_owned())
+        .collect();
+    for a in ["view_patient", "view_session_stream", "export_stream_csv", "export_fhir", "export_rom_csv", "view_progress"] {
+        assert!(actions.iter().any(|x| x == a), "{a} missing in {actions:?}");
+    }
+    // Refused requests are not logged as views by bob.
+    assert!(!log.as_array().unwrap().iter().any(|e| e["username"] == "bob" && e["patient_id"] == pa.to_string()));
+    app.server.shutdown().await.unwrap();
+}
+
+#[tokio::test]
+async fn progress_adherence_and_exports() {
+    let app = TestApp::spawn().await;
+    let mut doc = app.user("doc", Role::Physician).await;
+    let patient = doc.create_patient("Ana").await;
+    let r = doc
+        .post_json(
+            &format!("/api/v1/patients/{patient}/prescriptions"),
+            &serde_json::json!({"exercises": ["elbow_flexion"], "target_repetitions": 10, "sessions_per_week": 3,
+                "targets": [{"joint": "elbow_flexion", "min_deg": 0.0, "max_deg": 120.0}]}),
+        )
+        .await;
+    assert_eq!(r.status, 200);
+    let (_, token) = doc.pair(patient).await;
+    // Three sessions one week apart with elbow amplitude 60, 75, 90 deg (ranges grow
+    // 15 deg per week on the true signal; the robust range is 0.9990 of amplitude).
+    let now = telearm_server::store::now_ms();
+    let week = 7 * 86_400_000;
+    let mut sids = Vec::new();
+    for (i, amp) in [60.0f32, 75.0, 90.0].iter().enumerate() {
+        let t0 = now - (2 - i as i64) * week;
+        sids.push(stream_session(app.addr(), &token, &elbow_stream(1000, *amp), t0).await);
+    }
+    let p = doc.get(&format!("/api/v1/patients/{patient}/progress")).await;
+    assert_eq!(p.status, 200, "{}", p.body);
+    let p = p.json();
+    let elbow = &p["joints"][3];
+    let k = 0.5 * (1.0 + (std::f64::consts::PI * 0.02).cos()) - 0.5 * (1.0 - (std::f64::consts::PI * 0.02).cos());
+    assert!((elbow["first_range_deg"].as_f64().unwrap() - 60.0 * k).abs() < 0.05, "{elbow}");
+    assert!((elbow["latest_range_deg"].as_f64().unwrap() - 90.0 * k).abs() < 0.05);
+    assert!((elbow["best_range_deg"].as_f64().unwrap() - 90.0 * k).abs() < 0.05);
+    assert!((elbow["change_since_baseline_deg"].as_f64().unwrap() - 30.0 * k).abs() < 0.05);
+    assert!((elbow["slope_deg_per_week"].as_f64().unwrap() - 15.0 * k).abs() < 0.05);
+    assert_eq!(elbow["normal"]["positive_deg"], 150.0);
+    let pct = elbow["latest_positive_percent_of_normal"].as_f64().unwrap();
+    assert!((pct - 100.0 * 90.0 * (0.5 + 0.5 * (std::f64::consts::PI * 0.02).cos()) / 150.0).abs() < 0.1, "{pct}");
+    assert_eq!(elbow["target_reached"], false);
+    // Adherence: the prescription was written now, so only this week counts: the last
+    // session is in it (the other two predate the prescription's week).
+    let weeks = p["adherence"]["weeks"].as_array().unwrap();
+    assert_eq!(weeks.len(), 1);
+    assert_eq!(weeks[0]["done"], 1);
+    assert_eq!(weeks[0]["prescribed"], 3);
+
+    // Stream CSV: header + one row per sample.
+    let csv = doc.get(&format!("/api/v1/sessions/{}/stream.csv", sids[0])).await;
+    assert_eq!(csv.status, 200);
+    assert!(csv.header("content-type").unwrap().starts_with("text/csv"));
+    let lines: Vec<&str> = csv.body.lines().collect();
+    assert_eq!(lines.len(), 1001);
+    assert!(lines[0].starts_with("t_s,shoulder_flexion,"));
+    assert!(lines[1].starts_with("0.000000,0.00,0.00,0.00,0.00,"));
+    // ROM CSV: 7 joints per session.
+    let rom = doc.get(&format!("/api/v1/patients/{patient}/rom.csv")).await;
+    assert_eq!(rom.body.lines().count(), 1 + 3 * 7);
+    assert!(rom.body.lines().nth(4).unwrap().contains(",elbow_flexion,"));
+    // FHIR bundle: one Observation per session and joint, in degrees.
+    let fhir = doc.get(&format!("/api/v1/patients/{patient}/fhir")).await;
+    assert_eq!(fhir.header("content-type"), Some("application/fhir+json"));
+    let b = fhir.json();
+    assert_eq!(b["resourceType"], "Bundle");
+    let entries = b["entry"].as_array().unwrap();
+    assert_eq!(entries.len(), 21);
+    let obs = &entries[3]["resource"];
+    assert_eq!(obs["resourceType"], "Observation");
+    assert_eq!(obs["subject"]["reference"], format!("Patient/{patient}"));
+    assert_eq!(obs["valueQuantity"]["code"], "deg");
+    app.server.shutdown().await.unwrap();
+}
+
+#[tokio::test]
+async fn live_stream_reaches_the_physician() {
+    let app = TestApp::spawn().await;
+    let mut doc = app.user("doc", Role::Physician).await;
+    let patient = doc.create_patient("Ana").await;
+    let (_, token) = doc.pair(patient).await;
+    let mut req = tokio_tungstenite::tungstenite::client::IntoClientRequest::into_client_request(
+        format!("ws://{}/api/v1/patients/{patient}/live", app.addr()),
+    )
+    .unwrap();
+    req.headers_mut().insert("cookie", doc.cookie.clone().unwrap().parse().unwrap());
+    let (mut live, _) = tokio_tungstenite::connect_async(req).await.unwrap();
+    let sid = Uuid::new_v4();
+    let mut ws = agent(app.addr(), &token).await;
+    send(&mut ws, &start(sid, 0)).await;
+    recv(&mut ws).await.unwrap();
+    let samples = elbow_stream(20, 90.0);
+    send(&mut ws, &batch(sid, 0, &samples)).await;
+    recv(&mut ws).await.unwrap();
+    let mut got = Vec::new();
+    while got.len() < 2 {
+        let m = tokio::time::timeout(std::time::Duration::from_secs(10), futures_util::StreamExt::next(&mut live))
+            .await
+            .unwrap()
+            .unwrap()
+            .unwrap();
+        if let tokio_tungstenite::tungstenite::Message::Text(t) = m {
+            got.push(serde_json::from_str::<serde_json::Value>(t.as_str()).unwrap());
+        }
+    }
+    assert_eq!(got[0]["type"], "session_started");
+    assert_eq!(got[1]["type"], "samples");
+    assert_eq!(got[1]["samples"].as_array().unwrap().len(), 20);
+    assert_eq!(got[1]["session_id"], sid.to_string());
+    app.server.shutdown().await.unwrap();
+}
