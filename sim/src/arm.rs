@@ -133,6 +133,18 @@ impl Arm {
         repetitions: Option<u32>,
         duration_s: Option<f64>,
     ) -> Self {
+        let trajectory = Trajectory::new(exercise, seed, repetitions, duration_s);
+        Self::with_trajectory(trajectory, side, seed, sensor_count)
+    }
+
+    /// A random patient (as [`Arm::new`]) following a given trajectory, e.g. a session of
+    /// several exercises ([`Trajectory::session`]).
+    pub fn with_trajectory(
+        trajectory: Trajectory,
+        side: Side,
+        seed: u64,
+        sensor_count: usize,
+    ) -> Self {
         let mut rng = SimRng::new(seed, 0x0061_726d);
         let geometry = Geometry::default();
         let heading_rad = rng.range(0.0, 2.0 * core::f64::consts::PI);
@@ -143,7 +155,7 @@ impl Arm {
             side,
             heading_rad,
             geometry,
-            trajectory: Trajectory::new(exercise, seed, repetitions, duration_s),
+            trajectory,
             mounts,
         }
     }

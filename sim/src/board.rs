@@ -9,7 +9,7 @@
 
 use crate::arm::Arm;
 use crate::bus::{BusStats, Fault, SimBus, SimClock};
-use crate::exercise::Exercise;
+use crate::exercise::{Exercise, Trajectory};
 use crate::imu::{Environment, ErrorModel, SensorErrors};
 use crate::kinematics::Side;
 use crate::record::Truth;
@@ -43,6 +43,8 @@ pub enum Pace {
 #[derive(Debug, Clone)]
 pub struct BoardConfig {
     pub exercise: Exercise,
+    /// Exercises after `exercise`: the list repeats for `motion_s` (a demo session).
+    pub more_exercises: Vec<Exercise>,
     pub side: Side,
     pub seed: u64,
     /// Sensors on the bus (1..=64). 4 = the thesis board.
@@ -75,6 +77,7 @@ impl BoardConfig {
     pub fn new(exercise: Exercise, side: Side, seed: u64) -> Self {
         Self {
             exercise,
+            more_exercises: Vec::new(),
             side,
             seed,
             sensors: 4,
@@ -207,14 +210,15 @@ impl SimBoard {
             .map_err(|e| BoardError::Firmware(e.to_string()))?;
         let (master, slave) = TTYPort::pair()?;
         let port_path = slave.name().unwrap_or_default();
-        let arm = Arm::new(
-            config.exercise,
-            config.side,
+        let mut exercises = vec![config.exercise];
+        exercises.extend_from_slice(&config.more_exercises);
+        let trajectory = Trajectory::session(
+            &exercises,
             config.seed,
-            config.sensors,
             config.repetitions,
             Some(config.motion_s),
         );
+        let arm = Arm::with_trajectory(trajectory, config.side, config.seed, config.sensors);
         let log: Option<PhysicalLog> = config
             .log_physical
             .then(|| Arc::new(Mutex::new(Vec::new())));

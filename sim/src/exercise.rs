@@ -356,16 +356,96 @@ pub struct ExerciseTruth {
     pub rep_extremes_deg: Vec<(f64, f64)>,
 }
 
+/// One exercise block of a trajectory.
+#[derive(Debug, Clone)]
+struct Block {
+    t0: f64,
+    t1: f64,
+    spec: ExerciseSpec,
+}
+
 /// The full joint-angle and trunk trajectory of one recording.
 #[derive(Debug, Clone)]
 pub struct Trajectory {
     pieces: Vec<Piece>,
     raise_coupling: [f64; 7],
-    spec: ExerciseSpec,
+    blocks: Vec<Block>,
     wander: Vec<Wander>,
     sway: [Wander; 3],
     duration_s: f64,
-    truth: ExerciseTruth,
+    truths: Vec<ExerciseTruth>,
+}
+
+fn push_piece(pieces: &mut Vec<Piece>, t0: f64, dur: f64, from: [f64; 7], to: [f64; 7]) -> f64 {
+    pieces.push(Piece {
+        t0,
+        t1: t0 + dur,
+        from,
+        to,
+    });
+    t0 + dur
+}
+
+/// Appends one exercise block from `t` (setup, `reps` repetitions, back to the
+/// calibration pose, rest) and returns its end and its truth (repetitions that end by
+/// `limit_s`).
+fn push_block(
+    pieces: &mut Vec<Piece>,
+    rng: &mut SimRng,
+    exercise: Exercise,
+    spec: &ExerciseSpec,
+    reps: u32,
+    mut t: f64,
+    limit_s: f64,
+) -> (f64, ExerciseTruth) {
+    let setup = spec.setup_deg;
+    let has_setup = setup.iter().any(|a| *a != 0.0);
+    if has_setup {
+        t = push_piece(pieces, t, SETUP_RAMP_S, Z, setup);
+    }
+    let mut windows = Vec::new();
+    let mut extremes = Vec::new();
+    for _ in 0..reps {
+        // Natural variation of each repetition's amplitude, +-4 %.
+        let scale = 1.0 + rng.symmetric(0.04);
+        let start = t;
+        let mut prev = setup;
+        let (mut hi, mut lo) = (f64::NEG_INFINITY, f64::INFINITY);
+        for &(dur, target) in &spec.rep {
+            let mut tgt = [0.0; 7];
+            for j in 0..7 {
+                tgt[j] = setup[j] + (target[j] - setup[j]) * scale;
+            }
+            if let Some(p) = spec.primary {
+                hi = hi.max(tgt[p]);
+                lo = lo.min(tgt[p]);
+            }
+            t = push_piece(pieces, t, dur, prev, tgt);
+            prev = tgt;
+        }
+        if t <= limit_s + 1e-9 {
+            windows.push((start, t));
+            if spec.primary.is_some() {
+                extremes.push((hi, lo));
+            }
+        }
+    }
+    if has_setup {
+        t = push_piece(pieces, t, SETUP_RAMP_S, setup, Z);
+    }
+    let truth = ExerciseTruth {
+        exercise,
+        repetitions: windows.len() as u32,
+        rep_windows_s: windows,
+        primary: spec.primary,
+        rep_extremes_deg: extremes,
+    };
+    (t + FINAL_REST_S, truth)
+}
+
+fn block_fixed_s(spec: &ExerciseSpec) -> f64 {
+    let has_setup = spec.setup_deg.iter().any(|a| *a != 0.0);
+    2.0 * if has_setup { SETUP_RAMP_S } else { 0.0 } + FINAL_REST_S
 }
 
 impl Trajectory {
@@ -377,77 +457,82 @@ impl Trajectory {
         repetitions: Option<u32>,
         duration_s: Option<f64>,
     ) -> Self {
-        let spec = exercise.spec();
-        let mut rng = SimRng::new(seed, 0x7472_616a);
-        let rep_s: f64 = spec.rep.iter().map(|p| p.0).sum();
-        let has_setup = spec.setup_deg.iter().any(|a| *a != 0.0);
-        let setup_s = if has_setup { SETUP_RAMP_S } else { 0.0 };
-        let fixed_s = EXERCISE_START_S + 2.0 * setup_s + FINAL_REST_S;
-        let reps = match (repetitions, duration_s) {
-            _ if spec.rep.is_empty() => 0,
-            (Some(n), _) => n,
-            (None, Some(d)) => (((d - fixed_s) / rep_s).floor()).max(1.0) as u32,
-            (None, None) => 5,
-        };
-        let natural_s = if spec.rep.is_empty() {
-            EXERCISE_START_S + 10.0
-        } else {
-            fixed_s + reps as f64 * rep_s
-        };
-        let duration_s = duration_s.unwrap_or(natural_s);
+        Self::session(&[exercise], seed, repetitions, duration_s)
+    }
 
-        let mut pieces = Vec::new();
-        let push = |pieces: &mut Vec<Piece>, t0: f64, dur: f64, from: [f64; 7], to: [f64; 7]| {
-            pieces.push(Piece {
-                t0,
-                t1: t0 + dur,
-                from,
-                to,
-            });
-            t0 + dur
+    /// A session: the calibration prefix, then the exercises one after the other (each:
+    /// setup, `repetitions` (default 5) repetitions, back, 1 s rest). With a single
+    /// exercise and a duration but no repetition count, as many repetitions as fit. With
+    /// several exercises and a duration, the list is repeated while whole blocks fit
+    /// (a long demo session); then the patient stands still.
+    pub fn session(
+        exercises: &[Exercise],
+        seed: u64,
+        repetitions: Option<u32>,
+        duration_s: Option<f64>,
+    ) -> Self {
+        let exercises = if exercises.is_empty() {
+            &[Exercise::Still][..]
+        } else {
+            exercises
         };
+        let mut rng = SimRng::new(seed, 0x7472_616a);
+        let mut pieces = Vec::new();
         // Calibration raise: straight forward to 90 and back.
         let raise = with(Z, &[(joint::SHOULDER_FLEXION, CALIBRATION_RAISE_DEG)]);
         let mut t = CALIBRATION_STILL_S;
-        t = push(&mut pieces, t, RAISE_UP_S, Z, raise);
-        t = push(&mut pieces, t, RAISE_HOLD_S, raise, raise);
-        t = push(&mut pieces, t, RAISE_UP_S, raise, Z);
+        t = push_piece(&mut pieces, t, RAISE_UP_S, Z, raise);
+        t = push_piece(&mut pieces, t, RAISE_HOLD_S, raise, raise);
+        t = push_piece(&mut pieces, t, RAISE_UP_S, raise, Z);
         debug_assert!((t - CALIBRATION_RAISE_END_S).abs() < 1e-9);
         t = EXERCISE_START_S;
-        let setup = spec.setup_deg;
-        if has_setup {
-            t = push(&mut pieces, t, SETUP_RAMP_S, Z, setup);
-        }
-        let mut windows = Vec::new();
-        let mut extremes = Vec::new();
-        for _ in 0..reps {
-            // Natural variation of each repetition's amplitude, +-4 %.
-            let scale = 1.0 + rng.symmetric(0.04);
-            let start = t;
-            let mut prev = setup;
-            let (mut hi, mut lo) = (f64::NEG_INFINITY, f64::INFINITY);
-            for &(dur, target) in &spec.rep {
-                let mut tgt = [0.0; 7];
-                for j in 0..7 {
-                    tgt[j] = setup[j] + (target[j] - setup[j]) * scale;
-                }
-                if let Some(p) = spec.primary {
-                    hi = hi.max(tgt[p]);
-                    lo = lo.min(tgt[p]);
-                }
-                t = push(&mut pieces, t, dur, prev, tgt);
-                prev = tgt;
+        let mut blocks = Vec::new();
+        let mut truths = Vec::new();
+        let limit = duration_s.unwrap_or(f64::INFINITY);
+        let single = exercises.len() == 1;
+        let mut i = 0usize;
+        loop {
+            let exercise = exercises[i % exercises.len()];
+            let spec = exercise.spec();
+            let rep_s: f64 = spec.rep.iter().map(|p| p.0).sum();
+            let fixed_s = block_fixed_s(&spec);
+            let reps = match (repetitions, duration_s) {
+                _ if spec.rep.is_empty() => 0,
+                (Some(n), _) => n,
+                (None, Some(d)) if single => (((d - t - fixed_s) / rep_s).floor()).max(1.0) as u32,
+                _ => 5,
+            };
+            let block_s = if spec.rep.is_empty() {
+                10.0
+            } else {
+                fixed_s + reps as f64 * rep_s
+            };
+            if i > 0 && t + block_s > limit {
+                break;
             }
-            if t <= duration_s + 1e-9 {
-                windows.push((start, t));
-                if spec.primary.is_some() {
-                    extremes.push((hi, lo));
-                }
+            let t0 = t;
+            let (end, truth) = if spec.rep.is_empty() {
+                let tr = ExerciseTruth {
+                    exercise,
+                    repetitions: 0,
+                    rep_windows_s: Vec::new(),
+                    primary: None,
+                    rep_extremes_deg: Vec::new(),
+                };
+                (t + block_s, tr)
+            } else {
+                push_block(&mut pieces, &mut rng, exercise, &spec, reps, t, limit)
+            };
+            blocks.push(Block { t0, t1: end, spec });
+            truths.push(truth);
+            t = end;
+            i += 1;
+            // Without a duration (or with one exercise) the list is played once.
+            if (duration_s.is_none() || single) && i >= exercises.len() {
+                break;
             }
         }
-        if has_setup {
-            push(&mut pieces, t, SETUP_RAMP_S, setup, Z);
-        }
+        let natural_s = t;
         let mut raise_coupling = Exercise::ShoulderFlexion.spec().coupling;
         for c in &mut raise_coupling {
             *c *= 0.5;
@@ -461,21 +546,14 @@ impl Trajectory {
             Wander::new(&mut rng, 0.8, 2, 0.05, 0.3),
             Wander::new(&mut rng, 0.8, 2, 0.05, 0.3),
         ];
-        let truth = ExerciseTruth {
-            exercise,
-            repetitions: windows.len() as u32,
-            rep_windows_s: windows,
-            primary: spec.primary,
-            rep_extremes_deg: extremes,
-        };
         Self {
             pieces,
             raise_coupling,
-            spec,
+            blocks,
             wander,
             sway,
-            duration_s,
-            truth,
+            duration_s: duration_s.unwrap_or(natural_s),
+            truths,
         }
     }
 
@@ -483,8 +561,14 @@ impl Trajectory {
         self.duration_s
     }
 
+    /// Truth of the first (or only) exercise.
     pub fn truth(&self) -> &ExerciseTruth {
-        &self.truth
+        &self.truths[0]
+    }
+
+    /// Truth of every exercise block of a session, in order.
+    pub fn truths(&self) -> &[ExerciseTruth] {
+        &self.truths
     }
 
     fn commanded(&self, t: f64) -> [f64; 7] {
@@ -514,13 +598,14 @@ impl Trajectory {
         let base = self.commanded(t);
         let mut a = base;
         // Co-movement proportional to the excursion of the moving joint.
-        let (primary, coupling, setup) = if t < EXERCISE_START_S {
-            (joint::SHOULDER_FLEXION, &self.raise_coupling, 0.0)
-        } else {
-            match self.spec.primary {
-                Some(p) => (p, &self.spec.coupling, self.spec.setup_deg[p]),
-                None => (0, &self.spec.coupling, base[0]),
-            }
+        let block = self.blocks.iter().find(|b| t >= b.t0 && t < b.t1);
+        let (primary, coupling, setup) = match block {
+            _ if t < EXERCISE_START_S => (joint::SHOULDER_FLEXION, &self.raise_coupling, 0.0),
+            Some(Block { spec, .. }) => match spec.primary {
+                Some(p) => (p, &spec.coupling, spec.setup_deg[p]),
+                None => (0, &Z, 0.0),
+            },
+            None => (0, &Z, 0.0),
         };
         let excursion = base[primary] - setup;
         // Wander is smaller while the patient stands still for calibration.
@@ -630,6 +715,34 @@ mod tests {
                 assert!((smax - max).abs() < 2.0, "{ex:?} {smax} vs {max}");
                 assert!((smin - min).abs() < 2.0, "{ex:?} {smin} vs {min}");
             }
+        }
+    }
+
+    #[test]
+    fn a_session_plays_the_exercises_in_turn_and_repeats_them() {
+        let list = [Exercise::ElbowFlexion, Exercise::ShoulderRotation];
+        let tr = Trajectory::session(&list, 2, Some(2), Some(100.0));
+        let truths = tr.truths();
+        assert!(truths.len() >= 4, "{}", truths.len());
+        let mut last_end = EXERCISE_START_S;
+        for (i, t) in truths.iter().enumerate() {
+            assert_eq!(t.exercise, list[i % 2]);
+            assert_eq!(t.repetitions, 2);
+            for w in &t.rep_windows_s {
+                assert!(w.0 >= last_end - 1e-9 && w.1 <= 100.0, "{w:?}");
+                last_end = w.1;
+            }
+            // The elbow reaches ~140 in its blocks, the shoulder rotation +-90 in its own.
+            let j = if i % 2 == 0 {
+                joint::ELBOW_FLEXION
+            } else {
+                joint::SHOULDER_ROTATION
+            };
+            let (w0, w1) = t.rep_windows_s[0];
+            let peak = (0..=100)
+                .map(|k| tr.angles(w0 + (w1 - w0) * k as f64 / 100.0).deg[j])
+                .fold(f64::NEG_INFINITY, f64::max);
+            assert!(peak > 80.0, "block {i}: {peak}");
         }
     }
 

@@ -2,7 +2,7 @@
 //! single sensors in the `fuse` format, and the ground truth beside them.
 
 use crate::arm::Arm;
-use crate::exercise::{Exercise, ExerciseTruth};
+use crate::exercise::{Exercise, ExerciseTruth, Trajectory};
 use crate::imu::{
     Environment, ErrorModel, ErrorState, SensorErrors, accel_bandwidth_hz, gyro_bandwidth_hz,
     quantize_accel, quantize_gyro, quantize_mag, raw_inertial_to_si, raw_mag_to_ut,
@@ -16,6 +16,9 @@ use std::io::{self, Write};
 #[derive(Debug, Clone, PartialEq)]
 pub struct RecordConfig {
     pub exercise: Exercise,
+    /// Exercises that follow `exercise` in the same recording (a session; with a
+    /// `duration_s` the list repeats while whole blocks fit). Empty by default.
+    pub more_exercises: Vec<Exercise>,
     pub side: Side,
     /// Seeds everything: facing direction, mounts, sensor errors, noise, natural variation.
     pub seed: u64,
@@ -44,6 +47,7 @@ impl RecordConfig {
     pub fn new(exercise: Exercise, side: Side, seed: u64) -> Self {
         Self {
             exercise,
+            more_exercises: Vec::new(),
             side,
             seed,
             rate_hz: 100.0,
@@ -95,7 +99,10 @@ pub struct Recording {
     pub readings: Vec<[Reading; 4]>,
     /// truth[i] at t_s[i].
     pub truth: Vec<Truth>,
+    /// The (first) exercise's repetitions.
     pub exercise: ExerciseTruth,
+    /// Every exercise block of a session, in order (one entry for a single exercise).
+    pub exercises: Vec<ExerciseTruth>,
 }
 
 /// A single-sensor recording (`fuse` input) with its orientation truth.
@@ -117,14 +124,10 @@ pub(crate) fn sensor_streams(k: usize) -> (u64, u64) {
 /// Generate a recording in memory.
 pub fn record(config: &RecordConfig) -> Recording {
     let cfg = config.clone();
-    let arm = Arm::new(
-        cfg.exercise,
-        cfg.side,
-        cfg.seed,
-        4,
-        cfg.repetitions,
-        cfg.duration_s,
-    );
+    let mut exercises = vec![cfg.exercise];
+    exercises.extend_from_slice(&cfg.more_exercises);
+    let trajectory = Trajectory::session(&exercises, cfg.seed, cfg.repetitions, cfg.duration_s);
+    let arm = Arm::with_trajectory(trajectory, cfg.side, cfg.seed, 4);
     let env = &cfg.environment;
     let duration = arm.trajectory.duration_s();
     let mut states: Vec<ErrorState> = (0..4)
@@ -214,6 +217,7 @@ pub fn record(config: &RecordConfig) -> Recording {
         });
     }
     let exercise = arm.trajectory.truth().clone();
+    let exercises = arm.trajectory.truths().to_vec();
     Recording {
         config: cfg,
         arm,
@@ -222,6 +226,7 @@ pub fn record(config: &RecordConfig) -> Recording {
         readings,
         truth,
         exercise,
+        exercises,
     }
 }
 

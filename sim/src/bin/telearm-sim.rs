@@ -49,7 +49,8 @@ impl From<SideArg> for Side {
 
 #[derive(clap::Args)]
 struct MotionArgs {
-    /// Exercise name (see `telearm-sim list`).
+    /// Exercise name (see `telearm-sim list`), or a comma-separated list for a session
+    /// (with --duration the list repeats while whole exercise blocks fit).
     #[arg(long, default_value = "shoulder_flexion")]
     exercise: String,
     #[arg(long, value_enum, default_value = "right")]
@@ -153,6 +154,18 @@ fn parse_at(s: &str) -> Result<(usize, f64), String> {
     Ok((k, t))
 }
 
+/// `a,b,c` -> the first exercise and the rest.
+fn parse_exercises(list: &str) -> Result<(Exercise, Vec<Exercise>)> {
+    let mut all = Vec::new();
+    for name in list.split(',').map(str::trim).filter(|n| !n.is_empty()) {
+        all.push(parse_exercise(name)?);
+    }
+    match all.split_first() {
+        Some((first, rest)) => Ok((*first, rest.to_vec())),
+        None => bail!("--exercise is empty: name one or more exercises (telearm-sim list)"),
+    }
+}
+
 fn parse_exercise(name: &str) -> Result<Exercise> {
     match Exercise::from_name(name) {
         Some(e) => Ok(e),
@@ -169,11 +182,12 @@ fn create(path: &PathBuf) -> Result<BufWriter<File>> {
 }
 
 fn record_config(m: &MotionArgs, rate: f64) -> Result<RecordConfig> {
-    let exercise = parse_exercise(&m.exercise)?;
+    let (exercise, more) = parse_exercises(&m.exercise)?;
     if !(rate > 0.0 && rate <= 8000.0) {
         bail!("--rate {rate} out of range: use a rate in (0, 8000] Hz");
     }
     let mut cfg = RecordConfig::new(exercise, m.side.into(), m.seed);
+    cfg.more_exercises = more.clone();
     cfg.rate_hz = rate;
     cfg.repetitions = m.reps;
     cfg.duration_s = m.duration;
@@ -183,7 +197,9 @@ fn record_config(m: &MotionArgs, rate: f64) -> Result<RecordConfig> {
         ErrorsArg::Ideal => ErrorModel::ideal(),
     };
     if m.disturbances > 0 {
-        let end = telearm_sim::Trajectory::new(exercise, m.seed, m.reps, m.duration).duration_s();
+        let mut list = vec![exercise];
+        list.extend(more);
+        let end = telearm_sim::Trajectory::session(&list, m.seed, m.reps, m.duration).duration_s();
         cfg.environment.disturbances = MagDisturbance::random_episodes(
             m.seed,
             m.disturbances,
@@ -194,8 +210,17 @@ fn record_config(m: &MotionArgs, rate: f64) -> Result<RecordConfig> {
     Ok(cfg)
 }
 
-fn main() -> Result<()> {
-    let cli = Cli::parse();
+fn main() -> std::process::ExitCode {
+    match run(Cli::parse()) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("telearm-sim: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::List => {
             let mut out = std::io::stdout().lock();
@@ -291,7 +316,7 @@ fn main() -> Result<()> {
                 output.display(),
                 rec.t_s.len(),
                 rec.arm.trajectory.duration_s(),
-                rec.exercise.repetitions
+                rec.exercises.iter().map(|e| e.repetitions).sum::<u32>()
             );
         }
     }
@@ -310,9 +335,10 @@ fn run_board(
     mut garbage: Vec<(usize, f64)>,
     quiet: bool,
 ) -> Result<()> {
-    let exercise = parse_exercise(&motion.exercise)?;
     let base = record_config(motion, 100.0)?;
+    let exercise = base.exercise;
     let mut cfg = BoardConfig::new(exercise, motion.side.into(), motion.seed);
+    cfg.more_exercises = base.more_exercises.clone();
     cfg.sensors = sensors;
     cfg.repetitions = motion.reps;
     if let Some(d) = motion.duration {
@@ -336,9 +362,9 @@ fn run_board(
     drop(out);
     if !quiet {
         eprintln!(
-            "telearm-sim board: {} sensors, exercise {}, side {}, seed {}, device id {:#018x}",
+            "telearm-sim board: {} sensors, exercises {}, side {}, seed {}, device id {:#018x}",
             sensors,
-            exercise.name(),
+            motion.exercise,
             motion.side_name(),
             motion.seed,
             telearm_sim::board::device_id(motion.seed)
