@@ -65,7 +65,8 @@ fn eight_sensors_at_100_hz_arrive_complete_in_order_and_match_the_physics() {
     let summary = board.stop();
     assert!(summary.error.is_none(), "{:?}", summary.error);
     assert_eq!(stats.rejected(), 0, "{stats:?}");
-    assert!(wall_s < 4.0, "faster than real time: {wall_s} s for 4 s");
+    // Not asserted (no timed assertions): printed for the record.
+    eprintln!("4 s of virtual time for 8 sensors read in {wall_s:.2} s of wall time");
 
     let hello = frames
         .iter()
@@ -205,7 +206,9 @@ fn eight_sensors_at_100_hz_arrive_complete_in_order_and_match_the_physics() {
 #[test]
 fn unplugged_sensor_is_reported_and_garbage_is_skipped() {
     let mut cfg = BoardConfig::new(Exercise::Still, Side::Left, 3);
-    cfg.pace = Pace::Speed(10.0);
+    // Back-pressure instead of real-time pacing: what the reader gets does not depend on
+    // how fast this test process is scheduled.
+    cfg.pace = Pace::AsFastAsPossible;
     cfg.stop_after_s = Some(3.0);
     let board = SimBoard::spawn(cfg).unwrap();
     board.schedule(1.0, telearm_sim::Fault::Unplug { sensor: 1 });
