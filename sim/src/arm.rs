@@ -1,7 +1,7 @@
 //! The arm: segment geometry, sensor mounting, and the true kinematics of each sensor
 //! (orientation, angular rate, specific force, magnetic field in the sensor frame).
 
-use crate::exercise::{Exercise, Trajectory};
+use crate::exercise::{Exercise, FACE_HOLD_S, FACE_TURN_S, FREE_REST_S, Trajectory, ramp};
 use crate::imu::Environment;
 use crate::kinematics::{JointAngles, Segment, Side, body_frame, segment_orientations};
 use crate::rng::SimRng;
@@ -107,6 +107,140 @@ pub struct IdealImu {
     pub mag_ut: Vector3<f64>,
 }
 
+/// A sensor's own motion when it is off the body (calibration motions).
+#[derive(Debug, Clone, PartialEq)]
+pub enum FreeMotion {
+    /// q(t) = q0 Rz(psi) Ry(theta) Rx(phi) with psi, phi turning at constant rates and
+    /// theta swinging +-80 deg, all after a smooth start at `FREE_REST_S`: with
+    /// incommensurate rates the sensor passes through every orientation within a minute.
+    /// The position circles by 5 cm.
+    Tumble {
+        q0: UnitQuaternion<f64>,
+        rates_rad_s: [f64; 3],
+        phases_rad: [f64; 3],
+        centre_m: Vector3<f64>,
+    },
+    /// Rests on each face in turn (+z up, -z up, +x up, -x up, +y up, -y up), each at a
+    /// random heading, turning between them with a raised-cosine slerp.
+    SixFace {
+        faces: Vec<UnitQuaternion<f64>>,
+        centre_m: Vector3<f64>,
+    },
+}
+
+/// Time since the free motion started, with a smooth (C1) start: 0 before
+/// `FREE_REST_S`, (t - t0)^2 / 2 during the first second, then t - t0 - 1/2.
+fn warped_time(t: f64) -> f64 {
+    let u = t - FREE_REST_S;
+    if u <= 0.0 {
+        0.0
+    } else if u < 1.0 {
+        0.5 * u * u
+    } else {
+        u - 0.5
+    }
+}
+
+impl FreeMotion {
+    fn random(rng: &mut SimRng, exercise: Exercise, k: usize) -> Self {
+        // On a table in front of the patient, 10 cm apart.
+        let centre_m = Vector3::new(0.4, 0.1 * k as f64, 0.8);
+        match exercise {
+            Exercise::SensorSixFace => {
+                let up = [
+                    (Vector3::z(), 0.0),
+                    (Vector3::x(), core::f64::consts::PI),
+                    (Vector3::y(), -core::f64::consts::FRAC_PI_2),
+                    (Vector3::y(), core::f64::consts::FRAC_PI_2),
+                    (Vector3::x(), core::f64::consts::FRAC_PI_2),
+                    (Vector3::x(), -core::f64::consts::FRAC_PI_2),
+                ];
+                // Each entry rotates the sensor so that a different body axis points up.
+                let faces = up
+                    .iter()
+                    .map(|(axis, angle)| {
+                        let heading = rng.range(0.0, 2.0 * core::f64::consts::PI);
+                        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), heading)
+                            * UnitQuaternion::from_axis_angle(
+                                &nalgebra::Unit::new_normalize(*axis),
+                                *angle,
+                            )
+                    })
+                    .collect();
+                FreeMotion::SixFace { faces, centre_m }
+            }
+            _ => FreeMotion::Tumble {
+                q0: rng.rotation(),
+                rates_rad_s: [
+                    rng.range(20.0, 35.0).to_radians(),
+                    rng.range(0.35, 0.5),
+                    rng.range(35.0, 55.0).to_radians(),
+                ],
+                phases_rad: [
+                    rng.range(0.0, 6.3),
+                    rng.range(0.0, 6.3),
+                    rng.range(0.0, 6.3),
+                ],
+                centre_m,
+            },
+        }
+    }
+
+    fn orientation(&self, t: f64) -> UnitQuaternion<f64> {
+        match self {
+            FreeMotion::Tumble {
+                q0,
+                rates_rad_s: w,
+                phases_rad: p,
+                ..
+            } => {
+                let s = warped_time(t);
+                let psi = w[0] * s;
+                // theta(0) = 0 so that the motion starts from q0 at rest.
+                let theta =
+                    80f64.to_radians() * (w[1] * s + p[1]).sin() - 80f64.to_radians() * p[1].sin();
+                let phi = w[2] * s;
+                q0 * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), psi)
+                    * UnitQuaternion::from_axis_angle(&Vector3::y_axis(), theta)
+                    * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), phi)
+            }
+            FreeMotion::SixFace { faces, .. } => {
+                let period = FACE_TURN_S + FACE_HOLD_S;
+                let u = t - FREE_REST_S;
+                if u <= 0.0 || faces.is_empty() {
+                    return faces.first().copied().unwrap_or_default();
+                }
+                // Face i is held from FREE_REST_S + i*period + FACE_TURN_S; face 0 from 0.
+                let i = (u / period).floor() as usize;
+                let within = u - i as f64 * period;
+                let from = faces[i.min(faces.len() - 1)];
+                let to = faces[(i + 1).min(faces.len() - 1)];
+                if within < FACE_HOLD_S {
+                    from
+                } else {
+                    from.slerp(&to, ramp((within - FACE_HOLD_S) / FACE_TURN_S))
+                }
+            }
+        }
+    }
+
+    fn position(&self, t: f64) -> Vector3<f64> {
+        match self {
+            FreeMotion::Tumble {
+                centre_m,
+                phases_rad,
+                ..
+            } => {
+                let s = warped_time(t);
+                let a = 0.3 * 2.0 * core::f64::consts::PI * s + phases_rad[0];
+                let a0 = phases_rad[0];
+                centre_m + Vector3::new(a.cos() - a0.cos(), a.sin() - a0.sin(), 0.0) * 0.05
+            }
+            FreeMotion::SixFace { centre_m, .. } => *centre_m,
+        }
+    }
+}
+
 /// Central-difference step of the orientation and position trajectories (seconds).
 pub const DIFF_STEP_S: f64 = 1e-3;
 
@@ -120,6 +254,8 @@ pub struct Arm {
     pub trajectory: Trajectory,
     /// One per sensor; sensor k sits on `mounts[k].segment`.
     pub mounts: Vec<Mount>,
+    /// One per sensor for the calibration motions (sensors off the body), else empty.
+    pub free: Vec<FreeMotion>,
 }
 
 impl Arm {
@@ -151,12 +287,21 @@ impl Arm {
         let mounts = (0..sensor_count)
             .map(|k| Mount::random(&mut rng, Segment::ALL[k % 4], side, &geometry))
             .collect();
+        let exercise = trajectory.truth().exercise;
+        let free = if exercise.is_free_motion() {
+            (0..sensor_count)
+                .map(|k| FreeMotion::random(&mut rng, exercise, k))
+                .collect()
+        } else {
+            Vec::new()
+        };
         Self {
             side,
             heading_rad,
             geometry,
             trajectory,
             mounts,
+            free,
         }
     }
 
@@ -186,12 +331,18 @@ impl Arm {
 
     /// q_W,S of sensor k at time t.
     pub fn sensor_orientation(&self, t: f64, k: usize) -> UnitQuaternion<f64> {
+        if let Some(f) = self.free.get(k) {
+            return f.orientation(t);
+        }
         let m = &self.mounts[k];
         self.pose(t).q_w_seg[m.segment.index()] * m.q_seg_sensor
     }
 
     /// World position of sensor k at time t.
     pub fn sensor_position(&self, t: f64, k: usize) -> Vector3<f64> {
+        if let Some(f) = self.free.get(k) {
+            return f.position(t);
+        }
         let m = &self.mounts[k];
         let p = self.pose(t);
         let s = m.segment.index();
@@ -283,6 +434,41 @@ mod tests {
         // Humerus + forearm = 0.56 m forward (within the sway and co-movement).
         assert!((reach.dot(&fwd) - 0.56).abs() < 0.02, "{}", reach.dot(&fwd));
         assert!(reach.z.abs() < 0.05, "{}", reach.z);
+    }
+
+    #[test]
+    fn tumble_visits_every_direction_and_six_face_rests_on_each_face() {
+        let env = Environment::default();
+        let arm = Arm::new(Exercise::SensorTumble, Side::Right, 3, 2, None, None);
+        // Gravity direction in the sensor frame must visit every octant within 60 s.
+        let mut octants = [false; 8];
+        for i in 0..600 {
+            let f = arm
+                .ideal_imu(2.0 + i as f64 * 0.1, 1, &env)
+                .specific_force_mps2;
+            let o =
+                usize::from(f.x > 0.0) | usize::from(f.y > 0.0) << 1 | usize::from(f.z > 0.0) << 2;
+            octants[o] = true;
+        }
+        assert!(octants.iter().all(|v| *v), "{octants:?}");
+        // At rest before the tumble.
+        assert!(arm.ideal_imu(1.0, 0, &env).gyro_rad_s.norm() < 1e-9);
+        let arm = Arm::new(Exercise::SensorSixFace, Side::Right, 3, 1, None, None);
+        let mut ups = Vec::new();
+        for face in 0..6 {
+            let t = FREE_REST_S + face as f64 * (FACE_TURN_S + FACE_HOLD_S) + 2.0;
+            let s = arm.ideal_imu(t, 0, &env);
+            assert!(s.gyro_rad_s.norm() < 1e-9, "still on face {face}");
+            let f = s.specific_force_mps2 / 9.81;
+            let axis = (0..3)
+                .max_by(|&a, &b| f[a].abs().total_cmp(&f[b].abs()))
+                .unwrap_or(0);
+            assert!((f[axis].abs() - 1.0).abs() < 1e-6, "{f}");
+            ups.push((axis, f[axis] > 0.0));
+        }
+        ups.sort();
+        ups.dedup();
+        assert_eq!(ups.len(), 6, "six different faces: {ups:?}");
     }
 
     #[test]

@@ -482,8 +482,12 @@ impl RunningBoard {
     pub fn truth_at(&self, t_s: f64) -> Truth {
         let pose = self.arm.pose(t_s);
         let mut q_w_sensor = [UnitQuaternion::identity(); 4];
-        for (k, m) in self.arm.mounts.iter().take(4).enumerate() {
-            q_w_sensor[k] = pose.q_w_seg[m.segment.index()] * m.q_seg_sensor;
+        for (k, q) in q_w_sensor
+            .iter_mut()
+            .enumerate()
+            .take(self.arm.mounts.len())
+        {
+            *q = self.arm.sensor_orientation(t_s, k);
         }
         Truth {
             t_s,

@@ -20,6 +20,11 @@ const RAISE_UP_S: f64 = 1.8;
 const RAISE_HOLD_S: f64 = 0.6;
 const SETUP_RAMP_S: f64 = 1.5;
 const FINAL_REST_S: f64 = 1.0;
+/// Free sensor motions (calibration): rest at the start, then the motion.
+pub const FREE_REST_S: f64 = 2.0;
+/// Six-face calibration: turn to the next face, then hold it.
+pub const FACE_TURN_S: f64 = 1.5;
+pub const FACE_HOLD_S: f64 = 5.0;
 
 /// Exercises the simulator can perform.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -37,6 +42,12 @@ pub enum Exercise {
     Reach,
     Drink,
     CombHair,
+    /// Sensor calibration, sensors off the body: each sensor rests 2 s, then is turned
+    /// slowly through every orientation (magnetometer ellipsoid fit, gyro bias).
+    SensorTumble,
+    /// Sensor calibration, sensors off the body: each sensor rests on each of its six
+    /// faces in turn (accelerometer offsets and scale).
+    SensorSixFace,
 }
 
 /// What one exercise does, for documentation and tests.
@@ -64,7 +75,7 @@ fn with(base: [f64; 7], changes: &[(usize, f64)]) -> [f64; 7] {
 }
 
 impl Exercise {
-    pub const ALL: [Exercise; 12] = [
+    pub const ALL: [Exercise; 14] = [
         Exercise::Still,
         Exercise::ShoulderFlexion,
         Exercise::ShoulderExtension,
@@ -77,7 +88,15 @@ impl Exercise {
         Exercise::Reach,
         Exercise::Drink,
         Exercise::CombHair,
+        Exercise::SensorTumble,
+        Exercise::SensorSixFace,
     ];
+
+    /// The sensors move freely (held in the hand, off the body) instead of following the
+    /// arm; the joint angles of the truth are then meaningless (zero).
+    pub fn is_free_motion(self) -> bool {
+        matches!(self, Exercise::SensorTumble | Exercise::SensorSixFace)
+    }
 
     pub fn name(self) -> &'static str {
         match self {
@@ -93,6 +112,8 @@ impl Exercise {
             Exercise::Reach => "reach",
             Exercise::Drink => "drink",
             Exercise::CombHair => "comb_hair",
+            Exercise::SensorTumble => "sensor_tumble",
+            Exercise::SensorSixFace => "sensor_six_face",
         }
     }
 
@@ -119,6 +140,12 @@ impl Exercise {
             Exercise::Reach => "reach forward to a shelf and back",
             Exercise::Drink => "bring a cup from the table to the mouth and back",
             Exercise::CombHair => "raise the hand to the head and comb the hair",
+            Exercise::SensorTumble => {
+                "sensors off the body: 2 s at rest, then turned through every orientation"
+            }
+            Exercise::SensorSixFace => {
+                "sensors off the body: 2 s at rest, then 5 s on each of the six faces"
+            }
         }
     }
 
@@ -148,7 +175,7 @@ impl Exercise {
         let elbow90 = with(Z, &[(ELBOW_FLEXION, 90.0)]);
         let mut c = Z;
         match self {
-            Exercise::Still => ExerciseSpec {
+            Exercise::Still | Exercise::SensorTumble | Exercise::SensorSixFace => ExerciseSpec {
                 setup_deg: Z,
                 rep: Vec::new(),
                 primary: None,
@@ -307,7 +334,7 @@ struct Piece {
     to: [f64; 7],
 }
 
-fn ramp(u: f64) -> f64 {
+pub(crate) fn ramp(u: f64) -> f64 {
     let u = u.clamp(0.0, 1.0);
     0.5 * (1.0 - (core::f64::consts::PI * u).cos())
 }
@@ -478,6 +505,31 @@ impl Trajectory {
         };
         let mut rng = SimRng::new(seed, 0x7472_616a);
         let mut pieces = Vec::new();
+        if exercises[0].is_free_motion() {
+            let natural_s = match exercises[0] {
+                Exercise::SensorSixFace => FREE_REST_S + 6.0 * (FACE_TURN_S + FACE_HOLD_S),
+                _ => 60.0,
+            };
+            let wander = (0..7)
+                .map(|_| Wander::new(&mut rng, 0.0, 1, 0.1, 0.2))
+                .collect();
+            let sway = [0, 1, 2].map(|_| Wander::new(&mut rng, 0.0, 1, 0.1, 0.2));
+            return Self {
+                pieces,
+                raise_coupling: Z,
+                blocks: Vec::new(),
+                wander,
+                sway,
+                duration_s: duration_s.unwrap_or(natural_s),
+                truths: vec![ExerciseTruth {
+                    exercise: exercises[0],
+                    repetitions: 0,
+                    rep_windows_s: Vec::new(),
+                    primary: None,
+                    rep_extremes_deg: Vec::new(),
+                }],
+            };
+        }
         // Calibration raise: straight forward to 90 and back.
         let raise = with(Z, &[(joint::SHOULDER_FLEXION, CALIBRATION_RAISE_DEG)]);
         let mut t = CALIBRATION_STILL_S;
@@ -633,7 +685,7 @@ mod tests {
 
     #[test]
     fn calibration_prefix_is_still_then_raises_forward_to_90() {
-        for ex in Exercise::ALL {
+        for ex in Exercise::ALL.into_iter().filter(|e| !e.is_free_motion()) {
             let tr = Trajectory::new(ex, 5, None, None);
             for k in 0..30 {
                 let a = tr.angles(k as f64 * 0.1);

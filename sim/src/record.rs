@@ -204,8 +204,7 @@ pub fn record(config: &RecordConfig) -> Recording {
                 accel_mps2: a,
                 mag_ut,
             };
-            let m = &arm.mounts[k];
-            q_w_sensor[k] = pose.q_w_seg[m.segment.index()] * m.q_seg_sensor;
+            q_w_sensor[k] = arm.sensor_orientation(t, k);
         }
         t_s.push(t);
         readings.push(row);
