@@ -62,7 +62,24 @@ fn eight_sensors_at_100_hz_arrive_complete_in_order_and_match_the_physics() {
     let wall_s = wall.elapsed().as_secs_f64();
     let log = board.physical_log();
     let errors = board.sensor_errors().to_vec();
+    // Frame timestamps map back to virtual time across the clock wrap.
+    let mapped: Vec<(u32, f64)> = frames
+        .iter()
+        .filter_map(|f| {
+            if let Frame::Sample(s) = f {
+                Some(s.t_us)
+            } else {
+                None
+            }
+        })
+        .step_by(500)
+        .map(|t| (t, board.board_us_to_s(t)))
+        .collect();
     let summary = board.stop();
+    for (t_us, t_s) in mapped {
+        let want = f64::from(t_us.wrapping_sub(u32::MAX - 2_000_000)) * 1e-6;
+        assert!((t_s - want).abs() < 1e-9, "{t_us}: {t_s} vs {want}");
+    }
     assert!(summary.error.is_none(), "{:?}", summary.error);
     assert_eq!(stats.rejected(), 0, "{stats:?}");
     // Not asserted (no timed assertions): printed for the record.
@@ -233,4 +250,46 @@ fn unplugged_sensor_is_reported_and_garbage_is_skipped() {
         .filter(|f| matches!(f, Frame::Sample(s) if s.sensor_index == 0))
         .count();
     assert!(sensor0 >= 280, "sensor 0 keeps streaming: {sensor0}");
+}
+
+#[test]
+fn a_slow_uart_link_drops_samples_and_the_firmware_counts_them() {
+    // 8 sensors x 100 Hz x 35 bytes = 28 kB/s through a 115200-baud link (11.5 kB/s).
+    let mut cfg = BoardConfig::new(Exercise::Still, Side::Right, 4);
+    cfg.sensors = 8;
+    cfg.pace = Pace::AsFastAsPossible;
+    cfg.link_baud = Some(115_200);
+    cfg.stop_after_s = Some(3.0);
+    let board = SimBoard::spawn(cfg).unwrap();
+    let (frames, stats) = read_all(&board, Duration::from_secs(30));
+    let summary = board.stop();
+    assert_eq!(stats.rejected(), 0);
+    let samples: Vec<&Sample> = frames
+        .iter()
+        .filter_map(|f| {
+            if let Frame::Sample(s) = f {
+                Some(s)
+            } else {
+                None
+            }
+        })
+        .collect();
+    // The bytes that got through fit the link: 3 s x 11520 B/s plus the 256-byte buffer.
+    assert!(
+        summary.bytes_written <= 3 * 11_520 + 256 + 64,
+        "{}",
+        summary.bytes_written
+    );
+    assert!(
+        summary.firmware.dropped_samples > 1000,
+        "{:?}",
+        summary.firmware
+    );
+    // Dropped samples show as gaps in the sequence numbers, never as reordering.
+    let gaps: u32 = samples
+        .windows(2)
+        .map(|w| w[1].seq.wrapping_sub(w[0].seq) - 1)
+        .sum();
+    assert!(samples.windows(2).all(|w| w[1].seq > w[0].seq));
+    assert!(gaps > 1000, "{gaps}");
 }
