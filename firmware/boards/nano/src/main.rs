@@ -39,7 +39,9 @@ fn main() -> ! {
     // SAFETY: documented bit patterns of the port registers (13.4): D13 = PB5 output;
     // pull-ups on the TWI pins (the TWI overrides their direction when enabled).
     dp.PORTB.ddrb().write(|w| unsafe { w.bits(PB5_LED) });
-    dp.PORTC.portc().write(|w| unsafe { w.bits(PC4_SDA | PC5_SCL) });
+    dp.PORTC
+        .portc()
+        .write(|w| unsafe { w.bits(PC4_SDA | PC5_SCL) });
 
     let mut clock = clock::Timer1Clock::new(dp.TC1);
     usart::init(&dp.USART0);

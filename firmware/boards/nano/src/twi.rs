@@ -114,7 +114,9 @@ impl Twi {
     }
 
     fn address(&mut self, address: SevenBitAddress, read: bool) -> Result<(), TwiError> {
-        self.twi.twdr().write(|w| w.set((address << 1) | u8::from(read)));
+        self.twi
+            .twdr()
+            .write(|w| w.set((address << 1) | u8::from(read)));
         self.control(TWINT | TWEN);
         match self.wait()? {
             MT_SLA_ACK | MR_SLA_ACK => Ok(()),

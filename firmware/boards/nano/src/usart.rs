@@ -49,7 +49,11 @@ fn enable_udre_interrupt(enable: bool) {
     // a read-modify-write of UCSR0B under a critical section does not race.
     let usart = unsafe { avr_device::atmega328p::Peripherals::steal() }.USART0;
     let bits = usart.ucsr0b().read().bits();
-    let bits = if enable { bits | UDRIE0 } else { bits & !UDRIE0 };
+    let bits = if enable {
+        bits | UDRIE0
+    } else {
+        bits & !UDRIE0
+    };
     usart.ucsr0b().write(|w| unsafe { w.bits(bits) });
 }
 

@@ -91,7 +91,8 @@ unsafe fn flash_cmd_from_ram(rom: &RomFns, buf: *mut u8, len: usize) {
                 sent += 1;
             }
             if status & SR_RFNE != 0 {
-                buf.add(received).write_volatile(SSI_DR0.read_volatile() as u8);
+                buf.add(received)
+                    .write_volatile(SSI_DR0.read_volatile() as u8);
                 received += 1;
             }
         }
