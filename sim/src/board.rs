@@ -65,6 +65,11 @@ pub struct BoardConfig {
     pub link_buffer_bytes: usize,
     /// Faults applied at virtual times (seconds).
     pub faults: Vec<(f64, Fault)>,
+    /// Each MPU-9250's sample clock is off by a uniform random amount within +-this many
+    /// ppm (0 = exact). With an error the chip's 100 Hz and the firmware's 100 Hz drift
+    /// apart: a sample is read twice (identical values) or skipped every
+    /// 1 / (rate x error) seconds, as on real hardware.
+    pub mpu_clock_error_ppm: f64,
     /// Keep every value handed to a chip (see [`RunningBoard::physical_log`]).
     pub log_physical: bool,
     /// The firmware's microsecond clock = virtual time + this (to exercise wrapping).
@@ -91,6 +96,7 @@ impl BoardConfig {
             link_baud: None,
             link_buffer_bytes: 256,
             faults: Vec::new(),
+            mpu_clock_error_ppm: 0.0,
             log_physical: false,
             clock_offset_us: 0,
             stop_after_s: None,
@@ -234,6 +240,12 @@ impl SimBoard {
         let clock = SimClock::new();
         let bus = SimBus::board(clock.clone(), Box::new(signals), &asa);
         bus.with_state(|s| s.i2c_hz = config.i2c_hz);
+        if config.mpu_clock_error_ppm != 0.0 {
+            let mut rng = SimRng::new(config.seed, 0x636c_6f63);
+            for k in 0..config.sensors {
+                bus.set_clock_error_ppm(k, rng.symmetric(config.mpu_clock_error_ppm.abs()));
+            }
+        }
         for &(at_s, fault) in &config.faults {
             bus.schedule((at_s.max(0.0) * 1e6) as u64, fault);
         }

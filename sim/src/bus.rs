@@ -90,11 +90,13 @@ pub struct SimSensor {
     pub present: bool,
     nack_next: u32,
     flap: Option<(u64, u64, u64)>,
+    clock_error_ppm: f64,
 }
 
 impl SimSensor {
     fn power_cycle(&mut self, t_us: u64) {
         self.mpu = Mpu9250Model::new(t_us);
+        self.mpu.set_clock_error_ppm(self.clock_error_ppm);
         self.ak = Ak8963Model::new(self.ak.asa());
     }
 }
@@ -383,8 +385,18 @@ impl SimBus {
             present: true,
             nack_next: 0,
             flap: None,
+            clock_error_ppm: 0.0,
         });
         st.sensors.len() - 1
+    }
+
+    /// Sets sensor k's MPU-9250 sample clock error (ppm, positive = slow).
+    pub fn set_clock_error_ppm(&self, k: usize, ppm: f64) {
+        let mut st = self.lock();
+        if let Some(s) = st.sensors.get_mut(k) {
+            s.clock_error_ppm = ppm;
+            s.mpu.set_clock_error_ppm(ppm);
+        }
     }
 
     /// Applies a fault now.

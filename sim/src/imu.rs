@@ -131,6 +131,10 @@ pub struct ErrorModel {
     pub mag_noise_ut_rms: f64,
     /// AK8963 fuse-ROM sensitivity adjustment values are drawn from this range.
     pub mag_asa_range: (u8, u8),
+    /// Delay the gyro and accelerometer signals by the DLPF's group delay (register map,
+    /// CONFIG and ACCEL_CONFIG2 tables: 5.9 ms gyro / 4.88 ms accel at 41/44.8 Hz). Off
+    /// by default: the truth is then aligned with the samples.
+    pub dlpf_group_delay: bool,
 }
 
 impl ErrorModel {
@@ -149,6 +153,7 @@ impl ErrorModel {
             mag_soft_iron_off_diag: 0.03,
             mag_noise_ut_rms: 0.4,
             mag_asa_range: (160, 200),
+            dlpf_group_delay: false,
         }
     }
 
@@ -167,6 +172,7 @@ impl ErrorModel {
             mag_soft_iron_off_diag: 0.0,
             mag_noise_ut_rms: 0.0,
             mag_asa_range: (160, 200),
+            dlpf_group_delay: false,
         }
     }
 
@@ -342,6 +348,38 @@ pub fn gyro_bandwidth_hz(dlpf_cfg: u8, fchoice_b: u8) -> f64 {
         return 3600.0;
     }
     [250.0, 184.0, 92.0, 41.0, 20.0, 10.0, 5.0, 3600.0][usize::from(dlpf_cfg & 7)]
+}
+
+/// DLPF group delay (s) for a noise bandwidth from [`gyro_bandwidth_hz`] or
+/// [`accel_bandwidth_hz`] (register map tables under registers 26 and 29).
+pub fn dlpf_delay_s(bandwidth_hz: f64) -> f64 {
+    const TABLE: [(f64, f64); 17] = [
+        (250.0, 0.97),
+        (184.0, 2.9),
+        (92.0, 3.9),
+        (41.0, 5.9),
+        (20.0, 9.9),
+        (10.0, 17.85),
+        (5.0, 33.48),
+        (3600.0, 0.17),
+        (8800.0, 0.064),
+        (218.1, 1.88),
+        (99.0, 2.88),
+        (44.8, 4.88),
+        (21.2, 8.87),
+        (10.2, 16.83),
+        (5.05, 32.48),
+        (420.0, 1.38),
+        (1046.0, 0.503),
+    ];
+    TABLE
+        .iter()
+        .min_by(|a, b| {
+            (a.0 - bandwidth_hz)
+                .abs()
+                .total_cmp(&(b.0 - bandwidth_hz).abs())
+        })
+        .map_or(0.0, |e| e.1 * 1e-3)
 }
 
 /// Accelerometer noise bandwidth (Hz) for A_DLPF_CFG / ACCEL_FCHOICE_B (ACCEL_CONFIG2).

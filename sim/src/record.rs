@@ -4,8 +4,9 @@
 use crate::arm::Arm;
 use crate::exercise::{Exercise, ExerciseTruth, Trajectory};
 use crate::imu::{
-    Environment, ErrorModel, ErrorState, SensorErrors, accel_bandwidth_hz, gyro_bandwidth_hz,
-    quantize_accel, quantize_gyro, quantize_mag, raw_inertial_to_si, raw_mag_to_ut,
+    Environment, ErrorModel, ErrorState, SensorErrors, accel_bandwidth_hz, dlpf_delay_s,
+    gyro_bandwidth_hz, quantize_accel, quantize_gyro, quantize_mag, raw_inertial_to_si,
+    raw_mag_to_ut,
 };
 use crate::kinematics::{JOINT_NAMES, JointAngles, Segment, Side};
 use crate::rng::SimRng;
@@ -165,14 +166,16 @@ pub fn record(config: &RecordConfig) -> Recording {
         }; 4];
         let mut q_w_sensor = [UnitQuaternion::identity(); 4];
         for k in 0..4 {
-            let ideal = arm.ideal_imu(t, k, env);
-            let (g_dps, a_g) = states[k].inertial(
-                t,
-                &ideal.gyro_rad_s,
-                &ideal.specific_force_mps2,
-                gyro_bw,
-                accel_bw,
-            );
+            let (gyro_rad_s, specific_force_mps2) = if cfg.errors.dlpf_group_delay {
+                let g = arm.ideal_imu(t - dlpf_delay_s(gyro_bw), k, env);
+                let a = arm.ideal_imu(t - dlpf_delay_s(accel_bw), k, env);
+                (g.gyro_rad_s, a.specific_force_mps2)
+            } else {
+                let i = arm.ideal_imu(t, k, env);
+                (i.gyro_rad_s, i.specific_force_mps2)
+            };
+            let (g_dps, a_g) =
+                states[k].inertial(t, &gyro_rad_s, &specific_force_mps2, gyro_bw, accel_bw);
             let (g, a) = raw_inertial_to_si(
                 quantize_gyro(&g_dps, cfg.gyro_full_scale_dps),
                 quantize_accel(&a_g, cfg.accel_full_scale_g),
@@ -445,6 +448,29 @@ mod tests {
         let csv = s.to_csv();
         assert!(csv.starts_with(FUSE_INPUT_HEADER));
         assert!(s.truth_csv().starts_with("t,qw,qx,qy,qz\n"));
+    }
+
+    #[test]
+    fn dlpf_group_delay_shifts_the_gyro_by_the_datasheet_delay() {
+        // With the delay the gyro at t equals the undelayed gyro at t - 5.9 ms (41 Hz).
+        let mut cfg = RecordConfig::new(Exercise::ElbowFlexion, Side::Right, 6);
+        cfg.repetitions = Some(1);
+        cfg.errors = ErrorModel::ideal();
+        cfg.rate_hz = 1000.0 / 5.9;
+        let plain = record(&cfg);
+        cfg.errors.dlpf_group_delay = true;
+        let delayed = record(&cfg);
+        let lsb = (1.0f64 / 16.4).to_radians();
+        let mut moving = 0;
+        for i in 1..plain.t_s.len() {
+            let a = delayed.readings[i][2].gyro_rad_s;
+            let b = plain.readings[i - 1][2].gyro_rad_s;
+            assert!((a - b).amax() <= lsb * 1.01 + 2e-4, "{i}: {a} vs {b}");
+            if b.norm() > 0.5 {
+                moving += 1;
+            }
+        }
+        assert!(moving > 50, "{moving}");
     }
 
     #[test]

@@ -4,7 +4,7 @@
 
 use crate::arm::Arm;
 use crate::chips::{InertialSignal, SensorSignals};
-use crate::imu::{Environment, ErrorModel, ErrorState, SensorErrors};
+use crate::imu::{Environment, ErrorModel, ErrorState, SensorErrors, dlpf_delay_s};
 use crate::record::sensor_streams;
 use crate::rng::SimRng;
 use nalgebra::Vector3;
@@ -39,6 +39,7 @@ pub struct ArmSignals {
     pub env: Environment,
     states: Vec<ErrorState>,
     log: Option<PhysicalLog>,
+    dlpf_group_delay: bool,
     /// Die temperature drift: warms from 28 towards 33 deg C over minutes.
     temp_rng: SimRng,
 }
@@ -65,6 +66,7 @@ impl ArmSignals {
             env,
             states,
             log,
+            dlpf_group_delay: errors.dlpf_group_delay,
             temp_rng: SimRng::new(seed, 0x7465_6d70),
         }
     }
@@ -93,12 +95,23 @@ impl SensorSignals for ArmSignals {
     ) -> InertialSignal {
         let t = t_us as f64 * 1e-6;
         let k = sensor.min(self.arm.mounts.len().saturating_sub(1));
-        let ideal = self.arm.ideal_imu(t, k, &self.env);
+        let (gyro_rad_s, specific_force_mps2) = if self.dlpf_group_delay {
+            let g = self
+                .arm
+                .ideal_imu(t - dlpf_delay_s(gyro_bw_hz), k, &self.env);
+            let a = self
+                .arm
+                .ideal_imu(t - dlpf_delay_s(accel_bw_hz), k, &self.env);
+            (g.gyro_rad_s, a.specific_force_mps2)
+        } else {
+            let i = self.arm.ideal_imu(t, k, &self.env);
+            (i.gyro_rad_s, i.specific_force_mps2)
+        };
         let (gyro_dps, accel_g) = match self.states.get_mut(k) {
             Some(st) => st.inertial(
                 t,
-                &ideal.gyro_rad_s,
-                &ideal.specific_force_mps2,
+                &gyro_rad_s,
+                &specific_force_mps2,
                 gyro_bw_hz,
                 accel_bw_hz,
             ),

@@ -308,3 +308,54 @@ fn arm_signals_reach_the_firmware_through_quantisation() {
     }
     assert!(checked > 300, "{checked}");
 }
+
+#[test]
+fn a_drifting_mpu_clock_makes_the_reader_see_a_repeated_sample_now_and_then() {
+    // 1 % slow: the chip produces 99 samples while the firmware reads 100 per second, so
+    // about once a second a read returns the previous sample again.
+    struct Counter(u64);
+    impl telearm_sim::chips::SensorSignals for Counter {
+        fn inertial(&mut self, _: usize, _: u64, _: f64, _: f64) -> InertialSignal {
+            self.0 += 1;
+            InertialSignal {
+                gyro_dps: Vector3::new(self.0 as f64 * 0.1, 0.0, 0.0),
+                accel_g: Vector3::new(0.0, 0.0, 1.0),
+                temperature_c: 25.0,
+            }
+        }
+        fn magnetic(&mut self, _: usize, _: u64) -> Vector3<f64> {
+            Vector3::zeros()
+        }
+    }
+    let clock = SimClock::new();
+    let bus = SimBus::board(clock.clone(), Box::new(Counter(0)), &[[128; 3]]);
+    bus.set_clock_error_ppm(0, 10_000.0);
+    let mut sink = VecSink::default();
+    let mut sched: Scheduler<SimBus, Clock, 8> = Scheduler::new(
+        bus.clone(),
+        Clock(clock.clone()),
+        Config::new(BoardKind::Simulator, 7),
+    )
+    .unwrap();
+    run(&mut sched, &clock, &mut sink, 5_200_000, |_| {});
+    let frames = decode(&sink.0.lock().unwrap());
+    let gyro: Vec<i16> = frames
+        .iter()
+        .filter_map(|f| {
+            if let Frame::Sample(s) = f {
+                Some(s.gyro[0])
+            } else {
+                None
+            }
+        })
+        .collect();
+    let repeats = gyro.windows(2).filter(|w| w[0] == w[1]).count();
+    let skips = gyro.windows(2).filter(|w| w[1] - w[0] > 2).count();
+    // 5 s of reads at 1 % drift: 5 repeats (give or take one at the ends), no skips.
+    assert!(
+        (4..=6).contains(&repeats),
+        "{repeats} repeats in {} samples",
+        gyro.len()
+    );
+    assert_eq!(skips, 0);
+}

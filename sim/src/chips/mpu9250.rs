@@ -58,6 +58,10 @@ pub struct Mpu9250Model {
     last_tick: Option<u64>,
     /// The last sample written to the data registers (time, values), for tests.
     last_sample: Option<(u64, InertialSignal)>,
+    /// Relative error of the chip's sample clock (the output period is multiplied by
+    /// 1 + this): the MPU's oscillator is not the MCU's, so over time a reader at the
+    /// nominal rate sees a sample twice or misses one.
+    clock_error: f64,
 }
 
 impl Default for Mpu9250Model {
@@ -75,6 +79,7 @@ impl Mpu9250Model {
             origin_us: t_us,
             last_tick: None,
             last_sample: None,
+            clock_error: 0.0,
         };
         m.reset(t_us);
         m
@@ -130,6 +135,12 @@ impl Mpu9250Model {
         self.r(reg::PWR_MGMT_1) & SLEEP != 0
     }
 
+    /// Sets the sample clock's relative error in parts per million (e.g. 2000 = 0.2 %
+    /// slow). Survives H_RESET (it is the oscillator, not a register).
+    pub fn set_clock_error_ppm(&mut self, ppm: f64) {
+        self.clock_error = ppm * 1e-6;
+    }
+
     /// Time and physical values of the sample now in the data registers.
     pub fn last_sample(&self) -> Option<(u64, InertialSignal)> {
         self.last_sample
@@ -142,7 +153,7 @@ impl Mpu9250Model {
         if self.sleeping() || t_us < self.origin_us {
             return;
         }
-        let period_us = 1e6 / self.output_rate_hz();
+        let period_us = 1e6 / self.output_rate_hz() * (1.0 + self.clock_error);
         let n = ((t_us - self.origin_us) as f64 / period_us).floor() as u64;
         if self.last_tick == Some(n) {
             return;
