@@ -29,7 +29,7 @@ pub mod reg {
     pub const HXL: u8 = 0x03;
     /// Status 2: HOFL, BITM. Reading it ends a data read (datasheet 8.3.5).
     pub const ST2: u8 = 0x09;
-    /// Control 1: BIT (output width) and MODE[3:0].
+    /// Control 1: BIT (output width) and `MODE[3:0]`.
     pub const CNTL1: u8 = 0x0A;
     /// Control 2: SRST.
     pub const CNTL2: u8 = 0x0B;

@@ -31,13 +31,13 @@ pub const BURST_LEN: usize = 14;
 pub mod reg {
     /// Sample rate divider: rate = internal rate / (1 + SMPLRT_DIV) (register 25).
     pub const SMPLRT_DIV: u8 = 0x19;
-    /// FIFO_MODE, EXT_SYNC_SET, DLPF_CFG[2:0] (register 26).
+    /// FIFO_MODE, EXT_SYNC_SET, `DLPF_CFG[2:0]` (register 26).
     pub const CONFIG: u8 = 0x1A;
-    /// XGYRO_Cten.., GYRO_FS_SEL[4:3], FCHOICE_B[1:0] (register 27).
+    /// XGYRO_Cten.., `GYRO_FS_SEL[4:3]`, `FCHOICE_B[1:0]` (register 27).
     pub const GYRO_CONFIG: u8 = 0x1B;
-    /// ax/ay/az_st_en, ACCEL_FS_SEL[4:3] (register 28).
+    /// ax/ay/az_st_en, `ACCEL_FS_SEL[4:3]` (register 28).
     pub const ACCEL_CONFIG: u8 = 0x1C;
-    /// ACCEL_FCHOICE_B[3], A_DLPFCFG[2:0] (register 29).
+    /// `ACCEL_FCHOICE_B[3]`, `A_DLPFCFG[2:0]` (register 29).
     pub const ACCEL_CONFIG2: u8 = 0x1D;
     /// Interrupt pin / bypass configuration (register 55).
     pub const INT_PIN_CFG: u8 = 0x37;
