@@ -52,6 +52,10 @@ pub struct BoardConfig {
     pub repetitions: Option<u32>,
     /// Length of the motion (s); after it the patient stands still. Default 1 h.
     pub motion_s: f64,
+    /// The motion (calibration prefix, then the exercises) starts at this virtual time;
+    /// until then the patient stands in the calibration pose. See also
+    /// [`RunningBoard::restart_motion`].
+    pub motion_delay_s: f64,
     pub errors: ErrorModel,
     pub environment: Environment,
     pub pace: Pace,
@@ -88,6 +92,7 @@ impl BoardConfig {
             sensors: 4,
             repetitions: None,
             motion_s: 3600.0,
+            motion_delay_s: 0.0,
             errors: ErrorModel::mpu9250(),
             environment: Environment::default(),
             pace: Pace::RealTime,
@@ -228,13 +233,17 @@ impl SimBoard {
         let log: Option<PhysicalLog> = config
             .log_physical
             .then(|| Arc::new(Mutex::new(Vec::new())));
-        let signals = ArmSignals::new(
+        let motion_origin_us = Arc::new(AtomicU64::new(
+            (config.motion_delay_s.max(0.0) * 1e6) as u64,
+        ));
+        let mut signals = ArmSignals::new(
             arm.clone(),
             config.environment.clone(),
             &config.errors,
             config.seed,
             log.clone(),
         );
+        signals.set_motion_origin(motion_origin_us.clone());
         let sensor_errors = signals.sensor_errors();
         let asa: Vec<[u8; 3]> = sensor_errors.iter().map(|e| e.mag_asa).collect();
         let clock = SimClock::new();
@@ -314,6 +323,7 @@ impl SimBoard {
             writer: Some(writer),
             slave,
             _master: master,
+            motion_origin_us,
             log,
         })
     }
@@ -452,6 +462,7 @@ pub struct RunningBoard {
     /// Kept open so the pty stays usable while no client has it open.
     slave: TTYPort,
     _master: TTYPort,
+    motion_origin_us: Arc<AtomicU64>,
     log: Option<PhysicalLog>,
 }
 
@@ -489,9 +500,24 @@ impl RunningBoard {
         &self.sensor_errors
     }
 
-    /// Ground truth at virtual time `t_s`: joint angles, segment orientations, and the
-    /// orientations of sensors 0..4 (one per segment).
+    /// Motion time (the trajectory's and the truth's `t`) of a virtual time.
+    pub fn motion_time_s(&self, virtual_s: f64) -> f64 {
+        virtual_s - self.motion_origin_us.load(Ordering::SeqCst) as f64 * 1e-6
+    }
+
+    /// Starts the motion again now: the calibration prefix (3 s still, forward raise)
+    /// then the exercises, as if the patient had just put the sensors on. For a test that
+    /// starts the agent after the board.
+    pub fn restart_motion(&self) {
+        self.motion_origin_us
+            .store(self.clock.now_us(), Ordering::SeqCst);
+    }
+
+    /// Ground truth at virtual time `t_s` (as from [`RunningBoard::board_us_to_s`]):
+    /// joint angles, segment orientations, and the orientations of sensors 0..4 (one per
+    /// segment). `Truth::t_s` is the motion time.
     pub fn truth_at(&self, t_s: f64) -> Truth {
+        let t_s = self.motion_time_s(t_s);
         let pose = self.arm.pose(t_s);
         let mut q_w_sensor = [UnitQuaternion::identity(); 4];
         for (k, q) in q_w_sensor
@@ -511,7 +537,7 @@ impl RunningBoard {
 
     /// Orientation q_W,S of sensor k at virtual time t_s.
     pub fn sensor_orientation(&self, t_s: f64, k: usize) -> UnitQuaternion<f64> {
-        self.arm.sensor_orientation(t_s, k)
+        self.arm.sensor_orientation(self.motion_time_s(t_s), k)
     }
 
     /// Unplugs sensor k now.

@@ -8,6 +8,7 @@ use crate::imu::{Environment, ErrorModel, ErrorState, SensorErrors, dlpf_delay_s
 use crate::record::sensor_streams;
 use crate::rng::SimRng;
 use nalgebra::Vector3;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
 /// One value handed to a chip.
@@ -40,6 +41,7 @@ pub struct ArmSignals {
     states: Vec<ErrorState>,
     log: Option<PhysicalLog>,
     dlpf_group_delay: bool,
+    motion_origin_us: Arc<AtomicU64>,
     /// Die temperature drift: warms from 28 towards 33 deg C over minutes.
     temp_rng: SimRng,
 }
@@ -67,12 +69,25 @@ impl ArmSignals {
             states,
             log,
             dlpf_group_delay: errors.dlpf_group_delay,
+            motion_origin_us: Arc::new(AtomicU64::new(0)),
             temp_rng: SimRng::new(seed, 0x7465_6d70),
         }
     }
 
     pub fn sensor_errors(&self) -> Vec<SensorErrors> {
         self.states.iter().map(|s| s.errors.clone()).collect()
+    }
+
+    /// Shares the motion's time origin (virtual us at which the motion's t = 0): a board
+    /// can restart the motion or delay it. Before the origin the patient stands in the
+    /// calibration pose (the trajectory at negative times).
+    pub fn set_motion_origin(&mut self, origin_us: Arc<AtomicU64>) {
+        self.motion_origin_us = origin_us;
+    }
+
+    fn motion_t(&self, t_us: u64) -> f64 {
+        let origin = self.motion_origin_us.load(Ordering::SeqCst);
+        (t_us as f64 - origin as f64) * 1e-6
     }
 
     fn push(&self, rec: PhysicalRecord) {
@@ -94,17 +109,18 @@ impl SensorSignals for ArmSignals {
         accel_bw_hz: f64,
     ) -> InertialSignal {
         let t = t_us as f64 * 1e-6;
+        let tm = self.motion_t(t_us);
         let k = sensor.min(self.arm.mounts.len().saturating_sub(1));
         let (gyro_rad_s, specific_force_mps2) = if self.dlpf_group_delay {
             let g = self
                 .arm
-                .ideal_imu(t - dlpf_delay_s(gyro_bw_hz), k, &self.env);
+                .ideal_imu(tm - dlpf_delay_s(gyro_bw_hz), k, &self.env);
             let a = self
                 .arm
-                .ideal_imu(t - dlpf_delay_s(accel_bw_hz), k, &self.env);
+                .ideal_imu(tm - dlpf_delay_s(accel_bw_hz), k, &self.env);
             (g.gyro_rad_s, a.specific_force_mps2)
         } else {
-            let i = self.arm.ideal_imu(t, k, &self.env);
+            let i = self.arm.ideal_imu(tm, k, &self.env);
             (i.gyro_rad_s, i.specific_force_mps2)
         };
         let (gyro_dps, accel_g) = match self.states.get_mut(k) {
@@ -132,9 +148,9 @@ impl SensorSignals for ArmSignals {
     }
 
     fn magnetic(&mut self, sensor: usize, t_us: u64) -> Vector3<f64> {
-        let t = t_us as f64 * 1e-6;
+        let tm = self.motion_t(t_us);
         let k = sensor.min(self.arm.mounts.len().saturating_sub(1));
-        let ideal = self.arm.ideal_imu(t, k, &self.env);
+        let ideal = self.arm.ideal_imu(tm, k, &self.env);
         let m = match self.states.get_mut(k) {
             Some(st) => st.magnetic(&ideal.mag_ut),
             None => Vector3::zeros(),

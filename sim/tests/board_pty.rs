@@ -293,3 +293,40 @@ fn a_slow_uart_link_drops_samples_and_the_firmware_counts_them() {
     assert!(samples.windows(2).all(|w| w[1].seq > w[0].seq));
     assert!(gaps > 1000, "{gaps}");
 }
+
+#[test]
+fn delayed_motion_keeps_signals_and_truth_on_one_time_axis() {
+    let mut cfg = BoardConfig::new(Exercise::Still, Side::Right, 8);
+    cfg.pace = Pace::AsFastAsPossible;
+    cfg.errors = telearm_sim::ErrorModel::ideal();
+    cfg.motion_delay_s = 2.0;
+    cfg.stop_after_s = Some(8.0);
+    let board = SimBoard::spawn(cfg).unwrap();
+    let (frames, _) = read_all(&board, Duration::from_secs(30));
+    // Peak of the calibration raise: motion time 3 + 1.8 + 0.3 s = virtual 7.1 s.
+    assert!((board.truth_at(7.1).angles.deg[0] - 90.0).abs() < 2.0);
+    assert!(
+        board.truth_at(1.0).angles.deg[0].abs() < 1.0,
+        "standing still before"
+    );
+    let mut checked = 0;
+    for f in &frames {
+        let Frame::Sample(s) = f else { continue };
+        let t = board.board_us_to_s(s.t_us);
+        if !(6.9..7.3).contains(&t) {
+            continue;
+        }
+        // Specific force rotated to the world with the true orientation reads +g up
+        // (the raised arm is nearly still at the top).
+        let a = nalgebra::Vector3::new(s.accel[0], s.accel[1], s.accel[2])
+            .map(|v| f64::from(v) / 2048.0 * 9.80665);
+        let up = board.sensor_orientation(t, usize::from(s.sensor_index)) * a;
+        assert!(
+            (up - nalgebra::Vector3::new(0.0, 0.0, 9.81)).norm() < 0.3,
+            "{t}: {up}"
+        );
+        checked += 1;
+    }
+    assert!(checked >= 100, "{checked}");
+    drop(board);
+}

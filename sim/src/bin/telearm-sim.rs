@@ -114,6 +114,9 @@ enum Command {
         /// Stop after this much virtual time (s).
         #[arg(long)]
         stop_after: Option<f64>,
+        /// Stand still in the calibration pose this long (s) before the motion starts.
+        #[arg(long, default_value_t = 0.0)]
+        motion_delay: f64,
         /// Also make this symlink to the pty (replaced if it exists).
         #[arg(long)]
         link: Option<PathBuf>,
@@ -234,6 +237,7 @@ fn run(cli: Cli) -> Result<()> {
             speed,
             fast,
             stop_after,
+            motion_delay,
             link,
             link_baud,
             unplug,
@@ -268,8 +272,19 @@ fn run(cli: Cli) -> Result<()> {
                     },
                 ));
             }
+            if !(motion_delay >= 0.0 && motion_delay.is_finite()) {
+                bail!("--motion-delay {motion_delay}: use a time >= 0 s");
+            }
             run_board(
-                &motion, sensors, pace, stop_after, link, link_baud, faults, garbage, quiet,
+                &motion,
+                sensors,
+                pace,
+                (stop_after, motion_delay),
+                link,
+                link_baud,
+                faults,
+                garbage,
+                quiet,
             )?;
         }
         Command::Record {
@@ -328,7 +343,7 @@ fn run_board(
     motion: &MotionArgs,
     sensors: usize,
     pace: Pace,
-    stop_after: Option<f64>,
+    (stop_after, motion_delay): (Option<f64>, f64),
     link: Option<PathBuf>,
     link_baud: Option<u32>,
     faults: Vec<(f64, Fault)>,
@@ -348,6 +363,7 @@ fn run_board(
     cfg.environment = base.environment;
     cfg.pace = pace;
     cfg.stop_after_s = stop_after;
+    cfg.motion_delay_s = motion_delay;
     cfg.link_baud = link_baud;
     cfg.faults = faults;
     let board = SimBoard::spawn(cfg).context("cannot start the simulated board")?;
