@@ -121,14 +121,14 @@ impl Default for FilterSettings {
     fn default() -> Self {
         FilterSettings {
             use_magnetometer: true,
-            gyro_noise_rad_s_sqrt_hz: 0.01 * DEG,
+            gyro_noise_rad_s_sqrt_hz: 1e-3,
             gyro_scale_error: 0.01,
             gyro_bias_sigma_init_rad_s: 1.0 * DEG,
             gyro_bias_random_walk_rad_s_sqrt_s: 1e-5,
             gyro_bias_clip_rad_s: 5.0 * DEG,
-            accel_direction_noise_rad_sqrt_s: 5e-4,
+            accel_direction_noise_rad_sqrt_s: 5e-5,
             accel_tau_s: 3.0,
-            accel_norm_noise_rad_sqrt_s_per_m_s2: 0.03,
+            accel_norm_noise_rad_sqrt_s_per_m_s2: 0.0,
             accel_gate_chi2: 16.0,
             accel_max_norm_error_m_s2: 100.0,
             mag_heading_noise_rad_sqrt_s: 0.04,
