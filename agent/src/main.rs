@@ -6,12 +6,17 @@ use clap::{Parser, Subcommand};
 
 mod angles;
 mod board;
+mod config;
 mod csv_input;
 mod fuse;
+mod pair;
 mod pipeline;
 mod ports;
+mod run;
 mod serial;
+mod simulate;
 mod spool;
+mod upload;
 
 #[derive(Parser)]
 #[command(
@@ -30,6 +35,10 @@ enum Command {
     Fuse(fuse::FuseArgs),
     /// Offline joint angles from a four-sensor recording CSV (the live agent's code).
     Angles(angles::AnglesArgs),
+    /// Pair this computer with the clinic's server using a one-time code.
+    Pair(pair::PairArgs),
+    /// Run the live agent: read the board, compute joint angles, upload the session.
+    Run(run::RunArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -37,6 +46,8 @@ fn main() -> std::process::ExitCode {
     let result = match cli.command {
         Command::Fuse(args) => fuse::run(&args),
         Command::Angles(args) => angles::run(&args),
+        Command::Pair(args) => pair::run(&args),
+        Command::Run(args) => run::run(&args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -107,6 +107,22 @@ impl<C: SensorCorrection> LivePipeline<C> {
         self.angles.restart_calibration();
     }
 
+    /// Restarts the orientation filters only (board re-plugged): the sensors are still
+    /// strapped on as before, so the segment calibration stays valid.
+    pub fn restart_filters(&mut self) {
+        for f in &mut self.filters {
+            *f = OrientationFilter::new(f.settings().clone());
+        }
+        self.last_t_s = [None; SEGMENT_COUNT];
+        self.fresh = [false; SEGMENT_COUNT];
+        self.first_t_s = None;
+    }
+
+    /// Time of the latest reading of any sensor (0 before the first).
+    pub fn last_time_s(&self) -> f64 {
+        self.last_t_s.iter().flatten().fold(0.0, |a, &b| a.max(b))
+    }
+
     /// True for sensors that have not delivered for [`STALE_AFTER_S`] at time `t_s`.
     pub fn sensors_out(&self, t_s: f64) -> [bool; SEGMENT_COUNT] {
         std::array::from_fn(|k| match self.last_t_s[k] {
@@ -248,5 +264,103 @@ mod tests {
         assert_eq!(p.sensors_out(2.0), [false, false, false, true]);
         // A duplicate (same time again) is ignored.
         assert!(p.push(&reading(0, 1.99)).is_none());
+    }
+}
+
+/// The live chain on the simulated board: the real firmware core behind a real
+/// pseudo-terminal, decoded, converted and filtered by the agent, against the simulator's
+/// ground truth.
+#[cfg(test)]
+mod sim_tests {
+    use super::*;
+    use crate::board::BoardEvent;
+    use crate::serial::{LinkEvent, SerialLink};
+    use std::time::Duration;
+    use telearm_sim::{BoardConfig, Exercise, Pace, SimBoard};
+
+    fn angle_deg(a: &UnitQuaternion<f64>, b: &UnitQuaternion<f64>) -> f64 {
+        a.angle_to(b).to_degrees()
+    }
+
+    #[test]
+    #[ignore = "in progress: the live segment calibration rejects the simulated raise"]
+    fn sensor_orientations_and_joint_angles_follow_the_simulator() {
+        let mut config = BoardConfig::new(Exercise::ElbowFlexion, telearm_sim::Side::Right, 3);
+        config.pace = Pace::AsFastAsPossible;
+        config.stop_after_s = Some(40.0);
+        let board = SimBoard::spawn(config).unwrap();
+        let (link, events) = SerialLink::spawn(board.port_path().into(), Duration::from_millis(50));
+        let settings = FilterSettings {
+            use_magnetometer: false,
+            ..FilterSettings::default()
+        };
+        let mut pipeline = LivePipeline::new(Side::Right, settings, Uncorrected);
+        let mut orientation_errors: Vec<f64> = Vec::new();
+        let mut angle_errors: Vec<[f64; 7]> = Vec::new();
+        let mut first_angles_t = None;
+        let mut inclination_errors: Vec<f64> = Vec::new();
+        let deadline = std::time::Instant::now() + Duration::from_secs(120);
+        while std::time::Instant::now() < deadline {
+            let Ok(event) = events.recv_timeout(Duration::from_secs(2)) else {
+                break;
+            };
+            let LinkEvent::Board(BoardEvent::Reading(r)) = event else {
+                continue;
+            };
+            let t_true = board.board_us_to_s(r.raw.t_us);
+            let k = usize::from(r.sensor_index);
+            let Some(step) = pipeline.push(&r) else {
+                continue;
+            };
+            if t_true > 5.0 {
+                let est = step.sensors[k];
+                let tru = board.sensor_orientation(t_true, k);
+                if orientation_errors.len() % 2000 == 0 {
+                    let up = nalgebra::Vector3::z();
+                    let incl = (est.inverse() * up)
+                        .angle(&(tru.inverse() * up))
+                        .to_degrees();
+                    inclination_errors.push(incl);
+                    eprintln!(
+                        "t={t_true:.2} k={k} err={:.1} incl={incl:.1} acc={:?} est={:?} tru={:?}",
+                        angle_deg(&est, &tru),
+                        r.accel_m_s2.as_slice(),
+                        est.coords.as_slice(),
+                        tru.coords.as_slice()
+                    );
+                }
+                orientation_errors.push(angle_deg(&est, &tru));
+            }
+            if let StepOutput::CalibrationFailed(msg) = &step.output {
+                eprintln!("t={t_true:.2} calibration failed: {msg}");
+            }
+            if let StepOutput::Angles { pose, .. } = &step.output {
+                first_angles_t.get_or_insert(t_true);
+                let truth = board.truth_at(t_true).angles;
+                let est = pose.angles.to_array();
+                let tru = truth.deg;
+                angle_errors.push(std::array::from_fn(|j| est[j] - tru[j]));
+            }
+        }
+        drop(link);
+        board.stop();
+        assert!(
+            orientation_errors.len() > 1000,
+            "{}",
+            orientation_errors.len()
+        );
+        let rms = (orientation_errors.iter().map(|e| e * e).sum::<f64>()
+            / orientation_errors.len() as f64)
+            .sqrt();
+        eprintln!("sensor orientation RMS error after 5 s: {rms:.2} deg");
+        let first = first_angles_t.expect("the segment calibration never completed");
+        eprintln!("angles from t = {first:.1} s, {} steps", angle_errors.len());
+        for (j, joint) in telearm_motion::joints::Joint::ALL.iter().enumerate() {
+            let r = (angle_errors.iter().map(|e| e[j] * e[j]).sum::<f64>()
+                / angle_errors.len() as f64)
+                .sqrt();
+            eprintln!("{:>20}: RMSE {r:.2} deg", joint.name());
+        }
+        assert!(rms < 3.0, "sensor orientation RMS error {rms:.2} deg");
     }
 }

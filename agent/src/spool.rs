@@ -53,6 +53,7 @@ pub struct Spool {
     dir: PathBuf,
     limit_bytes: u64,
     used_bytes: u64,
+    entries: usize,
     next_order: u64,
 }
 
@@ -70,6 +71,7 @@ impl Spool {
             dir: dir.to_path_buf(),
             limit_bytes,
             used_bytes: 0,
+            entries: 0,
             next_order: 0,
         };
         for name in spool.file_names()? {
@@ -85,6 +87,7 @@ impl Spool {
             match read_batch_file(&path) {
                 Ok(payload) => {
                     report.intact += 1;
+                    spool.entries += 1;
                     spool.used_bytes += (payload.len() + HEADER_LEN) as u64;
                 }
                 Err(_) => {
@@ -104,6 +107,15 @@ impl Spool {
         self.used_bytes
     }
 
+    /// Entries currently queued.
+    pub fn len(&self) -> usize {
+        self.entries
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.entries == 0
+    }
+
     pub fn limit_bytes(&self) -> u64 {
         self.limit_bytes
     }
@@ -114,7 +126,7 @@ impl Spool {
     }
 
     /// Stores a batch durably. Returns only after the batch is on disk.
-    pub fn push(&mut self, label: &str, payload: &[u8]) -> Result<(), SpoolError> {
+    pub fn push(&mut self, label: &str, payload: &[u8]) -> Result<SpooledBatch, SpoolError> {
         let size = (payload.len() + HEADER_LEN) as u64;
         if self.used_bytes + size > self.limit_bytes {
             return Err(SpoolError::Full {
@@ -142,7 +154,12 @@ impl Spool {
         sync_dir(&self.dir).map_err(io)?;
         self.next_order += 1;
         self.used_bytes += size;
-        Ok(())
+        self.entries += 1;
+        Ok(SpooledBatch {
+            label: sanitize(label),
+            payload: payload.to_vec(),
+            file: path,
+        })
     }
 
     /// All queued batches in sending order.
@@ -173,6 +190,7 @@ impl Spool {
         };
         match fs::remove_file(&batch.file) {
             Ok(()) => {
+                self.entries = self.entries.saturating_sub(1);
                 self.used_bytes = self
                     .used_bytes
                     .saturating_sub((batch.payload.len() + HEADER_LEN) as u64);

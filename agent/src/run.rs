@@ -1,0 +1,639 @@
+//! `telearm-agent run`: the live agent. Board (real or simulated) -> filters -> joint
+//! angles -> session batches -> durable spool -> upload, with a status line for the
+//! patient.
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::RecvTimeoutError;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use telearm_motion::ekf::FilterSettings;
+use telearm_motion::joints::{Joint, Side};
+use telearm_motion::repetitions::{RepetitionConfig, detect_repetitions};
+use telearm_protocol::StatusEvent;
+use telearm_wire::{AgentMessage, Batch, SessionStart};
+use tokio::sync::{mpsc, watch};
+use uuid::Uuid;
+
+use crate::board::BoardEvent;
+use crate::config::{Pairing, config_dir};
+use crate::pipeline::{LivePipeline, Step, StepOutput, Uncorrected};
+use crate::serial::{LinkEvent, SerialLink};
+use crate::spool::Spool;
+use crate::upload::{self, LinkState, UploadStatus, UploadTarget};
+
+/// Samples per upload batch: one second at 100 Hz.
+const BATCH_SAMPLES: usize = 100;
+/// Longest a partial batch waits before it is spooled anyway.
+const BATCH_MAX_AGE: Duration = Duration::from_secs(1);
+
+#[derive(clap::Args)]
+pub struct RunArgs {
+    /// Serial port of the board (default: found by its USB IDs)
+    #[arg(long, conflicts_with = "simulate")]
+    pub port: Option<PathBuf>,
+    /// Use the simulated board doing these exercises, comma-separated (e.g.
+    /// shoulder_flexion,elbow_flexion; `telearm-sim list` shows them all)
+    #[arg(long, value_name = "EXERCISES")]
+    pub simulate: Option<String>,
+    /// Seed of the simulated patient (mounting, sensor errors, facing direction)
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Speed of the simulated board: 1 = real time
+    #[arg(long, default_value_t = 1.0)]
+    pub speed: f64,
+    /// Arm that carries the sensors: right or left
+    #[arg(long, default_value = "right")]
+    pub side: String,
+    /// Exercise name stored with the session (default: the first simulated exercise, or
+    /// "free")
+    #[arg(long)]
+    pub exercise: Option<String>,
+    /// End the session after this many seconds of joint angles (default: until Ctrl-C)
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// Do not upload (sessions stay in the spool until the next run that is online)
+    #[arg(long)]
+    pub offline: bool,
+    /// Print every joint-angle sample as a JSON line on standard output
+    #[arg(long)]
+    pub json: bool,
+    /// Largest amount of data kept while offline, in MB
+    #[arg(long, default_value_t = 512)]
+    pub spool_limit_mb: u64,
+    /// Seconds to keep trying to upload what is queued after the session ends
+    #[arg(long, default_value_t = 30.0)]
+    pub drain_timeout: f64,
+    /// Directory for the agent's files (default: ~/.config/telearm)
+    #[arg(long, env = "TELEARM_CONFIG_DIR")]
+    pub config_dir: Option<PathBuf>,
+}
+
+pub fn run(args: &RunArgs) -> anyhow::Result<()> {
+    let side: Side = args
+        .side
+        .parse()
+        .map_err(|e| anyhow::anyhow!("--side: {e}"))?;
+    let dir = config_dir(args.config_dir.as_deref())?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .context("cannot start the async runtime")?;
+
+    // Ctrl-C ends the session cleanly (last batch, session end, upload drain).
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = Arc::clone(&stop);
+        runtime.spawn(async move {
+            if tokio::signal::ctrl_c().await.is_ok() {
+                stop.store(true, Ordering::Relaxed);
+            }
+        });
+    }
+
+    // The board: simulated (kept alive for the whole run) or real.
+    let (sim_board, port, default_exercise) = match &args.simulate {
+        Some(list) => {
+            let board = crate::simulate::spawn(list, side, args.seed, args.speed)?;
+            let path = PathBuf::from(board.board.port_path());
+            eprintln!(
+                "Simulated board on {} ({})",
+                path.display(),
+                board.exercises
+            );
+            let first = board.first_exercise.clone();
+            (Some(board), path, first)
+        }
+        None => {
+            let path = match &args.port {
+                Some(p) => p.clone(),
+                None => detect_port()?,
+            };
+            (None, path, "free".to_string())
+        }
+    };
+    let exercise = args.exercise.clone().unwrap_or(default_exercise);
+
+    let spool_dir = dir.join("spool");
+    let (spool, report) = Spool::open(&spool_dir, args.spool_limit_mb.saturating_mul(1 << 20))
+        .with_context(|| format!("cannot open the upload queue in {}", spool_dir.display()))?;
+    if !report.corrupt.is_empty() {
+        eprintln!(
+            "Warning: {} damaged queued batches were set aside in {}/corrupt (not uploaded); \
+             {} intact ones will be sent.",
+            report.corrupt.len(),
+            spool_dir.display(),
+            report.intact
+        );
+    } else if report.intact > 0 {
+        eprintln!(
+            "{} batches from earlier sessions are queued and will be sent.",
+            report.intact
+        );
+    }
+    let spool = Arc::new(Mutex::new(spool));
+    let (entry_tx, entry_rx) = mpsc::unbounded_channel();
+    let (status_tx, status_rx) = watch::channel(UploadStatus {
+        state: LinkState::Offline {
+            reason: "not started".into(),
+        },
+        queued: 0,
+        queued_bytes: 0,
+        acked_batches: 0,
+    });
+    let (stop_upload_tx, stop_upload_rx) = watch::channel(false);
+    let pairing = if args.offline {
+        None
+    } else {
+        Pairing::load(&dir)?
+    };
+    let uploader = match &pairing {
+        Some(p) => {
+            let target = UploadTarget {
+                ingest_url: p.ingest_url()?,
+                device_token: p.device_token.clone(),
+            };
+            Some(runtime.spawn(upload::run(
+                target,
+                Arc::clone(&spool),
+                entry_rx,
+                status_tx,
+                stop_upload_rx,
+            )))
+        }
+        None => {
+            if !args.offline {
+                eprintln!(
+                    "Not paired with a server yet: sessions are kept on this computer. \
+                     Pair with `telearm-agent pair --server URL --code CODE`."
+                );
+            }
+            None
+        }
+    };
+
+    let (link, events) = SerialLink::spawn(port.clone(), Duration::from_millis(500));
+    let mut pipeline = LivePipeline::new(side, FilterSettings::default(), Uncorrected);
+    let mut session: Option<SessionRecorder> = None;
+    let mut ui = StatusLine::new();
+    let mut sample_rate_hz = 100.0f32;
+    let mut last_message = String::new();
+    let mut lost_sensors: Vec<u8> = Vec::new();
+    let mut board_samples_lost = 0u64;
+
+    loop {
+        if stop.load(Ordering::Relaxed) {
+            break;
+        }
+        if let (Some(s), Some(limit)) = (&session, args.duration)
+            && s.duration_s() >= limit
+        {
+            break;
+        }
+        let event = match events.recv_timeout(Duration::from_millis(100)) {
+            Ok(e) => Some(e),
+            Err(RecvTimeoutError::Timeout) => None,
+            Err(RecvTimeoutError::Disconnected) => {
+                anyhow::bail!("the serial reader stopped unexpectedly");
+            }
+        };
+        match event {
+            Some(LinkEvent::Connected { path }) => {
+                ui.say(&format!("Board connected on {}", path.display()))
+            }
+            Some(LinkEvent::Disconnected { reason, .. }) => {
+                ui.say(&format!(
+                    "Board not connected ({reason}); plug it in, retrying..."
+                ));
+                pipeline.restart_filters();
+                if let Some(s) = &mut session {
+                    s.board_reconnected();
+                }
+            }
+            Some(LinkEvent::Board(BoardEvent::Hello(hello))) => {
+                sample_rate_hz = f32::from(hello.sample_rate_hz);
+                let sensors_reported = usize::from(hello.sensor_count);
+                if sensors_reported < crate::pipeline::SEGMENT_COUNT {
+                    ui.say(&format!(
+                        "The board reports {sensors_reported} sensors; 4 are needed (thorax, upper arm, \
+                         forearm, hand): check that every sensor is plugged in"
+                    ));
+                }
+            }
+            Some(LinkEvent::Board(BoardEvent::Status(status))) => match status.event {
+                StatusEvent::SensorLost => {
+                    lost_sensors.push(status.sensor_index);
+                    ui.say(&format!(
+                        "Sensor {} stopped answering: check its cable",
+                        status.sensor_index + 1
+                    ));
+                }
+                StatusEvent::SensorRecovered => {
+                    lost_sensors.retain(|&k| k != status.sensor_index);
+                    ui.say(&format!("Sensor {} is back", status.sensor_index + 1));
+                }
+                StatusEvent::Periodic => {}
+            },
+            Some(LinkEvent::Board(BoardEvent::SamplesLost { count })) => {
+                board_samples_lost += count
+            }
+            Some(LinkEvent::Board(BoardEvent::Reading(reading))) => {
+                if let Some(step) = pipeline.push(&reading) {
+                    match &step.output {
+                        StepOutput::Calibrating(msg) => {
+                            // Say each instruction once (its kind, not its countdown).
+                            let kind = msg
+                                .split(':')
+                                .next()
+                                .unwrap_or("")
+                                .split('(')
+                                .next()
+                                .unwrap_or("");
+                            if !last_message.starts_with(kind) {
+                                ui.say(kind.trim());
+                            }
+                            last_message = msg.clone();
+                            ui.set_calibration(msg);
+                        }
+                        StepOutput::CalibrationFailed(msg) => {
+                            ui.say(&format!("Calibration failed: {msg}. Starting again."));
+                            last_message.clear();
+                        }
+                        StepOutput::Angles { .. } => {
+                            let s = session.get_or_insert_with(|| {
+                                let s = SessionRecorder::start(side, &exercise, sample_rate_hz);
+                                ui.say(&format!("Calibrated. Session started: {exercise}"));
+                                if let Err(e) =
+                                    upload::enqueue(&spool, &entry_tx, &s.start_message())
+                                {
+                                    ui.say(&format!("Cannot queue the session start: {e}"));
+                                }
+                                s
+                            });
+                            if args.json
+                                && let Some(line) = json_line(&step)
+                            {
+                                println!("{line}");
+                            }
+                            if let Some(batch) = s.push(&step) {
+                                if let Err(e) = upload::enqueue(&spool, &entry_tx, &batch) {
+                                    ui.say(&e.to_string());
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+            None => {}
+        }
+        if let Some(s) = &mut session
+            && let Some(batch) = s.flush_if_old()
+            && let Err(e) = upload::enqueue(&spool, &entry_tx, &batch)
+        {
+            ui.say(&e.to_string());
+        }
+        let out = pipeline.sensors_out(pipeline.last_time_s());
+        let sensors_ok = out.iter().filter(|o| !**o).count();
+        ui.draw(
+            &status_rx.borrow(),
+            pairing.is_some(),
+            sensors_ok,
+            session.as_mut(),
+            &exercise,
+        );
+    }
+
+    // End of the session: last partial batch, then the end marker, then drain.
+    if let Some(mut s) = session {
+        if let Some(batch) = s.flush() {
+            upload::enqueue(&spool, &entry_tx, &batch)?;
+        }
+        upload::enqueue(&spool, &entry_tx, &s.end_message())?;
+        let reps = s.repetitions();
+        ui.say(&format!(
+            "Session ended: {:.0} s, {} samples, {reps} repetitions of {}.",
+            s.duration_s(),
+            s.samples,
+            s.joint.name()
+        ));
+    } else {
+        ui.say("Stopped before the calibration finished: no session recorded.");
+    }
+    drop(link);
+    let summary = sim_board.map(|b| b.board.stop());
+    let _ = stop_upload_tx.send(true);
+    if let Some(handle) = uploader {
+        let drained = runtime.block_on(async {
+            tokio::time::timeout(Duration::from_secs_f64(args.drain_timeout.max(0.0)), handle).await
+        });
+        let status = status_rx.borrow().clone();
+        if drained.is_err() || status.queued > 0 {
+            ui.say(&format!(
+                "{} entries are still queued ({} kB); they will be sent next time the agent runs online.",
+                status.queued,
+                status.queued_bytes / 1024
+            ));
+        } else {
+            ui.say("Everything is uploaded.");
+        }
+    }
+    if board_samples_lost > 0 {
+        ui.say(&format!(
+            "{board_samples_lost} samples were lost on the serial link."
+        ));
+    }
+    if let Some(summary) = summary
+        && let Some(err) = summary.error
+    {
+        ui.say(&format!("simulated board: {err}"));
+    }
+    runtime.shutdown_timeout(Duration::from_secs(1));
+    Ok(())
+}
+
+fn detect_port() -> anyhow::Result<PathBuf> {
+    let found = crate::ports::detect_boards(
+        std::path::Path::new("/sys/class/tty"),
+        std::path::Path::new("/dev"),
+    );
+    match found.as_slice() {
+        [] => anyhow::bail!(
+            "no telearm board found: plug the board into a USB port (or pass --port /dev/ttyACM0, \
+             or --simulate shoulder_flexion to try without hardware)"
+        ),
+        [one] => {
+            eprintln!("Found {} on {}", one.board.name, one.path.display());
+            Ok(one.path.clone())
+        }
+        many => {
+            let list: Vec<String> = many.iter().map(|p| p.path.display().to_string()).collect();
+            anyhow::bail!(
+                "several boards found ({}): choose one with --port",
+                list.join(", ")
+            )
+        }
+    }
+}
+
+fn json_line(step: &Step) -> Option<String> {
+    let StepOutput::Angles { pose, .. } = &step.output else {
+        return None;
+    };
+    let mut obj = serde_json::Map::new();
+    obj.insert("t".into(), serde_json::json!(step.t_s));
+    for (joint, value) in Joint::ALL.iter().zip(pose.angles.to_array()) {
+        let v = if value.is_finite() {
+            serde_json::json!(value)
+        } else {
+            serde_json::Value::Null
+        };
+        obj.insert(joint.name().into(), v);
+    }
+    Some(serde_json::Value::Object(obj).to_string())
+}
+
+/// The joint whose repetitions are counted for an exercise name.
+pub fn counted_joint(exercise: &str) -> Joint {
+    match exercise {
+        "shoulder_extension" => Joint::ShoulderFlexion,
+        "reach" => Joint::ShoulderFlexion,
+        "drink" => Joint::ElbowFlexion,
+        "comb_hair" => Joint::ShoulderAbduction,
+        name => Joint::from_name(name).unwrap_or(Joint::ShoulderFlexion),
+    }
+}
+
+/// One session being recorded: batches of wire samples with session-relative times.
+struct SessionRecorder {
+    id: Uuid,
+    side: Side,
+    exercise: String,
+    sample_rate_hz: f32,
+    started_at_unix_ms: i64,
+    started: Instant,
+    /// Board time of the first step since the board (re)connected, and the session time
+    /// (us) it corresponds to: the board clock restarts when it is re-plugged.
+    board_t0_s: Option<f64>,
+    session_t0_us: i64,
+    last_t_us: i64,
+    next_seq: u64,
+    batch: Vec<telearm_wire::Sample>,
+    batch_started: Instant,
+    samples: u64,
+    joint: Joint,
+    series_t: Vec<f64>,
+    series_deg: Vec<f64>,
+    reps_cache: (usize, usize),
+}
+
+impl SessionRecorder {
+    fn start(side: Side, exercise: &str, sample_rate_hz: f32) -> Self {
+        let started_at_unix_ms = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_millis() as i64)
+            .unwrap_or(0);
+        SessionRecorder {
+            id: Uuid::new_v4(),
+            side,
+            exercise: exercise.to_string(),
+            sample_rate_hz,
+            started_at_unix_ms,
+            started: Instant::now(),
+            board_t0_s: None,
+            session_t0_us: 0,
+            last_t_us: -1,
+            next_seq: 0,
+            batch: Vec::new(),
+            batch_started: Instant::now(),
+            samples: 0,
+            joint: counted_joint(exercise),
+            series_t: Vec::new(),
+            series_deg: Vec::new(),
+            reps_cache: (0, 0),
+        }
+    }
+
+    fn start_message(&self) -> AgentMessage {
+        let side = match self.side {
+            Side::Right => telearm_wire::Side::Right,
+            Side::Left => telearm_wire::Side::Left,
+        };
+        AgentMessage::SessionStart(SessionStart {
+            session_id: self.id,
+            side,
+            exercise: self.exercise.clone(),
+            started_at_unix_ms: self.started_at_unix_ms,
+            sample_rate_hz: self.sample_rate_hz,
+            calibration_quality: 1.0,
+        })
+    }
+
+    fn end_message(&self) -> AgentMessage {
+        AgentMessage::SessionEnd {
+            session_id: self.id,
+            ended_at_unix_ms: self.started_at_unix_ms + (self.last_t_us.max(0) / 1000),
+            last_seq: self.next_seq.checked_sub(1),
+        }
+    }
+
+    fn duration_s(&self) -> f64 {
+        self.last_t_us.max(0) as f64 * 1e-6
+    }
+
+    fn board_reconnected(&mut self) {
+        self.board_t0_s = None;
+    }
+
+    /// Adds a step; returns a full batch to spool.
+    fn push(&mut self, step: &Step) -> Option<AgentMessage> {
+        let StepOutput::Angles { pose, segments } = &step.output else {
+            return None;
+        };
+        let angles = pose.angles.to_array();
+        let t0 = *self.board_t0_s.get_or_insert_with(|| {
+            // Session time continues from the wall clock after a re-plug.
+            self.session_t0_us =
+                (self.started.elapsed().as_micros() as i64).max(self.last_t_us + 1);
+            step.t_s
+        });
+        let t_us = self.session_t0_us + ((step.t_s - t0) * 1e6).round() as i64;
+        self.series_t.push(t_us as f64 * 1e-6);
+        self.series_deg.push(angles[self.joint.index()]);
+        // Samples with a joint missing (a sensor out) are not sent: the gap in time marks
+        // them, and the server flags the session's data quality.
+        if t_us <= self.last_t_us || angles.iter().any(|a| !a.is_finite()) {
+            return None;
+        }
+        self.last_t_us = t_us;
+        if self.batch.is_empty() {
+            self.batch_started = Instant::now();
+        }
+        let q =
+            |q: &nalgebra::UnitQuaternion<f64>| [q.w as f32, q.i as f32, q.j as f32, q.k as f32];
+        self.batch.push(telearm_wire::Sample {
+            t_us,
+            angles_deg: angles.map(|a| a as f32),
+            orientations: [
+                q(&segments[0]),
+                q(&segments[1]),
+                q(&segments[2]),
+                q(&segments[3]),
+            ],
+        });
+        self.samples += 1;
+        if self.batch.len() >= BATCH_SAMPLES {
+            self.flush()
+        } else {
+            None
+        }
+    }
+
+    fn flush_if_old(&mut self) -> Option<AgentMessage> {
+        if !self.batch.is_empty() && self.batch_started.elapsed() >= BATCH_MAX_AGE {
+            self.flush()
+        } else {
+            None
+        }
+    }
+
+    fn flush(&mut self) -> Option<AgentMessage> {
+        if self.batch.is_empty() {
+            return None;
+        }
+        let samples = std::mem::take(&mut self.batch);
+        let seq = self.next_seq;
+        self.next_seq += 1;
+        Some(AgentMessage::Batch(Batch {
+            session_id: self.id,
+            seq,
+            samples,
+        }))
+    }
+
+    /// Repetitions of the counted joint so far (recomputed at most every second).
+    fn repetitions(&mut self) -> usize {
+        let n = self.series_t.len();
+        if n >= self.reps_cache.0 + 100 || (n > 0 && self.reps_cache.0 == 0) {
+            let reps = detect_repetitions(
+                &self.series_t,
+                &self.series_deg,
+                &RepetitionConfig::default(),
+            );
+            self.reps_cache = (n, reps.len());
+        }
+        self.reps_cache.1
+    }
+}
+
+/// The patient's status line (a spinner line on a terminal) plus plain messages.
+struct StatusLine {
+    bar: indicatif::ProgressBar,
+    calibration: String,
+    last_draw: Instant,
+}
+
+impl StatusLine {
+    fn new() -> Self {
+        let bar = indicatif::ProgressBar::new_spinner();
+        bar.set_style(
+            indicatif::ProgressStyle::with_template("{spinner} {msg}")
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_spinner()),
+        );
+        StatusLine {
+            bar,
+            calibration: String::new(),
+            last_draw: Instant::now(),
+        }
+    }
+
+    fn say(&self, msg: &str) {
+        self.bar.suspend(|| eprintln!("{msg}"));
+    }
+
+    fn set_calibration(&mut self, msg: &str) {
+        self.calibration = msg.to_string();
+    }
+
+    fn draw(
+        &mut self,
+        upload: &UploadStatus,
+        paired: bool,
+        sensors_ok: usize,
+        session: Option<&mut SessionRecorder>,
+        exercise: &str,
+    ) {
+        if self.last_draw.elapsed() < Duration::from_millis(200) {
+            return;
+        }
+        self.last_draw = Instant::now();
+        let link = match (&upload.state, paired) {
+            (_, false) => "not paired (saving locally)".to_string(),
+            (LinkState::Online, _) => format!("online, {} queued", upload.queued),
+            (LinkState::Connecting, _) => format!("connecting, {} queued", upload.queued),
+            (LinkState::Offline { .. }, _) => {
+                format!(
+                    "OFFLINE, {} queued ({} kB)",
+                    upload.queued,
+                    upload.queued_bytes / 1024
+                )
+            }
+        };
+        let activity = match session {
+            Some(s) => {
+                let reps = s.repetitions();
+                let current = s.series_deg.last().copied().unwrap_or(f64::NAN);
+                format!(
+                    "{exercise}: {reps} repetitions, {} {current:.0} deg",
+                    s.joint.name()
+                )
+            }
+            None => format!("calibration: {}", self.calibration),
+        };
+        self.bar
+            .set_message(format!("{link} | sensors {sensors_ok}/4 | {activity}"));
+        self.bar.tick();
+    }
+}

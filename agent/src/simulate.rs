@@ -1,0 +1,52 @@
+//! `--simulate`: the simulated board (telearm-sim running the real firmware core behind a
+//! pseudo-terminal), started inside the agent for the demo and the tests.
+
+use telearm_motion::joints::Side;
+use telearm_sim::{BoardConfig, Exercise, Pace, RunningBoard, SimBoard};
+
+pub struct SimulatedBoard {
+    pub board: RunningBoard,
+    /// The exercises, for messages.
+    pub exercises: String,
+    pub first_exercise: String,
+}
+
+/// Starts the simulated board doing `list` (comma-separated exercise names) at `speed`
+/// times real time.
+pub fn spawn(list: &str, side: Side, seed: u64, speed: f64) -> anyhow::Result<SimulatedBoard> {
+    let mut exercises = Vec::new();
+    for name in list.split(',').map(str::trim).filter(|s| !s.is_empty()) {
+        let exercise = Exercise::from_name(name).ok_or_else(|| {
+            anyhow::anyhow!("--simulate: unknown exercise {name:?} (`telearm-sim list` shows them)")
+        })?;
+        exercises.push(exercise);
+    }
+    let Some((&first, rest)) = exercises.split_first() else {
+        anyhow::bail!("--simulate needs at least one exercise, e.g. --simulate shoulder_flexion");
+    };
+    if !(speed.is_finite() && speed > 0.0) {
+        anyhow::bail!("--speed must be a positive number, got {speed}");
+    }
+    let sim_side = match side {
+        Side::Right => telearm_sim::Side::Right,
+        Side::Left => telearm_sim::Side::Left,
+    };
+    let mut config = BoardConfig::new(first, sim_side, seed);
+    config.more_exercises = rest.to_vec();
+    config.pace = if (speed - 1.0).abs() < 1e-9 {
+        Pace::RealTime
+    } else {
+        Pace::Speed(speed)
+    };
+    let board = SimBoard::spawn(config)
+        .map_err(|e| anyhow::anyhow!("cannot start the simulated board: {e}"))?;
+    Ok(SimulatedBoard {
+        board,
+        exercises: exercises
+            .iter()
+            .map(|e| e.name())
+            .collect::<Vec<_>>()
+            .join(", "),
+        first_exercise: first.name().to_string(),
+    })
+}
