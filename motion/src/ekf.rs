@@ -131,7 +131,7 @@ impl Default for FilterSettings {
             accel_norm_noise_rad_sqrt_s_per_m_s2: 0.0,
             accel_gate_chi2: 16.0,
             accel_max_norm_error_m_s2: 100.0,
-            mag_heading_noise_rad_sqrt_s: 0.04,
+            mag_heading_noise_rad_sqrt_s: 0.03,
             mag_gate_chi2: 25.0,
             mag_norm_tolerance: 0.1,
             mag_dip_tolerance_rad: 10.0 * DEG,
