@@ -585,10 +585,15 @@ impl Trajectory {
             }
         }
         let natural_s = t;
+        // The calibration raise is "straight forward" (BRIEF.md): it defines forward for
+        // the agent, so it stays in the sagittal plane (no abduction co-movement; the
+        // wander still adds a few tenths of a degree). Rotation, elbow and wrist drag
+        // along as in the flexion exercise, at half strength.
         let mut raise_coupling = Exercise::ShoulderFlexion.spec().coupling;
         for c in &mut raise_coupling {
             *c *= 0.5;
         }
+        raise_coupling[joint::SHOULDER_ABDUCTION] = 0.0;
         let wander = (0..7)
             .map(|_| Wander::new(&mut rng, 0.5, 3, 0.05, 0.4))
             .collect();
