@@ -48,9 +48,9 @@ fn main() -> ! {
     // SAFETY: the handlers (USART_UDRE, TIMER1_OVF) only touch state behind Mutexes.
     unsafe { avr_device::interrupt::enable() };
 
+    // The scheduler's first frame is a lone 0x00, so a frame cut by a reset is not glued
+    // to the first new one.
     let mut sink = usart::UartSink;
-    // A lone delimiter first: a frame cut by a reset is not glued to the first new one.
-    sink.queue(&[0]);
 
     let id = device_id::device_id(&dp.EEPROM, &dp.ADC, || clock.now_us() as u16);
     let i2c = twi::Twi::new(dp.TWI);

@@ -131,8 +131,6 @@ fn main() -> ! {
     };
 
     let mut tx = TxRing::new();
-    // A lone delimiter first: a frame cut by a reset is not glued to the first new one.
-    tx.push_bytes(&[0]);
 
     loop {
         // usb-device must be polled at least every few ms; a scheduler poll does at most
