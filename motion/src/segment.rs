@@ -8,11 +8,13 @@
 //! 1. Calibration pose (at least `static_duration_s`, 2 s, until the raise starts): every
 //!    segment frame equals the body frame B, whose Y axis is up. Each sensor's own
 //!    inclination gives Y_B in its frame: `y_S = q_W,S^-1 z_W`, averaged over the
-//!    reference window, the `reference_window_s` (1 s) that end `onset_margin_s` (0.5 s)
-//!    before the raise is detected. Using the end of the pose rather than its start lets
-//!    the orientation filters converge first (their gyro-bias estimate settles once they
-//!    detect rest, about 1.5 s in). Everybody must be still in that window: each arm
-//!    sensor relative to the thorax sensor, and the thorax sensor in the world.
+//!    reference window: the `reference_window_s` (0.8 s) that end just before the raise
+//!    starts (the raise is detected when the upper arm passes `onset_deg` against a rolling
+//!    average, then traced back to where it left the pose). Using the end of the pose,
+//!    and never its first `settle_s` (1 s), lets the orientation filters converge first
+//!    (their gyro-bias estimate settles once they detect rest, about 1.5 s in). Everybody
+//!    must be still in that window: each arm sensor relative to the thorax sensor, and the
+//!    thorax sensor in the world.
 //! 2. Forward raise (within the next `raise_window_s`, 5 s): the straight arm swings
 //!    about Z_B (shoulder flexion is the swing `exp([(0, 0, flexion)]x)` in the thorax
 //!    frame, the elbow's flexion axis is the same Z, docs/joint-angles.md). Each arm
@@ -119,8 +121,8 @@ impl Default for SegmentCalibrationConfig {
     fn default() -> Self {
         SegmentCalibrationConfig {
             static_duration_s: 2.0,
-            settle_s: 0.5,
-            reference_window_s: 1.0,
+            settle_s: 1.0,
+            reference_window_s: 0.8,
             onset_margin_s: 0.5,
             still_max_deg: 5.0,
             raise_window_s: 5.0,
@@ -929,7 +931,7 @@ mod tests {
         for (k, (t, q)) in rec.t.iter().zip(&rec.sensors).enumerate() {
             match pipeline.push(*t, q) {
                 PipelineOutput::Calibrating(CalibrationProgress::HoldStill { .. }) => {
-                    assert!(*t < 2.0);
+                    assert!(*t < 2.3, "{t}"); // max(2 s, settle 1 + window 0.8 + margin 0.5)
                     saw[0] = true;
                 }
                 PipelineOutput::Calibrating(CalibrationProgress::RaiseArm { .. }) => {
@@ -984,7 +986,7 @@ mod tests {
     #[test]
     fn movement_during_the_pose_is_reported() {
         // The elbow bends 15 deg around t = 2.0 s, inside the reference window (the raise
-        // passes 10 deg at about 2.93 s, so the window is about 1.43..2.43 s).
+        // starts at 2.5 s, so the window is about 1.6..2.4 s).
         let angles = move |t: f64| {
             let mut a = protocol(90.0, still)(t);
             a.elbow_flexion_deg = 15.0 * (ramp(t, 1.8, 2.0) - ramp(t, 2.0, 2.2));
@@ -995,7 +997,8 @@ mod tests {
                 segment, moved_deg, ..
             }) => {
                 assert_eq!(segment, Segment::Forearm);
-                assert!((moved_deg - 15.0).abs() < 3.0, "{moved_deg}");
+                // Peak minus the window's average (which includes part of the bend).
+                assert!(moved_deg > 8.0 && moved_deg < 15.5, "{moved_deg}");
             }
             other => panic!("{other:?}"),
         }
