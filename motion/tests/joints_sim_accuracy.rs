@@ -21,7 +21,7 @@
 use nalgebra::UnitQuaternion;
 use telearm_motion::ekf::{FilterSettings, ImuSample, OrientationFilter};
 use telearm_motion::joints::{Joint, Side};
-use telearm_motion::repetitions::{RepetitionConfig, detect_repetitions};
+use telearm_motion::repetitions::{RepetitionConfig, detect_repetitions, exercised_joint};
 use telearm_motion::segment::offline_arm_poses;
 use telearm_sim::exercise::EXERCISE_START_S;
 use telearm_sim::{ErrorModel, Exercise, MagDisturbance, RecordConfig, record};
@@ -47,6 +47,8 @@ struct Outcome {
     peak_error_deg: f64,
     /// Why the calibration failed, if it did.
     failure: Option<String>,
+    /// The joint `exercised_joint` picks from the exercise part alone.
+    exercised: Option<Joint>,
 }
 
 fn wrap_deg(a: f64) -> f64 {
@@ -116,6 +118,7 @@ fn run(exercise: Exercise, side: Side, seed: u64, disturbed: bool, source: Sourc
                 reps_found: 0,
                 peak_error_deg: f64::NAN,
                 failure: Some(e.to_string()),
+                exercised: None,
             };
         }
     };
@@ -124,6 +127,7 @@ fn run(exercise: Exercise, side: Side, seed: u64, disturbed: bool, source: Sourc
     let mut n = 0usize;
     let mut t_ex = Vec::new();
     let mut primary_ex = Vec::new();
+    let mut angles_ex = Vec::new();
     for ((t, truth), pose) in rec.t_s.iter().zip(&rec.truth).zip(&poses) {
         if *t < EXERCISE_START_S {
             continue;
@@ -135,6 +139,7 @@ fn run(exercise: Exercise, side: Side, seed: u64, disturbed: bool, source: Sourc
         n += 1;
         t_ex.push(*t);
         primary_ex.push(got[primary]);
+        angles_ex.push(pose.angles);
     }
     let rmse_deg = sum_sq.map(|s| (s / n as f64).sqrt());
 
@@ -152,6 +157,7 @@ fn run(exercise: Exercise, side: Side, seed: u64, disturbed: bool, source: Sourc
         reps_found: reps.len(),
         peak_error_deg,
         failure: None,
+        exercised: exercised_joint(&t_ex, &angles_ex, &RepetitionConfig::default()),
     }
 }
 
@@ -161,7 +167,7 @@ fn print_table(title: &str, outcomes: &[Outcome]) {
     for j in Joint::ALL {
         print!(" {:>9}", &j.name()[..j.name().len().min(9)]);
     }
-    println!("  reps(found/true) peak err");
+    println!("  reps(found/true) peak err  exercised joint found");
     for o in outcomes {
         print!("{:<34}", o.label);
         if let Some(why) = &o.failure {
@@ -173,8 +179,11 @@ fn print_table(title: &str, outcomes: &[Outcome]) {
             print!(" {:>8.2}{mark}", o.rmse_deg[j]);
         }
         println!(
-            "  {:>3}/{:<3}          {:.1}",
-            o.reps_found, o.reps_truth, o.peak_error_deg
+            "  {:>3}/{:<3}          {:>4.1}      {}",
+            o.reps_found,
+            o.reps_truth,
+            o.peak_error_deg,
+            o.exercised.map_or("none", Joint::name)
         );
     }
 }
@@ -182,6 +191,12 @@ fn print_table(title: &str, outcomes: &[Outcome]) {
 fn check(outcomes: &[Outcome], exercised_max: f64, other_max: f64) {
     for o in outcomes {
         assert!(o.failure.is_none(), "{}: {:?}", o.label, o.failure);
+        assert_eq!(
+            o.exercised,
+            Some(Joint::ALL[o.primary]),
+            "{}: exercised joint",
+            o.label
+        );
         for j in 0..7 {
             let limit = if j == o.primary {
                 exercised_max
@@ -225,8 +240,8 @@ fn all_movements(seed0: u64, disturbed: bool, source: Source) -> Vec<Outcome> {
 /// Segment calibration + joint angles alone (true sensor orientations): the error left
 /// is the calibration's, from the co-movement during the forward raise (the simulated
 /// raise carries 2-3 deg of abduction and rotation) and the pose's natural wander.
-/// Measured: <= 1.7 deg RMSE on every angle; asserted: the targets, and the
-/// exact repetition counts.
+/// Measured: <= 0.8 deg RMSE on every angle; asserted: <= 2 deg, the exact
+/// repetition counts and the exercised joint.
 #[test]
 fn calibration_and_angles_on_true_orientations() {
     let outcomes = all_movements(100, false, Source::Truth);
