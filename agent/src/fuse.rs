@@ -119,7 +119,7 @@ pub fn fuse_file(
         };
         writeln!(out, "{},{w:.9},{x:.9},{y:.9},{z:.9}", sample.t_s).with_context(write_err)?;
         rows += 1;
-        if let Some(bar) = bar.as_ref().filter(|_| rows % 4096 == 0) {
+        if let Some(bar) = bar.as_ref().filter(|_| rows.is_multiple_of(4096)) {
             bar.set_position(csv.bytes_read());
         }
     }

@@ -64,11 +64,14 @@ fn main() {
     }
     let six = FilterSettings {
         use_magnetometer: false,
-        ..nine.clone()
+        ..nine
     };
     if args.iter().any(|a| a == "--trace") {
         // Development aid: error and filter state once a second for the selected trials.
-        for name in trial_names(&dir).iter().filter(|n| only.as_ref().is_none_or(|o| n.contains(o.as_str()))) {
+        for name in trial_names(&dir)
+            .iter()
+            .filter(|n| only.as_ref().is_none_or(|o| n.contains(o.as_str())))
+        {
             let t = load_trial(&dir, name);
             let mut f = telearm_motion::ekf::OrientationFilter::new(nine);
             let mut v = vqf_rs::VQF::new(t.dt_s, None, None, None);
@@ -82,15 +85,28 @@ fn main() {
                 if i % 286 == 0 {
                     let e = telearm_motion::metrics::error_angles(&q, &t.truth[i]);
                     let vq = v.quat_9d();
-                    let vq = nalgebra::UnitQuaternion::new_normalize(nalgebra::Quaternion::new(vq.0, vq.1, vq.2, vq.3));
+                    let vq = nalgebra::UnitQuaternion::new_normalize(nalgebra::Quaternion::new(
+                        vq.0, vq.1, vq.2, vq.3,
+                    ));
                     let ev = telearm_motion::metrics::error_angles(&vq, &t.truth[i]);
                     let b = f.gyro_bias_rad_s() * 180.0 / std::f64::consts::PI;
                     let (vb, _) = v.bias_estimate();
                     println!(
                         "{:6.1} mv={} head {:6.2} incl {:5.2} | vqf head {:6.2} incl {:5.2} | bias {:6.3} {:6.3} {:6.3} vqf {:6.3} {:6.3} {:6.3} rest={} {:?}",
-                        s.t_s, t.movement[i] as u8, e.heading_rad.to_degrees(), e.inclination_rad.to_degrees(),
-                        ev.heading_rad.to_degrees(), ev.inclination_rad.to_degrees(), b.x, b.y, b.z,
-                        vb[0].to_degrees(), vb[1].to_degrees(), vb[2].to_degrees(), f.is_at_rest() as u8, f.mag_state()
+                        s.t_s,
+                        t.movement[i] as u8,
+                        e.heading_rad.to_degrees(),
+                        e.inclination_rad.to_degrees(),
+                        ev.heading_rad.to_degrees(),
+                        ev.inclination_rad.to_degrees(),
+                        b.x,
+                        b.y,
+                        b.z,
+                        vb[0].to_degrees(),
+                        vb[1].to_degrees(),
+                        vb[2].to_degrees(),
+                        f.is_at_rest() as u8,
+                        f.mag_state()
                     );
                 }
             }

@@ -154,7 +154,7 @@ pub fn score(trial: &Trial, est: &[UnitQuaternion<f64>]) -> RmseDeg {
 }
 
 pub fn run_ours(trial: &Trial, settings: &FilterSettings) -> Vec<UnitQuaternion<f64>> {
-    let mut f = OrientationFilter::new(settings.clone());
+    let mut f = OrientationFilter::new(*settings);
     trial.imu.iter().map(|s| f.update(s)).collect()
 }
 
