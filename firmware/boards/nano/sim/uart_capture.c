@@ -15,6 +15,8 @@
 #include <simavr/sim_elf.h>
 #include <simavr/avr_uart.h>
 
+#define PAINT 0xA5
+
 static void on_uart_byte(struct avr_irq_t *irq, uint32_t value, void *param)
 {
 	(void)irq;
@@ -46,6 +48,9 @@ int main(int argc, char **argv)
 	avr->frequency = 16000000;
 	avr_load_firmware(avr, &fw);
 	avr->log = LOG_NONE;
+	/* Paint the SRAM so the stack's high-water mark can be found afterwards. */
+	for (uint32_t a = 0x100; a <= avr->ramend; a++)
+		avr->data[a] = PAINT;
 
 	/* Raw bytes to our callback, not simavr's line-buffered console printing. */
 	uint32_t flags = 0;
@@ -65,6 +70,14 @@ int main(int argc, char **argv)
 			return 1;
 		}
 	}
+	/* Lowest stack address: scanning down from RAMEND, the first run of 32 painted bytes. */
+	uint32_t low = avr->ramend, run = 0;
+	for (uint32_t a = avr->ramend; a >= 0x100 && run < 32; a--) {
+		run = (avr->data[a] == PAINT) ? run + 1 : 0;
+		low = a;
+	}
+	fprintf(stderr, "uart_capture: stack high-water mark %u bytes below RAMEND\n",
+		avr->ramend - (low + run) + 1);
 	if (fclose(out) != 0) {
 		fprintf(stderr, "uart_capture: cannot write %s\n", argv[3]);
 		return 1;
