@@ -58,7 +58,11 @@ fn check_username(u: &str) -> Result<(), AccountError> {
         && u.len() <= 64
         && u.chars()
             .all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-' | '@'));
-    if ok { Ok(()) } else { Err(AccountError::BadUsername) }
+    if ok {
+        Ok(())
+    } else {
+        Err(AccountError::BadUsername)
+    }
 }
 
 /// Creates an account (admin CLI, tests, demo).

@@ -174,7 +174,10 @@ const MAX_TRACKED: usize = 100_000;
 impl LoginLimiter {
     fn keys(username: &str, addr: IpAddr) -> [(String, usize); 2] {
         [
-            (format!("u:{}", username.to_lowercase()), MAX_FAILURES_PER_USER),
+            (
+                format!("u:{}", username.to_lowercase()),
+                MAX_FAILURES_PER_USER,
+            ),
             (format!("a:{addr}"), MAX_FAILURES_PER_ADDR),
         ]
     }

@@ -103,7 +103,12 @@ pub fn quantise_quat(q: [f32; 4]) -> (u8, [i16; 3]) {
         }
     }
     let sign = if q[largest] < 0.0 { -1.0 } else { 1.0 };
-    let norm = q.iter().map(|c| c * c).sum::<f32>().sqrt().max(f32::MIN_POSITIVE);
+    let norm = q
+        .iter()
+        .map(|c| c * c)
+        .sum::<f32>()
+        .sqrt()
+        .max(f32::MIN_POSITIVE);
     let mut out = [0i16; 3];
     let mut k = 0;
     for (i, c) in q.iter().enumerate() {
@@ -335,7 +340,12 @@ mod tests {
     #[test]
     fn quaternion_quantisation_error_is_below_stated_bound() {
         // Worst cases include components near 1/sqrt 2 and rotations near 180 deg.
-        let axes = [[1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [1.0, 1.0, 1.0], [0.2, -0.9, 0.4]];
+        let axes = [
+            [1.0, 0.0, 0.0],
+            [1.0, 1.0, 0.0],
+            [1.0, 1.0, 1.0],
+            [0.2, -0.9, 0.4],
+        ];
         for axis in axes {
             for step in 0..=72 {
                 let q = axis_angle(axis, step as f32 * 5.0f32.to_radians());

@@ -45,7 +45,9 @@ pub enum Error {
 impl IntoResponse for Error {
     fn into_response(self) -> Response {
         let status = match &self {
-            Error::Unauthorized | Error::BadCredentials | Error::DeviceUnauthorized => StatusCode::UNAUTHORIZED,
+            Error::Unauthorized | Error::BadCredentials | Error::DeviceUnauthorized => {
+                StatusCode::UNAUTHORIZED
+            }
             Error::Forbidden(_) => StatusCode::FORBIDDEN,
             Error::NotFound => StatusCode::NOT_FOUND,
             Error::BadRequest(_) => StatusCode::BAD_REQUEST,

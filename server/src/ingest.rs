@@ -65,7 +65,10 @@ pub async fn ingest_ws(
 
 enum Out {
     Msg(ServerMessage),
-    Start(oneshot::Receiver<Result<StartOutcome, StoreError>>, SessionStart),
+    Start(
+        oneshot::Receiver<Result<StartOutcome, StoreError>>,
+        SessionStart,
+    ),
     Batch(
         oneshot::Receiver<Result<BatchOutcome, StoreError>>,
         Uuid,
@@ -197,7 +200,9 @@ async fn read_loop(
                 ),
                 None,
             );
-            let _ = out.send(Out::Close(close_code::RATE_LIMITED, Some(m))).await;
+            let _ = out
+                .send(Out::Close(close_code::RATE_LIMITED, Some(m)))
+                .await;
             return;
         }
         let parsed = match AgentMessage::parse(text.as_str()) {
@@ -387,7 +392,9 @@ async fn send_loop(state: AppState, device: Device, mut sink: Sink, mut rx: mpsc
                 },
                 Ok(Ok(BatchOutcome::Conflict)) => error(
                     ErrorCode::ConflictingBatch,
-                    format!("batch {seq} is already stored with different samples; it was not stored again"),
+                    format!(
+                        "batch {seq} is already stored with different samples; it was not stored again"
+                    ),
                     Some(seq),
                 ),
                 Ok(Ok(BatchOutcome::NotWritable)) => {
@@ -414,8 +421,7 @@ async fn send_loop(state: AppState, device: Device, mut sink: Sink, mut rx: mpsc
             } => match end_session(&state, &device, session_id, ended_at_ms, last_seq).await {
                 Ok(m) => m,
                 Err(EndError::NotYours) => {
-                    let Out::Close(c, m) =
-                        violation("session was not started by this device")
+                    let Out::Close(c, m) = violation("session was not started by this device")
                     else {
                         return;
                     };

@@ -111,7 +111,10 @@ pub fn router(state: AppState) -> Router {
             "/patients/{patient_id}/pairing-codes",
             post(patients::create_pairing_code),
         )
-        .route("/patients/{patient_id}/devices", get(patients::list_devices))
+        .route(
+            "/patients/{patient_id}/devices",
+            get(patients::list_devices),
+        )
         .route(
             "/patients/{patient_id}/devices/{device_id}/revoke",
             post(patients::revoke_device),
@@ -124,8 +127,14 @@ pub fn router(state: AppState) -> Router {
             "/patients/{patient_id}/sessions",
             get(sessions::list_sessions),
         )
-        .route("/patients/{patient_id}/progress", get(progress::get_progress))
-        .route("/patients/{patient_id}/rom.csv", get(reports::patient_rom_csv))
+        .route(
+            "/patients/{patient_id}/progress",
+            get(progress::get_progress),
+        )
+        .route(
+            "/patients/{patient_id}/rom.csv",
+            get(reports::patient_rom_csv),
+        )
         .route(
             "/patients/{patient_id}/fhir",
             get(reports::patient_fhir_bundle),
@@ -138,7 +147,10 @@ pub fn router(state: AppState) -> Router {
             "/sessions/{session_id}/stream.csv",
             get(reports::session_stream_csv),
         )
-        .route("/sessions/{session_id}/rom.csv", get(reports::session_rom_csv))
+        .route(
+            "/sessions/{session_id}/rom.csv",
+            get(reports::session_rom_csv),
+        )
         .route("/pair", post(patients::pair_device))
         .route("/ingest", get(ingest::ingest_ws))
         .route("/admin/audit", get(admin::audit_log))
@@ -191,9 +203,9 @@ pub async fn spawn(config: Config) -> anyhow::Result<RunningServer> {
              and pass --public-url https://..."
         );
     }
-    let db = Db::open(&config.database).await.map_err(|e| {
-        anyhow::anyhow!("cannot open database {}: {e}", config.database.display())
-    })?;
+    let db = Db::open(&config.database)
+        .await
+        .map_err(|e| anyhow::anyhow!("cannot open database {}: {e}", config.database.display()))?;
     let listener = TcpListener::bind(config.listen)
         .await
         .map_err(|e| anyhow::anyhow!("cannot listen on {}: {e}", config.listen))?;

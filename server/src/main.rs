@@ -10,10 +10,19 @@ use telearm_server::store::{Db, Role};
 use telearm_server::{Config, admin};
 
 #[derive(Parser, Debug)]
-#[command(name = "telearm-server", version, about = "telearm server: sessions, range of motion, progress, live relay")]
+#[command(
+    name = "telearm-server",
+    version,
+    about = "telearm server: sessions, range of motion, progress, live relay"
+)]
 struct Cli {
     /// SQLite database file (created if missing).
-    #[arg(long, env = "TELEARM_DATABASE", default_value = "telearm.db", global = true)]
+    #[arg(
+        long,
+        env = "TELEARM_DATABASE",
+        default_value = "telearm.db",
+        global = true
+    )]
     database: PathBuf,
     /// Log filter (tracing env-filter syntax, e.g. `info` or `telearm_server=debug`).
     #[arg(long, env = "TELEARM_LOG", default_value = "info", global = true)]
@@ -128,7 +137,11 @@ async fn main() -> anyhow::Result<()> {
         } => {
             let password = read_password()?;
             let db = open(&cli.database).await?;
-            let role = if is_admin { Role::Admin } else { Role::Physician };
+            let role = if is_admin {
+                Role::Admin
+            } else {
+                Role::Physician
+            };
             let display = display_name.unwrap_or_else(|| username.clone());
             admin::create_account(&db, &username, &display, role, &password)
                 .await
@@ -147,7 +160,10 @@ async fn main() -> anyhow::Result<()> {
         }
         Command::ListUsers => {
             let db = open(&cli.database).await?;
-            println!("{:<24} {:<10} {:<30} created_at_ms", "username", "role", "display_name");
+            println!(
+                "{:<24} {:<10} {:<30} created_at_ms",
+                "username", "role", "display_name"
+            );
             for u in db.list_users().await? {
                 println!(
                     "{:<24} {:<10} {:<30} {}",

@@ -213,7 +213,9 @@ pub async fn create_prescription(
         return Err(Error::BadRequest("sessions_per_week must be 1..=21".into()));
     }
     if !(0..=1000).contains(&body.target_repetitions) {
-        return Err(Error::BadRequest("target_repetitions must be 0..=1000".into()));
+        return Err(Error::BadRequest(
+            "target_repetitions must be 0..=1000".into(),
+        ));
     }
     for t in &body.targets {
         if !(t.min_deg.is_finite() && t.max_deg.is_finite() && t.min_deg < t.max_deg) {

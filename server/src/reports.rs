@@ -67,7 +67,13 @@ pub async fn session_stream_csv(
     let s = authorized_session(&state, &me, id).await?;
     state
         .db
-        .audit(me.id(), "export_stream_csv", Some(s.patient_id), Some(id), "")
+        .audit(
+            me.id(),
+            "export_stream_csv",
+            Some(s.patient_id),
+            Some(id),
+            "",
+        )
         .await?;
     let samples = state.db.samples(id).await?;
     let mut out = String::with_capacity(samples.len() * 160 + 256);

@@ -242,12 +242,18 @@ pub fn compute(
     if gap_fraction > 0.05 {
         lower(
             QualityFlag::Poor,
-            format!("{:.1} % of the session missing in {gap_count} gaps", gap_fraction * 100.0),
+            format!(
+                "{:.1} % of the session missing in {gap_count} gaps",
+                gap_fraction * 100.0
+            ),
         );
     } else if gap_fraction > 0.01 {
         lower(
             QualityFlag::Fair,
-            format!("{:.1} % of the session missing in {gap_count} gaps", gap_fraction * 100.0),
+            format!(
+                "{:.1} % of the session missing in {gap_count} gaps",
+                gap_fraction * 100.0
+            ),
         );
     }
     SessionRom {
@@ -326,7 +332,11 @@ mod tests {
         // Shoulder: extension-only half-sine bumps to -30: repetitions counted downward.
         let sh = &r.joints[JointName::ShoulderFlexion.index()];
         assert_eq!(sh.repetitions, 10);
-        assert!(sh.repetition_peaks_deg.iter().all(|p| (p + 30.0).abs() < 0.01));
+        assert!(
+            sh.repetition_peaks_deg
+                .iter()
+                .all(|p| (p + 30.0).abs() < 0.01)
+        );
         // Still joints.
         let wrist = &r.joints[JointName::WristFlexion.index()];
         assert_eq!((wrist.range_deg, wrist.repetitions), (0.0, 0));
@@ -358,7 +368,10 @@ mod tests {
         assert_eq!(r.quality.flag, QualityFlag::Poor);
         let r = compute(&session(10.0, 0.2), 100.0, 0.7, &[]);
         assert_eq!(r.quality.flag, QualityFlag::Fair);
-        assert_eq!(compute(&[], 100.0, 1.0, &[]).quality.flag, QualityFlag::Poor);
+        assert_eq!(
+            compute(&[], 100.0, 1.0, &[]).quality.flag,
+            QualityFlag::Poor
+        );
     }
 
     #[test]

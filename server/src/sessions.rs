@@ -107,7 +107,13 @@ pub async fn get_session_rom(
     let s = authorized_session(&state, &me, id).await?;
     state
         .db
-        .audit(me.id(), "view_session_rom", Some(s.patient_id), Some(id), "")
+        .audit(
+            me.id(),
+            "view_session_rom",
+            Some(s.patient_id),
+            Some(id),
+            "",
+        )
         .await?;
     let rom = session_rom(&state.db, &s).await?;
     Ok(Json(SessionWithRom { session: s, rom }))
@@ -122,7 +128,13 @@ pub async fn get_samples(
     let s = authorized_session(&state, &me, id).await?;
     state
         .db
-        .audit(me.id(), "view_session_stream", Some(s.patient_id), Some(id), "")
+        .audit(
+            me.id(),
+            "view_session_stream",
+            Some(s.patient_id),
+            Some(id),
+            "",
+        )
         .await?;
     Ok(Json(state.db.samples(id).await?))
 }

@@ -11,6 +11,7 @@
 //! Ingestion goes through [`IngestWriter`], a task that groups the batches of all
 //! connections into one transaction ("group commit"): one fsync acknowledges many batches.
 
+use std::collections::HashSet;
 use std::path::Path;
 use std::str::FromStr;
 use std::time::Duration;
@@ -574,22 +575,22 @@ impl Db {
 
     /// The unrevoked device holding this token.
     pub async fn device_by_token_hash(&self, token_hash: &str) -> Result<Option<Device>> {
-        let row = sqlx::query(
-            "SELECT * FROM devices WHERE token_hash = ? AND revoked_at_ms IS NULL",
-        )
-        .bind(token_hash)
-        .fetch_optional(&self.read)
-        .await?;
+        let row =
+            sqlx::query("SELECT * FROM devices WHERE token_hash = ? AND revoked_at_ms IS NULL")
+                .bind(token_hash)
+                .fetch_optional(&self.read)
+                .await?;
         row.as_ref().map(device_from_row).transpose()
     }
 
     /// Whether the device is still unrevoked (checked on each ingest connection message
     /// group so a revocation takes effect on live connections).
     pub async fn device_active(&self, device: Uuid) -> Result<bool> {
-        let row = sqlx::query("SELECT 1 AS one FROM devices WHERE id = ? AND revoked_at_ms IS NULL")
-            .bind(device.to_string())
-            .fetch_optional(&self.read)
-            .await?;
+        let row =
+            sqlx::query("SELECT 1 AS one FROM devices WHERE id = ? AND revoked_at_ms IS NULL")
+                .bind(device.to_string())
+                .fetch_optional(&self.read)
+                .await?;
         Ok(row.is_some())
     }
 
@@ -754,7 +755,12 @@ impl Db {
     }
 
     /// Sequence numbers in `0..=last_seq` that are not stored (at most `limit` listed).
-    pub async fn missing_seqs(&self, session: Uuid, last_seq: u64, limit: usize) -> Result<Vec<u64>> {
+    pub async fn missing_seqs(
+        &self,
+        session: Uuid,
+        last_seq: u64,
+        limit: usize,
+    ) -> Result<Vec<u64>> {
         let rows = sqlx::query(
             "SELECT seq_first, seq_last FROM session_chunks WHERE session_id = ? ORDER BY seq_first",
         )
@@ -889,6 +895,17 @@ impl Db {
             .fetch_one(&self.read)
             .await?;
         Ok(pages * size)
+    }
+
+    /// Bytes of pages in use (file size minus free pages).
+    pub async fn used_bytes(&self) -> Result<i64> {
+        let free: i64 = sqlx::query_scalar("PRAGMA freelist_count")
+            .fetch_one(&self.read)
+            .await?;
+        let size: i64 = sqlx::query_scalar("PRAGMA page_size")
+            .fetch_one(&self.read)
+            .await?;
+        Ok(self.size_bytes().await? - free * size)
     }
 
     // ----- audit -----
@@ -1129,53 +1146,79 @@ type GroupResult = std::result::Result<Vec<Reply>, (StoreError, Vec<Reply>)>;
 
 async fn commit_group(db: &Db, group: Vec<WriteOp>) -> GroupResult {
     let mut replies = Vec::with_capacity(group.len());
-    let mut pending: Vec<WriteOp> = group;
     let mut tx = match db.write.begin_with("BEGIN IMMEDIATE").await {
         Ok(tx) => tx,
-        Err(e) => return Err((e.into(), fail_all(pending))),
+        Err(e) => return Err((e.into(), fail_all(group))),
     };
+    // Session starts first: a batch in the same group may belong to a session started in
+    // it (a connection's start always precedes its batches).
+    let (starts, batches): (Vec<WriteOp>, Vec<WriteOp>) = group
+        .into_iter()
+        .partition(|op| matches!(op, WriteOp::Start { .. }));
     let mut err: Option<StoreError> = None;
-    for op in pending.drain(..) {
+    for op in starts {
         if err.is_some() {
             replies.push(placeholder(op));
             continue;
         }
-        match op {
-            WriteOp::Start {
-                start,
-                device,
-                patient,
-                reply,
-            } => match apply_start(&mut tx, &start, device, patient).await {
+        if let WriteOp::Start {
+            start,
+            device,
+            patient,
+            reply,
+        } = op
+        {
+            match apply_start(&mut tx, &start, device, patient).await {
                 Ok(o) => replies.push(Reply::Start(reply, o)),
                 Err(e) => {
                     err = Some(e);
                     replies.push(Reply::Start(reply, StartOutcome::Foreign));
                 }
-            },
-            WriteOp::Batch {
-                session,
-                device,
-                seq,
-                n,
-                t_first_us,
-                t_last_us,
-                data,
-                reply,
-            } => {
-                match apply_batch(
-                    &mut tx, session, device, seq, n, t_first_us, t_last_us, data,
-                )
-                .await
-                {
-                    Ok(o) => replies.push(Reply::Batch(reply, o)),
-                    Err(e) => {
-                        err = Some(e);
-                        replies.push(Reply::Batch(reply, BatchOutcome::NotWritable));
-                    }
+            }
+        }
+    }
+    // Fast path: all new batches of the group in one statement (one round trip to the
+    // SQLite worker thread instead of three per batch). Whatever it did not insert
+    // (duplicates, conflicts, foreign or ended sessions) takes the slow path below.
+    let mut inserted: HashSet<(String, i64)> = HashSet::new();
+    if err.is_none()
+        && let Err(e) = insert_many(&mut tx, &batches, &mut inserted).await
+    {
+        err = Some(e);
+    }
+    for op in batches {
+        if err.is_some() {
+            replies.push(placeholder(op));
+            continue;
+        }
+        if let WriteOp::Batch {
+            session,
+            device,
+            seq,
+            n,
+            t_first_us,
+            t_last_us,
+            data,
+            reply,
+        } = op
+        {
+            let key = (session.to_string(), i64::try_from(seq).unwrap_or(-1));
+            // `remove`: a second copy of the same batch in this group is a duplicate.
+            if inserted.remove(&key) {
+                replies.push(Reply::Batch(reply, BatchOutcome::Stored));
+                continue;
+            }
+            match apply_batch(
+                &mut tx, session, device, seq, n, t_first_us, t_last_us, data,
+            )
+            .await
+            {
+                Ok(o) => replies.push(Reply::Batch(reply, o)),
+                Err(e) => {
+                    err = Some(e);
+                    replies.push(Reply::Batch(reply, BatchOutcome::NotWritable));
                 }
             }
-            WriteOp::Stop => {}
         }
     }
     if let Some(e) = err {
@@ -1186,6 +1229,85 @@ async fn commit_group(db: &Db, group: Vec<WriteOp>) -> GroupResult {
         Ok(()) => Ok(replies),
         Err(e) => Err((e.into(), replies)),
     }
+}
+
+/// Rows per multi-row insert (8 bound values each, far below SQLite's 32766 limit).
+const INSERT_ROWS: usize = 1000;
+
+/// Inserts every batch whose session exists, belongs to its device and is open, and whose
+/// `(session, seq)` is new; records the inserted keys.
+async fn insert_many(
+    tx: &mut Tx,
+    ops: &[WriteOp],
+    inserted: &mut HashSet<(String, i64)>,
+) -> Result<()> {
+    struct Row<'a> {
+        sid: String,
+        seq: i64,
+        t_first_us: i64,
+        t_last_us: i64,
+        n: i64,
+        data: &'a [u8],
+        device: String,
+    }
+    let rows: Vec<Row<'_>> = ops
+        .iter()
+        .filter_map(|op| match op {
+            WriteOp::Batch {
+                session,
+                device,
+                seq,
+                n,
+                t_first_us,
+                t_last_us,
+                data,
+                ..
+            } => Some(Row {
+                sid: session.to_string(),
+                seq: i64::try_from(*seq).ok()?,
+                t_first_us: *t_first_us,
+                t_last_us: *t_last_us,
+                n: *n,
+                data,
+                device: device.to_string(),
+            }),
+            _ => None,
+        })
+        .collect();
+    for part in rows.chunks(INSERT_ROWS) {
+        let mut sql = String::from(
+            "INSERT INTO session_chunks (session_id, seq_first, seq_last, t_first_us, t_last_us, n_samples, data)
+             SELECT v.column1, v.column2, v.column2, v.column3, v.column4, v.column5, v.column6 FROM (VALUES ",
+        );
+        for i in 0..part.len() {
+            sql.push_str(if i == 0 {
+                "(?, ?, ?, ?, ?, ?, ?)"
+            } else {
+                ", (?, ?, ?, ?, ?, ?, ?)"
+            });
+        }
+        sql.push_str(
+            ") AS v WHERE EXISTS (SELECT 1 FROM sessions s WHERE s.id = v.column1
+                AND s.device_id = v.column7 AND s.ended_at_ms IS NULL)
+             ON CONFLICT DO NOTHING RETURNING session_id, seq_first",
+        );
+        // The SQL text contains only placeholders generated here.
+        let mut q = sqlx::query(sqlx::AssertSqlSafe(sql));
+        for r in part {
+            q = q
+                .bind(r.sid.as_str())
+                .bind(r.seq)
+                .bind(r.t_first_us)
+                .bind(r.t_last_us)
+                .bind(r.n)
+                .bind(r.data)
+                .bind(r.device.as_str());
+        }
+        for row in q.fetch_all(&mut **tx).await? {
+            inserted.insert((row.try_get("session_id")?, row.try_get("seq_first")?));
+        }
+    }
+    Ok(())
 }
 
 fn placeholder(op: WriteOp) -> Reply {

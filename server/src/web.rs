@@ -69,9 +69,18 @@ mod tests {
     #[test]
     fn resolve_stays_inside_root() {
         let root = Path::new("/srv/web");
-        assert_eq!(resolve(root, "/app.js"), Some(PathBuf::from("/srv/web/app.js")));
-        assert_eq!(resolve(root, "/"), Some(PathBuf::from("/srv/web/index.html")));
-        assert_eq!(resolve(root, "/patients/42"), Some(PathBuf::from("/srv/web/index.html")));
+        assert_eq!(
+            resolve(root, "/app.js"),
+            Some(PathBuf::from("/srv/web/app.js"))
+        );
+        assert_eq!(
+            resolve(root, "/"),
+            Some(PathBuf::from("/srv/web/index.html"))
+        );
+        assert_eq!(
+            resolve(root, "/patients/42"),
+            Some(PathBuf::from("/srv/web/index.html"))
+        );
         assert_eq!(resolve(root, "/../etc/passwd"), None);
         assert_eq!(resolve(root, "/a/../../b.js"), None);
     }

@@ -25,7 +25,12 @@ fn admin(db: &Path, args: &[&str], stdin: &str) -> std::process::Output {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    child.stdin.take().unwrap().write_all(stdin.as_bytes()).unwrap();
+    child
+        .stdin
+        .take()
+        .unwrap()
+        .write_all(stdin.as_bytes())
+        .unwrap();
     child.wait_with_output().unwrap()
 }
 
@@ -40,8 +45,16 @@ fn start_server(db: &Path) -> (Child, SocketAddr) {
         .spawn()
         .unwrap();
     let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
-    let addr = line.trim().rsplit("http://").next().unwrap().parse().unwrap();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let addr = line
+        .trim()
+        .rsplit("http://")
+        .next()
+        .unwrap()
+        .parse()
+        .unwrap();
     (child, addr)
 }
 
@@ -49,28 +62,69 @@ fn start_server(db: &Path) -> (Child, SocketAddr) {
 fn admin_subcommands_create_list_reset_backup() {
     let dir = tempfile::tempdir().unwrap();
     let db = dir.path().join("t.db");
-    let out = admin(&db, &["create-user", "--username", "dr.who", "--display-name", "Dr Who"], "tardis-blue-box\n");
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = admin(
+        &db,
+        &[
+            "create-user",
+            "--username",
+            "dr.who",
+            "--display-name",
+            "Dr Who",
+        ],
+        "tardis-blue-box\n",
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     // The password is never taken from argv: there is no such flag.
-    let out = admin(&db, &["create-user", "--username", "x", "--password", "p"], "");
+    let out = admin(
+        &db,
+        &["create-user", "--username", "x", "--password", "p"],
+        "",
+    );
     assert!(!out.status.success());
     let out = admin(&db, &["create-user", "--username", "short"], "abc\n");
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("at least 10"));
-    let out = admin(&db, &["create-user", "--username", "dr.who"], "another-password\n");
+    let out = admin(
+        &db,
+        &["create-user", "--username", "dr.who"],
+        "another-password\n",
+    );
     assert!(!out.status.success(), "duplicate user must fail");
-    let out = admin(&db, &["create-user", "--username", "it", "--admin"], "admin-password-1\n");
+    let out = admin(
+        &db,
+        &["create-user", "--username", "it", "--admin"],
+        "admin-password-1\n",
+    );
     assert!(out.status.success());
     let out = admin(&db, &["list-users"], "");
     let list = String::from_utf8_lossy(&out.stdout);
-    assert!(list.contains("dr.who") && list.contains("physician") && list.contains("admin"), "{list}");
-    let out = admin(&db, &["reset-password", "--username", "dr.who"], "new-password-22\n");
+    assert!(
+        list.contains("dr.who") && list.contains("physician") && list.contains("admin"),
+        "{list}"
+    );
+    let out = admin(
+        &db,
+        &["reset-password", "--username", "dr.who"],
+        "new-password-22\n",
+    );
     assert!(out.status.success());
-    let out = admin(&db, &["reset-password", "--username", "nobody"], "new-password-22\n");
+    let out = admin(
+        &db,
+        &["reset-password", "--username", "nobody"],
+        "new-password-22\n",
+    );
     assert!(!out.status.success());
     let backup = dir.path().join("backup.db");
     let out = admin(&db, &["backup", "--output", backup.to_str().unwrap()], "");
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     // The backup is a working database with the same users.
     let out = admin(&backup, &["list-users"], "");
     assert!(String::from_utf8_lossy(&out.stdout).contains("dr.who"));
@@ -79,9 +133,19 @@ fn admin_subcommands_create_list_reset_backup() {
     let (mut child, addr) = start_server(&db);
     rt.block_on(async {
         let mut c = Client::new(addr);
-        let old = c.post_json("/api/v1/auth/login", &serde_json::json!({"username": "dr.who", "password": "tardis-blue-box"})).await;
+        let old = c
+            .post_json(
+                "/api/v1/auth/login",
+                &serde_json::json!({"username": "dr.who", "password": "tardis-blue-box"}),
+            )
+            .await;
         assert_eq!(old.status, 401);
-        let new = c.post_json("/api/v1/auth/login", &serde_json::json!({"username": "dr.who", "password": "new-password-22"})).await;
+        let new = c
+            .post_json(
+                "/api/v1/auth/login",
+                &serde_json::json!({"username": "dr.who", "password": "new-password-22"}),
+            )
+            .await;
         assert_eq!(new.status, 200);
     });
     child.kill().unwrap();
@@ -92,7 +156,11 @@ fn admin_subcommands_create_list_reset_backup() {
 fn killed_server_loses_no_acknowledged_sample() {
     let dir = tempfile::tempdir().unwrap();
     let db = dir.path().join("t.db");
-    let out = admin(&db, &["create-user", "--username", "doc"], "doc-password-1\n");
+    let out = admin(
+        &db,
+        &["create-user", "--username", "doc"],
+        "doc-password-1\n",
+    );
     assert!(out.status.success());
     let rt = tokio::runtime::Runtime::new().unwrap();
     let (mut child, addr) = start_server(&db);
@@ -101,7 +169,12 @@ fn killed_server_loses_no_acknowledged_sample() {
     let sid = Uuid::new_v4();
     let (token, mut client, acked) = rt.block_on(async {
         let mut c = Client::new(addr);
-        let r = c.post_json("/api/v1/auth/login", &serde_json::json!({"username": "doc", "password": "doc-password-1"})).await;
+        let r = c
+            .post_json(
+                "/api/v1/auth/login",
+                &serde_json::json!({"username": "doc", "password": "doc-password-1"}),
+            )
+            .await;
         c.csrf = Some(r.json()["csrf_token"].as_str().unwrap().to_owned());
         let patient = c.create_patient("Ana").await;
         let (_, token) = c.pair(patient).await;
@@ -130,8 +203,13 @@ fn killed_server_loses_no_acknowledged_sample() {
         // The agent resends everything it has no ack for (and, to be sure, one it has).
         let mut ws = agent(addr, &token).await;
         send(&mut ws, &start(sid, 0)).await;
-        assert!(matches!(recv(&mut ws).await, Ok(ServerMessage::SessionStarted { .. })));
-        let mut resend: Vec<u64> = (0..batches.len() as u64).filter(|s| !acked.contains(s)).collect();
+        assert!(matches!(
+            recv(&mut ws).await,
+            Ok(ServerMessage::SessionStarted { .. })
+        ));
+        let mut resend: Vec<u64> = (0..batches.len() as u64)
+            .filter(|s| !acked.contains(s))
+            .collect();
         resend.push(acked[0]);
         for s in &resend {
             send(&mut ws, &batch(sid, *s, batches[*s as usize])).await;
@@ -143,9 +221,15 @@ fn killed_server_loses_no_acknowledged_sample() {
                 other => panic!("{other:?}"),
             }
         }
-        assert!(dups >= 1, "the re-sent acknowledged batch must be a duplicate");
+        assert!(
+            dups >= 1,
+            "the re-sent acknowledged batch must be a duplicate"
+        );
         send(&mut ws, &end(sid, Some(batches.len() as u64 - 1))).await;
-        assert!(matches!(recv(&mut ws).await, Ok(ServerMessage::SessionEnded { .. })));
+        assert!(matches!(
+            recv(&mut ws).await,
+            Ok(ServerMessage::SessionEnded { .. })
+        ));
         let r = client.get(&format!("/api/v1/sessions/{sid}/samples")).await;
         assert_eq!(r.status, 200, "{}", r.body);
         let back: Vec<telearm_wire::Sample> = serde_json::from_str(&r.body).unwrap();
@@ -154,6 +238,12 @@ fn killed_server_loses_no_acknowledged_sample() {
     });
     // Graceful stop via SIGTERM exits 0.
     let pid = child.id().to_string();
-    assert!(Command::new("kill").args(["-TERM", &pid]).status().unwrap().success());
+    assert!(
+        Command::new("kill")
+            .args(["-TERM", &pid])
+            .status()
+            .unwrap()
+            .success()
+    );
     assert!(child.wait().unwrap().success());
 }

@@ -24,26 +24,44 @@ async fn accounts_login_csrf_logout_and_rate_limit() {
     // No user enumeration: unknown user and wrong password get the same answer.
     let mut anon = Client::new(app.addr());
     let wrong_pw = anon
-        .post_json("/api/v1/auth/login", &serde_json::json!({"username": "alice", "password": "nope-nope-nope"}))
+        .post_json(
+            "/api/v1/auth/login",
+            &serde_json::json!({"username": "alice", "password": "nope-nope-nope"}),
+        )
         .await;
     let no_user = anon
-        .post_json("/api/v1/auth/login", &serde_json::json!({"username": "mallory", "password": "nope-nope-nope"}))
+        .post_json(
+            "/api/v1/auth/login",
+            &serde_json::json!({"username": "mallory", "password": "nope-nope-nope"}),
+        )
         .await;
     assert_eq!((wrong_pw.status, no_user.status), (401, 401));
     assert_eq!(wrong_pw.body, no_user.body);
 
     // CSRF: a state-changing request with the cookie but without the token is refused.
     let token = alice.csrf.take();
-    let r = alice.post_json("/api/v1/patients", &serde_json::json!({"display_name": "P"})).await;
+    let r = alice
+        .post_json(
+            "/api/v1/patients",
+            &serde_json::json!({"display_name": "P"}),
+        )
+        .await;
     assert_eq!(r.status, 403, "{}", r.body);
     alice.csrf = Some("wrong".into());
-    let r = alice.post_json("/api/v1/patients", &serde_json::json!({"display_name": "P"})).await;
+    let r = alice
+        .post_json(
+            "/api/v1/patients",
+            &serde_json::json!({"display_name": "P"}),
+        )
+        .await;
     assert_eq!(r.status, 403);
     alice.csrf = token;
     assert_eq!(alice.create_patient("P").await.to_string().len(), 36);
 
     // Logout ends the session server-side: the old cookie no longer works.
-    let r = alice.post_json("/api/v1/auth/logout", &serde_json::json!({})).await;
+    let r = alice
+        .post_json("/api/v1/auth/logout", &serde_json::json!({}))
+        .await;
     assert_eq!(r.status, 200);
     let mut replay = Client::new(app.addr());
     replay.cookie = Some(cookie);
@@ -53,12 +71,18 @@ async fn accounts_login_csrf_logout_and_rate_limit() {
     let mut c = Client::new(app.addr());
     for _ in 0..4 {
         let r = c
-            .post_json("/api/v1/auth/login", &serde_json::json!({"username": "alice", "password": "bad-password-x"}))
+            .post_json(
+                "/api/v1/auth/login",
+                &serde_json::json!({"username": "alice", "password": "bad-password-x"}),
+            )
             .await;
         assert_eq!(r.status, 401);
     }
     let r = c
-        .post_json("/api/v1/auth/login", &serde_json::json!({"username": "alice", "password": PASSWORD}))
+        .post_json(
+            "/api/v1/auth/login",
+            &serde_json::json!({"username": "alice", "password": PASSWORD}),
+        )
         .await;
     assert_eq!(r.status, 429, "{}", r.body);
     assert!(r.header("retry-after").is_some());
@@ -81,13 +105,28 @@ async fn pairing_ingestion_duplicates_out_of_order_and_rom() {
     assert_eq!(r.status, 200, "{}", r.body);
 
     // Pairing: a code works once.
-    let r = doc.post_json(&format!("/api/v1/patients/{patient}/pairing-codes"), &serde_json::json!({})).await;
+    let r = doc
+        .post_json(
+            &format!("/api/v1/patients/{patient}/pairing-codes"),
+            &serde_json::json!({}),
+        )
+        .await;
     let code = r.json()["code"].as_str().unwrap().to_owned();
     let mut anon = Client::new(app.addr());
-    let ok = anon.post_json("/api/v1/pair", &serde_json::json!({"code": code, "device_name": "pc"})).await;
+    let ok = anon
+        .post_json(
+            "/api/v1/pair",
+            &serde_json::json!({"code": code, "device_name": "pc"}),
+        )
+        .await;
     assert_eq!(ok.status, 200);
     let token = ok.json()["device_token"].as_str().unwrap().to_owned();
-    let again = anon.post_json("/api/v1/pair", &serde_json::json!({"code": code, "device_name": "pc"})).await;
+    let again = anon
+        .post_json(
+            "/api/v1/pair",
+            &serde_json::json!({"code": code, "device_name": "pc"}),
+        )
+        .await;
     assert_eq!(again.status, 400);
 
     // Bad token: refused before the upgrade.
@@ -95,7 +134,11 @@ async fn pairing_ingestion_duplicates_out_of_order_and_rom() {
 
     // Unknown protocol version: clear error then close 4001.
     let mut ws = connect_agent(app.addr(), &token).await.unwrap();
-    send_raw(&mut ws, r#"{"type":"hello","protocol_version":99,"agent_version":"x"}"#).await;
+    send_raw(
+        &mut ws,
+        r#"{"type":"hello","protocol_version":99,"agent_version":"x"}"#,
+    )
+    .await;
     match recv(&mut ws).await {
         Ok(ServerMessage::Error { code, message, .. }) => {
             assert_eq!(code, ErrorCode::UnsupportedVersion);
@@ -103,7 +146,10 @@ async fn pairing_ingestion_duplicates_out_of_order_and_rom() {
         }
         other => panic!("{other:?}"),
     }
-    assert_eq!(recv(&mut ws).await.unwrap_err(), Some(close_code::UNSUPPORTED_VERSION));
+    assert_eq!(
+        recv(&mut ws).await.unwrap_err(),
+        Some(close_code::UNSUPPORTED_VERSION)
+    );
 
     // A session of 50 s (5000 samples, 10 repetitions of 0..90 deg) in batches of 100 sent
     // out of order, with duplicates.
@@ -112,7 +158,10 @@ async fn pairing_ingestion_duplicates_out_of_order_and_rom() {
     let mut ws = agent(app.addr(), &token).await;
     // Started after the prescription was written, so its targets apply.
     send(&mut ws, &start(sid, telearm_server::store::now_ms() + 1000)).await;
-    assert!(matches!(recv(&mut ws).await, Ok(ServerMessage::SessionStarted { .. })));
+    assert!(matches!(
+        recv(&mut ws).await,
+        Ok(ServerMessage::SessionStarted { .. })
+    ));
     let chunks: Vec<_> = samples.chunks(100).collect();
     let mut order: Vec<u64> = (0..50).collect();
     order.swap(3, 7);
@@ -135,19 +184,43 @@ async fn pairing_ingestion_duplicates_out_of_order_and_rom() {
     assert_eq!(acks[acks.len() - 2..], [(7, true), (0, true)]);
     // Same seq with other content: refused, connection stays open.
     send(&mut ws, &batch(sid, 5, chunks[6])).await;
-    assert!(matches!(recv(&mut ws).await, Ok(ServerMessage::Error { code: ErrorCode::ConflictingBatch, seq: Some(5), .. })));
+    assert!(matches!(
+        recv(&mut ws).await,
+        Ok(ServerMessage::Error {
+            code: ErrorCode::ConflictingBatch,
+            seq: Some(5),
+            ..
+        })
+    ));
     send(&mut ws, &end(sid, Some(49))).await;
     match recv(&mut ws).await {
         Ok(ServerMessage::SessionIncomplete { missing, .. }) => assert_eq!(missing, vec![42]),
         other => panic!("{other:?}"),
     }
     send(&mut ws, &batch(sid, 42, chunks[42])).await;
-    assert!(matches!(recv(&mut ws).await, Ok(ServerMessage::BatchAck { seq: 42, duplicate: false, .. })));
+    assert!(matches!(
+        recv(&mut ws).await,
+        Ok(ServerMessage::BatchAck {
+            seq: 42,
+            duplicate: false,
+            ..
+        })
+    ));
     send(&mut ws, &end(sid, Some(49))).await;
-    assert!(matches!(recv(&mut ws).await, Ok(ServerMessage::SessionEnded { .. })));
+    assert!(matches!(
+        recv(&mut ws).await,
+        Ok(ServerMessage::SessionEnded { .. })
+    ));
     // After the merge, a resent batch is still recognised.
     send(&mut ws, &batch(sid, 13, chunks[13])).await;
-    assert!(matches!(recv(&mut ws).await, Ok(ServerMessage::BatchAck { seq: 13, duplicate: true, .. })));
+    assert!(matches!(
+        recv(&mut ws).await,
+        Ok(ServerMessage::BatchAck {
+            seq: 13,
+            duplicate: true,
+            ..
+        })
+    ));
 
     // The stream reads back complete, in order, within the stored precision.
     let r = doc.get(&format!("/api/v1/sessions/{sid}/samples")).await;
@@ -163,7 +236,10 @@ async fn pairing_ingestion_duplicates_out_of_order_and_rom() {
     assert_eq!(r.status, 200, "{}", r.body);
     let elbow = &r.json()["rom"]["joints"][3];
     assert_eq!(elbow["joint"], "elbow_flexion");
-    assert!((elbow["max_deg"].as_f64().unwrap() - 89.911).abs() < 0.05, "{elbow}");
+    assert!(
+        (elbow["max_deg"].as_f64().unwrap() - 89.911).abs() < 0.05,
+        "{elbow}"
+    );
     assert_eq!(elbow["repetitions"], 10);
     let tit = elbow["time_in_target_s"].as_f64().unwrap();
     assert!((tit - 25.0).abs() <= 0.2, "{tit}");
@@ -180,26 +256,63 @@ async fn malformed_oversized_and_out_of_sequence_messages_close_cleanly() {
 
     let mut ws = connect_agent(app.addr(), &token).await.unwrap();
     send_raw(&mut ws, "{not json").await;
-    assert!(matches!(recv(&mut ws).await, Ok(ServerMessage::Error { code: ErrorCode::Malformed, .. })));
-    assert_eq!(recv(&mut ws).await.unwrap_err(), Some(close_code::MALFORMED));
+    assert!(matches!(
+        recv(&mut ws).await,
+        Ok(ServerMessage::Error {
+            code: ErrorCode::Malformed,
+            ..
+        })
+    ));
+    assert_eq!(
+        recv(&mut ws).await.unwrap_err(),
+        Some(close_code::MALFORMED)
+    );
 
     let mut ws = connect_agent(app.addr(), &token).await.unwrap();
     send(&mut ws, &start(Uuid::new_v4(), 0)).await;
-    assert!(matches!(recv(&mut ws).await, Ok(ServerMessage::Error { code: ErrorCode::ProtocolViolation, .. })));
+    assert!(matches!(
+        recv(&mut ws).await,
+        Ok(ServerMessage::Error {
+            code: ErrorCode::ProtocolViolation,
+            ..
+        })
+    ));
 
     // Batch for a session never started.
     let mut ws = agent(app.addr(), &token).await;
     send(&mut ws, &batch(Uuid::new_v4(), 0, &elbow_stream(10, 90.0))).await;
-    assert!(matches!(recv(&mut ws).await, Ok(ServerMessage::Error { code: ErrorCode::ProtocolViolation, .. })));
-    assert_eq!(recv(&mut ws).await.unwrap_err(), Some(close_code::PROTOCOL_VIOLATION));
+    assert!(matches!(
+        recv(&mut ws).await,
+        Ok(ServerMessage::Error {
+            code: ErrorCode::ProtocolViolation,
+            ..
+        })
+    ));
+    assert_eq!(
+        recv(&mut ws).await.unwrap_err(),
+        Some(close_code::PROTOCOL_VIOLATION)
+    );
 
     // Larger than the message limit.
     let mut ws = agent(app.addr(), &token).await;
-    let big = format!(r#"{{"type":"hello","protocol_version":1,"agent_version":"{}"}}"#, "x".repeat(telearm_wire::limits::MAX_MESSAGE_BYTES + 10));
-    let _ = futures_util::SinkExt::send(&mut ws, tokio_tungstenite::tungstenite::Message::Text(big.into())).await;
+    let big = format!(
+        r#"{{"type":"hello","protocol_version":1,"agent_version":"{}"}}"#,
+        "x".repeat(telearm_wire::limits::MAX_MESSAGE_BYTES + 10)
+    );
+    let _ = futures_util::SinkExt::send(
+        &mut ws,
+        tokio_tungstenite::tungstenite::Message::Text(big.into()),
+    )
+    .await;
     let r = recv(&mut ws).await;
     assert!(
-        matches!(r, Ok(ServerMessage::Error { code: ErrorCode::TooBig, .. }) | Err(_)),
+        matches!(
+            r,
+            Ok(ServerMessage::Error {
+                code: ErrorCode::TooBig,
+                ..
+            }) | Err(_)
+        ),
         "{r:?}"
     );
     // The server is still healthy.
@@ -217,7 +330,13 @@ async fn another_physicians_data_is_refused_everywhere() {
     let pb = bob.create_patient("Bob's patient").await;
     let (_, token_a) = alice.pair(pa).await;
     let (_, token_b) = bob.pair(pb).await;
-    let sid = stream_session(app.addr(), &token_a, &elbow_stream(1000, 60.0), 1_700_000_000_000).await;
+    let sid = stream_session(
+        app.addr(),
+        &token_a,
+        &elbow_stream(1000, 60.0),
+        1_700_000_000_000,
+    )
+    .await;
 
     // Bob sees only his own patient.
     let list = bob.get("/api/v1/patients").await.json();
@@ -242,12 +361,18 @@ async fn another_physicians_data_is_refused_everywhere() {
         assert_eq!(alice.get(&path).await.status, 200, "{path}");
     }
     for (path, body) in [
-        (format!("/api/v1/patients/{pa}/pairing-codes"), serde_json::json!({})),
+        (
+            format!("/api/v1/patients/{pa}/pairing-codes"),
+            serde_json::json!({}),
+        ),
         (
             format!("/api/v1/patients/{pa}/prescriptions"),
             serde_json::json!({"exercises": [], "target_repetitions": 1, "sessions_per_week": 1}),
         ),
-        (format!("/api/v1/patients/{pa}/care-team"), serde_json::json!({"username": "bob"})),
+        (
+            format!("/api/v1/patients/{pa}/care-team"),
+            serde_json::json!({"username": "bob"}),
+        ),
     ] {
         let r = bob.post_json(&path, &body).await;
         assert_eq!(r.status, 404, "{path}: {}", r.body);
@@ -257,26 +382,59 @@ async fn another_physicians_data_is_refused_everywhere() {
         format!("ws://{}/api/v1/patients/{pa}/live", app.addr()),
     )
     .unwrap();
-    req.headers_mut().insert("cookie", bob.cookie.clone().unwrap().parse().unwrap());
+    req.headers_mut()
+        .insert("cookie", bob.cookie.clone().unwrap().parse().unwrap());
     assert!(tokio_tungstenite::connect_async(req).await.is_err());
     // Not logged in at all.
-    assert_eq!(Client::new(app.addr()).get(&format!("/api/v1/patients/{pa}")).await.status, 401);
+    assert_eq!(
+        Client::new(app.addr())
+            .get(&format!("/api/v1/patients/{pa}"))
+            .await
+            .status,
+        401
+    );
 
     // Bob's device cannot write into Alice's patient's session, nor claim its id.
     let mut ws = agent(app.addr(), &token_b).await;
     send(&mut ws, &batch(sid, 999, &elbow_stream(10, 10.0))).await;
-    assert!(matches!(recv(&mut ws).await, Ok(ServerMessage::Error { code: ErrorCode::ProtocolViolation, .. })));
+    assert!(matches!(
+        recv(&mut ws).await,
+        Ok(ServerMessage::Error {
+            code: ErrorCode::ProtocolViolation,
+            ..
+        })
+    ));
     let mut ws = agent(app.addr(), &token_b).await;
     send(&mut ws, &start(sid, 0)).await;
-    assert!(matches!(recv(&mut ws).await, Ok(ServerMessage::Error { code: ErrorCode::ProtocolViolation, .. })));
+    assert!(matches!(
+        recv(&mut ws).await,
+        Ok(ServerMessage::Error {
+            code: ErrorCode::ProtocolViolation,
+            ..
+        })
+    ));
     // Alice's session still has exactly its 1000 samples.
-    let back: Vec<serde_json::Value> = serde_json::from_str(&alice.get(&format!("/api/v1/sessions/{sid}/samples")).await.body).unwrap();
+    let back: Vec<serde_json::Value> = serde_json::from_str(
+        &alice
+            .get(&format!("/api/v1/sessions/{sid}/samples"))
+            .await
+            .body,
+    )
+    .unwrap();
     assert_eq!(back.len(), 1000);
 
     // A revoked device can no longer connect.
-    let devices = alice.get(&format!("/api/v1/patients/{pa}/devices")).await.json();
+    let devices = alice
+        .get(&format!("/api/v1/patients/{pa}/devices"))
+        .await
+        .json();
     let dev = devices[0]["id"].as_str().unwrap().to_owned();
-    let r = alice.post_json(&format!("/api/v1/patients/{pa}/devices/{dev}/revoke"), &serde_json::json!({})).await;
+    let r = alice
+        .post_json(
+            &format!("/api/v1/patients/{pa}/devices/{dev}/revoke"),
+            &serde_json::json!({}),
+        )
+        .await;
     assert_eq!(r.status, 200);
     assert!(connect_agent(app.addr(), &token_a).await.is_err());
 
@@ -290,11 +448,23 @@ async fn another_physicians_data_is_refused_everywhere() {
         .filter(|e| e["username"] == "alice" && e["patient_id"] == pa.to_string())
         .map(|e| e["action"].as_str().unwrap().to_owned())
         .collect();
-    for a in ["view_patient", "view_session_stream", "export_stream_csv", "export_fhir", "export_rom_csv", "view_progress"] {
+    for a in [
+        "view_patient",
+        "view_session_stream",
+        "export_stream_csv",
+        "export_fhir",
+        "export_rom_csv",
+        "view_progress",
+    ] {
         assert!(actions.iter().any(|x| x == a), "{a} missing in {actions:?}");
     }
     // Refused requests are not logged as views by bob.
-    assert!(!log.as_array().unwrap().iter().any(|e| e["username"] == "bob" && e["patient_id"] == pa.to_string()));
+    assert!(
+        !log.as_array()
+            .unwrap()
+            .iter()
+            .any(|e| e["username"] == "bob" && e["patient_id"] == pa.to_string())
+    );
     app.server.shutdown().await.unwrap();
 }
 
@@ -321,19 +491,29 @@ async fn progress_adherence_and_exports() {
         let t0 = now - (2 - i as i64) * week;
         sids.push(stream_session(app.addr(), &token, &elbow_stream(1000, *amp), t0).await);
     }
-    let p = doc.get(&format!("/api/v1/patients/{patient}/progress")).await;
+    let p = doc
+        .get(&format!("/api/v1/patients/{patient}/progress"))
+        .await;
     assert_eq!(p.status, 200, "{}", p.body);
     let p = p.json();
     let elbow = &p["joints"][3];
-    let k = 0.5 * (1.0 + (std::f64::consts::PI * 0.02).cos()) - 0.5 * (1.0 - (std::f64::consts::PI * 0.02).cos());
-    assert!((elbow["first_range_deg"].as_f64().unwrap() - 60.0 * k).abs() < 0.05, "{elbow}");
+    let k = 0.5 * (1.0 + (std::f64::consts::PI * 0.02).cos())
+        - 0.5 * (1.0 - (std::f64::consts::PI * 0.02).cos());
+    assert!(
+        (elbow["first_range_deg"].as_f64().unwrap() - 60.0 * k).abs() < 0.05,
+        "{elbow}"
+    );
     assert!((elbow["latest_range_deg"].as_f64().unwrap() - 90.0 * k).abs() < 0.05);
     assert!((elbow["best_range_deg"].as_f64().unwrap() - 90.0 * k).abs() < 0.05);
     assert!((elbow["change_since_baseline_deg"].as_f64().unwrap() - 30.0 * k).abs() < 0.05);
     assert!((elbow["slope_deg_per_week"].as_f64().unwrap() - 15.0 * k).abs() < 0.05);
     assert_eq!(elbow["normal"]["positive_deg"], 150.0);
     let pct = elbow["latest_positive_percent_of_normal"].as_f64().unwrap();
-    assert!((pct - 100.0 * 90.0 * (0.5 + 0.5 * (std::f64::consts::PI * 0.02).cos()) / 150.0).abs() < 0.1, "{pct}");
+    assert!(
+        (pct - 100.0 * 90.0 * (0.5 + 0.5 * (std::f64::consts::PI * 0.02).cos()) / 150.0).abs()
+            < 0.1,
+        "{pct}"
+    );
     assert_eq!(elbow["target_reached"], false);
     // Adherence: the prescription was written now, so only this week counts: the last
     // session is in it (the other two predate the prescription's week).
@@ -343,7 +523,9 @@ async fn progress_adherence_and_exports() {
     assert_eq!(weeks[0]["prescribed"], 3);
 
     // Stream CSV: header + one row per sample.
-    let csv = doc.get(&format!("/api/v1/sessions/{}/stream.csv", sids[0])).await;
+    let csv = doc
+        .get(&format!("/api/v1/sessions/{}/stream.csv", sids[0]))
+        .await;
     assert_eq!(csv.status, 200);
     assert!(csv.header("content-type").unwrap().starts_with("text/csv"));
     let lines: Vec<&str> = csv.body.lines().collect();
@@ -351,7 +533,9 @@ async fn progress_adherence_and_exports() {
     assert!(lines[0].starts_with("t_s,shoulder_flexion,"));
     assert!(lines[1].starts_with("0.000000,0.00,0.00,0.00,0.00,"));
     // ROM CSV: 7 joints per session.
-    let rom = doc.get(&format!("/api/v1/patients/{patient}/rom.csv")).await;
+    let rom = doc
+        .get(&format!("/api/v1/patients/{patient}/rom.csv"))
+        .await;
     assert_eq!(rom.body.lines().count(), 1 + 3 * 7);
     assert!(rom.body.lines().nth(4).unwrap().contains(",elbow_flexion,"));
     // FHIR bundle: one Observation per session and joint, in degrees.
@@ -378,7 +562,8 @@ async fn live_stream_reaches_the_physician() {
         format!("ws://{}/api/v1/patients/{patient}/live", app.addr()),
     )
     .unwrap();
-    req.headers_mut().insert("cookie", doc.cookie.clone().unwrap().parse().unwrap());
+    req.headers_mut()
+        .insert("cookie", doc.cookie.clone().unwrap().parse().unwrap());
     let (mut live, _) = tokio_tungstenite::connect_async(req).await.unwrap();
     let sid = Uuid::new_v4();
     let mut ws = agent(app.addr(), &token).await;
@@ -389,11 +574,14 @@ async fn live_stream_reaches_the_physician() {
     recv(&mut ws).await.unwrap();
     let mut got = Vec::new();
     while got.len() < 2 {
-        let m = tokio::time::timeout(std::time::Duration::from_secs(10), futures_util::StreamExt::next(&mut live))
-            .await
-            .unwrap()
-            .unwrap()
-            .unwrap();
+        let m = tokio::time::timeout(
+            std::time::Duration::from_secs(10),
+            futures_util::StreamExt::next(&mut live),
+        )
+        .await
+        .unwrap()
+        .unwrap()
+        .unwrap();
         if let tokio_tungstenite::tungstenite::Message::Text(t) = m {
             got.push(serde_json::from_str::<serde_json::Value>(t.as_str()).unwrap());
         }

@@ -741,7 +741,14 @@ mod tests {
         // Crockford look-alikes: O -> 0, I and L -> 1.
         assert_eq!("OI23-WXYZ".parse::<PairingCode>(), Ok(code.clone()));
         assert_eq!("OL23-WXYZ".parse::<PairingCode>(), Ok(code));
-        for bad in ["", "0123-WXY", "0123-WXYZZ", "0123-WXYU", "01-23-WXYZ", "0123-WXY!"] {
+        for bad in [
+            "",
+            "0123-WXY",
+            "0123-WXYZZ",
+            "0123-WXYU",
+            "01-23-WXYZ",
+            "0123-WXY!",
+        ] {
             assert!(bad.parse::<PairingCode>().is_err(), "{bad}");
         }
     }

@@ -1,1 +1,401 @@
-fn main() {}
+//! Load benchmark: starts the server in this process on loopback (its own tokio runtime,
+//! threads named `server-*`), then drives N simulated agents (another runtime, threads
+//! `load-*`) for each level of a ramp and prints a table: achieved samples/s, lost batches,
+//! acknowledgement latency percentiles, CPU used by the server threads (including SQLite
+//! workers) and by the load generator, and finally bytes per sample on disk.
+//!
+//! `cargo run --release -p telearm-server --bin telearm-loadgen -- --levels 100,500,1000`
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use clap::Parser;
+use futures_util::{SinkExt, StreamExt};
+use telearm_server::auth::token_hash;
+use telearm_server::store::{Db, Role};
+use telearm_server::{Config, admin};
+use telearm_wire::{AgentMessage, Batch, Sample, ServerMessage, SessionStart, Side};
+use tokio_tungstenite::tungstenite::Message;
+use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+use uuid::Uuid;
+
+#[derive(Parser, Debug)]
+#[command(about = "telearm ingestion load benchmark (prints a table)")]
+struct Args {
+    /// Numbers of concurrent agents, one level each.
+    #[arg(long, value_delimiter = ',', default_value = "100,250,500,1000")]
+    levels: Vec<usize>,
+    /// Seconds of streaming per level.
+    #[arg(long, default_value_t = 10)]
+    seconds: u64,
+    /// Samples per second per agent.
+    #[arg(long, default_value_t = 100)]
+    rate_hz: u32,
+    /// Batch interval in milliseconds.
+    #[arg(long, default_value_t = 100)]
+    batch_ms: u64,
+    /// p99 acknowledgement latency goal, ms.
+    #[arg(long, default_value_t = 100.0)]
+    goal_p99_ms: f64,
+}
+
+/// CPU seconds used by threads whose name starts with one of the prefixes (Linux /proc).
+fn cpu_seconds(prefixes: &[&str]) -> f64 {
+    let ticks = 100.0; // USER_HZ on Linux
+    let mut total = 0.0;
+    let Ok(dir) = std::fs::read_dir("/proc/self/task") else {
+        return f64::NAN;
+    };
+    for e in dir.flatten() {
+        let p = e.path();
+        let comm = std::fs::read_to_string(p.join("comm")).unwrap_or_default();
+        if !prefixes.iter().any(|x| comm.trim().starts_with(x)) {
+            continue;
+        }
+        let stat = std::fs::read_to_string(p.join("stat")).unwrap_or_default();
+        // Fields after the ")" of the command: state is field 3, utime 14, stime 15.
+        if let Some(rest) = stat.rsplit(')').next() {
+            let f: Vec<&str> = rest.split_whitespace().collect();
+            let ut: f64 = f.get(11).and_then(|v| v.parse().ok()).unwrap_or(0.0);
+            let st: f64 = f.get(12).and_then(|v| v.parse().ok()).unwrap_or(0.0);
+            total += (ut + st) / ticks;
+        }
+    }
+    total
+}
+
+fn samples_for(agent: usize, first: u64, n: usize, rate_hz: u32) -> Vec<Sample> {
+    let phase0 = agent as f32 * 0.37;
+    (0..n)
+        .map(|k| {
+            let i = first + k as u64;
+            let t = i as f32 / rate_hz as f32;
+            let ph = 2.0 * std::f32::consts::PI * 0.25 * t + phase0;
+            let elbow = 60.0 - 60.0 * ph.cos();
+            let half = elbow.to_radians() / 2.0;
+            let mut a = [0.0f32; 7];
+            for (j, v) in a.iter_mut().enumerate() {
+                *v = ((elbow * (j as f32 + 1.0) / 8.0) * 100.0).round() / 100.0;
+            }
+            Sample {
+                t_us: (i * 1_000_000 / u64::from(rate_hz)) as i64,
+                angles_deg: a,
+                orientations: [
+                    [1.0, 0.0, 0.0, 0.0],
+                    [(half / 2.0).cos(), (half / 2.0).sin(), 0.0, 0.0],
+                    [half.cos(), 0.0, half.sin(), 0.0],
+                    [half.cos(), 0.0, half.sin() * 0.6, half.sin() * 0.8],
+                ],
+            }
+        })
+        .collect()
+}
+
+#[derive(Default)]
+struct AgentResult {
+    sent_batches: u64,
+    acked_batches: u64,
+    acked_samples: u64,
+    latencies_ms: Vec<f64>,
+    ended: bool,
+    error: Option<String>,
+}
+
+async fn run_agent(
+    addr: std::net::SocketAddr,
+    token: String,
+    agent: usize,
+    args: Arc<Args>,
+    start_delay: Duration,
+) -> AgentResult {
+    let mut res = AgentResult::default();
+    if let Err(e) = agent_inner(addr, &token, agent, &args, start_delay, &mut res).await {
+        res.error = Some(e.to_string());
+    }
+    res
+}
+
+async fn agent_inner(
+    addr: std::net::SocketAddr,
+    token: &str,
+    agent: usize,
+    args: &Args,
+    start_delay: Duration,
+    res: &mut AgentResult,
+) -> anyhow::Result<()> {
+    tokio::time::sleep(start_delay).await;
+    let mut req = format!("ws://{addr}/api/v1/ingest").into_client_request()?;
+    req.headers_mut()
+        .insert("authorization", format!("Bearer {token}").parse()?);
+    let (ws, _) = tokio_tungstenite::connect_async(req).await?;
+    let (mut tx, mut rx) = ws.split();
+    let hello = AgentMessage::Hello {
+        protocol_version: telearm_wire::PROTOCOL_VERSION,
+        agent_version: "loadgen".into(),
+    };
+    tx.send(Message::Text(hello.to_json().into())).await?;
+    let sid = Uuid::new_v4();
+    let start = AgentMessage::SessionStart(SessionStart {
+        session_id: sid,
+        side: Side::Right,
+        exercise: "elbow_flexion".into(),
+        started_at_unix_ms: telearm_server::store::now_ms(),
+        sample_rate_hz: args.rate_hz as f32,
+        calibration_quality: 0.9,
+    });
+    tx.send(Message::Text(start.to_json().into())).await?;
+    let per_batch = (u64::from(args.rate_hz) * args.batch_ms / 1000).max(1) as usize;
+    let n_batches = args.seconds * 1000 / args.batch_ms;
+    let sent_at: Arc<std::sync::Mutex<HashMap<u64, Instant>>> = Arc::default();
+    let sent2 = sent_at.clone();
+    // Reader: acks until SessionEnded or timeout.
+    let reader = tokio::spawn(async move {
+        let mut lat = Vec::new();
+        let mut acked = 0u64;
+        let mut ended = false;
+        let deadline = Instant::now() + Duration::from_secs(args_timeout());
+        while Instant::now() < deadline {
+            let m = match tokio::time::timeout(Duration::from_secs(30), rx.next()).await {
+                Ok(Some(Ok(Message::Text(t)))) => t,
+                Ok(Some(Ok(_))) => continue,
+                _ => break,
+            };
+            match ServerMessage::parse(m.as_str()) {
+                Ok(ServerMessage::BatchAck { seq, .. }) => {
+                    acked += 1;
+                    let t0 = sent2.lock().ok().and_then(|mut m| m.remove(&seq));
+                    if let Some(t0) = t0 {
+                        lat.push(t0.elapsed().as_secs_f64() * 1000.0);
+                    }
+                }
+                Ok(ServerMessage::SessionEnded { .. }) => {
+                    ended = true;
+                    break;
+                }
+                Ok(ServerMessage::Error { message, .. }) => {
+                    tracing::warn!(%message, "server error");
+                    break;
+                }
+                _ => {}
+            }
+        }
+        (lat, acked, ended)
+    });
+    let mut tick = tokio::time::interval(Duration::from_millis(args.batch_ms));
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    for seq in 0..n_batches {
+        tick.tick().await;
+        let samples = samples_for(agent, seq * per_batch as u64, per_batch, args.rate_hz);
+        let msg = AgentMessage::Batch(Batch {
+            session_id: sid,
+            seq,
+            samples,
+        });
+        let text = msg.to_json();
+        if let Ok(mut m) = sent_at.lock() {
+            m.insert(seq, Instant::now());
+        }
+        tx.send(Message::Text(text.into())).await?;
+        res.sent_batches += 1;
+    }
+    let end = AgentMessage::SessionEnd {
+        session_id: sid,
+        ended_at_unix_ms: telearm_server::store::now_ms(),
+        last_seq: n_batches.checked_sub(1),
+    };
+    tx.send(Message::Text(end.to_json().into())).await?;
+    let (lat, acked, ended) = reader.await?;
+    res.latencies_ms = lat;
+    res.acked_batches = acked;
+    res.acked_samples = acked * per_batch as u64;
+    res.ended = ended;
+    let _ = tx.send(Message::Close(None)).await;
+    Ok(())
+}
+
+fn args_timeout() -> u64 {
+    300
+}
+
+fn pct(sorted: &[f64], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let i = ((sorted.len() - 1) as f64 * p / 100.0).round() as usize;
+    sorted[i.min(sorted.len() - 1)]
+}
+
+async fn make_devices(db: &Db, n: usize) -> anyhow::Result<Vec<String>> {
+    let user = admin::create_account(
+        db,
+        "loadgen",
+        "Load Gen",
+        Role::Physician,
+        "loadgen-password",
+    )
+    .await
+    .or_else(|_| Ok::<_, anyhow::Error>(Uuid::nil()))?;
+    let user = if user.is_nil() {
+        db.user_by_username("loadgen")
+            .await?
+            .context("loadgen user")?
+            .id
+    } else {
+        user
+    };
+    let mut tokens = Vec::with_capacity(n);
+    for i in 0..n {
+        let p = db
+            .create_patient(user, &format!("load patient {i}"), None, "")
+            .await?;
+        let code = Uuid::new_v4().to_string();
+        db.create_pairing_code(
+            &token_hash(&code),
+            p.id,
+            user,
+            telearm_server::store::now_ms() + 60_000,
+        )
+        .await?;
+        let token = Uuid::new_v4().simple().to_string();
+        db.redeem_pairing_code(&token_hash(&code), "loadgen", &token_hash(&token))
+            .await?
+            .context("pairing failed")?;
+        tokens.push(token);
+    }
+    Ok(tokens)
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::new("warn"))
+        .with_writer(std::io::stderr)
+        .init();
+    let args = Arc::new(Args::parse());
+    let dir = std::env::temp_dir().join(format!("telearm-loadgen-{}", Uuid::new_v4()));
+    std::fs::create_dir_all(&dir)?;
+    let db_path: PathBuf = dir.join("load.db");
+    let server_rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .thread_name("server-rt")
+        .enable_all()
+        .build()?;
+    let load_rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .thread_name("load-rt")
+        .enable_all()
+        .build()?;
+    let mut config = Config::new(db_path.clone());
+    config.listen = std::net::SocketAddr::from(([127, 0, 0, 1], 0));
+    let server = server_rt.block_on(telearm_server::spawn(config))?;
+    let addr = server.addr;
+    let max_agents = args.levels.iter().copied().max().unwrap_or(0);
+    let tokens = server_rt.block_on(make_devices(&server.db, max_agents))?;
+    println!(
+        "telearm-loadgen: {} s per level, {} samples/s per agent, batches every {} ms; goal p99 <= {} ms, zero loss",
+        args.seconds, args.rate_hz, args.batch_ms, args.goal_p99_ms
+    );
+    println!(
+        "{:>7} {:>12} {:>12} {:>8} {:>9} {:>9} {:>9} {:>11} {:>10} {:>5}",
+        "agents",
+        "target sps",
+        "acked sps",
+        "lost",
+        "p50 ms",
+        "p99 ms",
+        "max ms",
+        "server CPU",
+        "load CPU",
+        "goal"
+    );
+    let mut best: Option<usize> = None;
+    let mut total_samples: u64 = 0;
+    for &n in &args.levels {
+        let server_cpu0 = cpu_seconds(&["server-rt", "sqlx-sqlite"]);
+        let load_cpu0 = cpu_seconds(&["load-rt"]);
+        let t0 = Instant::now();
+        let results: Vec<AgentResult> = load_rt.block_on(async {
+            let mut handles = Vec::with_capacity(n);
+            for (i, tok) in tokens.iter().take(n).enumerate() {
+                let delay = Duration::from_micros(args.batch_ms * 1000 * i as u64 / n as u64);
+                handles.push(tokio::spawn(run_agent(
+                    addr,
+                    tok.clone(),
+                    i,
+                    args.clone(),
+                    delay,
+                )));
+            }
+            let mut out = Vec::with_capacity(n);
+            for h in handles {
+                out.push(h.await.unwrap_or_default());
+            }
+            out
+        });
+        let wall = t0.elapsed().as_secs_f64();
+        let server_cpu = cpu_seconds(&["server-rt", "sqlx-sqlite"]) - server_cpu0;
+        let load_cpu = cpu_seconds(&["load-rt"]) - load_cpu0;
+        let sent: u64 = results.iter().map(|r| r.sent_batches).sum();
+        let acked: u64 = results.iter().map(|r| r.acked_batches).sum();
+        let acked_samples: u64 = results.iter().map(|r| r.acked_samples).sum();
+        total_samples += acked_samples;
+        let errors = results
+            .iter()
+            .filter(|r| r.error.is_some() || !r.ended)
+            .count();
+        if let Some(e) = results.iter().find_map(|r| r.error.clone()) {
+            eprintln!("  first agent error: {e}");
+        }
+        let mut lat: Vec<f64> = results
+            .iter()
+            .flat_map(|r| r.latencies_ms.iter().copied())
+            .collect();
+        lat.sort_by(f64::total_cmp);
+        let p99 = pct(&lat, 99.0);
+        let expected = n as u64 * (args.seconds * 1000 / args.batch_ms);
+        let lost = expected
+            .saturating_sub(acked)
+            .max(sent.saturating_sub(acked));
+        let ok = lost == 0 && errors == 0 && p99 <= args.goal_p99_ms;
+        if ok {
+            best = Some(best.map_or(n, |b| b.max(n)));
+        }
+        println!(
+            "{:>7} {:>12} {:>12.0} {:>8} {:>9.1} {:>9.1} {:>9.1} {:>10.0}% {:>9.0}% {:>5}",
+            n,
+            n as u64 * u64::from(args.rate_hz),
+            acked_samples as f64 / args.seconds as f64,
+            lost,
+            pct(&lat, 50.0),
+            p99,
+            pct(&lat, 100.0),
+            100.0 * server_cpu / wall,
+            100.0 * load_cpu / wall,
+            if ok { "yes" } else { "no" }
+        );
+    }
+    let (used, file) = server_rt.block_on(async {
+        let used = server.db.used_bytes().await.unwrap_or(-1);
+        let file = server.db.size_bytes().await.unwrap_or(-1);
+        (used, file)
+    });
+    println!(
+        "disk: {:.1} bytes/sample used ({:.1} incl. free pages), {} samples stored",
+        used as f64 / total_samples.max(1) as f64,
+        file as f64 / total_samples.max(1) as f64,
+        total_samples
+    );
+    match best {
+        Some(n) => println!(
+            "highest level meeting the goal: {n} agents = {} samples/s",
+            n as u64 * u64::from(args.rate_hz)
+        ),
+        None => println!("no level met the goal"),
+    }
+    println!("CPU: percent of one core over the level's wall time (200% = both cores)");
+    server_rt.block_on(server.shutdown())?;
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(())
+}

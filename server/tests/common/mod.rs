@@ -89,7 +89,10 @@ impl Client {
 
     pub async fn request(&mut self, method: &str, path: &str, body: Option<&str>) -> Resp {
         let mut s = TcpStream::connect(self.addr).await.unwrap();
-        let mut req = format!("{method} {path} HTTP/1.1\r\nHost: {}\r\nConnection: close\r\n", self.addr);
+        let mut req = format!(
+            "{method} {path} HTTP/1.1\r\nHost: {}\r\nConnection: close\r\n",
+            self.addr
+        );
         if let Some(c) = &self.cookie {
             req.push_str(&format!("Cookie: {c}\r\n"));
         }
@@ -110,7 +113,14 @@ impl Client {
         let text = String::from_utf8_lossy(&raw).into_owned();
         let (head, body) = text.split_once("\r\n\r\n").unwrap();
         let mut lines = head.split("\r\n");
-        let status: u16 = lines.next().unwrap().split(' ').nth(1).unwrap().parse().unwrap();
+        let status: u16 = lines
+            .next()
+            .unwrap()
+            .split(' ')
+            .nth(1)
+            .unwrap()
+            .parse()
+            .unwrap();
         let headers: Vec<(String, String)> = lines
             .filter_map(|l| l.split_once(':'))
             .map(|(k, v)| (k.trim().to_owned(), v.trim().to_owned()))
@@ -118,8 +128,16 @@ impl Client {
         let chunked = headers
             .iter()
             .any(|(k, v)| k.eq_ignore_ascii_case("transfer-encoding") && v.contains("chunked"));
-        let body = if chunked { dechunk(body) } else { body.to_owned() };
-        let resp = Resp { status, headers, body };
+        let body = if chunked {
+            dechunk(body)
+        } else {
+            body.to_owned()
+        };
+        let resp = Resp {
+            status,
+            headers,
+            body,
+        };
         if let Some(sc) = resp.header("set-cookie") {
             let kv = sc.split(';').next().unwrap().to_owned();
             self.cookie = if kv.ends_with('=') { None } else { Some(kv) };
@@ -137,7 +155,10 @@ impl Client {
 
     pub async fn create_patient(&mut self, name: &str) -> Uuid {
         let r = self
-            .post_json("/api/v1/patients", &serde_json::json!({"display_name": name}))
+            .post_json(
+                "/api/v1/patients",
+                &serde_json::json!({"display_name": name}),
+            )
             .await;
         assert_eq!(r.status, 200, "{}", r.body);
         r.json()["id"].as_str().unwrap().parse().unwrap()
@@ -146,13 +167,19 @@ impl Client {
     /// Generates a pairing code and redeems it like the agent: returns the device token.
     pub async fn pair(&mut self, patient: Uuid) -> (Uuid, String) {
         let r = self
-            .post_json(&format!("/api/v1/patients/{patient}/pairing-codes"), &serde_json::json!({}))
+            .post_json(
+                &format!("/api/v1/patients/{patient}/pairing-codes"),
+                &serde_json::json!({}),
+            )
             .await;
         assert_eq!(r.status, 200, "{}", r.body);
         let code = r.json()["code"].as_str().unwrap().to_owned();
         let mut anon = Client::new(self.addr);
         let r = anon
-            .post_json("/api/v1/pair", &serde_json::json!({"code": code, "device_name": "test-pc"}))
+            .post_json(
+                "/api/v1/pair",
+                &serde_json::json!({"code": code, "device_name": "test-pc"}),
+            )
             .await;
         assert_eq!(r.status, 200, "{}", r.body);
         let j = r.json();
@@ -180,11 +207,18 @@ fn dechunk(body: &str) -> String {
 pub type Ws = tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<TcpStream>>;
 
 /// Opens the ingest socket with a device token (no Hello yet).
-pub async fn connect_agent(addr: SocketAddr, token: &str) -> Result<Ws, tokio_tungstenite::tungstenite::Error> {
-    let mut req = format!("ws://{addr}/api/v1/ingest").into_client_request().unwrap();
+pub async fn connect_agent(
+    addr: SocketAddr,
+    token: &str,
+) -> Result<Ws, tokio_tungstenite::tungstenite::Error> {
+    let mut req = format!("ws://{addr}/api/v1/ingest")
+        .into_client_request()
+        .unwrap();
     req.headers_mut()
         .insert("authorization", format!("Bearer {token}").parse().unwrap());
-    tokio_tungstenite::connect_async(req).await.map(|(ws, _)| ws)
+    tokio_tungstenite::connect_async(req)
+        .await
+        .map(|(ws, _)| ws)
 }
 
 pub async fn send(ws: &mut Ws, m: &AgentMessage) {
@@ -192,7 +226,9 @@ pub async fn send(ws: &mut Ws, m: &AgentMessage) {
 }
 
 pub async fn send_raw(ws: &mut Ws, text: &str) {
-    ws.send(Message::Text(text.to_owned().into())).await.unwrap();
+    ws.send(Message::Text(text.to_owned().into()))
+        .await
+        .unwrap();
 }
 
 /// Next server message, or the close code if the server closed.
@@ -214,7 +250,10 @@ pub async fn recv(ws: &mut Ws) -> Result<ServerMessage, Option<u16>> {
 pub async fn agent(addr: SocketAddr, token: &str) -> Ws {
     let mut ws = connect_agent(addr, token).await.unwrap();
     send(&mut ws, &hello()).await;
-    assert!(matches!(recv(&mut ws).await, Ok(ServerMessage::Welcome { .. })));
+    assert!(matches!(
+        recv(&mut ws).await,
+        Ok(ServerMessage::Welcome { .. })
+    ));
     ws
 }
 
@@ -276,19 +315,36 @@ pub fn end(session_id: Uuid, last_seq: Option<u64>) -> AgentMessage {
 }
 
 /// Streams a whole session (batches of 100) and ends it; returns the session id.
-pub async fn stream_session(addr: SocketAddr, token: &str, samples: &[Sample], started_at_ms: i64) -> Uuid {
+pub async fn stream_session(
+    addr: SocketAddr,
+    token: &str,
+    samples: &[Sample],
+    started_at_ms: i64,
+) -> Uuid {
     let sid = Uuid::new_v4();
     let mut ws = agent(addr, token).await;
     send(&mut ws, &start(sid, started_at_ms)).await;
-    assert!(matches!(recv(&mut ws).await, Ok(ServerMessage::SessionStarted { .. })));
+    assert!(matches!(
+        recv(&mut ws).await,
+        Ok(ServerMessage::SessionStarted { .. })
+    ));
     let chunks: Vec<&[Sample]> = samples.chunks(100).collect();
     for (i, c) in chunks.iter().enumerate() {
         send(&mut ws, &batch(sid, i as u64, c)).await;
     }
     for _ in 0..chunks.len() {
-        assert!(matches!(recv(&mut ws).await, Ok(ServerMessage::BatchAck { duplicate: false, .. })));
+        assert!(matches!(
+            recv(&mut ws).await,
+            Ok(ServerMessage::BatchAck {
+                duplicate: false,
+                ..
+            })
+        ));
     }
     send(&mut ws, &end(sid, Some(chunks.len() as u64 - 1))).await;
-    assert!(matches!(recv(&mut ws).await, Ok(ServerMessage::SessionEnded { .. })));
+    assert!(matches!(
+        recv(&mut ws).await,
+        Ok(ServerMessage::SessionEnded { .. })
+    ));
     sid
 }
