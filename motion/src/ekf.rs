@@ -540,7 +540,7 @@ impl OrientationFilter {
     /// Injects an error-state correction into the nominal state and resets it (eq. 8).
     fn inject(&mut self, dx: &Vector6<f64>) {
         let dtheta = Vector3::new(dx[0], dx[1], dx[2]);
-        self.q *= UnitQuaternion::from_scaled_axis(dtheta);
+        self.q *= small_rotation(&dtheta);
         let clip = self.settings.gyro_bias_clip_rad_s;
         for i in 0..3 {
             self.bias[i] = (self.bias[i] + dx[3 + i]).clamp(-clip, clip);
@@ -562,39 +562,52 @@ impl OrientationFilter {
     }
 
     /// Scalar measurement update with row Jacobian `h`, innovation `nu`, variance `r`;
-    /// Joseph form (eq. 7). An innovation beyond the gate (normalised squared innovation
+    /// eq. (7). An innovation beyond the gate (normalised squared innovation
     /// `nu^2 / s > gate_chi2`) is not thrown away but down-weighted: `r` is inflated so
     /// that it sits exactly on the gate (a Huber-type bounded-influence update, eq. 12).
     /// This bounds the damage of an outlier without ever locking the filter out.
-    fn update_scalar(&mut self, h: &RowVector6<f64>, nu: f64, r: f64, gate_chi2: f64) {
+    ///
+    /// Scalar measurements of one sensor reading are processed sequentially on the same
+    /// linearisation point: `dx` accumulates the correction (the innovation is reduced by
+    /// `H dx` of the earlier ones) and is injected once by the caller.
+    fn update_scalar(
+        &mut self,
+        dx: &mut Vector6<f64>,
+        h: &RowVector6<f64>,
+        nu: f64,
+        r: f64,
+        gate_chi2: f64,
+    ) {
         let ph = self.p * h.transpose();
         let hph = (h * ph)[0];
+        let nu = nu - (h * *dx)[0];
         let mut s = hph + r;
         if s.is_nan() || s <= 0.0 || !nu.is_finite() {
             return;
         }
-        let mut r = r;
         if nu * nu / s > gate_chi2 {
+            // r inflated to s - hph: the innovation then sits exactly on the gate.
             s = nu * nu / gate_chi2;
-            r = s - hph;
         }
-        let k = ph / s;
-        let ikh = Matrix6::identity() - k * h;
-        self.p = ikh * self.p * ikh.transpose() + k * k.transpose() * r;
-        let dx = k * nu;
-        self.inject(&dx);
+        // For the gain that is optimal for this (possibly inflated) r, the Joseph form
+        // (I - K H) P (I - K H)^T + K r K^T equals P - (P H^T)(P H^T)^T / S exactly; the
+        // latter costs 36 products instead of ~500 and is symmetric by construction.
+        *dx += ph * (nu / s);
+        self.p -= ph * ph.transpose() / s;
     }
 
     /// Bias measurement at rest, eq. (11): the low-passed gyroscope reads the bias.
     fn update_bias_at_rest(&mut self) {
         let z = self.rest_gyro_lp.value;
         let r = self.settings.rest_bias_noise_rad_s.powi(2);
+        let mut dx = Vector6::zeros();
         for i in 0..3 {
             let mut h = RowVector6::zeros();
             h[3 + i] = 1.0;
             let nu = z[i] - self.bias[i];
-            self.update_scalar(&h, nu, r, f64::INFINITY);
+            self.update_scalar(&mut dx, &h, nu, r, f64::INFINITY);
         }
+        self.inject(&dx);
     }
 
     /// Accelerometer update, eqs. (5)-(6): measured up direction y = a/|a| against the
@@ -625,7 +638,7 @@ impl OrientationFilter {
                 .update(&a_inertial, self.dt_nominal_s, st.accel_tau_s)
         };
         let y = (self.q_inertial.inverse() * lp).normalize();
-        let h = self.q.inverse() * Vector3::z();
+        let h = up_in_sensor(&self.q);
         let nu = y - h;
         let hm = skew(&h);
         let sigma2 = (st.accel_direction_noise_rad_sqrt_s.powi(2)
@@ -634,12 +647,14 @@ impl OrientationFilter {
         // Two independent directions orthogonal to h carry the information; update along
         // them as two scalar measurements (the component along h is second order).
         let (u1, u2) = orthonormal_pair(&h);
+        let mut dx = Vector6::zeros();
         for u in [u1, u2] {
             let row3 = u.transpose() * hm;
             let hrow = RowVector6::new(row3[0], row3[1], row3[2], 0.0, 0.0, 0.0);
             let innov = u.dot(&nu);
-            self.update_scalar(&hrow, innov, sigma2, st.accel_gate_chi2);
+            self.update_scalar(&mut dx, &hrow, innov, sigma2, st.accel_gate_chi2);
         }
+        self.inject(&dx);
     }
 
     /// Magnetometer heading update, eqs. (9)-(10): the field rotated to the world frame
@@ -652,7 +667,7 @@ impl OrientationFilter {
             None => 0.0,
         };
         self.last_mag_t_s = Some(t_s);
-        let up = self.q.inverse() * Vector3::z();
+        let up = up_in_sensor(&self.q);
         let norm = mag.norm();
         let dip = (-mag.dot(&up) / norm).clamp(-1.0, 1.0).asin();
         if self.mag_state == MagState::NoReference {
@@ -726,7 +741,35 @@ impl OrientationFilter {
             self.dt_nominal_s.max(1e-3)
         };
         let r = (st.mag_heading_noise_rad_sqrt_s * noise_factor).powi(2) / dt_reading;
-        self.update_scalar(&hrow, nu, r, st.mag_gate_chi2);
+        let mut dx = Vector6::zeros();
+        self.update_scalar(&mut dx, &hrow, nu, r, st.mag_gate_chi2);
+        self.inject(&dx);
+    }
+}
+
+/// World up (e_z) in sensor coordinates, R(q)^T e_z: the third row of R(q).
+fn up_in_sensor(q: &UnitQuaternion<f64>) -> Vector3<f64> {
+    let (w, x, y, z) = (q.w, q.i, q.j, q.k);
+    Vector3::new(
+        2.0 * (x * z - w * y),
+        2.0 * (y * z + w * x),
+        w * w - x * x - y * y + z * z,
+    )
+}
+
+/// Exp(dtheta) for the small corrections of an update: (1, dtheta/2) normalised is exact
+/// to O(|dtheta|^3) (1e-15 for a 1e-5 rad correction) and needs no sin/cos; larger
+/// angles take the exact map.
+fn small_rotation(dtheta: &Vector3<f64>) -> UnitQuaternion<f64> {
+    if dtheta.norm_squared() < 1e-6 {
+        UnitQuaternion::new_normalize(Quaternion::new(
+            1.0,
+            0.5 * dtheta.x,
+            0.5 * dtheta.y,
+            0.5 * dtheta.z,
+        ))
+    } else {
+        UnitQuaternion::from_scaled_axis(*dtheta)
     }
 }
 
