@@ -428,7 +428,7 @@ mod tests {
     fn forward_raise_puts_the_hand_in_front_at_shoulder_height() {
         let arm = Arm::new(Exercise::Still, Side::Right, 4, 4, None, None);
         // Peak of the calibration raise.
-        let p = arm.pose(3.0 + 1.8 + 0.3);
+        let p = arm.pose(3.0 + 1.5 + 0.2);
         let fwd = body_frame(arm.heading_rad) * Vector3::x();
         let reach = p.origin_m[3] - p.origin_m[1];
         // Humerus + forearm = 0.56 m forward (within the sway and co-movement).

@@ -186,6 +186,7 @@ impl FrameSink for PtySink {
 struct Control {
     stop: AtomicBool,
     finished: AtomicBool,
+    writer_done: AtomicBool,
     garbage_bytes: AtomicUsize,
     bytes_written: AtomicU64,
     frames_sent: Arc<AtomicU64>,
@@ -261,6 +262,7 @@ impl SimBoard {
         let control = Arc::new(Control {
             stop: AtomicBool::new(false),
             finished: AtomicBool::new(false),
+            writer_done: AtomicBool::new(false),
             garbage_bytes: AtomicUsize::new(0),
             bytes_written: AtomicU64::new(0),
             frames_sent: Arc::new(AtomicU64::new(0)),
@@ -278,7 +280,10 @@ impl SimBoard {
             let seed = config.seed;
             std::thread::Builder::new()
                 .name("telearm-sim-pty".into())
-                .spawn(move || writer_loop(&mut writer_master, rx, &control, seed))?
+                .spawn(move || {
+                    writer_loop(&mut writer_master, rx, &control, seed);
+                    control.writer_done.store(true, Ordering::SeqCst);
+                })?
         };
         let sink = PtySink {
             tx,
@@ -582,6 +587,13 @@ impl RunningBoard {
     /// The board stopped by itself (`stop_after_s` reached).
     pub fn finished(&self) -> bool {
         self.control.finished.load(Ordering::SeqCst)
+    }
+
+    /// The board has stopped by itself and every frame it made is in the pty (a reader
+    /// that then finds the port empty has read everything).
+    pub fn all_written(&self) -> bool {
+        self.control.finished.load(Ordering::SeqCst)
+            && self.control.writer_done.load(Ordering::SeqCst)
     }
 
     /// Everything handed to the chips so far (empty unless `log_physical`).

@@ -9,15 +9,17 @@ use nalgebra::{UnitQuaternion, Vector3};
 /// Seconds still in the calibration pose at the start of every recording (BRIEF: >= 2 s).
 pub const CALIBRATION_STILL_S: f64 = 3.0;
 /// The forward raise (to [`CALIBRATION_RAISE_DEG`] and back) runs from
-/// [`CALIBRATION_STILL_S`] to this time (BRIEF: within the next 5 s).
-pub const CALIBRATION_RAISE_END_S: f64 = 7.2;
+/// [`CALIBRATION_STILL_S`] to this time (BRIEF: within the next 5 s). It also ends before
+/// 7 s, so that a reader taking "the next 5 s" as 2..7 s after its first sample finds it
+/// even when it starts reading up to 0.5 s late.
+pub const CALIBRATION_RAISE_END_S: f64 = 6.4;
 /// Peak shoulder flexion of the calibration raise.
 pub const CALIBRATION_RAISE_DEG: f64 = 90.0;
 /// The exercise part starts here (after a short rest in the calibration pose).
 pub const EXERCISE_START_S: f64 = 8.0;
 
-const RAISE_UP_S: f64 = 1.8;
-const RAISE_HOLD_S: f64 = 0.6;
+const RAISE_UP_S: f64 = 1.5;
+const RAISE_HOLD_S: f64 = 0.4;
 const SETUP_RAMP_S: f64 = 1.5;
 const FINAL_REST_S: f64 = 1.0;
 /// Free sensor motions (calibration): rest at the start, then the motion.
@@ -698,7 +700,7 @@ mod tests {
                     assert!(a.deg[j].abs() < 1.0, "{ex:?} t={} {:?}", k as f64 * 0.1, a);
                 }
             }
-            let peak = tr.angles(CALIBRATION_STILL_S + RAISE_UP_S + 0.3);
+            let peak = tr.angles(CALIBRATION_STILL_S + RAISE_UP_S + 0.2);
             assert!(
                 (peak.deg[joint::SHOULDER_FLEXION] - 90.0).abs() < 2.0,
                 "{peak:?}"

@@ -23,25 +23,20 @@ fn read_all(
     let mut frames = Vec::new();
     let mut buf = [0u8; 8192];
     let t0 = Instant::now();
-    let mut quiet = 0;
     while t0.elapsed() < wall_limit {
+        // Checked before the read: once everything is written, an empty read means the
+        // whole stream has been read.
+        let done = board.all_written();
         match port.read(&mut buf) {
             Ok(n) if n > 0 => {
-                quiet = 0;
                 dec.push(&buf[..n], |f| {
                     if let Ok(f) = f {
                         frames.push(f)
                     }
                 });
             }
-            _ => {
-                if board.finished() {
-                    quiet += 1;
-                    if quiet >= 3 {
-                        break;
-                    }
-                }
-            }
+            _ if done => break,
+            _ => {}
         }
     }
     (frames, *dec.stats())
@@ -303,8 +298,8 @@ fn delayed_motion_keeps_signals_and_truth_on_one_time_axis() {
     cfg.stop_after_s = Some(8.0);
     let board = SimBoard::spawn(cfg).unwrap();
     let (frames, _) = read_all(&board, Duration::from_secs(30));
-    // Peak of the calibration raise: motion time 3 + 1.8 + 0.3 s = virtual 7.1 s.
-    assert!((board.truth_at(7.1).angles.deg[0] - 90.0).abs() < 2.0);
+    // Top of the calibration raise (held 4.5..4.9 s of motion time): virtual 6.7 s.
+    assert!((board.truth_at(6.7).angles.deg[0] - 90.0).abs() < 2.0);
     assert!(
         board.truth_at(1.0).angles.deg[0].abs() < 1.0,
         "standing still before"
@@ -313,7 +308,7 @@ fn delayed_motion_keeps_signals_and_truth_on_one_time_axis() {
     for f in &frames {
         let Frame::Sample(s) = f else { continue };
         let t = board.board_us_to_s(s.t_us);
-        if !(6.9..7.3).contains(&t) {
+        if !(6.55..6.85).contains(&t) {
             continue;
         }
         // Specific force rotated to the world with the true orientation reads +g up
@@ -327,6 +322,6 @@ fn delayed_motion_keeps_signals_and_truth_on_one_time_axis() {
         );
         checked += 1;
     }
-    assert!(checked >= 100, "{checked}");
+    assert!(checked >= 80, "{checked}");
     drop(board);
 }
