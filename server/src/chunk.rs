@@ -187,8 +187,10 @@ fn get_column(r: &mut Reader<'_>, n: usize) -> Result<Vec<i64>, ChunkError> {
 /// Encodes samples into one chunk; `compress` deflates it (used when merging a session).
 pub fn encode(samples: &[Sample], compress: bool) -> Vec<u8> {
     let n = samples.len();
-    let mut numeric: Vec<Vec<i64>> = vec![Vec::with_capacity(n); NUMERIC_COLUMNS];
-    let mut indices: Vec<Vec<u8>> = vec![Vec::with_capacity(n); SEGMENT_COUNT];
+    let mut numeric: Vec<Vec<i64>> = (0..NUMERIC_COLUMNS)
+        .map(|_| Vec::with_capacity(n))
+        .collect();
+    let mut indices: Vec<Vec<u8>> = (0..SEGMENT_COUNT).map(|_| Vec::with_capacity(n)).collect();
     for s in samples {
         numeric[0].push(s.t_us);
         for j in 0..JOINT_COUNT {
@@ -276,8 +278,8 @@ pub fn decode(chunk: &[u8]) -> Result<Vec<Sample>, ChunkError> {
             angles_deg: [0.0; JOINT_COUNT],
             orientations: [[1.0, 0.0, 0.0, 0.0]; SEGMENT_COUNT],
         };
-        for j in 0..JOINT_COUNT {
-            s.angles_deg[j] = angles[j][i] as f32 / ANGLE_SCALE;
+        for (a, col) in s.angles_deg.iter_mut().zip(&angles) {
+            *a = col[i] as f32 / ANGLE_SCALE;
         }
         for (k, (idx, c0, c1, c2)) in quats.iter().enumerate() {
             s.orientations[k] =
