@@ -105,6 +105,9 @@ enum Command {
         /// Sensors on the bus (1..=64); sensor k sits on segment k % 4.
         #[arg(long, default_value_t = 4)]
         sensors: usize,
+        /// Real time (the default).
+        #[arg(long, conflicts_with_all = ["fast", "speed"])]
+        realtime: bool,
         /// Virtual time runs N times faster than real time.
         #[arg(long, conflicts_with = "fast")]
         speed: Option<f64>,
@@ -234,6 +237,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Board {
             motion,
             sensors,
+            realtime: _,
             speed,
             fast,
             stop_after,
