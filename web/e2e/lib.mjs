@@ -2,8 +2,6 @@
 // an agent-like WebSocket client speaking the ingest protocol of crate telearm-wire
 // (wire/src/lib.rs, docs/ingest-protocol.md), and the headless Chromium launcher.
 import fs from 'node:fs';
-import os from 'node:os';
-import path from 'node:path';
 import WebSocket from 'ws';
 import { chromium } from 'playwright-core';
 import { segmentsFromAngles } from '../src/fk.js';
@@ -18,9 +16,9 @@ export const CHROMIUM_ARGS = [
 export async function launchBrowser() {
   const exe = process.env.CHROMIUM || '/usr/bin/chromium';
   if (!fs.existsSync(exe)) throw new Error(`${exe} not found: apt-get install -y chromium`);
-  const userDataDir = fs.mkdtempSync(path.join(os.tmpdir(), 'telearm-chromium-'));
-  const browser = await chromium.launch({ executablePath: exe, headless: true, args: [...CHROMIUM_ARGS, `--user-data-dir=${userDataDir}`] });
-  return { browser, userDataDir };
+  // playwright's launch() gives the browser a fresh temporary profile of its own
+  const browser = await chromium.launch({ executablePath: exe, headless: true, args: CHROMIUM_ARGS });
+  return { browser };
 }
 
 /** JSON over HTTP with a cookie jar and the CSRF header, like the browser app. */

@@ -304,12 +304,20 @@ async function main() {
         window.__e2eStart = performance.now();
       });
       live.pose = (t) => exerciseAngles(t - t0, 100);
+      // (read before the forced garbage collection below, which stalls the page)
+      const readStats = () => page.evaluate(() => {
+        const s = window.__telearm.live.stats;
+        const secs = (performance.now() - window.__e2eStart) / 1000;
+        return { fps: s.frames / secs, p50: s.latency.percentile(50), p99: s.latency.percentile(99), n: s.latency.n, frameP99: s.frameMs.percentile(99), delay: s.playout.spreadMs };
+      });
       const checks = [];
       const stale = [];
       const heap = [];
+      let stats;
       for (let i = 0; i < 12; i++) {
         await sleep(1000);
-        if (i === 2 || i === 11) {
+        if (i === 11) stats = await readStats();
+        if (i === 3 || i === 11) {
           await cdp.send('HeapProfiler.collectGarbage');
           heap.push((await cdp.send('Runtime.getHeapUsage')).usedSize);
         }
@@ -326,16 +334,12 @@ async function main() {
         checks.push(err);
         stale.push(nowMs - tS * 1000);
       }
-      const stats = await page.evaluate(() => {
-        const s = window.__telearm.live.stats;
-        const secs = (performance.now() - window.__e2eStart) / 1000;
-        return { fps: s.frames / secs, p50: s.latency.percentile(50), p99: s.latency.percentile(99), n: s.latency.n, frameP99: s.frameMs.percentile(99), delay: s.playout.lagMs };
-      });
+
       const reps = Number(await page.textContent('output.reps'));
       Object.assign(metrics, {
         live_fps: Number(stats.fps.toFixed(1)), live_latency_p50_ms: Math.round(stats.p50), live_latency_p99_ms: Math.round(stats.p99),
         live_latency_samples: stats.n, live_frame_interval_p99_ms: Math.round(stats.frameP99), live_playout_delay_ms: Math.round(stats.delay),
-        live_heap_growth_bytes_9s: heap[1] - heap[0], live_repetitions_shown: reps,
+        live_heap_growth_bytes_8s: heap[1] - heap[0], live_repetitions_shown: reps,
       });
       metrics.live_readout_max_error_deg = Number(Math.max(...checks).toFixed(3));
       metrics.live_readout_staleness_max_ms = Math.round(Math.max(...stale));
@@ -343,7 +347,7 @@ async function main() {
       assert(Math.max(...stale) < 1500, `readouts up to ${Math.max(...stale)} ms behind the stream`);
       assert(stats.n > 100, `only ${stats.n} latency samples`);
       assert(reps >= 2, `repetition counter shows ${reps} after 12 s of 4 s cycles`);
-      assert(heap[1] - heap[0] < 3e6, `JS heap grew by ${heap[1] - heap[0]} bytes in 9 s of streaming`);
+      assert(heap[1] - heap[0] < 3e6, `JS heap grew by ${heap[1] - heap[0]} bytes in 8 s of streaming`);
     });
 
     await test('live view: patient offline after the stream stops', async () => {
@@ -379,9 +383,12 @@ async function main() {
       assert(txt.status === 0, `pdftotext failed: ${txt.stderr} (apt-get install -y poppler-utils)`);
       const text = txt.stdout;
       fs.writeFileSync(path.join(ART, 'report.txt'), text);
+      // the live session above is a fourth session: read the server's numbers now
+      const prog = await a.req('GET', `/api/v1/patients/${patient.id}/progress`);
+      const el = prog.joints.find((j) => j.joint === 'elbow_flexion');
       const line = text.split('\n').find((l) => l.includes('Elbow flexion') && l.includes('°'));
       assert(line, 'no elbow row in the PDF');
-      for (const v of [elbow.first_range_deg, elbow.latest_range_deg, elbow.best_range_deg]) {
+      for (const v of [el.first_range_deg, el.latest_range_deg, el.best_range_deg, el.change_since_baseline_deg]) {
         assert(line.includes(formatDeg(v)), `PDF row "${line.trim()}" lacks ${formatDeg(v)}`);
       }
       assert(text.includes('Demo Patient'), 'patient name missing from the PDF');
@@ -417,7 +424,9 @@ async function main() {
 
     await test('no console errors, page errors or failed requests', async () => {
       // the 401 of /auth/me before login is expected and not a console error in the app
-      const real = problems.filter((p) => !/401 \(Unauthorized\)/.test(p));
+      // expected by design: the 401 of /auth/me before login, and physician B's 404 for
+      // A's patient (the browser logs every failed fetch as a console error)
+      const real = problems.filter((p) => !/401 \(Unauthorized\)/.test(p) && !(p.startsWith('physician B') && /404 \(Not Found\)/.test(p)));
       assert(real.length === 0, real.join('\n'));
     });
   } finally {

@@ -26,7 +26,7 @@ export function mountLive(root, opts) {
   let exercise = opts.exercise || null;
   const state = { conn: 'connecting', lastSampleAt: 0, applied: null, sessionId: null, startedAtMs: null, ended: null };
   const reps = new LiveRepCounter();
-  const playout = new Playout(1024, 300);
+  const playout = new Playout(256, 150); // 2.5 s of 100 Hz: far more than the play-out delay
   const stats = { playout, frames: 0, samples: 0, fps: 0, latency: new StatWindow(6000), frameMs: new StatWindow(3600) };
 
   const banner = h('p.live-state', { role: 'status', 'aria-live': 'polite', 'data-state': 'connecting' }, 'Connecting…');

@@ -6,6 +6,7 @@ import { matchRoute, currentPath, go } from './router.js';
 import { loginPage } from './pages/login.js';
 import { patientsPage } from './pages/patients.js';
 import { patientPage } from './pages/patient.js';
+import { reportPage } from './pages/report.js';
 
 // Pages with the 3D view load three.js on demand (a separate chunk), so the login page and
 // the patient list stay small and fast.

@@ -25,6 +25,7 @@ export class Playout {
     this.lagI = 0;
     this.sorted = new Float64Array(windowSamples);
     this.delayMs = 0;
+    this.spreadMs = 0;
     this.lastT = -Infinity;
   }
 
@@ -45,6 +46,7 @@ export class Playout {
     view.set(this.lags.subarray(0, this.lagN));
     view.sort();
     this.delayMs = view[Math.min(this.lagN - 1, Math.ceil(0.95 * this.lagN) - 1)];
+    this.spreadMs = this.delayMs - view[0];
   }
 
   /** The newest sample due at local time nowMs, or null if none is due yet. */
@@ -62,7 +64,11 @@ export class Playout {
     return best;
   }
 
-  /** Lag of the newest sample in ms, i.e. how far behind the stream the view runs. */
+  /**
+   * The play-out delay in the local clock's terms: p95 of (arrival - stream time). Includes
+   * the constant offset between the two clocks; `spreadMs` (p95 minus the smallest lag) is
+   * what the buffer adds on top of the fastest sample's transport delay.
+   */
   get lagMs() {
     return this.delayMs;
   }

@@ -12,6 +12,7 @@ test('batched samples are shown at their own times, delayed by the batch lag', (
     for (let k = 0; k < 10; k++) p.push(b * 100 + k * 10, `s${b * 10 + k}`, arrival);
   }
   assert.equal(p.lagMs, 100);
+  assert.equal(p.spreadMs, 90); // the fastest sample (last of a batch) waited 10 ms
   // at local 350 ms the due stream time is 250 ms: sample 25
   assert.equal(p.at(350), 's25');
   assert.equal(p.at(355), 's25');
