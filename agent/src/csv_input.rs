@@ -23,18 +23,17 @@ use std::rc::Rc;
 /// An input error, located in the file.
 #[derive(Debug, thiserror::Error)]
 pub enum CsvError {
-    #[error("{path}: cannot read: {source} (check the path and permissions)")]
+    // The io error is part of the message (not a `#[source]`), so `{:#}` chains print it once.
+    #[error("{path}: cannot read: {error} (check the path and permissions)")]
     Open {
         path: PathBuf,
-        #[source]
-        source: std::io::Error,
+        error: std::io::Error,
     },
-    #[error("{path}:{line}: read error: {source}")]
+    #[error("{path}:{line}: read error: {error} (is the file complete and, for .gz, valid gzip?)")]
     Read {
         path: PathBuf,
         line: usize,
-        #[source]
-        source: std::io::Error,
+        error: std::io::Error,
     },
     #[error("{path}:1: the file is empty; expected a header line with columns {expected}")]
     Empty { path: PathBuf, expected: String },
@@ -93,9 +92,9 @@ impl CsvReader {
     /// Opens `path` (gzip-decompressed when the name ends in `.gz`) and checks that its
     /// header holds every column of `required`.
     pub fn open(path: &Path, required: &[&str]) -> Result<Self, CsvError> {
-        let file = File::open(path).map_err(|source| CsvError::Open {
+        let file = File::open(path).map_err(|error| CsvError::Open {
             path: path.to_path_buf(),
-            source,
+            error,
         })?;
         let file_len = file.metadata().map(|m| m.len()).unwrap_or(0);
         let bytes_read = Rc::new(Cell::new(0));
@@ -175,10 +174,10 @@ impl CsvReader {
         let n = self
             .lines
             .read_line(&mut self.buf)
-            .map_err(|source| CsvError::Read {
+            .map_err(|error| CsvError::Read {
                 path: self.path.clone(),
                 line: self.line_no + 1,
-                source,
+                error,
             })?;
         if n == 0 {
             return Ok(false);

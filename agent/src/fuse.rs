@@ -172,6 +172,37 @@ mod tests {
     }
 
     #[test]
+    fn gzip_input_and_unreadable_files() {
+        use std::io::Write as _;
+        let dir = tempfile::tempdir().unwrap();
+        let gz = dir.path().join("imu.csv.gz");
+        let mut enc = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::fast());
+        enc.write_all(HEADER.as_bytes()).unwrap();
+        for i in 0..20 {
+            writeln!(enc, "{},0,0,0,0,0,9.81,0,20,-35", i as f64 * 0.01).unwrap();
+        }
+        std::fs::write(&gz, enc.finish().unwrap()).unwrap();
+        let out = dir.path().join("o.csv");
+        fuse_file(&gz, &out, FilterSettings::default(), false).unwrap();
+        assert_eq!(std::fs::read_to_string(&out).unwrap().lines().count(), 21);
+
+        // Not gzip despite the name; invalid UTF-8; a missing file: one-line errors.
+        let fake = dir.path().join("fake.csv.gz");
+        std::fs::write(&fake, b"t,gx\n0,1\n").unwrap();
+        let binary = dir.path().join("bin.csv");
+        std::fs::write(&binary, [0xff, 0xfe, 0x00, 0x41]).unwrap();
+        for p in [fake, binary, dir.path().join("missing.csv")] {
+            let msg = format!(
+                "{:#}",
+                fuse_file(&p, &out, FilterSettings::default(), false).unwrap_err()
+            );
+            let name = p.file_name().unwrap().to_string_lossy().to_string();
+            assert!(msg.contains(&name), "{msg}");
+            assert_eq!(msg.lines().count(), 1, "{msg}");
+        }
+    }
+
+    #[test]
     fn bad_inputs_name_file_line_and_column() {
         let cases = [
             (
