@@ -91,7 +91,7 @@ export function progressChart(el, d) {
         { label: 'max', stroke: '#1d4ed8', width: 2, points: { show: true, size: 7 } },
         { label: 'min', stroke: '#7c3aed', width: 2, dash: [4, 3], points: { show: true, size: 6 } },
       ],
-      legend: { show: true },
+      legend: { show: false }, // the caption and the page text explain the lines
       cursor: { drag: { x: false, y: false } },
     },
     [d.t, d.max, d.min],

@@ -3,6 +3,9 @@ import { h, errorBox, fmtDateTime, announce } from '../dom.js';
 import { JOINTS, formatDeg, formatPercent, jointLabel } from '../joints.js';
 import { progressChart } from '../charts.js';
 
+/** Joints whose best ROM stays below this (and have no target) get no chart of their own. */
+const MIN_SHOWN_ROM_DEG = 10;
+
 export function patientHeader(p, active) {
   const id = encodeURIComponent(p.id);
   const tab = (href, label, key) => h('a', { href, 'aria-current': active === key ? 'page' : false }, label);
@@ -39,8 +42,12 @@ export async function patientPage(main, { id }) {
     prog.append(h('p.muted', 'Per session: the highest (solid) and lowest (dashed) angle reached; the range of motion (ROM) is the gap. Orange band: target; green band: normal range.'));
     const grid = h('div.chart-grid');
     prog.append(grid);
-    const shown = progress.joints.filter((j) => j.t.length || j.target);
-    if (!shown.length) grid.append(h('p', 'No sessions recorded yet.'));
+    // joints with a target, or that moved at least 10 deg in some session; the rest in one line
+    const moved = (j) => j.target || (j.best !== null && j.best >= MIN_SHOWN_ROM_DEG);
+    const shown = progress.joints.filter(moved);
+    const still = progress.joints.filter((j) => j.t.length && !moved(j));
+    if (!progress.joints.some((j) => j.t.length)) grid.append(h('p', 'No sessions recorded yet.'));
+    if (still.length) prog.append(h('p.muted', `Hardly moved (ROM below ${MIN_SHOWN_ROM_DEG}° in every session): ${still.map((j) => jointLabel(j.key).toLowerCase()).join(', ')}.`));
     for (const j of shown) {
       const box = h('figure.chart', { 'data-joint': j.key });
       box.append(h('figcaption',
