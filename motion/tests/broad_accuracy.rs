@@ -80,7 +80,7 @@ fn mpu9250_rates_with_sparse_magnetometer() {
         trial.imu.len()
     );
     let r = score(&trial, &run_ours(&trial, &FilterSettings::default()));
-    // Measured 1.75 / 1.16 deg (VQF on the same downsampled input: 2.53 / 1.15).
+    // Measured 1.91 / 1.16 deg (VQF on the same downsampled input: 2.53 / 1.15).
     assert!(
         r.total <= 1.5 * vqf_total,
         "{name} MPU: total {:.3}",
