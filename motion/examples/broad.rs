@@ -191,6 +191,7 @@ fn set_field(s: &mut FilterSettings, k: &str, v: f64) {
         "gyro_noise" => s.gyro_noise_rad_s_sqrt_hz = v,
         "bias_rw" => s.gyro_bias_random_walk_rad_s_sqrt_s = v,
         "bias_clip" => s.gyro_bias_clip_rad_s = v,
+        "bias_init" => s.gyro_bias_sigma_init_rad_s = v,
         "accel_noise" => s.accel_direction_noise_rad_sqrt_s = v,
         "accel_tau" => s.accel_tau_s = v,
         "accel_norm_noise" => s.accel_norm_noise_rad_sqrt_s_per_m_s2 = v,

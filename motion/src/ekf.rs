@@ -52,13 +52,15 @@ pub struct FilterSettings {
     /// datasheet allows +-3 % sensitivity tolerance and +-2 % cross-axis sensitivity;
     /// a factory-trimmed or calibrated part is near 1 %).
     pub gyro_scale_error: f64,
-    /// Initial gyroscope bias uncertainty, 1 sigma (rad/s). Default 1 dps.
+    /// Initial gyroscope bias uncertainty, 1 sigma (rad/s). Default 3 dps (an
+    /// uncalibrated MPU-9250: datasheet zero-rate tolerance +-5 dps, typical 1-3 dps).
     pub gyro_bias_sigma_init_rad_s: f64,
     /// Gyroscope bias random walk (rad/s/sqrt(s)). Default 0.1 dps over 100 s
     /// (0.01 dps/sqrt(s)), the bias drift VQF assumes (Laidig & Seel 2023).
     pub gyro_bias_random_walk_rad_s_sqrt_s: f64,
-    /// Largest bias the filter will believe (rad/s); estimates are clipped to it.
-    /// Default 5 dps (MPU-9250 zero-rate output tolerance).
+    /// Largest bias the filter will believe (rad/s); estimates are clipped to it, and
+    /// rest needs a low-passed rate below it. Default 8 dps (the +-5 dps per-axis
+    /// zero-rate tolerance of the MPU-9250 is up to 8.7 dps in norm).
     pub gyro_bias_clip_rad_s: f64,
     /// Noise density of the measured up direction (rad*sqrt(s)): one reading taken
     /// `dt` after the previous one has 1-sigma noise `value / sqrt(dt)`, so the filter
@@ -123,9 +125,9 @@ impl Default for FilterSettings {
             use_magnetometer: true,
             gyro_noise_rad_s_sqrt_hz: 1e-3,
             gyro_scale_error: 0.01,
-            gyro_bias_sigma_init_rad_s: 1.0 * DEG,
+            gyro_bias_sigma_init_rad_s: 3.0 * DEG,
             gyro_bias_random_walk_rad_s_sqrt_s: 1e-5,
-            gyro_bias_clip_rad_s: 5.0 * DEG,
+            gyro_bias_clip_rad_s: 8.0 * DEG,
             accel_direction_noise_rad_sqrt_s: 5e-5,
             accel_tau_s: 3.0,
             accel_norm_noise_rad_sqrt_s_per_m_s2: 0.0,
