@@ -323,6 +323,23 @@ pub struct Batch {
     pub samples: Vec<Sample>,
 }
 
+/// `{"type":"batch",...}` as a plain struct (see [`AgentMessage::parse`]).
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TaggedBatch {
+    #[serde(rename = "type")]
+    _type: BatchTag,
+    session_id: Uuid,
+    seq: u64,
+    samples: Vec<Sample>,
+}
+
+#[derive(Deserialize)]
+#[serde(rename_all = "snake_case")]
+enum BatchTag {
+    Batch,
+}
+
 /// Messages from the server to the agent.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "type", rename_all = "snake_case")]
@@ -432,6 +449,23 @@ pub enum WireError {
 impl AgentMessage {
     /// Parses and validates one text frame. Never panics on any input.
     pub fn parse(text: &str) -> Result<AgentMessage, WireError> {
+        // Fast path for the hot message: serde's internally tagged enums buffer the whole
+        // message into an intermediate tree first (about half of the parse time of a
+        // batch); a plain struct with the tag as a field parses in one pass. Same format;
+        // anything it rejects goes through the general path for the error message.
+        if text
+            .get(..64)
+            .is_some_and(|head| head.contains(r#""type":"batch""#))
+            && let Ok(t) = serde_json::from_str::<TaggedBatch>(text)
+        {
+            let b = Batch {
+                session_id: t.session_id,
+                seq: t.seq,
+                samples: t.samples,
+            };
+            b.validate()?;
+            return Ok(AgentMessage::Batch(b));
+        }
         let msg: AgentMessage =
             serde_json::from_str(text).map_err(|e| WireError::Json(e.to_string()))?;
         match &msg {
@@ -686,6 +720,35 @@ mod tests {
     }
 
     #[test]
+    fn fast_and_general_batch_parsing_agree() {
+        let samples = vec![sample(0), sample(10_000)];
+        let a = AgentMessage::Batch(Batch {
+            session_id: Uuid::nil(),
+            seq: 9,
+            samples: samples.clone(),
+        });
+        // Tag first (fast path) and tag last (general path) give the same message.
+        let fast = a.to_json();
+        let body = serde_json::to_string(&samples).unwrap();
+        let late = format!(
+            r#"{{"session_id":"00000000-0000-0000-0000-000000000000","seq":9,"samples":{body},"type":"batch"}}"#
+        );
+        assert_eq!(AgentMessage::parse(&fast), Ok(a.clone()));
+        assert_eq!(AgentMessage::parse(&late), Ok(a));
+        // Invalid batches are refused by both paths.
+        let bad = fast.replace("10000", "0");
+        assert!(matches!(
+            AgentMessage::parse(&bad),
+            Err(WireError::BadSample { .. })
+        ));
+        let extra = fast.replacen(r#""seq":9"#, r#""seq":9,"x":1"#, 1);
+        assert!(matches!(
+            AgentMessage::parse(&extra),
+            Err(WireError::Json(_))
+        ));
+    }
+
+    #[test]
     fn malformed_inputs_are_errors_not_panics() {
         for bad in [
             "",
@@ -696,6 +759,8 @@ mod tests {
             r#"{"type":"hello","protocol_version":-1,"agent_version":"x"}"#,
             r#"{"type":"batch","session_id":"x","seq":0,"samples":[]}"#,
             "\u{0}\u{ffff}",
+            // Multi-byte characters around the 64-byte fast-path window.
+            "{\"type\":\"batch\",\"session_id\":\"xééééééééééééééééééééééééééééééééééééééé\"}",
         ] {
             assert!(
                 matches!(AgentMessage::parse(bad), Err(WireError::Json(_))),
