@@ -313,11 +313,14 @@ async function main() {
       const checks = [];
       const stale = [];
       const heap = [];
+      // E2E_SOAK_S=600 streams longer and samples the heap every 20 s (for the closing
+      // note's memory figure); the default run streams 12 s.
+      const seconds = Math.max(12, Number(process.env.E2E_SOAK_S || 0));
       let stats;
-      for (let i = 0; i < 12; i++) {
+      for (let i = 0; i < seconds; i++) {
         await sleep(1000);
-        if (i === 11) stats = await readStats();
-        if (i === 3 || i === 11) {
+        if (i === seconds - 1) stats = await readStats();
+        if (i === 3 || i === seconds - 1 || (i > 3 && i % 20 === 3)) {
           await cdp.send('HeapProfiler.collectGarbage');
           heap.push((await cdp.send('Runtime.getHeapUsage')).usedSize);
         }
@@ -339,15 +342,15 @@ async function main() {
       Object.assign(metrics, {
         live_fps: Number(stats.fps.toFixed(1)), live_latency_p50_ms: Math.round(stats.p50), live_latency_p99_ms: Math.round(stats.p99),
         live_latency_samples: stats.n, live_frame_interval_p99_ms: Math.round(stats.frameP99), live_playout_delay_ms: Math.round(stats.delay),
-        live_heap_growth_bytes_8s: heap[1] - heap[0], live_repetitions_shown: reps,
+        live_heap_growth_bytes: heap.at(-1) - heap[0], live_heap_growth_over_s: seconds - 4, live_heap_series_bytes: heap, live_repetitions_shown: reps,
       });
       metrics.live_readout_max_error_deg = Number(Math.max(...checks).toFixed(3));
       metrics.live_readout_staleness_max_ms = Math.round(Math.max(...stale));
       assert(Math.max(...checks) < 0.05, `readouts off the sent angles by up to ${Math.max(...checks).toFixed(2)} deg (shown to 0.01)`);
       assert(Math.max(...stale) < 1500, `readouts up to ${Math.max(...stale)} ms behind the stream`);
       assert(stats.n > 100, `only ${stats.n} latency samples`);
-      assert(reps >= 2, `repetition counter shows ${reps} after 12 s of 4 s cycles`);
-      assert(heap[1] - heap[0] < 3e6, `JS heap grew by ${heap[1] - heap[0]} bytes in 8 s of streaming`);
+      assert(reps >= 2, `repetition counter shows ${reps} after ${seconds} s of 4 s cycles`);
+      assert(heap.at(-1) - heap[0] < 3e6, `JS heap grew by ${heap.at(-1) - heap[0]} bytes in ${seconds - 4} s of streaming`);
     });
 
     await test('live view: patient offline after the stream stops', async () => {

@@ -3,6 +3,7 @@
 // frame conversion; this file only builds meshes and renders.
 import * as THREE from 'three';
 import { OrbitControls } from 'three/addons/controls/OrbitControls.js';
+import { segmentsFromAngles } from './fk.js';
 import { armPose, BODY, enuToThreeQuat, headingCorrection, quatNormalize, toThreeOrder } from './frames.js';
 
 const SKIN = 0xe8b894;
@@ -48,6 +49,9 @@ export class ArmView {
     this.body = new THREE.Group();
     this.scene.add(this.body);
     this.segments = this.#buildBody();
+    // until the first sample: the calibration pose (all joint angles 0), facing the camera
+    this.setSegments(segmentsFromAngles({}, this.side));
+    this.heading = null;
     this.dirty = true;
     this.resizeObserver = new ResizeObserver(() => this.resize());
     this.resizeObserver.observe(container);
