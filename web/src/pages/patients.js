@@ -33,7 +33,8 @@ export function rangeText(r) {
 }
 
 function row(p) {
-  const joints = Object.entries(p.joints || {});
+  // the joints the physician cares about: those with a target, or that moved >= 10 deg
+  const joints = Object.entries(p.joints || {}).filter(([, v]) => v.target || (v.rom !== null && v.rom >= 10));
   return h('tr', { 'data-patient': p.id },
     h('th', { scope: 'row' }, h('a', { href: `#/patients/${encodeURIComponent(p.id)}` }, p.name)),
     h('td', p.lastSessionAt ? daysAgo(p.lastSessionAt) : 'never'),
