@@ -286,6 +286,12 @@ async function main() {
       const rB = await settle();
       const imgB = await canvasShot(page);
       for (const key of JOINT_KEYS) assert(Math.abs(rB[key] - pose[key]) < 2, `pose B ${key}: readout ${rB[key]}, sent ${pose[key]}`);
+      // the camera orbits with the keyboard
+      await page.focus('.arm-stage canvas');
+      for (let i = 0; i < 6; i++) await page.keyboard.press('ArrowLeft');
+      await sleep(300);
+      const imgOrbit = await canvasShot(page);
+      assert(differingPixels(imgB, imgOrbit) > 500, 'arrow keys did not turn the 3D view');
       const changed = differingPixels(imgA, imgB);
       metrics.live_canvas_bytes_changed = changed;
       assert(changed > 500, `the 3D canvas hardly changed between the poses (${changed} bytes)`);

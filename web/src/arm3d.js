@@ -42,8 +42,22 @@ export class ArmView {
     this.controls = new OrbitControls(this.camera, canvas);
     this.controls.target.set(0, 1.1, 0);
     this.controls.enableDamping = false;
-    this.controls.listenToKeyEvents(canvas);
     this.controls.update();
+    // keyboard orbit (WCAG 2.1.1): arrows turn the view around the body, +/- zoom
+    canvas.addEventListener('keydown', (ev) => {
+      const step = Math.PI / 24;
+      const turn = { ArrowLeft: [-step, 0, 1], ArrowRight: [step, 0, 1], ArrowUp: [0, -step, 1], ArrowDown: [0, step, 1], '+': [0, 0, 0.9], '=': [0, 0, 0.9], '-': [0, 0, 1.1] }[ev.key];
+      if (!turn) return;
+      ev.preventDefault();
+      const offset = this.camera.position.clone().sub(this.controls.target);
+      const s = new THREE.Spherical().setFromVector3(offset);
+      s.theta += turn[0];
+      s.phi = Math.min(Math.PI - 0.1, Math.max(0.1, s.phi + turn[1]));
+      s.radius = Math.min(6, Math.max(0.6, s.radius * turn[2]));
+      this.camera.position.copy(this.controls.target).add(new THREE.Vector3().setFromSpherical(s));
+      this.controls.update();
+      this.dirty = true;
+    });
     this.controls.addEventListener('change', () => { this.dirty = true; });
 
     this.body = new THREE.Group();

@@ -48,7 +48,7 @@ export function mountLive(root, opts) {
     chartBox = h('div.strip', { 'aria-label': 'Joint angles, last 10 seconds' });
     root.append(
       h('div.live-grid',
-        h('section.live-3d', { 'aria-label': '3D arm' }, banner, stage, h('p.hint', 'Drag to orbit, wheel to zoom; arrow keys pan when the view has focus. ', faceBtn)),
+        h('section.live-3d', { 'aria-label': '3D arm' }, banner, stage, h('p.hint', 'Drag to orbit, wheel to zoom; with the view focused, arrow keys turn it and + / − zoom. ', faceBtn)),
         h('section.live-side', { 'aria-label': 'Readouts' },
           h('div.counter', h('span', 'Repetitions '), repsEl),
           h('p', 'Target: ', targetEl),
