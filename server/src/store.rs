@@ -900,6 +900,16 @@ impl Db {
         Ok(pages * size)
     }
 
+    /// Bytes of chunk payload of one session (for the benchmark's bytes/sample).
+    pub async fn chunk_bytes(&self, session: Uuid) -> Result<i64> {
+        let n: Option<i64> =
+            sqlx::query_scalar("SELECT SUM(LENGTH(data)) FROM session_chunks WHERE session_id = ?")
+                .bind(session.to_string())
+                .fetch_one(&self.read)
+                .await?;
+        Ok(n.unwrap_or(0))
+    }
+
     /// Bytes of pages in use (file size minus free pages).
     pub async fn used_bytes(&self) -> Result<i64> {
         let free: i64 = sqlx::query_scalar("PRAGMA freelist_count")

@@ -216,6 +216,57 @@ async fn agent_inner(
     Ok(())
 }
 
+async fn long_session(addr: std::net::SocketAddr, token: String) -> anyhow::Result<Uuid> {
+    let mut req = format!("ws://{addr}/api/v1/ingest").into_client_request()?;
+    req.headers_mut()
+        .insert("authorization", format!("Bearer {token}").parse()?);
+    let (mut ws, _) = tokio_tungstenite::connect_async(req).await?;
+    let hello = AgentMessage::Hello {
+        protocol_version: telearm_wire::PROTOCOL_VERSION,
+        agent_version: "loadgen".into(),
+    };
+    ws.send(Message::Text(hello.to_json().into())).await?;
+    let sid = Uuid::new_v4();
+    let start = AgentMessage::SessionStart(SessionStart {
+        session_id: sid,
+        side: Side::Left,
+        exercise: "shoulder_flexion".into(),
+        started_at_unix_ms: telearm_server::store::now_ms(),
+        sample_rate_hz: 100.0,
+        calibration_quality: 0.9,
+    });
+    ws.send(Message::Text(start.to_json().into())).await?;
+    let batches: u64 = 180;
+    for seq in 0..batches {
+        let samples = samples_for(7, seq * 1000, 1000, 100);
+        let m = AgentMessage::Batch(Batch {
+            session_id: sid,
+            seq,
+            samples,
+        });
+        ws.send(Message::Text(m.to_json().into())).await?;
+    }
+    let end = AgentMessage::SessionEnd {
+        session_id: sid,
+        ended_at_unix_ms: telearm_server::store::now_ms(),
+        last_seq: Some(batches - 1),
+    };
+    ws.send(Message::Text(end.to_json().into())).await?;
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while Instant::now() < deadline {
+        match tokio::time::timeout(Duration::from_secs(60), ws.next()).await {
+            Ok(Some(Ok(Message::Text(t)))) => {
+                if let Ok(ServerMessage::SessionEnded { .. }) = ServerMessage::parse(t.as_str()) {
+                    return Ok(sid);
+                }
+            }
+            Ok(Some(Ok(_))) => {}
+            _ => break,
+        }
+    }
+    anyhow::bail!("30-minute session did not end cleanly")
+}
+
 fn args_timeout() -> u64 {
     300
 }
@@ -387,6 +438,25 @@ fn main() -> anyhow::Result<()> {
         file as f64 / total_samples.max(1) as f64,
         total_samples
     );
+    // A 30-minute session at 100 Hz (180 000 samples) streamed in 1000-sample batches,
+    // then read back whole (the goal: < 200 ms).
+    if let Some(token) = tokens.first() {
+        let sid = load_rt.block_on(long_session(addr, token.clone()))?;
+        let (best_ms, n, bytes) = server_rt.block_on(async {
+            let mut best = f64::INFINITY;
+            let mut n = 0;
+            for _ in 0..5 {
+                let t = Instant::now();
+                n = server.db.samples(sid).await.map(|v| v.len()).unwrap_or(0);
+                best = best.min(t.elapsed().as_secs_f64() * 1000.0);
+            }
+            (best, n, server.db.chunk_bytes(sid).await.unwrap_or(0))
+        });
+        println!(
+            "30-min session: {n} samples read back in {best_ms:.1} ms (best of 5); chunk payload {:.1} bytes/sample",
+            bytes as f64 / n.max(1) as f64
+        );
+    }
     match best {
         Some(n) => println!(
             "highest level meeting the goal: {n} agents = {} samples/s",
