@@ -315,6 +315,41 @@ async fn malformed_oversized_and_out_of_sequence_messages_close_cleanly() {
         ),
         "{r:?}"
     );
+    // Message rate: a burst beyond limits::RATE_BURST is refused with 4008. Re-sending the
+    // same session start is idempotent, so every message before the limit is answered.
+    let mut ws = agent(app.addr(), &token).await;
+    let sid = Uuid::new_v4();
+    // Far more than the bucket refills in the seconds reading them may take on a loaded
+    // machine (200/s), so the limit is hit however slowly the server reads.
+    let burst = telearm_wire::limits::RATE_BURST as usize + 1600;
+    for _ in 0..burst {
+        send(&mut ws, &start(sid, 0)).await;
+    }
+    let mut started = 0;
+    let outcome = loop {
+        match recv(&mut ws).await {
+            Ok(ServerMessage::SessionStarted { .. }) => started += 1,
+            other => break other,
+        }
+    };
+    assert!(
+        matches!(
+            outcome,
+            Ok(ServerMessage::Error {
+                code: ErrorCode::RateLimited,
+                ..
+            })
+        ),
+        "{outcome:?}"
+    );
+    assert!(
+        started >= telearm_wire::limits::RATE_BURST as usize - 2 && started < burst,
+        "{started}"
+    );
+    assert_eq!(
+        recv(&mut ws).await.unwrap_err(),
+        Some(close_code::RATE_LIMITED)
+    );
     // The server is still healthy.
     assert_eq!(Client::new(app.addr()).get("/healthz").await.status, 200);
     app.server.shutdown().await.unwrap();
