@@ -113,13 +113,28 @@ impl Bucket {
 }
 
 async fn run(state: AppState, device: Device, socket: WebSocket) {
-    let (sink, stream) = socket.split();
+    let (sink, mut stream) = socket.split();
     let (out_tx, out_rx) = mpsc::channel::<Out>(MAX_IN_FLIGHT);
     let sender = tokio::spawn(send_loop(state.clone(), device.clone(), sink, out_rx));
-    read_loop(&state, &device, stream, &out_tx).await;
+    read_loop(&state, &device, &mut stream, &out_tx).await;
     drop(out_tx);
     let _ = sender.await;
+    // Closing handshake: keep reading (and discarding) until the agent's close frame, so
+    // that unread input does not make the kernel reset the connection and destroy the
+    // error message just sent. Bounded in time and count.
+    let _ = tokio::time::timeout(CLOSE_DRAIN, async {
+        for _ in 0..100_000 {
+            match stream.next().await {
+                Some(Ok(Message::Close(_))) | Some(Err(_)) | None => break,
+                Some(Ok(_)) => {}
+            }
+        }
+    })
+    .await;
 }
+
+/// Longest wait for the agent's close frame after the server closed.
+pub const CLOSE_DRAIN: Duration = Duration::from_secs(2);
 
 fn is_too_big(e: &axum::Error) -> bool {
     // axum wraps the tungstenite error; walk the source chain for the capacity error.
@@ -137,7 +152,7 @@ fn is_too_big(e: &axum::Error) -> bool {
 async fn read_loop(
     state: &AppState,
     device: &Device,
-    mut stream: SplitStream<WebSocket>,
+    stream: &mut SplitStream<WebSocket>,
     out: &mpsc::Sender<Out>,
 ) {
     let mut shutdown = state.shutdown.clone();
