@@ -113,28 +113,20 @@ impl BoardStream {
         }
     }
 
-    /// The board's current configuration, once a hello arrived.
-    pub fn hello(&self) -> Option<&Hello> {
-        self.hello.as_deref()
-    }
-
     pub fn decoder_stats(&self) -> &telearm_protocol::DecoderStats {
         self.decoder.stats()
     }
 
     /// Samples dropped because they arrived before the first hello (scales unknown).
+    #[cfg(test)]
     pub fn samples_before_hello(&self) -> u64 {
         self.samples_before_hello
     }
 
     /// Samples the sequence numbers say never arrived.
+    #[cfg(test)]
     pub fn samples_lost(&self) -> u64 {
         self.samples_lost
-    }
-
-    /// Forgets the board (unplugged): the next hello starts a fresh time base.
-    pub fn reset(&mut self) {
-        *self = BoardStream::new();
     }
 
     /// Feeds bytes as they come from the port; appends what they completed to `out`.
@@ -345,5 +337,67 @@ mod tests {
         }
         assert_eq!(out.len(), 2, "{out:?}");
         assert!(stream.decoder_stats().rejected() > 0);
+    }
+}
+
+#[cfg(test)]
+mod chunk_tests {
+    use super::*;
+    use telearm_protocol::{BoardKind, HelloHeader, SensorSlot, encode_hello, encode_sample};
+
+    /// Frames split at every possible place (chunks of 1..=4096 bytes) all arrive.
+    #[test]
+    fn no_sample_lost_whatever_the_chunking() {
+        let header = HelloHeader {
+            firmware_version: [0, 1, 0],
+            board: BoardKind::Simulator,
+            device_id: 1,
+            gyro_full_scale_dps: 2000,
+            accel_full_scale_g: 16,
+            mag_bits: 16,
+            sample_rate_hz: 100,
+            mag_rate_hz: 100,
+            dlpf_cfg: 2,
+        };
+        let slots = [SensorSlot::default(); 4];
+        let mut buf = [0u8; telearm_protocol::MAX_FRAME_LEN];
+        let n = encode_hello(&header, &slots, &mut buf).unwrap();
+        let mut bytes = buf[..n].to_vec();
+        let mut x: u32 = 12345;
+        for seq in 0..20_000u32 {
+            x ^= x << 13;
+            x ^= x >> 17;
+            x ^= x << 5;
+            let v = (x & 0xFFFF) as i16;
+            let s = Sample {
+                seq,
+                t_us: seq * 2500,
+                sensor_index: (seq % 4) as u8,
+                gyro: [v, v.wrapping_mul(3), 0],
+                accel: [0, v, 2048],
+                mag: [v, 0, v.wrapping_add(7)],
+                flags: (x >> 16) as u8 & 7,
+            };
+            let n = encode_sample(&s, &mut buf).unwrap();
+            bytes.extend_from_slice(&buf[..n]);
+        }
+        for chunk in [1usize, 7, 33, 34, 35, 1000, 4096] {
+            let mut stream = BoardStream::new();
+            let mut out = Vec::new();
+            for c in bytes.chunks(chunk) {
+                stream.push_bytes(c, &mut out);
+            }
+            let readings = out
+                .iter()
+                .filter(|e| matches!(e, BoardEvent::Reading(_)))
+                .count();
+            assert_eq!(
+                readings,
+                20_000,
+                "chunk {chunk}: {:?}",
+                stream.decoder_stats()
+            );
+            assert_eq!(stream.samples_lost(), 0);
+        }
     }
 }

@@ -6,6 +6,7 @@ use clap::{Parser, Subcommand};
 
 mod angles;
 mod board;
+mod calibrate;
 mod config;
 mod csv_input;
 mod fuse;
@@ -13,6 +14,7 @@ mod pair;
 mod pipeline;
 mod ports;
 mod run;
+mod sensor_calibration;
 mod serial;
 mod simulate;
 mod spool;
@@ -35,6 +37,8 @@ enum Command {
     Fuse(fuse::FuseArgs),
     /// Offline joint angles from a four-sensor recording CSV (the live agent's code).
     Angles(angles::AnglesArgs),
+    /// Calibrate the sensors (six sides on the table, then turning) and store the result.
+    Calibrate(calibrate::CalibrateArgs),
     /// Pair this computer with the clinic's server using a one-time code.
     Pair(pair::PairArgs),
     /// Run the live agent: read the board, compute joint angles, upload the session.
@@ -46,6 +50,7 @@ fn main() -> std::process::ExitCode {
     let result = match cli.command {
         Command::Fuse(args) => fuse::run(&args),
         Command::Angles(args) => angles::run(&args),
+        Command::Calibrate(args) => calibrate::run(&args),
         Command::Pair(args) => pair::run(&args),
         Command::Run(args) => run::run(&args),
     };

@@ -87,7 +87,7 @@ impl<C: SensorCorrection> LivePipeline<C> {
         LivePipeline {
             correction,
             filters: (0..SEGMENT_COUNT)
-                .map(|_| OrientationFilter::new(settings.clone()))
+                .map(|_| OrientationFilter::new(settings))
                 .collect(),
             last_t_s: [None; SEGMENT_COUNT],
             fresh: [false; SEGMENT_COUNT],
@@ -96,22 +96,11 @@ impl<C: SensorCorrection> LivePipeline<C> {
         }
     }
 
-    /// Starts over (new session, board re-plugged): new filters, new segment calibration.
-    pub fn restart(&mut self) {
-        for f in &mut self.filters {
-            *f = OrientationFilter::new(f.settings().clone());
-        }
-        self.last_t_s = [None; SEGMENT_COUNT];
-        self.fresh = [false; SEGMENT_COUNT];
-        self.first_t_s = None;
-        self.angles.restart_calibration();
-    }
-
     /// Restarts the orientation filters only (board re-plugged): the sensors are still
     /// strapped on as before, so the segment calibration stays valid.
     pub fn restart_filters(&mut self) {
         for f in &mut self.filters {
-            *f = OrientationFilter::new(f.settings().clone());
+            *f = OrientationFilter::new(*f.settings());
         }
         self.last_t_s = [None; SEGMENT_COUNT];
         self.fresh = [false; SEGMENT_COUNT];
@@ -268,99 +257,135 @@ mod tests {
 }
 
 /// The live chain on the simulated board: the real firmware core behind a real
-/// pseudo-terminal, decoded, converted and filtered by the agent, against the simulator's
-/// ground truth.
+/// pseudo-terminal, decoded, converted, calibrated and filtered by the agent, against the
+/// simulator's ground truth.
 #[cfg(test)]
 mod sim_tests {
     use super::*;
     use crate::board::BoardEvent;
+    use crate::calibrate::{Check, Procedure};
+    use crate::sensor_calibration::{BoardCalibration, Calibrated};
     use crate::serial::{LinkEvent, SerialLink};
     use std::time::Duration;
-    use telearm_sim::{BoardConfig, Exercise, Pace, SimBoard};
+    use telearm_sim::{BoardConfig, Exercise, Pace, RecordConfig, SimBoard, record};
 
-    fn angle_deg(a: &UnitQuaternion<f64>, b: &UnitQuaternion<f64>) -> f64 {
-        a.angle_to(b).to_degrees()
+    /// The sensor calibration the patient would make first (same simulated sensors).
+    fn calibration(seed: u64) -> BoardCalibration {
+        let mut p = Procedure::new(4);
+        for exercise in [Exercise::SensorSixFace, Exercise::SensorTumble] {
+            let rec = record(&RecordConfig::new(exercise, telearm_sim::Side::Right, seed));
+            for (i, (t, row)) in rec.t_s.iter().zip(&rec.readings).enumerate() {
+                for (k, r) in row.iter().enumerate() {
+                    p.push(k, *t, &r.gyro_rad_s, &r.accel_mps2, r.mag_ut.as_ref());
+                }
+                if i % 20 == 0 {
+                    match p.check() {
+                        Check::Continue => {}
+                        Check::StartTurning => {
+                            p.restart_clock();
+                            break;
+                        }
+                        Check::Done(sensors) => {
+                            return BoardCalibration {
+                                device_id: String::new(),
+                                created_unix_s: 0,
+                                sensors,
+                            };
+                        }
+                    }
+                }
+            }
+        }
+        panic!("calibration did not finish: {}", p.pending_reasons());
     }
 
     #[test]
-    #[ignore = "in progress: the live segment calibration rejects the simulated raise"]
-    fn sensor_orientations_and_joint_angles_follow_the_simulator() {
-        let mut config = BoardConfig::new(Exercise::ElbowFlexion, telearm_sim::Side::Right, 3);
+    fn joint_angles_follow_the_simulator_through_the_real_serial_path() {
+        let seed = 3;
+        let mut config = BoardConfig::new(Exercise::ElbowFlexion, telearm_sim::Side::Right, seed);
         config.pace = Pace::AsFastAsPossible;
         config.stop_after_s = Some(40.0);
         let board = SimBoard::spawn(config).unwrap();
         let (link, events) = SerialLink::spawn(board.port_path().into(), Duration::from_millis(50));
-        let settings = FilterSettings {
-            use_magnetometer: false,
-            ..FilterSettings::default()
-        };
-        let mut pipeline = LivePipeline::new(Side::Right, settings, Uncorrected);
-        let mut orientation_errors: Vec<f64> = Vec::new();
+        let mut pipeline = LivePipeline::new(
+            Side::Right,
+            FilterSettings::default(),
+            Calibrated(calibration(seed)),
+        );
         let mut angle_errors: Vec<[f64; 7]> = Vec::new();
-        let mut first_angles_t = None;
         let mut inclination_errors: Vec<f64> = Vec::new();
-        let deadline = std::time::Instant::now() + Duration::from_secs(120);
+        let mut first_angles_t = None;
+        let mut failures = Vec::new();
+        let deadline = std::time::Instant::now() + Duration::from_secs(300);
+        let mut last_reading = std::time::Instant::now();
         while std::time::Instant::now() < deadline {
-            let Ok(event) = events.recv_timeout(Duration::from_secs(2)) else {
+            if board.finished() && last_reading.elapsed() > Duration::from_secs(1) {
                 break;
+            }
+            let Ok(event) = events.recv_timeout(Duration::from_millis(200)) else {
+                continue;
             };
             let LinkEvent::Board(BoardEvent::Reading(r)) = event else {
                 continue;
             };
+            last_reading = std::time::Instant::now();
             let t_true = board.board_us_to_s(r.raw.t_us);
             let k = usize::from(r.sensor_index);
             let Some(step) = pipeline.push(&r) else {
                 continue;
             };
-            if t_true > 5.0 {
+            if t_true > 3.0 {
+                let up = nalgebra::Vector3::z();
                 let est = step.sensors[k];
                 let tru = board.sensor_orientation(t_true, k);
-                if orientation_errors.len() % 2000 == 0 {
-                    let up = nalgebra::Vector3::z();
-                    let incl = (est.inverse() * up)
+                inclination_errors.push(
+                    (est.inverse() * up)
                         .angle(&(tru.inverse() * up))
-                        .to_degrees();
-                    inclination_errors.push(incl);
-                    eprintln!(
-                        "t={t_true:.2} k={k} err={:.1} incl={incl:.1} acc={:?} est={:?} tru={:?}",
-                        angle_deg(&est, &tru),
-                        r.accel_m_s2.as_slice(),
-                        est.coords.as_slice(),
-                        tru.coords.as_slice()
-                    );
+                        .to_degrees(),
+                );
+            }
+            match &step.output {
+                StepOutput::CalibrationFailed(msg) => {
+                    failures.push(format!("t={t_true:.1}: {msg}"))
                 }
-                orientation_errors.push(angle_deg(&est, &tru));
-            }
-            if let StepOutput::CalibrationFailed(msg) = &step.output {
-                eprintln!("t={t_true:.2} calibration failed: {msg}");
-            }
-            if let StepOutput::Angles { pose, .. } = &step.output {
-                first_angles_t.get_or_insert(t_true);
-                let truth = board.truth_at(t_true).angles;
-                let est = pose.angles.to_array();
-                let tru = truth.deg;
-                angle_errors.push(std::array::from_fn(|j| est[j] - tru[j]));
+                StepOutput::Angles { pose, .. } => {
+                    first_angles_t.get_or_insert(t_true);
+                    let truth = board.truth_at(t_true).angles.deg;
+                    let est = pose.angles.to_array();
+                    if t_true > 8.0 {
+                        angle_errors.push(std::array::from_fn(|j| est[j] - truth[j]));
+                    }
+                }
+                StepOutput::Calibrating(_) => {}
             }
         }
         drop(link);
         board.stop();
-        assert!(
-            orientation_errors.len() > 1000,
-            "{}",
-            orientation_errors.len()
+        let rms = |v: &[f64]| (v.iter().map(|e| e * e).sum::<f64>() / v.len().max(1) as f64).sqrt();
+        eprintln!(
+            "sensor inclination RMS error after 3 s: {:.2} deg",
+            rms(&inclination_errors)
         );
-        let rms = (orientation_errors.iter().map(|e| e * e).sum::<f64>()
-            / orientation_errors.len() as f64)
-            .sqrt();
-        eprintln!("sensor orientation RMS error after 5 s: {rms:.2} deg");
-        let first = first_angles_t.expect("the segment calibration never completed");
+        let first = first_angles_t
+            .unwrap_or_else(|| panic!("the segment calibration never completed: {failures:?}"));
         eprintln!("angles from t = {first:.1} s, {} steps", angle_errors.len());
+        let mut per_joint = [0.0; 7];
         for (j, joint) in telearm_motion::joints::Joint::ALL.iter().enumerate() {
-            let r = (angle_errors.iter().map(|e| e[j] * e[j]).sum::<f64>()
-                / angle_errors.len() as f64)
-                .sqrt();
-            eprintln!("{:>20}: RMSE {r:.2} deg", joint.name());
+            let e: Vec<f64> = angle_errors.iter().map(|e| e[j]).collect();
+            per_joint[j] = rms(&e);
+            eprintln!("{:>20}: RMSE {:.2} deg", joint.name(), per_joint[j]);
         }
-        assert!(rms < 3.0, "sensor orientation RMS error {rms:.2} deg");
+        assert!(rms(&inclination_errors) < 3.0);
+        assert!(angle_errors.len() > 1000, "{}", angle_errors.len());
+        // The exercised joint (elbow flexion, 0..140 deg) within 2 deg, the others within
+        // 4 deg (measured: shoulder rotation and pronation, the twist angles, ~3 deg).
+        assert!(per_joint[3] < 2.0, "elbow_flexion RMSE {:.2}", per_joint[3]);
+        for (j, e) in per_joint.iter().enumerate() {
+            assert!(
+                *e < 4.0,
+                "{} RMSE {e:.2}",
+                telearm_motion::joints::Joint::ALL[j].name()
+            );
+        }
     }
 }

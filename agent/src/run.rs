@@ -19,7 +19,8 @@ use uuid::Uuid;
 
 use crate::board::BoardEvent;
 use crate::config::{Pairing, config_dir};
-use crate::pipeline::{LivePipeline, Step, StepOutput, Uncorrected};
+use crate::pipeline::{LivePipeline, SensorCorrection, Step, StepOutput, Uncorrected};
+use crate::sensor_calibration::{BoardCalibration, Calibrated, STALE_AFTER_DAYS};
 use crate::serial::{LinkEvent, SerialLink};
 use crate::spool::Spool;
 use crate::upload::{self, LinkState, UploadStatus, UploadTarget};
@@ -41,7 +42,7 @@ pub struct RunArgs {
     /// Seed of the simulated patient (mounting, sensor errors, facing direction)
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
-    /// Speed of the simulated board: 1 = real time
+    /// Speed of the simulated board: 1 = real time, 0 = as fast as possible
     #[arg(long, default_value_t = 1.0)]
     pub speed: f64,
     /// Arm that carries the sensors: right or left
@@ -176,13 +177,15 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     };
 
     let (link, events) = SerialLink::spawn(port.clone(), Duration::from_millis(500));
-    let mut pipeline = LivePipeline::new(side, FilterSettings::default(), Uncorrected);
+    let mut pipeline: Option<LivePipeline<Correction>> = None;
     let mut session: Option<SessionRecorder> = None;
     let mut ui = StatusLine::new();
     let mut sample_rate_hz = 100.0f32;
     let mut last_message = String::new();
     let mut lost_sensors: Vec<u8> = Vec::new();
     let mut board_samples_lost = 0u64;
+    let mut link_stats = telearm_protocol::DecoderStats::default();
+    let mut warned_full = false;
 
     loop {
         if stop.load(Ordering::Relaxed) {
@@ -204,17 +207,23 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
             Some(LinkEvent::Connected { path }) => {
                 ui.say(&format!("Board connected on {}", path.display()))
             }
-            Some(LinkEvent::Disconnected { reason, .. }) => {
+            Some(LinkEvent::Disconnected { path, reason }) => {
                 ui.say(&format!(
-                    "Board not connected ({reason}); plug it in, retrying..."
+                    "Board not connected on {} ({reason}); plug it in, retrying...",
+                    path.display()
                 ));
-                pipeline.restart_filters();
+                if let Some(p) = &mut pipeline {
+                    p.restart_filters();
+                }
                 if let Some(s) = &mut session {
                     s.board_reconnected();
                 }
             }
             Some(LinkEvent::Board(BoardEvent::Hello(hello))) => {
                 sample_rate_hz = f32::from(hello.sample_rate_hz);
+                if pipeline.is_none() {
+                    pipeline = Some(pipeline_for_board(&dir, hello.device_id, side, &ui)?);
+                }
                 let sensors_reported = usize::from(hello.sensor_count);
                 if sensors_reported < crate::pipeline::SEGMENT_COUNT {
                     ui.say(&format!(
@@ -240,7 +249,11 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
             Some(LinkEvent::Board(BoardEvent::SamplesLost { count })) => {
                 board_samples_lost += count
             }
+            Some(LinkEvent::Stats(stats)) => link_stats = stats,
             Some(LinkEvent::Board(BoardEvent::Reading(reading))) => {
+                let Some(pipeline) = &mut pipeline else {
+                    continue;
+                };
                 if let Some(step) = pipeline.push(&reading) {
                     match &step.output {
                         StepOutput::Calibrating(msg) => {
@@ -282,6 +295,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
                                 if let Err(e) = upload::enqueue(&spool, &entry_tx, &batch) {
                                     ui.say(&e.to_string());
                                 }
+                                warn_if_spool_nearly_full(&spool, &mut warned_full, &ui);
                             }
                         }
                     }
@@ -295,8 +309,12 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         {
             ui.say(&e.to_string());
         }
-        let out = pipeline.sensors_out(pipeline.last_time_s());
-        let sensors_ok = out.iter().filter(|o| !**o).count();
+        let sensors_ok = pipeline.as_ref().map_or(0, |p| {
+            p.sensors_out(p.last_time_s())
+                .iter()
+                .filter(|o| !**o)
+                .count()
+        });
         ui.draw(
             &status_rx.borrow(),
             pairing.is_some(),
@@ -340,9 +358,10 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
             ui.say("Everything is uploaded.");
         }
     }
-    if board_samples_lost > 0 {
+    if board_samples_lost > 0 || link_stats.rejected() > 0 {
         ui.say(&format!(
-            "{board_samples_lost} samples were lost on the serial link."
+            "{board_samples_lost} samples were lost on the serial link ({} damaged frames).",
+            link_stats.rejected()
         ));
     }
     if let Some(summary) = summary
@@ -354,7 +373,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn detect_port() -> anyhow::Result<PathBuf> {
+pub fn detect_port() -> anyhow::Result<PathBuf> {
     let found = crate::ports::detect_boards(
         std::path::Path::new("/sys/class/tty"),
         std::path::Path::new("/dev"),
@@ -376,6 +395,73 @@ fn detect_port() -> anyhow::Result<PathBuf> {
             )
         }
     }
+}
+
+/// Tells the patient once when the offline queue passes 80 % of its limit.
+fn warn_if_spool_nearly_full(spool: &Mutex<Spool>, warned: &mut bool, ui: &StatusLine) {
+    let spool = spool.lock().unwrap_or_else(|e| e.into_inner());
+    if spool.nearly_full() && !*warned {
+        *warned = true;
+        ui.say(&format!(
+            "Warning: {} MB of sessions are waiting to be uploaded, close to the limit; \
+             connect to the internet soon or new data will not be kept.",
+            spool.used_bytes() >> 20
+        ));
+    } else if !spool.nearly_full() {
+        *warned = false;
+    }
+}
+
+/// Stored sensor calibration when there is one, else nothing.
+enum Correction {
+    Calibrated(Calibrated),
+    None(Uncorrected),
+}
+
+impl SensorCorrection for Correction {
+    fn correct(&self, k: usize, r: &crate::board::Reading) -> telearm_motion::ekf::ImuSample {
+        match self {
+            Correction::Calibrated(c) => c.correct(k, r),
+            Correction::None(u) => u.correct(k, r),
+        }
+    }
+}
+
+/// The board's calibration decides the filter mode: with a magnetometer calibration the
+/// filters use the magnetometer (9D, common heading); without one the raw field is
+/// dominated by hard iron (up to +-75 uT against the Earth's ~50 uT) and would mislead
+/// the heading, so the filters run 6D and the segment calibration absorbs the heading
+/// offsets between sensors (docs/joint-angles.md).
+fn pipeline_for_board(
+    dir: &std::path::Path,
+    device_id: u64,
+    side: Side,
+    ui: &StatusLine,
+) -> anyhow::Result<LivePipeline<Correction>> {
+    let calibration = BoardCalibration::load(dir, device_id)?;
+    let (correction, use_magnetometer) = match calibration {
+        Some(cal) => {
+            if cal.age_days() > STALE_AFTER_DAYS {
+                ui.say(&format!(
+                    "The sensor calibration is {:.0} days old: please run `telearm-agent calibrate` again soon.",
+                    cal.age_days()
+                ));
+            }
+            (Correction::Calibrated(Calibrated(cal)), true)
+        }
+        None => {
+            ui.say(&format!(
+                "This board ({device_id:016x}) has no sensor calibration yet: run `telearm-agent calibrate`. \
+                 Until then the magnetometers are not used (heading may drift slowly)."
+            ));
+            (Correction::None(Uncorrected), false)
+        }
+    };
+    let settings = FilterSettings {
+        use_magnetometer,
+        ..FilterSettings::default()
+    };
+    Ok(LivePipeline::new(side, settings, correction))
 }
 
 fn json_line(step: &Step) -> Option<String> {

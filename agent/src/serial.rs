@@ -2,7 +2,7 @@
 //! board is unplugged and plugged back, and hands decoded events to the pipeline.
 
 use std::io::Read;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{Receiver, Sender, channel};
@@ -27,6 +27,8 @@ pub enum LinkEvent {
         reason: String,
     },
     Board(BoardEvent),
+    /// Decoder counters, about once a second while connected.
+    Stats(telearm_protocol::DecoderStats),
 }
 
 /// Handle of the reader thread; stops it when dropped.
@@ -60,7 +62,7 @@ impl Drop for SerialLink {
     }
 }
 
-fn reader_loop(path: &PathBuf, retry: Duration, stop: &AtomicBool, tx: &Sender<LinkEvent>) {
+fn reader_loop(path: &Path, retry: Duration, stop: &AtomicBool, tx: &Sender<LinkEvent>) {
     let mut announced_failure = false;
     while !stop.load(Ordering::Relaxed) {
         let port = serialport::new(path.to_string_lossy(), BOARD_BAUD)
@@ -73,7 +75,7 @@ fn reader_loop(path: &PathBuf, retry: Duration, stop: &AtomicBool, tx: &Sender<L
                     let reason = format!("cannot open {}: {err}", path.display());
                     if tx
                         .send(LinkEvent::Disconnected {
-                            path: path.clone(),
+                            path: path.to_path_buf(),
                             reason,
                         })
                         .is_err()
@@ -88,7 +90,7 @@ fn reader_loop(path: &PathBuf, retry: Duration, stop: &AtomicBool, tx: &Sender<L
         };
         announced_failure = false;
         if tx
-            .send(LinkEvent::Connected { path: path.clone() })
+            .send(LinkEvent::Connected { path: path.to_path_buf() })
             .is_err()
         {
             return;
@@ -97,7 +99,14 @@ fn reader_loop(path: &PathBuf, retry: Duration, stop: &AtomicBool, tx: &Sender<L
         let mut stream = BoardStream::new();
         let mut buf = [0u8; 4096];
         let mut events = Vec::new();
+        let mut last_stats = std::time::Instant::now();
         let reason = loop {
+            if last_stats.elapsed() >= Duration::from_secs(1) {
+                last_stats = std::time::Instant::now();
+                if tx.send(LinkEvent::Stats(*stream.decoder_stats())).is_err() {
+                    return;
+                }
+            }
             if stop.load(Ordering::Relaxed) {
                 return;
             }
@@ -118,7 +127,7 @@ fn reader_loop(path: &PathBuf, retry: Duration, stop: &AtomicBool, tx: &Sender<L
         };
         if tx
             .send(LinkEvent::Disconnected {
-                path: path.clone(),
+                path: path.to_path_buf(),
                 reason,
             })
             .is_err()
@@ -187,5 +196,47 @@ mod tests {
         let gone = rx.recv_timeout(Duration::from_secs(5)).unwrap();
         assert!(matches!(gone, LinkEvent::Disconnected { .. }), "{gone:?}");
         drop(link);
+    }
+}
+
+#[cfg(test)]
+mod sim_link_tests {
+    use super::*;
+    use telearm_sim::{BoardConfig, Exercise, Pace, SimBoard};
+
+    /// The simulated board as fast as the agent reads: every sample arrives, in order.
+    #[test]
+    fn simulated_board_loses_nothing_on_the_pseudo_terminal() {
+        let mut config = BoardConfig::new(Exercise::SensorSixFace, telearm_sim::Side::Right, 1);
+        config.more_exercises = vec![Exercise::SensorTumble];
+        config.pace = Pace::AsFastAsPossible;
+        config.stop_after_s = Some(10.0);
+        let board = SimBoard::spawn(config).unwrap();
+        let (link, events) = SerialLink::spawn(board.port_path().into(), Duration::from_millis(50));
+        let mut readings = 0u64;
+        let mut lost = 0u64;
+        let mut last_seq = None;
+        loop {
+            match events.recv_timeout(Duration::from_secs(3)) {
+                Ok(LinkEvent::Board(BoardEvent::Reading(r))) => {
+                    if let Some(l) = last_seq {
+                        assert_eq!(r.raw.seq, l + 1);
+                    }
+                    last_seq = Some(r.raw.seq);
+                    readings += 1;
+                    if readings.is_multiple_of(50) {
+                        std::thread::sleep(Duration::from_millis(5));
+                    }
+                }
+                Ok(LinkEvent::Board(BoardEvent::SamplesLost { count })) => lost += count,
+                Ok(_) => {}
+                Err(_) => break,
+            }
+        }
+        drop(link);
+        let summary = board.stop();
+        eprintln!("readings {readings}, lost {lost}, board {summary:?}");
+        assert_eq!(lost, 0);
+        assert!(readings >= 3900, "{readings}");
     }
 }

@@ -12,7 +12,7 @@ pub struct SimulatedBoard {
 }
 
 /// Starts the simulated board doing `list` (comma-separated exercise names) at `speed`
-/// times real time.
+/// times real time (0: as fast as the agent reads).
 pub fn spawn(list: &str, side: Side, seed: u64, speed: f64) -> anyhow::Result<SimulatedBoard> {
     let mut exercises = Vec::new();
     for name in list.split(',').map(str::trim).filter(|s| !s.is_empty()) {
@@ -24,8 +24,8 @@ pub fn spawn(list: &str, side: Side, seed: u64, speed: f64) -> anyhow::Result<Si
     let Some((&first, rest)) = exercises.split_first() else {
         anyhow::bail!("--simulate needs at least one exercise, e.g. --simulate shoulder_flexion");
     };
-    if !(speed.is_finite() && speed > 0.0) {
-        anyhow::bail!("--speed must be a positive number, got {speed}");
+    if !(speed.is_finite() && speed >= 0.0) {
+        anyhow::bail!("--speed must be 0 (as fast as possible) or a positive number, got {speed}");
     }
     let sim_side = match side {
         Side::Right => telearm_sim::Side::Right,

@@ -112,14 +112,6 @@ impl Spool {
         self.entries
     }
 
-    pub fn is_empty(&self) -> bool {
-        self.entries == 0
-    }
-
-    pub fn limit_bytes(&self) -> u64 {
-        self.limit_bytes
-    }
-
     /// True when the queue holds more than 80 % of its limit: time to warn the patient.
     pub fn nearly_full(&self) -> bool {
         self.used_bytes.saturating_mul(5) > self.limit_bytes.saturating_mul(4)

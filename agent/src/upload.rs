@@ -104,7 +104,6 @@ pub async fn run(
         .await;
         let reason = match result {
             Ok(()) => return, // stopped with an empty spool
-            Err(ConnectionEnd::Stopped) => return,
             Err(ConnectionEnd::Failed { reason, was_online }) => {
                 if was_online {
                     attempt = 0;
@@ -134,7 +133,6 @@ pub async fn run(
 }
 
 enum ConnectionEnd {
-    Stopped,
     Failed { reason: String, was_online: bool },
 }
 
