@@ -1,18 +1,24 @@
 #!/usr/bin/env bash
-# Installs what the tests and the firmware builds need. Idempotent; quiet when all is there.
+# Installs what the tests, the firmware builds and the demo need, once. Idempotent: quiet
+# when everything is there. Debian packages need root (CI runs as root).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 need_apt=()
 command -v avr-gcc >/dev/null 2>&1 || need_apt+=(gcc-avr avr-libc)
+command -v avr-objcopy >/dev/null 2>&1 || need_apt+=(binutils-avr)
 command -v simavr >/dev/null 2>&1 || need_apt+=(simavr)
+[ -f /usr/include/simavr/sim_avr.h ] || need_apt+=(libsimavr-dev)
+command -v chromium >/dev/null 2>&1 || need_apt+=(chromium)
+command -v pdftotext >/dev/null 2>&1 || need_apt+=(poppler-utils)
+command -v curl >/dev/null 2>&1 || need_apt+=(curl)
 if [ ${#need_apt[@]} -gt 0 ]; then
   if [ "$(id -u)" = 0 ]; then
     echo "== apt-get install ${need_apt[*]}"
     apt-get update -qq
     DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need_apt[@]}" >/dev/null
   else
-    echo "missing Debian packages: ${need_apt[*]} (run as root or install them)" >&2
+    echo "missing Debian packages: ${need_apt[*]} (run as root, or install them with apt-get)" >&2
     exit 1
   fi
 fi
@@ -21,3 +27,4 @@ rustup target list --installed | grep -q thumbv6m-none-eabi || rustup target add
 if ! rustup component list --toolchain nightly --installed 2>/dev/null | grep -q rust-src; then
   rustup toolchain install nightly --profile minimal --component rust-src
 fi
+command -v node >/dev/null 2>&1 || { echo "Node.js (20.19 or newer) is needed for the web app" >&2; exit 1; }

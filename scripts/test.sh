@@ -12,10 +12,11 @@ cargo fmt --all -- --check
 echo "== cargo clippy (all targets, warnings are errors)"
 cargo clippy --workspace --all-targets -- -D warnings
 
-echo "== cargo test (workspace)"
+echo "== cargo test (workspace: unit, property, pseudo-terminal and end-to-end tests)"
 cargo test --workspace
 
-if [ -x firmware/boards/build.sh ]; then
-  echo "== firmware boards"
-  bash firmware/boards/build.sh
-fi
+echo "== firmware boards (Pico and Nano builds, Nano boot in simavr)"
+bash firmware/boards/build.sh
+
+echo "== web app (unit tests, headless Chromium against the real server)"
+bash web/test.sh

@@ -70,6 +70,10 @@ pub struct RunArgs {
     /// Directory for the agent's files (default: ~/.config/telearm)
     #[arg(long, env = "TELEARM_CONFIG_DIR")]
     pub config_dir: Option<PathBuf>,
+    /// For demos and tests with the simulated board: date the session this many days in
+    /// the past (a history of earlier sessions)
+    #[arg(long, default_value_t = 0.0, requires = "simulate")]
+    pub backdate_days: f64,
 }
 
 pub fn run(args: &RunArgs) -> anyhow::Result<()> {
@@ -277,7 +281,12 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
                         }
                         StepOutput::Angles { .. } => {
                             let s = session.get_or_insert_with(|| {
-                                let s = SessionRecorder::start(side, &exercise, sample_rate_hz);
+                                let s = SessionRecorder::start(
+                                    side,
+                                    &exercise,
+                                    sample_rate_hz,
+                                    (args.backdate_days * 86_400_000.0) as i64,
+                                );
                                 ui.say(&format!("Calibrated. Session started: {exercise}"));
                                 if let Err(e) =
                                     upload::enqueue(&spool, &entry_tx, &s.start_message())
@@ -516,11 +525,12 @@ struct SessionRecorder {
 }
 
 impl SessionRecorder {
-    fn start(side: Side, exercise: &str, sample_rate_hz: f32) -> Self {
+    fn start(side: Side, exercise: &str, sample_rate_hz: f32, backdate_ms: i64) -> Self {
         let started_at_unix_ms = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
             .map(|d| d.as_millis() as i64)
-            .unwrap_or(0);
+            .unwrap_or(0)
+            - backdate_ms;
         SessionRecorder {
             id: Uuid::new_v4(),
             side,
