@@ -90,7 +90,9 @@ fn reader_loop(path: &Path, retry: Duration, stop: &AtomicBool, tx: &Sender<Link
         };
         announced_failure = false;
         if tx
-            .send(LinkEvent::Connected { path: path.to_path_buf() })
+            .send(LinkEvent::Connected {
+                path: path.to_path_buf(),
+            })
             .is_err()
         {
             return;
