@@ -77,8 +77,8 @@ pub fn enqueue(
     Ok(())
 }
 
-/// Runs until `stop` turns true and (if `drain` was requested by then) the spool is
-/// empty, or until `stop` turns true while offline.
+/// Runs until `stop` is true and the spool is empty (everything acknowledged). The
+/// caller decides how long to wait for that after asking to stop.
 pub async fn run(
     target: UploadTarget,
     spool: Arc<Mutex<Spool>>,
@@ -120,14 +120,11 @@ pub async fn run(
         );
         let delay = backoff(attempt);
         attempt = attempt.saturating_add(1);
+        // A stop request does not cut the retries short: the caller bounds how long it
+        // waits for the queue to drain, and whatever is left stays on disk for next time.
         tokio::select! {
             _ = tokio::time::sleep(delay) => {}
-            _ = stop.changed() => {
-                if queued(&spool).0 > 0 {
-                    // Stopping while offline: what is queued stays on disk for next time.
-                    return;
-                }
-            }
+            _ = stop.changed() => {}
         }
     }
 }
@@ -353,4 +350,198 @@ fn backoff(attempt: u32) -> Duration {
         .unwrap_or(0);
     let frac = 0.5 + 0.5 * f64::from(nanos % 1000) / 1000.0;
     d.mul_f64(frac)
+}
+
+/// The uploader against the real server (spawned on a random loopback port with a fresh
+/// SQLite file): everything queued reaches the server exactly once and leaves the spool,
+/// also across a server restart in the middle.
+#[cfg(test)]
+mod server_tests {
+    use super::*;
+    use std::net::SocketAddr;
+    use telearm_server::store::Role;
+    use telearm_wire::{Batch, Sample, SessionStart, Side};
+
+    const PASSWORD: &str = "a long enough test password";
+
+    struct Http {
+        base: String,
+        cookie: String,
+        csrf: String,
+    }
+
+    impl Http {
+        fn post(&self, path: &str, body: serde_json::Value) -> serde_json::Value {
+            let mut resp = ureq::post(format!("{}{path}", self.base))
+                .header("Cookie", &self.cookie)
+                .header("X-CSRF-Token", &self.csrf)
+                .send_json(body)
+                .unwrap();
+            resp.body_mut().read_json().unwrap()
+        }
+        fn get(&self, path: &str) -> serde_json::Value {
+            let mut resp = ureq::get(format!("{}{path}", self.base))
+                .header("Cookie", &self.cookie)
+                .call()
+                .unwrap();
+            resp.body_mut().read_json().unwrap()
+        }
+    }
+
+    async fn start_server(
+        db: &std::path::Path,
+        listen: SocketAddr,
+    ) -> telearm_server::RunningServer {
+        let mut config = telearm_server::Config::new(db.to_path_buf());
+        config.listen = listen;
+        telearm_server::spawn(config).await.unwrap()
+    }
+
+    fn messages(session_id: Uuid, batches: u64) -> Vec<AgentMessage> {
+        let mut out = vec![AgentMessage::SessionStart(SessionStart {
+            session_id,
+            side: Side::Right,
+            exercise: "elbow_flexion".into(),
+            started_at_unix_ms: 1_765_000_000_000,
+            sample_rate_hz: 100.0,
+            calibration_quality: 1.0,
+        })];
+        for seq in 0..batches {
+            let samples = (0..100)
+                .map(|i| {
+                    let n = seq * 100 + i;
+                    Sample {
+                        t_us: n as i64 * 10_000,
+                        angles_deg: [0.0, 0.0, 0.0, (n % 140) as f32, 0.0, 0.0, 0.0],
+                        orientations: [[1.0, 0.0, 0.0, 0.0]; 4],
+                    }
+                })
+                .collect();
+            out.push(AgentMessage::Batch(Batch {
+                session_id,
+                seq,
+                samples,
+            }));
+        }
+        out.push(AgentMessage::SessionEnd {
+            session_id,
+            ended_at_unix_ms: 1_765_000_000_000 + batches as i64 * 1000,
+            last_seq: batches.checked_sub(1),
+        });
+        out
+    }
+
+    #[test]
+    fn queued_sessions_reach_the_server_once_across_a_restart() {
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .enable_all()
+            .build()
+            .unwrap();
+        let tmp = tempfile::tempdir().unwrap();
+        let db = tmp.path().join("server.db");
+        let server = rt.block_on(start_server(&db, SocketAddr::from(([127, 0, 0, 1], 0))));
+        let addr = server.addr;
+        rt.block_on(telearm_server::admin::create_account(
+            &server.db,
+            "dr",
+            "Dr",
+            Role::Physician,
+            PASSWORD,
+        ))
+        .unwrap();
+        let base = format!("http://{addr}/api/v1");
+        let mut login = ureq::post(format!("{base}/auth/login"))
+            .send_json(serde_json::json!({"username": "dr", "password": PASSWORD}))
+            .unwrap();
+        let cookie = login
+            .headers()
+            .get("set-cookie")
+            .unwrap()
+            .to_str()
+            .unwrap()
+            .split(';')
+            .next()
+            .unwrap()
+            .to_string();
+        let body: serde_json::Value = login.body_mut().read_json().unwrap();
+        let http = Http {
+            base: base.clone(),
+            cookie,
+            csrf: body["csrf_token"].as_str().unwrap().into(),
+        };
+        let patient = http.post("/patients", serde_json::json!({"display_name": "P"}));
+        let patient_id = patient["id"].as_str().unwrap().to_string();
+        let code = http.post(
+            &format!("/patients/{patient_id}/pairing-codes"),
+            serde_json::json!({}),
+        );
+        let mut paired = ureq::post(format!("{base}/pair"))
+            .send_json(serde_json::json!({"code": code["code"], "device_name": "test"}))
+            .unwrap();
+        let paired: serde_json::Value = paired.body_mut().read_json().unwrap();
+        let target = UploadTarget {
+            ingest_url: format!("ws://{addr}/api/v1/ingest"),
+            device_token: paired["device_token"].as_str().unwrap().into(),
+        };
+
+        // Two sessions queued while offline (as after a day without internet).
+        let (spool, _) = Spool::open(&tmp.path().join("spool"), 64 << 20).unwrap();
+        let spool = Arc::new(Mutex::new(spool));
+        let (tx, rx) = mpsc::unbounded_channel();
+        let first = Uuid::new_v4();
+        let second = Uuid::new_v4();
+        for msg in messages(first, 30)
+            .iter()
+            .chain(messages(second, 20).iter())
+        {
+            enqueue(&spool, &tx, msg).unwrap();
+        }
+        let (status_tx, status_rx) = watch::channel(UploadStatus {
+            state: LinkState::Connecting,
+            queued: 0,
+            queued_bytes: 0,
+            acked_batches: 0,
+        });
+        let (stop_tx, stop_rx) = watch::channel(false);
+        // Restart the server after the first acknowledgements arrived.
+        let uploader = rt.spawn(run(target, Arc::clone(&spool), rx, status_tx, stop_rx));
+        let mut status = status_rx.clone();
+        rt.block_on(async {
+            tokio::time::timeout(
+                Duration::from_secs(30),
+                status.wait_for(|s| s.acked_batches >= 5),
+            )
+            .await
+            .unwrap()
+            .unwrap();
+        });
+        rt.block_on(server.shutdown()).unwrap();
+        let server = rt.block_on(start_server(&db, addr));
+        let _ = stop_tx.send(true); // drain what is left, then stop
+        rt.block_on(async { tokio::time::timeout(Duration::from_secs(60), uploader).await })
+            .unwrap()
+            .unwrap();
+        assert_eq!(
+            spool.lock().unwrap().len(),
+            0,
+            "everything acknowledged left the spool"
+        );
+
+        for (session, batches) in [(first, 30), (second, 20)] {
+            let samples = http.get(&format!("/sessions/{session}/samples"));
+            let samples = samples.as_array().unwrap();
+            assert_eq!(
+                samples.len(),
+                batches * 100,
+                "session {session}: each sample once"
+            );
+            let times: Vec<i64> = samples
+                .iter()
+                .map(|s| s["t_us"].as_i64().unwrap())
+                .collect();
+            assert!(times.windows(2).all(|w| w[0] < w[1]));
+        }
+        rt.block_on(server.shutdown()).unwrap();
+    }
 }
