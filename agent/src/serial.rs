@@ -189,13 +189,18 @@ mod tests {
                     assert_eq!(r.raw.seq, readings);
                     readings += 1;
                 }
-                LinkEvent::Board(_) => {}
+                LinkEvent::Board(_) | LinkEvent::Stats(_) => {}
                 other => panic!("unexpected {other:?}"),
             }
         }
         drop(slave);
         drop(master);
-        let gone = rx.recv_timeout(Duration::from_secs(5)).unwrap();
+        let gone = loop {
+            match rx.recv_timeout(Duration::from_secs(5)).unwrap() {
+                LinkEvent::Stats(_) | LinkEvent::Board(_) => {}
+                other => break other,
+            }
+        };
         assert!(matches!(gone, LinkEvent::Disconnected { .. }), "{gone:?}");
         drop(link);
     }
@@ -218,21 +223,28 @@ mod sim_link_tests {
         let mut readings = 0u64;
         let mut lost = 0u64;
         let mut last_seq = None;
-        loop {
-            match events.recv_timeout(Duration::from_secs(3)) {
+        let mut last_reading = std::time::Instant::now();
+        let deadline = std::time::Instant::now() + Duration::from_secs(120);
+        while std::time::Instant::now() < deadline {
+            // Done when the board has finished and nothing came for a second (the link
+            // itself keeps sending decoder statistics).
+            if board.finished() && last_reading.elapsed() > Duration::from_secs(1) {
+                break;
+            }
+            match events.recv_timeout(Duration::from_millis(200)) {
                 Ok(LinkEvent::Board(BoardEvent::Reading(r))) => {
                     if let Some(l) = last_seq {
                         assert_eq!(r.raw.seq, l + 1);
                     }
                     last_seq = Some(r.raw.seq);
+                    last_reading = std::time::Instant::now();
                     readings += 1;
                     if readings.is_multiple_of(50) {
                         std::thread::sleep(Duration::from_millis(5));
                     }
                 }
                 Ok(LinkEvent::Board(BoardEvent::SamplesLost { count })) => lost += count,
-                Ok(_) => {}
-                Err(_) => break,
+                Ok(_) | Err(_) => {}
             }
         }
         drop(link);
