@@ -422,6 +422,39 @@ fn face_label(face: Face) -> &'static str {
     }
 }
 
+/// The procedure on in-memory simulator recordings, as the CLI runs it on the simulated
+/// board: step 1 on the six-face motion, step 2 on the tumble (same seed, same sensors).
+/// Returns the calibration, or why it did not finish.
+#[cfg(test)]
+pub fn calibrate_simulated(seed: u64) -> Result<Vec<SensorCalibration>, String> {
+    use telearm_sim::{Exercise, RecordConfig, Side, record};
+    let mut p = Procedure::new(4);
+    let mut turning = false;
+    for exercise in [Exercise::SensorSixFace, Exercise::SensorTumble] {
+        let rec = record(&RecordConfig::new(exercise, Side::Right, seed));
+        for (i, (t, row)) in rec.t_s.iter().zip(&rec.readings).enumerate() {
+            for (k, r) in row.iter().enumerate() {
+                p.push(k, *t, &r.gyro_rad_s, &r.accel_mps2, r.mag_ut.as_ref());
+            }
+            if i % 20 == 0 {
+                match p.check() {
+                    Check::Continue => {}
+                    Check::StartTurning => {
+                        turning = true;
+                        p.restart_clock();
+                        break;
+                    }
+                    Check::Done(out) => return Ok(out),
+                }
+            }
+        }
+    }
+    Err(format!(
+        "not done (six faces covered: {turning}): {}",
+        p.pending_reasons()
+    ))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -431,42 +464,11 @@ mod tests {
     /// simulator drew for each sensor.
     #[test]
     fn recovers_the_simulated_distortions() {
-        // Step 1 on the six-face motion, step 2 on the tumble, as the CLI does on the
-        // simulated board; the simulator draws the same sensor errors for the same seed.
+        let result = calibrate_simulated(7).unwrap_or_else(|e| panic!("{e}"));
         let six = record(&RecordConfig::new(Exercise::SensorSixFace, Side::Right, 7));
         let tumble = record(&RecordConfig::new(Exercise::SensorTumble, Side::Right, 7));
         assert_eq!(six.sensor_errors, tumble.sensor_errors);
-        let mut p = Procedure::new(4);
-        let mut result = None;
-        let mut turning = false;
-        'outer: for rec in [&six, &tumble] {
-            for (i, (t, row)) in rec.t_s.iter().zip(&rec.readings).enumerate() {
-                for (k, r) in row.iter().enumerate() {
-                    p.push(k, *t, &r.gyro_rad_s, &r.accel_mps2, r.mag_ut.as_ref());
-                }
-                if i % 20 == 0 {
-                    match p.check() {
-                        Check::Continue => {}
-                        Check::StartTurning => {
-                            turning = true;
-                            p.restart_clock();
-                            break;
-                        }
-                        Check::Done(out) => {
-                            result = Some(out);
-                            break 'outer;
-                        }
-                    }
-                }
-            }
-        }
         let rec = &six;
-        assert!(
-            turning,
-            "the six faces were never all covered: {}",
-            p.pending_reasons()
-        );
-        let result = result.unwrap_or_else(|| panic!("not done: {}", p.pending_reasons()));
         for (cal, truth) in result.iter().zip(&rec.sensor_errors) {
             let k = cal.sensor_index;
             // Gyro bias: the simulator's bias random-walks, so within 0.1 dps.

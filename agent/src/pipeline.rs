@@ -263,40 +263,19 @@ mod tests {
 mod sim_tests {
     use super::*;
     use crate::board::BoardEvent;
-    use crate::calibrate::{Check, Procedure};
     use crate::sensor_calibration::{BoardCalibration, Calibrated};
     use crate::serial::{LinkEvent, SerialLink};
     use std::time::Duration;
-    use telearm_sim::{BoardConfig, Exercise, Pace, RecordConfig, SimBoard, record};
+    use telearm_sim::{BoardConfig, Exercise, Pace, SimBoard};
 
     /// The sensor calibration the patient would make first (same simulated sensors).
     fn calibration(seed: u64) -> BoardCalibration {
-        let mut p = Procedure::new(4);
-        for exercise in [Exercise::SensorSixFace, Exercise::SensorTumble] {
-            let rec = record(&RecordConfig::new(exercise, telearm_sim::Side::Right, seed));
-            for (i, (t, row)) in rec.t_s.iter().zip(&rec.readings).enumerate() {
-                for (k, r) in row.iter().enumerate() {
-                    p.push(k, *t, &r.gyro_rad_s, &r.accel_mps2, r.mag_ut.as_ref());
-                }
-                if i % 20 == 0 {
-                    match p.check() {
-                        Check::Continue => {}
-                        Check::StartTurning => {
-                            p.restart_clock();
-                            break;
-                        }
-                        Check::Done(sensors) => {
-                            return BoardCalibration {
-                                device_id: String::new(),
-                                created_unix_s: 0,
-                                sensors,
-                            };
-                        }
-                    }
-                }
-            }
+        let sensors = crate::calibrate::calibrate_simulated(seed).unwrap_or_else(|e| panic!("{e}"));
+        BoardCalibration {
+            device_id: String::new(),
+            created_unix_s: 0,
+            sensors,
         }
-        panic!("calibration did not finish: {}", p.pending_reasons());
     }
 
     #[test]
