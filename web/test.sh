@@ -40,6 +40,8 @@ echo "== server binary"
 if [ -z "${TELEARM_SERVER_BIN:-}" ]; then
   (cd .. && cargo build -q -p telearm-server) || { echo "web: $unit_pass passed, $((unit_fail + 1)) failed"; exit 1; }
   export TELEARM_SERVER_BIN="${CARGO_TARGET_DIR:-$(cd .. && pwd)/target}/debug/telearm-server"
+  # Built after `npm run build`: the binary carries web/dist; test that copy.
+  export E2E_EMBEDDED=1
 fi
 
 echo "== end-to-end tests (headless Chromium, real server)"

@@ -47,7 +47,8 @@ struct ServeArgs {
     /// TLS private key, PEM (with --tls-cert).
     #[arg(long, env = "TELEARM_TLS_KEY", requires = "tls_cert")]
     tls_key: Option<PathBuf>,
-    /// Directory of the built web app, served at /.
+    /// Directory of the built web app, served at / (default: the copy built into this
+    /// binary, if it was built after `npm run build` in web/)
     #[arg(long, env = "TELEARM_WEB_DIR")]
     web_dir: Option<PathBuf>,
 }

@@ -1,6 +1,7 @@
-//! Static files of the web app (`--web-dir`), served for every path the API does not
-//! claim. Paths are resolved inside the directory only (no `..`, no absolute paths);
-//! unknown paths without an extension get `index.html` (client-side routing).
+//! Static files of the web app, served for every path the API does not claim: from
+//! `--web-dir` when given, else the copy of `web/dist` embedded at build time (build.rs).
+//! Paths are resolved inside the directory only (no `..`, no absolute paths); unknown
+//! paths without an extension get `index.html` (client-side routing).
 
 use std::path::{Component, Path, PathBuf};
 
@@ -41,10 +42,55 @@ pub fn resolve(root: &Path, uri_path: &str) -> Option<PathBuf> {
     Some(out)
 }
 
-/// Fallback handler: serves `--web-dir` if configured, else 404.
+mod embedded {
+    include!(concat!(env!("OUT_DIR"), "/web_assets.rs"));
+}
+
+/// Whether this binary carries a built web app.
+pub fn has_embedded_app() -> bool {
+    embedded::EMBEDDED.iter().any(|(p, _)| *p == "index.html")
+}
+
+/// The embedded file for a request path: the same rules as [`resolve`], without the
+/// file system (no `..`; unknown paths without an extension get `index.html`).
+fn embedded_file(uri_path: &str) -> Option<(&'static str, &'static [u8])> {
+    let rel = Path::new(uri_path.trim_start_matches('/'));
+    let mut parts = Vec::new();
+    for c in rel.components() {
+        match c {
+            Component::Normal(p) => parts.push(p.to_string_lossy().into_owned()),
+            Component::CurDir => {}
+            _ => return None,
+        }
+    }
+    let key = parts.join("/");
+    let find = |k: &str| {
+        embedded::EMBEDDED
+            .iter()
+            .find(|(p, _)| *p == k)
+            .map(|(p, b)| (*p, *b))
+    };
+    match find(&key) {
+        Some(hit) => Some(hit),
+        None if key.is_empty() || rel.extension().is_none() => find("index.html"),
+        None => None,
+    }
+}
+
+/// Fallback handler: serves `--web-dir` if configured, else the embedded app, else 404.
 pub async fn serve_static(State(state): State<AppState>, uri: Uri) -> Response {
     let Some(root) = state.config.web_dir.as_deref() else {
-        return StatusCode::NOT_FOUND.into_response();
+        return match embedded_file(uri.path()) {
+            Some((path, bytes)) => {
+                let mut resp = bytes.into_response();
+                resp.headers_mut().insert(
+                    header::CONTENT_TYPE,
+                    HeaderValue::from_static(content_type(Path::new(path))),
+                );
+                resp
+            }
+            None => StatusCode::NOT_FOUND.into_response(),
+        };
     };
     let Some(file) = resolve(root, uri.path()) else {
         return StatusCode::NOT_FOUND.into_response();

@@ -40,7 +40,9 @@ function createUser(db, username, displayName) {
 }
 
 async function startServer(db) {
-  const proc = spawn(BIN, ['--database', db, '--listen', '127.0.0.1:0', '--web-dir', DIST, '--log', 'warn'], { stdio: ['ignore', 'pipe', 'pipe'] });
+  // E2E_EMBEDDED=1: serve the copy of web/dist built into the binary (no --web-dir).
+  const webArgs = process.env.E2E_EMBEDDED === '1' ? [] : ['--web-dir', DIST];
+  const proc = spawn(BIN, ['--database', db, '--listen', '127.0.0.1:0', ...webArgs, '--log', 'warn'], { stdio: ['ignore', 'pipe', 'pipe'] });
   let stderr = '';
   proc.stderr.on('data', (d) => { stderr += d; });
   const addr = await new Promise((resolve, reject) => {
