@@ -654,25 +654,7 @@ mod tests {
         [*thorax, upper, fore, fore * wrist]
     }
 
-    /// Small deterministic generator (xorshift64*), so the test needs no dependency.
-    struct Rng(u64);
-    impl Rng {
-        fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
-            self.0 ^= self.0 >> 12;
-            self.0 ^= self.0 << 25;
-            self.0 ^= self.0 >> 27;
-            let u = (self.0.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 / (1u64 << 53) as f64;
-            lo + (hi - lo) * u
-        }
-        fn rotation(&mut self) -> UnitQuaternion<f64> {
-            UnitQuaternion::new_normalize(Quaternion::new(
-                self.uniform(-1.0, 1.0),
-                self.uniform(-1.0, 1.0),
-                self.uniform(-1.0, 1.0),
-                self.uniform(-1.0, 1.0),
-            ))
-        }
-    }
+    use crate::test_rng::Rng;
 
     fn to_quat(m: &Matrix3<f64>) -> UnitQuaternion<f64> {
         UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(*m))

@@ -10,3 +10,5 @@ pub mod joints;
 pub mod metrics;
 pub mod repetitions;
 pub mod segment;
+#[cfg(test)]
+mod test_rng;

@@ -755,24 +755,7 @@ mod tests {
     use super::*;
     use crate::joints::{JointAngles, forward_kinematics};
 
-    struct Rng(u64);
-    impl Rng {
-        fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
-            self.0 ^= self.0 >> 12;
-            self.0 ^= self.0 << 25;
-            self.0 ^= self.0 >> 27;
-            let u = (self.0.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 / (1u64 << 53) as f64;
-            lo + (hi - lo) * u
-        }
-        fn rotation(&mut self) -> UnitQuaternion<f64> {
-            UnitQuaternion::new_normalize(Quaternion::new(
-                self.uniform(-1.0, 1.0),
-                self.uniform(-1.0, 1.0),
-                self.uniform(-1.0, 1.0),
-                self.uniform(-1.0, 1.0),
-            ))
-        }
-    }
+    use crate::test_rng::Rng;
 
     /// Raised-cosine 0 -> 1 over [t0, t1].
     fn ramp(t: f64, t0: f64, t1: f64) -> f64 {
