@@ -17,7 +17,7 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use nalgebra::Vector3;
 use telearm_motion::calibration::{
-    AccelSixFaceCalibrator, Face, GyroBiasCalibrator, MagEllipsoidCalibrator,
+    AccelSixFaceCalibrator, GyroBiasCalibrator, MagEllipsoidCalibrator,
 };
 
 use crate::board::BoardEvent;
@@ -234,8 +234,8 @@ impl Procedure {
                         .map(|c| if *c { '#' } else { '.' })
                         .collect();
                     let now = match (p.current, p.still) {
-                        (Some(f), true) => format!(" {} still", face_label(f)),
-                        (Some(f), false) => format!(" {} hold still", face_label(f)),
+                        (Some(f), true) => format!(" {} still", f.name()),
+                        (Some(f), false) => format!(" {} hold still", f.name()),
                         (None, _) => " tilted".into(),
                     };
                     format!("S{} [{faces}]{now}", k + 1)
@@ -300,6 +300,7 @@ pub fn run(args: &CalibrateArgs) -> anyhow::Result<()> {
                 break Err(anyhow::anyhow!("serial reader stopped"));
             }
         };
+        let was_reading = matches!(event, Some(LinkEvent::Board(BoardEvent::Reading(_))));
         match event {
             Some(LinkEvent::Board(BoardEvent::Hello(hello))) => {
                 device_id = Some(hello.device_id);
@@ -331,7 +332,9 @@ pub fn run(args: &CalibrateArgs) -> anyhow::Result<()> {
                 procedure.pending_reasons()
             ));
         }
-        if since_check >= 50 || event_is_idle(since_check) {
+        // The checks cost O(samples) in step 2: every 50 readings, and whenever the
+        // stream pauses.
+        if since_check >= 50 || !was_reading {
             since_check = 0;
             match procedure.check() {
                 Check::Continue => {}
@@ -403,23 +406,6 @@ pub fn run(args: &CalibrateArgs) -> anyhow::Result<()> {
         "Strap the sensors on again (thorax, upper arm, forearm, hand) and start `telearm-agent run`."
     );
     Ok(())
-}
-
-/// After a quiet spell (no reading in this loop turn) check anyway.
-fn event_is_idle(since_check: u32) -> bool {
-    since_check == 0
-}
-
-/// The side facing up, as printed on the patient's screen.
-fn face_label(face: Face) -> &'static str {
-    match face {
-        Face::XUp => "+X up",
-        Face::XDown => "-X up",
-        Face::YUp => "+Y up",
-        Face::YDown => "-Y up",
-        Face::ZUp => "+Z up",
-        Face::ZDown => "-Z up",
-    }
 }
 
 /// The procedure on in-memory simulator recordings, as the CLI runs it on the simulated

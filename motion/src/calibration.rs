@@ -251,7 +251,8 @@ impl Face {
         })
     }
 
-    fn name(self) -> &'static str {
+    /// The side facing up, as shown to the patient ("+X up").
+    pub fn name(self) -> &'static str {
         match self {
             Face::XUp => "+X up",
             Face::XDown => "-X up",
