@@ -186,7 +186,6 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     let mut ui = StatusLine::new();
     let mut sample_rate_hz = 100.0f32;
     let mut last_message = String::new();
-    let mut lost_sensors: Vec<u8> = Vec::new();
     let mut board_samples_lost = 0u64;
     let mut link_stats = telearm_protocol::DecoderStats::default();
     let mut warned_full = false;
@@ -238,14 +237,12 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
             }
             Some(LinkEvent::Board(BoardEvent::Status(status))) => match status.event {
                 StatusEvent::SensorLost => {
-                    lost_sensors.push(status.sensor_index);
                     ui.say(&format!(
                         "Sensor {} stopped answering: check its cable",
                         status.sensor_index + 1
                     ));
                 }
                 StatusEvent::SensorRecovered => {
-                    lost_sensors.retain(|&k| k != status.sensor_index);
                     ui.say(&format!("Sensor {} is back", status.sensor_index + 1));
                 }
                 StatusEvent::Periodic => {}
