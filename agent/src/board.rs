@@ -206,23 +206,34 @@ impl BoardStream {
     }
 }
 
+/// A hello frame as the simulator's firmware sends it (2000 dps, 16 g, 16-bit mag,
+/// 100 Hz), for tests.
+#[cfg(test)]
+pub fn test_hello_frame(device_id: u64, slots: &[telearm_protocol::SensorSlot]) -> Vec<u8> {
+    let header = telearm_protocol::HelloHeader {
+        firmware_version: [0, 1, 0],
+        board: telearm_protocol::BoardKind::Simulator,
+        device_id,
+        gyro_full_scale_dps: 2000,
+        accel_full_scale_g: 16,
+        mag_bits: 16,
+        sample_rate_hz: 100,
+        mag_rate_hz: 100,
+        dlpf_cfg: 2,
+    };
+    let mut buf = [0u8; telearm_protocol::MAX_FRAME_LEN];
+    match telearm_protocol::encode_hello(&header, slots, &mut buf) {
+        Ok(n) => buf[..n].to_vec(),
+        Err(e) => panic!("{e}"),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-    use telearm_protocol::{BoardKind, HelloHeader, SensorSlot, encode_hello, encode_sample};
+    use telearm_protocol::{SensorSlot, encode_sample};
 
     fn hello_bytes() -> Vec<u8> {
-        let header = HelloHeader {
-            firmware_version: [0, 1, 0],
-            board: BoardKind::Simulator,
-            device_id: 42,
-            gyro_full_scale_dps: 2000,
-            accel_full_scale_g: 16,
-            mag_bits: 16,
-            sample_rate_hz: 100,
-            mag_rate_hz: 100,
-            dlpf_cfg: 2,
-        };
         let slot = SensorSlot {
             sensor_index: 0,
             mux_address: 0x70,
@@ -230,9 +241,7 @@ mod tests {
             imu_address: 0x68,
             mag_asa: [128, 192, 64],
         };
-        let mut buf = [0u8; telearm_protocol::MAX_FRAME_LEN];
-        let n = encode_hello(&header, &[slot], &mut buf).unwrap();
-        buf[..n].to_vec()
+        test_hello_frame(42, &[slot])
     }
 
     fn sample_bytes(seq: u32, t_us: u32, flags: u8) -> Vec<u8> {
@@ -343,26 +352,13 @@ mod tests {
 #[cfg(test)]
 mod chunk_tests {
     use super::*;
-    use telearm_protocol::{BoardKind, HelloHeader, SensorSlot, encode_hello, encode_sample};
+    use telearm_protocol::{SensorSlot, encode_sample};
 
     /// Frames split at every possible place (chunks of 1..=4096 bytes) all arrive.
     #[test]
     fn no_sample_lost_whatever_the_chunking() {
-        let header = HelloHeader {
-            firmware_version: [0, 1, 0],
-            board: BoardKind::Simulator,
-            device_id: 1,
-            gyro_full_scale_dps: 2000,
-            accel_full_scale_g: 16,
-            mag_bits: 16,
-            sample_rate_hz: 100,
-            mag_rate_hz: 100,
-            dlpf_cfg: 2,
-        };
-        let slots = [SensorSlot::default(); 4];
+        let mut bytes = test_hello_frame(1, &[SensorSlot::default(); 4]);
         let mut buf = [0u8; telearm_protocol::MAX_FRAME_LEN];
-        let n = encode_hello(&header, &slots, &mut buf).unwrap();
-        let mut bytes = buf[..n].to_vec();
         let mut x: u32 = 12345;
         for seq in 0..20_000u32 {
             x ^= x << 13;

@@ -144,23 +144,11 @@ fn reader_loop(path: &Path, retry: Duration, stop: &AtomicBool, tx: &Sender<Link
 mod tests {
     use super::*;
     use std::io::Write;
-    use telearm_protocol::{BoardKind, HelloHeader, Sample, encode_hello, encode_sample};
+    use telearm_protocol::{Sample, encode_sample};
 
     fn frames() -> Vec<u8> {
-        let header = HelloHeader {
-            firmware_version: [0, 1, 0],
-            board: BoardKind::Simulator,
-            device_id: 7,
-            gyro_full_scale_dps: 2000,
-            accel_full_scale_g: 16,
-            mag_bits: 16,
-            sample_rate_hz: 100,
-            mag_rate_hz: 100,
-            dlpf_cfg: 2,
-        };
+        let mut bytes = crate::board::test_hello_frame(7, &[]);
         let mut buf = [0u8; telearm_protocol::MAX_FRAME_LEN];
-        let n = encode_hello(&header, &[], &mut buf).unwrap();
-        let mut bytes = buf[..n].to_vec();
         for seq in 0..50u32 {
             let s = Sample {
                 seq,
