@@ -1,6 +1,7 @@
 //! The agent WebSocket (`GET /api/v1/ingest`), protocol in docs/ingest-protocol.md.
 //!
-//! Each connection has a reader (parses, validates, encodes, queues writes) and a sender
+//! Each connection has a reader (parses JSON text or binary batch frames, validates,
+//! encodes, queues writes) and a sender
 //! that answers in message order: it waits for each queued write's commit before sending
 //! its ack, so an ack always means "on disk". Reading continues while earlier batches are
 //! being committed (pipelining, at most [`MAX_IN_FLIGHT`] messages ahead).
@@ -15,8 +16,8 @@ use axum::response::Response;
 use futures_util::stream::{SplitSink, SplitStream};
 use futures_util::{SinkExt, StreamExt};
 use telearm_wire::{
-    AgentMessage, ErrorCode, PROTOCOL_VERSION, SUPPORTED_VERSIONS, Sample, ServerMessage,
-    SessionStart, close_code, limits,
+    AgentMessage, BINARY_BATCHES_SINCE, ErrorCode, SUPPORTED_VERSIONS, Sample, ServerMessage,
+    SessionStart, binary_batches_allowed, close_code, limits,
 };
 use tokio::sync::{mpsc, oneshot};
 use uuid::Uuid;
@@ -30,6 +31,12 @@ use crate::store::{BatchOutcome, Device, StartOutcome, StoreError};
 pub const MAX_IN_FLIGHT: usize = 256;
 /// A connection with no message for this long is closed (agents reconnect on demand).
 pub const IDLE_TIMEOUT: Duration = Duration::from_secs(300);
+/// Bytes the WebSocket reader asks the socket for per read. tungstenite's default (128 KiB)
+/// zero-fills that much before every read: measured with perf at 500 agents, that memset
+/// (and the page faults of the fresh 128 KiB buffers) was about 10 % of the server's CPU.
+/// A live batch is 1-3 KiB; larger messages still arrive whole (the buffer grows to the
+/// frame's length once its header is read), in more reads.
+pub const READ_BUFFER_BYTES: usize = 8 * 1024;
 
 /// Extracts the bearer token.
 fn bearer(headers: &HeaderMap) -> Option<&str> {
@@ -55,6 +62,7 @@ pub async fn ingest_ws(
         .ok_or(Error::DeviceUnauthorized)?;
     let conn_token = state.connections.clone();
     Ok(ws
+        .read_buffer_size(READ_BUFFER_BYTES)
         .max_message_size(limits::MAX_MESSAGE_BYTES)
         .max_frame_size(limits::MAX_MESSAGE_BYTES)
         .on_upgrade(move |socket| async move {
@@ -156,7 +164,8 @@ async fn read_loop(
     out: &mpsc::Sender<Out>,
 ) {
     let mut shutdown = state.shutdown.clone();
-    let mut hello = false;
+    // Protocol version of this connection's hello (None before the hello).
+    let mut version: Option<u32> = None;
     let mut bucket = Bucket {
         tokens: f64::from(limits::RATE_BURST),
         last: Instant::now(),
@@ -192,19 +201,10 @@ async fn read_loop(
             }
             Ok(Some(Ok(m))) => m,
         };
-        let text = match msg {
-            Message::Text(t) => t,
-            Message::Binary(_) => {
-                let m = error(
-                    ErrorCode::Malformed,
-                    "binary frames are not part of the protocol; send JSON text frames",
-                    None,
-                );
-                let _ = out.send(Out::Close(close_code::MALFORMED, Some(m))).await;
-                return;
-            }
+        let frame = match msg {
             Message::Close(_) => return,
             Message::Ping(_) | Message::Pong(_) => continue,
+            data => data,
         };
         if !bucket.take() {
             let m = error(
@@ -220,7 +220,30 @@ async fn read_loop(
                 .await;
             return;
         }
-        let parsed = match AgentMessage::parse(text.as_str()) {
+        let parsed = match frame {
+            Message::Text(t) => AgentMessage::parse(t.as_str()),
+            Message::Binary(b) => match version {
+                Some(v) if binary_batches_allowed(v) => AgentMessage::parse_binary(&b),
+                None => {
+                    let _ = out.send(violation("send hello first")).await;
+                    return;
+                }
+                Some(v) => {
+                    let m = error(
+                        ErrorCode::Malformed,
+                        format!(
+                            "binary batch frames need protocol version {BINARY_BATCHES_SINCE} or later in hello; this connection said {v}: send JSON text frames"
+                        ),
+                        None,
+                    );
+                    let _ = out.send(Out::Close(close_code::MALFORMED, Some(m))).await;
+                    return;
+                }
+            },
+            // Control frames were handled above.
+            _ => continue,
+        };
+        let parsed = match parsed {
             Ok(p) => p,
             Err(e) => {
                 let m = error(ErrorCode::Malformed, e.to_string(), None);
@@ -233,7 +256,7 @@ async fn read_loop(
                 protocol_version,
                 agent_version,
             } => {
-                if hello {
+                if version.is_some() {
                     violation("hello sent twice")
                 } else if !SUPPORTED_VERSIONS.contains(&protocol_version) {
                     let m = error(
@@ -245,11 +268,12 @@ async fn read_loop(
                     );
                     Out::Close(close_code::UNSUPPORTED_VERSION, Some(m))
                 } else {
-                    hello = true;
+                    version = Some(protocol_version);
                     let agent: String = agent_version.chars().take(64).collect();
-                    tracing::info!(device = %device.id, agent = %agent, "agent connected");
+                    tracing::info!(device = %device.id, agent = %agent, protocol_version, "agent connected");
                     Out::Msg(ServerMessage::Welcome {
-                        protocol_version: PROTOCOL_VERSION,
+                        // The server speaks the agent's version (every supported one).
+                        protocol_version,
                         device_id: device.id,
                         patient_id: device.patient_id,
                         max_message_bytes: limits::MAX_MESSAGE_BYTES,
@@ -257,7 +281,7 @@ async fn read_loop(
                     })
                 }
             }
-            _ if !hello => violation("send hello first"),
+            _ if version.is_none() => violation("send hello first"),
             AgentMessage::SessionStart(start) => {
                 match state.db.device_active(device.id).await {
                     Ok(true) => {}
@@ -506,4 +530,330 @@ async fn end_session(
         serde_json::json!({"type": "session_ended", "session_id": session_id}).to_string()
     });
     Ok(ServerMessage::SessionEnded { session_id })
+}
+
+#[cfg(test)]
+mod tests {
+    //! The ingest socket end to end on a real server (loopback, fresh database): binary
+    //! batch frames next to JSON ones, and the version negotiation that allows them.
+    use super::*;
+    use crate::auth::token_hash;
+    use crate::store::{Role, now_ms};
+    use telearm_wire::{Batch, Side};
+    use tokio_tungstenite::tungstenite::{self, client::IntoClientRequest};
+
+    type Ws = tokio_tungstenite::WebSocketStream<
+        tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>,
+    >;
+
+    struct App {
+        server: crate::RunningServer,
+        token: String,
+        _dir: tempfile::TempDir,
+    }
+
+    async fn app() -> App {
+        let dir = tempfile::tempdir().unwrap();
+        let mut config = crate::Config::new(dir.path().join("ingest.db"));
+        config.listen = std::net::SocketAddr::from(([127, 0, 0, 1], 0));
+        let server = crate::spawn(config).await.unwrap();
+        let db = &server.db;
+        let user = crate::admin::create_account(db, "doc", "Doc", Role::Physician, "password-1234")
+            .await
+            .unwrap();
+        let patient = db.create_patient(user, "Ana", None, "").await.unwrap();
+        db.create_pairing_code(&token_hash("code"), patient.id, user, now_ms() + 60_000)
+            .await
+            .unwrap();
+        let token = "a-device-token".to_owned();
+        db.redeem_pairing_code(&token_hash("code"), "test", &token_hash(&token))
+            .await
+            .unwrap()
+            .unwrap();
+        App {
+            server,
+            token,
+            _dir: dir,
+        }
+    }
+
+    async fn connect(app: &App) -> Ws {
+        let mut req = format!("ws://{}/api/v1/ingest", app.server.addr)
+            .into_client_request()
+            .unwrap();
+        req.headers_mut().insert(
+            "authorization",
+            format!("Bearer {}", app.token).parse().unwrap(),
+        );
+        tokio_tungstenite::connect_async(req).await.unwrap().0
+    }
+
+    async fn send(ws: &mut Ws, m: &AgentMessage) {
+        ws.send(tungstenite::Message::Text(m.to_json().into()))
+            .await
+            .unwrap();
+    }
+
+    async fn send_binary(ws: &mut Ws, frame: Vec<u8>) {
+        ws.send(tungstenite::Message::Binary(frame.into()))
+            .await
+            .unwrap();
+    }
+
+    /// Next server message, or the close code.
+    async fn recv(ws: &mut Ws) -> Result<ServerMessage, Option<u16>> {
+        loop {
+            let m = tokio::time::timeout(Duration::from_secs(20), ws.next())
+                .await
+                .unwrap();
+            match m {
+                Some(Ok(tungstenite::Message::Text(t))) => {
+                    return Ok(ServerMessage::parse(t.as_str()).unwrap());
+                }
+                Some(Ok(tungstenite::Message::Close(f))) => {
+                    return Err(f.map(|f| u16::from(f.code)));
+                }
+                Some(Ok(_)) => continue,
+                Some(Err(_)) | None => return Err(None),
+            }
+        }
+    }
+
+    async fn hello(ws: &mut Ws, protocol_version: u32) -> Result<ServerMessage, Option<u16>> {
+        let m = AgentMessage::Hello {
+            protocol_version,
+            agent_version: "ingest test".into(),
+        };
+        send(ws, &m).await;
+        recv(ws).await
+    }
+
+    async fn start(ws: &mut Ws) -> Uuid {
+        let session_id = Uuid::new_v4();
+        let m = AgentMessage::SessionStart(SessionStart {
+            session_id,
+            side: Side::Right,
+            exercise: "elbow_flexion".into(),
+            started_at_unix_ms: now_ms(),
+            sample_rate_hz: 100.0,
+            calibration_quality: 0.9,
+        });
+        send(ws, &m).await;
+        assert_eq!(
+            recv(ws).await,
+            Ok(ServerMessage::SessionStarted { session_id })
+        );
+        session_id
+    }
+
+    /// 100 Hz elbow flexion with values that are not exact in binary floating point.
+    fn samples(first: usize, n: usize) -> Vec<Sample> {
+        (first..first + n)
+            .map(|i| {
+                let elbow = 0.13 * i as f32;
+                let half = elbow.to_radians() / 2.0;
+                Sample {
+                    t_us: i as i64 * 10_000,
+                    angles_deg: [0.1, -0.2, 0.3, elbow, 1.7, -3.3, 2.9],
+                    orientations: [
+                        [1.0, 0.0, 0.0, 0.0],
+                        [half.cos(), half.sin(), 0.0, 0.0],
+                        [half.cos(), 0.0, half.sin(), 0.0],
+                        [half.cos(), 0.0, 0.0, half.sin()],
+                    ],
+                }
+            })
+            .collect()
+    }
+
+    fn ack(session_id: Uuid, seq: u64, duplicate: bool) -> Result<ServerMessage, Option<u16>> {
+        Ok(ServerMessage::BatchAck {
+            session_id,
+            seq,
+            duplicate,
+        })
+    }
+
+    #[tokio::test]
+    async fn binary_and_json_batches_store_the_same_samples() {
+        let app = app().await;
+        let mut ws = connect(&app).await;
+        let welcome = hello(&mut ws, 2).await.unwrap();
+        assert!(matches!(
+            welcome,
+            ServerMessage::Welcome {
+                protocol_version: 2,
+                ..
+            }
+        ));
+        // Session A: binary, JSON, binary; session B: the same samples all in JSON.
+        let a = start(&mut ws).await;
+        let b = start(&mut ws).await;
+        let parts = [samples(0, 10), samples(10, 10), samples(20, 1000)];
+        for (seq, s) in parts.iter().enumerate() {
+            let batch = |session_id| Batch {
+                session_id,
+                seq: seq as u64,
+                samples: s.clone(),
+            };
+            if seq == 1 {
+                send(&mut ws, &AgentMessage::Batch(batch(a))).await;
+            } else {
+                send_binary(&mut ws, batch(a).to_binary().unwrap()).await;
+            }
+            send(&mut ws, &AgentMessage::Batch(batch(b))).await;
+        }
+        for seq in 0..3 {
+            assert_eq!(recv(&mut ws).await, ack(a, seq, false));
+            assert_eq!(recv(&mut ws).await, ack(b, seq, false));
+        }
+        // A binary resend is recognised as a duplicate of the stored batch.
+        let again = Batch {
+            session_id: a,
+            seq: 0,
+            samples: parts[0].clone(),
+        };
+        send_binary(&mut ws, again.to_binary().unwrap()).await;
+        assert_eq!(recv(&mut ws).await, ack(a, 0, true));
+        let from_binary = app.server.db.samples(a).await.unwrap();
+        let from_json = app.server.db.samples(b).await.unwrap();
+        assert_eq!(from_binary.len(), 1020);
+        assert_eq!(from_binary, from_json);
+        // Stored values are the sent ones within the documented quantisation (0.01 deg).
+        let sent: Vec<Sample> = parts.concat();
+        for (got, want) in from_binary.iter().zip(&sent) {
+            assert_eq!(got.t_us, want.t_us);
+            assert!((got.angles_deg[3] - want.angles_deg[3]).abs() <= 0.005 + 1e-4);
+        }
+        for sid in [a, b] {
+            let end = AgentMessage::SessionEnd {
+                session_id: sid,
+                ended_at_unix_ms: now_ms(),
+                last_seq: Some(2),
+            };
+            send(&mut ws, &end).await;
+            assert_eq!(
+                recv(&mut ws).await,
+                Ok(ServerMessage::SessionEnded { session_id: sid })
+            );
+        }
+        assert_eq!(app.server.db.samples(a).await.unwrap(), from_json);
+        app.server.shutdown().await.unwrap();
+    }
+
+    #[tokio::test]
+    async fn version_1_gets_version_1_and_no_binary_frames() {
+        let app = app().await;
+        let mut ws = connect(&app).await;
+        assert!(matches!(
+            hello(&mut ws, 1).await,
+            Ok(ServerMessage::Welcome {
+                protocol_version: 1,
+                ..
+            })
+        ));
+        let sid = start(&mut ws).await;
+        // JSON batches work as before.
+        let batch = Batch {
+            session_id: sid,
+            seq: 0,
+            samples: samples(0, 10),
+        };
+        send(&mut ws, &AgentMessage::Batch(batch.clone())).await;
+        assert_eq!(recv(&mut ws).await, ack(sid, 0, false));
+        let mut binary = batch;
+        binary.seq = 1;
+        send_binary(&mut ws, binary.to_binary().unwrap()).await;
+        match recv(&mut ws).await {
+            Ok(ServerMessage::Error {
+                code: ErrorCode::Malformed,
+                message,
+                ..
+            }) => assert!(message.contains("protocol version 2"), "{message}"),
+            other => panic!("expected a malformed error, got {other:?}"),
+        }
+        assert_eq!(recv(&mut ws).await, Err(Some(close_code::MALFORMED)));
+        // Nothing of the refused binary batch was stored.
+        assert_eq!(app.server.db.samples(sid).await.unwrap().len(), 10);
+
+        // Versions this server does not speak are refused with 4001 as before.
+        let mut ws = connect(&app).await;
+        match hello(&mut ws, 3).await {
+            Ok(ServerMessage::Error {
+                code: ErrorCode::UnsupportedVersion,
+                message,
+                ..
+            }) => assert!(message.contains("[1, 2]"), "{message}"),
+            other => panic!("expected unsupported_version, got {other:?}"),
+        }
+        assert_eq!(
+            recv(&mut ws).await,
+            Err(Some(close_code::UNSUPPORTED_VERSION))
+        );
+        app.server.shutdown().await.unwrap();
+    }
+
+    #[tokio::test]
+    async fn bad_binary_frames_close_with_a_clear_error() {
+        let app = app().await;
+        // Binary before hello: out of sequence like any other message.
+        let mut ws = connect(&app).await;
+        send_binary(&mut ws, vec![b'T', b'B', 1, 0]).await;
+        assert!(matches!(
+            recv(&mut ws).await,
+            Ok(ServerMessage::Error {
+                code: ErrorCode::ProtocolViolation,
+                ..
+            })
+        ));
+        assert_eq!(
+            recv(&mut ws).await,
+            Err(Some(close_code::PROTOCOL_VIOLATION))
+        );
+
+        let mut good = None;
+        for (what, mutate) in [
+            (
+                "truncated",
+                &(|f: &mut Vec<u8>| f.truncate(f.len() - 1)) as &dyn Fn(&mut Vec<u8>),
+            ),
+            ("NaN", &|f: &mut Vec<u8>| {
+                f[52..56].copy_from_slice(&f32::NAN.to_le_bytes());
+            }),
+            ("layout version", &|f: &mut Vec<u8>| f[2] = 9),
+        ] {
+            let mut ws = connect(&app).await;
+            hello(&mut ws, 2).await.unwrap();
+            let sid = start(&mut ws).await;
+            let mut frame = Batch {
+                session_id: sid,
+                seq: 0,
+                samples: samples(0, 10),
+            }
+            .to_binary()
+            .unwrap();
+            mutate(&mut frame);
+            send_binary(&mut ws, frame).await;
+            match recv(&mut ws).await {
+                Ok(ServerMessage::Error {
+                    code: ErrorCode::Malformed,
+                    message,
+                    ..
+                }) => assert!(!message.is_empty(), "{what}"),
+                other => panic!("{what}: expected a malformed error, got {other:?}"),
+            }
+            assert_eq!(
+                recv(&mut ws).await,
+                Err(Some(close_code::MALFORMED)),
+                "{what}"
+            );
+            assert!(
+                app.server.db.samples(sid).await.unwrap().is_empty(),
+                "{what}"
+            );
+            good = Some(sid);
+        }
+        assert!(good.is_some());
+        app.server.shutdown().await.unwrap();
+    }
 }

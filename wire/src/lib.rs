@@ -18,7 +18,12 @@
 //! `duplicate: true` and stores nothing, so the agent may resend anything not yet
 //! acknowledged after any failure (reconnect, server restart) without loss or duplication.
 //!
-//! All messages are JSON text frames, internally tagged by `"type"` (snake_case).
+//! All messages are JSON text frames, internally tagged by `"type"` (snake_case). From
+//! protocol version 2 on, a batch may instead be sent as one binary frame ([`binary`]:
+//! [`Batch::to_binary`], [`AgentMessage::parse_binary`]), about 2.5 times smaller and
+//! several times cheaper to decode; JSON batches stay valid in every version.
+
+pub mod binary;
 
 use std::fmt;
 use std::str::FromStr;
@@ -26,11 +31,25 @@ use std::str::FromStr;
 use serde::{Deserialize, Serialize};
 use uuid::Uuid;
 
-/// Version of the ingest protocol described by this crate. Bumped on any incompatible change.
-pub const PROTOCOL_VERSION: u32 = 1;
+/// Version of the ingest protocol described by this crate (the newest one). Bumped on any
+/// incompatible change.
+///
+/// - 1: JSON text frames only.
+/// - 2: as 1, plus batches as binary frames ([`binary`]), in any mix with JSON batches.
+pub const PROTOCOL_VERSION: u32 = 2;
 
-/// Versions this build of the server accepts.
-pub const SUPPORTED_VERSIONS: &[u32] = &[PROTOCOL_VERSION];
+/// First protocol version in which batches may be sent as binary frames.
+pub const BINARY_BATCHES_SINCE: u32 = 2;
+
+/// Versions this build of the server accepts (it answers in the version of the hello).
+pub const SUPPORTED_VERSIONS: &[u32] = &[1, 2];
+
+/// Whether a connection whose hello announced `protocol_version` may send binary batch
+/// frames ([`Batch::to_binary`]). An agent should also check the welcome's
+/// `protocol_version`, which is the one the server will speak.
+pub fn binary_batches_allowed(protocol_version: u32) -> bool {
+    protocol_version >= BINARY_BATCHES_SINCE && SUPPORTED_VERSIONS.contains(&protocol_version)
+}
 
 /// Limits both sides obey. The server enforces them and closes the connection with the
 /// matching [`close_code`] when they are exceeded; the agent should size its batches so it
@@ -346,7 +365,8 @@ enum BatchTag {
 pub enum ServerMessage {
     /// Answer to a valid Hello.
     Welcome {
-        /// Version the server will speak (equal to the Hello's).
+        /// Version the server will speak (equal to the Hello's; binary batch frames are
+        /// allowed when [`binary_batches_allowed`] says so for it).
         protocol_version: u32,
         /// The device this token belongs to.
         device_id: Uuid,
@@ -444,6 +464,9 @@ pub enum WireError {
     /// Invalid session metadata.
     #[error("session start: {0}")]
     BadSessionStart(String),
+    /// A binary frame with a wrong header or length ([`binary::BinaryError`]).
+    #[error("malformed binary batch: {0}")]
+    Binary(#[from] binary::BinaryError),
 }
 
 impl AgentMessage {
@@ -474,6 +497,12 @@ impl AgentMessage {
             AgentMessage::Hello { .. } | AgentMessage::SessionEnd { .. } => {}
         }
         Ok(msg)
+    }
+
+    /// Parses and validates one binary frame: the only binary message is a batch
+    /// ([`Batch::from_binary`]). Never panics on any input.
+    pub fn parse_binary(frame: &[u8]) -> Result<AgentMessage, WireError> {
+        Batch::from_binary(frame).map(AgentMessage::Batch)
     }
 
     /// Serialises to a JSON text frame.
@@ -795,6 +824,27 @@ mod tests {
         let mut q = sample(0);
         q.orientations[2] = [0.5, 0.0, 0.0, 0.0];
         assert!(mk(vec![q]).validate().is_err());
+    }
+
+    #[test]
+    fn versions_and_binary_negotiation() {
+        assert_eq!(PROTOCOL_VERSION, 2);
+        assert_eq!(SUPPORTED_VERSIONS, &[1, 2]);
+        assert!(!binary_batches_allowed(0));
+        assert!(!binary_batches_allowed(1));
+        assert!(binary_batches_allowed(2));
+        assert!(!binary_batches_allowed(3));
+        // A binary frame that is not a batch at all gets a typed error, not a JSON one.
+        assert_eq!(
+            AgentMessage::parse_binary(br#"{"type":"hello"}"#),
+            Err(WireError::Binary(binary::BinaryError::TooShort { len: 16 }))
+        );
+        assert_eq!(
+            AgentMessage::parse_binary(br#"{"type":"hello","protocol_version":2}"#),
+            Err(WireError::Binary(binary::BinaryError::Magic {
+                found: [b'{', b'"']
+            }))
+        );
     }
 
     #[test]
