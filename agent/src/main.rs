@@ -13,6 +13,7 @@ mod fuse;
 mod pair;
 mod pipeline;
 mod ports;
+mod resume;
 mod run;
 mod sensor_calibration;
 mod serial;

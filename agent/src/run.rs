@@ -20,6 +20,8 @@ use uuid::Uuid;
 use crate::board::BoardEvent;
 use crate::config::{Pairing, config_dir};
 use crate::pipeline::{LivePipeline, SensorCorrection, Step, StepOutput, Uncorrected};
+use crate::resume;
+use crate::resume::{Anchor, Journal, OpenSession, Unfinished, Wanted};
 use crate::sensor_calibration::{BoardCalibration, Calibrated, STALE_AFTER_DAYS};
 use crate::serial::{LinkEvent, SerialLink};
 use crate::spool::Spool;
@@ -77,10 +79,19 @@ pub struct RunArgs {
 }
 
 pub fn run(args: &RunArgs) -> anyhow::Result<()> {
+    // Asked while the process has one thread: the time crate refuses (soundly) to read
+    // the local time zone once other threads run.
+    let local_offset_s = time::UtcOffset::current_local_offset()
+        .ok()
+        .map(|o| o.whole_seconds());
     let side: Side = args
         .side
         .parse()
         .map_err(|e| anyhow::anyhow!("--side: {e}"))?;
+    let side_name = match side {
+        Side::Right => "right",
+        Side::Left => "left",
+    };
     let dir = config_dir(args.config_dir.as_deref())?;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)
@@ -139,8 +150,15 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
             report.intact
         );
     }
+    // Unfinished sessions of an earlier run (crash, kill, reboot): close those that can no
+    // longer be resumed now; the others wait for the first session start (resume.rs).
+    let journal = Journal::new(&spool_dir);
+    let unfinished = resume::unfinished_sessions(&spool.pending()?, &journal.load_all());
     let spool = Arc::new(Mutex::new(spool));
     let (entry_tx, entry_rx) = mpsc::unbounded_channel();
+    let startup = resume::decide(unfinished, unix_ms_now(), None);
+    close_unfinished(&startup.close, &spool, &entry_tx, &journal)?;
+    let mut unfinished = startup.keep;
     let (status_tx, status_rx) = watch::channel(UploadStatus {
         state: LinkState::Offline {
             reason: "not started".into(),
@@ -189,6 +207,8 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     let mut board_samples_lost = 0u64;
     let mut link_stats = telearm_protocol::DecoderStats::default();
     let mut warned_full = false;
+    let mut board_device_id: Option<u64> = None;
+    let mut announced_resume = false;
 
     loop {
         if stop.load(Ordering::Relaxed) {
@@ -224,6 +244,25 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
             }
             Some(LinkEvent::Board(BoardEvent::Hello(hello))) => {
                 sample_rate_hz = f32::from(hello.sample_rate_hz);
+                board_device_id = Some(hello.device_id);
+                let wanted = Wanted {
+                    board_device_id: hello.device_id,
+                    side: side_name,
+                    exercise: &exercise,
+                };
+                if session.is_none()
+                    && !announced_resume
+                    && let Some(u) =
+                        resume::decide(unfinished.clone(), unix_ms_now(), Some(&wanted)).resume
+                {
+                    announced_resume = true;
+                    ui.say(&format!(
+                        "Resuming your session started at {} ({}): take the calibration pose \
+                         again, then go on exercising.",
+                        resume::clock_time(u.start.started_at_unix_ms, local_offset_s),
+                        u.start.exercise
+                    ));
+                }
                 if pipeline.is_none() {
                     pipeline = Some(pipeline_for_board(&dir, hello.device_id, side, &ui)?);
                 }
@@ -277,30 +316,67 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
                             last_message.clear();
                         }
                         StepOutput::Angles { .. } => {
-                            let s = session.get_or_insert_with(|| {
-                                let s = SessionRecorder::start(
-                                    side,
-                                    &exercise,
-                                    sample_rate_hz,
-                                    (args.backdate_days * 86_400_000.0) as i64,
+                            if session.is_none() {
+                                let device = board_device_id.unwrap_or(0);
+                                let wanted = Wanted {
+                                    board_device_id: device,
+                                    side: side_name,
+                                    exercise: &exercise,
+                                };
+                                let decision = resume::decide(
+                                    std::mem::take(&mut unfinished),
+                                    unix_ms_now(),
+                                    Some(&wanted),
                                 );
-                                ui.say(&format!("Calibrated. Session started: {exercise}"));
-                                if let Err(e) =
-                                    upload::enqueue(&spool, &entry_tx, &s.start_message())
-                                {
-                                    ui.say(&format!("Cannot queue the session start: {e}"));
-                                }
-                                s
-                            });
-                            if args.json
-                                && let Some(line) = json_line(&step)
-                            {
-                                println!("{line}");
-                            }
-                            if let Some(batch) = s.push(&step) {
-                                if let Err(e) = upload::enqueue(&spool, &entry_tx, &batch) {
+                                close_unfinished(&decision.close, &spool, &entry_tx, &journal)?;
+                                let s = match decision.resume {
+                                    Some(u) => {
+                                        let s = SessionRecorder::resume(&u, side, device);
+                                        ui.say(&format!(
+                                            "Calibrated. Session resumed: {exercise} (started at {}, batch {} on)",
+                                            resume::clock_time(
+                                                u.start.started_at_unix_ms,
+                                                local_offset_s
+                                            ),
+                                            s.next_seq
+                                        ));
+                                        s
+                                    }
+                                    None => {
+                                        let s = SessionRecorder::start(
+                                            side,
+                                            &exercise,
+                                            sample_rate_hz,
+                                            (args.backdate_days * 86_400_000.0) as i64,
+                                            device,
+                                        );
+                                        ui.say(&format!("Calibrated. Session started: {exercise}"));
+                                        if let Err(e) =
+                                            upload::enqueue(&spool, &entry_tx, &s.start_message())
+                                        {
+                                            ui.say(&format!("Cannot queue the session start: {e}"));
+                                        }
+                                        s
+                                    }
+                                };
+                                if let Err(e) = journal.save(&s.journal()) {
                                     ui.say(&e.to_string());
                                 }
+                                session = Some(s);
+                            }
+                            let Some(s) = session.as_mut() else {
+                                continue;
+                            };
+                            let sent_before = s.samples;
+                            let batch = s.push(&step, reading.raw.t_us);
+                            if args.json {
+                                let t_us = (s.samples > sent_before).then_some(s.last_t_us);
+                                if let Some(line) = json_line(&step, t_us, reading.raw.t_us) {
+                                    println!("{line}");
+                                }
+                            }
+                            if let Some(batch) = batch {
+                                spool_batch(&spool, &entry_tx, &journal, s, &batch, &ui);
                                 warn_if_spool_nearly_full(&spool, &mut warned_full, &ui);
                             }
                         }
@@ -311,9 +387,8 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         }
         if let Some(s) = &mut session
             && let Some(batch) = s.flush_if_old()
-            && let Err(e) = upload::enqueue(&spool, &entry_tx, &batch)
         {
-            ui.say(&e.to_string());
+            spool_batch(&spool, &entry_tx, &journal, s, &batch, &ui);
         }
         let sensors_ok = pipeline.as_ref().map_or(0, |p| {
             p.sensors_out(p.last_time_s())
@@ -336,6 +411,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
             upload::enqueue(&spool, &entry_tx, &batch)?;
         }
         upload::enqueue(&spool, &entry_tx, &s.end_message())?;
+        journal.remove(s.id)?;
         let reps = s.repetitions();
         ui.say(&format!(
             "Session ended: {:.0} s, {} samples, {reps} repetitions of {}.",
@@ -400,6 +476,52 @@ pub fn detect_port() -> anyhow::Result<PathBuf> {
                 list.join(", ")
             )
         }
+    }
+}
+
+fn unix_ms_now() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_millis() as i64)
+        .unwrap_or(0)
+}
+
+/// Spools the end entries of unfinished sessions that will not be resumed.
+fn close_unfinished(
+    sessions: &[Unfinished],
+    spool: &Mutex<Spool>,
+    entry_tx: &mpsc::UnboundedSender<crate::spool::SpooledBatch>,
+    journal: &Journal,
+) -> anyhow::Result<()> {
+    for u in sessions {
+        upload::enqueue(spool, entry_tx, &u.end_message())?;
+        journal.remove(u.start.session_id)?;
+        eprintln!(
+            "An unfinished earlier session ({}, started {} min ago) was closed; it will be uploaded.",
+            u.start.exercise,
+            (unix_ms_now() - u.start.started_at_unix_ms) / 60_000
+        );
+    }
+    Ok(())
+}
+
+/// Spools a batch, then records in the session journal how far the session got (after
+/// the batch, so that a crash in between leaves the batch ahead of the journal, which a
+/// resume takes into account, and never a journal claiming a batch that is not stored).
+fn spool_batch(
+    spool: &Mutex<Spool>,
+    entry_tx: &mpsc::UnboundedSender<crate::spool::SpooledBatch>,
+    journal: &Journal,
+    session: &SessionRecorder,
+    batch: &AgentMessage,
+    ui: &StatusLine,
+) {
+    if let Err(e) = upload::enqueue(spool, entry_tx, batch) {
+        ui.say(&e.to_string());
+        return;
+    }
+    if let Err(e) = journal.save(&session.journal()) {
+        ui.say(&e.to_string());
     }
 }
 
@@ -470,12 +592,17 @@ fn pipeline_for_board(
     Ok(LivePipeline::new(side, settings, correction))
 }
 
-fn json_line(step: &Step) -> Option<String> {
+/// One JSON line per joint-angle step: `t` (board time since the first sample, s),
+/// `board_t_us` (the board's own counter), `t_us` (session time as uploaded, null when the
+/// sample is not uploaded because a joint is missing), then the seven angles.
+fn json_line(step: &Step, t_us: Option<i64>, board_t_us: u32) -> Option<String> {
     let StepOutput::Angles { pose, .. } = &step.output else {
         return None;
     };
     let mut obj = serde_json::Map::new();
     obj.insert("t".into(), serde_json::json!(step.t_s));
+    obj.insert("board_t_us".into(), serde_json::json!(board_t_us));
+    obj.insert("t_us".into(), serde_json::json!(t_us));
     for (joint, value) in Joint::ALL.iter().zip(pose.angles.to_array()) {
         let v = if value.is_finite() {
             serde_json::json!(value)
@@ -505,12 +632,21 @@ struct SessionRecorder {
     exercise: String,
     sample_rate_hz: f32,
     started_at_unix_ms: i64,
-    started: Instant,
+    board_device_id: u64,
+    /// The session clock (wall time since the session's time zero, us) is
+    /// `clock_offset_us + clock_origin.elapsed()`: it measures pauses in the stream.
+    clock_origin: Instant,
+    clock_offset_us: i64,
     /// Board time of the first step since the board (re)connected, and the session time
     /// (us) it corresponds to: the board clock restarts when it is re-plugged.
     board_t0_s: Option<f64>,
     session_t0_us: i64,
+    /// Where the stream stopped, for placing the first sample after a pause
+    /// (re-plug, resume); `None` for a new session (its first sample is at 0).
+    pending_anchor: Option<Anchor>,
     last_t_us: i64,
+    last_board_t_us: Option<u32>,
+    last_clock_us: i64,
     next_seq: u64,
     batch: Vec<telearm_wire::Sample>,
     batch_started: Instant,
@@ -522,22 +658,28 @@ struct SessionRecorder {
 }
 
 impl SessionRecorder {
-    fn start(side: Side, exercise: &str, sample_rate_hz: f32, backdate_ms: i64) -> Self {
-        let started_at_unix_ms = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.as_millis() as i64)
-            .unwrap_or(0)
-            - backdate_ms;
+    fn start(
+        side: Side,
+        exercise: &str,
+        sample_rate_hz: f32,
+        backdate_ms: i64,
+        board_device_id: u64,
+    ) -> Self {
         SessionRecorder {
             id: Uuid::new_v4(),
             side,
             exercise: exercise.to_string(),
             sample_rate_hz,
-            started_at_unix_ms,
-            started: Instant::now(),
+            started_at_unix_ms: unix_ms_now() - backdate_ms,
+            board_device_id,
+            clock_origin: Instant::now(),
+            clock_offset_us: 0,
             board_t0_s: None,
             session_t0_us: 0,
+            pending_anchor: None,
             last_t_us: -1,
+            last_board_t_us: None,
+            last_clock_us: 0,
             next_seq: 0,
             batch: Vec::new(),
             batch_started: Instant::now(),
@@ -546,6 +688,60 @@ impl SessionRecorder {
             series_t: Vec::new(),
             series_deg: Vec::new(),
             reps_cache: (0, 0),
+        }
+    }
+
+    /// Continues an unfinished session of an earlier run: same id and start, seq after
+    /// the last spooled batch, time after its last sample (resume.rs).
+    fn resume(u: &Unfinished, side: Side, board_device_id: u64) -> Self {
+        let mut s = Self::start(
+            side,
+            &u.start.exercise,
+            u.start.sample_rate_hz,
+            0,
+            board_device_id,
+        );
+        s.id = u.start.session_id;
+        s.started_at_unix_ms = u.start.started_at_unix_ms;
+        s.next_seq = u.next_seq();
+        s.last_t_us = u.last_t_us();
+        let journal = u.journal.as_ref();
+        // The board counter of the journal belongs to its last sample only if no later
+        // batch was spooled after it (a crash between the two writes).
+        let board_anchor = journal
+            .filter(|j| j.last_t_us >= s.last_t_us)
+            .and_then(|j| j.last_board_t_us);
+        let paused_ms = journal.map_or(0, |j| (unix_ms_now() - j.last_sample_unix_ms).max(0));
+        s.last_clock_us = s.last_t_us.max(0);
+        s.clock_offset_us = s.last_clock_us + paused_ms * 1000;
+        s.pending_anchor = Some(Anchor {
+            last_t_us: s.last_t_us,
+            last_board_t_us: board_anchor,
+            clock_us: s.last_clock_us,
+        });
+        s
+    }
+
+    fn clock_us(&self) -> i64 {
+        self.clock_offset_us + self.clock_origin.elapsed().as_micros() as i64
+    }
+
+    /// What a restarted agent needs to continue this session.
+    fn journal(&self) -> OpenSession {
+        OpenSession {
+            session_id: self.id,
+            board_device_id: self.board_device_id,
+            side: match self.side {
+                Side::Right => "right".into(),
+                Side::Left => "left".into(),
+            },
+            exercise: self.exercise.clone(),
+            started_at_unix_ms: self.started_at_unix_ms,
+            sample_rate_hz: self.sample_rate_hz,
+            next_seq: self.next_seq,
+            last_t_us: self.last_t_us,
+            last_board_t_us: self.last_board_t_us,
+            last_sample_unix_ms: unix_ms_now(),
         }
     }
 
@@ -578,20 +774,33 @@ impl SessionRecorder {
 
     fn board_reconnected(&mut self) {
         self.board_t0_s = None;
+        if self.last_t_us >= 0 {
+            self.pending_anchor = Some(Anchor {
+                last_t_us: self.last_t_us,
+                last_board_t_us: self.last_board_t_us,
+                clock_us: self.last_clock_us,
+            });
+        }
     }
 
-    /// Adds a step; returns a full batch to spool.
-    fn push(&mut self, step: &Step) -> Option<AgentMessage> {
+    /// Adds a step (`board_t_us`: the board's counter of the reading that completed it);
+    /// returns a full batch to spool.
+    fn push(&mut self, step: &Step, board_t_us: u32) -> Option<AgentMessage> {
         let StepOutput::Angles { pose, segments } = &step.output else {
             return None;
         };
         let angles = pose.angles.to_array();
-        let t0 = *self.board_t0_s.get_or_insert_with(|| {
-            // Session time continues from the wall clock after a re-plug.
-            self.session_t0_us =
-                (self.started.elapsed().as_micros() as i64).max(self.last_t_us + 1);
-            step.t_s
-        });
+        let t0 = match self.board_t0_s {
+            Some(t0) => t0,
+            None => {
+                self.session_t0_us = match self.pending_anchor.take() {
+                    Some(anchor) => resume::continuation_t_us(&anchor, board_t_us, self.clock_us()),
+                    None => (self.last_t_us + 1).max(0),
+                };
+                self.board_t0_s = Some(step.t_s);
+                step.t_s
+            }
+        };
         let t_us = self.session_t0_us + ((step.t_s - t0) * 1e6).round() as i64;
         self.series_t.push(t_us as f64 * 1e-6);
         self.series_deg.push(angles[self.joint.index()]);
@@ -601,6 +810,8 @@ impl SessionRecorder {
             return None;
         }
         self.last_t_us = t_us;
+        self.last_board_t_us = Some(board_t_us);
+        self.last_clock_us = self.clock_us();
         if self.batch.is_empty() {
             self.batch_started = Instant::now();
         }

@@ -10,6 +10,7 @@ pub mod chunk;
 pub mod error;
 pub mod ingest;
 pub mod live;
+pub mod patient_view;
 pub mod patients;
 pub mod progress;
 pub mod reports;

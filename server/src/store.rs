@@ -1456,3 +1456,180 @@ async fn apply_batch(
     .await?;
     Ok(BatchOutcome::Stored)
 }
+
+// ----- patient view links (server/src/patient_view.rs, migrations/0002) -----
+
+/// A patient-view link (its token is never stored, only the token's SHA-256).
+#[derive(Debug, Clone, Serialize)]
+pub struct PatientViewLink {
+    /// Id.
+    pub id: Uuid,
+    /// The one patient the link shows.
+    pub patient_id: Uuid,
+    /// Physician who created it.
+    pub created_by: Uuid,
+    /// Creation time.
+    pub created_at_ms: i64,
+    /// Expiry.
+    pub expires_at_ms: i64,
+    /// Revocation time, if revoked.
+    pub revoked_at_ms: Option<i64>,
+    /// Last time it was opened (exchanged for a session).
+    pub last_used_at_ms: Option<i64>,
+}
+
+fn patient_view_link_from_row(r: &SqliteRow) -> Result<PatientViewLink> {
+    Ok(PatientViewLink {
+        id: parse_uuid(r.try_get("id")?, "patient_view_links.id")?,
+        patient_id: parse_uuid(r.try_get("patient_id")?, "patient_view_links.patient_id")?,
+        created_by: parse_uuid(r.try_get("created_by")?, "patient_view_links.created_by")?,
+        created_at_ms: r.try_get("created_at_ms")?,
+        expires_at_ms: r.try_get("expires_at_ms")?,
+        revoked_at_ms: r.try_get("revoked_at_ms")?,
+        last_used_at_ms: r.try_get("last_used_at_ms")?,
+    })
+}
+
+impl Db {
+    /// A patient by id, without any authorisation check (callers have done it).
+    pub async fn patient_by_id(&self, patient: Uuid) -> Result<Option<Patient>> {
+        let row = sqlx::query("SELECT * FROM patients WHERE id = ?")
+            .bind(patient.to_string())
+            .fetch_optional(&self.read)
+            .await?;
+        row.as_ref().map(patient_from_row).transpose()
+    }
+
+    /// Stores a new patient-view link.
+    pub async fn create_patient_view_link(
+        &self,
+        link: &PatientViewLink,
+        token_hash: &str,
+    ) -> Result<()> {
+        sqlx::query(
+            "INSERT INTO patient_view_links (id, patient_id, token_hash, created_by, created_at_ms, expires_at_ms)
+             VALUES (?, ?, ?, ?, ?, ?)",
+        )
+        .bind(link.id.to_string())
+        .bind(link.patient_id.to_string())
+        .bind(token_hash)
+        .bind(link.created_by.to_string())
+        .bind(link.created_at_ms)
+        .bind(link.expires_at_ms)
+        .execute(&self.write)
+        .await?;
+        Ok(())
+    }
+
+    /// All links of a patient, newest first.
+    pub async fn patient_view_links_of(&self, patient: Uuid) -> Result<Vec<PatientViewLink>> {
+        let rows = sqlx::query(
+            "SELECT * FROM patient_view_links WHERE patient_id = ? ORDER BY created_at_ms DESC",
+        )
+        .bind(patient.to_string())
+        .fetch_all(&self.read)
+        .await?;
+        rows.iter().map(patient_view_link_from_row).collect()
+    }
+
+    /// Revokes a link of this patient and deletes its sessions. False if there is no
+    /// such link of this patient or it was already revoked.
+    pub async fn revoke_patient_view_link(&self, patient: Uuid, link: Uuid) -> Result<bool> {
+        let mut tx = self.write.begin().await?;
+        let res = sqlx::query(
+            "UPDATE patient_view_links SET revoked_at_ms = ?
+             WHERE id = ? AND patient_id = ? AND revoked_at_ms IS NULL",
+        )
+        .bind(now_ms())
+        .bind(link.to_string())
+        .bind(patient.to_string())
+        .execute(&mut *tx)
+        .await?;
+        sqlx::query("DELETE FROM patient_view_sessions WHERE link_id = ?")
+            .bind(link.to_string())
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        Ok(res.rows_affected() == 1)
+    }
+
+    /// Exchanges a valid (unrevoked, unexpired) link token for a session, atomically:
+    /// records the use and stores the session hash. The session expires at the earlier of
+    /// `session_expires_at_ms` and the link's expiry. None if the token is not valid.
+    pub async fn open_patient_view_session(
+        &self,
+        link_token_hash: &str,
+        session_token_hash: &str,
+        session_expires_at_ms: i64,
+    ) -> Result<Option<(PatientViewLink, i64)>> {
+        let now = now_ms();
+        let mut tx = self.write.begin().await?;
+        let row = sqlx::query(
+            "UPDATE patient_view_links SET last_used_at_ms = ?
+             WHERE token_hash = ? AND revoked_at_ms IS NULL AND expires_at_ms > ?
+             RETURNING *",
+        )
+        .bind(now)
+        .bind(link_token_hash)
+        .bind(now)
+        .fetch_optional(&mut *tx)
+        .await?;
+        let Some(row) = row else {
+            return Ok(None);
+        };
+        let link = patient_view_link_from_row(&row)?;
+        let expires = session_expires_at_ms.min(link.expires_at_ms);
+        sqlx::query("DELETE FROM patient_view_sessions WHERE expires_at_ms < ?")
+            .bind(now)
+            .execute(&mut *tx)
+            .await?;
+        sqlx::query(
+            "INSERT INTO patient_view_sessions (token_hash, link_id, created_at_ms, expires_at_ms)
+             VALUES (?, ?, ?, ?)",
+        )
+        .bind(session_token_hash)
+        .bind(link.id.to_string())
+        .bind(now)
+        .bind(expires)
+        .execute(&mut *tx)
+        .await?;
+        tx.commit().await?;
+        Ok(Some((link, expires)))
+    }
+
+    /// The link behind an unexpired patient-view session whose link is itself unexpired
+    /// and unrevoked (the check every patient-view request makes).
+    pub async fn patient_view_session(
+        &self,
+        session_token_hash: &str,
+    ) -> Result<Option<(PatientViewLink, i64)>> {
+        let now = now_ms();
+        let row = sqlx::query(
+            "SELECT l.*, s.expires_at_ms AS session_expires_at_ms
+             FROM patient_view_sessions s JOIN patient_view_links l ON l.id = s.link_id
+             WHERE s.token_hash = ? AND s.expires_at_ms > ? AND l.revoked_at_ms IS NULL
+               AND l.expires_at_ms > ?",
+        )
+        .bind(session_token_hash)
+        .bind(now)
+        .bind(now)
+        .fetch_optional(&self.read)
+        .await?;
+        match row {
+            None => Ok(None),
+            Some(r) => Ok(Some((
+                patient_view_link_from_row(&r)?,
+                r.try_get("session_expires_at_ms")?,
+            ))),
+        }
+    }
+
+    /// Ends a patient-view session.
+    pub async fn delete_patient_view_session(&self, session_token_hash: &str) -> Result<()> {
+        sqlx::query("DELETE FROM patient_view_sessions WHERE token_hash = ?")
+            .bind(session_token_hash)
+            .execute(&self.write)
+            .await?;
+        Ok(())
+    }
+}

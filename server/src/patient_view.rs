@@ -1,0 +1,562 @@
+//! The patient view: a patient watches their own arm live and reads their progress in
+//! plain words, without an account.
+//!
+//! - A physician of the care team creates a **link** for the patient
+//!   (`POST /patients/{id}/patient-view-links`): 32 random bytes (hex) in the URL fragment
+//!   `/#/me?link=TOKEN` (a fragment never reaches server logs or `Referer`). Only the
+//!   token's SHA-256 is stored. A link expires (default [`DEFAULT_LINK_DAYS`], at most
+//!   [`MAX_LINK_DAYS`]) and can be revoked; revoking ends its sessions at once.
+//! - Opening the link (`POST /patient-view/open {"token"}`) exchanges the token for a
+//!   session cookie `telearm_patient_view` (HttpOnly, SameSite=Strict, Path=/, Secure under
+//!   HTTPS; lives [`SESSION_TTL`] or until the link expires, whichever is sooner). Like the
+//!   link, only its SHA-256 is stored.
+//! - That cookie is accepted **only** by the `/patient-view/*` routes below, which take no
+//!   patient id: the patient is the link's. The physicians' extractor
+//!   ([`crate::auth::CurrentUser`]) reads a different cookie, so a patient-view session
+//!   reaches no physician route, no other patient and no write route. Every request
+//!   re-checks the link (unrevoked, unexpired); an open live socket re-checks every
+//!   [`RECHECK_INTERVAL`] and closes with code [`CLOSE_ACCESS_ENDED`] when it is not.
+//! - What the patient sees ([`Summary`]) is built here field by field: their name, the
+//!   exercise in force and its target, this week's sessions, per-joint first/latest/best
+//!   range. No notes, no physician ids, no session ids, no device data.
+//! - Audited: `create_patient_view_link`, `revoke_patient_view_link` (the physician);
+//!   `patient_view_open`, `patient_view_summary`, `patient_view_live` (user id = the link id).
+//!
+//! No rate limit on `open`: a token has 256 bits, guessing is hopeless, and a per-address
+//! limit would let one patient lock out a clinic behind one NAT address.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use axum::Json;
+use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
+use axum::extract::{FromRequestParts, Path, State};
+use axum::http::request::Parts;
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use serde::{Deserialize, Serialize};
+use telearm_wire::{JointName, Side};
+use tokio::sync::broadcast;
+use uuid::Uuid;
+
+use crate::AppState;
+use crate::auth::{CurrentUser, cookie, random_hex, token_hash};
+use crate::error::{Error, Result};
+use crate::patients::authorized_patient;
+use crate::progress;
+use crate::store::{PatientViewLink, now_ms};
+
+/// Name of the patient-view session cookie (distinct from the physicians' cookie).
+pub const COOKIE_NAME: &str = "telearm_patient_view";
+/// Default lifetime of a link.
+pub const DEFAULT_LINK_DAYS: i64 = 30;
+/// Longest lifetime of a link.
+pub const MAX_LINK_DAYS: i64 = 90;
+/// Lifetime of a session opened with a link (capped at the link's expiry).
+pub const SESSION_TTL: Duration = Duration::from_secs(12 * 3600);
+/// How often an open live socket re-checks that its link is still valid.
+pub const RECHECK_INTERVAL: Duration = Duration::from_secs(2);
+/// WebSocket close code when the link was revoked or expired during the stream.
+pub const CLOSE_ACCESS_ENDED: u16 = 4401;
+const DAY_MS: i64 = 86_400_000;
+
+/// A request made with a valid patient-view session.
+#[derive(Debug, Clone)]
+pub struct PatientViewer {
+    /// The link the session was opened with (its patient is the only one visible).
+    pub link: PatientViewLink,
+    /// Session expiry, Unix ms.
+    pub expires_at_ms: i64,
+    token_hash: String,
+}
+
+impl FromRequestParts<AppState> for PatientViewer {
+    type Rejection = Error;
+
+    async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self> {
+        let token = cookie(&parts.headers, COOKIE_NAME).ok_or(Error::Unauthorized)?;
+        let hash = token_hash(&token);
+        let (link, expires_at_ms) = state
+            .db
+            .patient_view_session(&hash)
+            .await?
+            .ok_or(Error::Unauthorized)?;
+        Ok(PatientViewer {
+            link,
+            expires_at_ms,
+            token_hash: hash,
+        })
+    }
+}
+
+// ----- physician side -----
+
+/// Body of `POST /patients/{id}/patient-view-links`.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NewLink {
+    /// Lifetime in days, 1..=[`MAX_LINK_DAYS`] (default [`DEFAULT_LINK_DAYS`]).
+    #[serde(default)]
+    pub valid_days: Option<i64>,
+}
+
+/// Answer of `POST /patients/{id}/patient-view-links`: the token is shown this once.
+#[derive(Debug, Serialize)]
+pub struct CreatedLink {
+    /// The stored link (no token).
+    #[serde(flatten)]
+    pub link: PatientViewLink,
+    /// The credential: give it to the patient, it is not shown again.
+    pub token: String,
+    /// Path to open, relative to the server: `/#/me?link=TOKEN`.
+    pub path: String,
+    /// `public_url` + `path` when the server knows its public URL.
+    pub url: Option<String>,
+}
+
+/// `POST /api/v1/patients/{id}/patient-view-links` (physician of the care team).
+pub async fn create_link(
+    State(state): State<AppState>,
+    me: CurrentUser,
+    Path(id): Path<Uuid>,
+    Json(body): Json<NewLink>,
+) -> Result<Json<CreatedLink>> {
+    authorized_patient(&state, &me, id).await?;
+    let days = body.valid_days.unwrap_or(DEFAULT_LINK_DAYS);
+    if !(1..=MAX_LINK_DAYS).contains(&days) {
+        return Err(Error::BadRequest(format!(
+            "valid_days must be 1..={MAX_LINK_DAYS}"
+        )));
+    }
+    let token = random_hex(32)?;
+    let now = now_ms();
+    let link = PatientViewLink {
+        id: Uuid::new_v4(),
+        patient_id: id,
+        created_by: me.id(),
+        created_at_ms: now,
+        expires_at_ms: now + days * DAY_MS,
+        revoked_at_ms: None,
+        last_used_at_ms: None,
+    };
+    state
+        .db
+        .create_patient_view_link(&link, &token_hash(&token))
+        .await?;
+    state
+        .db
+        .audit(
+            me.id(),
+            "create_patient_view_link",
+            Some(id),
+            None,
+            &link.id.to_string(),
+        )
+        .await?;
+    let path = format!("/#/me?link={token}");
+    let url = state
+        .config
+        .public_url
+        .as_deref()
+        .map(|u| format!("{}{path}", u.trim_end_matches('/')));
+    Ok(Json(CreatedLink {
+        link,
+        token,
+        path,
+        url,
+    }))
+}
+
+/// `GET /api/v1/patients/{id}/patient-view-links`: newest first, without tokens.
+pub async fn list_links(
+    State(state): State<AppState>,
+    me: CurrentUser,
+    Path(id): Path<Uuid>,
+) -> Result<Json<Vec<PatientViewLink>>> {
+    authorized_patient(&state, &me, id).await?;
+    Ok(Json(state.db.patient_view_links_of(id).await?))
+}
+
+/// `POST /api/v1/patients/{id}/patient-view-links/{link_id}/revoke`.
+pub async fn revoke_link(
+    State(state): State<AppState>,
+    me: CurrentUser,
+    Path((id, link)): Path<(Uuid, Uuid)>,
+) -> Result<Json<serde_json::Value>> {
+    authorized_patient(&state, &me, id).await?;
+    if !state.db.revoke_patient_view_link(id, link).await? {
+        return Err(Error::NotFound);
+    }
+    state
+        .db
+        .audit(
+            me.id(),
+            "revoke_patient_view_link",
+            Some(id),
+            None,
+            &link.to_string(),
+        )
+        .await?;
+    Ok(Json(serde_json::json!({"revoked": link})))
+}
+
+// ----- patient side -----
+
+/// Body of `POST /patient-view/open`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OpenLink {
+    /// The token from the link.
+    pub token: String,
+}
+
+/// What `open` and `me` return.
+#[derive(Debug, Serialize)]
+pub struct ViewerInfo {
+    /// The patient's name (their own).
+    pub display_name: String,
+    /// When this browser session ends, Unix ms.
+    pub expires_at_ms: i64,
+    /// When the link itself expires, Unix ms.
+    pub link_expires_at_ms: i64,
+}
+
+async fn viewer_info(state: &AppState, link: &PatientViewLink, expires: i64) -> Result<ViewerInfo> {
+    let p = state
+        .db
+        .patient_by_id(link.patient_id)
+        .await?
+        .ok_or(Error::Unauthorized)?;
+    Ok(ViewerInfo {
+        display_name: p.display_name,
+        expires_at_ms: expires,
+        link_expires_at_ms: link.expires_at_ms,
+    })
+}
+
+/// Message for a wrong, revoked or expired link token (the same for all three).
+pub const LINK_INVALID: &str =
+    "this link is not valid (mistyped, withdrawn or expired); ask your clinic for a new one";
+
+fn link_invalid() -> Response {
+    (
+        StatusCode::UNAUTHORIZED,
+        Json(serde_json::json!({ "error": LINK_INVALID })),
+    )
+        .into_response()
+}
+
+/// `POST /api/v1/patient-view/open` (no login: the link token is the credential). Wrong,
+/// revoked and expired tokens all get the same 401.
+pub async fn open(State(state): State<AppState>, Json(body): Json<OpenLink>) -> Result<Response> {
+    let token = body.token.trim();
+    if token.len() != 64 || !token.bytes().all(|b| b.is_ascii_hexdigit()) {
+        return Ok(link_invalid());
+    }
+    let session = random_hex(32)?;
+    let Some((link, expires)) = state
+        .db
+        .open_patient_view_session(
+            &token_hash(&token.to_ascii_lowercase()),
+            &token_hash(&session),
+            now_ms() + SESSION_TTL.as_millis() as i64,
+        )
+        .await?
+    else {
+        return Ok(link_invalid());
+    };
+    state
+        .db
+        .audit(
+            link.id,
+            "patient_view_open",
+            Some(link.patient_id),
+            None,
+            "",
+        )
+        .await?;
+    let info = viewer_info(&state, &link, expires).await?;
+    let max_age_s = ((expires - now_ms()) / 1000).max(1);
+    let secure = if state.config.secure_cookies() {
+        "; Secure"
+    } else {
+        ""
+    };
+    let cookie = format!(
+        "{COOKIE_NAME}={session}; HttpOnly; SameSite=Strict; Path=/; Max-Age={max_age_s}{secure}"
+    );
+    let mut resp = Json(info).into_response();
+    let v = HeaderValue::from_str(&cookie).map_err(|e| Error::Internal(e.to_string()))?;
+    resp.headers_mut().insert(header::SET_COOKIE, v);
+    Ok(resp)
+}
+
+/// `GET /api/v1/patient-view/me`.
+pub async fn me(State(state): State<AppState>, viewer: PatientViewer) -> Result<Json<ViewerInfo>> {
+    Ok(Json(
+        viewer_info(&state, &viewer.link, viewer.expires_at_ms).await?,
+    ))
+}
+
+/// `POST /api/v1/patient-view/logout`: ends this browser's session (the link stays valid).
+pub async fn logout(State(state): State<AppState>, viewer: PatientViewer) -> Result<Response> {
+    state
+        .db
+        .delete_patient_view_session(&viewer.token_hash)
+        .await?;
+    let mut resp = Json(serde_json::json!({"logged_out": true})).into_response();
+    resp.headers_mut().insert(
+        header::SET_COOKIE,
+        HeaderValue::from_static(
+            "telearm_patient_view=; HttpOnly; SameSite=Strict; Path=/; Max-Age=0",
+        ),
+    );
+    Ok(resp)
+}
+
+/// The exercise in force: its joint and target range.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct Exercise {
+    /// Joint the exercise moves.
+    pub joint: JointName,
+    /// Target zone, degrees.
+    pub min_deg: Option<f64>,
+    /// Target zone, degrees.
+    pub max_deg: Option<f64>,
+}
+
+/// One joint's progress, in the numbers the plain-words sentences need.
+#[derive(Debug, Clone, Serialize)]
+pub struct JointSummary {
+    /// Joint.
+    pub joint: JointName,
+    /// Sessions counted (not flagged poor).
+    pub sessions: usize,
+    /// Range of the first counted session.
+    pub first_range_deg: Option<f64>,
+    /// Range of the latest counted session.
+    pub latest_range_deg: Option<f64>,
+    /// Largest counted range.
+    pub best_range_deg: Option<f64>,
+    /// Target of the prescription in force.
+    pub target: Option<(f64, f64)>,
+    /// Whether the latest session reached both ends of the target.
+    pub target_reached: Option<bool>,
+}
+
+/// `GET /patient-view/summary`: everything the patient page shows, nothing more.
+#[derive(Debug, Clone, Serialize)]
+pub struct Summary {
+    /// The patient's name.
+    pub display_name: String,
+    /// Arm of the latest session (None before the first).
+    pub side: Option<Side>,
+    /// Exercise in force (first prescribed exercise with a target, else the first target).
+    pub exercise: Option<Exercise>,
+    /// Repetitions per session prescribed.
+    pub target_repetitions: Option<i64>,
+    /// Sessions per week prescribed.
+    pub sessions_per_week: Option<i64>,
+    /// Sessions started this ISO week (UTC).
+    pub sessions_this_week: i64,
+    /// Sessions recorded.
+    pub session_count: usize,
+    /// Start of the latest session, Unix ms.
+    pub last_session_at_ms: Option<i64>,
+    /// Joints with a counted session or a target, in [`JointName::ALL`] order.
+    pub joints: Vec<JointSummary>,
+}
+
+/// The exercise in force from a prescription's exercise names and targets.
+pub fn exercise_of(
+    exercises: &[String],
+    targets: &[crate::store::JointTarget],
+) -> Option<Exercise> {
+    let with_target = exercises.iter().find_map(|name| {
+        let joint: JointName = name.parse().ok()?;
+        targets.iter().find(|t| t.joint == joint)
+    });
+    if let Some(t) = with_target.or(targets.first()) {
+        return Some(Exercise {
+            joint: t.joint,
+            min_deg: Some(t.min_deg),
+            max_deg: Some(t.max_deg),
+        });
+    }
+    let joint = exercises.iter().find_map(|n| n.parse::<JointName>().ok())?;
+    Some(Exercise {
+        joint,
+        min_deg: None,
+        max_deg: None,
+    })
+}
+
+/// `GET /api/v1/patient-view/summary`.
+pub async fn summary(
+    State(state): State<AppState>,
+    viewer: PatientViewer,
+) -> Result<Json<Summary>> {
+    let pid = viewer.link.patient_id;
+    let patient = state
+        .db
+        .patient_by_id(pid)
+        .await?
+        .ok_or(Error::Unauthorized)?;
+    let sessions = state.db.sessions_of(pid).await?;
+    let prescriptions = state.db.prescriptions_of(pid).await?;
+    let prog = progress::load(&state, pid).await?;
+    state
+        .db
+        .audit(viewer.link.id, "patient_view_summary", Some(pid), None, "")
+        .await?;
+    let current = prescriptions.last();
+    let latest = sessions.iter().max_by_key(|s| s.started_at_ms);
+    let week = progress::week_start_ms(now_ms());
+    let joints = prog
+        .joints
+        .iter()
+        .filter_map(|j| {
+            let sessions = j
+                .points
+                .iter()
+                .filter(|p| p.quality != crate::rom::QualityFlag::Poor)
+                .count();
+            (sessions > 0 || j.target.is_some()).then_some(JointSummary {
+                joint: j.joint,
+                sessions,
+                first_range_deg: j.first_range_deg,
+                latest_range_deg: j.latest_range_deg,
+                best_range_deg: j.best_range_deg,
+                target: j.target,
+                target_reached: j.target_reached,
+            })
+        })
+        .collect();
+    Ok(Json(Summary {
+        display_name: patient.display_name,
+        side: latest.map(|s| s.side),
+        exercise: current.and_then(|p| exercise_of(&p.exercises, &p.targets)),
+        target_repetitions: current.map(|p| p.target_repetitions),
+        sessions_per_week: current.map(|p| p.sessions_per_week),
+        sessions_this_week: sessions.iter().filter(|s| s.started_at_ms >= week).count() as i64,
+        session_count: sessions.len(),
+        last_session_at_ms: latest.map(|s| s.started_at_ms),
+        joints,
+    }))
+}
+
+/// `GET /api/v1/patient-view/live` (WebSocket): the link's patient's live stream, the same
+/// messages as the physicians' `/patients/{id}/live`. Cross-origin upgrades are refused.
+pub async fn live_ws(
+    State(state): State<AppState>,
+    viewer: PatientViewer,
+    headers: HeaderMap,
+    ws: WebSocketUpgrade,
+) -> Result<Response> {
+    if let (Some(origin), Some(host)) = (
+        headers.get("origin").and_then(|v| v.to_str().ok()),
+        headers.get("host").and_then(|v| v.to_str().ok()),
+    ) {
+        let origin_host = origin.split("://").nth(1).unwrap_or(origin);
+        if origin_host != host {
+            return Err(Error::Forbidden("cross-origin live stream refused"));
+        }
+    }
+    let pid = viewer.link.patient_id;
+    state
+        .db
+        .audit(viewer.link.id, "patient_view_live", Some(pid), None, "")
+        .await?;
+    let rx = state.live.subscribe(pid);
+    let token = state.connections.clone();
+    Ok(ws.on_upgrade(move |socket| async move {
+        relay(socket, rx, state, viewer.token_hash).await;
+        drop(token);
+    }))
+}
+
+/// Forwards the patient's live messages (as [`crate::live`] does for physicians) and
+/// re-checks the session every [`RECHECK_INTERVAL`], so a revoked or expired link stops
+/// the stream.
+async fn relay(
+    mut socket: WebSocket,
+    mut rx: broadcast::Receiver<Arc<str>>,
+    state: AppState,
+    session_hash: String,
+) {
+    let mut shutdown = state.shutdown.clone();
+    let mut recheck = tokio::time::interval(RECHECK_INTERVAL);
+    recheck.tick().await; // the first tick is immediate; the extractor has just checked
+    let mut close = None;
+    loop {
+        tokio::select! {
+            msg = rx.recv() => {
+                let text: String = match msg {
+                    Ok(t) => t.to_string(),
+                    Err(broadcast::error::RecvError::Lagged(n)) => {
+                        format!(r#"{{"type":"skipped","messages":{n}}}"#)
+                    }
+                    Err(broadcast::error::RecvError::Closed) => break,
+                };
+                match tokio::time::timeout(crate::live::SEND_TIMEOUT, socket.send(Message::Text(text.into()))).await {
+                    Ok(Ok(())) => {}
+                    _ => break,
+                }
+            }
+            incoming = socket.recv() => {
+                match incoming {
+                    Some(Ok(Message::Close(_))) | None | Some(Err(_)) => break,
+                    Some(Ok(_)) => {}
+                }
+            }
+            _ = recheck.tick() => {
+                if !matches!(state.db.patient_view_session(&session_hash).await, Ok(Some(_))) {
+                    close = Some(CloseFrame {
+                        code: CLOSE_ACCESS_ENDED,
+                        reason: "patient-view link revoked or expired; ask the clinic for a new link".into(),
+                    });
+                    break;
+                }
+            }
+            _ = crate::until_shutdown(&mut shutdown) => break,
+        }
+    }
+    let _ = tokio::time::timeout(
+        crate::live::SEND_TIMEOUT,
+        socket.send(Message::Close(close)),
+    )
+    .await;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::store::JointTarget;
+
+    fn t(joint: JointName, lo: f64, hi: f64) -> JointTarget {
+        JointTarget {
+            joint,
+            min_deg: lo,
+            max_deg: hi,
+        }
+    }
+
+    #[test]
+    fn exercise_prefers_a_prescribed_exercise_with_a_target() {
+        let targets = [
+            t(JointName::ShoulderFlexion, 0.0, 90.0),
+            t(JointName::ElbowFlexion, 10.0, 120.0),
+        ];
+        let ex = exercise_of(&["elbow_flexion".into()], &targets).unwrap();
+        assert_eq!(ex.joint, JointName::ElbowFlexion);
+        assert_eq!((ex.min_deg, ex.max_deg), (Some(10.0), Some(120.0)));
+        // an exercise that is not a joint name: fall back to the first target
+        let ex = exercise_of(&["reach and grasp".into()], &targets).unwrap();
+        assert_eq!(ex.joint, JointName::ShoulderFlexion);
+        // an exercise without a target: its joint, no zone
+        let ex = exercise_of(&["wrist_flexion".into()], &[]).unwrap();
+        assert_eq!(ex.joint, JointName::WristFlexion);
+        assert_eq!(ex.min_deg, None);
+        assert_eq!(exercise_of(&["reach".into()], &[]), None);
+    }
+}
