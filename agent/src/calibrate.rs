@@ -15,10 +15,6 @@ use std::sync::mpsc::RecvTimeoutError;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use nalgebra::Vector3;
-use telearm_motion::calibration::{
-    AccelSixFaceCalibrator, GyroBiasCalibrator, MagEllipsoidCalibrator,
-};
 
 use crate::board::BoardEvent;
 use crate::config::config_dir;
@@ -47,187 +43,26 @@ pub struct CalibrateArgs {
     pub config_dir: Option<PathBuf>,
 }
 
-/// Calibration state of one sensor.
-struct SensorProcedure {
-    accel: AccelSixFaceCalibrator,
-    gyro: GyroBiasCalibrator,
-    mag: MagEllipsoidCalibrator,
-    last_t_s: Option<f64>,
+/// The procedure itself (phases, fits, when it is done) is telearm-motion's
+/// [`CalibrationProcedure`]; this module adds the patient's instructions, the progress
+/// line and the serial link.
+pub use telearm_motion::calibration::{
+    CalibrationProcedure as Procedure, ProcedurePhase as Phase, ProcedureStatus as Check,
+};
+
+/// One-line progress of every sensor, for the spinner.
+trait ProgressLine {
+    fn progress_line(&self) -> String;
 }
 
-impl SensorProcedure {
-    fn new() -> Self {
-        SensorProcedure {
-            accel: AccelSixFaceCalibrator::new(),
-            gyro: GyroBiasCalibrator::new(),
-            mag: MagEllipsoidCalibrator::new(),
-            last_t_s: None,
-        }
-    }
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Phase {
-    SixFaces,
-    Turning,
-}
-
-/// What [`Procedure::check`] found.
-#[derive(Debug)]
-pub enum Check {
-    Continue,
-    /// Step 1 is done: tell the patient to start turning the sensors.
-    StartTurning,
-    Done(Vec<SensorCalibration>),
-}
-
-/// The two-step procedure for all sensors of a board, fed reading by reading (no I/O).
-pub struct Procedure {
-    sensors: Vec<SensorProcedure>,
-    phase: Phase,
-    latest_t_s: f64,
-    turning_started_t_s: f64,
-}
-
-/// Magnetometer data collected beyond the coverage goal before fitting, s.
-const TURNING_MIN_S: f64 = 20.0;
-
-impl Procedure {
-    pub fn new(sensor_count: usize) -> Self {
-        Procedure {
-            sensors: (0..sensor_count).map(|_| SensorProcedure::new()).collect(),
-            phase: Phase::SixFaces,
-            latest_t_s: 0.0,
-            turning_started_t_s: 0.0,
-        }
-    }
-
-    /// The board's clock restarted (re-plugged): keep the data, forget the times.
-    pub fn restart_clock(&mut self) {
-        for s in &mut self.sensors {
-            s.last_t_s = None;
-        }
-        self.latest_t_s = 0.0;
-        self.turning_started_t_s = 0.0;
-    }
-
-    pub fn sensor_count(&self) -> usize {
-        self.sensors.len()
-    }
-
-    pub fn latest_t_s(&self) -> f64 {
-        self.latest_t_s
-    }
-
-    pub fn push(
-        &mut self,
-        sensor_index: usize,
-        t_s: f64,
-        gyro: &Vector3<f64>,
-        accel: &Vector3<f64>,
-        mag: Option<&Vector3<f64>>,
-    ) {
-        self.latest_t_s = self.latest_t_s.max(t_s);
-        let Some(s) = self.sensors.get_mut(sensor_index) else {
-            return;
-        };
-        let dt = s.last_t_s.map(|t| (t_s - t).max(0.0)).unwrap_or(0.0);
-        s.last_t_s = Some(t_s);
-        match self.phase {
-            Phase::SixFaces => {
-                s.accel.push(dt, gyro, accel);
-                if s.accel.progress().still {
-                    s.gyro.push(gyro);
-                }
-            }
-            Phase::Turning => {
-                if let Some(m) = mag {
-                    s.mag.push(m);
-                }
-            }
-        }
-    }
-
-    /// Advances the phases; call every few dozen readings (the magnetometer checks cost
-    /// O(samples)).
-    pub fn check(&mut self) -> Check {
-        if self.sensors.is_empty() {
-            return Check::Continue;
-        }
-        match self.phase {
-            Phase::SixFaces => {
-                let done = self.sensors.iter().all(|s| {
-                    s.accel.progress().covered.iter().all(|c| *c)
-                        && s.gyro.samples() >= GyroBiasCalibrator::MIN_SAMPLES
-                });
-                if done {
-                    self.phase = Phase::Turning;
-                    self.turning_started_t_s = self.latest_t_s;
-                    return Check::StartTurning;
-                }
-                Check::Continue
-            }
-            Phase::Turning => {
-                let ready = self.sensors.iter().all(|s| {
-                    let p = s.mag.progress();
-                    p.coverage >= s.mag.min_coverage && p.samples >= s.mag.min_samples
-                });
-                if !ready || self.latest_t_s - self.turning_started_t_s < TURNING_MIN_S {
-                    return Check::Continue;
-                }
-                let mut out = Vec::new();
-                for (k, s) in self.sensors.iter().enumerate() {
-                    let (Ok(mag), Ok(accel), Ok(gyro)) =
-                        (s.mag.finish(), s.accel.finish(), s.gyro.finish())
-                    else {
-                        return Check::Continue;
-                    };
-                    out.push(SensorCalibration {
-                        sensor_index: k as u8,
-                        gyro,
-                        accel,
-                        mag,
-                    });
-                }
-                Check::Done(out)
-            }
-        }
-    }
-
-    /// Why the procedure is not done, per sensor (for the timeout message).
-    pub fn pending_reasons(&self) -> String {
-        let reasons: Vec<String> = self
-            .sensors
-            .iter()
-            .enumerate()
-            .filter_map(|(k, s)| {
-                let err = match self.phase {
-                    Phase::SixFaces => s
-                        .accel
-                        .finish()
-                        .err()
-                        .map(|e| e.to_string())
-                        .or_else(|| s.gyro.finish().err().map(|e| e.to_string())),
-                    Phase::Turning => s.mag.finish().err().map(|e| e.to_string()),
-                };
-                err.map(|e| format!("sensor {}: {e}", k + 1))
-            })
-            .collect();
-        if reasons.is_empty() {
-            "no data from the sensors".into()
-        } else {
-            reasons.join("; ")
-        }
-    }
-
-    pub fn progress_line(&self) -> String {
-        let parts: Vec<String> = self
-            .sensors
-            .iter()
-            .enumerate()
-            .map(|(k, s)| match self.phase {
+impl ProgressLine for Procedure {
+    fn progress_line(&self) -> String {
+        let parts: Vec<String> = (0..self.sensor_count())
+            .map(|k| match self.phase() {
                 Phase::SixFaces => {
-                    let p = s.accel.progress();
+                    let Some(p) = self.six_face_progress(k) else {
+                        return String::new();
+                    };
                     let faces: String = p
                         .covered
                         .iter()
@@ -241,8 +76,9 @@ impl Procedure {
                     format!("S{} [{faces}]{now}", k + 1)
                 }
                 Phase::Turning => {
-                    let p = s.mag.progress();
-                    let goal = s.mag.min_coverage;
+                    let Some((p, goal)) = self.mag_progress(k) else {
+                        return String::new();
+                    };
                     format!("S{} {:.0} %", k + 1, (p.coverage / goal * 100.0).min(100.0))
                 }
             })
@@ -444,6 +280,7 @@ pub fn calibrate_simulated(seed: u64) -> Result<Vec<SensorCalibration>, String> 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use nalgebra::Vector3;
     use telearm_sim::{Exercise, RecordConfig, Side, record};
 
     /// The procedure on the simulator's calibration motions recovers the distortions the

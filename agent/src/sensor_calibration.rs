@@ -8,9 +8,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
-use telearm_motion::calibration::{AccelCalibration, GyroCalibration, MagCalibration};
 use telearm_motion::ekf::ImuSample;
 
 use crate::board::Reading;
@@ -20,13 +18,9 @@ use crate::pipeline::SensorCorrection;
 /// age and temperature; a magnet or a repaired cable changes the hard iron).
 pub const STALE_AFTER_DAYS: f64 = 90.0;
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct SensorCalibration {
-    pub sensor_index: u8,
-    pub gyro: GyroCalibration,
-    pub accel: AccelCalibration,
-    pub mag: MagCalibration,
-}
+/// One sensor's calibration (gyro bias, accelerometer six faces, magnetometer ellipsoid)
+/// and how it is applied: telearm-motion's, so the simulator tests apply exactly this.
+pub use telearm_motion::calibration::SensorCalibration;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct BoardCalibration {
@@ -94,21 +88,15 @@ pub struct Calibrated(pub BoardCalibration);
 
 impl SensorCorrection for Calibrated {
     fn correct(&self, sensor_index: usize, r: &Reading) -> ImuSample {
-        let Some(cal) = self.0.sensor(sensor_index) else {
-            return ImuSample {
-                t_s: r.t_s,
-                gyro_rad_s: r.gyro_rad_s,
-                accel_m_s2: r.accel_m_s2,
-                mag: r.mag_ut,
-            };
-        };
-        ImuSample {
+        let raw = ImuSample {
             t_s: r.t_s,
-            gyro_rad_s: r.gyro_rad_s - Vector3::from(cal.gyro.bias_rad_s),
-            accel_m_s2: cal.accel.apply(&r.accel_m_s2),
-            mag: r
-                .mag_ut
-                .map(|m| cal.mag.apply(&m) * cal.mag.quality.field_strength),
+            gyro_rad_s: r.gyro_rad_s,
+            accel_m_s2: r.accel_m_s2,
+            mag: r.mag_ut,
+        };
+        match self.0.sensor(sensor_index) {
+            Some(cal) => cal.apply(&raw),
+            None => raw,
         }
     }
 }

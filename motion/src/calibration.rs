@@ -8,6 +8,8 @@
 use nalgebra::{Matrix3, SMatrix, SVector, SymmetricEigen, Vector3};
 use serde::{Deserialize, Serialize};
 
+use crate::ekf::ImuSample;
+
 /// Standard gravity (m/s^2): the six-orientation fit scales each axis to it.
 pub const GRAVITY_M_S2: f64 = 9.80665;
 
@@ -495,6 +497,15 @@ impl Default for MagEllipsoidCalibrator {
 /// Samples kept for coverage and residual (a thinning keeps memory bounded).
 const MAG_KEEP_MAX: usize = 4096;
 
+/// SplitMix64 (Steele, Lea, Flood 2014): a deterministic hash of the sample count for
+/// the reservoir, so a calibration is reproducible.
+fn splitmix64(x: u64) -> u64 {
+    let mut z = x.wrapping_add(0x9e37_79b9_7f4a_7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
 /// Design row of the quadric x^T M x + n^T x + d = 0 (eq. C3 of docs/calibration.md).
 fn quadric_row(x: &Vector3<f64>) -> SVector<f64, 10> {
     SVector::<f64, 10>::from_column_slice(&[
@@ -531,9 +542,15 @@ impl MagEllipsoidCalibrator {
         if self.kept.len() < MAG_KEEP_MAX {
             self.kept.push(*raw);
         } else {
-            // Replace a pseudo-random slot (deterministic, from the sample count).
-            let slot = (self.n.wrapping_mul(2654435761)) % MAG_KEEP_MAX;
-            self.kept[slot] = *raw;
+            // Reservoir sampling (Vitter's algorithm R): reading n replaces a random slot
+            // with probability MAX/n, so the kept set stays a uniform sample of the whole
+            // recording. (Replacing slot n*k mod MAX, as before, kept only the last MAX
+            // readings, ~41 s at 100 Hz: coverage then never grew past what the last 41 s
+            // had turned through, 50-69 % for some simulated tumbles even after 4 min.)
+            let j = (splitmix64(self.n as u64) % self.n as u64) as usize;
+            if let Some(slot) = self.kept.get_mut(j) {
+                *slot = *raw;
+            }
         }
     }
 
@@ -686,6 +703,241 @@ impl MagEllipsoidCalibrator {
             ],
             quality,
         })
+    }
+}
+
+// ---------------------------------------------------------------------------------------
+// The whole procedure for a board's sensors
+
+/// One sensor's three calibrations, as the agent stores them per board (one JSON file,
+/// `telearm-agent calibrate`) and applies them before the orientation filter.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SensorCalibration {
+    /// Position of the sensor in the board's hello order (multiplexer channel order).
+    pub sensor_index: u8,
+    pub gyro: GyroCalibration,
+    pub accel: AccelCalibration,
+    pub mag: MagCalibration,
+}
+
+impl SensorCalibration {
+    /// The filter's input from a scaled but uncalibrated reading: gyro bias removed (the
+    /// filter keeps tracking what is left), accelerometer offsets and scales corrected,
+    /// magnetometer hard and soft iron corrected and scaled back to the input unit (the
+    /// fitted field strength), so the filter's disturbance check sees the usual field.
+    pub fn apply(&self, raw: &ImuSample) -> ImuSample {
+        ImuSample {
+            t_s: raw.t_s,
+            gyro_rad_s: raw.gyro_rad_s - Vector3::from(self.gyro.bias_rad_s),
+            accel_m_s2: self.accel.apply(&raw.accel_m_s2),
+            mag: raw
+                .mag
+                .map(|m| self.mag.apply(&m) * self.mag.quality.field_strength),
+        }
+    }
+}
+
+/// Step of the board procedure.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ProcedurePhase {
+    /// Step 1: every sensor rests on each of its six faces (accelerometer; the still
+    /// periods also give the gyroscope bias).
+    SixFaces,
+    /// Step 2: every sensor is turned slowly through every direction (magnetometer).
+    Turning,
+}
+
+/// What [`CalibrationProcedure::check`] found.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ProcedureStatus {
+    Continue,
+    /// Step 1 is done for every sensor: tell the patient to start turning the sensors.
+    StartTurning,
+    /// Every sensor passed all three fits.
+    Done(Vec<SensorCalibration>),
+}
+
+#[derive(Debug, Clone)]
+struct SensorProcedure {
+    accel: AccelSixFaceCalibrator,
+    gyro: GyroBiasCalibrator,
+    mag: MagEllipsoidCalibrator,
+    last_t_s: Option<f64>,
+}
+
+/// Magnetometer data collected in step 2 at least, s: beyond the coverage goal, more
+/// turning averages the AK8963 noise and quantisation out of the fit.
+pub const TURNING_MIN_S: f64 = 20.0;
+
+/// The two-step sensor calibration of a board (docs/calibration.md, "For the patient"),
+/// fed reading by reading, no I/O: the `telearm-agent calibrate` command and the
+/// simulator tests both drive it.
+///
+/// 1. Six faces: each reading goes to the six-face fit; the readings the stillness
+///    detector accepts also go to the gyroscope bias.
+/// 2. Turning: magnetometer readings go to the ellipsoid fit. The procedure finishes once
+///    every sensor has the coverage goal and enough samples, [`TURNING_MIN_S`] of turning
+///    have passed, and all three fits of every sensor pass.
+#[derive(Debug, Clone)]
+pub struct CalibrationProcedure {
+    sensors: Vec<SensorProcedure>,
+    phase: ProcedurePhase,
+    latest_t_s: f64,
+    turning_started_t_s: f64,
+}
+
+impl CalibrationProcedure {
+    pub fn new(sensor_count: usize) -> Self {
+        CalibrationProcedure {
+            sensors: (0..sensor_count)
+                .map(|_| SensorProcedure {
+                    accel: AccelSixFaceCalibrator::new(),
+                    gyro: GyroBiasCalibrator::new(),
+                    mag: MagEllipsoidCalibrator::new(),
+                    last_t_s: None,
+                })
+                .collect(),
+            phase: ProcedurePhase::SixFaces,
+            latest_t_s: 0.0,
+            turning_started_t_s: 0.0,
+        }
+    }
+
+    /// The board's clock restarted (re-plugged): keep the data, forget the times.
+    pub fn restart_clock(&mut self) {
+        for s in &mut self.sensors {
+            s.last_t_s = None;
+        }
+        self.latest_t_s = 0.0;
+        self.turning_started_t_s = 0.0;
+    }
+
+    pub fn sensor_count(&self) -> usize {
+        self.sensors.len()
+    }
+
+    pub fn phase(&self) -> ProcedurePhase {
+        self.phase
+    }
+
+    /// Latest reading time seen (s, board clock).
+    pub fn latest_t_s(&self) -> f64 {
+        self.latest_t_s
+    }
+
+    /// Six-face progress of sensor `k` (None if there is no such sensor).
+    pub fn six_face_progress(&self, k: usize) -> Option<SixFaceProgress> {
+        self.sensors.get(k).map(|s| s.accel.progress())
+    }
+
+    /// Magnetometer progress of sensor `k` and its coverage goal (0..1).
+    pub fn mag_progress(&self, k: usize) -> Option<(MagProgress, f64)> {
+        self.sensors
+            .get(k)
+            .map(|s| (s.mag.progress(), s.mag.min_coverage))
+    }
+
+    /// One reading of sensor `sensor_index` (scaled to SI, uncalibrated); `mag` is None
+    /// when the magnetometer had no new reading. Readings of unknown sensors are ignored.
+    pub fn push(
+        &mut self,
+        sensor_index: usize,
+        t_s: f64,
+        gyro_rad_s: &Vector3<f64>,
+        accel_m_s2: &Vector3<f64>,
+        mag: Option<&Vector3<f64>>,
+    ) {
+        self.latest_t_s = self.latest_t_s.max(t_s);
+        let Some(s) = self.sensors.get_mut(sensor_index) else {
+            return;
+        };
+        let dt = s.last_t_s.map(|t| (t_s - t).max(0.0)).unwrap_or(0.0);
+        s.last_t_s = Some(t_s);
+        match self.phase {
+            ProcedurePhase::SixFaces => {
+                s.accel.push(dt, gyro_rad_s, accel_m_s2);
+                if s.accel.progress().still {
+                    s.gyro.push(gyro_rad_s);
+                }
+            }
+            ProcedurePhase::Turning => {
+                if let Some(m) = mag {
+                    s.mag.push(m);
+                }
+            }
+        }
+    }
+
+    /// Advances the phases; call every few dozen readings (the magnetometer checks cost
+    /// O(samples)).
+    pub fn check(&mut self) -> ProcedureStatus {
+        if self.sensors.is_empty() {
+            return ProcedureStatus::Continue;
+        }
+        match self.phase {
+            ProcedurePhase::SixFaces => {
+                let done = self.sensors.iter().all(|s| {
+                    s.accel.progress().covered.iter().all(|c| *c)
+                        && s.gyro.samples() >= GyroBiasCalibrator::MIN_SAMPLES
+                });
+                if done {
+                    self.phase = ProcedurePhase::Turning;
+                    self.turning_started_t_s = self.latest_t_s;
+                    return ProcedureStatus::StartTurning;
+                }
+                ProcedureStatus::Continue
+            }
+            ProcedurePhase::Turning => {
+                let ready = self.sensors.iter().all(|s| {
+                    let p = s.mag.progress();
+                    p.coverage >= s.mag.min_coverage && p.samples >= s.mag.min_samples
+                });
+                if !ready || self.latest_t_s - self.turning_started_t_s < TURNING_MIN_S {
+                    return ProcedureStatus::Continue;
+                }
+                let mut out = Vec::new();
+                for (k, s) in self.sensors.iter().enumerate() {
+                    let (Ok(mag), Ok(accel), Ok(gyro)) =
+                        (s.mag.finish(), s.accel.finish(), s.gyro.finish())
+                    else {
+                        return ProcedureStatus::Continue;
+                    };
+                    out.push(SensorCalibration {
+                        sensor_index: u8::try_from(k).unwrap_or(u8::MAX),
+                        gyro,
+                        accel,
+                        mag,
+                    });
+                }
+                ProcedureStatus::Done(out)
+            }
+        }
+    }
+
+    /// Why the procedure is not done, per sensor ("sensor 2: faces not covered: ...").
+    pub fn pending_reasons(&self) -> String {
+        let reasons: Vec<String> = self
+            .sensors
+            .iter()
+            .enumerate()
+            .filter_map(|(k, s)| {
+                let err = match self.phase {
+                    ProcedurePhase::SixFaces => s
+                        .accel
+                        .finish()
+                        .err()
+                        .map(|e| e.to_string())
+                        .or_else(|| s.gyro.finish().err().map(|e| e.to_string())),
+                    ProcedurePhase::Turning => s.mag.finish().err().map(|e| e.to_string()),
+                };
+                err.map(|e| format!("sensor {}: {e}", k + 1))
+            })
+            .collect();
+        if reasons.is_empty() {
+            "no data from the sensors".into()
+        } else {
+            reasons.join("; ")
+        }
     }
 }
 
@@ -921,6 +1173,30 @@ mod tests {
             .map(|s| (r.apply(s).norm() - 1.0).abs())
             .fold(0.0, f64::max);
         assert!(worst < 0.02, "{worst}");
+    }
+
+    /// Coverage counts the whole recording, not only its last few thousand readings:
+    /// one hemisphere first, then the other, 6000 readings each (60 s at 100 Hz).
+    #[test]
+    fn coverage_remembers_the_start_of_a_long_recording() {
+        let mut rng = Rng(13);
+        let upper = |r: &mut Rng| {
+            let v = r.unit();
+            Vector3::new(v.x, v.y, v.z.abs())
+        };
+        let lower = |r: &mut Rng| {
+            let v = r.unit();
+            Vector3::new(v.x, v.y, -v.z.abs())
+        };
+        let (first, _, _) = distorted_field(&mut rng, 6000, upper);
+        let (second, _, _) = distorted_field(&mut rng, 6000, lower);
+        let mut c = MagEllipsoidCalibrator::new();
+        for s in first.iter().chain(&second) {
+            c.push(s);
+        }
+        let p = c.progress();
+        assert!(p.coverage > 0.95, "{p:?}");
+        assert!(c.finish().unwrap().quality.coverage > 0.95);
     }
 
     #[test]

@@ -115,6 +115,20 @@ pub struct FilterSettings {
     pub rest_filter_tau_s: f64,
     /// Noise of the bias measurement at rest, 1 sigma (rad/s). Default 0.03 dps.
     pub rest_bias_noise_rad_s: f64,
+    /// Rest detection: largest change of the low-passed gyroscope (per axis, over the
+    /// rest period so far) that still counts as rest (rad/s). Default 0.2 dps. At true
+    /// rest the low-passed rate is the bias, constant within its noise (0.01 dps/sqrt(Hz)
+    /// through the 0.5 s low-pass: 0.007 dps); a person holding a pose sways slowly
+    /// (0.05-0.4 Hz, a few tenths of a dps), which passes `rest_gyro_threshold_rad_s` but
+    /// would be learned as bias (measured on the simulator: 0.5-0.7 dps of bias error
+    /// after the calibration pose, 2-5 deg of heading drift over 25 s).
+    pub rest_bias_stability_rad_s: f64,
+    /// The stability check above applies once the bias is known better than this
+    /// (largest per-axis 1 sigma when a rest period begins, rad/s). Default 0.5 dps: an
+    /// uncalibrated gyroscope (3 dps prior) still takes its first rest as it comes, sway
+    /// included, because a bias off by a few tenths of a dps is far better than one off
+    /// by a few dps.
+    pub rest_bias_stability_below_sigma_rad_s: f64,
     /// Longest time step integrated in one go (s); larger gaps are integrated as this.
     pub max_dt_s: f64,
 }
@@ -147,7 +161,24 @@ impl Default for FilterSettings {
             rest_min_duration_s: 1.5,
             rest_filter_tau_s: 0.5,
             rest_bias_noise_rad_s: 0.03 * DEG,
+            rest_bias_stability_rad_s: 0.2 * DEG,
+            rest_bias_stability_below_sigma_rad_s: 0.5 * DEG,
             max_dt_s: 0.1,
+        }
+    }
+}
+
+impl FilterSettings {
+    /// The defaults for a sensor whose readings have the agent's sensor calibration
+    /// applied (`calibration::SensorCalibration::apply`: gyroscope bias removed): the
+    /// initial bias uncertainty is that of the calibration, 0.1 dps (the still mean is
+    /// within 0.04 dps of the simulator's true bias; the MPU-9250 bias then wanders),
+    /// instead of the 3 dps of an uncalibrated part. With it the filter does not take the
+    /// postural sway of the calibration pose for bias (`rest_bias_stability_rad_s`).
+    pub fn calibrated() -> Self {
+        FilterSettings {
+            gyro_bias_sigma_init_rad_s: 0.1 * DEG,
+            ..FilterSettings::default()
         }
     }
 }
@@ -291,6 +322,11 @@ pub struct OrientationFilter {
     rest_gyro_lp: LowPass3,
     rest_accel_lp: LowPass3,
     rest_time_s: f64,
+    /// Per-axis range of the low-passed gyroscope during the current rest period.
+    rest_lp_min: Vector3<f64>,
+    rest_lp_max: Vector3<f64>,
+    /// Whether the current rest period is subject to the stability check.
+    rest_check_stability: bool,
     at_rest: bool,
     // accelerometer low-pass in the quasi-inertial frame
     q_inertial: UnitQuaternion<f64>,
@@ -322,6 +358,9 @@ impl OrientationFilter {
             rest_gyro_lp: LowPass3::new(),
             rest_accel_lp: LowPass3::new(),
             rest_time_s: 0.0,
+            rest_lp_min: Vector3::zeros(),
+            rest_lp_max: Vector3::zeros(),
+            rest_check_stability: false,
             at_rest: false,
             q_inertial: UnitQuaternion::identity(),
             accel_inertial_lp: Butterworth3::new(),
@@ -489,6 +528,25 @@ impl OrientationFilter {
         if let Some(a) = accel {
             let a_lp = self.rest_accel_lp.update(a, dt, st.rest_filter_tau_s);
             still &= (a - a_lp).norm() < st.rest_accel_threshold_m_s2;
+        }
+        if still {
+            // The low-passed rate must stay constant (it is the bias): a slowly changing
+            // one is slow motion such as postural sway, not rest. Checked for rest periods
+            // that begin with the bias already known (see the setting).
+            if self.rest_time_s == 0.0 {
+                self.rest_lp_min = g_lp;
+                self.rest_lp_max = g_lp;
+                self.rest_check_stability =
+                    self.gyro_bias_sigma_rad_s().amax() < st.rest_bias_stability_below_sigma_rad_s;
+            } else {
+                self.rest_lp_min = self.rest_lp_min.inf(&g_lp);
+                self.rest_lp_max = self.rest_lp_max.sup(&g_lp);
+            }
+            if self.rest_check_stability
+                && (self.rest_lp_max - self.rest_lp_min).amax() > st.rest_bias_stability_rad_s
+            {
+                still = false;
+            }
         }
         if still {
             self.rest_time_s += dt;

@@ -189,16 +189,15 @@ impl FreeMotion {
     fn orientation(&self, t: f64) -> UnitQuaternion<f64> {
         match self {
             FreeMotion::Tumble {
-                q0,
-                rates_rad_s: w,
-                phases_rad: p,
-                ..
+                q0, rates_rad_s: w, ..
             } => {
                 let s = warped_time(t);
                 let psi = w[0] * s;
-                // theta(0) = 0 so that the motion starts from q0 at rest.
-                let theta =
-                    80f64.to_radians() * (w[1] * s + p[1]).sin() - 80f64.to_radians() * p[1].sin();
+                // theta(0) = 0 so that the motion starts from q0 at rest, and the swing is
+                // symmetric (+-80 deg): with a phase offset (sin(w s + p) - sin p) the tilt
+                // range shifted by up to 80 deg, and the field never reached the directions
+                // on one side (measured: 57-69 % magnetometer coverage after 4 minutes).
+                let theta = 80f64.to_radians() * (w[1] * s).sin();
                 let phi = w[2] * s;
                 q0 * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), psi)
                     * UnitQuaternion::from_axis_angle(&Vector3::y_axis(), theta)
