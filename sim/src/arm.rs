@@ -110,10 +110,10 @@ pub struct IdealImu {
 /// A sensor's own motion when it is off the body (calibration motions).
 #[derive(Debug, Clone, PartialEq)]
 pub enum FreeMotion {
-    /// q(t) = q0 Rz(psi) Ry(theta) Rx(phi) with psi, phi turning at constant rates and
-    /// theta swinging +-80 deg, all after a smooth start at `FREE_REST_S`: with
-    /// incommensurate rates the sensor passes through every orientation within a minute.
-    /// The position circles by 5 cm.
+    /// q(t) = q0 Rz(psi) Ry(theta) Rx(phi) Rz(chi) with psi, phi turning at constant
+    /// rates, theta swinging +-80 deg and chi turning slowly (6-12 dps, its rate set by
+    /// `phases_rad[1]`), all after a smooth start at `FREE_REST_S`: the sensor passes
+    /// through most orientations within a minute. The position circles by 5 cm.
     Tumble {
         q0: UnitQuaternion<f64>,
         rates_rad_s: [f64; 3],
@@ -189,7 +189,10 @@ impl FreeMotion {
     fn orientation(&self, t: f64) -> UnitQuaternion<f64> {
         match self {
             FreeMotion::Tumble {
-                q0, rates_rad_s: w, ..
+                q0,
+                rates_rad_s: w,
+                phases_rad: p,
+                ..
             } => {
                 let s = warped_time(t);
                 let psi = w[0] * s;
@@ -199,9 +202,14 @@ impl FreeMotion {
                 // on one side (measured: 57-69 % magnetometer coverage after 4 minutes).
                 let theta = 80f64.to_radians() * (w[1] * s).sin();
                 let phi = w[2] * s;
+                // A slow fourth turn: with three rates alone some draws stay on a subset
+                // of directions (measured: one sensor of seed 1120 stuck at 67 % of the
+                // magnetometer bins after 4 minutes).
+                let chi = (6.0 + 6.0 * p[1] / 6.3).to_radians() * s;
                 q0 * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), psi)
                     * UnitQuaternion::from_axis_angle(&Vector3::y_axis(), theta)
                     * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), phi)
+                    * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), chi)
             }
             FreeMotion::SixFace { faces, .. } => {
                 let period = FACE_TURN_S + FACE_HOLD_S;
