@@ -286,7 +286,14 @@ impl Db {
             .busy_timeout(Duration::from_secs(10))
             // 64 MiB page cache per connection (negative = KiB): the default 2 MiB makes
             // the ingest writer re-read index pages from the OS on every group.
-            .pragma("cache_size", "-65536");
+            .pragma("cache_size", "-65536")
+            // Checkpoint every 10 000 WAL pages (about 40 MiB) instead of SQLite's 1000. Under
+            // ingest every commit rewrites the index leaf of each session with a new batch, so
+            // the same pages recur in the WAL many times per second; a longer WAL copies each
+            // of them back once per checkpoint instead of once per 1000 frames. Measured with
+            // telearm-loadgen at 750 agents: p99 ack 1.3 s instead of 1.8-6.0 s on the loaded
+            // 2-core machine (docs/server.md, load benchmark).
+            .pragma("wal_autocheckpoint", "10000");
         let write = SqlitePoolOptions::new()
             .max_connections(1)
             .connect_with(opts.clone())

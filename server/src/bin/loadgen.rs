@@ -4,7 +4,11 @@
 //! acknowledgement latency percentiles, CPU used by the server threads (including SQLite
 //! workers) and by the load generator, and finally bytes per sample on disk.
 //!
-//! `cargo run --release -p telearm-server --bin telearm-loadgen -- --levels 100,500,1000`
+//! Agents send batches as binary frames (protocol version 2) by default; `--json` sends
+//! JSON text frames (protocol version 1, the old path) and `--compare` runs every level
+//! both ways, JSON first, so one table compares the two on the same machine load.
+//!
+//! `cargo run --release -p telearm-server --bin telearm-loadgen -- --levels 100,500,1000 --compare`
 
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -40,6 +44,62 @@ struct Args {
     /// p99 acknowledgement latency goal, ms.
     #[arg(long, default_value_t = 100.0)]
     goal_p99_ms: f64,
+    /// Send JSON text batches (protocol version 1) instead of binary frames.
+    #[arg(long, conflicts_with = "compare")]
+    json: bool,
+    /// Run every level twice: JSON batches, then binary batches.
+    #[arg(long)]
+    compare: bool,
+    /// Latencies of batches sent in each agent's first this many seconds are left out of
+    /// the "p99 steady" column (connection and session start of all agents at once).
+    #[arg(long, default_value_t = 1.0)]
+    warmup_s: f64,
+}
+
+/// How agents encode batches.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Format {
+    /// JSON text frames, protocol version 1.
+    Json,
+    /// Binary frames, protocol version 2.
+    Binary,
+}
+
+impl Format {
+    fn name(self) -> &'static str {
+        match self {
+            Format::Json => "json",
+            Format::Binary => "binary",
+        }
+    }
+    fn protocol_version(self) -> u32 {
+        match self {
+            Format::Json => 1,
+            Format::Binary => telearm_wire::BINARY_BATCHES_SINCE,
+        }
+    }
+}
+
+/// Client WebSocket settings: the same small read buffer as the server (tungstenite's
+/// default zero-fills 128 KiB before every read, which dominated the load generator's
+/// profile), and no Nagle delay, as a real agent should have.
+fn ws_config() -> tokio_tungstenite::tungstenite::protocol::WebSocketConfig {
+    tokio_tungstenite::tungstenite::protocol::WebSocketConfig::default()
+        .read_buffer_size(telearm_server::ingest::READ_BUFFER_BYTES)
+}
+
+async fn connect(
+    addr: std::net::SocketAddr,
+    token: &str,
+) -> anyhow::Result<
+    tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>,
+> {
+    let mut req = format!("ws://{addr}/api/v1/ingest").into_client_request()?;
+    req.headers_mut()
+        .insert("authorization", format!("Bearer {token}").parse()?);
+    let (ws, _) =
+        tokio_tungstenite::connect_async_with_config(req, Some(ws_config()), true).await?;
+    Ok(ws)
 }
 
 /// CPU seconds used by threads whose name starts with one of the prefixes (Linux /proc).
@@ -100,6 +160,8 @@ struct AgentResult {
     acked_batches: u64,
     acked_samples: u64,
     latencies_ms: Vec<f64>,
+    /// Latencies of batches sent after the warm-up.
+    steady_ms: Vec<f64>,
     ended: bool,
     error: Option<String>,
 }
@@ -109,10 +171,11 @@ async fn run_agent(
     token: String,
     agent: usize,
     args: Arc<Args>,
+    format: Format,
     start_delay: Duration,
 ) -> AgentResult {
     let mut res = AgentResult::default();
-    if let Err(e) = agent_inner(addr, &token, agent, &args, start_delay, &mut res).await {
+    if let Err(e) = agent_inner(addr, &token, agent, &args, format, start_delay, &mut res).await {
         res.error = Some(e.to_string());
     }
     res
@@ -123,17 +186,15 @@ async fn agent_inner(
     token: &str,
     agent: usize,
     args: &Args,
+    format: Format,
     start_delay: Duration,
     res: &mut AgentResult,
 ) -> anyhow::Result<()> {
     tokio::time::sleep(start_delay).await;
-    let mut req = format!("ws://{addr}/api/v1/ingest").into_client_request()?;
-    req.headers_mut()
-        .insert("authorization", format!("Bearer {token}").parse()?);
-    let (ws, _) = tokio_tungstenite::connect_async(req).await?;
+    let ws = connect(addr, token).await?;
     let (mut tx, mut rx) = ws.split();
     let hello = AgentMessage::Hello {
-        protocol_version: telearm_wire::PROTOCOL_VERSION,
+        protocol_version: format.protocol_version(),
         agent_version: "loadgen".into(),
     };
     tx.send(Message::Text(hello.to_json().into())).await?;
@@ -149,11 +210,13 @@ async fn agent_inner(
     tx.send(Message::Text(start.to_json().into())).await?;
     let per_batch = (u64::from(args.rate_hz) * args.batch_ms / 1000).max(1) as usize;
     let n_batches = args.seconds * 1000 / args.batch_ms;
+    let warmup_batches = (args.warmup_s * 1000.0 / args.batch_ms as f64).ceil() as u64;
     let sent_at: Arc<std::sync::Mutex<HashMap<u64, Instant>>> = Arc::default();
     let sent2 = sent_at.clone();
     // Reader: acks until SessionEnded or timeout.
     let reader = tokio::spawn(async move {
         let mut lat = Vec::new();
+        let mut steady = Vec::new();
         let mut acked = 0u64;
         let mut ended = false;
         let deadline = Instant::now() + Duration::from_secs(args_timeout());
@@ -168,7 +231,11 @@ async fn agent_inner(
                     acked += 1;
                     let t0 = sent2.lock().ok().and_then(|mut m| m.remove(&seq));
                     if let Some(t0) = t0 {
-                        lat.push(t0.elapsed().as_secs_f64() * 1000.0);
+                        let ms = t0.elapsed().as_secs_f64() * 1000.0;
+                        lat.push(ms);
+                        if seq >= warmup_batches {
+                            steady.push(ms);
+                        }
                     }
                 }
                 Ok(ServerMessage::SessionEnded { .. }) => {
@@ -182,23 +249,27 @@ async fn agent_inner(
                 _ => {}
             }
         }
-        (lat, acked, ended)
+        (lat, steady, acked, ended)
     });
     let mut tick = tokio::time::interval(Duration::from_millis(args.batch_ms));
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     for seq in 0..n_batches {
         tick.tick().await;
         let samples = samples_for(agent, seq * per_batch as u64, per_batch, args.rate_hz);
-        let msg = AgentMessage::Batch(Batch {
+        let batch = Batch {
             session_id: sid,
             seq,
             samples,
-        });
-        let text = msg.to_json();
+        };
+        // Encoding is part of the agent's cost, so it is done here, not ahead of time.
+        let frame = match format {
+            Format::Json => Message::Text(AgentMessage::Batch(batch).to_json().into()),
+            Format::Binary => Message::Binary(batch.to_binary()?.into()),
+        };
         if let Ok(mut m) = sent_at.lock() {
             m.insert(seq, Instant::now());
         }
-        tx.send(Message::Text(text.into())).await?;
+        tx.send(frame).await?;
         res.sent_batches += 1;
     }
     let end = AgentMessage::SessionEnd {
@@ -207,8 +278,9 @@ async fn agent_inner(
         last_seq: n_batches.checked_sub(1),
     };
     tx.send(Message::Text(end.to_json().into())).await?;
-    let (lat, acked, ended) = reader.await?;
+    let (lat, steady, acked, ended) = reader.await?;
     res.latencies_ms = lat;
+    res.steady_ms = steady;
     res.acked_batches = acked;
     res.acked_samples = acked * per_batch as u64;
     res.ended = ended;
@@ -217,10 +289,7 @@ async fn agent_inner(
 }
 
 async fn long_session(addr: std::net::SocketAddr, token: String) -> anyhow::Result<Uuid> {
-    let mut req = format!("ws://{addr}/api/v1/ingest").into_client_request()?;
-    req.headers_mut()
-        .insert("authorization", format!("Bearer {token}").parse()?);
-    let (mut ws, _) = tokio_tungstenite::connect_async(req).await?;
+    let mut ws = connect(addr, &token).await?;
     let hello = AgentMessage::Hello {
         protocol_version: telearm_wire::PROTOCOL_VERSION,
         agent_version: "loadgen".into(),
@@ -239,12 +308,12 @@ async fn long_session(addr: std::net::SocketAddr, token: String) -> anyhow::Resu
     let batches: u64 = 180;
     for seq in 0..batches {
         let samples = samples_for(7, seq * 1000, 1000, 100);
-        let m = AgentMessage::Batch(Batch {
+        let b = Batch {
             session_id: sid,
             seq,
             samples,
-        });
-        ws.send(Message::Text(m.to_json().into())).await?;
+        };
+        ws.send(Message::Binary(b.to_binary()?.into())).await?;
     }
     let end = AgentMessage::SessionEnd {
         session_id: sid,
@@ -319,6 +388,94 @@ async fn make_devices(db: &Db, n: usize) -> anyhow::Result<Vec<String>> {
     Ok(tokens)
 }
 
+/// The 1, 5 and 15 minute load averages (other processes on the machine share the cores).
+fn load_average() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
+        .unwrap_or_else(|_| "unknown".into())
+}
+
+/// Runs one level (n agents, one format), prints its row, returns the samples acked.
+fn run_level(
+    args: &Arc<Args>,
+    load_rt: &tokio::runtime::Runtime,
+    addr: std::net::SocketAddr,
+    tokens: &[String],
+    n: usize,
+    format: Format,
+    best: &mut HashMap<&'static str, usize>,
+) -> u64 {
+    let server_cpu0 = cpu_seconds(&["server-rt", "sqlx-sqlite"]);
+    let load_cpu0 = cpu_seconds(&["load-rt"]);
+    let t0 = Instant::now();
+    let results: Vec<AgentResult> = load_rt.block_on(async {
+        let mut handles = Vec::with_capacity(n);
+        for (i, tok) in tokens.iter().take(n).enumerate() {
+            let delay = Duration::from_micros(args.batch_ms * 1000 * i as u64 / n as u64);
+            handles.push(tokio::spawn(run_agent(
+                addr,
+                tok.clone(),
+                i,
+                args.clone(),
+                format,
+                delay,
+            )));
+        }
+        let mut out = Vec::with_capacity(n);
+        for h in handles {
+            out.push(h.await.unwrap_or_default());
+        }
+        out
+    });
+    let wall = t0.elapsed().as_secs_f64();
+    let server_cpu = cpu_seconds(&["server-rt", "sqlx-sqlite"]) - server_cpu0;
+    let load_cpu = cpu_seconds(&["load-rt"]) - load_cpu0;
+    let sent: u64 = results.iter().map(|r| r.sent_batches).sum();
+    let acked: u64 = results.iter().map(|r| r.acked_batches).sum();
+    let acked_samples: u64 = results.iter().map(|r| r.acked_samples).sum();
+    let errors = results
+        .iter()
+        .filter(|r| r.error.is_some() || !r.ended)
+        .count();
+    if let Some(e) = results.iter().find_map(|r| r.error.clone()) {
+        eprintln!("  first agent error: {e}");
+    }
+    let sorted = |f: fn(&AgentResult) -> &Vec<f64>| {
+        let mut v: Vec<f64> = results.iter().flat_map(|r| f(r).iter().copied()).collect();
+        v.sort_by(f64::total_cmp);
+        v
+    };
+    let lat = sorted(|r| &r.latencies_ms);
+    let steady = sorted(|r| &r.steady_ms);
+    let p99 = pct(&lat, 99.0);
+    let expected = n as u64 * (args.seconds * 1000 / args.batch_ms);
+    let lost = expected
+        .saturating_sub(acked)
+        .max(sent.saturating_sub(acked));
+    let ok = lost == 0 && errors == 0 && p99 <= args.goal_p99_ms;
+    if ok {
+        let b = best.entry(format.name()).or_insert(n);
+        *b = (*b).max(n);
+    }
+    println!(
+        "{:>7} {:>6} {:>12} {:>12.0} {:>6} {:>8.1} {:>8.1} {:>10.1} {:>8.1} {:>9.0}% {:>8.0}% {:>5} {:>5}",
+        n,
+        format.name(),
+        n as u64 * u64::from(args.rate_hz),
+        acked_samples as f64 / args.seconds as f64,
+        lost,
+        pct(&lat, 50.0),
+        p99,
+        pct(&steady, 99.0),
+        pct(&lat, 100.0),
+        100.0 * server_cpu / wall,
+        100.0 * load_cpu / wall,
+        if ok { "yes" } else { "no" },
+        load_average().split(' ').next().unwrap_or("?")
+    );
+    acked_samples
+}
+
 fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::new("warn"))
@@ -344,88 +501,44 @@ fn main() -> anyhow::Result<()> {
     let addr = server.addr;
     let max_agents = args.levels.iter().copied().max().unwrap_or(0);
     let tokens = server_rt.block_on(make_devices(&server.db, max_agents))?;
+    let formats: &[Format] = if args.compare {
+        &[Format::Json, Format::Binary]
+    } else if args.json {
+        &[Format::Json]
+    } else {
+        &[Format::Binary]
+    };
     println!(
-        "telearm-loadgen: {} s per level, {} samples/s per agent, batches every {} ms; goal p99 <= {} ms, zero loss",
-        args.seconds, args.rate_hz, args.batch_ms, args.goal_p99_ms
+        "telearm-loadgen: {} s per level, {} samples/s per agent, batches every {} ms; goal p99 <= {} ms, zero loss; load average {}",
+        args.seconds,
+        args.rate_hz,
+        args.batch_ms,
+        args.goal_p99_ms,
+        load_average()
     );
     println!(
-        "{:>7} {:>12} {:>12} {:>8} {:>9} {:>9} {:>9} {:>11} {:>10} {:>5}",
+        "{:>7} {:>6} {:>12} {:>12} {:>6} {:>8} {:>8} {:>10} {:>8} {:>10} {:>9} {:>5} {:>5}",
         "agents",
+        "format",
         "target sps",
         "acked sps",
         "lost",
         "p50 ms",
         "p99 ms",
+        "p99 steady",
         "max ms",
         "server CPU",
         "load CPU",
-        "goal"
+        "goal",
+        "load1"
     );
-    let mut best: Option<usize> = None;
+    let mut best: HashMap<&'static str, usize> = HashMap::new();
     let mut total_samples: u64 = 0;
     for &n in &args.levels {
-        let server_cpu0 = cpu_seconds(&["server-rt", "sqlx-sqlite"]);
-        let load_cpu0 = cpu_seconds(&["load-rt"]);
-        let t0 = Instant::now();
-        let results: Vec<AgentResult> = load_rt.block_on(async {
-            let mut handles = Vec::with_capacity(n);
-            for (i, tok) in tokens.iter().take(n).enumerate() {
-                let delay = Duration::from_micros(args.batch_ms * 1000 * i as u64 / n as u64);
-                handles.push(tokio::spawn(run_agent(
-                    addr,
-                    tok.clone(),
-                    i,
-                    args.clone(),
-                    delay,
-                )));
-            }
-            let mut out = Vec::with_capacity(n);
-            for h in handles {
-                out.push(h.await.unwrap_or_default());
-            }
-            out
-        });
-        let wall = t0.elapsed().as_secs_f64();
-        let server_cpu = cpu_seconds(&["server-rt", "sqlx-sqlite"]) - server_cpu0;
-        let load_cpu = cpu_seconds(&["load-rt"]) - load_cpu0;
-        let sent: u64 = results.iter().map(|r| r.sent_batches).sum();
-        let acked: u64 = results.iter().map(|r| r.acked_batches).sum();
-        let acked_samples: u64 = results.iter().map(|r| r.acked_samples).sum();
-        total_samples += acked_samples;
-        let errors = results
-            .iter()
-            .filter(|r| r.error.is_some() || !r.ended)
-            .count();
-        if let Some(e) = results.iter().find_map(|r| r.error.clone()) {
-            eprintln!("  first agent error: {e}");
+        for &format in formats {
+            let acked_samples = run_level(&args, &load_rt, addr, &tokens, n, format, &mut best);
+            total_samples += acked_samples;
         }
-        let mut lat: Vec<f64> = results
-            .iter()
-            .flat_map(|r| r.latencies_ms.iter().copied())
-            .collect();
-        lat.sort_by(f64::total_cmp);
-        let p99 = pct(&lat, 99.0);
-        let expected = n as u64 * (args.seconds * 1000 / args.batch_ms);
-        let lost = expected
-            .saturating_sub(acked)
-            .max(sent.saturating_sub(acked));
-        let ok = lost == 0 && errors == 0 && p99 <= args.goal_p99_ms;
-        if ok {
-            best = Some(best.map_or(n, |b| b.max(n)));
-        }
-        println!(
-            "{:>7} {:>12} {:>12.0} {:>8} {:>9.1} {:>9.1} {:>9.1} {:>10.0}% {:>9.0}% {:>5}",
-            n,
-            n as u64 * u64::from(args.rate_hz),
-            acked_samples as f64 / args.seconds as f64,
-            lost,
-            pct(&lat, 50.0),
-            p99,
-            pct(&lat, 100.0),
-            100.0 * server_cpu / wall,
-            100.0 * load_cpu / wall,
-            if ok { "yes" } else { "no" }
-        );
     }
     let (used, file) = server_rt.block_on(async {
         let used = server.db.used_bytes().await.unwrap_or(-1);
@@ -457,13 +570,17 @@ fn main() -> anyhow::Result<()> {
             bytes as f64 / n.max(1) as f64
         );
     }
-    match best {
-        Some(n) => println!(
-            "highest level meeting the goal: {n} agents = {} samples/s",
-            n as u64 * u64::from(args.rate_hz)
-        ),
-        None => println!("no level met the goal"),
+    for &format in formats {
+        match best.get(format.name()) {
+            Some(n) => println!(
+                "highest level meeting the goal ({}): {n} agents = {} samples/s",
+                format.name(),
+                *n as u64 * u64::from(args.rate_hz)
+            ),
+            None => println!("no level met the goal ({})", format.name()),
+        }
     }
+    println!("load average at the end: {}", load_average());
     println!("CPU: percent of one core over the level's wall time (200% = both cores)");
     server_rt.block_on(server.shutdown())?;
     let _ = std::fs::remove_dir_all(&dir);
