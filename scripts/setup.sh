@@ -10,6 +10,7 @@ command -v avr-objcopy >/dev/null 2>&1 || need_apt+=(binutils-avr)
 command -v simavr >/dev/null 2>&1 || need_apt+=(simavr)
 [ -f /usr/include/simavr/sim_avr.h ] || need_apt+=(libsimavr-dev)
 command -v chromium >/dev/null 2>&1 || need_apt+=(chromium)
+command -v firefox-esr >/dev/null 2>&1 || need_apt+=(firefox-esr xvfb) # web e2e in Firefox (needs a display for WebGL)
 command -v pdftotext >/dev/null 2>&1 || need_apt+=(poppler-utils)
 command -v curl >/dev/null 2>&1 || need_apt+=(curl)
 if [ ${#need_apt[@]} -gt 0 ]; then

@@ -1,15 +1,24 @@
 #!/usr/bin/env bash
 # The web app's tests: npm ci, production build, unit tests (node --test) and the
-# end-to-end tests in headless Chromium against the real telearm-server binary.
+# end-to-end tests in headless Chromium (playwright-core) and in Firefox ESR
+# (puppeteer-core over WebDriver BiDi, under Xvfb for Mesa's software WebGL) against the
+# real telearm-server binary.
 # Prints one closing line "web: N passed, M failed". Called from scripts/test.sh.
-# Env: TELEARM_SERVER_BIN (skip the cargo build), CARGO_TARGET_DIR, CHROMIUM.
+# Env: TELEARM_SERVER_BIN (skip the cargo build), CARGO_TARGET_DIR, CHROMIUM, FIREFOX,
+# E2E_FIREFOX=0 (skip the Firefox run).
 set -uo pipefail
 cd "$(dirname "$0")"
 
-# Debian packages the e2e test drives: chromium (the browser, never a downloaded build)
-# and poppler-utils (pdftotext reads the printed report back).
+# Debian packages the e2e tests drive: chromium and firefox-esr (the browsers, never
+# downloaded builds), xvfb (a display for Firefox: headless Firefox finds no GL driver
+# without one, with it Mesa's llvmpipe gives WebGL 2) and poppler-utils (pdftotext reads
+# the printed report back).
 need=()
 command -v "${CHROMIUM:-/usr/bin/chromium}" >/dev/null 2>&1 || need+=(chromium)
+if [ "${E2E_FIREFOX:-1}" != 0 ]; then
+  command -v "${FIREFOX:-/usr/bin/firefox-esr}" >/dev/null 2>&1 || need+=(firefox-esr)
+  command -v xvfb-run >/dev/null 2>&1 || need+=(xvfb)
+fi
 command -v pdftotext >/dev/null 2>&1 || need+=(poppler-utils)
 if [ ${#need[@]} -gt 0 ]; then
   if [ "$(id -u)" = 0 ]; then
@@ -52,8 +61,20 @@ e2e_fail=$(echo "$e2e_out" | sed -n 's/^e2e: \([0-9]*\) passed, \([0-9]*\) faile
 e2e_pass=${e2e_pass:-0}
 e2e_fail=${e2e_fail:-1}
 
-passed=$((unit_pass + e2e_pass))
-failed=$((unit_fail + e2e_fail))
-echo "screenshots, report.pdf and metrics.json: web/test-artifacts/"
+ff_pass=0
+ff_fail=0
+if [ "${E2E_FIREFOX:-1}" != 0 ]; then
+  echo "== end-to-end tests (Firefox ESR over WebDriver BiDi, real server)"
+  ff_out=$(xvfb-run -a -s "-screen 0 1280x1024x24" node e2e/firefox.mjs 2>&1)
+  echo "$ff_out"
+  ff_pass=$(echo "$ff_out" | sed -n 's/^e2e-firefox: \([0-9]*\) passed, \([0-9]*\) failed$/\1/p' | tail -1)
+  ff_fail=$(echo "$ff_out" | sed -n 's/^e2e-firefox: \([0-9]*\) passed, \([0-9]*\) failed$/\2/p' | tail -1)
+  ff_pass=${ff_pass:-0}
+  ff_fail=${ff_fail:-1}
+fi
+
+passed=$((unit_pass + e2e_pass + ff_pass))
+failed=$((unit_fail + e2e_fail + ff_fail))
+echo "screenshots, report.pdf, metrics.json and firefox-metrics.json: web/test-artifacts/"
 echo "web: $passed passed, $failed failed"
 [ "$failed" -eq 0 ]

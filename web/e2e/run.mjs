@@ -5,82 +5,18 @@
 // the measured figures to web/test-artifacts/metrics.json.
 //
 // Usage: node e2e/run.mjs   (env TELEARM_SERVER_BIN, CHROMIUM, E2E_ARTIFACTS override)
-import { spawn, spawnSync } from 'node:child_process';
-import crypto from 'node:crypto';
+import { spawnSync } from 'node:child_process';
 import fs from 'node:fs';
-import os from 'node:os';
 import path from 'node:path';
-import { fileURLToPath } from 'node:url';
-import { Http, FakeAgent, wireSample, launchBrowser, makeRunner } from './lib.mjs';
+import { launchBrowser, makeRunner } from './lib.mjs';
+import { ART, PASSWORD, assert, demoServer, exerciseAngles, sleep, startStream } from './setup.mjs';
 import { formatDeg, parseDeg, JOINT_KEYS } from '../src/joints.js';
 
-const WEB = path.resolve(path.dirname(fileURLToPath(import.meta.url)), '..');
-const REPO = path.resolve(WEB, '..');
-const ART = process.env.E2E_ARTIFACTS || path.join(WEB, 'test-artifacts');
-const BIN = process.env.TELEARM_SERVER_BIN || path.join(process.env.CARGO_TARGET_DIR || path.join(REPO, 'target'), 'debug', 'telearm-server');
-const DIST = path.join(WEB, 'dist');
-const PASSWORD = 'e2e-Password-1';
-const DAY = 86400000;
 const metrics = {};
 const problems = []; // console errors and page errors, across all pages
 
 fs.mkdirSync(ART, { recursive: true });
 const { test, results } = makeRunner();
-const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
-
-function assert(cond, msg) {
-  if (!cond) throw new Error(msg);
-}
-
-// ---- server --------------------------------------------------------------------------
-
-function createUser(db, username, displayName) {
-  const r = spawnSync(BIN, ['--database', db, 'create-user', '--username', username, '--display-name', displayName], { input: `${PASSWORD}\n`, encoding: 'utf8' });
-  if (r.status !== 0) throw new Error(`create-user ${username} failed: ${r.stderr}`);
-}
-
-async function startServer(db) {
-  // E2E_EMBEDDED=1: serve the copy of web/dist built into the binary (no --web-dir).
-  const webArgs = process.env.E2E_EMBEDDED === '1' ? [] : ['--web-dir', DIST];
-  const proc = spawn(BIN, ['--database', db, '--listen', '127.0.0.1:0', ...webArgs, '--log', 'warn'], { stdio: ['ignore', 'pipe', 'pipe'] });
-  let stderr = '';
-  proc.stderr.on('data', (d) => { stderr += d; });
-  const addr = await new Promise((resolve, reject) => {
-    let out = '';
-    const timer = setTimeout(() => reject(new Error(`server did not start in 30 s: ${stderr}`)), 30000);
-    proc.stdout.on('data', (d) => {
-      out += d;
-      const m = out.match(/listening on (http:\/\/[\d.:]+)/);
-      if (m) {
-        clearTimeout(timer);
-        resolve(m[1]);
-      }
-    });
-    proc.on('exit', (code) => reject(new Error(`server exited with ${code}: ${stderr}`)));
-  });
-  return { proc, base: addr, stderr: () => stderr };
-}
-
-// ---- demo data through the real API ------------------------------------------------------
-
-/** Elbow flexion cycles of amplitude `amp` (0..amp, period 4 s) with a little shoulder flexion. */
-function exerciseAngles(tS, amp) {
-  const e = (amp / 2) * (1 - Math.cos((2 * Math.PI * tS) / 4));
-  return { shoulder_flexion: 10 + 0.1 * e, shoulder_abduction: 5, shoulder_rotation: 0, elbow_flexion: e, forearm_pronation: 20, wrist_flexion: 0, wrist_deviation: 0 };
-}
-
-async function uploadSession(agent, startedAtMs, seconds, anglesAt) {
-  const sid = crypto.randomUUID();
-  await agent.startSession({ session_id: sid, side: 'right', exercise: 'elbow_flexion', started_at_unix_ms: startedAtMs });
-  const n = Math.round(seconds * 100);
-  for (let k = 0; k < n; k += 1000) {
-    const samples = [];
-    for (let i = k; i < Math.min(n, k + 1000); i++) samples.push(wireSample(i * 10000, anglesAt(i / 100)));
-    await agent.batch(samples);
-  }
-  await agent.end(startedAtMs + seconds * 1000);
-  return sid;
-}
 
 // ---- browser helpers -------------------------------------------------------------------
 
@@ -134,36 +70,12 @@ function differingPixels(a, b) {
 // ---- the run -----------------------------------------------------------------------------
 
 async function main() {
-  assert(fs.existsSync(BIN), `server binary ${BIN} missing: cargo build -p telearm-server`);
-  assert(fs.existsSync(path.join(DIST, 'index.html')), 'web/dist missing: npm run build');
-  const tmp = fs.mkdtempSync(path.join(os.tmpdir(), 'telearm-e2e-'));
-  const db = path.join(tmp, 'telearm.db');
-  createUser(db, 'dr_alvarez', 'Dr. Alvarez');
-  createUser(db, 'dr_berg', 'Dr. Berg');
-  const server = await startServer(db);
-  const { base } = server;
-  const wsBase = base.replace('http', 'ws');
+  // demo data through the real API (e2e/setup.mjs): a patient of dr_alvarez with a
+  // prescription and three past sessions
+  const demo = await demoServer();
+  const { base, a, patient, agent } = demo;
   let browser;
-  let agent;
   try {
-    // demo data: a patient of dr_alvarez with a prescription and three past sessions
-    const a = new Http(base);
-    const me = await a.req('POST', '/api/v1/auth/login', { username: 'dr_alvarez', password: PASSWORD });
-    a.csrf = me.csrf_token;
-    const patient = await a.req('POST', '/api/v1/patients', { display_name: 'Demo Patient', birth_year: 1956 });
-    await a.req('POST', `/api/v1/patients/${patient.id}/prescriptions`, {
-      exercises: ['elbow_flexion'], target_repetitions: 10, sessions_per_week: 4,
-      targets: [{ joint: 'elbow_flexion', min_deg: 0, max_deg: 120 }],
-    });
-    const { code } = await a.req('POST', `/api/v1/patients/${patient.id}/pairing-codes`);
-    const paired = await new Http(base).req('POST', '/api/v1/pair', { code, device_name: 'e2e agent' });
-    agent = new FakeAgent(`${wsBase}/api/v1/ingest`, paired.device_token);
-    const welcome = await agent.connect();
-    assert(welcome.type === 'welcome', `ingest hello refused: ${JSON.stringify(welcome)}`);
-    const now = Date.now();
-    for (const [daysAgo, amp] of [[15, 70], [8, 85], [2, 100]]) {
-      await uploadSession(agent, now - daysAgo * DAY, 20, (t) => exerciseAngles(t, amp));
-    }
     const progress = await a.req('GET', `/api/v1/patients/${patient.id}/progress`);
     const elbow = progress.joints.find((j) => j.joint === 'elbow_flexion');
     assert(elbow.points.length === 3, `server has ${elbow.points.length} elbow sessions, expected 3`);
@@ -182,6 +94,19 @@ async function main() {
       metrics.login_to_patient_list_ms = Date.now() - t0;
       await page.waitForSelector(`tr[data-patient="${patient.id}"]`);
       await shot(page, '02-patients');
+    });
+
+    await test('cache headers: the shell is revalidated, hashed assets are immutable', async () => {
+      const shell = await fetch(`${base}/`);
+      assert(shell.headers.get('cache-control') === 'no-cache', `index.html: Cache-Control ${shell.headers.get('cache-control')}`);
+      const html = await shell.text();
+      const asset = html.match(/src="\.?(\/assets\/[^"]+\.js)"/);
+      assert(asset, 'no hashed script in index.html');
+      const js = await fetch(base + asset[1]);
+      assert(js.ok, `${asset[1]}: HTTP ${js.status}`);
+      assert(js.headers.get('cache-control') === 'public, max-age=31536000, immutable', `${asset[1]}: Cache-Control ${js.headers.get('cache-control')}`);
+      const deep = await fetch(`${base}/assets/not-a-file`);
+      assert(deep.headers.get('cache-control') !== 'public, max-age=31536000, immutable', 'the index.html fallback under /assets/ is immutable');
     });
 
     await test('patient list shows the latest ROM vs target and adherence from the server', async () => {
@@ -252,29 +177,8 @@ async function main() {
     });
 
     await test('live view: the 3D arm moves and the readouts follow the simulator', async () => {
-      const sid = crypto.randomUUID();
-      const startedAt = Date.now();
-      await agent.startSession({ session_id: sid, side: 'right', exercise: 'elbow_flexion', started_at_unix_ms: startedAt });
       // stream at 100 Hz in 100 ms batches, like the agent, with the wall clock as t
-      const sent = [];
-      let stop = false;
-      live = { sid, startedAt, sent, pose: { shoulder_flexion: 10, shoulder_abduction: 5, shoulder_rotation: 0, elbow_flexion: 20, forearm_pronation: 0, wrist_flexion: 0, wrist_deviation: 0 } };
-      let k = 0;
-      const pump = (async () => {
-        while (!stop) {
-          const samples = [];
-          const target = Date.now() - startedAt;
-          while (k * 10 <= target) {
-            const ang = typeof live.pose === 'function' ? live.pose(k / 100) : live.pose;
-            samples.push(wireSample(k * 10000, ang));
-            sent.push([k * 10, ang]);
-            k++;
-          }
-          if (samples.length) await agent.batch(samples, false);
-          await sleep(100 - ((Date.now() - startedAt) % 100));
-        }
-      })();
-      live.stopStream = async () => { stop = true; await pump; };
+      live = await startStream(agent, { shoulder_flexion: 10, shoulder_abduction: 5, shoulder_rotation: 0, elbow_flexion: 20, forearm_pronation: 0, wrist_flexion: 0, wrist_deviation: 0 });
       const settle = async () => {
         await sleep(1500);
         return readouts(page);
@@ -368,6 +272,53 @@ async function main() {
       await shot(page, '07-live-ended');
     });
 
+    await test('live repetition count equals the server\'s count for the session', async () => {
+      // the live counter uses the extremes seen so far, the server the session's robust
+      // (2nd/98th percentile) extremes: on this clean stream both cross the same thresholds
+      const shown = Number(await page.textContent('output.reps'));
+      const rom = await a.req('GET', `/api/v1/sessions/${live.sid}/rom`);
+      const ej = rom.rom.joints.find((j) => j.joint === 'elbow_flexion');
+      metrics.live_repetitions_shown_at_end = shown;
+      metrics.live_repetitions_server = ej.repetitions;
+      assert(ej.repetitions >= 3, `server counted only ${ej.repetitions}`);
+      assert(shown === ej.repetitions, `live counter ${shown}, server ${ej.repetitions}`);
+    });
+
+    await test('live view frame rate and per-frame work: lean rendering vs full quality, same stream', async () => {
+      const s2 = await startStream(agent, (t) => exerciseAngles(t, 100));
+      const measure = async (query) => {
+        await page.goto(`${base}/#/patients/${patient.id}/live${query}`);
+        await ready(page);
+        await page.waitForFunction(() => document.querySelector('.live-state')?.dataset.state === 'live', null, { timeout: 10000 });
+        await sleep(1000);
+        await page.evaluate(() => {
+          const s = window.__telearm.live.stats;
+          s.frames = 0;
+          s.frameMs.n = 0;
+          for (const w of Object.values(s.spans)) w.n = 0;
+          window.__e2eStart = performance.now();
+        });
+        await sleep(8000);
+        return page.evaluate(() => {
+          const s = window.__telearm.live.stats;
+          const secs = (performance.now() - window.__e2eStart) / 1000;
+          const r = (x) => Math.round(x * 100) / 100;
+          const spans = Object.fromEntries(Object.entries(s.spans).map(([k, w]) => [k, { p50_ms: r(w.percentile(50)), p95_ms: r(w.percentile(95)), n: w.n }]));
+          return { fps: r(s.frames / secs), frame_interval_p99_ms: r(s.frameMs.percentile(99)), spans };
+        });
+      };
+      try {
+        const lean = await measure('');
+        const fullQ = await measure('?quality=full');
+        metrics.fps_lean = lean;
+        metrics.fps_full_quality = fullQ;
+        assert(lean.fps > 20 && fullQ.fps > 5, `frame rates ${lean.fps} / ${fullQ.fps}`);
+      } finally {
+        await s2.stopStream();
+        await agent.end(Date.now());
+      }
+    });
+
     await test('patient tablet view renders large and high contrast', async () => {
       await page.goto(`${base}/#/patients/${patient.id}/tablet`);
       await ready(page);
@@ -379,6 +330,105 @@ async function main() {
       assert(size >= 24, `patient text is ${size}px`);
       await shot(page, '08-patient-view');
       await page.setViewportSize({ width: 1280, height: 900 });
+    });
+
+    let pp;
+    let ctxP;
+    let pvUrl;
+    await test('patient view link: made on the patient page, opens the patient\'s own page on a tablet', async () => {
+      await page.goto(`${base}/#/patients/${patient.id}`);
+      await ready(page);
+      await page.click('text=Make a link for the patient');
+      await page.waitForSelector('#pv-url');
+      pvUrl = await page.inputValue('#pv-url');
+      assert(pvUrl.startsWith(`${base}/#/me?link=`) && /link=[0-9a-f]{64}$/.test(pvUrl), `link ${pvUrl}`);
+      await page.waitForSelector('tr[data-link] button');
+      ctxP = await browser.newContext({ viewport: { width: 1024, height: 768 }, hasTouch: true });
+      pp = await ctxP.newPage();
+      watch(pp, 'patient');
+      const apiCalls = [];
+      pp.on('request', (r) => {
+        const u = new URL(r.url());
+        if (u.pathname.startsWith('/api/')) apiCalls.push(u.pathname);
+      });
+      const t0 = Date.now();
+      await pp.goto(pvUrl);
+      await ready(pp);
+      await pp.waitForSelector('.self-progress p.big');
+      metrics.patient_view_load_ms = Date.now() - t0;
+      assert(!pp.url().includes('link='), `the token stayed in the address bar: ${pp.url()}`);
+      const h1 = await pp.textContent('main h1');
+      assert(h1 === 'Hello, Demo Patient', `heading "${h1}"`);
+      const prog = await a.req('GET', `/api/v1/patients/${patient.id}/progress`);
+      const el = prog.joints.find((j) => j.joint === 'elbow_flexion');
+      const words = await pp.textContent('.self-progress');
+      assert(words.includes(`moved through ${Math.round(el.latest_range_deg)} degrees last time`), `plain words: ${words}`);
+      assert(words.includes('Your goal: from 0 to 125 degrees'), `goal missing: ${words}`);
+      const aim = await pp.textContent('.big-target');
+      assert(aim.includes('0°') && aim.includes('125°'), `target zone "${aim}"`);
+      assert((await pp.textContent('.reps-goal')) === 'of 10', 'repetition goal missing');
+      const style = await pp.$eval('.self-progress p.big', (e) => ({ size: parseFloat(getComputedStyle(e).fontSize), color: getComputedStyle(e).color, bg: getComputedStyle(document.body).backgroundColor }));
+      assert(style.size >= 24 && style.color === 'rgb(255, 255, 255)' && style.bg === 'rgb(0, 0, 0)', `patient text ${JSON.stringify(style)}`);
+      const touch = await pp.$eval('.patient-live button, .patient-live summary', (e) => e.getBoundingClientRect().height).catch(() => 48);
+      assert(touch >= 44, `touch target ${touch}px`);
+      assert(apiCalls.length && apiCalls.every((x) => x.startsWith('/api/v1/patient-view/')), `the patient page called ${apiCalls.join(' ')}`);
+      await shot(pp, '11-patient-link');
+    });
+
+    let s3;
+    await test('patient view: own arm live, target zone and repetitions from the stream', async () => {
+      assert(pp, 'patient page not open');
+      s3 = await startStream(agent, (t) => exerciseAngles(t, 100));
+      await pp.waitForFunction(() => document.querySelector('.live-state')?.dataset.state === 'live', null, { timeout: 10000 });
+      const img1 = await pp.locator('.arm-stage canvas').screenshot();
+      await sleep(9500);
+      const img2 = await pp.locator('.arm-stage canvas').screenshot();
+      assert(differingPixels(img1, img2) > 500, 'the patient\'s 3D arm did not move');
+      const reps = Number(await pp.textContent('output.reps'));
+      assert(reps >= 2, `patient repetition counter ${reps} after 9.5 s of 4 s cycles`);
+      const { r, tS } = await pp.evaluate(() => ({
+        tS: Number(document.querySelector('table.readouts').dataset.t),
+        r: Object.fromEntries([...document.querySelectorAll('td[data-joint]')].map((td) => [td.dataset.joint, Number(td.dataset.deg)])),
+      }));
+      const sentAt = s3.sent[Math.round(tS * 100)];
+      assert(sentAt && Math.abs(sentAt[1].elbow_flexion - r.elbow_flexion) < 0.05, `patient readout ${r.elbow_flexion} at t ${tS}, sent ${sentAt && sentAt[1].elbow_flexion}`);
+      assert(await pp.$('.gauge .zone'), 'no target zone drawn');
+      metrics.patient_view_repetitions = reps;
+      await shot(pp, '12-patient-live');
+    });
+
+    await test('patient view refuses physician routes, other patients and writes', async () => {
+      const other = await a.req('POST', '/api/v1/patients', { display_name: 'Other Patient' });
+      for (const p of ['/api/v1/auth/me', '/api/v1/patients', `/api/v1/patients/${patient.id}`, `/api/v1/patients/${patient.id}/progress`,
+        `/api/v1/patients/${other.id}/sessions`, `/api/v1/sessions/${live.sid}/samples`, `/api/v1/patients/${patient.id}/patient-view-links`]) {
+        const res = await pp.request.get(base + p);
+        assert(res.status() === 401, `GET ${p} from the patient view: HTTP ${res.status()}`);
+      }
+      const w = await pp.request.post(`${base}/api/v1/patients/${patient.id}/prescriptions`, { data: { exercises: ['elbow_flexion'], target_repetitions: 1, sessions_per_week: 1 } });
+      assert(w.status() === 401, `prescription write from the patient view: HTTP ${w.status()}`);
+      const body = await (await pp.request.get(`${base}/api/v1/patient-view/summary`)).text();
+      assert(!body.includes('Other Patient') && !body.includes(other.id), 'summary mentions another patient');
+    });
+
+    await test('withdrawing the link ends the open patient page; mistyped links are refused', async () => {
+      try {
+        await page.click('tr[data-link] button:has-text("Withdraw")');
+        await page.waitForFunction(() => [...document.querySelectorAll('tr[data-link] td')].some((td) => td.textContent === 'withdrawn'), null, { timeout: 10000 });
+        await pp.waitForSelector('[data-denied]', { timeout: 10000 });
+        await shot(pp, '13-patient-link-withdrawn');
+        // a fresh load each time (about:blank between: a hash change alone is no reload)
+        for (const url of [`${base}/#/me`, pvUrl, `${base}/#/me?link=${'0'.repeat(64)}`]) {
+          await pp.goto('about:blank');
+          await pp.goto(url);
+          await pp.waitForSelector('[data-denied]', { timeout: 10000 });
+        }
+      } finally {
+        if (s3) {
+          await s3.stopStream();
+          await agent.end(Date.now());
+        }
+        if (ctxP) await ctxP.close();
+      }
     });
 
     await test('progress report prints to PDF with the ROM numbers', async () => {
@@ -441,11 +491,8 @@ async function main() {
       assert(real.length === 0, real.join('\n'));
     });
   } finally {
-    if (agent) agent.close();
     if (browser) await browser.close();
-    server.proc.kill('SIGTERM');
-    await new Promise((r) => server.proc.once('exit', r));
-    fs.rmSync(tmp, { recursive: true, force: true });
+    await demo.close();
   }
 }
 

@@ -22,7 +22,8 @@ export function setUnauthorizedHandler(fn) {
 /** Everything of the server's JSON API lives under this prefix (server/src/lib.rs). */
 export const API = '/api/v1';
 
-async function request(method, path, body) {
+/** quiet401: a 401 is the caller's business (patient-view links), not a login prompt. */
+async function request(method, path, body, { quiet401 = false } = {}) {
   path = API + path;
   const headers = { Accept: 'application/json' };
   if (body !== undefined) headers['Content-Type'] = 'application/json';
@@ -48,7 +49,7 @@ async function request(method, path, body) {
     }
   }
   if (!res.ok) {
-    if (res.status === 401 && !path.endsWith('/auth/login')) onUnauthorized();
+    if (res.status === 401 && !quiet401 && !path.endsWith('/auth/login')) onUnauthorized();
     const msg = (data && (data.error || data.message)) || `${res.status} ${res.statusText}`;
     throw new ApiError(res.status, msg);
   }
@@ -71,7 +72,7 @@ export async function logout() {
 /** The logged-in user, or null when not logged in. */
 export async function me() {
   try {
-    return normaliseMe(await request('GET', '/auth/me'));
+    return normaliseMe(await request('GET', '/auth/me', undefined, { quiet401: true }));
   } catch (e) {
     if (e.status === 401) return null;
     throw e;
@@ -344,6 +345,115 @@ export function exportUrl(patientId, kind) {
 /** Per-session downloads: 'stream' (every sample) or 'rom' (the ROM table), CSV. */
 export function sessionExportUrl(sessionId, kind) {
   return `${API}/sessions/${enc(sessionId)}/${kind === 'stream' ? 'stream.csv' : 'rom.csv'}`;
+}
+
+// ---- patient view (server/src/patient_view.rs) ------------------------------------------
+
+/**
+ * Links the physician gave out for a patient, newest first:
+ * [{id, createdAtMs, expiresAtMs, revokedAtMs|null, lastUsedAtMs|null, active}]
+ */
+export async function listPatientLinks(patientId, nowMs = Date.now()) {
+  const d = await request('GET', `/patients/${enc(patientId)}/patient-view-links`);
+  return d.map((l) => ({
+    id: String(l.id),
+    createdAtMs: l.created_at_ms,
+    expiresAtMs: l.expires_at_ms,
+    revokedAtMs: l.revoked_at_ms ?? null,
+    lastUsedAtMs: l.last_used_at_ms ?? null,
+    active: (l.revoked_at_ms === null || l.revoked_at_ms === undefined) && l.expires_at_ms > nowMs,
+  }));
+}
+
+/** A new link (the token is shown this once): {id, url (absolute), expiresAtMs}. */
+export async function createPatientLink(patientId, validDays) {
+  const d = await request('POST', `/patients/${enc(patientId)}/patient-view-links`, validDays ? { valid_days: validDays } : {});
+  return { id: String(d.id), url: d.url || `${location.origin}${d.path}`, expiresAtMs: d.expires_at_ms };
+}
+
+export async function revokePatientLink(patientId, linkId) {
+  await request('POST', `/patients/${enc(patientId)}/patient-view-links/${enc(linkId)}/revoke`, {});
+}
+
+function normaliseViewer(d) {
+  return { name: d.display_name, expiresAtMs: d.expires_at_ms, linkExpiresAtMs: d.link_expires_at_ms };
+}
+
+/** Exchanges a link token for this browser's patient-view session: {name, expiresAtMs, linkExpiresAtMs}. */
+export async function openPatientLink(token) {
+  return normaliseViewer(await request('POST', '/patient-view/open', { token }, { quiet401: true }));
+}
+
+/** The patient-view session of this browser, or null (none, revoked or expired). */
+export async function patientViewer() {
+  try {
+    return normaliseViewer(await request('GET', '/patient-view/me', undefined, { quiet401: true }));
+  } catch (e) {
+    if (e.status === 401) return null;
+    throw e;
+  }
+}
+
+export async function patientViewLogout() {
+  await request('POST', '/patient-view/logout', {}, { quiet401: true });
+}
+
+/**
+ * What the patient page shows (the same shape from both sources below):
+ * {name, side:'left'|'right'|null, exercise:{joint, min, max}|null, targetRepetitions|null,
+ *  sessionsPerWeek|null, sessionsThisWeek, sessionCount,
+ *  joints:[{key, sessions, first, latest, best, target:[lo,hi]|null, targetReached}]}
+ */
+export async function getPatientViewSummary() {
+  return normaliseViewSummary(await request('GET', '/patient-view/summary', undefined, { quiet401: true }));
+}
+
+export function normaliseViewSummary(d) {
+  const ex = d.exercise;
+  return {
+    name: d.display_name,
+    side: d.side ?? null,
+    exercise: ex ? { joint: ex.joint, min: ex.min_deg ?? null, max: ex.max_deg ?? null } : null,
+    targetRepetitions: d.target_repetitions ?? null,
+    sessionsPerWeek: d.sessions_per_week ?? null,
+    sessionsThisWeek: d.sessions_this_week ?? 0,
+    sessionCount: d.session_count ?? 0,
+    joints: (d.joints || []).map((j) => ({
+      key: j.joint,
+      sessions: j.sessions ?? 0,
+      first: j.first_range_deg ?? null,
+      latest: j.latest_range_deg ?? null,
+      best: j.best_range_deg ?? null,
+      target: Array.isArray(j.target) ? [j.target[0], j.target[1]] : null,
+      targetReached: j.target_reached ?? null,
+    })),
+  };
+}
+
+/**
+ * The same summary from the physician's own routes (the "Patient view" tab shown on a
+ * clinic tablet): name, normalised prescription, progress and sessions (newest first).
+ */
+export function viewSummaryFromPhysicianData(patient, pres, progress, sessions, exercise) {
+  return {
+    name: patient.name,
+    side: sessions[0] ? sessions[0].side : null,
+    exercise,
+    targetRepetitions: pres ? pres.targetRepetitions : null,
+    sessionsPerWeek: pres ? pres.sessionsPerWeek : null,
+    sessionsThisWeek: progress && progress.adherence.done !== null ? progress.adherence.done : 0,
+    sessionCount: sessions.length,
+    joints: progress
+      ? progress.joints.filter((j) => j.countedIndex.length || j.target).map((j) => ({
+        key: j.key, sessions: j.countedIndex.length, first: j.first, latest: j.latest, best: j.best, target: j.target, targetReached: j.targetReached,
+      }))
+      : [],
+  };
+}
+
+export function patientViewLiveUrl() {
+  const proto = location.protocol === 'https:' ? 'wss:' : 'ws:';
+  return `${proto}//${location.host}${API}/patient-view/live`;
 }
 
 // ---- live ------------------------------------------------------------------------------

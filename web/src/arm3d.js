@@ -4,23 +4,53 @@
 import * as THREE from 'three';
 import { OrbitControls } from 'three/addons/controls/OrbitControls.js';
 import { segmentsFromAngles } from './fk.js';
-import { armPose, BODY, enuToThreeQuat, headingCorrection, quatNormalize, toThreeOrder } from './frames.js';
+import { armPose, BODY, enuToThreeQuat, headingCorrection, quatNormalize } from './frames.js';
 
 const SKIN = 0xe8b894;
 const SHIRT = 0x3b6ea5;
 const ARM = 0xf28c28; // the sensed arm stands out from the body
 
+let software = null;
+/**
+ * Whether WebGL runs on a CPU rasteriser (SwiftShader, llvmpipe): there, 4x MSAA and
+ * high-DPI canvases multiply the per-frame raster work, so the view drops both. Probed
+ * once with a throw-away context. Firefox reports the renderer in RENDERER itself;
+ * Chromium only through WEBGL_debug_renderer_info.
+ */
+export function isSoftwareRenderer() {
+  if (software !== null) return software;
+  software = false;
+  try {
+    const gl = document.createElement('canvas').getContext('webgl2') || document.createElement('canvas').getContext('webgl');
+    if (!gl) return software;
+    let r = String(gl.getParameter(gl.RENDERER));
+    if (/^WebKit/i.test(r)) {
+      const ext = gl.getExtension('WEBGL_debug_renderer_info');
+      if (ext) r = String(gl.getParameter(ext.UNMASKED_RENDERER_WEBGL));
+    }
+    software = /swiftshader|llvmpipe|softpipe|software/i.test(r);
+    const lose = gl.getExtension('WEBGL_lose_context');
+    if (lose) lose.loseContext();
+  } catch {
+    software = false;
+  }
+  return software;
+}
+
 export class ArmView {
   /**
    * @param {HTMLElement} container element the canvas fills
-   * @param {{side?: 'right'|'left', label?: string}} opts
+   * @param {{side?: 'right'|'left', label?: string, quality?: 'auto'|'full'}} opts
+   *   quality 'auto' (default) drops MSAA and high-DPI on a software renderer; 'full' keeps them
    */
   constructor(container, opts = {}) {
     this.side = opts.side === 'left' ? 'left' : 'right';
     this.container = container;
     this.heading = null; // fixed on the first sample of a stream, reset by faceCamera()
-    this.renderer = new THREE.WebGLRenderer({ antialias: true });
-    this.renderer.setPixelRatio(Math.min(window.devicePixelRatio || 1, 2));
+    const lean = opts.quality !== 'full' && isSoftwareRenderer();
+    this.renderer = new THREE.WebGLRenderer({ antialias: !lean, powerPreference: 'high-performance' });
+    this.renderer.setPixelRatio(lean ? 1 : Math.min(window.devicePixelRatio || 1, 2));
+    this.lean = lean;
     this.renderer.setClearColor(0x10151c);
     const canvas = this.renderer.domElement;
     canvas.setAttribute('role', 'img');
@@ -137,7 +167,7 @@ export class ArmView {
     for (const [name, obj] of Object.entries(this.segments)) {
       const { p, q } = pose[name];
       obj.position.set(p[0], p[1], p[2]);
-      obj.quaternion.set(...toThreeOrder(q));
+      obj.quaternion.set(q[1], q[2], q[3], q[0]); // (x, y, z, w), as toThreeOrder
     }
     this.dirty = true;
     return true;

@@ -5,7 +5,13 @@ export function backoffMs(attempt) {
   return Math.min(5000, 500 * 2 ** Math.max(0, attempt));
 }
 
-/** WebSocket with automatic reconnection. States: connecting, open, reconnecting, closed. */
+/**
+ * Close code of the patient-view relay when the link was withdrawn or expired
+ * (server/src/patient_view.rs CLOSE_ACCESS_ENDED): reconnecting cannot help.
+ */
+export const CLOSE_ACCESS_ENDED = 4401;
+
+/** WebSocket with automatic reconnection. States: connecting, open, reconnecting, closed, denied. */
 export class LiveConnection {
   constructor(url, { onMessage, onState }) {
     this.url = url;
@@ -37,9 +43,15 @@ export class LiveConnection {
     ws.onmessage = (ev) => {
       if (typeof ev.data === 'string') this.onMessage(ev.data);
     };
-    ws.onclose = () => {
+    ws.onclose = (ev) => {
       this.ws = null;
-      if (!this.stopped) this.#retry();
+      if (this.stopped) return;
+      if (ev && ev.code === CLOSE_ACCESS_ENDED) {
+        this.stopped = true;
+        this.onState('denied');
+        return;
+      }
+      this.#retry();
     };
     ws.onerror = () => {}; // onclose follows and schedules the retry
   }

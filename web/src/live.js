@@ -15,6 +15,15 @@ import { LiveRepCounter } from './reps.js';
 /** A sample older than this with the socket open means the patient's agent is silent. */
 const OFFLINE_AFTER_MS = 2000;
 const READOUT_INTERVAL_MS = 100;
+/**
+ * Strip-chart redraw rate. A redraw re-rasterises 7 lines x 1000 points (several ms on a
+ * software canvas), so 10 Hz, which still scrolls smoothly at 10 s of history per width;
+ * `?quality=full` restores the earlier 20 Hz (for comparisons, docs/web.md).
+ */
+const CHART_FPS = 10;
+const CHART_FPS_FULL = 20;
+/** How often a dead socket may ask whether the patient-view access still exists. */
+const ACCESS_CHECK_MS = 5000;
 
 /**
  * Builds the live panel into `root` and runs it until dispose().
@@ -27,11 +36,17 @@ export function mountLive(root, opts) {
   const state = { conn: 'connecting', lastSampleAt: 0, applied: null, sessionId: null, startedAtMs: null, ended: null };
   const reps = new LiveRepCounter();
   const playout = new Playout(256, 150); // 2.5 s of 100 Hz: far more than the play-out delay
-  const stats = { playout, frames: 0, samples: 0, fps: 0, latency: new StatWindow(6000), frameMs: new StatWindow(3600) };
+  const stats = {
+    playout, frames: 0, samples: 0, fps: 0, latency: new StatWindow(6000), frameMs: new StatWindow(3600),
+    // per-frame work in ms (performance.now spans; read by the e2e test's profile)
+    spans: { apply: new StatWindow(3600), render: new StatWindow(3600), readout: new StatWindow(600), chart: new StatWindow(600), message: new StatWindow(600) },
+  };
+  const full = opts.quality === 'full';
 
   const banner = h('p.live-state', { role: 'status', 'aria-live': 'polite', 'data-state': 'connecting' }, 'Connecting…');
   const stage = h('div.arm-stage');
   const repsEl = h('output.reps', { 'aria-label': 'Repetitions' }, '0');
+  const repsGoal = opts.repetitionGoal ? h('span.reps-goal', opts.repetitionGoal) : null;
   const targetEl = h('span.target', '');
   const readouts = {};
   const rows = JOINTS.map((j) => {
@@ -64,7 +79,7 @@ export function mountLive(root, opts) {
         banner,
         h('div.patient-stage', stage),
         h('div.patient-side',
-          h('div.counter.big', h('span', 'Repetitions'), repsEl),
+          h('div.counter.big', h('span', 'Repetitions'), repsEl, repsGoal),
           h('p.big-target', 'Aim: ', targetEl),
           gauge, plain,
           h('details', h('summary', 'All joint angles'), readoutTables[readoutTables.push(h('table.readouts', h('tbody', rows))) - 1]))),
@@ -72,8 +87,8 @@ export function mountLive(root, opts) {
   }
 
   const readoutTable = readoutTables[0];
-  const arm = new ArmView(stage, { side: opts.side });
-  const chart = chartBox ? new StripChart(chartBox, JOINTS, { seconds: 10, rateHz: 100 }) : null;
+  const arm = new ArmView(stage, { side: opts.side, quality: full ? 'full' : 'auto' });
+  const chart = chartBox ? new StripChart(chartBox, JOINTS, { seconds: 10, rateHz: 100, fps: full ? CHART_FPS_FULL : CHART_FPS }) : null;
   const chartVals = new Float64Array(JOINTS.length);
 
   const setExercise = (ex) => {
@@ -83,12 +98,20 @@ export function mountLive(root, opts) {
   };
   setExercise(exercise);
 
-  const conn = new LiveConnection(liveUrl(opts.patientId), {
+  let lastAccessCheck = 0;
+  const conn = new LiveConnection(opts.liveUrl || liveUrl(opts.patientId), {
     onState: (s) => {
       state.conn = s;
       updateBanner(performance.now());
+      if (s === 'denied') accessEnded();
+      // a patient-view socket that keeps failing: is the link still valid at all?
+      else if (s === 'reconnecting' && opts.checkAccess && performance.now() - lastAccessCheck > ACCESS_CHECK_MS) {
+        lastAccessCheck = performance.now();
+        opts.checkAccess().then((ok) => { if (!ok) accessEnded(); }, () => {});
+      }
     },
     onMessage: (text) => {
+      const t0 = performance.now();
       const m = parseLiveMessage(text);
       if (!m) return;
       if (m.type === 'session_started') {
@@ -117,8 +140,16 @@ export function mountLive(root, opts) {
           chart.push(smp.t, chartVals);
         }
       }
+      stats.spans.message.add(performance.now() - t0);
     },
   });
+
+  let disposed = false;
+  function accessEnded() {
+    if (disposed) return;
+    api.dispose();
+    if (opts.onAccessEnded) opts.onAccessEnded();
+  }
 
   /** A new session on the stream: reset the counter and chart, learn its start time. */
   function startSession(sessionId, started) {
@@ -164,23 +195,33 @@ export function mountLive(root, opts) {
       offline: mode === 'patient' ? 'Waiting for your sensors… Is the telearm program running?' : 'Patient offline: no data from the patient’s computer.',
       live: mode === 'patient' ? 'Live' : 'Live: receiving data',
       closed: 'Stopped',
+      denied: 'This link has ended.',
       ended: mode === 'patient' ? 'Session finished. Well done!' : 'Session ended: waiting for the next one.',
     }[s];
     arm.setOffline(s !== 'live');
   }
 
   let lastReadout = 0;
+  let shownT = null;
   let fpsWindowStart = performance.now();
   let fpsFrames = 0;
   let lastFrame = 0;
   let raf = 0;
+  const spans = stats.spans;
   function frame(now) {
     raf = requestAnimationFrame(frame);
     updateBanner(now);
     const m = playout.at(now);
-    if (m && m !== state.applied) arm.setSegments(m.segments || segmentsFromAngles(m.angles, opts.side));
+    let t0 = performance.now();
+    if (m && m !== state.applied) {
+      arm.setSegments(m.segments || segmentsFromAngles(m.angles, opts.side));
+      const t1 = performance.now();
+      spans.apply.add(t1 - t0);
+      t0 = t1;
+    }
     const drawn = arm.render();
     if (drawn) {
+      spans.render.add(performance.now() - t0);
       stats.frames++;
       fpsFrames++;
       if (lastFrame) stats.frameMs.add(now - lastFrame);
@@ -197,20 +238,29 @@ export function mountLive(root, opts) {
       fpsWindowStart = now;
       fpsFrames = 0;
     }
-    if (m && now - lastReadout >= READOUT_INTERVAL_MS) {
+    // readouts at 10 Hz, and only when the sample shown changed (a hold or a paused
+    // stream costs nothing); DOM writes only for values that changed
+    if (m && m.t !== shownT && now - lastReadout >= READOUT_INTERVAL_MS) {
+      const r0 = performance.now();
       lastReadout = now;
+      shownT = m.t;
       readoutTable.dataset.t = String(m.t); // stream time of the values shown (tests read it)
       for (const j of JOINTS) {
         const x = m.angles[j.key];
         const el = readouts[j.key];
         const txt = mode === 'patient' ? describeAngle(j.key, x) : formatDeg(x);
         if (el.textContent !== txt) el.textContent = txt;
-        el.dataset.deg = typeof x === 'number' ? x.toFixed(2) : '';
+        const deg = typeof x === 'number' ? x.toFixed(2) : '';
+        if (el.dataset.deg !== deg) el.dataset.deg = deg;
       }
       if (m.reps !== null && m.reps !== undefined && repsEl.textContent !== String(m.reps)) repsEl.textContent = String(m.reps);
       if (gauge) drawGauge(gauge, exercise, m.angles);
+      spans.readout.add(performance.now() - r0);
     }
-    if (chart) chart.tick(now);
+    if (chart) {
+      const c0 = performance.now();
+      if (chart.tick(now)) spans.chart.add(performance.now() - c0);
+    }
   }
   raf = requestAnimationFrame(frame);
   conn.start();
@@ -218,6 +268,8 @@ export function mountLive(root, opts) {
   const api = {
     stats,
     dispose() {
+      if (disposed) return;
+      disposed = true;
       cancelAnimationFrame(raf);
       conn.stop();
       arm.dispose();

@@ -26,7 +26,8 @@ const ROUTES = [
   ['/patients/:id/report', reportPage, 'physician'],
   ['/patients/:id/tablet', selfPage, 'physician'],
   ['/sessions/:id', sessionPage, 'physician'],
-  ['/me', selfPage, 'patient'],
+  // the patient view: no account; the page opens the link's session itself (pages/self.js)
+  ['/me', selfPage, null],
 ];
 
 const ctx = { user: null, cleanup: null };
@@ -37,13 +38,33 @@ api.setUnauthorizedHandler(() => {
   if (!currentPath().startsWith('/login')) go('/login');
 });
 
-function home(user) {
-  return user && user.role === 'patient' ? '/me' : '/patients';
+function home() {
+  return '/patients';
 }
+
+const isPatientView = () => currentPath().split('?')[0] === '/me';
 
 function renderNav() {
   const nav = document.getElementById('nav');
   nav.replaceChildren();
+  if (isPatientView()) {
+    if (!ctx.viewer) return;
+    nav.append(h('span.who', ctx.viewer.name), h('button.link', {
+      type: 'button',
+      onclick: async () => {
+        try {
+          await api.patientViewLogout();
+        } finally {
+          ctx.viewer = null;
+          if (ctx.cleanup) ctx.cleanup();
+          ctx.cleanup = null;
+          renderNav();
+          document.getElementById('main').replaceChildren(h('h1', 'You have left your exercise page'), h('p.big', 'Open the link from your clinic again to come back.'));
+        }
+      },
+    }, 'Log out'));
+    return;
+  }
   if (!ctx.user) return;
   const items = [];
   if (ctx.user.role !== 'patient') items.push(h('a', { href: '#/patients' }, 'Patients'));
@@ -76,12 +97,11 @@ async function route() {
     ctx.cleanup = null;
   }
   const path = currentPath();
-  if (path === '/') return go(ctx.user ? home(ctx.user) : '/login');
+  if (path === '/') return go(ctx.user ? home() : '/login');
   for (const [pattern, page, role] of ROUTES) {
     const params = matchRoute(pattern, path);
     if (!params) continue;
     if (role && !ctx.user) return go('/login');
-    if (role === 'physician' && ctx.user.role === 'patient') return go('/me');
     main.replaceChildren();
     document.body.dataset.page = pattern;
     document.body.dataset.ready = 'no';
@@ -103,14 +123,17 @@ async function route() {
 ctx.onLogin = (user) => {
   ctx.user = user;
   renderNav();
-  go(home(user));
+  go(home());
 };
 
 async function start() {
-  try {
-    ctx.user = await api.me();
-  } catch (e) {
-    ctx.user = null;
+  // a patient's device has no physician login to look for
+  if (!isPatientView()) {
+    try {
+      ctx.user = await api.me();
+    } catch (e) {
+      ctx.user = null;
+    }
   }
   window.addEventListener('hashchange', route);
   await route();

@@ -57,9 +57,9 @@ export class StripChart {
     this.pending = true;
   }
 
-  /** Call once per animation frame; redraws when due. */
+  /** Call once per animation frame; redraws when due. Returns whether it redrew. */
   tick(nowMs) {
-    if (!this.pending || nowMs - this.lastDraw < this.minInterval) return;
+    if (!this.pending || nowMs - this.lastDraw < this.minInterval) return false;
     this.lastDraw = nowMs;
     this.pending = false;
     const n = this.ring.copyOrdered(this.outT, this.outV);
@@ -68,6 +68,7 @@ export class StripChart {
       this.plot.setData([this.outT.subarray(0, n), ...this.outV.map((v) => v.subarray(0, n))], false);
       this.plot.setScale('x', { min: t1 - this.seconds, max: t1 });
     });
+    return true;
   }
 
   dispose() {

@@ -2,6 +2,7 @@ import * as api from '../api.js';
 import { mountLive } from '../live.js';
 import { patientHeader } from './patient.js';
 import { h } from '../dom.js';
+import { hashQuery, currentPath } from '../router.js';
 
 /** The current exercise's target zone: the first prescribed exercise's joint target. */
 export function exerciseFromPrescription(pres) {
@@ -33,6 +34,7 @@ export async function livePage(main, { id }) {
   main.append(root);
   const live = mountLive(root, {
     patientId: id, side, mode: 'physician', exercise: exerciseFromPrescription(pres), resolveSessionStart: sessionStartResolver(id),
+    quality: hashQuery(currentPath()).quality, // 'full': MSAA and 20 Hz chart even on a software renderer
   });
   return () => live.dispose();
 }

@@ -90,6 +90,7 @@ export async function patientPage(main, { id }) {
 
   main.append(prescriptionEditor(id, prescription));
   main.append(pairingCard(id));
+  main.append(patientLinkCard(id));
   return () => charts.forEach((c) => c.destroy());
 }
 
@@ -178,4 +179,75 @@ function pairingCard(patientId) {
   }, 'Pair a device');
   return h('section.card', { 'aria-labelledby': 'h-pair' }, h('h2', { id: 'h-pair' }, 'Device pairing'),
     h('p', 'Pairing links the patient’s sensor kit to this patient. A new code replaces any earlier unused one.'), btn, out);
+}
+
+const fmtMs = (ms) => (ms ? fmtDateTime(new Date(ms).toISOString()) : '–');
+
+/** Patient-view links: make one for the patient, see and withdraw the earlier ones. */
+function patientLinkCard(patientId) {
+  const out = h('div.pv-new', { 'aria-live': 'polite' });
+  const list = h('div.pv-list');
+  const days = h('select', { id: 'pv-days' }, [7, 30, 90].map((d) => h('option', { value: d, selected: d === 30 }, `${d} days`)));
+  const refresh = async () => {
+    try {
+      const links = await api.listPatientLinks(patientId);
+      if (!links.length) return list.replaceChildren(h('p.muted', 'No links made yet.'));
+      list.replaceChildren(h('table.pv-links',
+        h('thead', h('tr', ['Made', 'Valid until', 'Last opened', 'State', ''].map((c) => h('th', { scope: 'col' }, c)))),
+        h('tbody', links.map((l) => h('tr', { 'data-link': l.id },
+          h('td', fmtMs(l.createdAtMs)), h('td', fmtMs(l.expiresAtMs)), h('td', fmtMs(l.lastUsedAtMs)),
+          h('td', l.revokedAtMs ? 'withdrawn' : l.active ? 'active' : 'expired'),
+          h('td', l.active ? h('button', {
+            type: 'button',
+            'aria-label': `Withdraw the link made ${fmtMs(l.createdAtMs)}`,
+            onclick: async (ev) => {
+              ev.target.disabled = true;
+              try {
+                await api.revokePatientLink(patientId, l.id);
+                announce('Link withdrawn');
+              } catch (e) {
+                list.append(errorBox(e));
+              }
+              refresh();
+            },
+          }, 'Withdraw') : ''))))));
+    } catch (e) {
+      list.replaceChildren(errorBox(e));
+    }
+  };
+  const btn = h('button', {
+    type: 'button',
+    onclick: async () => {
+      btn.disabled = true;
+      try {
+        const l = await api.createPatientLink(patientId, Number(days.value));
+        const field = h('input.pv-url', { id: 'pv-url', type: 'text', readonly: true, value: l.url, 'aria-label': 'Link for the patient' });
+        const copy = h('button', {
+          type: 'button',
+          onclick: async () => {
+            field.select();
+            try {
+              await navigator.clipboard.writeText(l.url);
+              announce('Link copied');
+            } catch {
+              announce('Select the link and copy it');
+            }
+          },
+        }, 'Copy');
+        out.replaceChildren(
+          h('p', 'Give this link to the patient (it is shown only now). It opens their own page without an account:'),
+          h('div.row', field, copy),
+          h('p.muted', `Valid until ${fmtMs(l.expiresAtMs)}, or until you withdraw it below.`));
+        refresh();
+      } catch (e) {
+        out.replaceChildren(errorBox(e));
+      } finally {
+        btn.disabled = false;
+      }
+    },
+  }, 'Make a link for the patient');
+  refresh();
+  return h('section.card', { 'aria-labelledby': 'h-pv' }, h('h2', { id: 'h-pv' }, 'Patient view link'),
+    h('p', 'The patient opens this link on their tablet or computer to see their arm live with the exercise’s target zone and repetition count, and their progress in plain words. Whoever has the link sees this patient’s page (nothing else), so give it only to the patient; withdraw it if it is lost.'),
+    h('div.row', h('label', { for: 'pv-days' }, 'Valid for'), days, btn), out, list);
 }

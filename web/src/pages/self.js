@@ -1,59 +1,101 @@
 // The patient's own page: their arm live with the current exercise's target zone and
-// repetition count, and their progress in plain words. Large type, high contrast.
+// repetition count, and their progress in plain words. Large type, high contrast, touch
+// targets for a tablet.
+//
+// Two ways in (docs/web.md, "Patient view"):
+// - `#/me?link=TOKEN`, the link a physician made for the patient: the token is exchanged
+//   for this browser's patient-view session (cookie), then removed from the address bar;
+//   `#/me` keeps working until the session or the link ends. Everything comes from the
+//   /patient-view/* routes, which only ever show the link's patient.
+// - `#/patients/:id/tablet`, a physician showing the same page on a clinic tablet.
 import * as api from '../api.js';
 import { mountLive } from '../live.js';
 import { h } from '../dom.js';
-import { jointLabel } from '../joints.js';
+import { hashQuery, currentPath } from '../router.js';
+import { progressSentences, repetitionGoal } from '../plainwords.js';
 import { exerciseFromPrescription, sessionStartResolver } from './live.js';
 
-/** One joint's progress in plain words for the patient. */
-export function plainProgress(j) {
-  const name = jointLabel(j.key).toLowerCase();
-  if (j.latest === null) return `No ${name} exercises recorded yet.`;
-  let s = `Your ${name} moved through ${Math.round(j.latest)} degrees last time`;
-  if (j.first !== null && j.t.length > 1) {
-    const c = Math.round(j.latest - j.first);
-    s += c > 0 ? `, ${c} degrees more than at the start.` : c < 0 ? `, ${-c} degrees less than at the start.` : ', the same as at the start.';
-  } else s += '.';
-  if (j.targetReached === true) s += ' You reached your goal!';
-  else if (j.target) s += ` Your goal: from ${Math.round(j.target[0])} to ${Math.round(j.target[1])} degrees.`;
-  return s;
+function linkEnded(main) {
+  document.title = 'Link not valid · telearm';
+  main.append(
+    h('h1', 'This link does not work any more'),
+    h('p.big', { 'data-denied': 'yes' }, 'It may have been mistyped, withdrawn or it has expired. Please ask your clinic for a new link.'),
+  );
+}
+
+/** Summary, live URL and session-start lookup for the page, or null if access ended. */
+async function load(params, ctx) {
+  if (params.id) {
+    const p = await api.getPatient(params.id);
+    const [pres, progress, sessions] = await Promise.all([
+      api.getPrescription(params.id).catch(() => null),
+      api.getProgress(params.id).catch(() => null),
+      api.listSessions(params.id).catch(() => []),
+    ]);
+    return {
+      summary: api.viewSummaryFromPhysicianData(p, pres, progress, sessions, exerciseFromPrescription(pres)),
+      liveUrl: api.liveUrl(params.id),
+      resolveSessionStart: sessionStartResolver(params.id),
+    };
+  }
+  const { link } = hashQuery(currentPath());
+  if (link) {
+    try {
+      await api.openPatientLink(link);
+    } catch (e) {
+      if (e.status === 401) return null;
+      throw e;
+    }
+    // the token leaves the address bar and the history; #/me carries on with the cookie
+    history.replaceState(null, '', '#/me');
+  }
+  const viewer = await api.patientViewer();
+  if (!viewer) return null;
+  ctx.viewer = viewer;
+  return { summary: await api.getPatientViewSummary(), liveUrl: api.patientViewLiveUrl(), resolveSessionStart: null };
 }
 
 export async function selfPage(main, params, ctx) {
   document.body.classList.add('patient-mode');
-  const pid = params.id || ctx.user.patientId;
+  const leave = () => document.body.classList.remove('patient-mode');
   document.title = 'My exercises · telearm';
-  if (params.id) main.append(h('p.no-print', h('a', { href: `#/patients/${encodeURIComponent(params.id)}` }, '← Back to the physician view')));
-  main.append(h('h1', params.id ? 'Your exercises' : `Hello, ${ctx.user.name}`));
-  if (!pid) {
-    main.append(h('p.big', 'This account is not linked to a patient record. Please ask your clinic.'));
-    return () => document.body.classList.remove('patient-mode');
+  let data;
+  try {
+    data = await load(params, ctx);
+  } catch (e) {
+    if (e.status === 401 && !params.id) data = null;
+    else throw e;
   }
-  const [pres, progress, sessions] = await Promise.all([
-    api.getPrescription(pid).catch(() => null),
-    api.getProgress(pid).catch(() => null),
-    api.listSessions(pid).catch(() => []),
-  ]);
-  const side = (sessions[0] && sessions[0].side) || 'right';
+  if (!data) {
+    ctx.viewer = null;
+    linkEnded(main);
+    return leave;
+  }
+  const { summary } = data;
+  if (params.id) main.append(h('p.no-print', h('a', { href: `#/patients/${encodeURIComponent(params.id)}` }, '← Back to the physician view')));
+  main.append(h('h1', `Hello, ${summary.name}`));
   const root = h('section.self-live', { 'aria-label': 'Your arm now' });
   main.append(root);
-  const live = mountLive(root, {
-    patientId: pid, side, mode: 'patient', exercise: exerciseFromPrescription(pres), resolveSessionStart: sessionStartResolver(pid),
-  });
   const words = h('section.self-progress', { 'aria-labelledby': 'h-myprog' }, h('h2', { id: 'h-myprog' }, 'How you are doing'));
-  if (progress) {
-    const a = progress.adherence;
-    if (a.prescribed) {
-      words.append(h('p.big', `This week you exercised ${a.done} ${a.done === 1 ? 'time' : 'times'} out of ${a.prescribed}.`));
-    }
-    const js = progress.joints.filter((j) => j.latest !== null);
-    for (const j of js) words.append(h('p.big', plainProgress(j)));
-    if (!js.length) words.append(h('p.big', 'Your first session will appear here.'));
-  }
+  for (const s of progressSentences(summary)) words.append(h('p.big', s));
   main.append(words);
+  const live = mountLive(root, {
+    liveUrl: data.liveUrl,
+    side: summary.side || 'right',
+    mode: 'patient',
+    exercise: summary.exercise,
+    repetitionGoal: repetitionGoal(summary.targetRepetitions),
+    resolveSessionStart: data.resolveSessionStart,
+    // the link was withdrawn or expired while the page was open
+    onAccessEnded: params.id ? null : () => {
+      ctx.viewer = null;
+      main.replaceChildren();
+      linkEnded(main);
+    },
+    checkAccess: params.id ? null : async () => (await api.patientViewer()) !== null,
+  });
   return () => {
     live.dispose();
-    document.body.classList.remove('patient-mode');
+    leave();
   };
 }
