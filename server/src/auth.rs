@@ -295,29 +295,31 @@ pub async fn login(
         )
         .await?;
     tracing::info!(username = %user.username, "login");
-    let secure = if state.config.secure_cookies() {
-        "; Secure"
-    } else {
-        ""
-    };
-    let cookie = format!(
-        "{COOKIE_NAME}={token}; HttpOnly; SameSite=Strict; Path=/; Max-Age={}{secure}",
-        ttl.as_secs()
-    );
+    let cookie = session_cookie(&state.config, &token, ttl.as_secs());
     let mut resp = Json(Me { user, csrf_token }).into_response();
     let v = HeaderValue::from_str(&cookie).map_err(|e| Error::Internal(e.to_string()))?;
     resp.headers_mut().insert(header::SET_COOKIE, v);
     Ok(resp)
 }
 
+/// `Set-Cookie` value of the session cookie; logout clears it with the same attributes
+/// (an empty value and `Max-Age=0`), `Secure` included when the server is reached over HTTPS.
+fn session_cookie(config: &crate::Config, value: &str, max_age_s: u64) -> String {
+    let secure = if config.secure_cookies() {
+        "; Secure"
+    } else {
+        ""
+    };
+    format!("{COOKIE_NAME}={value}; HttpOnly; SameSite=Strict; Path=/; Max-Age={max_age_s}{secure}")
+}
+
 /// `POST /api/v1/auth/logout` (needs the CSRF header).
 pub async fn logout(State(state): State<AppState>, me: CurrentUser) -> Result<Response> {
     state.db.delete_web_session(&me.token_hash).await?;
     let mut resp = Json(serde_json::json!({"logged_out": true})).into_response();
-    resp.headers_mut().insert(
-        header::SET_COOKIE,
-        HeaderValue::from_static("telearm_session=; HttpOnly; SameSite=Strict; Path=/; Max-Age=0"),
-    );
+    let v = HeaderValue::from_str(&session_cookie(&state.config, "", 0))
+        .map_err(|e| Error::Internal(e.to_string()))?;
+    resp.headers_mut().insert(header::SET_COOKIE, v);
     Ok(resp)
 }
 

@@ -17,6 +17,7 @@ pub mod reports;
 pub mod rom;
 pub mod sessions;
 pub mod store;
+pub mod tls;
 pub mod web;
 
 use std::net::SocketAddr;
@@ -198,12 +199,11 @@ impl RunningServer {
 
 /// Opens the database and starts serving on `config.listen` (port 0 = any free port).
 pub async fn spawn(config: Config) -> anyhow::Result<RunningServer> {
-    if config.tls.is_some() {
-        anyhow::bail!(
-            "TLS is not built into this telearm-server yet; terminate HTTPS in a reverse proxy \
-             and pass --public-url https://..."
-        );
-    }
+    // A bad certificate or key is reported before anything is opened.
+    let tls_config = match &config.tls {
+        Some((cert, key)) => Some(tls::load_server_config(cert, key)?),
+        None => None,
+    };
     let db = Db::open(&config.database)
         .await
         .map_err(|e| anyhow::anyhow!("cannot open database {}: {e}", config.database.display()))?;
@@ -211,6 +211,7 @@ pub async fn spawn(config: Config) -> anyhow::Result<RunningServer> {
         .await
         .map_err(|e| anyhow::anyhow!("cannot listen on {}: {e}", config.listen))?;
     let addr = listener.local_addr()?;
+    let incoming = tls::Incoming::new(listener, tls_config)?;
     let (shutdown_tx, shutdown_rx) = watch::channel(false);
     let (writer, writer_task) = IngestWriter::start(db.clone());
     let (conn_tx, mut conn_rx) = mpsc::channel::<()>(1);
@@ -223,14 +224,12 @@ pub async fn spawn(config: Config) -> anyhow::Result<RunningServer> {
         shutdown: shutdown_rx.clone(),
         connections: conn_tx,
     };
-    let app = router(state).into_make_service_with_connect_info::<SocketAddr>();
+    let app = router(state);
     let db2 = db.clone();
     let join = tokio::spawn(async move {
         let mut rx = shutdown_rx;
         let signal = async move { until_shutdown(&mut rx).await };
-        axum::serve(listener, app)
-            .with_graceful_shutdown(signal)
-            .await?;
+        incoming.serve(app, signal).await?;
         // WebSocket tasks outlive the HTTP connection: wait (bounded) until they have sent
         // their last acknowledgements and dropped their connection tokens.
         let _ = tokio::time::timeout(Duration::from_secs(10), conn_rx.recv()).await;

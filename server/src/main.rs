@@ -41,10 +41,11 @@ struct ServeArgs {
     /// URL under which browsers reach the server (https:// makes cookies Secure).
     #[arg(long, env = "TELEARM_PUBLIC_URL")]
     public_url: Option<String>,
-    /// TLS certificate chain, PEM (with --tls-key).
+    /// Serve HTTPS and WSS with this certificate chain (PEM, the server's certificate
+    /// first, then intermediates); needs --tls-key. Cookies become Secure.
     #[arg(long, env = "TELEARM_TLS_CERT", requires = "tls_key")]
     tls_cert: Option<PathBuf>,
-    /// TLS private key, PEM (with --tls-cert).
+    /// Private key of --tls-cert (PEM, unencrypted; PKCS#8, RSA or EC).
     #[arg(long, env = "TELEARM_TLS_KEY", requires = "tls_cert")]
     tls_key: Option<PathBuf>,
     /// Directory of the built web app, served at / (default: the copy built into this
@@ -125,8 +126,13 @@ async fn main() -> anyhow::Result<()> {
             config.public_url = cli.serve.public_url;
             config.web_dir = cli.serve.web_dir;
             config.tls = cli.serve.tls_cert.zip(cli.serve.tls_key);
+            let scheme = if config.tls.is_some() {
+                "https"
+            } else {
+                "http"
+            };
             let server = telearm_server::spawn(config).await?;
-            println!("telearm-server listening on http://{}", server.addr);
+            println!("telearm-server listening on {scheme}://{}", server.addr);
             wait_for_signal().await;
             tracing::info!("shutting down: finishing in-flight writes");
             server.shutdown().await?;
