@@ -29,14 +29,17 @@ export function weekSentence(summary) {
   return `This week you exercised ${times(done)} out of ${goal}.`;
 }
 
+/** Joints that never moved this much (and have no goal) are left out: "0 degrees" is noise. */
+export const MIN_MENTIONED_RANGE_DEG = 10;
+
 /** All sentences of the "How you are doing" section, in order. */
 export function progressSentences(summary) {
   const out = [];
   const w = weekSentence(summary);
   if (w) out.push(w);
-  const joints = summary.joints.filter((j) => j.latest !== null);
+  const joints = summary.joints.filter((j) => j.latest !== null && (j.target || (j.best ?? 0) >= MIN_MENTIONED_RANGE_DEG));
   for (const j of joints) out.push(jointSentence(j));
-  if (!joints.length) out.push('Your first session will appear here.');
+  if (!summary.joints.some((j) => j.latest !== null)) out.push('Your first session will appear here.');
   return out;
 }
 

@@ -41,7 +41,12 @@ test('plain words: the week and the order of the sentences', () => {
   assert.equal(weekSentence({ ...s, sessionsThisWeek: 3 }), 'This week you exercised 3 times: all 3 sessions done. Well done!');
   assert.equal(weekSentence({ ...s, sessionsPerWeek: null }), null);
   const all = progressSentences(s);
-  assert.equal(all.length, 3); // week + two joints with a latest range (wrist has none yet)
+  // the week, shoulder (best 12.4 deg) and elbow; wrist has no session yet
+  assert.equal(all.length, 3);
+  assert.match(all[2], /^Your elbow flexion/);
+  // a joint that never moved 10 deg and has no goal is not mentioned
+  assert.equal(progressSentences({ ...s, joints: [{ ...s.joints[0], best: 9.9 }] }).length, 1);
+  assert.equal(progressSentences({ ...s, joints: [{ ...s.joints[0], best: 10 }] }).length, 2);
   assert.match(all[0], /^This week/);
   assert.deepEqual(progressSentences({ ...s, sessionsPerWeek: null, joints: [] }), ['Your first session will appear here.']);
   assert.equal(repetitionGoal(12), 'of 12');
