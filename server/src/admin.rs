@@ -1,6 +1,6 @@
 //! Admin routes (audit log, users) and the functions behind the admin subcommands.
 
-use axum::Json;
+use crate::error::Json;
 use axum::extract::{Query, State};
 use serde::Deserialize;
 

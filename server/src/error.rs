@@ -1,6 +1,7 @@
 //! One error type for every HTTP handler; `?` converts storage errors into it.
 
-use axum::Json;
+use axum::Json as Json_;
+use axum::extract::FromRequest;
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 
@@ -28,6 +29,15 @@ pub enum Error {
     /// 400: invalid input.
     #[error("{0}")]
     BadRequest(String),
+    /// A request body that is not the JSON the route takes (status 400, 413, 415 or 422
+    /// as axum decides; the message says what is wrong).
+    #[error("{message}")]
+    BadBody {
+        /// Status chosen by axum's JSON extractor.
+        status: StatusCode,
+        /// What was wrong.
+        message: String,
+    },
     /// 409: conflicts with existing data.
     #[error("{0}")]
     Conflict(String),
@@ -51,6 +61,7 @@ impl IntoResponse for Error {
             Error::Forbidden(_) => StatusCode::FORBIDDEN,
             Error::NotFound => StatusCode::NOT_FOUND,
             Error::BadRequest(_) => StatusCode::BAD_REQUEST,
+            Error::BadBody { status, .. } => *status,
             Error::Conflict(_) => StatusCode::CONFLICT,
             Error::TooManyRequests(_) => StatusCode::TOO_MANY_REQUESTS,
             Error::Store(StoreError::Conflict(_)) => StatusCode::CONFLICT,
@@ -62,7 +73,7 @@ impl IntoResponse for Error {
         } else {
             self.to_string()
         };
-        let mut resp = (status, Json(serde_json::json!({ "error": message }))).into_response();
+        let mut resp = (status, Json_(serde_json::json!({ "error": message }))).into_response();
         if let Error::TooManyRequests(s) = self
             && let Ok(v) = HeaderValue::from_str(&s.to_string())
         {
@@ -74,3 +85,36 @@ impl IntoResponse for Error {
 
 /// Handler result.
 pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+/// JSON request body and response, like `axum::Json`, except that a body that does not
+/// parse is answered in the API's error format (`{"error": "..."}`) instead of axum's
+/// plain-text rejection, so clients can rely on one error shape.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Json<T>(pub T);
+
+impl<T, S> axum::extract::FromRequest<S> for Json<T>
+where
+    T: serde::de::DeserializeOwned,
+    S: Send + Sync,
+{
+    type Rejection = Error;
+
+    async fn from_request(req: axum::extract::Request, state: &S) -> Result<Self> {
+        match <Json_<T> as FromRequest<S>>::from_request(req, state).await {
+            Ok(Json_(v)) => Ok(Json(v)),
+            Err(rejection) => Err(Error::BadBody {
+                status: rejection.status(),
+                message: format!(
+                    "{}; send a JSON body as described in docs/api.md",
+                    rejection.body_text()
+                ),
+            }),
+        }
+    }
+}
+
+impl<T: serde::Serialize> IntoResponse for Json<T> {
+    fn into_response(self) -> Response {
+        Json_(self.0).into_response()
+    }
+}

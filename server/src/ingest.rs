@@ -345,6 +345,20 @@ fn violation(what: &str) -> Out {
     )
 }
 
+/// The answer when the database is full: nothing of the message was stored.
+fn storage_full(seq: Option<u64>) -> (u16, ServerMessage) {
+    tracing::error!("ingest refused: database storage full");
+    (
+        close_code::STORAGE_FULL,
+        error(
+            ErrorCode::StorageFull,
+            "the server's storage is full; nothing was stored for this message; keep it and \
+             resend later (the clinic must free disk space)",
+            seq,
+        ),
+    )
+}
+
 fn internal(e: impl std::fmt::Display) -> Out {
     tracing::error!(error = %e, "ingest failure");
     Out::Close(
@@ -403,6 +417,11 @@ async fn send_loop(state: AppState, device: Device, mut sink: Sink, mut rx: mpsc
                     close(&mut sink, c, m).await;
                     return;
                 }
+                Ok(Err(e)) if e.is_storage_full() => {
+                    let (c, m) = storage_full(None);
+                    close(&mut sink, c, Some(m)).await;
+                    return;
+                }
                 _ => {
                     let Out::Close(c, m) = internal("session start not committed") else {
                         return;
@@ -443,6 +462,11 @@ async fn send_loop(state: AppState, device: Device, mut sink: Sink, mut rx: mpsc
                         Some(seq),
                     );
                     close(&mut sink, close_code::PROTOCOL_VIOLATION, Some(m)).await;
+                    return;
+                }
+                Ok(Err(e)) if e.is_storage_full() => {
+                    let (c, m) = storage_full(Some(seq));
+                    close(&mut sink, c, Some(m)).await;
                     return;
                 }
                 _ => {

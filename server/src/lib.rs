@@ -8,6 +8,7 @@ pub mod admin;
 pub mod auth;
 pub mod chunk;
 pub mod error;
+pub mod headers;
 pub mod ingest;
 pub mod live;
 pub mod patient_view;
@@ -49,6 +50,10 @@ pub struct Config {
     pub session_ttl: Duration,
     /// Lifetime of a pairing code.
     pub pairing_ttl: Duration,
+    /// Largest size the database file may grow to (SQLite `max_page_count`), or no limit.
+    /// When it is reached, ingestion refuses new batches with `storage_full` (nothing is
+    /// acknowledged that is not stored) and agents keep them until there is room.
+    pub max_db_bytes: Option<u64>,
 }
 
 impl Config {
@@ -62,6 +67,7 @@ impl Config {
             web_dir: None,
             session_ttl: Duration::from_secs(12 * 3600),
             pairing_ttl: Duration::from_secs(15 * 60),
+            max_db_bytes: None,
         }
     }
 
@@ -94,73 +100,244 @@ pub struct AppState {
     pub connections: mpsc::Sender<()>,
 }
 
-/// Builds the router.
+/// Who may call a route. Every route is registered with one (see [`Routes`]); the security
+/// suite (server/tests/security.rs) calls every route of [`route_table`] as every role and
+/// checks the answer against this, so a new route cannot ship without a declared check.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Access {
+    /// Anyone (health, login, pairing-code redemption, the web app's files).
+    Public,
+    /// Any logged-in user (physician or admin).
+    User,
+    /// A physician in the care team of the patient named in the path (`{patient_id}`, or the
+    /// patient of `{session_id}`); others get 404 so ids cannot be probed.
+    CareTeam,
+    /// Admins only (403 for physicians).
+    Admin,
+    /// A paired, unrevoked device (`Authorization: Bearer <device token>`).
+    Device,
+    /// A browser session opened with a patient-view link (cookie `telearm_patient_view`,
+    /// server/src/patient_view.rs): only that link's patient, whose id is never in the path.
+    PatientView,
+}
+
+/// One row of the route table.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RouteSpec {
+    /// HTTP method (`GET`, `POST`).
+    pub method: &'static str,
+    /// Path with `{param}` placeholders, as registered.
+    pub path: &'static str,
+    /// Who may call it.
+    pub access: Access,
+    /// Whether it is a WebSocket upgrade.
+    pub websocket: bool,
+}
+
+/// Builds the router and its route table together: the only way to add a route
+/// (`Router::route` is a disallowed method elsewhere in this crate, see clippy.toml).
+pub struct Routes {
+    router: Router<AppState>,
+    table: Vec<RouteSpec>,
+}
+
+impl Routes {
+    fn new() -> Routes {
+        Routes {
+            router: Router::new(),
+            table: Vec::new(),
+        }
+    }
+
+    #[allow(clippy::disallowed_methods)]
+    fn add(
+        mut self,
+        method: &'static str,
+        path: &'static str,
+        access: Access,
+        websocket: bool,
+        handler: axum::routing::MethodRouter<AppState>,
+    ) -> Routes {
+        self.router = self.router.route(path, handler);
+        self.table.push(RouteSpec {
+            method,
+            path,
+            access,
+            websocket,
+        });
+        self
+    }
+
+    fn get<H, T>(self, path: &'static str, access: Access, handler: H) -> Routes
+    where
+        H: axum::handler::Handler<T, AppState>,
+        T: 'static,
+    {
+        self.add("GET", path, access, false, get(handler))
+    }
+
+    fn post<H, T>(self, path: &'static str, access: Access, handler: H) -> Routes
+    where
+        H: axum::handler::Handler<T, AppState>,
+        T: 'static,
+    {
+        self.add("POST", path, access, false, post(handler))
+    }
+
+    fn websocket<H, T>(self, path: &'static str, access: Access, handler: H) -> Routes
+    where
+        H: axum::handler::Handler<T, AppState>,
+        T: 'static,
+    {
+        self.add("GET", path, access, true, get(handler))
+    }
+}
+
+/// Every route of the server, with its access rule (paths as served, `/api/v1` included).
+fn routes() -> Routes {
+    use Access::*;
+    Routes::new()
+        .get("/healthz", Public, healthz)
+        .post("/api/v1/auth/login", Public, auth::login)
+        .post("/api/v1/auth/logout", User, auth::logout)
+        .get("/api/v1/auth/me", User, auth::me)
+        .get("/api/v1/patients", User, patients::list_patients)
+        .post("/api/v1/patients", User, patients::create_patient)
+        .get(
+            "/api/v1/patients/{patient_id}",
+            CareTeam,
+            patients::get_patient,
+        )
+        .post(
+            "/api/v1/patients/{patient_id}/care-team",
+            CareTeam,
+            patients::add_physician,
+        )
+        .post(
+            "/api/v1/patients/{patient_id}/pairing-codes",
+            CareTeam,
+            patients::create_pairing_code,
+        )
+        .get(
+            "/api/v1/patients/{patient_id}/devices",
+            CareTeam,
+            patients::list_devices,
+        )
+        .post(
+            "/api/v1/patients/{patient_id}/devices/{device_id}/revoke",
+            CareTeam,
+            patients::revoke_device,
+        )
+        .get(
+            "/api/v1/patients/{patient_id}/prescriptions",
+            CareTeam,
+            patients::list_prescriptions,
+        )
+        .post(
+            "/api/v1/patients/{patient_id}/prescriptions",
+            CareTeam,
+            patients::create_prescription,
+        )
+        .get(
+            "/api/v1/patients/{patient_id}/sessions",
+            CareTeam,
+            sessions::list_sessions,
+        )
+        .get(
+            "/api/v1/patients/{patient_id}/progress",
+            CareTeam,
+            progress::get_progress,
+        )
+        .get(
+            "/api/v1/patients/{patient_id}/rom.csv",
+            CareTeam,
+            reports::patient_rom_csv,
+        )
+        .get(
+            "/api/v1/patients/{patient_id}/fhir",
+            CareTeam,
+            reports::patient_fhir_bundle,
+        )
+        .websocket(
+            "/api/v1/patients/{patient_id}/live",
+            CareTeam,
+            live::live_ws,
+        )
+        .get(
+            "/api/v1/sessions/{session_id}",
+            CareTeam,
+            sessions::get_session,
+        )
+        .get(
+            "/api/v1/sessions/{session_id}/rom",
+            CareTeam,
+            sessions::get_session_rom,
+        )
+        .get(
+            "/api/v1/sessions/{session_id}/samples",
+            CareTeam,
+            sessions::get_samples,
+        )
+        .get(
+            "/api/v1/sessions/{session_id}/stream.csv",
+            CareTeam,
+            reports::session_stream_csv,
+        )
+        .get(
+            "/api/v1/sessions/{session_id}/rom.csv",
+            CareTeam,
+            reports::session_rom_csv,
+        )
+        .get(
+            "/api/v1/patients/{patient_id}/patient-view-links",
+            CareTeam,
+            patient_view::list_links,
+        )
+        .post(
+            "/api/v1/patients/{patient_id}/patient-view-links",
+            CareTeam,
+            patient_view::create_link,
+        )
+        .post(
+            "/api/v1/patients/{patient_id}/patient-view-links/{link_id}/revoke",
+            CareTeam,
+            patient_view::revoke_link,
+        )
+        .post("/api/v1/patient-view/open", Public, patient_view::open)
+        .get("/api/v1/patient-view/me", PatientView, patient_view::me)
+        .post(
+            "/api/v1/patient-view/logout",
+            PatientView,
+            patient_view::logout,
+        )
+        .get(
+            "/api/v1/patient-view/summary",
+            PatientView,
+            patient_view::summary,
+        )
+        .websocket(
+            "/api/v1/patient-view/live",
+            PatientView,
+            patient_view::live_ws,
+        )
+        .post("/api/v1/pair", Public, patients::pair_device)
+        .websocket("/api/v1/ingest", Device, ingest::ingest_ws)
+        .get("/api/v1/admin/audit", Admin, admin::audit_log)
+        .get("/api/v1/admin/users", Admin, admin::list_users)
+}
+
+/// The route table (for the security suite and docs/api.md).
+pub fn route_table() -> Vec<RouteSpec> {
+    routes().table
+}
+
+/// Builds the router: every route of [`routes`], the web app as the fallback, and the
+/// security headers on every response.
 pub fn router(state: AppState) -> Router {
-    let api = Router::new()
-        .route("/auth/login", post(auth::login))
-        .route("/auth/logout", post(auth::logout))
-        .route("/auth/me", get(auth::me))
-        .route(
-            "/patients",
-            get(patients::list_patients).post(patients::create_patient),
-        )
-        .route("/patients/{patient_id}", get(patients::get_patient))
-        .route(
-            "/patients/{patient_id}/care-team",
-            post(patients::add_physician),
-        )
-        .route(
-            "/patients/{patient_id}/pairing-codes",
-            post(patients::create_pairing_code),
-        )
-        .route(
-            "/patients/{patient_id}/devices",
-            get(patients::list_devices),
-        )
-        .route(
-            "/patients/{patient_id}/devices/{device_id}/revoke",
-            post(patients::revoke_device),
-        )
-        .route(
-            "/patients/{patient_id}/prescriptions",
-            get(patients::list_prescriptions).post(patients::create_prescription),
-        )
-        .route(
-            "/patients/{patient_id}/sessions",
-            get(sessions::list_sessions),
-        )
-        .route(
-            "/patients/{patient_id}/progress",
-            get(progress::get_progress),
-        )
-        .route(
-            "/patients/{patient_id}/rom.csv",
-            get(reports::patient_rom_csv),
-        )
-        .route(
-            "/patients/{patient_id}/fhir",
-            get(reports::patient_fhir_bundle),
-        )
-        .route("/patients/{patient_id}/live", get(live::live_ws))
-        .route("/sessions/{session_id}", get(sessions::get_session))
-        .route("/sessions/{session_id}/rom", get(sessions::get_session_rom))
-        .route("/sessions/{session_id}/samples", get(sessions::get_samples))
-        .route(
-            "/sessions/{session_id}/stream.csv",
-            get(reports::session_stream_csv),
-        )
-        .route(
-            "/sessions/{session_id}/rom.csv",
-            get(reports::session_rom_csv),
-        )
-        .route("/pair", post(patients::pair_device))
-        .route("/ingest", get(ingest::ingest_ws))
-        .route("/admin/audit", get(admin::audit_log))
-        .route("/admin/users", get(admin::list_users));
-    Router::new()
-        .route("/healthz", get(healthz))
-        .nest("/api/v1", api)
+    routes()
+        .router
         .fallback(web::serve_static)
+        .layer(axum::middleware::map_response(headers::security_headers))
         .with_state(state)
 }
 
@@ -204,7 +381,7 @@ pub async fn spawn(config: Config) -> anyhow::Result<RunningServer> {
         Some((cert, key)) => Some(tls::load_server_config(cert, key)?),
         None => None,
     };
-    let db = Db::open(&config.database)
+    let db = Db::open_with_limit(&config.database, config.max_db_bytes)
         .await
         .map_err(|e| anyhow::anyhow!("cannot open database {}: {e}", config.database.display()))?;
     let listener = TcpListener::bind(config.listen)

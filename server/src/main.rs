@@ -52,6 +52,10 @@ struct ServeArgs {
     /// binary, if it was built after `npm run build` in web/)
     #[arg(long, env = "TELEARM_WEB_DIR")]
     web_dir: Option<PathBuf>,
+    /// Largest size of the database file in MiB (default: no limit but the disk). When
+    /// reached, agents are told the storage is full and keep their data until there is room.
+    #[arg(long, env = "TELEARM_MAX_DB_MIB", value_parser = clap::value_parser!(u64).range(1..))]
+    max_db_mib: Option<u64>,
 }
 
 #[derive(Subcommand, Debug)]
@@ -125,6 +129,7 @@ async fn main() -> anyhow::Result<()> {
             config.listen = cli.serve.listen;
             config.public_url = cli.serve.public_url;
             config.web_dir = cli.serve.web_dir;
+            config.max_db_bytes = cli.serve.max_db_mib.map(|m| m * 1024 * 1024);
             config.tls = cli.serve.tls_cert.zip(cli.serve.tls_key);
             let scheme = if config.tls.is_some() {
                 "https"

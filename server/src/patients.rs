@@ -1,6 +1,6 @@
 //! Patients, care teams, prescriptions, pairing codes and devices.
 
-use axum::Json;
+use crate::error::Json;
 use axum::extract::{Path, State};
 use serde::{Deserialize, Serialize};
 use telearm_wire::{PairRequest, PairResponse, PairingCode};

@@ -10,7 +10,7 @@
 //!   prescription to the current week; each week is compared with the prescription in force
 //!   at its end.
 
-use axum::Json;
+use crate::error::Json;
 use axum::extract::{Path, State};
 use serde::Serialize;
 use telearm_wire::JointName;

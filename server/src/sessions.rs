@@ -1,6 +1,6 @@
 //! Sessions: lists, metadata, computed ROM and the stored stream.
 
-use axum::Json;
+use crate::error::Json;
 use axum::extract::{Path, State};
 use serde::Serialize;
 use telearm_wire::Sample;

@@ -52,6 +52,24 @@ pub enum StoreError {
     /// The ingest writer has stopped (server shutting down).
     #[error("ingest writer stopped")]
     WriterStopped,
+    /// The disk or the configured size limit (`--max-db-mib`) is full (SQLITE_FULL).
+    #[error("the database storage is full; free disk space or raise --max-db-mib")]
+    Full,
+}
+
+impl StoreError {
+    /// Whether SQLite refused the write for lack of space (`SQLITE_FULL`, result code 13,
+    /// also the low byte of its extended codes): the disk or `max_page_count` is full.
+    pub fn is_storage_full(&self) -> bool {
+        match self {
+            StoreError::Full => true,
+            StoreError::Db(sqlx::Error::Database(e)) => e
+                .code()
+                .and_then(|c| c.parse::<i32>().ok())
+                .is_some_and(|c| c & 0xff == 13),
+            _ => false,
+        }
+    }
 }
 
 type Result<T, E = StoreError> = std::result::Result<T, E>;
@@ -277,7 +295,13 @@ pub struct Db {
 impl Db {
     /// Opens (creating if missing) the database file and applies the migrations.
     pub async fn open(path: &Path) -> Result<Db> {
-        let opts = SqliteConnectOptions::new()
+        Db::open_with_limit(path, None).await
+    }
+
+    /// [`Db::open`] with a size limit: SQLite then fails writes with `SQLITE_FULL`
+    /// exactly as on a full disk, which is how the fault suite tests "disk full".
+    pub async fn open_with_limit(path: &Path, max_bytes: Option<u64>) -> Result<Db> {
+        let mut opts = SqliteConnectOptions::new()
             .filename(path)
             .create_if_missing(true)
             .journal_mode(SqliteJournalMode::Wal)
@@ -294,6 +318,10 @@ impl Db {
             // telearm-loadgen at 750 agents: p99 ack 1.3 s instead of 1.8-6.0 s on the loaded
             // 2-core machine (docs/server.md, load benchmark).
             .pragma("wal_autocheckpoint", "10000");
+        if let Some(bytes) = max_bytes {
+            // 4096-byte pages (the SQLite default, never changed by the migrations).
+            opts = opts.pragma("max_page_count", (bytes / 4096).max(16).to_string());
+        }
         let write = SqlitePoolOptions::new()
             .max_connections(1)
             .connect_with(opts.clone())
@@ -1145,13 +1173,20 @@ async fn writer_loop(db: Db, mut rx: mpsc::Receiver<WriteOp>) {
             }
             Err((e, replies)) => {
                 tracing::error!(error = %e, "ingest commit failed; batches not acknowledged");
+                let why = || {
+                    if e.is_storage_full() {
+                        StoreError::Full
+                    } else {
+                        StoreError::WriterStopped
+                    }
+                };
                 for r in replies {
                     match r {
                         Reply::Start(tx, _) => {
-                            let _ = tx.send(Err(StoreError::WriterStopped));
+                            let _ = tx.send(Err(why()));
                         }
                         Reply::Batch(tx, _) => {
-                            let _ = tx.send(Err(StoreError::WriterStopped));
+                            let _ = tx.send(Err(why()));
                         }
                     }
                 }

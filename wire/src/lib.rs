@@ -97,6 +97,9 @@ pub mod close_code {
     pub const PROTOCOL_VIOLATION: u16 = 4002;
     /// The connection sent more than [`super::limits::MAX_MESSAGES_PER_SECOND`].
     pub const RATE_LIMITED: u16 = 4008;
+    /// The server's storage is full; nothing of the refused message was stored. Keep the
+    /// data and resend later (with backoff): the clinic has to free space first.
+    pub const STORAGE_FULL: u16 = 4009;
 }
 
 /// Clinical joint angles, in the order used everywhere (arrays, CSV columns). Names and signs
@@ -433,6 +436,9 @@ pub enum ErrorCode {
     TooBig,
     /// Server failure; nothing was stored for this message. Connection closed (1011).
     Internal,
+    /// The server's disk (or its configured database size limit) is full; nothing was
+    /// stored for this message. Connection closed (4009). Resend later.
+    StorageFull,
 }
 
 /// Why a message is invalid (each says what is wrong and where).
