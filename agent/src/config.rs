@@ -35,6 +35,10 @@ pub struct Pairing {
     pub device_id: String,
     pub patient_id: String,
     pub device_token: String,
+    /// PEM text of `pair --ca-cert`: the only certificate authorities trusted for this
+    /// server (`None`: the computer's own; see tls.rs). Copied, so the file may go away.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ca_cert_pem: Option<String>,
 }
 
 impl Pairing {
@@ -47,12 +51,21 @@ impl Pairing {
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
             Err(e) => return Err(e).with_context(|| format!("cannot read {}", path.display())),
         };
-        let pairing = serde_json::from_str(&text).with_context(|| {
+        let pairing: Pairing = serde_json::from_str(&text).with_context(|| {
             format!(
                 "{} is damaged: pair again with `telearm-agent pair`",
                 path.display()
             )
         })?;
+        // From here on this process trusts the stored CA for this server (upload's connect).
+        if let Some(pem) = &pairing.ca_cert_pem {
+            crate::tls::trust_ca_for(&pairing.server_url, pem).with_context(|| {
+                format!(
+                    "the CA certificate stored in {} (from pair --ca-cert)",
+                    path.display()
+                )
+            })?;
+        }
         Ok(Some(pairing))
     }
 
@@ -109,6 +122,7 @@ mod tests {
             device_id: "d".into(),
             patient_id: "p".into(),
             device_token: "secret".into(),
+            ca_cert_pem: None,
         };
         let path = p.save(tmp.path()).unwrap();
         assert_eq!(
@@ -122,6 +136,9 @@ mod tests {
             "wss://c.example/t/x"
         );
         assert!(ws_url("ftp://x", "/x").is_err());
+        // Files written before --ca-cert existed still load, and write no ca_cert_pem.
+        let text = std::fs::read_to_string(&path).unwrap();
+        assert!(!text.contains("ca_cert_pem"), "{text}");
         std::fs::write(&path, "{not json").unwrap();
         let err = Pairing::load(tmp.path()).unwrap_err().to_string();
         assert!(err.contains("pair again"), "{err}");

@@ -19,6 +19,7 @@ mod sensor_calibration;
 mod serial;
 mod simulate;
 mod spool;
+mod tls;
 mod upload;
 
 #[derive(Parser)]

@@ -7,7 +7,8 @@ use crate::config::{Pairing, config_dir};
 
 #[derive(clap::Args)]
 pub struct PairArgs {
-    /// Server address, e.g. http://clinic.example:8080
+    /// Server address, e.g. https://telearm.clinic.example (or http://HOST:8080 on a
+    /// local network)
     #[arg(long)]
     pub server: String,
     /// The one-time code your physician gave you (e.g. K7QM-2XPA)
@@ -16,6 +17,12 @@ pub struct PairArgs {
     /// Name shown to the physician for this computer (default: the host name)
     #[arg(long)]
     pub device_name: Option<String>,
+    /// The clinic's CA certificate (PEM file), when its server has a certificate of its own
+    /// authority or a self-signed one: only it is trusted for this server, by `pair` and
+    /// later by `run` (the agent keeps a copy). Without it, the computer's trusted
+    /// authorities are used.
+    #[arg(long, value_name = "PEM")]
+    pub ca_cert: Option<std::path::PathBuf>,
     /// Directory for the agent's files (default: ~/.config/telearm)
     #[arg(long, env = "TELEARM_CONFIG_DIR")]
     pub config_dir: Option<std::path::PathBuf>,
@@ -27,27 +34,34 @@ pub fn run(args: &PairArgs) -> anyhow::Result<()> {
         .parse()
         .map_err(|e| anyhow::anyhow!("{e}: check the code your physician gave you"))?;
     let server = args.server.trim_end_matches('/');
-    if server.starts_with("https://") {
-        anyhow::bail!(
-            "this build of telearm-agent speaks plain http:// only; use the clinic's http:// \
-             address on the local network, or ask for an agent built with TLS"
-        );
+    let https = server.starts_with("https://");
+    if !https && !server.starts_with("http://") {
+        anyhow::bail!("--server {server:?} must start with https:// (or http://)");
     }
-    if !server.starts_with("http://") {
-        anyhow::bail!("--server {server:?} must start with http://");
-    }
+    let ca_cert_pem = match &args.ca_cert {
+        None => None,
+        Some(_) if !https => anyhow::bail!(
+            "--ca-cert is for https:// servers; {server} is plain http://: leave --ca-cert out \
+             or use the clinic's https:// address"
+        ),
+        Some(path) => {
+            let bytes = std::fs::read(path)
+                .with_context(|| format!("cannot read --ca-cert {}", path.display()))?;
+            let pem = String::from_utf8_lossy(&bytes).into_owned();
+            crate::tls::parse_ca_pem(&pem)
+                .with_context(|| format!("--ca-cert {}", path.display()))?;
+            Some(pem)
+        }
+    };
     let device_name = args.device_name.clone().unwrap_or_else(host_name);
     let request = PairRequest { code, device_name };
     let url = format!("{server}/api/v1/pair");
-    let agent = ureq::Agent::config_builder()
-        .timeout_global(Some(std::time::Duration::from_secs(20)))
-        .http_status_as_error(false)
-        .build()
-        .new_agent();
-    let mut response = agent
-        .post(&url)
-        .send_json(&request)
-        .with_context(|| format!("cannot reach {url}: check the address and the network"))?;
+    let agent = crate::tls::http_agent(ca_cert_pem.as_deref(), std::time::Duration::from_secs(20))?;
+    let mut response = agent.post(&url).send_json(&request).map_err(|e| {
+        let why = crate::tls::certificate_advice(&e)
+            .unwrap_or_else(|| format!("{e}: check the address and the network"));
+        anyhow::anyhow!("cannot reach {url}: {why}")
+    })?;
     let status = response.status();
     let body = response
         .body_mut()
@@ -70,6 +84,7 @@ pub fn run(args: &PairArgs) -> anyhow::Result<()> {
         device_id: answer.device_id.to_string(),
         patient_id: answer.patient_id.to_string(),
         device_token: answer.device_token,
+        ca_cert_pem,
     };
     let dir = config_dir(args.config_dir.as_deref())?;
     let path = pairing.save(&dir)?;

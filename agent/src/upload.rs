@@ -162,13 +162,15 @@ async fn connection(
             )
         })?;
     request.headers_mut().insert("authorization", bearer);
-    let connect = tokio_tungstenite::connect_async(request);
+    let tls = crate::tls::connector_for(&target.ingest_url).map_err(|e| failed(e, false))?;
+    let connect = tokio_tungstenite::connect_async_tls_with_config(request, None, false, tls);
     let (mut ws, _) = tokio::time::timeout(Duration::from_secs(10), connect)
         .await
         .map_err(|_| failed("connecting timed out", false))?
         .map_err(|e| {
+            let why = crate::tls::explain(&e);
             failed(
-                format!("cannot connect to {}: {e}", target.ingest_url),
+                format!("cannot connect to {}: {why}", target.ingest_url),
                 false,
             )
         })?;
