@@ -55,11 +55,29 @@ AGENT_DIR="$DIR/agent"
 "$AGENT" pair --server "$URL" --code "$CODE" --config-dir "$AGENT_DIR" --device-name "demo laptop"
 echo "== calibrating the simulated sensors (about 20 s)"
 "$AGENT" calibrate --simulate --speed 10 --config-dir "$AGENT_DIR" 2>&1 | tail -2
-echo "== earlier sessions (simulated, 10x real time)"
-for days in 14 10 7 3; do
-  "$AGENT" run --simulate shoulder_flexion --speed 10 --duration 40 --backdate-days "$days" \
-    --config-dir "$AGENT_DIR" 2>&1 | grep -E "Session ended|uploaded" || true
+# Six weeks of earlier sessions, three a week, through the real pipeline (simulated board ->
+# agent -> server), backdated, by a patient whose range of motion grows from 55 % to 95 %
+# of the full exercise amplitudes: the progress charts show a recovery.
+echo "== six weeks of earlier sessions (simulated at 20x real time, about 1 min)"
+HISTORY_START=$(date +%s)
+n=0
+for days in 42 40 37 35 33 30 28 26 23 21 19 16 14 12 9 7 5 2; do
+  scale=$(awk -v d="$days" 'BEGIN { printf "%.3f", 0.95 - 0.40 * (d - 2) / 40 }')
+  "$AGENT" run --simulate shoulder_flexion,elbow_flexion --speed 20 --duration 50 \
+    --backdate-days "$days" --simulate-rom-scale "$scale" --config-dir "$AGENT_DIR" 2>&1 \
+    | grep -E "Session ended|still queued" | sed "s/^/  $days days ago, range $scale: /" || true
+  n=$((n + 1))
 done
+echo "   $n sessions in $(( $(date +%s) - HISTORY_START )) s"
+progress=$(curl -fsS -b "$JAR" "$URL/api/v1/patients/$PATIENT_ID/progress")
+echo "$progress" | node -e '
+  let s = ""; process.stdin.on("data", d => s += d).on("end", () => {
+    const p = JSON.parse(s);
+    for (const j of p.joints.filter(j => ["shoulder_flexion", "elbow_flexion"].includes(j.joint))) {
+      const f = v => v == null ? "-" : v.toFixed(1);
+      console.log(`   ${j.joint}: range ${f(j.first_range_deg)} -> ${f(j.latest_range_deg)} deg, ${f(j.slope_deg_per_week)} deg/week over ${j.points.length} sessions`);
+    }
+  });'
 
 cat <<MSG
 

@@ -29,7 +29,8 @@ use crate::upload::{self, LinkState, UploadStatus, UploadTarget};
 
 /// Samples per upload batch: one second at 100 Hz.
 const BATCH_SAMPLES: usize = 100;
-/// Longest a partial batch waits before it is spooled anyway.
+/// Longest a partial batch waits before it is spooled anyway while offline: few, large
+/// spool files for a queue that may grow for days.
 const BATCH_MAX_AGE: Duration = Duration::from_secs(1);
 
 #[derive(clap::Args)]
@@ -63,6 +64,11 @@ pub struct RunArgs {
     /// Print every joint-angle sample as a JSON line on standard output
     #[arg(long)]
     pub json: bool,
+    /// While online, a partial batch is spooled and sent after this many milliseconds, so
+    /// that the physician's live view lags little (agent/benches/latency.rs measures it);
+    /// offline, batches collect up to one second
+    #[arg(long, default_value_t = 20)]
+    pub live_batch_ms: u64,
     /// Largest amount of data kept while offline, in MB
     #[arg(long, default_value_t = 512)]
     pub spool_limit_mb: u64,
@@ -76,6 +82,10 @@ pub struct RunArgs {
     /// the past (a history of earlier sessions)
     #[arg(long, default_value_t = 0.0, requires = "simulate")]
     pub backdate_days: f64,
+    /// For demos and tests with the simulated board: the simulated patient reaches this
+    /// share of the exercises' full range of motion (0.6 = 60 %; a recovery history)
+    #[arg(long, default_value_t = 1.0, requires = "simulate")]
+    pub simulate_rom_scale: f64,
 }
 
 pub fn run(args: &RunArgs) -> anyhow::Result<()> {
@@ -113,7 +123,13 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     // The board: simulated (kept alive for the whole run) or real.
     let (sim_board, port, default_exercise) = match &args.simulate {
         Some(list) => {
-            let board = crate::simulate::spawn(list, side, args.seed, args.speed)?;
+            let board = crate::simulate::spawn_scaled(
+                list,
+                side,
+                args.seed,
+                args.speed,
+                args.simulate_rom_scale,
+            )?;
             let path = PathBuf::from(board.board.port_path());
             eprintln!(
                 "Simulated board on {} ({})",
@@ -385,8 +401,13 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
             }
             None => {}
         }
+        let max_age = if status_rx.borrow().state == LinkState::Online {
+            Duration::from_millis(args.live_batch_ms).min(BATCH_MAX_AGE)
+        } else {
+            BATCH_MAX_AGE
+        };
         if let Some(s) = &mut session
-            && let Some(batch) = s.flush_if_old()
+            && let Some(batch) = s.flush_if_old(max_age)
         {
             spool_batch(&spool, &entry_tx, &journal, s, &batch, &ui);
         }
@@ -585,9 +606,17 @@ fn pipeline_for_board(
             (Correction::None(Uncorrected), false)
         }
     };
+    // Calibrated readings have their gyro bias removed: the filter starts from the
+    // calibration's bias uncertainty (FilterSettings::calibrated, docs/joint-angles.md
+    // accuracy section); uncalibrated ones from the part's.
+    let base = if use_magnetometer {
+        FilterSettings::calibrated()
+    } else {
+        FilterSettings::default()
+    };
     let settings = FilterSettings {
         use_magnetometer,
-        ..FilterSettings::default()
+        ..base
     };
     Ok(LivePipeline::new(side, settings, correction))
 }
@@ -835,8 +864,8 @@ impl SessionRecorder {
         }
     }
 
-    fn flush_if_old(&mut self) -> Option<AgentMessage> {
-        if !self.batch.is_empty() && self.batch_started.elapsed() >= BATCH_MAX_AGE {
+    fn flush_if_old(&mut self, max_age: Duration) -> Option<AgentMessage> {
+        if !self.batch.is_empty() && self.batch_started.elapsed() >= max_age {
             self.flush()
         } else {
             None

@@ -14,6 +14,18 @@ pub struct SimulatedBoard {
 /// Starts the simulated board doing `list` (comma-separated exercise names) at `speed`
 /// times real time (0: as fast as the agent reads).
 pub fn spawn(list: &str, side: Side, seed: u64, speed: f64) -> anyhow::Result<SimulatedBoard> {
+    spawn_scaled(list, side, seed, speed, 1.0)
+}
+
+/// [`spawn`] with a simulated patient reaching `rom_scale` of the exercises' full range
+/// of motion (1: all of it).
+pub fn spawn_scaled(
+    list: &str,
+    side: Side,
+    seed: u64,
+    speed: f64,
+    rom_scale: f64,
+) -> anyhow::Result<SimulatedBoard> {
     let mut exercises = Vec::new();
     for name in list.split(',').map(str::trim).filter(|s| !s.is_empty()) {
         let exercise = Exercise::from_name(name).ok_or_else(|| {
@@ -27,12 +39,16 @@ pub fn spawn(list: &str, side: Side, seed: u64, speed: f64) -> anyhow::Result<Si
     if !(speed.is_finite() && speed >= 0.0) {
         anyhow::bail!("--speed must be 0 (as fast as possible) or a positive number, got {speed}");
     }
+    if !(rom_scale.is_finite() && rom_scale > 0.0 && rom_scale <= 1.5) {
+        anyhow::bail!("--simulate-rom-scale must be in (0, 1.5], got {rom_scale}");
+    }
     let sim_side = match side {
         Side::Right => telearm_sim::Side::Right,
         Side::Left => telearm_sim::Side::Left,
     };
     let mut config = BoardConfig::new(first, sim_side, seed);
     config.more_exercises = rest.to_vec();
+    config.amplitude_scale = rom_scale;
     config.pace = if (speed - 1.0).abs() < 1e-9 {
         Pace::RealTime
     } else {

@@ -50,6 +50,9 @@ pub struct BoardConfig {
     /// Sensors on the bus (1..=64). 4 = the thesis board.
     pub sensors: usize,
     pub repetitions: Option<u32>,
+    /// Share of the exercises' range of motion the patient reaches (1 = the full
+    /// amplitudes; see [`Trajectory::with_amplitude_scale`]).
+    pub amplitude_scale: f64,
     /// Length of the motion (s); after it the patient stands still. Default 1 h.
     pub motion_s: f64,
     /// The motion (calibration prefix, then the exercises) starts at this virtual time;
@@ -76,6 +79,10 @@ pub struct BoardConfig {
     pub mpu_clock_error_ppm: f64,
     /// Keep every value handed to a chip (see [`RunningBoard::physical_log`]).
     pub log_physical: bool,
+    /// Keep every frame written to the pseudo-terminal with the wall time of the write
+    /// (see [`RunningBoard::written_frames`]): what the board emitted, for end-to-end
+    /// checks and latency measurements.
+    pub log_frames: bool,
     /// The firmware's microsecond clock = virtual time + this (to exercise wrapping).
     pub clock_offset_us: u32,
     /// Stop by itself at this virtual time (s).
@@ -91,6 +98,7 @@ impl BoardConfig {
             seed,
             sensors: 4,
             repetitions: None,
+            amplitude_scale: 1.0,
             motion_s: 3600.0,
             motion_delay_s: 0.0,
             errors: ErrorModel::mpu9250(),
@@ -103,6 +111,7 @@ impl BoardConfig {
             faults: Vec::new(),
             mpu_clock_error_ppm: 0.0,
             log_physical: false,
+            log_frames: false,
             clock_offset_us: 0,
             stop_after_s: None,
         }
@@ -182,8 +191,18 @@ impl FrameSink for PtySink {
     }
 }
 
+/// A frame as it went into the pseudo-terminal.
+#[derive(Debug, Clone, PartialEq)]
+pub struct WrittenFrame {
+    /// When the write into the pty returned (the frame left the board).
+    pub at: Instant,
+    /// The frame's bytes (decode with `telearm_protocol::Decoder`).
+    pub bytes: Vec<u8>,
+}
+
 /// Shared between the caller and the board's threads.
 struct Control {
+    frame_log: Option<Mutex<Vec<WrittenFrame>>>,
     stop: AtomicBool,
     finished: AtomicBool,
     writer_done: AtomicBool,
@@ -229,7 +248,8 @@ impl SimBoard {
             config.seed,
             config.repetitions,
             Some(config.motion_s),
-        );
+        )
+        .with_amplitude_scale(config.amplitude_scale);
         let arm = Arm::with_trajectory(trajectory, config.side, config.seed, config.sensors);
         let log: Option<PhysicalLog> = config
             .log_physical
@@ -260,6 +280,7 @@ impl SimBoard {
             bus.schedule((at_s.max(0.0) * 1e6) as u64, fault);
         }
         let control = Arc::new(Control {
+            frame_log: config.log_frames.then(|| Mutex::new(Vec::new())),
             stop: AtomicBool::new(false),
             finished: AtomicBool::new(false),
             writer_done: AtomicBool::new(false),
@@ -441,6 +462,12 @@ fn writer_loop(master: &mut TTYPort, rx: Receiver<Vec<u8>>, control: &Control, s
                 if !write(&frame) {
                     return;
                 }
+                if let Some(log) = &control.frame_log {
+                    let at = Instant::now();
+                    log.lock()
+                        .unwrap_or_else(|e| e.into_inner())
+                        .push(WrittenFrame { at, bytes: frame });
+                }
             }
             Err(RecvTimeoutError::Timeout) => {
                 if control.finished.load(Ordering::SeqCst) {
@@ -599,6 +626,14 @@ impl RunningBoard {
     /// Everything handed to the chips so far (empty unless `log_physical`).
     pub fn physical_log(&self) -> Vec<PhysicalRecord> {
         match &self.log {
+            Some(l) => l.lock().unwrap_or_else(|e| e.into_inner()).clone(),
+            None => Vec::new(),
+        }
+    }
+
+    /// Every frame written so far, in order (empty unless `log_frames`).
+    pub fn written_frames(&self) -> Vec<WrittenFrame> {
+        match &self.control.frame_log {
             Some(l) => l.lock().unwrap_or_else(|e| e.into_inner()).clone(),
             None => Vec::new(),
         }

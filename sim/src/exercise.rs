@@ -616,6 +616,31 @@ impl Trajectory {
         }
     }
 
+    /// The same session by a patient who reaches only `scale` of the exercises' range of
+    /// motion (0.6: 60 %), e.g. weeks into a recovery: every commanded exercise angle
+    /// (setup and repetitions) is scaled about the calibration pose; the calibration prefix
+    /// (the 90 deg forward raise the agent needs) is kept, and so are the timing and the
+    /// repetition count. The truths' extremes are scaled alike.
+    pub fn with_amplitude_scale(mut self, scale: f64) -> Self {
+        for p in self
+            .pieces
+            .iter_mut()
+            .filter(|p| p.t0 >= EXERCISE_START_S - 1e-9)
+        {
+            for j in 0..7 {
+                p.from[j] *= scale;
+                p.to[j] *= scale;
+            }
+        }
+        for truth in &mut self.truths {
+            for (hi, lo) in &mut truth.rep_extremes_deg {
+                *hi *= scale;
+                *lo *= scale;
+            }
+        }
+        self
+    }
+
     pub fn duration_s(&self) -> f64 {
         self.duration_s
     }
@@ -709,6 +734,34 @@ mod tests {
             let after = tr.angles(CALIBRATION_RAISE_END_S + 0.3);
             assert!(after.deg[joint::SHOULDER_FLEXION].abs() < 2.0);
         }
+    }
+
+    #[test]
+    fn amplitude_scale_shrinks_the_exercise_but_not_the_calibration_raise() {
+        let full = Trajectory::new(Exercise::ElbowFlexion, 3, Some(3), None);
+        let part = full.clone().with_amplitude_scale(0.6);
+        let peak = |tr: &Trajectory, from: f64, to: f64| {
+            let mut best = f64::NEG_INFINITY;
+            let mut t = from;
+            while t < to {
+                best = best.max(tr.commanded(t)[crate::kinematics::joint::ELBOW_FLEXION]);
+                t += 0.01;
+            }
+            best
+        };
+        let end = full.duration_s();
+        let (p_full, p_part) = (
+            peak(&full, EXERCISE_START_S, end),
+            peak(&part, EXERCISE_START_S, end),
+        );
+        assert!(p_full > 100.0, "{p_full}");
+        assert!((p_part - 0.6 * p_full).abs() < 1e-9, "{p_part} vs {p_full}");
+        let raise = |tr: &Trajectory| tr.commanded(CALIBRATION_STILL_S + RAISE_UP_S + 0.1);
+        assert_eq!(raise(&full), raise(&part));
+        let (hi, _) = full.truth().rep_extremes_deg[0];
+        let (hi_part, _) = part.truth().rep_extremes_deg[0];
+        assert!((hi_part - 0.6 * hi).abs() < 1e-9);
+        assert_eq!(part.truth().repetitions, 3);
     }
 
     #[test]
