@@ -93,10 +93,11 @@ fn measure(batch_ms: u64, seconds: f64, seed: u64) -> Figures {
         &config,
     );
     let live = live_client(server.addr, &patient, &http.cookie);
+    calibrate_sensors(seed, &config);
 
     let mut cfg = BoardConfig::new(Exercise::ElbowFlexion, telearm_sim::Side::Right, seed);
     cfg.pace = Pace::RealTime;
-    cfg.motion_delay_s = 1.0;
+    cfg.motion_delay_s = 1e6; // still until the agent asks for the pose
     cfg.log_frames = true;
     let board = SimBoard::spawn(cfg).unwrap();
     let batch = batch_ms.to_string();
@@ -112,7 +113,7 @@ fn measure(batch_ms: u64, seconds: f64, seed: u64) -> Figures {
         ],
         &config,
     );
-    agent.wait_stderr("Session started", Duration::from_secs(30));
+    follow_calibration(&agent, &board, "Session started");
     std::thread::sleep(Duration::from_secs_f64(seconds));
     let agent = agent.interrupt_and_wait(Duration::from_secs(30));
     std::thread::sleep(Duration::from_millis(300));

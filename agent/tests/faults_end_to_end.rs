@@ -131,40 +131,6 @@ fn server_samples(http: &Http, session: &str) -> Vec<(i64, [f64; 7])> {
         .collect()
 }
 
-/// The simulated patient follows the agent's calibration instructions: at each "stand
-/// still" it starts the pose (3 s still, then the forward raise) until the agent says
-/// `done` (the first attempt may fail while the uncalibrated filters settle). Returns the
-/// virtual time at which the successful pose began (the motion's time zero).
-fn follow_calibration(agent: &Agent, board: &telearm_sim::RunningBoard, done: &str) -> f64 {
-    let count = |what: &str| {
-        agent
-            .stderr
-            .lock()
-            .unwrap()
-            .iter()
-            .filter(|l| l.text.contains(what))
-            .count()
-    };
-    let deadline = Instant::now() + Duration::from_secs(40);
-    let mut seen = 0;
-    let mut origin = f64::NAN;
-    while count(done) == 0 {
-        assert!(
-            Instant::now() < deadline,
-            "no {done:?}:\n{}",
-            agent.stderr_text()
-        );
-        let asked = count("stand still");
-        if asked > seen {
-            seen = asked;
-            board.restart_motion();
-            origin = board.now_s();
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    origin
-}
-
 /// The single per-run constant `t_us - board_t_us` (session time = board time + offset).
 fn offset(samples: &[JsonSample]) -> i64 {
     let offsets: BTreeSet<i64> = samples
@@ -207,24 +173,7 @@ fn every_sample_once_across_server_kill_connection_cut_and_agent_kill() {
     );
 
     // The patient calibrated the sensors before (the simulated board of the same seed).
-    let out = std::process::Command::new(AGENT)
-        .args([
-            "calibrate",
-            "--simulate",
-            "--seed",
-            "11",
-            "--speed",
-            "10",
-            "--config-dir",
-        ])
-        .arg(&config)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    calibrate_sensors(11, &config);
 
     // The board, in real time: the patient stands still until the agent asks for the
     // calibration pose, then holds it, raises the arm forward, and does elbow flexions.

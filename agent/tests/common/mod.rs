@@ -386,3 +386,61 @@ pub fn board_samples(frames: &[telearm_sim::board::WrittenFrame]) -> Vec<(u8, u3
     }
     out
 }
+
+/// The simulated patient follows the agent's calibration instructions: at each "stand
+/// still" it starts the pose (3 s still, then the forward raise) until the agent says
+/// `done` (the first attempt may fail while the uncalibrated filters settle). Returns the
+/// virtual time at which the successful pose began (the motion's time zero).
+pub fn follow_calibration(agent: &Agent, board: &telearm_sim::RunningBoard, done: &str) -> f64 {
+    let count = |what: &str| {
+        agent
+            .stderr
+            .lock()
+            .unwrap()
+            .iter()
+            .filter(|l| l.text.contains(what))
+            .count()
+    };
+    let deadline = Instant::now() + Duration::from_secs(40);
+    let mut seen = 0;
+    let mut origin = f64::NAN;
+    while count(done) == 0 {
+        assert!(
+            Instant::now() < deadline,
+            "no {done:?}:\n{}",
+            agent.stderr_text()
+        );
+        let asked = count("stand still");
+        if asked > seen {
+            seen = asked;
+            board.restart_motion();
+            origin = board.now_s();
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    origin
+}
+
+/// `telearm-agent calibrate` on the simulated board of `seed` (about 7 s): the sensor
+/// calibration the patient makes once a month. Without it the 6D filters of some seeds
+/// do not pass the segment calibration.
+pub fn calibrate_sensors(seed: u64, config_dir: &Path) {
+    let out = Command::new(AGENT)
+        .args([
+            "calibrate",
+            "--simulate",
+            "--seed",
+            &seed.to_string(),
+            "--speed",
+            "10",
+        ])
+        .arg("--config-dir")
+        .arg(config_dir)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
