@@ -16,11 +16,18 @@ TARGET="${CARGO_TARGET_DIR:-$ROOT/target}"
 command -v node >/dev/null 2>&1 || { echo "Node.js is needed to build the web app" >&2; exit 1; }
 command -v curl >/dev/null 2>&1 || { echo "curl is needed (apt-get install curl)" >&2; exit 1; }
 
-echo "== building the web app and the release binaries (the first time takes a few minutes)"
-(cd web && npm ci --no-audit --no-fund --loglevel=error && npm run build --silent)
-cargo build --release -q -p telearm-server -p telearm-agent
-SERVER="$TARGET/release/telearm-server"
-AGENT="$TARGET/release/telearm-agent"
+# TELEARM_DEMO_BIN_DIR=DIR: use the binaries already built in DIR (and the built web app)
+# instead of building; TELEARM_DEMO_HISTORY_ONLY=1: stop after the history and its trend.
+if [ -n "${TELEARM_DEMO_BIN_DIR:-}" ]; then
+  SERVER="$TELEARM_DEMO_BIN_DIR/telearm-server"
+  AGENT="$TELEARM_DEMO_BIN_DIR/telearm-agent"
+else
+  echo "== building the web app and the release binaries (the first time takes a few minutes)"
+  (cd web && npm ci --no-audit --no-fund --loglevel=error && npm run build --silent)
+  cargo build --release -q -p telearm-server -p telearm-agent
+  SERVER="$TARGET/release/telearm-server"
+  AGENT="$TARGET/release/telearm-agent"
+fi
 
 rm -rf "$DIR"
 mkdir -p "$DIR"
@@ -78,6 +85,8 @@ echo "$progress" | node -e '
       console.log(`   ${j.joint}: range ${f(j.first_range_deg)} -> ${f(j.latest_range_deg)} deg, ${f(j.slope_deg_per_week)} deg/week over ${j.points.length} sessions`);
     }
   });'
+
+[ "${TELEARM_DEMO_HISTORY_ONLY:-0}" = 1 ] && exit 0
 
 cat <<MSG
 
