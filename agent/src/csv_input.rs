@@ -373,4 +373,92 @@ mod tests {
         let mut r = CsvReader::open(&p, &["t"]).unwrap();
         assert_eq!(r.next_record().unwrap().unwrap().f64(0).unwrap(), 0.5);
     }
+
+    /// Reads a whole file the way `fuse`/`angles` do: every cell of every record as f64,
+    /// text and optional f64. Returns the error messages (the reader stops at the first
+    /// read error, as the commands do).
+    fn read_all(path: &Path, required: &[&str]) -> Vec<String> {
+        let mut errors = Vec::new();
+        let mut r = match CsvReader::open(path, required) {
+            Ok(r) => r,
+            Err(e) => return vec![e.to_string()],
+        };
+        loop {
+            match r.next_record() {
+                Ok(Some(rec)) => {
+                    for col in 0..required.len() {
+                        for e in [
+                            rec.f64(col).err(),
+                            rec.opt_f64(col).err(),
+                            rec.text(col).err(),
+                        ]
+                        .into_iter()
+                        .flatten()
+                        {
+                            errors.push(e.to_string());
+                        }
+                    }
+                }
+                Ok(None) => return errors,
+                Err(e) => {
+                    errors.push(e.to_string());
+                    return errors;
+                }
+            }
+        }
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig {
+            cases: 200, failure_persistence: None, ..Default::default()
+        })]
+
+        /// Arbitrary bytes (including invalid UTF-8, NULs, huge lines) never panic or hang;
+        /// every error names the file and a line.
+        #[test]
+        fn random_bytes_give_located_errors_never_a_panic(
+            bytes in proptest::collection::vec(proptest::prelude::any::<u8>(), 0..4096),
+            gz in proptest::prelude::any::<bool>(),
+        ) {
+            let dir = tempfile::tempdir().unwrap();
+            let p = dir.path().join(if gz { "r.csv.gz" } else { "r.csv" });
+            std::fs::write(&p, &bytes).unwrap();
+            for e in read_all(&p, &["t", "gx", "segment"]) {
+                proptest::prop_assert!(e.contains("r.csv"), "{}", e);
+            }
+        }
+
+        /// A valid file with random byte edits: each error names file, line and (for a
+        /// cell) the column, and the line is within the file.
+        #[test]
+        fn mutated_valid_files_give_located_errors(
+            edits in proptest::collection::vec(
+                (proptest::prelude::any::<usize>(), proptest::prelude::any::<u8>()), 1..12),
+            truncate in proptest::option::of(proptest::prelude::any::<usize>()),
+        ) {
+            let mut text = String::from("t,segment,gx,gy\n");
+            for i in 0..40 {
+                text.push_str(&format!("{}.{},forearm,{}.5,-{}e-3\n", i / 10, i % 10, i, i));
+            }
+            let mut bytes = text.into_bytes();
+            for (at, b) in &edits {
+                let i = at % bytes.len();
+                bytes[i] = *b;
+            }
+            if let Some(n) = truncate {
+                bytes.truncate(n % (bytes.len() + 1));
+            }
+            let lines = bytes.split(|b| *b == b'\n').count();
+            let dir = tempfile::tempdir().unwrap();
+            let p = dir.path().join("m.csv");
+            std::fs::write(&p, &bytes).unwrap();
+            for e in read_all(&p, &["t", "gx", "segment"]) {
+                let located = e.split(':').nth(1).and_then(|l| l.parse::<usize>().ok());
+                proptest::prop_assert!(e.contains("m.csv"), "{}", e);
+                if let Some(line) = located {
+                    proptest::prop_assert!(line >= 1 && line <= lines.max(1), "{} ({} lines)", e, lines);
+                }
+            }
+        }
+    }
 }

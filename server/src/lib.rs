@@ -337,7 +337,10 @@ pub fn router(state: AppState) -> Router {
     routes()
         .router
         .fallback(web::serve_static)
-        .layer(axum::middleware::map_response(headers::security_headers))
+        .layer(axum::middleware::map_response_with_state(
+            state.clone(),
+            headers::security_headers,
+        ))
         .with_state(state)
 }
 

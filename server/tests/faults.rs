@@ -12,6 +12,8 @@ use std::io::{BufRead, BufReader, Write};
 use std::net::SocketAddr;
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
 use common::*;
@@ -132,6 +134,7 @@ async fn stream_until_failure(
     sid: Uuid,
     batches: &[Vec<Sample>],
     seqs: &[u64],
+    acks_seen: Option<&AtomicUsize>,
 ) -> (BTreeSet<u64>, Vec<String>) {
     let mut acked = BTreeSet::new();
     let mut errors = Vec::new();
@@ -161,6 +164,9 @@ async fn stream_until_failure(
                 match ServerMessage::parse(t.as_str()) {
                     Ok(ServerMessage::BatchAck { seq, .. }) => {
                         acked.insert(seq);
+                        if let Some(n) = acks_seen {
+                            n.fetch_add(1, Ordering::SeqCst);
+                        }
                     }
                     Ok(other) => errors.push(other.to_json()),
                     Err(e) => errors.push(e.to_string()),
@@ -218,7 +224,7 @@ async fn complete(
 #[test]
 fn server_killed_during_heavy_ingestion_from_many_agents_loses_nothing_acknowledged() {
     const AGENTS: usize = 16;
-    const BATCHES: usize = 60;
+    const BATCHES: usize = 150;
     let dir = tempfile::tempdir().unwrap();
     let db = dir.path().join("t.db");
     let mut child = Command::new(BIN)
@@ -261,18 +267,26 @@ fn server_killed_during_heavy_ingestion_from_many_agents_loses_nothing_acknowled
         }
         out
     });
-    // All agents stream at once; the server is SIGKILLed while they are mid-stream.
+    // All agents stream at once; the server is SIGKILLed while they are mid-stream: once
+    // a fifth of all batches is acknowledged (by progress, not by a timer, so a fast or a
+    // slow machine both kill in the middle).
+    let acks_seen = Arc::new(AtomicUsize::new(0));
     let handles: Vec<_> = agents
         .iter()
         .cloned()
         .map(|(token, sid, batches)| {
+            let acks_seen = acks_seen.clone();
             rt.spawn(async move {
                 let seqs: Vec<u64> = (0..BATCHES as u64).collect();
-                stream_until_failure(addr, &token, sid, &batches, &seqs).await
+                stream_until_failure(addr, &token, sid, &batches, &seqs, Some(&acks_seen)).await
             })
         })
         .collect();
-    std::thread::sleep(Duration::from_millis(400));
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while acks_seen.load(Ordering::SeqCst) < AGENTS * BATCHES / 5 {
+        assert!(Instant::now() < deadline, "no progress within 60 s");
+        std::thread::sleep(Duration::from_millis(1));
+    }
     server.kill().unwrap();
     server.wait().unwrap();
     let results: Vec<BTreeSet<u64>> = handles
@@ -343,7 +357,8 @@ async fn a_full_database_refuses_batches_without_acknowledging_and_recovers() {
         .map(<[Sample]>::to_vec)
         .collect();
     let seqs: Vec<u64> = (0..batches.len() as u64).collect();
-    let (acked, errors) = stream_until_failure(app.addr(), &token, sid, &batches, &seqs).await;
+    let (acked, errors) =
+        stream_until_failure(app.addr(), &token, sid, &batches, &seqs, None).await;
     eprintln!(
         "full database: {} of {} batches acknowledged; answers: {errors:?}",
         acked.len(),

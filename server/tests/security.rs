@@ -360,6 +360,8 @@ async fn security_headers_are_on_every_kind_of_response() {
         );
         assert_eq!(r.header("x-frame-options"), Some("DENY"), "{what}");
         assert_eq!(r.header("referrer-policy"), Some("no-referrer"), "{what}");
+        // Plain HTTP: no HSTS (tests/tls.rs checks it is there under HTTPS).
+        assert_eq!(r.header("strict-transport-security"), None, "{what}");
     }
 }
 

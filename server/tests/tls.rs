@@ -150,6 +150,11 @@ async fn https_login_cookie_is_secure_and_wss_ingest_survives_graceful_shutdown(
     for want in ["secure", "httponly", "samesite=strict"] {
         assert!(attrs.iter().any(|a| a == want), "{want} missing: {attrs:?}");
     }
+    // Under HTTPS browsers are told to stay on HTTPS.
+    assert_eq!(
+        login.header("strict-transport-security"),
+        Some(telearm_server::headers::HSTS)
+    );
     let cookie = cookie_pair(&login);
     let csrf = login.json()["csrf_token"].as_str().unwrap().to_owned();
     let auth: [(&str, &str); 2] = [("Cookie", &cookie), ("X-CSRF-Token", &csrf)];

@@ -54,6 +54,77 @@ struct Args {
     /// the "p99 steady" column (connection and session start of all agents at once).
     #[arg(long, default_value_t = 1.0)]
     warmup_s: f64,
+    /// Soak reporting: every this many seconds print a row for the interval (acks,
+    /// latency percentiles, process memory, server CPU, database size); 0 = off. Use with
+    /// one level and a long --seconds, e.g. `--levels 250 --seconds 1800 --report-every-s 60`.
+    #[arg(long, default_value_t = 0)]
+    report_every_s: u64,
+}
+
+/// Acknowledgement latencies of the current soak interval, shared by all agents' readers.
+type IntervalLatencies = Arc<std::sync::Mutex<Vec<f64>>>;
+
+/// Resident memory of this process (server and load generator together), MiB.
+fn rss_mib() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmRSS:"))
+                .and_then(|l| l.split_whitespace().nth(1))
+                .and_then(|kb| kb.parse::<f64>().ok())
+        })
+        .map_or(f64::NAN, |kb| kb / 1024.0)
+}
+
+/// Prints one soak row per `every` until `stop` is set.
+fn soak_reporter(
+    every: Duration,
+    interval: IntervalLatencies,
+    db_path: PathBuf,
+    stop: Arc<std::sync::atomic::AtomicBool>,
+) {
+    println!(
+        "{:>7} {:>10} {:>8} {:>8} {:>8} {:>9} {:>10} {:>8} {:>5}",
+        "t s", "acks/s", "p50 ms", "p99 ms", "max ms", "RSS MiB", "server CPU", "DB MiB", "load1"
+    );
+    let t0 = Instant::now();
+    let mut cpu0 = cpu_seconds(&["server-rt", "sqlx-sqlite"]);
+    let mut last = Instant::now();
+    while !stop.load(std::sync::atomic::Ordering::SeqCst) {
+        std::thread::sleep(Duration::from_millis(200));
+        if last.elapsed() < every {
+            continue;
+        }
+        let secs = last.elapsed().as_secs_f64();
+        last = Instant::now();
+        let mut v = match interval.lock() {
+            Ok(mut g) => std::mem::take(&mut *g),
+            Err(_) => Vec::new(),
+        };
+        v.sort_by(f64::total_cmp);
+        let cpu = cpu_seconds(&["server-rt", "sqlx-sqlite"]);
+        let wal = db_path.with_extension("db-wal");
+        let db_mib = [db_path.as_path(), wal.as_path()]
+            .iter()
+            .filter_map(|p| std::fs::metadata(p).ok())
+            .map(|m| m.len() as f64)
+            .sum::<f64>()
+            / (1024.0 * 1024.0);
+        println!(
+            "{:>7.0} {:>10.0} {:>8.1} {:>8.1} {:>8.1} {:>9.1} {:>9.0}% {:>8.1} {:>5}",
+            t0.elapsed().as_secs_f64(),
+            v.len() as f64 / secs,
+            pct(&v, 50.0),
+            pct(&v, 99.0),
+            pct(&v, 100.0),
+            rss_mib(),
+            100.0 * (cpu - cpu0) / secs,
+            db_mib,
+            load_average().split(' ').next().unwrap_or("?")
+        );
+        cpu0 = cpu;
+    }
 }
 
 /// How agents encode batches.
@@ -173,14 +244,28 @@ async fn run_agent(
     args: Arc<Args>,
     format: Format,
     start_delay: Duration,
+    interval: IntervalLatencies,
 ) -> AgentResult {
     let mut res = AgentResult::default();
-    if let Err(e) = agent_inner(addr, &token, agent, &args, format, start_delay, &mut res).await {
+    if let Err(e) = agent_inner(
+        addr,
+        &token,
+        agent,
+        &args,
+        format,
+        start_delay,
+        interval,
+        &mut res,
+    )
+    .await
+    {
         res.error = Some(e.to_string());
     }
     res
 }
 
+// One simulated agent's whole life; the parameters are its identity and the run's knobs.
+#[allow(clippy::too_many_arguments)]
 async fn agent_inner(
     addr: std::net::SocketAddr,
     token: &str,
@@ -188,6 +273,7 @@ async fn agent_inner(
     args: &Args,
     format: Format,
     start_delay: Duration,
+    interval: IntervalLatencies,
     res: &mut AgentResult,
 ) -> anyhow::Result<()> {
     tokio::time::sleep(start_delay).await;
@@ -233,6 +319,9 @@ async fn agent_inner(
                     if let Some(t0) = t0 {
                         let ms = t0.elapsed().as_secs_f64() * 1000.0;
                         lat.push(ms);
+                        if let Ok(mut v) = interval.lock() {
+                            v.push(ms);
+                        }
                         if seq >= warmup_batches {
                             steady.push(ms);
                         }
@@ -396,6 +485,7 @@ fn load_average() -> String {
 }
 
 /// Runs one level (n agents, one format), prints its row, returns the samples acked.
+#[allow(clippy::too_many_arguments)]
 fn run_level(
     args: &Arc<Args>,
     load_rt: &tokio::runtime::Runtime,
@@ -404,7 +494,19 @@ fn run_level(
     n: usize,
     format: Format,
     best: &mut HashMap<&'static str, usize>,
+    db_path: &std::path::Path,
 ) -> u64 {
+    let interval: IntervalLatencies = Arc::default();
+    let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let reporter = (args.report_every_s > 0).then(|| {
+        let (every, interval, db, stop) = (
+            Duration::from_secs(args.report_every_s),
+            interval.clone(),
+            db_path.to_path_buf(),
+            stop.clone(),
+        );
+        std::thread::spawn(move || soak_reporter(every, interval, db, stop))
+    });
     let server_cpu0 = cpu_seconds(&["server-rt", "sqlx-sqlite"]);
     let load_cpu0 = cpu_seconds(&["load-rt"]);
     let t0 = Instant::now();
@@ -419,6 +521,7 @@ fn run_level(
                 args.clone(),
                 format,
                 delay,
+                interval.clone(),
             )));
         }
         let mut out = Vec::with_capacity(n);
@@ -428,6 +531,10 @@ fn run_level(
         out
     });
     let wall = t0.elapsed().as_secs_f64();
+    stop.store(true, std::sync::atomic::Ordering::SeqCst);
+    if let Some(r) = reporter {
+        let _ = r.join();
+    }
     let server_cpu = cpu_seconds(&["server-rt", "sqlx-sqlite"]) - server_cpu0;
     let load_cpu = cpu_seconds(&["load-rt"]) - load_cpu0;
     let sent: u64 = results.iter().map(|r| r.sent_batches).sum();
@@ -536,7 +643,9 @@ fn main() -> anyhow::Result<()> {
     let mut total_samples: u64 = 0;
     for &n in &args.levels {
         for &format in formats {
-            let acked_samples = run_level(&args, &load_rt, addr, &tokens, n, format, &mut best);
+            let acked_samples = run_level(
+                &args, &load_rt, addr, &tokens, n, format, &mut best, &db_path,
+            );
             total_samples += acked_samples;
         }
     }
