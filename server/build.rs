@@ -30,6 +30,12 @@ fn main() {
     println!("cargo:rerun-if-changed=../web/dist");
     let mut files = Vec::new();
     collect(&dist, &dist, &mut files);
+    // Every embedded file too (a directory entry alone is checked by its contents' mtimes,
+    // which a rebuilt app with the same file names may not change).
+    for (_, path) in &files {
+        println!("cargo:rerun-if-changed={}", path.display());
+    }
+    println!("cargo:rerun-if-changed=../web/dist/assets");
     let mut code =
         String::from("/// Files of the web app embedded at build time: (path, bytes).\n");
     code.push_str("pub static EMBEDDED: &[(&str, &[u8])] = &[\n");

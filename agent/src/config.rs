@@ -57,9 +57,9 @@ impl Pairing {
                 path.display()
             )
         })?;
-        // From here on this process trusts the stored CA for this server (upload's connect).
+        // A damaged stored CA is reported here, before `run` starts a session.
         if let Some(pem) = &pairing.ca_cert_pem {
-            crate::tls::trust_ca_for(&pairing.server_url, pem).with_context(|| {
+            crate::tls::client_config(Some(pem)).with_context(|| {
                 format!(
                     "the CA certificate stored in {} (from pair --ca-cert)",
                     path.display()

@@ -194,6 +194,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
             let target = UploadTarget {
                 ingest_url: p.ingest_url()?,
                 device_token: p.device_token.clone(),
+                ca_cert_pem: p.ca_cert_pem.clone(),
             };
             Some(runtime.spawn(upload::run(
                 target,

@@ -10,14 +10,13 @@
 //!   have installed.
 //! - With `telearm-agent pair --ca-cert FILE` only the certificate authorities in FILE are
 //!   trusted for that server (as `curl --cacert` does): for a clinic with its own internal
-//!   CA or a self-signed server. `pair` stores the PEM text in `agent.json`, and
-//!   [`crate::config::Pairing::load`] hands it to [`trust_ca_for`], so `run` uses it
-//!   without the original file.
+//!   CA or a self-signed server. `pair` stores the PEM text in `agent.json`; `run` passes it
+//!   to the uploader in [`crate::upload::UploadTarget::ca_cert_pem`], so it works without
+//!   the original file.
 //!
 //! Errors about the server's certificate are turned into advice by [`explain`].
 
-use std::collections::HashMap;
-use std::sync::{Arc, Mutex, OnceLock};
+use std::sync::{Arc, OnceLock};
 use std::time::Duration;
 
 use rustls::ClientConfig;
@@ -140,66 +139,19 @@ pub fn http_agent(ca_pem: Option<&str>, timeout: Duration) -> Result<ureq::Agent
         .new_agent())
 }
 
-/// Stored CAs per server (`host:port`), from the pairing this process loaded.
-fn pinned() -> &'static Mutex<HashMap<String, String>> {
-    static PINNED: OnceLock<Mutex<HashMap<String, String>>> = OnceLock::new();
-    PINNED.get_or_init(Mutex::default)
-}
-
-/// `host:port` of an http(s)/ws(s) URL, lower case, the scheme's default port filled in.
-fn authority(url: &str) -> Option<String> {
-    let (scheme, rest) = url.split_once("://")?;
-    let default_port = match scheme.to_ascii_lowercase().as_str() {
-        "https" | "wss" => 443,
-        "http" | "ws" => 80,
-        _ => return None,
-    };
-    let host_port = rest.split(['/', '?', '#']).next()?;
-    let host_port = host_port.rsplit('@').next()?.to_ascii_lowercase();
-    // `[v6]:port`, `[v6]`, `host:port`, `host`.
-    let has_port = match host_port.rfind(']') {
-        Some(end) => host_port[end..].contains(':'),
-        None => host_port.contains(':'),
-    };
-    Some(if has_port {
-        host_port
-    } else {
-        format!("{host_port}:{default_port}")
-    })
-}
-
-/// Trust only the CAs of `ca_pem` for connections to the server of `server_url` (from now
-/// on, in this process). Checks the PEM first.
-pub fn trust_ca_for(server_url: &str, ca_pem: &str) -> Result<(), TlsSetupError> {
-    client_config(Some(ca_pem))?;
-    if let Some(key) = authority(server_url) {
-        pinned()
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .insert(key, ca_pem.to_owned());
-    }
-    Ok(())
-}
-
-/// The WebSocket connector for `url`: `None` for `ws://`, else rustls with the CA stored
-/// for that server ([`trust_ca_for`]) or the system's roots.
-pub fn connector_for(url: &str) -> Result<Option<tokio_tungstenite::Connector>, TlsSetupError> {
+/// The WebSocket connector for `url`: `None` for `ws://`, else rustls trusting only the
+/// CAs of `ca_pem` (the pairing's `--ca-cert`) or, without it, the system's roots.
+pub fn connector_for(
+    url: &str,
+    ca_pem: Option<&str>,
+) -> Result<Option<tokio_tungstenite::Connector>, TlsSetupError> {
     if !url.to_ascii_lowercase().starts_with("wss://") {
         return Ok(None);
     }
-    let ca = authority(url).and_then(|key| {
-        pinned()
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .get(&key)
-            .cloned()
-    });
-    let config = client_config(ca.as_deref())?;
+    let config = client_config(ca_pem)?;
     Ok(Some(tokio_tungstenite::Connector::Rustls(config)))
 }
 
-/// The rustls error inside `err` (directly, in an `io::Error`, in a `ureq::Error`, or
-/// further down the source chain).
 fn rustls_error<'a>(err: &'a (dyn std::error::Error + 'static)) -> Option<&'a rustls::Error> {
     let mut next = Some(err);
     while let Some(e) = next {
@@ -263,25 +215,6 @@ mod tests {
     use super::*;
 
     #[test]
-    fn authority_fills_default_ports_and_matches_http_with_ws() {
-        assert_eq!(
-            authority("https://Clinic.Example/telearm").as_deref(),
-            Some("clinic.example:443")
-        );
-        assert_eq!(
-            authority("wss://clinic.example/telearm/api/v1/ingest").as_deref(),
-            Some("clinic.example:443")
-        );
-        assert_eq!(
-            authority("http://127.0.0.1:8080").as_deref(),
-            Some("127.0.0.1:8080")
-        );
-        assert_eq!(authority("ws://u@[::1]:9/x").as_deref(), Some("[::1]:9"));
-        assert_eq!(authority("wss://[::1]/x").as_deref(), Some("[::1]:443"));
-        assert_eq!(authority("ftp://x"), None);
-    }
-
-    #[test]
     fn ca_files_without_a_certificate_are_refused_with_advice() {
         let err = parse_ca_pem("-----BEGIN PRIVATE KEY-----\nAAAA\n-----END PRIVATE KEY-----\n")
             .unwrap_err()
@@ -326,6 +259,7 @@ mod test_pki;
 mod server_tests {
     use super::*;
     use std::net::SocketAddr;
+    use std::sync::Mutex;
     use std::path::Path;
 
     use telearm_server::store::Role;
@@ -475,12 +409,13 @@ mod server_tests {
         assert_eq!(pairing.ca_cert_pem.as_deref(), Some(clinic.ca_pem.as_str()));
         let ingest_url = pairing.ingest_url().unwrap();
         assert!(ingest_url.starts_with("wss://127.0.0.1:"), "{ingest_url}");
-        let target = UploadTarget {
+        let mut target = UploadTarget {
             ingest_url: ingest_url.clone(),
             device_token: pairing.device_token.clone(),
+            ca_cert_pem: pairing.ca_cert_pem.clone(),
         };
 
-        // A session through the uploader over WSS (the CA comes from Pairing::load).
+        // A session through the uploader over WSS (the CA comes from the stored pairing).
         let sid = Uuid::new_v4();
         let (spool, _) = Spool::open(&tmp.path().join("spool"), 64 << 20).unwrap();
         let spool = Arc::new(Mutex::new(spool));
@@ -519,7 +454,7 @@ mod server_tests {
         assert_eq!(t, (0..1000).map(|i| i * 10_000).collect::<Vec<i64>>());
 
         // Had the agent stored another CA, the uploader stays offline and says what to do.
-        trust_ca_for(&base, &other.ca_pem).unwrap();
+        target.ca_cert_pem = Some(other.ca_pem.clone());
         let (spool, _) = Spool::open(&tmp.path().join("spool2"), 64 << 20).unwrap();
         let spool = Arc::new(Mutex::new(spool));
         let (tx, rx) = mpsc::unbounded_channel();

@@ -42,6 +42,9 @@ pub struct UploadTarget {
     /// `ws://HOST:PORT/api/v1/ingest` (or `wss://`).
     pub ingest_url: String,
     pub device_token: String,
+    /// PEM of the only CAs trusted for `wss://` (from `pair --ca-cert`); `None` = the
+    /// computer's trusted roots.
+    pub ca_cert_pem: Option<String>,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -162,7 +165,8 @@ async fn connection(
             )
         })?;
     request.headers_mut().insert("authorization", bearer);
-    let tls = crate::tls::connector_for(&target.ingest_url).map_err(|e| failed(e, false))?;
+    let tls = crate::tls::connector_for(&target.ingest_url, target.ca_cert_pem.as_deref())
+        .map_err(|e| failed(e, false))?;
     let connect = tokio_tungstenite::connect_async_tls_with_config(request, None, false, tls);
     let (mut ws, _) = tokio::time::timeout(Duration::from_secs(10), connect)
         .await
@@ -182,8 +186,17 @@ async fn connection(
     ws.send(Message::Text(hello.to_json().into()))
         .await
         .map_err(|e| failed(e, false))?;
-    match tokio::time::timeout(Duration::from_secs(10), next_server_message(&mut ws)).await {
-        Ok(Ok(ServerMessage::Welcome { .. })) => {}
+    // Batches go as binary frames (protocol version 2, docs/ingest-protocol.md §3a) when
+    // the server's welcome allows it: 20x cheaper to parse than JSON on the server.
+    let binary_batches = match tokio::time::timeout(
+        Duration::from_secs(10),
+        next_server_message(&mut ws),
+    )
+    .await
+    {
+        Ok(Ok(ServerMessage::Welcome {
+            protocol_version, ..
+        })) => telearm_wire::binary_batches_allowed(protocol_version),
         Ok(Ok(ServerMessage::Error { message, .. })) => {
             return Err(failed(
                 format!("server refused the agent: {message}"),
@@ -193,7 +206,7 @@ async fn connection(
         Ok(Ok(other)) => return Err(failed(format!("expected welcome, got {other:?}"), false)),
         Ok(Err(e)) => return Err(failed(e, false)),
         Err(_) => return Err(failed("no welcome from the server within 10 s", false)),
-    }
+    };
     publish(status, spool, LinkState::Online, *acked_batches);
 
     // Disk is authoritative: forget what was announced before this point, then read it.
@@ -226,8 +239,16 @@ async fn connection(
                         .or_default()
                         .push(entry.clone());
                 }
-                Ok(AgentMessage::Batch(_)) => {
+                Ok(AgentMessage::Batch(b)) => {
                     in_flight.insert(entry.label.clone(), entry.clone());
+                    if binary_batches {
+                        // The spooled JSON parsed and validated, so it encodes.
+                        let frame = b.to_binary().map_err(|e| failed(e, true))?;
+                        ws.send(Message::Binary(frame.into()))
+                            .await
+                            .map_err(|e| failed(e, true))?;
+                        continue;
+                    }
                 }
                 Ok(AgentMessage::Hello { .. }) | Err(_) => {
                     tracing::error!(label = %entry.label, "unreadable spool entry set aside");
@@ -485,6 +506,7 @@ mod server_tests {
         let target = UploadTarget {
             ingest_url: format!("ws://{addr}/api/v1/ingest"),
             device_token: paired["device_token"].as_str().unwrap().into(),
+            ca_cert_pem: None,
         };
 
         // Two sessions queued while offline (as after a day without internet).
