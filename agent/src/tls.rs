@@ -259,8 +259,8 @@ mod test_pki;
 mod server_tests {
     use super::*;
     use std::net::SocketAddr;
-    use std::sync::Mutex;
     use std::path::Path;
+    use std::sync::Mutex;
 
     use telearm_server::store::Role;
     use telearm_wire::{AgentMessage, Batch, Sample, SessionStart, Side};

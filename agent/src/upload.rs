@@ -188,25 +188,21 @@ async fn connection(
         .map_err(|e| failed(e, false))?;
     // Batches go as binary frames (protocol version 2, docs/ingest-protocol.md §3a) when
     // the server's welcome allows it: 20x cheaper to parse than JSON on the server.
-    let binary_batches = match tokio::time::timeout(
-        Duration::from_secs(10),
-        next_server_message(&mut ws),
-    )
-    .await
-    {
-        Ok(Ok(ServerMessage::Welcome {
-            protocol_version, ..
-        })) => telearm_wire::binary_batches_allowed(protocol_version),
-        Ok(Ok(ServerMessage::Error { message, .. })) => {
-            return Err(failed(
-                format!("server refused the agent: {message}"),
-                false,
-            ));
-        }
-        Ok(Ok(other)) => return Err(failed(format!("expected welcome, got {other:?}"), false)),
-        Ok(Err(e)) => return Err(failed(e, false)),
-        Err(_) => return Err(failed("no welcome from the server within 10 s", false)),
-    };
+    let binary_batches =
+        match tokio::time::timeout(Duration::from_secs(10), next_server_message(&mut ws)).await {
+            Ok(Ok(ServerMessage::Welcome {
+                protocol_version, ..
+            })) => telearm_wire::binary_batches_allowed(protocol_version),
+            Ok(Ok(ServerMessage::Error { message, .. })) => {
+                return Err(failed(
+                    format!("server refused the agent: {message}"),
+                    false,
+                ));
+            }
+            Ok(Ok(other)) => return Err(failed(format!("expected welcome, got {other:?}"), false)),
+            Ok(Err(e)) => return Err(failed(e, false)),
+            Err(_) => return Err(failed("no welcome from the server within 10 s", false)),
+        };
     publish(status, spool, LinkState::Online, *acked_batches);
 
     // Disk is authoritative: forget what was announced before this point, then read it.

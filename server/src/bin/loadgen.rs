@@ -299,13 +299,14 @@ async fn agent_inner(
     let warmup_batches = (args.warmup_s * 1000.0 / args.batch_ms as f64).ceil() as u64;
     let sent_at: Arc<std::sync::Mutex<HashMap<u64, Instant>>> = Arc::default();
     let sent2 = sent_at.clone();
+    let streaming_s = args.seconds;
     // Reader: acks until SessionEnded or timeout.
     let reader = tokio::spawn(async move {
         let mut lat = Vec::new();
         let mut steady = Vec::new();
         let mut acked = 0u64;
         let mut ended = false;
-        let deadline = Instant::now() + Duration::from_secs(args_timeout());
+        let deadline = Instant::now() + Duration::from_secs(args_timeout(streaming_s));
         while Instant::now() < deadline {
             let m = match tokio::time::timeout(Duration::from_secs(30), rx.next()).await {
                 Ok(Some(Ok(Message::Text(t)))) => t,
@@ -425,8 +426,10 @@ async fn long_session(addr: std::net::SocketAddr, token: String) -> anyhow::Resu
     anyhow::bail!("30-minute session did not end cleanly")
 }
 
-fn args_timeout() -> u64 {
-    300
+/// How long an agent's reader waits for acknowledgements: the streaming time plus five
+/// minutes for a backlog to drain.
+fn args_timeout(streaming_s: u64) -> u64 {
+    streaming_s + 300
 }
 
 fn pct(sorted: &[f64], p: f64) -> f64 {
