@@ -280,10 +280,48 @@ async fn connection(
                         }
                     }
                     ServerMessage::SessionIncomplete { session_id, missing } => {
-                        // Cannot happen while we only delete acknowledged batches; keep the
-                        // end queued for the next connection and say so loudly.
-                        tracing::error!(%session_id, ?missing, "server reports missing batches");
-                        session_entries.remove(&session_id);
+                        // Batches we still hold are on their way (or go at the next
+                        // connection): keep the end queued. Batches we no longer hold were
+                        // damaged on this disk and set aside at start-up (spool.rs): they can
+                        // never come, so end the session with that gap (`last_seq: null`
+                        // skips the server's completeness check; its quality flags count
+                        // the gap) instead of asking forever.
+                        let held = |seq: &u64| {
+                            let label = format!("{session_id}-b{seq:010}");
+                            in_flight.contains_key(&label) || queue.iter().any(|e| e.label == label)
+                        };
+                        let end_at = session_entries.get(&session_id).and_then(|entries| {
+                            entries.iter().find_map(|e| {
+                                match AgentMessage::parse(&String::from_utf8_lossy(&e.payload)) {
+                                    Ok(AgentMessage::SessionEnd { ended_at_unix_ms, .. }) => {
+                                        Some(ended_at_unix_ms)
+                                    }
+                                    _ => None,
+                                }
+                            })
+                        });
+                        match end_at {
+                            Some(ended_at_unix_ms) if !missing.iter().any(held) => {
+                                tracing::warn!(
+                                    %session_id,
+                                    lost = missing.len(),
+                                    "batches damaged on this computer are missing on the server; \
+                                     ending the session with that gap"
+                                );
+                                let end = AgentMessage::SessionEnd {
+                                    session_id,
+                                    ended_at_unix_ms,
+                                    last_seq: None,
+                                };
+                                ws.send(Message::Text(end.to_json().into()))
+                                    .await
+                                    .map_err(|e| failed(e, true))?;
+                            }
+                            _ => {
+                                tracing::warn!(%session_id, ?missing, "server is missing batches still queued here; ending later");
+                                session_entries.remove(&session_id);
+                            }
+                        }
                     }
                     ServerMessage::Error { code, message, seq } => {
                         tracing::error!(?code, %message, ?seq, "server error");

@@ -1,0 +1,157 @@
+//! Fault suite: the agent's queue damaged on disk while the computer was off (one batch
+//! file with flipped bytes, one cut in half). The next `run` must say so, set the damaged
+//! files aside, send every intact batch, close the damaged session with its gap (not ask
+//! the server forever for batches it no longer has), and the server must hold exactly the
+//! intact batches' samples (count and checksum). Real agent and server binaries.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::process::Command;
+
+use common::*;
+
+/// Spooled batches of the queue: seq -> (file, sample times).
+fn spooled_batches(spool: &Path) -> BTreeMap<u64, (std::path::PathBuf, Vec<i64>)> {
+    let mut out = BTreeMap::new();
+    for entry in std::fs::read_dir(spool).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().is_none_or(|e| e != "batch") {
+            continue;
+        }
+        let bytes = std::fs::read(&path).unwrap();
+        // MAGIC (8) | length (4) | CRC-32 (4) | payload (spool.rs).
+        let payload = std::str::from_utf8(&bytes[16..]).unwrap();
+        if let Ok(telearm_wire::AgentMessage::Batch(b)) = telearm_wire::AgentMessage::parse(payload)
+        {
+            out.insert(b.seq, (path, b.samples.iter().map(|s| s.t_us).collect()));
+        }
+    }
+    out
+}
+
+fn fnv(times: &[i64]) -> u64 {
+    let mut h: u64 = 0xcbf29ce484222325;
+    for t in times {
+        for b in t.to_le_bytes() {
+            h ^= u64::from(b);
+            h = h.wrapping_mul(0x100000001b3);
+        }
+    }
+    h
+}
+
+fn run_agent(config: &Path, extra: &[&str]) -> (bool, String) {
+    let out = Command::new(AGENT)
+        .args([
+            "run",
+            "--simulate",
+            "elbow_flexion",
+            "--seed",
+            "11",
+            "--speed",
+            "10",
+            "--drain-timeout",
+            "30",
+        ])
+        .args(extra)
+        .arg("--config-dir")
+        .arg(config)
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+#[test]
+fn a_damaged_queue_is_reported_the_intact_part_is_sent_and_the_session_closes_with_its_gap() {
+    let bin = server_bin();
+    let tmp = tempfile::tempdir().unwrap();
+    let db = tmp.path().join("server.db");
+    create_physician(&bin, &db, "dr");
+    let server = Server::start(&bin, &db, "127.0.0.1:0");
+    let http = Http::login(server.addr, "dr");
+    let patient = http.patient("P");
+    let config = tmp.path().join("agent");
+    pair_agent(
+        &format!("http://{}", server.addr),
+        &http.pairing_code(&patient),
+        &config,
+    );
+    calibrate_sensors(11, &config);
+
+    // A session recorded offline (no network that day): it stays in the queue.
+    let (ok, said) = run_agent(&config, &["--offline", "--duration", "30"]);
+    assert!(ok, "{said}");
+    let spool = config.join("spool");
+    let batches = spooled_batches(&spool);
+    assert!(batches.len() >= 20, "{} batches queued", batches.len());
+
+    // The disk damages two of them: flipped bytes in one, the other cut in half.
+    let seqs: Vec<u64> = batches.keys().copied().collect();
+    let (flipped, cut) = (seqs[3], seqs[7]);
+    let path = &batches[&flipped].0;
+    let mut bytes = std::fs::read(path).unwrap();
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0x5a;
+    bytes[mid + 1] ^= 0xa5;
+    std::fs::write(path, &bytes).unwrap();
+    let path = &batches[&cut].0;
+    let bytes = std::fs::read(path).unwrap();
+    std::fs::write(path, &bytes[..bytes.len() / 2]).unwrap();
+
+    // The next run, online: it says what happened, sends what is intact, and finishes.
+    let (ok, said) = run_agent(&config, &["--duration", "5"]);
+    assert!(ok, "{said}");
+    assert!(
+        said.contains("2 damaged queued batches were set aside"),
+        "the patient is not told: {said}"
+    );
+    assert!(said.contains("Everything is uploaded"), "{said}");
+    assert_eq!(
+        std::fs::read_dir(spool.join("corrupt")).unwrap().count(),
+        2,
+        "both damaged files kept aside for inspection"
+    );
+
+    // The server: the damaged session ended, holding exactly the intact batches.
+    let sessions = http.get(&format!("/patients/{patient}/sessions"));
+    let sessions = sessions.as_array().unwrap();
+    assert_eq!(sessions.len(), 2, "{sessions:?}");
+    let first = &sessions[0];
+    assert!(
+        first["ended_at_ms"].is_i64(),
+        "the damaged session was closed: {first}"
+    );
+    let stored: Vec<i64> = http
+        .get(&format!(
+            "/sessions/{}/samples",
+            first["id"].as_str().unwrap()
+        ))
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["t_us"].as_i64().unwrap())
+        .collect();
+    let intact: Vec<i64> = batches
+        .iter()
+        .filter(|(seq, _)| **seq != flipped && **seq != cut)
+        .flat_map(|(_, (_, t))| t.iter().copied())
+        .collect();
+    assert_eq!(stored.len(), intact.len(), "count");
+    assert_eq!(fnv(&stored), fnv(&intact), "checksum of the sample times");
+    eprintln!(
+        "{} of {} batches intact, {} samples stored (checksum {:016x}); the second session ended too",
+        batches.len() - 2,
+        batches.len(),
+        stored.len(),
+        fnv(&stored)
+    );
+    assert!(sessions[1]["ended_at_ms"].is_i64(), "{}", sessions[1]);
+    server.kill();
+}
