@@ -1,6 +1,6 @@
 //! Fault suite, board side, with the real agent binary on a real pseudo-terminal and the
 //! real server binary: the board floods garbage between its frames, then one sensor flaps
-//! (unplugged and plugged back every 0.6 s), then the board is clean again. The session
+//! (unplugged for 0.3 s, back for 1 s, four times), then the board is clean again. The session
 //! must go on through all of it, leave out exactly the samples it cannot make (a gap, no
 //! invented values), recover fully, and the server must hold exactly what the agent
 //! uploaded (count and checksum).
@@ -83,15 +83,18 @@ fn garbage_flood_and_a_flapping_sensor_leave_a_gap_and_nothing_else() {
     }
     let flood_to = board.now_s();
 
-    // 2. The hand sensor's cable is loose: out for 300 ms, back for 300 ms, five times.
+    // 2. The hand sensor's cable is loose: out for 300 ms, back for 1 s, four times.
     let mut out_windows = Vec::new();
-    for _ in 0..5 {
+    let mut back_windows = Vec::new();
+    for _ in 0..4 {
         let from = board.now_s();
         board.unplug(HAND);
         std::thread::sleep(Duration::from_millis(300));
         board.replug(HAND);
-        out_windows.push((from, board.now_s()));
-        std::thread::sleep(Duration::from_millis(300));
+        let back = board.now_s();
+        out_windows.push((from, back));
+        std::thread::sleep(Duration::from_millis(1000));
+        back_windows.push((back, board.now_s()));
     }
     let flap_to = board.now_s();
 
@@ -136,12 +139,28 @@ fn garbage_flood_and_a_flapping_sensor_leave_a_gap_and_nothing_else() {
             "samples uploaded while the hand was unplugged ({from:.2}..{to:.2} s)"
         );
     }
+    // Each time the hand is back, the firmware re-probes it and the samples return.
+    for (from, to) in &back_windows {
+        let first = json
+            .iter()
+            .filter(|s| s.t_us.is_some())
+            .map(|s| board.board_us_to_s(s.board_t_us))
+            .filter(|t| (*from..*to).contains(t))
+            .fold(f64::INFINITY, f64::min);
+        assert!(
+            first.is_finite(),
+            "no sample in the 1 s after the hand came back at {from:.2} s"
+        );
+        eprintln!(
+            "hand back at {from:.2} s: samples again after {:.0} ms",
+            (first - from) * 1000.0
+        );
+    }
     let flap_uploaded = uploaded_in(out_windows[0].0, flap_to);
     eprintln!(
         "flapping: {flap_uploaded} of {} rounds uploaded",
         rounds_in(out_windows[0].0, flap_to)
     );
-    assert!(flap_uploaded > 0, "the hand's returns were never used");
 
     // Clean again: after a second to re-probe, every round arrives.
     let tail_from = flap_to + 1.0;
