@@ -141,10 +141,17 @@ async fn stream_until_failure(
     let Ok(mut ws) = connect_agent(addr, token).await else {
         return (acked, vec!["connect failed".into()]);
     };
-    send(&mut ws, &hello()).await;
-    let _ = recv(&mut ws).await;
-    send(&mut ws, &start(sid, 0)).await;
-    let _ = recv(&mut ws).await;
+    // The server may die at any point, even before this agent has said hello: every
+    // send here may fail, which ends this agent's attempt.
+    for m in [hello(), start(sid, 0)] {
+        let text = tokio_tungstenite::tungstenite::Message::Text(m.to_json().into());
+        if futures_util::SinkExt::send(&mut ws, text).await.is_err() {
+            return (acked, vec!["connection lost before streaming".into()]);
+        }
+        if recv(&mut ws).await.is_err() {
+            return (acked, vec!["connection lost before streaming".into()]);
+        }
+    }
     for s in seqs {
         if futures_util::SinkExt::send(
             &mut ws,
