@@ -102,8 +102,28 @@ fn assert_same_stream(stored: &[Sample], sent: &[Sample], what: &str) {
     }
 }
 
+/// The server child process, killed when dropped (also when an assertion fails, so a
+/// failing run leaves no server behind).
+struct ServerProc(Child);
+
+impl ServerProc {
+    fn kill(&mut self) -> std::io::Result<()> {
+        self.0.kill()
+    }
+    fn wait(&mut self) -> std::io::Result<std::process::ExitStatus> {
+        self.0.wait()
+    }
+}
+
+impl Drop for ServerProc {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
 /// Starts the binary on a free port (or `port`) and returns it with its address.
-fn start_server(db: &Path, port: u16) -> (Child, SocketAddr) {
+fn start_server(db: &Path, port: u16) -> (ServerProc, SocketAddr) {
     let mut child = Command::new(BIN)
         .arg("--database")
         .arg(db)
@@ -123,7 +143,7 @@ fn start_server(db: &Path, port: u16) -> (Child, SocketAddr) {
         .unwrap()
         .parse()
         .unwrap();
-    (child, addr)
+    (ServerProc(child), addr)
 }
 
 /// Streams `batches` of session `sid` without waiting, then collects acknowledgements
