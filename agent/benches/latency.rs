@@ -79,21 +79,14 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 }
 
 fn measure(batch_ms: u64, seconds: f64, seed: u64) -> Figures {
-    let bin = server_bin();
-    let tmp = tempfile::tempdir().unwrap();
-    let db = tmp.path().join("server.db");
-    create_physician(&bin, &db, "dr");
-    let server = Server::start(&bin, &db, "127.0.0.1:0");
-    let http = Http::login(server.addr, "dr");
-    let patient = http.patient("P");
-    let config = tmp.path().join("agent");
-    pair_agent(
-        &format!("http://{}", server.addr),
-        &http.pairing_code(&patient),
-        &config,
+    let clinic = Clinic::start(seed);
+    let (server, http, patient, config) = (
+        &clinic.server,
+        &clinic.http,
+        &clinic.patient,
+        &clinic.config,
     );
-    let live = live_client(server.addr, &patient, &http.cookie);
-    calibrate_sensors(seed, &config);
+    let live = live_client(server.addr, patient, &http.cookie);
 
     let mut cfg = BoardConfig::new(Exercise::ElbowFlexion, telearm_sim::Side::Right, seed);
     cfg.pace = Pace::RealTime;
@@ -111,7 +104,7 @@ fn measure(batch_ms: u64, seconds: f64, seed: u64) -> Figures {
             "--live-batch-ms",
             &batch,
         ],
-        &config,
+        config,
     );
     follow_calibration(&agent, &board, "Session started");
     std::thread::sleep(Duration::from_secs_f64(seconds));
@@ -177,7 +170,7 @@ fn measure(batch_ms: u64, seconds: f64, seed: u64) -> Figures {
         v.sort_by(f64::total_cmp);
     }
     drop(board);
-    drop(server);
+    drop(clinic);
     f
 }
 

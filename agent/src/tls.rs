@@ -258,19 +258,19 @@ mod test_pki;
 #[cfg(test)]
 mod server_tests {
     use super::*;
+    use crate::upload::server_tests::{messages, new_status};
     use std::net::SocketAddr;
     use std::path::Path;
     use std::sync::Mutex;
 
     use telearm_server::store::Role;
-    use telearm_wire::{AgentMessage, Batch, Sample, SessionStart, Side};
     use tokio::sync::{mpsc, watch};
     use uuid::Uuid;
 
     use crate::config::Pairing;
     use crate::pair::PairArgs;
     use crate::spool::Spool;
-    use crate::upload::{LinkState, UploadStatus, UploadTarget, enqueue};
+    use crate::upload::{LinkState, UploadTarget, enqueue};
 
     const PASSWORD: &str = "a long enough test password";
 
@@ -282,46 +282,6 @@ mod server_tests {
             ca_cert: ca_cert.map(Path::to_path_buf),
             config_dir: Some(dir.to_path_buf()),
         }
-    }
-
-    fn session(session_id: Uuid, batches: u64) -> Vec<AgentMessage> {
-        let mut out = vec![AgentMessage::SessionStart(SessionStart {
-            session_id,
-            side: Side::Right,
-            exercise: "elbow_flexion".into(),
-            started_at_unix_ms: 1_765_000_000_000,
-            sample_rate_hz: 100.0,
-            calibration_quality: 1.0,
-        })];
-        for seq in 0..batches {
-            let samples = (0..100)
-                .map(|i| Sample {
-                    t_us: (seq * 100 + i) as i64 * 10_000,
-                    angles_deg: [0.0, 0.0, 0.0, (i % 90) as f32, 0.0, 0.0, 0.0],
-                    orientations: [[1.0, 0.0, 0.0, 0.0]; 4],
-                })
-                .collect();
-            out.push(AgentMessage::Batch(Batch {
-                session_id,
-                seq,
-                samples,
-            }));
-        }
-        out.push(AgentMessage::SessionEnd {
-            session_id,
-            ended_at_unix_ms: 1_765_000_000_000 + batches as i64 * 1000,
-            last_seq: batches.checked_sub(1),
-        });
-        out
-    }
-
-    fn new_status() -> (watch::Sender<UploadStatus>, watch::Receiver<UploadStatus>) {
-        watch::channel(UploadStatus {
-            state: LinkState::Connecting,
-            queued: 0,
-            queued_bytes: 0,
-            acked_batches: 0,
-        })
     }
 
     #[test]
@@ -420,7 +380,7 @@ mod server_tests {
         let (spool, _) = Spool::open(&tmp.path().join("spool"), 64 << 20).unwrap();
         let spool = Arc::new(Mutex::new(spool));
         let (tx, rx) = mpsc::unbounded_channel();
-        for msg in session(sid, 10) {
+        for msg in messages(sid, 10) {
             enqueue(&spool, &tx, &msg).unwrap();
         }
         let (status_tx, _status_rx) = new_status();
@@ -458,7 +418,7 @@ mod server_tests {
         let (spool, _) = Spool::open(&tmp.path().join("spool2"), 64 << 20).unwrap();
         let spool = Arc::new(Mutex::new(spool));
         let (tx, rx) = mpsc::unbounded_channel();
-        enqueue(&spool, &tx, &session(Uuid::new_v4(), 1)[0]).unwrap();
+        enqueue(&spool, &tx, &messages(Uuid::new_v4(), 1)[0]).unwrap();
         let (status_tx, mut status_rx) = new_status();
         let (_stop_tx, stop_rx) = watch::channel(false);
         let uploader = rt.spawn(crate::upload::run(target, spool, rx, status_tx, stop_rx));

@@ -413,7 +413,7 @@ fn backoff(attempt: u32) -> Duration {
 /// SQLite file): everything queued reaches the server exactly once and leaves the spool,
 /// also across a server restart in the middle.
 #[cfg(test)]
-mod server_tests {
+pub(crate) mod server_tests {
     use super::*;
     use std::net::SocketAddr;
     use telearm_server::store::Role;
@@ -454,7 +454,19 @@ mod server_tests {
         telearm_server::spawn(config).await.unwrap()
     }
 
-    fn messages(session_id: Uuid, batches: u64) -> Vec<AgentMessage> {
+    /// A status channel as `run` starts it.
+    pub(crate) fn new_status() -> (watch::Sender<UploadStatus>, watch::Receiver<UploadStatus>) {
+        watch::channel(UploadStatus {
+            state: LinkState::Connecting,
+            queued: 0,
+            queued_bytes: 0,
+            acked_batches: 0,
+        })
+    }
+
+    /// A whole session (start, `batches` batches of 100 samples at 100 Hz, end) as the
+    /// agent spools it; also used by the TLS tests.
+    pub(crate) fn messages(session_id: Uuid, batches: u64) -> Vec<AgentMessage> {
         let mut out = vec![AgentMessage::SessionStart(SessionStart {
             session_id,
             side: Side::Right,
@@ -555,12 +567,7 @@ mod server_tests {
         {
             enqueue(&spool, &tx, msg).unwrap();
         }
-        let (status_tx, status_rx) = watch::channel(UploadStatus {
-            state: LinkState::Connecting,
-            queued: 0,
-            queued_bytes: 0,
-            acked_batches: 0,
-        });
+        let (status_tx, status_rx) = new_status();
         let (stop_tx, stop_rx) = watch::channel(false);
         // Restart the server after the first acknowledgements arrived.
         let uploader = rt.spawn(run(target, Arc::clone(&spool), rx, status_tx, stop_rx));

@@ -26,33 +26,10 @@ fn server_times(http: &Http, session: &str) -> Vec<i64> {
         .collect()
 }
 
-fn fnv(times: &[i64]) -> u64 {
-    let mut h: u64 = 0xcbf29ce484222325;
-    for t in times {
-        for b in t.to_le_bytes() {
-            h ^= u64::from(b);
-            h = h.wrapping_mul(0x100000001b3);
-        }
-    }
-    h
-}
-
 #[test]
 fn garbage_flood_and_a_flapping_sensor_leave_a_gap_and_nothing_else() {
-    let bin = server_bin();
-    let tmp = tempfile::tempdir().unwrap();
-    let db = tmp.path().join("server.db");
-    create_physician(&bin, &db, "dr");
-    let server = Server::start(&bin, &db, "127.0.0.1:0");
-    let http = Http::login(server.addr, "dr");
-    let patient = http.patient("P");
-    let config = tmp.path().join("agent");
-    pair_agent(
-        &format!("http://{}", server.addr),
-        &http.pairing_code(&patient),
-        &config,
-    );
-    calibrate_sensors(11, &config);
+    let clinic = Clinic::start(11);
+    let (http, patient, config) = (&clinic.http, &clinic.patient, &clinic.config);
 
     let mut cfg = BoardConfig::new(Exercise::ElbowFlexion, telearm_sim::Side::Right, 11);
     cfg.pace = Pace::RealTime;
@@ -69,7 +46,7 @@ fn garbage_flood_and_a_flapping_sensor_leave_a_gap_and_nothing_else() {
             "--drain-timeout",
             "20",
         ],
-        &config,
+        config,
     );
     follow_calibration(&agent, &board, "Session started");
     std::thread::sleep(Duration::from_secs(1));
@@ -177,17 +154,20 @@ fn garbage_flood_and_a_flapping_sensor_leave_a_gap_and_nothing_else() {
     let sessions = http.get(&format!("/patients/{patient}/sessions"));
     assert_eq!(sessions.as_array().unwrap().len(), 1, "{sessions}");
     let session = sessions[0]["id"].as_str().unwrap().to_string();
-    let stored = server_times(&http, &session);
+    let stored = server_times(http, &session);
     let mut sent: Vec<i64> = json.iter().filter_map(|s| s.t_us).collect();
     sent.sort_unstable();
     let unique: BTreeSet<i64> = stored.iter().copied().collect();
     assert_eq!(unique.len(), stored.len(), "a sample stored twice");
     assert_eq!(stored.len(), sent.len(), "count");
-    assert_eq!(fnv(&stored), fnv(&sent), "checksum of the sample times");
-    eprintln!(
-        "server: {} samples, checksum {:016x}, equal to what the agent uploaded",
-        stored.len(),
-        fnv(&stored)
+    assert_eq!(
+        crc_of(stored.iter().copied()),
+        crc_of(sent.iter().copied()),
+        "checksum of the sample times"
     );
-    server.kill();
+    eprintln!(
+        "server: {} samples, checksum {:08x}, equal to what the agent uploaded",
+        stored.len(),
+        crc_of(stored.iter().copied())
+    );
 }

@@ -145,14 +145,6 @@ fn offset(samples: &[JsonSample]) -> i64 {
     *offsets.first().unwrap()
 }
 
-fn crc_of(times: impl Iterator<Item = i64>) -> u32 {
-    let mut h = crc32fast::Hasher::new();
-    for t in times {
-        h.update(&t.to_le_bytes());
-    }
-    h.finalize()
-}
-
 #[test]
 fn every_sample_once_across_server_kill_connection_cut_and_agent_kill() {
     let test_start = Instant::now();

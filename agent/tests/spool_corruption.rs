@@ -32,17 +32,6 @@ fn spooled_batches(spool: &Path) -> BTreeMap<u64, (std::path::PathBuf, Vec<i64>)
     out
 }
 
-fn fnv(times: &[i64]) -> u64 {
-    let mut h: u64 = 0xcbf29ce484222325;
-    for t in times {
-        for b in t.to_le_bytes() {
-            h ^= u64::from(b);
-            h = h.wrapping_mul(0x100000001b3);
-        }
-    }
-    h
-}
-
 fn run_agent(config: &Path, extra: &[&str]) -> (bool, String) {
     let out = Command::new(AGENT)
         .args([
@@ -70,23 +59,11 @@ fn run_agent(config: &Path, extra: &[&str]) -> (bool, String) {
 
 #[test]
 fn a_damaged_queue_is_reported_the_intact_part_is_sent_and_the_session_closes_with_its_gap() {
-    let bin = server_bin();
-    let tmp = tempfile::tempdir().unwrap();
-    let db = tmp.path().join("server.db");
-    create_physician(&bin, &db, "dr");
-    let server = Server::start(&bin, &db, "127.0.0.1:0");
-    let http = Http::login(server.addr, "dr");
-    let patient = http.patient("P");
-    let config = tmp.path().join("agent");
-    pair_agent(
-        &format!("http://{}", server.addr),
-        &http.pairing_code(&patient),
-        &config,
-    );
-    calibrate_sensors(11, &config);
+    let clinic = Clinic::start(11);
+    let (http, patient, config) = (&clinic.http, &clinic.patient, &clinic.config);
 
     // A session recorded offline (no network that day): it stays in the queue.
-    let (ok, said) = run_agent(&config, &["--offline", "--duration", "30"]);
+    let (ok, said) = run_agent(config, &["--offline", "--duration", "30"]);
     assert!(ok, "{said}");
     let spool = config.join("spool");
     let batches = spooled_batches(&spool);
@@ -106,7 +83,7 @@ fn a_damaged_queue_is_reported_the_intact_part_is_sent_and_the_session_closes_wi
     std::fs::write(path, &bytes[..bytes.len() / 2]).unwrap();
 
     // The next run, online: it says what happened, sends what is intact, and finishes.
-    let (ok, said) = run_agent(&config, &["--duration", "5"]);
+    let (ok, said) = run_agent(config, &["--duration", "5"]);
     assert!(ok, "{said}");
     assert!(
         said.contains("2 damaged queued batches were set aside"),
@@ -144,14 +121,17 @@ fn a_damaged_queue_is_reported_the_intact_part_is_sent_and_the_session_closes_wi
         .flat_map(|(_, (_, t))| t.iter().copied())
         .collect();
     assert_eq!(stored.len(), intact.len(), "count");
-    assert_eq!(fnv(&stored), fnv(&intact), "checksum of the sample times");
+    assert_eq!(
+        crc_of(stored.iter().copied()),
+        crc_of(intact.iter().copied()),
+        "checksum of the sample times"
+    );
     eprintln!(
-        "{} of {} batches intact, {} samples stored (checksum {:016x}); the second session ended too",
+        "{} of {} batches intact, {} samples stored (checksum {:08x}); the second session ended too",
         batches.len() - 2,
         batches.len(),
         stored.len(),
-        fnv(&stored)
+        crc_of(stored.iter().copied())
     );
     assert!(sessions[1]["ended_at_ms"].is_i64(), "{}", sessions[1]);
-    server.kill();
 }

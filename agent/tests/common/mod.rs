@@ -444,3 +444,50 @@ pub fn calibrate_sensors(seed: u64, config_dir: &Path) {
         String::from_utf8_lossy(&out.stderr)
     );
 }
+
+/// The usual world of a test: the server binary on a fresh database, a logged-in
+/// physician, one patient, and an agent config dir paired to that patient with the
+/// sensors of simulator seed `seed` calibrated.
+pub struct Clinic {
+    pub server: Server,
+    pub http: Http,
+    pub patient: String,
+    pub config: PathBuf,
+    /// Holds the database and the agent's config dir.
+    pub dir: tempfile::TempDir,
+}
+
+impl Clinic {
+    pub fn start(seed: u64) -> Clinic {
+        let bin = server_bin();
+        let dir = tempfile::tempdir().unwrap();
+        let db = dir.path().join("server.db");
+        create_physician(&bin, &db, "dr");
+        let server = Server::start(&bin, &db, "127.0.0.1:0");
+        let http = Http::login(server.addr, "dr");
+        let patient = http.patient("P");
+        let config = dir.path().join("agent");
+        pair_agent(
+            &format!("http://{}", server.addr),
+            &http.pairing_code(&patient),
+            &config,
+        );
+        calibrate_sensors(seed, &config);
+        Clinic {
+            server,
+            http,
+            patient,
+            config,
+            dir,
+        }
+    }
+}
+
+/// CRC-32 of a sequence of sample times: equal iff the same samples in the same order.
+pub fn crc_of(times: impl Iterator<Item = i64>) -> u32 {
+    let mut h = crc32fast::Hasher::new();
+    for t in times {
+        h.update(&t.to_le_bytes());
+    }
+    h.finalize()
+}
