@@ -4,59 +4,11 @@
 
 mod common;
 
-use std::io::{BufRead, BufReader, Write};
-use std::net::SocketAddr;
-use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 
 use common::*;
 use telearm_wire::ServerMessage;
 use uuid::Uuid;
-
-const BIN: &str = env!("CARGO_BIN_EXE_telearm-server");
-
-fn admin(db: &Path, args: &[&str], stdin: &str) -> std::process::Output {
-    let mut child = Command::new(BIN)
-        .arg("--database")
-        .arg(db)
-        .args(args)
-        .stdin(Stdio::piped())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    child
-        .stdin
-        .take()
-        .unwrap()
-        .write_all(stdin.as_bytes())
-        .unwrap();
-    child.wait_with_output().unwrap()
-}
-
-/// Starts the binary on a free port and returns it with its address (read from stdout).
-fn start_server(db: &Path) -> (Child, SocketAddr) {
-    let mut child = Command::new(BIN)
-        .arg("--database")
-        .arg(db)
-        .args(["--listen", "127.0.0.1:0", "--log", "warn"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    let addr = line
-        .trim()
-        .rsplit("http://")
-        .next()
-        .unwrap()
-        .parse()
-        .unwrap();
-    (child, addr)
-}
 
 #[test]
 fn admin_subcommands_create_list_reset_backup() {
@@ -130,7 +82,7 @@ fn admin_subcommands_create_list_reset_backup() {
     assert!(String::from_utf8_lossy(&out.stdout).contains("dr.who"));
     // New password works against the server, old does not.
     let rt = tokio::runtime::Runtime::new().unwrap();
-    let (mut child, addr) = start_server(&db);
+    let (mut child, addr) = start_server(&db, 0);
     rt.block_on(async {
         let mut c = Client::new(addr);
         let old = c
@@ -163,7 +115,7 @@ fn killed_server_loses_no_acknowledged_sample() {
     );
     assert!(out.status.success());
     let rt = tokio::runtime::Runtime::new().unwrap();
-    let (mut child, addr) = start_server(&db);
+    let (mut child, addr) = start_server(&db, 0);
     let samples = elbow_stream(6000, 90.0);
     let batches: Vec<&[telearm_wire::Sample]> = samples.chunks(50).collect();
     let sid = Uuid::new_v4();
@@ -197,7 +149,7 @@ fn killed_server_loses_no_acknowledged_sample() {
     child.wait().unwrap();
     assert_eq!(acked.len(), 40);
 
-    let (mut child, addr) = start_server(&db);
+    let (mut child, addr) = start_server(&db, 0);
     client.addr = addr;
     rt.block_on(async {
         // The agent resends everything it has no ack for (and, to be sure, one it has).

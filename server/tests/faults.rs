@@ -8,10 +8,7 @@
 mod common;
 
 use std::collections::BTreeSet;
-use std::io::{BufRead, BufReader, Write};
 use std::net::SocketAddr;
-use std::path::Path;
-use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
@@ -22,8 +19,6 @@ use telearm_server::Config;
 use telearm_server::store::Role;
 use telearm_wire::{Sample, ServerMessage};
 use uuid::Uuid;
-
-const BIN: &str = env!("CARGO_BIN_EXE_telearm-server");
 
 /// Deterministic, poorly compressible samples (so a size limit is reached quickly):
 /// angles from an LCG, unit quaternions from normalised LCG vectors.
@@ -100,50 +95,6 @@ fn assert_same_stream(stored: &[Sample], sent: &[Sample], what: &str) {
             );
         }
     }
-}
-
-/// The server child process, killed when dropped (also when an assertion fails, so a
-/// failing run leaves no server behind).
-struct ServerProc(Child);
-
-impl ServerProc {
-    fn kill(&mut self) -> std::io::Result<()> {
-        self.0.kill()
-    }
-    fn wait(&mut self) -> std::io::Result<std::process::ExitStatus> {
-        self.0.wait()
-    }
-}
-
-impl Drop for ServerProc {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-/// Starts the binary on a free port (or `port`) and returns it with its address.
-fn start_server(db: &Path, port: u16) -> (ServerProc, SocketAddr) {
-    let mut child = Command::new(BIN)
-        .arg("--database")
-        .arg(db)
-        .args(["--listen", &format!("127.0.0.1:{port}"), "--log", "warn"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    let addr = line
-        .trim()
-        .rsplit("http://")
-        .next()
-        .unwrap()
-        .parse()
-        .unwrap();
-    (ServerProc(child), addr)
 }
 
 /// Streams `batches` of session `sid` without waiting, then collects acknowledgements
@@ -254,21 +205,12 @@ fn server_killed_during_heavy_ingestion_from_many_agents_loses_nothing_acknowled
     const BATCHES: usize = 150;
     let dir = tempfile::tempdir().unwrap();
     let db = dir.path().join("t.db");
-    let mut child = Command::new(BIN)
-        .arg("--database")
-        .arg(&db)
-        .args(["create-user", "--username", "doc"])
-        .stdin(Stdio::piped())
-        .stdout(Stdio::null())
-        .spawn()
-        .unwrap();
-    child
-        .stdin
-        .take()
-        .unwrap()
-        .write_all(b"doc-password-1\n")
-        .unwrap();
-    assert!(child.wait().unwrap().success());
+    let out = admin(
+        &db,
+        &["create-user", "--username", "doc"],
+        "doc-password-1\n",
+    );
+    assert!(out.status.success(), "{out:?}");
     let rt = tokio::runtime::Runtime::new().unwrap();
     let (mut server, addr) = start_server(&db, 0);
     let port = addr.port();

@@ -353,3 +353,77 @@ pub async fn stream_session(
     ));
     sid
 }
+
+/// The `telearm-server` binary of this build.
+pub const SERVER_BIN: &str = env!("CARGO_BIN_EXE_telearm-server");
+
+/// Runs an admin subcommand of the binary on `db` with `stdin` (passwords are read there).
+pub fn admin(db: &std::path::Path, args: &[&str], stdin: &str) -> std::process::Output {
+    use std::io::Write as _;
+    let mut child = std::process::Command::new(SERVER_BIN)
+        .arg("--database")
+        .arg(db)
+        .args(args)
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    child
+        .stdin
+        .take()
+        .unwrap()
+        .write_all(stdin.as_bytes())
+        .unwrap();
+    child.wait_with_output().unwrap()
+}
+
+/// The server binary running as a child process, killed when dropped (also when an
+/// assertion fails, so a failing test leaves no server behind).
+pub struct ServerProc(pub std::process::Child);
+
+impl ServerProc {
+    /// SIGKILL.
+    pub fn kill(&mut self) -> std::io::Result<()> {
+        self.0.kill()
+    }
+    pub fn wait(&mut self) -> std::io::Result<std::process::ExitStatus> {
+        self.0.wait()
+    }
+    pub fn id(&self) -> u32 {
+        self.0.id()
+    }
+}
+
+impl Drop for ServerProc {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// Starts the binary on `db`, listening on 127.0.0.1:`port` (0 = a free port), and
+/// returns it with its address (read from its first line of stdout).
+pub fn start_server(db: &std::path::Path, port: u16) -> (ServerProc, SocketAddr) {
+    use std::io::BufRead as _;
+    let mut child = std::process::Command::new(SERVER_BIN)
+        .arg("--database")
+        .arg(db)
+        .args(["--listen", &format!("127.0.0.1:{port}"), "--log", "warn"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    std::io::BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let addr = line
+        .trim()
+        .rsplit("http://")
+        .next()
+        .unwrap()
+        .parse()
+        .unwrap();
+    (ServerProc(child), addr)
+}
