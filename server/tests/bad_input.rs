@@ -9,49 +9,28 @@ mod common;
 use std::net::SocketAddr;
 use std::time::Duration;
 
-use common::{Client, TestApp, agent, batch, connect_agent, elbow_stream, hello, send};
+use common::{
+    Client, TestApp, agent, batch, connect_agent, elbow_stream, hello, raw_request, send,
+};
 use futures_util::{SinkExt, StreamExt};
 use proptest::prelude::*;
 use proptest::test_runner::{Config as PropConfig, TestRunner};
 use telearm_server::store::Role;
 use telearm_server::{Access, route_table};
 use telearm_wire::ServerMessage;
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
-use tokio::net::TcpStream;
 use tokio_tungstenite::tungstenite::Message;
 use uuid::Uuid;
 
 /// Sends raw bytes as a POST body with the caller's cookie and CSRF header.
 async fn post_bytes(addr: SocketAddr, c: &Client, path: &str, body: &[u8]) -> (u16, String) {
-    let mut s = TcpStream::connect(addr).await.unwrap();
-    let mut req = format!(
-        "POST {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\
-         Content-Type: application/json\r\nContent-Length: {}\r\n",
-        body.len()
-    );
+    let mut head = format!("POST {path} HTTP/1.1\r\nContent-Type: application/json\r\n");
     if let Some(cookie) = &c.cookie {
-        req.push_str(&format!("Cookie: {cookie}\r\n"));
+        head.push_str(&format!("Cookie: {cookie}\r\n"));
     }
     if let Some(t) = &c.csrf {
-        req.push_str(&format!("X-CSRF-Token: {t}\r\n"));
+        head.push_str(&format!("X-CSRF-Token: {t}\r\n"));
     }
-    req.push_str("\r\n");
-    let mut bytes = req.into_bytes();
-    bytes.extend_from_slice(body);
-    // A server may answer (413) before reading an oversized body and close: ignore the
-    // broken pipe and read the answer.
-    let _ = s.write_all(&bytes).await;
-    let mut raw = Vec::new();
-    let _ = tokio::time::timeout(Duration::from_secs(20), s.read_to_end(&mut raw))
-        .await
-        .expect("no answer within 20 s");
-    let text = String::from_utf8_lossy(&raw).into_owned();
-    let status = text
-        .split(' ')
-        .nth(1)
-        .and_then(|s| s.parse().ok())
-        .unwrap_or_else(|| panic!("{path}: no status line in {text:?}"));
-    (status, text)
+    raw_request(addr, &head, body).await
 }
 
 fn nested(depth: usize) -> Vec<u8> {

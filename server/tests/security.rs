@@ -11,13 +11,10 @@ mod common;
 
 use std::collections::BTreeSet;
 use std::net::SocketAddr;
-use std::time::Duration;
 
-use common::{Client, PASSWORD, TestApp, elbow_stream, stream_session};
+use common::{Client, PASSWORD, TestApp, elbow_stream, raw_request, stream_session};
 use telearm_server::store::Role;
 use telearm_server::{Access, Config, RouteSpec, route_table};
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
-use tokio::net::TcpStream;
 use uuid::Uuid;
 
 /// Who is calling.
@@ -66,37 +63,6 @@ fn expected(access: Access, caller: Caller) -> Result<(), u16> {
         (Access::Admin, Admin) => Ok(()),
         (Access::Admin, _) => Err(403),
     }
-}
-
-/// A raw HTTP/1.1 request (the harness client cannot send arbitrary headers or upgrades).
-async fn raw(addr: SocketAddr, head: &str, body: &str) -> (u16, String) {
-    let mut s = TcpStream::connect(addr).await.unwrap();
-    let req = format!(
-        "{head}Host: {addr}\r\nConnection: close\r\nContent-Length: {}\r\n\r\n{body}",
-        body.len()
-    );
-    s.write_all(req.as_bytes()).await.unwrap();
-    let mut buf = Vec::new();
-    // A 101 keeps the connection open: read until the head is complete, then stop.
-    let mut chunk = [0u8; 4096];
-    loop {
-        let n = tokio::time::timeout(Duration::from_secs(20), s.read(&mut chunk))
-            .await
-            .expect("server did not answer within 20 s")
-            .unwrap();
-        buf.extend_from_slice(&chunk[..n]);
-        let text = String::from_utf8_lossy(&buf);
-        if n == 0 || (text.starts_with("HTTP/1.1 101") && text.contains("\r\n\r\n")) {
-            break;
-        }
-    }
-    let text = String::from_utf8_lossy(&buf).into_owned();
-    let status = text
-        .split(' ')
-        .nth(1)
-        .and_then(|s| s.parse().ok())
-        .unwrap_or_else(|| panic!("no status line in {text:?}"));
-    (status, text)
 }
 
 struct World {
@@ -220,7 +186,7 @@ impl World {
         } else {
             String::new()
         };
-        raw(self.app.addr(), &head, &body).await
+        raw_request(self.app.addr(), &head, body.as_bytes()).await
     }
 }
 
@@ -427,14 +393,15 @@ async fn static_files_cannot_escape_the_web_directory() {
         "//secret.txt",
         "/%00/../secret.txt",
     ] {
-        let (status, text) = raw(server.addr, &format!("GET {attack} HTTP/1.1\r\n"), "").await;
+        let (status, text) =
+            raw_request(server.addr, &format!("GET {attack} HTTP/1.1\r\n"), b"").await;
         assert!(
             !text.contains("TOP-SECRET"),
             "{attack}: leaked the file outside the web dir ({status})"
         );
         assert!(status < 500, "{attack}: {status}");
     }
-    let (status, text) = raw(server.addr, "GET / HTTP/1.1\r\n", "").await;
+    let (status, text) = raw_request(server.addr, "GET / HTTP/1.1\r\n", b"").await;
     assert_eq!(status, 200);
     assert!(text.contains("<title>app</title>"));
     server.shutdown().await.unwrap();

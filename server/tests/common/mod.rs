@@ -427,3 +427,43 @@ pub fn start_server(db: &std::path::Path, port: u16) -> (ServerProc, SocketAddr)
         .unwrap();
     (ServerProc(child), addr)
 }
+
+/// One raw HTTP/1.1 request for tests that need what [`Client`] cannot send (arbitrary
+/// headers, WebSocket upgrades, bytes that are not UTF-8). `head` is the request line and
+/// any headers, each ending in CRLF; Host, Connection and Content-Length are added. A
+/// write error is ignored (a server may answer 413 and close before reading an oversized
+/// body); the answer is read until the server closes or, for a 101, until its head is
+/// complete. Returns the status and the whole answer as text.
+pub async fn raw_request(addr: SocketAddr, head: &str, body: &[u8]) -> (u16, String) {
+    let mut s = TcpStream::connect(addr).await.unwrap();
+    let mut req = format!(
+        "{head}Host: {addr}\r\nConnection: close\r\nContent-Length: {}\r\n\r\n",
+        body.len()
+    )
+    .into_bytes();
+    req.extend_from_slice(body);
+    let _ = s.write_all(&req).await;
+    let mut buf = Vec::new();
+    let mut chunk = [0u8; 4096];
+    loop {
+        let n = match tokio::time::timeout(Duration::from_secs(20), s.read(&mut chunk))
+            .await
+            .expect("server did not answer within 20 s")
+        {
+            Ok(n) => n,
+            Err(_) => break,
+        };
+        buf.extend_from_slice(&chunk[..n]);
+        let text = String::from_utf8_lossy(&buf);
+        if n == 0 || (text.starts_with("HTTP/1.1 101") && text.contains("\r\n\r\n")) {
+            break;
+        }
+    }
+    let text = String::from_utf8_lossy(&buf).into_owned();
+    let status = text
+        .split(' ')
+        .nth(1)
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| panic!("no status line in {text:?}"));
+    (status, text)
+}
