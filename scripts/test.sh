@@ -6,6 +6,11 @@ cd "$(dirname "$0")/.."
 
 bash scripts/setup.sh
 
+# A one-shot full run gains nothing from incremental caches (they were a third of the target
+# directory); say how much disk there is, since a full build needs several GB.
+export CARGO_INCREMENTAL="${CARGO_INCREMENTAL:-0}"
+echo "== disk: $(df -h --output=avail . | tail -1 | tr -d ' ') free where the build goes"
+
 echo "== cargo fmt --check"
 cargo fmt --all -- --check
 
