@@ -13,6 +13,7 @@ command -v chromium >/dev/null 2>&1 || need_apt+=(chromium)
 command -v firefox-esr >/dev/null 2>&1 || need_apt+=(firefox-esr xvfb) # web e2e in Firefox (needs a display for WebGL)
 command -v pdftotext >/dev/null 2>&1 || need_apt+=(poppler-utils)
 command -v curl >/dev/null 2>&1 || need_apt+=(curl)
+[ -f /usr/lib/x86_64-linux-gnu/faketime/libfaketime.so.1 ] || need_apt+=(faketime) # agent clock-jump fault test
 if [ ${#need_apt[@]} -gt 0 ]; then
   if [ "$(id -u)" = 0 ]; then
     echo "== apt-get install ${need_apt[*]}"

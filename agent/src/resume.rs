@@ -16,6 +16,17 @@
 //! - every other unfinished session is **closed**: its end entry is spooled with the last
 //!   seq and time it reached (at start-up for those already too old or without a
 //!   journal, at the first session start for the others).
+//!
+//! Clock jumps (NTP step, a changed date, waking from sleep): the pause is measured on the
+//! computer's wall clock, which a jump moves. A clock set forward makes the pause look
+//! long, a clock set back makes it negative; either way the session is **closed**, not
+//! resumed (a wall clock set back by more than [`CLOCK_SET_BACK_TOLERANCE_MS`] can no
+//! longer say how long the pause was, and a negative age must not keep a session resumable
+//! until the clock catches up). Closing loses nothing: the end entry goes after the
+//! session's spooled batches, and its end time is the start plus the last sample's session
+//! time (board time), not the wall clock. At worst one session is split in two. Sample
+//! times never come from the wall clock, so a jump during a session changes nothing in its
+//! data; the patient is told about the jump ([`WallClockWatch`]).
 
 use std::fs::{self, File};
 use std::io::Write;
@@ -30,6 +41,14 @@ use crate::spool::SpooledBatch;
 /// Longest pause (from the last spooled sample to the next session start) after which a
 /// session is resumed rather than closed and a new one started.
 pub const RESUME_WITHIN_MS: i64 = 10 * 60 * 1000;
+
+/// A wall clock this far behind an unfinished session's last sample (an NTP correction
+/// of a clock that ran fast) still lets the session be resumed; further back, it is closed.
+pub const CLOCK_SET_BACK_TOLERANCE_MS: i64 = 60_000;
+
+/// A step of the wall clock against the monotonic clock larger than this is a clock jump
+/// to tell the patient about (NTP slews small corrections; it steps only large ones).
+pub const CLOCK_JUMP_MS: i64 = 60_000;
 
 /// A board clock is taken to have run on without a restart when its advance agrees with
 /// the wall clock's within this much plus [`CLOCK_AGREEMENT_FRACTION`] of the pause.
@@ -240,9 +259,21 @@ pub struct Decision {
 fn resumable(u: &Unfinished, now_unix_ms: i64) -> bool {
     u.journal.as_ref().is_some_and(|j| {
         let age = now_unix_ms - j.last_sample_unix_ms;
-        // A wall clock set back a little (NTP) is no reason to split the session.
-        (-60_000..=RESUME_WITHIN_MS).contains(&age)
+        // A wall clock set back a little (NTP) is no reason to split the session; one set
+        // back further cannot measure the pause (module documentation).
+        (-CLOCK_SET_BACK_TOLERANCE_MS..=RESUME_WITHIN_MS).contains(&age)
     })
+}
+
+/// How far (ms) the wall clock is behind the latest time an unfinished session recorded
+/// (its last spooled sample, else its start), when that is more than the tolerance: the
+/// computer's clock was set back since, and the patient should check it.
+pub fn clock_set_back_ms(u: &Unfinished, now_unix_ms: i64) -> Option<i64> {
+    let latest = u.journal.as_ref().map_or(u.start.started_at_unix_ms, |j| {
+        j.last_sample_unix_ms.max(u.start.started_at_unix_ms)
+    });
+    let behind = latest - now_unix_ms;
+    (behind > CLOCK_SET_BACK_TOLERANCE_MS).then_some(behind)
 }
 
 /// Applies the rule in the module documentation. `wanted` is `None` at start-up (the
@@ -305,6 +336,53 @@ pub fn continuation_t_us(anchor: &Anchor, board_t_us: u32, clock_now_us: i64) ->
         _ => wall_us,
     };
     (anchor.last_t_us + pause_us).max(anchor.last_t_us + 1)
+}
+
+/// Watches the computer's wall clock against the monotonic clock (which no clock setting,
+/// NTP step or suspend moves: Linux CLOCK_MONOTONIC stops while the computer sleeps), to
+/// notice a wall-clock jump while the agent runs. Compares consecutive readings, so a slow
+/// NTP slew never adds up to a jump.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WallClockWatch {
+    wall_ms: i64,
+    monotonic_ms: i64,
+}
+
+impl WallClockWatch {
+    pub fn new(wall_ms: i64, monotonic_ms: i64) -> Self {
+        WallClockWatch {
+            wall_ms,
+            monotonic_ms,
+        }
+    }
+
+    /// The jump (ms, positive: forward) when the wall clock moved more than
+    /// [`CLOCK_JUMP_MS`] away from the monotonic clock since the previous reading.
+    pub fn observe(&mut self, wall_ms: i64, monotonic_ms: i64) -> Option<i64> {
+        let step_ms = (wall_ms - self.wall_ms) - (monotonic_ms - self.monotonic_ms);
+        *self = WallClockWatch::new(wall_ms, monotonic_ms);
+        (step_ms.abs() > CLOCK_JUMP_MS).then_some(step_ms)
+    }
+}
+
+/// `5 h 03 min`, `12 min`: a duration for the patient (whole minutes, rounded down).
+pub fn hours_minutes(ms: i64) -> String {
+    let minutes = ms.abs() / 60_000;
+    match (minutes / 60, minutes % 60) {
+        (0, m) => format!("{m} min"),
+        (h, m) => format!("{h} h {m:02} min"),
+    }
+}
+
+/// What the patient is told when the wall clock jumped during a run.
+pub fn clock_jump_message(step_ms: i64) -> String {
+    let direction = if step_ms > 0 { "forward" } else { "back" };
+    format!(
+        "The computer's clock jumped {direction} by {} (time synchronisation, a changed date or \
+         time, or waking from sleep). Recording goes on unaffected: sample times come from the \
+         board, nothing is lost.",
+        hours_minutes(step_ms)
+    )
 }
 
 /// `HH:MM` of a Unix time in the local time zone (UTC, marked, when it is not known).
@@ -516,6 +594,110 @@ mod tests {
         );
         assert_eq!(d.resume.map(|u| u.start.session_id), Some(newer));
         assert_eq!(d.close[0].start.session_id, older);
+    }
+
+    #[test]
+    fn a_wall_clock_set_back_or_forward_by_hours_closes_the_session_and_ends_it_on_board_time() {
+        const HOUR_MS: i64 = 3_600_000;
+        // Age = now - last sample: -3 h (clock set back to before the session's start,
+        // which was 2 min before its last sample) and +5 h (clock set forward).
+        for age_ms in [-3 * HOUR_MS, 5 * HOUR_MS] {
+            let id = Uuid::new_v4();
+            // At start-up it is closed at once, not kept for a resume that could only
+            // become possible once the clock caught up.
+            let d = decide(vec![unfinished(id, age_ms)], NOW, None);
+            assert!(d.keep.is_empty() && d.resume.is_none(), "{age_ms}");
+            assert_eq!(d.close.len(), 1, "{age_ms}");
+            // Its end: the start plus the last sample's session time (69.99 s), whatever
+            // the clock says now; last seq 6 (the journal's next seq is 7).
+            assert_eq!(
+                d.close[0].end_message(),
+                AgentMessage::SessionEnd {
+                    session_id: id,
+                    ended_at_unix_ms: NOW - 120_000 + 69_990,
+                    last_seq: Some(6),
+                },
+                "{age_ms}"
+            );
+            // Nor is it resumed at a session start of the same board.
+            let d = decide(vec![unfinished(id, age_ms)], NOW, Some(&wanted()));
+            assert!(d.resume.is_none(), "{age_ms}");
+            assert_eq!(d.close.len(), 1, "{age_ms}");
+        }
+        // Set back by up to a minute (an NTP correction) it still resumes; 1 ms more
+        // does not.
+        let id = Uuid::new_v4();
+        for (age_ms, resumed) in [
+            (-30_000, true),
+            (-CLOCK_SET_BACK_TOLERANCE_MS, true),
+            (-CLOCK_SET_BACK_TOLERANCE_MS - 1, false),
+        ] {
+            let d = decide(vec![unfinished(id, age_ms)], NOW, Some(&wanted()));
+            assert_eq!(d.resume.is_some(), resumed, "{age_ms}");
+        }
+    }
+
+    #[test]
+    fn a_clock_behind_the_sessions_last_record_is_reported_with_how_far() {
+        let id = Uuid::new_v4();
+        // Journal: last sample 3 h after now.
+        assert_eq!(
+            clock_set_back_ms(&unfinished(id, -10_800_000), NOW),
+            Some(10_800_000)
+        );
+        // Within the tolerance, or a clock ahead: nothing to report.
+        assert_eq!(clock_set_back_ms(&unfinished(id, -60_000), NOW), None);
+        assert_eq!(clock_set_back_ms(&unfinished(id, 18_000_000), NOW), None);
+        // Without a journal the session's start tells (2 min before NOW here).
+        let mut bare = unfinished(id, 0);
+        bare.journal = None;
+        assert_eq!(clock_set_back_ms(&bare, NOW - 3_720_000), Some(3_600_000));
+        assert_eq!(clock_set_back_ms(&bare, NOW), None);
+    }
+
+    #[test]
+    fn the_wall_clock_watch_reports_steps_and_not_slew() {
+        let wall0 = NOW;
+        let mut watch = WallClockWatch::new(wall0, 0);
+        // 100 ms readings, the wall clock slewed by NTP (+0.5 ms per reading, 60 s of
+        // readings: 300 ms in all): never a jump.
+        for i in 1..=600 {
+            assert_eq!(watch.observe(wall0 + i * 100 + i / 2, i * 100), None, "{i}");
+        }
+        // Set forward by 6 h between two readings 100 ms apart.
+        let (wall, mono) = (wall0 + 60_300, 60_000);
+        assert_eq!(
+            watch.observe(wall + 100 + 21_600_000, mono + 100),
+            Some(21_600_000)
+        );
+        // Reported once: the next reading is normal again.
+        assert_eq!(watch.observe(wall + 200 + 21_600_000, mono + 200), None);
+        // Set back by 5 h; a 61 s step counts, a 59 s one does not.
+        assert_eq!(
+            watch.observe(wall + 300 + 21_600_000 - 18_000_000, mono + 300),
+            Some(-18_000_000)
+        );
+        let mut watch = WallClockWatch::new(0, 0);
+        assert_eq!(watch.observe(61_100, 100), Some(61_000));
+        assert_eq!(watch.observe(120_200, 200), None);
+    }
+
+    #[test]
+    fn clock_jumps_are_described_in_hours_and_minutes() {
+        assert_eq!(hours_minutes(21_600_000), "6 h 00 min");
+        assert_eq!(
+            hours_minutes(-(5 * 3_600_000 + 3 * 60_000 + 59_999)),
+            "5 h 03 min"
+        );
+        assert_eq!(hours_minutes(12 * 60_000), "12 min");
+        assert!(
+            clock_jump_message(21_600_000)
+                .starts_with("The computer's clock jumped forward by 6 h 00 min")
+        );
+        assert!(
+            clock_jump_message(-18_000_000)
+                .starts_with("The computer's clock jumped back by 5 h 00 min")
+        );
     }
 
     #[test]

@@ -226,10 +226,18 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     let mut warned_full = false;
     let mut board_device_id: Option<u64> = None;
     let mut announced_resume = false;
+    // Wall-clock jumps are told to the patient; they change nothing in the recording
+    // (sample times are board time; resume.rs, clock jumps).
+    let monotonic_origin = Instant::now();
+    let monotonic_ms = || monotonic_origin.elapsed().as_millis() as i64;
+    let mut wall_clock = resume::WallClockWatch::new(unix_ms_now(), monotonic_ms());
 
     loop {
         if stop.load(Ordering::Relaxed) {
             break;
+        }
+        if let Some(step_ms) = wall_clock.observe(unix_ms_now(), monotonic_ms()) {
+            ui.say(&resume::clock_jump_message(step_ms));
         }
         if let (Some(s), Some(limit)) = (&session, args.duration)
             && s.duration_s() >= limit
@@ -515,14 +523,27 @@ fn close_unfinished(
     entry_tx: &mpsc::UnboundedSender<crate::spool::SpooledBatch>,
     journal: &Journal,
 ) -> anyhow::Result<()> {
+    let now_unix_ms = unix_ms_now();
     for u in sessions {
         upload::enqueue(spool, entry_tx, &u.end_message())?;
         journal.remove(u.start.session_id)?;
-        eprintln!(
-            "An unfinished earlier session ({}, started {} min ago) was closed; it will be uploaded.",
-            u.start.exercise,
-            (unix_ms_now() - u.start.started_at_unix_ms) / 60_000
-        );
+        // A clock set back since the session would make its age negative ("started -180
+        // min ago"): say what happened instead (resume.rs, clock jumps).
+        match resume::clock_set_back_ms(u, now_unix_ms) {
+            Some(behind_ms) => eprintln!(
+                "An unfinished earlier session ({}) was closed; it will be uploaded. This \
+                 computer's clock is now {} behind that session's last recorded time: it was set \
+                 back, so the session cannot be continued and a new one starts. Check the \
+                 computer's date and time.",
+                u.start.exercise,
+                resume::hours_minutes(behind_ms)
+            ),
+            None => eprintln!(
+                "An unfinished earlier session ({}, started {} min ago) was closed; it will be uploaded.",
+                u.start.exercise,
+                (now_unix_ms - u.start.started_at_unix_ms) / 60_000
+            ),
+        }
     }
     Ok(())
 }

@@ -244,12 +244,18 @@ fn collect(reader: impl std::io::Read + Send + 'static) -> Arc<Mutex<Vec<Line>>>
 
 impl Agent {
     pub fn spawn(args: &[&str], config_dir: &Path) -> Agent {
+        Agent::spawn_with_env(args, config_dir, &[])
+    }
+
+    /// [`Agent::spawn`] with extra environment variables (e.g. libfaketime's).
+    pub fn spawn_with_env(args: &[&str], config_dir: &Path, env: &[(&str, &str)]) -> Agent {
         let mut child = Command::new(AGENT)
             .arg("run")
             .args(args)
             .arg("--config-dir")
             .arg(config_dir)
             .env("RUST_LOG", "warn")
+            .envs(env.iter().copied())
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
             .spawn()
@@ -481,6 +487,27 @@ impl Clinic {
             dir,
         }
     }
+}
+
+/// Session times of one session's samples in the spool's batch files (what an agent had
+/// stored durably but the server had not acknowledged yet).
+pub fn spooled_times(spool_dir: &Path, session: &str) -> std::collections::BTreeSet<i64> {
+    let mut out = std::collections::BTreeSet::new();
+    for entry in std::fs::read_dir(spool_dir).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().is_none_or(|e| e != "batch") {
+            continue;
+        }
+        let bytes = std::fs::read(&path).unwrap();
+        // MAGIC (8) | length (4) | CRC-32 (4) | payload (spool.rs).
+        let payload = std::str::from_utf8(&bytes[16..]).unwrap();
+        if let Ok(telearm_wire::AgentMessage::Batch(b)) = telearm_wire::AgentMessage::parse(payload)
+            && b.session_id.to_string() == session
+        {
+            out.extend(b.samples.iter().map(|s| s.t_us));
+        }
+    }
+    out
 }
 
 /// CRC-32 of a sequence of sample times: equal iff the same samples in the same order.
