@@ -25,7 +25,8 @@ use uuid::Uuid;
 use crate::AppState;
 use crate::auth::token_hash;
 use crate::error::{Error, Result};
-use crate::store::{BatchOutcome, Device, StartOutcome, StoreError};
+use crate::store::{Device, StoreError};
+use crate::writer::{BatchOutcome, EndOutcome, StartOutcome};
 
 /// Messages read ahead of their acknowledgement.
 pub const MAX_IN_FLIGHT: usize = 256;
@@ -491,6 +492,11 @@ async fn send_loop(state: AppState, device: Device, mut sink: Sink, mut rx: mpsc
                     close(&mut sink, c, m).await;
                     return;
                 }
+                Err(EndError::Store(e)) if e.is_storage_full() => {
+                    let (c, m) = storage_full(None);
+                    close(&mut sink, c, Some(m)).await;
+                    return;
+                }
                 Err(EndError::Store(e)) => {
                     let Out::Close(c, m) = internal(e) else {
                         return;
@@ -518,42 +524,30 @@ async fn end_session(
     ended_at_ms: i64,
     last_seq: Option<u64>,
 ) -> Result<ServerMessage, EndError> {
-    let s = state
-        .db
-        .session(session_id)
-        .await
-        .map_err(EndError::Store)?
-        .ok_or(EndError::NotYours)?;
-    if s.device_id != device.id {
-        return Err(EndError::NotYours);
-    }
-    if let Some(last) = last_seq {
-        let missing = state
-            .db
-            .missing_seqs(session_id, last, 1000)
-            .await
-            .map_err(EndError::Store)?;
-        if !missing.is_empty() {
-            return Ok(ServerMessage::SessionIncomplete {
-                session_id,
-                missing,
-            });
-        }
-    }
-    state
-        .db
-        .finish_session(session_id, ended_at_ms)
+    // The writer answers from its own record of what is stored (no read of the session's
+    // chunks) and commits the end; merging the chunks and the ROM follow in the background.
+    let done = state
+        .writer
+        .end_session(session_id, device.id, ended_at_ms, last_seq)
         .await
         .map_err(EndError::Store)?;
-    if let Ok(Some(s)) = state.db.session(session_id).await
-        && let Err(e) = crate::sessions::session_rom(&state.db, &s).await
-    {
-        tracing::warn!(session = %session_id, error = %e, "ROM not computed at session end");
+    let outcome = done
+        .await
+        .map_err(|_| EndError::Store(StoreError::WriterStopped))?
+        .map_err(EndError::Store)?;
+    match outcome {
+        EndOutcome::NotYours => Err(EndError::NotYours),
+        EndOutcome::Incomplete(missing) => Ok(ServerMessage::SessionIncomplete {
+            session_id,
+            missing,
+        }),
+        EndOutcome::Ended => {
+            state.live.publish(device.patient_id, || {
+                serde_json::json!({"type": "session_ended", "session_id": session_id}).to_string()
+            });
+            Ok(ServerMessage::SessionEnded { session_id })
+        }
     }
-    state.live.publish(device.patient_id, || {
-        serde_json::json!({"type": "session_ended", "session_id": session_id}).to_string()
-    });
-    Ok(ServerMessage::SessionEnded { session_id })
 }
 
 #[cfg(test)]

@@ -20,6 +20,7 @@ pub mod sessions;
 pub mod store;
 pub mod tls;
 pub mod web;
+pub mod writer;
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -31,7 +32,8 @@ use axum::routing::{get, post};
 use tokio::net::TcpListener;
 use tokio::sync::{mpsc, watch};
 
-use crate::store::{Db, IngestWriter};
+use crate::store::Db;
+use crate::writer::IngestWriter;
 
 /// Runtime configuration (from CLI flags and environment in `main.rs`).
 #[derive(Debug, Clone)]
@@ -362,6 +364,8 @@ pub struct RunningServer {
     pub addr: SocketAddr,
     /// Storage handle (for direct inspection).
     pub db: Db,
+    /// The ingest writer (tests and the load benchmark call [`IngestWriter::settle`]).
+    pub writer: IngestWriter,
     shutdown: watch::Sender<bool>,
     join: tokio::task::JoinHandle<anyhow::Result<()>>,
 }
@@ -394,6 +398,7 @@ pub async fn spawn(config: Config) -> anyhow::Result<RunningServer> {
     let incoming = tls::Incoming::new(listener, tls_config)?;
     let (shutdown_tx, shutdown_rx) = watch::channel(false);
     let (writer, writer_task) = IngestWriter::start(db.clone());
+    let state_writer = writer.clone();
     let (conn_tx, mut conn_rx) = mpsc::channel::<()>(1);
     let state = AppState {
         db: db.clone(),
@@ -423,6 +428,7 @@ pub async fn spawn(config: Config) -> anyhow::Result<RunningServer> {
     Ok(RunningServer {
         addr,
         db,
+        writer: state_writer,
         shutdown: shutdown_tx,
         join,
     })

@@ -8,10 +8,9 @@
 //! backend can be added behind the same functions; the pool types are the only SQLite
 //! specific part of the interface.
 //!
-//! Ingestion goes through [`IngestWriter`], a task that groups the batches of all
-//! connections into one transaction ("group commit"): one fsync acknowledges many batches.
+//! Ingestion's statements are in [`crate::writer`]: one task that groups the batches of all
+//! connections into one transaction ("group commit") through a staging table.
 
-use std::collections::HashSet;
 use std::path::Path;
 use std::str::FromStr;
 use std::time::Duration;
@@ -22,8 +21,7 @@ use sqlx::sqlite::{
     SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteRow,
     SqliteSynchronous,
 };
-use telearm_wire::{JointName, Sample, SessionStart, Side};
-use tokio::sync::{mpsc, oneshot};
+use telearm_wire::{JointName, Sample, Side};
 use uuid::Uuid;
 
 use crate::chunk;
@@ -72,7 +70,7 @@ impl StoreError {
     }
 }
 
-type Result<T, E = StoreError> = std::result::Result<T, E>;
+pub(crate) type Result<T, E = StoreError> = std::result::Result<T, E>;
 
 /// Current wall-clock time in Unix milliseconds.
 pub fn now_ms() -> i64 {
@@ -288,8 +286,8 @@ const SESSION_COLS: &str = "id, patient_id, device_id, side, exercise, started_a
 /// Handle to the database (cheap to clone).
 #[derive(Clone, Debug)]
 pub struct Db {
-    read: SqlitePool,
-    write: SqlitePool,
+    pub(crate) read: SqlitePool,
+    pub(crate) write: SqlitePool,
 }
 
 impl Db {
@@ -774,131 +772,64 @@ impl Db {
 
     /// The whole stream of a session in time order.
     pub async fn samples(&self, session: Uuid) -> Result<Vec<Sample>> {
-        let rows = sqlx::query(
-            "SELECT data, n_samples FROM session_chunks WHERE session_id = ? ORDER BY seq_first",
+        let sid = session.to_string();
+        // One read transaction: a compaction moving rows from `live_batches` into
+        // `session_chunks` between the two queries would otherwise hide or double them.
+        let mut tx = self.read.begin().await?;
+        let chunks = sqlx::query(
+            "SELECT seq_first, data, n_samples FROM session_chunks WHERE session_id = ? ORDER BY seq_first",
         )
-        .bind(session.to_string())
-        .fetch_all(&self.read)
+        .bind(&sid)
+        .fetch_all(&mut *tx)
         .await?;
-        let total: i64 = rows
+        // Batches of the last second, not yet compacted (a scan of a small table).
+        let staged = sqlx::query(
+            "SELECT seq AS seq_first, data, n_samples FROM live_batches WHERE session_id = ? ORDER BY seq",
+        )
+        .bind(&sid)
+        .fetch_all(&mut *tx)
+        .await?;
+        tx.commit().await?;
+        let total: i64 = chunks
             .iter()
+            .chain(&staged)
             .map(|r| r.try_get::<i64, _>("n_samples").unwrap_or(0))
             .sum();
         let mut out = Vec::with_capacity(usize::try_from(total).unwrap_or(0));
-        for r in &rows {
-            let data: &[u8] = r.try_get("data")?;
-            out.extend(chunk::decode(data)?);
+        // Both lists are sorted by sequence number and disjoint: merge them.
+        let (mut a, mut b) = (chunks.iter().peekable(), staged.iter().peekable());
+        loop {
+            let next = match (a.peek(), b.peek()) {
+                (Some(x), Some(y)) => {
+                    if x.try_get::<i64, _>("seq_first")? <= y.try_get::<i64, _>("seq_first")? {
+                        a.next()
+                    } else {
+                        b.next()
+                    }
+                }
+                (Some(_), None) => a.next(),
+                (None, Some(_)) => b.next(),
+                (None, None) => break,
+            };
+            if let Some(r) = next {
+                let data: &[u8] = r.try_get("data")?;
+                out.extend(chunk::decode(data)?);
+            }
         }
         Ok(out)
     }
 
-    /// Sequence numbers in `0..=last_seq` that are not stored (at most `limit` listed).
-    pub async fn missing_seqs(
-        &self,
-        session: Uuid,
-        last_seq: u64,
-        limit: usize,
-    ) -> Result<Vec<u64>> {
+    /// Ended sessions whose batch chunks are not merged yet (oldest first).
+    pub async fn unmerged_sessions(&self) -> Result<Vec<Uuid>> {
         let rows = sqlx::query(
-            "SELECT seq_first, seq_last FROM session_chunks WHERE session_id = ? ORDER BY seq_first",
+            "SELECT id FROM sessions WHERE ended_at_ms IS NOT NULL AND chunks_merged_at_ms IS NULL
+             ORDER BY ended_at_ms",
         )
-        .bind(session.to_string())
         .fetch_all(&self.read)
         .await?;
-        let mut missing = Vec::new();
-        let mut next: u64 = 0;
-        for r in &rows {
-            let first = r.try_get::<i64, _>("seq_first")? as u64;
-            let last = r.try_get::<i64, _>("seq_last")? as u64;
-            while next < first && next <= last_seq && missing.len() < limit {
-                missing.push(next);
-                next += 1;
-            }
-            next = next.max(last.saturating_add(1));
-        }
-        while next <= last_seq && missing.len() < limit {
-            missing.push(next);
-            next += 1;
-        }
-        Ok(missing)
-    }
-
-    /// Marks a session ended and merges its batch chunks into compressed chunks of at most
-    /// `MERGED_CHUNK_SAMPLES` samples (only runs of consecutive sequence numbers are merged,
-    /// so a missing batch can still be stored later). Idempotent.
-    pub async fn finish_session(&self, session: Uuid, ended_at_ms: i64) -> Result<()> {
-        let rows = sqlx::query(
-            "SELECT seq_first, seq_last, t_first_us, t_last_us, n_samples, data FROM session_chunks
-             WHERE session_id = ? ORDER BY seq_first",
-        )
-        .bind(session.to_string())
-        .fetch_all(&self.read)
-        .await?;
-        // Group runs of consecutive seqs into merged chunks.
-        struct Merged {
-            seq_first: i64,
-            seq_last: i64,
-            samples: Vec<Sample>,
-            parts: Vec<i64>,
-        }
-        let mut merged: Vec<Merged> = Vec::new();
-        for r in &rows {
-            let seq_first: i64 = r.try_get("seq_first")?;
-            let seq_last: i64 = r.try_get("seq_last")?;
-            let n: i64 = r.try_get("n_samples")?;
-            let data: &[u8] = r.try_get("data")?;
-            let extend = merged.last().is_some_and(|m| {
-                m.seq_last + 1 == seq_first
-                    && m.samples.len() as i64 + n <= MERGED_CHUNK_SAMPLES as i64
-            });
-            let samples = chunk::decode(data)?;
-            if extend && let Some(m) = merged.last_mut() {
-                m.seq_last = seq_last;
-                m.samples.extend(samples);
-                m.parts.push(seq_first);
-            } else {
-                merged.push(Merged {
-                    seq_first,
-                    seq_last,
-                    samples,
-                    parts: vec![seq_first],
-                });
-            }
-        }
-        let sid = session.to_string();
-        let mut tx = self.write.begin().await?;
-        for m in merged.iter().filter(|m| m.parts.len() > 1) {
-            for p in &m.parts {
-                sqlx::query("DELETE FROM session_chunks WHERE session_id = ? AND seq_first = ?")
-                    .bind(&sid)
-                    .bind(p)
-                    .execute(&mut *tx)
-                    .await?;
-            }
-            let (Some(first), Some(last)) = (m.samples.first(), m.samples.last()) else {
-                continue;
-            };
-            sqlx::query(
-                "INSERT INTO session_chunks (session_id, seq_first, seq_last, t_first_us, t_last_us, n_samples, data)
-                 VALUES (?, ?, ?, ?, ?, ?, ?)",
-            )
-            .bind(&sid)
-            .bind(m.seq_first)
-            .bind(m.seq_last)
-            .bind(first.t_us)
-            .bind(last.t_us)
-            .bind(m.samples.len() as i64)
-            .bind(chunk::encode(&m.samples, true))
-            .execute(&mut *tx)
-            .await?;
-        }
-        sqlx::query("UPDATE sessions SET ended_at_ms = ? WHERE id = ? AND ended_at_ms IS NULL")
-            .bind(ended_at_ms)
-            .bind(&sid)
-            .execute(&mut *tx)
-            .await?;
-        tx.commit().await?;
-        Ok(())
+        rows.iter()
+            .map(|r| parse_uuid(&r.try_get::<String, _>("id")?, "sessions.id"))
+            .collect()
     }
 
     /// Cached results JSON of a session.
@@ -938,7 +869,8 @@ impl Db {
     /// Bytes of chunk payload of one session (for the benchmark's bytes/sample).
     pub async fn chunk_bytes(&self, session: Uuid) -> Result<i64> {
         let n: Option<i64> =
-            sqlx::query_scalar("SELECT SUM(LENGTH(data)) FROM session_chunks WHERE session_id = ?")
+            sqlx::query_scalar("SELECT (SELECT COALESCE(SUM(LENGTH(data)), 0) FROM session_chunks WHERE session_id = ?) + (SELECT COALESCE(SUM(LENGTH(data)), 0) FROM live_batches WHERE session_id = ?)")
+                .bind(session.to_string())
                 .bind(session.to_string())
                 .fetch_one(&self.read)
                 .await?;
@@ -1005,498 +937,6 @@ impl Db {
             })
             .collect()
     }
-}
-
-/// Samples per merged chunk (30 s at 100 Hz): large enough that per-row overhead is small,
-/// small enough that a live read of part of a session stays cheap.
-pub const MERGED_CHUNK_SAMPLES: usize = 3000;
-
-/// Result of storing a batch.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum BatchOutcome {
-    /// Newly committed.
-    Stored,
-    /// Already stored earlier; nothing written.
-    Duplicate,
-    /// A different batch with the same `(session, seq)` is stored.
-    Conflict,
-    /// The session does not exist, is another device's, or has ended.
-    NotWritable,
-}
-
-/// Result of a session start.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum StartOutcome {
-    /// Created or already existing for this device.
-    Open,
-    /// The id belongs to another device's session (or differs in patient).
-    Foreign,
-}
-
-enum WriteOp {
-    Start {
-        start: SessionStart,
-        device: Uuid,
-        patient: Uuid,
-        reply: oneshot::Sender<Result<StartOutcome>>,
-    },
-    Batch {
-        session: Uuid,
-        device: Uuid,
-        seq: u64,
-        n: i64,
-        t_first_us: i64,
-        t_last_us: i64,
-        data: Vec<u8>,
-        reply: oneshot::Sender<Result<BatchOutcome>>,
-    },
-    Stop,
-}
-
-/// Group-commit writer for ingestion (cheap to clone).
-#[derive(Clone, Debug)]
-pub struct IngestWriter {
-    tx: mpsc::Sender<WriteOp>,
-}
-
-impl std::fmt::Debug for WriteOp {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str("WriteOp")
-    }
-}
-
-/// Most operations committed in one transaction.
-const MAX_GROUP: usize = 1024;
-
-impl IngestWriter {
-    /// Starts the writer task on `db`'s write pool.
-    pub fn start(db: Db) -> (IngestWriter, tokio::task::JoinHandle<()>) {
-        let (tx, rx) = mpsc::channel(4 * MAX_GROUP);
-        let handle = tokio::spawn(writer_loop(db, rx));
-        (IngestWriter { tx }, handle)
-    }
-
-    /// Opens a session (idempotent for the same device).
-    pub async fn start_session(
-        &self,
-        start: SessionStart,
-        device: Uuid,
-        patient: Uuid,
-    ) -> Result<oneshot::Receiver<Result<StartOutcome>>> {
-        let (reply, rx) = oneshot::channel();
-        self.tx
-            .send(WriteOp::Start {
-                start,
-                device,
-                patient,
-                reply,
-            })
-            .await
-            .map_err(|_| StoreError::WriterStopped)?;
-        Ok(rx)
-    }
-
-    /// Queues a batch; the receiver resolves after the commit.
-    pub async fn store_batch(
-        &self,
-        session: Uuid,
-        device: Uuid,
-        seq: u64,
-        samples: &[Sample],
-    ) -> Result<oneshot::Receiver<Result<BatchOutcome>>> {
-        let (reply, rx) = oneshot::channel();
-        let (Some(first), Some(last)) = (samples.first(), samples.last()) else {
-            let _ = reply.send(Ok(BatchOutcome::NotWritable));
-            return Ok(rx);
-        };
-        self.tx
-            .send(WriteOp::Batch {
-                session,
-                device,
-                seq,
-                n: samples.len() as i64,
-                t_first_us: first.t_us,
-                t_last_us: last.t_us,
-                data: chunk::encode(samples, false),
-                reply,
-            })
-            .await
-            .map_err(|_| StoreError::WriterStopped)?;
-        Ok(rx)
-    }
-
-    /// Asks the writer to finish what is queued and stop.
-    pub async fn stop(&self) {
-        let _ = self.tx.send(WriteOp::Stop).await;
-    }
-}
-
-enum Reply {
-    Start(oneshot::Sender<Result<StartOutcome>>, StartOutcome),
-    Batch(oneshot::Sender<Result<BatchOutcome>>, BatchOutcome),
-}
-
-async fn writer_loop(db: Db, mut rx: mpsc::Receiver<WriteOp>) {
-    let mut ops: Vec<WriteOp> = Vec::with_capacity(MAX_GROUP);
-    let mut stopping = false;
-    while !stopping {
-        match rx.recv().await {
-            None => break,
-            Some(op) => ops.push(op),
-        }
-        while ops.len() < MAX_GROUP {
-            match rx.try_recv() {
-                Ok(op) => ops.push(op),
-                Err(_) => break,
-            }
-        }
-        if let Some(pos) = ops.iter().position(|o| matches!(o, WriteOp::Stop)) {
-            stopping = true;
-            ops.truncate(pos);
-        }
-        let group: Vec<WriteOp> = std::mem::take(&mut ops);
-        if group.is_empty() {
-            continue;
-        }
-        match commit_group(&db, group).await {
-            Ok(replies) => {
-                for r in replies {
-                    match r {
-                        Reply::Start(tx, o) => {
-                            let _ = tx.send(Ok(o));
-                        }
-                        Reply::Batch(tx, o) => {
-                            let _ = tx.send(Ok(o));
-                        }
-                    }
-                }
-            }
-            Err((e, replies)) => {
-                tracing::error!(error = %e, "ingest commit failed; batches not acknowledged");
-                let why = || {
-                    if e.is_storage_full() {
-                        StoreError::Full
-                    } else {
-                        StoreError::WriterStopped
-                    }
-                };
-                for r in replies {
-                    match r {
-                        Reply::Start(tx, _) => {
-                            let _ = tx.send(Err(why()));
-                        }
-                        Reply::Batch(tx, _) => {
-                            let _ = tx.send(Err(why()));
-                        }
-                    }
-                }
-            }
-        }
-    }
-    // Ops queued after Stop are dropped: their senders see a closed channel (not acked).
-    rx.close();
-}
-
-type GroupResult = std::result::Result<Vec<Reply>, (StoreError, Vec<Reply>)>;
-
-async fn commit_group(db: &Db, group: Vec<WriteOp>) -> GroupResult {
-    let mut replies = Vec::with_capacity(group.len());
-    let mut tx = match db.write.begin_with("BEGIN IMMEDIATE").await {
-        Ok(tx) => tx,
-        Err(e) => return Err((e.into(), fail_all(group))),
-    };
-    // Session starts first: a batch in the same group may belong to a session started in
-    // it (a connection's start always precedes its batches).
-    let (starts, batches): (Vec<WriteOp>, Vec<WriteOp>) = group
-        .into_iter()
-        .partition(|op| matches!(op, WriteOp::Start { .. }));
-    let mut err: Option<StoreError> = None;
-    for op in starts {
-        if err.is_some() {
-            replies.push(placeholder(op));
-            continue;
-        }
-        if let WriteOp::Start {
-            start,
-            device,
-            patient,
-            reply,
-        } = op
-        {
-            match apply_start(&mut tx, &start, device, patient).await {
-                Ok(o) => replies.push(Reply::Start(reply, o)),
-                Err(e) => {
-                    err = Some(e);
-                    replies.push(Reply::Start(reply, StartOutcome::Foreign));
-                }
-            }
-        }
-    }
-    // Fast path: all new batches of the group in one statement (one round trip to the
-    // SQLite worker thread instead of three per batch). Whatever it did not insert
-    // (duplicates, conflicts, foreign or ended sessions) takes the slow path below.
-    let mut inserted: HashSet<(String, i64)> = HashSet::new();
-    if err.is_none()
-        && let Err(e) = insert_many(&mut tx, &batches, &mut inserted).await
-    {
-        err = Some(e);
-    }
-    for op in batches {
-        if err.is_some() {
-            replies.push(placeholder(op));
-            continue;
-        }
-        if let WriteOp::Batch {
-            session,
-            device,
-            seq,
-            n,
-            t_first_us,
-            t_last_us,
-            data,
-            reply,
-        } = op
-        {
-            let key = (session.to_string(), i64::try_from(seq).unwrap_or(-1));
-            // `remove`: a second copy of the same batch in this group is a duplicate.
-            if inserted.remove(&key) {
-                replies.push(Reply::Batch(reply, BatchOutcome::Stored));
-                continue;
-            }
-            match apply_batch(
-                &mut tx, session, device, seq, n, t_first_us, t_last_us, data,
-            )
-            .await
-            {
-                Ok(o) => replies.push(Reply::Batch(reply, o)),
-                Err(e) => {
-                    err = Some(e);
-                    replies.push(Reply::Batch(reply, BatchOutcome::NotWritable));
-                }
-            }
-        }
-    }
-    if let Some(e) = err {
-        let _ = tx.rollback().await;
-        return Err((e, replies));
-    }
-    match tx.commit().await {
-        Ok(()) => Ok(replies),
-        Err(e) => Err((e.into(), replies)),
-    }
-}
-
-/// Rows per multi-row insert (8 bound values each, far below SQLite's 32766 limit).
-const INSERT_ROWS: usize = 1000;
-
-/// Inserts every batch whose session exists, belongs to its device and is open, and whose
-/// `(session, seq)` is new; records the inserted keys.
-async fn insert_many(
-    tx: &mut Tx,
-    ops: &[WriteOp],
-    inserted: &mut HashSet<(String, i64)>,
-) -> Result<()> {
-    struct Row<'a> {
-        sid: String,
-        seq: i64,
-        t_first_us: i64,
-        t_last_us: i64,
-        n: i64,
-        data: &'a [u8],
-        device: String,
-    }
-    let rows: Vec<Row<'_>> = ops
-        .iter()
-        .filter_map(|op| match op {
-            WriteOp::Batch {
-                session,
-                device,
-                seq,
-                n,
-                t_first_us,
-                t_last_us,
-                data,
-                ..
-            } => Some(Row {
-                sid: session.to_string(),
-                seq: i64::try_from(*seq).ok()?,
-                t_first_us: *t_first_us,
-                t_last_us: *t_last_us,
-                n: *n,
-                data,
-                device: device.to_string(),
-            }),
-            _ => None,
-        })
-        .collect();
-    for part in rows.chunks(INSERT_ROWS) {
-        let mut sql = String::from(
-            "INSERT INTO session_chunks (session_id, seq_first, seq_last, t_first_us, t_last_us, n_samples, data)
-             SELECT v.column1, v.column2, v.column2, v.column3, v.column4, v.column5, v.column6 FROM (VALUES ",
-        );
-        for i in 0..part.len() {
-            sql.push_str(if i == 0 {
-                "(?, ?, ?, ?, ?, ?, ?)"
-            } else {
-                ", (?, ?, ?, ?, ?, ?, ?)"
-            });
-        }
-        sql.push_str(
-            ") AS v WHERE EXISTS (SELECT 1 FROM sessions s WHERE s.id = v.column1
-                AND s.device_id = v.column7 AND s.ended_at_ms IS NULL)
-             ON CONFLICT DO NOTHING RETURNING session_id, seq_first",
-        );
-        // The SQL text contains only placeholders generated here.
-        let mut q = sqlx::query(sqlx::AssertSqlSafe(sql));
-        for r in part {
-            q = q
-                .bind(r.sid.as_str())
-                .bind(r.seq)
-                .bind(r.t_first_us)
-                .bind(r.t_last_us)
-                .bind(r.n)
-                .bind(r.data)
-                .bind(r.device.as_str());
-        }
-        for row in q.fetch_all(&mut **tx).await? {
-            inserted.insert((row.try_get("session_id")?, row.try_get("seq_first")?));
-        }
-    }
-    Ok(())
-}
-
-fn placeholder(op: WriteOp) -> Reply {
-    match op {
-        WriteOp::Start { reply, .. } => Reply::Start(reply, StartOutcome::Foreign),
-        WriteOp::Batch { reply, .. } => Reply::Batch(reply, BatchOutcome::NotWritable),
-        // Stop never reaches a group; give it some reply type that is discarded.
-        WriteOp::Stop => {
-            let (tx, _rx) = oneshot::channel();
-            Reply::Batch(tx, BatchOutcome::NotWritable)
-        }
-    }
-}
-
-fn fail_all(ops: Vec<WriteOp>) -> Vec<Reply> {
-    ops.into_iter().map(placeholder).collect()
-}
-
-type Tx = sqlx::Transaction<'static, sqlx::Sqlite>;
-
-async fn apply_start(
-    tx: &mut Tx,
-    s: &SessionStart,
-    device: Uuid,
-    patient: Uuid,
-) -> Result<StartOutcome> {
-    let row = sqlx::query("SELECT device_id, patient_id FROM sessions WHERE id = ?")
-        .bind(s.session_id.to_string())
-        .fetch_optional(&mut **tx)
-        .await?;
-    if let Some(r) = row {
-        let d: String = r.try_get("device_id")?;
-        let p: String = r.try_get("patient_id")?;
-        let same = d == device.to_string() && p == patient.to_string();
-        return Ok(if same {
-            StartOutcome::Open
-        } else {
-            StartOutcome::Foreign
-        });
-    }
-    sqlx::query(
-        "INSERT INTO sessions (id, patient_id, device_id, side, exercise, started_at_ms, sample_rate_hz, calibration_quality)
-         VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-    )
-    .bind(s.session_id.to_string())
-    .bind(patient.to_string())
-    .bind(device.to_string())
-    .bind(s.side.as_str())
-    .bind(&s.exercise)
-    .bind(s.started_at_unix_ms)
-    .bind(f64::from(s.sample_rate_hz))
-    .bind(f64::from(s.calibration_quality))
-    .execute(&mut **tx)
-    .await?;
-    Ok(StartOutcome::Open)
-}
-
-#[allow(clippy::too_many_arguments)]
-async fn apply_batch(
-    tx: &mut Tx,
-    session: Uuid,
-    device: Uuid,
-    seq: u64,
-    n: i64,
-    t_first_us: i64,
-    t_last_us: i64,
-    data: Vec<u8>,
-) -> Result<BatchOutcome> {
-    let sid = session.to_string();
-    let Ok(seq) = i64::try_from(seq) else {
-        return Ok(BatchOutcome::NotWritable);
-    };
-    let owner = sqlx::query("SELECT device_id, ended_at_ms FROM sessions WHERE id = ?")
-        .bind(&sid)
-        .fetch_optional(&mut **tx)
-        .await?;
-    let Some(owner) = owner else {
-        return Ok(BatchOutcome::NotWritable);
-    };
-    let owner_device: String = owner.try_get("device_id")?;
-    if owner_device != device.to_string() {
-        return Ok(BatchOutcome::NotWritable);
-    }
-    let ended: Option<i64> = owner.try_get("ended_at_ms")?;
-    let existing = sqlx::query(
-        "SELECT seq_first, seq_last, n_samples, t_first_us, t_last_us FROM session_chunks
-         WHERE session_id = ? AND seq_first <= ? ORDER BY seq_first DESC LIMIT 1",
-    )
-    .bind(&sid)
-    .bind(seq)
-    .fetch_optional(&mut **tx)
-    .await?;
-    if let Some(e) = existing {
-        let first: i64 = e.try_get("seq_first")?;
-        let last: i64 = e.try_get("seq_last")?;
-        if seq <= last {
-            if first < last {
-                // Inside a merged chunk: the batch was stored before merging. Its time range
-                // must lie within the chunk's.
-                let cf: i64 = e.try_get("t_first_us")?;
-                let cl: i64 = e.try_get("t_last_us")?;
-                return Ok(if t_first_us >= cf && t_last_us <= cl {
-                    BatchOutcome::Duplicate
-                } else {
-                    BatchOutcome::Conflict
-                });
-            }
-            let same = e.try_get::<i64, _>("n_samples")? == n
-                && e.try_get::<i64, _>("t_first_us")? == t_first_us
-                && e.try_get::<i64, _>("t_last_us")? == t_last_us;
-            return Ok(if same {
-                BatchOutcome::Duplicate
-            } else {
-                BatchOutcome::Conflict
-            });
-        }
-    }
-    if ended.is_some() {
-        return Ok(BatchOutcome::NotWritable);
-    }
-    sqlx::query(
-        "INSERT INTO session_chunks (session_id, seq_first, seq_last, t_first_us, t_last_us, n_samples, data)
-         VALUES (?, ?, ?, ?, ?, ?, ?)",
-    )
-    .bind(&sid)
-    .bind(seq)
-    .bind(seq)
-    .bind(t_first_us)
-    .bind(t_last_us)
-    .bind(n)
-    .bind(data)
-    .execute(&mut **tx)
-    .await?;
-    Ok(BatchOutcome::Stored)
 }
 
 // ----- patient view links (server/src/patient_view.rs, migrations/0002) -----

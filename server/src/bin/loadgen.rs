@@ -653,6 +653,10 @@ fn main() -> anyhow::Result<()> {
         }
     }
     let (used, file) = server_rt.block_on(async {
+        // Ended sessions are merged in the background: measure after the merges.
+        if let Err(e) = server.writer.settle().await {
+            eprintln!("warning: storage not settled before measuring: {e}");
+        }
         let used = server.db.used_bytes().await.unwrap_or(-1);
         let file = server.db.size_bytes().await.unwrap_or(-1);
         (used, file)
@@ -668,6 +672,9 @@ fn main() -> anyhow::Result<()> {
     if let Some(token) = tokens.first() {
         let sid = load_rt.block_on(long_session(addr, token.clone()))?;
         let (best_ms, n, bytes) = server_rt.block_on(async {
+            if let Err(e) = server.writer.settle().await {
+                eprintln!("warning: storage not settled before reading back: {e}");
+            }
             let mut best = f64::INFINITY;
             let mut n = 0;
             for _ in 0..5 {

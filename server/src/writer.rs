@@ -1,0 +1,1479 @@
+//! The ingest writer: every session start, batch and session end of every agent connection
+//! goes through one task that owns the database's write connection.
+//!
+//! Why one task: group commit. The task takes everything queued, applies it in one
+//! transaction and acknowledges all of it with one fsync.
+//!
+//! Why a staging table: SQLite writes every page a transaction dirtied to the WAL whole.
+//! Inserting each batch straight into `session_chunks` dirtied the primary-key index leaf of
+//! its session, so a commit holding one batch from each of 500 sessions wrote ~500 pages
+//! (2 MB) for ~50 KB of samples: 60 % of the server's CPU at 500 agents was SQLite and the
+//! process wrote ~1.5 KB per 5-byte sample (docs/server.md, "Where the CPU goes"). Batches
+//! now go to `live_batches`, a table with no index at all (migrations/0003): an insert
+//! appends to its last pages, so a commit writes about as many pages as the batches fill.
+//! Once a second ([`COMPACT_EVERY`]) the task moves the staged rows into `session_chunks`
+//! in one statement, sorted by session, so each session's index leaf is written once per
+//! compaction instead of once per commit.
+//!
+//! Without a unique index, duplicate detection (an agent resends what it did not see
+//! acknowledged) is the task's own: it keeps, per live session, the set of stored sequence
+//! numbers as ranges and the metadata of the batches staged since the last compaction. The
+//! state is a cache of the database: it is loaded on first use (also after a restart) and
+//! dropped whole if a transaction fails, so it can never disagree with what is committed.
+//!
+//! Ending a session is a commit of its own here (the end is answered once `ended_at_ms` is
+//! durable). Merging an ended session's batch chunks into deflated chunks of
+//! [`MERGED_CHUNK_SAMPLES`] and computing its ROM happen afterwards in a background task,
+//! so that many sessions ending in the same second cost the agents nothing; the column
+//! `sessions.chunks_merged_at_ms` says which sessions are done, and a restart resumes the
+//! rest.
+
+use std::collections::HashMap;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use sqlx::Row;
+use telearm_wire::{Sample, SessionStart};
+use tokio::sync::{mpsc, oneshot};
+use uuid::Uuid;
+
+use crate::chunk;
+use crate::store::{Db, Result, StoreError, now_ms};
+
+/// Samples per merged chunk (30 s at 100 Hz): large enough that per-row overhead is small,
+/// small enough that a live read of part of a session stays cheap.
+pub const MERGED_CHUNK_SAMPLES: usize = 3000;
+
+/// How often staged batches move into `session_chunks` (also when the writer is idle).
+pub const COMPACT_EVERY: Duration = Duration::from_secs(1);
+
+/// Staged rows that trigger a compaction before [`COMPACT_EVERY`] has passed.
+const COMPACT_ROWS: usize = 50_000;
+
+/// A loaded session untouched this long is dropped from the writer's cache.
+const IDLE_EVICT: Duration = Duration::from_secs(600);
+
+/// Most operations committed in one transaction.
+const MAX_GROUP: usize = 1024;
+
+/// Missing sequence numbers listed at most in one `session_incomplete`.
+pub const MAX_MISSING_LISTED: usize = 1000;
+
+/// Result of storing a batch.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BatchOutcome {
+    /// Newly committed.
+    Stored,
+    /// Already stored earlier; nothing written.
+    Duplicate,
+    /// A different batch with the same `(session, seq)` is stored.
+    Conflict,
+    /// The session does not exist, is another device's, or has ended.
+    NotWritable,
+}
+
+/// Result of a session start.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StartOutcome {
+    /// Created or already existing for this device.
+    Open,
+    /// The id belongs to another device's session (or differs in patient).
+    Foreign,
+}
+
+/// Result of a session end.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum EndOutcome {
+    /// Ended (now or before): `ended_at_ms` is committed.
+    Ended,
+    /// Not ended: these sequence numbers up to the announced last one are not stored
+    /// (at most [`MAX_MISSING_LISTED`], lowest first).
+    Incomplete(Vec<u64>),
+    /// No such session, or another device's.
+    NotYours,
+}
+
+/// Batch metadata kept for duplicate checks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct BatchMeta {
+    n: i64,
+    t_first_us: i64,
+    t_last_us: i64,
+}
+
+enum WriteOp {
+    Start {
+        start: SessionStart,
+        device: Uuid,
+        patient: Uuid,
+        reply: oneshot::Sender<Result<StartOutcome>>,
+    },
+    Batch {
+        session: Uuid,
+        device: Uuid,
+        seq: u64,
+        meta: BatchMeta,
+        data: Vec<u8>,
+        reply: oneshot::Sender<Result<BatchOutcome>>,
+    },
+    End {
+        session: Uuid,
+        device: Uuid,
+        ended_at_ms: i64,
+        last_seq: Option<u64>,
+        reply: oneshot::Sender<Result<EndOutcome>>,
+    },
+    Settle(oneshot::Sender<()>),
+    Stop,
+}
+
+/// Group-commit writer for ingestion (cheap to clone).
+#[derive(Clone, Debug)]
+pub struct IngestWriter {
+    tx: mpsc::Sender<WriteOp>,
+}
+
+impl IngestWriter {
+    /// Starts the writer task (and its merge task) on `db`'s write connection. The task
+    /// first moves batches staged before a crash into `session_chunks` and queues the
+    /// ended sessions whose merge had not happened.
+    pub fn start(db: Db) -> (IngestWriter, tokio::task::JoinHandle<()>) {
+        IngestWriter::start_with(db, COMPACT_EVERY)
+    }
+
+    /// [`IngestWriter::start`] compacting every `compact_every` instead of
+    /// [`COMPACT_EVERY`] (tests keep batches staged with a long interval).
+    pub fn start_with(
+        db: Db,
+        compact_every: Duration,
+    ) -> (IngestWriter, tokio::task::JoinHandle<()>) {
+        let (tx, rx) = mpsc::channel(4 * MAX_GROUP);
+        let handle = tokio::spawn(writer_task(db, rx, compact_every));
+        (IngestWriter { tx }, handle)
+    }
+
+    async fn send(&self, op: WriteOp) -> Result<()> {
+        self.tx
+            .send(op)
+            .await
+            .map_err(|_| StoreError::WriterStopped)
+    }
+
+    /// Opens a session (idempotent for the same device).
+    pub async fn start_session(
+        &self,
+        start: SessionStart,
+        device: Uuid,
+        patient: Uuid,
+    ) -> Result<oneshot::Receiver<Result<StartOutcome>>> {
+        let (reply, rx) = oneshot::channel();
+        self.send(WriteOp::Start {
+            start,
+            device,
+            patient,
+            reply,
+        })
+        .await?;
+        Ok(rx)
+    }
+
+    /// Queues a batch; the receiver resolves after the commit.
+    pub async fn store_batch(
+        &self,
+        session: Uuid,
+        device: Uuid,
+        seq: u64,
+        samples: &[Sample],
+    ) -> Result<oneshot::Receiver<Result<BatchOutcome>>> {
+        let (reply, rx) = oneshot::channel();
+        let (Some(first), Some(last)) = (samples.first(), samples.last()) else {
+            let _ = reply.send(Ok(BatchOutcome::NotWritable));
+            return Ok(rx);
+        };
+        self.send(WriteOp::Batch {
+            session,
+            device,
+            seq,
+            meta: BatchMeta {
+                n: samples.len() as i64,
+                t_first_us: first.t_us,
+                t_last_us: last.t_us,
+            },
+            data: chunk::encode(samples, false),
+            reply,
+        })
+        .await?;
+        Ok(rx)
+    }
+
+    /// Ends a session if every batch up to `last_seq` is stored (no check when `None`:
+    /// the agent lost batches itself). Idempotent.
+    pub async fn end_session(
+        &self,
+        session: Uuid,
+        device: Uuid,
+        ended_at_ms: i64,
+        last_seq: Option<u64>,
+    ) -> Result<oneshot::Receiver<Result<EndOutcome>>> {
+        let (reply, rx) = oneshot::channel();
+        self.send(WriteOp::End {
+            session,
+            device,
+            ended_at_ms,
+            last_seq,
+            reply,
+        })
+        .await?;
+        Ok(rx)
+    }
+
+    /// Resolves once everything queued before it is committed, every staged batch is in
+    /// `session_chunks`, and every ended session is merged (tests and the load benchmark
+    /// measure storage after it).
+    pub async fn settle(&self) -> Result<()> {
+        let (reply, rx) = oneshot::channel();
+        self.send(WriteOp::Settle(reply)).await?;
+        rx.await.map_err(|_| StoreError::WriterStopped)
+    }
+
+    /// Asks the writer to finish what is queued and stop (merges still pending resume at
+    /// the next start).
+    pub async fn stop(&self) {
+        let _ = self.tx.send(WriteOp::Stop).await;
+    }
+}
+
+// ----- stored sequence numbers -----
+
+/// A set of sequence numbers as sorted, disjoint, non-adjacent inclusive ranges: a session
+/// streamed without loss is one range whatever its length.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+struct SeqRanges(Vec<(u64, u64)>);
+
+impl SeqRanges {
+    /// Index of the first range whose end is >= `seq`.
+    fn find(&self, seq: u64) -> usize {
+        self.0.partition_point(|&(_, last)| last < seq)
+    }
+
+    fn contains(&self, seq: u64) -> bool {
+        self.0.get(self.find(seq)).is_some_and(|&(f, _)| f <= seq)
+    }
+
+    /// Adds `first..=last` (may overlap or touch existing ranges).
+    fn insert_range(&mut self, first: u64, last: u64) {
+        // Fast path: appending right after (or beyond) the last range.
+        if let Some(end) = self.0.last_mut() {
+            if end.1.checked_add(1) == Some(first) {
+                end.1 = last.max(end.1);
+                return;
+            }
+            if end.1 < first {
+                self.0.push((first, last));
+                return;
+            }
+        } else {
+            self.0.push((first, last));
+            return;
+        }
+        // General case: merge every range that overlaps or touches [first, last].
+        let lo = self
+            .0
+            .partition_point(|&(_, l)| l.saturating_add(1) < first);
+        let hi = self
+            .0
+            .partition_point(|&(f, _)| f <= last.saturating_add(1));
+        let (mut f, mut l) = (first, last);
+        for &(a, b) in &self.0[lo..hi] {
+            f = f.min(a);
+            l = l.max(b);
+        }
+        self.0.splice(lo..hi, [(f, l)]);
+    }
+
+    fn insert(&mut self, seq: u64) {
+        self.insert_range(seq, seq);
+    }
+
+    /// The numbers of `0..=last_seq` not in the set, lowest first, at most `limit`.
+    fn missing(&self, last_seq: u64, limit: usize) -> Vec<u64> {
+        let mut out = Vec::new();
+        let mut next: u64 = 0;
+        for &(f, l) in &self.0 {
+            while next < f && next <= last_seq {
+                if out.len() == limit {
+                    return out;
+                }
+                out.push(next);
+                next += 1;
+            }
+            if next > last_seq {
+                return out;
+            }
+            next = next.max(l.saturating_add(1));
+        }
+        while next <= last_seq && out.len() < limit {
+            out.push(next);
+            next += 1;
+        }
+        out
+    }
+}
+
+// ----- the writer task -----
+
+/// What the writer knows of one session (a cache of the database).
+#[derive(Debug)]
+struct LiveSession {
+    device: Uuid,
+    ended: bool,
+    /// Sequence numbers stored, in `session_chunks` or `live_batches`.
+    stored: SeqRanges,
+    /// Batches in `live_batches` (since the last compaction).
+    staged: HashMap<u64, BatchMeta>,
+    touched: Instant,
+}
+
+type Tx = sqlx::Transaction<'static, sqlx::Sqlite>;
+
+enum Reply {
+    Start(oneshot::Sender<Result<StartOutcome>>, StartOutcome),
+    Batch(oneshot::Sender<Result<BatchOutcome>>, BatchOutcome),
+    End(oneshot::Sender<Result<EndOutcome>>, EndOutcome),
+}
+
+impl Reply {
+    fn send(self) {
+        match self {
+            Reply::Start(tx, o) => {
+                let _ = tx.send(Ok(o));
+            }
+            Reply::Batch(tx, o) => {
+                let _ = tx.send(Ok(o));
+            }
+            Reply::End(tx, o) => {
+                let _ = tx.send(Ok(o));
+            }
+        }
+    }
+
+    fn fail(self, full: bool) {
+        let why = || {
+            if full {
+                StoreError::Full
+            } else {
+                StoreError::WriterStopped
+            }
+        };
+        match self {
+            Reply::Start(tx, _) => {
+                let _ = tx.send(Err(why()));
+            }
+            Reply::Batch(tx, _) => {
+                let _ = tx.send(Err(why()));
+            }
+            Reply::End(tx, _) => {
+                let _ = tx.send(Err(why()));
+            }
+        }
+    }
+}
+
+enum MergeMsg {
+    Session(Uuid),
+    Settle(oneshot::Sender<()>),
+}
+
+struct Writer {
+    db: Db,
+    sessions: HashMap<Uuid, LiveSession>,
+    /// Rows in `live_batches` (as far as this task committed them).
+    staged_rows: usize,
+    /// Sessions ended since the last compaction (merged once their staged rows moved).
+    ended: Vec<Uuid>,
+    last_compaction: Instant,
+    merge: mpsc::UnboundedSender<MergeMsg>,
+}
+
+async fn writer_task(db: Db, mut rx: mpsc::Receiver<WriteOp>, compact_every: Duration) {
+    let (merge_tx, merge_rx) = mpsc::unbounded_channel();
+    let stop_merging = Arc::new(AtomicBool::new(false));
+    let merger = tokio::spawn(merge_task(db.clone(), merge_rx, stop_merging.clone()));
+    let mut w = Writer {
+        db,
+        sessions: HashMap::new(),
+        // Unknown until the first compaction, which runs now.
+        staged_rows: 1,
+        ended: Vec::new(),
+        last_compaction: Instant::now(),
+        merge: merge_tx,
+    };
+    w.compact().await;
+    w.queue_unmerged().await;
+    let mut ops: Vec<WriteOp> = Vec::with_capacity(MAX_GROUP);
+    let mut stopping = false;
+    while !stopping {
+        let due = w.last_compaction + compact_every;
+        match tokio::time::timeout_at(due.into(), rx.recv()).await {
+            Ok(None) => break,
+            Ok(Some(op)) => ops.push(op),
+            Err(_) => {}
+        }
+        while ops.len() < MAX_GROUP {
+            match rx.try_recv() {
+                Ok(op) => ops.push(op),
+                Err(_) => break,
+            }
+        }
+        if let Some(pos) = ops.iter().position(|o| matches!(o, WriteOp::Stop)) {
+            stopping = true;
+            ops.truncate(pos);
+        }
+        let mut settles = Vec::new();
+        let group: Vec<WriteOp> = std::mem::take(&mut ops)
+            .into_iter()
+            .filter_map(|op| match op {
+                WriteOp::Settle(reply) => {
+                    settles.push(reply);
+                    None
+                }
+                op => Some(op),
+            })
+            .collect();
+        if !group.is_empty() {
+            w.commit_group(group).await;
+        }
+        if !settles.is_empty()
+            || w.staged_rows >= COMPACT_ROWS
+            || w.last_compaction.elapsed() >= compact_every
+        {
+            w.compact().await;
+        }
+        for reply in settles {
+            let _ = w.merge.send(MergeMsg::Settle(reply));
+        }
+    }
+    // Ops queued after Stop are dropped: their senders see a closed channel (not acked).
+    rx.close();
+    stop_merging.store(true, Ordering::Relaxed);
+    drop(w);
+    let _ = merger.await;
+}
+
+impl Writer {
+    async fn commit_group(&mut self, group: Vec<WriteOp>) {
+        let mut replies = Vec::with_capacity(group.len());
+        let mut tx = match self.db.write.begin_with("BEGIN IMMEDIATE").await {
+            Ok(tx) => tx,
+            Err(e) => {
+                let e = StoreError::from(e);
+                tracing::error!(error = %e, "ingest transaction not started; nothing acknowledged");
+                for op in group {
+                    if let Some(r) = unanswered(op) {
+                        r.fail(e.is_storage_full());
+                    }
+                }
+                return;
+            }
+        };
+        let mut staged_now = 0usize;
+        let mut ended_now = Vec::new();
+        let result = self
+            .apply(
+                &mut tx,
+                group,
+                &mut replies,
+                &mut staged_now,
+                &mut ended_now,
+            )
+            .await;
+        let result = match result {
+            Ok(()) => tx.commit().await.map_err(StoreError::from),
+            Err(e) => {
+                let _ = tx.rollback().await;
+                Err(e)
+            }
+        };
+        match result {
+            Ok(()) => {
+                self.staged_rows += staged_now;
+                self.ended.extend(ended_now);
+                for r in replies {
+                    r.send();
+                }
+            }
+            Err(e) => {
+                tracing::error!(error = %e, "ingest commit failed; nothing of it acknowledged");
+                // The cache was updated as the group was applied; what it says may now be
+                // ahead of the database. Drop it: it reloads from what is committed.
+                self.sessions.clear();
+                let full = e.is_storage_full();
+                for r in replies {
+                    r.fail(full);
+                }
+            }
+        }
+    }
+
+    /// Applies a group inside `tx`; on error the rest of the group gets failing replies.
+    async fn apply(
+        &mut self,
+        tx: &mut Tx,
+        group: Vec<WriteOp>,
+        replies: &mut Vec<Reply>,
+        staged_now: &mut usize,
+        ended_now: &mut Vec<Uuid>,
+    ) -> Result<()> {
+        // Starts first (a batch in the group may belong to a session started in it), ends
+        // last (an agent sends its end only after its batches were acknowledged, but a
+        // second connection of the same session could race).
+        let mut starts = Vec::new();
+        let mut batches = Vec::new();
+        let mut ends = Vec::new();
+        for op in group {
+            match op {
+                WriteOp::Start { .. } => starts.push(op),
+                WriteOp::Batch { .. } => batches.push(op),
+                WriteOp::End { .. } => ends.push(op),
+                WriteOp::Settle(_) | WriteOp::Stop => {}
+            }
+        }
+        let mut ops = starts.into_iter().chain(batches).chain(ends);
+        let mut rows: Vec<StagedRow> = Vec::new();
+        while let Some(op) = ops.next() {
+            let step = self.apply_one(tx, op, replies, &mut rows, ended_now).await;
+            if let Err(e) = step {
+                // Give every op not yet answered a reply so its sender hears the failure.
+                for op in ops {
+                    if let Some(r) = unanswered(op) {
+                        replies.push(r);
+                    }
+                }
+                return Err(e);
+            }
+        }
+        insert_staged(tx, &rows).await?;
+        *staged_now += rows.len();
+        Ok(())
+    }
+
+    async fn apply_one(
+        &mut self,
+        tx: &mut Tx,
+        op: WriteOp,
+        replies: &mut Vec<Reply>,
+        rows: &mut Vec<StagedRow>,
+        ended_now: &mut Vec<Uuid>,
+    ) -> Result<()> {
+        match op {
+            WriteOp::Start {
+                start,
+                device,
+                patient,
+                reply,
+            } => match apply_start(tx, &start, device, patient).await {
+                Ok((o, created)) => {
+                    if created {
+                        self.sessions.insert(
+                            start.session_id,
+                            LiveSession {
+                                device,
+                                ended: false,
+                                stored: SeqRanges::default(),
+                                staged: HashMap::new(),
+                                touched: Instant::now(),
+                            },
+                        );
+                    }
+                    replies.push(Reply::Start(reply, o));
+                    Ok(())
+                }
+                Err(e) => {
+                    replies.push(Reply::Start(reply, StartOutcome::Foreign));
+                    Err(e)
+                }
+            },
+            WriteOp::Batch {
+                session,
+                device,
+                seq,
+                meta,
+                data,
+                reply,
+            } => match self.decide_batch(tx, session, device, seq, meta).await {
+                Ok(o) => {
+                    if o == BatchOutcome::Stored
+                        && let Ok(seq_i) = i64::try_from(seq)
+                    {
+                        rows.push(StagedRow {
+                            session: session.to_string(),
+                            seq: seq_i,
+                            meta,
+                            data,
+                        });
+                    }
+                    replies.push(Reply::Batch(reply, o));
+                    Ok(())
+                }
+                Err(e) => {
+                    replies.push(Reply::Batch(reply, BatchOutcome::NotWritable));
+                    Err(e)
+                }
+            },
+            WriteOp::End {
+                session,
+                device,
+                ended_at_ms,
+                last_seq,
+                reply,
+            } => match self
+                .decide_end(tx, session, device, ended_at_ms, last_seq)
+                .await
+            {
+                Ok((o, newly)) => {
+                    if newly {
+                        ended_now.push(session);
+                    }
+                    replies.push(Reply::End(reply, o));
+                    Ok(())
+                }
+                Err(e) => {
+                    replies.push(Reply::End(reply, EndOutcome::NotYours));
+                    Err(e)
+                }
+            },
+            WriteOp::Settle(_) | WriteOp::Stop => Ok(()),
+        }
+    }
+
+    /// The cached state of `session`, loaded from the database if needed; `None` if there
+    /// is no such session.
+    async fn load(&mut self, tx: &mut Tx, session: Uuid) -> Result<Option<&mut LiveSession>> {
+        use std::collections::hash_map::Entry;
+        let s = match self.sessions.entry(session) {
+            Entry::Occupied(e) => e.into_mut(),
+            Entry::Vacant(v) => {
+                let Some(s) = load_session(tx, session).await? else {
+                    return Ok(None);
+                };
+                v.insert(s)
+            }
+        };
+        s.touched = Instant::now();
+        Ok(Some(s))
+    }
+
+    async fn decide_batch(
+        &mut self,
+        tx: &mut Tx,
+        session: Uuid,
+        device: Uuid,
+        seq: u64,
+        meta: BatchMeta,
+    ) -> Result<BatchOutcome> {
+        let Ok(seq_i) = i64::try_from(seq) else {
+            return Ok(BatchOutcome::NotWritable);
+        };
+        let Some(s) = self.load(tx, session).await? else {
+            return Ok(BatchOutcome::NotWritable);
+        };
+        if s.device != device {
+            return Ok(BatchOutcome::NotWritable);
+        }
+        if s.stored.contains(seq) {
+            if let Some(staged) = s.staged.get(&seq) {
+                return Ok(if *staged == meta {
+                    BatchOutcome::Duplicate
+                } else {
+                    BatchOutcome::Conflict
+                });
+            }
+            // Stored before the last compaction: compare with its chunk.
+            return stored_outcome(tx, session, seq_i, meta).await;
+        }
+        if s.ended {
+            return Ok(BatchOutcome::NotWritable);
+        }
+        s.stored.insert(seq);
+        s.staged.insert(seq, meta);
+        Ok(BatchOutcome::Stored)
+    }
+
+    async fn decide_end(
+        &mut self,
+        tx: &mut Tx,
+        session: Uuid,
+        device: Uuid,
+        ended_at_ms: i64,
+        last_seq: Option<u64>,
+    ) -> Result<(EndOutcome, bool)> {
+        let Some(s) = self.load(tx, session).await? else {
+            return Ok((EndOutcome::NotYours, false));
+        };
+        if s.device != device {
+            return Ok((EndOutcome::NotYours, false));
+        }
+        if let Some(last) = last_seq {
+            let missing = s.stored.missing(last, MAX_MISSING_LISTED);
+            if !missing.is_empty() {
+                return Ok((EndOutcome::Incomplete(missing), false));
+            }
+        }
+        if s.ended {
+            return Ok((EndOutcome::Ended, false));
+        }
+        sqlx::query("UPDATE sessions SET ended_at_ms = ? WHERE id = ? AND ended_at_ms IS NULL")
+            .bind(ended_at_ms)
+            .bind(session.to_string())
+            .execute(&mut **tx)
+            .await?;
+        s.ended = true;
+        Ok((EndOutcome::Ended, true))
+    }
+
+    /// Moves every staged batch into `session_chunks` (one transaction), then hands the
+    /// sessions ended meanwhile to the merge task. On failure the rows stay staged (still
+    /// durable, still found by reads) and the next compaction tries again.
+    async fn compact(&mut self) {
+        self.last_compaction = Instant::now();
+        if self.staged_rows > 0 {
+            match compact_staged(&self.db).await {
+                Ok(moved) => {
+                    if moved > 0 {
+                        tracing::debug!(rows = moved, "staged batches compacted");
+                    }
+                    self.staged_rows = 0;
+                    for s in self.sessions.values_mut() {
+                        s.staged.clear();
+                    }
+                }
+                Err(e) => {
+                    tracing::error!(error = %e, "compaction of staged batches failed; will retry");
+                    return;
+                }
+            }
+        }
+        let now = Instant::now();
+        self.sessions
+            .retain(|_, s| !s.ended && now.duration_since(s.touched) < IDLE_EVICT);
+        for id in self.ended.drain(..) {
+            let _ = self.merge.send(MergeMsg::Session(id));
+        }
+    }
+
+    /// Queues the ended sessions whose chunks were never merged (the server stopped first).
+    async fn queue_unmerged(&mut self) {
+        match self.db.unmerged_sessions().await {
+            Ok(ids) => {
+                if !ids.is_empty() {
+                    tracing::info!(sessions = ids.len(), "resuming merges of ended sessions");
+                }
+                for id in ids {
+                    let _ = self.merge.send(MergeMsg::Session(id));
+                }
+            }
+            Err(e) => tracing::error!(error = %e, "cannot list sessions awaiting merge"),
+        }
+    }
+}
+
+/// The reply of an op that was not applied (its group failed before reaching it).
+fn unanswered(op: WriteOp) -> Option<Reply> {
+    match op {
+        WriteOp::Start { reply, .. } => Some(Reply::Start(reply, StartOutcome::Foreign)),
+        WriteOp::Batch { reply, .. } => Some(Reply::Batch(reply, BatchOutcome::NotWritable)),
+        WriteOp::End { reply, .. } => Some(Reply::End(reply, EndOutcome::NotYours)),
+        WriteOp::Settle(_) | WriteOp::Stop => None,
+    }
+}
+
+struct StagedRow {
+    session: String,
+    seq: i64,
+    meta: BatchMeta,
+    data: Vec<u8>,
+}
+
+/// Rows per multi-row insert (6 bound values each, far below SQLite's 32766 limit).
+const INSERT_ROWS: usize = 1000;
+
+async fn insert_staged(tx: &mut Tx, rows: &[StagedRow]) -> Result<()> {
+    for part in rows.chunks(INSERT_ROWS) {
+        let mut sql = String::from(
+            "INSERT INTO live_batches (session_id, seq, t_first_us, t_last_us, n_samples, data) VALUES ",
+        );
+        for i in 0..part.len() {
+            sql.push_str(if i == 0 {
+                "(?, ?, ?, ?, ?, ?)"
+            } else {
+                ", (?, ?, ?, ?, ?, ?)"
+            });
+        }
+        // The SQL text contains only placeholders generated here.
+        let mut q = sqlx::query(sqlx::AssertSqlSafe(sql));
+        for r in part {
+            q = q
+                .bind(r.session.as_str())
+                .bind(r.seq)
+                .bind(r.meta.t_first_us)
+                .bind(r.meta.t_last_us)
+                .bind(r.meta.n)
+                .bind(r.data.as_slice());
+        }
+        q.execute(&mut **tx).await?;
+    }
+    Ok(())
+}
+
+/// One transaction: staged rows into `session_chunks` sorted by session (so each session's
+/// index leaf is written once), then the staging table emptied.
+async fn compact_staged(db: &Db) -> Result<u64> {
+    let mut tx = db.write.begin_with("BEGIN IMMEDIATE").await?;
+    let moved = sqlx::query(
+        "INSERT INTO session_chunks (session_id, seq_first, seq_last, t_first_us, t_last_us, n_samples, data)
+         SELECT session_id, seq, seq, t_first_us, t_last_us, n_samples, data FROM live_batches
+         ORDER BY session_id, seq",
+    )
+    .execute(&mut *tx)
+    .await?
+    .rows_affected();
+    sqlx::query("DELETE FROM live_batches")
+        .execute(&mut *tx)
+        .await?;
+    tx.commit().await?;
+    Ok(moved)
+}
+
+async fn load_session(tx: &mut Tx, session: Uuid) -> Result<Option<LiveSession>> {
+    let sid = session.to_string();
+    let Some(row) = sqlx::query("SELECT device_id, ended_at_ms FROM sessions WHERE id = ?")
+        .bind(&sid)
+        .fetch_optional(&mut **tx)
+        .await?
+    else {
+        return Ok(None);
+    };
+    let device: String = row.try_get("device_id")?;
+    let device = Uuid::parse_str(&device).map_err(|_| StoreError::Corrupt("sessions.device_id"))?;
+    let ended: Option<i64> = row.try_get("ended_at_ms")?;
+    let mut stored = SeqRanges::default();
+    let chunks = sqlx::query(
+        "SELECT seq_first, seq_last FROM session_chunks WHERE session_id = ? ORDER BY seq_first",
+    )
+    .bind(&sid)
+    .fetch_all(&mut **tx)
+    .await?;
+    for r in &chunks {
+        let (f, l) = (
+            r.try_get::<i64, _>("seq_first")?,
+            r.try_get::<i64, _>("seq_last")?,
+        );
+        let (Ok(f), Ok(l)) = (u64::try_from(f), u64::try_from(l)) else {
+            return Err(StoreError::Corrupt("session_chunks.seq_first"));
+        };
+        stored.insert_range(f, l);
+    }
+    // A full scan, but of a table holding at most about a second of batches.
+    let staged_rows = sqlx::query(
+        "SELECT seq, n_samples, t_first_us, t_last_us FROM live_batches WHERE session_id = ?",
+    )
+    .bind(&sid)
+    .fetch_all(&mut **tx)
+    .await?;
+    let mut staged = HashMap::with_capacity(staged_rows.len());
+    for r in &staged_rows {
+        let seq = u64::try_from(r.try_get::<i64, _>("seq")?)
+            .map_err(|_| StoreError::Corrupt("live_batches.seq"))?;
+        stored.insert(seq);
+        staged.insert(
+            seq,
+            BatchMeta {
+                n: r.try_get("n_samples")?,
+                t_first_us: r.try_get("t_first_us")?,
+                t_last_us: r.try_get("t_last_us")?,
+            },
+        );
+    }
+    Ok(Some(LiveSession {
+        device,
+        ended: ended.is_some(),
+        stored,
+        staged,
+        touched: Instant::now(),
+    }))
+}
+
+/// Duplicate or conflict for a batch whose seq lies in a stored chunk.
+async fn stored_outcome(
+    tx: &mut Tx,
+    session: Uuid,
+    seq: i64,
+    meta: BatchMeta,
+) -> Result<BatchOutcome> {
+    let existing = sqlx::query(
+        "SELECT seq_first, seq_last, n_samples, t_first_us, t_last_us FROM session_chunks
+         WHERE session_id = ? AND seq_first <= ? ORDER BY seq_first DESC LIMIT 1",
+    )
+    .bind(session.to_string())
+    .bind(seq)
+    .fetch_optional(&mut **tx)
+    .await?;
+    let Some(e) = existing else {
+        return Err(StoreError::Corrupt(
+            "session_chunks (a stored seq has no chunk)",
+        ));
+    };
+    let first: i64 = e.try_get("seq_first")?;
+    let last: i64 = e.try_get("seq_last")?;
+    let cf: i64 = e.try_get("t_first_us")?;
+    let cl: i64 = e.try_get("t_last_us")?;
+    if seq > last {
+        return Err(StoreError::Corrupt(
+            "session_chunks (a stored seq has no chunk)",
+        ));
+    }
+    let same = if first < last {
+        // Inside a merged chunk: the batch was stored before merging. Its time range must
+        // lie within the chunk's.
+        meta.t_first_us >= cf && meta.t_last_us <= cl
+    } else {
+        e.try_get::<i64, _>("n_samples")? == meta.n && cf == meta.t_first_us && cl == meta.t_last_us
+    };
+    Ok(if same {
+        BatchOutcome::Duplicate
+    } else {
+        BatchOutcome::Conflict
+    })
+}
+
+/// Inserts the session row; `(outcome, created)`.
+async fn apply_start(
+    tx: &mut Tx,
+    s: &SessionStart,
+    device: Uuid,
+    patient: Uuid,
+) -> Result<(StartOutcome, bool)> {
+    let row = sqlx::query("SELECT device_id, patient_id FROM sessions WHERE id = ?")
+        .bind(s.session_id.to_string())
+        .fetch_optional(&mut **tx)
+        .await?;
+    if let Some(r) = row {
+        let d: String = r.try_get("device_id")?;
+        let p: String = r.try_get("patient_id")?;
+        let same = d == device.to_string() && p == patient.to_string();
+        return Ok((
+            if same {
+                StartOutcome::Open
+            } else {
+                StartOutcome::Foreign
+            },
+            false,
+        ));
+    }
+    sqlx::query(
+        "INSERT INTO sessions (id, patient_id, device_id, side, exercise, started_at_ms, sample_rate_hz, calibration_quality)
+         VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+    )
+    .bind(s.session_id.to_string())
+    .bind(patient.to_string())
+    .bind(device.to_string())
+    .bind(s.side.as_str())
+    .bind(&s.exercise)
+    .bind(s.started_at_unix_ms)
+    .bind(f64::from(s.sample_rate_hz))
+    .bind(f64::from(s.calibration_quality))
+    .execute(&mut **tx)
+    .await?;
+    Ok((StartOutcome::Open, true))
+}
+
+// ----- the merge task -----
+
+async fn merge_task(db: Db, mut rx: mpsc::UnboundedReceiver<MergeMsg>, stop: Arc<AtomicBool>) {
+    while let Some(msg) = rx.recv().await {
+        match msg {
+            MergeMsg::Settle(reply) => {
+                let _ = reply.send(());
+            }
+            MergeMsg::Session(id) => {
+                if stop.load(Ordering::Relaxed) {
+                    // Left for the next start (`chunks_merged_at_ms` is still NULL).
+                    continue;
+                }
+                let t = Instant::now();
+                match merge_session(&db, id).await {
+                    Ok(chunks) => {
+                        tracing::debug!(session = %id, chunks, ms = t.elapsed().as_millis() as u64, "session merged");
+                    }
+                    Err(e) => {
+                        tracing::error!(session = %id, error = %e, "merging an ended session failed; it stays stored as batches and is retried at the next start");
+                        continue;
+                    }
+                }
+                // The ROM report is a cache (recomputed on demand); computing it here
+                // makes the physician's first look at the session immediate.
+                match db.session(id).await {
+                    Ok(Some(s)) => {
+                        if let Err(e) = crate::sessions::session_rom(&db, &s).await {
+                            tracing::warn!(session = %id, error = %e, "ROM not computed after session end");
+                        }
+                    }
+                    Ok(None) => {}
+                    Err(e) => {
+                        tracing::warn!(session = %id, error = %e, "ROM not computed after session end")
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Merges runs of consecutive batch chunks of an ended session into deflated chunks of at
+/// most [`MERGED_CHUNK_SAMPLES`] samples (a gap stays a gap, so a batch missing at the end
+/// can never be mistaken for stored), then marks the session merged. Returns the number of
+/// merged chunks written.
+async fn merge_session(db: &Db, session: Uuid) -> Result<usize> {
+    let sid = session.to_string();
+    // Read and encode outside the write transaction (a 30-minute session takes tens of
+    // milliseconds to re-encode; ingestion must not wait for that).
+    let rows = sqlx::query(
+        "SELECT seq_first, seq_last, n_samples, data FROM session_chunks
+         WHERE session_id = ? ORDER BY seq_first",
+    )
+    .bind(&sid)
+    .fetch_all(&db.read)
+    .await?;
+    struct Run {
+        seq_first: i64,
+        seq_last: i64,
+        parts: u64,
+        samples: Vec<Sample>,
+    }
+    let mut runs: Vec<Run> = Vec::new();
+    for r in &rows {
+        let seq_first: i64 = r.try_get("seq_first")?;
+        let seq_last: i64 = r.try_get("seq_last")?;
+        let n: i64 = r.try_get("n_samples")?;
+        let data: &[u8] = r.try_get("data")?;
+        let extend = runs.last().is_some_and(|m| {
+            m.seq_last + 1 == seq_first && m.samples.len() as i64 + n <= MERGED_CHUNK_SAMPLES as i64
+        });
+        let samples = chunk::decode(data)?;
+        match runs.last_mut() {
+            Some(m) if extend => {
+                m.seq_last = seq_last;
+                m.parts += 1;
+                m.samples.extend(samples);
+            }
+            _ => runs.push(Run {
+                seq_first,
+                seq_last,
+                parts: 1,
+                samples,
+            }),
+        }
+    }
+    let runs: Vec<Run> = runs.into_iter().filter(|m| m.parts > 1).collect();
+    struct Encoded {
+        seq_first: i64,
+        seq_last: i64,
+        parts: u64,
+        t_first_us: i64,
+        t_last_us: i64,
+        n: i64,
+        data: Vec<u8>,
+    }
+    let encoded: Vec<Encoded> = tokio::task::spawn_blocking(move || {
+        runs.into_iter()
+            .filter_map(|m| {
+                let (first, last) = (m.samples.first()?, m.samples.last()?);
+                Some(Encoded {
+                    seq_first: m.seq_first,
+                    seq_last: m.seq_last,
+                    parts: m.parts,
+                    t_first_us: first.t_us,
+                    t_last_us: last.t_us,
+                    n: m.samples.len() as i64,
+                    data: chunk::encode(&m.samples, true),
+                })
+            })
+            .collect()
+    })
+    .await
+    .map_err(|_| StoreError::Corrupt("chunk encoding panicked"))?;
+    let mut tx = db.write.begin_with("BEGIN IMMEDIATE").await?;
+    for m in &encoded {
+        let deleted = sqlx::query(
+            "DELETE FROM session_chunks WHERE session_id = ? AND seq_first >= ? AND seq_first <= ?",
+        )
+        .bind(&sid)
+        .bind(m.seq_first)
+        .bind(m.seq_last)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected();
+        if deleted != m.parts {
+            // Only the writer adds chunks, and not to an ended session; if that ever
+            // changes, refuse rather than lose the rows merged meanwhile.
+            let _ = tx.rollback().await;
+            return Err(StoreError::Corrupt(
+                "session_chunks changed while the session was being merged",
+            ));
+        }
+        sqlx::query(
+            "INSERT INTO session_chunks (session_id, seq_first, seq_last, t_first_us, t_last_us, n_samples, data)
+             VALUES (?, ?, ?, ?, ?, ?, ?)",
+        )
+        .bind(&sid)
+        .bind(m.seq_first)
+        .bind(m.seq_last)
+        .bind(m.t_first_us)
+        .bind(m.t_last_us)
+        .bind(m.n)
+        .bind(m.data.as_slice())
+        .execute(&mut *tx)
+        .await?;
+    }
+    sqlx::query("UPDATE sessions SET chunks_merged_at_ms = ? WHERE id = ?")
+        .bind(now_ms())
+        .bind(&sid)
+        .execute(&mut *tx)
+        .await?;
+    tx.commit().await?;
+    Ok(encoded.len())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ranges(v: &[(u64, u64)]) -> SeqRanges {
+        SeqRanges(v.to_vec())
+    }
+
+    #[test]
+    fn seq_ranges_merge_inserts_in_any_order() {
+        let mut r = SeqRanges::default();
+        for s in [0, 1, 2, 5, 7, 6, 3] {
+            r.insert(s);
+        }
+        assert_eq!(r, ranges(&[(0, 3), (5, 7)]));
+        r.insert(4);
+        assert_eq!(r, ranges(&[(0, 7)]));
+        r.insert(7);
+        assert_eq!(r, ranges(&[(0, 7)]));
+        r.insert_range(20, 30);
+        r.insert_range(10, 12);
+        r.insert_range(11, 21);
+        assert_eq!(r, ranges(&[(0, 7), (10, 30)]));
+        r.insert_range(8, 9);
+        assert_eq!(r, ranges(&[(0, 30)]));
+        r.insert(u64::MAX);
+        assert_eq!(r, ranges(&[(0, 30), (u64::MAX, u64::MAX)]));
+    }
+
+    #[test]
+    fn seq_ranges_contains_and_missing() {
+        let r = ranges(&[(0, 3), (5, 7), (10, 10)]);
+        let inside: Vec<u64> = (0..12).filter(|&s| r.contains(s)).collect();
+        assert_eq!(inside, vec![0, 1, 2, 3, 5, 6, 7, 10]);
+        assert_eq!(r.missing(11, 100), vec![4, 8, 9, 11]);
+        assert_eq!(r.missing(11, 2), vec![4, 8]);
+        assert_eq!(r.missing(7, 100), vec![4]);
+        assert_eq!(r.missing(3, 100), Vec::<u64>::new());
+        assert_eq!(SeqRanges::default().missing(2, 100), vec![0, 1, 2]);
+        assert_eq!(ranges(&[(2, 4)]).missing(6, 100), vec![0, 1, 5, 6]);
+    }
+
+    // ----- the writer on a real SQLite file -----
+
+    use telearm_wire::Side;
+
+    const LONG: Duration = Duration::from_secs(3600);
+
+    struct Fixture {
+        db: Db,
+        device: Uuid,
+        patient: Uuid,
+        _dir: tempfile::TempDir,
+    }
+
+    async fn fixture(max_bytes: Option<u64>) -> Fixture {
+        let dir = tempfile::tempdir().unwrap();
+        let db = Db::open_with_limit(&dir.path().join("w.db"), max_bytes)
+            .await
+            .unwrap();
+        let user = db
+            .create_user("doc", "Doc", crate::store::Role::Physician, "x")
+            .await
+            .unwrap();
+        let patient = db.create_patient(user, "Ana", None, "").await.unwrap().id;
+        db.create_pairing_code("code", patient, user, now_ms() + 60_000)
+            .await
+            .unwrap();
+        let device = db
+            .redeem_pairing_code("code", "board", "token")
+            .await
+            .unwrap()
+            .unwrap()
+            .id;
+        Fixture {
+            db,
+            device,
+            patient,
+            _dir: dir,
+        }
+    }
+
+    fn batch(seq: u64) -> Vec<Sample> {
+        (0..10)
+            .map(|i| {
+                let k = seq as i64 * 10 + i;
+                Sample {
+                    t_us: k * 10_000,
+                    angles_deg: [0.5 * k as f32, 0.0, 0.0, 90.0, 0.0, 0.0, 0.0],
+                    orientations: [[1.0, 0.0, 0.0, 0.0]; 4],
+                }
+            })
+            .collect()
+    }
+
+    async fn start(w: &IngestWriter, f: &Fixture) -> Uuid {
+        let id = Uuid::new_v4();
+        let s = SessionStart {
+            session_id: id,
+            side: Side::Right,
+            exercise: "elbow_flexion".into(),
+            started_at_unix_ms: now_ms(),
+            sample_rate_hz: 100.0,
+            calibration_quality: 0.9,
+        };
+        let o = w.start_session(s, f.device, f.patient).await.unwrap();
+        assert_eq!(o.await.unwrap().unwrap(), StartOutcome::Open);
+        id
+    }
+
+    async fn put(
+        w: &IngestWriter,
+        f: &Fixture,
+        sid: Uuid,
+        seq: u64,
+        s: &[Sample],
+    ) -> Result<BatchOutcome> {
+        w.store_batch(sid, f.device, seq, s).await?.await.unwrap()
+    }
+
+    async fn end(w: &IngestWriter, f: &Fixture, sid: Uuid, last: Option<u64>) -> EndOutcome {
+        w.end_session(sid, f.device, now_ms(), last)
+            .await
+            .unwrap()
+            .await
+            .unwrap()
+            .unwrap()
+    }
+
+    async fn count(db: &Db, sql: &'static str, sid: Uuid) -> i64 {
+        sqlx::query_scalar(sql)
+            .bind(sid.to_string())
+            .fetch_one(&db.read)
+            .await
+            .unwrap()
+    }
+
+    const STAGED: &str = "SELECT COUNT(*) FROM live_batches WHERE session_id = ?";
+    const CHUNKS: &str = "SELECT COUNT(*) FROM session_chunks WHERE session_id = ?";
+
+    #[tokio::test]
+    async fn duplicates_and_conflicts_are_told_apart_staged_and_compacted() {
+        let f = fixture(None).await;
+        let (w, task) = IngestWriter::start_with(f.db.clone(), LONG);
+        let sid = start(&w, &f).await;
+        for seq in 0..3 {
+            assert_eq!(
+                put(&w, &f, sid, seq, &batch(seq)).await.unwrap(),
+                BatchOutcome::Stored
+            );
+        }
+        // Staged, not compacted (the interval is an hour): reads see them all the same.
+        assert_eq!(count(&f.db, STAGED, sid).await, 3);
+        let staged_read = f.db.samples(sid).await.unwrap();
+        assert_eq!(staged_read.len(), 30);
+        let mut shorter = batch(1);
+        shorter.pop();
+        let mut shifted = batch(2);
+        shifted[0].t_us += 1;
+        let check = async |expect_dup, expect_conflict| {
+            assert_eq!(put(&w, &f, sid, 1, &batch(1)).await.unwrap(), expect_dup);
+            assert_eq!(
+                put(&w, &f, sid, 1, &shorter).await.unwrap(),
+                expect_conflict
+            );
+            assert_eq!(
+                put(&w, &f, sid, 2, &shifted).await.unwrap(),
+                expect_conflict
+            );
+        };
+        check(BatchOutcome::Duplicate, BatchOutcome::Conflict).await;
+        // Another device's batch for this session is refused.
+        let o = w
+            .store_batch(sid, Uuid::new_v4(), 3, &batch(3))
+            .await
+            .unwrap();
+        assert_eq!(o.await.unwrap().unwrap(), BatchOutcome::NotWritable);
+        w.settle().await.unwrap();
+        assert_eq!(count(&f.db, STAGED, sid).await, 0);
+        assert_eq!(count(&f.db, CHUNKS, sid).await, 3);
+        // Same answers once the batches live in session_chunks.
+        check(BatchOutcome::Duplicate, BatchOutcome::Conflict).await;
+        assert_eq!(f.db.samples(sid).await.unwrap(), staged_read);
+        assert_eq!(
+            staged_read.iter().map(|s| s.t_us).collect::<Vec<_>>(),
+            (0..30).map(|k| k * 10_000).collect::<Vec<_>>()
+        );
+        w.stop().await;
+        task.await.unwrap();
+    }
+
+    #[tokio::test]
+    async fn an_end_lists_the_gaps_then_ends_and_the_session_is_merged() {
+        let f = fixture(None).await;
+        let (w, task) = IngestWriter::start_with(f.db.clone(), LONG);
+        let sid = start(&w, &f).await;
+        for seq in [0, 1, 3, 5] {
+            put(&w, &f, sid, seq, &batch(seq)).await.unwrap();
+        }
+        assert_eq!(
+            end(&w, &f, sid, Some(6)).await,
+            EndOutcome::Incomplete(vec![2, 4, 6])
+        );
+        let o = w
+            .end_session(sid, Uuid::new_v4(), now_ms(), None)
+            .await
+            .unwrap();
+        assert_eq!(o.await.unwrap().unwrap(), EndOutcome::NotYours);
+        for seq in [2, 4, 6] {
+            put(&w, &f, sid, seq, &batch(seq)).await.unwrap();
+        }
+        let before = f.db.samples(sid).await.unwrap();
+        assert_eq!(end(&w, &f, sid, Some(6)).await, EndOutcome::Ended);
+        assert!(
+            f.db.session(sid)
+                .await
+                .unwrap()
+                .unwrap()
+                .ended_at_ms
+                .is_some()
+        );
+        // Ended: again is fine, new batches are not.
+        assert_eq!(end(&w, &f, sid, Some(6)).await, EndOutcome::Ended);
+        assert_eq!(
+            put(&w, &f, sid, 7, &batch(7)).await.unwrap(),
+            BatchOutcome::NotWritable
+        );
+        w.settle().await.unwrap();
+        // One deflated chunk of 70 samples, the same samples, the ROM cached.
+        assert_eq!(count(&f.db, CHUNKS, sid).await, 1);
+        assert_eq!(f.db.samples(sid).await.unwrap(), before);
+        assert!(f.db.unmerged_sessions().await.unwrap().is_empty());
+        assert!(f.db.session_result(sid).await.unwrap().is_some());
+        // A resend of an acknowledged batch is still a duplicate inside the merged chunk.
+        assert_eq!(
+            put(&w, &f, sid, 4, &batch(4)).await.unwrap(),
+            BatchOutcome::Duplicate
+        );
+        let mut late = batch(4);
+        late[9].t_us = 1_000_000_000;
+        assert_eq!(
+            put(&w, &f, sid, 4, &late).await.unwrap(),
+            BatchOutcome::Conflict
+        );
+        w.stop().await;
+        task.await.unwrap();
+    }
+
+    #[tokio::test]
+    async fn a_restarted_writer_compacts_what_was_staged_and_resumes_merges() {
+        let f = fixture(None).await;
+        let (w, task) = IngestWriter::start_with(f.db.clone(), LONG);
+        let sid = start(&w, &f).await;
+        for seq in 0..4 {
+            put(&w, &f, sid, seq, &batch(seq)).await.unwrap();
+        }
+        let open = start(&w, &f).await;
+        put(&w, &f, open, 0, &batch(0)).await.unwrap();
+        assert_eq!(end(&w, &f, sid, Some(3)).await, EndOutcome::Ended);
+        let before = f.db.samples(sid).await.unwrap();
+        // Stopped before any compaction or merge (as after a crash: all of it is durable).
+        w.stop().await;
+        task.await.unwrap();
+        assert_eq!(count(&f.db, STAGED, sid).await, 4);
+        assert_eq!(f.db.unmerged_sessions().await.unwrap(), vec![sid]);
+
+        let (w, task) = IngestWriter::start_with(f.db.clone(), LONG);
+        w.settle().await.unwrap();
+        assert_eq!(count(&f.db, STAGED, sid).await, 0);
+        assert_eq!(count(&f.db, CHUNKS, sid).await, 1);
+        assert_eq!(f.db.samples(sid).await.unwrap(), before);
+        assert!(f.db.unmerged_sessions().await.unwrap().is_empty());
+        // The open session goes on where it was, its stored batch known as stored.
+        assert_eq!(
+            put(&w, &f, open, 0, &batch(0)).await.unwrap(),
+            BatchOutcome::Duplicate
+        );
+        assert_eq!(
+            put(&w, &f, open, 1, &batch(1)).await.unwrap(),
+            BatchOutcome::Stored
+        );
+        assert_eq!(end(&w, &f, open, Some(1)).await, EndOutcome::Ended);
+        w.stop().await;
+        task.await.unwrap();
+    }
+
+    #[tokio::test]
+    async fn a_failed_commit_acknowledges_nothing_and_the_writer_still_knows_what_is_stored() {
+        // A database limited to 256 KiB fills after a few hundred batches (SQLITE_FULL).
+        let f = fixture(Some(256 * 1024)).await;
+        let (w, task) = IngestWriter::start_with(f.db.clone(), LONG);
+        let sid = start(&w, &f).await;
+        let mut acked = Vec::new();
+        let mut full_at = None;
+        for seq in 0..10_000u64 {
+            match put(&w, &f, sid, seq, &batch(seq)).await {
+                Ok(BatchOutcome::Stored) => acked.push(seq),
+                Ok(o) => panic!("batch {seq}: {o:?}"),
+                Err(e) => {
+                    assert!(e.is_storage_full(), "{e}");
+                    full_at = Some(seq);
+                    break;
+                }
+            }
+        }
+        let full_at = full_at.expect("the size limit was never reached");
+        // The failed group dropped the writer's cache; what it reloads says the same as
+        // before: acknowledged batches are duplicates (from live_batches), the refused one
+        // is still not stored.
+        assert_eq!(
+            put(&w, &f, sid, 0, &batch(0)).await.unwrap(),
+            BatchOutcome::Duplicate
+        );
+        let last = *acked.last().unwrap();
+        assert_eq!(
+            put(&w, &f, sid, last, &batch(last)).await.unwrap(),
+            BatchOutcome::Duplicate
+        );
+        assert!(
+            put(&w, &f, sid, full_at, &batch(full_at))
+                .await
+                .unwrap_err()
+                .is_storage_full()
+        );
+        assert_eq!(
+            end(&w, &f, sid, Some(full_at)).await,
+            EndOutcome::Incomplete(vec![full_at])
+        );
+        assert_eq!(f.db.samples(sid).await.unwrap().len(), acked.len() * 10);
+        w.stop().await;
+        task.await.unwrap();
+    }
+}
