@@ -365,9 +365,10 @@ impl WallClockWatch {
     }
 }
 
-/// `5 h 03 min`, `12 min`: a duration for the patient (whole minutes, rounded down).
+/// `5 h 03 min`, `12 min`: a duration for the patient, to the nearest minute (a jump
+/// measured a millisecond short of 6 h is 6 h).
 pub fn hours_minutes(ms: i64) -> String {
-    let minutes = ms.abs() / 60_000;
+    let minutes = (ms.abs() + 30_000) / 60_000;
     match (minutes / 60, minutes % 60) {
         (0, m) => format!("{m} min"),
         (h, m) => format!("{h} h {m:02} min"),
@@ -685,11 +686,17 @@ mod tests {
     #[test]
     fn clock_jumps_are_described_in_hours_and_minutes() {
         assert_eq!(hours_minutes(21_600_000), "6 h 00 min");
+        assert_eq!(hours_minutes(21_600_000 - 1), "6 h 00 min");
         assert_eq!(
-            hours_minutes(-(5 * 3_600_000 + 3 * 60_000 + 59_999)),
+            hours_minutes(-(5 * 3_600_000 + 3 * 60_000 + 29_999)),
             "5 h 03 min"
         );
+        assert_eq!(
+            hours_minutes(5 * 3_600_000 + 3 * 60_000 + 30_000),
+            "5 h 04 min"
+        );
         assert_eq!(hours_minutes(12 * 60_000), "12 min");
+        assert_eq!(hours_minutes(59 * 60_000 + 45_000), "1 h 00 min");
         assert!(
             clock_jump_message(21_600_000)
                 .starts_with("The computer's clock jumped forward by 6 h 00 min")

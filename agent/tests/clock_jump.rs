@@ -42,18 +42,26 @@ const HOUR_S: i64 = 3600;
 struct FakeClock {
     file: PathBuf,
     offset_s: std::cell::Cell<i64>,
+    /// The agents run on this clock.
+    pids: std::cell::RefCell<Vec<u32>>,
+}
+
+/// Fails (never skips) without libfaketime: CI installs it.
+fn require_libfaketime() {
+    assert!(
+        Path::new(LIBFAKETIME).exists(),
+        "{LIBFAKETIME} not found: the clock-jump tests need libfaketime, \
+         `apt-get install faketime` (scripts/setup.sh installs it)"
+    );
 }
 
 impl FakeClock {
     fn new(dir: &Path) -> FakeClock {
-        assert!(
-            Path::new(LIBFAKETIME).exists(),
-            "{LIBFAKETIME} not found: the clock-jump tests need libfaketime, \
-             `apt-get install faketime` (scripts/setup.sh installs it)"
-        );
+        require_libfaketime();
         let clock = FakeClock {
             file: dir.join("faketime.rc"),
             offset_s: std::cell::Cell::new(0),
+            pids: std::cell::RefCell::default(),
         };
         clock.set_offset_s(0);
         clock
@@ -72,7 +80,11 @@ impl FakeClock {
         real_unix_ms() + self.offset_s.get() * 1000
     }
 
+    /// Starts the agent with the patient standing still (the calibration pose), as after
+    /// putting the sensors on: orientation filters that start during an exercise take
+    /// many calibration attempts to settle (seen: 20 s instead of 1.5 s).
     fn spawn_agent(&self, board: &RunningBoard, config: &Path, extra: &[&str]) -> Agent {
+        board.restart_motion();
         let mut args = vec![
             "--port",
             board.port_path(),
@@ -84,7 +96,7 @@ impl FakeClock {
         ];
         args.extend_from_slice(extra);
         let file = self.file.to_str().unwrap();
-        Agent::spawn_with_env(
+        let agent = Agent::spawn_with_env(
             &args,
             config,
             &[
@@ -93,15 +105,22 @@ impl FakeClock {
                 ("FAKETIME_NO_CACHE", "1"),
                 ("FAKETIME_DONT_FAKE_MONOTONIC", "1"),
             ],
-        )
+        );
+        self.pids.borrow_mut().push(agent.child.id());
+        agent
     }
 }
 
 /// libfaketime keeps a shared-memory segment per process and removes it at a normal exit;
-/// a SIGKILLed agent leaves its segment behind.
-fn remove_faketime_shm(pid: u32) {
-    let _ = std::fs::remove_file(format!("/dev/shm/faketime_shm_{pid}"));
-    let _ = std::fs::remove_file(format!("/dev/shm/sem.faketime_sem_{pid}"));
+/// a SIGKILLed agent leaves its segment behind. (The agents, declared after the clock,
+/// are killed and reaped before it drops, also when a test fails.)
+impl Drop for FakeClock {
+    fn drop(&mut self) {
+        for pid in self.pids.borrow().iter() {
+            let _ = std::fs::remove_file(format!("/dev/shm/faketime_shm_{pid}"));
+            let _ = std::fs::remove_file(format!("/dev/shm/sem.faketime_sem_{pid}"));
+        }
+    }
 }
 
 fn real_unix_ms() -> i64 {
@@ -117,6 +136,17 @@ fn spawn_board() -> RunningBoard {
     cfg.motion_delay_s = 1e6;
     cfg.log_frames = true;
     SimBoard::spawn(cfg).unwrap()
+}
+
+/// The simulated patient takes the calibration pose the agent asks for, until the
+/// session starts.
+fn calibrate(agent: &Agent, board: &RunningBoard) {
+    let t = Instant::now();
+    follow_calibration(agent, board, "Session started");
+    eprintln!(
+        "calibration pose done, session started after {:.1} s",
+        t.elapsed().as_secs_f64()
+    );
 }
 
 fn sessions(http: &Http, patient: &str) -> Vec<serde_json::Value> {
@@ -259,8 +289,13 @@ fn assert_started_between(s: &serde_json::Value, from_ms: i64, to_ms: i64, what:
 
 #[test]
 fn a_wall_clock_jump_during_a_session_changes_nothing_in_its_data() {
+    require_libfaketime();
     let test_start = Instant::now();
     let clinic = Clinic::start(11);
+    eprintln!(
+        "clinic ready after {:.1} s",
+        test_start.elapsed().as_secs_f64()
+    );
     let (http, patient, config) = (&clinic.http, clinic.patient.as_str(), &clinic.config);
     let clock = FakeClock::new(clinic.dir.path());
     let board = spawn_board();
@@ -269,7 +304,7 @@ fn a_wall_clock_jump_during_a_session_changes_nothing_in_its_data() {
     clock.set_offset_s(-24 * HOUR_S);
     let before = clock.agent_unix_ms();
     let agent = clock.spawn_agent(&board, config, &[]);
-    follow_calibration(&agent, &board, "Session started");
+    calibrate(&agent, &board);
     let after = clock.agent_unix_ms();
     std::thread::sleep(Duration::from_millis(1500));
     clock.set_offset_s(-18 * HOUR_S);
@@ -278,9 +313,7 @@ fn a_wall_clock_jump_during_a_session_changes_nothing_in_its_data() {
         Duration::from_secs(5),
     );
     std::thread::sleep(Duration::from_millis(1500));
-    let pid = agent.child.id();
     let agent = agent.interrupt_and_wait(Duration::from_secs(30));
-    remove_faketime_shm(pid);
     let said = agent.stderr_text();
     assert!(said.contains("Everything is uploaded"), "{said}");
     let forward = new_session(http, patient, &[]);
@@ -298,7 +331,7 @@ fn a_wall_clock_jump_during_a_session_changes_nothing_in_its_data() {
     clock.set_offset_s(0);
     let before = clock.agent_unix_ms();
     let agent = clock.spawn_agent(&board, config, &[]);
-    follow_calibration(&agent, &board, "Session started");
+    calibrate(&agent, &board);
     let after = clock.agent_unix_ms();
     std::thread::sleep(Duration::from_millis(1500));
     clock.set_offset_s(-5 * HOUR_S);
@@ -307,9 +340,7 @@ fn a_wall_clock_jump_during_a_session_changes_nothing_in_its_data() {
         Duration::from_secs(5),
     );
     std::thread::sleep(Duration::from_millis(1500));
-    let pid = agent.child.id();
     let agent = agent.interrupt_and_wait(Duration::from_secs(30));
-    remove_faketime_shm(pid);
     let said = agent.stderr_text();
     assert!(said.contains("Everything is uploaded"), "{said}");
     let back = new_session(http, patient, &[&forward]);
@@ -334,8 +365,13 @@ fn a_wall_clock_jump_during_a_session_changes_nothing_in_its_data() {
 
 #[test]
 fn a_restart_on_a_clock_set_back_or_forward_closes_the_session_and_uploads_all_of_it() {
+    require_libfaketime();
     let test_start = Instant::now();
     let clinic = Clinic::start(11);
+    eprintln!(
+        "clinic ready after {:.1} s",
+        test_start.elapsed().as_secs_f64()
+    );
     let (http, patient, config) = (&clinic.http, clinic.patient.as_str(), &clinic.config);
     let spool = config.join("spool");
     let clock = FakeClock::new(clinic.dir.path());
@@ -343,11 +379,9 @@ fn a_restart_on_a_clock_set_back_or_forward_closes_the_session_and_uploads_all_o
 
     // A session recorded offline (everything stays in the local queue), then SIGKILL.
     let agent = clock.spawn_agent(&board, config, &["--offline"]);
-    follow_calibration(&agent, &board, "Session started");
+    calibrate(&agent, &board);
     std::thread::sleep(Duration::from_secs(3));
-    let pid = agent.child.id();
     let agent = agent.kill();
-    remove_faketime_shm(pid);
     // (A kill in the middle of a journal rewrite leaves a `.json.tmp` beside it.)
     let journals: Vec<PathBuf> = std::fs::read_dir(spool.join("open"))
         .unwrap()
@@ -376,16 +410,14 @@ fn a_restart_on_a_clock_set_back_or_forward_closes_the_session_and_uploads_all_o
         Duration::from_secs(10),
     );
     agent.wait_stderr(
-        "clock is now 2 h 59 min behind that session's last recorded time: it was set back",
+        "clock is now 3 h 00 min behind that session's last recorded time: it was set back",
         Duration::from_secs(1),
     );
     wait_ended(http, patient, &offline, spooled_offline.len(), &agent);
-    follow_calibration(&agent, &board, "Session started");
+    calibrate(&agent, &board);
     let after = clock.agent_unix_ms();
     std::thread::sleep(Duration::from_secs(2));
-    let pid = agent.child.id();
     let agent = agent.kill();
-    remove_faketime_shm(pid);
     let said_a = agent.stderr_text();
     assert!(!said_a.contains("Resuming"), "{said_a}");
     let online = new_session(http, patient, &[&offline]);
@@ -410,9 +442,7 @@ fn a_restart_on_a_clock_set_back_or_forward_closes_the_session_and_uploads_all_o
     );
     let durable_online: BTreeSet<i64> = acked_online.union(&spooled_online).copied().collect();
     wait_ended(http, patient, &online, durable_online.len(), &agent);
-    let pid = agent.child.id();
     let agent = agent.interrupt_and_wait(Duration::from_secs(30));
-    remove_faketime_shm(pid);
     let said_b = agent.stderr_text();
     assert!(
         !said_b.contains("set back") && !said_b.contains("Resuming"),
