@@ -30,9 +30,6 @@ use telearm_sim::{BoardConfig, Exercise, Pace, RunningBoard, SimBoard};
 
 /// Debian's libfaketime (package `faketime`, installed by scripts/setup.sh).
 const LIBFAKETIME: &str = "/usr/lib/x86_64-linux-gnu/faketime/libfaketime.so.1";
-/// The hand sensor: the pipeline's step (one uploaded sample) completes with its reading,
-/// so its frames' board times are the uploaded samples' board times.
-const HAND_SENSOR: u8 = 3;
 /// The simulated board runs this many times faster than real time (a cheap test).
 const SPEED: f64 = 4.0;
 const HOUR_S: i64 = 3600;
@@ -247,12 +244,7 @@ fn assert_complete(
     );
     let offset = board_offset(run, what);
     let (first, last) = (stored[0] - offset, stored[stored.len() - 1] - offset);
-    let emitted: Vec<i64> = board_samples(&board.written_frames())
-        .iter()
-        .filter(|f| f.0 == HAND_SENSOR)
-        .map(|f| i64::from(f.1))
-        .filter(|b| (first..=last).contains(b))
-        .collect();
+    let emitted = board_steps(&board_samples(&board.written_frames()), first, last);
     let stored_board: Vec<i64> = stored.iter().map(|t| t - offset).collect();
     assert_eq!(
         stored_board.len(),
@@ -271,6 +263,33 @@ fn assert_complete(
         "{what}: ended at its start plus its last sample's time: {s}"
     );
     stored.len()
+}
+
+/// The board times of the joint-angle samples the board's written frames make, from the
+/// sample at `first` to `last`: a sample is complete at the reading that gives each of the
+/// four sensors a reading since the previous sample (agent/src/pipeline.rs, no sensor
+/// out). Normally that is each round's hand reading; a frame the firmware dropped on a
+/// full pty (the agent slowed by a loaded machine) costs that round, and the next samples
+/// complete on another sensor's reading.
+fn board_steps(frames: &[(u8, u32, Instant)], first: i64, last: i64) -> Vec<i64> {
+    let start = frames
+        .iter()
+        .position(|f| i64::from(f.1) == first)
+        .expect("the first stored sample is a frame the board wrote");
+    let mut steps = vec![first];
+    let mut fresh = [false; 4];
+    for &(sensor, t_us, _) in &frames[start + 1..] {
+        let t = i64::from(t_us);
+        if t > last {
+            break;
+        }
+        fresh[usize::from(sensor)] = true;
+        if fresh.iter().all(|f| *f) {
+            steps.push(t);
+            fresh = [false; 4];
+        }
+    }
+    steps
 }
 
 fn last_ms(times: &[i64]) -> i64 {
