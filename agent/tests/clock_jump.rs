@@ -221,7 +221,7 @@ fn board_offset(samples: &[JsonSample], what: &str) -> i64 {
 }
 
 /// A session that ended normally: the server holds exactly what the agent uploaded, which
-/// is exactly the board's hand rounds from the first to the last sample (count and
+/// is exactly the samples the board's frames make from the first to the last (count and
 /// checksum), and its end is its start plus its last sample's session time.
 fn assert_complete(
     http: &Http,
