@@ -184,6 +184,26 @@ fn get_column(r: &mut Reader<'_>, n: usize) -> Result<Vec<i64>, ChunkError> {
     Ok(values)
 }
 
+/// Encodes the sample counts of the consecutive batches a chunk holds (the
+/// `session_chunks.batch_sizes` column): unsigned LEB128 varints, one per batch.
+pub fn encode_batch_sizes(sizes: &[u64]) -> Vec<u8> {
+    let mut out = Vec::with_capacity(sizes.len());
+    for &n in sizes {
+        put_uvarint(&mut out, n);
+    }
+    out
+}
+
+/// Decodes [`encode_batch_sizes`].
+pub fn decode_batch_sizes(bytes: &[u8]) -> Result<Vec<u64>, ChunkError> {
+    let mut r = Reader { buf: bytes, pos: 0 };
+    let mut out = Vec::new();
+    while r.pos < bytes.len() {
+        out.push(r.uvarint()?);
+    }
+    Ok(out)
+}
+
 /// Encodes samples into one chunk; `compress` deflates it (used when merging a session).
 pub fn encode(samples: &[Sample], compress: bool) -> Vec<u8> {
     let n = samples.len();
@@ -396,5 +416,17 @@ mod tests {
         }
         assert!(decode(&[FORMAT_DEFLATE, 0xff, 0xff, 0xff]).is_err());
         assert!(decode(&[FORMAT_PLAIN, 0xff, 0xff, 0xff, 0xff, 0x0f]).is_err());
+    }
+
+    #[test]
+    fn batch_sizes_round_trip_and_truncation_is_an_error() {
+        let sizes = [10, 1, 127, 128, 300, 1 << 40];
+        let bytes = encode_batch_sizes(&sizes);
+        // 10, 1, 127: one byte each; 128, 300: two; 2^40: six.
+        assert_eq!(bytes.len(), 3 + 2 + 2 + 6);
+        assert_eq!(&bytes[3..5], &[0x80, 0x01]);
+        assert_eq!(decode_batch_sizes(&bytes).unwrap(), sizes);
+        assert!(decode_batch_sizes(&bytes[..bytes.len() - 1]).is_err());
+        assert!(decode_batch_sizes(&[]).unwrap().is_empty());
     }
 }

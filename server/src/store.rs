@@ -773,8 +773,8 @@ impl Db {
     /// The whole stream of a session in time order.
     pub async fn samples(&self, session: Uuid) -> Result<Vec<Sample>> {
         let sid = session.to_string();
-        // One read transaction: a compaction moving rows from `live_batches` into
-        // `session_chunks` between the two queries would otherwise hide or double them.
+        // One read transaction: a compaction moving rows from a staging table into
+        // `session_chunks` between the queries would otherwise hide or double them.
         let mut tx = self.read.begin().await?;
         let chunks = sqlx::query(
             "SELECT seq_first, data, n_samples FROM session_chunks WHERE session_id = ? ORDER BY seq_first",
@@ -782,39 +782,35 @@ impl Db {
         .bind(&sid)
         .fetch_all(&mut *tx)
         .await?;
-        // Batches of the last second, not yet compacted (a scan of a small table).
-        let staged = sqlx::query(
-            "SELECT seq AS seq_first, data, n_samples FROM live_batches WHERE session_id = ? ORDER BY seq",
-        )
-        .bind(&sid)
-        .fetch_all(&mut *tx)
-        .await?;
+        // Batches of the last second or two, not yet compacted (scans of small tables).
+        let mut rows = chunks;
+        for table in crate::writer::STAGE {
+            // The table name is a constant.
+            let sql = format!(
+                "SELECT seq AS seq_first, data, n_samples FROM {table} WHERE session_id = ?"
+            );
+            rows.extend(
+                sqlx::query(sqlx::AssertSqlSafe(sql))
+                    .bind(&sid)
+                    .fetch_all(&mut *tx)
+                    .await?,
+            );
+        }
         tx.commit().await?;
-        let total: i64 = chunks
+        // The chunks' sequence ranges are disjoint: order by the first.
+        let mut keyed = Vec::with_capacity(rows.len());
+        for r in rows {
+            keyed.push((r.try_get::<i64, _>("seq_first")?, r));
+        }
+        keyed.sort_by_key(|(seq, _)| *seq);
+        let total: i64 = keyed
             .iter()
-            .chain(&staged)
-            .map(|r| r.try_get::<i64, _>("n_samples").unwrap_or(0))
+            .map(|(_, r)| r.try_get::<i64, _>("n_samples").unwrap_or(0))
             .sum();
         let mut out = Vec::with_capacity(usize::try_from(total).unwrap_or(0));
-        // Both lists are sorted by sequence number and disjoint: merge them.
-        let (mut a, mut b) = (chunks.iter().peekable(), staged.iter().peekable());
-        loop {
-            let next = match (a.peek(), b.peek()) {
-                (Some(x), Some(y)) => {
-                    if x.try_get::<i64, _>("seq_first")? <= y.try_get::<i64, _>("seq_first")? {
-                        a.next()
-                    } else {
-                        b.next()
-                    }
-                }
-                (Some(_), None) => a.next(),
-                (None, Some(_)) => b.next(),
-                (None, None) => break,
-            };
-            if let Some(r) = next {
-                let data: &[u8] = r.try_get("data")?;
-                out.extend(chunk::decode(data)?);
-            }
+        for (_, r) in &keyed {
+            let data: &[u8] = r.try_get("data")?;
+            out.extend(chunk::decode(data)?);
         }
         Ok(out)
     }
@@ -869,7 +865,10 @@ impl Db {
     /// Bytes of chunk payload of one session (for the benchmark's bytes/sample).
     pub async fn chunk_bytes(&self, session: Uuid) -> Result<i64> {
         let n: Option<i64> =
-            sqlx::query_scalar("SELECT (SELECT COALESCE(SUM(LENGTH(data)), 0) FROM session_chunks WHERE session_id = ?) + (SELECT COALESCE(SUM(LENGTH(data)), 0) FROM live_batches WHERE session_id = ?)")
+            sqlx::query_scalar("SELECT (SELECT COALESCE(SUM(LENGTH(data)), 0) FROM session_chunks WHERE session_id = ?)
+                + (SELECT COALESCE(SUM(LENGTH(data)), 0) FROM live_batches_a WHERE session_id = ?)
+                + (SELECT COALESCE(SUM(LENGTH(data)), 0) FROM live_batches_b WHERE session_id = ?)")
+                .bind(session.to_string())
                 .bind(session.to_string())
                 .bind(session.to_string())
                 .fetch_one(&self.read)

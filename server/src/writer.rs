@@ -4,16 +4,20 @@
 //! Why one task: group commit. The task takes everything queued, applies it in one
 //! transaction and acknowledges all of it with one fsync.
 //!
-//! Why a staging table: SQLite writes every page a transaction dirtied to the WAL whole.
+//! Why staging tables: SQLite writes every page a transaction dirtied to the WAL whole.
 //! Inserting each batch straight into `session_chunks` dirtied the primary-key index leaf of
 //! its session, so a commit holding one batch from each of 500 sessions wrote ~500 pages
 //! (2 MB) for ~50 KB of samples: 60 % of the server's CPU at 500 agents was SQLite and the
 //! process wrote ~1.5 KB per 5-byte sample (docs/server.md, "Where the CPU goes"). Batches
-//! now go to `live_batches`, a table with no index at all (migrations/0003): an insert
-//! appends to its last pages, so a commit writes about as many pages as the batches fill.
-//! Once a second ([`COMPACT_EVERY`]) the task moves the staged rows into `session_chunks`
-//! in one statement, sorted by session, so each session's index leaf is written once per
-//! compaction instead of once per commit.
+//! now go to a staging table with no index at all (migrations/0003): an insert appends to
+//! its last pages, so a commit writes about as many pages as the batches fill.
+//!
+//! Compaction, about once a second ([`COMPACT_EVERY`]): new batches switch to the other
+//! staging table ([`STAGE`]); a separate task reads the previous one and encodes each run
+//! of consecutive batches of a session into one chunk (with the batches' sample counts, so
+//! that duplicate checks stay exact), while groups keep committing; the writer then inserts
+//! those chunks and empties that table in one short transaction. Each session thus gains one
+//! `session_chunks` row and one index entry per second instead of one per batch.
 //!
 //! Without a unique index, duplicate detection (an agent resends what it did not see
 //! acknowledged) is the task's own: it keeps, per live session, the set of stored sequence
@@ -50,6 +54,10 @@ pub const COMPACT_EVERY: Duration = Duration::from_secs(1);
 
 /// Staged rows that trigger a compaction before [`COMPACT_EVERY`] has passed.
 const COMPACT_ROWS: usize = 50_000;
+
+/// The two staging tables (migrations/0003): batches go to one while the other is being
+/// compacted, so a compaction's reading and encoding never hold up acknowledgements.
+pub(crate) const STAGE: [&str; 2] = ["live_batches_a", "live_batches_b"];
 
 /// A loaded session untouched this long is dropped from the writer's cache.
 const IDLE_EVICT: Duration = Duration::from_secs(600);
@@ -328,10 +336,10 @@ impl SeqRanges {
 struct LiveSession {
     device: Uuid,
     ended: bool,
-    /// Sequence numbers stored, in `session_chunks` or `live_batches`.
+    /// Sequence numbers stored, in `session_chunks` or a staging table.
     stored: SeqRanges,
-    /// Batches in `live_batches` (since the last compaction).
-    staged: HashMap<u64, BatchMeta>,
+    /// Batches in a staging table (since its last compaction), with the table's index.
+    staged: HashMap<u64, (BatchMeta, usize)>,
     touched: Instant,
 }
 
@@ -388,12 +396,27 @@ enum MergeMsg {
 struct Writer {
     db: Db,
     sessions: HashMap<Uuid, LiveSession>,
-    /// Rows in `live_batches` (as far as this task committed them).
-    staged_rows: usize,
-    /// Sessions ended since the last compaction (merged once their staged rows moved).
+    /// The staging table new batches go to (index into [`STAGE`]).
+    active: usize,
+    /// Rows in each staging table as far as this task committed them (unknown at start:
+    /// the start-up compaction empties both).
+    staged_rows: [usize; 2],
+    /// The compaction being prepared (reads and encodes while groups keep committing).
+    in_flight: Option<tokio::task::JoinHandle<Result<Prepared>>>,
+    /// Sessions ended whose staged batches are not all compacted yet.
     ended: Vec<Uuid>,
     last_compaction: Instant,
     merge: mpsc::UnboundedSender<MergeMsg>,
+}
+
+/// Resolves with the in-flight compaction's result; never while there is none.
+async fn in_flight(h: &mut Option<tokio::task::JoinHandle<Result<Prepared>>>) -> Result<Prepared> {
+    match h {
+        Some(h) => h
+            .await
+            .map_err(|_| StoreError::Corrupt("compaction task panicked"))?,
+        None => std::future::pending().await,
+    }
 }
 
 async fn writer_task(db: Db, mut rx: mpsc::Receiver<WriteOp>, compact_every: Duration) {
@@ -403,22 +426,33 @@ async fn writer_task(db: Db, mut rx: mpsc::Receiver<WriteOp>, compact_every: Dur
     let mut w = Writer {
         db,
         sessions: HashMap::new(),
-        // Unknown until the first compaction, which runs now.
-        staged_rows: 1,
+        active: 0,
+        staged_rows: [1, 1],
+        in_flight: None,
         ended: Vec::new(),
         last_compaction: Instant::now(),
         merge: merge_tx,
     };
-    w.compact().await;
+    // What a previous run staged goes into session_chunks before anything new is taken.
+    w.compact_all().await;
     w.queue_unmerged().await;
     let mut ops: Vec<WriteOp> = Vec::with_capacity(MAX_GROUP);
     let mut stopping = false;
     while !stopping {
         let due = w.last_compaction + compact_every;
-        match tokio::time::timeout_at(due.into(), rx.recv()).await {
-            Ok(None) => break,
-            Ok(Some(op)) => ops.push(op),
-            Err(_) => {}
+        tokio::select! {
+            // A prepared compaction is applied before the next group (it frees the
+            // staging table it read).
+            biased;
+            prepared = in_flight(&mut w.in_flight) => {
+                w.in_flight = None;
+                w.finish_compaction(prepared).await;
+            }
+            op = rx.recv() => match op {
+                None => break,
+                Some(op) => ops.push(op),
+            },
+            _ = tokio::time::sleep_until(due.into()) => {}
         }
         while ops.len() < MAX_GROUP {
             match rx.try_recv() {
@@ -444,18 +478,22 @@ async fn writer_task(db: Db, mut rx: mpsc::Receiver<WriteOp>, compact_every: Dur
         if !group.is_empty() {
             w.commit_group(group).await;
         }
-        if !settles.is_empty()
-            || w.staged_rows >= COMPACT_ROWS
+        if !settles.is_empty() {
+            w.compact_all().await;
+            for reply in settles {
+                let _ = w.merge.send(MergeMsg::Settle(reply));
+            }
+        } else if w.staged_rows[w.active] >= COMPACT_ROWS
             || w.last_compaction.elapsed() >= compact_every
         {
-            w.compact().await;
-        }
-        for reply in settles {
-            let _ = w.merge.send(MergeMsg::Settle(reply));
+            w.start_compaction();
         }
     }
     // Ops queued after Stop are dropped: their senders see a closed channel (not acked).
     rx.close();
+    if let Some(h) = w.in_flight.take() {
+        h.abort();
+    }
     stop_merging.store(true, Ordering::Relaxed);
     drop(w);
     let _ = merger.await;
@@ -464,6 +502,7 @@ async fn writer_task(db: Db, mut rx: mpsc::Receiver<WriteOp>, compact_every: Dur
 impl Writer {
     async fn commit_group(&mut self, group: Vec<WriteOp>) {
         let mut replies = Vec::with_capacity(group.len());
+        let (t, ops) = (Instant::now(), group.len());
         let mut tx = match self.db.write.begin_with("BEGIN IMMEDIATE").await {
             Ok(tx) => tx,
             Err(e) => {
@@ -497,7 +536,13 @@ impl Writer {
         };
         match result {
             Ok(()) => {
-                self.staged_rows += staged_now;
+                tracing::trace!(
+                    ops,
+                    staged = staged_now,
+                    ms = t.elapsed().as_secs_f64() * 1e3,
+                    "group committed"
+                );
+                self.staged_rows[self.active] += staged_now;
                 self.ended.extend(ended_now);
                 for r in replies {
                     r.send();
@@ -553,7 +598,7 @@ impl Writer {
                 return Err(e);
             }
         }
-        insert_staged(tx, &rows).await?;
+        insert_staged(tx, self.active, &rows).await?;
         *staged_now += rows.len();
         Ok(())
     }
@@ -675,6 +720,7 @@ impl Writer {
         let Ok(seq_i) = i64::try_from(seq) else {
             return Ok(BatchOutcome::NotWritable);
         };
+        let active = self.active;
         let Some(s) = self.load(tx, session).await? else {
             return Ok(BatchOutcome::NotWritable);
         };
@@ -682,7 +728,7 @@ impl Writer {
             return Ok(BatchOutcome::NotWritable);
         }
         if s.stored.contains(seq) {
-            if let Some(staged) = s.staged.get(&seq) {
+            if let Some((staged, _)) = s.staged.get(&seq) {
                 return Ok(if *staged == meta {
                     BatchOutcome::Duplicate
                 } else {
@@ -696,7 +742,7 @@ impl Writer {
             return Ok(BatchOutcome::NotWritable);
         }
         s.stored.insert(seq);
-        s.staged.insert(seq, meta);
+        s.staged.insert(seq, (meta, active));
         Ok(BatchOutcome::Stored)
     }
 
@@ -732,34 +778,89 @@ impl Writer {
         Ok((EndOutcome::Ended, true))
     }
 
-    /// Moves every staged batch into `session_chunks` (one transaction), then hands the
-    /// sessions ended meanwhile to the merge task. On failure the rows stay staged (still
-    /// durable, still found by reads) and the next compaction tries again.
-    async fn compact(&mut self) {
+    /// Starts preparing a compaction unless one is in flight: the active staging table is
+    /// switched (new batches go to the other, which is empty) and the previous one is read
+    /// and encoded into per-session chunks in a task of its own. A table whose compaction
+    /// failed is retried before switching again.
+    fn start_compaction(&mut self) {
         self.last_compaction = Instant::now();
-        if self.staged_rows > 0 {
-            match compact_staged(&self.db).await {
-                Ok(moved) => {
-                    if moved > 0 {
-                        tracing::debug!(rows = moved, "staged batches compacted");
-                    }
-                    self.staged_rows = 0;
-                    for s in self.sessions.values_mut() {
-                        s.staged.clear();
-                    }
+        if self.in_flight.is_some() {
+            return;
+        }
+        let inactive = 1 - self.active;
+        let table = if self.staged_rows[inactive] > 0 {
+            inactive
+        } else if self.staged_rows[self.active] > 0 {
+            self.active = inactive;
+            1 - inactive
+        } else {
+            self.after_compaction();
+            return;
+        };
+        self.in_flight = Some(tokio::spawn(prepare_compaction(self.db.clone(), table)));
+    }
+
+    /// Applies a prepared compaction: its chunks into `session_chunks` and its staging
+    /// table emptied, in one transaction. On failure the rows stay staged (durable, found by
+    /// reads and by duplicate checks) and the next compaction tries again.
+    async fn finish_compaction(&mut self, prepared: Result<Prepared>) {
+        let t = Instant::now();
+        let applied = match prepared {
+            Ok(p) => apply_compaction(&self.db, &p).await.map(|()| p),
+            Err(e) => Err(e),
+        };
+        match applied {
+            Ok(p) => {
+                tracing::debug!(
+                    table = STAGE[p.table],
+                    rows = p.rows,
+                    chunks = p.chunks.len(),
+                    ms = t.elapsed().as_secs_f64() * 1e3,
+                    "staged batches compacted"
+                );
+                self.staged_rows[p.table] = 0;
+                for s in self.sessions.values_mut() {
+                    s.staged.retain(|_, (_, table)| *table != p.table);
                 }
-                Err(e) => {
-                    tracing::error!(error = %e, "compaction of staged batches failed; will retry");
-                    return;
-                }
+                self.after_compaction();
+            }
+            Err(e) => {
+                tracing::error!(error = %e, "compaction of staged batches failed; will retry");
             }
         }
-        let now = Instant::now();
-        self.sessions
-            .retain(|_, s| !s.ended && now.duration_since(s.touched) < IDLE_EVICT);
-        for id in self.ended.drain(..) {
-            let _ = self.merge.send(MergeMsg::Session(id));
+    }
+
+    /// Compacts both staging tables now (at start, and for [`IngestWriter::settle`]).
+    async fn compact_all(&mut self) {
+        if let Some(h) = self.in_flight.take() {
+            let r = in_flight(&mut Some(h)).await;
+            self.finish_compaction(r).await;
         }
+        for _ in 0..2 {
+            self.start_compaction();
+            if let Some(h) = self.in_flight.take() {
+                let r = in_flight(&mut Some(h)).await;
+                self.finish_compaction(r).await;
+            }
+        }
+    }
+
+    /// Drops ended and idle sessions with nothing staged from the cache and hands the ended
+    /// ones whose batches are all in `session_chunks` to the merge task.
+    fn after_compaction(&mut self) {
+        let now = Instant::now();
+        let sessions = &self.sessions;
+        let merge = &self.merge;
+        self.ended.retain(|id| {
+            let staged = sessions.get(id).is_some_and(|s| !s.staged.is_empty());
+            if !staged {
+                let _ = merge.send(MergeMsg::Session(*id));
+            }
+            staged
+        });
+        self.sessions.retain(|_, s| {
+            !s.staged.is_empty() || (!s.ended && now.duration_since(s.touched) < IDLE_EVICT)
+        });
     }
 
     /// Queues the ended sessions whose chunks were never merged (the server stopped first).
@@ -798,10 +899,11 @@ struct StagedRow {
 /// Rows per multi-row insert (6 bound values each, far below SQLite's 32766 limit).
 const INSERT_ROWS: usize = 1000;
 
-async fn insert_staged(tx: &mut Tx, rows: &[StagedRow]) -> Result<()> {
+async fn insert_staged(tx: &mut Tx, table: usize, rows: &[StagedRow]) -> Result<()> {
     for part in rows.chunks(INSERT_ROWS) {
-        let mut sql = String::from(
-            "INSERT INTO live_batches (session_id, seq, t_first_us, t_last_us, n_samples, data) VALUES ",
+        let mut sql = format!(
+            "INSERT INTO {} (session_id, seq, t_first_us, t_last_us, n_samples, data) VALUES ",
+            STAGE[table]
         );
         for i in 0..part.len() {
             sql.push_str(if i == 0 {
@@ -810,7 +912,7 @@ async fn insert_staged(tx: &mut Tx, rows: &[StagedRow]) -> Result<()> {
                 ", (?, ?, ?, ?, ?, ?)"
             });
         }
-        // The SQL text contains only placeholders generated here.
+        // The SQL text contains only a constant table name and placeholders made here.
         let mut q = sqlx::query(sqlx::AssertSqlSafe(sql));
         for r in part {
             q = q
@@ -826,23 +928,148 @@ async fn insert_staged(tx: &mut Tx, rows: &[StagedRow]) -> Result<()> {
     Ok(())
 }
 
-/// One transaction: staged rows into `session_chunks` sorted by session (so each session's
-/// index leaf is written once), then the staging table emptied.
-async fn compact_staged(db: &Db) -> Result<u64> {
-    let mut tx = db.write.begin_with("BEGIN IMMEDIATE").await?;
-    let moved = sqlx::query(
-        "INSERT INTO session_chunks (session_id, seq_first, seq_last, t_first_us, t_last_us, n_samples, data)
-         SELECT session_id, seq, seq, t_first_us, t_last_us, n_samples, data FROM live_batches
-         ORDER BY session_id, seq",
-    )
-    .execute(&mut *tx)
-    .await?
-    .rows_affected();
-    sqlx::query("DELETE FROM live_batches")
-        .execute(&mut *tx)
+/// A staging table read and encoded, ready to apply.
+struct Prepared {
+    table: usize,
+    rows: u64,
+    chunks: Vec<ChunkRow>,
+}
+
+/// One row of `session_chunks`.
+struct ChunkRow {
+    session: String,
+    seq_first: i64,
+    seq_last: i64,
+    t_first_us: i64,
+    t_last_us: i64,
+    n: i64,
+    data: Vec<u8>,
+    /// [`chunk::encode_batch_sizes`] of the batches it holds (`None`: one batch).
+    batch_sizes: Option<Vec<u8>>,
+}
+
+/// Reads staging table `table` (no batch is added to it any more) and encodes each run of
+/// consecutive batches of a session into one plain chunk: a second of 10 batches becomes
+/// one row, so `session_chunks` grows by one index entry per session per compaction.
+async fn prepare_compaction(db: Db, table: usize) -> Result<Prepared> {
+    struct Staged {
+        session: String,
+        seq: i64,
+        data: Vec<u8>,
+    }
+    // The table name is a constant.
+    let sql = format!("SELECT session_id, seq, data FROM {}", STAGE[table]);
+    let rows = sqlx::query(sqlx::AssertSqlSafe(sql))
+        .fetch_all(&db.read)
         .await?;
+    let mut staged = Vec::with_capacity(rows.len());
+    for r in &rows {
+        staged.push(Staged {
+            session: r.try_get("session_id")?,
+            seq: r.try_get("seq")?,
+            data: r.try_get("data")?,
+        });
+    }
+    drop(rows);
+    let n_rows = staged.len() as u64;
+    let chunks = tokio::task::spawn_blocking(move || -> Result<Vec<ChunkRow>> {
+        staged.sort_unstable_by(|a, b| (&a.session, a.seq).cmp(&(&b.session, b.seq)));
+        let mut chunks: Vec<ChunkRow> = Vec::new();
+        let mut samples: Vec<Sample> = Vec::new();
+        let mut sizes: Vec<u64> = Vec::new();
+        let mut run: Option<(String, i64, i64)> = None;
+        let flush = |run: &mut Option<(String, i64, i64)>,
+                     samples: &mut Vec<Sample>,
+                     sizes: &mut Vec<u64>,
+                     chunks: &mut Vec<ChunkRow>| {
+            if let (Some((session, seq_first, seq_last)), Some(first), Some(last)) =
+                (run.take(), samples.first(), samples.last())
+            {
+                chunks.push(ChunkRow {
+                    session,
+                    seq_first,
+                    seq_last,
+                    t_first_us: first.t_us,
+                    t_last_us: last.t_us,
+                    n: samples.len() as i64,
+                    data: chunk::encode(samples, false),
+                    batch_sizes: (sizes.len() > 1).then(|| chunk::encode_batch_sizes(sizes)),
+                });
+            }
+            samples.clear();
+            sizes.clear();
+        };
+        for b in staged {
+            let decoded = chunk::decode(&b.data)?;
+            let extends = run.as_ref().is_some_and(|(s, _, last)| {
+                *s == b.session
+                    && *last + 1 == b.seq
+                    && samples.len() + decoded.len() <= MERGED_CHUNK_SAMPLES
+            });
+            if !extends {
+                flush(&mut run, &mut samples, &mut sizes, &mut chunks);
+                run = Some((b.session, b.seq, b.seq));
+            } else if let Some(r) = run.as_mut() {
+                r.2 = b.seq;
+            }
+            sizes.push(decoded.len() as u64);
+            samples.extend(decoded);
+        }
+        flush(&mut run, &mut samples, &mut sizes, &mut chunks);
+        Ok(chunks)
+    })
+    .await
+    .map_err(|_| StoreError::Corrupt("chunk encoding panicked"))??;
+    Ok(Prepared {
+        table,
+        rows: n_rows,
+        chunks,
+    })
+}
+
+/// One transaction: the prepared chunks into `session_chunks`, their staging table
+/// emptied (all of it is what was read: nothing was added to it since).
+async fn apply_compaction(db: &Db, p: &Prepared) -> Result<()> {
+    let mut tx = db.write.begin_with("BEGIN IMMEDIATE").await?;
+    for part in p.chunks.chunks(INSERT_ROWS) {
+        let mut sql = String::from(
+            "INSERT INTO session_chunks (session_id, seq_first, seq_last, t_first_us, t_last_us, n_samples, data, batch_sizes) VALUES ",
+        );
+        for i in 0..part.len() {
+            sql.push_str(if i == 0 {
+                "(?, ?, ?, ?, ?, ?, ?, ?)"
+            } else {
+                ", (?, ?, ?, ?, ?, ?, ?, ?)"
+            });
+        }
+        // The SQL text contains only placeholders generated here.
+        let mut q = sqlx::query(sqlx::AssertSqlSafe(sql));
+        for c in part {
+            q = q
+                .bind(c.session.as_str())
+                .bind(c.seq_first)
+                .bind(c.seq_last)
+                .bind(c.t_first_us)
+                .bind(c.t_last_us)
+                .bind(c.n)
+                .bind(c.data.as_slice())
+                .bind(c.batch_sizes.as_deref());
+        }
+        q.execute(&mut *tx).await?;
+    }
+    let sql = format!("DELETE FROM {}", STAGE[p.table]);
+    let deleted = sqlx::query(sqlx::AssertSqlSafe(sql))
+        .execute(&mut *tx)
+        .await?
+        .rows_affected();
+    if deleted != p.rows {
+        let _ = tx.rollback().await;
+        return Err(StoreError::Corrupt(
+            "a staging table changed while it was being compacted",
+        ));
+    }
     tx.commit().await?;
-    Ok(moved)
+    Ok(())
 }
 
 async fn load_session(tx: &mut Tx, session: Uuid) -> Result<Option<LiveSession>> {
@@ -874,26 +1101,27 @@ async fn load_session(tx: &mut Tx, session: Uuid) -> Result<Option<LiveSession>>
         };
         stored.insert_range(f, l);
     }
-    // A full scan, but of a table holding at most about a second of batches.
-    let staged_rows = sqlx::query(
-        "SELECT seq, n_samples, t_first_us, t_last_us FROM live_batches WHERE session_id = ?",
-    )
-    .bind(&sid)
-    .fetch_all(&mut **tx)
-    .await?;
-    let mut staged = HashMap::with_capacity(staged_rows.len());
-    for r in &staged_rows {
-        let seq = u64::try_from(r.try_get::<i64, _>("seq")?)
-            .map_err(|_| StoreError::Corrupt("live_batches.seq"))?;
-        stored.insert(seq);
-        staged.insert(
-            seq,
-            BatchMeta {
+    let mut staged = HashMap::new();
+    for (table, name) in STAGE.iter().enumerate() {
+        // A full scan, but of a table holding about a second of batches.
+        let sql = format!(
+            "SELECT seq, n_samples, t_first_us, t_last_us FROM {name} WHERE session_id = ?"
+        );
+        let rows = sqlx::query(sqlx::AssertSqlSafe(sql))
+            .bind(&sid)
+            .fetch_all(&mut **tx)
+            .await?;
+        for r in &rows {
+            let seq = u64::try_from(r.try_get::<i64, _>("seq")?)
+                .map_err(|_| StoreError::Corrupt("staged seq"))?;
+            stored.insert(seq);
+            let meta = BatchMeta {
                 n: r.try_get("n_samples")?,
                 t_first_us: r.try_get("t_first_us")?,
                 t_last_us: r.try_get("t_last_us")?,
-            },
-        );
+            };
+            staged.insert(seq, (meta, table));
+        }
     }
     Ok(Some(LiveSession {
         device,
@@ -904,7 +1132,8 @@ async fn load_session(tx: &mut Tx, session: Uuid) -> Result<Option<LiveSession>>
     }))
 }
 
-/// Duplicate or conflict for a batch whose seq lies in a stored chunk.
+/// Duplicate or conflict for a batch whose seq lies in a stored chunk: the same sample
+/// count and first and last time as the batch stored under that seq.
 async fn stored_outcome(
     tx: &mut Tx,
     session: Uuid,
@@ -912,8 +1141,8 @@ async fn stored_outcome(
     meta: BatchMeta,
 ) -> Result<BatchOutcome> {
     let existing = sqlx::query(
-        "SELECT seq_first, seq_last, n_samples, t_first_us, t_last_us FROM session_chunks
-         WHERE session_id = ? AND seq_first <= ? ORDER BY seq_first DESC LIMIT 1",
+        "SELECT seq_first, seq_last, n_samples, t_first_us, t_last_us, data, batch_sizes
+         FROM session_chunks WHERE session_id = ? AND seq_first <= ? ORDER BY seq_first DESC LIMIT 1",
     )
     .bind(session.to_string())
     .bind(seq)
@@ -933,12 +1162,40 @@ async fn stored_outcome(
             "session_chunks (a stored seq has no chunk)",
         ));
     }
-    let same = if first < last {
-        // Inside a merged chunk: the batch was stored before merging. Its time range must
-        // lie within the chunk's.
-        meta.t_first_us >= cf && meta.t_last_us <= cl
+    let stored = if first == last {
+        Some(BatchMeta {
+            n: e.try_get("n_samples")?,
+            t_first_us: cf,
+            t_last_us: cl,
+        })
+    } else if let Some(sizes) = e.try_get::<Option<Vec<u8>>, _>("batch_sizes")? {
+        // The batch's slice of the chunk: after the samples of the batches before it.
+        let sizes = chunk::decode_batch_sizes(&sizes)?;
+        let k = usize::try_from(seq - first).map_err(|_| StoreError::Corrupt("seq"))?;
+        let (Some(&n), Some(before)) = (sizes.get(k), sizes.get(..k)) else {
+            return Err(StoreError::Corrupt("session_chunks.batch_sizes"));
+        };
+        let from = usize::try_from(before.iter().sum::<u64>())
+            .map_err(|_| StoreError::Corrupt("session_chunks.batch_sizes"))?;
+        let n = usize::try_from(n).map_err(|_| StoreError::Corrupt("batch_sizes"))?;
+        let data: Vec<u8> = e.try_get("data")?;
+        let samples = chunk::decode(&data)?;
+        match (samples.get(from), samples.get(from + n.max(1) - 1)) {
+            (Some(a), Some(b)) if n > 0 => Some(BatchMeta {
+                n: n as i64,
+                t_first_us: a.t_us,
+                t_last_us: b.t_us,
+            }),
+            _ => return Err(StoreError::Corrupt("session_chunks.batch_sizes")),
+        }
     } else {
-        e.try_get::<i64, _>("n_samples")? == meta.n && cf == meta.t_first_us && cl == meta.t_last_us
+        None
+    };
+    let same = match stored {
+        Some(m) => m == meta,
+        // A chunk merged before schema version 3 (no batch sizes): the batch was stored
+        // before merging when its time range lies within the chunk's.
+        None => meta.t_first_us >= cf && meta.t_last_us <= cl,
     };
     Ok(if same {
         BatchOutcome::Duplicate
@@ -1038,7 +1295,7 @@ async fn merge_session(db: &Db, session: Uuid) -> Result<usize> {
     // Read and encode outside the write transaction (a 30-minute session takes tens of
     // milliseconds to re-encode; ingestion must not wait for that).
     let rows = sqlx::query(
-        "SELECT seq_first, seq_last, n_samples, data FROM session_chunks
+        "SELECT seq_first, seq_last, n_samples, data, batch_sizes FROM session_chunks
          WHERE session_id = ? ORDER BY seq_first",
     )
     .bind(&sid)
@@ -1049,6 +1306,8 @@ async fn merge_session(db: &Db, session: Uuid) -> Result<usize> {
         seq_last: i64,
         parts: u64,
         samples: Vec<Sample>,
+        /// Sample count per batch; `None` once a part without that record joined.
+        sizes: Option<Vec<u64>>,
     }
     let mut runs: Vec<Run> = Vec::new();
     for r in &rows {
@@ -1056,6 +1315,11 @@ async fn merge_session(db: &Db, session: Uuid) -> Result<usize> {
         let seq_last: i64 = r.try_get("seq_last")?;
         let n: i64 = r.try_get("n_samples")?;
         let data: &[u8] = r.try_get("data")?;
+        let part_sizes = match r.try_get::<Option<Vec<u8>>, _>("batch_sizes")? {
+            Some(b) => Some(chunk::decode_batch_sizes(&b)?),
+            None if seq_first == seq_last => Some(vec![u64::try_from(n).unwrap_or(0)]),
+            None => None,
+        };
         let extend = runs.last().is_some_and(|m| {
             m.seq_last + 1 == seq_first && m.samples.len() as i64 + n <= MERGED_CHUNK_SAMPLES as i64
         });
@@ -1065,12 +1329,20 @@ async fn merge_session(db: &Db, session: Uuid) -> Result<usize> {
                 m.seq_last = seq_last;
                 m.parts += 1;
                 m.samples.extend(samples);
+                m.sizes = match (m.sizes.take(), part_sizes) {
+                    (Some(mut a), Some(b)) => {
+                        a.extend(b);
+                        Some(a)
+                    }
+                    _ => None,
+                };
             }
             _ => runs.push(Run {
                 seq_first,
                 seq_last,
                 parts: 1,
                 samples,
+                sizes: part_sizes,
             }),
         }
     }
@@ -1083,6 +1355,7 @@ async fn merge_session(db: &Db, session: Uuid) -> Result<usize> {
         t_last_us: i64,
         n: i64,
         data: Vec<u8>,
+        batch_sizes: Option<Vec<u8>>,
     }
     let encoded: Vec<Encoded> = tokio::task::spawn_blocking(move || {
         runs.into_iter()
@@ -1096,6 +1369,7 @@ async fn merge_session(db: &Db, session: Uuid) -> Result<usize> {
                     t_last_us: last.t_us,
                     n: m.samples.len() as i64,
                     data: chunk::encode(&m.samples, true),
+                    batch_sizes: m.sizes.as_deref().map(chunk::encode_batch_sizes),
                 })
             })
             .collect()
@@ -1122,8 +1396,8 @@ async fn merge_session(db: &Db, session: Uuid) -> Result<usize> {
             ));
         }
         sqlx::query(
-            "INSERT INTO session_chunks (session_id, seq_first, seq_last, t_first_us, t_last_us, n_samples, data)
-             VALUES (?, ?, ?, ?, ?, ?, ?)",
+            "INSERT INTO session_chunks (session_id, seq_first, seq_last, t_first_us, t_last_us, n_samples, data, batch_sizes)
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
         )
         .bind(&sid)
         .bind(m.seq_first)
@@ -1132,6 +1406,7 @@ async fn merge_session(db: &Db, session: Uuid) -> Result<usize> {
         .bind(m.t_last_us)
         .bind(m.n)
         .bind(m.data.as_slice())
+        .bind(m.batch_sizes.as_deref())
         .execute(&mut *tx)
         .await?;
     }
@@ -1281,7 +1556,7 @@ mod tests {
             .unwrap()
     }
 
-    const STAGED: &str = "SELECT COUNT(*) FROM live_batches WHERE session_id = ?";
+    const STAGED: &str = "SELECT (SELECT COUNT(*) FROM live_batches_a WHERE session_id = ?1) + (SELECT COUNT(*) FROM live_batches_b WHERE session_id = ?1)";
     const CHUNKS: &str = "SELECT COUNT(*) FROM session_chunks WHERE session_id = ?";
 
     #[tokio::test]
@@ -1323,8 +1598,17 @@ mod tests {
         assert_eq!(o.await.unwrap().unwrap(), BatchOutcome::NotWritable);
         w.settle().await.unwrap();
         assert_eq!(count(&f.db, STAGED, sid).await, 0);
-        assert_eq!(count(&f.db, CHUNKS, sid).await, 3);
-        // Same answers once the batches live in session_chunks.
+        // The three consecutive batches became one chunk that records their sizes.
+        assert_eq!(count(&f.db, CHUNKS, sid).await, 1);
+        let sizes: Vec<u8> =
+            sqlx::query_scalar("SELECT batch_sizes FROM session_chunks WHERE session_id = ?")
+                .bind(sid.to_string())
+                .fetch_one(&f.db.read)
+                .await
+                .unwrap();
+        assert_eq!(chunk::decode_batch_sizes(&sizes).unwrap(), vec![10, 10, 10]);
+        // Same answers once the batches live in session_chunks (the shorter batch 1 and
+        // the shifted batch 2 lie within the chunk's time range: only the sizes tell).
         check(BatchOutcome::Duplicate, BatchOutcome::Conflict).await;
         assert_eq!(f.db.samples(sid).await.unwrap(), staged_read);
         assert_eq!(
@@ -1451,7 +1735,7 @@ mod tests {
         }
         let full_at = full_at.expect("the size limit was never reached");
         // The failed group dropped the writer's cache; what it reloads says the same as
-        // before: acknowledged batches are duplicates (from live_batches), the refused one
+        // before: acknowledged batches are duplicates (from the staging table), the refused one
         // is still not stored.
         assert_eq!(
             put(&w, &f, sid, 0, &batch(0)).await.unwrap(),
