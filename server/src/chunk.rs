@@ -184,6 +184,11 @@ fn get_column(r: &mut Reader<'_>, n: usize) -> Result<Vec<i64>, ChunkError> {
     Ok(values)
 }
 
+/// Whether a chunk made by [`encode`] is deflated (false for plain or empty input).
+pub fn is_compressed(chunk: &[u8]) -> bool {
+    chunk.first() == Some(&FORMAT_DEFLATE)
+}
+
 /// Encodes the sample counts of the consecutive batches a chunk holds (the
 /// `session_chunks.batch_sizes` column): unsigned LEB128 varints, one per batch.
 pub fn encode_batch_sizes(sizes: &[u64]) -> Vec<u8> {
@@ -428,5 +433,9 @@ mod tests {
         assert_eq!(decode_batch_sizes(&bytes).unwrap(), sizes);
         assert!(decode_batch_sizes(&bytes[..bytes.len() - 1]).is_err());
         assert!(decode_batch_sizes(&[]).unwrap().is_empty());
+        let samples = smooth_session(20);
+        assert!(is_compressed(&encode(&samples, true)));
+        assert!(!is_compressed(&encode(&samples, false)));
+        assert!(!is_compressed(&[]));
     }
 }

@@ -1308,6 +1308,8 @@ async fn merge_session(db: &Db, session: Uuid) -> Result<usize> {
         samples: Vec<Sample>,
         /// Sample count per batch; `None` once a part without that record joined.
         sizes: Option<Vec<u64>>,
+        /// Whether every part is already deflated (a lone deflated part stays as it is).
+        deflated: bool,
     }
     let mut runs: Vec<Run> = Vec::new();
     for r in &rows {
@@ -1324,10 +1326,12 @@ async fn merge_session(db: &Db, session: Uuid) -> Result<usize> {
             m.seq_last + 1 == seq_first && m.samples.len() as i64 + n <= MERGED_CHUNK_SAMPLES as i64
         });
         let samples = chunk::decode(data)?;
+        let deflated = chunk::is_compressed(data);
         match runs.last_mut() {
             Some(m) if extend => {
                 m.seq_last = seq_last;
                 m.parts += 1;
+                m.deflated &= deflated;
                 m.samples.extend(samples);
                 m.sizes = match (m.sizes.take(), part_sizes) {
                     (Some(mut a), Some(b)) => {
@@ -1343,10 +1347,16 @@ async fn merge_session(db: &Db, session: Uuid) -> Result<usize> {
                 parts: 1,
                 samples,
                 sizes: part_sizes,
+                deflated,
             }),
         }
     }
-    let runs: Vec<Run> = runs.into_iter().filter(|m| m.parts > 1).collect();
+    // Runs of several chunks are merged; a lone chunk only if it is not deflated yet (a
+    // compaction chunk of a session sent in large batches).
+    let runs: Vec<Run> = runs
+        .into_iter()
+        .filter(|m| m.parts > 1 || !m.deflated)
+        .collect();
     struct Encoded {
         seq_first: i64,
         seq_last: i64,
@@ -1656,8 +1666,16 @@ mod tests {
             BatchOutcome::NotWritable
         );
         w.settle().await.unwrap();
-        // One deflated chunk of 70 samples, the same samples, the ROM cached.
+        // One deflated chunk of 70 samples, the same samples, the ROM cached. (The staged
+        // batches became one plain chunk at the compaction; the merge deflates it.)
         assert_eq!(count(&f.db, CHUNKS, sid).await, 1);
+        let data: Vec<u8> =
+            sqlx::query_scalar("SELECT data FROM session_chunks WHERE session_id = ?")
+                .bind(sid.to_string())
+                .fetch_one(&f.db.read)
+                .await
+                .unwrap();
+        assert!(chunk::is_compressed(&data));
         assert_eq!(f.db.samples(sid).await.unwrap(), before);
         assert!(f.db.unmerged_sessions().await.unwrap().is_empty());
         assert!(f.db.session_result(sid).await.unwrap().is_some());
