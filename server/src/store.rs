@@ -288,6 +288,8 @@ const SESSION_COLS: &str = "id, patient_id, device_id, side, exercise, started_a
 pub struct Db {
     pub(crate) read: SqlitePool,
     pub(crate) write: SqlitePool,
+    /// One connection for WAL checkpoints only.
+    checkpointer: SqlitePool,
 }
 
 impl Db {
@@ -309,12 +311,15 @@ impl Db {
             // 64 MiB page cache per connection (negative = KiB): the default 2 MiB makes
             // the ingest writer re-read index pages from the OS on every group.
             .pragma("cache_size", "-65536")
-            // Checkpoint every 10 000 WAL pages (about 40 MiB) instead of SQLite's 1000. Under
-            // ingest every commit rewrites the index leaf of each session with a new batch, so
-            // the same pages recur in the WAL many times per second; a longer WAL copies each
-            // of them back once per checkpoint instead of once per 1000 frames. Measured with
-            // telearm-loadgen at 750 agents: p99 ack 1.3 s instead of 1.8-6.0 s on the loaded
-            // 2-core machine (docs/server.md, load benchmark).
+            // Checkpoints copy WAL pages back into the database file (with an fsync). The
+            // server's checkpoint task (`Db::checkpoint`, a connection of its own, PASSIVE)
+            // does most of that copying beside the writer, several times a second. The
+            // writer's own automatic checkpoint at 10 000 WAL pages (about 40 MiB) is still
+            // needed: only a writer that finds the WAL fully copied when it begins can
+            // restart it from the top, and with the task ahead of it that checkpoint has
+            // little left to copy. (Measured at 1000 agents: with the automatic checkpoint
+            // alone, a commit that ran it took 70 ms more; with the task alone the WAL never
+            // restarted and grew by 300 MiB in 10 s.)
             .pragma("wal_autocheckpoint", "10000");
         if let Some(bytes) = max_bytes {
             // 4096-byte pages (the SQLite default, never changed by the migrations).
@@ -325,15 +330,34 @@ impl Db {
             .connect_with(opts.clone())
             .await?;
         MIGRATOR.run(&write).await?;
+        let checkpointer = SqlitePoolOptions::new()
+            .max_connections(1)
+            .connect_with(opts.clone())
+            .await?;
         let read = SqlitePoolOptions::new()
             .max_connections(8)
             .connect_with(opts.read_only(true))
             .await?;
-        Ok(Db { read, write })
+        Ok(Db {
+            read,
+            write,
+            checkpointer,
+        })
+    }
+
+    /// Copies what it can of the WAL back into the database file without waiting for the
+    /// writer or readers (`PRAGMA wal_checkpoint(PASSIVE)`); returns the WAL's frames and
+    /// the frames now checkpointed.
+    pub async fn checkpoint(&self) -> Result<(i64, i64)> {
+        let row = sqlx::query("PRAGMA wal_checkpoint(PASSIVE)")
+            .fetch_one(&self.checkpointer)
+            .await?;
+        Ok((row.try_get(1)?, row.try_get(2)?))
     }
 
     /// Closes both pools (waits for connections to be returned).
     pub async fn close(&self) {
+        self.checkpointer.close().await;
         self.write.close().await;
         self.read.close().await;
     }

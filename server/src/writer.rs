@@ -423,6 +423,7 @@ async fn writer_task(db: Db, mut rx: mpsc::Receiver<WriteOp>, compact_every: Dur
     let (merge_tx, merge_rx) = mpsc::unbounded_channel();
     let stop_merging = Arc::new(AtomicBool::new(false));
     let merger = tokio::spawn(merge_task(db.clone(), merge_rx, stop_merging.clone()));
+    let checkpointer = tokio::spawn(checkpoint_task(db.clone()));
     let mut w = Writer {
         db,
         sessions: HashMap::new(),
@@ -494,6 +495,7 @@ async fn writer_task(db: Db, mut rx: mpsc::Receiver<WriteOp>, compact_every: Dur
     if let Some(h) = w.in_flight.take() {
         h.abort();
     }
+    checkpointer.abort();
     stop_merging.store(true, Ordering::Relaxed);
     drop(w);
     let _ = merger.await;
@@ -1243,6 +1245,27 @@ async fn apply_start(
     .execute(&mut **tx)
     .await?;
     Ok((StartOutcome::Open, true))
+}
+
+// ----- the checkpoint task -----
+
+/// How often the checkpoint task copies the WAL back into the database file.
+const CHECKPOINT_EVERY: Duration = Duration::from_millis(250);
+
+/// Copies the WAL back beside the writer, so that the checkpoint the writer runs itself
+/// (which restarts the WAL) finds little left to copy (see `Db::open_with_limit`).
+async fn checkpoint_task(db: Db) {
+    let mut tick = tokio::time::interval(CHECKPOINT_EVERY);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        tick.tick().await;
+        match db.checkpoint().await {
+            Ok((frames, done)) => {
+                tracing::trace!(frames, done, "WAL checkpoint");
+            }
+            Err(e) => tracing::warn!(error = %e, "WAL checkpoint failed; retrying"),
+        }
+    }
 }
 
 // ----- the merge task -----
