@@ -403,8 +403,10 @@ struct Writer {
     staged_rows: [usize; 2],
     /// The compaction being prepared (reads and encodes while groups keep committing).
     in_flight: Option<tokio::task::JoinHandle<Result<Prepared>>>,
-    /// Sessions ended whose staged batches are not all compacted yet.
-    ended: Vec<Uuid>,
+    /// Sessions ended whose staged batches may not all be compacted yet, with the number
+    /// of compactions completed since (after two, both staging tables have been emptied
+    /// once: nothing staged before the end is left, whatever the cache knows).
+    ended: Vec<(Uuid, u8)>,
     last_compaction: Instant,
     merge: mpsc::UnboundedSender<MergeMsg>,
 }
@@ -545,7 +547,7 @@ impl Writer {
                     "group committed"
                 );
                 self.staged_rows[self.active] += staged_now;
-                self.ended.extend(ended_now);
+                self.ended.extend(ended_now.into_iter().map(|id| (id, 0)));
                 for r in replies {
                     r.send();
                 }
@@ -796,6 +798,10 @@ impl Writer {
             self.active = inactive;
             1 - inactive
         } else {
+            // Both tables are empty: everything ever staged is in session_chunks.
+            for (_, done) in &mut self.ended {
+                *done = 2;
+            }
             self.after_compaction();
             return;
         };
@@ -823,6 +829,9 @@ impl Writer {
                 self.staged_rows[p.table] = 0;
                 for s in self.sessions.values_mut() {
                     s.staged.retain(|_, (_, table)| *table != p.table);
+                }
+                for (_, done) in &mut self.ended {
+                    *done = done.saturating_add(1);
                 }
                 self.after_compaction();
             }
@@ -853,12 +862,17 @@ impl Writer {
         let now = Instant::now();
         let sessions = &self.sessions;
         let merge = &self.merge;
-        self.ended.retain(|id| {
-            let staged = sessions.get(id).is_some_and(|s| !s.staged.is_empty());
-            if !staged {
+        self.ended.retain(|(id, done)| {
+            // The cache says so for a cached session; for one dropped from the cache (after
+            // a failed commit) two compactions say so.
+            let compacted = match sessions.get(id) {
+                Some(s) => s.staged.is_empty(),
+                None => *done >= 2,
+            };
+            if compacted {
                 let _ = merge.send(MergeMsg::Session(*id));
             }
-            staged
+            !compacted
         });
         self.sessions.retain(|_, s| {
             !s.staged.is_empty() || (!s.ended && now.duration_since(s.touched) < IDLE_EVICT)
@@ -994,7 +1008,9 @@ async fn prepare_compaction(db: Db, table: usize) -> Result<Prepared> {
                     t_first_us: first.t_us,
                     t_last_us: last.t_us,
                     n: samples.len() as i64,
-                    data: chunk::encode(samples, false),
+                    // Deflated (the compaction runs beside the writer): at 1000 agents the
+                    // database grew by 5 bytes per sample instead of 40 with plain chunks.
+                    data: chunk::encode(samples, true),
                     batch_sizes: (sizes.len() > 1).then(|| chunk::encode_batch_sizes(sizes)),
                 });
             }
