@@ -368,3 +368,178 @@ mod sim_tests {
         }
     }
 }
+
+/// The live chain restarted in the middle of an exercise (the agent killed and started
+/// again, resuming the session: it asks for the calibration pose again) against one
+/// started with the patient standing still. Offline, on the simulator's recording of the
+/// same patient: the restarted pipeline first sees the exercise; a moment after its
+/// "stand still" (1.5 s: the backlog a restarted agent reads first) the patient is back
+/// at the start of the recording (pose, forward raise, exercise), and again at every
+/// later "stand still". The jump into the pose has no gyroscope signal, like a gap in
+/// the stream while the arm moved.
+#[cfg(test)]
+mod restart_tests {
+    use super::*;
+    use crate::sensor_calibration::{BoardCalibration, Calibrated};
+    use telearm_protocol::Sample;
+    use telearm_sim::{Exercise, RecordConfig, Recording, record};
+
+    /// Seconds of angles scored after the calibration.
+    const SCORED_S: f64 = 25.0;
+
+    /// Per-joint RMSE (deg) over the first `SCORED_S` of angles and the failed calibration
+    /// attempts, for a pipeline that starts at `start_s` of the recording; `restarted`:
+    /// the patient starts over at its prompts as above.
+    fn run(
+        rec: &Recording,
+        cal: &BoardCalibration,
+        start_s: f64,
+        restarted: bool,
+    ) -> ([f64; 7], usize) {
+        run_with_backlog(rec, cal, start_s, restarted, 1.5)
+    }
+
+    fn run_with_backlog(
+        rec: &Recording,
+        cal: &BoardCalibration,
+        start_s: f64,
+        restarted: bool,
+        first_backlog_s: f64,
+    ) -> ([f64; 7], usize) {
+        let correction = Calibrated(BoardCalibration {
+            device_id: String::new(),
+            created_unix_s: 0,
+            sensors: cal.sensors.clone(),
+        });
+        // As the live agent builds it for a calibrated board (run.rs).
+        let mut p = LivePipeline::new(Side::Right, FilterSettings::calibrated(), correction);
+        let (mut origin_s, mut next_origin_s) = (0.0, None);
+        let (mut prompted, mut failures) = (false, 0);
+        let mut first_angles_s = None;
+        let (mut sq, mut n) = ([0.0f64; 7], 0usize);
+        let mut t = start_s;
+        loop {
+            if next_origin_s.is_some_and(|o| t >= o) {
+                origin_s = next_origin_s.take().unwrap_or(origin_s);
+            }
+            let idx = ((t - origin_s) * 100.0).round() as usize;
+            let Some(row) = rec.readings.get(idx) else {
+                break;
+            };
+            let mut step = None;
+            for (k, r) in row.iter().enumerate() {
+                let reading = crate::board::Reading {
+                    sensor_index: k as u8,
+                    t_s: t + k as f64 * 1e-4,
+                    gyro_rad_s: r.gyro_rad_s,
+                    accel_m_s2: r.accel_mps2,
+                    mag_ut: r.mag_ut,
+                    raw: Sample::default(),
+                };
+                step = p.push(&reading).or(step);
+            }
+            t += 0.01;
+            match step.map(|s| s.output) {
+                Some(StepOutput::Calibrating(msg)) => {
+                    let hold = msg.starts_with("stand still");
+                    if hold && !prompted && restarted {
+                        let backlog_s = if failures == 0 { first_backlog_s } else { 0.0 };
+                        next_origin_s = Some(t + backlog_s);
+                    }
+                    prompted = hold;
+                }
+                Some(StepOutput::CalibrationFailed(_)) => {
+                    failures += 1;
+                    prompted = false;
+                }
+                Some(StepOutput::Angles { pose, .. }) => {
+                    if t - *first_angles_s.get_or_insert(t) > SCORED_S {
+                        break;
+                    }
+                    let truth = rec.truth[idx].angles.deg;
+                    for (j, a) in pose.angles.to_array().iter().enumerate() {
+                        sq[j] += (a - truth[j]).powi(2);
+                    }
+                    n += 1;
+                }
+                None => {}
+            }
+        }
+        assert!(
+            n > 2000,
+            "{n} steps of angles ({failures} failed calibrations)"
+        );
+        (sq.map(|s| (s / n as f64).sqrt()), failures)
+    }
+
+    #[test]
+    fn a_pipeline_restarted_mid_exercise_is_as_accurate_as_a_fresh_one() {
+        for seed in [7, 21] {
+            let cal = BoardCalibration {
+                device_id: String::new(),
+                created_unix_s: 0,
+                sensors: crate::calibrate::calibrate_simulated(seed)
+                    .unwrap_or_else(|e| panic!("{e}")),
+            };
+            let mut cfg = RecordConfig::new(Exercise::ElbowFlexion, telearm_sim::Side::Right, seed);
+            cfg.duration_s = Some(60.0);
+            let rec = record(&cfg);
+            let (fresh, fresh_failures) = run(&rec, &cal, 0.0, false);
+            let (restarted, failures) = run(&rec, &cal, 20.0, true);
+            eprintln!(
+                "seed {seed}: joint RMSE fresh {fresh:.2?} ({fresh_failures} failed calibrations), \
+                 restarted mid-exercise {restarted:.2?} ({failures})"
+            );
+            assert_eq!((fresh_failures, failures), (0, 0));
+            // Measured elbow (the exercised joint) 0.60 and 0.45 deg fresh, 0.60 and 0.45
+            // restarted, every joint within 1.95 deg (pronation, seed 21). Before the
+            // filters realigned at the pose (telearm_motion::ekf, realignments), seed 7
+            // restarted: elbow 1.66 deg, pronation 2.99 deg, with a gyro bias learned from
+            // the start-up error. (Deterministic: a seeded recording.)
+            assert!(fresh[3] < 1.0, "fresh elbow {:.2}", fresh[3]);
+            assert!(restarted[3] < 1.2, "restarted elbow {:.2}", restarted[3]);
+            for (j, e) in restarted.iter().enumerate() {
+                assert!(
+                    *e < 2.5,
+                    "restarted {}: {e:.2}",
+                    telearm_motion::joints::Joint::ALL[j].name()
+                );
+            }
+        }
+    }
+
+    /// Wherever in the exercise the restart falls (the simulator's jump into the pose is
+    /// then anything from a few degrees to the full elbow range): the elbow of the seed
+    /// the end-to-end fault test uses.
+    #[test]
+    fn any_restart_phase_is_tracked_after_the_calibration() {
+        let seed = 11;
+        let cal = BoardCalibration {
+            device_id: String::new(),
+            created_unix_s: 0,
+            sensors: crate::calibrate::calibrate_simulated(seed).unwrap_or_else(|e| panic!("{e}")),
+        };
+        let mut cfg = RecordConfig::new(Exercise::ElbowFlexion, telearm_sim::Side::Right, seed);
+        cfg.duration_s = Some(80.0);
+        let rec = record(&cfg);
+        let mut elbow: Vec<(f64, f64, f64)> = Vec::new();
+        for backlog_s in [0.8, 1.5] {
+            for i in 0..24 {
+                let start_s = 12.0 + f64::from(i) * 0.61;
+                let (e, _) = run_with_backlog(&rec, &cal, start_s, true, backlog_s);
+                elbow.push((e[3], start_s, backlog_s));
+            }
+        }
+        elbow.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let (median, worst) = (elbow[elbow.len() / 2], elbow[elbow.len() - 1]);
+        eprintln!(
+            "elbow RMSE over {} restarts: median {median:.2?}, worst {worst:.2?}",
+            elbow.len()
+        );
+        // Measured: median 0.61, worst 1.54 deg (fresh 0.66). Without the realignment the
+        // worst of a similar sweep was 159 deg (a filter 150 deg off after the jump
+        // calibrated anyway), with realignment only beyond 3 deg of contradiction 2.4.
+        assert!(median.0 < 1.0, "median {median:?}");
+        assert!(worst.0 < 2.0, "worst {worst:?}");
+    }
+}

@@ -49,7 +49,12 @@ pub fn spawn_scaled(
     let mut config = BoardConfig::new(first, sim_side, seed);
     config.more_exercises = rest.to_vec();
     config.amplitude_scale = rom_scale;
-    config.pace = if (speed - 1.0).abs() < 1e-9 {
+    // 0: as fast as the agent reads, with the pty's back-pressure (`Pace::Speed(0)` would
+    // run free and drop what a slow reader has not taken: a loaded machine lost a whole
+    // face of the sensor calibration's six that way).
+    config.pace = if speed == 0.0 {
+        Pace::AsFastAsPossible
+    } else if (speed - 1.0).abs() < 1e-9 {
         Pace::RealTime
     } else {
         Pace::Speed(speed)

@@ -165,7 +165,7 @@ fn every_sample_once_across_server_kill_connection_cut_and_agent_kill() {
     );
 
     // The patient calibrated the sensors before (the simulated board of the same seed).
-    calibrate_sensors(11, &config);
+    calibrate_sensors_unpaced(11, &config);
 
     // The board, in real time: the patient stands still until the agent asks for the
     // calibration pose, then holds it, raises the arm forward, and does elbow flexions.
@@ -185,8 +185,14 @@ fn every_sample_once_across_server_kill_connection_cut_and_agent_kill() {
         "20",
     ];
 
+    // The truth's time zero for each run: the board's own motion origin (the value
+    // follow_calibration returns is read just after the restart: `origin_lag_ms`, 0.0 ms
+    // in every run measured).
+    let mut origin_lag_ms = Vec::new();
     let agent1 = Agent::spawn(&args, &config);
-    motion_origins_s.push(follow_calibration(&agent1, &board, "Session started"));
+    let seen_s = follow_calibration(&agent1, &board, "Session started");
+    motion_origins_s.push(motion_origin_s(&board));
+    origin_lag_ms.push((seen_s - motion_origins_s[0]) * 1e3);
     std::thread::sleep(Duration::from_secs(2));
 
     // 1. The server dies (SIGKILL) and comes back on the same port and database.
@@ -221,7 +227,9 @@ fn every_sample_once_across_server_kill_connection_cut_and_agent_kill() {
     let restarted_at = Instant::now();
     let agent2 = Agent::spawn(&args, &config);
     agent2.wait_stderr("Resuming your session started at", Duration::from_secs(10));
-    motion_origins_s.push(follow_calibration(&agent2, &board, "Session resumed"));
+    let seen_s = follow_calibration(&agent2, &board, "Session resumed");
+    motion_origins_s.push(motion_origin_s(&board));
+    origin_lag_ms.push((seen_s - motion_origins_s[1]) * 1e3);
     let resumed_at = Instant::now();
     std::thread::sleep(Duration::from_secs(4));
     let agent2 = agent2.interrupt_and_wait(Duration::from_secs(30));
@@ -349,7 +357,9 @@ fn every_sample_once_across_server_kill_connection_cut_and_agent_kill() {
     assert!(read_not_spooled <= 110, "{read_not_spooled}");
 
     // Values: the server's angles are the agent's (stored to 0.01 deg), and they follow
-    // the simulated patient's true elbow angle at those board times.
+    // the simulated patient's true elbow angle at those board times. The restarted agent
+    // started reading while the patient was mid-exercise; its angles must be as accurate
+    // as the first agent's (its filters realign when the patient holds the pose again).
     let computed: HashMap<i64, [f64; 7]> = run1
         .iter()
         .chain(&run2)
@@ -358,6 +368,8 @@ fn every_sample_once_across_server_kill_connection_cut_and_agent_kill() {
     let mut worst_quantisation = 0.0f64;
     let mut sq = [0.0f64; 2];
     let mut n = [0usize; 2];
+    // Run 2 per whole second of motion time: (sum of squares, count).
+    let mut run2_per_s: std::collections::BTreeMap<i64, (f64, usize)> = Default::default();
     for (t, angles) in &stored {
         let mine = computed[t];
         for j in 0..7 {
@@ -369,9 +381,19 @@ fn every_sample_once_across_server_kill_connection_cut_and_agent_kill() {
         let truth = board.arm().pose(motion_t).angles.deg[3];
         sq[run] += (angles[3] - truth).powi(2);
         n[run] += 1;
+        if run == 1 {
+            let e = run2_per_s.entry(motion_t.floor() as i64).or_default();
+            e.0 += (angles[3] - truth).powi(2);
+            e.1 += 1;
+        }
     }
     assert!(worst_quantisation <= 0.006, "{worst_quantisation}");
     let rmse = [(sq[0] / n[0] as f64).sqrt(), (sq[1] / n[1] as f64).sqrt()];
+    let run2_per_s: Vec<String> = run2_per_s
+        .iter()
+        .map(|(s, (sq, n))| format!("{s} s {:.2}", (sq / *n as f64).sqrt()))
+        .collect();
+    let failed_calibrations = |a: &Agent| a.stderr_text().matches("Calibration failed").count();
     let summary = board.stop();
 
     eprintln!(
@@ -380,7 +402,9 @@ fn every_sample_once_across_server_kill_connection_cut_and_agent_kill() {
          board time: {} computed but not spooled by the killed agent, {} emitted while no \
          agent read or during the restarted agent's calibration); unspooled tail {:.2} s \
          before SIGKILL; acked at kill {}, spooled at kill {}; elbow RMSE vs truth run1 \
-         {:.2} deg run2 {:.2} deg; firmware dropped {} frames on a full pty; {:.1} s wall",
+         {:.2} deg run2 {:.2} deg (run2 per second of motion: {}); failed calibration \
+         attempts run1 {} run2 {}; restart_motion to now_s {:.1?} ms; firmware dropped {} \
+         frames on a full pty; {:.1} s wall",
         stored.len(),
         crc_of(stored_b.iter().copied()),
         emitted.len(),
@@ -393,6 +417,10 @@ fn every_sample_once_across_server_kill_connection_cut_and_agent_kill() {
         spooled_at_kill.len(),
         rmse[0],
         rmse[1],
+        run2_per_s.join(", "),
+        failed_calibrations(&agent1),
+        failed_calibrations(&agent2),
+        origin_lag_ms,
         summary.firmware.dropped_samples,
         test_start.elapsed().as_secs_f64(),
     );

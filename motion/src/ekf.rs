@@ -24,6 +24,11 @@ pub const GRAVITY_M_S2: f64 = 9.80665;
 
 const DEG: f64 = std::f64::consts::PI / 180.0;
 
+/// Attitude uncertainty (1 sigma per axis, rad) of a filter started from one still
+/// reading: the inclination of a still accelerometer, the heading of one magnetometer
+/// reading.
+const INITIAL_ATTITUDE_SIGMA_RAD: f64 = 2.0 * DEG;
+
 /// One IMU reading (already scaled to SI units; not necessarily calibrated).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ImuSample {
@@ -131,6 +136,42 @@ pub struct FilterSettings {
     pub rest_bias_stability_below_sigma_rad_s: f64,
     /// Longest time step integrated in one go (s); larger gaps are integrated as this.
     pub max_dt_s: f64,
+    /// Realignment (see [`OrientationFilter::realignments`]): while the sensor is quasi-
+    /// static, an accelerometer that disagrees with the estimated inclination by more than
+    /// this (rad) for `realign_after_s` means the state is wrong, not the measurement, and
+    /// the filter starts over from the reading. Default 1.5 deg: at quasi-rest the
+    /// (calibrated) accelerometer gives the vertical within a few tenths of a degree
+    /// (postural sway accelerates the arm by mm/s^2), while a filter that keeps such an
+    /// error sheds it only at a fraction of a degree per second (the bounded-influence
+    /// update, eq. 12, limits the correction per step to `gate * P / |innovation|`) and
+    /// meanwhile learns it as gyro bias (measured on the simulator: an upper arm left
+    /// 3.0 deg off by a jump into the calibration pose, 0.6 dps of bias after 5 s). Over
+    /// 160 simulated restarts mid-exercise (seed 11) the worst elbow RMSE after the
+    /// calibration was 2.4 deg with 3 deg here, 1.3 deg with 1.5 deg; no BROAD trial
+    /// realigns with either.
+    pub realign_min_error_rad: f64,
+    /// At the first quasi-static period after an initialisation from a reading that
+    /// looked quasi-static too (see [`OrientationFilter::realignments`]), an accelerometer
+    /// within this of the estimated inclination (rad) confirms that the sensor was still:
+    /// the filter keeps its state. Default 1 deg (a still start agrees within a few
+    /// tenths of a degree; one reading at the turning point of a movement can look still).
+    pub settle_max_error_rad: f64,
+    /// A filter that is not quasi-static for `realign_after_s` within this long after its
+    /// initialisation settles anyway, without realigning, and learns its bias from then
+    /// on (s). Default 10 s: by then the accelerometer low-pass (`accel_tau_s`) has
+    /// forgotten the initialising reading, and a sensor that never rests (BROAD-like
+    /// continuous motion) needs the bias estimate.
+    pub settle_after_s: f64,
+    /// How long the sensor must be quasi-static (and, once settled, the disagreement
+    /// last) before the filter realigns (s). Default 0.5 s. Infinite: never (the filter
+    /// is settled from its initialisation on).
+    pub realign_after_s: f64,
+    /// Quasi-static: bias-corrected rotation rate below this (rad/s). Default 5 dps (the
+    /// centripetal and tangential accelerations of an arm segment turning that slowly are
+    /// below 0.05 m/s^2, 0.3 deg of the vertical).
+    pub realign_max_rate_rad_s: f64,
+    /// Quasi-static: | |a| - g | below this (m/s^2). Default 0.5 m/s^2.
+    pub realign_max_norm_error_m_s2: f64,
 }
 
 impl Default for FilterSettings {
@@ -164,6 +205,12 @@ impl Default for FilterSettings {
             rest_bias_stability_rad_s: 0.2 * DEG,
             rest_bias_stability_below_sigma_rad_s: 0.5 * DEG,
             max_dt_s: 0.1,
+            realign_min_error_rad: 1.5 * DEG,
+            settle_max_error_rad: 1.0 * DEG,
+            settle_after_s: 10.0,
+            realign_after_s: 0.5,
+            realign_max_rate_rad_s: 5.0 * DEG,
+            realign_max_norm_error_m_s2: 0.5,
         }
     }
 }
@@ -342,6 +389,17 @@ pub struct OrientationFilter {
     mag_candidate_s: f64,
     last_mag_t_s: Option<f64>,
     rate_lp: f64,
+    // realignment
+    /// False from the initialisation until its first `realign_after_s` of quasi-rest
+    /// (one reading cannot tell whether the sensor moved) or `settle_after_s`: meanwhile
+    /// the accelerometer and magnetometer do not update a calibrated gyroscope's bias.
+    settled: bool,
+    /// Whether the initialising reading looked quasi-static.
+    initialised_quasi_static: bool,
+    since_initialised_s: f64,
+    quasi_static_s: f64,
+    realign_disagree_s: f64,
+    realignments: u32,
 }
 
 impl OrientationFilter {
@@ -374,6 +432,12 @@ impl OrientationFilter {
             mag_candidate_s: 0.0,
             last_mag_t_s: None,
             rate_lp: 0.0,
+            settled: false,
+            initialised_quasi_static: false,
+            since_initialised_s: 0.0,
+            quasi_static_s: 0.0,
+            realign_disagree_s: 0.0,
+            realignments: 0,
         }
     }
 
@@ -410,6 +474,33 @@ impl OrientationFilter {
         )
     }
 
+    /// How many times the filter started over from a quasi-static reading (slow
+    /// rotation, |a| near g: the accelerometer measures gravity alone), keeping its
+    /// gyroscope bias estimate, as if it had been started at that moment:
+    ///
+    /// * at most once, at the end of the first `realign_after_s` of quasi-rest within
+    ///   `settle_after_s` of the initialisation, unless the initialising reading looked quasi-static and the
+    ///   accelerometer agrees within `settle_max_error_rad` (a still start keeps its
+    ///   state): the initialising reading may have been taken while the sensor moved (an
+    ///   agent started or a board re-plugged mid-exercise), the arm's acceleration then
+    ///   tilted the measured vertical (and with it the heading), and the low-pass of the
+    ///   accelerometer started from that reading. Until then the accelerometer and
+    ///   magnetometer do not update a bias known from the sensor calibration
+    ///   (`gyro_bias_sigma_init_rad_s` below `rest_bias_stability_below_sigma_rad_s`):
+    ///   through the attitude-bias covariance the filter would take the initial error
+    ///   for bias (measured on the simulator, forearm
+    ///   and hand of an agent started mid-exercise: 0.9 and 2.1 dps after 4 s against a
+    ///   calibrated residual below 0.1 dps, then 3-7 deg of drift per repetition for tens
+    ///   of seconds);
+    /// * whenever the quasi-static accelerometer contradicts the inclination by more than
+    ///   `realign_min_error_rad` for `realign_after_s`: the input had a gap while the
+    ///   sensor turned (a gap is integrated as at most `max_dt_s`), or the error is left
+    ///   from an initialisation; the filter would shed it only over tens of seconds to
+    ///   minutes.
+    pub fn realignments(&self) -> u32 {
+        self.realignments
+    }
+
     /// Whether the sensor is currently detected at rest.
     pub fn is_at_rest(&self) -> bool {
         self.at_rest
@@ -444,6 +535,8 @@ impl OrientationFilter {
         if !self.initialised {
             if accel_ok {
                 self.initialise(&s.accel_m_s2, mag.as_ref());
+                self.initialised_quasi_static =
+                    gyro_ok && self.is_quasi_static(&s.gyro_rad_s, &s.accel_m_s2);
                 self.last_t_s = Some(s.t_s);
             }
             return self.q;
@@ -463,6 +556,9 @@ impl OrientationFilter {
             if self.at_rest {
                 self.update_bias_at_rest();
             }
+        }
+        if accel_ok && gyro_ok && dt > 0.0 && self.should_realign(s, dt) {
+            self.realign(&s.accel_m_s2);
         }
         if accel_ok && dt > 0.0 {
             self.update_accel(&s.accel_m_s2, dt);
@@ -500,7 +596,7 @@ impl OrientationFilter {
         };
         self.q = UnitQuaternion::from_rotation_matrix(&rot);
         self.heading_initialised = heading_from_mag.is_some();
-        let sa = 2.0 * DEG;
+        let sa = INITIAL_ATTITUDE_SIGMA_RAD;
         let sb = self.settings.gyro_bias_sigma_init_rad_s;
         self.p = Matrix6::from_diagonal(&Vector6::new(
             sa * sa,
@@ -516,6 +612,102 @@ impl OrientationFilter {
             self.mag_state = MagState::Undisturbed;
         }
         self.initialised = true;
+        self.settled = !self.settings.realign_after_s.is_finite();
+        self.since_initialised_s = 0.0;
+        self.quasi_static_s = 0.0;
+        self.realign_disagree_s = 0.0;
+    }
+
+    /// The initial bias uncertainty is that of a calibrated gyroscope (below the level at
+    /// which the rest detector, too, treats the bias as known).
+    fn bias_known_at_start(&self) -> bool {
+        self.settings.gyro_bias_sigma_init_rad_s
+            < self.settings.rest_bias_stability_below_sigma_rad_s
+    }
+
+    /// Slow rotation and |a| near g: the accelerometer measures gravity alone. (An
+    /// uncalibrated gyroscope whose bias is not known yet may read more than
+    /// `realign_max_rate_rad_s` at rest: it becomes quasi-static once the rest detector
+    /// has measured the bias.)
+    fn is_quasi_static(&self, gyro: &Vector3<f64>, accel: &Vector3<f64>) -> bool {
+        let st = &self.settings;
+        (gyro - self.bias).norm() < st.realign_max_rate_rad_s
+            && (accel.norm() - GRAVITY_M_S2).abs() < st.realign_max_norm_error_m_s2
+    }
+
+    /// Whether the filter should start over from this reading (see
+    /// [`Self::realignments`]): at the end of the first quasi-static `realign_after_s`
+    /// when the accelerometer disagrees by more than `settle_max_error_rad` (else the
+    /// filter settles as it is), or later when it disagrees by more than
+    /// `realign_min_error_rad` for that long.
+    fn should_realign(&mut self, s: &ImuSample, dt: f64) -> bool {
+        let st = self.settings;
+        self.since_initialised_s += dt;
+        if !self.settled && self.since_initialised_s >= st.settle_after_s {
+            self.settled = true;
+        }
+        if !self.is_quasi_static(&s.gyro_rad_s, &s.accel_m_s2) {
+            self.quasi_static_s = 0.0;
+            self.realign_disagree_s = 0.0;
+            return false;
+        }
+        self.quasi_static_s += dt;
+        let error_rad = angle_between(&s.accel_m_s2, &up_in_sensor(&self.q));
+        if !self.settled {
+            if self.quasi_static_s < st.realign_after_s {
+                return false;
+            }
+            self.settled = true;
+            self.quasi_static_s = 0.0;
+            return !self.initialised_quasi_static || error_rad > st.settle_max_error_rad;
+        }
+        if error_rad > st.realign_min_error_rad {
+            self.realign_disagree_s += dt;
+        } else {
+            self.realign_disagree_s = 0.0;
+        }
+        self.realign_disagree_s >= st.realign_after_s
+    }
+
+    /// Starts over from a quasi-static reading as [`Self::initialise`] does, keeping the
+    /// gyroscope bias and its uncertainty: the inclination is levelled to the measured
+    /// vertical by the smallest rotation (about a horizontal axis, so the heading is kept
+    /// where the magnetometer cannot set it: 6D, or no reading yet), the attitude
+    /// uncertainty is the initial one, the accelerometer low-pass restarts from this
+    /// reading, and with the magnetometer the heading and the field reference are taken
+    /// again from the next reading.
+    fn realign(&mut self, accel: &Vector3<f64>) {
+        let measured_up = accel.normalize();
+        let estimated_up = up_in_sensor(&self.q);
+        // q' measured_up = z_W = q estimated_up, so q' = q R with R measured -> estimated.
+        let level =
+            UnitQuaternion::rotation_between(&measured_up, &estimated_up).unwrap_or_else(|| {
+                let (axis, _) = orthonormal_pair(&measured_up);
+                UnitQuaternion::from_scaled_axis(axis * std::f64::consts::PI)
+            });
+        self.q = UnitQuaternion::new_normalize((self.q * level).into_inner());
+        let sa2 = INITIAL_ATTITUDE_SIGMA_RAD.powi(2);
+        let p22 = self.p.fixed_view::<3, 3>(3, 3).into_owned();
+        self.p = Matrix6::zeros();
+        self.p
+            .fixed_view_mut::<3, 3>(0, 0)
+            .copy_from(&(Matrix3::identity() * sa2));
+        self.p.fixed_view_mut::<3, 3>(3, 3).copy_from(&p22);
+        self.accel_inertial_lp.reset(&(self.q_inertial * accel));
+        if self.settings.use_magnetometer {
+            // The heading and the field's reference dip were derived against the wrong
+            // vertical: both are taken again from the next reading, as at the start (the
+            // Kalman updates would shed a large heading error only as 1 / (1 + n P0 / R)
+            // over n readings: a fifth of it after 3 s).
+            self.mag_state = MagState::NoReference;
+            self.heading_initialised = false;
+            self.mag_disturbed_s = 0.0;
+            self.mag_candidate_s = 0.0;
+        }
+        self.settled = true;
+        self.quasi_static_s = 0.0;
+        self.realign_disagree_s = 0.0;
+        self.realignments += 1;
     }
 
     /// VQF-style rest detection (Laidig & Seel 2023, sec. IV-B): gyroscope and
@@ -578,6 +770,18 @@ impl OrientationFilter {
         let ap12 = a * p12;
         let m12 = ap12 - p22 * dt; // first block row times the second column block
         let n11 = a * p11 * a.transpose() - (ap12 + ap12.transpose()) * dt + p22 * (dt * dt);
+        // Not settled (maybe initialised while moving) with a bias known from the sensor
+        // calibration: no attitude-bias correlation, so the accelerometer and
+        // magnetometer innovations, which carry the initial error, do not reach the bias
+        // (see `realignments`). An unknown bias (uncalibrated part) is learned from the
+        // start: freezing it for as long as the sensor moves would leave the filter
+        // drifting at the full bias and, once learning starts, with a large persistent
+        // innovation to learn from (measured: 35 deg in the irregular-steps test).
+        let m12 = if self.settled || !self.bias_known_at_start() {
+            m12
+        } else {
+            Matrix3::zeros()
+        };
 
         // Q: white rate noise, scale-factor error proportional to the step's angle,
         // bias random walk (eq. 4).
@@ -807,6 +1011,11 @@ impl OrientationFilter {
     }
 }
 
+/// Angle between two vectors (rad), robust near 0 and pi.
+fn angle_between(a: &Vector3<f64>, b: &Vector3<f64>) -> f64 {
+    a.cross(b).norm().atan2(a.dot(b))
+}
+
 /// World up (e_z) in sensor coordinates, R(q)^T e_z: the third row of R(q).
 fn up_in_sensor(q: &UnitQuaternion<f64>) -> Vector3<f64> {
     let (w, x, y, z) = (q.w, q.i, q.j, q.k);
@@ -848,4 +1057,169 @@ fn orthonormal_pair(h: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
 /// Quaternion from (w, x, y, z) components, normalised.
 pub fn quat_wxyz(w: f64, x: f64, y: f64, z: f64) -> UnitQuaternion<f64> {
     UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::metrics::error_angles;
+
+    const G: f64 = 9.81;
+    const DT: f64 = 0.01;
+
+    fn field_world() -> Vector3<f64> {
+        Vector3::new(0.0, 20.0, -44.0)
+    }
+
+    /// A reading of a sensor at orientation `q` turning at `rate_rad_s` (sensor frame)
+    /// with linear acceleration `lin_world_m_s2`.
+    fn reading(
+        t_s: f64,
+        q: &UnitQuaternion<f64>,
+        rate_rad_s: Vector3<f64>,
+        lin_world_m_s2: Vector3<f64>,
+    ) -> ImuSample {
+        ImuSample {
+            t_s,
+            gyro_rad_s: rate_rad_s,
+            accel_m_s2: q.inverse() * (Vector3::new(0.0, 0.0, G) + lin_world_m_s2),
+            mag: Some(q.inverse() * field_world()),
+        }
+    }
+
+    /// An arm-like swing about one sensor axis, 0.5 Hz, up to 144 dps, with 1-2 m/s^2 of
+    /// linear acceleration (zero mean): orientation, body rate and acceleration at t.
+    fn swing(
+        q0: &UnitQuaternion<f64>,
+        t: f64,
+    ) -> (UnitQuaternion<f64>, Vector3<f64>, Vector3<f64>) {
+        let axis = Vector3::new(1.0, 0.3, 0.0).normalize();
+        let w = std::f64::consts::PI;
+        let theta = 0.8 * (w * t + 0.7).sin();
+        let rate = axis * 0.8 * w * (w * t + 0.7).cos();
+        let lin = Vector3::new(2.0 * (w * t).cos(), 0.0, (2.0 * w * t).sin());
+        (
+            q0 * UnitQuaternion::from_scaled_axis(axis * theta),
+            rate,
+            lin,
+        )
+    }
+
+    /// Started mid-swing (the agent restarted during an exercise), then held still, then
+    /// swinging again: the first still half second realigns the filter, which is then as
+    /// accurate as one started still, and its gyro bias was not corrupted by the
+    /// initial error.
+    #[test]
+    fn a_filter_started_while_moving_realigns_when_held_still() {
+        let q0 = UnitQuaternion::from_euler_angles(0.4, -0.2, 1.0);
+        let bias = Vector3::new(0.03, -0.02, 0.04).map(f64::to_radians);
+        let mut f = OrientationFilter::new(FilterSettings::calibrated());
+        let (q_stop, _, _) = swing(&q0, 4.0);
+        let (mut worst_before, mut worst_after) = (0.0f64, 0.0f64);
+        for k in 0..1200 {
+            let t = k as f64 * DT;
+            let s = if t < 4.0 {
+                let (q, rate, lin) = swing(&q0, t);
+                (reading(t, &q, rate + bias, lin), q)
+            } else if t < 7.0 {
+                (reading(t, &q_stop, bias, Vector3::zeros()), q_stop)
+            } else {
+                let (q, rate, lin) = swing(&q0, t - 3.0);
+                (reading(t, &q, rate + bias, lin), q)
+            };
+            let est = f.update(&s.0);
+            let e = error_angles(&est, &s.1);
+            if t < 4.0 {
+                // Measured: 26 deg off at the start (the linear acceleration tilts the
+                // first reading's vertical and with it the heading), 19 deg after 4 s.
+                worst_before = worst_before.max(e.total_rad.to_degrees());
+            } else if (5.0..7.0).contains(&t) {
+                assert!(
+                    e.inclination_rad.to_degrees() < 0.3 && e.total_rad.to_degrees() < 1.0,
+                    "t = {t:.2}: {e:?}"
+                );
+                // The calibration gives 0.1 dps; the initial error did not get into it.
+                let bias_err_dps = (f.gyro_bias_rad_s() - bias).norm().to_degrees();
+                assert!(
+                    bias_err_dps < 0.1,
+                    "t = {t:.2}: bias off by {bias_err_dps} dps"
+                );
+            } else if t >= 7.0 {
+                worst_after = worst_after.max(e.total_rad.to_degrees());
+            }
+        }
+        assert!(
+            worst_before > 10.0,
+            "the start was not off: {worst_before} deg"
+        );
+        assert_eq!(f.realignments(), 1);
+        assert!(worst_after < 2.0, "{worst_after} deg while swinging again");
+    }
+
+    /// The input stops for 1 s while the sensor turns 120 deg (a serial gap), then it is
+    /// still: the gap is integrated as `max_dt_s` of zero rate, so the filter is 120 deg
+    /// off; half a second of quasi-rest realigns it (9D: heading from the field again;
+    /// 6D: the inclination).
+    #[test]
+    fn a_gap_while_the_sensor_turned_is_realigned_at_rest() {
+        for use_magnetometer in [true, false] {
+            let settings = FilterSettings {
+                use_magnetometer,
+                ..FilterSettings::calibrated()
+            };
+            let mut f = OrientationFilter::new(settings);
+            let qa = UnitQuaternion::from_euler_angles(0.2, 0.1, -0.5);
+            let qb =
+                qa * UnitQuaternion::from_scaled_axis(Vector3::new(0.0, 120f64.to_radians(), 0.0));
+            for k in 0..200 {
+                f.update(&reading(
+                    k as f64 * DT,
+                    &qa,
+                    Vector3::zeros(),
+                    Vector3::zeros(),
+                ));
+            }
+            assert_eq!(f.realignments(), 0, "a still start keeps its state");
+            let mut last = UnitQuaternion::identity();
+            for k in 300..450 {
+                last = f.update(&reading(
+                    k as f64 * DT,
+                    &qb,
+                    Vector3::zeros(),
+                    Vector3::zeros(),
+                ));
+            }
+            let e = error_angles(&last, &qb);
+            assert_eq!(f.realignments(), 1, "9D {use_magnetometer}");
+            assert!(e.inclination_rad.to_degrees() < 0.5, "{e:?}");
+            if use_magnetometer {
+                assert!(e.total_rad.to_degrees() < 1.0, "{e:?}");
+            }
+        }
+    }
+
+    /// A still start and ordinary motion with pauses: no realignment, ever.
+    #[test]
+    fn ordinary_motion_is_never_realigned() {
+        let q0 = UnitQuaternion::from_euler_angles(-0.3, 0.5, 2.0);
+        let mut f = OrientationFilter::new(FilterSettings::calibrated());
+        let mut worst = 0.0f64;
+        for k in 0..3000 {
+            let t = k as f64 * DT;
+            // 2 s still, then 4 s swings and 2 s pauses (the orientation of the pause).
+            let phase = (t - 2.0).max(0.0) % 6.0;
+            let (q, rate, lin) = if t < 2.0 {
+                (q0, Vector3::zeros(), Vector3::zeros())
+            } else if phase < 4.0 {
+                swing(&q0, phase - 0.7 / std::f64::consts::PI)
+            } else {
+                let (q, _, _) = swing(&q0, 4.0 - 0.7 / std::f64::consts::PI);
+                (q, Vector3::zeros(), Vector3::zeros())
+            };
+            let est = f.update(&reading(t, &q, rate, lin));
+            worst = worst.max(error_angles(&est, &q).total_rad.to_degrees());
+        }
+        assert_eq!(f.realignments(), 0);
+        assert!(worst < 3.0, "{worst}");
+    }
 }

@@ -427,6 +427,15 @@ pub fn follow_calibration(agent: &Agent, board: &telearm_sim::RunningBoard, done
     origin
 }
 
+/// The virtual time (s) at which the board's current motion began (its last
+/// `restart_motion`), read from the board itself: exact, where [`follow_calibration`]
+/// returns `board.now_s()` read just after its `restart_motion()` (the same within
+/// 0.1 ms in every run measured, loaded machine included).
+pub fn motion_origin_s(board: &telearm_sim::RunningBoard) -> f64 {
+    let now_s = board.now_s();
+    now_s - board.motion_time_s(now_s)
+}
+
 /// `telearm-agent calibrate` on the simulated board of `seed` (about 7 s): the sensor
 /// calibration the patient makes once a month. Without it the 6D filters of some seeds
 /// do not pass the segment calibration.
@@ -439,6 +448,31 @@ pub fn calibrate_sensors(seed: u64, config_dir: &Path) {
             &seed.to_string(),
             "--speed",
             "10",
+        ])
+        .arg("--config-dir")
+        .arg(config_dir)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+/// [`calibrate_sensors`] with the simulated board at the agent's pace (`--speed 0`: the
+/// pty's back-pressure holds the board while the agent is slow, nothing is dropped). At
+/// `--speed 10` a loaded machine (two busy-loops beside the test on 2 cores) lost 20686
+/// samples and with them every sensor's +X face: the calibration timed out.
+pub fn calibrate_sensors_unpaced(seed: u64, config_dir: &Path) {
+    let out = Command::new(AGENT)
+        .args([
+            "calibrate",
+            "--simulate",
+            "--seed",
+            &seed.to_string(),
+            "--speed",
+            "0",
         ])
         .arg("--config-dir")
         .arg(config_dir)
