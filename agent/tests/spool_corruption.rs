@@ -32,6 +32,11 @@ fn spooled_batches(spool: &Path) -> BTreeMap<u64, (std::path::PathBuf, Vec<i64>)
     out
 }
 
+/// `telearm-agent run` on the simulated board at the agent's pace (`--speed 0`: the board
+/// waits for the reader, so a loaded machine drops no frames). Nothing here depends on
+/// real-time pacing: `--duration` counts session (board) time, and an offline batch holds
+/// at most 100 samples (1 s at 100 Hz; fewer if it gets 1 s old first), so 30 s of
+/// session make at least 30 batches at any pace.
 fn run_agent(config: &Path, extra: &[&str]) -> (bool, String) {
     let out = Command::new(AGENT)
         .args([
@@ -41,7 +46,7 @@ fn run_agent(config: &Path, extra: &[&str]) -> (bool, String) {
             "--seed",
             "11",
             "--speed",
-            "10",
+            "0",
             "--drain-timeout",
             "30",
         ])

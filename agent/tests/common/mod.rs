@@ -436,9 +436,10 @@ pub fn motion_origin_s(board: &telearm_sim::RunningBoard) -> f64 {
     now_s - board.motion_time_s(now_s)
 }
 
-/// `telearm-agent calibrate` on the simulated board of `seed` (about 7 s): the sensor
-/// calibration the patient makes once a month. Without it the 6D filters of some seeds
-/// do not pass the segment calibration.
+/// `telearm-agent calibrate` on the simulated board of `seed` at 10x real time (about
+/// 7 s): the sensor calibration the patient makes once a month. Without it the 6D filters
+/// of some seeds do not pass the segment calibration. Paced: a reader that falls behind
+/// loses frames (see [`calibrate_sensors_unpaced`], which the tests use).
 pub fn calibrate_sensors(seed: u64, config_dir: &Path) {
     let out = Command::new(AGENT)
         .args([
@@ -487,7 +488,7 @@ pub fn calibrate_sensors_unpaced(seed: u64, config_dir: &Path) {
 
 /// The usual world of a test: the server binary on a fresh database, a logged-in
 /// physician, one patient, and an agent config dir paired to that patient with the
-/// sensors of simulator seed `seed` calibrated.
+/// sensors of simulator seed `seed` calibrated ([`calibrate_sensors_unpaced`]).
 pub struct Clinic {
     pub server: Server,
     pub http: Http,
@@ -512,7 +513,7 @@ impl Clinic {
             &http.pairing_code(&patient),
             &config,
         );
-        calibrate_sensors(seed, &config);
+        calibrate_sensors_unpaced(seed, &config);
         Clinic {
             server,
             http,
