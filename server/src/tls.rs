@@ -159,7 +159,18 @@ impl Incoming {
         use axum::serve::ListenerExt;
         let app = router.into_make_service_with_connect_info::<SocketAddr>();
         match self {
-            Incoming::Plain(tcp) => axum::serve(tcp, app).with_graceful_shutdown(signal).await,
+            // No Nagle: acknowledgements are small writes, and Nagle can hold the second of
+            // two until the client's delayed ACK (~40 ms). The TLS listener sets it too.
+            Incoming::Plain(tcp) => {
+                axum::serve(
+                    tcp.tap_io(|s| {
+                        let _ = s.set_nodelay(true);
+                    }),
+                    app,
+                )
+                .with_graceful_shutdown(signal)
+                .await
+            }
             // axum implements `ConnectInfo<SocketAddr>` for any listener wrapped in
             // `TapIo` (and only for its own `TcpListener` otherwise): hence the no-op tap.
             Incoming::Tls(tls) => {

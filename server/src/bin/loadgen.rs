@@ -62,7 +62,78 @@ struct Args {
 }
 
 /// Acknowledgement latencies of the current soak interval, shared by all agents' readers.
-type IntervalLatencies = Arc<std::sync::Mutex<Vec<f64>>>;
+type IntervalLatencies = Arc<std::sync::Mutex<Histogram>>;
+
+/// Smallest latency told apart, ms; each bucket is [`H_RATIO`] times wider than the last.
+const H_MIN_MS: f64 = 0.001;
+/// Bucket growth: percentiles are exact to within 1 % (half of it at the bucket's middle).
+const H_RATIO: f64 = 1.01;
+/// Buckets up to 0.001 ms x 1.01^2100, about 20 minutes.
+const H_BUCKETS: usize = 2100;
+
+/// A latency histogram of constant size (16.8 KB), so that a soak's memory figure is the
+/// server's and not a record of every acknowledgement (16 bytes each, 290 MB after 30
+/// minutes at 1000 agents).
+#[derive(Clone)]
+struct Histogram {
+    counts: Vec<u64>,
+    n: u64,
+    max_ms: f64,
+}
+
+impl Default for Histogram {
+    fn default() -> Self {
+        Histogram {
+            counts: vec![0; H_BUCKETS],
+            n: 0,
+            max_ms: 0.0,
+        }
+    }
+}
+
+impl Histogram {
+    fn bucket(ms: f64) -> usize {
+        if ms <= H_MIN_MS {
+            return 0;
+        }
+        (((ms / H_MIN_MS).ln() / H_RATIO.ln()) as usize).min(H_BUCKETS - 1)
+    }
+
+    fn record(&mut self, ms: f64) {
+        self.counts[Self::bucket(ms)] += 1;
+        self.n += 1;
+        self.max_ms = self.max_ms.max(ms);
+    }
+
+    fn merge(&mut self, other: &Histogram) {
+        for (a, b) in self.counts.iter_mut().zip(&other.counts) {
+            *a += b;
+        }
+        self.n += other.n;
+        self.max_ms = self.max_ms.max(other.max_ms);
+    }
+
+    /// The nearest-rank percentile `p` (0-100), as its bucket's geometric middle; 100 is
+    /// the exact maximum.
+    fn percentile(&self, p: f64) -> f64 {
+        if self.n == 0 {
+            return f64::NAN;
+        }
+        if p >= 100.0 {
+            return self.max_ms;
+        }
+        let rank = ((p / 100.0) * self.n as f64).ceil().max(1.0) as u64;
+        let mut seen = 0u64;
+        for (i, &c) in self.counts.iter().enumerate() {
+            seen += c;
+            if seen >= rank {
+                let mid = H_MIN_MS * H_RATIO.powf(i as f64 + 0.5);
+                return mid.min(self.max_ms);
+            }
+        }
+        self.max_ms
+    }
+}
 
 /// Resident memory of this process (server and load generator together), MiB.
 fn rss_mib() -> f64 {
@@ -98,11 +169,10 @@ fn soak_reporter(
         }
         let secs = last.elapsed().as_secs_f64();
         last = Instant::now();
-        let mut v = match interval.lock() {
+        let v = match interval.lock() {
             Ok(mut g) => std::mem::take(&mut *g),
-            Err(_) => Vec::new(),
+            Err(_) => Histogram::default(),
         };
-        v.sort_by(f64::total_cmp);
         let cpu = cpu_seconds(&["server-rt", "sqlx-sqlite"]);
         let wal = db_path.with_extension("db-wal");
         let db_mib = [db_path.as_path(), wal.as_path()]
@@ -114,10 +184,10 @@ fn soak_reporter(
         println!(
             "{:>7.0} {:>10.0} {:>8.1} {:>8.1} {:>8.1} {:>9.1} {:>9.0}% {:>8.1} {:>5}",
             t0.elapsed().as_secs_f64(),
-            v.len() as f64 / secs,
-            pct(&v, 50.0),
-            pct(&v, 99.0),
-            pct(&v, 100.0),
+            v.n as f64 / secs,
+            v.percentile(50.0),
+            v.percentile(99.0),
+            v.percentile(100.0),
             rss_mib(),
             100.0 * (cpu - cpu0) / secs,
             db_mib,
@@ -230,9 +300,9 @@ struct AgentResult {
     sent_batches: u64,
     acked_batches: u64,
     acked_samples: u64,
-    latencies_ms: Vec<f64>,
+    latencies_ms: Histogram,
     /// Latencies of batches sent after the warm-up.
-    steady_ms: Vec<f64>,
+    steady_ms: Histogram,
     ended: bool,
     error: Option<String>,
 }
@@ -302,8 +372,8 @@ async fn agent_inner(
     let streaming_s = args.seconds;
     // Reader: acks until SessionEnded or timeout.
     let reader = tokio::spawn(async move {
-        let mut lat = Vec::new();
-        let mut steady = Vec::new();
+        let mut lat = Histogram::default();
+        let mut steady = Histogram::default();
         let mut acked = 0u64;
         let mut ended = false;
         let deadline = Instant::now() + Duration::from_secs(args_timeout(streaming_s));
@@ -319,12 +389,12 @@ async fn agent_inner(
                     let t0 = sent2.lock().ok().and_then(|mut m| m.remove(&seq));
                     if let Some(t0) = t0 {
                         let ms = t0.elapsed().as_secs_f64() * 1000.0;
-                        lat.push(ms);
+                        lat.record(ms);
                         if let Ok(mut v) = interval.lock() {
-                            v.push(ms);
+                            v.record(ms);
                         }
                         if seq >= warmup_batches {
-                            steady.push(ms);
+                            steady.record(ms);
                         }
                     }
                 }
@@ -430,14 +500,6 @@ async fn long_session(addr: std::net::SocketAddr, token: String) -> anyhow::Resu
 /// minutes for a backlog to drain.
 fn args_timeout(streaming_s: u64) -> u64 {
     streaming_s + 300
-}
-
-fn pct(sorted: &[f64], p: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    let i = ((sorted.len() - 1) as f64 * p / 100.0).round() as usize;
-    sorted[i.min(sorted.len() - 1)]
 }
 
 async fn make_devices(db: &Db, n: usize) -> anyhow::Result<Vec<String>> {
@@ -550,14 +612,16 @@ fn run_level(
     if let Some(e) = results.iter().find_map(|r| r.error.clone()) {
         eprintln!("  first agent error: {e}");
     }
-    let sorted = |f: fn(&AgentResult) -> &Vec<f64>| {
-        let mut v: Vec<f64> = results.iter().flat_map(|r| f(r).iter().copied()).collect();
-        v.sort_by(f64::total_cmp);
-        v
+    let merged = |f: fn(&AgentResult) -> &Histogram| {
+        let mut h = Histogram::default();
+        for r in &results {
+            h.merge(f(r));
+        }
+        h
     };
-    let lat = sorted(|r| &r.latencies_ms);
-    let steady = sorted(|r| &r.steady_ms);
-    let p99 = pct(&lat, 99.0);
+    let lat = merged(|r| &r.latencies_ms);
+    let steady = merged(|r| &r.steady_ms);
+    let p99 = lat.percentile(99.0);
     let expected = n as u64 * (args.seconds * 1000 / args.batch_ms);
     let lost = expected
         .saturating_sub(acked)
@@ -574,10 +638,10 @@ fn run_level(
         n as u64 * u64::from(args.rate_hz),
         acked_samples as f64 / args.seconds as f64,
         lost,
-        pct(&lat, 50.0),
+        lat.percentile(50.0),
         p99,
-        pct(&steady, 99.0),
-        pct(&lat, 100.0),
+        steady.percentile(99.0),
+        lat.percentile(100.0),
         100.0 * server_cpu / wall,
         100.0 * load_cpu / wall,
         if ok { "yes" } else { "no" },
@@ -707,4 +771,39 @@ fn main() -> anyhow::Result<()> {
     server_rt.block_on(server.shutdown())?;
     let _ = std::fs::remove_dir_all(&dir);
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn histogram_percentiles_are_within_one_percent_of_the_exact_ones() {
+        // 1.00, 1.01, ..., 100.99 ms: nearest rank p50 is the 5000th value (50.99 ms),
+        // p99 the 9900th (99.99 ms), the maximum 100.99 ms.
+        let values: Vec<f64> = (0..10_000).map(|i| 1.0 + f64::from(i) * 0.01).collect();
+        let mut h = Histogram::default();
+        for &v in values.iter().rev() {
+            h.record(v);
+        }
+        assert_eq!(h.n, 10_000);
+        for (p, exact) in [(50.0, 50.99), (99.0, 99.99), (1.0, 1.99)] {
+            let got = h.percentile(p);
+            assert!((got / exact - 1.0).abs() < 0.01, "p{p}: {got} vs {exact}");
+        }
+        assert_eq!(h.percentile(100.0), values[9_999]);
+        // Merging two halves gives the same answer as one histogram of all.
+        let (mut a, mut b) = (Histogram::default(), Histogram::default());
+        for (i, &v) in values.iter().enumerate() {
+            if i % 2 == 0 { a.record(v) } else { b.record(v) }
+        }
+        a.merge(&b);
+        assert_eq!(a.percentile(99.0), h.percentile(99.0));
+        assert!(Histogram::default().percentile(50.0).is_nan());
+        // Out of range values land in the end buckets, never panic.
+        let mut e = Histogram::default();
+        e.record(0.0);
+        e.record(1e12);
+        assert_eq!(e.percentile(100.0), 1e12);
+    }
 }
