@@ -612,6 +612,10 @@ fn run_level(
     if let Some(e) = results.iter().find_map(|r| r.error.clone()) {
         eprintln!("  first agent error: {e}");
     }
+    let unended = results.iter().filter(|r| !r.ended).count();
+    if unended > 0 {
+        eprintln!("  {unended} of {n} sessions were not acknowledged as ended");
+    }
     let merged = |f: fn(&AgentResult) -> &Histogram| {
         let mut h = Histogram::default();
         for r in &results {
