@@ -15,7 +15,6 @@ mod common;
 use std::collections::{BTreeSet, HashMap};
 use std::io::{Read, Write};
 use std::net::{Shutdown, SocketAddr, TcpListener, TcpStream};
-use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -96,26 +95,6 @@ impl Proxy {
     }
 }
 
-/// Session times of the samples in the spool's batch files (what the killed agent had
-/// stored durably but the server had not acknowledged).
-fn spooled_times(spool_dir: &Path) -> BTreeSet<i64> {
-    let mut out = BTreeSet::new();
-    for entry in std::fs::read_dir(spool_dir).unwrap() {
-        let path = entry.unwrap().path();
-        if path.extension().is_none_or(|e| e != "batch") {
-            continue;
-        }
-        let bytes = std::fs::read(&path).unwrap();
-        // MAGIC (8) | length (4) | CRC-32 (4) | payload (spool.rs).
-        let payload = std::str::from_utf8(&bytes[16..]).unwrap();
-        if let Ok(telearm_wire::AgentMessage::Batch(b)) = telearm_wire::AgentMessage::parse(payload)
-        {
-            out.extend(b.samples.iter().map(|s| s.t_us));
-        }
-    }
-    out
-}
-
 fn server_samples(http: &Http, session: &str) -> Vec<(i64, [f64; 7])> {
     http.get(&format!("/sessions/{session}/samples"))
         .as_array()
@@ -165,7 +144,7 @@ fn every_sample_once_across_server_kill_connection_cut_and_agent_kill() {
     );
 
     // The patient calibrated the sensors before (the simulated board of the same seed).
-    calibrate_sensors_unpaced(11, &config);
+    calibrate_sensors(11, &config);
 
     // The board, in real time: the patient stands still until the agent asks for the
     // calibration pose, then holds it, raises the arm forward, and does elbow flexions.
@@ -219,7 +198,7 @@ fn every_sample_once_across_server_kill_connection_cut_and_agent_kill() {
         .iter()
         .map(|s| s.0)
         .collect();
-    let spooled_at_kill = spooled_times(&config.join("spool"));
+    let spooled_at_kill = spooled_times(&config.join("spool"), &session);
     std::thread::sleep(Duration::from_secs(1));
 
     // The restarted agent asks for the calibration pose again; the simulated patient does

@@ -15,21 +15,10 @@ use common::*;
 
 /// Spooled batches of the queue: seq -> (file, sample times).
 fn spooled_batches(spool: &Path) -> BTreeMap<u64, (std::path::PathBuf, Vec<i64>)> {
-    let mut out = BTreeMap::new();
-    for entry in std::fs::read_dir(spool).unwrap() {
-        let path = entry.unwrap().path();
-        if path.extension().is_none_or(|e| e != "batch") {
-            continue;
-        }
-        let bytes = std::fs::read(&path).unwrap();
-        // MAGIC (8) | length (4) | CRC-32 (4) | payload (spool.rs).
-        let payload = std::str::from_utf8(&bytes[16..]).unwrap();
-        if let Ok(telearm_wire::AgentMessage::Batch(b)) = telearm_wire::AgentMessage::parse(payload)
-        {
-            out.insert(b.seq, (path, b.samples.iter().map(|s| s.t_us).collect()));
-        }
-    }
-    out
+    spool_batches(spool)
+        .into_iter()
+        .map(|(path, b)| (b.seq, (path, b.samples.iter().map(|s| s.t_us).collect())))
+        .collect()
 }
 
 /// `telearm-agent run` on the simulated board at the agent's pace (`--speed 0`: the board

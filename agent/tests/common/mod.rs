@@ -436,36 +436,13 @@ pub fn motion_origin_s(board: &telearm_sim::RunningBoard) -> f64 {
     now_s - board.motion_time_s(now_s)
 }
 
-/// `telearm-agent calibrate` on the simulated board of `seed` at 10x real time (about
-/// 7 s): the sensor calibration the patient makes once a month. Without it the 6D filters
-/// of some seeds do not pass the segment calibration. Paced: a reader that falls behind
-/// loses frames (see [`calibrate_sensors_unpaced`], which the tests use).
-pub fn calibrate_sensors(seed: u64, config_dir: &Path) {
-    let out = Command::new(AGENT)
-        .args([
-            "calibrate",
-            "--simulate",
-            "--seed",
-            &seed.to_string(),
-            "--speed",
-            "10",
-        ])
-        .arg("--config-dir")
-        .arg(config_dir)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-}
-
-/// [`calibrate_sensors`] with the simulated board at the agent's pace (`--speed 0`: the
-/// pty's back-pressure holds the board while the agent is slow, nothing is dropped). At
+/// `telearm-agent calibrate` on the simulated board of `seed`: the sensor calibration the
+/// patient makes once a month (without it the 6D filters of some seeds do not pass the
+/// segment calibration). The board runs at the agent's pace (`--speed 0`: the pty's
+/// back-pressure holds it while the agent is slow, nothing is dropped; about 0.3 s). At
 /// `--speed 10` a loaded machine (two busy-loops beside the test on 2 cores) lost 20686
 /// samples and with them every sensor's +X face: the calibration timed out.
-pub fn calibrate_sensors_unpaced(seed: u64, config_dir: &Path) {
+pub fn calibrate_sensors(seed: u64, config_dir: &Path) {
     let out = Command::new(AGENT)
         .args([
             "calibrate",
@@ -488,7 +465,7 @@ pub fn calibrate_sensors_unpaced(seed: u64, config_dir: &Path) {
 
 /// The usual world of a test: the server binary on a fresh database, a logged-in
 /// physician, one patient, and an agent config dir paired to that patient with the
-/// sensors of simulator seed `seed` calibrated ([`calibrate_sensors_unpaced`]).
+/// sensors of simulator seed `seed` calibrated ([`calibrate_sensors`]).
 pub struct Clinic {
     pub server: Server,
     pub http: Http,
@@ -513,7 +490,7 @@ impl Clinic {
             &http.pairing_code(&patient),
             &config,
         );
-        calibrate_sensors_unpaced(seed, &config);
+        calibrate_sensors(seed, &config);
         Clinic {
             server,
             http,
@@ -524,10 +501,10 @@ impl Clinic {
     }
 }
 
-/// Session times of one session's samples in the spool's batch files (what an agent had
-/// stored durably but the server had not acknowledged yet).
-pub fn spooled_times(spool_dir: &Path, session: &str) -> std::collections::BTreeSet<i64> {
-    let mut out = std::collections::BTreeSet::new();
+/// The batch files of an agent's spool with the batch each holds (files that are not
+/// intact batches are skipped).
+pub fn spool_batches(spool_dir: &Path) -> Vec<(PathBuf, telearm_wire::Batch)> {
+    let mut out = Vec::new();
     for entry in std::fs::read_dir(spool_dir).unwrap() {
         let path = entry.unwrap().path();
         if path.extension().is_none_or(|e| e != "batch") {
@@ -537,12 +514,21 @@ pub fn spooled_times(spool_dir: &Path, session: &str) -> std::collections::BTree
         // MAGIC (8) | length (4) | CRC-32 (4) | payload (spool.rs).
         let payload = std::str::from_utf8(&bytes[16..]).unwrap();
         if let Ok(telearm_wire::AgentMessage::Batch(b)) = telearm_wire::AgentMessage::parse(payload)
-            && b.session_id.to_string() == session
         {
-            out.extend(b.samples.iter().map(|s| s.t_us));
+            out.push((path, b));
         }
     }
     out
+}
+
+/// Session times of one session's samples in the spool's batch files (what an agent had
+/// stored durably but the server had not acknowledged yet).
+pub fn spooled_times(spool_dir: &Path, session: &str) -> std::collections::BTreeSet<i64> {
+    spool_batches(spool_dir)
+        .iter()
+        .filter(|(_, b)| b.session_id.to_string() == session)
+        .flat_map(|(_, b)| b.samples.iter().map(|s| s.t_us))
+        .collect()
 }
 
 /// CRC-32 of a sequence of sample times: equal iff the same samples in the same order.
