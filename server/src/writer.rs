@@ -915,19 +915,22 @@ struct StagedRow {
 /// Rows per multi-row insert (6 bound values each, far below SQLite's 32766 limit).
 const INSERT_ROWS: usize = 1000;
 
+/// `head VALUES (?, ..), (?, ..), ...`: `rows` rows of `columns` placeholders.
+fn multi_row_insert(head: &str, columns: usize, rows: usize) -> String {
+    let row = format!("({})", vec!["?"; columns].join(", "));
+    format!("{head} VALUES {}", vec![row; rows].join(", "))
+}
+
 async fn insert_staged(tx: &mut Tx, table: usize, rows: &[StagedRow]) -> Result<()> {
     for part in rows.chunks(INSERT_ROWS) {
-        let mut sql = format!(
-            "INSERT INTO {} (session_id, seq, t_first_us, t_last_us, n_samples, data) VALUES ",
-            STAGE[table]
+        let sql = multi_row_insert(
+            &format!(
+                "INSERT INTO {} (session_id, seq, t_first_us, t_last_us, n_samples, data)",
+                STAGE[table]
+            ),
+            6,
+            part.len(),
         );
-        for i in 0..part.len() {
-            sql.push_str(if i == 0 {
-                "(?, ?, ?, ?, ?, ?)"
-            } else {
-                ", (?, ?, ?, ?, ?, ?)"
-            });
-        }
         // The SQL text contains only a constant table name and placeholders made here.
         let mut q = sqlx::query(sqlx::AssertSqlSafe(sql));
         for r in part {
@@ -1050,16 +1053,11 @@ async fn prepare_compaction(db: Db, table: usize) -> Result<Prepared> {
 async fn apply_compaction(db: &Db, p: &Prepared) -> Result<()> {
     let mut tx = db.write.begin_with("BEGIN IMMEDIATE").await?;
     for part in p.chunks.chunks(INSERT_ROWS) {
-        let mut sql = String::from(
-            "INSERT INTO session_chunks (session_id, seq_first, seq_last, t_first_us, t_last_us, n_samples, data, batch_sizes) VALUES ",
+        let sql = multi_row_insert(
+            "INSERT INTO session_chunks (session_id, seq_first, seq_last, t_first_us, t_last_us, n_samples, data, batch_sizes)",
+            8,
+            part.len(),
         );
-        for i in 0..part.len() {
-            sql.push_str(if i == 0 {
-                "(?, ?, ?, ?, ?, ?, ?, ?)"
-            } else {
-                ", (?, ?, ?, ?, ?, ?, ?, ?)"
-            });
-        }
         // The SQL text contains only placeholders generated here.
         let mut q = sqlx::query(sqlx::AssertSqlSafe(sql));
         for c in part {
@@ -1474,6 +1472,14 @@ mod tests {
 
     fn ranges(v: &[(u64, u64)]) -> SeqRanges {
         SeqRanges(v.to_vec())
+    }
+
+    #[test]
+    fn multi_row_insert_has_one_placeholder_per_value() {
+        assert_eq!(
+            multi_row_insert("INSERT INTO t (a, b)", 2, 3),
+            "INSERT INTO t (a, b) VALUES (?, ?), (?, ?), (?, ?)"
+        );
     }
 
     #[test]
