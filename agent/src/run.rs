@@ -797,13 +797,9 @@ impl SessionRecorder {
     }
 
     fn start_message(&self) -> AgentMessage {
-        let side = match self.side {
-            Side::Right => telearm_wire::Side::Right,
-            Side::Left => telearm_wire::Side::Left,
-        };
         AgentMessage::SessionStart(SessionStart {
             session_id: self.id,
-            side,
+            side: self.side,
             exercise: self.exercise.clone(),
             started_at_unix_ms: self.started_at_unix_ms,
             sample_rate_hz: self.sample_rate_hz,

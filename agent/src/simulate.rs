@@ -42,11 +42,7 @@ pub fn spawn_scaled(
     if !(rom_scale.is_finite() && rom_scale > 0.0 && rom_scale <= 1.5) {
         anyhow::bail!("--simulate-rom-scale must be in (0, 1.5], got {rom_scale}");
     }
-    let sim_side = match side {
-        Side::Right => telearm_sim::Side::Right,
-        Side::Left => telearm_sim::Side::Left,
-    };
-    let mut config = BoardConfig::new(first, sim_side, seed);
+    let mut config = BoardConfig::new(first, side, seed);
     config.more_exercises = rest.to_vec();
     config.amplitude_scale = rom_scale;
     // 0: as fast as the agent reads, with the pty's back-pressure (`Pace::Speed(0)` would

@@ -41,48 +41,7 @@
 use crate::joints::{ArmPose, SegmentOrientations, Side, arm_pose};
 use nalgebra::{Matrix3, Quaternion, Rotation3, UnitQuaternion, Vector3};
 
-/// Body segments carrying one sensor each, in the order of every `[_; 4]` array here.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
-pub enum Segment {
-    Thorax,
-    UpperArm,
-    Forearm,
-    Hand,
-}
-
-impl Segment {
-    pub const ALL: [Segment; 4] = [
-        Segment::Thorax,
-        Segment::UpperArm,
-        Segment::Forearm,
-        Segment::Hand,
-    ];
-
-    /// The name used in the `angles` input CSV.
-    pub fn name(self) -> &'static str {
-        match self {
-            Segment::Thorax => "thorax",
-            Segment::UpperArm => "upper_arm",
-            Segment::Forearm => "forearm",
-            Segment::Hand => "hand",
-        }
-    }
-
-    pub fn from_name(name: &str) -> Option<Segment> {
-        Segment::ALL.into_iter().find(|s| s.name() == name)
-    }
-
-    /// Position in [`Segment::ALL`].
-    pub fn index(self) -> usize {
-        self as usize
-    }
-}
-
-impl std::fmt::Display for Segment {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
-    }
-}
+pub use telearm_body::Segment;
 
 /// Thresholds of the calibration protocol. Defaults follow BRIEF.md (>= 2 s pose, raise
 /// to about 90 deg within the next 5 s).

@@ -35,7 +35,7 @@ use axum::http::request::Parts;
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use serde::{Deserialize, Serialize};
-use telearm_wire::{JointName, Side};
+use telearm_wire::{Joint, Side};
 use tokio::sync::broadcast;
 use uuid::Uuid;
 
@@ -318,7 +318,7 @@ pub async fn logout(State(state): State<AppState>, viewer: PatientViewer) -> Res
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct Exercise {
     /// Joint the exercise moves.
-    pub joint: JointName,
+    pub joint: Joint,
     /// Target zone, degrees.
     pub min_deg: Option<f64>,
     /// Target zone, degrees.
@@ -329,7 +329,7 @@ pub struct Exercise {
 #[derive(Debug, Clone, Serialize)]
 pub struct JointSummary {
     /// Joint.
-    pub joint: JointName,
+    pub joint: Joint,
     /// Sessions counted (not flagged poor).
     pub sessions: usize,
     /// Range of the first counted session.
@@ -363,7 +363,7 @@ pub struct Summary {
     pub session_count: usize,
     /// Start of the latest session, Unix ms.
     pub last_session_at_ms: Option<i64>,
-    /// Joints with a counted session or a target, in [`JointName::ALL`] order.
+    /// Joints with a counted session or a target, in [`Joint::ALL`] order.
     pub joints: Vec<JointSummary>,
 }
 
@@ -373,7 +373,7 @@ pub fn exercise_of(
     targets: &[crate::store::JointTarget],
 ) -> Option<Exercise> {
     let with_target = exercises.iter().find_map(|name| {
-        let joint: JointName = name.parse().ok()?;
+        let joint: Joint = name.parse().ok()?;
         targets.iter().find(|t| t.joint == joint)
     });
     if let Some(t) = with_target.or(targets.first()) {
@@ -383,7 +383,7 @@ pub fn exercise_of(
             max_deg: Some(t.max_deg),
         });
     }
-    let joint = exercises.iter().find_map(|n| n.parse::<JointName>().ok())?;
+    let joint = exercises.iter().find_map(|n| n.parse::<Joint>().ok())?;
     Some(Exercise {
         joint,
         min_deg: None,
@@ -533,7 +533,7 @@ mod tests {
     use super::*;
     use crate::store::JointTarget;
 
-    fn t(joint: JointName, lo: f64, hi: f64) -> JointTarget {
+    fn t(joint: Joint, lo: f64, hi: f64) -> JointTarget {
         JointTarget {
             joint,
             min_deg: lo,
@@ -544,18 +544,18 @@ mod tests {
     #[test]
     fn exercise_prefers_a_prescribed_exercise_with_a_target() {
         let targets = [
-            t(JointName::ShoulderFlexion, 0.0, 90.0),
-            t(JointName::ElbowFlexion, 10.0, 120.0),
+            t(Joint::ShoulderFlexion, 0.0, 90.0),
+            t(Joint::ElbowFlexion, 10.0, 120.0),
         ];
         let ex = exercise_of(&["elbow_flexion".into()], &targets).unwrap();
-        assert_eq!(ex.joint, JointName::ElbowFlexion);
+        assert_eq!(ex.joint, Joint::ElbowFlexion);
         assert_eq!((ex.min_deg, ex.max_deg), (Some(10.0), Some(120.0)));
         // an exercise that is not a joint name: fall back to the first target
         let ex = exercise_of(&["reach and grasp".into()], &targets).unwrap();
-        assert_eq!(ex.joint, JointName::ShoulderFlexion);
+        assert_eq!(ex.joint, Joint::ShoulderFlexion);
         // an exercise without a target: its joint, no zone
         let ex = exercise_of(&["wrist_flexion".into()], &[]).unwrap();
-        assert_eq!(ex.joint, JointName::WristFlexion);
+        assert_eq!(ex.joint, Joint::WristFlexion);
         assert_eq!(ex.min_deg, None);
         assert_eq!(exercise_of(&["reach".into()], &[]), None);
     }

@@ -13,7 +13,7 @@
 use crate::error::Json;
 use axum::extract::{Path, State};
 use serde::Serialize;
-use telearm_wire::JointName;
+use telearm_wire::Joint;
 use uuid::Uuid;
 
 use crate::AppState;
@@ -39,7 +39,7 @@ pub struct Normal {
 
 /// AAOS normal values mapped to the signs of BRIEF.md. Shoulder abduction's negative side
 /// (adduction across the body) and elbow hyperextension have no AAOS number here: 0.
-pub fn normal(joint: JointName) -> Normal {
+pub fn normal(joint: Joint) -> Normal {
     let n = |positive_deg, positive, negative_deg, negative| Normal {
         positive_deg,
         positive,
@@ -47,13 +47,13 @@ pub fn normal(joint: JointName) -> Normal {
         negative,
     };
     match joint {
-        JointName::ShoulderFlexion => n(180.0, "flexion", 60.0, "extension"),
-        JointName::ShoulderAbduction => n(180.0, "abduction", 0.0, "adduction"),
-        JointName::ShoulderRotation => n(70.0, "internal rotation", 90.0, "external rotation"),
-        JointName::ElbowFlexion => n(150.0, "flexion", 0.0, "hyperextension"),
-        JointName::ForearmPronation => n(80.0, "pronation", 80.0, "supination"),
-        JointName::WristFlexion => n(80.0, "flexion", 70.0, "extension"),
-        JointName::WristDeviation => n(30.0, "ulnar deviation", 20.0, "radial deviation"),
+        Joint::ShoulderFlexion => n(180.0, "flexion", 60.0, "extension"),
+        Joint::ShoulderAbduction => n(180.0, "abduction", 0.0, "adduction"),
+        Joint::ShoulderRotation => n(70.0, "internal rotation", 90.0, "external rotation"),
+        Joint::ElbowFlexion => n(150.0, "flexion", 0.0, "hyperextension"),
+        Joint::ForearmPronation => n(80.0, "pronation", 80.0, "supination"),
+        Joint::WristFlexion => n(80.0, "flexion", 70.0, "extension"),
+        Joint::WristDeviation => n(30.0, "ulnar deviation", 20.0, "radial deviation"),
     }
 }
 
@@ -80,7 +80,7 @@ pub struct TrendPoint {
 #[derive(Debug, Clone, Serialize)]
 pub struct JointTrend {
     /// Joint.
-    pub joint: JointName,
+    pub joint: Joint,
     /// All sessions, oldest first.
     pub points: Vec<TrendPoint>,
     /// Range of the baseline (first counted) session.
@@ -184,7 +184,7 @@ pub fn compute(
 ) -> Progress {
     let current = prescriptions.last();
     let mut joints = Vec::new();
-    for joint in JointName::ALL {
+    for joint in Joint::ALL {
         let points: Vec<TrendPoint> = sessions
             .iter()
             .filter_map(|(s, r)| {
@@ -329,7 +329,7 @@ mod tests {
 
     #[test]
     fn normals_match_aaos_list() {
-        let total: f64 = JointName::ALL
+        let total: f64 = Joint::ALL
             .iter()
             .map(|j| normal(*j).positive_deg + normal(*j).negative_deg)
             .sum();

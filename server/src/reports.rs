@@ -15,7 +15,7 @@ use axum::extract::{Path, State};
 use axum::http::{HeaderValue, header};
 use axum::response::{IntoResponse, Response};
 use serde_json::{Value, json};
-use telearm_wire::{JointName, Segment};
+use telearm_wire::{Joint, Segment};
 use uuid::Uuid;
 
 use crate::AppState;
@@ -46,12 +46,12 @@ fn csv_response(body: String, filename: &str) -> Result<Response> {
 /// Header of the stream CSV.
 pub fn stream_csv_header() -> String {
     let mut h = String::from("t_s");
-    for j in JointName::ALL {
+    for j in Joint::ALL {
         let _ = write!(h, ",{j}");
     }
     for s in Segment::ALL {
         for c in ["qw", "qx", "qy", "qz"] {
-            let _ = write!(h, ",{}_{c}", s.as_str());
+            let _ = write!(h, ",{}_{c}", s.name());
         }
     }
     h
@@ -209,7 +209,7 @@ pub fn fhir_observations(s: &SessionRow, r: &SessionRom) -> Vec<Value> {
                     "valueQuantity": deg(j.max_deg)
                 }),
             ];
-            if j.joint == JointName::ShoulderRotation {
+            if j.joint == Joint::ShoulderRotation {
                 components.push(json!({
                     "code": {"coding": [{"system": "http://loinc.org", "code": "41387-2", "display": "Shoulder External rotation Active Range of Motion Quantitative"}]},
                     "valueQuantity": deg((-j.min_deg).max(0.0))
@@ -221,7 +221,7 @@ pub fn fhir_observations(s: &SessionRow, r: &SessionRom) -> Vec<Value> {
                 "status": "final",
                 "category": [{"coding": [{"system": "http://terminology.hl7.org/CodeSystem/observation-category", "code": "exam", "display": "Exam"}]}],
                 "code": {
-                    "coding": [{"system": LOCAL_CODE_SYSTEM, "code": j.joint.as_str(), "display": format!("{} active range of motion", j.joint)}],
+                    "coding": [{"system": LOCAL_CODE_SYSTEM, "code": j.joint.name(), "display": format!("{} active range of motion", j.joint)}],
                     "text": format!("{} range of motion ({} side, exercise {})", j.joint, s.side, s.exercise)
                 },
                 "subject": {"reference": format!("Patient/{}", s.patient_id)},

@@ -18,7 +18,7 @@
 //!   otherwise `poor`.
 
 use serde::{Deserialize, Serialize};
-use telearm_wire::{JOINT_COUNT, JointName, Sample};
+use telearm_wire::{JOINT_COUNT, Joint, Sample};
 
 use crate::store::JointTarget;
 
@@ -37,7 +37,7 @@ pub const REP_EXIT: f64 = 0.3;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct JointRom {
     /// Joint.
-    pub joint: JointName,
+    pub joint: Joint,
     /// 2nd percentile, degrees.
     pub min_deg: f64,
     /// 98th percentile, degrees.
@@ -94,7 +94,7 @@ pub struct SessionRom {
     pub sample_count: usize,
     /// First to last sample, seconds.
     pub duration_s: f64,
-    /// One entry per joint in [`JointName::ALL`] order.
+    /// One entry per joint in [`Joint::ALL`] order.
     pub joints: Vec<JointRom>,
     /// Data quality.
     pub quality: Quality,
@@ -168,7 +168,7 @@ pub fn compute(
         dts.push(dt.min(2.0 * period_s));
     }
     let mut joints = Vec::with_capacity(JOINT_COUNT);
-    for joint in JointName::ALL {
+    for joint in Joint::ALL {
         let values: Vec<f64> = samples
             .iter()
             .map(|s| f64::from(s.angles_deg[joint.index()]))
@@ -285,8 +285,8 @@ mod tests {
                 let t = i as f64 / 100.0;
                 let ph = 2.0 * PI * freq_hz * t;
                 let mut a = [0.0f32; 7];
-                a[JointName::ElbowFlexion.index()] = (45.0 - 45.0 * ph.cos()) as f32;
-                a[JointName::ShoulderFlexion.index()] = (-30.0 * ph.sin().max(0.0)) as f32;
+                a[Joint::ElbowFlexion.index()] = (45.0 - 45.0 * ph.cos()) as f32;
+                a[Joint::ShoulderFlexion.index()] = (-30.0 * ph.sin().max(0.0)) as f32;
                 Sample {
                     t_us: i as i64 * 10_000,
                     angles_deg: a,
@@ -309,12 +309,12 @@ mod tests {
         // 10 full cycles of 0..90 deg at 0.2 Hz over 50 s.
         let s = session(50.0, 0.2);
         let targets = [JointTarget {
-            joint: JointName::ElbowFlexion,
+            joint: Joint::ElbowFlexion,
             min_deg: 45.0,
             max_deg: 200.0,
         }];
         let r = compute(&s, 100.0, 0.95, &targets);
-        let elbow = &r.joints[JointName::ElbowFlexion.index()];
+        let elbow = &r.joints[Joint::ElbowFlexion.index()];
         // For x = 45 (1 - cos phi) with phi uniform, the p-th percentile is
         // 45 (1 - cos(pi p / 100)): p98 = 45 (1 + cos(0.02 pi)) = 89.911, p2 = 0.0888.
         let p98 = 45.0 * (1.0 - (PI * 0.98).cos());
@@ -330,7 +330,7 @@ mod tests {
         let tit = elbow.time_in_target_s.unwrap();
         assert!((tit - 25.0).abs() <= 0.2 + 1e-9, "{tit}");
         // Shoulder: extension-only half-sine bumps to -30: repetitions counted downward.
-        let sh = &r.joints[JointName::ShoulderFlexion.index()];
+        let sh = &r.joints[Joint::ShoulderFlexion.index()];
         assert_eq!(sh.repetitions, 10);
         assert!(
             sh.repetition_peaks_deg
@@ -338,7 +338,7 @@ mod tests {
                 .all(|p| (p + 30.0).abs() < 0.01)
         );
         // Still joints.
-        let wrist = &r.joints[JointName::WristFlexion.index()];
+        let wrist = &r.joints[Joint::WristFlexion.index()];
         assert_eq!((wrist.range_deg, wrist.repetitions), (0.0, 0));
         assert_eq!(r.quality.flag, QualityFlag::Good);
         assert_eq!(r.quality.gap_count, 0);
@@ -349,10 +349,10 @@ mod tests {
         let mut s = session(50.0, 0.2);
         // 1 % of samples spiked to 300 deg.
         for i in (0..s.len()).step_by(100) {
-            s[i].angles_deg[JointName::ElbowFlexion.index()] = 300.0;
+            s[i].angles_deg[Joint::ElbowFlexion.index()] = 300.0;
         }
         let r = compute(&s, 100.0, 0.95, &[]);
-        let elbow = &r.joints[JointName::ElbowFlexion.index()];
+        let elbow = &r.joints[Joint::ElbowFlexion.index()];
         assert!(elbow.max_deg < 91.0, "{}", elbow.max_deg);
         assert_eq!(elbow.raw_max_deg, 300.0);
     }
@@ -380,9 +380,9 @@ mod tests {
         for (i, x) in s.iter_mut().enumerate() {
             // +-10 deg alternating noise (< 30 % of a 90 deg range).
             let e = if i % 2 == 0 { 10.0 } else { -10.0 };
-            x.angles_deg[JointName::ElbowFlexion.index()] += e;
+            x.angles_deg[Joint::ElbowFlexion.index()] += e;
         }
         let r = compute(&s, 100.0, 0.95, &[]);
-        assert_eq!(r.joints[JointName::ElbowFlexion.index()].repetitions, 10);
+        assert_eq!(r.joints[Joint::ElbowFlexion.index()].repetitions, 10);
     }
 }

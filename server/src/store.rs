@@ -21,7 +21,7 @@ use sqlx::sqlite::{
     SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteRow,
     SqliteSynchronous,
 };
-use telearm_wire::{JointName, Sample, Side};
+use telearm_wire::{Joint, Sample, Side};
 use uuid::Uuid;
 
 use crate::chunk;
@@ -194,7 +194,7 @@ fn device_from_row(r: &SqliteRow) -> Result<Device> {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, serde::Deserialize)]
 pub struct JointTarget {
     /// Joint.
-    pub joint: JointName,
+    pub joint: Joint,
     /// Lower end, degrees.
     pub min_deg: f64,
     /// Upper end, degrees.
@@ -701,7 +701,7 @@ impl Db {
                 "INSERT INTO prescription_targets (prescription_id, joint, min_deg, max_deg) VALUES (?, ?, ?, ?)",
             )
             .bind(p.id.to_string())
-            .bind(t.joint.as_str())
+            .bind(t.joint.name())
             .bind(t.min_deg)
             .bind(t.max_deg)
             .execute(&mut *tx)

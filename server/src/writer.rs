@@ -1251,7 +1251,7 @@ async fn apply_start(
     .bind(s.session_id.to_string())
     .bind(patient.to_string())
     .bind(device.to_string())
-    .bind(s.side.as_str())
+    .bind(s.side.name())
     .bind(&s.exercise)
     .bind(s.started_at_unix_ms)
     .bind(f64::from(s.sample_rate_hz))

@@ -6,101 +6,26 @@
 
 use nalgebra::{UnitQuaternion, Vector3};
 
-/// Which arm carries the sensors.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum Side {
-    Right,
-    Left,
-}
+pub use telearm_body::{Joint, Segment, Side};
 
-impl Side {
-    pub fn name(self) -> &'static str {
-        match self {
-            Side::Right => "right",
-            Side::Left => "left",
-        }
-    }
-
-    pub fn from_name(s: &str) -> Option<Side> {
-        match s {
-            "right" => Some(Side::Right),
-            "left" => Some(Side::Left),
-            _ => None,
-        }
-    }
-
-    /// +1 for the right arm, -1 for the left: the sign of the shoulder's Z offset.
-    pub fn sign(self) -> f64 {
-        match self {
-            Side::Right => 1.0,
-            Side::Left => -1.0,
-        }
-    }
-}
-
-/// Body segments, in the order used everywhere (CSV rows, sensor index on the board).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum Segment {
-    Thorax = 0,
-    UpperArm = 1,
-    Forearm = 2,
-    Hand = 3,
-}
-
-impl Segment {
-    pub const ALL: [Segment; 4] = [
-        Segment::Thorax,
-        Segment::UpperArm,
-        Segment::Forearm,
-        Segment::Hand,
-    ];
-
-    /// Name used in the `angles` CSV (`thorax`, `upper_arm`, `forearm`, `hand`).
-    pub fn name(self) -> &'static str {
-        match self {
-            Segment::Thorax => "thorax",
-            Segment::UpperArm => "upper_arm",
-            Segment::Forearm => "forearm",
-            Segment::Hand => "hand",
-        }
-    }
-
-    pub fn from_name(s: &str) -> Option<Segment> {
-        Segment::ALL.into_iter().find(|g| g.name() == s)
-    }
-
-    pub fn index(self) -> usize {
-        self as usize
-    }
-}
-
-/// Names of the seven clinical joint angles, in the `angles` CSV column order.
-pub const JOINT_NAMES: [&str; 7] = [
-    "shoulder_flexion",
-    "shoulder_abduction",
-    "shoulder_rotation",
-    "elbow_flexion",
-    "forearm_pronation",
-    "wrist_flexion",
-    "wrist_deviation",
-];
-
-/// Index of each angle in [`JointAngles::deg`].
+/// Index of each angle in [`JointAngles::deg`] ([`Joint::ALL`] order), as short names for
+/// the exercise tables.
 pub mod joint {
-    pub const SHOULDER_FLEXION: usize = 0;
-    pub const SHOULDER_ABDUCTION: usize = 1;
-    pub const SHOULDER_ROTATION: usize = 2;
-    pub const ELBOW_FLEXION: usize = 3;
-    pub const FOREARM_PRONATION: usize = 4;
-    pub const WRIST_FLEXION: usize = 5;
-    pub const WRIST_DEVIATION: usize = 6;
+    use telearm_body::Joint;
+    pub const SHOULDER_FLEXION: usize = Joint::ShoulderFlexion.index();
+    pub const SHOULDER_ABDUCTION: usize = Joint::ShoulderAbduction.index();
+    pub const SHOULDER_ROTATION: usize = Joint::ShoulderRotation.index();
+    pub const ELBOW_FLEXION: usize = Joint::ElbowFlexion.index();
+    pub const FOREARM_PRONATION: usize = Joint::ForearmPronation.index();
+    pub const WRIST_FLEXION: usize = Joint::WristFlexion.index();
+    pub const WRIST_DEVIATION: usize = Joint::WristDeviation.index();
 }
 
 /// The seven clinical joint angles in degrees (BRIEF.md names and signs), plus the two
 /// angles the doc does not report (elbow carrying angle and wrist twist, usually 0).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct JointAngles {
-    /// In [`JOINT_NAMES`] order, degrees.
+    /// In [`Joint::ALL`] order, degrees.
     pub deg: [f64; 7],
     /// Elbow carrying (varus/valgus) angle, degrees (`Rx(carrying)` in the elbow chain).
     pub carrying_deg: f64,

@@ -32,5 +32,5 @@ pub use board::{BoardConfig, BoardError, BoardSummary, Pace, RunningBoard, SimBo
 pub use bus::{Fault, SimBus, SimClock};
 pub use exercise::{Exercise, ExerciseTruth, Trajectory};
 pub use imu::{Environment, ErrorModel, MagDisturbance, SensorErrors};
-pub use kinematics::{JOINT_NAMES, JointAngles, Segment, Side};
+pub use kinematics::{Joint, JointAngles, Segment, Side};
 pub use record::{Reading, RecordConfig, Recording, SingleRecording, Truth, record};

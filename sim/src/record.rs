@@ -8,7 +8,7 @@ use crate::imu::{
     gyro_bandwidth_hz, quantize_accel, quantize_gyro, quantize_mag, raw_inertial_to_si,
     raw_mag_to_ut,
 };
-use crate::kinematics::{JOINT_NAMES, JointAngles, Segment, Side};
+use crate::kinematics::{Joint, JointAngles, Segment, Side};
 use crate::rng::SimRng;
 use nalgebra::{UnitQuaternion, Vector3};
 use std::io::{self, Write};
@@ -273,7 +273,7 @@ impl Recording {
     /// Header of [`Recording::write_truth_csv`].
     pub fn truth_header() -> String {
         let mut h = String::from("t");
-        for j in JOINT_NAMES {
+        for j in Joint::ALL.map(Joint::name) {
             h.push(',');
             h.push_str(j);
         }

@@ -17,7 +17,7 @@
 //!     24     8  seq, u64
 //!     32 100*n  samples, each:
 //!                 +0   8  t_us, i64
-//!                 +8  28  angles_deg, 7 x f32, JointName::ALL order
+//!                 +8  28  angles_deg, 7 x f32, Joint::ALL order
 //!                +36  64  orientations, 4 x [w, x, y, z] f32, Segment::ALL order
 //! ```
 //!

@@ -102,176 +102,15 @@ pub mod close_code {
     pub const STORAGE_FULL: u16 = 4009;
 }
 
-/// Clinical joint angles, in the order used everywhere (arrays, CSV columns). Names and signs
-/// are fixed by BRIEF.md ("Conventions every part shares"); all values are degrees.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum JointName {
-    /// + flexion (arm forward and up), - extension.
-    ShoulderFlexion,
-    /// + abduction (arm sideways and up), - adduction.
-    ShoulderAbduction,
-    /// + internal rotation, - external rotation.
-    ShoulderRotation,
-    /// + flexion (0 = straight), - hyperextension.
-    ElbowFlexion,
-    /// + pronation, - supination.
-    ForearmPronation,
-    /// + flexion (palm side), - extension.
-    WristFlexion,
-    /// + ulnar deviation, - radial deviation.
-    WristDeviation,
-}
-
-/// Number of joint angles per sample.
-pub const JOINT_COUNT: usize = 7;
-
-impl JointName {
-    /// All joints in array order.
-    pub const ALL: [JointName; JOINT_COUNT] = [
-        JointName::ShoulderFlexion,
-        JointName::ShoulderAbduction,
-        JointName::ShoulderRotation,
-        JointName::ElbowFlexion,
-        JointName::ForearmPronation,
-        JointName::WristFlexion,
-        JointName::WristDeviation,
-    ];
-
-    /// The snake_case name used in JSON, CSV headers and URLs.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            JointName::ShoulderFlexion => "shoulder_flexion",
-            JointName::ShoulderAbduction => "shoulder_abduction",
-            JointName::ShoulderRotation => "shoulder_rotation",
-            JointName::ElbowFlexion => "elbow_flexion",
-            JointName::ForearmPronation => "forearm_pronation",
-            JointName::WristFlexion => "wrist_flexion",
-            JointName::WristDeviation => "wrist_deviation",
-        }
-    }
-
-    /// Position of this joint in [`Sample::angles_deg`].
-    pub fn index(self) -> usize {
-        self as usize
-    }
-}
-
-impl fmt::Display for JointName {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.as_str())
-    }
-}
-
-/// A string that is not one of the names of [`JointName`], [`Side`] or [`Segment`].
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("unknown {kind} {value:?}; expected one of: {expected}")]
-pub struct UnknownName {
-    /// What was being parsed ("joint", "side", "segment").
-    pub kind: &'static str,
-    /// The rejected input.
-    pub value: String,
-    /// The accepted names, comma separated.
-    pub expected: String,
-}
-
-impl FromStr for JointName {
-    type Err = UnknownName;
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        JointName::ALL
-            .into_iter()
-            .find(|j| j.as_str() == s)
-            .ok_or_else(|| UnknownName {
-                kind: "joint",
-                value: s.to_owned(),
-                expected: JointName::ALL.map(|j| j.as_str()).join(", "),
-            })
-    }
-}
-
-/// Which arm. The left arm is mirrored by the agent so the same motion gives the same sign.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Side {
-    /// Left arm.
-    Left,
-    /// Right arm.
-    Right,
-}
-
-impl Side {
-    /// "left" or "right".
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Side::Left => "left",
-            Side::Right => "right",
-        }
-    }
-}
-
-impl FromStr for Side {
-    type Err = UnknownName;
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        match s {
-            "left" => Ok(Side::Left),
-            "right" => Ok(Side::Right),
-            _ => Err(UnknownName {
-                kind: "side",
-                value: s.to_owned(),
-                expected: "left, right".to_owned(),
-            }),
-        }
-    }
-}
-
-impl fmt::Display for Side {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.as_str())
-    }
-}
-
-/// Body segments carrying a sensor, in the order of [`Sample::orientations`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Segment {
-    /// Thorax (reference for the shoulder).
-    Thorax,
-    /// Upper arm.
-    UpperArm,
-    /// Forearm.
-    Forearm,
-    /// Hand.
-    Hand,
-}
-
-/// Number of segment orientations per sample.
-pub const SEGMENT_COUNT: usize = 4;
-
-impl Segment {
-    /// All segments in array order.
-    pub const ALL: [Segment; SEGMENT_COUNT] = [
-        Segment::Thorax,
-        Segment::UpperArm,
-        Segment::Forearm,
-        Segment::Hand,
-    ];
-
-    /// The snake_case name.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Segment::Thorax => "thorax",
-            Segment::UpperArm => "upper_arm",
-            Segment::Forearm => "forearm",
-            Segment::Hand => "hand",
-        }
-    }
-}
+/// The joints, sides and segments named in these messages: one definition for the whole
+/// project (the `telearm-body` crate), re-exported so both sides of the wire name them here.
+pub use telearm_body::{JOINT_COUNT, Joint, SEGMENT_COUNT, Segment, Side, UnknownName};
 
 /// One time step of a session.
 ///
 /// `t_us` is microseconds since the session's `started_at_unix_ms`, from the board clock as
 /// mapped by the agent (the server never invents timestamps); strictly increasing within a
-/// session. `angles_deg` are the seven joint angles in [`JointName::ALL`] order.
+/// session. `angles_deg` are the seven joint angles in [`Joint::ALL`] order.
 /// `orientations` are the four segment orientations in [`Segment::ALL`] order as unit
 /// quaternions `[w, x, y, z]` (Hamilton, scalar first, segment frame -> world frame), used
 /// for 3D replay.
@@ -279,7 +118,7 @@ impl Segment {
 pub struct Sample {
     /// Microseconds since session start.
     pub t_us: i64,
-    /// Joint angles in degrees, [`JointName::ALL`] order.
+    /// Joint angles in degrees, [`Joint::ALL`] order.
     pub angles_deg: [f32; JOINT_COUNT],
     /// Segment orientations `[w, x, y, z]`, [`Segment::ALL`] order.
     pub orientations: [[f32; 4]; SEGMENT_COUNT],
@@ -585,7 +424,7 @@ impl Batch {
                 if !a.is_finite() || a.abs() > limits::MAX_ABS_ANGLE_DEG {
                     return Err(bad(format!(
                         "{} = {a} is not a finite angle within +-{}",
-                        JointName::ALL[j],
+                        Joint::ALL[j],
                         limits::MAX_ABS_ANGLE_DEG
                     )));
                 }
@@ -595,7 +434,7 @@ impl Batch {
                 if !n2.is_finite() || (n2.sqrt() - 1.0).abs() > limits::QUATERNION_NORM_TOLERANCE {
                     return Err(bad(format!(
                         "{} orientation {q:?} is not a unit quaternion",
-                        Segment::ALL[k].as_str()
+                        Segment::ALL[k].name()
                     )));
                 }
             }
@@ -718,25 +557,6 @@ mod tests {
             angles_deg: [10.0, -5.0, 0.0, 90.0, 45.0, -20.0, 15.0],
             orientations: [[1.0, 0.0, 0.0, 0.0]; 4],
         }
-    }
-
-    #[test]
-    fn joint_names_round_trip_and_match_brief_order() {
-        let names: Vec<&str> = JointName::ALL.iter().map(|j| j.as_str()).collect();
-        assert_eq!(
-            names.join(","),
-            "shoulder_flexion,shoulder_abduction,shoulder_rotation,elbow_flexion,\
-             forearm_pronation,wrist_flexion,wrist_deviation"
-        );
-        for j in JointName::ALL {
-            assert_eq!(j.as_str().parse::<JointName>(), Ok(j));
-            assert_eq!(
-                serde_json::to_string(&j).unwrap(),
-                format!("\"{}\"", j.as_str())
-            );
-            assert_eq!(JointName::ALL[j.index()], j);
-        }
-        assert!("elbow".parse::<JointName>().is_err());
     }
 
     #[test]
