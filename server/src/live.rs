@@ -75,6 +75,24 @@ impl LiveHub {
     }
 }
 
+/// Refuses a WebSocket upgrade whose `Origin` names another host than `Host`: browsers
+/// send cookies with cross-site WebSocket requests (no CORS preflight protects them), so
+/// another site's page could otherwise open a logged-in physician's or patient's live
+/// stream. Requests without `Origin` (not from a browser) pass; they still need the
+/// cookie or link checked after this.
+pub fn refuse_cross_origin(headers: &HeaderMap) -> Result<()> {
+    if let (Some(origin), Some(host)) = (
+        headers.get("origin").and_then(|v| v.to_str().ok()),
+        headers.get("host").and_then(|v| v.to_str().ok()),
+    ) {
+        let origin_host = origin.split("://").nth(1).unwrap_or(origin);
+        if origin_host != host {
+            return Err(Error::Forbidden("cross-origin live stream refused"));
+        }
+    }
+    Ok(())
+}
+
 /// `GET /api/v1/patients/{id}/live` (WebSocket, cookie auth). Cross-site WebSocket
 /// hijacking is prevented by the SameSite=Strict cookie and by refusing an `Origin` whose
 /// host differs from `Host`.
@@ -85,15 +103,7 @@ pub async fn live_ws(
     headers: HeaderMap,
     ws: WebSocketUpgrade,
 ) -> Result<Response> {
-    if let (Some(origin), Some(host)) = (
-        headers.get("origin").and_then(|v| v.to_str().ok()),
-        headers.get("host").and_then(|v| v.to_str().ok()),
-    ) {
-        let origin_host = origin.split("://").nth(1).unwrap_or(origin);
-        if origin_host != host {
-            return Err(Error::Forbidden("cross-origin live stream refused"));
-        }
-    }
+    refuse_cross_origin(&headers)?;
     authorized_patient(&state, &me, id).await?;
     state
         .db
@@ -138,4 +148,38 @@ async fn relay(
         }
     }
     let _ = tokio::time::timeout(SEND_TIMEOUT, socket.send(Message::Close(None))).await;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn headers(origin: Option<&str>, host: &str) -> HeaderMap {
+        let mut h = HeaderMap::new();
+        h.insert("host", host.parse().unwrap());
+        if let Some(o) = origin {
+            h.insert("origin", o.parse().unwrap());
+        }
+        h
+    }
+
+    #[test]
+    fn only_same_origin_upgrades_pass() {
+        assert!(refuse_cross_origin(&headers(Some("http://clinic:8080"), "clinic:8080")).is_ok());
+        assert!(refuse_cross_origin(&headers(Some("https://clinic"), "clinic")).is_ok());
+        assert!(refuse_cross_origin(&headers(None, "clinic:8080")).is_ok());
+        for other in [
+            "https://evil.example",
+            "http://clinic:9090",
+            "http://clinic.evil:8080",
+        ] {
+            assert!(
+                matches!(
+                    refuse_cross_origin(&headers(Some(other), "clinic:8080")),
+                    Err(Error::Forbidden(_))
+                ),
+                "{other}"
+            );
+        }
+    }
 }

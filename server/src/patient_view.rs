@@ -453,15 +453,7 @@ pub async fn live_ws(
     headers: HeaderMap,
     ws: WebSocketUpgrade,
 ) -> Result<Response> {
-    if let (Some(origin), Some(host)) = (
-        headers.get("origin").and_then(|v| v.to_str().ok()),
-        headers.get("host").and_then(|v| v.to_str().ok()),
-    ) {
-        let origin_host = origin.split("://").nth(1).unwrap_or(origin);
-        if origin_host != host {
-            return Err(Error::Forbidden("cross-origin live stream refused"));
-        }
-    }
+    crate::live::refuse_cross_origin(&headers)?;
     let pid = viewer.link.patient_id;
     state
         .db
