@@ -23,6 +23,10 @@ use super::SensorSignals;
 use crate::imu::quantize_mag;
 use nalgebra::Vector3;
 
+/// Register addresses used by the model, transcribed from the MPU-9250 register map (section 5, the AK8963) on their own, not
+/// taken from the firmware's `telearm_firmware::ak8963::reg`: this model is the firmware's
+/// test oracle, so a wrong address on either side shows up as a failing firmware-on-sim
+/// test instead of being shared by both.
 pub mod reg {
     pub const WIA: u8 = 0x00;
     pub const INFO: u8 = 0x01;

@@ -17,7 +17,10 @@ use crate::imu::{
     accel_bandwidth_hz, gyro_bandwidth_hz, quantize_accel, quantize_gyro, quantize_temperature,
 };
 
-/// Register addresses used by the model.
+/// Register addresses used by the model, transcribed from the register map (RM-MPU-9250A-00 section 3) on their own, not
+/// taken from the firmware's `telearm_firmware::mpu9250::reg`: this model is the firmware's
+/// test oracle, so a wrong address on either side shows up as a failing firmware-on-sim
+/// test instead of being shared by both.
 pub mod reg {
     pub const SMPLRT_DIV: u8 = 0x19;
     pub const CONFIG: u8 = 0x1A;
