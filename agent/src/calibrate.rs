@@ -44,7 +44,7 @@ pub struct CalibrateArgs {
 }
 
 /// The procedure itself (phases, fits, when it is done) is telearm-motion's
-/// [`CalibrationProcedure`]; this module adds the patient's instructions, the progress
+/// [`CalibrationProcedure`](telearm_motion::calibration::CalibrationProcedure); this module adds the patient's instructions, the progress
 /// line and the serial link.
 pub use telearm_motion::calibration::{
     CalibrationProcedure as Procedure, ProcedurePhase as Phase, ProcedureStatus as Check,

@@ -7,7 +7,7 @@ use crate::config::{Pairing, config_dir};
 
 #[derive(clap::Args)]
 pub struct PairArgs {
-    /// Server address, e.g. https://telearm.clinic.example (or http://HOST:8080 on a
+    /// Server address, e.g. `https://telearm.clinic.example` (or http://HOST:8080 on a
     /// local network)
     #[arg(long)]
     pub server: String,

@@ -333,7 +333,7 @@ pub fn route_table() -> Vec<RouteSpec> {
     routes().table
 }
 
-/// Builds the router: every route of [`routes`], the web app as the fallback, and the
+/// Builds the router: every route of `routes`, the web app as the fallback, and the
 /// security headers on every response.
 pub fn router(state: AppState) -> Router {
     routes()

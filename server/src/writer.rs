@@ -13,7 +13,7 @@
 //! its last pages, so a commit writes about as many pages as the batches fill.
 //!
 //! Compaction, about once a second ([`COMPACT_EVERY`]): new batches switch to the other
-//! staging table ([`STAGE`]); a separate task reads the previous one and encodes each run
+//! staging table (`STAGE`); a separate task reads the previous one and encodes each run
 //! of consecutive batches of a session into one chunk (with the batches' sample counts, so
 //! that duplicate checks stay exact), while groups keep committing; the writer then inserts
 //! those chunks and empties that table in one short transaction. Each session thus gains one

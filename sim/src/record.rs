@@ -96,9 +96,9 @@ pub struct Recording {
     /// Per sensor (thorax, upper arm, forearm, hand): the errors drawn for it.
     pub sensor_errors: Vec<SensorErrors>,
     pub t_s: Vec<f64>,
-    /// readings[i][segment index] at t_s[i].
+    /// `readings[i][segment index]` at `t_s[i]`.
     pub readings: Vec<[Reading; 4]>,
-    /// truth[i] at t_s[i].
+    /// `truth[i]` at `t_s[i]`.
     pub truth: Vec<Truth>,
     /// The (first) exercise's repetitions.
     pub exercise: ExerciseTruth,
@@ -112,7 +112,7 @@ pub struct SingleRecording {
     pub segment: Segment,
     pub t_s: Vec<f64>,
     pub readings: Vec<Reading>,
-    /// q_W,S at t_s[i].
+    /// q_W,S at `t_s[i]`.
     pub truth_q: Vec<UnitQuaternion<f64>>,
     pub sensor_errors: SensorErrors,
 }

@@ -47,7 +47,7 @@ pub struct ArmSignals {
 }
 
 impl ArmSignals {
-    /// Errors for each sensor are drawn exactly as [`crate::record`] draws them, so a board
+    /// Errors for each sensor are drawn exactly as [`crate::record()`] draws them, so a board
     /// and a recording with the same seed share sensors 0-3.
     pub fn new(
         arm: Arm,
