@@ -17,6 +17,9 @@ cargo fmt --all -- --check
 echo "== cargo clippy (all targets, warnings are errors)"
 cargo clippy --workspace --all-targets -- -D warnings
 
+echo "== cargo doc (API docs of every crate, warnings are errors: broken links fail)"
+RUSTDOCFLAGS="-D warnings" cargo doc -q --workspace --no-deps
+
 echo "== cargo test (workspace: unit, property, pseudo-terminal and end-to-end tests)"
 cargo test --workspace
 
