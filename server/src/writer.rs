@@ -967,6 +967,89 @@ struct ChunkRow {
     batch_sizes: Option<Vec<u8>>,
 }
 
+/// Consecutive batches of one session gathered into one chunk. The compaction (staged
+/// batches -> per-second chunks) and the merge of an ended session (those chunks ->
+/// chunks of [`MERGED_CHUNK_SAMPLES`]) build their chunks by the same rule: a part joins
+/// the run before it when it is the same session's next seq and the run stays within
+/// [`MERGED_CHUNK_SAMPLES`]; a gap in the seqs always starts a new run, so a missing batch
+/// can never be mistaken for stored.
+struct Run {
+    session: String,
+    seq_first: i64,
+    seq_last: i64,
+    /// Parts (staged batches or stored chunks) gathered.
+    parts: u64,
+    samples: Vec<Sample>,
+    /// Sample count per batch; `None` once a part without that record joined.
+    sizes: Option<Vec<u64>>,
+    /// Whether every part was already deflated.
+    deflated: bool,
+}
+
+/// One part of a run: a staged batch, or a stored chunk of several batches.
+struct Part {
+    seq_first: i64,
+    seq_last: i64,
+    samples: Vec<Sample>,
+    sizes: Option<Vec<u64>>,
+    deflated: bool,
+}
+
+/// Appends `part` of `session` (parts come in (session, seq) order) to the last run, or
+/// starts a new one (see [`Run`]).
+fn push_part(runs: &mut Vec<Run>, session: &str, part: Part) {
+    if let Some(run) = runs.last_mut()
+        && run.session == session
+        && run.seq_last + 1 == part.seq_first
+        && run.samples.len() + part.samples.len() <= MERGED_CHUNK_SAMPLES
+    {
+        run.seq_last = part.seq_last;
+        run.parts += 1;
+        run.deflated &= part.deflated;
+        run.samples.extend(part.samples);
+        run.sizes = match (run.sizes.take(), part.sizes) {
+            (Some(mut a), Some(b)) => {
+                a.extend(b);
+                Some(a)
+            }
+            _ => None,
+        };
+        return;
+    }
+    runs.push(Run {
+        session: session.to_owned(),
+        seq_first: part.seq_first,
+        seq_last: part.seq_last,
+        parts: 1,
+        samples: part.samples,
+        sizes: part.sizes,
+        deflated: part.deflated,
+    });
+}
+
+impl ChunkRow {
+    /// The run as one deflated chunk (deflated even for the compaction, which runs beside
+    /// the writer: at 1000 agents the database grew by 5 bytes per sample instead of 40
+    /// with plain chunks), with its batches' sample counts when it holds more than one.
+    fn from_run(run: &Run) -> Option<ChunkRow> {
+        let (first, last) = (run.samples.first()?, run.samples.last()?);
+        Some(ChunkRow {
+            session: run.session.clone(),
+            seq_first: run.seq_first,
+            seq_last: run.seq_last,
+            t_first_us: first.t_us,
+            t_last_us: last.t_us,
+            n: run.samples.len() as i64,
+            data: chunk::encode(&run.samples, true),
+            batch_sizes: run
+                .sizes
+                .as_deref()
+                .filter(|s| s.len() > 1)
+                .map(chunk::encode_batch_sizes),
+        })
+    }
+}
+
 /// Reads staging table `table` (no batch is added to it any more) and encodes each run of
 /// consecutive batches of a session into one plain chunk: a second of 10 batches becomes
 /// one row, so `session_chunks` grows by one index entry per session per compaction.
@@ -993,51 +1076,19 @@ async fn prepare_compaction(db: Db, table: usize) -> Result<Prepared> {
     let n_rows = staged.len() as u64;
     let chunks = tokio::task::spawn_blocking(move || -> Result<Vec<ChunkRow>> {
         staged.sort_unstable_by(|a, b| (&a.session, a.seq).cmp(&(&b.session, b.seq)));
-        let mut chunks: Vec<ChunkRow> = Vec::new();
-        let mut samples: Vec<Sample> = Vec::new();
-        let mut sizes: Vec<u64> = Vec::new();
-        let mut run: Option<(String, i64, i64)> = None;
-        let flush = |run: &mut Option<(String, i64, i64)>,
-                     samples: &mut Vec<Sample>,
-                     sizes: &mut Vec<u64>,
-                     chunks: &mut Vec<ChunkRow>| {
-            if let (Some((session, seq_first, seq_last)), Some(first), Some(last)) =
-                (run.take(), samples.first(), samples.last())
-            {
-                chunks.push(ChunkRow {
-                    session,
-                    seq_first,
-                    seq_last,
-                    t_first_us: first.t_us,
-                    t_last_us: last.t_us,
-                    n: samples.len() as i64,
-                    // Deflated (the compaction runs beside the writer): at 1000 agents the
-                    // database grew by 5 bytes per sample instead of 40 with plain chunks.
-                    data: chunk::encode(samples, true),
-                    batch_sizes: (sizes.len() > 1).then(|| chunk::encode_batch_sizes(sizes)),
-                });
-            }
-            samples.clear();
-            sizes.clear();
-        };
+        let mut runs: Vec<Run> = Vec::new();
         for b in staged {
-            let decoded = chunk::decode(&b.data)?;
-            let extends = run.as_ref().is_some_and(|(s, _, last)| {
-                *s == b.session
-                    && *last + 1 == b.seq
-                    && samples.len() + decoded.len() <= MERGED_CHUNK_SAMPLES
-            });
-            if !extends {
-                flush(&mut run, &mut samples, &mut sizes, &mut chunks);
-                run = Some((b.session, b.seq, b.seq));
-            } else if let Some(r) = run.as_mut() {
-                r.2 = b.seq;
-            }
-            sizes.push(decoded.len() as u64);
-            samples.extend(decoded);
+            let samples = chunk::decode(&b.data)?;
+            let part = Part {
+                seq_first: b.seq,
+                seq_last: b.seq,
+                sizes: Some(vec![samples.len() as u64]),
+                samples,
+                deflated: false,
+            };
+            push_part(&mut runs, &b.session, part);
         }
-        flush(&mut run, &mut samples, &mut sizes, &mut chunks);
-        Ok(chunks)
+        Ok(runs.iter().filter_map(ChunkRow::from_run).collect())
     })
     .await
     .map_err(|_| StoreError::Corrupt("chunk encoding panicked"))??;
@@ -1338,93 +1389,39 @@ async fn merge_session(db: &Db, session: Uuid) -> Result<usize> {
     .bind(&sid)
     .fetch_all(&db.read)
     .await?;
-    struct Run {
-        seq_first: i64,
-        seq_last: i64,
-        parts: u64,
-        samples: Vec<Sample>,
-        /// Sample count per batch; `None` once a part without that record joined.
-        sizes: Option<Vec<u64>>,
-        /// Whether every part is already deflated (a lone deflated part stays as it is).
-        deflated: bool,
-    }
     let mut runs: Vec<Run> = Vec::new();
     for r in &rows {
         let seq_first: i64 = r.try_get("seq_first")?;
         let seq_last: i64 = r.try_get("seq_last")?;
         let n: i64 = r.try_get("n_samples")?;
         let data: &[u8] = r.try_get("data")?;
-        let part_sizes = match r.try_get::<Option<Vec<u8>>, _>("batch_sizes")? {
+        let sizes = match r.try_get::<Option<Vec<u8>>, _>("batch_sizes")? {
             Some(b) => Some(chunk::decode_batch_sizes(&b)?),
             None if seq_first == seq_last => Some(vec![u64::try_from(n).unwrap_or(0)]),
             None => None,
         };
-        let extend = runs.last().is_some_and(|m| {
-            m.seq_last + 1 == seq_first && m.samples.len() as i64 + n <= MERGED_CHUNK_SAMPLES as i64
-        });
-        let samples = chunk::decode(data)?;
-        let deflated = chunk::is_compressed(data);
-        match runs.last_mut() {
-            Some(m) if extend => {
-                m.seq_last = seq_last;
-                m.parts += 1;
-                m.deflated &= deflated;
-                m.samples.extend(samples);
-                m.sizes = match (m.sizes.take(), part_sizes) {
-                    (Some(mut a), Some(b)) => {
-                        a.extend(b);
-                        Some(a)
-                    }
-                    _ => None,
-                };
-            }
-            _ => runs.push(Run {
-                seq_first,
-                seq_last,
-                parts: 1,
-                samples,
-                sizes: part_sizes,
-                deflated,
-            }),
-        }
+        let part = Part {
+            seq_first,
+            seq_last,
+            samples: chunk::decode(data)?,
+            sizes,
+            deflated: chunk::is_compressed(data),
+        };
+        push_part(&mut runs, &sid, part);
     }
+    drop(rows);
     // Runs of several chunks are merged; a lone chunk only if it is not deflated yet (a
     // compaction chunk of a session sent in large batches).
-    let runs: Vec<Run> = runs
-        .into_iter()
-        .filter(|m| m.parts > 1 || !m.deflated)
-        .collect();
-    struct Encoded {
-        seq_first: i64,
-        seq_last: i64,
-        parts: u64,
-        t_first_us: i64,
-        t_last_us: i64,
-        n: i64,
-        data: Vec<u8>,
-        batch_sizes: Option<Vec<u8>>,
-    }
-    let encoded: Vec<Encoded> = tokio::task::spawn_blocking(move || {
-        runs.into_iter()
-            .filter_map(|m| {
-                let (first, last) = (m.samples.first()?, m.samples.last()?);
-                Some(Encoded {
-                    seq_first: m.seq_first,
-                    seq_last: m.seq_last,
-                    parts: m.parts,
-                    t_first_us: first.t_us,
-                    t_last_us: last.t_us,
-                    n: m.samples.len() as i64,
-                    data: chunk::encode(&m.samples, true),
-                    batch_sizes: m.sizes.as_deref().map(chunk::encode_batch_sizes),
-                })
-            })
+    let encoded: Vec<(u64, ChunkRow)> = tokio::task::spawn_blocking(move || {
+        runs.iter()
+            .filter(|m| m.parts > 1 || !m.deflated)
+            .filter_map(|m| Some((m.parts, ChunkRow::from_run(m)?)))
             .collect()
     })
     .await
     .map_err(|_| StoreError::Corrupt("chunk encoding panicked"))?;
     let mut tx = db.write.begin_with("BEGIN IMMEDIATE").await?;
-    for m in &encoded {
+    for (parts, m) in &encoded {
         let deleted = sqlx::query(
             "DELETE FROM session_chunks WHERE session_id = ? AND seq_first >= ? AND seq_first <= ?",
         )
@@ -1434,7 +1431,7 @@ async fn merge_session(db: &Db, session: Uuid) -> Result<usize> {
         .execute(&mut *tx)
         .await?
         .rows_affected();
-        if deleted != m.parts {
+        if deleted != *parts {
             // Only the writer adds chunks, and not to an ended session; if that ever
             // changes, refuse rather than lose the rows merged meanwhile.
             let _ = tx.rollback().await;
