@@ -6,6 +6,7 @@
 //
 // Usage: node e2e/run.mjs   (env TELEARM_SERVER_BIN, CHROMIUM, E2E_ARTIFACTS override)
 import { spawnSync } from 'node:child_process';
+import { createRequire } from 'node:module';
 import fs from 'node:fs';
 import path from 'node:path';
 import { launchBrowser, makeRunner } from './lib.mjs';
@@ -65,6 +66,20 @@ function differingPixels(a, b) {
   let n = 0;
   for (let i = 0; i < a.length; i++) if (a[i] !== b[i]) n++;
   return n;
+}
+
+// axe-core (Deque's accessibility engine, from npm) against WCAG 2.0/2.1 A and AA and its
+// best practices: labels and names, contrast, landmarks, roles, keyboard reachability of
+// what it can see. Evaluated through the DevTools protocol, which the page's
+// Content-Security-Policy does not govern (an injected <script> would be refused).
+const AXE_SOURCE = fs.readFileSync(createRequire(import.meta.url).resolve('axe-core/axe.min.js'), 'utf8');
+
+async function axeViolations(pg) {
+  if (!(await pg.evaluate(() => typeof window.axe === 'object'))) await pg.evaluate(AXE_SOURCE);
+  return pg.evaluate(async () => {
+    const r = await window.axe.run(document, { runOnly: ['wcag2a', 'wcag2aa', 'wcag21a', 'wcag21aa', 'best-practice'] });
+    return r.violations.map((v) => `${v.id} (${v.impact}): ${v.help}; ${v.nodes.slice(0, 3).map((n) => n.target.join(' ')).join(', ')}`);
+  });
 }
 
 // ---- the run -----------------------------------------------------------------------------
@@ -395,6 +410,37 @@ async function main() {
       assert(await pp.$('.gauge .zone'), 'no target zone drawn');
       metrics.patient_view_repetitions = reps;
       await shot(pp, '12-patient-live');
+    });
+
+    await test('accessibility: no axe-core WCAG 2.1 A/AA violations on any page, live ones streaming', async () => {
+      const found = [];
+      const audit = async (pg, name) => {
+        for (const v of await axeViolations(pg)) found.push(`${name}: ${v}`);
+      };
+      const anon = await browser.newContext({ viewport: { width: 1280, height: 900 } });
+      const pl = await anon.newPage();
+      await pl.goto(`${base}/#/login`);
+      await ready(pl);
+      await audit(pl, 'login');
+      await anon.close();
+      const pa = await ctxA.newPage();
+      watch(pa, 'accessibility audit');
+      const sessions = await a.req('GET', `/api/v1/patients/${patient.id}/sessions`);
+      const pages = [['patient list', '/patients'], ['patient page', `/patients/${patient.id}`],
+        ['session page', `/sessions/${(sessions.sessions || sessions)[0].id}`], ['report', `/patients/${patient.id}/report`],
+        ['live view', `/patients/${patient.id}/live`], ['tablet view', `/patients/${patient.id}/tablet`]];
+      for (const [name, route] of pages) {
+        await pa.goto(`${base}/#${route}`);
+        await ready(pa);
+        if (route.endsWith('/live') || route.endsWith('/tablet')) {
+          await pa.waitForFunction(() => document.querySelector('.live-state')?.dataset.state === 'live', null, { timeout: 10000 });
+        }
+        await audit(pa, name);
+      }
+      await pa.close();
+      await audit(pp, 'patient view link (live)');
+      metrics.axe_pages_audited = pages.length + 2;
+      assert(found.length === 0, found.join('\n'));
     });
 
     await test('patient view refuses physician routes, other patients and writes', async () => {
