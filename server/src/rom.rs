@@ -4,20 +4,37 @@
 //!   interpolation between order statistics), so up to 2 % of the samples at either end
 //!   (spikes, a sensor knocked) do not move them; `range_deg = max_deg - min_deg`. The raw
 //!   extremes are reported beside them.
-//! - Repetitions: a small detector of our own (telearm-motion's repetition module was empty
-//!   when this was written). The movement direction is the side of zero with the larger
-//!   robust extreme; in that direction, with `lo`/`hi` the robust extremes, a repetition
-//!   starts when the angle rises above `lo + 0.6 (hi - lo)` and ends when it falls back below
-//!   `lo + 0.3 (hi - lo)` (hysteresis, so noise smaller than 30 % of the range does not
-//!   count twice). Its peak is the extreme reached between the two crossings. A joint whose
-//!   robust range is below [`MIN_REPETITION_RANGE_DEG`] has no repetitions.
+//! - Repetitions: telearm-motion's detector
+//!   ([`telearm_motion::repetitions::detect_repetitions`] with
+//!   [`RepetitionConfig::default`]), the one the patient's agent runs for its status line
+//!   and its "Session ended: ... N repetitions", on the same samples, so the two counts
+//!   agree. In short (its module doc has the details): a 0.2 s centred moving average,
+//!   levels at 30 % and 55 % of the smoothed signal's 2nd..98th percentile range, runs above
+//!   the high level and below the low one that last at least 0.2 s; one repetition = a high
+//!   excursion followed by a low one; no repetitions below a 15 deg range. Each
+//!   repetition's peak (`repetition_peaks_deg`, `repetition_list[].peak_deg`) is the extreme
+//!   of the *smoothed* angle in the joint's movement direction: the side of zero with the
+//!   larger robust extreme (`max_deg` vs `min_deg`). For a joint moved mostly below zero
+//!   (shoulder extension, supination) that is the repetition's trough. The detector itself
+//!   is not turned round for such joints (the agent's is not either): there the high
+//!   excursion is the rest near zero and the low one the movement, so a repetition spans
+//!   rest -> movement, and a movement the session ends in still counts.
+//!   `repetition_list[]` gives each repetition's span (`start_s`: when the angle last rose
+//!   through the low level before the high excursion, or the first sample; `end_s`: the
+//!   sample before the next repetition's start, or the last sample) and `peak_s`, all in
+//!   seconds on the session clock (the samples' `t_us` / 1e6).
 //! - Time in target: sum of the sample intervals (each capped at 2 nominal periods, so
 //!   gaps do not count) whose starting sample lies within the prescribed [min, max].
 //! - Quality: a gap is an interval longer than 2.5 nominal periods. `good` needs calibration
 //!   quality >= 0.8 and gaps <= 1 % of the duration; `fair` needs >= 0.5 and <= 5 %;
 //!   otherwise `poor`.
+//!
+//! Results are cached per ended session (`session_results`); a cached result without
+//! `repetition_list` (written by a server before this detector) does not parse and is
+//! computed afresh.
 
 use serde::{Deserialize, Serialize};
+use telearm_motion::repetitions::{RepetitionConfig, detect_repetitions};
 use telearm_wire::{JOINT_COUNT, Joint, Sample};
 
 use crate::store::JointTarget;
@@ -26,12 +43,6 @@ use crate::store::JointTarget;
 pub const LOW_PERCENTILE: f64 = 2.0;
 /// Upper robust percentile.
 pub const HIGH_PERCENTILE: f64 = 98.0;
-/// Below this robust range a joint is considered still (no repetitions).
-pub const MIN_REPETITION_RANGE_DEG: f64 = 10.0;
-/// Repetition start threshold as a fraction of the range.
-pub const REP_ENTER: f64 = 0.6;
-/// Repetition end threshold as a fraction of the range.
-pub const REP_EXIT: f64 = 0.3;
 
 /// Results of one joint.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -48,14 +59,31 @@ pub struct JointRom {
     pub raw_min_deg: f64,
     /// Largest sample.
     pub raw_max_deg: f64,
-    /// Completed repetitions.
+    /// Repetitions (telearm-motion's detector, see the module doc).
     pub repetitions: usize,
-    /// Peak angle of each repetition, degrees.
+    /// Peak angle of each repetition in the movement direction (smoothed), degrees.
     pub repetition_peaks_deg: Vec<f64>,
+    /// Each repetition's span and peak, in order; `repetition_peaks_deg[k]` is
+    /// `repetition_list[k].peak_deg`.
+    pub repetition_list: Vec<RepetitionSpan>,
     /// Prescribed target, if any.
     pub target: Option<(f64, f64)>,
     /// Seconds within the target.
     pub time_in_target_s: Option<f64>,
+}
+
+/// One repetition of a joint. Times are seconds on the session clock (the samples'
+/// `t_us` / 1e6, 0 = the session's start).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct RepetitionSpan {
+    /// When the repetition starts, s.
+    pub start_s: f64,
+    /// When the angle reaches `peak_deg`, s.
+    pub peak_s: f64,
+    /// Its last sample (the one before the next repetition starts, or the session's last), s.
+    pub end_s: f64,
+    /// Extreme of the smoothed angle in the movement direction, degrees.
+    pub peak_deg: f64,
 }
 
 /// Data-quality flag.
@@ -111,33 +139,27 @@ pub fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[lo] + (h - lo as f64) * (sorted[hi] - sorted[lo])
 }
 
-/// Repetition peaks of a signal with robust extremes `lo..hi` (see module doc).
-pub fn repetitions(values: &[f64], lo: f64, hi: f64) -> Vec<f64> {
-    if hi - lo < MIN_REPETITION_RANGE_DEG {
-        return Vec::new();
-    }
-    // Work in the direction of the larger excursion from zero.
-    let dir = if hi.abs() >= lo.abs() { 1.0 } else { -1.0 };
-    let (base, top) = if dir > 0.0 { (lo, hi) } else { (-hi, -lo) };
-    let enter = base + REP_ENTER * (top - base);
-    let exit = base + REP_EXIT * (top - base);
-    let mut peaks = Vec::new();
-    let mut in_rep = false;
-    let mut peak = f64::NEG_INFINITY;
-    for &v in values {
-        let s = dir * v;
-        if in_rep {
-            peak = peak.max(s);
-            if s < exit {
-                peaks.push(dir * peak);
-                in_rep = false;
+/// The repetitions of one joint's samples (`t_s` seconds, `values` degrees), with each
+/// peak taken in the movement direction given by the robust extremes `lo`/`hi` (see the
+/// module doc).
+pub fn repetitions(t_s: &[f64], values: &[f64], lo: f64, hi: f64) -> Vec<RepetitionSpan> {
+    let positive = hi.abs() >= lo.abs();
+    detect_repetitions(t_s, values, &RepetitionConfig::default())
+        .into_iter()
+        .map(|r| {
+            let (peak_s, peak_deg) = if positive {
+                (r.peak_t_s, r.peak_deg)
+            } else {
+                (r.trough_t_s, r.trough_deg)
+            };
+            RepetitionSpan {
+                start_s: r.start_s,
+                peak_s,
+                end_s: r.end_s,
+                peak_deg,
             }
-        } else if s > enter {
-            in_rep = true;
-            peak = s;
-        }
-    }
-    peaks
+        })
+        .collect()
 }
 
 /// Computes the ROM report of a session.
@@ -167,6 +189,7 @@ pub fn compute(
         }
         dts.push(dt.min(2.0 * period_s));
     }
+    let t_s: Vec<f64> = samples.iter().map(|s| s.t_us as f64 / 1e6).collect();
     let mut joints = Vec::with_capacity(JOINT_COUNT);
     for joint in Joint::ALL {
         let values: Vec<f64> = samples
@@ -183,7 +206,7 @@ pub fn compute(
                 percentile(&sorted, HIGH_PERCENTILE),
             )
         };
-        let peaks = repetitions(&values, min_deg, max_deg);
+        let repetition_list = repetitions(&t_s, &values, min_deg, max_deg);
         let target = targets
             .iter()
             .find(|t| t.joint == joint)
@@ -203,8 +226,9 @@ pub fn compute(
             range_deg: max_deg - min_deg,
             raw_min_deg: sorted.first().copied().unwrap_or(0.0),
             raw_max_deg: sorted.last().copied().unwrap_or(0.0),
-            repetitions: peaks.len(),
-            repetition_peaks_deg: peaks,
+            repetitions: repetition_list.len(),
+            repetition_peaks_deg: repetition_list.iter().map(|r| r.peak_deg).collect(),
+            repetition_list,
             target,
             time_in_target_s,
         });
@@ -277,7 +301,7 @@ mod tests {
     use std::f64::consts::PI;
 
     /// Samples at 100 Hz with elbow = 45 - 45 cos(2 pi f t) (0..90 deg) and shoulder
-    /// flexion = -20 * sin (an extension-dominant small movement).
+    /// flexion = -30 max(sin, 0) (extension-only bumps to -30 deg, rest in between).
     fn session(seconds: f64, freq_hz: f64) -> Vec<Sample> {
         let n = (seconds * 100.0) as usize;
         (0..n)
@@ -322,21 +346,56 @@ mod tests {
         assert!((elbow.max_deg - p98).abs() < 0.05, "{}", elbow.max_deg);
         assert!((elbow.min_deg - p2).abs() < 0.05, "{}", elbow.min_deg);
         assert_eq!(elbow.repetitions, 10);
-        for p in &elbow.repetition_peaks_deg {
-            assert!((p - 90.0).abs() < 0.01, "{p}");
+        // The peak is of the 0.2 s moving average: the mean of the 21 samples within
+        // +-0.1 s of the top, 45 + 45 mean(cos(2 pi 0.2 k / 100)), k = -10..10 = 89.870
+        // (where t +- 0.1 s rounds past an edge sample the window has 20 samples: 89.881).
+        let smoothed_top = |amp: f64| {
+            amp * (-10..=10)
+                .map(|k| (2.0 * PI * 0.2 * f64::from(k) / 100.0).cos())
+                .sum::<f64>()
+                / 21.0
+        };
+        let elbow_top = 45.0 + smoothed_top(45.0);
+        assert!((elbow_top - 89.870).abs() < 1e-3, "{elbow_top}");
+        assert_eq!(elbow.repetition_peaks_deg.len(), 10);
+        assert_eq!(elbow.repetition_list.len(), 10);
+        for (k, (p, rep)) in elbow
+            .repetition_peaks_deg
+            .iter()
+            .zip(&elbow.repetition_list)
+            .enumerate()
+        {
+            assert!((p - elbow_top).abs() < 0.015, "{p}");
+            assert_eq!(*p, rep.peak_deg);
+            // Tops at t = 2.5 + 5k; the angle rises through the low level (27 % of the
+            // range, 45 - 45 cos = 27 at 2 pi 0.2 t = acos(0.4)) 0.922 s into each cycle.
+            let k = k as f64;
+            assert!((rep.peak_s - (2.5 + 5.0 * k)).abs() < 0.015, "{rep:?}");
+            let rise = (0.4f64).acos() / (2.0 * PI * 0.2);
+            assert!((rep.start_s - (5.0 * k + rise)).abs() < 0.05, "{rep:?}");
+            let end = if k < 9.0 {
+                5.0 * (k + 1.0) + rise
+            } else {
+                50.0
+            };
+            assert!((rep.end_s - end).abs() < 0.06, "{rep:?}");
         }
         // Half of each cycle is above 45 deg: 25 s of 50, give or take one 10 ms sample
         // per crossing (2 crossings x 10 cycles).
         let tit = elbow.time_in_target_s.unwrap();
         assert!((tit - 25.0).abs() <= 0.2 + 1e-9, "{tit}");
-        // Shoulder: extension-only half-sine bumps to -30: repetitions counted downward.
+        // Shoulder: ten extension-only half-sine bumps to -30, the movement direction is
+        // negative, so each peak is the bump's (smoothed) bottom, at t = 1.25 + 5k.
         let sh = &r.joints[Joint::ShoulderFlexion.index()];
         assert_eq!(sh.repetitions, 10);
-        assert!(
-            sh.repetition_peaks_deg
-                .iter()
-                .all(|p| (p + 30.0).abs() < 0.01)
-        );
+        let sh_bottom = -smoothed_top(30.0);
+        for (k, rep) in sh.repetition_list.iter().enumerate() {
+            assert!((rep.peak_deg - sh_bottom).abs() < 0.015, "{rep:?}");
+            assert!(
+                (rep.peak_s - (1.25 + 5.0 * k as f64)).abs() < 0.015,
+                "{rep:?}"
+            );
+        }
         // Still joints.
         let wrist = &r.joints[Joint::WristFlexion.index()];
         assert_eq!((wrist.range_deg, wrist.repetitions), (0.0, 0));
@@ -374,15 +433,148 @@ mod tests {
         );
     }
 
+    /// Standard normal numbers from a fixed xorshift seed (Box-Muller).
+    struct Rng(u64);
+    impl Rng {
+        fn uniform(&mut self) -> f64 {
+            self.0 ^= self.0 >> 12;
+            self.0 ^= self.0 << 25;
+            self.0 ^= self.0 >> 27;
+            (self.0.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 / (1u64 << 53) as f64
+        }
+        fn normal(&mut self) -> f64 {
+            let u1 = self.uniform().max(1e-300);
+            (-2.0 * u1.ln()).sqrt() * (2.0 * PI * self.uniform()).cos()
+        }
+    }
+
     #[test]
-    fn noise_below_hysteresis_does_not_add_repetitions() {
+    fn noise_does_not_add_repetitions() {
         let mut s = session(50.0, 0.2);
+        let mut rng = Rng(7);
         for (i, x) in s.iter_mut().enumerate() {
-            // +-10 deg alternating noise (< 30 % of a 90 deg range).
+            // +-10 deg alternating noise plus 4 deg rms random noise on a 90 deg range.
             let e = if i % 2 == 0 { 10.0 } else { -10.0 };
-            x.angles_deg[Joint::ElbowFlexion.index()] += e;
+            x.angles_deg[Joint::ElbowFlexion.index()] += (e + 4.0 * rng.normal()) as f32;
         }
         let r = compute(&s, 100.0, 0.95, &[]);
         assert_eq!(r.joints[Joint::ElbowFlexion.index()].repetitions, 10);
+    }
+
+    /// Samples of one joint at 100 Hz from a function of time.
+    fn one_joint(joint: Joint, seconds: f64, f: impl Fn(f64) -> f64) -> Vec<Sample> {
+        (0..(seconds * 100.0) as usize)
+            .map(|i| {
+                let mut a = [0.0f32; 7];
+                a[joint.index()] = f(i as f64 / 100.0) as f32;
+                Sample {
+                    t_us: i as i64 * 10_000,
+                    angles_deg: a,
+                    orientations: [[1.0, 0.0, 0.0, 0.0]; 4],
+                }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn two_sided_exercise_counts_once_per_cycle() {
+        // Forearm from the neutral posture: +80 pronation, back, -60 supination, back; 4 s
+        // per cycle, 6 cycles between 1 s of rest at either end. Pronation is the larger
+        // side, so the peaks are the +80 tops.
+        let s = one_joint(Joint::ForearmPronation, 26.0, |t| {
+            if !(1.0..25.0).contains(&t) {
+                return 0.0;
+            }
+            let v = (2.0 * PI * (t - 1.0) / 4.0).sin();
+            if v > 0.0 { 80.0 * v } else { 60.0 * v }
+        });
+        let r = compute(&s, 100.0, 0.95, &[]);
+        let j = &r.joints[Joint::ForearmPronation.index()];
+        assert_eq!(j.repetitions, 6);
+        for (k, rep) in j.repetition_list.iter().enumerate() {
+            assert!((rep.peak_deg - 80.0).abs() < 0.5, "{rep:?}");
+            assert!(
+                (rep.peak_s - (2.0 + 4.0 * k as f64)).abs() < 0.02,
+                "{rep:?}"
+            );
+        }
+        // The same started on the negative side (-80 first): a repetition is a high
+        // excursion followed by a low one, so the last +80 (nothing low after it) is not
+        // one: 5. The web app's live counter counts 6 there (web/test/reps.test.js).
+        let s = one_joint(Joint::ForearmPronation, 26.0, |t| {
+            if !(1.0..25.0).contains(&t) {
+                return 0.0;
+            }
+            let v = -(2.0 * PI * (t - 1.0) / 4.0).sin();
+            if v > 0.0 { 80.0 * v } else { 60.0 * v }
+        });
+        let r = compute(&s, 100.0, 0.95, &[]);
+        assert_eq!(r.joints[Joint::ForearmPronation.index()].repetitions, 5);
+    }
+
+    #[test]
+    fn extension_exercise_counts_downward_from_rest() {
+        // Shoulder extension from rest: 0 -> -40 -> 0 in 2 s, then 1 s at rest, 8 times.
+        let s = one_joint(Joint::ShoulderFlexion, 26.0, |t| {
+            let k = ((t - 1.0) / 3.0).floor();
+            if !(0.0..8.0).contains(&k) {
+                return 0.0;
+            }
+            let u = t - 1.0 - 3.0 * k;
+            if u < 2.0 {
+                -20.0 + 20.0 * (PI * u).cos()
+            } else {
+                0.0
+            }
+        });
+        let r = compute(&s, 100.0, 0.95, &[]);
+        let j = &r.joints[Joint::ShoulderFlexion.index()];
+        assert_eq!(j.repetitions, 8);
+        for (k, rep) in j.repetition_list.iter().enumerate() {
+            assert!(rep.peak_deg < -39.0, "{rep:?}");
+            assert!(
+                (rep.peak_s - (2.0 + 3.0 * k as f64)).abs() < 0.02,
+                "{rep:?}"
+            );
+            assert!(
+                rep.start_s < rep.peak_s && rep.peak_s < rep.end_s,
+                "{rep:?}"
+            );
+        }
+    }
+
+    /// The stream of `web/test/fixtures/reps-agreement.csv` (its generator and what it
+    /// holds are described in `web/test/reps.test.js`): 11 real repetitions among noise, a
+    /// half-hearted attempt, a pause, a twitch and a spike. The web app's live counter
+    /// counts 11 on the same file (web/test/reps.test.js).
+    #[test]
+    fn fixture_shared_with_the_web_app() {
+        let csv = include_str!("../../web/test/fixtures/reps-agreement.csv");
+        let samples: Vec<Sample> = csv
+            .lines()
+            .skip(1)
+            .map(|line| {
+                let (t, x) = line.split_once(',').unwrap();
+                let mut a = [0.0f32; 7];
+                a[Joint::ElbowFlexion.index()] = x.parse().unwrap();
+                Sample {
+                    t_us: t.parse().unwrap(),
+                    angles_deg: a,
+                    orientations: [[1.0, 0.0, 0.0, 0.0]; 4],
+                }
+            })
+            .collect();
+        assert!(samples.len() > 2000);
+        let r = compute(&samples, 50.0, 0.95, &[]);
+        let elbow = &r.joints[Joint::ElbowFlexion.index()];
+        assert_eq!(elbow.repetitions, 11);
+        // The generator's amplitudes above the 5 deg rest, without the 22 deg attempt.
+        let amplitudes = [
+            88.0, 72.0, 95.0, 64.0, 80.0, 91.0, 70.0, 85.0, 77.0, 93.0, 68.0,
+        ];
+        for (rep, amp) in elbow.repetition_list.iter().zip(amplitudes) {
+            // rest 5 +- 4 deg wander, noise 2.5 deg rms (0.8 after smoothing)
+            assert!((rep.peak_deg - 5.0 - amp).abs() < 7.0, "{rep:?} vs {amp}");
+        }
     }
 }

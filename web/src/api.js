@@ -291,15 +291,25 @@ export async function createPairing(patientId) {
 /**
  * A session with its ROM (GET /sessions/{id}/rom):
  * {...session, durationS, sampleCount, quality:{flag, reasons[]},
- *  rom:{joint:{min, max, range, rawMin, rawMax, reps, peaks[], target, timeInTargetS}}}
+ *  rom:{joint:{min, max, range, rawMin, rawMax, reps, peaks[], repList[], target, timeInTargetS}}}
  */
 export async function getSession(sessionId) {
-  const d = await request('GET', `/sessions/${enc(sessionId)}/rom`);
+  return normaliseSessionRom(await request('GET', `/sessions/${enc(sessionId)}/rom`));
+}
+
+/**
+ * The server's SessionWithRom (server/src/rom.rs) in the app's names. `repList` holds the
+ * server's repetitions (telearm-motion's detector), each {startS, peakS, endS, peakDeg},
+ * times in s on the session clock (the samples' t), for the chart marks.
+ */
+export function normaliseSessionRom(d) {
   const rom = {};
   for (const j of d.rom.joints || []) {
     rom[j.joint] = {
       min: j.min_deg, max: j.max_deg, range: j.range_deg, rawMin: j.raw_min_deg, rawMax: j.raw_max_deg,
-      reps: j.repetitions, peaks: j.repetition_peaks_deg || [], target: j.target ?? null, timeInTargetS: j.time_in_target_s ?? null,
+      reps: j.repetitions, peaks: j.repetition_peaks_deg || [],
+      repList: (j.repetition_list || []).map((r) => ({ startS: r.start_s, peakS: r.peak_s, endS: r.end_s, peakDeg: r.peak_deg })),
+      target: j.target ?? null, timeInTargetS: j.time_in_target_s ?? null,
     };
   }
   return {

@@ -33,7 +33,7 @@ const ACCESS_CHECK_MS = 5000;
 export function mountLive(root, opts) {
   const mode = opts.mode || 'physician';
   let exercise = opts.exercise || null;
-  const state = { conn: 'connecting', lastSampleAt: 0, applied: null, sessionId: null, startedAtMs: null, ended: null };
+  const state = { conn: 'connecting', lastSampleAt: 0, applied: null, sessionId: null, startedAtMs: null, ended: null, finalReps: null };
   const reps = new LiveRepCounter();
   const playout = new Playout(256, 150); // 2.5 s of 100 Hz: far more than the play-out delay
   const stats = {
@@ -71,7 +71,7 @@ export function mountLive(root, opts) {
       chartBox,
     );
   } else {
-    gauge = h('div.gauge', { role: 'img' });
+    gauge = h('div.gauge', { role: 'img', 'aria-label': 'Target gauge: waiting for your arm' });
     const plain = h('p.plain-now', '');
     gauge.plain = plain;
     root.append(
@@ -120,6 +120,12 @@ export function mountLive(root, opts) {
       }
       if (m.type === 'session_ended') {
         state.ended = m.sessionId;
+        if (m.sessionId === state.sessionId && exercise) {
+          // the last 0.1 s of the stream is smoothed with the truncated window, as the
+          // server does: the final count is the server's on a stream like the e2e's
+          state.finalReps = reps.finish();
+          repsEl.textContent = String(state.finalReps);
+        }
         updateBanner(performance.now());
         return;
       }
@@ -129,7 +135,7 @@ export function mountLive(root, opts) {
       for (const smp of m.samples) {
         stats.samples++;
         smp.wallMs = state.startedAtMs === null ? null : state.startedAtMs + smp.t * 1000;
-        smp.reps = exercise ? reps.push(smp.angles[exercise.joint]) : null;
+        smp.reps = exercise ? reps.push(smp.t, smp.angles[exercise.joint]) : null;
         playout.push(smp.t * 1000, smp, arrival);
         state.lastSampleAt = arrival;
         if (chart) {
@@ -159,6 +165,7 @@ export function mountLive(root, opts) {
     state.ended = null;
     if (isNew) {
       reps.reset();
+      state.finalReps = null;
       playout.reset();
       if (chart) chart.clear();
       state.startedAtMs = null;
@@ -253,7 +260,9 @@ export function mountLive(root, opts) {
         const deg = typeof x === 'number' ? x.toFixed(2) : '';
         if (el.dataset.deg !== deg) el.dataset.deg = deg;
       }
-      if (m.reps !== null && m.reps !== undefined && repsEl.textContent !== String(m.reps)) repsEl.textContent = String(m.reps);
+      // samples still playing out after the session's end carry counts from before finish()
+      const r = m.reps === null || m.reps === undefined ? null : Math.max(m.reps, state.finalReps ?? 0);
+      if (r !== null && repsEl.textContent !== String(r)) repsEl.textContent = String(r);
       if (gauge) drawGauge(gauge, exercise, m.angles);
       spans.readout.add(performance.now() - r0);
     }
@@ -286,11 +295,13 @@ function drawGauge(el, exercise, angles) {
   if (!exercise) {
     el.textContent = '';
     el.plain.textContent = 'No exercise set yet. Your physiotherapist will add one.';
+    el.setAttribute('aria-label', 'Target gauge: no exercise set yet');
     return;
   }
   const x = angles[exercise.joint];
   if (!Number.isFinite(exercise.min) || !Number.isFinite(exercise.max)) {
     el.plain.textContent = typeof x === 'number' ? `${jointLabel(exercise.joint)}: ${Math.round(x)} degrees.` : 'Waiting for your arm…';
+    el.setAttribute('aria-label', `${jointLabel(exercise.joint)}: ${formatDeg(x)}, no target range set`);
     return;
   }
   const lo = Math.min(-20, exercise.min - 20), hi = Math.max(160, exercise.max + 20);

@@ -2,7 +2,7 @@
 // (server/src/progress.rs Progress, live.rs messages, wire Sample).
 import test from 'node:test';
 import assert from 'node:assert/strict';
-import { normaliseProgress, summarise, parseLiveMessage, samplesToColumns, RANGE_DROP_FLAG_DEG_PER_WEEK } from '../src/api.js';
+import { normaliseProgress, normaliseSessionRom, summarise, parseLiveMessage, samplesToColumns, RANGE_DROP_FLAG_DEG_PER_WEEK } from '../src/api.js';
 
 const DAY = 86400000;
 const NOW = Date.parse('2026-12-13T12:00:00Z');
@@ -87,4 +87,30 @@ test('stored samples become columns', () => {
   assert.deepEqual([...c.t], [0, 0.01]);
   assert.deepEqual([...c.angles.elbow_flexion], [4, 11]);
   assert.deepEqual(c.segments[1].hand, [0, 1, 0, 0]);
+});
+
+test('session ROM: the server\'s repetition list becomes the chart marks\' times', () => {
+  // shaped like sessions.rs SessionWithRom with rom.rs JointRom / RepetitionSpan
+  const d = {
+    session: { id: 's1', patient_id: 'p1', device_id: 'd1', side: 'right', exercise: 'shoulder_flexion', started_at_ms: NOW, ended_at_ms: NOW + 30000, sample_rate_hz: 100, calibration_quality: 0.9 },
+    rom: {
+      sample_count: 3000, duration_s: 29.99,
+      quality: { flag: 'good', calibration_quality: 0.9, gap_count: 0, gap_total_s: 0, longest_gap_s: 0, reasons: [] },
+      joints: [{
+        joint: 'shoulder_flexion', min_deg: -39.8, max_deg: 0, range_deg: 39.8, raw_min_deg: -40, raw_max_deg: 0,
+        repetitions: 2, repetition_peaks_deg: [-39.6, -39.7],
+        repetition_list: [{ start_s: 0, peak_s: 2, end_s: 3.3, peak_deg: -39.6 }, { start_s: 3.31, peak_s: 5, end_s: 29.99, peak_deg: -39.7 }],
+        target: null, time_in_target_s: null,
+      }],
+    },
+  };
+  const s = normaliseSessionRom(d);
+  assert.equal(s.durationS, 29.99);
+  const j = s.rom.shoulder_flexion;
+  assert.equal(j.reps, 2);
+  assert.deepEqual(j.peaks, [-39.6, -39.7]);
+  assert.deepEqual(j.repList, [{ startS: 0, peakS: 2, endS: 3.3, peakDeg: -39.6 }, { startS: 3.31, peakS: 5, endS: 29.99, peakDeg: -39.7 }]);
+  // a joint without the field (never from this server) has no marks rather than failing
+  delete d.rom.joints[0].repetition_list;
+  assert.deepEqual(normaliseSessionRom(d).rom.shoulder_flexion.repList, []);
 });

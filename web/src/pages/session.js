@@ -5,7 +5,6 @@ import { sessionChart } from '../charts.js';
 import { ArmView } from '../arm3d.js';
 import { segmentsFromAngles } from '../fk.js';
 import { indexAt } from '../timeline.js';
-import { repetitions } from '../reps.js';
 
 /** Joint whose repetitions the chart marks: the session's exercise if it is a joint, else the one with most. */
 function repJoint(s) {
@@ -58,7 +57,8 @@ export async function sessionPage(main, { id }) {
 
   const t0 = samples.t.length ? samples.t[0] : 0;
   const rel = Array.from(samples.t, (t) => t - t0);
-  const repTimes = rj ? repetitions(samples.angles[rj], s.rom[rj].min, s.rom[rj].max).map((r) => rel[r.peakIndex]) : [];
+  // the server's repetitions (session clock, like samples.t), shifted like the curves
+  const repTimes = rj ? s.rom[rj].repList.map((r) => r.peakS - t0) : [];
   const chart = sessionChart(chartBox, {
     t: rel,
     series: JOINTS.map((j) => ({ label: j.label, values: Array.from(samples.angles[j.key]) })),
