@@ -241,6 +241,23 @@ async fn pairing_ingestion_duplicates_out_of_order_and_rom() {
         "{elbow}"
     );
     assert_eq!(elbow["repetitions"], 10);
+    // Each repetition's span and peak: the tops of 45 (1 - cos(2 pi 0.2 t)) are at
+    // t = 2.5 + 5k s on the session clock.
+    let list = elbow["repetition_list"].as_array().unwrap();
+    assert_eq!(list.len(), 10);
+    for (k, rep) in list.iter().enumerate() {
+        let at = |key: &str| rep[key].as_f64().unwrap();
+        assert!(
+            (at("peak_s") - (2.5 + 5.0 * k as f64)).abs() < 0.015,
+            "{rep}"
+        );
+        assert!(
+            at("start_s") < at("peak_s") && at("peak_s") < at("end_s"),
+            "{rep}"
+        );
+        assert_eq!(rep["peak_deg"], elbow["repetition_peaks_deg"][k]);
+        assert!((at("peak_deg") - 89.87).abs() < 0.02, "{rep}");
+    }
     let tit = elbow["time_in_target_s"].as_f64().unwrap();
     assert!((tit - 25.0).abs() <= 0.2, "{tit}");
     assert_eq!(r.json()["rom"]["quality"]["flag"], "good");
