@@ -96,15 +96,33 @@ impl<C: SensorCorrection> LivePipeline<C> {
         }
     }
 
-    /// Restarts the orientation filters only (board re-plugged): the sensors are still
-    /// strapped on as before, so the segment calibration stays valid.
-    pub fn restart_filters(&mut self) {
+    /// Restarts the orientation filters (board re-plugged, the arm may have moved while
+    /// no data came). The sensors are still strapped on as before, but whether the segment
+    /// calibration still holds depends on the heading: with the magnetometer (9D) every
+    /// restarted filter finds the same magnetic heading again and the calibration stays;
+    /// without it (6D) each filter starts from an arbitrary heading, the heading offsets
+    /// between sensors that the calibration absorbed are gone, and the pose and forward
+    /// raise must be done again. Returns true when they must (the pipeline then asks for
+    /// them like at the start).
+    pub fn restart_filters(&mut self) -> bool {
         for f in &mut self.filters {
             *f = OrientationFilter::new(*f.settings());
         }
         self.last_t_s = [None; SEGMENT_COUNT];
         self.fresh = [false; SEGMENT_COUNT];
         self.first_t_s = None;
+        let pose_needed = !self.uses_magnetometer() && self.angles.mounting().is_some();
+        if pose_needed {
+            self.angles.restart_calibration();
+        }
+        pose_needed
+    }
+
+    /// Whether the filters use the magnetometer (9D, a common heading for all sensors).
+    pub fn uses_magnetometer(&self) -> bool {
+        self.filters
+            .first()
+            .is_some_and(|f| f.settings().use_magnetometer)
     }
 
     /// Time of the latest reading of any sensor (0 before the first).
@@ -505,6 +523,158 @@ mod restart_tests {
                     telearm_motion::joints::Joint::ALL[j].name()
                 );
             }
+        }
+    }
+
+    /// Per-joint RMSE (deg) over `SCORED_S` of angles, for a pipeline that runs the
+    /// recording from its start and, when `replug` is `Some((at_s, gap_s))`, sees the
+    /// board unplugged at `at_s` (the filters restart, as run.rs does on a disconnect) and
+    /// plugged back `gap_s` later while the arm went on moving. Whenever the pipeline asks
+    /// for the pose after a failed calibration or after the re-plug, the patient starts
+    /// over at the recording's start (pose, forward raise, exercise). Scored from 12 s
+    /// after the latest start (past the calibration) and 3 s after the re-plug. Also
+    /// returns whether the pose was asked for again after the re-plug, and the failed
+    /// calibrations.
+    fn run_replug<C: SensorCorrection>(
+        rec: &Recording,
+        mut p: LivePipeline<C>,
+        replug: Option<(f64, f64)>,
+    ) -> ([f64; 7], bool, usize) {
+        let (mut sq, mut n) = ([0.0f64; 7], 0usize);
+        let (mut origin_s, mut replugged, mut asked_again) = (0.0, false, false);
+        let (mut awaiting_prompt, mut failures) = (false, 0);
+        let mut score_from_s: f64 = 12.0;
+        let mut t = 0.0;
+        loop {
+            if let Some((at_s, gap_s)) = replug
+                && !replugged
+                && t >= at_s
+            {
+                p.restart_filters();
+                replugged = true;
+                awaiting_prompt = true;
+                t += gap_s;
+                score_from_s = score_from_s.max(t + 3.0);
+            }
+            let idx = ((t - origin_s) * 100.0).round() as usize;
+            let Some(row) = rec.readings.get(idx) else {
+                break;
+            };
+            let mut step = None;
+            for (k, r) in row.iter().enumerate() {
+                let reading = crate::board::Reading {
+                    sensor_index: k as u8,
+                    t_s: t + k as f64 * 1e-4,
+                    gyro_rad_s: r.gyro_rad_s,
+                    accel_m_s2: r.accel_mps2,
+                    mag_ut: r.mag_ut,
+                    raw: Sample::default(),
+                };
+                step = p.push(&reading).or(step);
+            }
+            t += 0.01;
+            match step.map(|s| s.output) {
+                Some(StepOutput::Calibrating(msg))
+                    if awaiting_prompt && msg.starts_with("stand still") =>
+                {
+                    awaiting_prompt = false;
+                    asked_again |= replugged;
+                    origin_s = t;
+                    score_from_s = t + 12.0;
+                }
+                Some(StepOutput::CalibrationFailed(_)) => {
+                    failures += 1;
+                    awaiting_prompt = true;
+                }
+                Some(StepOutput::Angles { pose, .. }) if t >= score_from_s => {
+                    if t - score_from_s > SCORED_S {
+                        break;
+                    }
+                    let truth = rec.truth[idx].angles.deg;
+                    for (j, a) in pose.angles.to_array().iter().enumerate() {
+                        sq[j] += (a - truth[j]).powi(2);
+                    }
+                    n += 1;
+                }
+                _ => {}
+            }
+        }
+        assert!(
+            n > 2000,
+            "{n} steps of angles scored ({failures} failed calibrations)"
+        );
+        (sq.map(|s| (s / n as f64).sqrt()), asked_again, failures)
+    }
+
+    #[test]
+    fn a_board_replugged_mid_exercise_keeps_the_angles_right() {
+        for seed in [7, 21] {
+            let cal = BoardCalibration {
+                device_id: String::new(),
+                created_unix_s: 0,
+                sensors: crate::calibrate::calibrate_simulated(seed)
+                    .unwrap_or_else(|e| panic!("{e}")),
+            };
+            let mut cfg = RecordConfig::new(Exercise::ElbowFlexion, telearm_sim::Side::Right, seed);
+            cfg.duration_s = Some(70.0);
+            let rec = record(&cfg);
+            let nine = || {
+                LivePipeline::new(
+                    Side::Right,
+                    FilterSettings::calibrated(),
+                    Calibrated(BoardCalibration {
+                        device_id: String::new(),
+                        created_unix_s: 0,
+                        sensors: cal.sensors.clone(),
+                    }),
+                )
+            };
+            let six = || {
+                LivePipeline::new(
+                    Side::Right,
+                    FilterSettings {
+                        use_magnetometer: false,
+                        ..FilterSettings::default()
+                    },
+                    Uncorrected,
+                )
+            };
+            // Unplugged 2 s in the middle of the exercise (the elbow moves meanwhile).
+            let replug = Some((23.3, 2.0));
+            let (fresh, _, fresh_failures) = run_replug(&rec, nine(), None);
+            let (replugged, asked, failures) = run_replug(&rec, nine(), replug);
+            eprintln!(
+                "seed {seed}: 9D joint RMSE uninterrupted {fresh:.2?}, after the re-plug \
+                 {replugged:.2?} (pose asked again: {asked})"
+            );
+            // 9D: the restarted filters find the magnetic heading again, the calibration
+            // holds and the patient goes on exercising.
+            assert_eq!((fresh_failures, failures, asked), (0, 0, false));
+            for j in 0..7 {
+                assert!(
+                    replugged[j] < fresh[j] + 0.5,
+                    "9D {}: {:.2} after the re-plug, {:.2} uninterrupted",
+                    telearm_motion::joints::Joint::ALL[j].name(),
+                    replugged[j],
+                    fresh[j]
+                );
+            }
+
+            // 6D (a board without sensor calibration), on a recording without sensor
+            // errors: each restarted filter takes a new arbitrary heading, so the patient is
+            // asked for the pose again.
+            let mut ideal =
+                RecordConfig::new(Exercise::ElbowFlexion, telearm_sim::Side::Right, seed);
+            ideal.duration_s = Some(70.0);
+            ideal.errors = telearm_sim::ErrorModel::ideal();
+            let rec = record(&ideal);
+            let (six_fresh, _, _) = run_replug(&rec, six(), None);
+            let (six_replugged, asked, _) = run_replug(&rec, six(), replug);
+            eprintln!(
+                "  6D (ideal sensors) uninterrupted {six_fresh:.2?}, after the re-plug and a new \
+                 pose {six_replugged:.2?} (pose asked again: {asked})"
+            );
+            assert!(asked, "6D re-plug: the pose was not asked for again");
         }
     }
 

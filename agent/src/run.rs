@@ -217,6 +217,9 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
 
     let (link, events) = SerialLink::spawn(port.clone(), Duration::from_millis(500));
     let mut pipeline: Option<LivePipeline<Correction>> = None;
+    // What the board's sensor calibration lets the sessions' angles be worth (sent with
+    // every new session).
+    let mut calibration_quality = CALIBRATION_QUALITY_FRESH;
     let mut session: Option<SessionRecorder> = None;
     let mut ui = StatusLine::new();
     let mut sample_rate_hz = 100.0f32;
@@ -260,8 +263,14 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
                     "Board not connected on {} ({reason}); plug it in, retrying...",
                     path.display()
                 ));
-                if let Some(p) = &mut pipeline {
-                    p.restart_filters();
+                if let Some(p) = &mut pipeline
+                    && p.restart_filters()
+                {
+                    ui.say(
+                        "Without a sensor calibration the sensors lose their common direction when \
+                         the board is unplugged: once it is back, take the calibration pose again \
+                         and raise the arm forward.",
+                    );
                 }
                 if let Some(s) = &mut session {
                     s.board_reconnected();
@@ -289,7 +298,9 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
                     ));
                 }
                 if pipeline.is_none() {
-                    pipeline = Some(pipeline_for_board(&dir, hello.device_id, side, &ui)?);
+                    let (p, quality) = pipeline_for_board(&dir, hello.device_id, side, &ui)?;
+                    pipeline = Some(p);
+                    calibration_quality = quality;
                 }
                 let sensors_reported = usize::from(hello.sensor_count);
                 if sensors_reported < crate::pipeline::SEGMENT_COUNT {
@@ -374,6 +385,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
                                             sample_rate_hz,
                                             (args.backdate_days * 86_400_000.0) as i64,
                                             device,
+                                            calibration_quality,
                                         );
                                         ui.say(&format!("Calibrated. Session started: {exercise}"));
                                         if let Err(e) =
@@ -598,34 +610,63 @@ impl SensorCorrection for Correction {
     }
 }
 
+/// A session's `calibration_quality` (0..1) from the board's sensor calibration; the
+/// server flags a session "fair" below 0.8 and "poor" below 0.5 (docs/server.md, ROM).
+/// With a calibration of at most [`STALE_AFTER_DAYS`]: the accuracy measured on the
+/// simulator (docs/joint-angles.md, within 1-2.5 deg).
+pub const CALIBRATION_QUALITY_FRESH: f32 = 1.0;
+/// An older calibration: offsets and the magnetometer fit drift with time and temperature.
+pub const CALIBRATION_QUALITY_STALE: f32 = 0.7;
+/// No calibration: the filters run 6D, each sensor with its own heading. Even with
+/// ideal sensors that leaves several angles off by up to 10-18 deg RMSE in motion
+/// (shoulder rotation, pronation, wrist flexion; pipeline.rs, re-plug test), and the
+/// gyroscope offsets are learned on the way.
+pub const CALIBRATION_QUALITY_NONE: f32 = 0.4;
+// The server's flags (server/src/rom.rs): fresh "good", stale "fair", none "poor".
+const _: () = assert!(
+    CALIBRATION_QUALITY_FRESH >= 0.8
+        && CALIBRATION_QUALITY_STALE >= 0.5
+        && CALIBRATION_QUALITY_STALE < 0.8
+        && CALIBRATION_QUALITY_NONE < 0.5
+);
+
 /// The board's calibration decides the filter mode: with a magnetometer calibration the
 /// filters use the magnetometer (9D, common heading); without one the raw field is
 /// dominated by hard iron (up to +-75 uT against the Earth's ~50 uT) and would mislead
-/// the heading, so the filters run 6D and the segment calibration absorbs the heading
-/// offsets between sensors (docs/joint-angles.md).
+/// the heading, so the filters run 6D: the segment calibration makes every angle 0 in
+/// the pose, but the sensors share no heading, and in motion several angles are off
+/// (docs/joint-angles.md). Returns the pipeline and the sessions' calibration quality.
 fn pipeline_for_board(
     dir: &std::path::Path,
     device_id: u64,
     side: Side,
     ui: &StatusLine,
-) -> anyhow::Result<LivePipeline<Correction>> {
+) -> anyhow::Result<(LivePipeline<Correction>, f32)> {
     let calibration = BoardCalibration::load(dir, device_id)?;
-    let (correction, use_magnetometer) = match calibration {
+    let (correction, use_magnetometer, quality) = match calibration {
         Some(cal) => {
-            if cal.age_days() > STALE_AFTER_DAYS {
+            let quality = if cal.age_days() > STALE_AFTER_DAYS {
                 ui.say(&format!(
                     "The sensor calibration is {:.0} days old: please run `telearm-agent calibrate` again soon.",
                     cal.age_days()
                 ));
-            }
-            (Correction::Calibrated(Calibrated(cal)), true)
+                CALIBRATION_QUALITY_STALE
+            } else {
+                CALIBRATION_QUALITY_FRESH
+            };
+            (Correction::Calibrated(Calibrated(cal)), true, quality)
         }
         None => {
             ui.say(&format!(
                 "This board ({device_id:016x}) has no sensor calibration yet: run `telearm-agent calibrate`. \
-                 Until then the magnetometers are not used (heading may drift slowly)."
+                 Until then the magnetometers are not used and several angles are much less accurate; \
+                 your sessions are marked \"poor calibration\" for your physiotherapist."
             ));
-            (Correction::None(Uncorrected), false)
+            (
+                Correction::None(Uncorrected),
+                false,
+                CALIBRATION_QUALITY_NONE,
+            )
         }
     };
     // Calibrated readings have their gyro bias removed: the filter starts from the
@@ -640,7 +681,7 @@ fn pipeline_for_board(
         use_magnetometer,
         ..base
     };
-    Ok(LivePipeline::new(side, settings, correction))
+    Ok((LivePipeline::new(side, settings, correction), quality))
 }
 
 /// One JSON line per joint-angle step: `t` (board time since the first sample, s),
@@ -680,6 +721,8 @@ pub fn counted_joint(exercise: &str) -> Joint {
 struct SessionRecorder {
     id: Uuid,
     side: Side,
+    /// Sent in the session start ([`CALIBRATION_QUALITY_FRESH`] and the others).
+    calibration_quality: f32,
     exercise: String,
     sample_rate_hz: f32,
     started_at_unix_ms: i64,
@@ -715,10 +758,12 @@ impl SessionRecorder {
         sample_rate_hz: f32,
         backdate_ms: i64,
         board_device_id: u64,
+        calibration_quality: f32,
     ) -> Self {
         SessionRecorder {
             id: Uuid::new_v4(),
             side,
+            calibration_quality,
             exercise: exercise.to_string(),
             sample_rate_hz,
             started_at_unix_ms: unix_ms_now() - backdate_ms,
@@ -751,6 +796,8 @@ impl SessionRecorder {
             u.start.sample_rate_hz,
             0,
             board_device_id,
+            // As first sent: a session start is re-sent with the same fields.
+            u.start.calibration_quality,
         );
         s.id = u.start.session_id;
         s.started_at_unix_ms = u.start.started_at_unix_ms;
@@ -803,7 +850,7 @@ impl SessionRecorder {
             exercise: self.exercise.clone(),
             started_at_unix_ms: self.started_at_unix_ms,
             sample_rate_hz: self.sample_rate_hz,
-            calibration_quality: 1.0,
+            calibration_quality: self.calibration_quality,
         })
     }
 
@@ -986,5 +1033,46 @@ impl StatusLine {
         self.bar
             .set_message(format!("{link} | sensors {sensors_ok}/4 | {activity}"));
         self.bar.tick();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The calibration quality a session is sent with follows the board's calibration
+    /// file: none, fresh, older than STALE_AFTER_DAYS (a file written as `calibrate`
+    /// writes it); and the filters run 9D only with a calibration.
+    #[test]
+    fn calibration_quality_follows_the_boards_calibration() {
+        let dir = tempfile::tempdir().unwrap();
+        let device: u64 = 0x5349_4D00_0000_0007;
+        let ui = StatusLine::new();
+        let (p, q) = pipeline_for_board(dir.path(), device, Side::Right, &ui).unwrap();
+        assert_eq!(
+            (q, p.uses_magnetometer()),
+            (CALIBRATION_QUALITY_NONE, false)
+        );
+
+        let now_s = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .unwrap()
+            .as_secs();
+        let mut cal = BoardCalibration {
+            device_id: format!("{device:016x}"),
+            created_unix_s: now_s - 86_400,
+            sensors: crate::calibrate::calibrate_simulated(7).unwrap(),
+        };
+        cal.save(dir.path(), device).unwrap();
+        let (p, q) = pipeline_for_board(dir.path(), device, Side::Right, &ui).unwrap();
+        assert_eq!(
+            (q, p.uses_magnetometer()),
+            (CALIBRATION_QUALITY_FRESH, true)
+        );
+
+        cal.created_unix_s = now_s - 91 * 86_400;
+        cal.save(dir.path(), device).unwrap();
+        let (_, q) = pipeline_for_board(dir.path(), device, Side::Right, &ui).unwrap();
+        assert_eq!(q, CALIBRATION_QUALITY_STALE);
     }
 }
