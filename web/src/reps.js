@@ -11,19 +11,21 @@
 //    does at the end of a stream.
 // 2. Levels: low = lo + 0.3 (hi - lo), high = lo + 0.55 (hi - lo). Motion takes lo/hi as
 //    the 2nd/98th percentiles of the whole smoothed session, which only exist once the
-//    session is over (and would need every sample kept). Live: lo/hi are the smallest and
-//    largest smoothed values seen so far, so while the range is still growing (a first,
-//    small repetition; a later, larger one) the live levels are lower than the final ones
-//    and the live count can differ from the server's; a spike large enough to survive the
-//    smoothing stretches the live range where the percentiles would ignore it.
+//    session is over (and would need every sample kept). Live: hi is the highest level
+//    the smoothed angle has stayed above for 0.2 s so far (the running maximum of its
+//    0.2 s trailing minimum), lo the lowest it has stayed below for 0.2 s: the range seen
+//    so far, where a transient or spike shorter than an excursion does not count (the
+//    agent's first samples settle from up to 20 deg off in about 0.3 s). While the range
+//    is still growing (a first, small repetition; a later, larger one) the live levels are
+//    lower than the final ones and the live count can differ from the server's.
 // 3. A range below 15 deg has no repetitions (motion: over the session; live: so far).
-//    Live, before the range reaches 15 deg, a stretch near the highest value so far counts
-//    as a high excursion (see `step`): otherwise the rest before the first dip of a
-//    movement below zero (shoulder extension), which motion's session levels call high,
-//    would have no level yet and the live count would be one short. The price: a
-//    two-sided exercise that starts on its negative side (supination first) counts its
-//    first cycle live where motion does not (it needs a high excursion before the first
-//    low one), so there the live count is one more than the server's.
+//    Live, before the range reaches 15 deg, every value is high: motion's session levels
+//    put the rest before a movement below zero (shoulder extension) above the high level,
+//    and the live count would otherwise miss that first repetition. A low excursion needs
+//    a real range, so small motion never counts. The price: a two-sided exercise that
+//    starts on its negative side (supination first) counts its first cycle live where
+//    motion does not (it needs a high excursion before the first low one), so there the
+//    live count is one more than the server's.
 // 4. Excursions: runs above high / below low that last at least 0.2 s (last sample minus
 //    first), and not on the same side as the previous kept excursion. One repetition = a
 //    high excursion followed by a low one. Live: an excursion is kept the moment it has
@@ -32,8 +34,9 @@
 // 5. Missing (non-finite) angles carry the last finite value over, as in motion; before
 //    the first finite value they are skipped (motion fills them backwards).
 //
-// Memory: only the samples inside the smoothing window (+-0.1 s) are kept, whatever the
-// session's length (the live view runs for hours without growing).
+// Memory: only the samples inside the smoothing window (+-0.1 s) and two 0.2 s windows of
+// smoothed values are kept, whatever the session's length (the live view runs for hours
+// without growing).
 
 /** Width of the centred moving average, s (motion's `smoothing_s`). */
 export const SMOOTHING_S = 0.2;
@@ -65,15 +68,22 @@ export class LiveRepCounter {
     this.lastX = NaN;
     this.lo = Infinity;
     this.hi = -Infinity;
+    // Smoothed values of the last 0.2 s as monotonic queues: minX[0] is their minimum
+    // (minX increasing), maxX[0] their maximum (maxX decreasing).
+    this.minT = [];
+    this.minX = [];
+    this.maxT = [];
+    this.maxX = [];
+    this.firstT = NaN;
     this.runSide = 0; // side of the current run (0: between the levels)
     this.runStartT = 0;
     this.keptSide = 0; // side of the last kept excursion
     this.count = 0;
   }
 
-  /** Number of raw samples held (the smoothing window): does not grow with the session. */
+  /** Number of values held (the three windows): does not grow with the session. */
   get held() {
-    return this.qt.length;
+    return this.qt.length + this.minT.length + this.maxT.length;
   }
 
   /**
@@ -122,19 +132,13 @@ export class LiveRepCounter {
 
   /** One smoothed value: levels from the range so far, then motion's excursion rules. */
   step(t, x) {
-    if (x < this.lo) this.lo = x;
-    if (x > this.hi) this.hi = x;
-    const range = this.hi - this.lo;
-    let side = 0;
+    this.holdExtremes(t, x);
+    const range = this.hi - this.lo; // -Infinity until 0.2 s of values
+    let side = HIGH; // no range yet: see 3. above
     if (range >= MIN_RANGE_DEG) {
       if (x > this.lo + HIGH_FRACTION * range) side = HIGH;
       else if (x < this.lo + LOW_FRACTION * range) side = LOW;
-    } else if (x > this.hi - (1 - HIGH_FRACTION) * MIN_RANGE_DEG) {
-      // Before there is a range: near the top so far (where the high level will be if
-      // the range becomes 15 deg) is high, so that a rest before a movement downward
-      // (shoulder extension) is the high excursion motion sees there with the session's
-      // levels. A low excursion needs a real range, so small motion never counts.
-      side = HIGH;
+      else side = 0;
     }
     if (side !== this.runSide) {
       this.runSide = side;
@@ -143,6 +147,36 @@ export class LiveRepCounter {
     if (side !== 0 && side !== this.keptSide && t - this.runStartT >= MIN_EXCURSION_S) {
       if (side === LOW && this.keptSide === HIGH) this.count++;
       this.keptSide = side;
+    }
+  }
+
+  /** Updates hi/lo with the extremes the smoothed angle has held for 0.2 s (see 2. above). */
+  holdExtremes(t, x) {
+    if (Number.isNaN(this.firstT)) this.firstT = t;
+    const { minT, minX, maxT, maxX } = this;
+    while (minX.length && minX[minX.length - 1] >= x) {
+      minX.pop();
+      minT.pop();
+    }
+    minX.push(x);
+    minT.push(t);
+    while (maxX.length && maxX[maxX.length - 1] <= x) {
+      maxX.pop();
+      maxT.pop();
+    }
+    maxX.push(x);
+    maxT.push(t);
+    while (minT[0] < t - MIN_EXCURSION_S) {
+      minT.shift();
+      minX.shift();
+    }
+    while (maxT[0] < t - MIN_EXCURSION_S) {
+      maxT.shift();
+      maxX.shift();
+    }
+    if (t - this.firstT >= MIN_EXCURSION_S) {
+      if (minX[0] > this.hi) this.hi = minX[0];
+      if (maxX[0] < this.lo) this.lo = maxX[0];
     }
   }
 }

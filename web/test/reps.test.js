@@ -152,8 +152,9 @@ test('memory: an hour at 100 Hz holds only the smoothing window', () => {
     c.push(k / 100, f(k / 100));
     if (c.held > most) most = c.held;
   }
-  // +-0.1 s at 100 Hz: 21 samples plus the one that closes the window
-  assert.ok(most <= 23, `held up to ${most} samples`);
+  // at 100 Hz: the +-0.1 s smoothing window (21 samples and the one that closes it) and
+  // two 0.2 s windows of smoothed values (21 each)
+  assert.ok(most <= 22 + 2 * 21, `held up to ${most} values`);
   assert.equal(c.finish(), 720);
 });
 
