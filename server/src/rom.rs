@@ -18,7 +18,8 @@
 //!   (shoulder extension, supination) that is the repetition's trough. The detector itself
 //!   is not turned round for such joints (the agent's is not either): there the high
 //!   excursion is the rest near zero and the low one the movement, so a repetition spans
-//!   rest -> movement, and a movement the session ends in still counts.
+//!   rest -> movement, and a movement the session ends in counts once it has been below
+//!   the low level for 0.2 s.
 //!   `repetition_list[]` gives each repetition's span (`start_s`: when the angle last rose
 //!   through the low level before the high excursion, or the first sample; `end_s`: the
 //!   sample before the next repetition's start, or the last sample) and `peak_s`, all in
@@ -541,6 +542,20 @@ mod tests {
                 "{rep:?}"
             );
         }
+    }
+
+    /// A report cached by a server before `repetition_list` (old detector, old counts)
+    /// must not parse, so that `sessions::session_rom` computes it afresh.
+    #[test]
+    fn cached_report_without_repetition_list_is_refused() {
+        let r = compute(&session(20.0, 0.2), 100.0, 0.95, &[]);
+        let mut json = serde_json::to_value(&r).unwrap();
+        let back: SessionRom = serde_json::from_value(json.clone()).unwrap();
+        assert_eq!(back, r);
+        for j in json["joints"].as_array_mut().unwrap() {
+            j.as_object_mut().unwrap().remove("repetition_list");
+        }
+        assert!(serde_json::from_value::<SessionRom>(json).is_err());
     }
 
     /// The stream of `web/test/fixtures/reps-agreement.csv` (its generator and what it
