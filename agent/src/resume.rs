@@ -338,6 +338,34 @@ pub fn continuation_t_us(anchor: &Anchor, board_t_us: u32, clock_now_us: i64) ->
     (anchor.last_t_us + pause_us).max(anchor.last_t_us + 1)
 }
 
+/// How far behind the board the agent reads: the board stamps every sample, the agent
+/// sees it later by the serial latency plus any backlog (a restarted agent first reads what
+/// the board sent while nobody read; a loaded computer falls behind). The least
+/// `arrival - board time` since the board connected is the latency alone; a sample's lag
+/// is its excess over that. Pauses are measured between the samples' estimated emit times
+/// (arrival minus lag), so a backlog read after a restart does not make the board's clock
+/// look as if it had not run on ([`continuation_t_us`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct ReadLag {
+    min_arrival_minus_board_us: Option<i64>,
+}
+
+impl ReadLag {
+    /// Forgets the board's clock (re-plugged: it restarts).
+    pub fn reset(&mut self) {
+        self.min_arrival_minus_board_us = None;
+    }
+
+    /// Records a reading stamped `board_us` (board time, unwrapped) that arrived at
+    /// `arrival_us` (any monotonic clock); returns its lag, us (0 for the least lagged).
+    pub fn observe(&mut self, board_us: i64, arrival_us: i64) -> i64 {
+        let d = arrival_us - board_us;
+        let least = self.min_arrival_minus_board_us.map_or(d, |m| m.min(d));
+        self.min_arrival_minus_board_us = Some(least);
+        d - least
+    }
+}
+
 /// Watches the computer's wall clock against the monotonic clock (which no clock setting,
 /// NTP step or suspend moves: Linux CLOCK_MONOTONIC stops while the computer sleeps), to
 /// notice a wall-clock jump while the agent runs. Compares consecutive readings, so a slow
@@ -764,5 +792,44 @@ mod tests {
             "15:05"
         );
         assert_eq!(clock_time(NOW + 30 * 60_000, Some(-3600)), "23:30");
+    }
+
+    #[test]
+    fn read_lag_is_the_excess_over_the_least_latency() {
+        let mut lag = ReadLag::default();
+        // A restarted agent reads 2 s of backlog in 0.1 s, then keeps up with 3 ms latency.
+        assert_eq!(lag.observe(0, 2_003_000), 0);
+        assert_eq!(lag.observe(1_000_000, 2_050_000), 0);
+        assert_eq!(lag.observe(2_000_000, 2_103_000), 0);
+        assert_eq!(lag.observe(3_000_000, 3_003_000), 0);
+        // Looking back, the first reading was 2 s late; a later one 0.5 s behind.
+        assert_eq!(lag.observe(4_000_000, 4_503_000), 500_000);
+        lag.reset();
+        assert_eq!(lag.observe(0, 10_000_000), 0);
+    }
+
+    /// The agent killed while the board runs on; the restarted agent reads a backlog and,
+    /// loaded, is still 2.5 s behind at its first resumed sample. Measured on arrival
+    /// times, the board's 10 s advance against 12.5 s of wall clock is outside the
+    /// tolerance (1 s + 10 %) and the wall clock would place the sample; on emit times the
+    /// board's spacing holds exactly.
+    #[test]
+    fn a_lagging_restart_keeps_the_board_spacing() {
+        let anchor = Anchor {
+            last_t_us: 60_000_000,
+            last_board_t_us: Some(100_000_000),
+            clock_us: 60_000_000,
+        };
+        let board_now = 110_000_000u32;
+        let arrival_clock = 60_000_000 + 12_500_000;
+        assert_eq!(
+            continuation_t_us(&anchor, board_now, arrival_clock),
+            72_500_000
+        );
+        let lag_us = 2_500_000;
+        assert_eq!(
+            continuation_t_us(&anchor, board_now, arrival_clock - lag_us),
+            70_000_000
+        );
     }
 }

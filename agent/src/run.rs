@@ -98,11 +98,13 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         .side
         .parse()
         .map_err(|e| anyhow::anyhow!("--side: {e}"))?;
-    let side_name = match side {
-        Side::Right => "right",
-        Side::Left => "left",
-    };
+    let side_name = side.name();
     let dir = config_dir(args.config_dir.as_deref())?;
+    init_log(&dir);
+    tracing::info!(
+        version = env!("CARGO_PKG_VERSION"),
+        "telearm-agent run started"
+    );
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)
         .enable_all()
@@ -234,6 +236,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     let monotonic_origin = Instant::now();
     let monotonic_ms = || monotonic_origin.elapsed().as_millis() as i64;
     let mut wall_clock = resume::WallClockWatch::new(unix_ms_now(), monotonic_ms());
+    let mut read_lag = resume::ReadLag::default();
 
     loop {
         if stop.load(Ordering::Relaxed) {
@@ -259,6 +262,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
                 ui.say(&format!("Board connected on {}", path.display()))
             }
             Some(LinkEvent::Disconnected { path, reason }) => {
+                read_lag.reset();
                 ui.say(&format!(
                     "Board not connected on {} ({reason}); plug it in, retrying...",
                     path.display()
@@ -327,6 +331,10 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
             }
             Some(LinkEvent::Stats(stats)) => link_stats = stats,
             Some(LinkEvent::Board(BoardEvent::Reading(reading))) => {
+                let lag_us = read_lag.observe(
+                    (reading.t_s * 1e6).round() as i64,
+                    monotonic_origin.elapsed().as_micros() as i64,
+                );
                 let Some(pipeline) = &mut pipeline else {
                     continue;
                 };
@@ -405,7 +413,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
                                 continue;
                             };
                             let sent_before = s.samples;
-                            let batch = s.push(&step, reading.raw.t_us);
+                            let batch = s.push(&step, reading.raw.t_us, lag_us);
                             if args.json {
                                 let t_us = (s.samples > sent_before).then_some(s.last_t_us);
                                 if let Some(line) = json_line(&step, t_us, reading.raw.t_us) {
@@ -606,6 +614,38 @@ impl SensorCorrection for Correction {
         match self {
             Correction::Calibrated(c) => c.correct(k, r),
             Correction::None(u) => u.correct(k, r),
+        }
+    }
+}
+
+/// The agent's log: `agent.log` in its folder, appended to (the terminal belongs to the
+/// patient's status line), filtered by `TELEARM_LOG` (tracing env-filter syntax, default
+/// `info`). What it records: connection losses and retries, server errors, queue entries
+/// set aside. Without a writable file the log goes to the terminal.
+fn init_log(dir: &std::path::Path) {
+    let filter = tracing_subscriber::EnvFilter::try_from_env("TELEARM_LOG")
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let path = dir.join("agent.log");
+    let file = std::fs::create_dir_all(dir).and_then(|()| {
+        std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+    });
+    let builder = tracing_subscriber::fmt().with_env_filter(filter);
+    match file {
+        Ok(f) => {
+            let _ = builder
+                .with_ansi(false)
+                .with_writer(std::sync::Mutex::new(f))
+                .try_init();
+        }
+        Err(e) => {
+            eprintln!(
+                "cannot write the log file {} ({e}); logging to the terminal",
+                path.display()
+            );
+            let _ = builder.with_writer(std::io::stderr).try_init();
         }
     }
 }
@@ -829,17 +869,16 @@ impl SessionRecorder {
         OpenSession {
             session_id: self.id,
             board_device_id: self.board_device_id,
-            side: match self.side {
-                Side::Right => "right".into(),
-                Side::Left => "left".into(),
-            },
+            side: self.side.name().into(),
             exercise: self.exercise.clone(),
             started_at_unix_ms: self.started_at_unix_ms,
             sample_rate_hz: self.sample_rate_hz,
             next_seq: self.next_seq,
             last_t_us: self.last_t_us,
             last_board_t_us: self.last_board_t_us,
-            last_sample_unix_ms: unix_ms_now(),
+            // The last sample's emit time on the wall clock (it was spooled just now, but
+            // may have been read late).
+            last_sample_unix_ms: unix_ms_now() - (self.clock_us() - self.last_clock_us) / 1000,
         }
     }
 
@@ -877,9 +916,10 @@ impl SessionRecorder {
         }
     }
 
-    /// Adds a step (`board_t_us`: the board's counter of the reading that completed it);
-    /// returns a full batch to spool.
-    fn push(&mut self, step: &Step, board_t_us: u32) -> Option<AgentMessage> {
+    /// Adds a step (`board_t_us`: the board's counter of the reading that completed it,
+    /// `lag_us`: how late that reading was read, [`resume::ReadLag`]); returns a full
+    /// batch to spool.
+    fn push(&mut self, step: &Step, board_t_us: u32, lag_us: i64) -> Option<AgentMessage> {
         let StepOutput::Angles { pose, segments } = &step.output else {
             return None;
         };
@@ -888,7 +928,9 @@ impl SessionRecorder {
             Some(t0) => t0,
             None => {
                 self.session_t0_us = match self.pending_anchor.take() {
-                    Some(anchor) => resume::continuation_t_us(&anchor, board_t_us, self.clock_us()),
+                    Some(anchor) => {
+                        resume::continuation_t_us(&anchor, board_t_us, self.clock_us() - lag_us)
+                    }
                     None => (self.last_t_us + 1).max(0),
                 };
                 self.board_t0_s = Some(step.t_s);
@@ -905,7 +947,8 @@ impl SessionRecorder {
         }
         self.last_t_us = t_us;
         self.last_board_t_us = Some(board_t_us);
-        self.last_clock_us = self.clock_us();
+        // When the board sent it, on the session clock.
+        self.last_clock_us = self.clock_us() - lag_us;
         if self.batch.is_empty() {
             self.batch_started = Instant::now();
         }

@@ -404,5 +404,9 @@ fn every_sample_once_across_server_kill_connection_cut_and_agent_kill() {
         test_start.elapsed().as_secs_f64(),
     );
     assert!(rmse[0] < 8.0 && rmse[1] < 8.0, "{rmse:?}");
+    // Both runs logged to the agent's log file, the server kill and the cut among it.
+    let log = std::fs::read_to_string(config.join("agent.log")).unwrap();
+    assert_eq!(log.matches("telearm-agent run started").count(), 2, "{log}");
+    assert!(log.contains("upload connection lost; will retry"), "{log}");
     drop(server);
 }

@@ -33,28 +33,36 @@ struct Cli {
     serve: ServeArgs,
 }
 
+/// The server's options. Global, so that `telearm-server serve --listen ...` works as well
+/// as `telearm-server --listen ...`; the admin subcommands accept and ignore them (a
+/// deployment's TELEARM_* environment stays valid for them).
 #[derive(clap::Args, Debug)]
 struct ServeArgs {
     /// Address to listen on.
-    #[arg(long, env = "TELEARM_LISTEN", default_value = "127.0.0.1:8080")]
+    #[arg(
+        long,
+        global = true,
+        env = "TELEARM_LISTEN",
+        default_value = "127.0.0.1:8080"
+    )]
     listen: SocketAddr,
     /// URL under which browsers reach the server (https:// makes cookies Secure).
-    #[arg(long, env = "TELEARM_PUBLIC_URL")]
+    #[arg(long, global = true, env = "TELEARM_PUBLIC_URL")]
     public_url: Option<String>,
     /// Serve HTTPS and WSS with this certificate chain (PEM, the server's certificate
     /// first, then intermediates); needs --tls-key. Cookies become Secure.
-    #[arg(long, env = "TELEARM_TLS_CERT", requires = "tls_key")]
+    #[arg(long, global = true, env = "TELEARM_TLS_CERT", requires = "tls_key")]
     tls_cert: Option<PathBuf>,
     /// Private key of --tls-cert (PEM, unencrypted; PKCS#8, RSA or EC).
-    #[arg(long, env = "TELEARM_TLS_KEY", requires = "tls_cert")]
+    #[arg(long, global = true, env = "TELEARM_TLS_KEY", requires = "tls_cert")]
     tls_key: Option<PathBuf>,
     /// Directory of the built web app, served at / (default: the copy built into this
     /// binary, if it was built after `npm run build` in web/)
-    #[arg(long, env = "TELEARM_WEB_DIR")]
+    #[arg(long, global = true, env = "TELEARM_WEB_DIR")]
     web_dir: Option<PathBuf>,
     /// Largest size of the database file in MiB (default: no limit but the disk). When
     /// reached, agents are told the storage is full and keep their data until there is room.
-    #[arg(long, env = "TELEARM_MAX_DB_MIB", value_parser = clap::value_parser!(u64).range(1..))]
+    #[arg(long, global = true, env = "TELEARM_MAX_DB_MIB", value_parser = clap::value_parser!(u64).range(1..))]
     max_db_mib: Option<u64>,
 }
 
@@ -122,6 +130,8 @@ async fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
+        // Colours only on a terminal: a service's log goes to a file or the journal.
+        .with_ansi(std::io::stderr().is_terminal())
         .init();
     match cli.command.unwrap_or(Command::Serve) {
         Command::Serve => {
