@@ -1,7 +1,7 @@
 import { defineConfig } from 'vite';
 
-// The built app lands in web/dist, which telearm-server serves (and embeds in a release
-// build). Relative asset URLs keep it working under any mount point.
+// The built app lands in web/dist, which telearm-server serves (and embeds in every
+// build made after `npm run build`: server/build.rs). Relative asset URLs keep it working under any mount point.
 export default defineConfig({
   base: './',
   build: {

@@ -192,7 +192,7 @@ async function main() {
     });
 
     await test('live view: the 3D arm moves and the readouts follow the simulator', async () => {
-      // stream at 100 Hz in 100 ms batches, like the agent, with the wall clock as t
+      // stream at 100 Hz in 100 ms batches (the real agent: 20 ms), with the wall clock as t
       live = await startStream(agent, { shoulder_flexion: 10, shoulder_abduction: 5, shoulder_rotation: 0, elbow_flexion: 20, forearm_pronation: 0, wrist_flexion: 0, wrist_deviation: 0 });
       const settle = async () => {
         await sleep(1500);

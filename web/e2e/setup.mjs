@@ -70,8 +70,8 @@ export async function uploadSession(agent, startedAtMs, seconds, anglesAt) {
 }
 
 /**
- * Streams a new live session like the agent: 100 Hz samples in 100 ms batches, t from the
- * wall clock. `live.pose` (an angles object, or a function of stream time in s) may be
+ * Streams a new live session like an agent: 100 Hz samples in 100 ms batches (the real
+ * agent sends 20 ms ones while online), t from the wall clock. `live.pose` (an angles object, or a function of stream time in s) may be
  * changed while it runs. Returns {sid, startedAt, sent:[[t_ms, angles]], pose, stopStream}.
  */
 export async function startStream(agent, pose) {

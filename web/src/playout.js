@@ -1,6 +1,7 @@
 // Play-out buffer for the live view. The server relays samples in batches (the agent
-// sends 100 Hz samples in batches of ~100 ms), so jumping to the newest sample on arrival
-// would move the arm in 10 Hz steps. Instead every sample is shown at its own stream time,
+// sends 100 Hz samples in 20 ms batches while online, `--live-batch-ms`; the e2e client
+// in 100 ms ones; after an outage the spool is resent in 1 s batches), so jumping to the
+// newest sample on arrival would move the arm in steps. Instead every sample is shown at its own stream time,
 // delayed by just enough that the whole batch has arrived:
 //
 //   lag_i   = arrival_i - t_i                 (local ms minus stream ms, per sample)
