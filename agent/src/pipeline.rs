@@ -405,6 +405,28 @@ mod restart_tests {
     /// Seconds of angles scored after the calibration.
     const SCORED_S: f64 = 25.0;
 
+    /// Feeds one round of the recording (the four sensors' readings, 0.1 ms apart from
+    /// `t_s` on) as the board would; returns the step it completed, if any.
+    fn push_row<C: SensorCorrection>(
+        p: &mut LivePipeline<C>,
+        row: &[telearm_sim::Reading; 4],
+        t_s: f64,
+    ) -> Option<Step> {
+        let mut step = None;
+        for (k, r) in row.iter().enumerate() {
+            let reading = crate::board::Reading {
+                sensor_index: k as u8,
+                t_s: t_s + k as f64 * 1e-4,
+                gyro_rad_s: r.gyro_rad_s,
+                accel_m_s2: r.accel_mps2,
+                mag_ut: r.mag_ut,
+                raw: Sample::default(),
+            };
+            step = p.push(&reading).or(step);
+        }
+        step
+    }
+
     /// Per-joint RMSE (deg) over the first `SCORED_S` of angles and the failed calibration
     /// attempts, for a pipeline that starts at `start_s` of the recording; `restarted`:
     /// the patient starts over at its prompts as above.
@@ -444,18 +466,7 @@ mod restart_tests {
             let Some(row) = rec.readings.get(idx) else {
                 break;
             };
-            let mut step = None;
-            for (k, r) in row.iter().enumerate() {
-                let reading = crate::board::Reading {
-                    sensor_index: k as u8,
-                    t_s: t + k as f64 * 1e-4,
-                    gyro_rad_s: r.gyro_rad_s,
-                    accel_m_s2: r.accel_mps2,
-                    mag_ut: r.mag_ut,
-                    raw: Sample::default(),
-                };
-                step = p.push(&reading).or(step);
-            }
+            let step = push_row(&mut p, row, t);
             t += 0.01;
             match step.map(|s| s.output) {
                 Some(StepOutput::Calibrating(msg)) => {
@@ -560,18 +571,7 @@ mod restart_tests {
             let Some(row) = rec.readings.get(idx) else {
                 break;
             };
-            let mut step = None;
-            for (k, r) in row.iter().enumerate() {
-                let reading = crate::board::Reading {
-                    sensor_index: k as u8,
-                    t_s: t + k as f64 * 1e-4,
-                    gyro_rad_s: r.gyro_rad_s,
-                    accel_m_s2: r.accel_mps2,
-                    mag_ut: r.mag_ut,
-                    raw: Sample::default(),
-                };
-                step = p.push(&reading).or(step);
-            }
+            let step = push_row(&mut p, row, t);
             t += 0.01;
             match step.map(|s| s.output) {
                 Some(StepOutput::Calibrating(msg))
