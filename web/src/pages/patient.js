@@ -193,7 +193,8 @@ function patientLinkCard(patientId) {
       const links = await api.listPatientLinks(patientId);
       if (!links.length) return list.replaceChildren(h('p.muted', 'No links made yet.'));
       list.replaceChildren(h('table.pv-links',
-        h('thead', h('tr', ['Made', 'Valid until', 'Last opened', 'State', ''].map((c) => h('th', { scope: 'col' }, c)))),
+        h('thead', h('tr', ['Made', 'Valid until', 'Last opened', 'State'].map((c) => h('th', { scope: 'col' }, c)),
+          h('th', { scope: 'col' }, h('span.sr-only', 'Action')))),
         h('tbody', links.map((l) => h('tr', { 'data-link': l.id },
           h('td', fmtMs(l.createdAtMs)), h('td', fmtMs(l.expiresAtMs)), h('td', fmtMs(l.lastUsedAtMs)),
           h('td', l.revokedAtMs ? 'withdrawn' : l.active ? 'active' : 'expired'),
