@@ -541,8 +541,9 @@ mod restart_tests {
     /// recording from its start and, when `replug` is `Some((at_s, gap_s))`, sees the
     /// board unplugged at `at_s` (the filters restart, as run.rs does on a disconnect) and
     /// plugged back `gap_s` later while the arm went on moving. Whenever the pipeline asks
-    /// for the pose after a failed calibration or after the re-plug, the patient starts
-    /// over at the recording's start (pose, forward raise, exercise). Scored from 12 s
+    /// for the pose (after a failed calibration, or after a re-plug that dropped the
+    /// segment calibration), the patient starts over at the recording's start (pose,
+    /// forward raise, exercise). Scored from 12 s
     /// after the latest start (past the calibration) and 3 s after the re-plug. Also
     /// returns whether the pose was asked for again after the re-plug, and the failed
     /// calibrations.
@@ -557,13 +558,19 @@ mod restart_tests {
         let mut score_from_s: f64 = 12.0;
         let mut t = 0.0;
         loop {
+            // Unplugged once the session is under way: at `at_s`, or later if the
+            // pipeline is still calibrating then.
             if let Some((at_s, gap_s)) = replug
                 && !replugged
                 && t >= at_s
+                && p.angles.mounting().is_some()
             {
-                p.restart_filters();
+                let pose_needed = p.restart_filters();
+                // The pose is asked for again exactly when the pipeline dropped its
+                // segment calibration; the patient then starts over at the prompt.
+                asked_again = pose_needed && p.angles.mounting().is_none();
                 replugged = true;
-                awaiting_prompt = true;
+                awaiting_prompt = pose_needed;
                 t += gap_s;
                 score_from_s = score_from_s.max(t + 3.0);
             }
@@ -578,7 +585,6 @@ mod restart_tests {
                     if awaiting_prompt && msg.starts_with("stand still") =>
                 {
                     awaiting_prompt = false;
-                    asked_again |= replugged;
                     origin_s = t;
                     score_from_s = t + 12.0;
                 }
@@ -675,6 +681,13 @@ mod restart_tests {
                  pose {six_replugged:.2?} (pose asked again: {asked})"
             );
             assert!(asked, "6D re-plug: the pose was not asked for again");
+            // With the pose redone the angles are as (in)accurate as before the re-plug;
+            // keeping the old calibration instead gave 39-176 deg (seed 7, measured).
+            let worst = |e: &[f64; 7]| e.iter().copied().fold(0.0, f64::max);
+            assert!(
+                worst(&six_replugged) < worst(&six_fresh) + 2.0,
+                "6D after the re-plug {six_replugged:.2?}, uninterrupted {six_fresh:.2?}"
+            );
         }
     }
 
