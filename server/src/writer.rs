@@ -921,6 +921,33 @@ fn multi_row_insert(head: &str, columns: usize, rows: usize) -> String {
     format!("{head} VALUES {}", vec![row; rows].join(", "))
 }
 
+/// Inserts chunk rows into `session_chunks`, [`INSERT_ROWS`] per statement (the
+/// compaction's chunks and an ended session's merged ones).
+async fn insert_chunks(tx: &mut Tx, chunks: &[ChunkRow]) -> Result<()> {
+    for part in chunks.chunks(INSERT_ROWS) {
+        let sql = multi_row_insert(
+            "INSERT INTO session_chunks (session_id, seq_first, seq_last, t_first_us, t_last_us, n_samples, data, batch_sizes)",
+            8,
+            part.len(),
+        );
+        // The SQL text contains only placeholders generated here.
+        let mut q = sqlx::query(sqlx::AssertSqlSafe(sql));
+        for c in part {
+            q = q
+                .bind(c.session.as_str())
+                .bind(c.seq_first)
+                .bind(c.seq_last)
+                .bind(c.t_first_us)
+                .bind(c.t_last_us)
+                .bind(c.n)
+                .bind(c.data.as_slice())
+                .bind(c.batch_sizes.as_deref());
+        }
+        q.execute(&mut **tx).await?;
+    }
+    Ok(())
+}
+
 async fn insert_staged(tx: &mut Tx, table: usize, rows: &[StagedRow]) -> Result<()> {
     for part in rows.chunks(INSERT_ROWS) {
         let sql = multi_row_insert(
@@ -1103,27 +1130,7 @@ async fn prepare_compaction(db: Db, table: usize) -> Result<Prepared> {
 /// emptied (all of it is what was read: nothing was added to it since).
 async fn apply_compaction(db: &Db, p: &Prepared) -> Result<()> {
     let mut tx = db.write.begin_with("BEGIN IMMEDIATE").await?;
-    for part in p.chunks.chunks(INSERT_ROWS) {
-        let sql = multi_row_insert(
-            "INSERT INTO session_chunks (session_id, seq_first, seq_last, t_first_us, t_last_us, n_samples, data, batch_sizes)",
-            8,
-            part.len(),
-        );
-        // The SQL text contains only placeholders generated here.
-        let mut q = sqlx::query(sqlx::AssertSqlSafe(sql));
-        for c in part {
-            q = q
-                .bind(c.session.as_str())
-                .bind(c.seq_first)
-                .bind(c.seq_last)
-                .bind(c.t_first_us)
-                .bind(c.t_last_us)
-                .bind(c.n)
-                .bind(c.data.as_slice())
-                .bind(c.batch_sizes.as_deref());
-        }
-        q.execute(&mut *tx).await?;
-    }
+    insert_chunks(&mut tx, &p.chunks).await?;
     let sql = format!("DELETE FROM {}", STAGE[p.table]);
     let deleted = sqlx::query(sqlx::AssertSqlSafe(sql))
         .execute(&mut *tx)
@@ -1412,16 +1419,16 @@ async fn merge_session(db: &Db, session: Uuid) -> Result<usize> {
     drop(rows);
     // Runs of several chunks are merged; a lone chunk only if it is not deflated yet (a
     // compaction chunk of a session sent in large batches).
-    let encoded: Vec<(u64, ChunkRow)> = tokio::task::spawn_blocking(move || {
+    let (parts, merged): (Vec<u64>, Vec<ChunkRow>) = tokio::task::spawn_blocking(move || {
         runs.iter()
             .filter(|m| m.parts > 1 || !m.deflated)
             .filter_map(|m| Some((m.parts, ChunkRow::from_run(m)?)))
-            .collect()
+            .unzip()
     })
     .await
     .map_err(|_| StoreError::Corrupt("chunk encoding panicked"))?;
     let mut tx = db.write.begin_with("BEGIN IMMEDIATE").await?;
-    for (parts, m) in &encoded {
+    for (m, parts) in merged.iter().zip(parts) {
         let deleted = sqlx::query(
             "DELETE FROM session_chunks WHERE session_id = ? AND seq_first >= ? AND seq_first <= ?",
         )
@@ -1431,7 +1438,7 @@ async fn merge_session(db: &Db, session: Uuid) -> Result<usize> {
         .execute(&mut *tx)
         .await?
         .rows_affected();
-        if deleted != *parts {
+        if deleted != parts {
             // Only the writer adds chunks, and not to an ended session; if that ever
             // changes, refuse rather than lose the rows merged meanwhile.
             let _ = tx.rollback().await;
@@ -1439,28 +1446,15 @@ async fn merge_session(db: &Db, session: Uuid) -> Result<usize> {
                 "session_chunks changed while the session was being merged",
             ));
         }
-        sqlx::query(
-            "INSERT INTO session_chunks (session_id, seq_first, seq_last, t_first_us, t_last_us, n_samples, data, batch_sizes)
-             VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-        )
-        .bind(&sid)
-        .bind(m.seq_first)
-        .bind(m.seq_last)
-        .bind(m.t_first_us)
-        .bind(m.t_last_us)
-        .bind(m.n)
-        .bind(m.data.as_slice())
-        .bind(m.batch_sizes.as_deref())
-        .execute(&mut *tx)
-        .await?;
     }
+    insert_chunks(&mut tx, &merged).await?;
     sqlx::query("UPDATE sessions SET chunks_merged_at_ms = ? WHERE id = ?")
         .bind(now_ms())
         .bind(&sid)
         .execute(&mut *tx)
         .await?;
     tx.commit().await?;
-    Ok(encoded.len())
+    Ok(merged.len())
 }
 
 #[cfg(test)]
