@@ -682,7 +682,7 @@ mod restart_tests {
             );
             assert!(asked, "6D re-plug: the pose was not asked for again");
             // With the pose redone the angles are as (in)accurate as before the re-plug;
-            // keeping the old calibration instead gave 39-176 deg (seed 7, measured).
+            // keeping the old calibration instead gave up to 176 deg RMSE (seed 7, measured).
             let worst = |e: &[f64; 7]| e.iter().copied().fold(0.0, f64::max);
             assert!(
                 worst(&six_replugged) < worst(&six_fresh) + 2.0,
