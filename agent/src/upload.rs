@@ -4,7 +4,7 @@
 //! The spool on disk is the truth: on every (re)connection the uploader reads it and
 //! sends everything in it, in order; an entry leaves the spool only when the server's
 //! acknowledgement says it is durably stored (`BatchAck` for a batch, `SessionEnded` for a
-//! session's start and end entries). The server recognises re-sent batches, so sending
+//! session's start, set marks, pain ratings and end entries). The server recognises re-sent batches, so sending
 //! too much is harmless and sending too little cannot happen.
 
 use std::collections::{HashMap, HashSet, VecDeque};
@@ -31,6 +31,9 @@ pub fn entry_label(msg: &AgentMessage) -> String {
     match msg {
         AgentMessage::SessionStart(s) => format!("{}-a-start", s.session_id),
         AgentMessage::Batch(b) => format!("{}-b{:010}", b.session_id, b.seq),
+        AgentMessage::SetStart(m) => format!("{}-m{:05}-a-set-start", m.session_id, m.set_index),
+        AgentMessage::SetEnd(m) => format!("{}-m{:05}-b-set-end", m.session_id, m.set_index),
+        AgentMessage::Pain(p) => format!("{}-p-pain-{}", p.session_id, p.phase.name()),
         AgentMessage::SessionEnd { session_id, .. } => format!("{session_id}-z-end"),
         AgentMessage::Hello { .. } => "hello".into(),
     }
@@ -213,7 +216,7 @@ async fn connection(
     };
     let mut known: HashSet<String> = queue.iter().map(|e| e.label.clone()).collect();
     let mut in_flight: HashMap<String, SpooledBatch> = HashMap::new();
-    // Start and end entries wait for SessionEnded.
+    // Start, set mark, pain and end entries wait for SessionEnded.
     let mut session_entries: HashMap<Uuid, Vec<SpooledBatch>> = HashMap::new();
 
     loop {
@@ -229,7 +232,12 @@ async fn connection(
                         .or_default()
                         .push(entry.clone());
                 }
-                Ok(AgentMessage::SessionEnd { session_id, .. }) => {
+                Ok(
+                    AgentMessage::SessionEnd { session_id, .. }
+                    | AgentMessage::SetStart(telearm_wire::SetStart { session_id, .. })
+                    | AgentMessage::SetEnd(telearm_wire::SetEnd { session_id, .. })
+                    | AgentMessage::Pain(telearm_wire::PainReport { session_id, .. }),
+                ) => {
                     session_entries
                         .entry(session_id)
                         .or_default()

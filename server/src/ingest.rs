@@ -25,7 +25,7 @@ use uuid::Uuid;
 use crate::AppState;
 use crate::auth::token_hash;
 use crate::error::{Error, Result};
-use crate::store::{Device, StoreError};
+use crate::store::{Device, MarkOutcome, StoreError};
 use crate::writer::{BatchOutcome, EndOutcome, StartOutcome};
 
 /// Messages read ahead of their acknowledgement.
@@ -89,6 +89,9 @@ enum Out {
         ended_at_ms: i64,
         last_seq: Option<u64>,
     },
+    /// A set mark or pain rating: stored in the send loop, after everything before it on
+    /// the connection is committed (so its session exists and its set's samples are in).
+    Mark(AgentMessage),
     Close(u16, Option<ServerMessage>),
 }
 
@@ -331,6 +334,13 @@ async fn read_loop(
                 ended_at_ms: ended_at_unix_ms,
                 last_seq,
             },
+            m @ (AgentMessage::SetStart(_) | AgentMessage::SetEnd(_) | AgentMessage::Pain(_)) => {
+                if version.is_some_and(|v| v < telearm_wire::SET_MARKS_SINCE) {
+                    violation("set marks and pain ratings need protocol version 3")
+                } else {
+                    Out::Mark(m)
+                }
+            }
         };
         let closing = matches!(item, Out::Close(..));
         if out.send(item).await.is_err() || closing {
@@ -478,6 +488,36 @@ async fn send_loop(state: AppState, device: Device, mut sink: Sink, mut rx: mpsc
                     return;
                 }
             },
+            Out::Mark(m) => match store_mark(&state, &device, &m).await {
+                Ok(MarkOutcome::Stored | MarkOutcome::Duplicate) => continue,
+                Ok(MarkOutcome::Conflict) => error(
+                    ErrorCode::Malformed,
+                    "a different set mark or pain rating is already stored for this session; \
+                     this one was not stored",
+                    None,
+                ),
+                Ok(MarkOutcome::NotYours) => {
+                    let Out::Close(c, m) = violation(
+                        "set mark or pain rating for a session (or set) this device has not started",
+                    ) else {
+                        return;
+                    };
+                    close(&mut sink, c, m).await;
+                    return;
+                }
+                Err(e) if e.is_storage_full() => {
+                    let (c, m) = storage_full(None);
+                    close(&mut sink, c, Some(m)).await;
+                    return;
+                }
+                Err(e) => {
+                    let Out::Close(c, m) = internal(e) else {
+                        return;
+                    };
+                    close(&mut sink, c, m).await;
+                    return;
+                }
+            },
             Out::End {
                 session_id,
                 ended_at_ms,
@@ -515,6 +555,55 @@ async fn send_loop(state: AppState, device: Device, mut sink: Sink, mut rx: mpsc
 enum EndError {
     NotYours,
     Store(StoreError),
+}
+
+/// Stores a set mark or pain rating and tells the live viewers: a set's start with its
+/// exercise and plan, a set's end with the server's count of its stored samples (the
+/// number every page shows for the set).
+async fn store_mark(
+    state: &AppState,
+    device: &Device,
+    m: &AgentMessage,
+) -> Result<MarkOutcome, StoreError> {
+    match m {
+        AgentMessage::SetStart(start) => {
+            let outcome = state.db.put_set_start(device.id, start).await?;
+            if outcome == MarkOutcome::Stored {
+                state.live.publish(device.patient_id, || {
+                    serde_json::json!({
+                        "type": "set_started", "session_id": start.session_id,
+                        "set_index": start.set_index, "exercise": start.exercise,
+                        "side": start.side, "t_us": start.t_us, "plan": start.plan
+                    })
+                    .to_string()
+                });
+            }
+            Ok(outcome)
+        }
+        AgentMessage::SetEnd(end) => {
+            let outcome = state.db.put_set_end(device.id, end).await?;
+            if outcome == MarkOutcome::Stored && state.live.has_viewers(device.patient_id) {
+                let count = crate::sessions::set_count(&state.db, end.session_id, end.set_index)
+                    .await
+                    .ok()
+                    .flatten();
+                state.live.publish(device.patient_id, || {
+                    serde_json::json!({
+                        "type": "set_ended", "session_id": end.session_id,
+                        "set_index": end.set_index, "t_us": end.t_us,
+                        "repetitions": count, "agent_repetitions": end.repetitions
+                    })
+                    .to_string()
+                });
+            }
+            Ok(outcome)
+        }
+        AgentMessage::Pain(p) => state.db.put_pain(device.id, p).await,
+        AgentMessage::Hello { .. }
+        | AgentMessage::SessionStart(_)
+        | AgentMessage::Batch(_)
+        | AgentMessage::SessionEnd { .. } => Ok(MarkOutcome::Duplicate),
+    }
 }
 
 async fn end_session(

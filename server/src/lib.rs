@@ -8,6 +8,7 @@ pub mod admin;
 pub mod auth;
 pub mod chunk;
 pub mod error;
+pub mod exercises;
 pub mod headers;
 pub mod ingest;
 pub mod live;
@@ -203,6 +204,7 @@ fn routes() -> Routes {
         .post("/api/v1/auth/login", Public, auth::login)
         .post("/api/v1/auth/logout", User, auth::logout)
         .get("/api/v1/auth/me", User, auth::me)
+        .get("/api/v1/exercises", Public, exercises::catalogue)
         .get("/api/v1/patients", User, patients::list_patients)
         .post("/api/v1/patients", User, patients::create_patient)
         .get(
@@ -229,6 +231,21 @@ fn routes() -> Routes {
             "/api/v1/patients/{patient_id}/devices/{device_id}/revoke",
             CareTeam,
             patients::revoke_device,
+        )
+        .post(
+            "/api/v1/patients/{patient_id}/clinical",
+            CareTeam,
+            patients::set_clinical,
+        )
+        .get(
+            "/api/v1/patients/{patient_id}/notes",
+            CareTeam,
+            patients::list_notes,
+        )
+        .post(
+            "/api/v1/patients/{patient_id}/notes",
+            CareTeam,
+            patients::add_note,
         )
         .get(
             "/api/v1/patients/{patient_id}/prescriptions",
@@ -316,6 +333,21 @@ fn routes() -> Routes {
             "/api/v1/patient-view/summary",
             PatientView,
             patient_view::summary,
+        )
+        .post(
+            "/api/v1/patient-view/quickdash",
+            PatientView,
+            patient_view::answer_quickdash,
+        )
+        .post(
+            "/api/v1/patient-view/pain",
+            PatientView,
+            patient_view::rate_pain,
+        )
+        .post(
+            "/api/v1/patient-view/language",
+            PatientView,
+            patient_view::set_language,
         )
         .websocket(
             "/api/v1/patient-view/live",

@@ -35,7 +35,9 @@ use axum::http::request::Parts;
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use serde::{Deserialize, Serialize};
-use telearm_wire::{Joint, Side};
+use telearm_exercise::clinical::QuickDash;
+use telearm_exercise::{Direction, ExerciseId, Language};
+use telearm_wire::{Joint, PainPhase, PainScore, Side};
 use tokio::sync::broadcast;
 use uuid::Uuid;
 
@@ -44,7 +46,7 @@ use crate::auth::{CurrentUser, cookie, random_hex, token_hash};
 use crate::error::{Error, Result};
 use crate::patients::authorized_patient;
 use crate::progress;
-use crate::store::{PatientViewLink, now_ms};
+use crate::store::{MarkOutcome, PatientViewLink, now_ms};
 
 /// Name of the patient-view session cookie (distinct from the physicians' cookie).
 pub const COOKIE_NAME: &str = "telearm_patient_view";
@@ -314,15 +316,19 @@ pub async fn logout(State(state): State<AppState>, viewer: PatientViewer) -> Res
     Ok(resp)
 }
 
-/// The exercise in force: its joint and target range.
+/// The first exercise of the plan in force: what the live zone shows.
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct Exercise {
-    /// Joint the exercise moves.
+    /// Exercise.
+    pub exercise: ExerciseId,
+    /// Joint angle it counts.
     pub joint: Joint,
-    /// Target zone, degrees.
-    pub min_deg: Option<f64>,
-    /// Target zone, degrees.
-    pub max_deg: Option<f64>,
+    /// Direction that counts.
+    pub direction: Direction,
+    /// Goal: amplitude in that direction, degrees.
+    pub goal_deg: f64,
+    /// Tolerance: the zone starts at `goal_deg - tolerance_deg`.
+    pub tolerance_deg: f64,
 }
 
 /// One joint's progress, in the numbers the plain-words sentences need.
@@ -330,7 +336,7 @@ pub struct Exercise {
 pub struct JointSummary {
     /// Joint.
     pub joint: Joint,
-    /// Sessions counted (not flagged poor).
+    /// Sessions counted (ended, not poor, with a completed set measuring it).
     pub sessions: usize,
     /// Range of the first counted session.
     pub first_range_deg: Option<f64>,
@@ -338,10 +344,41 @@ pub struct JointSummary {
     pub latest_range_deg: Option<f64>,
     /// Largest counted range.
     pub best_range_deg: Option<f64>,
-    /// Target of the prescription in force.
+    /// Target of an older prescription in force.
     pub target: Option<(f64, f64)>,
     /// Whether the latest session reached both ends of the target.
     pub target_reached: Option<bool>,
+}
+
+/// One exercise of the plan (or with completed sets), for the patient.
+#[derive(Debug, Clone, Serialize)]
+pub struct ExerciseSummary {
+    /// Exercise.
+    pub exercise: ExerciseId,
+    /// In the plan in force.
+    pub prescribed: bool,
+    /// Sets per session asked for.
+    pub sets: Option<u32>,
+    /// Repetitions per set asked for.
+    pub repetitions: Option<u32>,
+    /// Goal, degrees.
+    pub goal_deg: Option<f64>,
+    /// Tolerance, degrees.
+    pub tolerance_deg: Option<f64>,
+    /// Counted sessions with a completed set of it.
+    pub sessions: usize,
+    /// First value (best set peak of the first such session), degrees.
+    pub first_deg: Option<f64>,
+    /// Value of the last completed session ("last time").
+    pub latest_deg: Option<f64>,
+    /// Best value.
+    pub best_deg: Option<f64>,
+    /// latest - first.
+    pub change_deg: Option<f64>,
+    /// Whether last time's best set reached the goal.
+    pub latest_reached_goal: Option<bool>,
+    /// Repetitions in each completed set of it last time, in order.
+    pub last_time_repetitions: Vec<usize>,
 }
 
 /// `GET /patient-view/summary`: everything the patient page shows, nothing more.
@@ -349,46 +386,35 @@ pub struct JointSummary {
 pub struct Summary {
     /// The patient's name.
     pub display_name: String,
+    /// Language of the patient's texts.
+    pub language: Language,
     /// Arm of the latest session (None before the first).
     pub side: Option<Side>,
-    /// Exercise in force (first prescribed exercise with a target, else the first target).
+    /// First exercise of the plan in force.
     pub exercise: Option<Exercise>,
-    /// Repetitions per session prescribed.
+    /// Repetitions per set of that exercise.
     pub target_repetitions: Option<i64>,
     /// Sessions per week prescribed.
     pub sessions_per_week: Option<i64>,
-    /// Sessions started this ISO week (UTC).
+    /// Ended sessions with a completed set started this ISO week (UTC).
     pub sessions_this_week: i64,
-    /// Sessions recorded.
+    /// Sessions counted.
     pub session_count: usize,
-    /// Start of the latest session, Unix ms.
+    /// Start of the last completed session, Unix ms.
     pub last_session_at_ms: Option<i64>,
-    /// Joints with a counted session or a target, in [`Joint::ALL`] order.
+    /// A session is being recorded now.
+    pub live: bool,
+    /// Per exercise.
+    pub exercises: Vec<ExerciseSummary>,
+    /// Joints measured by a completed set, in [`Joint::ALL`] order.
     pub joints: Vec<JointSummary>,
-}
-
-/// The exercise in force from a prescription's exercise names and targets.
-pub fn exercise_of(
-    exercises: &[String],
-    targets: &[crate::store::JointTarget],
-) -> Option<Exercise> {
-    let with_target = exercises.iter().find_map(|name| {
-        let joint: Joint = name.parse().ok()?;
-        targets.iter().find(|t| t.joint == joint)
-    });
-    if let Some(t) = with_target.or(targets.first()) {
-        return Some(Exercise {
-            joint: t.joint,
-            min_deg: Some(t.min_deg),
-            max_deg: Some(t.max_deg),
-        });
-    }
-    let joint = exercises.iter().find_map(|n| n.parse::<Joint>().ok())?;
-    Some(Exercise {
-        joint,
-        min_deg: None,
-        max_deg: None,
-    })
+    /// The last ended session, when it has no pain rating after it yet (the patient may
+    /// give it here: `POST /patient-view/pain`).
+    pub pain_after_missing_for: Option<Uuid>,
+    /// QuickDASH is due (none in the last 28 days).
+    pub quickdash_due: bool,
+    /// The latest QuickDASH score.
+    pub quickdash_latest: Option<f64>,
 }
 
 /// `GET /api/v1/patient-view/summary`.
@@ -415,34 +441,171 @@ pub async fn summary(
     let joints = prog
         .joints
         .iter()
-        .filter_map(|j| {
-            let sessions = j
-                .points
-                .iter()
-                .filter(|p| p.quality != crate::rom::QualityFlag::Poor)
-                .count();
-            (sessions > 0 || j.target.is_some()).then_some(JointSummary {
-                joint: j.joint,
-                sessions,
-                first_range_deg: j.first_range_deg,
-                latest_range_deg: j.latest_range_deg,
-                best_range_deg: j.best_range_deg,
-                target: j.target,
-                target_reached: j.target_reached,
-            })
+        .filter(|j| !j.points.is_empty())
+        .map(|j| JointSummary {
+            joint: j.joint,
+            sessions: j.points.len(),
+            first_range_deg: j.first_range_deg,
+            latest_range_deg: j.latest_range_deg,
+            best_range_deg: j.best_range_deg,
+            target: j.target,
+            target_reached: j.target_reached,
         })
         .collect();
+    let exercises = prog
+        .exercises
+        .iter()
+        .map(|e| {
+            let item = current.and_then(|p| p.items.iter().find(|i| i.exercise == e.exercise));
+            let last = e
+                .sessions
+                .last()
+                .filter(|x| Some(x.session_id) == prog.latest_session_id);
+            ExerciseSummary {
+                exercise: e.exercise,
+                prescribed: e.prescribed,
+                sets: item.map(|i| i.sets),
+                repetitions: item.map(|i| i.repetitions),
+                goal_deg: e.goal_deg,
+                tolerance_deg: e.tolerance_deg,
+                sessions: e.sessions.len(),
+                first_deg: e.trend.first_deg,
+                latest_deg: e.trend.latest_deg,
+                best_deg: e.trend.best_deg,
+                change_deg: e.trend.change_deg,
+                latest_reached_goal: e.latest_reached_goal,
+                last_time_repetitions: last
+                    .map(|x| vec![x.repetitions / x.sets.max(1); x.sets])
+                    .unwrap_or_default(),
+            }
+        })
+        .collect();
+    let first_item = current.and_then(|p| p.items.first());
+    let last_ended = sessions.iter().rev().find(|s| !s.is_live());
     Ok(Json(Summary {
         display_name: patient.display_name,
+        language: patient.clinical.language,
         side: latest.map(|s| s.side),
-        exercise: current.and_then(|p| exercise_of(&p.exercises, &p.targets)),
-        target_repetitions: current.map(|p| p.target_repetitions),
+        exercise: first_item.map(|i| {
+            let p = i.exercise.exercise().primary();
+            Exercise {
+                exercise: i.exercise,
+                joint: p.joint,
+                direction: p.direction,
+                goal_deg: i.goal_deg,
+                tolerance_deg: i.tolerance_deg,
+            }
+        }),
+        target_repetitions: first_item.map(|i| i64::from(i.repetitions)),
         sessions_per_week: current.map(|p| p.sessions_per_week),
-        sessions_this_week: sessions.iter().filter(|s| s.started_at_ms >= week).count() as i64,
-        session_count: sessions.len(),
-        last_session_at_ms: latest.map(|s| s.started_at_ms),
+        sessions_this_week: prog
+            .adherence
+            .weeks
+            .last()
+            .filter(|_| week >= 0)
+            .map_or(0, |w| w.done),
+        session_count: prog.session_count,
+        last_session_at_ms: prog.latest_session_at_ms,
+        live: prog.live_session.is_some(),
+        exercises,
         joints,
+        pain_after_missing_for: last_ended.filter(|s| s.pain_after.is_none()).map(|s| s.id),
+        quickdash_due: prog.quickdash_due,
+        quickdash_latest: prog.quickdash.last().map(|q| q.score),
     }))
+}
+
+/// Body of `POST /api/v1/patient-view/quickdash`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct QuickDashAnswers {
+    /// The 11 answers, 1 (no difficulty) to 5 (unable), `null` for an unanswered item.
+    pub answers: Vec<Option<i64>>,
+}
+
+/// `POST /api/v1/patient-view/quickdash`: the patient's QuickDASH, scored by its manual.
+pub async fn answer_quickdash(
+    State(state): State<AppState>,
+    viewer: PatientViewer,
+    Json(body): Json<QuickDashAnswers>,
+) -> Result<Json<serde_json::Value>> {
+    let q = QuickDash::score(&body.answers).map_err(|e| Error::BadRequest(e.to_string()))?;
+    let pid = viewer.link.patient_id;
+    state.db.add_quickdash(pid, &q, now_ms()).await?;
+    state
+        .db
+        .audit(
+            viewer.link.id,
+            "patient_view_quickdash",
+            Some(pid),
+            None,
+            "",
+        )
+        .await?;
+    Ok(Json(serde_json::json!({"score": q.value()})))
+}
+
+/// Body of `POST /api/v1/patient-view/pain`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PainRating {
+    /// One of the patient's ended sessions.
+    pub session_id: Uuid,
+    /// Before or after.
+    pub phase: PainPhase,
+    /// 0 to 10.
+    pub score: PainScore,
+}
+
+/// `POST /api/v1/patient-view/pain`: a pain rating the agent did not ask for.
+pub async fn rate_pain(
+    State(state): State<AppState>,
+    viewer: PatientViewer,
+    Json(body): Json<PainRating>,
+) -> Result<Json<serde_json::Value>> {
+    let pid = viewer.link.patient_id;
+    let session = state
+        .db
+        .session(body.session_id)
+        .await?
+        .filter(|s| s.patient_id == pid)
+        .ok_or(Error::NotFound)?;
+    match state
+        .db
+        .set_pain(session.id, body.phase, i64::from(body.score.value()))
+        .await?
+    {
+        MarkOutcome::Stored | MarkOutcome::Duplicate => {}
+        MarkOutcome::Conflict => {
+            return Err(Error::BadRequest(format!(
+                "pain {} this session is already recorded",
+                body.phase.name()
+            )));
+        }
+        MarkOutcome::NotYours => return Err(Error::NotFound),
+    }
+    Ok(Json(serde_json::json!({"stored": true})))
+}
+
+/// Body of `POST /api/v1/patient-view/language`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LanguageChoice {
+    /// `"en"` or `"es"`.
+    pub language: Language,
+}
+
+/// `POST /api/v1/patient-view/language`: the patient changes their language.
+pub async fn set_language(
+    State(state): State<AppState>,
+    viewer: PatientViewer,
+    Json(body): Json<LanguageChoice>,
+) -> Result<Json<serde_json::Value>> {
+    state
+        .db
+        .set_language(viewer.link.patient_id, body.language)
+        .await?;
+    Ok(Json(serde_json::json!({"language": body.language})))
 }
 
 /// `GET /api/v1/patient-view/live` (WebSocket): the link's patient's live stream, the same

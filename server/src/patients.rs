@@ -1,4 +1,5 @@
-//! Patients, care teams, prescriptions, pairing codes and devices.
+//! Patients, their clinical context and notes, care teams, prescriptions (plans), pairing
+//! codes and devices.
 
 use crate::error::Json;
 use axum::extract::{Path, State};
@@ -9,7 +10,10 @@ use uuid::Uuid;
 use crate::AppState;
 use crate::auth::{CurrentUser, random_hex, token_hash};
 use crate::error::{Error, Result};
-use crate::store::{Device, JointTarget, Patient, Prescription, now_ms};
+use crate::store::{
+    ClinicalContext, Device, JointTarget, Note, Patient, PlanItem, Prescription, now_ms,
+};
+use telearm_exercise::catalogue::from_legacy_name;
 
 /// The patient if the current physician cares for them, else 404 (the existence of other
 /// physicians' patients is never revealed).
@@ -186,36 +190,66 @@ pub async fn revoke_device(
     Ok(Json(serde_json::json!({"revoked": device})))
 }
 
-/// Body of `POST /api/v1/patients/{id}/prescriptions`.
+/// Body of `POST /api/v1/patients/{id}/prescriptions`: a plan (`items`), or the older
+/// form (`exercises`, `target_repetitions`, `targets`), which becomes a plan of one set per
+/// exercise.
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct NewPrescription {
-    /// Exercise names.
-    pub exercises: Vec<String>,
-    /// Repetitions per session.
-    pub target_repetitions: i64,
+    /// The plan, in order.
+    #[serde(default)]
+    pub items: Option<Vec<PlanItem>>,
+    /// First day (YYYY-MM-DD); default today.
+    #[serde(default)]
+    pub start_date: Option<String>,
     /// Sessions per week (1..=21).
     pub sessions_per_week: i64,
-    /// Target range per joint.
+    /// Older form: exercise names.
+    #[serde(default)]
+    pub exercises: Option<Vec<String>>,
+    /// Older form: repetitions per session.
+    #[serde(default)]
+    pub target_repetitions: Option<i64>,
+    /// Older form: target range per joint.
     #[serde(default)]
     pub targets: Vec<JointTarget>,
 }
 
-/// `POST /api/v1/patients/{id}/prescriptions`: replaces the prescription from now on.
+/// Whether `s` is a calendar date written YYYY-MM-DD.
+fn is_date(s: &str) -> bool {
+    let b = s.as_bytes();
+    let digits = |r: std::ops::Range<usize>| b[r].iter().all(u8::is_ascii_digit);
+    if b.len() != 10
+        || b[4] != b'-'
+        || b[7] != b'-'
+        || !digits(0..4)
+        || !digits(5..7)
+        || !digits(8..10)
+    {
+        return false;
+    }
+    let m: u32 = s[5..7].parse().unwrap_or(0);
+    let d: u32 = s[8..10].parse().unwrap_or(0);
+    (1..=12).contains(&m) && (1..=31).contains(&d)
+}
+
+/// `POST /api/v1/patients/{id}/prescriptions`: a new version of the plan, in force from now.
 pub async fn create_prescription(
     State(state): State<AppState>,
     me: CurrentUser,
     Path(id): Path<Uuid>,
     Json(body): Json<NewPrescription>,
 ) -> Result<Json<Prescription>> {
-    authorized_patient(&state, &me, id).await?;
+    let patient = authorized_patient(&state, &me, id).await?;
     if !(1..=21).contains(&body.sessions_per_week) {
         return Err(Error::BadRequest("sessions_per_week must be 1..=21".into()));
     }
-    if !(0..=1000).contains(&body.target_repetitions) {
-        return Err(Error::BadRequest(
-            "target_repetitions must be 0..=1000".into(),
-        ));
+    if let Some(d) = &body.start_date
+        && !is_date(d)
+    {
+        return Err(Error::BadRequest(format!(
+            "start_date {d:?} is not a date written YYYY-MM-DD"
+        )));
     }
     for t in &body.targets {
         if !(t.min_deg.is_finite() && t.max_deg.is_finite() && t.min_deg < t.max_deg) {
@@ -231,18 +265,155 @@ pub async fn create_prescription(
     if joints.len() != body.targets.len() {
         return Err(Error::BadRequest("one target per joint".into()));
     }
+    let items = match (body.items, &body.exercises) {
+        (Some(_), Some(_)) => {
+            return Err(Error::BadRequest(
+                "give either items (a plan) or exercises (the older form), not both".into(),
+            ));
+        }
+        (Some(items), None) => items,
+        (None, Some(names)) => {
+            let reps = body.target_repetitions.unwrap_or(10);
+            if !(0..=1000).contains(&reps) {
+                return Err(Error::BadRequest(
+                    "target_repetitions must be 0..=1000".into(),
+                ));
+            }
+            let side = patient.clinical.affected_side.unwrap_or_default();
+            names
+                .iter()
+                .map(|name| {
+                    let ex = from_legacy_name(name).ok_or_else(|| {
+                        Error::BadRequest(format!(
+                            "unknown exercise {name:?}; GET /api/v1/exercises lists them"
+                        ))
+                    })?;
+                    let def = ex.exercise();
+                    let goal = body
+                        .targets
+                        .iter()
+                        .find(|t| t.joint == def.primary().joint)
+                        .map_or(def.default_goal_deg, |t| t.max_deg.clamp(1.0, 360.0));
+                    Ok(PlanItem {
+                        exercise: ex,
+                        side,
+                        sets: 1,
+                        repetitions: reps.clamp(1, 100) as u32,
+                        goal_deg: goal,
+                        tolerance_deg: def.default_tolerance_deg,
+                        hold_s: None,
+                        rest_s: 30.0,
+                    })
+                })
+                .collect::<Result<Vec<_>>>()?
+        }
+        (None, None) => {
+            return Err(Error::BadRequest(
+                "a prescription needs items: [{exercise, side, sets, repetitions, goal_deg, tolerance_deg, rest_s}]".into(),
+            ));
+        }
+    };
+    if items.is_empty() || items.len() > 30 {
+        return Err(Error::BadRequest("a plan has 1 to 30 items".into()));
+    }
+    if let Some(problem) = items.iter().find_map(PlanItem::problem) {
+        return Err(Error::BadRequest(problem));
+    }
     let p = Prescription {
         id: Uuid::new_v4(),
         patient_id: id,
         created_by: me.id(),
         created_at_ms: now_ms(),
-        exercises: body.exercises,
-        target_repetitions: body.target_repetitions,
+        start_date: body.start_date,
+        exercises: items.iter().map(|i| i.exercise.name().to_owned()).collect(),
+        target_repetitions: items.first().map_or(0, |i| i64::from(i.repetitions)),
         sessions_per_week: body.sessions_per_week,
         targets: body.targets,
+        items,
     };
     state.db.create_prescription(&p).await?;
     Ok(Json(p))
+}
+
+/// `POST /api/v1/patients/{id}/clinical`: diagnosis, ICD-10 code, affected and dominant
+/// side, language.
+pub async fn set_clinical(
+    State(state): State<AppState>,
+    me: CurrentUser,
+    Path(id): Path<Uuid>,
+    Json(body): Json<ClinicalContext>,
+) -> Result<Json<Patient>> {
+    authorized_patient(&state, &me, id).await?;
+    if body.diagnosis.len() > 500 {
+        return Err(Error::BadRequest(
+            "diagnosis: at most 500 characters".into(),
+        ));
+    }
+    if let Some(code) = &body.icd10 {
+        // ICD-10: a letter, two digits, optionally a dot and 1-4 more characters (I63.9).
+        let b = code.as_bytes();
+        let ok = b.len() >= 3
+            && b.len() <= 8
+            && b[0].is_ascii_uppercase()
+            && b[1].is_ascii_digit()
+            && b[2].is_ascii_alphanumeric()
+            && (b.len() == 3
+                || (b[3] == b'.' && b.len() > 4 && b[4..].iter().all(u8::is_ascii_alphanumeric)));
+        if !ok {
+            return Err(Error::BadRequest(format!(
+                "icd10 {code:?} is not an ICD-10 code like I63.9 or S42.2"
+            )));
+        }
+    }
+    state.db.set_clinical_context(id, &body).await?;
+    state
+        .db
+        .audit(me.id(), "edit_clinical_context", Some(id), None, "")
+        .await?;
+    let p = state
+        .db
+        .patient_of(me.id(), id)
+        .await?
+        .ok_or(Error::NotFound)?;
+    Ok(Json(p))
+}
+
+/// Body of `POST /api/v1/patients/{id}/notes`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NewNote {
+    /// The note (1..=5000 characters).
+    pub body: String,
+}
+
+/// `GET /api/v1/patients/{id}/notes`: newest first.
+pub async fn list_notes(
+    State(state): State<AppState>,
+    me: CurrentUser,
+    Path(id): Path<Uuid>,
+) -> Result<Json<Vec<Note>>> {
+    authorized_patient(&state, &me, id).await?;
+    Ok(Json(state.db.notes_of(id).await?))
+}
+
+/// `POST /api/v1/patients/{id}/notes`: a dated note signed by the current physician.
+pub async fn add_note(
+    State(state): State<AppState>,
+    me: CurrentUser,
+    Path(id): Path<Uuid>,
+    Json(body): Json<NewNote>,
+) -> Result<Json<Vec<Note>>> {
+    authorized_patient(&state, &me, id).await?;
+    let text = body.body.trim();
+    if text.is_empty() || text.chars().count() > 5000 {
+        return Err(Error::BadRequest("a note has 1 to 5000 characters".into()));
+    }
+    state.db.add_note(id, me.id(), text).await?;
+    state
+        .db
+        .audit(me.id(), "add_note", Some(id), None, "")
+        .await?;
+    Ok(Json(state.db.notes_of(id).await?))
 }
 
 /// `GET /api/v1/patients/{id}/prescriptions` (oldest first; the last is in force).

@@ -1,14 +1,23 @@
-//! Progress of a patient across sessions: per-joint trend, comparison with normal values
-//! and prescription targets, and adherence per week.
+//! Progress of a patient across sessions, per exercise and from completed sets only
+//! (docs/server.md, "Sets, goals and progress").
 //!
-//! - Sessions flagged `poor` ([`crate::rom::QualityFlag`]) are listed but left out of the
-//!   statistics. Baseline = first counted session.
-//! - `slope_deg_per_week`: least-squares slope of range against time (weeks), needs two
-//!   sessions at different times.
-//! - Normal values: AAOS (as given in the issue), per direction of each signed angle.
-//! - Weeks are ISO weeks (Monday 00:00 UTC to Monday), from the week of the first
-//!   prescription to the current week; each week is compared with the prescription in force
-//!   at its end.
+//! - Counted: sets that are `completed` ([`crate::rom::SetResult`]: ended, in a session
+//!   that has ended) in sessions not flagged `poor` ([`crate::rom::QualityFlag`]). A live
+//!   session is reported as `live_session`, never as latest, and counts nowhere.
+//! - Per exercise: each counted session's value is the best peak of its completed sets of
+//!   the exercise (a set's peak: the median amplitude of its repetitions,
+//!   telearm-exercise `sets`); first, latest, best, change and the Theil-Sen trend in
+//!   degrees per week ([`telearm_exercise::progress`]); the share of completed sets that
+//!   reached their goal.
+//! - Per joint (`joints`): only joint angles that a completed set measured; each counted
+//!   session's range is the largest range of that joint in its completed sets. A joint no
+//!   completed set measured has no points and no numbers.
+//! - Normal values: AAOS, per direction of each signed angle.
+//! - Adherence: ISO weeks (Monday 00:00 UTC), from the week of the first prescription to
+//!   the current week; a week's sessions are the ended sessions started in it with at least
+//!   one completed set, against the sessions per week of the plan in force at its end.
+//! - Pain before/after per ended session and QuickDASH scores over time; QuickDASH is due
+//!   when none was answered in the last 28 days.
 
 use crate::error::Json;
 use axum::extract::{Path, State};
@@ -16,13 +25,19 @@ use serde::Serialize;
 use telearm_wire::Joint;
 use uuid::Uuid;
 
+use std::collections::BTreeMap;
+
+use telearm_exercise::ExerciseId;
+use telearm_exercise::clinical::QUICKDASH_INTERVAL_DAYS;
+use telearm_exercise::progress::{SessionValue, Trend, trend};
+
 use crate::AppState;
 use crate::auth::CurrentUser;
 use crate::error::Result;
 use crate::patients::authorized_patient;
-use crate::rom::{QualityFlag, SessionRom};
-use crate::sessions::session_rom;
-use crate::store::{Prescription, SessionRow, now_ms};
+use crate::rom::{QualityFlag, SessionRom, SetResult, plan_goal};
+use crate::sessions::{plan_at, session_rom};
+use crate::store::{Prescription, QuickDashRow, SessionRow, now_ms};
 
 /// Normal active range of a joint, by direction (AAOS).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -72,7 +87,7 @@ pub struct TrendPoint {
     pub range_deg: f64,
     /// Repetitions.
     pub repetitions: usize,
-    /// Quality flag (poor points are not counted).
+    /// Quality flag of the session (poor sessions are not counted).
     pub quality: QualityFlag,
 }
 
@@ -81,7 +96,7 @@ pub struct TrendPoint {
 pub struct JointTrend {
     /// Joint.
     pub joint: Joint,
-    /// All sessions, oldest first.
+    /// Counted sessions whose completed sets measured the joint, oldest first.
     pub points: Vec<TrendPoint>,
     /// Range of the baseline (first counted) session.
     pub first_range_deg: Option<f64>,
@@ -91,7 +106,7 @@ pub struct JointTrend {
     pub best_range_deg: Option<f64>,
     /// latest - first.
     pub change_since_baseline_deg: Option<f64>,
-    /// Least-squares slope.
+    /// Theil-Sen slope of the range, degrees per week.
     pub slope_deg_per_week: Option<f64>,
     /// Normal values.
     pub normal: Normal,
@@ -125,20 +140,104 @@ pub struct Adherence {
     pub ratio: Option<f64>,
 }
 
+/// One counted session of an exercise.
+#[derive(Debug, Clone, Serialize)]
+pub struct ExerciseSession {
+    /// Session.
+    pub session_id: Uuid,
+    /// Its start.
+    pub started_at_ms: i64,
+    /// Best peak of its completed sets of the exercise (None: no repetition), degrees.
+    pub value_deg: Option<f64>,
+    /// Completed sets of the exercise in the session.
+    pub sets: usize,
+    /// Of those, sets that reached their goal.
+    pub sets_reaching_goal: usize,
+    /// Repetitions in those sets.
+    pub repetitions: usize,
+}
+
+/// Progress of one exercise.
+#[derive(Debug, Clone, Serialize)]
+pub struct ExerciseProgress {
+    /// Exercise.
+    pub exercise: ExerciseId,
+    /// In the plan in force now.
+    pub prescribed: bool,
+    /// Counted sessions with a completed set of it, oldest first.
+    pub sessions: Vec<ExerciseSession>,
+    /// First / latest / best / change / trend of the sessions' values.
+    pub trend: Trend,
+    /// The session the latest value is from.
+    pub latest_session_id: Option<Uuid>,
+    /// Its start.
+    pub latest_at_ms: Option<i64>,
+    /// Goal of the plan in force now, degrees.
+    pub goal_deg: Option<f64>,
+    /// Its tolerance.
+    pub tolerance_deg: Option<f64>,
+    /// Completed sets counted.
+    pub sets_completed: usize,
+    /// Of those, sets with a goal.
+    pub sets_with_goal: usize,
+    /// Of those, sets that reached it.
+    pub sets_reaching_goal: usize,
+    /// sets_reaching_goal / sets_with_goal.
+    pub goal_share: Option<f64>,
+    /// Whether the latest session's best set reached the goal.
+    pub latest_reached_goal: Option<bool>,
+}
+
+/// Pain around one ended session.
+#[derive(Debug, Clone, Serialize)]
+pub struct PainPoint {
+    /// Session.
+    pub session_id: Uuid,
+    /// Its start.
+    pub started_at_ms: i64,
+    /// Before (0-10).
+    pub before: Option<i64>,
+    /// After (0-10).
+    pub after: Option<i64>,
+}
+
+/// The unfinished session, if one is being recorded.
+#[derive(Debug, Clone, Serialize)]
+pub struct LiveSession {
+    /// Session.
+    pub session_id: Uuid,
+    /// Its start.
+    pub started_at_ms: i64,
+}
+
 /// `GET /api/v1/patients/{id}/progress` answer.
 #[derive(Debug, Clone, Serialize)]
 pub struct Progress {
     /// Patient.
     pub patient_id: Uuid,
-    /// Sessions analysed.
+    /// Ended sessions counted (not poor, with a completed set).
     pub session_count: usize,
-    /// Per joint.
+    /// The last counted session ("last time"), if any.
+    pub latest_session_id: Option<Uuid>,
+    /// Its start.
+    pub latest_session_at_ms: Option<i64>,
+    /// A session being recorded now (never counted).
+    pub live_session: Option<LiveSession>,
+    /// Per exercise: the prescribed ones first (plan order), then others with data.
+    pub exercises: Vec<ExerciseProgress>,
+    /// Per joint, from completed sets only.
     pub joints: Vec<JointTrend>,
     /// Per week.
     pub adherence: Adherence,
+    /// Pain per ended session, oldest first.
+    pub pain: Vec<PainPoint>,
+    /// QuickDASH scores, oldest first.
+    pub quickdash: Vec<QuickDashRow>,
+    /// No QuickDASH in the last 28 days.
+    pub quickdash_due: bool,
 }
 
-const WEEK_MS: f64 = 7.0 * 86_400_000.0;
+const WEEK_MS: f64 = telearm_exercise::progress::WEEK_MS;
 
 /// Least-squares slope of y on x; None with fewer than 2 distinct x.
 pub fn slope(points: &[(f64, f64)]) -> Option<f64> {
@@ -175,40 +274,156 @@ pub fn date_string(ms: i64) -> String {
     format!("{y:04}-{m:02}-{d:02}")
 }
 
-/// Computes the progress report from sessions (with ROM) and prescriptions.
+/// Whether a session counts: ended and not flagged poor.
+fn counted(s: &SessionRow, r: &SessionRom) -> bool {
+    !s.is_live() && r.quality.flag != QualityFlag::Poor
+}
+
+/// The completed sets of a counted session (none for a live or poor one).
+fn completed_sets<'a>(s: &SessionRow, r: &'a SessionRom) -> impl Iterator<Item = &'a SetResult> {
+    let ok = counted(s, r);
+    r.sets.iter().filter(move |x| ok && x.completed)
+}
+
+/// Computes the progress report from sessions (with ROM), prescriptions and QuickDASH
+/// answers.
 pub fn compute(
     patient_id: Uuid,
     sessions: &[(SessionRow, SessionRom)],
     prescriptions: &[Prescription],
+    quickdash: Vec<QuickDashRow>,
     now_ms: i64,
 ) -> Progress {
     let current = prescriptions.last();
+    // Sessions that count, oldest first.
+    let counted_sessions: Vec<&(SessionRow, SessionRom)> = sessions
+        .iter()
+        .filter(|(s, r)| counted(s, r) && completed_sets(s, r).next().is_some())
+        .collect();
+
+    // Per exercise.
+    let mut order: Vec<ExerciseId> = current
+        .map(|p| p.items.iter().map(|i| i.exercise).collect())
+        .unwrap_or_default();
+    let mut per: BTreeMap<ExerciseId, Vec<ExerciseSession>> = BTreeMap::new();
+    let mut goals: BTreeMap<ExerciseId, (usize, usize, usize)> = BTreeMap::new();
+    let mut latest_goal: BTreeMap<ExerciseId, Option<bool>> = BTreeMap::new();
+    for (s, r) in &counted_sessions {
+        let mut by_ex: BTreeMap<ExerciseId, Vec<&SetResult>> = BTreeMap::new();
+        for set in completed_sets(s, r) {
+            by_ex.entry(set.exercise).or_default().push(set);
+        }
+        for (ex, sets) in by_ex {
+            let best = sets
+                .iter()
+                .filter_map(|x| x.analysis.peak_deg.map(|p| (p, *x)))
+                .max_by(|a, b| a.0.total_cmp(&b.0));
+            let with_goal = sets.iter().filter(|x| x.analysis.goal.is_some()).count();
+            let reaching = sets
+                .iter()
+                .filter(|x| x.analysis.goal.is_some_and(|g| g.reached))
+                .count();
+            let g = goals.entry(ex).or_default();
+            g.0 += sets.len();
+            g.1 += with_goal;
+            g.2 += reaching;
+            latest_goal.insert(
+                ex,
+                best.and_then(|(_, x)| x.analysis.goal.map(|g| g.reached)),
+            );
+            per.entry(ex).or_default().push(ExerciseSession {
+                session_id: s.id,
+                started_at_ms: s.started_at_ms,
+                value_deg: best.map(|(p, _)| p),
+                sets: sets.len(),
+                sets_reaching_goal: reaching,
+                repetitions: sets.iter().map(|x| x.repetition_count).sum(),
+            });
+            if !order.contains(&ex) {
+                order.push(ex);
+            }
+        }
+    }
+    order.dedup();
+    let mut seen = Vec::new();
+    let exercises = order
+        .into_iter()
+        .filter(|e| {
+            let new = !seen.contains(e);
+            seen.push(*e);
+            new
+        })
+        .map(|ex| {
+            let sessions = per.remove(&ex).unwrap_or_default();
+            let values: Vec<SessionValue> = sessions
+                .iter()
+                .filter_map(|x| {
+                    x.value_deg.map(|v| SessionValue {
+                        started_at_ms: x.started_at_ms,
+                        value_deg: v,
+                    })
+                })
+                .collect();
+            let latest = sessions.iter().rev().find(|x| x.value_deg.is_some());
+            let (done, with_goal, reaching) = goals.get(&ex).copied().unwrap_or_default();
+            let side = current
+                .and_then(|p| p.items.iter().find(|i| i.exercise == ex))
+                .map(|i| i.side)
+                .unwrap_or_default();
+            let goal = plan_goal(current, ex, side);
+            ExerciseProgress {
+                exercise: ex,
+                prescribed: current.is_some_and(|p| p.items.iter().any(|i| i.exercise == ex)),
+                trend: trend(&values),
+                latest_session_id: latest.map(|x| x.session_id),
+                latest_at_ms: latest.map(|x| x.started_at_ms),
+                goal_deg: goal.map(|g| g.0),
+                tolerance_deg: goal.map(|g| g.1),
+                sets_completed: done,
+                sets_with_goal: with_goal,
+                sets_reaching_goal: reaching,
+                goal_share: (with_goal > 0).then(|| reaching as f64 / with_goal as f64),
+                latest_reached_goal: latest_goal.get(&ex).copied().flatten(),
+                sessions,
+            }
+        })
+        .collect();
+
+    // Per joint, from the joints completed sets measured.
     let mut joints = Vec::new();
     for joint in Joint::ALL {
-        let points: Vec<TrendPoint> = sessions
+        let points: Vec<TrendPoint> = counted_sessions
             .iter()
             .filter_map(|(s, r)| {
-                let j = r.joints.get(joint.index())?;
+                let mut best: Option<&telearm_exercise::sets::MeasureRom> = None;
+                let mut reps = 0;
+                for set in completed_sets(s, r) {
+                    for m in &set.analysis.measures {
+                        if m.joint == joint && best.is_none_or(|b| m.range_deg > b.range_deg) {
+                            best = Some(m);
+                        }
+                    }
+                    if set.exercise.exercise().primary().joint == joint {
+                        reps += set.repetition_count;
+                    }
+                }
+                let m = best?;
                 Some(TrendPoint {
                     session_id: s.id,
                     started_at_ms: s.started_at_ms,
-                    min_deg: j.min_deg,
-                    max_deg: j.max_deg,
-                    range_deg: j.range_deg,
-                    repetitions: j.repetitions,
+                    min_deg: m.min_deg,
+                    max_deg: m.max_deg,
+                    range_deg: m.range_deg,
+                    repetitions: reps,
                     quality: r.quality.flag,
                 })
             })
             .collect();
-        let counted: Vec<&TrendPoint> = points
-            .iter()
-            .filter(|p| p.quality != QualityFlag::Poor)
-            .collect();
-        let first = counted.first().map(|p| p.range_deg);
-        let latest = counted.last().copied();
-        let best = counted.iter().map(|p| p.range_deg).reduce(f64::max);
-        let t0 = counted.first().map(|p| p.started_at_ms).unwrap_or(0);
-        let xy: Vec<(f64, f64)> = counted
+        let first = points.first().map(|p| p.range_deg);
+        let latest = points.last();
+        let best = points.iter().map(|p| p.range_deg).reduce(f64::max);
+        let t0 = points.first().map(|p| p.started_at_ms).unwrap_or(0);
+        let xy: Vec<(f64, f64)> = points
             .iter()
             .map(|p| ((p.started_at_ms - t0) as f64 / WEEK_MS, p.range_deg))
             .collect();
@@ -226,7 +441,7 @@ pub fn compute(
             latest_range_deg: latest.map(|p| p.range_deg),
             best_range_deg: best,
             change_since_baseline_deg: first.zip(latest).map(|(f, l)| l.range_deg - f),
-            slope_deg_per_week: slope(&xy),
+            slope_deg_per_week: telearm_exercise::progress::theil_sen_slope(&xy),
             normal: nrm,
             latest_positive_percent_of_normal: latest
                 .and_then(|p| pct(p.max_deg.max(0.0), nrm.positive_deg)),
@@ -239,7 +454,7 @@ pub fn compute(
             points,
         });
     }
-    // Adherence.
+    // Adherence: ended sessions with a completed set.
     let mut weeks = Vec::new();
     if let Some(first) = prescriptions.first() {
         let mut w = week_start_ms(first.created_at_ms);
@@ -247,14 +462,15 @@ pub fn compute(
         let mut guard = 0;
         while w <= last && guard < 520 {
             let end = w + 7 * 86_400_000;
-            let prescribed = prescriptions
-                .iter()
-                .rev()
-                .find(|p| p.created_at_ms < end)
-                .map_or(0, |p| p.sessions_per_week);
+            let prescribed = plan_at(prescriptions, end - 1).map_or(0, |p| p.sessions_per_week);
             let done = sessions
                 .iter()
-                .filter(|(s, _)| s.started_at_ms >= w && s.started_at_ms < end)
+                .filter(|(s, r)| {
+                    s.started_at_ms >= w
+                        && s.started_at_ms < end
+                        && !s.is_live()
+                        && r.sets.iter().any(|x| x.completed)
+                })
                 .count() as i64;
             weeks.push(WeekAdherence {
                 week_start: date_string(w),
@@ -267,14 +483,42 @@ pub fn compute(
     }
     let prescribed: i64 = weeks.iter().map(|w| w.prescribed).sum();
     let done: i64 = weeks.iter().map(|w| w.done.min(w.prescribed)).sum();
+    let pain = sessions
+        .iter()
+        .filter(|(s, _)| !s.is_live() && (s.pain_before.is_some() || s.pain_after.is_some()))
+        .map(|(s, _)| PainPoint {
+            session_id: s.id,
+            started_at_ms: s.started_at_ms,
+            before: s.pain_before,
+            after: s.pain_after,
+        })
+        .collect();
+    let quickdash_due = quickdash
+        .last()
+        .is_none_or(|q| now_ms - q.answered_at_ms >= QUICKDASH_INTERVAL_DAYS * 86_400_000);
+    let latest_session = counted_sessions.last().map(|(s, _)| s);
     Progress {
         patient_id,
-        session_count: sessions.len(),
+        session_count: counted_sessions.len(),
+        latest_session_id: latest_session.map(|s| s.id),
+        latest_session_at_ms: latest_session.map(|s| s.started_at_ms),
+        live_session: sessions
+            .iter()
+            .rev()
+            .find(|(s, _)| s.is_live())
+            .map(|(s, _)| LiveSession {
+                session_id: s.id,
+                started_at_ms: s.started_at_ms,
+            }),
+        exercises,
         joints,
         adherence: Adherence {
             ratio: (prescribed > 0).then(|| done as f64 / prescribed as f64),
             weeks,
         },
+        pain,
+        quickdash,
+        quickdash_due,
     }
 }
 
@@ -287,7 +531,14 @@ pub async fn load(state: &AppState, patient: Uuid) -> Result<Progress> {
         with_rom.push((s, r));
     }
     let prescriptions = state.db.prescriptions_of(patient).await?;
-    Ok(compute(patient, &with_rom, &prescriptions, now_ms()))
+    let quickdash = state.db.quickdash_of(patient).await?;
+    Ok(compute(
+        patient,
+        &with_rom,
+        &prescriptions,
+        quickdash,
+        now_ms(),
+    ))
 }
 
 /// `GET /api/v1/patients/{id}/progress`.

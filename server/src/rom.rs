@@ -4,8 +4,8 @@
 //!   interpolation between order statistics), so up to 2 % of the samples at either end
 //!   (spikes, a sensor knocked) do not move them; `range_deg = max_deg - min_deg`. The raw
 //!   extremes are reported beside them.
-//! - Repetitions: telearm-motion's detector
-//!   ([`telearm_motion::repetitions::detect_repetitions`] with
+//! - Repetitions: telearm-exercise's detector
+//!   ([`telearm_exercise::repetitions::detect_repetitions`] with
 //!   [`RepetitionConfig::default`]), the one the patient's agent runs for its status line
 //!   and its "Session ended: ... N repetitions", on the same samples, so the two counts
 //!   agree. In short (its module doc has the details): a 0.2 s centred moving average,
@@ -30,15 +30,28 @@
 //!   quality >= 0.8 and gaps <= 1 % of the duration; `fair` needs >= 0.5 and <= 5 %;
 //!   otherwise `poor`.
 //!
+//! - Sets (`sets`): each set of the session ([`crate::store::SetRow`], marked by the agent
+//!   or migrated), or for a session without marks the sets that can be attributed with
+//!   certainty to an exercise of the plan in force when it started
+//!   ([`telearm_exercise::sets::attribute_unmarked`]), analysed with
+//!   [`telearm_exercise::sets::analyse_set`] on the samples between the set's start and
+//!   end: repetitions of the exercise's primary joint angle, their amplitudes, the set's
+//!   peak, the range of each measured joint angle and the goal. A set is `completed` when it
+//!   has an end (a migrated or attributed one: when the session has ended) and the session
+//!   has ended; only completed sets count for progress (progress.rs).
+//!
 //! Results are cached per ended session (`session_results`); a cached result without
 //! `repetition_list` (written by a server before this detector) does not parse and is
 //! computed afresh.
 
 use serde::{Deserialize, Serialize};
-use telearm_motion::repetitions::{RepetitionConfig, detect_repetitions};
-use telearm_wire::{JOINT_COUNT, Joint, Sample};
+use telearm_exercise::ExerciseId;
+use telearm_exercise::repetitions::{RepetitionConfig, detect_repetitions};
+use telearm_exercise::sets::{SetAnalysis, analyse_set, attribute_unmarked};
+use telearm_wire::{JOINT_COUNT, Joint, Sample, Side};
+use uuid::Uuid;
 
-use crate::store::JointTarget;
+use crate::store::{JointTarget, Prescription, SetRow, SetSource};
 
 /// Lower robust percentile.
 pub const LOW_PERCENTILE: f64 = 2.0;
@@ -127,6 +140,148 @@ pub struct SessionRom {
     pub joints: Vec<JointRom>,
     /// Data quality.
     pub quality: Quality,
+    /// The session's sets, in order ([`add_sets`]).
+    pub sets: Vec<SetResult>,
+}
+
+/// One set of a session with its analysis.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SetResult {
+    /// 0-based order in the session.
+    pub set_index: u32,
+    /// Exercise.
+    pub exercise: ExerciseId,
+    /// Arm.
+    pub side: Side,
+    /// Marked by the agent, migrated from an older session, or attributed by the server.
+    pub source: SetSource,
+    /// Start on the session clock, s.
+    pub start_s: f64,
+    /// End, s (None: not ended).
+    pub end_s: Option<f64>,
+    /// Ended, in a session that has ended: the sets progress is computed from.
+    pub completed: bool,
+    /// Plan version followed, if any.
+    pub prescription_id: Option<Uuid>,
+    /// Item of the plan.
+    pub item_index: Option<u32>,
+    /// 1-based set number within the item.
+    pub set_number: Option<u32>,
+    /// Sets of the item.
+    pub planned_sets: Option<u32>,
+    /// Repetitions asked for.
+    pub planned_repetitions: Option<u32>,
+    /// The agent's live count at the set's end.
+    pub agent_repetitions: Option<u32>,
+    /// Repetitions counted on the stored samples (`analysis.repetitions.len()`).
+    pub repetition_count: usize,
+    /// Repetitions, peak, range of motion and goal.
+    pub analysis: SetAnalysis,
+}
+
+/// The goal of a set of `exercise` on `side` under a plan: the first item of that exercise
+/// and side.
+pub fn plan_goal(
+    plan: Option<&Prescription>,
+    exercise: ExerciseId,
+    side: Side,
+) -> Option<(f64, f64)> {
+    plan?
+        .items
+        .iter()
+        .find(|i| i.exercise == exercise && i.side == side)
+        .or_else(|| plan?.items.iter().find(|i| i.exercise == exercise))
+        .map(|i| (i.goal_deg, i.tolerance_deg))
+}
+
+/// Analyses the sets of a session into `rom.sets`: the stored `sets`, or when there are
+/// none the sets attributed to the exercises of `plan` (the plan in force when the session
+/// started). `ended`: whether the session has ended.
+pub fn add_sets(
+    rom: &mut SessionRom,
+    samples: &[Sample],
+    side: Side,
+    sets: &[SetRow],
+    plan: Option<&Prescription>,
+    ended: bool,
+) {
+    let t_s: Vec<f64> = samples.iter().map(|s| s.t_us as f64 / 1e6).collect();
+    let angles = |a: usize, b: usize| {
+        move |j: Joint| -> Vec<f64> {
+            samples[a..b]
+                .iter()
+                .map(|s| f64::from(s.angles_deg[j.index()]))
+                .collect()
+        }
+    };
+    if sets.is_empty() {
+        let prescribed: Vec<ExerciseId> = plan
+            .map(|p| p.items.iter().map(|i| i.exercise).collect())
+            .unwrap_or_default();
+        let found = attribute_unmarked(&prescribed, &t_s, angles(0, samples.len()));
+        for (k, f) in found.into_iter().enumerate() {
+            let (a, b) = f.samples;
+            let goal = plan_goal(plan, f.exercise, side);
+            let analysis = analyse_set(f.exercise, &t_s[a..b], angles(a, b), goal);
+            rom.sets.push(SetResult {
+                set_index: k as u32,
+                exercise: f.exercise,
+                side,
+                source: SetSource::Attributed,
+                start_s: t_s.get(a).copied().unwrap_or(0.0),
+                end_s: b.checked_sub(1).and_then(|i| t_s.get(i).copied()),
+                completed: ended,
+                prescription_id: None,
+                item_index: None,
+                set_number: None,
+                planned_sets: None,
+                planned_repetitions: None,
+                agent_repetitions: None,
+                repetition_count: analysis.repetitions.len(),
+                analysis,
+            });
+        }
+        return;
+    }
+    for set in sets {
+        let end_us = match (set.end_us, set.source) {
+            (Some(e), _) => Some(e),
+            (None, SetSource::Migrated) if ended => Some(i64::MAX),
+            _ => None,
+        };
+        let a = samples.partition_point(|s| s.t_us < set.start_us);
+        let b = match end_us {
+            Some(e) => samples.partition_point(|s| s.t_us <= e),
+            None => samples.len(),
+        };
+        let b = b.max(a);
+        let goal = match (set.goal_deg, set.tolerance_deg) {
+            (Some(g), Some(t)) => Some((g, t)),
+            _ => plan_goal(plan, set.exercise, set.side),
+        };
+        let analysis = analyse_set(set.exercise, &t_s[a..b], angles(a, b), goal);
+        rom.sets.push(SetResult {
+            set_index: set.set_index,
+            exercise: set.exercise,
+            side: set.side,
+            source: set.source,
+            start_s: set.start_us as f64 / 1e6,
+            end_s: match end_us {
+                Some(i64::MAX) => b.checked_sub(1).and_then(|i| t_s.get(i).copied()),
+                Some(e) => Some(e as f64 / 1e6),
+                None => None,
+            },
+            completed: ended && end_us.is_some(),
+            prescription_id: set.prescription_id,
+            item_index: set.item_index,
+            set_number: set.set_number,
+            planned_sets: set.planned_sets,
+            planned_repetitions: set.planned_repetitions,
+            agent_repetitions: set.agent_repetitions,
+            repetition_count: analysis.repetitions.len(),
+            analysis,
+        });
+    }
 }
 
 /// Percentile `p` (0..=100) of sorted values, linear interpolation (Hyndman-Fan type 7).
@@ -293,6 +448,7 @@ pub fn compute(
             longest_gap_s,
             reasons,
         },
+        sets: Vec::new(),
     }
 }
 

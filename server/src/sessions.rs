@@ -28,16 +28,23 @@ pub async fn authorized_session(
 
 /// Targets of the prescription in force at `at_ms` (the latest written before it).
 pub fn targets_at(prescriptions: &[Prescription], at_ms: i64) -> Vec<JointTarget> {
-    prescriptions
-        .iter()
-        .rev()
-        .find(|p| p.created_at_ms <= at_ms)
+    plan_at(prescriptions, at_ms)
         .map(|p| p.targets.clone())
         .unwrap_or_default()
 }
 
-/// ROM of a session: cached for ended sessions, computed afresh for live ones. The time in
-/// target uses the prescription in force when the session started.
+/// The prescription (plan version) in force at `at_ms`: the latest written before it.
+pub fn plan_at(prescriptions: &[Prescription], at_ms: i64) -> Option<&Prescription> {
+    prescriptions
+        .iter()
+        .rev()
+        .find(|p| p.created_at_ms <= at_ms)
+}
+
+/// ROM of a session, with its sets: cached for ended sessions, computed afresh for live
+/// ones. The time in target, the goals of unmarked sets and the exercises an unmarked
+/// session's sets are attributed to come from the prescription in force when the session
+/// started.
 pub async fn session_rom(db: &Db, s: &SessionRow) -> Result<SessionRom, StoreError> {
     if s.ended_at_ms.is_some()
         && let Some(json) = db.session_result(s.id).await?
@@ -46,13 +53,21 @@ pub async fn session_rom(db: &Db, s: &SessionRow) -> Result<SessionRom, StoreErr
         return Ok(r);
     }
     let samples = db.samples(s.id).await?;
+    let sets = db.sets_of(s.id).await?;
     let prescriptions = db.prescriptions_of(s.patient_id).await?;
-    let targets = targets_at(&prescriptions, s.started_at_ms);
+    let plan = plan_at(&prescriptions, s.started_at_ms).cloned();
+    let targets = plan.as_ref().map(|p| p.targets.clone()).unwrap_or_default();
     let rate = s.sample_rate_hz;
     let cal = s.calibration_quality;
-    let r = tokio::task::spawn_blocking(move || rom::compute(&samples, rate, cal, &targets))
-        .await
-        .map_err(|_| StoreError::Corrupt("rom computation panicked"))?;
+    let side = s.side;
+    let ended = s.ended_at_ms.is_some();
+    let r = tokio::task::spawn_blocking(move || {
+        let mut r = rom::compute(&samples, rate, cal, &targets);
+        rom::add_sets(&mut r, &samples, side, &sets, plan.as_ref(), ended);
+        r
+    })
+    .await
+    .map_err(|_| StoreError::Corrupt("rom computation panicked"))?;
     if s.ended_at_ms.is_some()
         && let Ok(json) = serde_json::to_string(&r)
     {
@@ -137,4 +152,35 @@ pub async fn get_samples(
         )
         .await?;
     Ok(Json(state.db.samples(id).await?))
+}
+
+/// The server's repetition count of one set of a session (on its stored samples), `None`
+/// if there is no such set.
+pub async fn set_count(
+    db: &Db,
+    session: Uuid,
+    set_index: u32,
+) -> Result<Option<usize>, StoreError> {
+    let Some(s) = db.session(session).await? else {
+        return Ok(None);
+    };
+    let sets: Vec<_> = db
+        .sets_of(session)
+        .await?
+        .into_iter()
+        .filter(|x| x.set_index == set_index)
+        .collect();
+    if sets.is_empty() {
+        return Ok(None);
+    }
+    let samples = db.samples(session).await?;
+    let side = s.side;
+    let r = tokio::task::spawn_blocking(move || {
+        let mut r = rom::compute(&[], 100.0, 1.0, &[]);
+        rom::add_sets(&mut r, &samples, side, &sets, None, true);
+        r
+    })
+    .await
+    .map_err(|_| StoreError::Corrupt("set count panicked"))?;
+    Ok(r.sets.first().map(|x| x.repetition_count))
 }

@@ -26,6 +26,9 @@ use uuid::Uuid;
 
 use crate::chunk;
 
+mod exercise;
+pub use exercise::{ClinicalContext, MarkOutcome, Note, PlanItem, QuickDashRow, SetRow, SetSource};
+
 /// Embedded migrations (top-level `migrations/`).
 pub static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrations");
 
@@ -153,15 +156,33 @@ pub struct Patient {
     pub notes: String,
     /// Creation time.
     pub created_at_ms: i64,
+    /// Diagnosis, affected and dominant side, language.
+    #[serde(flatten)]
+    pub clinical: ClinicalContext,
 }
 
 fn patient_from_row(r: &SqliteRow) -> Result<Patient> {
+    let side = |col: &'static str| -> Result<Option<Side>> {
+        let v: Option<String> = r.try_get(col)?;
+        v.map(|v| Side::from_str(&v).map_err(|_| StoreError::Corrupt(col)))
+            .transpose()
+    };
+    let language: String = r.try_get("language")?;
     Ok(Patient {
         id: parse_uuid(r.try_get("id")?, "patients.id")?,
         display_name: r.try_get("display_name")?,
         birth_year: r.try_get("birth_year")?,
         notes: r.try_get("notes")?,
         created_at_ms: r.try_get("created_at_ms")?,
+        clinical: ClinicalContext {
+            diagnosis: r.try_get("diagnosis")?,
+            icd10: r.try_get("icd10")?,
+            affected_side: side("affected_side")?,
+            dominant_side: side("dominant_side")?,
+            language: language
+                .parse()
+                .map_err(|_| StoreError::Corrupt("patients.language"))?,
+        },
     })
 }
 
@@ -212,13 +233,17 @@ pub struct Prescription {
     pub created_by: Uuid,
     /// When it was written (it applies from then on).
     pub created_at_ms: i64,
-    /// Exercise names.
+    /// First day of the plan (YYYY-MM-DD, UTC); None = the day it was written.
+    pub start_date: Option<String>,
+    /// The plan: exercises in order, with sets, repetitions and goals.
+    pub items: Vec<PlanItem>,
+    /// Exercise names (the items' exercises in order; what prescriptions before plans held).
     pub exercises: Vec<String>,
-    /// Target repetitions per session.
+    /// Repetitions per set of the first item (what prescriptions before plans held).
     pub target_repetitions: i64,
     /// Sessions per week.
     pub sessions_per_week: i64,
-    /// Target range per joint.
+    /// Target range per joint of prescriptions written before plans (empty for plans).
     pub targets: Vec<JointTarget>,
 }
 
@@ -243,6 +268,18 @@ pub struct SessionRow {
     pub sample_rate_hz: f64,
     /// Agent's calibration quality 0..1.
     pub calibration_quality: f64,
+    /// Pain before the session (0-10), as the patient rated it.
+    pub pain_before: Option<i64>,
+    /// Pain after the session (0-10).
+    pub pain_after: Option<i64>,
+}
+
+impl SessionRow {
+    /// Whether the session is still being recorded (no end yet): its numbers are live,
+    /// never "latest".
+    pub fn is_live(&self) -> bool {
+        self.ended_at_ms.is_none()
+    }
 }
 
 fn session_from_row(r: &SqliteRow) -> Result<SessionRow> {
@@ -257,6 +294,8 @@ fn session_from_row(r: &SqliteRow) -> Result<SessionRow> {
         ended_at_ms: r.try_get("ended_at_ms")?,
         sample_rate_hz: r.try_get("sample_rate_hz")?,
         calibration_quality: r.try_get("calibration_quality")?,
+        pain_before: r.try_get("pain_before")?,
+        pain_after: r.try_get("pain_after")?,
     })
 }
 
@@ -281,7 +320,7 @@ pub struct AuditEntry {
     pub detail: String,
 }
 
-const SESSION_COLS: &str = "id, patient_id, device_id, side, exercise, started_at_ms, ended_at_ms, sample_rate_hz, calibration_quality";
+const SESSION_COLS: &str = "id, patient_id, device_id, side, exercise, started_at_ms, ended_at_ms, sample_rate_hz, calibration_quality, pain_before, pain_after";
 
 /// Handle to the database (cheap to clone).
 #[derive(Clone, Debug)]
@@ -330,6 +369,7 @@ impl Db {
             .connect_with(opts.clone())
             .await?;
         MIGRATOR.run(&write).await?;
+        exercise::carry_forward_prescriptions(&write).await?;
         let checkpointer = SqlitePoolOptions::new()
             .max_connections(1)
             .connect_with(opts.clone())
@@ -506,6 +546,7 @@ impl Db {
             birth_year,
             notes: notes.to_owned(),
             created_at_ms: now_ms(),
+            clinical: ClinicalContext::default(),
         };
         let mut tx = self.write.begin().await?;
         sqlx::query(
@@ -684,8 +725,8 @@ impl Db {
             serde_json::to_string(&p.exercises).map_err(|_| StoreError::Corrupt("exercises"))?;
         let mut tx = self.write.begin().await?;
         sqlx::query(
-            "INSERT INTO prescriptions (id, patient_id, created_by, created_at_ms, exercises, target_repetitions, sessions_per_week)
-             VALUES (?, ?, ?, ?, ?, ?, ?)",
+            "INSERT INTO prescriptions (id, patient_id, created_by, created_at_ms, exercises, target_repetitions, sessions_per_week, start_date)
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
         )
         .bind(p.id.to_string())
         .bind(p.patient_id.to_string())
@@ -694,8 +735,10 @@ impl Db {
         .bind(exercises)
         .bind(p.target_repetitions)
         .bind(p.sessions_per_week)
+        .bind(&p.start_date)
         .execute(&mut *tx)
         .await?;
+        exercise::insert_items(&mut tx, p.id, &p.items).await?;
         for t in &p.targets {
             sqlx::query(
                 "INSERT INTO prescription_targets (prescription_id, joint, min_deg, max_deg) VALUES (?, ?, ?, ?)",
@@ -750,6 +793,8 @@ impl Db {
                     .map_err(|_| StoreError::Corrupt("prescriptions.exercises"))?,
                 target_repetitions: r.try_get("target_repetitions")?,
                 sessions_per_week: r.try_get("sessions_per_week")?,
+                start_date: r.try_get("start_date")?,
+                items: self.items_of(&id).await?,
                 targets,
             });
         }

@@ -11,7 +11,11 @@
 //!    [`ServerMessage::Welcome`] or an error and closes with [`close_code::UNSUPPORTED_VERSION`].
 //! 3. Per session: [`AgentMessage::SessionStart`], any number of [`AgentMessage::Batch`]
 //!    (each acknowledged by [`ServerMessage::BatchAck`] only after it is durably committed),
-//!    then [`AgentMessage::SessionEnd`].
+//!    then [`AgentMessage::SessionEnd`]. From protocol version 3 on, the agent also marks
+//!    where each set of an exercise starts and ends ([`AgentMessage::SetStart`],
+//!    [`AgentMessage::SetEnd`]) and sends the patient's pain before and after the session
+//!    ([`AgentMessage::Pain`]); these are kept by the agent until the session's end is
+//!    acknowledged and are idempotent like everything else.
 //!
 //! Identity and idempotency: a session is a UUID made by the agent, a batch is
 //! `(session_id, seq)`. Re-sending a batch that is already stored gets an ack with
@@ -36,13 +40,19 @@ use uuid::Uuid;
 ///
 /// - 1: JSON text frames only.
 /// - 2: as 1, plus batches as binary frames ([`binary`]), in any mix with JSON batches.
-pub const PROTOCOL_VERSION: u32 = 2;
+/// - 3: as 2, plus set marks ([`AgentMessage::SetStart`], [`AgentMessage::SetEnd`]) and
+///   pain ratings ([`AgentMessage::Pain`]). Sessions of version 1 and 2 agents have no set
+///   marks: the server stores them as unguided (docs/server.md, "Sets").
+pub const PROTOCOL_VERSION: u32 = 3;
+
+/// First protocol version with set marks and pain ratings.
+pub const SET_MARKS_SINCE: u32 = 3;
 
 /// First protocol version in which batches may be sent as binary frames.
 pub const BINARY_BATCHES_SINCE: u32 = 2;
 
 /// Versions this build of the server accepts (it answers in the version of the hello).
-pub const SUPPORTED_VERSIONS: &[u32] = &[1, 2];
+pub const SUPPORTED_VERSIONS: &[u32] = &[1, 2, 3];
 
 /// Whether a connection whose hello announced `protocol_version` may send binary batch
 /// frames ([`Batch::to_binary`]). An agent should also check the welcome's
@@ -71,6 +81,8 @@ pub mod limits {
     pub const MAX_SAMPLE_RATE_HZ: f32 = 1000.0;
     /// Longest exercise name in bytes.
     pub const MAX_EXERCISE_BYTES: usize = 64;
+    /// Most sets in one session.
+    pub const MAX_SETS_PER_SESSION: u32 = 1000;
     /// Joint angles outside +-this many degrees are rejected as malformed.
     pub const MAX_ABS_ANGLE_DEG: f32 = 360.0;
     /// Quaternions whose norm differs from 1 by more than this are rejected.
@@ -105,6 +117,8 @@ pub mod close_code {
 /// The joints, sides and segments named in these messages: one definition for the whole
 /// project (the `telearm-body` crate), re-exported so both sides of the wire name them here.
 pub use telearm_body::{JOINT_COUNT, Joint, SEGMENT_COUNT, Segment, Side, UnknownName};
+/// The exercises and the pain scale: one definition (the `telearm-exercise` crate).
+pub use telearm_exercise::{ExerciseId, clinical::PainScore};
 
 /// One time step of a session.
 ///
@@ -151,6 +165,101 @@ pub enum AgentMessage {
         /// `None` for a session without any batch.
         last_seq: Option<u64>,
     },
+    /// A set of an exercise begins (protocol version 3 on).
+    SetStart(SetStart),
+    /// The set ends (protocol version 3 on).
+    SetEnd(SetEnd),
+    /// The patient's pain before or after the session (protocol version 3 on).
+    Pain(PainReport),
+}
+
+/// The start of one set: which exercise, and what the plan asked for.
+///
+/// Sets of a session are numbered 0, 1, 2, ... in the order done (`set_index`); sending
+/// the same start again is accepted, a different one for the same index is a
+/// [`ErrorCode::ConflictingBatch`]-like conflict answered as malformed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SetStart {
+    /// Session (must have been started on this device).
+    pub session_id: Uuid,
+    /// 0-based position of the set in the session, below [`limits::MAX_SETS_PER_SESSION`].
+    pub set_index: u32,
+    /// The exercise (an id of the catalogue, e.g. `"shoulder_flexion"`).
+    pub exercise: ExerciseId,
+    /// Arm.
+    pub side: Side,
+    /// Session time of the start, microseconds (the samples' clock).
+    pub t_us: i64,
+    /// The plan item this set belongs to; `None` for a set the patient chose freely.
+    pub plan: Option<SetPlan>,
+}
+
+/// What the plan asked of a set.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SetPlan {
+    /// The prescription (plan version) followed.
+    pub prescription_id: Uuid,
+    /// 0-based position of the item in the plan.
+    pub item_index: u32,
+    /// 1-based number of this set among the item's sets.
+    pub set_number: u32,
+    /// Sets of the item.
+    pub sets: u32,
+    /// Repetitions asked for in this set.
+    pub repetitions: u32,
+    /// End-range goal, degrees (amplitude in the exercise's direction).
+    pub goal_deg: f32,
+    /// Tolerance of the goal, degrees.
+    pub tolerance_deg: f32,
+}
+
+/// The end of one set.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SetEnd {
+    /// Session.
+    pub session_id: Uuid,
+    /// The set's index (as in its [`SetStart`]).
+    pub set_index: u32,
+    /// Session time of the end, microseconds.
+    pub t_us: i64,
+    /// Repetitions the agent counted live (telearm-exercise's detector on the set's
+    /// samples as sent; the server counts the stored samples alike).
+    pub repetitions: u32,
+}
+
+/// When a pain rating was given.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PainPhase {
+    /// Before the exercises.
+    Before,
+    /// After them.
+    After,
+}
+
+impl PainPhase {
+    /// `"before"` or `"after"`.
+    pub fn name(self) -> &'static str {
+        match self {
+            PainPhase::Before => "before",
+            PainPhase::After => "after",
+        }
+    }
+}
+
+/// The patient's pain (numeric rating scale 0-10) before or after a session.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PainReport {
+    /// Session.
+    pub session_id: Uuid,
+    /// Before or after.
+    pub phase: PainPhase,
+    /// 0 (no pain) to 10 (worst pain imaginable); anything else is malformed.
+    pub score: PainScore,
 }
 
 /// Session metadata sent once at the beginning.
@@ -309,6 +418,14 @@ pub enum WireError {
     /// Invalid session metadata.
     #[error("session start: {0}")]
     BadSessionStart(String),
+    /// An invalid set mark.
+    #[error("set {set_index}: {what}")]
+    BadSetMark {
+        /// The set.
+        set_index: u32,
+        /// What is wrong.
+        what: String,
+    },
     /// A binary frame with a wrong header or length ([`binary::BinaryError`]).
     #[error("malformed binary batch: {0}")]
     Binary(#[from] binary::BinaryError),
@@ -339,7 +456,11 @@ impl AgentMessage {
         match &msg {
             AgentMessage::Batch(b) => b.validate()?,
             AgentMessage::SessionStart(s) => s.validate()?,
-            AgentMessage::Hello { .. } | AgentMessage::SessionEnd { .. } => {}
+            AgentMessage::SetStart(s) => s.validate()?,
+            AgentMessage::SetEnd(e) => e.validate()?,
+            AgentMessage::Hello { .. }
+            | AgentMessage::SessionEnd { .. }
+            | AgentMessage::Pain(_) => {}
         }
         Ok(msg)
     }
@@ -391,6 +512,62 @@ impl SessionStart {
                 "exercise name must be 1..={} bytes",
                 limits::MAX_EXERCISE_BYTES
             )));
+        }
+        Ok(())
+    }
+}
+
+impl SetStart {
+    /// Checks the index, the time and the plan's numbers.
+    pub fn validate(&self) -> Result<(), WireError> {
+        let bad = |what: String| WireError::BadSetMark {
+            set_index: self.set_index,
+            what,
+        };
+        if self.set_index >= limits::MAX_SETS_PER_SESSION {
+            return Err(bad(format!(
+                "set_index must be below {}",
+                limits::MAX_SETS_PER_SESSION
+            )));
+        }
+        if self.t_us < 0 {
+            return Err(bad("t_us must not be negative".into()));
+        }
+        if let Some(p) = &self.plan {
+            if p.set_number == 0 || p.set_number > p.sets || p.sets > 100 {
+                return Err(bad(format!(
+                    "set_number {} of {} sets: needs 1 <= set_number <= sets <= 100",
+                    p.set_number, p.sets
+                )));
+            }
+            if p.repetitions > 1000 {
+                return Err(bad("repetitions must be 0..=1000".into()));
+            }
+            if !(p.goal_deg.is_finite() && (0.0..=360.0).contains(&p.goal_deg)) {
+                return Err(bad(format!("goal_deg {} outside 0..=360", p.goal_deg)));
+            }
+            if !(p.tolerance_deg.is_finite() && (0.0..=90.0).contains(&p.tolerance_deg)) {
+                return Err(bad(format!(
+                    "tolerance_deg {} outside 0..=90",
+                    p.tolerance_deg
+                )));
+            }
+        }
+        Ok(())
+    }
+}
+
+impl SetEnd {
+    /// Checks the index and the time.
+    pub fn validate(&self) -> Result<(), WireError> {
+        if self.set_index >= limits::MAX_SETS_PER_SESSION || self.t_us < 0 {
+            return Err(WireError::BadSetMark {
+                set_index: self.set_index,
+                what: format!(
+                    "set_index must be below {} and t_us not negative",
+                    limits::MAX_SETS_PER_SESSION
+                ),
+            });
         }
         Ok(())
     }
@@ -653,13 +830,63 @@ mod tests {
     }
 
     #[test]
+    fn set_marks_and_pain_parse_and_validate() {
+        let sid = Uuid::nil();
+        let start = AgentMessage::SetStart(SetStart {
+            session_id: sid,
+            set_index: 2,
+            exercise: ExerciseId::ElbowFlexion,
+            side: Side::Left,
+            t_us: 61_000_000,
+            plan: Some(SetPlan {
+                prescription_id: sid,
+                item_index: 1,
+                set_number: 1,
+                sets: 3,
+                repetitions: 10,
+                goal_deg: 120.0,
+                tolerance_deg: 5.0,
+            }),
+        });
+        let json = start.to_json();
+        assert!(
+            json.starts_with(r#"{"type":"set_start","session_id":"#),
+            "{json}"
+        );
+        assert!(json.contains(r#""exercise":"elbow_flexion""#), "{json}");
+        assert_eq!(AgentMessage::parse(&json).unwrap(), start);
+        let end = AgentMessage::SetEnd(SetEnd {
+            session_id: sid,
+            set_index: 2,
+            t_us: 90_000_000,
+            repetitions: 10,
+        });
+        assert_eq!(AgentMessage::parse(&end.to_json()).unwrap(), end);
+        let pain = format!(r#"{{"type":"pain","session_id":"{sid}","phase":"after","score":3}}"#);
+        match AgentMessage::parse(&pain).unwrap() {
+            AgentMessage::Pain(p) => assert_eq!((p.phase, p.score.value()), (PainPhase::After, 3)),
+            other => panic!("{other:?}"),
+        }
+        // Out of range, unknown exercise, set_number 0: malformed, never a panic.
+        for bad in [
+            pain.replace(r#""score":3"#, r#""score":11"#),
+            json.replace("elbow_flexion", "elbow_wiggle"),
+            json.replace(r#""set_number":1"#, r#""set_number":0"#),
+            json.replace(r#""t_us":61000000"#, r#""t_us":-1"#),
+        ] {
+            assert!(AgentMessage::parse(&bad).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
     fn versions_and_binary_negotiation() {
-        assert_eq!(PROTOCOL_VERSION, 2);
-        assert_eq!(SUPPORTED_VERSIONS, &[1, 2]);
+        assert_eq!(PROTOCOL_VERSION, 3);
+        assert_eq!(SUPPORTED_VERSIONS, &[1, 2, 3]);
         assert!(!binary_batches_allowed(0));
         assert!(!binary_batches_allowed(1));
         assert!(binary_batches_allowed(2));
-        assert!(!binary_batches_allowed(3));
+        assert!(binary_batches_allowed(3));
+        assert!(!binary_batches_allowed(4));
         // A binary frame that is not a batch at all gets a typed error, not a JSON one.
         assert_eq!(
             AgentMessage::parse_binary(br#"{"type":"hello"}"#),
