@@ -75,6 +75,62 @@ impl LiveHub {
     }
 }
 
+/// What a viewer who connects in the middle of a set needs to show it from its start:
+/// for the patient's session being recorded (if any), a `session_started`, then for its
+/// set in progress a `set_started` (the same shape as the live one) and one `samples`
+/// message with the set's stored samples so far (`"catch_up": true`). Sent before the live
+/// messages; a viewer drops live samples it already has (by `t_us`).
+pub async fn catch_up(db: &crate::store::Db, patient: Uuid) -> Vec<String> {
+    let Ok(sessions) = db.sessions_of(patient).await else {
+        return Vec::new();
+    };
+    let Some(s) = sessions.iter().rev().find(|s| s.is_live()) else {
+        return Vec::new();
+    };
+    let mut out = vec![
+        serde_json::json!({
+            "type": "session_started", "session_id": s.id, "side": s.side,
+            "exercise": s.exercise, "sample_rate_hz": s.sample_rate_hz,
+            "started_at_unix_ms": s.started_at_ms, "catch_up": true
+        })
+        .to_string(),
+    ];
+    let Ok(sets) = db.sets_of(s.id).await else {
+        return out;
+    };
+    let Some(set) = sets.iter().rev().find(|x| x.end_us.is_none()) else {
+        return out;
+    };
+    let plan = set.planned_repetitions.map(|reps| {
+        serde_json::json!({
+            "prescription_id": set.prescription_id, "item_index": set.item_index,
+            "set_number": set.set_number, "sets": set.planned_sets, "repetitions": reps,
+            "goal_deg": set.goal_deg, "tolerance_deg": set.tolerance_deg
+        })
+    });
+    out.push(
+        serde_json::json!({
+            "type": "set_started", "session_id": s.id, "set_index": set.set_index,
+            "exercise": set.exercise, "side": set.side, "t_us": set.start_us, "plan": plan,
+            "catch_up": true
+        })
+        .to_string(),
+    );
+    if let Ok(samples) = db.samples(s.id).await {
+        let from = samples.partition_point(|x| x.t_us < set.start_us);
+        if from < samples.len() {
+            out.push(
+                serde_json::json!({
+                    "type": "samples", "session_id": s.id, "seq": null,
+                    "samples": &samples[from..], "catch_up": true
+                })
+                .to_string(),
+            );
+        }
+    }
+    out
+}
+
 /// Refuses a WebSocket upgrade whose `Origin` names another host than `Host`: browsers
 /// send cookies with cross-site WebSocket requests (no CORS preflight protects them), so
 /// another site's page could otherwise open a logged-in physician's or patient's live
@@ -110,19 +166,28 @@ pub async fn live_ws(
         .audit(me.id(), "view_live", Some(id), None, "")
         .await?;
     let rx = state.live.subscribe(id);
+    let first = catch_up(&state.db, id).await;
     let shutdown = state.shutdown.clone();
     let token = state.connections.clone();
     Ok(ws.on_upgrade(move |socket| async move {
-        relay(socket, rx, shutdown).await;
+        relay(socket, first, rx, shutdown).await;
         drop(token);
     }))
 }
 
-async fn relay(
+/// Sends `first`, then every published message, until either side closes.
+pub async fn relay(
     mut socket: WebSocket,
+    first: Vec<String>,
     mut rx: broadcast::Receiver<Arc<str>>,
     mut shutdown: tokio::sync::watch::Receiver<bool>,
 ) {
+    for text in first {
+        match tokio::time::timeout(SEND_TIMEOUT, socket.send(Message::Text(text.into()))).await {
+            Ok(Ok(())) => {}
+            _ => return,
+        }
+    }
     loop {
         tokio::select! {
             msg = rx.recv() => {

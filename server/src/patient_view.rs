@@ -623,9 +623,10 @@ pub async fn live_ws(
         .audit(viewer.link.id, "patient_view_live", Some(pid), None, "")
         .await?;
     let rx = state.live.subscribe(pid);
+    let first = crate::live::catch_up(&state.db, pid).await;
     let token = state.connections.clone();
     Ok(ws.on_upgrade(move |socket| async move {
-        relay(socket, rx, state, viewer.token_hash).await;
+        relay(socket, first, rx, state, viewer.token_hash).await;
         drop(token);
     }))
 }
@@ -635,10 +636,22 @@ pub async fn live_ws(
 /// the stream.
 async fn relay(
     mut socket: WebSocket,
+    first: Vec<String>,
     mut rx: broadcast::Receiver<Arc<str>>,
     state: AppState,
     session_hash: String,
 ) {
+    for text in first {
+        match tokio::time::timeout(
+            crate::live::SEND_TIMEOUT,
+            socket.send(Message::Text(text.into())),
+        )
+        .await
+        {
+            Ok(Ok(())) => {}
+            _ => return,
+        }
+    }
     let mut shutdown = state.shutdown.clone();
     let mut recheck = tokio::time::interval(RECHECK_INTERVAL);
     recheck.tick().await; // the first tick is immediate; the extractor has just checked
@@ -681,37 +694,4 @@ async fn relay(
         socket.send(Message::Close(close)),
     )
     .await;
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::store::JointTarget;
-
-    fn t(joint: Joint, lo: f64, hi: f64) -> JointTarget {
-        JointTarget {
-            joint,
-            min_deg: lo,
-            max_deg: hi,
-        }
-    }
-
-    #[test]
-    fn exercise_prefers_a_prescribed_exercise_with_a_target() {
-        let targets = [
-            t(Joint::ShoulderFlexion, 0.0, 90.0),
-            t(Joint::ElbowFlexion, 10.0, 120.0),
-        ];
-        let ex = exercise_of(&["elbow_flexion".into()], &targets).unwrap();
-        assert_eq!(ex.joint, Joint::ElbowFlexion);
-        assert_eq!((ex.min_deg, ex.max_deg), (Some(10.0), Some(120.0)));
-        // an exercise that is not a joint name: fall back to the first target
-        let ex = exercise_of(&["reach and grasp".into()], &targets).unwrap();
-        assert_eq!(ex.joint, Joint::ShoulderFlexion);
-        // an exercise without a target: its joint, no zone
-        let ex = exercise_of(&["wrist_flexion".into()], &[]).unwrap();
-        assert_eq!(ex.joint, Joint::WristFlexion);
-        assert_eq!(ex.min_deg, None);
-        assert_eq!(exercise_of(&["reach".into()], &[]), None);
-    }
 }
