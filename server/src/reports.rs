@@ -1,13 +1,20 @@
 //! Exports: session stream CSV, ROM summary CSV, FHIR R4 Observation bundle.
 //!
-//! FHIR coding: every Observation carries a local code from the code system
-//! [`LOCAL_CODE_SYSTEM`] (code = the joint name, e.g. `elbow_flexion`: "active range of
-//! motion of this signed joint angle over one session, 2nd to 98th percentile"). A LOINC
-//! code is added only where one was verified for the movement: LOINC 41387-2 "Shoulder
-//! External rotation Active Range of Motion Quantitative" on the external-rotation
-//! component of `shoulder_rotation`. Other movements have side-specific or generic LOINC
-//! codes that were not verified when this was written; they are left to the local code
-//! rather than guessed (see docs/api.md).
+//! Exports speak of sets: the ROM CSV has one row per set and measured joint angle; the
+//! FHIR Bundle holds the Patient, their Devices, one Observation per completed set and
+//! measured joint angle (a set of a live session: `preliminary`; a session without samples:
+//! nothing), pain before/after (LOINC 72514-3, "Pain severity - 0-10 verbal numeric rating
+//! [Score] - Reported") and QuickDASH scores. A joint angle no set measured is exported
+//! nowhere.
+//!
+//! FHIR coding: every ROM Observation carries a local code from [`LOCAL_CODE_SYSTEM`]
+//! (code = the joint name, e.g. `elbow_flexion`: "active range of motion of this signed
+//! joint angle within one set, 2nd to 98th percentile"). A LOINC code is added only where
+//! one was verified: 41387-2 "Shoulder External rotation Active Range of Motion
+//! Quantitative" on the external-rotation component of `shoulder_rotation`, 41299-9
+//! "Shoulder - left Abduction Active Range of Motion Quantitative" on left-arm shoulder
+//! abduction. Other movements and sides, and QuickDASH, are left to the local code rather
+//! than guessed (docs/api.md). Ids match FHIR's `[A-Za-z0-9\-.]{1,64}`.
 
 use std::fmt::Write as _;
 
@@ -94,47 +101,54 @@ pub async fn session_stream_csv(
     csv_response(out, &format!("session-{id}.csv"))
 }
 
-/// Header of the ROM CSV.
-pub const ROM_CSV_HEADER: &str = "session_id,started_at,exercise,side,joint,min_deg,max_deg,range_deg,repetitions,time_in_target_s,quality";
+/// Header of the ROM CSV: one row per set and measured joint angle.
+pub const ROM_CSV_HEADER: &str = "session_id,started_at,session_status,set_index,exercise,side,set_number,planned_sets,set_status,repetitions,planned_repetitions,peak_deg,goal_deg,tolerance_deg,goal_reached,joint,direction,min_deg,max_deg,range_deg,quality";
 
-fn rom_rows(out: &mut String, s: &SessionRow, r: &SessionRom) {
-    for j in &r.joints {
-        let tit = j
-            .time_in_target_s
-            .map(|t| format!("{t:.2}"))
-            .unwrap_or_default();
-        let _ = writeln!(
-            out,
-            "{},{},{},{},{},{:.2},{:.2},{:.2},{},{},{}",
-            s.id,
-            date_string(s.started_at_ms),
-            csv_field(&s.exercise),
-            s.side,
-            j.joint,
-            j.min_deg,
-            j.max_deg,
-            j.range_deg,
-            j.repetitions,
-            tit,
-            serde_json::to_value(r.quality.flag)
-                .ok()
-                .and_then(|v| v.as_str().map(str::to_owned))
-                .unwrap_or_default()
-        );
-    }
+fn opt<T: std::fmt::Display>(v: Option<T>) -> String {
+    v.map(|v| v.to_string()).unwrap_or_default()
 }
 
-/// Quotes a CSV field when needed and defuses spreadsheet formulas.
-fn csv_field(s: &str) -> String {
-    let s = if s.starts_with(['=', '+', '-', '@']) {
-        format!("'{s}")
-    } else {
-        s.to_owned()
-    };
-    if s.contains([',', '"', '\n', '\r']) {
-        format!("\"{}\"", s.replace('"', "\"\""))
-    } else {
-        s
+fn rom_rows(out: &mut String, s: &SessionRow, r: &SessionRom) {
+    let quality = serde_json::to_value(r.quality.flag)
+        .ok()
+        .and_then(|v| v.as_str().map(str::to_owned))
+        .unwrap_or_default();
+    for set in &r.sets {
+        let a = &set.analysis;
+        for m in &a.measures {
+            let _ = writeln!(
+                out,
+                "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.2},{:.2},{:.2},{}",
+                s.id,
+                date_string(s.started_at_ms),
+                if s.is_live() { "live" } else { "ended" },
+                set.set_index,
+                set.exercise,
+                set.side,
+                opt(set.set_number),
+                opt(set.planned_sets),
+                if set.completed {
+                    "completed"
+                } else {
+                    "not_completed"
+                },
+                set.repetition_count,
+                opt(set.planned_repetitions),
+                opt(a.peak_deg.map(|p| format!("{p:.2}"))),
+                opt(a.goal.map(|g| format!("{:.2}", g.goal_deg))),
+                opt(a.goal.map(|g| format!("{:.2}", g.tolerance_deg))),
+                opt(a.goal.map(|g| g.reached)),
+                m.joint,
+                serde_json::to_value(m.direction)
+                    .ok()
+                    .and_then(|v| v.as_str().map(str::to_owned))
+                    .unwrap_or_default(),
+                m.min_deg,
+                m.max_deg,
+                m.range_deg,
+                quality
+            );
+        }
     }
 }
 
@@ -194,68 +208,184 @@ fn deg(v: f64) -> Value {
     })
 }
 
-/// FHIR Observations of one session (one per joint).
-pub fn fhir_observations(s: &SessionRow, r: &SessionRom) -> Vec<Value> {
-    r.joints
-        .iter()
-        .map(|j| {
-            let mut components = vec![
-                json!({
-                    "code": {"coding": [{"system": LOCAL_CODE_SYSTEM, "code": format!("{}.min", j.joint), "display": "minimum (2nd percentile)"}]},
-                    "valueQuantity": deg(j.min_deg)
-                }),
-                json!({
-                    "code": {"coding": [{"system": LOCAL_CODE_SYSTEM, "code": format!("{}.max", j.joint), "display": "maximum (98th percentile)"}]},
-                    "valueQuantity": deg(j.max_deg)
-                }),
-            ];
-            if j.joint == Joint::ShoulderRotation {
-                components.push(json!({
-                    "code": {"coding": [{"system": "http://loinc.org", "code": "41387-2", "display": "Shoulder External rotation Active Range of Motion Quantitative"}]},
-                    "valueQuantity": deg((-j.min_deg).max(0.0))
-                }));
+/// A FHIR id from parts: every character outside `[A-Za-z0-9-.]` becomes `-`, at most 64.
+pub fn fhir_id(parts: &[&str]) -> String {
+    let joined = parts.join("-");
+    joined
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '.' {
+                c
+            } else {
+                '-'
             }
-            json!({
-                "resourceType": "Observation",
-                "id": format!("{}-{}", s.id, j.joint),
-                "status": "final",
-                "category": [{"coding": [{"system": "http://terminology.hl7.org/CodeSystem/observation-category", "code": "exam", "display": "Exam"}]}],
-                "code": {
-                    "coding": [{"system": LOCAL_CODE_SYSTEM, "code": j.joint.name(), "display": format!("{} active range of motion", j.joint)}],
-                    "text": format!("{} range of motion ({} side, exercise {})", j.joint, s.side, s.exercise)
-                },
-                "subject": {"reference": format!("Patient/{}", s.patient_id)},
-                "effectivePeriod": {
-                    "start": iso_datetime(s.started_at_ms),
-                    "end": iso_datetime(s.ended_at_ms.unwrap_or(s.started_at_ms + (r.duration_s * 1000.0) as i64))
-                },
-                "device": {"reference": format!("Device/{}", s.device_id)},
-                "valueQuantity": deg(j.range_deg),
-                "component": components,
-                "note": [{"text": format!("repetitions: {}; data quality: {:?}", j.repetitions, r.quality.flag)}]
-            })
         })
+        .take(64)
         .collect()
 }
 
-/// `GET /api/v1/patients/{id}/fhir`: a `collection` Bundle of all sessions' ROM.
+/// The verified LOINC code of a joint angle's movement on a side, if any (module doc).
+fn loinc_rom(joint: Joint, side: telearm_wire::Side) -> Option<(&'static str, &'static str)> {
+    match (joint, side) {
+        (Joint::ShoulderAbduction, telearm_wire::Side::Left) => Some((
+            "41299-9",
+            "Shoulder - left Abduction Active Range of Motion Quantitative",
+        )),
+        _ => None,
+    }
+}
+
+/// FHIR Observations of one session: one per set that counts (completed in an ended
+/// session; every set of a live one, `preliminary`) and measured joint angle, and the
+/// pain ratings. Nothing for a session without samples.
+pub fn fhir_observations(s: &SessionRow, r: &SessionRom) -> Vec<Value> {
+    if r.sample_count == 0 {
+        return Vec::new();
+    }
+    let status = if s.is_live() { "preliminary" } else { "final" };
+    let sid = s.id.to_string();
+    let subject = json!({"reference": format!("urn:uuid:{}", s.patient_id)});
+    let device = json!({"reference": format!("urn:uuid:{}", s.device_id)});
+    let mut out = Vec::new();
+    for set in &r.sets {
+        if !(set.completed || s.is_live()) {
+            continue;
+        }
+        let start_ms = s.started_at_ms + (set.start_s * 1000.0) as i64;
+        let end_ms = s.started_at_ms + (set.end_s.unwrap_or(r.duration_s) * 1000.0) as i64;
+        for m in &set.analysis.measures {
+            let j = m.joint;
+            let mut coding = vec![
+                json!({"system": LOCAL_CODE_SYSTEM, "code": j.name(), "display": format!("{j} active range of motion")}),
+            ];
+            if let Some((code, display)) = loinc_rom(j, set.side) {
+                coding
+                    .push(json!({"system": "http://loinc.org", "code": code, "display": display}));
+            }
+            let mut components = vec![
+                json!({
+                    "code": {"coding": [{"system": LOCAL_CODE_SYSTEM, "code": format!("{j}.min"), "display": "minimum (2nd percentile)"}]},
+                    "valueQuantity": deg(m.min_deg)
+                }),
+                json!({
+                    "code": {"coding": [{"system": LOCAL_CODE_SYSTEM, "code": format!("{j}.max"), "display": "maximum (98th percentile)"}]},
+                    "valueQuantity": deg(m.max_deg)
+                }),
+            ];
+            if j == Joint::ShoulderRotation {
+                components.push(json!({
+                    "code": {"coding": [{"system": "http://loinc.org", "code": "41387-2", "display": "Shoulder External rotation Active Range of Motion Quantitative"}]},
+                    "valueQuantity": deg((-m.min_deg).max(0.0))
+                }));
+            }
+            let goal = set
+                .analysis
+                .goal
+                .map(|g| {
+                    format!(
+                        "; goal {:.0} deg, {}",
+                        g.goal_deg,
+                        if g.reached { "reached" } else { "not reached" }
+                    )
+                })
+                .unwrap_or_default();
+            out.push(json!({
+                "resourceType": "Observation",
+                "id": fhir_id(&[&sid, &format!("s{}", set.set_index), j.name()]),
+                "status": status,
+                "category": [{"coding": [{"system": "http://terminology.hl7.org/CodeSystem/observation-category", "code": "exam", "display": "Exam"}]}],
+                "code": {
+                    "coding": coding,
+                    "text": format!("{j} range of motion ({} side, {} set {})", set.side, set.exercise, set.set_index + 1)
+                },
+                "subject": subject,
+                "effectivePeriod": {"start": iso_datetime(start_ms), "end": iso_datetime(end_ms.max(start_ms))},
+                "device": device,
+                "valueQuantity": deg(m.range_deg),
+                "component": components,
+                "note": [{"text": format!("repetitions: {}{goal}; data quality: {:?}", set.repetition_count, r.quality.flag)}]
+            }));
+        }
+    }
+    for (phase, value) in [("before", s.pain_before), ("after", s.pain_after)] {
+        let Some(v) = value else { continue };
+        out.push(json!({
+            "resourceType": "Observation",
+            "id": fhir_id(&[&sid, "pain", phase]),
+            "status": status,
+            "category": [{"coding": [{"system": "http://terminology.hl7.org/CodeSystem/observation-category", "code": "survey", "display": "Survey"}]}],
+            "code": {
+                "coding": [{"system": "http://loinc.org", "code": "72514-3", "display": "Pain severity - 0-10 verbal numeric rating [Score] - Reported"}],
+                "text": format!("pain {phase} the session")
+            },
+            "subject": subject,
+            "effectiveDateTime": iso_datetime(if phase == "before" { s.started_at_ms } else { s.ended_at_ms.unwrap_or(s.started_at_ms) }),
+            "valueInteger": v
+        }));
+    }
+    out
+}
+
+/// `GET /api/v1/patients/{id}/fhir`: a `collection` Bundle: the Patient, their Devices,
+/// the sets' ROM, pain and QuickDASH Observations.
 pub async fn patient_fhir_bundle(
     State(state): State<AppState>,
     me: CurrentUser,
     Path(id): Path<Uuid>,
 ) -> Result<Response> {
-    authorized_patient(&state, &me, id).await?;
+    let patient = authorized_patient(&state, &me, id).await?;
     state
         .db
         .audit(me.id(), "export_fhir", Some(id), None, "")
         .await?;
-    let mut entries = Vec::new();
+    let entry = |full: String, resource: Value| json!({"fullUrl": full, "resource": resource});
+    let mut p = json!({
+        "resourceType": "Patient",
+        "id": id.to_string(),
+        "name": [{"text": patient.display_name}],
+        "communication": [{"language": {"coding": [{"system": "urn:ietf:bcp:47", "code": patient.clinical.language.code()}]}}]
+    });
+    if let Some(y) = patient.birth_year
+        && (1900..=2100).contains(&y)
+    {
+        p["birthDate"] = json!(format!("{y:04}"));
+    }
+    let mut entries = vec![entry(format!("urn:uuid:{id}"), p)];
+    for d in state.db.devices_of(id).await? {
+        entries.push(entry(
+            format!("urn:uuid:{}", d.id),
+            json!({
+                "resourceType": "Device",
+                "id": d.id.to_string(),
+                "status": if d.revoked_at_ms.is_some() { "inactive" } else { "active" },
+                "deviceName": [{"name": d.name, "type": "user-friendly-name"}],
+                "patient": {"reference": format!("urn:uuid:{id}")}
+            }),
+        ));
+    }
     for s in state.db.sessions_of(id).await? {
         let r = session_rom(&state.db, &s).await?;
         for o in fhir_observations(&s, &r) {
-            let full = format!("urn:uuid:{}", Uuid::new_v4());
-            entries.push(json!({"fullUrl": full, "resource": o}));
+            entries.push(entry(format!("urn:uuid:{}", Uuid::new_v4()), o));
         }
+    }
+    for q in state.db.quickdash_of(id).await? {
+        entries.push(entry(
+            format!("urn:uuid:{}", Uuid::new_v4()),
+            json!({
+                "resourceType": "Observation",
+                "id": fhir_id(&[&id.to_string(), "quickdash", &q.answered_at_ms.to_string()]),
+                "status": "final",
+                "category": [{"coding": [{"system": "http://terminology.hl7.org/CodeSystem/observation-category", "code": "survey", "display": "Survey"}]}],
+                "code": {
+                    "coding": [{"system": LOCAL_CODE_SYSTEM, "code": "quickdash", "display": "QuickDASH disability/symptom score (0-100)"}],
+                    "text": "QuickDASH score"
+                },
+                "subject": {"reference": format!("urn:uuid:{id}")},
+                "effectiveDateTime": iso_datetime(q.answered_at_ms),
+                "valueQuantity": {"value": (q.score * 100.0).round() / 100.0, "unit": "score", "system": "http://unitsofmeasure.org", "code": "{score}"}
+            }),
+        ));
     }
     let bundle = json!({
         "resourceType": "Bundle",
@@ -284,10 +414,22 @@ mod tests {
     }
 
     #[test]
-    fn csv_fields_are_quoted_and_defused() {
-        assert_eq!(csv_field("plain"), "plain");
-        assert_eq!(csv_field("a,b"), "\"a,b\"");
-        assert_eq!(csv_field("=HYPERLINK()"), "'=HYPERLINK()");
+    fn fhir_ids_match_the_pattern() {
+        let id = fhir_id(&[
+            "0b7c6a3e-1f0e-4b1a-9d2f-5a6b7c8d9e0f",
+            "s12",
+            "shoulder_flexion",
+        ]);
+        assert_eq!(
+            id,
+            "0b7c6a3e-1f0e-4b1a-9d2f-5a6b7c8d9e0f-s12-shoulder-flexion"
+        );
+        assert!(id.len() <= 64);
+        assert!(
+            id.chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '.')
+        );
+        assert_eq!(fhir_id(&[&"x".repeat(100)]).len(), 64);
     }
 
     #[test]
