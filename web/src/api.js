@@ -3,6 +3,7 @@
 // server's API changes, this file changes and the pages do not.
 
 import { JOINT_KEYS as JOINT_ORDER } from './joints.js';
+import { normaliseCatalogue, setCatalogue, exercises as cachedExercises } from './exercises.js';
 
 /** Error from the API with the HTTP status and the server's message. */
 export class ApiError extends Error {
@@ -101,27 +102,29 @@ export const RANGE_DROP_FLAG_DEG_PER_WEEK = -3;
  * patient's progress; fine for a physician's few dozen patients.
  */
 export async function listPatients(nowMs = Date.now()) {
-  const list = await request('GET', '/patients');
+  const [list] = await Promise.all([request('GET', '/patients'), getExercises().catch(() => null)]);
   return Promise.all(
     list.map(async (p) => {
       const base = normalisePatient(p);
       try {
         return { ...base, ...summarise(await getProgress(base.id), nowMs) };
       } catch {
-        return { ...base, lastSessionAt: null, adherenceWeek: null, joints: {}, flags: [] };
+        return { ...base, lastSessionAt: null, liveSince: null, adherenceWeek: null, joints: {}, exercises: [], flags: [] };
       }
     }),
   );
 }
 
-/** Summary of a patient from its normalised progress (pure; unit-tested). */
+/**
+ * Summary of a patient from its normalised progress (pure; unit-tested): per exercise the
+ * latest completed session's value against the goal, the joints only where a completed set
+ * measured them, the last ended session ("latest"; a live one is `liveSince`, never latest).
+ */
 export function summarise(progress, nowMs) {
   const joints = {};
-  let lastMs = null;
   const flags = [];
   for (const j of progress.joints) {
-    for (const t of j.t) lastMs = lastMs === null ? t * 1000 : Math.max(lastMs, t * 1000);
-    if (j.latest === null && !j.target) continue;
+    if (!j.t.length) continue; // no completed set measured it: it is nobody's progress
     const li = j.countedIndex.at(-1);
     joints[j.key] = {
       rom: j.latest,
@@ -130,19 +133,28 @@ export function summarise(progress, nowMs) {
       target: j.target,
       reached: j.targetReached,
     };
-    if (j.slope !== null && j.slope <= RANGE_DROP_FLAG_DEG_PER_WEEK && j.countedIndex.length >= 3) {
-      flags.push({ kind: 'range_dropping', joint: j.key, text: `${j.key.replace(/_/g, ' ')} range dropping (${Math.round(j.slope)}°/week)` });
+  }
+  const exercises = (progress.exercises || []).filter((e) => e.sessions.length || e.prescribed).map((e) => ({
+    exercise: e.exercise, prescribed: e.prescribed, sessions: e.sessions.length, latest: e.latest, first: e.first, change: e.change,
+    slope: e.slope, goal: e.goal, tolerance: e.tolerance, goalShare: e.goalShare, latestReachedGoal: e.latestReachedGoal,
+  }));
+  for (const e of exercises) {
+    if (e.slope !== null && e.slope <= RANGE_DROP_FLAG_DEG_PER_WEEK && e.sessions >= 3) {
+      flags.push({ kind: 'range_dropping', exercise: e.exercise, text: `${e.exercise.replace(/_/g, ' ')} dropping (${Math.round(e.slope)}°/week)` });
     }
   }
-  if (lastMs === null) flags.unshift({ kind: 'no_session', text: 'no session yet' });
+  const lastMs = progress.latestSessionAtMs ?? null;
+  if (lastMs === null) flags.unshift({ kind: 'no_session', text: progress.liveSession ? 'first session live now' : 'no session yet' });
   else {
     const days = Math.floor((nowMs - lastMs) / 86400000);
     if (days >= NO_SESSION_FLAG_DAYS) flags.unshift({ kind: 'no_session', text: `no session in ${days} days` });
   }
   return {
     lastSessionAt: lastMs === null ? null : new Date(lastMs).toISOString(),
+    liveSince: progress.liveSession ? progress.liveSession.startedAtMs : null,
     adherenceWeek: progress.adherence ? progress.adherence.week : null,
     joints,
+    exercises,
     flags,
   };
 }
@@ -166,6 +178,11 @@ function normalisePatient(p) {
     birthYear: p.birth_year ?? null,
     notes: p.notes || '',
     side: null,
+    diagnosis: p.diagnosis || '',
+    icd10: p.icd10 ?? null,
+    affectedSide: p.affected_side ?? null,
+    dominantSide: p.dominant_side ?? null,
+    language: p.language || 'en',
   };
 }
 
@@ -192,6 +209,8 @@ function normaliseSession(s) {
     live: s.ended_at_ms === null || s.ended_at_ms === undefined,
     sampleRateHz: s.sample_rate_hz,
     calibrationQuality: s.calibration_quality,
+    painBefore: s.pain_before ?? null,
+    painAfter: s.pain_after ?? null,
   };
 }
 
@@ -237,6 +256,13 @@ export function normaliseProgress(d) {
   const cur = weeks.at(-1);
   return {
     sessionCount: d.session_count ?? 0,
+    latestSessionId: d.latest_session_id ? String(d.latest_session_id) : null,
+    latestSessionAtMs: d.latest_session_at_ms ?? null,
+    liveSession: d.live_session ? { sessionId: String(d.live_session.session_id), startedAtMs: d.live_session.started_at_ms } : null,
+    exercises: (d.exercises || []).map(normaliseExerciseProgress),
+    pain: (d.pain || []).map((p) => ({ sessionId: String(p.session_id), t: p.started_at_ms / 1000, before: p.before ?? null, after: p.after ?? null })),
+    quickdash: (d.quickdash || []).map((q) => ({ t: q.answered_at_ms / 1000, score: q.score, answers: q.answers || [] })),
+    quickdashDue: !!d.quickdash_due,
     joints,
     adherence: {
       ratio: d.adherence ? d.adherence.ratio ?? null : null,
@@ -246,6 +272,73 @@ export function normaliseProgress(d) {
       weeks,
     },
   };
+}
+
+/** One exercise's progress (server/src/progress.rs ExerciseProgress) in the app's names. */
+function normaliseExerciseProgress(e) {
+  const tr = e.trend || {};
+  return {
+    exercise: e.exercise,
+    prescribed: !!e.prescribed,
+    sessions: (e.sessions || []).map((x) => ({
+      sessionId: String(x.session_id), t: x.started_at_ms / 1000, value: x.value_deg ?? null,
+      sets: x.sets, setsReachingGoal: x.sets_reaching_goal, repetitions: x.repetitions,
+    })),
+    first: tr.first_deg ?? null,
+    latest: tr.latest_deg ?? null,
+    best: tr.best_deg ?? null,
+    change: tr.change_deg ?? null,
+    slope: tr.trend_deg_per_week ?? null,
+    latestSessionId: e.latest_session_id ? String(e.latest_session_id) : null,
+    latestAtMs: e.latest_at_ms ?? null,
+    goal: e.goal_deg ?? null,
+    tolerance: e.tolerance_deg ?? null,
+    setsCompleted: e.sets_completed ?? 0,
+    setsWithGoal: e.sets_with_goal ?? 0,
+    setsReachingGoal: e.sets_reaching_goal ?? 0,
+    goalShare: e.goal_share ?? null,
+    latestReachedGoal: e.latest_reached_goal ?? null,
+  };
+}
+
+/** The exercise catalogue (also cached for exerciseName()); the built-in copy if the server fails. */
+let catalogueLoad = null;
+export function getExercises() {
+  if (!catalogueLoad) {
+    catalogueLoad = request('GET', '/exercises').then((rows) => {
+      const list = normaliseCatalogue(rows || []);
+      setCatalogue(list);
+      return list;
+    }, (e) => {
+      catalogueLoad = null;
+      if (cachedExercises().length) return cachedExercises();
+      throw e;
+    });
+  }
+  return catalogueLoad;
+}
+
+/** Sets the patient's clinical context: {diagnosis, icd10|null, affectedSide|null, dominantSide|null, language}. */
+export async function setClinical(patientId, c) {
+  const body = {
+    diagnosis: c.diagnosis || '', icd10: c.icd10 || null, affected_side: c.affectedSide || null,
+    dominant_side: c.dominantSide || null, language: c.language || 'en',
+  };
+  return normalisePatient(await request('POST', `/patients/${enc(patientId)}/clinical`, body));
+}
+
+/** Notes, newest first: [{id, authorName, createdAtMs, body}] */
+export async function listNotes(patientId) {
+  const d = await request('GET', `/patients/${enc(patientId)}/notes`);
+  return (d || []).map(normaliseNote).sort((x, y) => y.createdAtMs - x.createdAtMs);
+}
+
+export async function addNote(patientId, body) {
+  return normaliseNote(await request('POST', `/patients/${enc(patientId)}/notes`, { body }));
+}
+
+function normaliseNote(n) {
+  return { id: String(n.id), authorId: n.author_id ? String(n.author_id) : null, authorName: n.author_name || '', createdAtMs: n.created_at_ms, body: n.body || '' };
 }
 
 /**
@@ -259,8 +352,23 @@ export async function getPrescription(patientId) {
   return newest ? normalisePrescription(newest) : null;
 }
 
-/** Writes a new prescription (it is in force from now on). */
+/**
+ * Writes a new plan (in force from now on): p = {items:[{exercise, side, sets, repetitions,
+ * goalDeg, toleranceDeg, holdS|null, restS}], sessionsPerWeek, startDate?}. The older shape
+ * {exercises, targets, targetRepetitions, sessionsPerWeek} is still accepted.
+ */
 export async function putPrescription(patientId, p) {
+  if (p.items) {
+    const body = {
+      items: p.items.map((it) => ({
+        exercise: it.exercise, side: it.side, sets: it.sets, repetitions: it.repetitions,
+        goal_deg: it.goalDeg, tolerance_deg: it.toleranceDeg, hold_s: it.holdS ?? null, rest_s: it.restS,
+      })),
+      sessions_per_week: p.sessionsPerWeek,
+    };
+    if (p.startDate) body.start_date = p.startDate;
+    return normalisePrescription(await request('POST', `/patients/${enc(patientId)}/prescriptions`, body));
+  }
   const body = {
     exercises: p.exercises,
     target_repetitions: p.targetRepetitions,
@@ -279,6 +387,11 @@ function normalisePrescription(d) {
     sessionsPerWeek: d.sessions_per_week ?? null,
     targets,
     createdAtMs: d.created_at_ms ?? null,
+    startDate: d.start_date ?? null,
+    items: (d.items || []).map((it) => ({
+      exercise: it.exercise, side: it.side, sets: it.sets, repetitions: it.repetitions,
+      goalDeg: it.goal_deg, toleranceDeg: it.tolerance_deg, holdS: it.hold_s ?? null, restS: it.rest_s ?? 0,
+    })),
   };
 }
 
@@ -314,10 +427,27 @@ export function normaliseSessionRom(d) {
   }
   return {
     ...normaliseSession(d.session),
+    sets: (d.rom.sets || []).map(normaliseSet),
     durationS: d.rom.duration_s,
     sampleCount: d.rom.sample_count,
     quality: { flag: d.rom.quality.flag, reasons: d.rom.quality.reasons || [], calibration: d.rom.quality.calibration_quality },
     rom,
+  };
+}
+
+/** One set of a session (server/src/rom.rs SetResult). */
+function normaliseSet(x) {
+  const a = x.analysis || {};
+  const g = a.goal || null;
+  return {
+    index: x.set_index, exercise: x.exercise, side: x.side, source: x.source,
+    startS: x.start_s, endS: x.end_s ?? null, completed: !!x.completed,
+    setNumber: x.set_number ?? null, plannedSets: x.planned_sets ?? null, plannedRepetitions: x.planned_repetitions ?? null,
+    agentRepetitions: x.agent_repetitions ?? null, repetitions: x.repetition_count ?? 0,
+    peakDeg: a.peak_deg ?? null,
+    repList: (a.repetitions || []).map((r) => ({ startS: r.start_s, peakS: r.peak_s, endS: r.end_s, peakDeg: r.peak_deg, amplitudeDeg: r.amplitude_deg })),
+    measures: (a.measures || []).map((m) => ({ joint: m.joint, direction: m.direction, min: m.min_deg, max: m.max_deg, range: m.range_deg, extent: m.extent_deg })),
+    goal: g ? { goalDeg: g.goal_deg, toleranceDeg: g.tolerance_deg, reached: !!g.reached, repetitionsReaching: g.repetitions_reaching } : null,
   };
 }
 
@@ -410,9 +540,12 @@ export async function patientViewLogout() {
 
 /**
  * What the patient page shows (the same shape from both sources below):
- * {name, side:'left'|'right'|null, exercise:{joint, min, max}|null, targetRepetitions|null,
- *  sessionsPerWeek|null, sessionsThisWeek, sessionCount,
- *  joints:[{key, sessions, first, latest, best, target:[lo,hi]|null, targetReached}]}
+ * {name, language:'en'|'es', side, exercise:{exercise, joint, direction, goal, tolerance}|null,
+ *  targetRepetitions|null, sessionsPerWeek|null, sessionsThisWeek, sessionCount, live,
+ *  exercises:[{exercise, prescribed, sets, repetitions, goal, tolerance, sessions, first,
+ *    latest, best, change, latestReachedGoal, lastTimeRepetitions:number[]}],
+ *  painAfterMissingFor: session id|null, quickdashDue, quickdashLatest|null}
+ * "latest" and "last time" are the last completed session: the server never counts a live one.
  */
 export async function getPatientViewSummary() {
   return normaliseViewSummary(await request('GET', '/patient-view/summary', undefined, { quiet401: true }));
@@ -422,43 +555,81 @@ export function normaliseViewSummary(d) {
   const ex = d.exercise;
   return {
     name: d.display_name,
+    language: d.language === 'es' ? 'es' : 'en',
     side: d.side ?? null,
-    exercise: ex ? { joint: ex.joint, min: ex.min_deg ?? null, max: ex.max_deg ?? null } : null,
+    exercise: ex ? { exercise: ex.exercise, joint: ex.joint, direction: ex.direction, goal: ex.goal_deg ?? null, tolerance: ex.tolerance_deg ?? null } : null,
     targetRepetitions: d.target_repetitions ?? null,
     sessionsPerWeek: d.sessions_per_week ?? null,
     sessionsThisWeek: d.sessions_this_week ?? 0,
     sessionCount: d.session_count ?? 0,
-    joints: (d.joints || []).map((j) => ({
-      key: j.joint,
-      sessions: j.sessions ?? 0,
-      first: j.first_range_deg ?? null,
-      latest: j.latest_range_deg ?? null,
-      best: j.best_range_deg ?? null,
-      target: Array.isArray(j.target) ? [j.target[0], j.target[1]] : null,
-      targetReached: j.target_reached ?? null,
+    live: !!d.live,
+    exercises: (d.exercises || []).map((e) => ({
+      exercise: e.exercise,
+      prescribed: !!e.prescribed,
+      sets: e.sets ?? null,
+      repetitions: e.repetitions ?? null,
+      goal: e.goal_deg ?? null,
+      tolerance: e.tolerance_deg ?? null,
+      sessions: e.sessions ?? 0,
+      first: e.first_deg ?? null,
+      latest: e.latest_deg ?? null,
+      best: e.best_deg ?? null,
+      change: e.change_deg ?? null,
+      latestReachedGoal: e.latest_reached_goal ?? null,
+      lastTimeRepetitions: e.last_time_repetitions || [],
     })),
+    painAfterMissingFor: d.pain_after_missing_for ? String(d.pain_after_missing_for) : null,
+    quickdashDue: !!d.quickdash_due,
+    quickdashLatest: d.quickdash_latest ?? null,
   };
 }
 
 /**
  * The same summary from the physician's own routes (the "Patient view" tab shown on a
- * clinic tablet): name, normalised prescription, progress and sessions (newest first).
+ * clinic tablet): patient, normalised prescription, progress and sessions (newest first).
+ * The patient's own forms (pain, QuickDASH) are the patient's to fill: not offered here.
  */
 export function viewSummaryFromPhysicianData(patient, pres, progress, sessions, exercise) {
+  const items = pres ? pres.items : [];
   return {
     name: patient.name,
-    side: sessions[0] ? sessions[0].side : null,
+    language: patient.language === 'es' ? 'es' : 'en',
+    side: items[0] ? items[0].side : sessions[0] ? sessions[0].side : null,
     exercise,
-    targetRepetitions: pres ? pres.targetRepetitions : null,
+    targetRepetitions: items[0] ? items[0].repetitions : pres ? pres.targetRepetitions : null,
     sessionsPerWeek: pres ? pres.sessionsPerWeek : null,
     sessionsThisWeek: progress && progress.adherence.done !== null ? progress.adherence.done : 0,
-    sessionCount: sessions.length,
-    joints: progress
-      ? progress.joints.filter((j) => j.countedIndex.length || j.target).map((j) => ({
-        key: j.key, sessions: j.countedIndex.length, first: j.first, latest: j.latest, best: j.best, target: j.target, targetReached: j.targetReached,
-      }))
+    sessionCount: progress ? progress.sessionCount : 0,
+    live: !!(progress && progress.liveSession),
+    exercises: progress
+      ? progress.exercises.filter((e) => e.sessions.length || e.prescribed).map((e) => {
+        const it = items.find((i) => i.exercise === e.exercise);
+        const last = e.sessions.at(-1);
+        return {
+          exercise: e.exercise, prescribed: e.prescribed, sets: it ? it.sets : null, repetitions: it ? it.repetitions : null,
+          goal: e.goal, tolerance: e.tolerance, sessions: e.sessions.length, first: e.first, latest: e.latest, best: e.best,
+          change: e.change, latestReachedGoal: e.latestReachedGoal, lastTimeRepetitions: last ? [last.repetitions] : [],
+        };
+      })
       : [],
+    painAfterMissingFor: null,
+    quickdashDue: false,
+    quickdashLatest: progress && progress.quickdash.length ? progress.quickdash.at(-1).score : null,
   };
+}
+
+/** The patient's QuickDASH answers (11 x 1..5 or null) -> {score}. */
+export async function postQuickDash(answers) {
+  return request('POST', '/patient-view/quickdash', { answers }, { quiet401: true });
+}
+
+/** The patient's pain 0..10 before or after a session. */
+export async function postPain(sessionId, phase, score) {
+  return request('POST', '/patient-view/pain', { session_id: sessionId, phase, score }, { quiet401: true });
+}
+
+export async function postLanguage(language) {
+  return request('POST', '/patient-view/language', { language }, { quiet401: true });
 }
 
 export function patientViewLiveUrl() {
@@ -500,11 +671,22 @@ export function parseLiveMessage(text) {
           JOINT_ORDER.forEach((k, j) => {
             angles[k] = s.angles_deg[j];
           });
-          return { t: s.t_us / 1e6, angles, segments: orientationsToSegments(s.orientations) };
+          return { t: s.t_us / 1e6, tUs: s.t_us, angles, segments: orientationsToSegments(s.orientations) };
         }),
+        catchUp: !!m.catch_up,
       };
     case 'session_started':
-      return { type: 'session_started', sessionId: String(m.session_id), side: m.side, exercise: m.exercise, startedAtMs: m.started_at_unix_ms ?? null };
+      return { type: 'session_started', sessionId: String(m.session_id), side: m.side, exercise: m.exercise, startedAtMs: m.started_at_unix_ms ?? null, catchUp: !!m.catch_up };
+    case 'set_started': {
+      const p = m.plan;
+      return {
+        type: 'set_started', sessionId: String(m.session_id), setIndex: m.set_index, exercise: m.exercise, side: m.side,
+        t: m.t_us / 1e6, tUs: m.t_us, catchUp: !!m.catch_up,
+        plan: p ? { setNumber: p.set_number, sets: p.sets, repetitions: p.repetitions, goal: p.goal_deg, tolerance: p.tolerance_deg, itemIndex: p.item_index } : null,
+      };
+    }
+    case 'set_ended':
+      return { type: 'set_ended', sessionId: String(m.session_id), setIndex: m.set_index, t: m.t_us / 1e6, repetitions: m.repetitions ?? null, agentRepetitions: m.agent_repetitions ?? null };
     case 'session_ended':
       return { type: 'session_ended', sessionId: String(m.session_id) };
     case 'skipped':

@@ -53,7 +53,15 @@ const HIGH = 1;
 const LOW = -1;
 
 export class LiveRepCounter {
-  constructor() {
+  /**
+   * opts.minAmplitudeDeg: a repetition whose amplitude is below this is not counted
+   * (exercise/src/sets.rs: 15 deg; 0, the default, counts as motion's detector does).
+   * opts.twoSided: the amplitude is the arc (peak - trough), else the peak itself (feed
+   * the angle negated for a negative-direction exercise).
+   */
+  constructor(opts = {}) {
+    this.minAmplitudeDeg = opts.minAmplitudeDeg ?? 0;
+    this.twoSided = !!opts.twoSided;
     this.reset();
   }
 
@@ -79,6 +87,8 @@ export class LiveRepCounter {
     this.runStartT = 0;
     this.keptSide = 0; // side of the last kept excursion
     this.count = 0;
+    this.repMax = -Infinity; // extremes of the smoothed angle since the last repetition
+    this.repMin = Infinity;
   }
 
   /** Number of values held (the three windows): does not grow with the session. */
@@ -133,6 +143,8 @@ export class LiveRepCounter {
   /** One smoothed value: levels from the range so far, then motion's excursion rules. */
   step(t, x) {
     this.holdExtremes(t, x);
+    if (x > this.repMax) this.repMax = x;
+    if (x < this.repMin) this.repMin = x;
     const range = this.hi - this.lo; // -Infinity until 0.2 s of values
     let side = HIGH; // no range yet: see 3. above
     if (range >= MIN_RANGE_DEG) {
@@ -145,7 +157,12 @@ export class LiveRepCounter {
       this.runStartT = t;
     }
     if (side !== 0 && side !== this.keptSide && t - this.runStartT >= MIN_EXCURSION_S) {
-      if (side === LOW && this.keptSide === HIGH) this.count++;
+      if (side === LOW && this.keptSide === HIGH) {
+        const amplitude = this.twoSided ? this.repMax - this.repMin : this.repMax;
+        if (!(this.minAmplitudeDeg > 0) || amplitude >= this.minAmplitudeDeg) this.count++;
+        this.repMax = x;
+        this.repMin = x;
+      }
       this.keptSide = side;
     }
   }

@@ -4,6 +4,7 @@
 import uPlot from 'uplot';
 import 'uplot/dist/uPlot.min.css';
 import { SampleRing } from './ring.js';
+import { DEFAULT_Y_RANGE, ticks } from './axis.js';
 
 export const SERIES_COLOURS = ['#ff9f1c', '#2ec4b6', '#e71d36', '#7bd389', '#a0c4ff', '#ffd166', '#f78fb3'];
 
@@ -15,6 +16,7 @@ export class StripChart {
    */
   constructor(container, channels, opts = {}) {
     this.seconds = opts.seconds ?? 10;
+    this.yRange = opts.yRange || DEFAULT_Y_RANGE;
     const capacity = Math.ceil(this.seconds * (opts.rateHz ?? 100) * 1.2);
     this.ring = new SampleRing(capacity, channels.length);
     this.outT = new Float64Array(capacity);
@@ -30,10 +32,11 @@ export class StripChart {
         height: opts.height ?? 200,
         legend: { show: true, live: false },
         cursor: { show: false },
-        scales: { x: { time: false }, y: { auto: false, range: [-100, 180] } },
+        scales: { x: { time: false }, y: { auto: false, range: () => this.yRange } },
         axes: [
           { stroke: '#c8d0da', grid: { stroke: '#2a3440' }, label: 's' },
-          { stroke: '#c8d0da', grid: { stroke: '#2a3440' }, label: 'deg' },
+          // explicit ticks over the whole range (uPlot's own stopped at 100 on -100..180)
+          { stroke: '#c8d0da', grid: { stroke: '#2a3440' }, label: 'deg', splits: () => ticks(this.yRange) },
         ],
         series: [{}, ...channels.map((c, i) => ({ label: c.label, stroke: SERIES_COLOURS[i % 7], width: 1.5, spanGaps: false }))],
       },
@@ -45,6 +48,13 @@ export class StripChart {
       if (Math.abs(w - this.plot.width) > 2) this.plot.setSize({ width: w, height: this.plot.height });
     });
     this.resizeObserver.observe(container);
+  }
+
+  /** The y axis from lo to hi degrees (e.g. the exercise joint's normal range). */
+  setRange(lo, hi) {
+    this.yRange = [lo, hi];
+    this.plot.setScale('y', { min: lo, max: hi });
+    this.pending = true;
   }
 
   push(t, values) {

@@ -13,6 +13,27 @@ const normal = { positive_deg: 150, positive: 'flexion', negative_deg: 0, negati
 const server = {
   patient_id: 'p1',
   session_count: 3,
+  latest_session_id: 's5',
+  latest_session_at_ms: NOW - 5 * DAY,
+  live_session: { session_id: 'live1', started_at_ms: NOW - 60000 },
+  exercises: [
+    {
+      exercise: 'shoulder_flexion', prescribed: true,
+      sessions: [20, 13, 6].map((d, i) => ({ session_id: `s${d}`, started_at_ms: NOW - d * DAY, value_deg: [120, 110, 90][i], sets: 2, sets_reaching_goal: i === 0 ? 2 : 0, repetitions: 20 })),
+      trend: { sessions: 3, first_deg: 120, latest_deg: 90, best_deg: 120, change_deg: -30, trend_deg_per_week: -15 },
+      latest_session_id: 's6', latest_at_ms: NOW - 6 * DAY, goal_deg: 110, tolerance_deg: 5,
+      sets_completed: 6, sets_with_goal: 6, sets_reaching_goal: 2, goal_share: 1 / 3, latest_reached_goal: false,
+    },
+    {
+      exercise: 'shoulder_abduction', prescribed: false, sessions: [],
+      trend: { sessions: 0, first_deg: null, latest_deg: null, best_deg: null, change_deg: null, trend_deg_per_week: null },
+      latest_session_id: null, latest_at_ms: null, goal_deg: null, tolerance_deg: null,
+      sets_completed: 0, sets_with_goal: 0, sets_reaching_goal: 0, goal_share: null, latest_reached_goal: null,
+    },
+  ],
+  pain: [{ session_id: 's6', started_at_ms: NOW - 6 * DAY, before: 3, after: null }],
+  quickdash: [{ answered_at_ms: NOW - 10 * DAY, score: 40.9, answers: [2, 2, 3, 2, 2, 3, 2, 2, 3, 2, null] }],
+  quickdash_due: false,
   joints: [
     {
       joint: 'elbow_flexion', points: [pt(9, 5, 85), pt(5, 4, 95, 'poor'), pt(6, 2, 100)],
@@ -49,12 +70,22 @@ test('patient summary: latest counted ROM and range, flags for silence and falli
   assert.equal(s.adherenceWeek, 0.5);
   assert.equal(s.lastSessionAt, new Date(NOW - 5 * DAY).toISOString());
   assert.deepEqual(s.flags.map((f) => f.kind), ['no_session', 'range_dropping']);
+  // per exercise: only exercises with completed sessions or in the plan; the live session is not latest
+  assert.deepEqual(s.exercises.map((e) => e.exercise), ['shoulder_flexion']);
+  assert.equal(s.exercises[0].latest, 90);
+  assert.equal(s.exercises[0].goalShare, 1 / 3);
+  assert.equal(s.liveSince, NOW - 60000);
+  const p = normaliseProgress(server);
+  assert.equal(p.liveSession.sessionId, 'live1');
+  assert.equal(p.latestSessionId, 's5');
+  assert.deepEqual(p.pain[0], { sessionId: 's6', t: (NOW - 6 * DAY) / 1000, before: 3, after: null });
+  assert.equal(p.quickdash[0].score, 40.9);
   assert.match(s.flags[0].text, /no session in 5 days/);
   assert.ok(-15 <= RANGE_DROP_FLAG_DEG_PER_WEEK);
   // a recent session and a rising trend: no flags
   const fresh = structuredClone(server);
-  fresh.joints[0].points.push(pt(1, 0, 101));
-  fresh.joints[1].slope_deg_per_week = 2;
+  fresh.latest_session_at_ms = NOW - DAY;
+  fresh.exercises[0].trend.trend_deg_per_week = 2;
   assert.deepEqual(summarise(normaliseProgress(fresh), NOW).flags, []);
   // no session at all
   assert.equal(summarise(normaliseProgress({ joints: [], adherence: { weeks: [], ratio: null } }), NOW).flags[0].kind, 'no_session');
@@ -74,7 +105,14 @@ test('live samples message: angles by name, orientations by segment, t in second
   assert.deepEqual(s.segments.upper_arm, [0.5, 0.5, 0.5, 0.5]);
   assert.deepEqual(s.segments.hand, [0, 0, 1, 0]);
   assert.deepEqual(parseLiveMessage('{"type":"session_started","session_id":"x","side":"left","exercise":"elbow_flexion","sample_rate_hz":100}'),
-    { type: 'session_started', sessionId: 'x', side: 'left', exercise: 'elbow_flexion', startedAtMs: null });
+    { type: 'session_started', sessionId: 'x', side: 'left', exercise: 'elbow_flexion', startedAtMs: null, catchUp: false });
+  const st = parseLiveMessage(JSON.stringify({ type: 'set_started', session_id: 'x', set_index: 1, exercise: 'elbow_flexion', side: 'right', t_us: 2000000, plan: { prescription_id: 'p', item_index: 0, set_number: 2, sets: 3, repetitions: 10, goal_deg: 120, tolerance_deg: 5 }, catch_up: true }));
+  assert.equal(st.type, 'set_started');
+  assert.equal(st.t, 2);
+  assert.equal(st.catchUp, true);
+  assert.deepEqual(st.plan, { setNumber: 2, sets: 3, repetitions: 10, goal: 120, tolerance: 5, itemIndex: 0 });
+  assert.deepEqual(parseLiveMessage('{"type":"set_ended","session_id":"x","set_index":1,"t_us":9000000,"repetitions":7,"agent_repetitions":8}'),
+    { type: 'set_ended', sessionId: 'x', setIndex: 1, t: 9, repetitions: 7, agentRepetitions: 8 });
   assert.equal(parseLiveMessage('not json'), null);
   assert.equal(parseLiveMessage('{"type":"other"}'), null);
 });

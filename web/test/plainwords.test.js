@@ -1,55 +1,60 @@
 import { test } from 'node:test';
 import assert from 'node:assert/strict';
-import { jointSentence, weekSentence, progressSentences, repetitionGoal } from '../src/plainwords.js';
+import { exerciseSentence, weekSentence, progressSentences, repetitionGoal, inGoalZone } from '../src/plainwords.js';
 import { normaliseViewSummary } from '../src/api.js';
 
-// The server's answer of GET /patient-view/summary for a patient with three sessions
-// (shape of server/src/patient_view.rs `Summary`).
-const SERVER = {
-  display_name: 'Ana Lima', side: 'right',
-  exercise: { joint: 'elbow_flexion', min_deg: 10, max_deg: 120 },
-  target_repetitions: 12, sessions_per_week: 3, sessions_this_week: 1, session_count: 3, last_session_at_ms: 1797120000000,
-  joints: [
-    { joint: 'shoulder_flexion', sessions: 3, first_range_deg: 12.2, latest_range_deg: 11.6, best_range_deg: 12.4, target: null, target_reached: null },
-    { joint: 'elbow_flexion', sessions: 3, first_range_deg: 69.6, latest_range_deg: 99.4, best_range_deg: 99.4, target: [10, 120], target_reached: false },
-    { joint: 'wrist_flexion', sessions: 0, first_range_deg: null, latest_range_deg: null, best_range_deg: null, target: [0, 40], target_reached: null },
+const server = {
+  display_name: 'Ana', language: 'en', side: 'right',
+  exercise: { exercise: 'elbow_flexion', joint: 'elbow_flexion', direction: 'positive', goal_deg: 120, tolerance_deg: 5 },
+  target_repetitions: 10, sessions_per_week: 4, sessions_this_week: 2, session_count: 3, last_session_at_ms: 1, live: false,
+  exercises: [
+    { exercise: 'elbow_flexion', prescribed: true, sets: 3, repetitions: 10, goal_deg: 120, tolerance_deg: 5, sessions: 3, first_deg: 70.4, latest_deg: 100.2, best_deg: 100.2, change_deg: 29.8, latest_reached_goal: false, last_time_repetitions: [5, 5] },
   ],
+  joints: [], pain_after_missing_for: null, quickdash_due: true, quickdash_latest: null,
 };
 
 test('summary normalises the server fields', () => {
-  const s = normaliseViewSummary(SERVER);
-  assert.equal(s.name, 'Ana Lima');
-  assert.deepEqual(s.exercise, { joint: 'elbow_flexion', min: 10, max: 120 });
-  assert.equal(s.targetRepetitions, 12);
-  assert.deepEqual(s.joints[1], { key: 'elbow_flexion', sessions: 3, first: 69.6, latest: 99.4, best: 99.4, target: [10, 120], targetReached: false });
+  const s = normaliseViewSummary(server);
+  assert.equal(s.name, 'Ana');
+  assert.deepEqual(s.exercise, { exercise: 'elbow_flexion', joint: 'elbow_flexion', direction: 'positive', goal: 120, tolerance: 5 });
+  assert.equal(s.exercises[0].latest, 100.2);
+  assert.deepEqual(s.exercises[0].lastTimeRepetitions, [5, 5]);
+  assert.equal(s.quickdashDue, true);
 });
 
-test('plain words: change since the start rounded, goal, reached', () => {
-  const s = normaliseViewSummary(SERVER);
-  // 99.4 - 69.6 = 29.8 -> 30
-  assert.equal(jointSentence(s.joints[1]), 'Your elbow flexion moved through 99 degrees last time, 30 degrees more than at the start. Your goal: from 10 to 120 degrees.');
-  // 11.6 - 12.2 = -0.6 -> -1
-  assert.equal(jointSentence(s.joints[0]), 'Your shoulder flexion moved through 12 degrees last time, 1 degree less than at the start.');
-  assert.equal(jointSentence({ ...s.joints[1], targetReached: true }), 'Your elbow flexion moved through 99 degrees last time, 30 degrees more than at the start. You reached your goal!');
-  assert.equal(jointSentence({ ...s.joints[1], sessions: 1 }), 'Your elbow flexion moved through 99 degrees last time. Your goal: from 10 to 120 degrees.');
-  assert.equal(jointSentence(s.joints[2]), 'Your goal for wrist flexion: from 0 to 40 degrees.');
+test('plain words: per exercise, last completed session, change rounded, goal', () => {
+  const s = normaliseViewSummary(server);
+  assert.equal(exerciseSentence(s.exercises[0]),
+    'Last time, your elbow flexion reached 100 degrees, 30 degrees more than at the start. Your goal: 120 degrees. Repetitions last time: 5 + 5.');
+  assert.match(exerciseSentence({ ...s.exercises[0], latestReachedGoal: true }), /You reached your goal!/);
+  assert.equal(exerciseSentence({ ...s.exercises[0], latest: null }), 'Your goal for elbow flexion: 120 degrees.');
 });
 
-test('plain words: the week and the order of the sentences', () => {
-  const s = normaliseViewSummary(SERVER);
-  assert.equal(weekSentence(s), 'This week you exercised 1 time out of 3.');
-  assert.equal(weekSentence({ ...s, sessionsThisWeek: 3 }), 'This week you exercised 3 times: all 3 sessions done. Well done!');
-  assert.equal(weekSentence({ ...s, sessionsPerWeek: null }), null);
-  const all = progressSentences(s);
-  // the week, shoulder (best 12.4 deg) and elbow; wrist has no session yet
-  assert.equal(all.length, 3);
-  assert.match(all[2], /^Your elbow flexion/);
-  // a joint that never moved 10 deg and has no goal is not mentioned
-  assert.equal(progressSentences({ ...s, joints: [{ ...s.joints[0], best: 9.9 }] }).length, 1);
-  assert.equal(progressSentences({ ...s, joints: [{ ...s.joints[0], best: 10 }] }).length, 2);
-  assert.match(all[0], /^This week/);
-  assert.deepEqual(progressSentences({ ...s, sessionsPerWeek: null, joints: [] }), ['Your first session will appear here.']);
-  assert.equal(repetitionGoal(12), 'of 12');
-  assert.equal(repetitionGoal(0), null);
+test('plain words: the week, a live session is live and never "last time"; Spanish', () => {
+  const s = normaliseViewSummary({ ...server, live: true });
+  const out = progressSentences(s);
+  assert.equal(out[0], 'This week you exercised 2 times out of 4.');
+  assert.match(out[1], /being recorded right now/);
+  assert.equal(out.length, 3);
+  assert.equal(weekSentence({ sessionsThisWeek: 4, sessionsPerWeek: 4 }), 'This week you exercised 4 times: all 4 sessions done. Well done!');
+  const es = progressSentences({ ...s, language: 'es' });
+  assert.match(es[2], /^La última vez, en flexión de codo llegó a 100 grados/);
+  // an unprescribed exercise with no completed set is never mentioned
+  const other = progressSentences({ ...s, live: false, exercises: [...s.exercises, { ...s.exercises[0], exercise: 'shoulder_abduction', prescribed: false, latest: null, first: null, sessions: 0 }] });
+  assert.ok(!other.join(' ').includes('abduction'), other.join(' '));
+  assert.equal(repetitionGoal(10), 'of 10');
   assert.equal(repetitionGoal(null), null);
+});
+
+test('goal zone: an amplitude in the exercise direction, never at rest', () => {
+  assert.equal(inGoalZone('positive', 90, 5, 86), true);
+  assert.equal(inGoalZone('positive', 90, 5, 84), false);
+  assert.equal(inGoalZone('positive', 90, 5, 0), false);
+  // a goal at or below the tolerance still needs a real movement
+  assert.equal(inGoalZone('positive', 5, 5, 0), false);
+  assert.equal(inGoalZone('positive', 5, 5, 20), true);
+  assert.equal(inGoalZone('negative', 45, 5, -42), true);
+  assert.equal(inGoalZone('negative', 45, 5, 42), false);
+  assert.equal(inGoalZone('both', 170, 10, 0, 165), true);
+  assert.equal(inGoalZone('both', 170, 10, 80, 20), false);
 });
