@@ -107,6 +107,7 @@ export function progressChart(el, d) {
  */
 export function sessionChart(el, d) {
   const reps = d.reps || [];
+  const extra = d.spans && d.spans.length ? [spansPlugin(d.spans)] : [];
   const marker = {
     hooks: {
       draw: [
@@ -132,7 +133,7 @@ export function sessionChart(el, d) {
     {
       width: Math.max(300, el.clientWidth || 800),
       height: 300,
-      plugins: [marker],
+      plugins: [...extra, marker],
       scales: { x: { time: false } },
       axes: [{ ...AXIS, label: 'time (s)' }, { ...AXIS, label: 'angle (deg)' }],
       series: [{ label: 't (s)' }, ...d.series.map((s, i) => ({ label: s.label, stroke: SERIES_COLOURS[i % 7], width: 1.5 }))],
@@ -143,4 +144,67 @@ export function sessionChart(el, d) {
     el,
   );
   return fitWidth(plot, el);
+}
+
+/**
+ * A small chart of one value per session (an exercise's peak, pain, QuickDASH): points
+ * joined by a line, an optional goal line (dashed) with its tolerance band.
+ * @param {HTMLElement} el
+ * @param {{t:number[] (unix s), series:{label:string, values:(number|null)[], stroke:string, dash?:number[]}[],
+ *   goal?:number|null, tolerance?:number|null, y?:[number,number], yLabel?:string, width?:number, height?:number}} d
+ */
+export function valueChart(el, d) {
+  const vals = d.series.flatMap((s) => s.values).filter(Number.isFinite);
+  if (Number.isFinite(d.goal)) vals.push(d.goal);
+  const y = d.y || [Math.min(0, ...vals), Math.max(30, ...vals) + 10];
+  const bands = [];
+  if (Number.isFinite(d.goal)) {
+    if (Number.isFinite(d.tolerance) && d.tolerance > 0) bands.push({ lo: d.goal - d.tolerance, hi: d.goal + 1e6, fill: 'rgba(46, 160, 67, 0.12)' });
+    bands.push({ y: d.goal, stroke: '#b35c00' });
+  }
+  const t0 = d.t.length ? d.t[0] : Date.now() / 1000;
+  const t1 = d.t.length ? d.t[d.t.length - 1] : t0;
+  const pad = t1 - t0 < 86400 ? 86400 : 0;
+  const plot = new uPlot(
+    {
+      width: d.width || Math.max(240, el.clientWidth || 320),
+      height: d.height || 160,
+      plugins: [bandsPlugin(() => bands)],
+      scales: { x: { time: true, range: () => [t0 - pad, t1 + pad] }, y: { range: y } },
+      axes: [{ ...AXIS, size: 36 }, { ...AXIS, label: d.yLabel || 'deg', size: 50 }],
+      series: [{}, ...d.series.map((s) => ({ label: s.label, stroke: s.stroke, width: 2, dash: s.dash, spanGaps: true, points: { show: true, size: 7 } }))],
+      legend: { show: d.series.length > 1, live: false },
+      cursor: { drag: { x: false, y: false } },
+    },
+    [d.t, ...d.series.map((s) => s.values.map((v) => (Number.isFinite(v) ? v : null)))],
+    el,
+  );
+  return fitWidth(plot, el, d.width);
+}
+
+/**
+ * Marks spans of time (a session's sets) as shaded bands with their labels on a session chart.
+ * Returns a uPlot plugin: spans [{start, end, label, reached}] in the chart's x units.
+ */
+export function spansPlugin(spans) {
+  return {
+    hooks: {
+      drawClear: [
+        (u) => {
+          const { ctx } = u;
+          const { top, height } = u.bbox;
+          ctx.save();
+          ctx.font = `${12 * devicePixelRatio}px system-ui, sans-serif`;
+          spans.forEach((s, i) => {
+            const x0 = u.valToPos(s.start, 'x', true), x1 = u.valToPos(s.end, 'x', true);
+            ctx.fillStyle = i % 2 ? 'rgba(29, 78, 216, 0.08)' : 'rgba(179, 92, 0, 0.09)';
+            ctx.fillRect(x0, top, Math.max(1, x1 - x0), height);
+            ctx.fillStyle = '#1f2933';
+            ctx.fillText(s.label, x0 + 4 * devicePixelRatio, top + 14 * devicePixelRatio);
+          });
+          ctx.restore();
+        },
+      ],
+    },
+  };
 }

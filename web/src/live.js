@@ -10,7 +10,11 @@ import { JOINTS, formatDeg, describeAngle, jointLabel } from './joints.js';
 import { h } from './dom.js';
 import { LiveConnection } from './live-connection.js';
 import { segmentsFromAngles } from './fk.js';
-import { LiveRepCounter } from './reps.js';
+import { LiveRepCounter, MIN_RANGE_DEG } from './reps.js';
+import { exerciseName, primaryMeasure } from './exercises.js';
+import { inGoalZone } from './plainwords.js';
+import { rangeForJoint } from './axis.js';
+import { translator } from './i18n.js';
 
 /** A sample older than this with the socket open means the patient's agent is silent. */
 const OFFLINE_AFTER_MS = 2000;
@@ -25,16 +29,39 @@ const CHART_FPS_FULL = 20;
 /** How often a dead socket may ask whether the patient-view access still exists. */
 const ACCESS_CHECK_MS = 5000;
 
+/** Seconds of history for a two-sided exercise's current arc (the goal zone's measure). */
+const ARC_WINDOW_S = 6;
+
+/**
+ * A counter for an exercise's sets: the primary measure's angle, negated for a
+ * negative-direction exercise, and repetitions below 15 deg of amplitude not counted
+ * (exercise/src/sets.rs count_repetitions).
+ */
+export function setCounter(direction) {
+  return new LiveRepCounter({ minAmplitudeDeg: MIN_RANGE_DEG, twoSided: direction === 'both' });
+}
+
+/** The value the counter takes for a sample (pure). */
+export function orientedAngle(direction, x) {
+  return direction === 'negative' && typeof x === 'number' ? -x : x;
+}
+
 /**
  * Builds the live panel into `root` and runs it until dispose().
  * @param {HTMLElement} root
- * @param {{patientId:string, side?:string, mode?:'physician'|'patient', exercise?:{joint:string,min:number,max:number}|null}} opts
+ * @param {{patientId:string, side?:string, mode?:'physician'|'patient', lang?:'en'|'es',
+ *   exercise?:{exercise?:string, joint:string, direction?:string, goal:number|null, tolerance:number|null}|null}} opts
+ * Counting: with set marks (protocol 3) the count starts at each set's start (the catch-up
+ * samples of a set in progress are counted too) and shows the server's count once the set
+ * ended; without marks (older agents) it counts the session on the exercise's joint.
  */
 export function mountLive(root, opts) {
   const mode = opts.mode || 'physician';
+  const t = translator(opts.lang || 'en');
   let exercise = opts.exercise || null;
-  const state = { conn: 'connecting', lastSampleAt: 0, applied: null, sessionId: null, startedAtMs: null, ended: null, finalReps: null };
-  const reps = new LiveRepCounter();
+  const state = { conn: 'connecting', lastSampleAt: 0, applied: null, sessionId: null, startedAtMs: null, ended: null, finalReps: null, lastTUs: -Infinity, set: null, hadSets: false };
+  let reps = setCounter(exercise && exercise.direction);
+  const arc = { t: [], x: [] };
   const playout = new Playout(256, 150); // 2.5 s of 100 Hz: far more than the play-out delay
   const stats = {
     playout, frames: 0, samples: 0, fps: 0, latency: new StatWindow(6000), frameMs: new StatWindow(3600),
@@ -43,9 +70,10 @@ export function mountLive(root, opts) {
   };
   const full = opts.quality === 'full';
 
-  const banner = h('p.live-state', { role: 'status', 'aria-live': 'polite', 'data-state': 'connecting' }, 'Connecting…');
+  const banner = h('p.live-state', { role: 'status', 'aria-live': 'polite', 'data-state': 'connecting' }, mode === 'patient' ? t('state.connecting') : 'Connecting…');
+  const setEl = h('p.set-now', { 'data-set': '' }, '');
   const stage = h('div.arm-stage');
-  const repsEl = h('output.reps', { 'aria-label': 'Repetitions' }, '0');
+  const repsEl = h('output.reps', { 'aria-label': mode === 'patient' ? t('reps.label') : 'Repetitions' }, '0');
   const repsGoal = opts.repetitionGoal ? h('span.reps-goal', opts.repetitionGoal) : null;
   const targetEl = h('span.target', '');
   const readouts = {};
@@ -65,13 +93,14 @@ export function mountLive(root, opts) {
       h('div.live-grid',
         h('section.live-3d', { 'aria-label': '3D arm' }, banner, stage, h('p.hint', 'Drag to orbit, wheel to zoom; with the view focused, arrow keys turn it and + / − zoom. ', faceBtn)),
         h('section.live-side', { 'aria-label': 'Readouts' },
+          setEl,
           h('div.counter', h('span', 'Repetitions '), repsEl),
-          h('p', 'Target: ', targetEl),
+          h('p', 'Goal: ', targetEl),
           readoutTables[readoutTables.push(h('table.readouts', h('caption', 'Joint angles now'), h('tbody', rows))) - 1])),
       chartBox,
     );
   } else {
-    gauge = h('div.gauge', { role: 'img', 'aria-label': 'Target gauge: waiting for your arm' });
+    gauge = h('div.gauge', { role: 'img', 'aria-label': t('gauge.label', { text: t('gauge.waiting') }) });
     const plain = h('p.plain-now', '');
     gauge.plain = plain;
     root.append(
@@ -79,10 +108,11 @@ export function mountLive(root, opts) {
         banner,
         h('div.patient-stage', stage),
         h('div.patient-side',
-          h('div.counter.big', h('span', 'Repetitions'), repsEl, repsGoal),
-          h('p.big-target', 'Aim: ', targetEl),
+          setEl,
+          h('div.counter.big', h('span', t('reps.label')), repsEl, repsGoal),
+          h('p.big-target', t('aim'), targetEl),
           gauge, plain,
-          h('details', h('summary', 'All joint angles'), readoutTables[readoutTables.push(h('table.readouts', h('tbody', rows))) - 1]))),
+          h('details', h('summary', t('angles.all')), readoutTables[readoutTables.push(h('table.readouts', h('tbody', rows))) - 1]))),
     );
   }
 
@@ -93,10 +123,64 @@ export function mountLive(root, opts) {
 
   const setExercise = (ex) => {
     exercise = ex;
-    const range = ex && Number.isFinite(ex.min) && Number.isFinite(ex.max) ? ` ${formatDeg(ex.min)} to ${formatDeg(ex.max)}` : '';
-    targetEl.textContent = ex ? `${jointLabel(ex.joint)}${range}` : 'none set';
+    const name = ex ? (ex.exercise ? exerciseName(ex.exercise, opts.lang || 'en') : jointLabel(ex.joint)) : '';
+    if (mode === 'patient') {
+      targetEl.textContent = !ex ? t('aim.none') : Number.isFinite(ex.goal) ? t('aim.text', { name, goal: Math.round(ex.goal) }) : name;
+    } else {
+      const goal = ex && Number.isFinite(ex.goal) ? ` ${formatDeg(ex.goal)}${Number.isFinite(ex.tolerance) ? ` (±${formatDeg(ex.tolerance)})` : ''}` : '';
+      targetEl.textContent = ex ? `${name}${goal}` : 'none set';
+    }
+    if (chart && ex) chart.setRange(...rangeForJoint(ex.joint));
   };
   setExercise(exercise);
+
+  /** "Elbow flexion, set 2 of 3" (or the exercise alone without a plan). */
+  const showSet = () => {
+    const st = state.set;
+    if (!st) {
+      setEl.textContent = '';
+      setEl.dataset.set = '';
+      return;
+    }
+    const name = exerciseName(st.exercise, opts.lang || 'en');
+    let txt = st.plan && st.plan.setNumber ? t('set.now', { name, n: st.plan.setNumber, of: st.plan.sets }) : t('set.free', { name });
+    if (mode !== 'patient') txt = st.plan && st.plan.setNumber ? `${name}, set ${st.plan.setNumber} of ${st.plan.sets}` : name;
+    if (st.ended) txt += mode === 'patient' ? ` · ${t('set.done', { reps: st.finalReps ?? '–' })}` : ` · finished: ${st.finalReps ?? '–'} repetitions`;
+    setEl.textContent = txt;
+    setEl.dataset.set = String(st.index);
+    setEl.dataset.state = st.ended ? 'ended' : 'running';
+  };
+
+  function setStarted(m) {
+    if (m.sessionId !== state.sessionId) startSession(m.sessionId, null);
+    state.hadSets = true;
+    const measure = primaryMeasure(m.exercise) || { joint: m.exercise, direction: 'positive' };
+    state.set = { index: m.setIndex, exercise: m.exercise, plan: m.plan, startT: m.t, ended: false, finalReps: null, measure };
+    reps = setCounter(measure.direction);
+    state.finalReps = null;
+    arc.t.length = 0;
+    arc.x.length = 0;
+    repsEl.textContent = '0';
+    if (repsGoal) repsGoal.textContent = m.plan && m.plan.repetitions ? t('reps.of', { n: m.plan.repetitions }) : opts.repetitionGoal || '';
+    const keepGoal = exercise && exercise.exercise === m.exercise;
+    setExercise({
+      exercise: m.exercise, joint: measure.joint, direction: measure.direction,
+      goal: m.plan ? m.plan.goal : keepGoal ? exercise.goal : null,
+      tolerance: m.plan ? m.plan.tolerance : keepGoal ? exercise.tolerance : null,
+    });
+    showSet();
+  }
+
+  function setEnded(m) {
+    const st = state.set;
+    if (!st || st.index !== m.setIndex || m.sessionId !== state.sessionId) return;
+    st.ended = true;
+    // the server's count on the stored samples: the number every page shows for this set
+    st.finalReps = m.repetitions ?? reps.finish();
+    state.finalReps = st.finalReps;
+    repsEl.textContent = String(st.finalReps);
+    showSet();
+  }
 
   let lastAccessCheck = 0;
   const conn = new LiveConnection(opts.liveUrl || liveUrl(opts.patientId), {
@@ -118,9 +202,22 @@ export function mountLive(root, opts) {
         startSession(m.sessionId, m);
         return;
       }
+      if (m.type === 'set_started') {
+        setStarted(m);
+        return;
+      }
+      if (m.type === 'set_ended') {
+        setEnded(m);
+        return;
+      }
       if (m.type === 'session_ended') {
         state.ended = m.sessionId;
-        if (m.sessionId === state.sessionId && exercise) {
+        if (m.sessionId === state.sessionId && state.set && !state.set.ended) {
+          state.set.ended = true;
+          state.set.finalReps = null; // not completed: the server counts no repetitions for it
+          showSet();
+        }
+        if (m.sessionId === state.sessionId && exercise && !state.hadSets) {
           // the last 0.1 s of the stream is smoothed with the truncated window, as the
           // server does: the final count is the server's on a stream like the e2e's
           state.finalReps = reps.finish();
@@ -133,9 +230,12 @@ export function mountLive(root, opts) {
       if (m.sessionId !== state.sessionId) startSession(m.sessionId, null);
       const arrival = performance.now();
       for (const smp of m.samples) {
+        // the catch-up and the live stream overlap: a sample already had is dropped
+        if (smp.tUs <= state.lastTUs) continue;
+        state.lastTUs = smp.tUs;
         stats.samples++;
         smp.wallMs = state.startedAtMs === null ? null : state.startedAtMs + smp.t * 1000;
-        smp.reps = exercise ? reps.push(smp.t, smp.angles[exercise.joint]) : null;
+        smp.reps = countSample(smp);
         playout.push(smp.t * 1000, smp, arrival);
         state.lastSampleAt = arrival;
         if (chart) {
@@ -149,6 +249,26 @@ export function mountLive(root, opts) {
       stats.spans.message.add(performance.now() - t0);
     },
   });
+
+  /** Feeds the counter: within the running set (from its start), or the whole session without marks. */
+  function countSample(smp) {
+    const st = state.set;
+    if (st) {
+      if (st.ended || smp.t < st.startT) return null;
+      const x = orientedAngle(st.measure.direction, smp.angles[st.measure.joint]);
+      if (st.measure.direction === 'both' && typeof x === 'number') {
+        arc.t.push(smp.t);
+        arc.x.push(x);
+        while (arc.t.length && arc.t[0] < smp.t - ARC_WINDOW_S) {
+          arc.t.shift();
+          arc.x.shift();
+        }
+      }
+      return reps.push(smp.t, x);
+    }
+    if (state.hadSets || !exercise) return null;
+    return reps.push(smp.t, orientedAngle(exercise.direction, smp.angles[exercise.joint]));
+  }
 
   let disposed = false;
   function accessEnded() {
@@ -166,13 +286,21 @@ export function mountLive(root, opts) {
     if (isNew) {
       reps.reset();
       state.finalReps = null;
+      state.set = null;
+      state.hadSets = false;
+      state.lastTUs = -Infinity;
+      showSet();
       playout.reset();
       if (chart) chart.clear();
       state.startedAtMs = null;
     }
     if (started && started.startedAtMs) state.startedAtMs = started.startedAtMs;
-    if (started && started.exercise && JOINTS.some((j) => j.key === started.exercise) && (!exercise || exercise.joint !== started.exercise)) {
-      setExercise({ joint: started.exercise, min: exercise ? exercise.min : null, max: exercise ? exercise.max : null, fromSession: true });
+    // an older agent's session label (no set marks): the exercise it names, until a set says otherwise
+    const m0 = started && started.exercise ? primaryMeasure(started.exercise) : null;
+    if (m0 && !state.set && (!exercise || exercise.exercise !== started.exercise)) {
+      const keep = exercise && exercise.joint === m0.joint;
+      setExercise({ exercise: started.exercise, joint: m0.joint, direction: m0.direction, goal: keep ? exercise.goal : null, tolerance: keep ? exercise.tolerance : null });
+      reps = setCounter(m0.direction);
     }
     if (state.startedAtMs === null && opts.resolveSessionStart) {
       // The relay's session_started carries no wall-clock start (and a browser that joins
@@ -183,6 +311,11 @@ export function mountLive(root, opts) {
     }
     updateBanner(performance.now());
   }
+
+  const patientStateText = (s) => ({
+    connecting: t('state.connecting'), reconnecting: t('state.reconnecting'), offline: t('state.offline'), live: t('state.live'),
+    closed: t('state.closed'), denied: t('state.denied'), ended: t('state.ended'),
+  })[s];
 
   let shown = '';
   function updateBanner(now) {
@@ -196,7 +329,7 @@ export function mountLive(root, opts) {
     if (s === shown) return;
     shown = s;
     banner.dataset.state = s;
-    banner.textContent = {
+    banner.textContent = mode === 'patient' ? patientStateText(s) : {
       connecting: 'Connecting…',
       reconnecting: 'Connection lost: reconnecting…',
       offline: mode === 'patient' ? 'Waiting for your sensors… Is the telearm program running?' : 'Patient offline: no data from the patient’s computer.',
@@ -261,9 +394,9 @@ export function mountLive(root, opts) {
         if (el.dataset.deg !== deg) el.dataset.deg = deg;
       }
       // samples still playing out after the session's end carry counts from before finish()
-      const r = m.reps === null || m.reps === undefined ? null : Math.max(m.reps, state.finalReps ?? 0);
+      const r = state.finalReps !== null ? state.finalReps : m.reps === null || m.reps === undefined ? null : m.reps;
       if (r !== null && repsEl.textContent !== String(r)) repsEl.textContent = String(r);
-      if (gauge) drawGauge(gauge, exercise, m.angles);
+      if (gauge) drawGauge(gauge, exercise, m.angles, arcNow(), t, opts.lang || 'en');
       spans.readout.add(performance.now() - r0);
     }
     if (chart) {
@@ -271,6 +404,11 @@ export function mountLive(root, opts) {
       if (chart.tick(now)) spans.chart.add(performance.now() - c0);
     }
   }
+  function arcNow() {
+    if (!arc.x.length) return NaN;
+    return Math.max(...arc.x) - Math.min(...arc.x);
+  }
+
   raf = requestAnimationFrame(frame);
   conn.start();
 
@@ -290,34 +428,44 @@ export function mountLive(root, opts) {
   return api;
 }
 
-/** Patient view: a horizontal bar with the target zone and the current angle, in words. */
-function drawGauge(el, exercise, angles) {
+/**
+ * Patient view: a horizontal bar with the goal zone and the current angle, in words. The
+ * goal is an amplitude in the exercise's direction (plainwords.inGoalZone): the zone starts
+ * at goal - tolerance and runs to the end of the bar; rest is never in it.
+ */
+function drawGauge(el, exercise, angles, arc, t, lang) {
   if (!exercise) {
     el.textContent = '';
-    el.plain.textContent = 'No exercise set yet. Your physiotherapist will add one.';
-    el.setAttribute('aria-label', 'Target gauge: no exercise set yet');
+    el.plain.textContent = t('gauge.noexercise');
+    el.setAttribute('aria-label', t('gauge.label', { text: t('gauge.noexercise') }));
     return;
   }
-  const x = angles[exercise.joint];
-  if (!Number.isFinite(exercise.min) || !Number.isFinite(exercise.max)) {
-    el.plain.textContent = typeof x === 'number' ? `${jointLabel(exercise.joint)}: ${Math.round(x)} degrees.` : 'Waiting for your arm…';
-    el.setAttribute('aria-label', `${jointLabel(exercise.joint)}: ${formatDeg(x)}, no target range set`);
+  const name = exercise.exercise ? exerciseName(exercise.exercise, lang) : jointLabel(exercise.joint);
+  const raw = angles[exercise.joint];
+  if (!Number.isFinite(exercise.goal)) {
+    const words = typeof raw === 'number' ? t('gauge.nogoal', { name, deg: Math.round(raw) }) : t('gauge.waiting');
+    el.plain.textContent = words;
+    el.setAttribute('aria-label', t('gauge.label', { text: words }));
     return;
   }
-  const lo = Math.min(-20, exercise.min - 20), hi = Math.max(160, exercise.max + 20);
+  const dir = exercise.direction || 'positive';
+  const both = dir === 'both';
+  // the bar shows the amplitude in the exercise's direction (the arc for a two-sided one)
+  const amp = both ? arc : typeof raw === 'number' ? (dir === 'negative' ? -raw : raw) : NaN;
+  const need = Math.max(exercise.goal - Math.abs(exercise.tolerance || 0), 15);
+  const lo = -20, hi = Math.max(exercise.goal + 30, 60);
   const pct = (v) => `${(100 * (Math.min(hi, Math.max(lo, v)) - lo)) / (hi - lo)}%`;
-  if (!el.firstChild) {
-    el.append(h('div.zone'), h('div.needle'));
-  }
+  if (!el.firstChild) el.append(h('div.zone'), h('div.needle'));
   const zone = el.children[0], needle = el.children[1];
-  zone.style.left = pct(exercise.min);
-  zone.style.width = `calc(${pct(exercise.max)} - ${pct(exercise.min)})`;
-  if (typeof x === 'number') needle.style.left = pct(x);
-  const inZone = typeof x === 'number' && x >= exercise.min && x <= exercise.max;
+  zone.style.left = pct(need);
+  zone.style.width = `calc(100% - ${pct(need)})`;
+  if (Number.isFinite(amp)) needle.style.left = pct(amp);
+  const inZone = inGoalZone(dir, exercise.goal, exercise.tolerance, raw, arc);
   el.dataset.inzone = inZone ? 'yes' : 'no';
-  el.setAttribute('aria-label', `${jointLabel(exercise.joint)}: ${formatDeg(x)}, target ${formatDeg(exercise.min)} to ${formatDeg(exercise.max)}`);
-  const words = typeof x !== 'number' ? 'Waiting for your arm…'
-    : inZone ? 'Well done: you are in the target zone. Hold it.'
-      : x < exercise.min ? `A little further: ${Math.round(exercise.min - x)}° to go.` : 'A little less: you have gone past the zone.';
+  const words = !Number.isFinite(amp) ? t('gauge.waiting')
+    : inZone ? t('gauge.in')
+      : both ? t('gauge.arc', { n: Math.round(amp), goal: Math.round(exercise.goal) })
+        : t('gauge.further', { n: Math.max(1, Math.round(need - amp)) });
+  el.setAttribute('aria-label', t('gauge.label', { text: `${name}: ${words}` }));
   if (el.plain.textContent !== words) el.plain.textContent = words;
 }

@@ -7,6 +7,7 @@ import { loginPage } from './pages/login.js';
 import { patientsPage } from './pages/patients.js';
 import { patientPage } from './pages/patient.js';
 import { reportPage } from './pages/report.js';
+import { translator } from './i18n.js';
 
 // Pages with the 3D view load three.js on demand (a separate chunk), so the login page and
 // the patient list stay small and fast.
@@ -49,6 +50,7 @@ function renderNav() {
   nav.replaceChildren();
   if (isPatientView()) {
     if (!ctx.viewer) return;
+    const t = translator(ctx.viewer.language || 'en');
     nav.append(h('span.who', ctx.viewer.name), h('button.link', {
       type: 'button',
       onclick: async () => {
@@ -59,10 +61,10 @@ function renderNav() {
           if (ctx.cleanup) ctx.cleanup();
           ctx.cleanup = null;
           renderNav();
-          document.getElementById('main').replaceChildren(h('h1', 'You have left your exercise page'), h('p.big', 'Open the link from your clinic again to come back.'));
+          document.getElementById('main').replaceChildren(h('h1', t('left.title')), h('p.big', t('left.body')));
         }
       },
-    }, 'Log out'));
+    }, t('logout')));
     return;
   }
   if (!ctx.user) return;

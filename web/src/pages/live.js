@@ -3,16 +3,15 @@ import { mountLive } from '../live.js';
 import { patientHeader } from './patient.js';
 import { h } from '../dom.js';
 import { hashQuery, currentPath } from '../router.js';
+import { primaryMeasure } from '../exercises.js';
 
-/** The current exercise's target zone: the first prescribed exercise's joint target. */
+/** The exercise the live view expects first: the plan's first item, with its goal. */
 export function exerciseFromPrescription(pres) {
-  if (!pres) return null;
-  for (const ex of pres.exercises) {
-    const t = pres.targets[ex];
-    if (t) return { joint: ex, min: t.min, max: t.max };
-  }
-  const [joint, t] = Object.entries(pres.targets)[0] || [];
-  return joint ? { joint, min: t.min, max: t.max } : null;
+  if (!pres || !pres.items || !pres.items.length) return null;
+  const it = pres.items[0];
+  const m = primaryMeasure(it.exercise);
+  if (!m) return null;
+  return { exercise: it.exercise, joint: m.joint, direction: m.direction, goal: it.goalDeg, tolerance: it.toleranceDeg };
 }
 
 /** Finds a session's wall-clock start in the patient's session list (for latency). */
@@ -27,8 +26,8 @@ export function sessionStartResolver(patientId) {
 export async function livePage(main, { id }) {
   const p = await api.getPatient(id);
   document.title = `Live: ${p.name} · telearm`;
-  const [pres, sessions] = await Promise.all([api.getPrescription(id).catch(() => null), api.listSessions(id).catch(() => [])]);
-  const side = (sessions[0] && sessions[0].side) || 'right';
+  const [pres, sessions] = await Promise.all([api.getPrescription(id).catch(() => null), api.listSessions(id).catch(() => []), api.getExercises().catch(() => null)]);
+  const side = (pres && pres.items[0] && pres.items[0].side) || (sessions[0] && sessions[0].side) || 'right';
   main.append(patientHeader(p, 'live'));
   const root = h('div.live');
   main.append(root);

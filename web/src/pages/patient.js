@@ -1,17 +1,33 @@
 import * as api from '../api.js';
 import { h, errorBox, fmtDateTime, announce } from '../dom.js';
-import { JOINTS, formatDeg, formatPercent, jointLabel } from '../joints.js';
-import { progressChart } from '../charts.js';
+import { formatDeg, formatPercent } from '../joints.js';
+import { valueChart } from '../charts.js';
+import { exerciseName, exercises as catalogue, exerciseDef } from '../exercises.js';
 
-/** Joints whose best ROM stays below this (and have no target) get no chart of their own. */
-const MIN_SHOWN_ROM_DEG = 10;
+const SIDES = [['', 'not set'], ['left', 'left'], ['right', 'right']];
+export const sideWord = (s) => (s ? s : '–');
+export const signed = (x) => (x === null || x === undefined ? '–' : `${x > 0 ? '+' : x < 0 ? '−' : '±'}${formatDeg(Math.abs(x))}`);
+export const perWeek = (x) => (x === null || x === undefined ? '–' : `${x >= 0 ? '+' : '−'}${Math.abs(x).toFixed(1)}°/week`);
+export const fmtMsDate = (ms) => (ms ? fmtDateTime(new Date(ms).toISOString()) : '–');
+
+/** "2 of 3 sets (67%)" */
+export function goalShareText(e) {
+  if (!e.setsWithGoal) return e.goal === null ? 'no goal' : 'no set with a goal yet';
+  return `${e.setsReachingGoal} of ${e.setsWithGoal} sets (${formatPercent(e.goalShare)})`;
+}
+
+/** The exercises worth a row: in the plan, or with completed sessions (pure). */
+export function shownExercises(progress) {
+  return progress.exercises.filter((e) => e.prescribed || e.sessions.length);
+}
 
 export function patientHeader(p, active) {
   const id = encodeURIComponent(p.id);
   const tab = (href, label, key) => h('a', { href, 'aria-current': active === key ? 'page' : false }, label);
   return h('header.patient-head',
     h('h1', p.name),
-    h('p.muted', p.birthYear ? `Born ${p.birthYear}` : ''),
+    h('p.muted', [p.birthYear ? `Born ${p.birthYear}` : '', p.diagnosis ? `${p.diagnosis}${p.icd10 ? ` (${p.icd10})` : ''}` : '',
+      p.affectedSide ? `affected side ${p.affectedSide}` : ''].filter(Boolean).join(' · ')),
     h('nav.tabs', { 'aria-label': 'Patient' },
       tab(`#/patients/${id}`, 'Overview', 'overview'),
       tab(`#/patients/${id}/live`, 'Live view', 'live'),
@@ -27,71 +43,178 @@ export async function patientPage(main, { id }) {
   document.title = `${p.name} · telearm`;
   main.append(patientHeader(p, 'overview'));
   const charts = [];
-  const [progress, sessions, prescription] = await Promise.all([
+  const [progress, sessions, prescription, notes] = await Promise.all([
     api.getProgress(id).catch((e) => e),
     api.listSessions(id).catch((e) => e),
     api.getPrescription(id).catch((e) => e),
+    api.listNotes(id).catch((e) => e),
+    api.getExercises().catch(() => null),
   ]);
 
-  // progress charts
-  const prog = h('section.card', { 'aria-labelledby': 'h-progress' }, h('h2', { id: 'h-progress' }, 'Progress per joint'));
+  // progress per exercise, from completed sets of ended sessions only
+  const prog = h('section.card', { 'aria-labelledby': 'h-progress' }, h('h2', { id: 'h-progress' }, 'Progress per exercise'));
   main.append(prog);
   if (progress instanceof Error) prog.append(errorBox(progress));
   else {
     prog.append(adherenceLine(progress.adherence));
-    prog.append(h('p.muted', 'Per session: the highest (solid) and lowest (dashed) angle reached; the range of motion (ROM) is the gap. Orange band: target; green band: normal range.'));
-    const grid = h('div.chart-grid');
-    prog.append(grid);
-    // joints with a target, or that moved at least 10 deg in some session; the rest in one line
-    const moved = (j) => j.target || (j.best !== null && j.best >= MIN_SHOWN_ROM_DEG);
-    const shown = progress.joints.filter(moved);
-    const still = progress.joints.filter((j) => j.t.length && !moved(j));
-    if (!progress.joints.some((j) => j.t.length)) grid.append(h('p', 'No sessions recorded yet.'));
-    if (still.length) prog.append(h('p.muted', `Hardly moved (ROM below ${MIN_SHOWN_ROM_DEG}° in every session): ${still.map((j) => jointLabel(j.key).toLowerCase()).join(', ')}.`));
-    for (const j of shown) {
-      const box = h('figure.chart', { 'data-joint': j.key });
-      box.append(h('figcaption',
-        h('b', jointLabel(j.key)), ' · ROM latest ', h('span.latest', { 'data-deg': j.latest ?? '' }, formatDeg(j.latest)),
-        j.first !== null && j.t.length > 1 ? ` (first ${formatDeg(j.first)}, best ${formatDeg(j.best)})` : '',
-        j.target ? ` · target ${formatDeg(j.target[0])} to ${formatDeg(j.target[1])}${j.targetReached ? ' ✓' : ''}` : '',
-        j.slope !== null ? ` · trend ${j.slope >= 0 ? '+' : '−'}${Math.abs(j.slope).toFixed(1)}°/week` : ''));
-      grid.append(box);
-      charts.push(progressChart(box, { t: j.t, min: j.min, max: j.max, target: j.target, normal: j.normal }));
+    if (progress.liveSession) {
+      prog.append(h('p.live-now', { 'data-live': progress.liveSession.sessionId },
+        h('b', 'Live now: '), `a session started ${fmtMsDate(progress.liveSession.startedAtMs)} is being recorded; it counts once it has ended. `,
+        h('a', { href: `#/patients/${encodeURIComponent(id)}/live` }, 'Watch it live')));
     }
+    prog.append(h('p.muted', progress.latestSessionAtMs
+      ? `Latest completed session: ${fmtMsDate(progress.latestSessionAtMs)}. Value per session: the best set's peak (the median of its repetitions' amplitudes in the exercise's direction). A set reaches its goal when that peak is within the tolerance of the goal or beyond.`
+      : 'No completed session yet.'));
+    const list = shownExercises(progress);
+    if (list.length) {
+      prog.append(h('div.table-scroll', h('table.exercises',
+        h('caption.sr-only', 'Progress per exercise from completed sets'),
+        h('thead', h('tr', ['Exercise', 'Sessions', 'First', 'Latest', 'Best', 'Change', 'Trend', 'Goal', 'Sets reaching goal'].map((c) => h('th', { scope: 'col' }, c)))),
+        h('tbody', list.map((e) => h('tr', { 'data-exercise': e.exercise },
+          h('th', { scope: 'row' }, exerciseName(e.exercise), e.prescribed ? '' : h('span.muted', ' (not in the plan)')),
+          h('td.num', String(e.sessions.length)),
+          h('td.num', formatDeg(e.first)),
+          h('td.num', h('b.latest', { 'data-deg': e.latest ?? '' }, formatDeg(e.latest))),
+          h('td.num', formatDeg(e.best)),
+          h('td.num', signed(e.change)),
+          h('td.num', perWeek(e.slope)),
+          h('td.num', e.goal === null ? '–' : `${formatDeg(e.goal)}${e.tolerance ? ` ±${formatDeg(e.tolerance)}` : ''}`),
+          h('td', { 'data-share': e.goalShare ?? '' }, goalShareText(e), e.latestReachedGoal === true ? h('span.ok', ' · latest ✓') : e.latestReachedGoal === false ? h('span.muted', ' · latest not yet') : '')))))));
+      const grid = h('div.chart-grid.small');
+      prog.append(grid);
+      for (const e of list.filter((x) => x.sessions.length)) {
+        const fig = h('figure.chart', { 'data-exercise': e.exercise }, h('figcaption', h('b', exerciseName(e.exercise)),
+          ` · latest ${formatDeg(e.latest)}, best ${formatDeg(e.best)}, change ${signed(e.change)}`));
+        grid.append(fig);
+        charts.push(valueChart(fig, { t: e.sessions.map((x) => x.t), series: [{ label: 'peak', values: e.sessions.map((x) => x.value), stroke: '#1d4ed8' }], goal: e.goal, tolerance: e.tolerance }));
+      }
+    } else prog.append(h('p', 'No exercise prescribed or recorded yet.'));
   }
 
-  // sessions
+  // pain and QuickDASH beside the ROM
+  if (!(progress instanceof Error)) main.append(outcomesCard(progress, charts));
+
+  // sessions: named by their sets' exercises (completed sets, from the progress)
   const sess = h('section.card', { 'aria-labelledby': 'h-sessions' }, h('h2', { id: 'h-sessions' }, 'Sessions'));
   main.append(sess);
   if (sessions instanceof Error) sess.append(errorBox(sessions));
   else if (!sessions.length) sess.append(h('p', 'No sessions yet.'));
   else {
-    // ROM per session from the progress trend points (one request for all sessions)
-    const romOf = {};
+    const bySession = {};
     if (!(progress instanceof Error)) {
-      for (const j of progress.joints) j.sessionIds.forEach((sid, i) => { (romOf[sid] ||= []).push([j.key, j.range[i], j.reps[i], j.quality[i]]); });
+      for (const e of progress.exercises) for (const x of e.sessions) (bySession[x.sessionId] ||= []).push({ exercise: e.exercise, ...x });
     }
-    const ex = (sid) => (romOf[sid] || []);
-    sess.append(h('table.sessions',
-      h('thead', h('tr', ['Started', 'Duration', 'Exercise', 'Arm', 'Repetitions', 'ROM (exercise joint)', 'Quality'].map((c) => h('th', { scope: 'col' }, c)))),
+    sess.append(h('div.table-scroll', h('table.sessions',
+      h('thead', h('tr', ['Started', 'Duration', 'Exercises (completed sets)', 'Repetitions', 'Peak', 'Pain before / after'].map((c) => h('th', { scope: 'col' }, c)))),
       h('tbody', sessions.map((s) => {
-        const rows = ex(s.id);
-        const main = rows.find((r) => r[0] === s.exercise) || rows.slice().sort((a, b) => b[1] - a[1])[0];
-        return h('tr', { 'data-session': s.id },
+        const ex = bySession[s.id] || [];
+        return h('tr', { 'data-session': s.id, 'data-live': s.live ? 'yes' : 'no' },
           h('td', h('a', { href: `#/sessions/${encodeURIComponent(s.id)}` }, fmtDateTime(s.startedAt))),
-          h('td.num', s.live ? 'live' : s.durationS !== null ? `${Math.max(1, Math.round(s.durationS / 60))} min` : '–'),
-          h('td', jointLabel(s.exercise)),
-          h('td', s.side),
-          h('td.num', main ? String(main[2]) : '–'),
-          h('td.num', main ? `${formatDeg(main[1])} ${jointLabel(main[0]).toLowerCase()}` : '–'),
-          h('td', main ? main[3] : '–'));
-      }))));
+          h('td.num', s.live ? h('b', 'live now') : s.durationS !== null ? `${Math.max(1, Math.round(s.durationS / 60))} min` : '–'),
+          h('td', s.live ? h('span.muted', 'not counted until it ends') : ex.length ? ex.map((x) => `${exerciseName(x.exercise)} × ${x.sets}`).join(', ') : h('span.muted', 'no completed set')),
+          h('td.num', ex.length ? ex.map((x) => String(x.repetitions)).join(' / ') : '–'),
+          h('td.num', ex.length ? ex.map((x) => formatDeg(x.value)).join(' / ') : '–'),
+          h('td.num', `${s.painBefore ?? '–'} / ${s.painAfter ?? '–'}`));
+      })))));
   }
 
+  main.append(clinicalCard(p));
+  main.append(notesCard(id, notes));
   main.append(prescriptionEditor(id, prescription));
   main.append(pairingCard(id));
   main.append(patientLinkCard(id));
   return () => charts.forEach((c) => c.destroy());
+}
+
+/** Pain (0-10 before and after each ended session) and QuickDASH (0-100) over time. */
+export function outcomesCard(progress, charts, { width } = {}) {
+  const card = h('section.card.outcomes', { 'aria-labelledby': 'h-outcomes' }, h('h2', { id: 'h-outcomes' }, 'Pain and QuickDASH'));
+  const grid = h('div.chart-grid.small');
+  card.append(grid);
+  const pain = progress.pain.filter((x) => x.before !== null || x.after !== null);
+  const lastPain = pain.at(-1);
+  const pf = h('figure.chart', { 'data-chart': 'pain' }, h('figcaption', h('b', 'Pain (0-10, numeric rating scale)'),
+    lastPain ? ` · latest: before ${lastPain.before ?? '–'}, after ${lastPain.after ?? '–'}` : ' · none reported yet'));
+  grid.append(pf);
+  if (pain.length) {
+    charts.push(valueChart(pf, {
+      t: pain.map((x) => x.t), y: [0, 10], yLabel: 'pain', width,
+      series: [{ label: 'before', values: pain.map((x) => x.before), stroke: '#7c3aed', dash: [4, 3] }, { label: 'after', values: pain.map((x) => x.after), stroke: '#b91c1c' }],
+    }));
+  }
+  const qd = progress.quickdash;
+  const qf = h('figure.chart', { 'data-chart': 'quickdash' }, h('figcaption', h('b', 'QuickDASH (0 no disability to 100)'),
+    qd.length ? ` · latest ${qd.at(-1).score.toFixed(1)} on ${fmtMsDate(qd.at(-1).t * 1000)}` : ' · not answered yet',
+    progress.quickdashDue ? h('span.muted', ' · due (offered in the patient view)') : ''));
+  grid.append(qf);
+  if (qd.length) charts.push(valueChart(qf, { t: qd.map((x) => x.t), y: [0, 100], yLabel: 'score', width, series: [{ label: 'QuickDASH', values: qd.map((x) => x.score), stroke: '#166534' }] }));
+  return card;
+}
+
+function clinicalCard(p) {
+  const msg = h('p', { role: 'status' });
+  const diag = h('input', { id: 'cl-diagnosis', value: p.diagnosis, maxlength: 500, autocomplete: 'off' });
+  const icd = h('input', { id: 'cl-icd10', value: p.icd10 || '', maxlength: 8, autocomplete: 'off', placeholder: 'I63.9', 'aria-describedby': 'cl-icd10-help' });
+  const sel = (id, v) => h('select', { id }, SIDES.map(([val, label]) => h('option', { value: val, selected: (v || '') === val }, label)));
+  const aff = sel('cl-affected', p.affectedSide);
+  const dom = sel('cl-dominant', p.dominantSide);
+  const lang = h('select', { id: 'cl-language' }, [['en', 'English'], ['es', 'Español']].map(([v, l]) => h('option', { value: v, selected: p.language === v }, l)));
+  return h('section.card', { 'aria-labelledby': 'h-clinical' }, h('h2', { id: 'h-clinical' }, 'Clinical context'),
+    h('form.clinical', {
+      onsubmit: async (ev) => {
+        ev.preventDefault();
+        try {
+          await api.setClinical(p.id, { diagnosis: diag.value.trim(), icd10: icd.value.trim() || null, affectedSide: aff.value || null, dominantSide: dom.value || null, language: lang.value });
+          msg.textContent = 'Clinical context saved.';
+          msg.className = 'ok';
+          announce('Clinical context saved');
+        } catch (e) {
+          msg.textContent = e.message;
+          msg.className = 'error';
+        }
+      },
+    },
+    h('div.form-grid',
+      h('div', h('label', { for: 'cl-diagnosis' }, 'Diagnosis'), diag),
+      h('div', h('label', { for: 'cl-icd10' }, 'ICD-10 code'), icd, h('span.muted', { id: 'cl-icd10-help' }, ' e.g. I63.9')),
+      h('div', h('label', { for: 'cl-affected' }, 'Affected side'), aff),
+      h('div', h('label', { for: 'cl-dominant' }, 'Dominant side'), dom),
+      h('div', h('label', { for: 'cl-language' }, 'Language of the patient view'), lang)),
+    h('div', h('button', { type: 'submit' }, 'Save clinical context')), msg));
+}
+
+function notesCard(patientId, notes) {
+  const list = h('ol.notes');
+  const show = (ns) => list.replaceChildren(...(ns.length ? ns.map((n) => h('li', { 'data-note': n.id },
+    h('p.note-meta', h('b', n.authorName || 'unknown'), ' · ', h('time', { datetime: new Date(n.createdAtMs).toISOString() }, fmtMsDate(n.createdAtMs))),
+    h('p.note-body', n.body))) : [h('li.muted', 'No notes yet.')]));
+  const card = h('section.card', { 'aria-labelledby': 'h-notes' }, h('h2', { id: 'h-notes' }, 'Notes'));
+  if (notes instanceof Error) {
+    card.append(errorBox(notes));
+    return card;
+  }
+  let current = notes;
+  show(current);
+  const body = h('textarea', { id: 'note-body', rows: 3, maxlength: 5000 });
+  const msg = h('p', { role: 'status' });
+  card.append(h('form.note-form', {
+    onsubmit: async (ev) => {
+      ev.preventDefault();
+      if (!body.value.trim()) return;
+      try {
+        const n = await api.addNote(patientId, body.value.trim());
+        current = [n, ...current];
+        show(current);
+        body.value = '';
+        msg.textContent = 'Note added.';
+        msg.className = 'ok';
+      } catch (e) {
+        msg.textContent = e.message;
+        msg.className = 'error';
+      }
+    },
+  }, h('label', { for: 'note-body' }, 'New note (dated, with your name)'), body, h('div', h('button', { type: 'submit' }, 'Add note')), msg), list);
+  return card;
 }
 
 function adherenceLine(a) {
@@ -100,24 +223,50 @@ function adherenceLine(a) {
     a.ratio !== null ? ` · since the first prescription: ${formatPercent(a.ratio)}` : '');
 }
 
+/** The plan editor: ordered items (exercise, side, sets, repetitions, goal, tolerance, hold, rest), sessions per week. */
 function prescriptionEditor(patientId, pres) {
-  const card = h('section.card', { 'aria-labelledby': 'h-rx' }, h('h2', { id: 'h-rx' }, 'Prescription'));
+  const card = h('section.card', { 'aria-labelledby': 'h-rx' }, h('h2', { id: 'h-rx' }, 'Exercise plan'));
   if (pres instanceof Error) {
     card.append(errorBox(pres));
     return card;
   }
-  const cur = pres || { exercises: [], targets: {}, targetRepetitions: 10, sessionsPerWeek: 5 };
-  card.append(h('p.muted', pres && pres.createdAtMs ? `In force since ${fmtDateTime(new Date(pres.createdAtMs).toISOString())}. Saving writes a new prescription from now on.` : 'No prescription yet.'));
-  const num = (id, value, label) => h('input', { type: 'number', id, min: -180, max: 180, step: 1, value: value ?? '', 'aria-label': label });
-  const rows = JOINTS.map((j) => {
-    const t = cur.targets[j.key];
-    const on = h('input', { type: 'checkbox', id: `rx-on-${j.key}`, checked: cur.exercises.includes(j.key) });
-    const min = num(`rx-min-${j.key}`, t ? t.min : '', `${j.label} target from (degrees)`);
-    const max = num(`rx-max-${j.key}`, t ? t.max : '', `${j.label} target to (degrees)`);
-    return { j, on, min, max, el: h('tr', h('td', h('label.inline', { for: `rx-on-${j.key}` }, on, ' ', j.label)), h('td', min), h('td', max)) };
-  });
-  const reps = h('input', { type: 'number', id: 'rx-reps', min: 1, max: 500, step: 1, value: cur.targetRepetitions ?? 10 });
-  const perWeek = h('input', { type: 'number', id: 'rx-per-week', min: 1, max: 21, step: 1, value: cur.sessionsPerWeek ?? 5 });
+  card.append(h('p.muted', pres && pres.createdAtMs ? `In force since ${fmtMsDate(pres.createdAtMs)}${pres.startDate ? ` (start date ${pres.startDate})` : ''}. Saving writes a new version from now on; the earlier ones are kept.` : 'No plan yet.'));
+  const tbody = h('tbody');
+  let n = 0;
+  const rows = [];
+  const num = (cls, value, label, min, max, step = 1) => h(`input.${cls}`, { type: 'number', min, max, step, value: value ?? '', 'aria-label': label });
+  const addRow = (it) => {
+    const k = n++;
+    const ex = h('select.rx-exercise', { 'aria-label': `Item ${k + 1}: exercise` }, catalogue().map((e) => h('option', { value: e.id, selected: e.id === it.exercise }, e.name.en)));
+    const side = h('select.rx-side', { 'aria-label': `Item ${k + 1}: side` }, ['right', 'left'].map((v) => h('option', { value: v, selected: v === it.side }, v)));
+    const sets = num('rx-sets', it.sets, `Item ${k + 1}: sets`, 1, 20);
+    const reps = num('rx-reps', it.repetitions, `Item ${k + 1}: repetitions per set`, 1, 100);
+    const goal = num('rx-goal', it.goalDeg, `Item ${k + 1}: goal (degrees)`, 1, 360);
+    const tol = num('rx-tol', it.toleranceDeg, `Item ${k + 1}: tolerance (degrees)`, 0, 90);
+    const hold = num('rx-hold', it.holdS ?? '', `Item ${k + 1}: hold (seconds, optional)`, 0, 120, 0.5);
+    const rest = num('rx-rest', it.restS, `Item ${k + 1}: rest between sets (seconds)`, 0, 600);
+    ex.addEventListener('change', () => {
+      const d = exerciseDef(ex.value);
+      if (d) {
+        goal.value = d.defaultGoalDeg ?? '';
+        tol.value = d.defaultToleranceDeg ?? '';
+      }
+    });
+    const row = { ex, side, sets, reps, goal, tol, hold, rest };
+    const remove = h('button.link', { type: 'button', 'aria-label': `Remove item ${k + 1}`, onclick: () => { rows.splice(rows.indexOf(row), 1); row.el.remove(); } }, 'Remove');
+    row.el = h('tr', { 'data-item': k }, h('td', ex), h('td', side), h('td', sets), h('td', reps), h('td', goal), h('td', tol), h('td', hold), h('td', rest), h('td', remove));
+    rows.push(row);
+    tbody.append(row.el);
+  };
+  const items = pres && pres.items.length ? pres.items : [];
+  for (const it of items) addRow(it);
+  const defaultItem = () => {
+    const d = exerciseDef('elbow_flexion') || catalogue()[0];
+    return { exercise: d.id, side: 'right', sets: 3, repetitions: 10, goalDeg: d.defaultGoalDeg, toleranceDeg: d.defaultToleranceDeg, holdS: null, restS: 30 };
+  };
+  if (!items.length) addRow(defaultItem());
+  const perWeekIn = h('input', { type: 'number', id: 'rx-per-week', min: 1, max: 21, step: 1, value: (pres && pres.sessionsPerWeek) ?? 5 });
+  const start = h('input', { type: 'date', id: 'rx-start', value: '' });
   const msg = h('p', { role: 'status' });
   const fail = (text) => {
     msg.textContent = text;
@@ -126,35 +275,34 @@ function prescriptionEditor(patientId, pres) {
   card.append(h('form.rx', {
     onsubmit: async (ev) => {
       ev.preventDefault();
-      const exercises = rows.filter((r) => r.on.checked).map((r) => r.j.key);
-      const targets = {};
-      for (const r of rows) {
-        if (r.min.value === '' && r.max.value === '') {
-          if (r.on.checked) return fail(`Give ${r.j.label} a target range in degrees.`);
-          continue;
-        }
-        const lo = Number(r.min.value), hi = Number(r.max.value);
-        if (r.min.value === '' || r.max.value === '' || !(lo < hi)) return fail(`${r.j.label}: the target needs a "from" lower than its "to".`);
-        targets[r.j.key] = { min: lo, max: hi };
-      }
-      if (!exercises.length) return fail('Tick at least one exercise.');
-      try {
-        await api.putPrescription(patientId, {
-          exercises, targets, targetRepetitions: Number(reps.value), sessionsPerWeek: Number(perWeek.value),
+      if (!rows.length) return fail('Add at least one exercise.');
+      const out = [];
+      for (const [i, r] of rows.entries()) {
+        const v = (x) => Number(x.value);
+        if (!(v(r.sets) >= 1 && v(r.reps) >= 1)) return fail(`Item ${i + 1}: give the sets and repetitions.`);
+        if (!(v(r.goal) > 0)) return fail(`Item ${i + 1}: give a goal in degrees.`);
+        out.push({
+          exercise: r.ex.value, side: r.side.value, sets: v(r.sets), repetitions: v(r.reps), goalDeg: v(r.goal),
+          toleranceDeg: r.tol.value === '' ? 0 : v(r.tol), holdS: r.hold.value === '' ? null : v(r.hold), restS: r.rest.value === '' ? 0 : v(r.rest),
         });
-        msg.textContent = 'Prescription saved.';
+      }
+      try {
+        await api.putPrescription(patientId, { items: out, sessionsPerWeek: Number(perWeekIn.value), startDate: start.value || undefined });
+        msg.textContent = 'Plan saved.';
         msg.className = 'ok';
-        announce('Prescription saved');
+        announce('Plan saved');
       } catch (e) {
         fail(e.message);
       }
     },
   },
-  h('table', h('thead', h('tr', h('th', { scope: 'col' }, 'Exercise (joint)'), h('th', { scope: 'col' }, 'Target from (deg)'), h('th', { scope: 'col' }, 'Target to (deg)'))),
-    h('tbody', rows.map((r) => r.el))),
-  h('div.row', h('label', { for: 'rx-reps' }, 'Repetitions per session'), reps,
-    h('label', { for: 'rx-per-week' }, 'Sessions per week'), perWeek),
-  h('div', h('button', { type: 'submit' }, 'Save prescription')), msg));
+  h('div.table-scroll', h('table.plan',
+    h('thead', h('tr', ['Exercise', 'Side', 'Sets', 'Repetitions', 'Goal (°)', 'Tolerance (°)', 'Hold (s)', 'Rest (s)'].map((c) => h('th', { scope: 'col' }, c)), h('th', { scope: 'col' }, h('span.sr-only', 'Action')))),
+    tbody)),
+  h('div', h('button.secondary', { type: 'button', onclick: () => addRow(defaultItem()) }, 'Add an exercise')),
+  h('div.row', h('label', { for: 'rx-per-week' }, 'Sessions per week'), perWeekIn, h('label', { for: 'rx-start' }, 'Start date (optional)'), start),
+  h('p.muted', 'The goal is the angle to reach in the exercise\'s direction (for a two-sided movement, the whole arc); a set reaches it when its repetitions\' median peak is within the tolerance of the goal or beyond.'),
+  h('div', h('button', { type: 'submit' }, 'Save plan')), msg));
   return card;
 }
 

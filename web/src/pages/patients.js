@@ -1,6 +1,8 @@
 import * as api from '../api.js';
 import { h, errorBox } from '../dom.js';
-import { formatDeg, formatPercent, daysAgo, jointLabel } from '../joints.js';
+import { formatDeg, formatPercent, daysAgo } from '../joints.js';
+import { exerciseName } from '../exercises.js';
+import { signed } from './patient.js';
 
 export async function patientsPage(main) {
   document.title = 'Patients · telearm';
@@ -15,14 +17,13 @@ export async function patientsPage(main) {
   if (!patients.length) {
     main.append(h('p', 'No patients yet.'));
   } else {
-    main.append(
+    main.append(h('section.card', { 'aria-label': 'Patients' }, h('div.table-scroll',
       h('table.patients',
-        h('caption.sr-only', 'Your patients with their latest range of motion against target'),
-        h('thead', h('tr', h('th', { scope: 'col' }, 'Patient'), h('th', { scope: 'col' }, 'Last session'),
-          h('th', { scope: 'col' }, 'Adherence this week'), h('th', { scope: 'col' }, 'Latest ROM vs target'),
+        h('caption.sr-only', 'Your patients with each exercise\'s latest completed session against its goal'),
+        h('thead', h('tr', h('th', { scope: 'col' }, 'Patient'), h('th', { scope: 'col' }, 'Last completed session'),
+          h('th', { scope: 'col' }, 'Adherence this week'), h('th', { scope: 'col' }, 'Per exercise: latest vs goal'),
           h('th', { scope: 'col' }, 'Flags'))),
-        h('tbody', patients.map(row))),
-    );
+        h('tbody', patients.map(row))))));
   }
   main.append(newPatientForm());
 }
@@ -33,19 +34,19 @@ export function rangeText(r) {
 }
 
 function row(p) {
-  // the joints the physician cares about: those with a target, or that moved >= 10 deg
-  const joints = Object.entries(p.joints || {}).filter(([, v]) => v.target || (v.rom !== null && v.rom >= 10));
+  const ex = (p.exercises || []).filter((e) => e.sessions > 0 || e.prescribed);
   return h('tr', { 'data-patient': p.id },
     h('th', { scope: 'row' }, h('a', { href: `#/patients/${encodeURIComponent(p.id)}` }, p.name)),
-    h('td', p.lastSessionAt ? daysAgo(p.lastSessionAt) : 'never'),
+    h('td', p.lastSessionAt ? daysAgo(p.lastSessionAt) : 'never', p.liveSince ? h('span.chip', { 'data-live': 'yes' }, 'live now') : ''),
     h('td.num', { 'data-adherence': p.adherenceWeek ?? '' }, formatPercent(p.adherenceWeek)),
-    h('td', joints.length
-      ? h('ul.romlist', joints.map(([k, v]) => h('li', { 'data-joint': k, 'data-rom': v.rom ?? '' },
-        h('span', jointLabel(k)), ' ',
-        h('b', formatDeg(v.rom)),
-        v.min !== null ? ` (${formatDeg(v.min)} to ${formatDeg(v.max)})` : '',
-        v.target ? ` · target ${rangeText(v.target)}` : '',
-        v.reached === true ? h('span.ok', ' ✓ reached') : v.reached === false ? h('span.muted', ' not yet') : '')))
+    h('td', ex.length
+      ? h('ul.romlist', ex.map((e) => h('li', { 'data-exercise': e.exercise, 'data-latest': e.latest ?? '' },
+        h('span', exerciseName(e.exercise)), ' ',
+        e.latest === null ? h('span.muted', 'no completed set yet') : h('b', formatDeg(e.latest)),
+        e.latest !== null && e.sessions > 1 ? ` (${signed(e.change)} since the first)` : '',
+        e.goal !== null ? ` · goal ${formatDeg(e.goal)}` : '',
+        e.latestReachedGoal === true ? h('span.ok', ' ✓ reached') : e.latestReachedGoal === false ? h('span.muted', ' not yet') : '',
+        e.goalShare !== null ? h('span.muted', ` · ${formatPercent(e.goalShare)} of sets`) : '')))
       : h('span.muted', 'no data')),
     h('td', p.flags.length ? p.flags.map((f) => h('span.flag', { 'data-flag': f.kind }, f.text)) : h('span.muted', 'none')),
   );
