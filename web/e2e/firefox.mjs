@@ -62,7 +62,7 @@ async function main() {
     await page.setViewport({ width: 1280, height: 900 });
     watch(page, 'firefox');
     const progress = await a.req('GET', `/api/v1/patients/${patient.id}/progress`);
-    const elbow = progress.joints.find((j) => j.joint === 'elbow_flexion');
+    const elbow = progress.exercises.find((e) => e.exercise === 'elbow_flexion');
 
     await test('firefox: login with the keyboard, patient list with the server numbers', async () => {
       await page.goto(`${base}/#/login`);
@@ -73,23 +73,23 @@ async function main() {
       await page.keyboard.press('Tab');
       await page.keyboard.type(PASSWORD);
       await page.keyboard.press('Enter');
-      await page.waitForSelector(`tr[data-patient="${patient.id}"] li[data-joint="elbow_flexion"]`, { timeout: 20000 });
+      await page.waitForSelector(`tr[data-patient="${patient.id}"] li[data-exercise="elbow_flexion"]`, { timeout: 20000 });
       metrics.login_to_patient_list_ms = Date.now() - t0;
-      const txt = await page.$eval(`tr[data-patient="${patient.id}"] li[data-joint="elbow_flexion"]`, (e) => e.textContent);
-      assert(txt.includes(formatDeg(elbow.latest_range_deg)) && txt.includes('target 0° to 120°'), `list row "${txt}"`);
+      const txt = await page.$eval(`tr[data-patient="${patient.id}"] li[data-exercise="elbow_flexion"]`, (e) => e.textContent);
+      assert(txt.includes(formatDeg(elbow.trend.latest_deg)) && txt.includes('goal 120°'), `list row "${txt}"`);
       await shot(page, '01-patients');
     });
 
     await test('firefox: patient page draws the progress charts with the server numbers', async () => {
       const t0 = Date.now();
       await page.click(`tr[data-patient="${patient.id}"] a`);
-      await page.waitForSelector('figure.chart[data-joint="elbow_flexion"] canvas', { timeout: 20000 });
+      await page.waitForSelector('figure.chart[data-exercise="elbow_flexion"] canvas', { timeout: 20000 });
       await ready(page);
       metrics.patient_page_load_ms = Date.now() - t0;
-      const cap = await page.$eval('figure.chart[data-joint="elbow_flexion"] figcaption', (e) => e.textContent);
-      assert(cap.includes(formatDeg(elbow.latest_range_deg)) && cap.includes(`first ${formatDeg(elbow.first_range_deg)}`), `caption "${cap}"`);
+      const cap = await page.$eval('figure.chart[data-exercise="elbow_flexion"] figcaption', (e) => e.textContent);
+      assert(cap.includes(`latest ${formatDeg(elbow.trend.latest_deg)}`) && cap.includes(`best ${formatDeg(elbow.trend.best_deg)}`), `caption "${cap}"`);
       // the chart really drew: its canvas has non-background pixels
-      const inked = await page.$eval('figure.chart[data-joint="elbow_flexion"] canvas', (c) => {
+      const inked = await page.$eval('figure.chart[data-exercise="elbow_flexion"] canvas', (c) => {
         const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
         let n = 0;
         for (let i = 3; i < d.length; i += 4) if (d[i] > 0) n++;
@@ -145,7 +145,7 @@ async function main() {
 
     await test('firefox: the stream ends and the banner says so', async () => {
       await live.stopStream();
-      await agent.end(Date.now());
+      await live.end();
       await liveState(page, ['ended', 'offline']);
     });
 
@@ -158,7 +158,7 @@ async function main() {
       await pp.goto(base + made.path);
       await pp.waitForSelector('.self-progress p.big', { timeout: 20000 });
       const words = await pp.$eval('.self-progress', (e) => e.textContent);
-      assert(words.includes('degrees last time'), `plain words: ${words}`);
+      assert(words.includes(`Last time, your elbow flexion reached ${Math.round(elbow.trend.latest_deg)} degrees`), `plain words: ${words}`);
       const url = pp.url();
       assert(!url.includes('link='), `token left in the address bar: ${url}`);
       await shot(pp, '04-patient-view');

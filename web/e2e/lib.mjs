@@ -1,6 +1,7 @@
 // Helpers for the end-to-end test: a cookie-keeping HTTP client for the server's JSON API,
 // an agent-like WebSocket client speaking the ingest protocol of crate telearm-wire
-// (wire/src/lib.rs, docs/ingest-protocol.md), and the headless Chromium launcher.
+// (wire/src/lib.rs, docs/ingest-protocol.md; version 3: set marks and pain), and the
+// headless Chromium launcher.
 import fs from 'node:fs';
 import WebSocket from 'ws';
 import { chromium } from 'playwright-core';
@@ -88,7 +89,7 @@ export class FakeAgent {
       this.ws.once('error', rej);
       this.ws.once('unexpected-response', (_req, r) => rej(new Error(`ingest upgrade refused: HTTP ${r.statusCode}`)));
     });
-    this.send({ type: 'hello', protocol_version: 1, agent_version: 'telearm-web-e2e' });
+    this.send({ type: 'hello', protocol_version: 3, agent_version: 'telearm-web-e2e' });
     return this.expect((m) => m.type === 'welcome' || m.type === 'error', 'welcome');
   }
   send(m) {
@@ -112,6 +113,8 @@ export class FakeAgent {
   async startSession(s) {
     this.session = s;
     this.seq = 0;
+    this.setIndex = 0;
+    this.openSet = null;
     this.send({ type: 'session_start', calibration_quality: 0.95, sample_rate_hz: 100, ...s });
     const m = await this.expect((x) => (x.type === 'session_started' && x.session_id === s.session_id) || x.type === 'error', 'session_started');
     if (m.type === 'error') throw new Error(`session_start refused: ${m.message}`);
@@ -127,7 +130,30 @@ export class FakeAgent {
         return seq;
       });
   }
-  async end(endedAtMs) {
+  /**
+   * Marks a set's start (protocol 3; no reply). plan: {prescription_id, item_index,
+   * set_number, sets, repetitions, goal_deg, tolerance_deg} or null.
+   */
+  setStart(exercise, tUs, plan = null, side = this.session.side) {
+    if (this.openSet) this.setEnd(tUs, 0);
+    const set = { set_index: this.setIndex++, exercise, t_us: Math.round(tUs) };
+    this.send({ type: 'set_start', session_id: this.session.session_id, set_index: set.set_index, exercise, side, t_us: set.t_us, plan });
+    this.openSet = set;
+    return set.set_index;
+  }
+  /** Marks the open set's end at tUs with the agent's count. */
+  setEnd(tUs, repetitions) {
+    if (!this.openSet) return;
+    this.send({ type: 'set_end', session_id: this.session.session_id, set_index: this.openSet.set_index, t_us: Math.round(tUs), repetitions });
+    this.openSet = null;
+  }
+  /** The patient's pain 0..10 before or after the session. */
+  pain(phase, score) {
+    this.send({ type: 'pain', session_id: this.session.session_id, phase, score });
+  }
+  /** Ends the session; an open set ends first at `lastTUs` (the last sample's time) with `reps`. */
+  async end(endedAtMs, { lastTUs = null, reps = 0 } = {}) {
+    if (this.openSet && lastTUs !== null) this.setEnd(lastTUs, reps);
     this.send({ type: 'session_end', session_id: this.session.session_id, ended_at_unix_ms: endedAtMs, last_seq: this.seq ? this.seq - 1 : null });
     const m = await this.expect((x) => (x.type === 'session_ended' || x.type === 'session_incomplete' || x.type === 'error') && (x.session_id === undefined || x.session_id === this.session.session_id), 'session_ended');
     if (m.type !== 'session_ended') throw new Error(`session end refused: ${JSON.stringify(m)}`);

@@ -11,7 +11,7 @@ import fs from 'node:fs';
 import path from 'node:path';
 import { launchBrowser, makeRunner } from './lib.mjs';
 import { ART, PASSWORD, assert, demoServer, exerciseAngles, sleep, startStream } from './setup.mjs';
-import { formatDeg, parseDeg, JOINT_KEYS } from '../src/joints.js';
+import { formatDeg, parseDeg, signed, JOINT_KEYS } from '../src/joints.js';
 
 const metrics = {};
 const problems = []; // console errors and page errors, across all pages
@@ -92,8 +92,11 @@ async function main() {
   let browser;
   try {
     const progress = await a.req('GET', `/api/v1/patients/${patient.id}/progress`);
-    const elbow = progress.joints.find((j) => j.joint === 'elbow_flexion');
-    assert(elbow.points.length === 3, `server has ${elbow.points.length} elbow sessions, expected 3`);
+    const elbowJoint = progress.joints.find((j) => j.joint === 'elbow_flexion');
+    assert(elbowJoint.points.length === 3, `server has ${elbowJoint.points.length} elbow sessions, expected 3`);
+    const elbowEx = progress.exercises.find((e) => e.exercise === 'elbow_flexion');
+    assert(elbowEx && elbowEx.sessions.length === 3, `server has ${elbowEx && elbowEx.sessions.length} elbow flexion sessions, expected 3`);
+    const elbow = elbowEx.trend;
 
     ({ browser } = await launchBrowser());
     const ctxA = await browser.newContext({ viewport: { width: 1280, height: 900 } });
@@ -124,26 +127,59 @@ async function main() {
       assert(deep.headers.get('cache-control') !== 'public, max-age=31536000, immutable', 'the index.html fallback under /assets/ is immutable');
     });
 
-    await test('patient list shows the latest ROM vs target and adherence from the server', async () => {
-      const li = page.locator(`tr[data-patient="${patient.id}"] li[data-joint="elbow_flexion"]`);
+    await test('patient list shows each exercise\'s latest completed value vs goal from the server', async () => {
+      const li = page.locator(`tr[data-patient="${patient.id}"] li[data-exercise="elbow_flexion"]`);
       const txt = await li.textContent();
-      assert(txt.includes(formatDeg(elbow.latest_range_deg)), `list shows "${txt}", server latest ROM ${elbow.latest_range_deg}`);
-      assert(txt.includes('target 0° to 120°'), `target missing in "${txt}"`);
+      assert(txt.includes(formatDeg(elbow.latest_deg)), `list shows "${txt}", server latest ${elbow.latest_deg}`);
+      assert(txt.includes('goal 120°'), `goal missing in "${txt}"`);
+      assert((await page.$$(`tr[data-patient="${patient.id}"] li[data-exercise]`)).length === 1, 'another exercise is listed');
     });
 
-    await test('patient page: progress charts with the server numbers', async () => {
+    await test('patient page: per-exercise progress, pain and QuickDASH with the server numbers', async () => {
       const t0 = Date.now();
       await page.click(`tr[data-patient="${patient.id}"] a`);
       await ready(page);
-      await page.waitForSelector('figure.chart[data-joint="elbow_flexion"] canvas');
+      await page.waitForSelector('figure.chart[data-exercise="elbow_flexion"] canvas');
       metrics.patient_page_load_ms = Date.now() - t0;
-      const latest = await page.textContent('figure.chart[data-joint="elbow_flexion"] .latest');
-      assert(parseDeg(latest) === Math.round(elbow.latest_range_deg), `chart caption ${latest}, server ${elbow.latest_range_deg}`);
-      const cap = await page.textContent('figure.chart[data-joint="elbow_flexion"] figcaption');
-      assert(cap.includes(`first ${formatDeg(elbow.first_range_deg)}`) && cap.includes(`best ${formatDeg(elbow.best_range_deg)}`), `caption "${cap}"`);
+      const row = await page.textContent('tr[data-exercise="elbow_flexion"]');
+      for (const v of [elbow.first_deg, elbow.latest_deg, elbow.best_deg]) assert(row.includes(formatDeg(v)), `row "${row}" lacks ${formatDeg(v)}`);
+      assert(row.includes(signed(elbow.change_deg)), `row "${row}" lacks the change ${signed(elbow.change_deg)}`);
+      assert(row.includes(`${elbowEx.sets_reaching_goal} of ${elbowEx.sets_with_goal} sets`), `row "${row}" lacks the goal share`);
+      const latest = await page.getAttribute('tr[data-exercise="elbow_flexion"] .latest', 'data-deg');
+      assert(Number(latest) === elbow.latest_deg, `latest ${latest}, server ${elbow.latest_deg}`);
+      assert((await page.$$('tr[data-exercise]')).length === 1, 'an exercise without completed sets or plan is shown');
+      const pain = await page.textContent('figure[data-chart="pain"] figcaption');
+      const lastPain = progress.pain.at(-1);
+      assert(pain.includes(`before ${lastPain.before}, after ${lastPain.after}`), `pain caption "${pain}" vs ${JSON.stringify(lastPain)}`);
+      assert(await page.$('figure[data-chart="pain"] canvas'), 'no pain chart');
       const sessions = await page.$$('tr[data-session]');
       assert(sessions.length === 3, `${sessions.length} session rows`);
+      const s0 = await page.textContent('tr[data-session] td:nth-child(3)');
+      assert(s0.includes('Elbow flexion × 1'), `session row names "${s0}"`);
       await shot(page, '03-patient');
+    });
+
+    await test('clinical context and dated notes with their author are saved', async () => {
+      await page.fill('#cl-diagnosis', 'Ischaemic stroke, left hemisphere');
+      await page.fill('#cl-icd10', 'bad');
+      await page.selectOption('#cl-affected', 'right');
+      await page.selectOption('#cl-dominant', 'right');
+      await page.click('text=Save clinical context');
+      await page.waitForSelector('form.clinical p.error');
+      const err = await page.textContent('form.clinical p.error');
+      assert(/ICD-10/i.test(err), `bad ICD-10 message "${err}"`);
+      await page.fill('#cl-icd10', 'I63.9');
+      await page.click('text=Save clinical context');
+      await page.waitForSelector('form.clinical p.ok');
+      const pt = await a.req('GET', `/api/v1/patients/${patient.id}`);
+      assert(pt.diagnosis === 'Ischaemic stroke, left hemisphere' && pt.icd10 === 'I63.9' && pt.affected_side === 'right' && pt.dominant_side === 'right', JSON.stringify(pt));
+      await page.fill('#note-body', 'Tolerates three sets well; progress elbow goal next week.');
+      await page.click('text=Add note');
+      await page.waitForSelector('ol.notes li[data-note]');
+      const note = await page.textContent('ol.notes li[data-note]');
+      assert(note.includes('Dr. Alvarez') && note.includes('Tolerates three sets'), `note "${note}"`);
+      const notes = await a.req('GET', `/api/v1/patients/${patient.id}/notes`);
+      assert(notes.length === 1 && notes[0].author_name === 'Dr. Alvarez', JSON.stringify(notes));
     });
 
     await test('device pairing shows a one-time code', async () => {
@@ -153,13 +189,15 @@ async function main() {
       assert(/^[0-9A-Z]{4}-[0-9A-Z]{4}$/.test(c), `code ${c}`);
     });
 
-    await test('prescription editor saves a new prescription the server returns', async () => {
-      await page.fill('#rx-max-elbow_flexion', '125');
-      await page.click('text=Save prescription');
+    await test('plan editor saves items the server returns', async () => {
+      await page.fill('tr[data-item="0"] input.rx-goal', '125');
+      await page.fill('tr[data-item="0"] input.rx-sets', '3');
+      await page.fill('tr[data-item="0"] input.rx-hold', '2');
+      await page.click('text=Save plan');
       await page.waitForSelector('form.rx p.ok');
       const list = await a.req('GET', `/api/v1/patients/${patient.id}/prescriptions`);
-      const last = list.at(-1);
-      assert(last.targets.find((t) => t.joint === 'elbow_flexion').max_deg === 125, JSON.stringify(last));
+      const it = list.at(-1).items[0];
+      assert(it.exercise === 'elbow_flexion' && it.goal_deg === 125 && it.sets === 3 && it.repetitions === 10 && it.tolerance_deg === 5 && it.hold_s === 2 && it.rest_s === 30, JSON.stringify(list.at(-1)));
     });
 
     let sessionId;
@@ -172,6 +210,16 @@ async function main() {
       const ej = rom.rom.joints.find((j) => j.joint === 'elbow_flexion');
       const cell = await page.getAttribute('tr[data-joint="elbow_flexion"] b[data-deg]', 'data-deg');
       assert(Math.abs(Number(cell) - ej.range_deg) < 1e-6, `table ${cell}, server ${ej.range_deg}`);
+      // the sets: one per row with the server's count, peak and goal
+      const sets = rom.rom.sets;
+      assert(sets.length === 1 && sets[0].completed, JSON.stringify(sets));
+      const setRow = await page.textContent(`tr[data-set="${sets[0].set_index}"]`);
+      assert(setRow.includes('Elbow flexion') && setRow.includes('set 1 of 3'), `set row "${setRow}"`);
+      assert(Number(await page.getAttribute(`tr[data-set="${sets[0].set_index}"] b[data-reps]`, 'data-reps')) === sets[0].repetition_count, 'set repetitions differ from the server');
+      assert(setRow.includes(formatDeg(sets[0].analysis.peak_deg)), `set row "${setRow}" lacks the peak`);
+      assert(setRow.includes(sets[0].analysis.goal.reached ? 'reached' : 'not reached'), `set row "${setRow}"`);
+      const h1 = await page.textContent('main h1');
+      assert(h1.startsWith('Elbow flexion'), `session named "${h1}"`);
       await page.waitForSelector('.session-chart canvas');
       const before = await canvasShot(page);
       await page.focus('#scrub');
@@ -282,21 +330,47 @@ async function main() {
 
     await test('live view: patient offline after the stream stops', async () => {
       await live.stopStream();
-      await agent.end(Date.now());
+      await live.end();
       await page.waitForFunction(() => ['ended', 'offline'].includes(document.querySelector('.live-state')?.dataset.state), null, { timeout: 10000 });
       await shot(page, '07-live-ended');
     });
 
-    await test('live repetition count equals the server\'s count for the session', async () => {
-      // the live counter uses the extremes seen so far, the server the session's robust
-      // (2nd/98th percentile) extremes: on this clean stream both cross the same thresholds
+    await test('live repetition count at the set\'s end is the server\'s count for the set', async () => {
+      // at set_end the view shows the server's count on the stored samples
+      await page.waitForFunction(() => document.querySelector('.set-now')?.dataset.state === 'ended', null, { timeout: 10000 });
       const shown = Number(await page.textContent('output.reps'));
       const rom = await a.req('GET', `/api/v1/sessions/${live.sid}/rom`);
-      const ej = rom.rom.joints.find((j) => j.joint === 'elbow_flexion');
+      const set = rom.rom.sets[0];
       metrics.live_repetitions_shown_at_end = shown;
-      metrics.live_repetitions_server = ej.repetitions;
-      assert(ej.repetitions >= 3, `server counted only ${ej.repetitions}`);
-      assert(shown === ej.repetitions, `live counter ${shown}, server ${ej.repetitions}`);
+      metrics.live_repetitions_server = set.repetition_count;
+      metrics.live_repetitions_shown_before_end = metrics.live_repetitions_shown;
+      assert(set.repetition_count >= 3, `server counted only ${set.repetition_count}`);
+      assert(shown === set.repetition_count, `live view ${shown}, server ${set.repetition_count}`);
+      // the live count before the end agreed with it up to the repetition still in progress
+      assert(Math.abs(metrics.live_repetitions_shown - set.repetition_count) <= 1, `live count ${metrics.live_repetitions_shown} vs ${set.repetition_count}`);
+    });
+
+    await test('live view joining mid-set: names the set and counts it from its start (catch-up)', async () => {
+      const s4 = await startStream(agent, (t) => exerciseAngles(t, 100), { plan: { ...demo.plan, set_number: 2 } });
+      try {
+        await sleep(9000); // about two repetitions before the page opens
+        await page.goto(`${base}/#/patients/${patient.id}/live`);
+        await ready(page);
+        await page.waitForFunction(() => document.querySelector('.live-state')?.dataset.state === 'live', null, { timeout: 10000 });
+        const label = await page.textContent('.set-now');
+        assert(label.startsWith('Elbow flexion, set 2 of 3'), `set label "${label}"`);
+        await sleep(1500);
+        const reps = Number(await page.textContent('output.reps'));
+        assert(reps >= 2, `joined 9 s into the set, the count is ${reps} (counted from the page opening?)`);
+        const ticks = await page.$$eval('.strip .u-axis', (axes) => axes.map((a) => a.textContent));
+        metrics.live_axis_text = ticks;
+        assert(ticks.some((x) => x.includes('140') || x.includes('150') || x.includes('160')), `strip chart y ticks ${JSON.stringify(ticks)}`);
+        await shot(page, '06b-live-set');
+        metrics.live_join_mid_set_reps = reps;
+      } finally {
+        await s4.stopStream();
+        await s4.end();
+      }
     });
 
     await test('live view frame rate and per-frame work: lean rendering vs full quality, same stream', async () => {
@@ -330,7 +404,7 @@ async function main() {
         assert(lean.fps > 20 && fullQ.fps > 5, `frame rates ${lean.fps} / ${fullQ.fps}`);
       } finally {
         await s2.stopStream();
-        await agent.end(Date.now());
+        await s2.end();
       }
     });
 
@@ -340,7 +414,7 @@ async function main() {
       await page.setViewportSize({ width: 1024, height: 768 });
       await page.waitForSelector('.self-progress p.big');
       const words = await page.textContent('.self-progress');
-      assert(words.includes(`${Math.round(elbow.latest_range_deg)} degrees`), `plain words: ${words}`);
+      assert(words.includes(`${Math.round(elbow.latest_deg)} degrees`), `plain words: ${words}`);
       const size = await page.$eval('.self-progress p.big', (el) => parseFloat(getComputedStyle(el).fontSize));
       assert(size >= 24, `patient text is ${size}px`);
       await shot(page, '08-patient-view');
@@ -375,12 +449,12 @@ async function main() {
       const h1 = await pp.textContent('main h1');
       assert(h1 === 'Hello, Demo Patient', `heading "${h1}"`);
       const prog = await a.req('GET', `/api/v1/patients/${patient.id}/progress`);
-      const el = prog.joints.find((j) => j.joint === 'elbow_flexion');
+      const el = prog.exercises.find((e) => e.exercise === 'elbow_flexion');
       const words = await pp.textContent('.self-progress');
-      assert(words.includes(`moved through ${Math.round(el.latest_range_deg)} degrees last time`), `plain words: ${words}`);
-      assert(words.includes('Your goal: from 0 to 125 degrees'), `goal missing: ${words}`);
+      assert(words.includes(`Last time, your elbow flexion reached ${Math.round(el.trend.latest_deg)} degrees`), `plain words: ${words}`);
+      assert(words.includes('Your goal: 125 degrees'), `goal missing: ${words}`);
       const aim = await pp.textContent('.big-target');
-      assert(aim.includes('0°') && aim.includes('125°'), `target zone "${aim}"`);
+      assert(aim.includes('125 degrees'), `goal zone "${aim}"`);
       assert((await pp.textContent('.reps-goal')) === 'of 10', 'repetition goal missing');
       const style = await pp.$eval('.self-progress p.big', (e) => ({ size: parseFloat(getComputedStyle(e).fontSize), color: getComputedStyle(e).color, bg: getComputedStyle(document.body).backgroundColor }));
       assert(style.size >= 24 && style.color === 'rgb(255, 255, 255)' && style.bg === 'rgb(0, 0, 0)', `patient text ${JSON.stringify(style)}`);
@@ -410,6 +484,42 @@ async function main() {
       assert(await pp.$('.gauge .zone'), 'no target zone drawn');
       metrics.patient_view_repetitions = reps;
       await shot(pp, '12-patient-live');
+    });
+
+    await test('patient view: QuickDASH (11 items, 1-5), pain after the session, English/Spanish switch', async () => {
+      assert(pp, 'patient page not open');
+      await pp.waitForSelector('form.qd');
+      const items = await pp.$$('form.qd fieldset.qd-item');
+      assert(items.length === 11, `${items.length} QuickDASH items`);
+      assert((await pp.textContent('fieldset[data-item="1"] legend')).includes('Open a tight or new jar.'), 'QuickDASH item 1 wording');
+      // ten answered is too few? No: at least 10 is the rule; nine is refused in the page
+      for (let i = 1; i <= 9; i++) await pp.check(`input[name="qd-${i}"][value="2"]`);
+      await pp.click('text=Send my answers');
+      await pp.waitForFunction(() => document.querySelector('form.qd p.error')?.textContent.includes('at least 10'), null, { timeout: 5000 });
+      for (let i = 10; i <= 11; i++) await pp.check(`input[name="qd-${i}"][value="2"]`);
+      await pp.click('text=Send my answers');
+      await pp.waitForSelector('[data-saved="quickdash"]');
+      assert(Number(await pp.getAttribute('[data-saved="quickdash"]', 'data-score')) === 25, 'QuickDASH of all 2s is not 25');
+      const prog = await a.req('GET', `/api/v1/patients/${patient.id}/progress`);
+      assert(prog.quickdash.at(-1).score === 25 && prog.quickdash_due === false, JSON.stringify(prog.quickdash));
+      const summary = await (await pp.request.get(`${base}/api/v1/patient-view/summary`)).json();
+      metrics.patient_view_pain_after_missing_for = summary.pain_after_missing_for;
+      if (summary.pain_after_missing_for) {
+        await pp.click('.pain-n[data-score="3"]');
+        await pp.click('[data-action="pain-send"]');
+        await pp.waitForSelector('[data-saved="pain"]');
+        const rows = await a.req('GET', `/api/v1/patients/${patient.id}/sessions`);
+        const row = (rows.sessions || rows).find((x) => x.id === summary.pain_after_missing_for);
+        assert(row && row.pain_after === 3, `pain after not stored: ${JSON.stringify(row)}`);
+      }
+      await pp.click('button[data-lang="es"]');
+      await pp.waitForFunction(() => document.querySelector('main h1')?.textContent === 'Hola, Demo Patient', null, { timeout: 10000 });
+      const es = await pp.textContent('.self-progress');
+      assert(es.includes('La última vez, en flexión de codo llegó a'), `Spanish words: ${es}`);
+      await shot(pp, '12b-patient-view-es');
+      await pp.click('button[data-lang="en"]');
+      await pp.waitForFunction(() => document.querySelector('main h1')?.textContent === 'Hello, Demo Patient', null, { timeout: 10000 });
+      await pp.waitForFunction(() => document.querySelector('.live-state')?.dataset.state === 'live', null, { timeout: 10000 });
     });
 
     await test('accessibility: no axe-core WCAG 2.1 A/AA violations on any page, live ones streaming', async () => {
@@ -471,7 +581,7 @@ async function main() {
       } finally {
         if (s3) {
           await s3.stopStream();
-          await agent.end(Date.now());
+          await s3.end();
         }
         if (ctxP) await ctxP.close();
       }
@@ -493,12 +603,117 @@ async function main() {
       // the live session above is a fourth session: read the server's numbers now
       const prog = await a.req('GET', `/api/v1/patients/${patient.id}/progress`);
       const el = prog.joints.find((j) => j.joint === 'elbow_flexion');
+      const ex = prog.exercises.find((e) => e.exercise === 'elbow_flexion').trend;
       const line = text.split('\n').find((l) => l.includes('Elbow flexion') && l.includes('°'));
       assert(line, 'no elbow row in the PDF');
-      for (const v of [el.first_range_deg, el.latest_range_deg, el.best_range_deg, el.change_since_baseline_deg]) {
-        assert(line.includes(formatDeg(v)), `PDF row "${line.trim()}" lacks ${formatDeg(v)}`);
-      }
+      for (const v of [ex.first_deg, ex.latest_deg, ex.best_deg]) assert(line.includes(formatDeg(v)), `PDF row "${line.trim()}" lacks ${formatDeg(v)}`);
+      assert(line.includes(signed(ex.change_deg)), `PDF row "${line.trim()}" lacks the change ${signed(ex.change_deg)}`);
       assert(text.includes('Demo Patient'), 'patient name missing from the PDF');
+      // every page: the patient's name, the date and "Page n of N" (CSS @page margin boxes)
+      const pages = text.split('\f').filter((x) => x.trim());
+      metrics.report_pages = pages.length;
+      pages.forEach((pg, i) => {
+        assert(pg.includes('Demo Patient · progress report'), `page ${i + 1} has no running head with the name`);
+        assert(pg.includes(`Page ${i + 1} of ${pages.length}`), `page ${i + 1} has no page number`);
+        assert(/Printed /.test(pg), `page ${i + 1} has no date`);
+      });
+      assert(text.includes('Pain') && text.includes('QuickDASH') && text.includes('Adherence (last 8 weeks)'), 'pain, QuickDASH or adherence missing');
+    });
+
+    await test('an unfinished session of another exercise is progress nowhere: list, patient page, report, patient view', async () => {
+      // completed sessions so far: elbow flexion only. Now shoulder abduction through 90 deg, never ended.
+      const abd = (t) => ({ ...exerciseAngles(t, 0), elbow_flexion: 5, shoulder_abduction: 45 * (1 - Math.cos((2 * Math.PI * t) / 4)) });
+      const ab = await startStream(agent, abd, { exercise: 'shoulder_abduction' });
+      const ctxPhone = await browser.newContext({ viewport: { width: 390, height: 844 }, hasTouch: true, isMobile: true });
+      const ph = await ctxPhone.newPage();
+      watch(ph, 'phone');
+      try {
+        await sleep(6000);
+        const prog = await a.req('GET', `/api/v1/patients/${patient.id}/progress`);
+        assert(prog.live_session && prog.live_session.session_id === ab.sid, `live_session ${JSON.stringify(prog.live_session)}`);
+        assert(prog.latest_session_id !== ab.sid, 'the live session is the latest');
+        const abEx = prog.exercises.find((e) => e.exercise === 'shoulder_abduction');
+        assert(!abEx || abEx.sessions.length === 0, `server reports abduction progress: ${JSON.stringify(abEx)}`);
+        const abJ = prog.joints.find((j) => j.joint === 'shoulder_abduction');
+        assert(!abJ || abJ.points.length === 0, `server reports abduction joint points: ${JSON.stringify(abJ && abJ.points)}`);
+        // what the pages say, without the plan editor's catalogue drop-down
+        const said = (pg, sel) => pg.evaluate((q) => {
+          const m = document.querySelector(q).cloneNode(true);
+          m.querySelectorAll('form.rx, select, .live, .self-live').forEach((e) => e.remove());
+          return m.textContent;
+        }, sel);
+        const sessions = await a.req('GET', `/api/v1/patients/${patient.id}/sessions`);
+        const ended = (sessions.sessions || sessions).find((x) => x.ended_at_ms);
+        const link = await a.req('POST', `/api/v1/patients/${patient.id}/patient-view-links`, {});
+        const overflow = {};
+        for (const [pg, width] of [[page, 'desktop'], [ph, 'phone']]) {
+          await pg.goto(`${base}/#/patients`);
+          if (pg === ph) {
+            await pg.goto(`${base}/#/login`);
+            await pg.waitForSelector('#username');
+            await pg.fill('#username', 'dr_alvarez');
+            await pg.fill('#password', PASSWORD);
+            await pg.press('#password', 'Enter');
+          }
+          await pg.waitForSelector(`tr[data-patient="${patient.id}"]`);
+          await ready(pg);
+          const listText = await pg.textContent(`tr[data-patient="${patient.id}"]`);
+          assert(!/abduction/i.test(listText) && listText.includes('live now'), `${width} patient list row: ${listText}`);
+          overflow[`${width}_patients`] = await pg.evaluate(() => document.documentElement.scrollWidth - window.innerWidth);
+          await shot(pg, `${width}-patients`);
+          for (const [name, route, sel, wait] of [
+            ['patient', `/patients/${patient.id}`, 'main', 'figure.chart[data-exercise] canvas'],
+            ['report', `/patients/${patient.id}/report`, 'article.report', '.report-charts canvas'],
+            ['tablet', `/patients/${patient.id}/tablet`, '.self-progress', '.self-progress p.big'],
+          ]) {
+            await pg.goto(`${base}/#${route}`);
+            await ready(pg);
+            await pg.waitForSelector(wait);
+            const txt = await said(pg, sel);
+            assert(!/abduction/i.test(txt), `${width} ${name} mentions abduction: ${txt.slice(0, 400)}`);
+            if (name === 'patient') assert(await pg.$(`.live-now[data-live="${ab.sid}"]`), 'the patient page does not show the session as live now');
+            overflow[`${width}_${name}`] = await pg.evaluate(() => document.documentElement.scrollWidth - window.innerWidth);
+            await shot(pg, `${width}-${name}`);
+          }
+          await pg.goto(`${base}/#/sessions/${ended.id}`);
+          await ready(pg);
+          await pg.waitForSelector('.session-chart canvas');
+          overflow[`${width}_session`] = await pg.evaluate(() => document.documentElement.scrollWidth - window.innerWidth);
+          await shot(pg, `${width}-session`);
+          await pg.goto(`${base}/#/patients/${patient.id}/live`);
+          await ready(pg);
+          await pg.waitForFunction(() => document.querySelector('.live-state')?.dataset.state === 'live', null, { timeout: 10000 });
+          await pg.waitForFunction(() => (document.querySelector('.set-now')?.textContent || '').startsWith('Shoulder abduction'), null, { timeout: 10000 });
+          await sleep(1000);
+          overflow[`${width}_live`] = await pg.evaluate(() => document.documentElement.scrollWidth - window.innerWidth);
+          await shot(pg, `${width}-live`);
+        }
+        // the patient's own view through a link, on the phone
+        const ctxLink = await browser.newContext({ viewport: { width: 390, height: 844 }, hasTouch: true, isMobile: true });
+        const pl = await ctxLink.newPage();
+        watch(pl, 'patient link phone');
+        await pl.goto(`${base}${link.path}`);
+        await ready(pl);
+        await pl.waitForSelector('.self-progress p.big');
+        const words = await pl.textContent('.self-progress');
+        assert(!/abduction/i.test(words) && words.includes('being recorded right now'), `patient view words: ${words}`);
+        const summary = await (await pl.request.get(`${base}/api/v1/patient-view/summary`)).json();
+        const sAb = summary.exercises.find((e) => e.exercise === 'shoulder_abduction');
+        assert(!sAb || (sAb.latest_deg === null && sAb.sessions === 0), `patient view summary: ${JSON.stringify(sAb)}`);
+        assert(summary.live === true, 'summary not live');
+        overflow.phone_patient_view = await pl.evaluate(() => document.documentElement.scrollWidth - window.innerWidth);
+        await shot(pl, 'phone-patient-view');
+        await pl.setViewportSize({ width: 1280, height: 900 });
+        await sleep(300);
+        await shot(pl, 'desktop-patient-view');
+        await ctxLink.close();
+        metrics.overflow_px = overflow;
+        for (const k of ['phone_patients', 'phone_patient', 'phone_report', 'phone_patient_view']) assert(overflow[k] <= 0, `${k} spills ${overflow[k]} px past 390 px`);
+      } finally {
+        await ctxPhone.close();
+        await ab.stopStream();
+        await ab.end();
+      }
     });
 
     await test('exports: CSV and FHIR links download from the server', async () => {

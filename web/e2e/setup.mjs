@@ -9,6 +9,7 @@ import os from 'node:os';
 import path from 'node:path';
 import { fileURLToPath } from 'node:url';
 import { Http, FakeAgent, wireSample } from './lib.mjs';
+import { LiveRepCounter, MIN_RANGE_DEG } from '../src/reps.js';
 
 export const WEB = path.resolve(path.dirname(fileURLToPath(import.meta.url)), '..');
 export const REPO = path.resolve(WEB, '..');
@@ -56,15 +57,34 @@ export function exerciseAngles(tS, amp) {
   return { shoulder_flexion: 10 + 0.1 * e, shoulder_abduction: 5, shoulder_rotation: 0, elbow_flexion: e, forearm_pronation: 20, wrist_flexion: 0, wrist_deviation: 0 };
 }
 
-export async function uploadSession(agent, startedAtMs, seconds, anglesAt) {
+/** The agent's own count of a set (as telearm-agent does; the server recounts the stored samples). */
+export function agentCounter(direction = 'positive') {
+  const c = new LiveRepCounter({ minAmplitudeDeg: MIN_RANGE_DEG, twoSided: direction === 'both' });
+  return { push: (t, x) => c.push(t, direction === 'negative' ? -x : x), finish: () => c.finish() };
+}
+
+/**
+ * A completed session of one set of `exercise` (marked start to end, protocol 3) whose
+ * primary joint is `joint`; pain before/after when given. Returns the session id.
+ */
+export async function uploadSession(agent, startedAtMs, seconds, anglesAt, { exercise = 'elbow_flexion', joint = 'elbow_flexion', plan = null, pain = null } = {}) {
   const sid = crypto.randomUUID();
-  await agent.startSession({ session_id: sid, side: 'right', exercise: 'elbow_flexion', started_at_unix_ms: startedAtMs });
+  await agent.startSession({ session_id: sid, side: 'right', exercise, started_at_unix_ms: startedAtMs });
+  if (pain) agent.pain('before', pain[0]);
+  agent.setStart(exercise, 0, plan);
+  const count = agentCounter();
   const n = Math.round(seconds * 100);
   for (let k = 0; k < n; k += 1000) {
     const samples = [];
-    for (let i = k; i < Math.min(n, k + 1000); i++) samples.push(wireSample(i * 10000, anglesAt(i / 100)));
+    for (let i = k; i < Math.min(n, k + 1000); i++) {
+      const a = anglesAt(i / 100);
+      count.push(i / 100, a[joint]);
+      samples.push(wireSample(i * 10000, a));
+    }
     await agent.batch(samples);
   }
+  agent.setEnd((n - 1) * 10000, count.finish());
+  if (pain) agent.pain('after', pain[1]);
   await agent.end(startedAtMs + seconds * 1000);
   return sid;
 }
@@ -74,10 +94,12 @@ export async function uploadSession(agent, startedAtMs, seconds, anglesAt) {
  * agent sends 20 ms ones while online), t from the wall clock. `live.pose` (an angles object, or a function of stream time in s) may be
  * changed while it runs. Returns {sid, startedAt, sent:[[t_ms, angles]], pose, stopStream}.
  */
-export async function startStream(agent, pose) {
+export async function startStream(agent, pose, { exercise = 'elbow_flexion', plan = null } = {}) {
   const sid = crypto.randomUUID();
   const startedAt = Date.now();
-  await agent.startSession({ session_id: sid, side: 'right', exercise: 'elbow_flexion', started_at_unix_ms: startedAt });
+  await agent.startSession({ session_id: sid, side: 'right', exercise, started_at_unix_ms: startedAt });
+  // one set of the exercise from the start (the agent marks it, protocol 3)
+  agent.setStart(exercise, 0, plan);
   const live = { sid, startedAt, sent: [], pose };
   let stop = false;
   let k = 0;
@@ -96,6 +118,8 @@ export async function startStream(agent, pose) {
     }
   })();
   live.stopStream = async () => { stop = true; await pump; };
+  /** Ends the session (its open set first, at the last sample sent). */
+  live.end = () => agent.end(Date.now(), { lastTUs: (k - 1) * 10000, reps: 0 });
   return live;
 }
 
@@ -126,9 +150,9 @@ export async function demoServer({ sessions = [[15, 70], [8, 85], [2, 100]] } = 
     const me = await a.req('POST', '/api/v1/auth/login', { username: 'dr_alvarez', password: PASSWORD });
     a.csrf = me.csrf_token;
     const patient = await a.req('POST', '/api/v1/patients', { display_name: 'Demo Patient', birth_year: 1956 });
-    await a.req('POST', `/api/v1/patients/${patient.id}/prescriptions`, {
-      exercises: ['elbow_flexion'], target_repetitions: 10, sessions_per_week: 4,
-      targets: [{ joint: 'elbow_flexion', min_deg: 0, max_deg: 120 }],
+    const rx = await a.req('POST', `/api/v1/patients/${patient.id}/prescriptions`, {
+      items: [{ exercise: 'elbow_flexion', side: 'right', sets: 3, repetitions: 10, goal_deg: 120, tolerance_deg: 5, hold_s: null, rest_s: 30 }],
+      sessions_per_week: 4,
     });
     const { code } = await a.req('POST', `/api/v1/patients/${patient.id}/pairing-codes`);
     const paired = await new Http(base).req('POST', '/api/v1/pair', { code, device_name: 'e2e agent' });
@@ -136,8 +160,13 @@ export async function demoServer({ sessions = [[15, 70], [8, 85], [2, 100]] } = 
     const welcome = await agent.connect();
     assert(welcome.type === 'welcome', `ingest hello refused: ${JSON.stringify(welcome)}`);
     const now = Date.now();
-    for (const [daysAgo, amp] of sessions) await uploadSession(agent, now - daysAgo * DAY, 20, (t) => exerciseAngles(t, amp));
-    return { server, base, a, patient, agent, close };
+    const plan = { prescription_id: rx.id, item_index: 0, set_number: 1, sets: 3, repetitions: 10, goal_deg: 120, tolerance_deg: 5 };
+    let pain = 4;
+    for (const [daysAgo, amp] of sessions) {
+      await uploadSession(agent, now - daysAgo * DAY, 20, (t) => exerciseAngles(t, amp), { plan, pain: [pain, pain - 1] });
+      pain = Math.max(1, pain - 1);
+    }
+    return { server, base, a, patient, agent, plan, prescriptionId: rx.id, close };
   } catch (e) {
     await close();
     throw e;

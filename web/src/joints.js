@@ -72,3 +72,16 @@ export function daysAgo(iso, nowMs = Date.now()) {
   if (d === 1) return 'yesterday';
   return `${d} days ago`;
 }
+
+/** A change in degrees with its sign: "+30°", "−5°", "±0°"; "–" when unknown. */
+export function signed(x) {
+  if (typeof x !== 'number' || !Number.isFinite(x)) return '–';
+  const r = Math.round(x);
+  return `${r > 0 ? '+' : r < 0 ? '\u2212' : '\u00b1'}${formatDeg(Math.abs(x))}`;
+}
+
+/** A trend: "+4.3°/week". */
+export function perWeek(x) {
+  if (typeof x !== 'number' || !Number.isFinite(x)) return '–';
+  return `${x >= 0 ? '+' : '\u2212'}${Math.abs(x).toFixed(1)}°/week`;
+}

@@ -1,13 +1,12 @@
 import * as api from '../api.js';
 import { h, errorBox, fmtDateTime, announce } from '../dom.js';
-import { formatDeg, formatPercent } from '../joints.js';
+import { formatDeg, formatPercent, signed, perWeek } from '../joints.js';
 import { valueChart } from '../charts.js';
 import { exerciseName, exercises as catalogue, exerciseDef } from '../exercises.js';
 
 const SIDES = [['', 'not set'], ['left', 'left'], ['right', 'right']];
 export const sideWord = (s) => (s ? s : '–');
-export const signed = (x) => (x === null || x === undefined ? '–' : `${x > 0 ? '+' : x < 0 ? '−' : '±'}${formatDeg(Math.abs(x))}`);
-export const perWeek = (x) => (x === null || x === undefined ? '–' : `${x >= 0 ? '+' : '−'}${Math.abs(x).toFixed(1)}°/week`);
+export { signed, perWeek };
 export const fmtMsDate = (ms) => (ms ? fmtDateTime(new Date(ms).toISOString()) : '–');
 
 /** "2 of 3 sets (67%)" */
