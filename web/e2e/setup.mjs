@@ -9,7 +9,7 @@ import os from 'node:os';
 import path from 'node:path';
 import { fileURLToPath } from 'node:url';
 import { Http, FakeAgent, wireSample } from './lib.mjs';
-import { LiveRepCounter, MIN_RANGE_DEG } from '../src/reps.js';
+import { setCounter, orientedAngle } from '../src/reps.js';
 
 export const WEB = path.resolve(path.dirname(fileURLToPath(import.meta.url)), '..');
 export const REPO = path.resolve(WEB, '..');
@@ -59,8 +59,8 @@ export function exerciseAngles(tS, amp) {
 
 /** The agent's own count of a set (as telearm-agent does; the server recounts the stored samples). */
 export function agentCounter(direction = 'positive') {
-  const c = new LiveRepCounter({ minAmplitudeDeg: MIN_RANGE_DEG, twoSided: direction === 'both' });
-  return { push: (t, x) => c.push(t, direction === 'negative' ? -x : x), finish: () => c.finish() };
+  const c = setCounter(direction);
+  return { push: (t, x) => c.push(t, orientedAngle(direction, x)), finish: () => c.finish() };
 }
 
 /**

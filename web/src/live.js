@@ -10,7 +10,7 @@ import { JOINTS, formatDeg, describeAngle, jointLabel } from './joints.js';
 import { h } from './dom.js';
 import { LiveConnection } from './live-connection.js';
 import { segmentsFromAngles } from './fk.js';
-import { LiveRepCounter, MIN_RANGE_DEG } from './reps.js';
+import { setCounter, orientedAngle } from './reps.js';
 import { exerciseName, primaryMeasure } from './exercises.js';
 import { inGoalZone } from './plainwords.js';
 import { rangeForJoint } from './axis.js';
@@ -31,20 +31,6 @@ const ACCESS_CHECK_MS = 5000;
 
 /** Seconds of history for a two-sided exercise's current arc (the goal zone's measure). */
 const ARC_WINDOW_S = 6;
-
-/**
- * A counter for an exercise's sets: the primary measure's angle, negated for a
- * negative-direction exercise, and repetitions below 15 deg of amplitude not counted
- * (exercise/src/sets.rs count_repetitions).
- */
-export function setCounter(direction) {
-  return new LiveRepCounter({ minAmplitudeDeg: MIN_RANGE_DEG, twoSided: direction === 'both' });
-}
-
-/** The value the counter takes for a sample (pure). */
-export function orientedAngle(direction, x) {
-  return direction === 'negative' && typeof x === 'number' ? -x : x;
-}
 
 /**
  * Builds the live panel into `root` and runs it until dispose().
@@ -153,6 +139,8 @@ export function mountLive(root, opts) {
 
   function setStarted(m) {
     if (m.sessionId !== state.sessionId) startSession(m.sessionId, null);
+    // a reconnect's catch-up repeats the set in progress: keep counting it
+    if (state.set && state.set.index === m.setIndex && !state.set.ended) return;
     state.hadSets = true;
     const measure = primaryMeasure(m.exercise) || { joint: m.exercise, direction: 'positive' };
     state.set = { index: m.setIndex, exercise: m.exercise, plan: m.plan, startT: m.t, ended: false, finalReps: null, measure };

@@ -197,3 +197,17 @@ export class LiveRepCounter {
     }
   }
 }
+
+/**
+ * A counter for an exercise's sets (exercise/src/sets.rs count_repetitions): feed it
+ * orientedAngle(direction, angle) of the primary measure; repetitions whose amplitude (the
+ * peak; for a two-sided exercise the arc) is below 15 deg are not counted.
+ */
+export function setCounter(direction) {
+  return new LiveRepCounter({ minAmplitudeDeg: MIN_RANGE_DEG, twoSided: direction === 'both' });
+}
+
+/** The angle as the counter takes it: negated for a negative-direction exercise. */
+export function orientedAngle(direction, x) {
+  return direction === 'negative' && typeof x === 'number' ? -x : x;
+}

@@ -215,3 +215,23 @@ test('fixture stream: the live counter counts what the server counts (11)', () =
   }
   assert.equal(c.finish(), FIXTURE_REPETITIONS);
 });
+
+test('set counter: oriented for the exercise direction, repetitions under 15 deg of amplitude not counted', async () => {
+  const { setCounter, orientedAngle } = await import('../src/reps.js');
+  const run = (dir, f, seconds = 20) => {
+    const c = setCounter(dir);
+    for (let i = 0; i < seconds * 100; i++) c.push(i / 100, orientedAngle(dir, f(i / 100)));
+    return c.finish();
+  };
+  const cyc = (t) => 0.5 * (1 - Math.cos((2 * Math.PI * t) / 4)); // 0..1, period 4 s
+  assert.equal(run('positive', (t) => 90 * cyc(t)), 5);
+  // shoulder extension: dips to -40 from rest, negated: five repetitions
+  assert.equal(run('negative', (t) => -40 * cyc(t)), 5);
+  // the wrong way for a positive exercise: the peak (10 deg) is below 15, nothing counts
+  assert.equal(run('positive', (t) => 10 - 40 * cyc(t)), 0);
+  const plain = new LiveRepCounter();
+  for (let i = 0; i < 2000; i++) plain.push(i / 100, 10 - 40 * cyc(i / 100));
+  assert.ok(plain.finish() >= 4, 'the plain detector counts that motion (which is why sets filter it)');
+  // two-sided: the arc counts (+-85 around the setup posture)
+  assert.equal(run('both', (t) => 85 * Math.sin((2 * Math.PI * t) / 4) ), 5);
+});
