@@ -885,12 +885,12 @@ mod tests {
 
         // Versions this server does not speak are refused with 4001 as before.
         let mut ws = connect(&app).await;
-        match hello(&mut ws, 3).await {
+        match hello(&mut ws, 4).await {
             Ok(ServerMessage::Error {
                 code: ErrorCode::UnsupportedVersion,
                 message,
                 ..
-            }) => assert!(message.contains("[1, 2]"), "{message}"),
+            }) => assert!(message.contains("[1, 2, 3]"), "{message}"),
             other => panic!("expected unsupported_version, got {other:?}"),
         }
         assert_eq!(

@@ -408,9 +408,9 @@ pub struct Summary {
     pub exercises: Vec<ExerciseSummary>,
     /// Joints measured by a completed set, in [`Joint::ALL`] order.
     pub joints: Vec<JointSummary>,
-    /// The last ended session, when it has no pain rating after it yet (the patient may
-    /// give it here: `POST /patient-view/pain`).
-    pub pain_after_missing_for: Option<Uuid>,
+    /// The last ended session has no pain rating after it yet (the patient may give it:
+    /// `POST /patient-view/pain`, which rates that session).
+    pub pain_after_missing: bool,
     /// QuickDASH is due (none in the last 28 days).
     pub quickdash_due: bool,
     /// The latest QuickDASH score.
@@ -509,7 +509,7 @@ pub async fn summary(
         live: prog.live_session.is_some(),
         exercises,
         joints,
-        pain_after_missing_for: last_ended.filter(|s| s.pain_after.is_none()).map(|s| s.id),
+        pain_after_missing: last_ended.is_some_and(|s| s.pain_after.is_none()),
         quickdash_due: prog.quickdash_due,
         quickdash_latest: prog.quickdash.last().map(|q| q.score),
     }))
@@ -549,27 +549,35 @@ pub async fn answer_quickdash(
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PainRating {
-    /// One of the patient's ended sessions.
-    pub session_id: Uuid,
+    /// Which session (the patient's); default: their last ended session. The patient view
+    /// never shows session ids, so it rates the last one.
+    #[serde(default)]
+    pub session_id: Option<Uuid>,
     /// Before or after.
     pub phase: PainPhase,
     /// 0 to 10.
     pub score: PainScore,
 }
 
-/// `POST /api/v1/patient-view/pain`: a pain rating the agent did not ask for.
+/// `POST /api/v1/patient-view/pain`: a pain rating the agent did not ask for (400 when
+/// there is no ended session to rate).
 pub async fn rate_pain(
     State(state): State<AppState>,
     viewer: PatientViewer,
     Json(body): Json<PainRating>,
 ) -> Result<Json<serde_json::Value>> {
     let pid = viewer.link.patient_id;
-    let session = state
-        .db
-        .session(body.session_id)
-        .await?
-        .filter(|s| s.patient_id == pid)
-        .ok_or(Error::NotFound)?;
+    let session = match body.session_id {
+        Some(id) => state.db.session(id).await?.filter(|s| s.patient_id == pid),
+        None => state
+            .db
+            .sessions_of(pid)
+            .await?
+            .into_iter()
+            .rev()
+            .find(|s| !s.is_live()),
+    }
+    .ok_or_else(|| Error::BadRequest("there is no finished session to rate yet".into()))?;
     match state
         .db
         .set_pain(session.id, body.phase, i64::from(body.score.value()))

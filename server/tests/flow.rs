@@ -2,6 +2,7 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 mod common;
+use telearm_wire::ExerciseId;
 
 use common::*;
 use telearm_server::store::Role;
@@ -541,7 +542,19 @@ async fn progress_adherence_and_exports() {
     let mut sids = Vec::new();
     for (i, amp) in [60.0f32, 75.0, 90.0].iter().enumerate() {
         let t0 = now - (2 - i as i64) * week;
-        sids.push(stream_session(app.addr(), &token, &elbow_stream(1000, *amp), t0).await);
+        sids.push(
+            stream_guided_session(
+                app.addr(),
+                &token,
+                &elbow_stream(1000, *amp),
+                t0,
+                ExerciseId::ElbowFlexion,
+                Some((78.0, 5.0)),
+                Some((4, 2)),
+                true,
+            )
+            .await,
+        );
     }
     let p = doc
         .get(&format!("/api/v1/patients/{patient}/progress"))
@@ -567,6 +580,59 @@ async fn progress_adherence_and_exports() {
         "{pct}"
     );
     assert_eq!(elbow["target_reached"], false);
+    // Per exercise: one completed set per session, 2 repetitions each; the set's peak is
+    // the median smoothed top (amplitude x 0.9987, the 0.2 s average of a 0.2 Hz cosine).
+    let ex = &p["exercises"][0];
+    assert_eq!(ex["exercise"], "elbow_flexion");
+    assert_eq!(ex["prescribed"], true);
+    assert_eq!(ex["sessions"].as_array().unwrap().len(), 3);
+    let smooth = (-10..=10)
+        .map(|k| (2.0 * std::f64::consts::PI * 0.2 * f64::from(k) / 100.0).cos())
+        .sum::<f64>()
+        / 21.0;
+    let top = |amp: f64| amp / 2.0 + amp / 2.0 * smooth;
+    let t = &ex["trend"];
+    assert!(
+        (t["first_deg"].as_f64().unwrap() - top(60.0)).abs() < 0.05,
+        "{t}"
+    );
+    assert!(
+        (t["latest_deg"].as_f64().unwrap() - top(90.0)).abs() < 0.05,
+        "{t}"
+    );
+    assert!(
+        (t["trend_deg_per_week"].as_f64().unwrap() - (top(90.0) - top(60.0)) / 2.0).abs() < 0.05
+    );
+    // Goal 78 +- 5: 60 misses, 75 reaches (within tolerance), 90 reaches: 2 of 3 sets.
+    assert_eq!(
+        (
+            ex["sets_completed"].as_u64(),
+            ex["sets_reaching_goal"].as_u64()
+        ),
+        (Some(3), Some(2))
+    );
+    assert_eq!(ex["latest_reached_goal"], true);
+    assert_eq!(p["latest_session_id"], sids[2].to_string());
+    assert!(p["live_session"].is_null());
+    let pain = p["pain"].as_array().unwrap();
+    assert_eq!(pain.len(), 3);
+    assert_eq!(
+        (pain[0]["before"].as_i64(), pain[0]["after"].as_i64()),
+        (Some(4), Some(2))
+    );
+    // The session's sets over HTTP: the marked set, its repetitions and goal.
+    let r = doc
+        .get(&format!("/api/v1/sessions/{}/rom", sids[1]))
+        .await
+        .json();
+    let set = &r["rom"]["sets"][0];
+    assert_eq!(
+        (set["source"].as_str(), set["completed"].as_bool()),
+        (Some("marked"), Some(true))
+    );
+    assert_eq!(set["repetition_count"], 2);
+    assert_eq!(set["analysis"]["goal"]["reached"], true);
+    assert_eq!(r["session"]["pain_before"], 4);
     // Adherence: the prescription was written now, so only this week counts: the last
     // session is in it (the other two predate the prescription's week).
     let weeks = p["adherence"]["weeks"].as_array().unwrap();
@@ -584,23 +650,247 @@ async fn progress_adherence_and_exports() {
     assert_eq!(lines.len(), 1001);
     assert!(lines[0].starts_with("t_s,shoulder_flexion,"));
     assert!(lines[1].starts_with("0.000000,0.00,0.00,0.00,0.00,"));
-    // ROM CSV: 7 joints per session.
+    // ROM CSV: one row per set and measured joint: 3 sessions, one elbow set each.
     let rom = doc
         .get(&format!("/api/v1/patients/{patient}/rom.csv"))
         .await;
-    assert_eq!(rom.body.lines().count(), 1 + 3 * 7);
-    assert!(rom.body.lines().nth(4).unwrap().contains(",elbow_flexion,"));
-    // FHIR bundle: one Observation per session and joint, in degrees.
+    assert_eq!(rom.body.lines().count(), 1 + 3, "{}", rom.body);
+    let row = rom.body.lines().nth(3).unwrap();
+    assert!(
+        row.contains(",ended,0,elbow_flexion,right,1,1,completed,2,10,"),
+        "{row}"
+    );
+    assert!(row.contains(",true,elbow_flexion,positive,"), "{row}");
+    // FHIR bundle: Patient, Device, one Observation per set and measured joint (degrees),
+    // and 2 pain Observations per session.
     let fhir = doc.get(&format!("/api/v1/patients/{patient}/fhir")).await;
     assert_eq!(fhir.header("content-type"), Some("application/fhir+json"));
     let b = fhir.json();
     assert_eq!(b["resourceType"], "Bundle");
     let entries = b["entry"].as_array().unwrap();
-    assert_eq!(entries.len(), 21);
-    let obs = &entries[3]["resource"];
+    assert_eq!(entries.len(), 2 + 3 + 6);
+    assert_eq!(entries[0]["resource"]["resourceType"], "Patient");
+    assert_eq!(entries[1]["resource"]["resourceType"], "Device");
+    let obs = &entries[2]["resource"];
     assert_eq!(obs["resourceType"], "Observation");
-    assert_eq!(obs["subject"]["reference"], format!("Patient/{patient}"));
+    assert_eq!(obs["status"], "final");
+    assert_eq!(obs["subject"]["reference"], format!("urn:uuid:{patient}"));
     assert_eq!(obs["valueQuantity"]["code"], "deg");
+    assert_eq!(obs["id"], format!("{}-s0-elbow-flexion", sids[0]));
+    assert_eq!(
+        entries[3]["resource"]["code"]["coding"][0]["code"],
+        "72514-3"
+    );
+    assert_fhir_r4_valid(&fhir.body);
+    app.server.shutdown().await.unwrap();
+}
+
+/// Validates a FHIR JSON Bundle with the `fhir.resources` Python package (R4B's Bundle and
+/// Observation are R4's); scripts/setup.sh installs it.
+fn assert_fhir_r4_valid(json: &str) {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("bundle.json");
+    std::fs::write(&path, json).unwrap();
+    let out = std::process::Command::new("python3")
+        .arg("-c")
+        .arg(
+            "import sys, json\n\
+             from fhir.resources.R4B.bundle import Bundle\n\
+             b = Bundle.model_validate(json.load(open(sys.argv[1])))\n\
+             print(len(b.entry or []))",
+        )
+        .arg(&path)
+        .output()
+        .expect("python3 runs (scripts/setup.sh installs fhir.resources)");
+    assert!(
+        out.status.success(),
+        "FHIR R4 validation failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+/// The issue's story: completed sessions of elbow flexion, then an unfinished session of
+/// shoulder abduction. No page, export or the patient view reports shoulder abduction's
+/// progress, "latest" is the last completed session, and the live one is live.
+#[tokio::test]
+async fn an_unfinished_session_of_another_exercise_is_progress_nowhere() {
+    let app = TestApp::spawn().await;
+    let mut doc = app.user("doc", Role::Physician).await;
+    let patient = doc.create_patient("Ana").await;
+    let r = doc
+        .post_json(
+            &format!("/api/v1/patients/{patient}/prescriptions"),
+            &serde_json::json!({"sessions_per_week": 3, "items": [
+                {"exercise": "elbow_flexion", "side": "right", "sets": 1, "repetitions": 2,
+                 "goal_deg": 80.0, "tolerance_deg": 5.0, "rest_s": 30.0}]}),
+        )
+        .await;
+    assert_eq!(r.status, 200, "{}", r.body);
+    assert_eq!(r.json()["items"][0]["exercise"], "elbow_flexion");
+    let (_, token) = doc.pair(patient).await;
+    let now = telearm_server::store::now_ms();
+    let mut done = Vec::new();
+    for (k, amp) in [70.0f32, 85.0].iter().enumerate() {
+        done.push(
+            stream_guided_session(
+                app.addr(),
+                &token,
+                &elbow_stream(1000, *amp),
+                now - (3 - k as i64) * 3_600_000,
+                ExerciseId::ElbowFlexion,
+                Some((80.0, 5.0)),
+                None,
+                true,
+            )
+            .await,
+        );
+    }
+    let live = stream_guided_session(
+        app.addr(),
+        &token,
+        &abduction_stream(1000, 90.0),
+        now - 60_000,
+        ExerciseId::ShoulderAbduction,
+        None,
+        None,
+        false,
+    )
+    .await;
+    let p = doc
+        .get(&format!("/api/v1/patients/{patient}/progress"))
+        .await
+        .json();
+    assert_eq!(p["session_count"], 2);
+    assert_eq!(p["latest_session_id"], done[1].to_string());
+    assert_eq!(p["live_session"]["session_id"], live.to_string());
+    let exercises: Vec<&str> = p["exercises"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["exercise"].as_str().unwrap())
+        .collect();
+    assert_eq!(exercises, ["elbow_flexion"]);
+    let abduction = &p["joints"][1];
+    assert_eq!(abduction["joint"], "shoulder_abduction");
+    assert!(
+        abduction["points"].as_array().unwrap().is_empty(),
+        "{abduction}"
+    );
+    assert!(abduction["latest_range_deg"].is_null() && abduction["slope_deg_per_week"].is_null());
+    // Every joint with numbers is the elbow.
+    for j in p["joints"].as_array().unwrap() {
+        if !j["points"].as_array().unwrap().is_empty() {
+            assert_eq!(j["joint"], "elbow_flexion");
+        }
+    }
+    // The live session's set is there, live, not completed.
+    let r = doc
+        .get(&format!("/api/v1/sessions/{live}/rom"))
+        .await
+        .json();
+    assert_eq!(r["rom"]["sets"][0]["exercise"], "shoulder_abduction");
+    assert_eq!(r["rom"]["sets"][0]["completed"], false);
+    // CSV: the live set is marked live and not completed.
+    let csv = doc
+        .get(&format!("/api/v1/patients/{patient}/rom.csv"))
+        .await
+        .body;
+    for line in csv.lines().filter(|l| l.contains("shoulder_abduction")) {
+        assert!(
+            line.contains(",live,") && line.contains(",not_completed,"),
+            "{line}"
+        );
+    }
+    // FHIR: the abduction Observation exists only as preliminary.
+    let fhir = doc.get(&format!("/api/v1/patients/{patient}/fhir")).await;
+    for e in fhir.json()["entry"].as_array().unwrap() {
+        let o = &e["resource"];
+        if o["code"]["coding"][0]["code"] == "shoulder_abduction" {
+            assert_eq!(o["status"], "preliminary");
+        }
+    }
+    assert_fhir_r4_valid(&fhir.body);
+    // The patient view: elbow only, last time = the last completed session.
+    let link = doc
+        .post_json(
+            &format!("/api/v1/patients/{patient}/patient-view-links"),
+            &serde_json::json!({}),
+        )
+        .await;
+    assert_eq!(link.status, 200, "{}", link.body);
+    let mut viewer = Client::new(app.addr());
+    let o = viewer
+        .post_json(
+            "/api/v1/patient-view/open",
+            &serde_json::json!({"token": link.json()["token"]}),
+        )
+        .await;
+    assert_eq!(o.status, 200, "{}", o.body);
+    let v = viewer.get("/api/v1/patient-view/summary").await.json();
+    assert_eq!(v["live"], true);
+    assert_eq!(v["session_count"], 2);
+    let names: Vec<&str> = v["exercises"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["exercise"].as_str().unwrap())
+        .collect();
+    assert_eq!(names, ["elbow_flexion"]);
+    let joints: Vec<&str> = v["joints"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["joint"].as_str().unwrap())
+        .collect();
+    assert_eq!(joints, ["elbow_flexion"]);
+    app.server.shutdown().await.unwrap();
+}
+
+/// A session without set marks (an older agent) counts only through sets attributed to a
+/// prescribed exercise with certainty; a joint that merely moved counts nowhere.
+#[tokio::test]
+async fn unmarked_sessions_count_only_through_prescribed_exercises() {
+    let app = TestApp::spawn().await;
+    let mut doc = app.user("doc", Role::Physician).await;
+    let patient = doc.create_patient("Ana").await;
+    let r = doc
+        .post_json(
+            &format!("/api/v1/patients/{patient}/prescriptions"),
+            &serde_json::json!({"sessions_per_week": 3, "items": [
+                {"exercise": "elbow_flexion", "side": "right", "sets": 1, "repetitions": 5,
+                 "goal_deg": 80.0, "tolerance_deg": 5.0, "rest_s": 30.0}]}),
+        )
+        .await;
+    assert_eq!(r.status, 200, "{}", r.body);
+    let (_, token) = doc.pair(patient).await;
+    let now = telearm_server::store::now_ms();
+    // After the plan was written (its exercises are looked for): 30 s of elbow flexion (6
+    // repetitions), then a session of 30 s of shoulder abduction.
+    let elbow = stream_session(app.addr(), &token, &elbow_stream(3000, 90.0), now + 1).await;
+    let abd = stream_session(app.addr(), &token, &abduction_stream(3000, 90.0), now + 2).await;
+    let r = doc
+        .get(&format!("/api/v1/sessions/{elbow}/rom"))
+        .await
+        .json();
+    let sets = r["rom"]["sets"].as_array().unwrap();
+    let pres = doc
+        .get(&format!("/api/v1/patients/{patient}/prescriptions"))
+        .await
+        .body;
+    assert_eq!(sets.len(), 1, "{sets:?} {pres} {}", r["session"]);
+    assert_eq!(
+        (sets[0]["source"].as_str(), sets[0]["exercise"].as_str()),
+        (Some("attributed"), Some("elbow_flexion"))
+    );
+    assert_eq!(sets[0]["repetition_count"], 6);
+    let r = doc.get(&format!("/api/v1/sessions/{abd}/rom")).await.json();
+    assert!(r["rom"]["sets"].as_array().unwrap().is_empty());
+    let p = doc
+        .get(&format!("/api/v1/patients/{patient}/progress"))
+        .await
+        .json();
+    assert_eq!(p["session_count"], 1);
+    assert!(p["joints"][1]["points"].as_array().unwrap().is_empty());
     app.server.shutdown().await.unwrap();
 }
 

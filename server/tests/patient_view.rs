@@ -19,7 +19,8 @@ use uuid::Uuid;
 const NOTES: &str = "physician-only note: hemiparesis after left MCA stroke";
 
 /// A patient of `doc` with a prescription (elbow 10..120, 12 repetitions, 3 a week) and
-/// one recorded session of elbow cycles 0..90 deg; returns (patient, device token).
+/// one recorded session of elbow cycles 0..90 deg after it, without set marks (counted
+/// through the prescribed exercise's repetitions); returns (patient, device token).
 async fn patient_with_history(doc: &mut Client, app: &TestApp, name: &str) -> (Uuid, String) {
     let r = doc
         .post_json(
@@ -40,13 +41,7 @@ async fn patient_with_history(doc: &mut Client, app: &TestApp, name: &str) -> (U
     assert_eq!(r.status, 200, "{}", r.body);
     let (_, token) = doc.pair(patient).await;
     // 30 s of 0.2 Hz cycles 0..90 deg: 6 repetitions, robust range about 89.8 deg
-    stream_session(
-        app.addr(),
-        &token,
-        &elbow_stream(3000, 90.0),
-        now_ms() - 60_000,
-    )
-    .await;
+    stream_session(app.addr(), &token, &elbow_stream(3000, 90.0), now_ms() + 1).await;
     (patient, token)
 }
 
@@ -137,9 +132,18 @@ async fn link_shows_only_the_patients_own_summary() {
     let j = s.json();
     assert_eq!(j["display_name"], "Ana Lima");
     assert_eq!(j["side"], "right");
+    assert_eq!(j["exercise"]["exercise"], "elbow_flexion");
     assert_eq!(j["exercise"]["joint"], "elbow_flexion");
-    assert_eq!(j["exercise"]["min_deg"], 10.0);
-    assert_eq!(j["exercise"]["max_deg"], 120.0);
+    // The older prescription's target 10..120 became the plan's goal: 120.
+    assert_eq!(j["exercise"]["goal_deg"], 120.0);
+    assert_eq!(j["exercise"]["direction"], "positive");
+    let ex = &j["exercises"][0];
+    assert_eq!(
+        (ex["exercise"].as_str(), ex["sessions"].as_u64()),
+        (Some("elbow_flexion"), Some(1))
+    );
+    assert_eq!(ex["latest_reached_goal"], false); // about 90 does not reach 120 - 5
+    assert_eq!(j["pain_after_missing"], true);
     assert_eq!(j["target_repetitions"], 12);
     assert_eq!(j["sessions_per_week"], 3);
     assert_eq!(j["session_count"], 1);

@@ -136,6 +136,16 @@ fn valid_body(path: &str) -> serde_json::Value {
             "exercises": ["elbow_flexion"], "target_repetitions": 10, "sessions_per_week": 3,
             "targets": [{"joint": "elbow_flexion", "min_deg": 0, "max_deg": 120}]
         }),
+        _ if p.ends_with("/clinical") => serde_json::json!({
+            "diagnosis": "stroke", "icd10": "I63.9", "affected_side": "left",
+            "dominant_side": "right", "language": "es"
+        }),
+        _ if p.ends_with("/notes") => serde_json::json!({"body": "doing well"}),
+        "/patient-view/quickdash" => {
+            serde_json::json!({"answers": [2, 2, 2, 2, 2, 2, 2, 2, 2, 2, 2]})
+        }
+        "/patient-view/pain" => serde_json::json!({"phase": "after", "score": 3}),
+        "/patient-view/language" => serde_json::json!({"language": "es"}),
         _ => serde_json::json!({}),
     }
 }

@@ -354,6 +354,105 @@ pub async fn stream_session(
     sid
 }
 
+/// Streams a whole session as a protocol-3 agent does: start, one set of `exercise`
+/// marked from the first to the last sample (with the given goal), pain before and after,
+/// the batches, the end (unless `end` is false: the session stays live). Returns its id.
+#[allow(dead_code)]
+#[allow(clippy::too_many_arguments)]
+pub async fn stream_guided_session(
+    addr: SocketAddr,
+    token: &str,
+    samples: &[Sample],
+    started_at_ms: i64,
+    exercise: telearm_wire::ExerciseId,
+    goal: Option<(f32, f32)>,
+    pain: Option<(u8, u8)>,
+    end_it: bool,
+) -> Uuid {
+    let sid = Uuid::new_v4();
+    let mut ws = agent(addr, token).await;
+    send(&mut ws, &start(sid, started_at_ms)).await;
+    assert!(matches!(
+        recv(&mut ws).await,
+        Ok(ServerMessage::SessionStarted { .. })
+    ));
+    let first = samples.first().map_or(0, |s| s.t_us);
+    let last = samples.last().map_or(0, |s| s.t_us);
+    send(
+        &mut ws,
+        &AgentMessage::SetStart(telearm_wire::SetStart {
+            session_id: sid,
+            set_index: 0,
+            exercise,
+            side: Side::Right,
+            t_us: first,
+            plan: goal.map(|(goal_deg, tolerance_deg)| telearm_wire::SetPlan {
+                prescription_id: Uuid::nil(),
+                item_index: 0,
+                set_number: 1,
+                sets: 1,
+                repetitions: 10,
+                goal_deg,
+                tolerance_deg,
+            }),
+        }),
+    )
+    .await;
+    if let Some((before, _)) = pain {
+        let m =
+            format!(r#"{{"type":"pain","session_id":"{sid}","phase":"before","score":{before}}}"#);
+        ws.send(Message::Text(m.into())).await.unwrap();
+    }
+    let chunks: Vec<&[Sample]> = samples.chunks(100).collect();
+    for (i, c) in chunks.iter().enumerate() {
+        send(&mut ws, &batch(sid, i as u64, c)).await;
+    }
+    for _ in 0..chunks.len() {
+        assert!(matches!(
+            recv(&mut ws).await,
+            Ok(ServerMessage::BatchAck {
+                duplicate: false,
+                ..
+            })
+        ));
+    }
+    if end_it {
+        send(
+            &mut ws,
+            &AgentMessage::SetEnd(telearm_wire::SetEnd {
+                session_id: sid,
+                set_index: 0,
+                t_us: last,
+                repetitions: 0,
+            }),
+        )
+        .await;
+        if let Some((_, after)) = pain {
+            let m = format!(
+                r#"{{"type":"pain","session_id":"{sid}","phase":"after","score":{after}}}"#
+            );
+            ws.send(Message::Text(m.into())).await.unwrap();
+        }
+        send(&mut ws, &end(sid, Some(chunks.len() as u64 - 1))).await;
+        assert!(matches!(
+            recv(&mut ws).await,
+            Ok(ServerMessage::SessionEnded { .. })
+        ));
+    }
+    sid
+}
+
+/// Shoulder abduction 0..amplitude, one repetition every 5 s, 100 Hz, n samples.
+#[allow(dead_code)]
+pub fn abduction_stream(n: usize, amplitude: f32) -> Vec<Sample> {
+    let mut s = elbow_stream(n, amplitude);
+    for x in &mut s {
+        x.angles_deg[1] = x.angles_deg[3];
+        x.angles_deg[3] = 0.0;
+    }
+    s
+}
+
 /// The `telearm-server` binary of this build.
 pub const SERVER_BIN: &str = env!("CARGO_BIN_EXE_telearm-server");
 
