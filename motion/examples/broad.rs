@@ -3,6 +3,12 @@
 //!
 //! `cargo run --release -p telearm-motion --example broad [-- --mpu]`
 //! (`--mpu`: also the MPU-9250-like downsampled run: 142.9 Hz gyro/accel, 100 Hz mag).
+//!
+//! `cargo run --release -p telearm-motion --example broad -- --kfold [--folds K]`: the
+//! tuning protocol (docs/orientation-filter.md, "Held-out evaluation"): the trials are
+//! grouped by motion (the A/B/C/D variants of one motion and the attached magnets at every
+//! distance form one group), the groups are dealt into K folds (default 5), and for each
+//! fold the free parameters are chosen on the other folds only and scored on it.
 //! Data: BROAD (Laidig, Caruso, Cereatti, Seel 2021, CC BY 4.0), see docs/orientation-filter.md.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
@@ -66,6 +72,19 @@ fn main() {
         use_magnetometer: false,
         ..nine
     };
+    if args.iter().any(|a| a == "--kfold") {
+        let k: usize = args
+            .windows(2)
+            .find(|w| w[0] == "--folds")
+            .and_then(|w| w[1].parse().ok())
+            .unwrap_or(5);
+        kfold(&dir, &names, k.max(2));
+        return;
+    }
+    if args.iter().any(|a| a == "--scenarios") {
+        scenarios(&dir, &nine);
+        return;
+    }
     if args.iter().any(|a| a == "--trace") {
         // Development aid: error and filter state once a second for the selected trials.
         for name in trial_names(&dir)
@@ -204,6 +223,8 @@ fn set_field(s: &mut FilterSettings, k: &str, v: f64) {
         "mag_max_rej" => s.mag_max_rejection_s = v,
         "mag_rej_factor" => s.mag_rejection_factor = v,
         "mag_new_ref" => s.mag_new_reference_s = v,
+        "mag_min_undist" => s.mag_min_undisturbed_s = v,
+        "mag_new_rate" => s.mag_new_min_rate_rad_s = v,
         "rest_bias_noise" => s.rest_bias_noise_rad_s = v,
         "rest_gyro_th" => s.rest_gyro_threshold_rad_s = v,
         "rest_min" => s.rest_min_duration_s = v,
@@ -253,4 +274,270 @@ fn compare(
             none
         },
     }
+}
+
+/// The motion a trial belongs to: its name without the number and the variant letter
+/// (`_A`..`_D`); the attached-magnet trials (one per distance) are one group.
+fn motion_group(name: &str) -> String {
+    let body = name.split_once('_').map_or(name, |(_, b)| b);
+    if body.starts_with("disturbed_attached_magnet") {
+        return "disturbed_attached_magnet".into();
+    }
+    for v in ["_A", "_B", "_C", "_D"] {
+        if let Some(b) = body.strip_suffix(v) {
+            return b.to_string();
+        }
+    }
+    body.to_string()
+}
+
+/// One candidate setting of the free parameters.
+#[derive(Clone, Copy)]
+struct Candidate {
+    gyro_noise: f64,
+    accel_noise: f64,
+    mag_noise: f64,
+    min_undisturbed_s: f64,
+}
+
+impl Candidate {
+    fn settings(&self) -> FilterSettings {
+        FilterSettings {
+            gyro_noise_rad_s_sqrt_hz: self.gyro_noise,
+            accel_direction_noise_rad_sqrt_s: self.accel_noise,
+            mag_heading_noise_rad_sqrt_s: self.mag_noise,
+            mag_min_undisturbed_s: self.min_undisturbed_s,
+            ..FilterSettings::default()
+        }
+    }
+    fn label(&self) -> String {
+        format!(
+            "gyro {:.2e}, acc {:.0e}, mag {:.3}, undist {:.1} s",
+            self.gyro_noise, self.accel_noise, self.mag_noise, self.min_undisturbed_s
+        )
+    }
+}
+
+/// A tuning procedure: which candidates it may choose from.
+struct Procedure {
+    name: &'static str,
+    candidates: Vec<usize>,
+}
+
+fn kfold(dir: &std::path::Path, names: &[String], k: usize) {
+    // The grid. Fixed from physics or the datasheet (not searched): everything else in
+    // FilterSettings. Searched: the two measurement noise densities (their ratio to the
+    // gyro noise sets the accelerometer and magnetometer correction time constants), the
+    // gyro noise itself (datasheet 0.01 dps/sqrt(Hz) = 1.75e-4 rad/s/sqrt(Hz), or the
+    // previous 1e-3 that also models unmodelled gyro errors), and whether a field must
+    // match for VQF's 0.5 s before a disturbance ends.
+    let datasheet_gyro = 0.01 * std::f64::consts::PI / 180.0;
+    let mut grid = Vec::new();
+    for &gyro_noise in &[datasheet_gyro, 1e-3] {
+        for &accel_noise in &[2e-5, 5e-5, 1e-4, 2e-4] {
+            for &mag_noise in &[0.01, 0.03, 0.1] {
+                for &min_undisturbed_s in &[0.0, 0.5] {
+                    grid.push(Candidate {
+                        gyro_noise,
+                        accel_noise,
+                        mag_noise,
+                        min_undisturbed_s,
+                    });
+                }
+            }
+        }
+    }
+    let def = FilterSettings::default();
+    let is_default = |c: &Candidate| {
+        (c.gyro_noise - def.gyro_noise_rad_s_sqrt_hz).abs() < 1e-12
+            && (c.accel_noise - def.accel_direction_noise_rad_sqrt_s).abs() < 1e-12
+            && (c.mag_noise - def.mag_heading_noise_rad_sqrt_s).abs() < 1e-12
+            && (c.min_undisturbed_s - def.mag_min_undisturbed_s).abs() < 1e-12
+    };
+    let all: Vec<usize> = (0..grid.len()).collect();
+    let procedures = vec![
+        Procedure {
+            name: "defaults (no tuning)",
+            candidates: all
+                .iter()
+                .copied()
+                .filter(|&i| is_default(&grid[i]))
+                .collect(),
+        },
+        Procedure {
+            name: "datasheet gyro noise, tune acc/mag noise and the undisturbed time",
+            candidates: all
+                .iter()
+                .copied()
+                .filter(|&i| (grid[i].gyro_noise - datasheet_gyro).abs() < 1e-12)
+                .collect(),
+        },
+        Procedure {
+            name: "tune all four",
+            candidates: all.clone(),
+        },
+    ];
+
+    // Score every candidate on every trial once (ours 9D); VQF once per trial.
+    eprintln!(
+        "scoring {} candidates x {} trials ...",
+        grid.len(),
+        names.len()
+    );
+    let mut ours = vec![vec![(0.0, 0.0); names.len()]; grid.len()];
+    let mut vqf = Vec::new();
+    for (j, name) in names.iter().enumerate() {
+        let t = load_trial(dir, name);
+        let v = score(&t, &run_vqf(&t, true, t.dt_s));
+        vqf.push((v.total, v.inclination));
+        for (i, c) in grid.iter().enumerate() {
+            let r = score(&t, &run_ours(&t, &c.settings()));
+            ours[i][j] = (r.total, r.inclination);
+        }
+        eprintln!("  {name}");
+    }
+
+    // Folds: the groups, sorted, dealt round-robin.
+    let mut groups: Vec<String> = names.iter().map(|n| motion_group(n)).collect();
+    groups.sort();
+    groups.dedup();
+    let fold_of = |name: &str| {
+        let g = motion_group(name);
+        groups.iter().position(|x| *x == g).unwrap_or(0) % k
+    };
+    println!("\n## Held-out evaluation: {k} folds by motion group\n");
+    for f in 0..k {
+        let members: Vec<&str> = names
+            .iter()
+            .filter(|n| fold_of(n) == f)
+            .map(|n| n.as_str())
+            .collect();
+        println!("fold {f}: {}", members.join(", "));
+    }
+    let mean_total = |i: usize, idx: &[usize]| {
+        idx.iter().map(|&j| ours[i][j].0).sum::<f64>() / idx.len().max(1) as f64
+    };
+    for p in &procedures {
+        println!("\n### Procedure: {}\n", p.name);
+        println!(
+            "| fold | held-out trials | chosen on the other folds | ours total | VQF total | ours incl | VQF incl | worst ours/VQF |"
+        );
+        println!("|---|---|---|---|---|---|---|---|");
+        // Held-out figure of every trial, from the fold that held it out.
+        let mut held = vec![(0.0, 0.0); names.len()];
+        for f in 0..k {
+            let test: Vec<usize> = (0..names.len())
+                .filter(|&j| fold_of(&names[j]) == f)
+                .collect();
+            if test.is_empty() {
+                continue;
+            }
+            let train: Vec<usize> = (0..names.len())
+                .filter(|&j| fold_of(&names[j]) != f)
+                .collect();
+            let best = p
+                .candidates
+                .iter()
+                .copied()
+                .min_by(|&a, &b| mean_total(a, &train).total_cmp(&mean_total(b, &train)))
+                .unwrap_or(0);
+            for &j in &test {
+                held[j] = ours[best][j];
+            }
+            let n = test.len() as f64;
+            let m = |v: &dyn Fn(usize) -> f64| test.iter().map(|&j| v(j)).sum::<f64>() / n;
+            let worst = test
+                .iter()
+                .map(|&j| ours[best][j].0 / vqf[j].0)
+                .fold(0.0f64, f64::max);
+            println!(
+                "| {f} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.2} |",
+                test.len(),
+                grid[best].label(),
+                m(&|j| ours[best][j].0),
+                m(&|j| vqf[j].0),
+                m(&|j| ours[best][j].1),
+                m(&|j| vqf[j].1),
+                worst
+            );
+        }
+        let n = names.len() as f64;
+        let worst = (0..names.len())
+            .map(|j| held[j].0 / vqf[j].0)
+            .fold(0.0f64, f64::max);
+        let worse = (0..names.len()).filter(|&j| held[j].0 > vqf[j].0).count();
+        println!(
+            "| **all {} trials held out** | | | **{:.3}** | **{:.3}** | **{:.3}** | **{:.3}** | **{:.2}** |",
+            names.len(),
+            held.iter().map(|h| h.0).sum::<f64>() / n,
+            vqf.iter().map(|v| v.0).sum::<f64>() / n,
+            held.iter().map(|h| h.1).sum::<f64>() / n,
+            vqf.iter().map(|v| v.1).sum::<f64>() / n,
+            worst
+        );
+        println!(
+            "\nworse than VQF on {worse} of {} held-out trials",
+            names.len()
+        );
+        let best_all = p
+            .candidates
+            .iter()
+            .copied()
+            .min_by(|&a, &b| {
+                let idx: Vec<usize> = (0..names.len()).collect();
+                mean_total(a, &idx).total_cmp(&mean_total(b, &idx))
+            })
+            .unwrap_or(0);
+        println!(
+            "chosen on all trials (the default this procedure gives): {}",
+            grid[best_all].label()
+        );
+    }
+    // Per-trial held-out figures of the last procedure are printed by --kfold-trials.
+}
+
+/// Robustness by scenario on real recordings: a magnet attached to the sensor is added to
+/// undisturbed BROAD trials as a constant field in the sensor frame (a hard-iron offset
+/// of `d` uT along a fixed sensor direction), from 25 % to 75 % of the trial. It is the
+/// attached-magnet case the data set has at 1-5 cm, at strengths in between, on motions
+/// it has not: the field moves with the sensor and must never become the reference.
+fn scenarios(dir: &std::path::Path, settings: &FilterSettings) {
+    let trials = [
+        "02_undisturbed_slow_rotation_B",
+        "06_undisturbed_fast_rotation_A",
+        "12_undisturbed_slow_translation_C",
+        "21_undisturbed_fast_combined",
+    ];
+    let dir_s = nalgebra::Vector3::new(0.3, -0.5, 0.8).normalize();
+    println!("\n## Scenario: magnet attached to the sensor (added to undisturbed trials)\n");
+    println!("| trial | offset uT | ours total | VQF total | ours/VQF |");
+    println!("|---|---|---|---|---|");
+    let mut ratios = Vec::new();
+    for name in trials {
+        let Some(base) = trial_names(dir).into_iter().find(|n| n == name) else {
+            continue;
+        };
+        let t0 = load_trial(dir, &base);
+        for d in [5.0, 10.0, 20.0, 40.0, 80.0, 300.0] {
+            let mut t = load_trial(dir, &base);
+            let n = t.imu.len();
+            for s in &mut t.imu[n / 4..3 * n / 4] {
+                if let Some(m) = s.mag.as_mut() {
+                    *m += dir_s * d;
+                }
+            }
+            let o = score(&t, &run_ours(&t, settings));
+            let v = score(&t, &run_vqf(&t, true, t.dt_s));
+            ratios.push(o.total / v.total);
+            println!(
+                "| {name} | {d} | {:.3} | {:.3} | {:.2} |",
+                o.total,
+                v.total,
+                o.total / v.total
+            );
+        }
+        drop(t0);
+    }
+    let worst = ratios.iter().copied().fold(0.0f64, f64::max);
+    println!("\nworst ours/VQF: {worst:.2}");
 }

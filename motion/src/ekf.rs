@@ -103,12 +103,27 @@ pub struct FilterSettings {
     pub mag_max_rejection_s: f64,
     /// Noise multiplier for updates past `mag_max_rejection_s`. Default 2.
     pub mag_rejection_factor: f64,
-    /// A disturbed but consistent field (within the tolerances of a new candidate
-    /// reference) seen for this long while moving becomes the new reference (s).
-    /// Default 20 s.
+    /// A field that matched the reference must have matched it for this long before
+    /// heading updates resume after a disturbance (s). Default 0.5 s (VQF's
+    /// `magMinUndisturbedTime`, Laidig & Seel 2023). Why: a field that moves with the
+    /// sensor (a magnet attached to it) passes the norm and dip checks for moments at a
+    /// time, at the orientations where the magnet's field happens to add up to a plausible
+    /// norm and dip, and each such moment pulled the heading towards a wrong north.
+    pub mag_min_undisturbed_s: f64,
+    /// A disturbed field that stays fixed in the world frame (norm, dip and horizontal
+    /// direction, in the gyro-propagated frame, within the tolerances of a candidate)
+    /// while it turns in the sensor frame for this long becomes the new reference (s).
+    /// Default 20 s (VQF's `magNewTime`).
     pub mag_new_reference_s: f64,
-    /// Minimum rotation rate for time to count towards a new reference (rad/s): a field
-    /// that is consistent while the sensor turns is homogeneous. Default 20 dps.
+    /// Minimum rate at which the field must turn in the sensor frame, `|w x m/|m||`
+    /// (rad/s), for time to count towards a new reference. Default 20 dps (VQF's
+    /// `magNewMinGyr`, there on the plain rotation rate). Why on the field's own rate: a
+    /// homogeneous field is fixed in the world, so in the sensor frame it turns as the
+    /// gyroscope says and its world-frame vector stays put; a field that moves with the
+    /// sensor (attached magnet: constant in the sensor frame) either turns in the world
+    /// with the sensor (the 3D world-frame check fails) or, when the rotation is about
+    /// the field itself, does not turn in the sensor frame (no evidence accrues). Either
+    /// way it never becomes the reference by the time alone.
     pub mag_new_min_rate_rad_s: f64,
     /// Rest detection: max deviation of the gyroscope from its low-pass value (rad/s).
     pub rest_gyro_threshold_rad_s: f64,
@@ -195,6 +210,7 @@ impl Default for FilterSettings {
             mag_ref_tau_s: 20.0,
             mag_max_rejection_s: 60.0,
             mag_rejection_factor: 2.0,
+            mag_min_undisturbed_s: 0.5,
             mag_new_reference_s: 20.0,
             mag_new_min_rate_rad_s: 20.0 * DEG,
             rest_gyro_threshold_rad_s: 2.0 * DEG,
@@ -387,8 +403,17 @@ pub struct OrientationFilter {
     mag_candidate_norm: f64,
     mag_candidate_dip_rad: f64,
     mag_candidate_s: f64,
+    /// Horizontal direction (rad, from world north towards east) of the reference field
+    /// and of the candidate, in the filter's world frame: 0 for the field the filter
+    /// started from (it defines north), the gyro-propagated direction of a field adopted
+    /// later, so that adopting it does not turn the heading.
+    mag_ref_heading_rad: f64,
+    mag_candidate_heading_rad: f64,
+    /// How long the field has matched the reference since it last did not (s).
+    mag_match_s: f64,
     last_mag_t_s: Option<f64>,
-    rate_lp: f64,
+    /// Bias-corrected rate of the last prediction (rad/s, sensor frame).
+    last_omega: Vector3<f64>,
     // realignment
     /// False from the initialisation until its first `realign_after_s` of quasi-rest
     /// (one reading cannot tell whether the sensor moved) or `settle_after_s`: meanwhile
@@ -430,8 +455,11 @@ impl OrientationFilter {
             mag_candidate_norm: 0.0,
             mag_candidate_dip_rad: 0.0,
             mag_candidate_s: 0.0,
+            mag_ref_heading_rad: 0.0,
+            mag_candidate_heading_rad: 0.0,
+            mag_match_s: 0.0,
             last_mag_t_s: None,
-            rate_lp: 0.0,
+            last_omega: Vector3::zeros(),
             settled: false,
             initialised_quasi_static: false,
             since_initialised_s: 0.0,
@@ -609,6 +637,8 @@ impl OrientationFilter {
         if let Some(m) = mag {
             self.mag_ref_norm = m.norm();
             self.mag_ref_dip_rad = (-m.dot(&up) / m.norm()).clamp(-1.0, 1.0).asin();
+            self.mag_ref_heading_rad = 0.0;
+            self.mag_match_s = self.settings.mag_min_undisturbed_s;
             self.mag_state = MagState::Undisturbed;
         }
         self.initialised = true;
@@ -759,8 +789,7 @@ impl OrientationFilter {
         self.q_inertial *= dq;
         self.q_inertial.renormalize_fast();
         self.q.renormalize_fast();
-        let alpha = dt / (1.0 + dt);
-        self.rate_lp += alpha * (omega.norm() - self.rate_lp);
+        self.last_omega = omega;
 
         // F P F^T exploiting the block structure: F = [[A, -dt I], [0, I]].
         let a = dq.to_rotation_matrix().into_inner().transpose();
@@ -934,17 +963,35 @@ impl OrientationFilter {
         let up = up_in_sensor(&self.q);
         let norm = mag.norm();
         let dip = (-mag.dot(&up) / norm).clamp(-1.0, 1.0).asin();
+        // The field in the filter's world frame and its horizontal direction (from north
+        // towards east): the heading measurement of eq. (9).
+        let m_world = self.q * mag;
+        let horizontal = (m_world.x * m_world.x + m_world.y * m_world.y).sqrt();
+        let field_heading = m_world.x.atan2(m_world.y);
         if self.mag_state == MagState::NoReference {
             self.mag_ref_norm = norm;
             self.mag_ref_dip_rad = dip;
+            self.mag_ref_heading_rad = 0.0;
+            self.mag_match_s = st.mag_min_undisturbed_s;
             self.mag_state = MagState::Undisturbed;
         }
         let matches = |ref_norm: f64, ref_dip: f64| {
             (norm - ref_norm).abs() < st.mag_norm_tolerance * ref_norm
                 && (dip - ref_dip).abs() < st.mag_dip_tolerance_rad
         };
+        // Disturbance check against the reference: norm and dip (VQF's two tests), and
+        // the match must have lasted `mag_min_undisturbed_s` to end a disturbance.
+        let matches_ref = matches(self.mag_ref_norm, self.mag_ref_dip_rad);
+        self.mag_match_s = if matches_ref {
+            self.mag_match_s + dt
+        } else {
+            0.0
+        };
         let mut noise_factor = 1.0;
-        if matches(self.mag_ref_norm, self.mag_ref_dip_rad) {
+        if matches_ref
+            && (self.mag_state == MagState::Undisturbed
+                || self.mag_match_s >= st.mag_min_undisturbed_s)
+        {
             self.mag_state = MagState::Undisturbed;
             self.mag_disturbed_s = 0.0;
             self.mag_candidate_s = 0.0;
@@ -955,29 +1002,50 @@ impl OrientationFilter {
             }
         } else {
             self.mag_disturbed_s += dt;
-            // Track a candidate new reference: a field that stays consistent while the
-            // sensor turns is homogeneous (e.g. the user moved to another room).
-            if self.mag_candidate_s > 0.0
+            // Candidate new reference (e.g. the user moved to another room): a field that
+            // stays fixed in the world frame in all three components - norm, dip and
+            // horizontal direction, the latter against the gyro-propagated heading -
+            // while it turns in the sensor frame is homogeneous. A field that moves with
+            // the sensor fails one of the two (see `mag_new_min_rate_rad_s`).
+            let consistent = self.mag_candidate_s > 0.0
                 && matches(self.mag_candidate_norm, self.mag_candidate_dip_rad)
-            {
-                if self.rate_lp > st.mag_new_min_rate_rad_s {
+                && horizontal > 0.05 * norm
+                && wrap_pi(field_heading - self.mag_candidate_heading_rad).abs()
+                    < st.mag_dip_tolerance_rad;
+            if consistent {
+                let field_rate = self.last_omega.cross(mag).norm() / norm;
+                if field_rate > st.mag_new_min_rate_rad_s {
                     self.mag_candidate_s += dt;
                 }
                 let alpha = dt / (1.0 + dt);
                 self.mag_candidate_norm += alpha * (norm - self.mag_candidate_norm);
                 self.mag_candidate_dip_rad += alpha * (dip - self.mag_candidate_dip_rad);
+                self.mag_candidate_heading_rad +=
+                    alpha * wrap_pi(field_heading - self.mag_candidate_heading_rad);
             } else {
                 self.mag_candidate_norm = norm;
                 self.mag_candidate_dip_rad = dip;
+                self.mag_candidate_heading_rad = field_heading;
                 self.mag_candidate_s = 1e-9;
             }
             if self.mag_candidate_s >= st.mag_new_reference_s {
+                // Adopted with its own horizontal direction: the heading is kept as the
+                // gyroscope carried it, not turned to make the new field point north.
                 self.mag_ref_norm = self.mag_candidate_norm;
                 self.mag_ref_dip_rad = self.mag_candidate_dip_rad;
+                self.mag_ref_heading_rad = self.mag_candidate_heading_rad;
                 self.mag_state = MagState::Undisturbed;
+                self.mag_match_s = st.mag_min_undisturbed_s;
                 self.mag_disturbed_s = 0.0;
                 self.mag_candidate_s = 0.0;
-            } else if self.mag_disturbed_s >= st.mag_max_rejection_s {
+            } else if self.mag_disturbed_s >= st.mag_max_rejection_s
+                && self.mag_candidate_s >= st.mag_min_undisturbed_s
+            {
+                // Long rejected, and the field has been fixed in the world while turning
+                // in the sensor frame for a while: an odd but homogeneous field, used with
+                // inflated noise so that the heading does not drift forever. A field that
+                // moves with the sensor resets the candidate whenever the sensor turns
+                // and is not used (the gyroscope alone is better than a wrong north).
                 self.mag_state = MagState::DisturbedLong;
                 noise_factor = st.mag_rejection_factor;
             } else {
@@ -986,12 +1054,10 @@ impl OrientationFilter {
             }
         }
 
-        let m_world = self.q * mag;
-        let horizontal = (m_world.x * m_world.x + m_world.y * m_world.y).sqrt();
         if horizontal < 0.05 * norm {
             return; // field nearly vertical: heading unobservable
         }
-        let nu = m_world.x.atan2(m_world.y);
+        let nu = wrap_pi(field_heading - self.mag_ref_heading_rad);
         if !self.heading_initialised {
             // First usable reading (the first samples had none): set the heading directly.
             self.q = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), nu) * self.q;
@@ -1008,6 +1074,17 @@ impl OrientationFilter {
         let mut dx = Vector6::zeros();
         self.update_scalar(&mut dx, &hrow, nu, r, st.mag_gate_chi2);
         self.inject(&dx);
+    }
+}
+
+/// Angle wrapped to (-pi, pi].
+fn wrap_pi(a: f64) -> f64 {
+    let two_pi = 2.0 * std::f64::consts::PI;
+    let r = a.rem_euclid(two_pi);
+    if r > std::f64::consts::PI {
+        r - two_pi
+    } else {
+        r
     }
 }
 
