@@ -334,7 +334,7 @@ fn kfold(dir: &std::path::Path, names: &[String], k: usize) {
     let datasheet_gyro = 0.01 * std::f64::consts::PI / 180.0;
     let mut grid = Vec::new();
     for &gyro_noise in &[datasheet_gyro, 1e-3] {
-        for &accel_noise in &[2e-5, 5e-5, 1e-4, 2e-4] {
+        for &accel_noise in &[1e-5, 2e-5, 5e-5, 1e-4, 2e-4] {
             for &mag_noise in &[0.01, 0.03, 0.1] {
                 for &min_undisturbed_s in &[0.0, 0.5] {
                     grid.push(Candidate {
@@ -479,6 +479,21 @@ fn kfold(dir: &std::path::Path, names: &[String], k: usize) {
             "\nworse than VQF on {worse} of {} held-out trials",
             names.len()
         );
+        println!(
+            "\n| trial | fold | ours total (held out) | VQF total | ours/VQF | ours incl | VQF incl |"
+        );
+        println!("|---|---|---|---|---|---|---|");
+        for (j, name) in names.iter().enumerate() {
+            println!(
+                "| {name} | {} | {:.3} | {:.3} | {:.2} | {:.3} | {:.3} |",
+                fold_of(name),
+                held[j].0,
+                vqf[j].0,
+                held[j].0 / vqf[j].0,
+                held[j].1,
+                vqf[j].1
+            );
+        }
         let best_all = p
             .candidates
             .iter()
@@ -493,7 +508,6 @@ fn kfold(dir: &std::path::Path, names: &[String], k: usize) {
             grid[best_all].label()
         );
     }
-    // Per-trial held-out figures of the last procedure are printed by --kfold-trials.
 }
 
 /// Robustness by scenario on real recordings: a magnet attached to the sensor is added to

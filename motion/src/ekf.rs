@@ -1039,13 +1039,16 @@ impl OrientationFilter {
                 self.mag_disturbed_s = 0.0;
                 self.mag_candidate_s = 0.0;
             } else if self.mag_disturbed_s >= st.mag_max_rejection_s
-                && self.mag_candidate_s >= st.mag_min_undisturbed_s
+                && self.mag_candidate_s >= 0.25 * st.mag_new_reference_s
             {
                 // Long rejected, and the field has been fixed in the world while turning
-                // in the sensor frame for a while: an odd but homogeneous field, used with
-                // inflated noise so that the heading does not drift forever. A field that
-                // moves with the sensor resets the candidate whenever the sensor turns
-                // and is not used (the gyroscope alone is better than a wrong north).
+                // in the sensor frame for a quarter of the time a new reference needs: an
+                // odd but homogeneous field, used with inflated noise so that the heading
+                // does not drift forever. A field that moves with the sensor resets the
+                // candidate whenever the sensor turns about another axis than the
+                // magnet's field and is not used (the gyroscope alone is better than a
+                // wrong north; with 0.5 s here, a 500 uT offset on the simulator got
+                // through for moments and turned the heading 2.3 deg).
                 self.mag_state = MagState::DisturbedLong;
                 noise_factor = st.mag_rejection_factor;
             } else {

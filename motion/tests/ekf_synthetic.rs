@@ -197,6 +197,55 @@ fn magnetic_disturbance_is_rejected_then_a_new_field_is_learned() {
     );
 }
 
+/// A magnet attached to the sensor: a constant field in the sensor frame (a hard-iron
+/// offset), so its world-frame direction turns with the sensor. It must never become the
+/// reference, at any strength, however long it stays (here 90 s, past the 60 s rejection
+/// limit): the heading is carried by the gyroscope, and the filter goes back to the
+/// Earth's field when the magnet is removed.
+#[test]
+fn a_magnet_that_moves_with_the_sensor_never_becomes_the_reference() {
+    let sim = Sim {
+        dt: 0.01,
+        bias: Vector3::zeros(),
+        amplitude: 1.2,
+    };
+    let offset_dir = Vector3::new(0.3, -0.5, 0.8).normalize();
+    for strength_ut in [10.0, 30.0, 100.0, 500.0] {
+        let attached = |t: f64| (20.0..110.0).contains(&t);
+        let mut f = OrientationFilter::new(FilterSettings::default());
+        let mut worst = 0.0f64;
+        for k in 0..(130.0 / sim.dt) as usize {
+            let (mut s, q) = sim.sample(k, 1, |_| field_world());
+            if attached(s.t_s) {
+                s.mag = s.mag.map(|m| m + offset_dir * strength_ut);
+            }
+            let est = f.update(&s);
+            worst = worst.max(error_angles(&est, &q).heading_rad.to_degrees());
+            if attached(s.t_s) {
+                let (norm, _) = f.mag_reference().unwrap();
+                assert!(
+                    (norm - field_world().norm()).abs() < 0.1 * field_world().norm(),
+                    "{strength_ut} uT at {:.1} s: reference norm {norm}",
+                    s.t_s
+                );
+            }
+        }
+        assert_eq!(f.mag_state(), MagState::Undisturbed, "{strength_ut} uT");
+        // Exact gyroscope: the heading only moves by what the field pulls in while the
+        // magnet's field happens to pass the norm and dip checks. Measured: 0.00 deg from
+        // 100 uT on (it never does), 2.7 deg at 30 uT, 12.0 deg at 10 uT: an offset of half
+        // the horizontal field passes them at some orientations, since norm and dip cannot
+        // see a disturbance along the horizontal, and a per-sample heading test failed on
+        // the real trials (docs/orientation-filter.md, "Robustness by scenario").
+        let bound = match strength_ut {
+            s if s < 20.0 => 15.0,
+            s if s < 50.0 => 4.0,
+            _ => 0.5,
+        };
+        assert!(worst < bound, "{strength_ut} uT: heading error {worst} deg");
+    }
+}
+
 #[test]
 fn six_d_mode_ignores_the_magnetometer() {
     let sim = Sim {
