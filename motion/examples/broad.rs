@@ -336,7 +336,7 @@ fn kfold(dir: &std::path::Path, names: &[String], k: usize) {
     for &gyro_noise in &[datasheet_gyro, 1e-3] {
         for &accel_noise in &[1e-5, 2e-5, 5e-5, 1e-4, 2e-4] {
             for &mag_noise in &[0.01, 0.03, 0.1] {
-                for &min_undisturbed_s in &[0.0, 0.5] {
+                for &min_undisturbed_s in &[0.0, 0.25, 0.5] {
                     grid.push(Candidate {
                         gyro_noise,
                         accel_noise,

@@ -49,8 +49,12 @@ pub struct ImuSample {
 pub struct FilterSettings {
     /// Use the magnetometer (9D). `false`: 6D, heading is free (starts at 0).
     pub use_magnetometer: bool,
-    /// Gyroscope white noise density (rad/s/sqrt(Hz)). Default: 0.01 dps/sqrt(Hz), the
-    /// MPU-9250 datasheet rate noise spectral density.
+    /// Gyroscope white noise density (rad/s/sqrt(Hz)). Default 1e-3, 5.7x the MPU-9250
+    /// datasheet's 0.01 dps/sqrt(Hz) (1.75e-4): it also stands for the gyro errors the
+    /// model leaves out (g-sensitivity, bias instability, the BROAD sensor's own noise).
+    /// Chosen by the held-out protocol (docs/orientation-filter.md, "Held-out
+    /// evaluation"): every fold picks it over the datasheet value, and fixing the
+    /// datasheet value gives 2.088 deg held-out mean total RMSE against 1.918.
     pub gyro_noise_rad_s_sqrt_hz: f64,
     /// Relative gyroscope scale-factor / cross-axis error (1 = 100 %) modelled as extra
     /// angle noise proportional to the rotation angle of each step. Default 0.01 (the
@@ -60,8 +64,10 @@ pub struct FilterSettings {
     /// Initial gyroscope bias uncertainty, 1 sigma (rad/s). Default 3 dps (an
     /// uncalibrated MPU-9250: datasheet zero-rate tolerance +-5 dps, typical 1-3 dps).
     pub gyro_bias_sigma_init_rad_s: f64,
-    /// Gyroscope bias random walk (rad/s/sqrt(s)). Default 0.1 dps over 100 s
-    /// (0.01 dps/sqrt(s)), the bias drift VQF assumes (Laidig & Seel 2023).
+    /// Gyroscope bias random walk (rad/s/sqrt(s)). Default 1e-5 (0.006 dps over 100 s,
+    /// 0.03 dps over an hour: a bias that drifts with temperature only). VQF's motion
+    /// bias model (0.1 dps over 100 s, Laidig & Seel 2023) made the bias chase
+    /// magnetometer errors here. Not searched by the held-out protocol.
     pub gyro_bias_random_walk_rad_s_sqrt_s: f64,
     /// Largest bias the filter will believe (rad/s); estimates are clipped to it, and
     /// rest needs a low-passed rate below it. Default 8 dps (the +-5 dps per-axis
@@ -72,7 +78,9 @@ pub struct FilterSettings {
     /// behaves the same at any sampling rate. It models the residual of the low-passed
     /// gravity direction (what is left of linear acceleration, vibration), far above the
     /// datasheet's white noise (300 ug/sqrt(Hz) = 3e-4 rad*sqrt(s)), which alone would make
-    /// the filter trust the accelerometer too much.
+    /// the filter trust the accelerometer too much. Default 5e-5: searched by the held-out
+    /// protocol (1e-5 to 2e-4); the folds pick 1e-5 or 2e-5, which improves the held-out
+    /// mean by 0.003 deg only, so the value stays.
     pub accel_direction_noise_rad_sqrt_s: f64,
     /// Time constant of the accelerometer correction during motion (s): the gravity
     /// direction is low-pass filtered over this time in a quasi-inertial frame, which
@@ -89,6 +97,7 @@ pub struct FilterSettings {
     /// Noise density of the magnetometer heading (rad*sqrt(s)); one reading `dt` after
     /// the previous has 1-sigma `value / sqrt(dt)`. Models residual soft/hard iron and
     /// small field inhomogeneity, which dominate the AK8963's 0.15-0.6 uT LSB noise.
+    /// Default 0.03: searched by the held-out protocol (0.01-0.1), every fold picks it.
     pub mag_heading_noise_rad_sqrt_s: f64,
     /// Innovation gate of the magnetometer heading update (chi-squared, 1 dof).
     pub mag_gate_chi2: f64,

@@ -29,7 +29,8 @@ fn nine_d_stays_within_bounds_of_vqf() {
     for (name, vqf_total, vqf_incl) in CASES {
         let trial = load_trial(&dir, name);
         let r = score(&trial, &run_ours(&trial, &FilterSettings::default()));
-        // Goal: no trial worse than 1.5x VQF; measured 0.59-0.90x on these four.
+        // Goal: no trial worse than 1.5x VQF; measured 0.36-0.93x on these four (02 0.93,
+        // 15 0.92, 29 0.71, 34 0.36: the 3 cm attached magnet is rejected, not followed).
         assert!(
             r.total <= 1.5 * vqf_total,
             "{name}: total {:.3} vs VQF {vqf_total}",
@@ -80,7 +81,7 @@ fn mpu9250_rates_with_sparse_magnetometer() {
         trial.imu.len()
     );
     let r = score(&trial, &run_ours(&trial, &FilterSettings::default()));
-    // Measured 1.91 / 1.16 deg (VQF on the same downsampled input: 2.53 / 1.15).
+    // Measured 1.89 / 1.16 deg (VQF on the same downsampled input: 2.53 / 1.15).
     assert!(
         r.total <= 1.5 * vqf_total,
         "{name} MPU: total {:.3}",
