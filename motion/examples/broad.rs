@@ -9,6 +9,9 @@
 //! grouped by motion (the A/B/C/D variants of one motion and the attached magnets at every
 //! distance form one group), the groups are dealt into K folds (default 5), and for each
 //! fold the free parameters are chosen on the other folds only and scored on it.
+//!
+//! `... --example broad -- --scenarios`: robustness by scenario, a magnet attached to the
+//! sensor (constant sensor-frame offset, 5-300 uT) added to four undisturbed trials.
 //! Data: BROAD (Laidig, Caruso, Cereatti, Seel 2021, CC BY 4.0), see docs/orientation-filter.md.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
