@@ -362,9 +362,9 @@ async function main() {
         await sleep(1500);
         const reps = Number(await page.textContent('output.reps'));
         assert(reps >= 2, `joined 9 s into the set, the count is ${reps} (counted from the page opening?)`);
-        const ticks = await page.$$eval('.strip .u-axis', (axes) => axes.map((a) => a.textContent));
-        metrics.live_axis_text = ticks;
-        assert(ticks.some((x) => x.includes('140') || x.includes('150') || x.includes('160')), `strip chart y ticks ${JSON.stringify(ticks)}`);
+        const ticks = (await page.getAttribute('.strip', 'data-y-ticks') || '').split(',').map(Number);
+        metrics.live_axis_ticks = ticks;
+        assert(ticks.at(-1) >= 150 && ticks.includes(140) && ticks[0] <= 0, `strip chart y ticks ${JSON.stringify(ticks)} (elbow: up to 150)`);
         await shot(page, '06b-live-set');
         metrics.live_join_mid_set_reps = reps;
       } finally {
@@ -460,7 +460,8 @@ async function main() {
       assert(style.size >= 24 && style.color === 'rgb(255, 255, 255)' && style.bg === 'rgb(0, 0, 0)', `patient text ${JSON.stringify(style)}`);
       const touch = await pp.$eval('.patient-live button, .patient-live summary', (e) => e.getBoundingClientRect().height).catch(() => 48);
       assert(touch >= 44, `touch target ${touch}px`);
-      assert(apiCalls.length && apiCalls.every((x) => x.startsWith('/api/v1/patient-view/')), `the patient page called ${apiCalls.join(' ')}`);
+      // the patient-view routes only, and the public exercise catalogue
+      assert(apiCalls.length && apiCalls.every((x) => x.startsWith('/api/v1/patient-view/') || x === '/api/v1/exercises'), `the patient page called ${apiCalls.join(' ')}`);
       await shot(pp, '11-patient-link');
     });
 
@@ -748,7 +749,10 @@ async function main() {
       // the 401 of /auth/me before login is expected and not a console error in the app
       // expected by design: the 401 of /auth/me before login, and physician B's 404 for
       // A's patient (the browser logs every failed fetch as a console error)
-      const real = problems.filter((p) => !/401 \(Unauthorized\)/.test(p) && !(p.startsWith('physician B') && /404 \(Not Found\)/.test(p)));
+      // and the one 400 of the clinical-context test's deliberately wrong ICD-10 code
+      const bad400 = problems.filter((p) => p.startsWith('physician A') && /400 \(Bad Request\)/.test(p));
+      assert(bad400.length <= 1, bad400.join('\n'));
+      const real = problems.filter((p) => !/401 \(Unauthorized\)/.test(p) && !(p.startsWith('physician B') && /404 \(Not Found\)/.test(p)) && !bad400.includes(p));
       assert(real.length === 0, real.join('\n'));
     });
   } finally {

@@ -333,8 +333,10 @@ export async function listNotes(patientId) {
   return (d || []).map(normaliseNote).sort((x, y) => y.createdAtMs - x.createdAtMs);
 }
 
+/** Adds a note; returns the notes, newest first (the server answers with the list). */
 export async function addNote(patientId, body) {
-  return normaliseNote(await request('POST', `/patients/${enc(patientId)}/notes`, { body }));
+  const d = await request('POST', `/patients/${enc(patientId)}/notes`, { body });
+  return (Array.isArray(d) ? d : [d]).map(normaliseNote).sort((x, y) => y.createdAtMs - x.createdAtMs);
 }
 
 function normaliseNote(n) {

@@ -13,7 +13,7 @@ import { segmentsFromAngles } from './fk.js';
 import { setCounter, orientedAngle } from './reps.js';
 import { exerciseName, primaryMeasure } from './exercises.js';
 import { inGoalZone } from './plainwords.js';
-import { rangeForJoint } from './axis.js';
+import { rangeForJoint, ticks } from './axis.js';
 import { translator } from './i18n.js';
 
 /** A sample older than this with the socket open means the patient's agent is silent. */
@@ -116,7 +116,11 @@ export function mountLive(root, opts) {
       const goal = ex && Number.isFinite(ex.goal) ? ` ${formatDeg(ex.goal)}${Number.isFinite(ex.tolerance) ? ` (±${formatDeg(ex.tolerance)})` : ''}` : '';
       targetEl.textContent = ex ? `${name}${goal}` : 'none set';
     }
-    if (chart && ex) chart.setRange(...rangeForJoint(ex.joint));
+    if (chart && ex) {
+      const r = rangeForJoint(ex.joint);
+      chart.setRange(...r);
+      chartBox.dataset.yTicks = ticks(r).join(','); // the axis' ticks (drawn on the canvas), for tests
+    }
   };
   setExercise(exercise);
 

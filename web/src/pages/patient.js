@@ -201,8 +201,7 @@ function notesCard(patientId, notes) {
       ev.preventDefault();
       if (!body.value.trim()) return;
       try {
-        const n = await api.addNote(patientId, body.value.trim());
-        current = [n, ...current];
+        current = await api.addNote(patientId, body.value.trim());
         show(current);
         body.value = '';
         msg.textContent = 'Note added.';
