@@ -171,7 +171,7 @@ export function valueChart(el, d) {
       height: d.height || 160,
       plugins: [bandsPlugin(() => bands)],
       scales: { x: { time: true, range: () => [t0 - pad, t1 + pad] }, y: { range: y } },
-      axes: [{ ...AXIS, size: 36 }, { ...AXIS, label: d.yLabel || 'deg', size: 50 }],
+      axes: [{ ...AXIS, size: 44 }, { ...AXIS, label: d.yLabel || 'deg', size: 50 }],
       series: [{}, ...d.series.map((s) => ({ label: s.label, stroke: s.stroke, width: 2, dash: s.dash, spanGaps: true, points: { show: true, size: 7 } }))],
       legend: { show: d.series.length > 1, live: false },
       cursor: { drag: { x: false, y: false } },
