@@ -661,6 +661,8 @@ async function main() {
           const listText = await pg.textContent(`tr[data-patient="${patient.id}"]`);
           assert(!/abduction/i.test(listText) && listText.includes('live now'), `${width} patient list row: ${listText}`);
           overflow[`${width}_patients`] = await pg.evaluate(() => document.documentElement.scrollWidth - window.innerWidth);
+          const spillList = await pg.evaluate(() => [...document.querySelectorAll('main *')].filter((el) => el.getBoundingClientRect().right > window.innerWidth + 1 && !el.closest('.table-scroll')).length);
+          assert(spillList === 0, `${width} patient list: ${spillList} elements spill past the screen`);
           await shot(pg, `${width}-patients`);
           for (const [name, route, sel, wait] of [
             ['patient', `/patients/${patient.id}`, 'main', 'figure.chart[data-exercise] canvas'],
@@ -674,6 +676,12 @@ async function main() {
             assert(!/abduction/i.test(txt), `${width} ${name} mentions abduction: ${txt.slice(0, 400)}`);
             if (name === 'patient') assert(await pg.$(`.live-now[data-live="${ab.sid}"]`), 'the patient page does not show the session as live now');
             overflow[`${width}_${name}`] = await pg.evaluate(() => document.documentElement.scrollWidth - window.innerWidth);
+            // nothing spills out of the screen outside a scrolling table box
+            const spill = await pg.evaluate(() => [...document.querySelectorAll('main *')].filter((el) => {
+              const r = el.getBoundingClientRect();
+              return r.width > 0 && r.right > window.innerWidth + 1 && !el.closest('.table-scroll') && !el.closest('.u-wrap, .u-legend');
+            }).slice(0, 5).map((el) => `${el.tagName.toLowerCase()}.${el.className} (${Math.round(el.getBoundingClientRect().right)} px)`));
+            assert(spill.length === 0, `${width} ${name}: spills past the screen: ${spill.join(', ')}`);
             await shot(pg, `${width}-${name}`);
           }
           await pg.goto(`${base}/#/sessions/${ended.id}`);

@@ -338,7 +338,7 @@ function patientLinkCard(patientId) {
     try {
       const links = await api.listPatientLinks(patientId);
       if (!links.length) return list.replaceChildren(h('p.muted', 'No links made yet.'));
-      list.replaceChildren(h('table.pv-links',
+      list.replaceChildren(h('div.table-scroll', h('table.pv-links',
         h('thead', h('tr', ['Made', 'Valid until', 'Last opened', 'State'].map((c) => h('th', { scope: 'col' }, c)),
           h('th', { scope: 'col' }, h('span.sr-only', 'Action')))),
         h('tbody', links.map((l) => h('tr', { 'data-link': l.id },
@@ -357,7 +357,7 @@ function patientLinkCard(patientId) {
               }
               refresh();
             },
-          }, 'Withdraw') : ''))))));
+          }, 'Withdraw') : '')))))));
     } catch (e) {
       list.replaceChildren(errorBox(e));
     }
