@@ -7,7 +7,7 @@ export const DEFAULT_Y_RANGE = [-90, 180];
 export function ticks([lo, hi]) {
   const step = hi - lo <= 200 ? 20 : 30;
   const out = [];
-  for (let v = Math.ceil(lo / step) * step; v <= hi + 1e-9; v += step) out.push(v);
+  for (let v = Math.ceil(lo / step) * step; v <= hi + 1e-9; v += step) out.push(v === 0 ? 0 : v); // no -0
   return out;
 }
 

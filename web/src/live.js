@@ -153,7 +153,8 @@ export function mountLive(root, opts) {
     arc.t.length = 0;
     arc.x.length = 0;
     repsEl.textContent = '0';
-    if (repsGoal) repsGoal.textContent = m.plan && m.plan.repetitions ? t('reps.of', { n: m.plan.repetitions }) : opts.repetitionGoal || '';
+    // the planned repetitions of this set; a set without a plan has no "of N"
+    if (repsGoal) repsGoal.textContent = m.plan && m.plan.repetitions ? t('reps.of', { n: m.plan.repetitions }) : '';
     const keepGoal = exercise && exercise.exercise === m.exercise;
     setExercise({
       exercise: m.exercise, joint: measure.joint, direction: measure.direction,

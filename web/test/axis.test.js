@@ -16,3 +16,8 @@ test('strip chart axis: the elbow range reaches 150 with ticks to the top', () =
     assert.ok(lo < hi && ticks([lo, hi]).length >= 3, j);
   }
 });
+
+test('strip chart axis: no "-0" tick', () => {
+  const t = ticks([-20, 190]);
+  assert.ok(t.includes(0) && !t.some((v) => Object.is(v, -0)), String(t));
+});
