@@ -52,16 +52,14 @@ export async function sessionPage(main, { id }) {
       : h('p', 'No sets in this session: nothing of it counts as progress.')));
 
   main.append(h('section.card', { 'aria-labelledby': 'h-rom' }, h('h2', { id: 'h-rom' }, 'Range of motion (whole session)'),
-    h('p.muted', 'Minimum and maximum are robust (2nd and 98th percentile of the samples); the raw extremes are in brackets.'),
+    h('p.muted', 'Over the whole session, sets or not (progress counts only the sets above). Minimum and maximum are robust (2nd and 98th percentile of the samples); the raw extremes are in brackets.'),
     h('div.table-scroll', h('table.rom',
-      h('thead', h('tr', ['Joint', 'Minimum', 'Maximum', 'ROM', 'Repetitions', 'Target', 'Time in target'].map((c) => h('th', { scope: 'col' }, c)))),
+      h('thead', h('tr', ['Joint', 'Minimum', 'Maximum', 'ROM', 'Repetitions'].map((c) => h('th', { scope: 'col' }, c)))),
       h('tbody', JOINTS.filter((j) => s.rom[j.key]).map((j) => {
         const r = s.rom[j.key];
         return h('tr', { 'data-joint': j.key }, h('th', { scope: 'row' }, j.label),
           h('td.num', `${formatDeg(r.min)} (${formatDeg(r.rawMin)})`), h('td.num', `${formatDeg(r.max)} (${formatDeg(r.rawMax)})`),
-          h('td.num', h('b', { 'data-deg': r.range }, formatDeg(r.range))), h('td.num', String(r.reps)),
-          h('td.num', r.target ? `${formatDeg(r.target[0])} to ${formatDeg(r.target[1])}` : '–'),
-          h('td.num', r.timeInTargetS !== null ? `${Math.round(r.timeInTargetS)} s` : '–'));
+          h('td.num', h('b', { 'data-deg': r.range }, formatDeg(r.range))), h('td.num', String(r.reps)));
       }))))));
 
   let samples;
