@@ -181,6 +181,20 @@ impl Unfinished {
     }
 }
 
+/// The next set index of a session: one past the highest set mark of it still in the
+/// spool (a session's marks stay there until its end is acknowledged, upload.rs), else 0.
+pub fn next_set_index(spool: &std::sync::Mutex<crate::spool::Spool>, session: Uuid) -> u32 {
+    let spool = spool.lock().unwrap_or_else(|e| e.into_inner());
+    let prefix = format!("{session}-m");
+    spool
+        .pending()
+        .unwrap_or_default()
+        .iter()
+        .filter_map(|e| e.label.strip_prefix(&prefix)?.get(..5)?.parse::<u32>().ok())
+        .max()
+        .map_or(0, |m| m + 1)
+}
+
 /// Finds the unfinished sessions among the spool's entries (in sending order).
 pub fn unfinished_sessions(pending: &[SpooledBatch], journals: &[OpenSession]) -> Vec<Unfinished> {
     let mut starts: Vec<SessionStart> = Vec::new();

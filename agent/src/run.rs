@@ -19,6 +19,7 @@ use uuid::Uuid;
 
 use crate::board::BoardEvent;
 use crate::config::{Pairing, config_dir};
+use crate::guide::{Guide, GuideEvent};
 use crate::pipeline::{LivePipeline, SensorCorrection, Step, StepOutput, Uncorrected};
 use crate::resume;
 use crate::resume::{Anchor, Journal, OpenSession, Unfinished, Wanted};
@@ -26,6 +27,8 @@ use crate::sensor_calibration::{BoardCalibration, Calibrated, STALE_AFTER_DAYS};
 use crate::serial::{LinkEvent, SerialLink};
 use crate::spool::Spool;
 use crate::upload::{self, LinkState, UploadStatus, UploadTarget};
+use telearm_exercise::Language;
+use telearm_wire::{PainPhase, PainReport, PainScore};
 
 /// Samples per upload batch: one second at 100 Hz.
 const BATCH_SAMPLES: usize = 100;
@@ -39,9 +42,26 @@ pub struct RunArgs {
     #[arg(long, conflicts_with = "simulate")]
     pub port: Option<PathBuf>,
     /// Use the simulated board doing these exercises, comma-separated (e.g.
-    /// shoulder_flexion,elbow_flexion; `telearm-sim list` shows them all)
+    /// shoulder_flexion,elbow_flexion; `telearm-sim list` shows them all), or `plan`: the
+    /// simulated patient does the sets of the plan
     #[arg(long, value_name = "EXERCISES")]
     pub simulate: Option<String>,
+    /// Follow this plan file (JSON as GET /api/v1/device/plan sends it) instead of the
+    /// plan from the clinic's server
+    #[arg(long, value_name = "FILE")]
+    pub plan: Option<PathBuf>,
+    /// Do not follow a plan: record one free session (no set marks)
+    #[arg(long, conflicts_with = "plan")]
+    pub no_plan: bool,
+    /// Language of the spoken and written guidance: en or es
+    #[arg(long, default_value = "en")]
+    pub language: String,
+    /// Pain before the session, 0 (none) to 10 (worst), sent with the session
+    #[arg(long, value_name = "0-10")]
+    pub pain_before: Option<i64>,
+    /// Pain after the session, 0 to 10
+    #[arg(long, value_name = "0-10")]
+    pub pain_after: Option<i64>,
     /// Seed of the simulated patient (mounting, sensor errors, facing direction)
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -122,8 +142,82 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         });
     }
 
+    let language: Language = args
+        .language
+        .parse()
+        .map_err(|_| anyhow::anyhow!("--language must be en or es, got {:?}", args.language))?;
+    let pain = |flag: &str, v: Option<i64>| -> anyhow::Result<Option<PainScore>> {
+        v.map(|v| PainScore::new(v).map_err(|e| anyhow::anyhow!("{flag}: {e}")))
+            .transpose()
+    };
+    let pain_before = pain("--pain-before", args.pain_before)?;
+    let pain_after = pain("--pain-after", args.pain_after)?;
+    let pairing = if args.offline {
+        None
+    } else {
+        Pairing::load(&dir)?
+    };
+    // The plan to follow (plan.rs): --plan FILE, the clinic's, or the copy kept offline.
+    let plan = if args.no_plan {
+        None
+    } else {
+        crate::plan::resolve(args.plan.as_deref(), &dir, pairing.as_ref())?
+    };
+    let plan = match plan {
+        Some((p, source)) => {
+            let probe = Guide::new(&p, side, language, Uuid::nil(), 0);
+            if probe.planned_sets() == 0 {
+                eprintln!(
+                    "The plan ({source}) has no exercise for the {side_name} arm: recording a free session."
+                );
+                None
+            } else {
+                eprintln!(
+                    "Today's plan ({source}): {} sets: {}.",
+                    probe.planned_sets(),
+                    p.items
+                        .iter()
+                        .filter(|i| i.side == side)
+                        .map(|i| format!(
+                            "{} {}x{}",
+                            i.exercise.exercise().name.get(language),
+                            i.sets,
+                            i.repetitions
+                        ))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                );
+                Some(p)
+            }
+        }
+        None => None,
+    };
+    if args.simulate.as_deref() == Some("plan") && plan.is_none() {
+        anyhow::bail!(
+            "--simulate plan needs a plan: pair with a clinic that prescribed one, or give --plan FILE"
+        );
+    }
+
     // The board: simulated (kept alive for the whole run) or real.
     let (sim_board, port, default_exercise) = match &args.simulate {
+        Some(list) if list == "plan" => {
+            let p = plan.as_ref().ok_or_else(|| anyhow::anyhow!("no plan"))?;
+            let board = crate::simulate::spawn_planned(
+                p,
+                side,
+                args.seed,
+                args.speed,
+                args.simulate_rom_scale,
+            )?;
+            let path = PathBuf::from(board.board.port_path());
+            eprintln!(
+                "Simulated board on {} (the simulated patient follows the plan: {})",
+                path.display(),
+                board.exercises
+            );
+            let first = board.first_exercise.clone();
+            (Some(board), path, first)
+        }
         Some(list) => {
             let board = crate::simulate::spawn_scaled(
                 list,
@@ -149,7 +243,18 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
             (None, path, "free".to_string())
         }
     };
-    let exercise = args.exercise.clone().unwrap_or(default_exercise);
+    // The session's label (what servers before protocol 3 show): the plan's first exercise.
+    let plan_label = plan.as_ref().and_then(|p| {
+        p.items
+            .iter()
+            .find(|i| i.side == side)
+            .map(|i| i.exercise.name().to_string())
+    });
+    let exercise = args
+        .exercise
+        .clone()
+        .or(plan_label)
+        .unwrap_or(default_exercise);
 
     let spool_dir = dir.join("spool");
     let (spool, report) = Spool::open(&spool_dir, args.spool_limit_mb.saturating_mul(1 << 20))
@@ -186,11 +291,6 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         acked_batches: 0,
     });
     let (stop_upload_tx, stop_upload_rx) = watch::channel(false);
-    let pairing = if args.offline {
-        None
-    } else {
-        Pairing::load(&dir)?
-    };
     let uploader = match &pairing {
         Some(p) => {
             let target = UploadTarget {
@@ -223,6 +323,8 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     // every new session).
     let mut calibration_quality = CALIBRATION_QUALITY_FRESH;
     let mut session: Option<SessionRecorder> = None;
+    let mut guide: Option<Guide> = None;
+    let mut plan_done = false;
     let mut ui = StatusLine::new();
     let mut sample_rate_hz = 100.0f32;
     let mut last_message = String::new();
@@ -239,7 +341,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     let mut read_lag = resume::ReadLag::default();
 
     loop {
-        if stop.load(Ordering::Relaxed) {
+        if stop.load(Ordering::Relaxed) || plan_done {
             break;
         }
         if let Some(step_ms) = wall_clock.observe(unix_ms_now(), monotonic_ms()) {
@@ -373,6 +475,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
                                     Some(&wanted),
                                 );
                                 close_unfinished(&decision.close, &spool, &entry_tx, &journal)?;
+                                let first_start = decision.resume.is_none();
                                 let s = match decision.resume {
                                     Some(u) => {
                                         let s = SessionRecorder::resume(&u, side, device);
@@ -407,6 +510,24 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
                                 if let Err(e) = journal.save(&s.journal()) {
                                     ui.say(&e.to_string());
                                 }
+                                if let Some(p) = &plan {
+                                    let first = resume::next_set_index(&spool, s.id);
+                                    guide = Some(Guide::new(p, side, language, s.id, first));
+                                }
+                                if first_start
+                                    && let Some(score) = pain_before
+                                    && let Err(e) = upload::enqueue(
+                                        &spool,
+                                        &entry_tx,
+                                        &AgentMessage::Pain(PainReport {
+                                            session_id: s.id,
+                                            phase: PainPhase::Before,
+                                            score,
+                                        }),
+                                    )
+                                {
+                                    ui.say(&format!("Cannot queue the pain rating: {e}"));
+                                }
                                 session = Some(s);
                             }
                             let Some(s) = session.as_mut() else {
@@ -423,6 +544,13 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
                             if let Some(batch) = batch {
                                 spool_batch(&spool, &entry_tx, &journal, s, &batch, &ui);
                                 warn_if_spool_nearly_full(&spool, &mut warned_full, &ui);
+                            }
+                            if s.samples > sent_before
+                                && let Some(g) = guide.as_mut()
+                            {
+                                let events = g.push(s.last_t_us, &s.last_angles);
+                                plan_done |=
+                                    follow_guide(events, &spool, &entry_tx, &journal, s, &ui);
                             }
                         }
                     }
@@ -452,6 +580,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
             sensors_ok,
             session.as_mut(),
             &exercise,
+            guide.as_ref().map(Guide::status),
         );
     }
 
@@ -459,6 +588,24 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     if let Some(mut s) = session {
         if let Some(batch) = s.flush() {
             upload::enqueue(&spool, &entry_tx, &batch)?;
+        }
+        if let Some(g) = guide.as_mut() {
+            for e in g.finish(s.last_t_us.max(0)) {
+                if let GuideEvent::Mark(m) = e {
+                    upload::enqueue(&spool, &entry_tx, &m)?;
+                }
+            }
+        }
+        if let Some(score) = pain_after {
+            upload::enqueue(
+                &spool,
+                &entry_tx,
+                &AgentMessage::Pain(PainReport {
+                    session_id: s.id,
+                    phase: PainPhase::After,
+                    score,
+                }),
+            )?;
         }
         upload::enqueue(&spool, &entry_tx, &s.end_message())?;
         journal.remove(s.id)?;
@@ -586,6 +733,37 @@ fn spool_batch(
     if let Err(e) = journal.save(&session.journal()) {
         ui.say(&e.to_string());
     }
+}
+
+/// Does what the guide asks: says its words; spools its marks, a set's end after the batch
+/// that holds the set's last samples (so the server counts all of them when it tells the
+/// live viewers). Returns whether the plan is done.
+fn follow_guide(
+    events: Vec<GuideEvent>,
+    spool: &Mutex<Spool>,
+    entry_tx: &mpsc::UnboundedSender<crate::spool::SpooledBatch>,
+    journal: &Journal,
+    session: &mut SessionRecorder,
+    ui: &StatusLine,
+) -> bool {
+    let mut done = false;
+    for e in events {
+        match e {
+            GuideEvent::Say(words) => ui.say(&words),
+            GuideEvent::Mark(m) => {
+                if matches!(m, AgentMessage::SetEnd(_))
+                    && let Some(batch) = session.flush()
+                {
+                    spool_batch(spool, entry_tx, journal, session, &batch, ui);
+                }
+                if let Err(e) = upload::enqueue(spool, entry_tx, &m) {
+                    ui.say(&format!("Cannot queue the set mark: {e}"));
+                }
+            }
+            GuideEvent::Finished => done = true,
+        }
+    }
+    done
 }
 
 /// Tells the patient once when the offline queue passes 80 % of its limit.
@@ -779,6 +957,8 @@ struct SessionRecorder {
     /// (re-plug, resume); `None` for a new session (its first sample is at 0).
     pending_anchor: Option<Anchor>,
     last_t_us: i64,
+    /// The angles of the last sample sent (as sent, f32).
+    last_angles: [f32; 7],
     last_board_t_us: Option<u32>,
     last_clock_us: i64,
     next_seq: u64,
@@ -814,6 +994,7 @@ impl SessionRecorder {
             session_t0_us: 0,
             pending_anchor: None,
             last_t_us: -1,
+            last_angles: [0.0; 7],
             last_board_t_us: None,
             last_clock_us: 0,
             next_seq: 0,
@@ -946,6 +1127,7 @@ impl SessionRecorder {
             return None;
         }
         self.last_t_us = t_us;
+        self.last_angles = angles.map(|a| a as f32);
         self.last_board_t_us = Some(board_t_us);
         // When the board sent it, on the session clock.
         self.last_clock_us = self.clock_us() - lag_us;
@@ -1045,6 +1227,7 @@ impl StatusLine {
         sensors_ok: usize,
         session: Option<&mut SessionRecorder>,
         exercise: &str,
+        guided: Option<String>,
     ) {
         if self.last_draw.elapsed() < Duration::from_millis(200) {
             return;
@@ -1062,8 +1245,9 @@ impl StatusLine {
                 )
             }
         };
-        let activity = match session {
-            Some(s) => {
+        let activity = match (session, guided) {
+            (Some(_), Some(g)) => g,
+            (Some(s), None) => {
                 let reps = s.repetitions();
                 let current = s.series_deg.last().copied().unwrap_or(f64::NAN);
                 format!(
@@ -1071,7 +1255,7 @@ impl StatusLine {
                     s.joint.name()
                 )
             }
-            None => format!("calibration: {}", self.calibration),
+            (None, _) => format!("calibration: {}", self.calibration),
         };
         self.bar
             .set_message(format!("{link} | sensors {sensors_ok}/4 | {activity}"));

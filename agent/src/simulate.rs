@@ -17,6 +17,80 @@ pub fn spawn(list: &str, side: Side, seed: u64, speed: f64) -> anyhow::Result<Si
     spawn_scaled(list, side, seed, speed, 1.0)
 }
 
+/// The simulated board with a patient who follows `plan` on `side`: each set of each item
+/// in order, after a pause that lets the guide (guide.rs) start the set before the first
+/// repetition: 8 s after the calibration (the guide waits 5 s after the session starts),
+/// then the finished set's rest plus 3 s (the guide ends a set within about 0.5 s of its
+/// last repetition and then rests).
+pub fn spawn_planned(
+    plan: &telearm_wire::DevicePlan,
+    side: Side,
+    seed: u64,
+    speed: f64,
+    rom_scale: f64,
+) -> anyhow::Result<SimulatedBoard> {
+    let mut blocks = Vec::new();
+    let mut pause = 8.0;
+    let mut names = Vec::new();
+    for item in plan.items.iter().filter(|i| i.side == side) {
+        let exercise = Exercise::from_name(item.exercise.name())
+            .ok_or_else(|| anyhow::anyhow!("the simulator cannot perform {}", item.exercise))?;
+        names.push(format!(
+            "{} {}x{}",
+            item.exercise, item.sets, item.repetitions
+        ));
+        for _ in 0..item.sets {
+            blocks.push(telearm_sim::PlannedBlock {
+                exercise,
+                repetitions: item.repetitions,
+                pause_before_s: pause,
+            });
+            pause = item.rest_s + 3.0;
+        }
+    }
+    let Some(first) = blocks.first().map(|b| b.exercise) else {
+        anyhow::bail!("the plan has nothing for the {} arm", side.name());
+    };
+    let mut config = board_config(first, side, seed, speed, rom_scale)?;
+    config.planned = Some(blocks);
+    let board = SimBoard::spawn(config)
+        .map_err(|e| anyhow::anyhow!("cannot start the simulated board: {e}"))?;
+    Ok(SimulatedBoard {
+        board,
+        exercises: names.join(", "),
+        first_exercise: first.name().to_string(),
+    })
+}
+
+/// The board's configuration for a patient starting with `first`.
+fn board_config(
+    first: Exercise,
+    side: Side,
+    seed: u64,
+    speed: f64,
+    rom_scale: f64,
+) -> anyhow::Result<BoardConfig> {
+    if !(speed.is_finite() && speed >= 0.0) {
+        anyhow::bail!("--speed must be 0 (as fast as possible) or a positive number, got {speed}");
+    }
+    if !(rom_scale.is_finite() && rom_scale > 0.0 && rom_scale <= 1.5) {
+        anyhow::bail!("--simulate-rom-scale must be in (0, 1.5], got {rom_scale}");
+    }
+    let mut config = BoardConfig::new(first, side, seed);
+    config.amplitude_scale = rom_scale;
+    // 0: as fast as the agent reads, with the pty's back-pressure (`Pace::Speed(0)` would
+    // run free and drop what a slow reader has not taken: a loaded machine lost a whole
+    // face of the sensor calibration's six that way).
+    config.pace = if speed == 0.0 {
+        Pace::AsFastAsPossible
+    } else if (speed - 1.0).abs() < 1e-9 {
+        Pace::RealTime
+    } else {
+        Pace::Speed(speed)
+    };
+    Ok(config)
+}
+
 /// [`spawn`] with a simulated patient reaching `rom_scale` of the exercises' full range
 /// of motion (1: all of it).
 pub fn spawn_scaled(
@@ -36,25 +110,8 @@ pub fn spawn_scaled(
     let Some((&first, rest)) = exercises.split_first() else {
         anyhow::bail!("--simulate needs at least one exercise, e.g. --simulate shoulder_flexion");
     };
-    if !(speed.is_finite() && speed >= 0.0) {
-        anyhow::bail!("--speed must be 0 (as fast as possible) or a positive number, got {speed}");
-    }
-    if !(rom_scale.is_finite() && rom_scale > 0.0 && rom_scale <= 1.5) {
-        anyhow::bail!("--simulate-rom-scale must be in (0, 1.5], got {rom_scale}");
-    }
-    let mut config = BoardConfig::new(first, side, seed);
+    let mut config = board_config(first, side, seed, speed, rom_scale)?;
     config.more_exercises = rest.to_vec();
-    config.amplitude_scale = rom_scale;
-    // 0: as fast as the agent reads, with the pty's back-pressure (`Pace::Speed(0)` would
-    // run free and drop what a slow reader has not taken: a loaded machine lost a whole
-    // face of the sensor calibration's six that way).
-    config.pace = if speed == 0.0 {
-        Pace::AsFastAsPossible
-    } else if (speed - 1.0).abs() < 1e-9 {
-        Pace::RealTime
-    } else {
-        Pace::Speed(speed)
-    };
     let board = SimBoard::spawn(config)
         .map_err(|e| anyhow::anyhow!("cannot start the simulated board: {e}"))?;
     Ok(SimulatedBoard {

@@ -40,7 +40,7 @@ pub const IDLE_TIMEOUT: Duration = Duration::from_secs(300);
 pub const READ_BUFFER_BYTES: usize = 8 * 1024;
 
 /// Extracts the bearer token.
-fn bearer(headers: &HeaderMap) -> Option<&str> {
+pub(crate) fn bearer(headers: &HeaderMap) -> Option<&str> {
     headers
         .get(header::AUTHORIZATION)?
         .to_str()

@@ -4,7 +4,7 @@
 use crate::error::Json;
 use axum::extract::{Path, State};
 use serde::{Deserialize, Serialize};
-use telearm_wire::{PairRequest, PairResponse, PairingCode};
+use telearm_wire::{DevicePlan, PairRequest, PairResponse, PairingCode};
 use uuid::Uuid;
 
 use crate::AppState;
@@ -165,6 +165,33 @@ pub async fn pair_device(
         patient_id: dev.patient_id,
         device_token: token,
     }))
+}
+
+/// `GET /api/v1/device/plan` (the agent, `Authorization: Bearer <device token>`): the plan
+/// in force for the device's patient, `null` before the first prescription. 401 for a
+/// missing, unknown or revoked token.
+pub async fn device_plan(
+    State(state): State<AppState>,
+    headers: axum::http::HeaderMap,
+) -> Result<Json<Option<DevicePlan>>> {
+    let token = crate::ingest::bearer(&headers).ok_or(Error::DeviceUnauthorized)?;
+    let device = state
+        .db
+        .device_by_token_hash(&token_hash(token))
+        .await?
+        .ok_or(Error::DeviceUnauthorized)?;
+    let plan = state
+        .db
+        .prescriptions_of(device.patient_id)
+        .await?
+        .pop()
+        .map(|p| DevicePlan {
+            prescription_id: p.id,
+            created_at_ms: p.created_at_ms,
+            sessions_per_week: p.sessions_per_week,
+            items: p.items,
+        });
+    Ok(Json(plan))
 }
 
 /// `GET /api/v1/patients/{id}/devices`.

@@ -87,6 +87,8 @@ pub struct BoardConfig {
     pub clock_offset_us: u32,
     /// Stop by itself at this virtual time (s).
     pub stop_after_s: Option<f64>,
+    /// Follow a plan instead of `exercise`/`more_exercises` ([`Trajectory::planned`]).
+    pub planned: Option<Vec<crate::exercise::PlannedBlock>>,
 }
 
 impl BoardConfig {
@@ -114,6 +116,7 @@ impl BoardConfig {
             log_frames: false,
             clock_offset_us: 0,
             stop_after_s: None,
+            planned: None,
         }
     }
 }
@@ -243,12 +246,15 @@ impl SimBoard {
         let port_path = slave.name().unwrap_or_default();
         let mut exercises = vec![config.exercise];
         exercises.extend_from_slice(&config.more_exercises);
-        let trajectory = Trajectory::session(
-            &exercises,
-            config.seed,
-            config.repetitions,
-            Some(config.motion_s),
-        )
+        let trajectory = match &config.planned {
+            Some(blocks) => Trajectory::planned(blocks, config.seed, config.motion_s),
+            None => Trajectory::session(
+                &exercises,
+                config.seed,
+                config.repetitions,
+                Some(config.motion_s),
+            ),
+        }
         .with_amplitude_scale(config.amplitude_scale);
         let arm = Arm::with_trajectory(trajectory, config.side, config.seed, config.sensors);
         let log: Option<PhysicalLog> = config

@@ -119,8 +119,14 @@ impl Exercise {
         }
     }
 
+    /// The exercise named `s`: the simulator's names, and the exercise catalogue's ids of
+    /// the functional tasks (`hand_to_mouth` is `drink`, `reach_forward` is `reach`).
     pub fn from_name(s: &str) -> Option<Exercise> {
-        Exercise::ALL.into_iter().find(|e| e.name() == s)
+        match s {
+            "hand_to_mouth" => Some(Exercise::Drink),
+            "reach_forward" => Some(Exercise::Reach),
+            _ => Exercise::ALL.into_iter().find(|e| e.name() == s),
+        }
     }
 
     /// One line for `telearm-sim list`.
@@ -385,6 +391,15 @@ pub struct ExerciseTruth {
     pub rep_extremes_deg: Vec<(f64, f64)>,
 }
 
+/// One block of a planned session ([`Trajectory::planned`]): a set.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PlannedBlock {
+    pub exercise: Exercise,
+    pub repetitions: u32,
+    /// Seconds standing in the calibration pose before the block starts.
+    pub pause_before_s: f64,
+}
+
 /// One exercise block of a trajectory.
 #[derive(Debug, Clone)]
 struct Block {
@@ -586,7 +601,54 @@ impl Trajectory {
                 break;
             }
         }
-        let natural_s = t;
+        Self::assemble(pieces, blocks, truths, &mut rng, duration_s.unwrap_or(t))
+    }
+
+    /// A session that follows a plan: the calibration prefix, then each block after its
+    /// pause (the patient stands in the calibration pose, e.g. resting between sets or
+    /// listening to the next exercise's instructions), then standing still until
+    /// `duration_s`. The guided agent marks the sets; the pauses make its set starts fall
+    /// before the patient's first repetition.
+    pub fn planned(blocks_in: &[PlannedBlock], seed: u64, duration_s: f64) -> Self {
+        let mut rng = SimRng::new(seed, 0x7472_616a);
+        let mut pieces = Vec::new();
+        let raise = with(Z, &[(joint::SHOULDER_FLEXION, CALIBRATION_RAISE_DEG)]);
+        let mut t = CALIBRATION_STILL_S;
+        t = push_piece(&mut pieces, t, RAISE_UP_S, Z, raise);
+        t = push_piece(&mut pieces, t, RAISE_HOLD_S, raise, raise);
+        t = push_piece(&mut pieces, t, RAISE_UP_S, raise, Z);
+        debug_assert!((t - CALIBRATION_RAISE_END_S).abs() < 1e-9);
+        t = EXERCISE_START_S;
+        let mut blocks = Vec::new();
+        let mut truths = Vec::new();
+        for b in blocks_in {
+            t += b.pause_before_s.max(0.0);
+            let spec = b.exercise.spec();
+            let t0 = t;
+            let (end, truth) = push_block(
+                &mut pieces,
+                &mut rng,
+                b.exercise,
+                &spec,
+                b.repetitions,
+                t,
+                f64::INFINITY,
+            );
+            blocks.push(Block { t0, t1: end, spec });
+            truths.push(truth);
+            t = end;
+        }
+        Self::assemble(pieces, blocks, truths, &mut rng, duration_s.max(t))
+    }
+
+    /// The common end of [`Trajectory::session`] and [`Trajectory::planned`].
+    fn assemble(
+        pieces: Vec<Piece>,
+        blocks: Vec<Block>,
+        truths: Vec<ExerciseTruth>,
+        rng: &mut SimRng,
+        duration_s: f64,
+    ) -> Self {
         // The calibration raise is "straight forward" (BRIEF.md): it defines forward for
         // the agent, so it stays in the sagittal plane (no abduction co-movement; the
         // wander still adds a few tenths of a degree). Rotation, elbow and wrist drag
@@ -597,13 +659,13 @@ impl Trajectory {
         }
         raise_coupling[joint::SHOULDER_ABDUCTION] = 0.0;
         let wander = (0..7)
-            .map(|_| Wander::new(&mut rng, 0.5, 3, 0.05, 0.4))
+            .map(|_| Wander::new(rng, 0.5, 3, 0.05, 0.4))
             .collect();
         // Trunk sway, degrees about X_B (lateral lean), Y_B (yaw), Z_B (forward lean).
         let sway = [
-            Wander::new(&mut rng, 0.5, 2, 0.05, 0.3),
-            Wander::new(&mut rng, 0.8, 2, 0.05, 0.3),
-            Wander::new(&mut rng, 0.8, 2, 0.05, 0.3),
+            Wander::new(rng, 0.5, 2, 0.05, 0.3),
+            Wander::new(rng, 0.8, 2, 0.05, 0.3),
+            Wander::new(rng, 0.8, 2, 0.05, 0.3),
         ];
         Self {
             pieces,
@@ -611,7 +673,7 @@ impl Trajectory {
             blocks,
             wander,
             sway,
-            duration_s: duration_s.unwrap_or(natural_s),
+            duration_s,
             truths,
         }
     }

@@ -504,15 +504,15 @@ async function main() {
       const prog = await a.req('GET', `/api/v1/patients/${patient.id}/progress`);
       assert(prog.quickdash.at(-1).score === 25 && prog.quickdash_due === false, JSON.stringify(prog.quickdash));
       const summary = await (await pp.request.get(`${base}/api/v1/patient-view/summary`)).json();
-      metrics.patient_view_pain_after_missing_for = summary.pain_after_missing_for;
-      if (summary.pain_after_missing_for) {
-        await pp.click('.pain-n[data-score="3"]');
-        await pp.click('[data-action="pain-send"]');
-        await pp.waitForSelector('[data-saved="pain"]');
-        const rows = await a.req('GET', `/api/v1/patients/${patient.id}/sessions`);
-        const row = (rows.sessions || rows).find((x) => x.id === summary.pain_after_missing_for);
-        assert(row && row.pain_after === 3, `pain after not stored: ${JSON.stringify(row)}`);
-      }
+      // the streamed sessions ended without a pain rating: the page asks for it (last ended session)
+      assert(summary.pain_after_missing === true, `pain_after_missing ${summary.pain_after_missing}`);
+      assert(!JSON.stringify(summary).includes(live.sid), 'the patient-view summary names a session id');
+      await pp.click('.pain-n[data-score="3"]');
+      await pp.click('[data-action="pain-send"]');
+      await pp.waitForSelector('[data-saved="pain"]');
+      const rows = await a.req('GET', `/api/v1/patients/${patient.id}/sessions`);
+      const lastEnded = (rows.sessions || rows).filter((x) => x.ended_at_ms).sort((x, y) => y.started_at_ms - x.started_at_ms)[0];
+      assert(lastEnded && lastEnded.pain_after === 3, `pain after not stored on the last ended session: ${JSON.stringify(lastEnded)}`);
       await pp.click('button[data-lang="es"]');
       await pp.waitForFunction(() => document.querySelector('main h1')?.textContent === 'Hola, Demo Patient', null, { timeout: 10000 });
       const es = await pp.textContent('.self-progress');

@@ -546,7 +546,7 @@ export async function patientViewLogout() {
  *  targetRepetitions|null, sessionsPerWeek|null, sessionsThisWeek, sessionCount, live,
  *  exercises:[{exercise, prescribed, sets, repetitions, goal, tolerance, sessions, first,
  *    latest, best, change, latestReachedGoal, lastTimeRepetitions:number[]}],
- *  painAfterMissingFor: session id|null, quickdashDue, quickdashLatest|null}
+ *  painAfterMissing: boolean, quickdashDue, quickdashLatest|null}
  * "latest" and "last time" are the last completed session: the server never counts a live one.
  */
 export async function getPatientViewSummary() {
@@ -580,7 +580,9 @@ export function normaliseViewSummary(d) {
       latestReachedGoal: e.latest_reached_goal ?? null,
       lastTimeRepetitions: e.last_time_repetitions || [],
     })),
-    painAfterMissingFor: d.pain_after_missing_for ? String(d.pain_after_missing_for) : null,
+    // the last ended session has no pain-after rating (the server names no session: the
+    // patient view never shows session ids; older servers sent pain_after_missing_for)
+    painAfterMissing: !!(d.pain_after_missing ?? d.pain_after_missing_for),
     quickdashDue: !!d.quickdash_due,
     quickdashLatest: d.quickdash_latest ?? null,
   };
@@ -614,7 +616,7 @@ export function viewSummaryFromPhysicianData(patient, pres, progress, sessions, 
         };
       })
       : [],
-    painAfterMissingFor: null,
+    painAfterMissing: false,
     quickdashDue: false,
     quickdashLatest: progress && progress.quickdash.length ? progress.quickdash.at(-1).score : null,
   };
@@ -625,9 +627,9 @@ export async function postQuickDash(answers) {
   return request('POST', '/patient-view/quickdash', { answers }, { quiet401: true });
 }
 
-/** The patient's pain 0..10 before or after a session. */
-export async function postPain(sessionId, phase, score) {
-  return request('POST', '/patient-view/pain', { session_id: sessionId, phase, score }, { quiet401: true });
+/** The patient's pain 0..10 before or after their last ended session. */
+export async function postPain(phase, score) {
+  return request('POST', '/patient-view/pain', { phase, score }, { quiet401: true });
 }
 
 export async function postLanguage(language) {

@@ -10,7 +10,7 @@ const server = {
   exercises: [
     { exercise: 'elbow_flexion', prescribed: true, sets: 3, repetitions: 10, goal_deg: 120, tolerance_deg: 5, sessions: 3, first_deg: 70.4, latest_deg: 100.2, best_deg: 100.2, change_deg: 29.8, latest_reached_goal: false, last_time_repetitions: [5, 5] },
   ],
-  joints: [], pain_after_missing_for: null, quickdash_due: true, quickdash_latest: null,
+  joints: [], pain_after_missing: true, quickdash_due: true, quickdash_latest: null,
 };
 
 test('summary normalises the server fields', () => {
@@ -20,6 +20,7 @@ test('summary normalises the server fields', () => {
   assert.equal(s.exercises[0].latest, 100.2);
   assert.deepEqual(s.exercises[0].lastTimeRepetitions, [5, 5]);
   assert.equal(s.quickdashDue, true);
+  assert.equal(s.painAfterMissing, true);
 });
 
 test('plain words: per exercise, last completed session, change rounded, goal', () => {

@@ -328,6 +328,26 @@ impl Agent {
         self
     }
 
+    /// Waits until the agent exits by itself (successfully) within `timeout`.
+    #[allow(dead_code)]
+    pub fn wait_exit(mut self, timeout: Duration) -> Agent {
+        let deadline = Instant::now() + timeout;
+        loop {
+            if let Some(status) = self.child.try_wait().unwrap() {
+                assert!(status.success(), "agent failed:\n{}", self.stderr_text());
+                break;
+            }
+            assert!(
+                Instant::now() < deadline,
+                "agent did not finish within {timeout:?}:\n{}",
+                self.stderr_text()
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        std::thread::sleep(Duration::from_millis(100));
+        self
+    }
+
     /// SIGKILL: nothing of the agent's shutdown runs.
     pub fn kill(mut self) -> Agent {
         self.child.kill().unwrap();

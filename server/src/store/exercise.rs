@@ -7,63 +7,11 @@ use serde::{Deserialize, Serialize};
 use sqlx::sqlite::{SqlitePool, SqliteRow};
 use sqlx::{Row, Sqlite, Transaction};
 use telearm_exercise::{ExerciseId, Language, catalogue::from_legacy_name};
+pub use telearm_wire::PlanItem;
 use telearm_wire::{PainPhase, PainReport, SetEnd, SetStart, Side};
 use uuid::Uuid;
 
 use super::{Db, Result, StoreError, now_ms, parse_uuid};
-
-/// One item of a plan: an exercise done in sets.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct PlanItem {
-    /// The exercise.
-    pub exercise: ExerciseId,
-    /// Arm.
-    pub side: Side,
-    /// Sets (1..=20).
-    pub sets: u32,
-    /// Repetitions per set (1..=100).
-    pub repetitions: u32,
-    /// End-range goal, degrees: the amplitude in the exercise's direction (the angle
-    /// reached, or the total arc of a two-sided exercise).
-    pub goal_deg: f64,
-    /// A set reaches its goal when its peak is at least `goal_deg - tolerance_deg`.
-    pub tolerance_deg: f64,
-    /// Seconds to hold at end range, if asked.
-    #[serde(default)]
-    pub hold_s: Option<f64>,
-    /// Rest between sets, seconds.
-    pub rest_s: f64,
-}
-
-impl PlanItem {
-    /// What is wrong with the item, in words, if anything.
-    pub fn problem(&self) -> Option<String> {
-        let e = self.exercise;
-        if !(1..=20).contains(&self.sets) {
-            return Some(format!("{e}: sets must be 1..=20"));
-        }
-        if !(1..=100).contains(&self.repetitions) {
-            return Some(format!("{e}: repetitions must be 1..=100"));
-        }
-        if !(self.goal_deg.is_finite() && (1.0..=360.0).contains(&self.goal_deg)) {
-            return Some(format!("{e}: goal_deg must be 1..=360 degrees"));
-        }
-        if !(self.tolerance_deg.is_finite() && (0.0..=90.0).contains(&self.tolerance_deg)) {
-            return Some(format!("{e}: tolerance_deg must be 0..=90 degrees"));
-        }
-        if self
-            .hold_s
-            .is_some_and(|h| !(h.is_finite() && (0.0..=120.0).contains(&h)))
-        {
-            return Some(format!("{e}: hold_s must be 0..=120 seconds"));
-        }
-        if !(self.rest_s.is_finite() && (0.0..=600.0).contains(&self.rest_s)) {
-            return Some(format!("{e}: rest_s must be 0..=600 seconds"));
-        }
-        None
-    }
-}
 
 /// Where a set's boundaries come from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

@@ -88,7 +88,7 @@ export async function selfPage(main, params, ctx) {
   document.documentElement.lang = lang;
   if (params.id) main.append(h('p.no-print', h('a', { href: `#/patients/${encodeURIComponent(params.id)}` }, t('back.physician'))));
   main.append(h('div.self-head', h('h1', t('hello', { name: summary.name })), params.id ? null : languageSwitch(lang, t)));
-  if (!params.id && summary.painAfterMissingFor) main.append(painForm(summary.painAfterMissingFor, t));
+  if (!params.id && summary.painAfterMissing) main.append(painForm(t));
   const root = h('section.self-live', { 'aria-label': t('section.live') });
   main.append(root);
   const words = h('section.self-progress', { 'aria-labelledby': 'h-myprog' }, h('h2', { id: 'h-myprog' }, t('section.progress')));
@@ -135,7 +135,7 @@ function languageSwitch(lang, t) {
 }
 
 /** Pain 0-10 (numeric rating scale) after the last session, when the patient has not given it. */
-function painForm(sessionId, t) {
+function painForm(t) {
   const msg = h('p', { role: 'status' });
   let chosen = null;
   const buttons = Array.from({ length: 11 }, (_, i) => h('button.pain-n', {
@@ -156,7 +156,7 @@ function painForm(sessionId, t) {
           return;
         }
         try {
-          await api.postPain(sessionId, 'after', chosen);
+          await api.postPain('after', chosen);
           card.replaceChildren(h('p.big.ok', { 'data-saved': 'pain' }, t('pain.thanks')));
           announce(t('pain.thanks'));
         } catch (e) {

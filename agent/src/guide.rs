@@ -1,0 +1,481 @@
+//! Guiding a session through its plan, set by set: what to say to the patient, and the set
+//! marks for the server (protocol 3: `set_start`, `set_end`).
+//!
+//! For each item of the plan and each of its sets: announce the exercise (its name and
+//! instructions in the patient's language), wait ([`GET_READY_S`] before the first set,
+//! the item's rest between sets), start the set, count its repetitions live and end it when
+//! the planned number is reached or after [`set_timeout_s`]. The plan done, the session
+//! ends. All times are on the session clock (the samples' `t_us`), so a simulated board
+//! running faster than real time rests faster too.
+//!
+//! The count is telearm-exercise's [`count_repetitions`] on the set's samples exactly as
+//! sent (`f32` angles from the set start's sample to the set end's), the same samples and
+//! the same function the server counts with, so the patient's count and the stored one
+//! agree.
+
+use telearm_exercise::sets::count_repetitions;
+use telearm_exercise::{ExerciseId, Language};
+use telearm_wire::{AgentMessage, DevicePlan, SetEnd, SetPlan, SetStart, Side};
+use uuid::Uuid;
+
+/// Seconds between the session's start (the calibration done) and the first set.
+pub const GET_READY_S: f64 = 5.0;
+
+/// Longest a set of `repetitions` waits for them, seconds: 10 s a repetition plus 20 s.
+pub fn set_timeout_s(repetitions: u32) -> f64 {
+    10.0 * f64::from(repetitions) + 20.0
+}
+
+/// Samples between two live recounts (0.25 s at 100 Hz).
+const RECOUNT_EVERY: usize = 25;
+
+/// One set to do.
+#[derive(Debug, Clone, PartialEq)]
+struct PlannedSet {
+    item_index: u32,
+    set_number: u32,
+    sets: u32,
+    exercise: ExerciseId,
+    repetitions: u32,
+    goal_deg: f64,
+    tolerance_deg: f64,
+    rest_s: f64,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+enum State {
+    /// Waiting until this session time (us) to start set `next`.
+    Waiting { until_us: i64 },
+    /// A set runs.
+    InSet {
+        set_index: u32,
+        start_us: i64,
+        t_s: Vec<f64>,
+        values: Vec<f64>,
+        count: usize,
+        counted_len: usize,
+    },
+    /// Every set is done.
+    Done,
+}
+
+/// What the guide wants done.
+#[derive(Debug, Clone, PartialEq)]
+pub enum GuideEvent {
+    /// Tell the patient.
+    Say(String),
+    /// Spool this mark (after the batch holding the samples before it).
+    Mark(AgentMessage),
+    /// The plan is done: end the session.
+    Finished,
+}
+
+/// The guide of one session.
+#[derive(Debug, Clone)]
+pub struct Guide {
+    session_id: Uuid,
+    prescription_id: Uuid,
+    side: Side,
+    language: Language,
+    sets: Vec<PlannedSet>,
+    /// Index into `sets` of the next or current set.
+    pos: usize,
+    next_set_index: u32,
+    state: Option<State>,
+    finished_said: bool,
+}
+
+impl Guide {
+    /// A guide for `plan`'s items on `side` (items for the other arm are skipped); set
+    /// indices start at `first_set_index` (after the sets of a resumed session).
+    pub fn new(
+        plan: &DevicePlan,
+        side: Side,
+        language: Language,
+        session_id: Uuid,
+        first_set_index: u32,
+    ) -> Guide {
+        let mut sets = Vec::new();
+        for (k, item) in plan.items.iter().enumerate() {
+            if item.side != side {
+                continue;
+            }
+            for n in 1..=item.sets {
+                sets.push(PlannedSet {
+                    item_index: k as u32,
+                    set_number: n,
+                    sets: item.sets,
+                    exercise: item.exercise,
+                    repetitions: item.repetitions,
+                    goal_deg: item.goal_deg,
+                    tolerance_deg: item.tolerance_deg,
+                    rest_s: item.rest_s,
+                });
+            }
+        }
+        Guide {
+            session_id,
+            prescription_id: plan.prescription_id,
+            side,
+            language,
+            sets,
+            pos: 0,
+            next_set_index: first_set_index,
+            state: None,
+            finished_said: false,
+        }
+    }
+
+    /// Sets this guide will run for the plan (0: nothing for this arm).
+    pub fn planned_sets(&self) -> usize {
+        self.sets.len()
+    }
+
+    fn announce(&self, set: &PlannedSet, wait_s: f64) -> String {
+        let e = set.exercise.exercise();
+        let name = e.name.get(self.language);
+        match self.language {
+            Language::En => format!(
+                "Next: {name}, set {} of {}, {} repetitions (in {wait_s:.0} s). {} {}",
+                set.set_number,
+                set.sets,
+                set.repetitions,
+                e.start_position.text().en,
+                e.instructions.en
+            ),
+            Language::Es => format!(
+                "Siguiente: {name}, serie {} de {}, {} repeticiones (en {wait_s:.0} s). {} {}",
+                set.set_number,
+                set.sets,
+                set.repetitions,
+                e.start_position.text().es,
+                e.instructions.es
+            ),
+        }
+    }
+
+    /// Feeds one sample as sent (session time `t_us`, the seven angles as `f32`).
+    pub fn push(&mut self, t_us: i64, angles_deg: &[f32; 7]) -> Vec<GuideEvent> {
+        let mut out = Vec::new();
+        let state = match self.state.take() {
+            Some(s) => s,
+            None => {
+                // The session's first sample: get ready for the first set.
+                match self.sets.first() {
+                    Some(first) => {
+                        out.push(GuideEvent::Say(self.announce(first, GET_READY_S)));
+                        State::Waiting {
+                            until_us: t_us + (GET_READY_S * 1e6) as i64,
+                        }
+                    }
+                    None => State::Done,
+                }
+            }
+        };
+        let state = match state {
+            State::Waiting { until_us } if t_us >= until_us => {
+                let set = self.sets[self.pos].clone();
+                let set_index = self.next_set_index;
+                self.next_set_index += 1;
+                out.push(GuideEvent::Mark(AgentMessage::SetStart(SetStart {
+                    session_id: self.session_id,
+                    set_index,
+                    exercise: set.exercise,
+                    side: self.side,
+                    t_us,
+                    plan: Some(SetPlan {
+                        prescription_id: self.prescription_id,
+                        item_index: set.item_index,
+                        set_number: set.set_number,
+                        sets: set.sets,
+                        repetitions: set.repetitions,
+                        goal_deg: set.goal_deg as f32,
+                        tolerance_deg: set.tolerance_deg as f32,
+                    }),
+                })));
+                out.push(GuideEvent::Say(match self.language {
+                    Language::En => "Start now.".into(),
+                    Language::Es => "Empiece ahora.".into(),
+                }));
+                State::InSet {
+                    set_index,
+                    start_us: t_us,
+                    t_s: Vec::new(),
+                    values: Vec::new(),
+                    count: 0,
+                    counted_len: 0,
+                }
+            }
+            other => other,
+        };
+        let state = match state {
+            State::InSet {
+                set_index,
+                start_us,
+                mut t_s,
+                mut values,
+                mut count,
+                mut counted_len,
+            } => {
+                let set = self.sets[self.pos].clone();
+                let primary = set.exercise.exercise().primary();
+                t_s.push(t_us as f64 * 1e-6);
+                values.push(f64::from(angles_deg[primary.joint.index()]));
+                let timed_out = (t_us - start_us) as f64 * 1e-6 >= set_timeout_s(set.repetitions);
+                if t_s.len() >= counted_len + RECOUNT_EVERY || timed_out {
+                    let before = count;
+                    count = count_repetitions(primary.direction, &t_s, &values).len();
+                    counted_len = t_s.len();
+                    if count > before && count < set.repetitions as usize {
+                        out.push(GuideEvent::Say(format!("{count} / {}", set.repetitions)));
+                    }
+                }
+                if count >= set.repetitions as usize || timed_out {
+                    out.push(GuideEvent::Mark(AgentMessage::SetEnd(SetEnd {
+                        session_id: self.session_id,
+                        set_index,
+                        t_us,
+                        repetitions: count as u32,
+                    })));
+                    out.push(GuideEvent::Say(self.set_done_words(&set, count, timed_out)));
+                    self.pos += 1;
+                    match self.sets.get(self.pos) {
+                        Some(next) => {
+                            out.push(GuideEvent::Say(self.announce(next, set.rest_s)));
+                            State::Waiting {
+                                until_us: t_us + (set.rest_s * 1e6) as i64,
+                            }
+                        }
+                        None => State::Done,
+                    }
+                } else {
+                    State::InSet {
+                        set_index,
+                        start_us,
+                        t_s,
+                        values,
+                        count,
+                        counted_len,
+                    }
+                }
+            }
+            other => other,
+        };
+        if state == State::Done && !self.finished_said {
+            self.finished_said = true;
+            out.push(GuideEvent::Say(match self.language {
+                Language::En => "Well done: every exercise of today's plan is done.".into(),
+                Language::Es => "Muy bien: terminó todos los ejercicios de hoy.".into(),
+            }));
+            out.push(GuideEvent::Finished);
+        }
+        self.state = Some(state);
+        out
+    }
+
+    fn set_done_words(&self, set: &PlannedSet, count: usize, timed_out: bool) -> String {
+        let name = set.exercise.exercise().name.get(self.language);
+        match (self.language, timed_out) {
+            (Language::En, false) => {
+                format!("{name}: set {} done, {count} repetitions.", set.set_number)
+            }
+            (Language::En, true) => format!(
+                "{name}: set {} ended after {count} of {} repetitions; that is fine, go on when ready.",
+                set.set_number, set.repetitions
+            ),
+            (Language::Es, false) => format!(
+                "{name}: serie {} terminada, {count} repeticiones.",
+                set.set_number
+            ),
+            (Language::Es, true) => format!(
+                "{name}: la serie {} terminó con {count} de {} repeticiones; está bien, siga cuando pueda.",
+                set.set_number, set.repetitions
+            ),
+        }
+    }
+
+    /// The session ends (Ctrl-C, `--duration`): a set that runs is ended where it is, with
+    /// its count so far (it happened; the server stores it with that count).
+    pub fn finish(&mut self, last_t_us: i64) -> Vec<GuideEvent> {
+        match self.state.take() {
+            Some(State::InSet {
+                set_index,
+                t_s,
+                values,
+                ..
+            }) => {
+                let set = &self.sets[self.pos];
+                let p = set.exercise.exercise().primary();
+                let count = count_repetitions(p.direction, &t_s, &values).len();
+                self.state = Some(State::Done);
+                vec![GuideEvent::Mark(AgentMessage::SetEnd(SetEnd {
+                    session_id: self.session_id,
+                    set_index,
+                    t_us: last_t_us,
+                    repetitions: count as u32,
+                }))]
+            }
+            other => {
+                self.state = other;
+                Vec::new()
+            }
+        }
+    }
+
+    /// One line for the status: the set in progress and its count, or what comes next.
+    pub fn status(&self) -> String {
+        let name = |s: &PlannedSet| s.exercise.exercise().name.get(self.language);
+        match (&self.state, self.sets.get(self.pos)) {
+            (Some(State::InSet { count, .. }), Some(s)) => format!(
+                "{} {}/{}: {count} {} {}",
+                name(s),
+                s.set_number,
+                s.sets,
+                match self.language {
+                    Language::En => "of",
+                    Language::Es => "de",
+                },
+                s.repetitions
+            ),
+            (Some(State::Waiting { .. }) | None, Some(s)) => {
+                format!("next: {} {}/{}", name(s), s.set_number, s.sets)
+            }
+            _ => "plan done".into(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use telearm_wire::PlanItem;
+
+    fn plan() -> DevicePlan {
+        DevicePlan {
+            prescription_id: Uuid::nil(),
+            created_at_ms: 0,
+            sessions_per_week: 3,
+            items: vec![
+                PlanItem {
+                    exercise: ExerciseId::ElbowFlexion,
+                    side: Side::Right,
+                    sets: 2,
+                    repetitions: 3,
+                    goal_deg: 120.0,
+                    tolerance_deg: 5.0,
+                    hold_s: None,
+                    rest_s: 10.0,
+                },
+                PlanItem {
+                    exercise: ExerciseId::ShoulderFlexion,
+                    side: Side::Left,
+                    sets: 1,
+                    repetitions: 3,
+                    goal_deg: 90.0,
+                    tolerance_deg: 5.0,
+                    hold_s: None,
+                    rest_s: 10.0,
+                },
+            ],
+        }
+    }
+
+    /// A patient who waits, then does elbow bumps of 100 deg (3 s each) whenever a set
+    /// runs: the guide starts sets after the get-ready time and the rest, counts 3 in each,
+    /// ends them at the third repetition, skips the other arm's item and finishes.
+    #[test]
+    fn runs_the_plan_set_by_set_with_marks() {
+        let mut g = Guide::new(&plan(), Side::Right, Language::En, Uuid::nil(), 0);
+        assert_eq!(g.planned_sets(), 2);
+        let mut marks = Vec::new();
+        let mut finished_at = None;
+        let mut set_start: Option<f64> = None;
+        for i in 0..12_000i64 {
+            let t = i as f64 / 100.0;
+            let mut a = [0.0f32; 7];
+            if let Some(s) = set_start {
+                let u = (t - s - 1.0).rem_euclid(3.0);
+                if t - s > 1.0 && u < 2.0 {
+                    a[3] = (50.0 - 50.0 * (std::f64::consts::PI * u).cos()) as f32;
+                }
+            }
+            for e in g.push(i * 10_000, &a) {
+                match e {
+                    GuideEvent::Mark(m @ AgentMessage::SetStart(_)) => {
+                        set_start = Some(t);
+                        marks.push(m);
+                    }
+                    GuideEvent::Mark(m) => {
+                        set_start = None;
+                        marks.push(m);
+                    }
+                    GuideEvent::Finished => finished_at = Some(t),
+                    GuideEvent::Say(_) => {}
+                }
+            }
+        }
+        assert_eq!(marks.len(), 4, "{marks:?}");
+        let AgentMessage::SetStart(s0) = &marks[0] else {
+            panic!()
+        };
+        assert_eq!((s0.set_index, s0.t_us), (0, 5_000_000));
+        let plan0 = s0.plan.as_ref().unwrap();
+        assert_eq!((plan0.set_number, plan0.sets, plan0.repetitions), (1, 2, 3));
+        let AgentMessage::SetEnd(e0) = &marks[1] else {
+            panic!()
+        };
+        assert_eq!((e0.set_index, e0.repetitions), (0, 3));
+        // The third bump tops at 1 + 6 + 1 = 8 s into the set and falls through the low
+        // level (30 % of the 100 deg range) at 8 + acos(-0.4)/pi = 8.63 s; the low excursion
+        // counts after 0.2 s (8.83 s), at the next recount (every 0.25 s).
+        let dur = (e0.t_us - s0.t_us) as f64 * 1e-6;
+        assert!((8.83..=9.1).contains(&dur), "{dur}");
+        let AgentMessage::SetStart(s1) = &marks[2] else {
+            panic!()
+        };
+        assert_eq!(s1.set_index, 1);
+        assert_eq!(s1.t_us - e0.t_us, 10_000_000, "the item's 10 s rest");
+        let AgentMessage::SetEnd(e1) = &marks[3] else {
+            panic!()
+        };
+        assert_eq!(e1.repetitions, 3);
+        assert!(finished_at.is_some_and(|t| (t - e1.t_us as f64 * 1e-6).abs() < 0.02));
+        assert_eq!(g.status(), "plan done");
+    }
+
+    /// A patient who cannot do the repetitions: the set ends at its timeout with what was
+    /// counted; Ctrl-C inside a set ends it with its count so far.
+    #[test]
+    fn a_set_times_out_and_an_interrupted_set_is_ended() {
+        let mut g = Guide::new(&plan(), Side::Right, Language::Es, Uuid::nil(), 4);
+        let mut ends = Vec::new();
+        let n = ((GET_READY_S + set_timeout_s(3) + 1.0) * 100.0) as i64;
+        for i in 0..n {
+            for e in g.push(i * 10_000, &[0.0; 7]) {
+                if let GuideEvent::Mark(AgentMessage::SetEnd(e)) = e {
+                    ends.push(e);
+                }
+            }
+        }
+        assert_eq!(ends.len(), 1);
+        assert_eq!((ends[0].set_index, ends[0].repetitions), (4, 0));
+        let t = (ends[0].t_us as f64) * 1e-6 - GET_READY_S;
+        assert!((t - set_timeout_s(3)).abs() < 0.02, "{t}");
+        // The next set starts after the rest; Ctrl-C in it ends it.
+        for i in n..n + 1200 {
+            let _ = g.push(i * 10_000, &[0.0; 7]);
+        }
+        assert_eq!(g.status(), "Flexión de codo 2/2: 0 de 3");
+        let last = g.finish((n + 1199) * 10_000);
+        assert!(
+            matches!(
+                &last[..],
+                [GuideEvent::Mark(AgentMessage::SetEnd(SetEnd {
+                    set_index: 5,
+                    ..
+                }))]
+            ),
+            "{last:?}"
+        );
+    }
+}
