@@ -53,7 +53,11 @@ CSRF=$(echo "$login" | sed -n 's/.*"csrf_token":"\([^"]*\)".*/\1/p')
 post() { curl -fsS -b "$JAR" -H 'Content-Type: application/json' -H "X-CSRF-Token: $CSRF" -d "$2" "$URL$1"; }
 patient=$(post /api/v1/patients '{"display_name":"Ana Demo"}')
 PATIENT_ID=$(echo "$patient" | sed -n 's/.*"id":"\([^"]*\)".*/\1/p')
-post "/api/v1/patients/$PATIENT_ID/prescriptions" '{"exercises":["shoulder_flexion","elbow_flexion"],"target_repetitions":10,"sessions_per_week":3,"targets":[{"joint":"shoulder_flexion","min_deg":0,"max_deg":90},{"joint":"elbow_flexion","min_deg":0,"max_deg":130}]}' >/dev/null
+post "/api/v1/patients/$PATIENT_ID/clinical" '{"diagnosis":"Ischaemic stroke (6 weeks ago), weakness of the right arm","icd10":"I63.9","affected_side":"right","dominant_side":"right","language":"en"}' >/dev/null
+post "/api/v1/patients/$PATIENT_ID/notes" '{"body":"Start with shoulder and elbow flexion, two sets of five, three times a week. Review in six weeks."}' >/dev/null
+# The plan: shoulder flexion (goal 80 deg) and elbow flexion (goal 120 deg), 2 sets of 5 each,
+# 10 s rest, 3 sessions a week.
+post "/api/v1/patients/$PATIENT_ID/prescriptions" '{"sessions_per_week":3,"items":[{"exercise":"shoulder_flexion","side":"right","sets":2,"repetitions":5,"goal_deg":80,"tolerance_deg":5,"rest_s":10},{"exercise":"elbow_flexion","side":"right","sets":2,"repetitions":5,"goal_deg":120,"tolerance_deg":5,"rest_s":10}]}' >/dev/null
 code=$(post "/api/v1/patients/$PATIENT_ID/pairing-codes" '{}')
 CODE=$(echo "$code" | sed -n 's/.*"code":"\([^"]*\)".*/\1/p')
 
@@ -65,12 +69,15 @@ echo "== calibrating the simulated sensors (about 20 s)"
 # Six weeks of earlier sessions, three a week, through the real pipeline (simulated board ->
 # agent -> server), backdated, by a patient whose range of motion grows from 55 % to 95 %
 # of the full exercise amplitudes: the progress charts show a recovery.
-echo "== six weeks of earlier sessions (simulated at 20x real time, about 1 min)"
+echo "== six weeks of earlier sessions following the plan (simulated as fast as the agent reads, about 1-2 min)"
 HISTORY_START=$(date +%s)
 n=0
 for days in 42 40 37 35 33 30 28 26 23 21 19 16 14 12 9 7 5 2; do
   scale=$(awk -v d="$days" 'BEGIN { printf "%.3f", 0.95 - 0.40 * (d - 2) / 40 }')
-  "$AGENT" run --simulate shoulder_flexion,elbow_flexion --speed 20 --duration 50 \
+  # Pain eases over the weeks: 6 before / 4 after at the start, 2 / 1 at the end.
+  before=$(awk -v d="$days" 'BEGIN { printf "%d", 2 + 4 * (d - 2) / 40 + 0.5 }')
+  after=$(awk -v d="$days" 'BEGIN { printf "%d", 1 + 3 * (d - 2) / 40 + 0.5 }')
+  "$AGENT" run --simulate plan --speed 0 --pain-before "$before" --pain-after "$after" \
     --backdate-days "$days" --simulate-rom-scale "$scale" --config-dir "$AGENT_DIR" 2>&1 \
     | grep -E "Session ended|still queued" | sed "s/^/  $days days ago, range $scale: /" || true
   n=$((n + 1))
@@ -80,9 +87,10 @@ progress=$(curl -fsS -b "$JAR" "$URL/api/v1/patients/$PATIENT_ID/progress")
 echo "$progress" | node -e '
   let s = ""; process.stdin.on("data", d => s += d).on("end", () => {
     const p = JSON.parse(s);
-    for (const j of p.joints.filter(j => ["shoulder_flexion", "elbow_flexion"].includes(j.joint))) {
-      const f = v => v == null ? "-" : v.toFixed(1);
-      console.log(`   ${j.joint}: range ${f(j.first_range_deg)} -> ${f(j.latest_range_deg)} deg, ${f(j.slope_deg_per_week)} deg/week over ${j.points.length} sessions`);
+    const f = v => v == null ? "-" : v.toFixed(1);
+    for (const e of p.exercises) {
+      const t = e.trend;
+      console.log(`   ${e.exercise}: peak ${f(t.first_deg)} -> ${f(t.latest_deg)} deg (goal ${f(e.goal_deg)}), ${f(t.trend_deg_per_week)} deg/week over ${t.sessions} sessions, ${e.sets_reaching_goal} of ${e.sets_completed} sets reached the goal`);
     }
   });'
 
@@ -96,4 +104,8 @@ telearm demo is running.
 Press Ctrl-C to stop.
 
 MSG
-"$AGENT" run --simulate shoulder_flexion,elbow_flexion,shoulder_abduction,reach,drink --config-dir "$AGENT_DIR"
+# Live: the simulated patient does today's plan, session after session, until Ctrl-C.
+trap 'cleanup; exit 130' INT TERM
+while true; do
+  "$AGENT" run --simulate plan --pain-before 2 --pain-after 1 --config-dir "$AGENT_DIR"
+done

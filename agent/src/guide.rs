@@ -8,10 +8,10 @@
 //! ends. All times are on the session clock (the samples' `t_us`), so a simulated board
 //! running faster than real time rests faster too.
 //!
-//! The count is telearm-exercise's [`count_repetitions`] on the set's samples exactly as
-//! sent (`f32` angles from the set start's sample to the set end's), the same samples and
-//! the same function the server counts with, so the patient's count and the stored one
-//! agree.
+//! The count is telearm-exercise's [`count_repetitions`] on the set's samples as the
+//! server stores them (the angles sent, rounded to 0.01 deg: [`telearm_wire::stored_angle`],
+//! from the set start's sample to the set end's), the same values and the same function
+//! the server counts with, so the patient's count and the stored one agree.
 
 use telearm_exercise::sets::count_repetitions;
 use telearm_exercise::{ExerciseId, Language};
@@ -83,6 +83,8 @@ pub struct Guide {
     next_set_index: u32,
     state: Option<State>,
     finished_said: bool,
+    /// Ended sets: (exercise, repetitions counted).
+    done: Vec<(ExerciseId, usize)>,
 }
 
 impl Guide {
@@ -123,6 +125,7 @@ impl Guide {
             next_set_index: first_set_index,
             state: None,
             finished_said: false,
+            done: Vec::new(),
         }
     }
 
@@ -220,7 +223,10 @@ impl Guide {
                 let set = self.sets[self.pos].clone();
                 let primary = set.exercise.exercise().primary();
                 t_s.push(t_us as f64 * 1e-6);
-                values.push(f64::from(angles_deg[primary.joint.index()]));
+                // As the server stores it (0.01 deg), so both count the same values.
+                values.push(f64::from(telearm_wire::stored_angle(
+                    angles_deg[primary.joint.index()],
+                )));
                 let timed_out = (t_us - start_us) as f64 * 1e-6 >= set_timeout_s(set.repetitions);
                 if t_s.len() >= counted_len + RECOUNT_EVERY || timed_out {
                     let before = count;
@@ -238,6 +244,7 @@ impl Guide {
                         repetitions: count as u32,
                     })));
                     out.push(GuideEvent::Say(self.set_done_words(&set, count, timed_out)));
+                    self.done.push((set.exercise, count));
                     self.pos += 1;
                     match self.sets.get(self.pos) {
                         Some(next) => {
@@ -308,6 +315,7 @@ impl Guide {
                 let p = set.exercise.exercise().primary();
                 let count = count_repetitions(p.direction, &t_s, &values).len();
                 self.state = Some(State::Done);
+                self.done.push((set.exercise, count));
                 vec![GuideEvent::Mark(AgentMessage::SetEnd(SetEnd {
                     session_id: self.session_id,
                     set_index,
@@ -319,6 +327,34 @@ impl Guide {
                 self.state = other;
                 Vec::new()
             }
+        }
+    }
+
+    /// The sets done, per exercise in order: "Shoulder flexion 5+5, Elbow flexion 5+4"
+    /// (repetitions of each set), and how many of the planned sets that is.
+    pub fn summary(&self) -> String {
+        let mut parts: Vec<(ExerciseId, Vec<usize>)> = Vec::new();
+        for (e, n) in &self.done {
+            match parts.last_mut() {
+                Some((last, counts)) if last == e => counts.push(*n),
+                _ => parts.push((*e, vec![*n])),
+            }
+        }
+        let list = parts
+            .iter()
+            .map(|(e, c)| {
+                let counts: Vec<String> = c.iter().map(usize::to_string).collect();
+                format!(
+                    "{} {}",
+                    e.exercise().name.get(self.language),
+                    counts.join("+")
+                )
+            })
+            .collect::<Vec<_>>()
+            .join(", ");
+        match self.language {
+            Language::En => format!("{} of {} sets: {list}", self.done.len(), self.sets.len()),
+            Language::Es => format!("{} de {} series: {list}", self.done.len(), self.sets.len()),
         }
     }
 
@@ -441,6 +477,7 @@ mod tests {
         assert_eq!(e1.repetitions, 3);
         assert!(finished_at.is_some_and(|t| (t - e1.t_us as f64 * 1e-6).abs() < 0.02));
         assert_eq!(g.status(), "plan done");
+        assert_eq!(g.summary(), "2 of 2 sets: Elbow flexion 3+3");
     }
 
     /// A patient who cannot do the repetitions: the set ends at its timeout with what was

@@ -609,13 +609,23 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         }
         upload::enqueue(&spool, &entry_tx, &s.end_message())?;
         journal.remove(s.id)?;
-        let reps = s.repetitions();
-        ui.say(&format!(
-            "Session ended: {:.0} s, {} samples, {reps} repetitions of {}.",
-            s.duration_s(),
-            s.samples,
-            s.joint.name()
-        ));
+        match &guide {
+            Some(g) => ui.say(&format!(
+                "Session ended: {:.0} s, {} samples; {}.",
+                s.duration_s(),
+                s.samples,
+                g.summary()
+            )),
+            None => {
+                let reps = s.repetitions();
+                ui.say(&format!(
+                    "Session ended: {:.0} s, {} samples, {reps} repetitions of {}.",
+                    s.duration_s(),
+                    s.samples,
+                    s.joint.name()
+                ));
+            }
+        }
     } else {
         ui.say("Stopped before the calibration finished: no session recorded.");
     }

@@ -31,7 +31,7 @@ use telearm_wire::{JOINT_COUNT, SEGMENT_COUNT, Sample};
 /// Scale of stored quaternion components.
 pub const QUAT_SCALE: f32 = 16384.0;
 /// Scale of stored angles (centidegrees).
-pub const ANGLE_SCALE: f32 = 100.0;
+pub const ANGLE_SCALE: f32 = telearm_wire::STORED_ANGLE_SCALE;
 
 const FORMAT_PLAIN: u8 = 1;
 const FORMAT_DEFLATE: u8 = 2;

@@ -120,6 +120,16 @@ pub use telearm_body::{JOINT_COUNT, Joint, SEGMENT_COUNT, Segment, Side, Unknown
 /// The exercises and the pain scale: one definition (the `telearm-exercise` crate).
 pub use telearm_exercise::{ExerciseId, clinical::PainScore};
 
+/// Steps per degree in which the server stores joint angles (0.01 deg;
+/// docs/ingest-protocol.md, "Storage and precision").
+pub const STORED_ANGLE_SCALE: f32 = 100.0;
+
+/// A joint angle as the server stores and returns it: rounded to 0.01 deg. A count that
+/// must agree with the server's (the agent's live set count) runs on these values.
+pub fn stored_angle(deg: f32) -> f32 {
+    (deg * STORED_ANGLE_SCALE).round() as i64 as f32 / STORED_ANGLE_SCALE
+}
+
 /// One time step of a session.
 ///
 /// `t_us` is microseconds since the session's `started_at_unix_ms`, from the board clock as
