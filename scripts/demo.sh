@@ -57,7 +57,8 @@ post "/api/v1/patients/$PATIENT_ID/clinical" '{"diagnosis":"Ischaemic stroke (6 
 post "/api/v1/patients/$PATIENT_ID/notes" '{"body":"Start with shoulder and elbow flexion, two sets of five, three times a week. Review in six weeks."}' >/dev/null
 # The plan: shoulder flexion (goal 80 deg) and elbow flexion (goal 120 deg), 2 sets of 5 each,
 # 10 s rest, 3 sessions a week.
-post "/api/v1/patients/$PATIENT_ID/prescriptions" '{"sessions_per_week":3,"items":[{"exercise":"shoulder_flexion","side":"right","sets":2,"repetitions":5,"goal_deg":80,"tolerance_deg":5,"rest_s":10},{"exercise":"elbow_flexion","side":"right","sets":2,"repetitions":5,"goal_deg":120,"tolerance_deg":5,"rest_s":10}]}' >/dev/null
+START=$(date -u -d '43 days ago' +%F)
+post "/api/v1/patients/$PATIENT_ID/prescriptions" '{"sessions_per_week":3,"start_date":"'"$START"'","items":[{"exercise":"shoulder_flexion","side":"right","sets":2,"repetitions":5,"goal_deg":80,"tolerance_deg":5,"rest_s":10},{"exercise":"elbow_flexion","side":"right","sets":2,"repetitions":5,"goal_deg":120,"tolerance_deg":5,"rest_s":10}]}' >/dev/null
 code=$(post "/api/v1/patients/$PATIENT_ID/pairing-codes" '{}')
 CODE=$(echo "$code" | sed -n 's/.*"code":"\([^"]*\)".*/\1/p')
 

@@ -30,3 +30,9 @@ if ! rustup component list --toolchain nightly --installed 2>/dev/null | grep -q
   rustup toolchain install nightly --profile minimal --component rust-src
 fi
 command -v node >/dev/null 2>&1 || { echo "Node.js (20.19 or newer) is needed for the web app" >&2; exit 1; }
+# The FHIR export is validated with fhir.resources (server/tests/flow.rs).
+if ! python3 -c "import fhir.resources" >/dev/null 2>&1; then
+  echo "== pip install fhir.resources"
+  command -v pip3 >/dev/null 2>&1 || { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq python3-pip >/dev/null; }
+  pip3 install -q fhir.resources 2>/dev/null || pip3 install -q --break-system-packages fhir.resources
+fi

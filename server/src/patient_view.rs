@@ -498,11 +498,12 @@ pub async fn summary(
         }),
         target_repetitions: first_item.map(|i| i64::from(i.repetitions)),
         sessions_per_week: current.map(|p| p.sessions_per_week),
+        // The adherence weeks end with the current one.
         sessions_this_week: prog
             .adherence
             .weeks
             .last()
-            .filter(|_| week >= 0)
+            .filter(|w| w.week_start == progress::date_string(week))
             .map_or(0, |w| w.done),
         session_count: prog.session_count,
         last_session_at_ms: prog.latest_session_at_ms,

@@ -239,19 +239,6 @@ pub struct Progress {
 
 const WEEK_MS: f64 = telearm_exercise::progress::WEEK_MS;
 
-/// Least-squares slope of y on x; None with fewer than 2 distinct x.
-pub fn slope(points: &[(f64, f64)]) -> Option<f64> {
-    let n = points.len() as f64;
-    if points.len() < 2 {
-        return None;
-    }
-    let mx = points.iter().map(|p| p.0).sum::<f64>() / n;
-    let my = points.iter().map(|p| p.1).sum::<f64>() / n;
-    let sxx: f64 = points.iter().map(|p| (p.0 - mx).powi(2)).sum();
-    let sxy: f64 = points.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
-    (sxx > 1e-12).then(|| sxy / sxx)
-}
-
 /// Monday 00:00 UTC of the week containing `ms`, as Unix ms. 1970-01-01 was a Thursday.
 pub fn week_start_ms(ms: i64) -> i64 {
     let day = ms.div_euclid(86_400_000);
@@ -457,7 +444,12 @@ pub fn compute(
     // Adherence: ended sessions with a completed set.
     let mut weeks = Vec::new();
     if let Some(first) = prescriptions.first() {
-        let mut w = week_start_ms(first.created_at_ms);
+        let begin = prescriptions
+            .iter()
+            .map(Prescription::in_force_from_ms)
+            .min()
+            .unwrap_or(first.created_at_ms);
+        let mut w = week_start_ms(begin);
         let last = week_start_ms(now_ms);
         let mut guard = 0;
         while w <= last && guard < 520 {
@@ -571,11 +563,13 @@ mod tests {
     }
 
     #[test]
-    fn slope_of_a_line() {
-        let pts = [(0.0, 10.0), (1.0, 15.0), (2.0, 20.0), (3.0, 25.0)];
-        assert!((slope(&pts).unwrap() - 5.0).abs() < 1e-12);
-        assert_eq!(slope(&[(1.0, 2.0)]), None);
-        assert_eq!(slope(&[(1.0, 2.0), (1.0, 3.0)]), None);
+    fn dates_round_trip() {
+        for ms in [0, 951_782_400_000, 1_797_120_000_000, -86_400_000] {
+            let d = date_string(ms);
+            assert_eq!(crate::store::date_ms(&d), Some(ms), "{d}");
+        }
+        assert_eq!(crate::store::date_ms("2026-13-01"), None);
+        assert_eq!(crate::store::date_ms("x"), None);
     }
 
     #[test]

@@ -274,6 +274,36 @@ pub struct SessionRow {
     pub pain_after: Option<i64>,
 }
 
+impl Prescription {
+    /// When the plan version applies from: its start date (00:00 UTC) when that is
+    /// earlier than the day it was written (a plan entered after the patient began), else
+    /// when it was written.
+    pub fn in_force_from_ms(&self) -> i64 {
+        self.start_date
+            .as_deref()
+            .and_then(date_ms)
+            .map_or(self.created_at_ms, |d| d.min(self.created_at_ms))
+    }
+}
+
+/// Unix ms of 00:00 UTC of a `YYYY-MM-DD` date (H. Hinnant's `days_from_civil`).
+pub fn date_ms(date: &str) -> Option<i64> {
+    let mut it = date.splitn(3, '-');
+    let y: i64 = it.next()?.parse().ok()?;
+    let m: i64 = it.next()?.parse().ok()?;
+    let d: i64 = it.next()?.parse().ok()?;
+    if !(1..=12).contains(&m) || !(1..=31).contains(&d) {
+        return None;
+    }
+    let y = if m <= 2 { y - 1 } else { y };
+    let era = y.div_euclid(400);
+    let yoe = y - era * 400;
+    let mp = (m + 9) % 12;
+    let doy = (153 * mp + 2) / 5 + d - 1;
+    let doe = yoe * 365 + yoe / 4 - yoe / 100 + doy;
+    Some((era * 146_097 + doe - 719_468) * 86_400_000)
+}
+
 impl SessionRow {
     /// Whether the session is still being recorded (no end yet): its numbers are live,
     /// never "latest".
