@@ -4,7 +4,7 @@
 //! FHIR Bundle holds the Patient, their Devices, one Observation per completed set and
 //! measured joint angle (a set of a live session: `preliminary`; a session without samples:
 //! nothing), pain before/after (LOINC 72514-3, "Pain severity - 0-10 verbal numeric rating
-//! [Score] - Reported") and QuickDASH scores. A joint angle no set measured is exported
+//! \[Score\] - Reported") and QuickDASH scores. A joint angle no set measured is exported
 //! nowhere.
 //!
 //! FHIR coding: every ROM Observation carries a local code from [`LOCAL_CODE_SYSTEM`]
