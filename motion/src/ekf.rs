@@ -134,6 +134,20 @@ pub struct FilterSettings {
     /// the field itself, does not turn in the sensor frame (no evidence accrues). Either
     /// way it never becomes the reference by the time alone.
     pub mag_new_min_rate_rad_s: f64,
+    /// Sensor-fixed offset (docs (14)): memory of the running mean of the residual
+    /// `e = m - R^T m_ref` while the raw field is disturbed (s). A magnet attached to the
+    /// sensor adds a constant `b` in the sensor frame, `m = R^T m_earth + b`, so `e = b`
+    /// plus what the orientation error makes of `m_ref`; averaged over this long in the
+    /// sensor frame while the sensor turns, the heading error's part (fixed in the world,
+    /// turning in the sensor frame) averages out. Default 30 s (the gyro-only heading
+    /// drifts ~0.1 dps during fast motion: 3 deg, 0.02 of the field, over that time).
+    pub mag_offset_tau_s: f64,
+    /// Largest RMS scatter of `e` about its mean, relative to the reference norm, for the
+    /// offset to count as sensor-fixed (1). Default 0.05 (2.5 uT of a 50 uT field: a few
+    /// degrees of heading drift plus the inclination error). A field fixed in the world
+    /// (stationary magnet) turns in the sensor frame with the sensor and scatters by
+    /// about its strength times the angle turned. 0 turns the offset estimate off.
+    pub mag_offset_max_scatter: f64,
     /// Rest detection: max deviation of the gyroscope from its low-pass value (rad/s).
     pub rest_gyro_threshold_rad_s: f64,
     /// Rest detection: max deviation of the accelerometer from its low-pass (m/s^2).
@@ -222,6 +236,8 @@ impl Default for FilterSettings {
             mag_min_undisturbed_s: 0.5,
             mag_new_reference_s: 20.0,
             mag_new_min_rate_rad_s: 20.0 * DEG,
+            mag_offset_tau_s: 30.0,
+            mag_offset_max_scatter: 0.05,
             rest_gyro_threshold_rad_s: 2.0 * DEG,
             rest_accel_threshold_m_s2: 0.5,
             rest_min_duration_s: 1.5,
@@ -380,6 +396,44 @@ fn skew(a: &Vector3<f64>) -> Matrix3<f64> {
     Matrix3::new(0.0, -a.z, a.y, a.z, 0.0, -a.x, -a.y, a.x, 0.0)
 }
 
+/// Smallest rotation (rad, integrated `|w| dt`) since the offset estimate began before it
+/// may be used, docs (14): until the sensor has turned, a field fixed in the world and a
+/// field fixed to the sensor look the same (both are constant in the sensor frame).
+/// 90 deg: a world-fixed disturbance of strength `D` then scatters by about `D / 2`, far
+/// above `mag_offset_max_scatter` for any disturbance worth correcting.
+const OFFSET_MIN_ROTATION_RAD: f64 = 90.0 * DEG;
+
+/// Running estimate of a sensor-fixed field offset `b` (docs (14)): exponentially
+/// weighted mean of the residual `e = m - R^T m_ref` in the sensor frame (a growing-window
+/// mean until `mag_offset_tau_s`), the mean square of `e` about it, and the rotation
+/// since the estimate began.
+#[derive(Debug, Clone, Copy, Default)]
+struct OffsetTracker {
+    b: Vector3<f64>,
+    scatter2: f64,
+    age_s: f64,
+    rotation_rad: f64,
+}
+
+impl OffsetTracker {
+    fn update(&mut self, e: &Vector3<f64>, dt: f64, rate_rad_s: f64, tau_s: f64) {
+        let alpha = if self.age_s <= 0.0 {
+            1.0
+        } else {
+            dt / (self.age_s + dt).min(tau_s.max(dt))
+        };
+        self.b += alpha * (e - self.b);
+        self.scatter2 += alpha * ((e - self.b).norm_squared() - self.scatter2);
+        self.age_s += dt.max(1e-9);
+        self.rotation_rad += rate_rad_s * dt;
+    }
+
+    /// Sensor-fixed beyond doubt: turned enough, and `e` stayed put in the sensor frame.
+    fn verified(&self, max_scatter: f64) -> bool {
+        self.rotation_rad >= OFFSET_MIN_ROTATION_RAD && self.scatter2 < max_scatter * max_scatter
+    }
+}
+
 /// The per-sensor orientation filter.
 #[derive(Debug, Clone)]
 pub struct OrientationFilter {
@@ -421,6 +475,10 @@ pub struct OrientationFilter {
     /// How long the field has matched the reference since it last did not (s).
     mag_match_s: f64,
     last_mag_t_s: Option<f64>,
+    /// Estimate of a sensor-fixed field offset (docs (14)).
+    offset: OffsetTracker,
+    /// Whether the last heading update used the offset-corrected field.
+    offset_in_use: bool,
     /// Bias-corrected rate of the last prediction (rad/s, sensor frame).
     last_omega: Vector3<f64>,
     // realignment
@@ -468,6 +526,8 @@ impl OrientationFilter {
             mag_candidate_heading_rad: 0.0,
             mag_match_s: 0.0,
             last_mag_t_s: None,
+            offset: OffsetTracker::default(),
+            offset_in_use: false,
             last_omega: Vector3::zeros(),
             settled: false,
             initialised_quasi_static: false,
@@ -742,6 +802,8 @@ impl OrientationFilter {
             self.heading_initialised = false;
             self.mag_disturbed_s = 0.0;
             self.mag_candidate_s = 0.0;
+            self.offset = OffsetTracker::default();
+            self.offset_in_use = false;
         }
         self.settled = true;
         self.quasi_static_s = 0.0;
@@ -959,10 +1021,43 @@ impl OrientationFilter {
         self.inject(&dx);
     }
 
+    /// Sensor-fixed offset, docs (14): while the raw field is disturbed, the residual
+    /// `e = m - R^T m_ref` (`m_ref` the reference field as a world vector: norm, dip and
+    /// horizontal direction) is averaged in the sensor frame. For a magnet attached to
+    /// the sensor, `m = R^T m_earth + b`, so `e = b` up to the orientation error. Once the
+    /// sensor has turned `OFFSET_MIN_ROTATION_RAD` with `e` constant in the sensor frame
+    /// (scatter below `mag_offset_max_scatter`), the corrected field `m - b` is returned
+    /// if it passes the reference's norm and dip tests.
+    fn offset_corrected(
+        &mut self,
+        raw: &Vector3<f64>,
+        dt: f64,
+        matches: &dyn Fn(&Vector3<f64>, f64, f64) -> bool,
+    ) -> Option<Vector3<f64>> {
+        let st = self.settings;
+        if st.mag_offset_max_scatter <= 0.0 || !self.heading_initialised {
+            return None;
+        }
+        let (sd, cd) = self.mag_ref_dip_rad.sin_cos();
+        let (sh, ch) = self.mag_ref_heading_rad.sin_cos();
+        let m_ref_world = self.mag_ref_norm * Vector3::new(cd * sh, cd * ch, -sd);
+        let e = raw - self.q.inverse() * m_ref_world;
+        self.offset
+            .update(&e, dt, self.last_omega.norm(), st.mag_offset_tau_s);
+        if !self
+            .offset
+            .verified(st.mag_offset_max_scatter * self.mag_ref_norm)
+        {
+            return None;
+        }
+        let corrected = raw - self.offset.b;
+        matches(&corrected, self.mag_ref_norm, self.mag_ref_dip_rad).then_some(corrected)
+    }
+
     /// Magnetometer heading update, eqs. (9)-(10): the field rotated to the world frame
     /// should have no east component; innovation = atan2(m_e, m_n), H = [h^T, 0]
     /// (heading error about world z, expressed in the sensor frame).
-    fn update_mag(&mut self, mag: &Vector3<f64>, t_s: f64) {
+    fn update_mag(&mut self, raw: &Vector3<f64>, t_s: f64) {
         let st = self.settings;
         let dt = match self.last_mag_t_s {
             Some(t0) => (t_s - t0).clamp(0.0, st.max_dt_s.max(1.0)),
@@ -970,46 +1065,79 @@ impl OrientationFilter {
         };
         self.last_mag_t_s = Some(t_s);
         let up = up_in_sensor(&self.q);
-        let norm = mag.norm();
-        let dip = (-mag.dot(&up) / norm).clamp(-1.0, 1.0).asin();
-        // The field in the filter's world frame and its horizontal direction (from north
-        // towards east): the heading measurement of eq. (9).
-        let m_world = self.q * mag;
-        let horizontal = (m_world.x * m_world.x + m_world.y * m_world.y).sqrt();
-        let field_heading = m_world.x.atan2(m_world.y);
         if self.mag_state == MagState::NoReference {
-            self.mag_ref_norm = norm;
-            self.mag_ref_dip_rad = dip;
+            self.mag_ref_norm = raw.norm();
+            self.mag_ref_dip_rad = (-raw.dot(&up) / raw.norm()).clamp(-1.0, 1.0).asin();
             self.mag_ref_heading_rad = 0.0;
             self.mag_match_s = st.mag_min_undisturbed_s;
             self.mag_state = MagState::Undisturbed;
+            self.offset = OffsetTracker::default();
+            self.offset_in_use = false;
         }
-        let matches = |ref_norm: f64, ref_dip: f64| {
-            (norm - ref_norm).abs() < st.mag_norm_tolerance * ref_norm
-                && (dip - ref_dip).abs() < st.mag_dip_tolerance_rad
+        let tol_norm = st.mag_norm_tolerance;
+        let tol_dip = st.mag_dip_tolerance_rad;
+        let matches = |m: &Vector3<f64>, ref_norm: f64, ref_dip: f64| {
+            let norm = m.norm();
+            let dip = (-m.dot(&up) / norm).clamp(-1.0, 1.0).asin();
+            (norm - ref_norm).abs() < tol_norm * ref_norm && (dip - ref_dip).abs() < tol_dip
         };
-        // Disturbance check against the reference: norm and dip (VQF's two tests), and
-        // the match must have lasted `mag_min_undisturbed_s` to end a disturbance.
-        let matches_ref = matches(self.mag_ref_norm, self.mag_ref_dip_rad);
-        self.mag_match_s = if matches_ref {
+        // Disturbance check of the raw field against the reference: norm and dip (VQF's
+        // two tests), and the match must have lasted `mag_min_undisturbed_s` to end a
+        // disturbance (also one that the offset estimate (14) was bridging).
+        let raw_matches = matches(raw, self.mag_ref_norm, self.mag_ref_dip_rad);
+        self.mag_match_s = if raw_matches {
             self.mag_match_s + dt
         } else {
             0.0
         };
-        let mut noise_factor = 1.0;
-        if matches_ref
-            && (self.mag_state == MagState::Undisturbed
+        // While the offset estimate is in use, a raw field that matches as well as the
+        // corrected one (an attached magnet at an orientation where its field adds up to
+        // a plausible norm and dip) does not end it; only one that matches where the
+        // corrected one does not (the magnet was removed).
+        let raw_undisturbed = raw_matches
+            && ((self.mag_state == MagState::Undisturbed && !self.offset_in_use)
                 || self.mag_match_s >= st.mag_min_undisturbed_s)
-        {
+            && !(self.offset_in_use
+                && matches(
+                    &(raw - self.offset.b),
+                    self.mag_ref_norm,
+                    self.mag_ref_dip_rad,
+                ));
+        let mut mag = *raw;
+        #[allow(unused_assignments)]
+        let mut noise_factor = 1.0;
+        if raw_undisturbed {
             self.mag_state = MagState::Undisturbed;
             self.mag_disturbed_s = 0.0;
             self.mag_candidate_s = 0.0;
+            self.offset = OffsetTracker::default();
+            self.offset_in_use = false;
             if dt > 0.0 {
+                let norm = raw.norm();
+                let dip = (-raw.dot(&up) / norm).clamp(-1.0, 1.0).asin();
                 let alpha = dt / (st.mag_ref_tau_s + dt);
                 self.mag_ref_norm += alpha * (norm - self.mag_ref_norm);
                 self.mag_ref_dip_rad += alpha * (dip - self.mag_ref_dip_rad);
             }
+        } else if let Some(corrected) = self.offset_corrected(raw, dt, &matches) {
+            mag = corrected;
+            // (14): the field minus a verified sensor-fixed offset is the reference field.
+            self.mag_state = MagState::Undisturbed;
+            self.mag_disturbed_s = 0.0;
+            self.mag_candidate_s = 0.0;
+            self.offset_in_use = true;
         } else {
+            self.offset_in_use = false;
+            let mag = raw;
+            let norm = mag.norm();
+            let dip = (-mag.dot(&up) / norm).clamp(-1.0, 1.0).asin();
+            let m_world = self.q * mag;
+            let horizontal = (m_world.x * m_world.x + m_world.y * m_world.y).sqrt();
+            let field_heading = m_world.x.atan2(m_world.y);
+            let matches = |ref_norm: f64, ref_dip: f64| {
+                (norm - ref_norm).abs() < st.mag_norm_tolerance * ref_norm
+                    && (dip - ref_dip).abs() < st.mag_dip_tolerance_rad
+            };
             self.mag_disturbed_s += dt;
             // Candidate new reference (e.g. the user moved to another room): a field that
             // stays fixed in the world frame in all three components - norm, dip and
@@ -1066,6 +1194,12 @@ impl OrientationFilter {
             }
         }
 
+        // The field in the filter's world frame and its horizontal direction (from north
+        // towards east): the heading measurement of eq. (9).
+        let norm = mag.norm();
+        let m_world = self.q * mag;
+        let horizontal = (m_world.x * m_world.x + m_world.y * m_world.y).sqrt();
+        let field_heading = m_world.x.atan2(m_world.y);
         if horizontal < 0.05 * norm {
             return; // field nearly vertical: heading unobservable
         }
