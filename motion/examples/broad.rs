@@ -228,6 +228,8 @@ fn set_field(s: &mut FilterSettings, k: &str, v: f64) {
         "mag_new_ref" => s.mag_new_reference_s = v,
         "mag_min_undist" => s.mag_min_undisturbed_s = v,
         "mag_new_rate" => s.mag_new_min_rate_rad_s = v,
+        "mag_offset_tau" => s.mag_offset_tau_s = v,
+        "mag_offset_scatter" => s.mag_offset_max_scatter = v,
         "rest_bias_noise" => s.rest_bias_noise_rad_s = v,
         "rest_gyro_th" => s.rest_gyro_threshold_rad_s = v,
         "rest_min" => s.rest_min_duration_s = v,

@@ -237,7 +237,7 @@ impl Default for FilterSettings {
             mag_new_reference_s: 20.0,
             mag_new_min_rate_rad_s: 20.0 * DEG,
             mag_offset_tau_s: 30.0,
-            mag_offset_max_scatter: 0.05,
+            mag_offset_max_scatter: 0.1,
             rest_gyro_threshold_rad_s: 2.0 * DEG,
             rest_accel_threshold_m_s2: 0.5,
             rest_min_duration_s: 1.5,
@@ -403,6 +403,13 @@ fn skew(a: &Vector3<f64>) -> Matrix3<f64> {
 /// above `mag_offset_max_scatter` for any disturbance worth correcting.
 const OFFSET_MIN_ROTATION_RAD: f64 = 90.0 * DEG;
 
+/// The residual must scatter at most this fraction as much in the sensor frame as in the
+/// world frame, docs (14): constant in the sensor frame and turning in the world is a
+/// field that moves with the sensor; the orientation error's part of the residual (and a
+/// world-fixed disturbance) is the other way round, and a field that varies in space
+/// (a stationary magnet passed by) scatters in both.
+const OFFSET_MAX_SCATTER_RATIO: f64 = 0.5;
+
 /// Running estimate of a sensor-fixed field offset `b` (docs (14)): exponentially
 /// weighted mean of the residual `e = m - R^T m_ref` in the sensor frame (a growing-window
 /// mean until `mag_offset_tau_s`), the mean square of `e` about it, and the rotation
@@ -411,12 +418,22 @@ const OFFSET_MIN_ROTATION_RAD: f64 = 90.0 * DEG;
 struct OffsetTracker {
     b: Vector3<f64>,
     scatter2: f64,
+    /// The same mean and mean square of `R e`, in the world frame.
+    b_world: Vector3<f64>,
+    scatter2_world: f64,
     age_s: f64,
     rotation_rad: f64,
 }
 
 impl OffsetTracker {
-    fn update(&mut self, e: &Vector3<f64>, dt: f64, rate_rad_s: f64, tau_s: f64) {
+    fn update(
+        &mut self,
+        e: &Vector3<f64>,
+        q: &UnitQuaternion<f64>,
+        dt: f64,
+        rate_rad_s: f64,
+        tau_s: f64,
+    ) {
         let alpha = if self.age_s <= 0.0 {
             1.0
         } else {
@@ -424,13 +441,19 @@ impl OffsetTracker {
         };
         self.b += alpha * (e - self.b);
         self.scatter2 += alpha * ((e - self.b).norm_squared() - self.scatter2);
+        let e_world = q * e;
+        self.b_world += alpha * (e_world - self.b_world);
+        self.scatter2_world +=
+            alpha * ((e_world - self.b_world).norm_squared() - self.scatter2_world);
         self.age_s += dt.max(1e-9);
         self.rotation_rad += rate_rad_s * dt;
     }
 
     /// Sensor-fixed beyond doubt: turned enough, and `e` stayed put in the sensor frame.
     fn verified(&self, max_scatter: f64) -> bool {
-        self.rotation_rad >= OFFSET_MIN_ROTATION_RAD && self.scatter2 < max_scatter * max_scatter
+        self.rotation_rad >= OFFSET_MIN_ROTATION_RAD
+            && self.scatter2 < max_scatter * max_scatter
+            && self.scatter2 < OFFSET_MAX_SCATTER_RATIO.powi(2) * self.scatter2_world
     }
 }
 
@@ -1043,7 +1066,7 @@ impl OrientationFilter {
         let m_ref_world = self.mag_ref_norm * Vector3::new(cd * sh, cd * ch, -sd);
         let e = raw - self.q.inverse() * m_ref_world;
         self.offset
-            .update(&e, dt, self.last_omega.norm(), st.mag_offset_tau_s);
+            .update(&e, &self.q, dt, self.last_omega.norm(), st.mag_offset_tau_s);
         if !self
             .offset
             .verified(st.mag_offset_max_scatter * self.mag_ref_norm)
