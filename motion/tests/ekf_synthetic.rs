@@ -307,3 +307,56 @@ fn non_finite_and_zero_inputs_do_not_poison_the_state() {
             < 1e-6
     );
 }
+
+/// The sensor-fixed offset estimate (docs/orientation-filter.md, (14)): with a magnet
+/// attached to the sensor for 90 s, the field minus the estimated offset is the Earth's
+/// field again, so the heading keeps its magnetometer correction instead of relying on
+/// moments where the raw field happens to look plausible. Worst heading error with the
+/// estimate against without it (`mag_offset_max_scatter = 0`), same motion.
+#[test]
+fn an_attached_magnet_is_estimated_as_a_sensor_fixed_offset() {
+    let sim = Sim {
+        dt: 0.01,
+        bias: Vector3::zeros(),
+        amplitude: 1.2,
+    };
+    let offset_dir = Vector3::new(0.3, -0.5, 0.8).normalize();
+    let run = |strength_ut: f64, settings: FilterSettings| {
+        let mut f = OrientationFilter::new(settings);
+        let mut worst = 0.0f64;
+        for k in 0..(130.0 / sim.dt) as usize {
+            let (mut s, q) = sim.sample(k, 1, |_| field_world());
+            if (20.0..110.0).contains(&s.t_s) {
+                s.mag = s.mag.map(|m| m + offset_dir * strength_ut);
+            }
+            let est = f.update(&s);
+            if s.t_s > 25.0 {
+                worst = worst.max(error_angles(&est, &q).heading_rad.to_degrees());
+            }
+        }
+        worst
+    };
+    for strength_ut in [10.0, 30.0, 100.0] {
+        let with = run(strength_ut, FilterSettings::default());
+        let without = run(
+            strength_ut,
+            FilterSettings {
+                mag_offset_max_scatter: 0.0,
+                ..FilterSettings::default()
+            },
+        );
+        eprintln!(
+            "{strength_ut} uT: worst heading {with:.2} deg with the offset estimate, {without:.2} without"
+        );
+        // Measured: 3.27 vs 11.96 deg at 10 uT, 0.31 vs 2.72 at 30 uT, 0.00 at 100 uT.
+        let bound = match strength_ut {
+            s if s < 20.0 => 5.0,
+            s if s < 50.0 => 1.0,
+            _ => 0.5,
+        };
+        assert!(
+            with < bound && with <= without + 0.1,
+            "{strength_ut} uT: {with} vs {without}"
+        );
+    }
+}
