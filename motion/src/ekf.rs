@@ -1099,15 +1099,20 @@ impl OrientationFilter {
         }
         let tol_norm = st.mag_norm_tolerance;
         let tol_dip = st.mag_dip_tolerance_rad;
-        let matches = |m: &Vector3<f64>, ref_norm: f64, ref_dip: f64| {
+        let norm_dip = |m: &Vector3<f64>| {
             let norm = m.norm();
-            let dip = (-m.dot(&up) / norm).clamp(-1.0, 1.0).asin();
+            (norm, (-m.dot(&up) / norm).clamp(-1.0, 1.0).asin())
+        };
+        let matches = |m: &Vector3<f64>, ref_norm: f64, ref_dip: f64| {
+            let (norm, dip) = norm_dip(m);
             (norm - ref_norm).abs() < tol_norm * ref_norm && (dip - ref_dip).abs() < tol_dip
         };
         // Disturbance check of the raw field against the reference: norm and dip (VQF's
         // two tests), and the match must have lasted `mag_min_undisturbed_s` to end a
         // disturbance (also one that the offset estimate (14) was bridging).
-        let raw_matches = matches(raw, self.mag_ref_norm, self.mag_ref_dip_rad);
+        let (raw_norm, raw_dip) = norm_dip(raw);
+        let raw_matches = (raw_norm - self.mag_ref_norm).abs() < tol_norm * self.mag_ref_norm
+            && (raw_dip - self.mag_ref_dip_rad).abs() < tol_dip;
         self.mag_match_s = if raw_matches {
             self.mag_match_s + dt
         } else {
@@ -1136,11 +1141,9 @@ impl OrientationFilter {
             self.offset = OffsetTracker::default();
             self.offset_in_use = false;
             if dt > 0.0 {
-                let norm = raw.norm();
-                let dip = (-raw.dot(&up) / norm).clamp(-1.0, 1.0).asin();
                 let alpha = dt / (st.mag_ref_tau_s + dt);
-                self.mag_ref_norm += alpha * (norm - self.mag_ref_norm);
-                self.mag_ref_dip_rad += alpha * (dip - self.mag_ref_dip_rad);
+                self.mag_ref_norm += alpha * (raw_norm - self.mag_ref_norm);
+                self.mag_ref_dip_rad += alpha * (raw_dip - self.mag_ref_dip_rad);
             }
         } else if let Some(corrected) = self.offset_corrected(raw, dt, &matches) {
             mag = corrected;
@@ -1152,8 +1155,7 @@ impl OrientationFilter {
         } else {
             self.offset_in_use = false;
             let mag = raw;
-            let norm = mag.norm();
-            let dip = (-mag.dot(&up) / norm).clamp(-1.0, 1.0).asin();
+            let (norm, dip) = (raw_norm, raw_dip);
             let m_world = self.q * mag;
             let horizontal = (m_world.x * m_world.x + m_world.y * m_world.y).sqrt();
             let field_heading = m_world.x.atan2(m_world.y);
@@ -1219,7 +1221,11 @@ impl OrientationFilter {
 
         // The field in the filter's world frame and its horizontal direction (from north
         // towards east): the heading measurement of eq. (9).
-        let norm = mag.norm();
+        let norm = if self.offset_in_use {
+            mag.norm()
+        } else {
+            raw_norm
+        };
         let m_world = self.q * mag;
         let horizontal = (m_world.x * m_world.x + m_world.y * m_world.y).sqrt();
         let field_heading = m_world.x.atan2(m_world.y);
