@@ -1132,7 +1132,6 @@ impl OrientationFilter {
                     self.mag_ref_dip_rad,
                 ));
         let mut mag = *raw;
-        #[allow(unused_assignments)]
         let mut noise_factor = 1.0;
         if raw_undisturbed {
             self.mag_state = MagState::Undisturbed;
