@@ -6,6 +6,8 @@
 //! - [`repetitions`]: the repetition detector on one joint-angle stream;
 //! - [`sets`]: a set's repetitions, range of motion and end-range goal, and attributing
 //!   sets of sessions recorded without set marks;
+//! - [`quality`]: per-repetition kinematics, smoothness (SPARC, LDLJ, movement units)
+//!   and trunk compensation from the thorax orientation;
 //! - [`progress`]: first / latest / best / change and a robust trend per exercise;
 //! - [`clinical`]: pain (0-10) and QuickDASH scores.
 //!
@@ -14,6 +16,7 @@
 pub mod catalogue;
 pub mod clinical;
 pub mod progress;
+pub mod quality;
 pub mod repetitions;
 pub mod sets;
 
