@@ -16,6 +16,10 @@
 //! - Adherence: ISO weeks (Monday 00:00 UTC), from the week of the first prescription to
 //!   the current week; a week's sessions are the ended sessions started in it with at least
 //!   one completed set, against the sessions per week of the plan in force at its end.
+//! - Movement quality per exercise and session (`exercises[].sessions[]`): the medians of
+//!   SPARC, LDLJ, movement units and outward peak velocity over the repetitions of its
+//!   completed sets, the repetitions flagged for trunk compensation and their share, and
+//!   the largest trunk angle (telearm-exercise `quality`).
 //! - Pain before/after per ended session and QuickDASH scores over time; QuickDASH is due
 //!   when none was answered in the last 28 days.
 
@@ -155,6 +159,54 @@ pub struct ExerciseSession {
     pub sets_reaching_goal: usize,
     /// Repetitions in those sets.
     pub repetitions: usize,
+    /// Median SPARC over those repetitions (closer to 0 = smoother; None: none measured).
+    pub median_sparc: Option<f64>,
+    /// Median log dimensionless jerk over those repetitions.
+    pub median_ldlj: Option<f64>,
+    /// Median movement units per repetition (2 = one smooth movement out and one back).
+    pub median_movement_units: Option<f64>,
+    /// Median outward peak angular velocity, deg/s.
+    pub median_peak_velocity_deg_s: Option<f64>,
+    /// Repetitions flagged for trunk compensation.
+    pub compensated_repetitions: usize,
+    /// compensated_repetitions / repetitions with thorax data (None: none).
+    pub compensation_share: Option<f64>,
+    /// Largest trunk angle (any axis, magnitude) over those repetitions, degrees.
+    pub peak_trunk_deg: Option<f64>,
+}
+
+/// The movement-quality numbers of an exercise's completed sets in one session.
+struct SessionQuality {
+    sparc: Option<f64>,
+    ldlj: Option<f64>,
+    units: Option<f64>,
+    peak_velocity: Option<f64>,
+    flagged: usize,
+    share: Option<f64>,
+    trunk: Option<f64>,
+}
+
+/// [`SessionQuality`] of `sets`.
+fn session_quality(sets: &[&SetResult]) -> SessionQuality {
+    let reps: Vec<&telearm_exercise::quality::RepetitionQuality> = sets
+        .iter()
+        .flat_map(|x| x.movement.repetitions.iter())
+        .collect();
+    let med = |f: &dyn Fn(&telearm_exercise::quality::RepetitionQuality) -> Option<f64>| {
+        let v: Vec<f64> = reps.iter().filter_map(|r| f(r)).collect();
+        (!v.is_empty()).then(|| telearm_exercise::sets::median(&v))
+    };
+    let with_trunk: Vec<_> = reps.iter().filter_map(|r| r.trunk).collect();
+    let flagged = with_trunk.iter().filter(|t| t.compensation).count();
+    SessionQuality {
+        sparc: med(&|r| r.sparc),
+        ldlj: med(&|r| r.ldlj),
+        units: med(&|r| Some(r.movement_units as f64)),
+        peak_velocity: med(&|r| r.peak_velocity_deg_s),
+        flagged,
+        share: (!with_trunk.is_empty()).then(|| flagged as f64 / with_trunk.len() as f64),
+        trunk: with_trunk.iter().map(|t| t.max_abs_deg).reduce(f64::max),
+    }
 }
 
 /// Progress of one exercise.
@@ -318,6 +370,7 @@ pub fn compute(
                 ex,
                 best.and_then(|(_, x)| x.analysis.goal.map(|g| g.reached)),
             );
+            let q = session_quality(&sets);
             per.entry(ex).or_default().push(ExerciseSession {
                 session_id: s.id,
                 started_at_ms: s.started_at_ms,
@@ -325,6 +378,13 @@ pub fn compute(
                 sets: sets.len(),
                 sets_reaching_goal: reaching,
                 repetitions: sets.iter().map(|x| x.repetition_count).sum(),
+                median_sparc: q.sparc,
+                median_ldlj: q.ldlj,
+                median_movement_units: q.units,
+                median_peak_velocity_deg_s: q.peak_velocity,
+                compensated_repetitions: q.flagged,
+                compensation_share: q.share,
+                peak_trunk_deg: q.trunk,
             });
             if !order.contains(&ex) {
                 order.push(ex);

@@ -40,12 +40,19 @@
 //!   has an end (a migrated or attributed one: when the session has ended) and the session
 //!   has ended; only completed sets count for progress (progress.rs).
 //!
+//! - Movement quality (`sets[].movement`): per repetition of each set, duration, peak and
+//!   mean angular velocity, time to peak velocity, end-range hold, SPARC, LDLJ, movement
+//!   units and the trunk's peak angles with a compensation flag, and a per-set summary
+//!   ([`telearm_exercise::quality::analyse_quality`] on the set's primary joint angle and
+//!   thorax orientation; docs/server.md, "Movement quality and compensation").
+//!
 //! Results are cached per ended session (`session_results`); a cached result without
-//! `repetition_list` (written by a server before this detector) does not parse and is
-//! computed afresh.
+//! `repetition_list` (written by a server before this detector) or without
+//! `sets[].movement` (before movement quality) does not parse and is computed afresh.
 
 use serde::{Deserialize, Serialize};
 use telearm_exercise::ExerciseId;
+use telearm_exercise::quality::{QualityConfig, Quat, SetQuality, analyse_quality};
 use telearm_exercise::repetitions::{RepetitionConfig, detect_repetitions};
 use telearm_exercise::sets::{SetAnalysis, analyse_set, attribute_unmarked};
 use telearm_wire::{JOINT_COUNT, Joint, Sample, Side};
@@ -177,6 +184,38 @@ pub struct SetResult {
     pub repetition_count: usize,
     /// Repetitions, peak, range of motion and goal.
     pub analysis: SetAnalysis,
+    /// Movement quality per repetition (same order as `analysis.repetitions`) and its
+    /// summary: kinematics, smoothness, trunk compensation (telearm-exercise `quality`).
+    pub movement: SetQuality,
+}
+
+/// The movement quality of a set: its primary joint angle and the thorax orientation
+/// (`orientations[0]`, segment -> world) of its samples, with the set's repetitions.
+pub fn movement_quality(
+    exercise: ExerciseId,
+    side: Side,
+    t_s: &[f64],
+    samples: &[Sample],
+    analysis: &SetAnalysis,
+) -> SetQuality {
+    let primary = exercise.exercise().primary();
+    let values: Vec<f64> = samples
+        .iter()
+        .map(|s| f64::from(s.angles_deg[primary.joint.index()]))
+        .collect();
+    let thorax: Vec<Quat> = samples
+        .iter()
+        .map(|s| s.orientations[0].map(f64::from))
+        .collect();
+    analyse_quality(
+        primary.direction,
+        side,
+        t_s,
+        &values,
+        &thorax,
+        &analysis.repetitions,
+        &QualityConfig::default(),
+    )
 }
 
 /// The goal of a set of `exercise` on `side` under a plan: the first item of that exercise
@@ -223,6 +262,8 @@ pub fn add_sets(
             let (a, b) = f.samples;
             let goal = plan_goal(plan, f.exercise, side);
             let analysis = analyse_set(f.exercise, &t_s[a..b], angles(a, b), goal);
+            let movement =
+                movement_quality(f.exercise, side, &t_s[a..b], &samples[a..b], &analysis);
             rom.sets.push(SetResult {
                 set_index: k as u32,
                 exercise: f.exercise,
@@ -239,6 +280,7 @@ pub fn add_sets(
                 agent_repetitions: None,
                 repetition_count: analysis.repetitions.len(),
                 analysis,
+                movement,
             });
         }
         return;
@@ -260,6 +302,13 @@ pub fn add_sets(
             _ => plan_goal(plan, set.exercise, set.side),
         };
         let analysis = analyse_set(set.exercise, &t_s[a..b], angles(a, b), goal);
+        let movement = movement_quality(
+            set.exercise,
+            set.side,
+            &t_s[a..b],
+            &samples[a..b],
+            &analysis,
+        );
         rom.sets.push(SetResult {
             set_index: set.set_index,
             exercise: set.exercise,
@@ -280,6 +329,7 @@ pub fn add_sets(
             agent_repetitions: set.agent_repetitions,
             repetition_count: analysis.repetitions.len(),
             analysis,
+            movement,
         });
     }
 }
