@@ -381,6 +381,17 @@ fn kfold(dir: &std::path::Path, names: &[String], k: usize) {
             name: "tune all four",
             candidates: all.clone(),
         },
+        Procedure {
+            // The undisturbed time is a published constant (VQF's 0.5 s), not a fit: when it
+            // is searched, the folds without stationary magnets pick 0 s, and that choice
+            // costs the held-out stationary-magnet trials.
+            name: "tune the three noise densities, undisturbed time fixed at VQF's 0.5 s",
+            candidates: all
+                .iter()
+                .copied()
+                .filter(|&i| (grid[i].min_undisturbed_s - 0.5).abs() < 1e-12)
+                .collect(),
+        },
     ];
 
     // Score every candidate on every trial once (ours 9D); VQF once per trial.
