@@ -474,9 +474,7 @@ pub async fn summary(
                 best_deg: e.trend.best_deg,
                 change_deg: e.trend.change_deg,
                 latest_reached_goal: e.latest_reached_goal,
-                last_time_repetitions: last
-                    .map(|x| vec![x.repetitions / x.sets.max(1); x.sets])
-                    .unwrap_or_default(),
+                last_time_repetitions: last.map(|x| x.set_repetitions.clone()).unwrap_or_default(),
             }
         })
         .collect();

@@ -159,6 +159,8 @@ pub struct ExerciseSession {
     pub sets_reaching_goal: usize,
     /// Repetitions in those sets.
     pub repetitions: usize,
+    /// Repetitions of each of those sets, in the order done.
+    pub set_repetitions: Vec<usize>,
     /// Median SPARC over those repetitions (closer to 0 = smoother; None: none measured).
     pub median_sparc: Option<f64>,
     /// Median log dimensionless jerk over those repetitions.
@@ -341,9 +343,17 @@ pub fn compute(
         .collect();
 
     // Per exercise.
-    let mut order: Vec<ExerciseId> = current
-        .map(|p| p.items.iter().map(|i| i.exercise).collect())
-        .unwrap_or_default();
+    // The plan's exercises first (once each: an exercise may be prescribed for both arms),
+    // then the others with data, in the order they first appear.
+    let mut order: Vec<ExerciseId> = Vec::new();
+    for e in current
+        .iter()
+        .flat_map(|p| p.items.iter().map(|i| i.exercise))
+    {
+        if !order.contains(&e) {
+            order.push(e);
+        }
+    }
     let mut per: BTreeMap<ExerciseId, Vec<ExerciseSession>> = BTreeMap::new();
     let mut goals: BTreeMap<ExerciseId, (usize, usize, usize)> = BTreeMap::new();
     let mut latest_goal: BTreeMap<ExerciseId, Option<bool>> = BTreeMap::new();
@@ -378,6 +388,7 @@ pub fn compute(
                 sets: sets.len(),
                 sets_reaching_goal: reaching,
                 repetitions: sets.iter().map(|x| x.repetition_count).sum(),
+                set_repetitions: sets.iter().map(|x| x.repetition_count).collect(),
                 median_sparc: q.sparc,
                 median_ldlj: q.ldlj,
                 median_movement_units: q.units,
@@ -391,15 +402,8 @@ pub fn compute(
             }
         }
     }
-    order.dedup();
-    let mut seen = Vec::new();
     let exercises = order
         .into_iter()
-        .filter(|e| {
-            let new = !seen.contains(e);
-            seen.push(*e);
-            new
-        })
         .map(|ex| {
             let sessions = per.remove(&ex).unwrap_or_default();
             let values: Vec<SessionValue> = sessions

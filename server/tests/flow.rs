@@ -836,6 +836,11 @@ async fn an_unfinished_session_of_another_exercise_is_progress_nowhere() {
         .map(|e| e["exercise"].as_str().unwrap())
         .collect();
     assert_eq!(names, ["elbow_flexion"]);
+    // Last time: the last completed session's one set of 2 repetitions.
+    assert_eq!(
+        v["exercises"][0]["last_time_repetitions"],
+        serde_json::json!([2])
+    );
     let joints: Vec<&str> = v["joints"]
         .as_array()
         .unwrap()
