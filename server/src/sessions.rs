@@ -154,33 +154,36 @@ pub async fn get_samples(
     Ok(Json(state.db.samples(id).await?))
 }
 
-/// The server's repetition count of one set of a session (on its stored samples), `None`
-/// if there is no such set.
+/// The server's repetition count of one set of a session on its stored samples (the
+/// count [`rom::add_sets`] stores for it), `None` if there is no such set. Counts only: the
+/// ingest path calls it at every set end while someone watches live.
 pub async fn set_count(
     db: &Db,
     session: Uuid,
     set_index: u32,
 ) -> Result<Option<usize>, StoreError> {
-    let Some(s) = db.session(session).await? else {
-        return Ok(None);
-    };
-    let sets: Vec<_> = db
+    let Some(set) = db
         .sets_of(session)
         .await?
         .into_iter()
-        .filter(|x| x.set_index == set_index)
-        .collect();
-    if sets.is_empty() {
+        .find(|x| x.set_index == set_index)
+    else {
         return Ok(None);
-    }
+    };
     let samples = db.samples(session).await?;
-    let side = s.side;
-    let r = tokio::task::spawn_blocking(move || {
-        let mut r = rom::compute(&[], 100.0, 1.0, &[]);
-        rom::add_sets(&mut r, &samples, side, &sets, None, true);
-        r
-    })
-    .await
-    .map_err(|_| StoreError::Corrupt("set count panicked"))?;
-    Ok(r.sets.first().map(|x| x.repetition_count))
+    let end_us = set.end_us.unwrap_or(i64::MAX);
+    let primary = set.exercise.exercise().primary();
+    let (t_s, values): (Vec<f64>, Vec<f64>) = samples
+        .iter()
+        .filter(|s| s.t_us >= set.start_us && s.t_us <= end_us)
+        .map(|s| {
+            (
+                s.t_us as f64 / 1e6,
+                f64::from(s.angles_deg[primary.joint.index()]),
+            )
+        })
+        .unzip();
+    Ok(Some(
+        telearm_exercise::sets::count_repetitions(primary.direction, &t_s, &values).len(),
+    ))
 }
