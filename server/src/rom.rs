@@ -60,10 +60,8 @@ use uuid::Uuid;
 
 use crate::store::{JointTarget, Prescription, SetRow, SetSource};
 
-/// Lower robust percentile.
-pub const LOW_PERCENTILE: f64 = 2.0;
-/// Upper robust percentile.
-pub const HIGH_PERCENTILE: f64 = 98.0;
+/// Robust percentiles of a range (the set analysis' own).
+pub use telearm_exercise::sets::{HIGH_PERCENTILE, LOW_PERCENTILE};
 
 /// Results of one joint.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -253,50 +251,9 @@ pub fn add_sets(
                 .collect()
         }
     };
-    if sets.is_empty() {
-        let prescribed: Vec<ExerciseId> = plan
-            .map(|p| p.items.iter().map(|i| i.exercise).collect())
-            .unwrap_or_default();
-        let found = attribute_unmarked(&prescribed, &t_s, angles(0, samples.len()));
-        for (k, f) in found.into_iter().enumerate() {
-            let (a, b) = f.samples;
-            let goal = plan_goal(plan, f.exercise, side);
-            let analysis = analyse_set(f.exercise, &t_s[a..b], angles(a, b), goal);
-            let movement =
-                movement_quality(f.exercise, side, &t_s[a..b], &samples[a..b], &analysis);
-            rom.sets.push(SetResult {
-                set_index: k as u32,
-                exercise: f.exercise,
-                side,
-                source: SetSource::Attributed,
-                start_s: t_s.get(a).copied().unwrap_or(0.0),
-                end_s: b.checked_sub(1).and_then(|i| t_s.get(i).copied()),
-                completed: ended,
-                prescription_id: None,
-                item_index: None,
-                set_number: None,
-                planned_sets: None,
-                planned_repetitions: None,
-                agent_repetitions: None,
-                repetition_count: analysis.repetitions.len(),
-                analysis,
-                movement,
-            });
-        }
-        return;
-    }
-    for set in sets {
-        let end_us = match (set.end_us, set.source) {
-            (Some(e), _) => Some(e),
-            (None, SetSource::Migrated) if ended => Some(i64::MAX),
-            _ => None,
-        };
-        let a = samples.partition_point(|s| s.t_us < set.start_us);
-        let b = match end_us {
-            Some(e) => samples.partition_point(|s| s.t_us <= e),
-            None => samples.len(),
-        };
-        let b = b.max(a);
+    // One set over the samples a..b (its span on the session clock), analysed alike
+    // whether marked, migrated or attributed.
+    let analysed = |set: &SetRow, a: usize, b: usize, end_s: Option<f64>, completed: bool| {
         let goal = match (set.goal_deg, set.tolerance_deg) {
             (Some(g), Some(t)) => Some((g, t)),
             _ => plan_goal(plan, set.exercise, set.side),
@@ -309,18 +266,14 @@ pub fn add_sets(
             &samples[a..b],
             &analysis,
         );
-        rom.sets.push(SetResult {
+        SetResult {
             set_index: set.set_index,
             exercise: set.exercise,
             side: set.side,
             source: set.source,
             start_s: set.start_us as f64 / 1e6,
-            end_s: match end_us {
-                Some(i64::MAX) => b.checked_sub(1).and_then(|i| t_s.get(i).copied()),
-                Some(e) => Some(e as f64 / 1e6),
-                None => None,
-            },
-            completed: ended && end_us.is_some(),
+            end_s,
+            completed,
             prescription_id: set.prescription_id,
             item_index: set.item_index,
             set_number: set.set_number,
@@ -330,20 +283,57 @@ pub fn add_sets(
             repetition_count: analysis.repetitions.len(),
             analysis,
             movement,
-        });
+        }
+    };
+    let last_t_s = |b: usize| b.checked_sub(1).and_then(|i| t_s.get(i).copied());
+    if sets.is_empty() {
+        let prescribed: Vec<ExerciseId> = plan
+            .map(|p| p.items.iter().map(|i| i.exercise).collect())
+            .unwrap_or_default();
+        let found = attribute_unmarked(&prescribed, &t_s, angles(0, samples.len()));
+        for (k, f) in found.into_iter().enumerate() {
+            let (a, b) = f.samples;
+            let row = SetRow {
+                set_index: k as u32,
+                exercise: f.exercise,
+                side,
+                source: SetSource::Attributed,
+                start_us: samples.get(a).map_or(0, |s| s.t_us),
+                end_us: None,
+                prescription_id: None,
+                item_index: None,
+                set_number: None,
+                planned_sets: None,
+                planned_repetitions: None,
+                goal_deg: None,
+                tolerance_deg: None,
+                agent_repetitions: None,
+            };
+            rom.sets.push(analysed(&row, a, b, last_t_s(b), ended));
+        }
+        return;
+    }
+    for set in sets {
+        let a = samples.partition_point(|s| s.t_us < set.start_us);
+        // A migrated set spans the whole session; a marked one without an end is not
+        // finished and runs to the last sample so far.
+        let (b, end_s, has_end) = match (set.end_us, set.source) {
+            (Some(e), _) => (
+                samples.partition_point(|s| s.t_us <= e),
+                Some(e as f64 / 1e6),
+                true,
+            ),
+            (None, SetSource::Migrated) if ended => (samples.len(), last_t_s(samples.len()), true),
+            _ => (samples.len(), None, false),
+        };
+        let b = b.max(a);
+        rom.sets.push(analysed(set, a, b, end_s, ended && has_end));
     }
 }
 
-/// Percentile `p` (0..=100) of sorted values, linear interpolation (Hyndman-Fan type 7).
-pub fn percentile(sorted: &[f64], p: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    let h = (sorted.len() - 1) as f64 * p / 100.0;
-    let lo = h.floor() as usize;
-    let hi = (lo + 1).min(sorted.len() - 1);
-    sorted[lo] + (h - lo as f64) * (sorted[hi] - sorted[lo])
-}
+/// Percentile of sorted values (Hyndman-Fan type 7): the set analysis' own, so a session's
+/// and a set's ranges are computed alike.
+pub use telearm_exercise::sets::percentile;
 
 /// The repetitions of one joint's samples (`t_s` seconds, `values` degrees), with each
 /// peak taken in the movement direction given by the robust extremes `lo`/`hi` (see the
