@@ -200,32 +200,23 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
 
     // The board: simulated (kept alive for the whole run) or real.
     let (sim_board, port, default_exercise) = match &args.simulate {
-        Some(list) if list == "plan" => {
-            let p = plan.as_ref().ok_or_else(|| anyhow::anyhow!("no plan"))?;
-            let board = crate::simulate::spawn_planned(
-                p,
-                side,
-                args.seed,
-                args.speed,
-                args.simulate_rom_scale,
-            )?;
-            let path = PathBuf::from(board.board.port_path());
-            eprintln!(
-                "Simulated board on {} (the simulated patient follows the plan: {})",
-                path.display(),
-                board.exercises
-            );
-            let first = board.first_exercise.clone();
-            (Some(board), path, first)
-        }
         Some(list) => {
-            let board = crate::simulate::spawn_scaled(
-                list,
-                side,
-                args.seed,
-                args.speed,
-                args.simulate_rom_scale,
-            )?;
+            let board = match plan.as_ref().filter(|_| list == "plan") {
+                Some(p) => crate::simulate::spawn_planned(
+                    p,
+                    side,
+                    args.seed,
+                    args.speed,
+                    args.simulate_rom_scale,
+                )?,
+                None => crate::simulate::spawn_scaled(
+                    list,
+                    side,
+                    args.seed,
+                    args.speed,
+                    args.simulate_rom_scale,
+                )?,
+            };
             let path = PathBuf::from(board.board.port_path());
             eprintln!(
                 "Simulated board on {} ({})",

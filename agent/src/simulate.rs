@@ -57,7 +57,10 @@ pub fn spawn_planned(
         .map_err(|e| anyhow::anyhow!("cannot start the simulated board: {e}"))?;
     Ok(SimulatedBoard {
         board,
-        exercises: names.join(", "),
+        exercises: format!(
+            "the simulated patient follows the plan: {}",
+            names.join(", ")
+        ),
         first_exercise: first.name().to_string(),
     })
 }
