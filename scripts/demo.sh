@@ -22,9 +22,12 @@ if [ -n "${TELEARM_DEMO_BIN_DIR:-}" ]; then
   SERVER="$TELEARM_DEMO_BIN_DIR/telearm-server"
   AGENT="$TELEARM_DEMO_BIN_DIR/telearm-agent"
 else
-  echo "== building the web app and the release binaries (the first time takes a few minutes)"
+  echo "== 1/2 building the web app (npm ci, vite build; under a minute)"
   (cd web && npm ci --no-audit --no-fund --loglevel=error && npm run build --silent)
-  cargo build --release -q -p telearm-server -p telearm-agent
+  # Not -q: cargo's own progress bar ("Building [====>   ] 210/380: crate") shows that the
+  # build moves; the first build takes about 8-10 minutes on two cores, later ones seconds.
+  echo "== 2/2 building the release binaries (the first time about 8-10 minutes on two cores)"
+  cargo build --release -p telearm-server -p telearm-agent
   SERVER="$TARGET/release/telearm-server"
   AGENT="$TARGET/release/telearm-agent"
 fi
@@ -35,7 +38,10 @@ DB="$DIR/telearm.db"
 echo "$DEMO_PASSWORD" | "$SERVER" --log warn create-user --database "$DB" --username "$DEMO_USER" \
   --display-name "Dr. Demo" >/dev/null
 
-"$SERVER" --database "$DB" --listen "127.0.0.1:$PORT" --web-dir web/dist --log warn &
+# In its own session (setsid): Ctrl-C in the terminal reaches the agent, which ends its
+# session and uploads what is left, while the server keeps running until the agent is done
+# (cleanup stops it after); otherwise both stop at once and the session's end stays queued.
+setsid "$SERVER" --database "$DB" --listen "127.0.0.1:$PORT" --web-dir web/dist --log warn &
 SERVER_PID=$!
 cleanup() { kill "$SERVER_PID" 2>/dev/null || true; wait "$SERVER_PID" 2>/dev/null || true; }
 trap cleanup EXIT INT TERM
@@ -66,7 +72,11 @@ CODE=$(echo "$code" | sed -n 's/.*"code":"\([^"]*\)".*/\1/p')
 AGENT_DIR="$DIR/agent"
 "$AGENT" pair --server "$URL" --code "$CODE" --config-dir "$AGENT_DIR" --device-name "demo laptop"
 echo "== calibrating the simulated sensors (about 20 s)"
-"$AGENT" calibrate --simulate --speed 10 --config-dir "$AGENT_DIR" 2>&1 | tail -2
+# The agent's output is for a real patient ("Strap the sensors on again ..."): the demo
+# keeps it in a log and says what the simulated patient did.
+"$AGENT" calibrate --simulate --speed 10 --config-dir "$AGENT_DIR" >"$DIR/calibrate.log" 2>&1 \
+  || { echo "the simulated calibration failed: see $DIR/calibrate.log" >&2; exit 1; }
+echo "   the simulated patient laid each sensor on its six sides, then turned it; calibration stored (log: $DIR/calibrate.log)"
 # Six weeks of earlier sessions, three a week, through the real pipeline (simulated board ->
 # agent -> server), backdated, by a patient whose range of motion grows from 55 % to 95 %
 # of the full exercise amplitudes: the progress charts show a recovery.
@@ -108,5 +118,7 @@ MSG
 # Live: the simulated patient does today's plan, session after session, until Ctrl-C.
 trap 'cleanup; exit 130' INT TERM
 while true; do
-  "$AGENT" run --simulate plan --pain-before 2 --pain-after 1 --config-dir "$AGENT_DIR"
+  # Ctrl-C reaches the agent (in the foreground): it ends the set and the session and
+  # uploads the rest within --drain-timeout; then the trap stops the server.
+  "$AGENT" run --simulate plan --pain-before 2 --pain-after 1 --drain-timeout 10 --config-dir "$AGENT_DIR"
 done
