@@ -4,7 +4,9 @@
 //! FHIR Bundle holds the Patient, their Devices, one Observation per completed set and
 //! measured joint angle (a set of a live session: `preliminary`; a session without samples:
 //! nothing), pain before/after (LOINC 72514-3, "Pain severity - 0-10 verbal numeric rating
-//! \[Score\] - Reported") and QuickDASH scores. A joint angle no set measured is exported
+//! \[Score\] - Reported"), one movement-quality Observation per such set (SPARC, log
+//! dimensionless jerk, movement units, peak speed, trunk peaks and compensated repetitions as
+//! components, local codes of [`QUALITY_CODE_SYSTEM`]) and QuickDASH scores. A joint angle no set measured is exported
 //! nowhere.
 //!
 //! FHIR coding: every ROM Observation carries a local code from [`LOCAL_CODE_SYSTEM`]
@@ -102,10 +104,42 @@ pub async fn session_stream_csv(
 }
 
 /// Header of the ROM CSV: one row per set and measured joint angle.
-pub const ROM_CSV_HEADER: &str = "session_id,started_at,session_status,set_index,exercise,side,set_number,planned_sets,set_status,repetitions,planned_repetitions,peak_deg,goal_deg,tolerance_deg,goal_reached,joint,direction,min_deg,max_deg,range_deg,quality";
+/// The movement-quality columns (the set's summary, telearm-exercise `quality`: medians over
+/// its repetitions, the trunk's largest-magnitude angles, the repetitions flagged for trunk
+/// compensation and the threshold) come last, so that readers of the older columns keep
+/// their positions; they are empty for a set without repetitions (or without thorax data,
+/// for the trunk ones).
+pub const ROM_CSV_HEADER: &str = "session_id,started_at,session_status,set_index,exercise,side,set_number,planned_sets,set_status,repetitions,planned_repetitions,peak_deg,goal_deg,tolerance_deg,goal_reached,joint,direction,min_deg,max_deg,range_deg,quality,median_sparc,median_ldlj,median_movement_units,median_peak_velocity_deg_s,peak_trunk_flexion_deg,peak_trunk_lateral_deg,peak_trunk_axial_deg,compensated_repetitions,trunk_threshold_deg";
 
 fn opt<T: std::fmt::Display>(v: Option<T>) -> String {
     v.map(|v| v.to_string()).unwrap_or_default()
+}
+
+/// A fixed-point column, empty when absent.
+fn fixed(v: Option<f64>, decimals: usize) -> String {
+    v.map(|v| format!("{v:.decimals$}")).unwrap_or_default()
+}
+
+/// The movement-quality columns of a set (after `quality` in [`ROM_CSV_HEADER`]).
+fn movement_columns(set: &crate::rom::SetResult) -> String {
+    let q = &set.movement.summary;
+    let has_trunk = set.movement.repetitions.iter().any(|r| r.trunk.is_some());
+    format!(
+        "{},{},{},{},{},{},{},{},{}",
+        fixed(q.median_sparc, 3),
+        fixed(q.median_ldlj, 3),
+        fixed(q.median_movement_units, 1),
+        fixed(q.median_peak_velocity_deg_s, 1),
+        fixed(q.peak_trunk_flexion_deg, 1),
+        fixed(q.peak_trunk_lateral_deg, 1),
+        fixed(q.peak_trunk_axial_deg, 1),
+        if has_trunk {
+            q.compensation_count.to_string()
+        } else {
+            String::new()
+        },
+        format_args!("{:.1}", q.trunk_threshold_deg),
+    )
 }
 
 fn rom_rows(out: &mut String, s: &SessionRow, r: &SessionRom) {
@@ -118,7 +152,7 @@ fn rom_rows(out: &mut String, s: &SessionRow, r: &SessionRom) {
         for m in &a.measures {
             let _ = writeln!(
                 out,
-                "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.2},{:.2},{:.2},{}",
+                "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.2},{:.2},{:.2},{},{}",
                 s.id,
                 date_string(s.started_at_ms),
                 if s.is_live() { "live" } else { "ended" },
@@ -146,7 +180,8 @@ fn rom_rows(out: &mut String, s: &SessionRow, r: &SessionRom) {
                 m.min_deg,
                 m.max_deg,
                 m.range_deg,
-                quality
+                quality,
+                movement_columns(set)
             );
         }
     }
@@ -307,6 +342,11 @@ pub fn fhir_observations(s: &SessionRow, r: &SessionRom) -> Vec<Value> {
             }));
         }
     }
+    for set in &r.sets {
+        if set.completed || s.is_live() {
+            out.extend(movement_observation(s, r, set, status, &subject, &device));
+        }
+    }
     for (phase, value) in [("before", s.pain_before), ("after", s.pain_after)] {
         let Some(v) = value else { continue };
         out.push(json!({
@@ -324,6 +364,119 @@ pub fn fhir_observations(s: &SessionRow, r: &SessionRom) -> Vec<Value> {
         }));
     }
     out
+}
+
+/// Code system of the local movement-quality codes.
+pub const QUALITY_CODE_SYSTEM: &str = "https://telearm.invalid/fhir/CodeSystem/movement-quality";
+
+/// The movement quality of one set as an Observation (local codes, [`QUALITY_CODE_SYSTEM`]):
+/// one component per summary value the set has, a dimensionless number (`{score}`, UCUM's
+/// annotation for a unitless score) for SPARC and log dimensionless jerk, `{count}` for the
+/// movement units and the compensated repetitions, `deg/s` and `deg` for speeds and angles.
+/// None for a set without a measured repetition (nothing to say).
+fn movement_observation(
+    s: &SessionRow,
+    r: &SessionRom,
+    set: &crate::rom::SetResult,
+    status: &str,
+    subject: &Value,
+    device: &Value,
+) -> Option<Value> {
+    let q = &set.movement.summary;
+    let quantity = |v: f64, unit: &str, code: &str| json!({"value": (v * 1000.0).round() / 1000.0, "unit": unit, "system": "http://unitsofmeasure.org", "code": code});
+    let component = |code: &str, display: &str, value: Value| {
+        json!({
+            "code": {"coding": [{"system": QUALITY_CODE_SYSTEM, "code": code, "display": display}]},
+            "valueQuantity": value
+        })
+    };
+    let mut components = Vec::new();
+    let scored = [
+        (
+            "sparc",
+            "spectral arc length of the angular speed (median over repetitions)",
+            q.median_sparc,
+        ),
+        (
+            "ldlj",
+            "log dimensionless jerk (median over repetitions)",
+            q.median_ldlj,
+        ),
+    ];
+    for (code, display, v) in scored {
+        if let Some(v) = v {
+            components.push(component(code, display, quantity(v, "score", "{score}")));
+        }
+    }
+    if let Some(v) = q.median_movement_units {
+        components.push(component(
+            "movement_units",
+            "movement units per repetition (median)",
+            quantity(v, "count", "{count}"),
+        ));
+    }
+    if let Some(v) = q.median_peak_velocity_deg_s {
+        components.push(component(
+            "peak_velocity",
+            "peak angular speed of the outward phase (median)",
+            quantity(v, "deg/s", "deg/s"),
+        ));
+    }
+    let trunk = [
+        (
+            "trunk_flexion",
+            "largest trunk flexion (+ forward) in the set",
+            q.peak_trunk_flexion_deg,
+        ),
+        (
+            "trunk_lateral",
+            "largest lateral trunk lean (+ towards the arm) in the set",
+            q.peak_trunk_lateral_deg,
+        ),
+        (
+            "trunk_axial",
+            "largest axial trunk rotation in the set",
+            q.peak_trunk_axial_deg,
+        ),
+    ];
+    let mut has_trunk = false;
+    for (code, display, v) in trunk {
+        if let Some(v) = v {
+            has_trunk = true;
+            components.push(component(code, display, deg(v)));
+        }
+    }
+    if has_trunk {
+        components.push(component(
+            "compensated_repetitions",
+            &format!(
+                "repetitions with a trunk angle beyond {:.0} deg",
+                q.trunk_threshold_deg
+            ),
+            quantity(q.compensation_count as f64, "count", "{count}"),
+        ));
+    }
+    if components.is_empty() {
+        return None;
+    }
+    let start_ms = s.started_at_ms + (set.start_s * 1000.0) as i64;
+    let end_ms = s.started_at_ms + (set.end_s.unwrap_or(r.duration_s) * 1000.0) as i64;
+    let sid = s.id.to_string();
+    Some(json!({
+        "resourceType": "Observation",
+        "id": fhir_id(&[&sid, &format!("s{}", set.set_index), "quality"]),
+        "status": status,
+        "category": [{"coding": [{"system": "http://terminology.hl7.org/CodeSystem/observation-category", "code": "exam", "display": "Exam"}]}],
+        "code": {
+            "coding": [{"system": QUALITY_CODE_SYSTEM, "code": "movement_quality", "display": "movement quality of one exercise set"}],
+            "text": format!("movement quality ({} side, {} set {})", set.side, set.exercise, set.set_index + 1)
+        },
+        "subject": subject,
+        "effectivePeriod": {"start": iso_datetime(start_ms), "end": iso_datetime(end_ms.max(start_ms))},
+        "device": device,
+        "component": components,
+        "note": [{"text": format!("{} repetitions analysed", set.movement.repetitions.len())}]
+    }))
 }
 
 /// `GET /api/v1/patients/{id}/fhir`: a `collection` Bundle: the Patient, their Devices,

@@ -661,6 +661,13 @@ async fn progress_adherence_and_exports() {
         "{row}"
     );
     assert!(row.contains(",true,elbow_flexion,positive,"), "{row}");
+    // The movement-quality columns: as many as the header has, SPARC filled (negative).
+    let header: Vec<&str> = rom.body.lines().next().unwrap().split(',').collect();
+    let cells: Vec<&str> = row.split(',').collect();
+    assert_eq!(cells.len(), header.len(), "{row}");
+    let col = |name: &str| cells[header.iter().position(|h| *h == name).unwrap()];
+    assert!(col("median_sparc").parse::<f64>().unwrap() < -1.0, "{row}");
+    assert!(!col("median_peak_velocity_deg_s").is_empty(), "{row}");
     // FHIR bundle: Patient, Device, one Observation per set and measured joint (degrees),
     // and 2 pain Observations per session.
     let fhir = doc.get(&format!("/api/v1/patients/{patient}/fhir")).await;
@@ -668,7 +675,8 @@ async fn progress_adherence_and_exports() {
     let b = fhir.json();
     assert_eq!(b["resourceType"], "Bundle");
     let entries = b["entry"].as_array().unwrap();
-    assert_eq!(entries.len(), 2 + 3 + 6);
+    // and one movement-quality Observation per set (each set has repetitions).
+    assert_eq!(entries.len(), 2 + 3 + 3 + 6);
     assert_eq!(entries[0]["resource"]["resourceType"], "Patient");
     assert_eq!(entries[1]["resource"]["resourceType"], "Device");
     let obs = &entries[2]["resource"];
@@ -677,8 +685,20 @@ async fn progress_adherence_and_exports() {
     assert_eq!(obs["subject"]["reference"], format!("urn:uuid:{patient}"));
     assert_eq!(obs["valueQuantity"]["code"], "deg");
     assert_eq!(obs["id"], format!("{}-s0-elbow-flexion", sids[0]));
+    let quality = &entries[3]["resource"];
+    assert_eq!(quality["code"]["coding"][0]["code"], "movement_quality");
+    assert_eq!(quality["id"], format!("{}-s0-quality", sids[0]));
+    let sparc = quality["component"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["code"]["coding"][0]["code"] == "sparc")
+        .expect("a SPARC component");
+    assert_eq!(sparc["valueQuantity"]["code"], "{score}");
+    // SPARC of a real movement is negative (-1.41 for the smoothest, a minimum-jerk one).
+    assert!(sparc["valueQuantity"]["value"].as_f64().unwrap() < -1.0);
     assert_eq!(
-        entries[3]["resource"]["code"]["coding"][0]["code"],
+        entries[4]["resource"]["code"]["coding"][0]["code"],
         "72514-3"
     );
     assert_fhir_r4_valid(&fhir.body);
