@@ -36,7 +36,9 @@
 //!    towards the exercised arm) and axial rotation (+ the exercised arm's shoulder
 //!    forward). The three series are low-passed like the angle; their signed peaks
 //!    (largest magnitude) over the repetition's span are reported, and the repetition is
-//!    flagged when one exceeds `trunk_threshold_deg` (10 deg by default). The set's start
+//!    flagged when one reaches `trunk_threshold_deg` (10 deg by default) less the
+//!    measurement margin `trunk_margin_deg` (1 deg: the chain reads trunk peaks within 0.6
+//!    deg on the simulator, so a lean of the threshold itself is flagged). The set's start
 //!    is the reference rather than the calibration pose: the patient sits or stands as the
 //!    exercise asks (the calibration pose is upright), the heading drifts slowly between
 //!    calibration and a late set (only the magnetometer corrects it), and compensation is
@@ -74,6 +76,11 @@ pub struct QualityConfig {
     pub hold_fraction: f64,
     /// A trunk angle beyond this flags compensation, degrees.
     pub trunk_threshold_deg: f64,
+    /// The flag is raised from `trunk_threshold_deg - trunk_margin_deg` on: the margin is
+    /// the trunk peak's measurement uncertainty (the full chain on the simulator reads
+    /// peaks within 0.6 deg of truth: motion/tests/trunk_compensation.rs), so that a lean
+    /// of the threshold itself is flagged though it may be read a little low.
+    pub trunk_margin_deg: f64,
     /// The trunk reference is the mean thorax orientation over the set's first seconds.
     pub reference_s: f64,
 }
@@ -86,6 +93,7 @@ impl Default for QualityConfig {
             unit_prominence_fraction: 0.2,
             hold_fraction: 0.05,
             trunk_threshold_deg: 10.0,
+            trunk_margin_deg: 1.0,
             reference_s: 0.5,
         }
     }
@@ -710,7 +718,7 @@ pub fn analyse_quality(
                     lateral_deg: l,
                     axial_deg: ax,
                     max_abs_deg: max_abs,
-                    compensation: max_abs > config.trunk_threshold_deg,
+                    compensation: max_abs >= config.trunk_threshold_deg - config.trunk_margin_deg,
                 }
             });
             RepetitionQuality {

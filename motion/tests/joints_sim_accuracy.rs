@@ -24,7 +24,8 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use nalgebra::UnitQuaternion;
-use telearm_motion::calibration::{CalibrationProcedure, ProcedureStatus, SensorCalibration};
+mod sim_support;
+use sim_support::sensor_calibration;
 use telearm_motion::ekf::{FilterSettings, ImuSample, OrientationFilter};
 use telearm_motion::joints::{Joint, Side};
 use telearm_motion::repetitions::{RepetitionConfig, detect_repetitions, exercised_joint};
@@ -42,9 +43,6 @@ const MOVEMENTS: [Exercise; 8] = [
     Exercise::WristFlexion,
     Exercise::WristDeviation,
 ];
-
-/// Longest turning of step 2 of the sensor calibration, s.
-const TUMBLE_MAX_S: f64 = 240.0;
 
 /// Length of each exercise recording, s (8 s calibration part + 22 s of repetitions).
 const DURATION_S: f64 = 30.0;
@@ -102,41 +100,6 @@ fn sim_side(side: Side) -> telearm_sim::Side {
 
 fn wrap_deg(a: f64) -> f64 {
     (a + 180.0).rem_euclid(360.0) - 180.0
-}
-
-/// The sensor calibration the patient makes before strapping the sensors on, exactly as
-/// `telearm-agent calibrate --simulate` drives it: step 1 on the simulator's six-face
-/// motion, step 2 on its tumble (same seed: same four sensors and drawn errors).
-fn sensor_calibration(seed: u64) -> Result<Vec<SensorCalibration>, String> {
-    let mut p = CalibrationProcedure::new(4);
-    for exercise in [Exercise::SensorSixFace, Exercise::SensorTumble] {
-        let mut cfg = RecordConfig::new(exercise, telearm_sim::Side::Right, seed);
-        if exercise == Exercise::SensorTumble {
-            // The patient turns until every sensor shows 100 % (the simulator's default
-            // minute is not always enough for 70 % coverage of every sensor).
-            cfg.duration_s = Some(TUMBLE_MAX_S);
-        }
-        let rec = record(&cfg);
-        for (i, (t, row)) in rec.t_s.iter().zip(&rec.readings).enumerate() {
-            for (k, r) in row.iter().enumerate() {
-                p.push(k, *t, &r.gyro_rad_s, &r.accel_mps2, r.mag_ut.as_ref());
-            }
-            if i % 20 == 0 {
-                match p.check() {
-                    ProcedureStatus::Continue => {}
-                    ProcedureStatus::StartTurning => {
-                        p.restart_clock();
-                        break;
-                    }
-                    ProcedureStatus::Done(out) => return Ok(out),
-                }
-            }
-        }
-    }
-    Err(format!(
-        "sensor calibration not done: {}",
-        p.pending_reasons()
-    ))
 }
 
 fn exercise_recording(case: &Case) -> Recording {

@@ -408,9 +408,36 @@ struct Block {
     spec: ExerciseSpec,
 }
 
+/// A trunk compensation the simulated patient makes in every repetition: the thorax
+/// leans by these angles (degrees, relative to its posture in the calibration pose) at the
+/// middle of each repetition window and is back upright at its start and end, following
+/// `sin^2(pi u)` over the window (u = 0..1). The angles are those of
+/// `telearm_exercise::quality::trunk_angles` for a RIGHT arm: flexion + forward (-
+/// leaning back), lateral + towards the right, axial + the right shoulder forward; the
+/// rotation is built as `Rz(-flexion) Rx(lateral) Ry(axial)` in the thorax frame (X
+/// anterior, Y superior, Z right), the decomposition that function inverts, so with no
+/// sway it reads back exactly. For a left arm, lateral and axial read back negated.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct TrunkLean {
+    pub flexion_deg: f64,
+    pub lateral_deg: f64,
+    pub axial_deg: f64,
+}
+
+impl TrunkLean {
+    /// The lean's rotation at `fraction` (0..1) of its amplitude.
+    fn rotation(&self, fraction: f64) -> UnitQuaternion<f64> {
+        let r = |deg: f64| (fraction * deg).to_radians();
+        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), -r(self.flexion_deg))
+            * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), r(self.lateral_deg))
+            * UnitQuaternion::from_axis_angle(&Vector3::y_axis(), r(self.axial_deg))
+    }
+}
+
 /// The full joint-angle and trunk trajectory of one recording.
 #[derive(Debug, Clone)]
 pub struct Trajectory {
+    lean: Option<TrunkLean>,
     pieces: Vec<Piece>,
     raise_coupling: [f64; 7],
     blocks: Vec<Block>,
@@ -532,6 +559,7 @@ impl Trajectory {
                 .collect();
             let sway = [0, 1, 2].map(|_| Wander::new(&mut rng, 0.0, 1, 0.1, 0.2));
             return Self {
+                lean: None,
                 pieces,
                 raise_coupling: Z,
                 blocks: Vec::new(),
@@ -668,6 +696,7 @@ impl Trajectory {
             Wander::new(rng, 0.8, 2, 0.05, 0.3),
         ];
         Self {
+            lean: None,
             pieces,
             raise_coupling,
             blocks,
@@ -701,6 +730,27 @@ impl Trajectory {
             }
         }
         self
+    }
+
+    /// The same session by a patient who compensates with the trunk in every repetition
+    /// of every exercise block ([`TrunkLean`]); the joint angles are unchanged.
+    pub fn with_trunk_lean(mut self, lean: TrunkLean) -> Self {
+        self.lean = Some(lean);
+        self
+    }
+
+    /// Share (0..1) of the trunk lean's amplitude at time t: `sin^2(pi u)` within a
+    /// repetition window, 0 outside.
+    pub fn lean_fraction(&self, t: f64) -> f64 {
+        self.truths
+            .iter()
+            .flat_map(|tr| tr.rep_windows_s.iter())
+            .find(|(a, b)| t >= *a && t < *b)
+            .map_or(0.0, |(a, b)| {
+                (core::f64::consts::PI * (t - a) / (b - a).max(1e-9))
+                    .sin()
+                    .powi(2)
+            })
     }
 
     pub fn duration_s(&self) -> f64 {
@@ -769,7 +819,11 @@ impl Trajectory {
     pub fn sway(&self, t: f64) -> UnitQuaternion<f64> {
         let envelope = 0.5 + 0.5 * ramp((t - (CALIBRATION_STILL_S - 0.3)) / 0.3);
         let v = Vector3::new(self.sway[0].at(t), self.sway[1].at(t), self.sway[2].at(t));
-        UnitQuaternion::from_scaled_axis(v.map(|d| (envelope * d).to_radians()))
+        let sway = UnitQuaternion::from_scaled_axis(v.map(|d| (envelope * d).to_radians()));
+        match &self.lean {
+            Some(lean) => sway * lean.rotation(self.lean_fraction(t)),
+            None => sway,
+        }
     }
 }
 

@@ -30,7 +30,7 @@ pub mod signals;
 pub use arm::{Arm, Geometry, IdealImu, Mount, Pose};
 pub use board::{BoardConfig, BoardError, BoardSummary, Pace, RunningBoard, SimBoard};
 pub use bus::{Fault, SimBus, SimClock};
-pub use exercise::{Exercise, ExerciseTruth, PlannedBlock, Trajectory};
+pub use exercise::{Exercise, ExerciseTruth, PlannedBlock, Trajectory, TrunkLean};
 pub use imu::{Environment, ErrorModel, MagDisturbance, SensorErrors};
 pub use kinematics::{Joint, JointAngles, Segment, Side};
 pub use record::{Reading, RecordConfig, Recording, SingleRecording, Truth, record};

@@ -39,6 +39,8 @@ pub struct RecordConfig {
     pub dlpf_cfg: u8,
     /// AK8963 continuous mode: 100 (mode 2) or 8 (mode 1) Hz.
     pub mag_rate_hz: u8,
+    /// A trunk compensation in every repetition (None: the trunk only sways).
+    pub trunk_lean: Option<crate::exercise::TrunkLean>,
 }
 
 impl RecordConfig {
@@ -60,6 +62,7 @@ impl RecordConfig {
             accel_full_scale_g: 16,
             dlpf_cfg: 3,
             mag_rate_hz: 100,
+            trunk_lean: None,
         }
     }
 }
@@ -127,7 +130,10 @@ pub fn record(config: &RecordConfig) -> Recording {
     let cfg = config.clone();
     let mut exercises = vec![cfg.exercise];
     exercises.extend_from_slice(&cfg.more_exercises);
-    let trajectory = Trajectory::session(&exercises, cfg.seed, cfg.repetitions, cfg.duration_s);
+    let mut trajectory = Trajectory::session(&exercises, cfg.seed, cfg.repetitions, cfg.duration_s);
+    if let Some(lean) = cfg.trunk_lean {
+        trajectory = trajectory.with_trunk_lean(lean);
+    }
     let arm = Arm::with_trajectory(trajectory, cfg.side, cfg.seed, 4);
     let env = &cfg.environment;
     let duration = arm.trajectory.duration_s();
