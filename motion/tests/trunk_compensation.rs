@@ -384,7 +384,7 @@ fn trunk_compensation_is_flagged_and_clean_repetitions_are_not() {
         worst_trunk <= 2.0,
         "trunk peak error {worst_trunk:.2} deg > 2"
     );
-    // A lean injected at exactly the threshold is, once the sway is added, truly 8.2-11.9
+    // A lean injected at exactly the threshold is, once the sway is added, truly 8.1-11.9
     // deg at the repetition's peak (truth-inj column): the bound is on the repetitions
     // whose true trunk angle reaches the threshold; those injected at 15 deg are all
     // flagged (asserted per group).
