@@ -477,6 +477,9 @@ pub struct OrientationFilter {
     /// Whether the current rest period is subject to the stability check.
     rest_check_stability: bool,
     at_rest: bool,
+    /// Sum of the heading (world-vertical) parts of every correction the measurements
+    /// applied (rad): [`OrientationFilter::heading_corrections_rad`].
+    heading_corrections_rad: f64,
     // accelerometer low-pass in the quasi-inertial frame
     q_inertial: UnitQuaternion<f64>,
     accel_inertial_lp: Butterworth3,
@@ -535,6 +538,7 @@ impl OrientationFilter {
             rest_lp_max: Vector3::zeros(),
             rest_check_stability: false,
             at_rest: false,
+            heading_corrections_rad: 0.0,
             q_inertial: UnitQuaternion::identity(),
             accel_inertial_lp: Butterworth3::new(),
             dt_nominal_s: 0.0,
@@ -619,6 +623,18 @@ impl OrientationFilter {
     ///   minutes.
     pub fn realignments(&self) -> u32 {
         self.realignments
+    }
+
+    /// The heading the measurement updates (magnetometer, accelerometer, realignments,
+    /// the first magnetic heading) have turned the estimate by since the start, rad:
+    /// the sum of each applied correction's component about the world's vertical
+    /// (`(q dtheta) . z_W` for a body-frame correction `dtheta`). Between two instants its
+    /// change is how far the filter moved its heading on the measurements' word rather
+    /// than the gyroscope's, so the difference of two sensors' changes is how their
+    /// relative heading changed when one trusted a field the other did not see
+    /// (telearm_motion::heading predicts the joints' heading offsets with it).
+    pub fn heading_corrections_rad(&self) -> f64 {
+        self.heading_corrections_rad
     }
 
     /// Whether the sensor is currently detected at rest.
@@ -807,6 +823,7 @@ impl OrientationFilter {
                 let (axis, _) = orthonormal_pair(&measured_up);
                 UnitQuaternion::from_scaled_axis(axis * std::f64::consts::PI)
             });
+        self.heading_corrections_rad += (self.q * level.scaled_axis()).z;
         self.q = UnitQuaternion::new_normalize((self.q * level).into_inner());
         let sa2 = INITIAL_ATTITUDE_SIGMA_RAD.powi(2);
         let p22 = self.p.fixed_view::<3, 3>(3, 3).into_owned();
@@ -927,6 +944,7 @@ impl OrientationFilter {
     /// Injects an error-state correction into the nominal state and resets it (eq. 8).
     fn inject(&mut self, dx: &Vector6<f64>) {
         let dtheta = Vector3::new(dx[0], dx[1], dx[2]);
+        self.heading_corrections_rad += (self.q * dtheta).z;
         self.q *= small_rotation(&dtheta);
         let clip = self.settings.gyro_bias_clip_rad_s;
         for i in 0..3 {
@@ -1235,6 +1253,7 @@ impl OrientationFilter {
         if !self.heading_initialised {
             // First usable reading (the first samples had none): set the heading directly.
             self.q = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), nu) * self.q;
+            self.heading_corrections_rad += nu;
             self.heading_initialised = true;
             return;
         }

@@ -6,6 +6,7 @@
 
 pub mod calibration;
 pub mod ekf;
+pub mod heading;
 pub mod joints;
 pub mod metrics;
 pub mod repetitions;

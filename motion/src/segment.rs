@@ -38,6 +38,7 @@
 //! wanders: e.g. forward then sideways, or diagonally across the body), and a bent elbow
 //! or wrist. A twist of the arm during the raise is harmless and accepted.
 
+use crate::heading::{HeadingSettings, JointHeading};
 use crate::joints::{ArmPose, SegmentOrientations, Side, arm_pose};
 use nalgebra::{Matrix3, Quaternion, Rotation3, UnitQuaternion, Vector3};
 
@@ -634,15 +635,61 @@ pub struct AnglePipeline {
     side: Side,
     calibrator: SegmentCalibrator,
     mounting: Option<SegmentMounting>,
+    /// The forearm's and hand's heading from the elbow and wrist constraints.
+    heading: JointHeading,
+    /// The segments of the last step with angles (heading-corrected).
+    last_segments: Option<SegmentOrientations>,
 }
 
 impl AnglePipeline {
     pub fn new(side: Side, config: SegmentCalibrationConfig) -> Self {
+        Self::with_heading(side, config, HeadingSettings::default())
+    }
+
+    /// With explicit heading-constraint settings ([`HeadingSettings`]; `enabled: false`
+    /// for the segments as the filters give them).
+    pub fn with_heading(
+        side: Side,
+        config: SegmentCalibrationConfig,
+        heading: HeadingSettings,
+    ) -> Self {
         AnglePipeline {
             side,
             calibrator: SegmentCalibrator::new(config),
             mounting: None,
+            heading: JointHeading::new(heading, side),
+            last_segments: None,
         }
+    }
+
+    /// The segment orientations of the last step with angles (the forearm's and hand's
+    /// heading corrected by the joint constraints): what the angles were computed from.
+    pub fn last_segments(&self) -> Option<&SegmentOrientations> {
+        self.last_segments.as_ref()
+    }
+
+    /// The orientation filters' heading corrections so far (rad, segment order:
+    /// [`crate::ekf::OrientationFilter::heading_corrections_rad`]), given before each
+    /// [`AnglePipeline::push`] so that the joint-constraint offsets follow what the filters
+    /// did ([`JointHeading::set_filter_corrections`]).
+    pub fn set_filter_corrections(&mut self, corrections: [f64; 4]) {
+        self.heading.set_filter_corrections(corrections);
+    }
+
+    /// The joint-constraint heading offsets (forearm, hand), deg.
+    pub fn heading_offsets_deg(&self) -> (f64, f64) {
+        self.heading.offsets_deg()
+    }
+
+    fn angles(
+        &mut self,
+        t_s: f64,
+        mounting: &SegmentMounting,
+        sensors: &[UnitQuaternion<f64>; 4],
+    ) -> PipelineOutput {
+        let segments = self.heading.correct(t_s, &mounting.segments(sensors));
+        self.last_segments = Some(segments);
+        PipelineOutput::Angles(arm_pose(&segments, self.side))
     }
 
     pub fn side(&self) -> Side {
@@ -657,18 +704,20 @@ impl AnglePipeline {
     pub fn restart_calibration(&mut self) {
         self.calibrator = SegmentCalibrator::new(self.calibrator.config().clone());
         self.mounting = None;
+        self.heading.reset();
+        self.last_segments = None;
     }
 
     /// One time step (`t_s` increasing, sensor orientations `q_W,S` in [`Segment::ALL`]
     /// order). Angles start with the sample that completes the calibration.
     pub fn push(&mut self, t_s: f64, sensors: &[UnitQuaternion<f64>; 4]) -> PipelineOutput {
-        if let Some(mounting) = &self.mounting {
-            return PipelineOutput::Angles(arm_pose(&mounting.segments(sensors), self.side));
+        if let Some(mounting) = self.mounting {
+            return self.angles(t_s, &mounting, sensors);
         }
         match self.calibrator.push(t_s, sensors) {
             CalibrationProgress::Done(mounting) => {
                 self.mounting = Some(mounting);
-                PipelineOutput::Angles(arm_pose(&mounting.segments(sensors), self.side))
+                self.angles(t_s, &mounting, sensors)
             }
             CalibrationProgress::Failed(e) => PipelineOutput::CalibrationFailed(e),
             progress => PipelineOutput::Calibrating(progress),

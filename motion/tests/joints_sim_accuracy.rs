@@ -164,6 +164,9 @@ fn run(case: Case, source: Source) -> Outcome {
                     };
                     filters[k].update(&calibration[k].apply(&raw))
                 });
+                pipeline.set_filter_corrections(std::array::from_fn(|k| {
+                    filters[k].heading_corrections_rad()
+                }));
                 match pipeline.push(*t, &q) {
                     PipelineOutput::Angles(pose) => estimated.push((i, pose.angles.to_array())),
                     PipelineOutput::CalibrationFailed(e) => {

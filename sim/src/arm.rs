@@ -377,7 +377,7 @@ impl Arm {
         IdealImu {
             gyro_rad_s,
             specific_force_mps2: r_inv * (a - g),
-            mag_ut: r_inv * env.field_world_ut(t),
+            mag_ut: r_inv * env.field_at_ut(t, self.mounts[k].segment),
         }
     }
 }

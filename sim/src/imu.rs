@@ -28,6 +28,9 @@ pub struct MagDisturbance {
     pub ramp_s: f64,
     /// Added field at full strength, world frame (ENU), uT.
     pub field_world_ut: Vector3<f64>,
+    /// The segments whose sensors feel it (a steel table under the forearm and hand
+    /// disturbs those, not the thorax); empty: every sensor.
+    pub segments: Vec<crate::kinematics::Segment>,
 }
 
 impl MagDisturbance {
@@ -52,6 +55,7 @@ impl MagDisturbance {
                 let start_s = t_from + i as f64 * slot + rng.range(0.0, slot - duration_s);
                 let dir = rng.normal3().normalize();
                 MagDisturbance {
+                    segments: Vec::new(),
                     start_s,
                     duration_s,
                     ramp_s: 0.5,
@@ -93,10 +97,21 @@ impl Environment {
         Vector3::new(0.0, d.cos(), -d.sin()) * self.field_ut
     }
 
-    /// Field at time t including disturbances.
+    /// Field at time t including the disturbances every sensor feels.
     pub fn field_world_ut(&self, t: f64) -> Vector3<f64> {
         self.disturbances
             .iter()
+            .filter(|d| d.segments.is_empty())
+            .fold(self.earth_field_ut(), |m, d| {
+                m + d.field_world_ut * d.weight(t)
+            })
+    }
+
+    /// Field at time t at a sensor on `segment`, including the disturbances local to it.
+    pub fn field_at_ut(&self, t: f64, segment: crate::kinematics::Segment) -> Vector3<f64> {
+        self.disturbances
+            .iter()
+            .filter(|d| d.segments.is_empty() || d.segments.contains(&segment))
             .fold(self.earth_field_ut(), |m, d| {
                 m + d.field_world_ut * d.weight(t)
             })
