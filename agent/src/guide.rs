@@ -401,6 +401,7 @@ mod tests {
                     tolerance_deg: 5.0,
                     hold_s: None,
                     rest_s: 10.0,
+                    trunk_threshold_deg: None,
                 },
                 PlanItem {
                     exercise: ExerciseId::ShoulderFlexion,
@@ -411,6 +412,7 @@ mod tests {
                     tolerance_deg: 5.0,
                     hold_s: None,
                     rest_s: 10.0,
+                    trunk_threshold_deg: None,
                 },
             ],
         }

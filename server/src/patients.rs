@@ -330,6 +330,7 @@ pub async fn create_prescription(
                         tolerance_deg: def.default_tolerance_deg,
                         hold_s: None,
                         rest_s: 30.0,
+                        trunk_threshold_deg: None,
                     })
                 })
                 .collect::<Result<Vec<_>>>()?

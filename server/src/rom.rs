@@ -195,6 +195,7 @@ pub fn movement_quality(
     t_s: &[f64],
     samples: &[Sample],
     analysis: &SetAnalysis,
+    trunk_threshold_deg: Option<f64>,
 ) -> SetQuality {
     let primary = exercise.exercise().primary();
     let values: Vec<f64> = samples
@@ -212,8 +213,27 @@ pub fn movement_quality(
         &values,
         &thorax,
         &analysis.repetitions,
-        &QualityConfig::default(),
+        &QualityConfig {
+            trunk_threshold_deg: trunk_threshold_deg
+                .unwrap_or(QualityConfig::default().trunk_threshold_deg),
+            ..QualityConfig::default()
+        },
     )
+}
+
+/// The physician's trunk-compensation threshold for sets of `exercise` on `side` under a
+/// plan (the first item of that exercise and side, as [`plan_goal`]), if set.
+pub fn plan_trunk_threshold(
+    plan: Option<&Prescription>,
+    exercise: ExerciseId,
+    side: Side,
+) -> Option<f64> {
+    plan?
+        .items
+        .iter()
+        .find(|i| i.exercise == exercise && i.side == side)
+        .or_else(|| plan?.items.iter().find(|i| i.exercise == exercise))
+        .and_then(|i| i.trunk_threshold_deg)
 }
 
 /// The goal of a set of `exercise` on `side` under a plan: the first item of that exercise
@@ -265,6 +285,7 @@ pub fn add_sets(
             &t_s[a..b],
             &samples[a..b],
             &analysis,
+            plan_trunk_threshold(plan, set.exercise, set.side),
         );
         SetResult {
             set_index: set.set_index,

@@ -33,12 +33,14 @@ pub fn targets_at(prescriptions: &[Prescription], at_ms: i64) -> Vec<JointTarget
         .unwrap_or_default()
 }
 
-/// The prescription (plan version) in force at `at_ms`: the latest written before it.
+/// The prescription (plan version) in force at `at_ms`: the latest written whose
+/// [`Prescription::in_force_from_ms`] is not after it (a plan entered after the patient
+/// began applies from its start date, as progress counts it).
 pub fn plan_at(prescriptions: &[Prescription], at_ms: i64) -> Option<&Prescription> {
     prescriptions
         .iter()
         .rev()
-        .find(|p| p.created_at_ms <= at_ms)
+        .find(|p| p.in_force_from_ms() <= at_ms)
 }
 
 /// ROM of a session, with its sets: cached for ended sessions, computed afresh for live

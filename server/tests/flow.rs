@@ -740,13 +740,31 @@ async fn an_unfinished_session_of_another_exercise_is_progress_nowhere() {
     let r = doc
         .post_json(
             &format!("/api/v1/patients/{patient}/prescriptions"),
-            &serde_json::json!({"sessions_per_week": 3, "items": [
+            // In force from yesterday: the sessions below start hours ago.
+            &serde_json::json!({"sessions_per_week": 3,
+                "start_date": telearm_server::progress::date_string(
+                    telearm_server::store::now_ms() - 86_400_000),
+                "items": [
                 {"exercise": "elbow_flexion", "side": "right", "sets": 1, "repetitions": 2,
-                 "goal_deg": 80.0, "tolerance_deg": 5.0, "rest_s": 30.0}]}),
+                 "goal_deg": 80.0, "tolerance_deg": 5.0, "rest_s": 30.0,
+                 "trunk_threshold_deg": 20.0}]}),
         )
         .await;
     assert_eq!(r.status, 200, "{}", r.body);
     assert_eq!(r.json()["items"][0]["exercise"], "elbow_flexion");
+    assert_eq!(r.json()["items"][0]["trunk_threshold_deg"], 20.0);
+    // Out of range: refused in words.
+    let bad = doc
+        .post_json(
+            &format!("/api/v1/patients/{patient}/prescriptions"),
+            &serde_json::json!({"sessions_per_week": 3, "items": [
+                {"exercise": "elbow_flexion", "side": "right", "sets": 1, "repetitions": 2,
+                 "goal_deg": 80.0, "tolerance_deg": 5.0, "rest_s": 30.0,
+                 "trunk_threshold_deg": 60.0}]}),
+        )
+        .await;
+    assert_eq!(bad.status, 400, "{}", bad.body);
+    assert!(bad.body.contains("trunk_threshold_deg"), "{}", bad.body);
     let (_, token) = doc.pair(patient).await;
     let now = telearm_server::store::now_ms();
     let mut done = Vec::new();
@@ -765,6 +783,15 @@ async fn an_unfinished_session_of_another_exercise_is_progress_nowhere() {
             .await,
         );
     }
+    // The physician's threshold is the one the sets' movement quality used.
+    let r = doc
+        .get(&format!("/api/v1/sessions/{}/rom", done[0]))
+        .await
+        .json();
+    assert_eq!(
+        r["rom"]["sets"][0]["movement"]["summary"]["trunk_threshold_deg"],
+        20.0
+    );
     let live = stream_guided_session(
         app.addr(),
         &token,

@@ -86,6 +86,11 @@ pub struct PlanItem {
     pub hold_s: Option<f64>,
     /// Rest between sets, seconds.
     pub rest_s: f64,
+    /// Trunk angle (degrees, 3..=45) from which a repetition counts as compensated with
+    /// the trunk (telearm-exercise `quality`; None: its default, 10). Sent only when set,
+    /// so that a plan without it reads as before for agents that know no such field.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub trunk_threshold_deg: Option<f64>,
 }
 
 impl PlanItem {
@@ -112,6 +117,12 @@ impl PlanItem {
         }
         if !(self.rest_s.is_finite() && (0.0..=600.0).contains(&self.rest_s)) {
             return Some(format!("{e}: rest_s must be 0..=600 seconds"));
+        }
+        if self
+            .trunk_threshold_deg
+            .is_some_and(|t| !(t.is_finite() && (3.0..=45.0).contains(&t)))
+        {
+            return Some(format!("{e}: trunk_threshold_deg must be 3..=45 degrees"));
         }
         None
     }

@@ -168,8 +168,8 @@ pub(super) async fn insert_items(
 ) -> Result<()> {
     for (k, it) in items.iter().enumerate() {
         sqlx::query(
-            "INSERT INTO prescription_items (prescription_id, position, exercise, side, sets, repetitions, goal_deg, tolerance_deg, hold_s, rest_s)
-             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            "INSERT INTO prescription_items (prescription_id, position, exercise, side, sets, repetitions, goal_deg, tolerance_deg, hold_s, rest_s, trunk_threshold_deg)
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
         )
         .bind(prescription.to_string())
         .bind(k as i64)
@@ -181,6 +181,7 @@ pub(super) async fn insert_items(
         .bind(it.tolerance_deg)
         .bind(it.hold_s)
         .bind(it.rest_s)
+        .bind(it.trunk_threshold_deg)
         .execute(&mut **tx)
         .await?;
     }
@@ -245,6 +246,7 @@ pub(super) async fn carry_forward_prescriptions(pool: &SqlitePool) -> Result<()>
                 tolerance_deg: def.default_tolerance_deg,
                 hold_s: None,
                 rest_s: 30.0,
+                trunk_threshold_deg: None,
             });
         }
         let pid = parse_uuid(&id, "prescriptions.id")?;
@@ -277,6 +279,7 @@ impl Db {
                     tolerance_deg: r.try_get("tolerance_deg")?,
                     hold_s: r.try_get("hold_s")?,
                     rest_s: r.try_get("rest_s")?,
+                    trunk_threshold_deg: r.try_get("trunk_threshold_deg")?,
                 })
             })
             .collect()
