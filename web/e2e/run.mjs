@@ -373,6 +373,46 @@ async function main() {
       }
     });
 
+    await test('live view latency: the adaptive play-out delay against the earlier p95 rule, same streams, same run', async () => {
+      // the sample's wall time at the agent -> the end of the render call of the frame that
+      // first shows it (src/live.js stats.latency), on the real agent's 20 ms batches and on
+      // 100 ms ones; each rule on the same stream, alternating, ?playout=p95 the earlier one
+      const measure = async (query) => {
+        await page.goto(`${base}/#/patients/${patient.id}/live${query}`);
+        await ready(page);
+        await page.waitForFunction(() => document.querySelector('.live-state')?.dataset.state === 'live', null, { timeout: 10000 });
+        await sleep(2500); // the delay settles (it starts from the first lag)
+        await page.evaluate(() => {
+          const s = window.__telearm.live.stats;
+          s.latency.n = 0;
+          s.playout.late = 0;
+          s.playout.pushed = 0;
+        });
+        await sleep(Number(process.env.E2E_LATENCY_S || 8) * 1000);
+        return page.evaluate(() => {
+          const s = window.__telearm.live.stats;
+          const r = (x) => Math.round(x * 10) / 10;
+          return { p50_ms: r(s.latency.percentile(50)), p99_ms: r(s.latency.percentile(99)), n: s.latency.n, buffer_ms: r(s.playout.spreadMs), late: s.playout.late, samples: s.playout.pushed, fps: r(s.fps) };
+        });
+      };
+      const out = {};
+      for (const batchMs of [20, 100]) {
+        const st = await startStream(agent, (t) => exerciseAngles(t, 100), { batchMs });
+        try {
+          out[`batch_${batchMs}ms`] = { p95_rule: await measure('?playout=p95'), adaptive: await measure('') };
+        } finally {
+          await st.stopStream();
+          await st.end();
+        }
+      }
+      metrics.live_latency_playout = out;
+      const a20 = out.batch_20ms.adaptive;
+      assert(a20.n > 100 && out.batch_20ms.p95_rule.n > 100, `too few latency samples: ${JSON.stringify(out)}`);
+      assert(a20.p99_ms <= 80, `adaptive play-out on 20 ms batches: p99 ${a20.p99_ms} ms > 80 ms (${JSON.stringify(out)})`);
+      // sized to the jitter: a 20 ms stream needs a much smaller buffer than a 100 ms one
+      assert(a20.buffer_ms < out.batch_100ms.adaptive.buffer_ms / 2, `buffers ${a20.buffer_ms} vs ${out.batch_100ms.adaptive.buffer_ms} ms`);
+    });
+
     await test('live view frame rate and per-frame work: lean rendering vs full quality, same stream', async () => {
       const s2 = await startStream(agent, (t) => exerciseAngles(t, 100));
       const measure = async (query) => {

@@ -90,11 +90,12 @@ export async function uploadSession(agent, startedAtMs, seconds, anglesAt, { exe
 }
 
 /**
- * Streams a new live session like an agent: 100 Hz samples in 100 ms batches (the real
- * agent sends 20 ms ones while online), t from the wall clock. `live.pose` (an angles object, or a function of stream time in s) may be
- * changed while it runs. Returns {sid, startedAt, sent:[[t_ms, angles]], pose, stopStream}.
+ * Streams a new live session like an agent: 100 Hz samples in `batchMs` batches (100 ms by
+ * default; the real agent sends 20 ms ones while online), t from the wall clock. `live.pose`
+ * (an angles object, or a function of stream time in s) may be changed while it runs.
+ * Returns {sid, startedAt, sent:[[t_ms, angles]], pose, stopStream}.
  */
-export async function startStream(agent, pose, { exercise = 'elbow_flexion', plan = null } = {}) {
+export async function startStream(agent, pose, { exercise = 'elbow_flexion', plan = null, batchMs = 100 } = {}) {
   const sid = crypto.randomUUID();
   const startedAt = Date.now();
   await agent.startSession({ session_id: sid, side: 'right', exercise, started_at_unix_ms: startedAt });
@@ -114,7 +115,7 @@ export async function startStream(agent, pose, { exercise = 'elbow_flexion', pla
         k++;
       }
       if (samples.length) await agent.batch(samples, false);
-      await sleep(100 - ((Date.now() - startedAt) % 100));
+      await sleep(batchMs - ((Date.now() - startedAt) % batchMs));
     }
   })();
   live.stopStream = async () => { stop = true; await pump; };

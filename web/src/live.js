@@ -48,7 +48,9 @@ export function mountLive(root, opts) {
   const state = { conn: 'connecting', lastSampleAt: 0, applied: null, sessionId: null, startedAtMs: null, ended: null, finalReps: null, lastTUs: -Infinity, set: null, hadSets: false };
   let reps = setCounter(exercise && exercise.direction);
   const arc = { t: [], x: [] };
-  const playout = new Playout(256, 150); // 2.5 s of 100 Hz: far more than the play-out delay
+  // 2.5 s of 100 Hz kept: far more than the play-out delay; its lag window 3 s.
+  // `playout: 'p95'` is the earlier rule, for side-by-side measurements (src/playout.js).
+  const playout = new Playout(256, 300, { mode: opts.playout === 'p95' ? 'p95' : 'adaptive' });
   const stats = {
     playout, frames: 0, samples: 0, fps: 0, latency: new StatWindow(6000), frameMs: new StatWindow(3600),
     // per-frame work in ms (performance.now spans; read by the e2e test's profile)
@@ -229,7 +231,7 @@ export function mountLive(root, opts) {
         stats.samples++;
         smp.wallMs = state.startedAtMs === null ? null : state.startedAtMs + smp.t * 1000;
         smp.reps = countSample(smp);
-        playout.push(smp.t * 1000, smp, arrival);
+        playout.push(smp.t * 1000, smp, arrival, !m.catchUp);
         state.lastSampleAt = arrival;
         if (chart) {
           for (let i = 0; i < JOINTS.length; i++) {

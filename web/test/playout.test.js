@@ -2,8 +2,170 @@ import test from 'node:test';
 import assert from 'node:assert/strict';
 import { Playout } from '../src/playout.js';
 
-test('batched samples are shown at their own times, delayed by the batch lag', () => {
-  const p = new Playout(64, 50);
+// Hand-made arrival sequences: [t (stream ms), arrival (local ms)] per sample, 100 Hz, the
+// local clock 1000 ms ahead of the stream clock (any constant offset must not matter).
+const OFFSET = 1000;
+
+/** A deterministic pseudo-random sequence in [0, 1) (no Math.random: the tests must repeat). */
+function lcg(seed) {
+  let s = seed >>> 0;
+  return () => {
+    s = (Math.imul(s, 1664525) + 1013904223) >>> 0;
+    return s / 2 ** 32;
+  };
+}
+
+/**
+ * 100 Hz samples sent in batches of `batchMs` (a batch leaves when its last sample is
+ * taken), each batch delayed by `transport(b)` ms more.
+ */
+function batched(seconds, batchMs, transport = () => 2) {
+  const out = [];
+  const perBatch = batchMs / 10;
+  for (let b = 0; b * batchMs < seconds * 1000; b++) {
+    const sendAt = b * batchMs + (perBatch - 1) * 10;
+    const arrival = sendAt + OFFSET + transport(b);
+    for (let k = 0; k < perBatch; k++) out.push([b * batchMs + k * 10, arrival]);
+  }
+  return out;
+}
+
+/**
+ * Plays a sequence like the live view: frames every `frameMs`; before each frame every
+ * sample that has arrived by then is pushed. Returns per frame the shown sample's t and the
+ * delay above the smallest lag, and how many samples came after their play-out time.
+ */
+function play(p, samples, { frameMs = 1000 / 60, fromMs = OFFSET, toMs } = {}) {
+  const end = toMs ?? samples.at(-1)[1] + 500;
+  const frames = [];
+  let i = 0;
+  for (let now = fromMs; now <= end; now += frameMs) {
+    while (i < samples.length && samples[i][1] <= now) {
+      p.push(samples[i][0], samples[i][0], samples[i][1]);
+      i++;
+    }
+    frames.push({ now, shown: p.at(now), spread: p.spreadMs, late: p.late });
+  }
+  return frames;
+}
+
+const lateAfter = (frames, ms) => frames.at(-1).late - (frames.find((f) => f.now >= OFFSET + ms) || frames.at(-1)).late;
+const spreadAt = (frames, ms) => frames.find((f) => f.now >= OFFSET + ms).spread;
+
+test('steady single-sample arrivals: a delay of the jitter plus the margin, no underruns', () => {
+  const jitter = lcg(1);
+  const seq = [];
+  for (let k = 0; k < 1000; k++) seq.push([k * 10, k * 10 + OFFSET + 3 + 2 * jitter()]); // 0-2 ms of jitter
+  const frames = play(new Playout(256, 200), seq);
+  const spread = spreadAt(frames, 9000);
+  assert.ok(spread >= 5 && spread <= 8, `delay above the fastest sample ${spread} ms (jitter 2, + 10 % + 5 ms)`);
+  assert.equal(frames.at(-1).late, 0, 'samples arrived after their play-out time');
+});
+
+test("the agent's 20 ms batches: about half a batch plus the margin", () => {
+  const frames = play(new Playout(256, 200), batched(10, 20));
+  const spread = spreadAt(frames, 9000);
+  // the first sample of a batch waits 10 ms for the second: jitter 10, + 10 % + 5 ms
+  assert.ok(spread >= 15 && spread <= 17, `delay above the fastest sample ${spread} ms`);
+  assert.equal(lateAfter(frames, 500), 0, 'underruns after the first half second');
+});
+
+test('bursty arrivals (100 ms batches, 0-40 ms of extra transport): a larger delay, no underruns', () => {
+  const rnd = lcg(7);
+  const frames = play(new Playout(256, 200), batched(10, 100, () => 2 + 40 * rnd()));
+  const spread = spreadAt(frames, 9000);
+  assert.ok(spread >= 130 && spread <= 150, `delay above the fastest sample ${spread} ms (batch 90 + jitter up to 40, + 10 % + 5 ms)`);
+  assert.equal(lateAfter(frames, 2000), 0, 'underruns after the first 2 s');
+  // once started, every frame has a sample to show
+  for (const f of frames.filter((x) => x.now > OFFSET + 2000 && x.now < OFFSET + 9500)) {
+    assert.ok(f.shown !== null, `nothing shown at ${f.now}`);
+  }
+});
+
+test('after a bursty period the delay comes back down, and the arm never steps back', () => {
+  const rnd = lcg(3);
+  // 4 s steady (2 ms), 4 s with 0-60 ms of jitter, 8 s steady again
+  const seq = [];
+  for (let k = 0; k < 1600; k++) {
+    const t = k * 10;
+    const j = t >= 4000 && t < 8000 ? 60 * rnd() : 0;
+    seq.push([t, t + OFFSET + 2 + j]);
+  }
+  seq.sort((a, b) => a[1] - b[1]); // late samples arrive after later ones: the buffer skips those
+  const p = new Playout(256, 200);
+  const frames = play(p, seq);
+  const calm = spreadAt(frames, 3500);
+  const bursty = spreadAt(frames, 7500);
+  const after = spreadAt(frames, 15500);
+  assert.ok(calm <= 6, `steady delay ${calm} ms`);
+  assert.ok(bursty >= 50, `bursty delay ${bursty} ms`);
+  assert.ok(after <= 8, `delay 7.5 s after the burst ${after} ms`);
+  let prev = -Infinity;
+  let back = 0;
+  for (const f of frames) {
+    if (f.shown === null) continue;
+    if (f.shown < prev) back++;
+    prev = Math.max(prev, f.shown);
+  }
+  assert.equal(back, 0, 'frames showed an older sample than the frame before');
+});
+
+test('a burst on a 20 ms stream: the adaptive delay leaves far fewer samples late than the earlier p95 rule, and skips no motion', () => {
+  // 6 s of 20 ms batches, 4 s with 0-60 ms of extra transport per batch, 6 s steady again
+  const rnd = lcg(3);
+  const seq = batched(6, 20)
+    .concat(batched(4, 20, () => 2 + 60 * rnd()).map(([t, a]) => [t + 6000, a + 6000]))
+    .concat(batched(6, 20).map(([t, a]) => [t + 10000, a + 10000]));
+  const run = (mode) => {
+    const p = new Playout(256, 150, { mode });
+    const frames = play(p, seq);
+    let maxStep = 0;
+    for (let i = 1; i < frames.length; i++) {
+      if (frames[i].now > OFFSET + 1000 && frames[i].shown !== null && frames[i - 1].shown !== null) maxStep = Math.max(maxStep, frames[i].shown - frames[i - 1].shown);
+    }
+    return { late: p.late, maxStep };
+  };
+  const old = run('p95');
+  const adaptive = run('adaptive');
+  assert.ok(old.late >= 30, `p95 rule: ${old.late} late samples (the comparison shows nothing)`);
+  assert.ok(adaptive.late * 5 <= old.late, `adaptive ${adaptive.late} late vs p95 ${old.late}`);
+  // a frame (16.7 ms) advances the stream by at most two samples: no jump over motion
+  assert.ok(adaptive.maxStep <= 20, `adaptive: one frame advanced ${adaptive.maxStep} ms of stream`);
+  assert.ok(old.maxStep > adaptive.maxStep, `p95 rule advanced at most ${old.maxStep} ms per frame`);
+});
+
+test('one stalled arrival does not raise the delay (a percentile, not the maximum)', () => {
+  const p = new Playout(256, 200);
+  const seq = [];
+  for (let k = 0; k < 400; k++) seq.push([k * 10, k * 10 + OFFSET + (k === 250 ? 400 : 5)]);
+  seq.sort((a, b) => a[1] - b[1]);
+  const frames = play(p, seq);
+  assert.ok(Math.max(...frames.filter((f) => f.now > OFFSET + 1000).map((f) => f.spread)) <= 5.5, 'the stall raised the delay');
+});
+
+test('a 1 s resend after an outage: the delay stays bounded', () => {
+  const p = new Playout(512, 200);
+  const seq = batched(3, 20);
+  // then 1 s of samples all at once, 1 s late
+  for (let k = 0; k < 100; k++) seq.push([3000 + k * 10, 4000 + OFFSET + 5]);
+  const frames = play(p, seq);
+  const maxSpread = Math.max(...frames.map((f) => f.spread));
+  assert.ok(maxSpread <= 305 + 1e-9, `delay above the fastest sample reached ${maxSpread} ms`);
+});
+
+test('catch-up samples play at once and are not counted as jitter', () => {
+  const p = new Playout(512, 50);
+  // the relay's catch-up: 3 s of samples arriving together at local 4000
+  for (let k = 0; k < 300; k++) p.push(k * 10, k, 4000, false);
+  assert.equal(p.at(4000), 299);
+  // then live samples, 1 ms of transport
+  for (let k = 300; k < 400; k++) p.push(k * 10, k, k * 10 + 1001);
+  assert.ok(p.targetMs !== null && p.lagMs < 1100, `delay ${p.lagMs}`);
+  assert.equal(p.spreadMs <= 5 + 1e-9, true);
+});
+
+test('the p95 mode keeps the earlier rule: batched samples at their own times', () => {
+  const p = new Playout(64, 50, { mode: 'p95' });
   // stream clock = local clock; batches of 10 samples (10 ms apart) arrive 100 ms after
   // their first sample, i.e. lags 100, 90, ..., 10 ms; 30 lags, the 95th percentile by
   // nearest rank is the 29th smallest = 100 ms.
@@ -12,27 +174,11 @@ test('batched samples are shown at their own times, delayed by the batch lag', (
     for (let k = 0; k < 10; k++) p.push(b * 100 + k * 10, `s${b * 10 + k}`, arrival);
   }
   assert.equal(p.lagMs, 100);
-  assert.equal(p.spreadMs, 90); // the fastest sample (last of a batch) waited 10 ms
-  // at local 350 ms the due stream time is 250 ms: sample 25
+  assert.equal(p.spreadMs, 90);
   assert.equal(p.at(350), 's25');
-  assert.equal(p.at(355), 's25');
   assert.equal(p.at(360), 's26');
-  // nothing due before the first sample's time + delay
   assert.equal(p.at(99), null);
   assert.equal(p.at(100), 's0');
-});
-
-test('single samples with small jitter play with that jitter only', () => {
-  const p = new Playout(64, 20);
-  for (let k = 0; k < 20; k++) p.push(k * 10, k, k * 10 + (k % 2 ? 3 : 1));
-  assert.equal(p.lagMs, 3);
-  assert.equal(p.at(193), 19);
-});
-
-test('one stalled arrival does not raise the delay (95th percentile, not maximum)', () => {
-  const p = new Playout(256, 100);
-  for (let k = 0; k < 100; k++) p.push(k * 10, k, k * 10 + (k === 50 ? 400 : 5));
-  assert.equal(p.lagMs, 5);
 });
 
 test('old and duplicate samples are ignored; a restarted stream resets', () => {
@@ -42,15 +188,21 @@ test('old and duplicate samples are ignored; a restarted stream resets', () => {
   p.push(4990, 'old', 5001);
   assert.equal(p.at(6000), 'a');
   p.push(10, 'new session', 6000);
-  assert.equal(p.lagMs, 5990);
-  assert.equal(p.at(6000), 'new session');
+  assert.equal(p.lagMs, 5990 + 5);
+  assert.equal(p.at(6000), null);
+  assert.equal(p.at(6005), 'new session');
 });
 
 test('capacity is fixed: an hour at 100 Hz keeps the same arrays', () => {
   const p = new Playout(16, 8);
   const t = p.t;
-  for (let k = 0; k < 360000; k++) p.push(k * 10, k, k * 10 + 20);
+  const lags = p.lags;
+  for (let k = 0; k < 360000; k++) {
+    p.push(k * 10, k, k * 10 + 20);
+    if (k % 2) p.at(k * 10 + 20);
+  }
   assert.equal(p.t, t);
+  assert.equal(p.lags, lags);
   assert.equal(p.len, 16);
-  assert.equal(p.at(3600000 + 10), 359999);
+  assert.equal(p.at(3600000 + 30), 359999);
 });

@@ -34,6 +34,7 @@ export async function livePage(main, { id }) {
   const live = mountLive(root, {
     patientId: id, side, mode: 'physician', exercise: exerciseFromPrescription(pres), resolveSessionStart: sessionStartResolver(id),
     quality: hashQuery(currentPath()).quality, // 'full': MSAA and 20 Hz chart even on a software renderer
+    playout: hashQuery(currentPath()).playout, // 'p95': the earlier play-out rule, for comparisons
   });
   return () => live.dispose();
 }
