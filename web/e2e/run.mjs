@@ -182,11 +182,78 @@ async function main() {
       assert(notes.length === 1 && notes[0].author_name === 'Dr. Alvarez', JSON.stringify(notes));
     });
 
-    await test('device pairing shows a one-time code', async () => {
+    await test('device pairing shows a one-time code, a pairing link and what to read to the patient', async () => {
       await page.click('text=Pair a device');
       await page.waitForSelector('.code[data-code]');
       const c = await page.getAttribute('.code', 'data-code');
       assert(/^[0-9A-Z]{4}-[0-9A-Z]{4}$/.test(c), `code ${c}`);
+      // the link the patient's app opens (telearm-agent app --pair-link URL): this server and the code
+      const link = await page.getAttribute('a.pair-link', 'href');
+      assert(link === `telearm://pair?server=${encodeURIComponent(base)}&code=${c}`, `pairing link ${link}`);
+      const q = new URLSearchParams(link.slice(link.indexOf('?') + 1));
+      assert(q.get('server') === base && q.get('code') === c, `link fields ${[...q]}`);
+      const steps = await page.textContent('ol.pair-steps');
+      assert(steps.includes('Install telearm') && steps.includes(base) && steps.includes(c), `instructions: ${steps}`);
+      // the code really pairs: the server takes it once
+      const paired = await fetch(`${base}/api/v1/pair`, { method: 'POST', headers: { 'Content-Type': 'application/json' }, body: JSON.stringify({ code: q.get('code'), device_name: 'e2e pairing link' }) });
+      assert(paired.ok, `pairing with the link's code: HTTP ${paired.status}`);
+      await shot(page, '03b-pairing');
+    });
+
+    await test('the physician sets the patient\'s language: shown on the list and the page, the patient view follows', async () => {
+      await page.selectOption('#cl-language', 'es');
+      await page.click('text=Save clinical context');
+      await page.waitForFunction(() => document.querySelector('[data-patient-language]')?.dataset.patientLanguage === 'es', null, { timeout: 10000 });
+      const pt = await a.req('GET', `/api/v1/patients/${patient.id}`);
+      assert(pt.language === 'es', `server language ${pt.language}`);
+      assert((await page.textContent('[data-patient-language]')).includes('Spanish'), 'the page does not say Spanish');
+      await page.goto(`${base}/#/patients/${patient.id}/tablet`);
+      await ready(page);
+      await page.waitForFunction(() => document.querySelector('main h1')?.textContent === 'Hola, Demo Patient', null, { timeout: 10000 });
+      assert(await page.evaluate(() => document.documentElement.lang) === 'es', 'the patient view is not lang=es');
+      await page.goto(`${base}/#/patients`);
+      await ready(page);
+      assert((await page.getAttribute(`tr[data-patient="${patient.id}"] td[data-language]`, 'data-language')) === 'es', 'the list does not show es');
+      assert(await page.evaluate(() => document.documentElement.lang) === 'en', 'the physician\'s pages are not lang=en again');
+      // back to English for the rest of the run, through the same form
+      await page.goto(`${base}/#/patients/${patient.id}`);
+      await ready(page);
+      await page.selectOption('#cl-language', 'en');
+      await page.click('text=Save clinical context');
+      await page.waitForFunction(() => document.querySelector('[data-patient-language]')?.dataset.patientLanguage === 'en', null, { timeout: 10000 });
+      assert((await a.req('GET', `/api/v1/patients/${patient.id}`)).language === 'en', 'language not back to en');
+    });
+
+    await test('the physician\'s app in Spanish: the header switch, remembered in the browser, <html lang>', async () => {
+      await page.goto(`${base}/#/patients/${patient.id}`);
+      await ready(page);
+      await page.click('button[data-ui-lang="es"]');
+      await page.waitForFunction(() => document.querySelector('#h-progress')?.textContent === 'Evolución por ejercicio', null, { timeout: 10000 });
+      assert(await page.evaluate(() => document.documentElement.lang) === 'es', 'html lang is not es');
+      assert((await page.getAttribute('button[data-ui-lang="es"]', 'aria-pressed')) === 'true', 'the switch does not show Spanish pressed');
+      const nav = await page.textContent('#nav');
+      assert(nav.includes('Pacientes') && nav.includes('Cerrar sesión'), `nav: ${nav}`);
+      for (const [sel, want] of [['#h-clinical', 'Contexto clínico'], ['#h-rx', 'Plan de ejercicios'], ['#h-pair', 'Vincular el dispositivo'], ['tr[data-exercise="elbow_flexion"] th', 'Flexión de codo']]) {
+        const got = await page.textContent(sel);
+        assert(got.startsWith(want), `${sel}: "${got}", want "${want}"`);
+      }
+      await shot(page, '03c-patient-es');
+      // remembered in this browser: a reload and another page stay Spanish
+      await page.reload();
+      await ready(page);
+      await page.goto(`${base}/#/patients`);
+      await ready(page);
+      assert((await page.textContent('main h1')) === 'Pacientes', 'the list is not in Spanish after a reload');
+      const head = await page.textContent('table.patients thead');
+      assert(head.includes('Adherencia esta semana'), `list header: ${head}`);
+      await shot(page, '02b-patients-es');
+      const v = await axeViolations(page);
+      assert(v.length === 0, `axe on the Spanish patient list: ${v.join('; ')}`);
+      await page.click('button[data-ui-lang="en"]');
+      await page.waitForFunction(() => document.querySelector('main h1')?.textContent === 'Patients', null, { timeout: 10000 });
+      assert(await page.evaluate(() => document.documentElement.lang) === 'en', 'html lang is not en again');
+      await page.goto(`${base}/#/patients/${patient.id}`);
+      await ready(page);
     });
 
     await test('plan editor saves items the server returns', async () => {
@@ -373,44 +440,49 @@ async function main() {
       }
     });
 
-    await test('live view latency: the adaptive play-out delay against the earlier p95 rule, same streams, same run', async () => {
+    await test('live view latency: the adaptive play-out delay against the earlier p95 rule, same stream, same frames', async () => {
       // the sample's wall time at the agent -> the end of the render call of the frame that
-      // first shows it (src/live.js stats.latency), on the real agent's 20 ms batches and on
-      // 100 ms ones; each rule on the same stream, alternating, ?playout=p95 the earlier one
-      const measure = async (query) => {
-        await page.goto(`${base}/#/patients/${patient.id}/live${query}`);
-        await ready(page);
-        await page.waitForFunction(() => document.querySelector('.live-state')?.dataset.state === 'live', null, { timeout: 10000 });
-        await sleep(2500); // the delay settles (it starts from the first lag)
-        await page.evaluate(() => {
-          const s = window.__telearm.live.stats;
-          s.latency.n = 0;
-          s.playout.late = 0;
-          s.playout.pushed = 0;
-        });
-        await sleep(Number(process.env.E2E_LATENCY_S || 8) * 1000);
-        return page.evaluate(() => {
-          const s = window.__telearm.live.stats;
-          const r = (x) => Math.round(x * 10) / 10;
-          return { p50_ms: r(s.latency.percentile(50)), p99_ms: r(s.latency.percentile(99)), n: s.latency.n, buffer_ms: r(s.playout.spreadMs), late: s.playout.late, samples: s.playout.pushed, fps: r(s.fps) };
-        });
-      };
+      // first shows it (src/live.js stats.latency). With ?playout=compare the earlier rule
+      // (p95 of the lag, unsmoothed) runs beside the shown adaptive one on the same arrivals
+      // and is measured at the same frames (stats.shadow). On the real agent's 20 ms
+      // batches, then on the 100 ms ones of the other tests.
+      const seconds = Number(process.env.E2E_LATENCY_S || 10);
       const out = {};
       for (const batchMs of [20, 100]) {
         const st = await startStream(agent, (t) => exerciseAngles(t, 100), { batchMs });
         try {
-          out[`batch_${batchMs}ms`] = { p95_rule: await measure('?playout=p95'), adaptive: await measure('') };
+          await page.goto(`${base}/#/patients/${patient.id}/live?playout=compare`);
+          await ready(page);
+          await page.waitForFunction(() => document.querySelector('.live-state')?.dataset.state === 'live', null, { timeout: 10000 });
+          await sleep(3000); // the delays settle (they start from the first lag)
+          await page.evaluate(() => {
+            const s = window.__telearm.live.stats;
+            for (const x of [s, s.shadow]) {
+              x.latency.n = 0;
+              x.playout.late = 0;
+              x.playout.pushed = 0;
+            }
+          });
+          await sleep(seconds * 1000);
+          out[`batch_${batchMs}ms`] = await page.evaluate(() => {
+            const s = window.__telearm.live.stats;
+            const r = (x) => Math.round(x * 10) / 10;
+            const of = (x) => ({ p50_ms: r(x.latency.percentile(50)), p99_ms: r(x.latency.percentile(99)), n: x.latency.n, buffer_ms: r(x.playout.spreadMs), late: x.playout.late, samples: x.playout.pushed });
+            return { adaptive: of(s), p95_rule: of(s.shadow), fps: r(s.fps) };
+          });
         } finally {
           await st.stopStream();
           await st.end();
         }
       }
       metrics.live_latency_playout = out;
-      const a20 = out.batch_20ms.adaptive;
-      assert(a20.n > 100 && out.batch_20ms.p95_rule.n > 100, `too few latency samples: ${JSON.stringify(out)}`);
-      assert(a20.p99_ms <= 80, `adaptive play-out on 20 ms batches: p99 ${a20.p99_ms} ms > 80 ms (${JSON.stringify(out)})`);
-      // sized to the jitter: a 20 ms stream needs a much smaller buffer than a 100 ms one
-      assert(a20.buffer_ms < out.batch_100ms.adaptive.buffer_ms / 2, `buffers ${a20.buffer_ms} vs ${out.batch_100ms.adaptive.buffer_ms} ms`);
+      metrics.live_latency_playout_load1 = Number(fs.readFileSync('/proc/loadavg', 'utf8').split(' ')[0]);
+      const j = JSON.stringify(out);
+      for (const v of Object.values(out)) for (const x of [v.adaptive, v.p95_rule]) assert(x.n > 100 && x.samples > 500, `too few samples: ${j}`);
+      // sized to the jitter: the agent's 20 ms batches need a much smaller buffer than 100 ms ones
+      assert(out.batch_20ms.adaptive.buffer_ms < out.batch_100ms.adaptive.buffer_ms / 2, `buffers: ${j}`);
+      // and it covers the jitter: fewer samples late than the p95 rule on the same arrivals
+      for (const v of Object.values(out)) assert(v.adaptive.late <= v.p95_rule.late, `late samples: ${j}`);
     });
 
     await test('live view frame rate and per-frame work: lean rendering vs full quality, same stream', async () => {

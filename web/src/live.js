@@ -14,7 +14,7 @@ import { setCounter, orientedAngle } from './reps.js';
 import { exerciseName, primaryMeasure } from './exercises.js';
 import { inGoalZone } from './plainwords.js';
 import { rangeForJoint, ticks } from './axis.js';
-import { translator } from './i18n.js';
+import { translator, pt, ptJoint } from './i18n.js';
 
 /** A sample older than this with the socket open means the patient's agent is silent. */
 const OFFLINE_AFTER_MS = 2000;
@@ -51,40 +51,44 @@ export function mountLive(root, opts) {
   // 2.5 s of 100 Hz kept: far more than the play-out delay; its lag window 3 s.
   // `playout: 'p95'` is the earlier rule, for side-by-side measurements (src/playout.js).
   const playout = new Playout(256, 300, { mode: opts.playout === 'p95' ? 'p95' : 'adaptive' });
+  // `playout: 'compare'`: the earlier rule runs beside the shown one on the same arrivals
+  // and frames, and its latency is measured as if it had chosen the frame's sample (e2e)
+  const shadow = opts.playout === 'compare' ? { playout: new Playout(256, 300, { mode: 'p95' }), latency: new StatWindow(6000), applied: null } : null;
   const stats = {
-    playout, frames: 0, samples: 0, fps: 0, latency: new StatWindow(6000), frameMs: new StatWindow(3600),
+    playout, shadow, frames: 0, samples: 0, fps: 0, latency: new StatWindow(6000), frameMs: new StatWindow(3600),
     // per-frame work in ms (performance.now spans; read by the e2e test's profile)
     spans: { apply: new StatWindow(3600), render: new StatWindow(3600), readout: new StatWindow(600), chart: new StatWindow(600), message: new StatWindow(600) },
   };
   const full = opts.quality === 'full';
 
-  const banner = h('p.live-state', { role: 'status', 'aria-live': 'polite', 'data-state': 'connecting' }, mode === 'patient' ? t('state.connecting') : 'Connecting…');
+  // the physician's words (pt, src/i18n/physician-*.js) or the patient's (t, src/i18n/{en,es}.js)
+  const banner = h('p.live-state', { role: 'status', 'aria-live': 'polite', 'data-state': 'connecting' }, mode === 'patient' ? t('state.connecting') : pt('liveview.state.connecting'));
   const setEl = h('p.set-now', { 'data-set': '' }, '');
   const stage = h('div.arm-stage');
-  const repsEl = h('output.reps', { 'aria-label': mode === 'patient' ? t('reps.label') : 'Repetitions' }, '0');
+  const repsEl = h('output.reps', { 'aria-label': mode === 'patient' ? t('reps.label') : pt('liveview.reps') }, '0');
   const repsGoal = opts.repetitionGoal ? h('span.reps-goal', opts.repetitionGoal) : null;
   const targetEl = h('span.target', '');
   const readouts = {};
   const rows = JOINTS.map((j) => {
     const v = h('td.num', { 'data-joint': j.key }, '–');
     readouts[j.key] = v;
-    return h('tr', h('th', { scope: 'row' }, j.label), v);
+    return h('tr', h('th', { scope: 'row' }, mode === 'patient' ? j.label : ptJoint(j.key)), v);
   });
   const readoutTables = [];
-  const faceBtn = h('button', { type: 'button', onclick: () => arm.faceCamera() }, 'Face the patient');
+  const faceBtn = mode === 'patient' ? null : h('button', { type: 'button', onclick: () => arm.faceCamera() }, pt('liveview.face'));
 
   let chartBox = null;
   let gauge = null;
   if (mode === 'physician') {
-    chartBox = h('div.strip', { 'aria-label': 'Joint angles, last 10 seconds' });
+    chartBox = h('div.strip', { 'aria-label': pt('liveview.chart') });
     root.append(
       h('div.live-grid',
-        h('section.live-3d', { 'aria-label': '3D arm' }, banner, stage, h('p.hint', 'Drag to orbit, wheel to zoom; with the view focused, arrow keys turn it and + / − zoom. ', faceBtn)),
-        h('section.live-side', { 'aria-label': 'Readouts' },
+        h('section.live-3d', { 'aria-label': pt('liveview.arm3d') }, banner, stage, h('p.hint', pt('liveview.hint'), ' ', faceBtn)),
+        h('section.live-side', { 'aria-label': pt('liveview.readouts') },
           setEl,
-          h('div.counter', h('span', 'Repetitions '), repsEl),
-          h('p', 'Goal: ', targetEl),
-          readoutTables[readoutTables.push(h('table.readouts', h('caption', 'Joint angles now'), h('tbody', rows))) - 1])),
+          h('div.counter', h('span', pt('liveview.reps'), ' '), repsEl),
+          h('p', pt('liveview.goal'), ' ', targetEl),
+          readoutTables[readoutTables.push(h('table.readouts', h('caption', pt('liveview.anglesnow')), h('tbody', rows))) - 1])),
       chartBox,
     );
   } else {
@@ -105,18 +109,18 @@ export function mountLive(root, opts) {
   }
 
   const readoutTable = readoutTables[0];
-  const arm = new ArmView(stage, { side: opts.side, quality: full ? 'full' : 'auto' });
-  const chart = chartBox ? new StripChart(chartBox, JOINTS, { seconds: 10, rateHz: 100, fps: full ? CHART_FPS_FULL : CHART_FPS }) : null;
+  const arm = new ArmView(stage, { side: opts.side, quality: full ? 'full' : 'auto', label: mode === 'patient' ? undefined : pt(opts.side === 'left' ? 'liveview.arm.left' : 'liveview.arm.right') });
+  const chart = chartBox ? new StripChart(chartBox, JOINTS.map((j) => ({ ...j, label: ptJoint(j.key) })), { seconds: 10, rateHz: 100, fps: full ? CHART_FPS_FULL : CHART_FPS }) : null;
   const chartVals = new Float64Array(JOINTS.length);
 
   const setExercise = (ex) => {
     exercise = ex;
-    const name = ex ? (ex.exercise ? exerciseName(ex.exercise, opts.lang || 'en') : jointLabel(ex.joint)) : '';
+    const name = ex ? (ex.exercise ? exerciseName(ex.exercise, opts.lang || 'en') : mode === 'patient' ? jointLabel(ex.joint) : ptJoint(ex.joint)) : '';
     if (mode === 'patient') {
       targetEl.textContent = !ex ? t('aim.none') : Number.isFinite(ex.goal) ? t('aim.text', { name, goal: Math.round(ex.goal) }) : name;
     } else {
       const goal = ex && Number.isFinite(ex.goal) ? ` ${formatDeg(ex.goal)}${Number.isFinite(ex.tolerance) ? ` (±${formatDeg(ex.tolerance)})` : ''}` : '';
-      targetEl.textContent = ex ? `${name}${goal}` : 'none set';
+      targetEl.textContent = ex ? `${name}${goal}` : pt('liveview.goal.none');
     }
     if (chart && ex) {
       const r = rangeForJoint(ex.joint);
@@ -136,8 +140,8 @@ export function mountLive(root, opts) {
     }
     const name = exerciseName(st.exercise, opts.lang || 'en');
     let txt = st.plan && st.plan.setNumber ? t('set.now', { name, n: st.plan.setNumber, of: st.plan.sets }) : t('set.free', { name });
-    if (mode !== 'patient') txt = st.plan && st.plan.setNumber ? `${name}, set ${st.plan.setNumber} of ${st.plan.sets}` : name;
-    if (st.ended) txt += mode === 'patient' ? ` · ${t('set.done', { reps: st.finalReps ?? '–' })}` : ` · finished: ${st.finalReps ?? '–'} repetitions`;
+    if (mode !== 'patient') txt = st.plan && st.plan.setNumber ? pt('liveview.set', { name, n: st.plan.setNumber, of: st.plan.sets }) : name;
+    if (st.ended) txt += ` · ${mode === 'patient' ? t('set.done', { reps: st.finalReps ?? '–' }) : pt('liveview.set.done', { reps: st.finalReps ?? '–' })}`;
     setEl.textContent = txt;
     setEl.dataset.set = String(st.index);
     setEl.dataset.state = st.ended ? 'ended' : 'running';
@@ -232,6 +236,7 @@ export function mountLive(root, opts) {
         smp.wallMs = state.startedAtMs === null ? null : state.startedAtMs + smp.t * 1000;
         smp.reps = countSample(smp);
         playout.push(smp.t * 1000, smp, arrival, !m.catchUp);
+        if (shadow) shadow.playout.push(smp.t * 1000, smp, arrival, !m.catchUp);
         state.lastSampleAt = arrival;
         if (chart) {
           for (let i = 0; i < JOINTS.length; i++) {
@@ -286,6 +291,7 @@ export function mountLive(root, opts) {
       state.lastTUs = -Infinity;
       showSet();
       playout.reset();
+      if (shadow) shadow.playout.reset();
       if (chart) chart.clear();
       state.startedAtMs = null;
     }
@@ -325,13 +331,13 @@ export function mountLive(root, opts) {
     shown = s;
     banner.dataset.state = s;
     banner.textContent = mode === 'patient' ? patientStateText(s) : {
-      connecting: 'Connecting…',
-      reconnecting: 'Connection lost: reconnecting…',
-      offline: mode === 'patient' ? 'Waiting for your sensors… Is the telearm program running?' : 'Patient offline: no data from the patient’s computer.',
-      live: mode === 'patient' ? 'Live' : 'Live: receiving data',
-      closed: 'Stopped',
-      denied: 'This link has ended.',
-      ended: mode === 'patient' ? 'Session finished. Well done!' : 'Session ended: waiting for the next one.',
+      connecting: pt('liveview.state.connecting'),
+      reconnecting: pt('liveview.state.reconnecting'),
+      offline: pt('liveview.state.offline'),
+      live: pt('liveview.state.live'),
+      closed: pt('liveview.state.closed'),
+      denied: pt('liveview.state.denied'),
+      ended: pt('liveview.state.ended'),
     }[s];
     arm.setOffline(s !== 'live');
   }
@@ -361,10 +367,14 @@ export function mountLive(root, opts) {
       fpsFrames++;
       if (lastFrame) stats.frameMs.add(now - lastFrame);
       lastFrame = now;
-      if (m && m !== state.applied && m.wallMs) {
-        // Wall clock at the end of this frame's render call minus the agent's wall clock at
-        // send: both clocks are the same machine's in the tests, so this is agent -> frame.
-        stats.latency.add(performance.timeOrigin + performance.now() - m.wallMs);
+      // Wall clock at the end of this frame's render call minus the agent's wall clock at
+      // send: both clocks are the same machine's in the tests, so this is agent -> frame.
+      const end = performance.timeOrigin + performance.now();
+      if (m && m !== state.applied && m.wallMs) stats.latency.add(end - m.wallMs);
+      if (shadow) {
+        const sm = shadow.playout.at(now);
+        if (sm && sm !== shadow.applied && sm.wallMs) shadow.latency.add(end - sm.wallMs);
+        if (sm) shadow.applied = sm;
       }
     }
     if (m) state.applied = m;

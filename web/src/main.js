@@ -7,7 +7,7 @@ import { loginPage } from './pages/login.js';
 import { patientsPage } from './pages/patients.js';
 import { patientPage } from './pages/patient.js';
 import { reportPage } from './pages/report.js';
-import { translator } from './i18n.js';
+import { translator, pt, physicianLanguage, setPhysicianLanguage, LANGUAGES } from './i18n.js';
 
 // Pages with the 3D view load three.js on demand (a separate chunk), so the login page and
 // the patient list stay small and fast.
@@ -45,6 +45,22 @@ function home() {
 
 const isPatientView = () => currentPath().split('?')[0] === '/me';
 
+/** English / Español for the physician's app: remembered in this browser, the page re-rendered. */
+function physicianLanguageSwitch() {
+  const lang = physicianLanguage();
+  return h('div.lang-switch', { role: 'group', 'aria-label': pt('app.language') },
+    LANGUAGES.map((l) => h('button.link', {
+      type: 'button', lang: l, 'aria-pressed': l === lang ? 'true' : 'false', 'data-ui-lang': l,
+      onclick: () => {
+        if (l === physicianLanguage()) return;
+        setPhysicianLanguage(l);
+        route();
+      },
+    }, l === 'es' ? 'Español' : 'English')));
+}
+
+const nav = () => document.getElementById('nav');
+
 function renderNav() {
   const nav = document.getElementById('nav');
   nav.replaceChildren();
@@ -67,9 +83,14 @@ function renderNav() {
     }, t('logout')));
     return;
   }
-  if (!ctx.user) return;
+  const skip = document.querySelector('a.skip');
+  if (skip) skip.textContent = pt('app.skip');
+  if (!ctx.user) {
+    nav.append(physicianLanguageSwitch());
+    return;
+  }
   const items = [];
-  if (ctx.user.role !== 'patient') items.push(h('a', { href: '#/patients' }, 'Patients'));
+  if (ctx.user.role !== 'patient') items.push(h('a', { href: '#/patients' }, pt('app.nav.patients')));
   items.push(h('span.who', ctx.user.name));
   items.push(
     h('button.link', {
@@ -83,8 +104,9 @@ function renderNav() {
           go('/login');
         }
       },
-    }, 'Log out'),
+    }, pt('app.nav.logout')),
   );
+  items.push(physicianLanguageSwitch());
   nav.append(...items);
 }
 
@@ -105,6 +127,11 @@ async function route() {
     if (!params) continue;
     if (role && !ctx.user) return go('/login');
     main.replaceChildren();
+    // the physician's language; the patient view (self.js) sets the patient's own
+    if (!isPatientView()) {
+      document.documentElement.lang = physicianLanguage();
+      nav().setAttribute('aria-label', pt('app.nav'));
+    }
     document.body.dataset.page = pattern;
     document.body.dataset.ready = 'no';
     try {
@@ -112,14 +139,16 @@ async function route() {
       ctx.cleanup = typeof cleanup === 'function' ? cleanup : null;
     } catch (e) {
       if (e.status === 401) return;
-      main.replaceChildren(h('h1', e.status === 404 || e.status === 403 ? 'Not found' : 'Something went wrong'), errorBox(e));
+      main.replaceChildren(h('h1', e.status === 404 || e.status === 403 ? pt('app.notfound') : pt('app.error')), e.status === 0 ? h('p.error', { role: 'alert' }, pt('app.error.network')) : errorBox(e));
       document.body.dataset.error = String(e.status ?? 'client');
     }
     document.body.dataset.ready = 'yes';
     renderNav();
     return;
   }
-  main.replaceChildren(h('h1', 'Not found'), h('p', h('a', { href: '#/' }, 'Back to the start page')));
+  document.documentElement.lang = physicianLanguage();
+  main.replaceChildren(h('h1', pt('app.notfound')), h('p', h('a', { href: '#/' }, pt('app.backstart'))));
+  renderNav();
 }
 
 ctx.onLogin = (user) => {

@@ -7,7 +7,7 @@
 //   lag_i    = arrival_i - t_i        (local ms minus stream ms, per sample: the constant
 //                                      offset between the two clocks plus the transport)
 //   jitter_i = lag_i - min(lag)       (over the window: what the fastest sample did not wait)
-//   target   = min(lag) + 1.1 * min(q99(jitter), maxJitterMs) + marginMs
+//   target   = min(lag) + min(q99(jitter), maxJitterMs) + marginMs
 //   delay    -> target, smoothly: rising at most `riseRate` ms per ms (the arm slows
 //               down, never steps back), falling exponentially with `fallTauMs` (the arm
 //               speeds up a little until the latency is back down)
@@ -29,12 +29,8 @@ export const PLAYOUT_DEFAULTS = Object.freeze({
   mode: 'adaptive',
   /** The jitter percentile the delay covers. */
   quantile: 0.99,
-  /**
-   * Added to the percentile: the scheduling noise of the page's own frames, and a tenth of
-   * the jitter allowance (a window of a few seconds rarely holds the largest lag to come).
-   */
+  /** Added to the percentile: the scheduling noise of the page's own frames. */
   marginMs: 5,
-  marginFraction: 0.1,
   /** Upper bound of the jitter allowance. */
   maxJitterMs: 300,
   /** How fast the delay may grow, in ms per ms (0.5: the arm moves at half speed meanwhile). */
@@ -114,8 +110,7 @@ export class Playout {
       return;
     }
     const q = view[Math.min(n - 1, Math.max(0, Math.ceil(this.opts.quantile * n) - 1))];
-    const jitter = Math.min(q - this.minLagMs, this.opts.maxJitterMs);
-    this.targetMs = this.minLagMs + jitter * (1 + this.opts.marginFraction) + this.opts.marginMs;
+    this.targetMs = this.minLagMs + Math.min(q - this.minLagMs, this.opts.maxJitterMs) + this.opts.marginMs;
   }
 
   /** Moves the delay towards the target for the time elapsed since the last frame. */

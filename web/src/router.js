@@ -29,3 +29,11 @@ export function go(path) {
   if (currentPath() === path) window.dispatchEvent(new HashChangeEvent('hashchange'));
   else location.hash = '#' + path;
 }
+
+/**
+ * The pairing link the patient's app opens (`telearm-agent app --pair-link URL`):
+ * `telearm://pair?server=ORIGIN&code=CODE`, both values percent-encoded.
+ */
+export function pairingLink(serverOrigin, code) {
+  return `telearm://pair?server=${encodeURIComponent(serverOrigin)}&code=${encodeURIComponent(code)}`;
+}

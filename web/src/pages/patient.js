@@ -1,18 +1,22 @@
 import * as api from '../api.js';
-import { h, errorBox, fmtDateTime, announce } from '../dom.js';
-import { formatDeg, formatPercent, signed, perWeek } from '../joints.js';
+import { h, announce } from '../dom.js';
+import { formatDeg, formatPercent, signed } from '../joints.js';
 import { valueChart } from '../charts.js';
 import { exerciseName, exercises as catalogue, exerciseDef } from '../exercises.js';
+import { pairingLink } from '../router.js';
+import { pt, ptError, ptErrorBox, ptDateTime, ptPerWeek, ptSide, ptLanguageName, physicianLanguage, LANGUAGES } from '../i18n.js';
 
-const SIDES = [['', 'not set'], ['left', 'left'], ['right', 'right']];
-export const sideWord = (s) => (s ? s : '–');
-export { signed, perWeek };
-export const fmtMsDate = (ms) => (ms ? fmtDateTime(new Date(ms).toISOString()) : '–');
+const SIDES = ['', 'left', 'right'];
+export const sideWord = (s) => ptSide(s);
+export { signed };
+export const perWeek = ptPerWeek;
+export const fmtMsDate = (ms) => (ms ? ptDateTime(new Date(ms).toISOString()) : '–');
+const exName = (id) => exerciseName(id, physicianLanguage());
 
 /** "2 of 3 sets (67%)" */
 export function goalShareText(e) {
-  if (!e.setsWithGoal) return e.goal === null ? 'no goal' : 'no set with a goal yet';
-  return `${e.setsReachingGoal} of ${e.setsWithGoal} sets (${formatPercent(e.goalShare)})`;
+  if (!e.setsWithGoal) return e.goal === null ? pt('patient.share.nogoal') : pt('patient.share.noset');
+  return pt('patient.share', { n: e.setsReachingGoal, of: e.setsWithGoal, pct: formatPercent(e.goalShare) });
 }
 
 /** The exercises worth a row: in the plan, or with completed sessions (pure). */
@@ -25,16 +29,18 @@ export function patientHeader(p, active) {
   const tab = (href, label, key) => h('a', { href, 'aria-current': active === key ? 'page' : false }, label);
   return h('header.patient-head',
     h('h1', p.name),
-    h('p.muted', [p.birthYear ? `Born ${p.birthYear}` : '', p.diagnosis ? `${p.diagnosis}${p.icd10 ? ` (${p.icd10})` : ''}` : '',
-      p.affectedSide ? `affected side ${p.affectedSide}` : ''].filter(Boolean).join(' · ')),
-    h('nav.tabs', { 'aria-label': 'Patient' },
-      tab(`#/patients/${id}`, 'Overview', 'overview'),
-      tab(`#/patients/${id}/live`, 'Live view', 'live'),
-      tab(`#/patients/${id}/report`, 'Progress report', 'report'),
-      tab(`#/patients/${id}/tablet`, 'Patient view', 'tablet')),
-    h('div.exports', { role: 'group', 'aria-label': 'Export' },
-      h('a.button', { href: api.exportUrl(p.id, 'csv'), download: '' }, 'Export CSV'),
-      h('a.button', { href: api.exportUrl(p.id, 'fhir'), download: '' }, 'Export FHIR')));
+    h('p.muted', [p.birthYear ? pt('patient.born', { year: p.birthYear }) : '', p.diagnosis ? `${p.diagnosis}${p.icd10 ? ` (${p.icd10})` : ''}` : '',
+      p.affectedSide ? pt('patient.affected', { side: ptSide(p.affectedSide) }) : '',
+      h('span', { 'data-patient-language': p.language || 'en' }, pt('patient.language', { language: ptLanguageName(p.language || 'en') }))]
+      .filter(Boolean).flatMap((x, i) => (i ? [' · ', x] : [x]))),
+    h('nav.tabs', { 'aria-label': pt('patient.tabs') },
+      tab(`#/patients/${id}`, pt('patient.tab.overview'), 'overview'),
+      tab(`#/patients/${id}/live`, pt('patient.tab.live'), 'live'),
+      tab(`#/patients/${id}/report`, pt('patient.tab.report'), 'report'),
+      tab(`#/patients/${id}/tablet`, pt('patient.tab.tablet'), 'tablet')),
+    h('div.exports', { role: 'group', 'aria-label': pt('patient.export') },
+      h('a.button', { href: api.exportUrl(p.id, 'csv'), download: '' }, pt('patient.export.csv')),
+      h('a.button', { href: api.exportUrl(p.id, 'fhir'), download: '' }, pt('patient.export.fhir'))));
 }
 
 export async function patientPage(main, { id }) {
@@ -51,26 +57,26 @@ export async function patientPage(main, { id }) {
   ]);
 
   // progress per exercise, from completed sets of ended sessions only
-  const prog = h('section.card', { 'aria-labelledby': 'h-progress' }, h('h2', { id: 'h-progress' }, 'Progress per exercise'));
+  const prog = h('section.card', { 'aria-labelledby': 'h-progress' }, h('h2', { id: 'h-progress' }, pt('patient.progress.title')));
   main.append(prog);
-  if (progress instanceof Error) prog.append(errorBox(progress));
+  if (progress instanceof Error) prog.append(ptErrorBox(progress));
   else {
     prog.append(adherenceLine(progress.adherence));
     if (progress.liveSession) {
       prog.append(h('p.live-now', { 'data-live': progress.liveSession.sessionId },
-        h('b', 'Live now: '), `a session started ${fmtMsDate(progress.liveSession.startedAtMs)} is being recorded; it counts once it has ended. `,
-        h('a', { href: `#/patients/${encodeURIComponent(id)}/live` }, 'Watch it live')));
+        h('b', pt('patient.live.label')), ' ', pt('patient.live.text', { when: fmtMsDate(progress.liveSession.startedAtMs) }), ' ',
+        h('a', { href: `#/patients/${encodeURIComponent(id)}/live` }, pt('patient.live.watch'))));
     }
     prog.append(h('p.muted', progress.latestSessionAtMs
-      ? `Latest completed session: ${fmtMsDate(progress.latestSessionAtMs)}. Value per session: the best set's peak (the median of its repetitions' amplitudes in the exercise's direction). A set reaches its goal when that peak is within the tolerance of the goal or beyond.`
-      : 'No completed session yet.'));
+      ? pt('patient.progress.explain', { when: fmtMsDate(progress.latestSessionAtMs) })
+      : pt('patient.progress.none')));
     const list = shownExercises(progress);
     if (list.length) {
       prog.append(h('div.table-scroll', h('table.exercises',
-        h('caption.sr-only', 'Progress per exercise from completed sets'),
-        h('thead', h('tr', ['Exercise', 'Sessions', 'First', 'Latest', 'Best', 'Change', 'Trend', 'Goal', 'Sets reaching goal'].map((c) => h('th', { scope: 'col' }, c)))),
+        h('caption.sr-only', pt('patient.progress.caption')),
+        h('thead', h('tr', ['patient.col.exercise', 'patient.col.sessions', 'patient.col.first', 'patient.col.latest', 'patient.col.best', 'patient.col.change', 'patient.col.trend', 'patient.col.goal', 'patient.col.setsreaching'].map((c) => h('th', { scope: 'col' }, pt(c))))),
         h('tbody', list.map((e) => h('tr', { 'data-exercise': e.exercise },
-          h('th', { scope: 'row' }, exerciseName(e.exercise), e.prescribed ? '' : h('span.muted', ' (not in the plan)')),
+          h('th', { scope: 'row' }, exName(e.exercise), e.prescribed ? '' : h('span.muted', ` ${pt('patient.notinplan')}`)),
           h('td.num', String(e.sessions.length)),
           h('td.num', formatDeg(e.first)),
           h('td.num', h('b.latest', { 'data-deg': e.latest ?? '' }, formatDeg(e.latest))),
@@ -78,39 +84,39 @@ export async function patientPage(main, { id }) {
           h('td.num', signed(e.change)),
           h('td.num', perWeek(e.slope)),
           h('td.num', e.goal === null ? '–' : `${formatDeg(e.goal)}${e.tolerance ? ` ±${formatDeg(e.tolerance)}` : ''}`),
-          h('td', { 'data-share': e.goalShare ?? '' }, goalShareText(e), e.latestReachedGoal === true ? h('span.ok', ' · latest ✓') : e.latestReachedGoal === false ? h('span.muted', ' · latest not yet') : '')))))));
+          h('td', { 'data-share': e.goalShare ?? '' }, goalShareText(e), e.latestReachedGoal === true ? h('span.ok', ` · ${pt('patient.latest.reached')}`) : e.latestReachedGoal === false ? h('span.muted', ` · ${pt('patient.latest.notyet')}`) : '')))))));
       const grid = h('div.chart-grid.small');
       prog.append(grid);
       for (const e of list.filter((x) => x.sessions.length)) {
-        const fig = h('figure.chart', { 'data-exercise': e.exercise }, h('figcaption', h('b', exerciseName(e.exercise)),
-          ` · latest ${formatDeg(e.latest)}, best ${formatDeg(e.best)}, change ${signed(e.change)}`));
+        const fig = h('figure.chart', { 'data-exercise': e.exercise }, h('figcaption', h('b', exName(e.exercise)),
+          ` · ${pt('patient.chart.caption', { latest: formatDeg(e.latest), best: formatDeg(e.best), change: signed(e.change) })}`));
         grid.append(fig);
-        charts.push(valueChart(fig, { t: e.sessions.map((x) => x.t), series: [{ label: 'peak', values: e.sessions.map((x) => x.value), stroke: '#1d4ed8' }], goal: e.goal, tolerance: e.tolerance }));
+        charts.push(valueChart(fig, { t: e.sessions.map((x) => x.t), series: [{ label: pt('patient.chart.peak'), values: e.sessions.map((x) => x.value), stroke: '#1d4ed8' }], goal: e.goal, tolerance: e.tolerance, yLabel: pt('patient.chart.deg') }));
       }
-    } else prog.append(h('p', 'No exercise prescribed or recorded yet.'));
+    } else prog.append(h('p', pt('patient.progress.noexercise')));
   }
 
   // pain and QuickDASH beside the ROM
   if (!(progress instanceof Error)) main.append(outcomesCard(progress, charts));
 
   // sessions: named by their sets' exercises (completed sets, from the progress)
-  const sess = h('section.card', { 'aria-labelledby': 'h-sessions' }, h('h2', { id: 'h-sessions' }, 'Sessions'));
+  const sess = h('section.card', { 'aria-labelledby': 'h-sessions' }, h('h2', { id: 'h-sessions' }, pt('patient.sessions.title')));
   main.append(sess);
-  if (sessions instanceof Error) sess.append(errorBox(sessions));
-  else if (!sessions.length) sess.append(h('p', 'No sessions yet.'));
+  if (sessions instanceof Error) sess.append(ptErrorBox(sessions));
+  else if (!sessions.length) sess.append(h('p', pt('patient.sessions.none')));
   else {
     const bySession = {};
     if (!(progress instanceof Error)) {
       for (const e of progress.exercises) for (const x of e.sessions) (bySession[x.sessionId] ||= []).push({ exercise: e.exercise, ...x });
     }
     sess.append(h('div.table-scroll', h('table.sessions',
-      h('thead', h('tr', ['Started', 'Duration', 'Exercises (completed sets)', 'Repetitions', 'Peak', 'Pain before / after'].map((c) => h('th', { scope: 'col' }, c)))),
+      h('thead', h('tr', ['patient.sessions.col.started', 'patient.sessions.col.duration', 'patient.sessions.col.exercises', 'patient.sessions.col.reps', 'patient.sessions.col.peak', 'patient.sessions.col.pain'].map((c) => h('th', { scope: 'col' }, pt(c))))),
       h('tbody', sessions.map((s) => {
         const ex = bySession[s.id] || [];
         return h('tr', { 'data-session': s.id, 'data-live': s.live ? 'yes' : 'no' },
-          h('td', h('a', { href: `#/sessions/${encodeURIComponent(s.id)}` }, fmtDateTime(s.startedAt))),
-          h('td.num', s.live ? h('b', 'live now') : s.durationS !== null ? `${Math.max(1, Math.round(s.durationS / 60))} min` : '–'),
-          h('td', s.live ? h('span.muted', 'not counted until it ends') : ex.length ? ex.map((x) => `${exerciseName(x.exercise)} × ${x.sets}`).join(', ') : h('span.muted', 'no completed set')),
+          h('td', h('a', { href: `#/sessions/${encodeURIComponent(s.id)}` }, ptDateTime(s.startedAt))),
+          h('td.num', s.live ? h('b', pt('patient.sessions.live')) : s.durationS !== null ? pt('patient.sessions.min', { n: Math.max(1, Math.round(s.durationS / 60)) }) : '–'),
+          h('td', s.live ? h('span.muted', pt('patient.sessions.notcounted')) : ex.length ? ex.map((x) => `${exName(x.exercise)} × ${x.sets}`).join(', ') : h('span.muted', pt('patient.sessions.noset'))),
           h('td.num', ex.length ? ex.map((x) => String(x.repetitions)).join(' / ') : '–'),
           h('td.num', ex.length ? ex.map((x) => formatDeg(x.value)).join(' / ') : '–'),
           h('td.num', `${s.painBefore ?? '–'} / ${s.painAfter ?? '–'}`));
@@ -127,26 +133,26 @@ export async function patientPage(main, { id }) {
 
 /** Pain (0-10 before and after each ended session) and QuickDASH (0-100) over time. */
 export function outcomesCard(progress, charts, { width } = {}) {
-  const card = h('section.card.outcomes', { 'aria-labelledby': 'h-outcomes' }, h('h2', { id: 'h-outcomes' }, 'Pain and QuickDASH'));
+  const card = h('section.card.outcomes', { 'aria-labelledby': 'h-outcomes' }, h('h2', { id: 'h-outcomes' }, pt('outcomes.title')));
   const grid = h('div.chart-grid.small');
   card.append(grid);
   const pain = progress.pain.filter((x) => x.before !== null || x.after !== null);
   const lastPain = pain.at(-1);
-  const pf = h('figure.chart', { 'data-chart': 'pain' }, h('figcaption', h('b', 'Pain (0-10, numeric rating scale)'),
-    lastPain ? ` · latest: before ${lastPain.before ?? '–'}, after ${lastPain.after ?? '–'}` : ' · none reported yet'));
+  const pf = h('figure.chart', { 'data-chart': 'pain' }, h('figcaption', h('b', pt('outcomes.pain')),
+    ` · ${lastPain ? pt('outcomes.pain.latest', { before: lastPain.before ?? '–', after: lastPain.after ?? '–' }) : pt('outcomes.pain.none')}`));
   grid.append(pf);
   if (pain.length) {
     charts.push(valueChart(pf, {
-      t: pain.map((x) => x.t), y: [0, 10], yLabel: 'pain', width,
-      series: [{ label: 'before', values: pain.map((x) => x.before), stroke: '#7c3aed', dash: [4, 3] }, { label: 'after', values: pain.map((x) => x.after), stroke: '#b91c1c' }],
+      t: pain.map((x) => x.t), y: [0, 10], yLabel: pt('outcomes.pain.axis'), width,
+      series: [{ label: pt('outcomes.pain.before'), values: pain.map((x) => x.before), stroke: '#7c3aed', dash: [4, 3] }, { label: pt('outcomes.pain.after'), values: pain.map((x) => x.after), stroke: '#b91c1c' }],
     }));
   }
   const qd = progress.quickdash;
-  const qf = h('figure.chart', { 'data-chart': 'quickdash' }, h('figcaption', h('b', 'QuickDASH (0 no disability to 100)'),
-    qd.length ? ` · latest ${qd.at(-1).score.toFixed(1)} on ${fmtMsDate(qd.at(-1).t * 1000)}` : ' · not answered yet',
-    progress.quickdashDue ? h('span.muted', ' · due (offered in the patient view)') : ''));
+  const qf = h('figure.chart', { 'data-chart': 'quickdash' }, h('figcaption', h('b', pt('outcomes.qd')),
+    ` · ${qd.length ? pt('outcomes.qd.latest', { score: qd.at(-1).score.toFixed(1), when: fmtMsDate(qd.at(-1).t * 1000) }) : pt('outcomes.qd.none')}`,
+    progress.quickdashDue ? h('span.muted', ` · ${pt('outcomes.qd.due')}`) : ''));
   grid.append(qf);
-  if (qd.length) charts.push(valueChart(qf, { t: qd.map((x) => x.t), y: [0, 100], yLabel: 'score', width, series: [{ label: 'QuickDASH', values: qd.map((x) => x.score), stroke: '#166534' }] }));
+  if (qd.length) charts.push(valueChart(qf, { t: qd.map((x) => x.t), y: [0, 100], yLabel: pt('outcomes.qd.axis'), width, series: [{ label: 'QuickDASH', values: qd.map((x) => x.score), stroke: '#166534' }] }));
   return card;
 }
 
@@ -154,42 +160,49 @@ function clinicalCard(p) {
   const msg = h('p', { role: 'status' });
   const diag = h('input', { id: 'cl-diagnosis', value: p.diagnosis, maxlength: 500, autocomplete: 'off' });
   const icd = h('input', { id: 'cl-icd10', value: p.icd10 || '', maxlength: 8, autocomplete: 'off', placeholder: 'I63.9', 'aria-describedby': 'cl-icd10-help' });
-  const sel = (id, v) => h('select', { id }, SIDES.map(([val, label]) => h('option', { value: val, selected: (v || '') === val }, label)));
+  const sel = (id, v) => h('select', { id }, SIDES.map((val) => h('option', { value: val, selected: (v || '') === val }, val ? ptSide(val) : pt('clinical.side.unset'))));
   const aff = sel('cl-affected', p.affectedSide);
   const dom = sel('cl-dominant', p.dominantSide);
-  const lang = h('select', { id: 'cl-language' }, [['en', 'English'], ['es', 'Español']].map(([v, l]) => h('option', { value: v, selected: p.language === v }, l)));
-  return h('section.card', { 'aria-labelledby': 'h-clinical' }, h('h2', { id: 'h-clinical' }, 'Clinical context'),
+  // each language named in itself, so a physician who reads only one finds it
+  const lang = h('select', { id: 'cl-language', 'aria-describedby': 'cl-language-help' }, LANGUAGES.map((v) => h('option', { value: v, lang: v, selected: (p.language || 'en') === v }, v === 'es' ? 'Español' : 'English')));
+  return h('section.card', { 'aria-labelledby': 'h-clinical' }, h('h2', { id: 'h-clinical' }, pt('clinical.title')),
     h('form.clinical', {
       onsubmit: async (ev) => {
         ev.preventDefault();
         try {
-          await api.setClinical(p.id, { diagnosis: diag.value.trim(), icd10: icd.value.trim() || null, affectedSide: aff.value || null, dominantSide: dom.value || null, language: lang.value });
-          msg.textContent = 'Clinical context saved.';
+          const saved = await api.setClinical(p.id, { diagnosis: diag.value.trim(), icd10: icd.value.trim() || null, affectedSide: aff.value || null, dominantSide: dom.value || null, language: lang.value });
+          p.language = (saved && saved.language) || lang.value;
+          const shown = document.querySelector('[data-patient-language]');
+          if (shown) {
+            shown.dataset.patientLanguage = p.language;
+            shown.textContent = pt('patient.language', { language: ptLanguageName(p.language) });
+          }
+          msg.textContent = pt('clinical.saved');
           msg.className = 'ok';
-          announce('Clinical context saved');
+          announce(pt('clinical.saved'));
         } catch (e) {
-          msg.textContent = e.message;
+          msg.textContent = ptError(e);
           msg.className = 'error';
         }
       },
     },
     h('div.form-grid',
-      h('div', h('label', { for: 'cl-diagnosis' }, 'Diagnosis'), diag),
-      h('div', h('label', { for: 'cl-icd10' }, 'ICD-10 code'), icd, h('span.muted', { id: 'cl-icd10-help' }, ' e.g. I63.9')),
-      h('div', h('label', { for: 'cl-affected' }, 'Affected side'), aff),
-      h('div', h('label', { for: 'cl-dominant' }, 'Dominant side'), dom),
-      h('div', h('label', { for: 'cl-language' }, 'Language of the patient view'), lang)),
-    h('div', h('button', { type: 'submit' }, 'Save clinical context')), msg));
+      h('div', h('label', { for: 'cl-diagnosis' }, pt('clinical.diagnosis')), diag),
+      h('div', h('label', { for: 'cl-icd10' }, pt('clinical.icd10')), icd, h('span.muted', { id: 'cl-icd10-help' }, ` ${pt('clinical.icd10.help')}`)),
+      h('div', h('label', { for: 'cl-affected' }, pt('clinical.affected')), aff),
+      h('div', h('label', { for: 'cl-dominant' }, pt('clinical.dominant')), dom),
+      h('div', h('label', { for: 'cl-language' }, pt('clinical.language')), lang, h('span.muted', { id: 'cl-language-help' }, ` ${pt('clinical.language.help')}`))),
+    h('div', h('button', { type: 'submit' }, pt('clinical.save'))), msg));
 }
 
 function notesCard(patientId, notes) {
   const list = h('ol.notes');
   const show = (ns) => list.replaceChildren(...(ns.length ? ns.map((n) => h('li', { 'data-note': n.id },
-    h('p.note-meta', h('b', n.authorName || 'unknown'), ' · ', h('time', { datetime: new Date(n.createdAtMs).toISOString() }, fmtMsDate(n.createdAtMs))),
-    h('p.note-body', n.body))) : [h('li.muted', 'No notes yet.')]));
-  const card = h('section.card', { 'aria-labelledby': 'h-notes' }, h('h2', { id: 'h-notes' }, 'Notes'));
+    h('p.note-meta', h('b', n.authorName || pt('notes.unknown')), ' · ', h('time', { datetime: new Date(n.createdAtMs).toISOString() }, fmtMsDate(n.createdAtMs))),
+    h('p.note-body', n.body))) : [h('li.muted', pt('notes.none'))]));
+  const card = h('section.card', { 'aria-labelledby': 'h-notes' }, h('h2', { id: 'h-notes' }, pt('notes.title')));
   if (notes instanceof Error) {
-    card.append(errorBox(notes));
+    card.append(ptErrorBox(notes));
     return card;
   }
   let current = notes;
@@ -204,45 +217,49 @@ function notesCard(patientId, notes) {
         current = await api.addNote(patientId, body.value.trim());
         show(current);
         body.value = '';
-        msg.textContent = 'Note added.';
+        msg.textContent = pt('notes.added');
         msg.className = 'ok';
       } catch (e) {
-        msg.textContent = e.message;
+        msg.textContent = ptError(e);
         msg.className = 'error';
       }
     },
-  }, h('label', { for: 'note-body' }, 'New note (dated, with your name)'), body, h('div', h('button', { type: 'submit' }, 'Add note')), msg), list);
+  }, h('label', { for: 'note-body' }, pt('notes.new')), body, h('div', h('button', { type: 'submit' }, pt('notes.add'))), msg), list);
   return card;
 }
 
 function adherenceLine(a) {
-  return h('p.adherence', 'Adherence this week: ', h('b', { 'data-adherence': a.week ?? '' }, formatPercent(a.week)),
-    a.prescribed ? ` (${a.done} of ${a.prescribed} prescribed sessions)` : a.done !== null ? ` (${a.done} sessions, none prescribed)` : ' (no prescription yet)',
-    a.ratio !== null ? ` · since the first prescription: ${formatPercent(a.ratio)}` : '');
+  return h('p.adherence', pt('patient.adherence'), ' ', h('b', { 'data-adherence': a.week ?? '' }, formatPercent(a.week)), ' ',
+    a.prescribed ? pt('patient.adherence.of', { done: a.done, of: a.prescribed }) : a.done !== null ? pt('patient.adherence.noplan', { done: a.done }) : pt('patient.adherence.none'),
+    a.ratio !== null ? ` · ${pt('patient.adherence.since', { pct: formatPercent(a.ratio) })}` : '');
 }
 
 /** The plan editor: ordered items (exercise, side, sets, repetitions, goal, tolerance, hold, rest), sessions per week. */
 function prescriptionEditor(patientId, pres) {
-  const card = h('section.card', { 'aria-labelledby': 'h-rx' }, h('h2', { id: 'h-rx' }, 'Exercise plan'));
+  const card = h('section.card', { 'aria-labelledby': 'h-rx' }, h('h2', { id: 'h-rx' }, pt('plan.title')));
   if (pres instanceof Error) {
-    card.append(errorBox(pres));
+    card.append(ptErrorBox(pres));
     return card;
   }
-  card.append(h('p.muted', pres && pres.createdAtMs ? `In force since ${fmtMsDate(pres.createdAtMs)}${pres.startDate ? ` (start date ${pres.startDate})` : ''}. Saving writes a new version from now on; the earlier ones are kept.` : 'No plan yet.'));
+  card.append(h('p.muted', pres && pres.createdAtMs
+    ? `${pt('plan.since', { when: fmtMsDate(pres.createdAtMs) })}${pres.startDate ? ` ${pt('plan.start', { date: pres.startDate })}` : ''}. ${pt('plan.versions')}`
+    : pt('plan.none')));
   const tbody = h('tbody');
   let n = 0;
   const rows = [];
+  const lang = physicianLanguage();
   const num = (cls, value, label, min, max, step = 1) => h(`input.${cls}`, { type: 'number', min, max, step, value: value ?? '', 'aria-label': label });
   const addRow = (it) => {
     const k = n++;
-    const ex = h('select.rx-exercise', { 'aria-label': `Item ${k + 1}: exercise` }, catalogue().map((e) => h('option', { value: e.id, selected: e.id === it.exercise }, e.name.en)));
-    const side = h('select.rx-side', { 'aria-label': `Item ${k + 1}: side` }, ['right', 'left'].map((v) => h('option', { value: v, selected: v === it.side }, v)));
-    const sets = num('rx-sets', it.sets, `Item ${k + 1}: sets`, 1, 20);
-    const reps = num('rx-reps', it.repetitions, `Item ${k + 1}: repetitions per set`, 1, 100);
-    const goal = num('rx-goal', it.goalDeg, `Item ${k + 1}: goal (degrees)`, 1, 360);
-    const tol = num('rx-tol', it.toleranceDeg, `Item ${k + 1}: tolerance (degrees)`, 0, 90);
-    const hold = num('rx-hold', it.holdS ?? '', `Item ${k + 1}: hold (seconds, optional)`, 0, 120, 0.5);
-    const rest = num('rx-rest', it.restS, `Item ${k + 1}: rest between sets (seconds)`, 0, 600);
+    const item = (what) => pt('plan.item', { n: k + 1, what });
+    const ex = h('select.rx-exercise', { 'aria-label': item(pt('plan.col.exercise')) }, catalogue().map((e) => h('option', { value: e.id, selected: e.id === it.exercise }, e.name[lang] || e.name.en)));
+    const side = h('select.rx-side', { 'aria-label': item(pt('plan.col.side')) }, ['right', 'left'].map((v) => h('option', { value: v, selected: v === it.side }, ptSide(v))));
+    const sets = num('rx-sets', it.sets, item(pt('plan.col.sets')), 1, 20);
+    const reps = num('rx-reps', it.repetitions, item(pt('plan.label.reps')), 1, 100);
+    const goal = num('rx-goal', it.goalDeg, item(pt('plan.label.goal')), 1, 360);
+    const tol = num('rx-tol', it.toleranceDeg, item(pt('plan.label.tolerance')), 0, 90);
+    const hold = num('rx-hold', it.holdS ?? '', item(pt('plan.label.hold')), 0, 120, 0.5);
+    const rest = num('rx-rest', it.restS, item(pt('plan.label.rest')), 0, 600);
     ex.addEventListener('change', () => {
       const d = exerciseDef(ex.value);
       if (d) {
@@ -251,7 +268,7 @@ function prescriptionEditor(patientId, pres) {
       }
     });
     const row = { ex, side, sets, reps, goal, tol, hold, rest };
-    const remove = h('button.link', { type: 'button', 'aria-label': `Remove item ${k + 1}`, onclick: () => { rows.splice(rows.indexOf(row), 1); row.el.remove(); } }, 'Remove');
+    const remove = h('button.link', { type: 'button', 'aria-label': pt('plan.remove.label', { n: k + 1 }), onclick: () => { rows.splice(rows.indexOf(row), 1); row.el.remove(); } }, pt('plan.remove'));
     row.el = h('tr', { 'data-item': k }, h('td', ex), h('td', side), h('td', sets), h('td', reps), h('td', goal), h('td', tol), h('td', hold), h('td', rest), h('td', remove));
     rows.push(row);
     tbody.append(row.el);
@@ -273,12 +290,12 @@ function prescriptionEditor(patientId, pres) {
   card.append(h('form.rx', {
     onsubmit: async (ev) => {
       ev.preventDefault();
-      if (!rows.length) return fail('Add at least one exercise.');
+      if (!rows.length) return fail(pt('plan.error.empty'));
       const out = [];
       for (const [i, r] of rows.entries()) {
         const v = (x) => Number(x.value);
-        if (!(v(r.sets) >= 1 && v(r.reps) >= 1)) return fail(`Item ${i + 1}: give the sets and repetitions.`);
-        if (!(v(r.goal) > 0)) return fail(`Item ${i + 1}: give a goal in degrees.`);
+        if (!(v(r.sets) >= 1 && v(r.reps) >= 1)) return fail(pt('plan.error.sets', { n: i + 1 }));
+        if (!(v(r.goal) > 0)) return fail(pt('plan.error.goal', { n: i + 1 }));
         out.push({
           exercise: r.ex.value, side: r.side.value, sets: v(r.sets), repetitions: v(r.reps), goalDeg: v(r.goal),
           toleranceDeg: r.tol.value === '' ? 0 : v(r.tol), holdS: r.hold.value === '' ? null : v(r.hold), restS: r.rest.value === '' ? 0 : v(r.rest),
@@ -286,21 +303,21 @@ function prescriptionEditor(patientId, pres) {
       }
       try {
         await api.putPrescription(patientId, { items: out, sessionsPerWeek: Number(perWeekIn.value), startDate: start.value || undefined });
-        msg.textContent = 'Plan saved.';
+        msg.textContent = pt('plan.saved');
         msg.className = 'ok';
-        announce('Plan saved');
+        announce(pt('plan.saved'));
       } catch (e) {
-        fail(e.message);
+        fail(ptError(e));
       }
     },
   },
   h('div.table-scroll', h('table.plan',
-    h('thead', h('tr', ['Exercise', 'Side', 'Sets', 'Repetitions', 'Goal (°)', 'Tolerance (°)', 'Hold (s)', 'Rest (s)'].map((c) => h('th', { scope: 'col' }, c)), h('th', { scope: 'col' }, h('span.sr-only', 'Action')))),
+    h('thead', h('tr', ['plan.col.exercise', 'plan.col.side', 'plan.col.sets', 'plan.col.reps', 'plan.col.goal', 'plan.col.tolerance', 'plan.col.hold', 'plan.col.rest'].map((c) => h('th', { scope: 'col' }, pt(c))), h('th', { scope: 'col' }, h('span.sr-only', pt('plan.col.action'))))),
     tbody)),
-  h('div', h('button.secondary', { type: 'button', onclick: () => addRow(defaultItem()) }, 'Add an exercise')),
-  h('div.row', h('label', { for: 'rx-per-week' }, 'Sessions per week'), perWeekIn, h('label', { for: 'rx-start' }, 'Start date (optional)'), start),
-  h('p.muted', 'The goal is the angle to reach in the exercise\'s direction (for a two-sided movement, the whole arc); a set reaches it when its repetitions\' median peak is within the tolerance of the goal or beyond.'),
-  h('div', h('button', { type: 'submit' }, 'Save plan')), msg));
+  h('div', h('button.secondary', { type: 'button', onclick: () => addRow(defaultItem()) }, pt('plan.addexercise'))),
+  h('div.row', h('label', { for: 'rx-per-week' }, pt('plan.perweek')), perWeekIn, h('label', { for: 'rx-start' }, pt('plan.startdate')), start),
+  h('p.muted', pt('plan.explain')),
+  h('div', h('button', { type: 'submit' }, pt('plan.save'))), msg));
   return card;
 }
 
@@ -312,89 +329,103 @@ function pairingCard(patientId) {
       btn.disabled = true;
       try {
         const p = await api.createPairing(patientId);
+        // the patient's app opens this link (telearm-agent app --pair-link URL): the
+        // address of this server, as the physician's browser reached it, and the code
+        const server = location.origin;
+        const link = pairingLink(server, p.code);
         out.replaceChildren(
-          h('p', 'Type this one-time code into the telearm program on the patient’s computer (telearm-agent pair):'),
+          h('p', pt('pairing.code.intro')),
           h('p.code', { 'data-code': p.code }, p.code),
-          p.expiresAt ? h('p.muted', `Valid until ${fmtDateTime(p.expiresAt)}.`) : '');
+          p.expiresAt ? h('p.muted', pt('pairing.valid', { when: ptDateTime(p.expiresAt) })) : '',
+          h('p', pt('pairing.link.intro')),
+          h('p', h('a.pair-link', { href: link, 'data-pair-link': link }, link)),
+          h('h3', pt('pairing.read.title')),
+          h('ol.pair-steps',
+            h('li', pt('pairing.read.install')),
+            h('li', pt('pairing.read.open')),
+            h('li', pt('pairing.read.address'), ' ', h('b.pair-server', { 'data-server': server }, server)),
+            h('li', pt('pairing.read.code'), ' ', h('b', p.code)),
+            h('li', pt('pairing.read.done'))));
       } catch (e) {
-        out.replaceChildren(errorBox(e));
+        out.replaceChildren(ptErrorBox(e));
       } finally {
         btn.disabled = false;
       }
     },
-  }, 'Pair a device');
-  return h('section.card', { 'aria-labelledby': 'h-pair' }, h('h2', { id: 'h-pair' }, 'Device pairing'),
-    h('p', 'Pairing links the patient’s sensor kit to this patient. A new code replaces any earlier unused one.'), btn, out);
+  }, pt('pairing.button'));
+  return h('section.card', { 'aria-labelledby': 'h-pair' }, h('h2', { id: 'h-pair' }, pt('pairing.title')),
+    h('p', pt('pairing.intro')), btn, out);
 }
-
-const fmtMs = (ms) => (ms ? fmtDateTime(new Date(ms).toISOString()) : '–');
 
 /** Patient-view links: make one for the patient, see and withdraw the earlier ones. */
 function patientLinkCard(patientId) {
   const out = h('div.pv-new', { 'aria-live': 'polite' });
   const list = h('div.pv-list');
-  const days = h('select', { id: 'pv-days' }, [7, 30, 90].map((d) => h('option', { value: d, selected: d === 30 }, `${d} days`)));
+  const days = h('select', { id: 'pv-days' }, [7, 30, 90].map((d) => h('option', { value: d, selected: d === 30 }, pt('pvlink.days', { n: d }))));
+  const stateText = (l) => (l.revokedAtMs ? pt('pvlink.state.withdrawn') : l.active ? pt('pvlink.state.active') : pt('pvlink.state.expired'));
   const refresh = async () => {
     try {
       const links = await api.listPatientLinks(patientId);
-      if (!links.length) return list.replaceChildren(h('p.muted', 'No links made yet.'));
+      if (!links.length) return list.replaceChildren(h('p.muted', pt('pvlink.none')));
       list.replaceChildren(h('div.table-scroll', h('table.pv-links',
-        h('thead', h('tr', ['Made', 'Valid until', 'Last opened', 'State'].map((c) => h('th', { scope: 'col' }, c)),
-          h('th', { scope: 'col' }, h('span.sr-only', 'Action')))),
-        h('tbody', links.map((l) => h('tr', { 'data-link': l.id },
-          h('td', fmtMs(l.createdAtMs)), h('td', fmtMs(l.expiresAtMs)), h('td', fmtMs(l.lastUsedAtMs)),
-          h('td', l.revokedAtMs ? 'withdrawn' : l.active ? 'active' : 'expired'),
+        h('thead', h('tr', ['pvlink.col.made', 'pvlink.col.until', 'pvlink.col.opened', 'pvlink.col.state'].map((c) => h('th', { scope: 'col' }, pt(c))),
+          h('th', { scope: 'col' }, h('span.sr-only', pt('pvlink.col.action'))))),
+        h('tbody', links.map((l) => h('tr', { 'data-link': l.id, 'data-state': l.revokedAtMs ? 'withdrawn' : l.active ? 'active' : 'expired' },
+          h('td', fmtMsDate(l.createdAtMs)), h('td', fmtMsDate(l.expiresAtMs)), h('td', fmtMsDate(l.lastUsedAtMs)),
+          h('td', stateText(l)),
           h('td', l.active ? h('button', {
             type: 'button',
-            'aria-label': `Withdraw the link made ${fmtMs(l.createdAtMs)}`,
+            'data-action': 'withdraw',
+            'aria-label': pt('pvlink.withdraw.label', { when: fmtMsDate(l.createdAtMs) }),
             onclick: async (ev) => {
               ev.target.disabled = true;
               try {
                 await api.revokePatientLink(patientId, l.id);
-                announce('Link withdrawn');
+                announce(pt('pvlink.withdrawn'));
               } catch (e) {
-                list.append(errorBox(e));
+                list.append(ptErrorBox(e));
               }
               refresh();
             },
-          }, 'Withdraw') : '')))))));
+          }, pt('pvlink.withdraw')) : '')))))));
     } catch (e) {
-      list.replaceChildren(errorBox(e));
+      list.replaceChildren(ptErrorBox(e));
     }
   };
   const btn = h('button', {
     type: 'button',
+    'data-action': 'make-link',
     onclick: async () => {
       btn.disabled = true;
       try {
         const l = await api.createPatientLink(patientId, Number(days.value));
-        const field = h('input.pv-url', { id: 'pv-url', type: 'text', readonly: true, value: l.url, 'aria-label': 'Link for the patient' });
+        const field = h('input.pv-url', { id: 'pv-url', type: 'text', readonly: true, value: l.url, 'aria-label': pt('pvlink.field') });
         const copy = h('button', {
           type: 'button',
           onclick: async () => {
             field.select();
             try {
               await navigator.clipboard.writeText(l.url);
-              announce('Link copied');
+              announce(pt('pvlink.copied'));
             } catch {
-              announce('Select the link and copy it');
+              announce(pt('pvlink.copyself'));
             }
           },
-        }, 'Copy');
+        }, pt('pvlink.copy'));
         out.replaceChildren(
-          h('p', 'Give this link to the patient (it is shown only now). It opens their own page without an account:'),
+          h('p', pt('pvlink.give')),
           h('div.row', field, copy),
-          h('p.muted', `Valid until ${fmtMs(l.expiresAtMs)}, or until you withdraw it below.`));
+          h('p.muted', pt('pvlink.valid', { when: fmtMsDate(l.expiresAtMs) })));
         refresh();
       } catch (e) {
-        out.replaceChildren(errorBox(e));
+        out.replaceChildren(ptErrorBox(e));
       } finally {
         btn.disabled = false;
       }
     },
-  }, 'Make a link for the patient');
+  }, pt('pvlink.make'));
   refresh();
-  return h('section.card', { 'aria-labelledby': 'h-pv' }, h('h2', { id: 'h-pv' }, 'Patient view link'),
-    h('p', 'The patient opens this link on their tablet or computer to see their arm live with the exercise’s target zone and repetition count, and their progress in plain words. Whoever has the link sees this patient’s page (nothing else), so give it only to the patient; withdraw it if it is lost.'),
-    h('div.row', h('label', { for: 'pv-days' }, 'Valid for'), days, btn), out, list);
+  return h('section.card', { 'aria-labelledby': 'h-pv' }, h('h2', { id: 'h-pv' }, pt('pvlink.title')),
+    h('p', pt('pvlink.intro')),
+    h('div.row', h('label', { for: 'pv-days' }, pt('pvlink.validfor')), days, btn), out, list);
 }
