@@ -357,6 +357,12 @@ fn routes() -> Routes {
         .post("/api/v1/pair", Public, patients::pair_device)
         .websocket("/api/v1/ingest", Device, ingest::ingest_ws)
         .get("/api/v1/device/plan", Device, patients::device_plan)
+        .get("/api/v1/device/language", Device, patients::device_language)
+        .post(
+            "/api/v1/device/language",
+            Device,
+            patients::set_device_language,
+        )
         .get("/api/v1/admin/audit", Admin, admin::audit_log)
         .get("/api/v1/admin/users", Admin, admin::list_users)
 }

@@ -13,6 +13,7 @@ use crate::error::{Error, Result};
 use crate::store::{
     ClinicalContext, Device, JointTarget, Note, Patient, PlanItem, Prescription, now_ms,
 };
+use telearm_exercise::Language;
 use telearm_exercise::catalogue::from_legacy_name;
 
 /// The patient if the current physician cares for them, else 404 (the existence of other
@@ -174,12 +175,7 @@ pub async fn device_plan(
     State(state): State<AppState>,
     headers: axum::http::HeaderMap,
 ) -> Result<Json<Option<DevicePlan>>> {
-    let token = crate::ingest::bearer(&headers).ok_or(Error::DeviceUnauthorized)?;
-    let device = state
-        .db
-        .device_by_token_hash(&token_hash(token))
-        .await?
-        .ok_or(Error::DeviceUnauthorized)?;
+    let device = bearer_device(&state, &headers).await?;
     let plan = state
         .db
         .prescriptions_of(device.patient_id)
@@ -192,6 +188,65 @@ pub async fn device_plan(
             items: p.items,
         });
     Ok(Json(plan))
+}
+
+/// The paired, unrevoked device of `Authorization: Bearer <device token>`, else 401.
+async fn bearer_device(state: &AppState, headers: &axum::http::HeaderMap) -> Result<Device> {
+    let token = crate::ingest::bearer(headers).ok_or(Error::DeviceUnauthorized)?;
+    state
+        .db
+        .device_by_token_hash(&token_hash(token))
+        .await?
+        .ok_or(Error::DeviceUnauthorized)
+}
+
+/// The patient's language, as `GET` and `POST /api/v1/device/language` carry it.
+#[derive(Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DeviceLanguage {
+    /// `"en"` or `"es"`.
+    pub language: Language,
+}
+
+/// `GET /api/v1/device/language` (the agent, bearer token): the language the patient's
+/// texts are in (set by the physician in the clinical context, or by the patient), so the
+/// patient's app follows the physician's choice. 401 for a missing or revoked token.
+pub async fn device_language(
+    State(state): State<AppState>,
+    headers: axum::http::HeaderMap,
+) -> Result<Json<DeviceLanguage>> {
+    let device = bearer_device(&state, &headers).await?;
+    let patient = state
+        .db
+        .patient_by_id(device.patient_id)
+        .await?
+        .ok_or(Error::DeviceUnauthorized)?;
+    Ok(Json(DeviceLanguage {
+        language: patient.clinical.language,
+    }))
+}
+
+/// `POST /api/v1/device/language` `{"language":"en"|"es"}` (the agent, bearer token): the
+/// patient chose another language in their app; the patient view and the physician's
+/// pages show it from now on. The body is read after the token, so a stranger learns
+/// nothing from a 400.
+pub async fn set_device_language(
+    State(state): State<AppState>,
+    headers: axum::http::HeaderMap,
+    body: axum::body::Bytes,
+) -> Result<Json<DeviceLanguage>> {
+    let device = bearer_device(&state, &headers).await?;
+    let choice: DeviceLanguage = serde_json::from_slice(&body).map_err(|e| {
+        Error::BadRequest(format!(
+            "the body must be {{\"language\": \"en\"}} or {{\"language\": \"es\"}}: {e}"
+        ))
+    })?;
+    state
+        .db
+        .set_language(device.patient_id, choice.language)
+        .await?;
+    tracing::info!(device = %device.id, language = choice.language.code(), "patient language set by the app");
+    Ok(Json(choice))
 }
 
 /// `GET /api/v1/patients/{id}/devices`.

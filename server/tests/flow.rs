@@ -939,3 +939,85 @@ async fn live_stream_reaches_the_physician() {
     assert_eq!(got[1]["session_id"], sid.to_string());
     app.server.shutdown().await.unwrap();
 }
+
+/// The patient's language: the physician sets it in the clinical context, the patient's
+/// app reads it with its device token and may change it; a revoked device may do neither.
+#[tokio::test]
+async fn the_patients_language_reaches_the_device_and_back() {
+    let app = TestApp::spawn().await;
+    let mut alice = app.user("alice", Role::Physician).await;
+    let patient = alice.create_patient("Ana").await;
+    let (device, token) = alice.pair(patient).await;
+    let addr = app.addr();
+    let device_get = |token: String| async move {
+        let (status, text) = raw_request(
+            addr,
+            &format!("GET /api/v1/device/language HTTP/1.1\r\nAuthorization: Bearer {token}\r\n"),
+            b"",
+        )
+        .await;
+        (
+            status,
+            text.split("\r\n\r\n").nth(1).unwrap_or("").to_owned(),
+        )
+    };
+    let device_post = |token: String, body: &'static str| async move {
+        raw_request(
+            addr,
+            &format!(
+                "POST /api/v1/device/language HTTP/1.1\r\nAuthorization: Bearer {token}\r\nContent-Type: application/json\r\n"
+            ),
+            body.as_bytes(),
+        )
+        .await
+        .0
+    };
+    // English until someone says otherwise
+    let (status, body) = device_get(token.clone()).await;
+    assert_eq!(status, 200, "{body}");
+    assert!(body.contains(r#""language":"en""#), "{body}");
+
+    // the physician sets Spanish in the clinical context: the device reads it
+    let r = alice
+        .post_json(
+            &format!("/api/v1/patients/{patient}/clinical"),
+            &serde_json::json!({"diagnosis": "stroke", "icd10": null, "affected_side": "left",
+                                "dominant_side": "right", "language": "es"}),
+        )
+        .await;
+    assert_eq!(r.status, 200, "{}", r.body);
+    let (_, body) = device_get(token.clone()).await;
+    assert!(body.contains(r#""language":"es""#), "{body}");
+
+    // the patient switches back to English in the app: the physician's page shows it
+    assert_eq!(
+        device_post(token.clone(), r#"{"language":"en"}"#).await,
+        200
+    );
+    let p = alice.get(&format!("/api/v1/patients/{patient}")).await;
+    assert_eq!(p.json()["language"], "en", "{}", p.body);
+    // not a language, or not the body's shape: 400, nothing changed
+    assert_eq!(
+        device_post(token.clone(), r#"{"language":"fr"}"#).await,
+        400
+    );
+    assert_eq!(device_post(token.clone(), r#"{"lang":"es"}"#).await, 400);
+    let p = alice.get(&format!("/api/v1/patients/{patient}")).await;
+    assert_eq!(p.json()["language"], "en");
+
+    // without a token, with a wrong one or after revocation: 401
+    assert_eq!(device_get("nope".into()).await.0, 401);
+    assert_eq!(
+        device_post("nope".into(), r#"{"language":"es"}"#).await,
+        401
+    );
+    let r = alice
+        .post_json(
+            &format!("/api/v1/patients/{patient}/devices/{device}/revoke"),
+            &serde_json::json!({}),
+        )
+        .await;
+    assert_eq!(r.status, 200, "{}", r.body);
+    assert_eq!(device_get(token.clone()).await.0, 401);
+    assert_eq!(device_post(token, r#"{"language":"es"}"#).await, 401);
+}
