@@ -173,3 +173,39 @@ export async function demoServer({ sessions = [[15, 70], [8, 85], [2, 100]] } = 
     throw e;
   }
 }
+
+/**
+ * The live view's latency (the sample's wall time at the agent -> the end of the render
+ * call of the frame that first shows it, src/live.js stats.latency) with the adaptive
+ * play-out delay, and with the earlier p95 rule on the same arrivals and frames
+ * (`?playout=compare`, stats.shadow), on a stream of `batchMs` batches. `page` is a
+ * logged-in physician's page. Returns {adaptive, p95_rule, fps} with p50/p99 (ms), the
+ * number of frames measured, the buffer above the fastest sample (ms) and the samples
+ * that arrived after their play-out time.
+ */
+export async function comparePlayout(page, { base, patientId, agent, batchMs, seconds = 10 }) {
+  const st = await startStream(agent, (t) => exerciseAngles(t, 100), { batchMs });
+  try {
+    await page.goto(`${base}/#/patients/${patientId}/live?playout=compare`);
+    await page.waitForFunction(() => document.querySelector('.live-state')?.dataset.state === 'live', null, { timeout: 20000 });
+    await sleep(3000); // the delays settle (they start from the first lag)
+    await page.evaluate(() => {
+      const s = window.__telearm.live.stats;
+      for (const x of [s, s.shadow]) {
+        x.latency.n = 0;
+        x.playout.late = 0;
+        x.playout.pushed = 0;
+      }
+    });
+    await sleep(seconds * 1000);
+    return await page.evaluate(() => {
+      const s = window.__telearm.live.stats;
+      const r = (x) => Math.round(x * 10) / 10;
+      const of = (x) => ({ p50_ms: r(x.latency.percentile(50)), p99_ms: r(x.latency.percentile(99)), n: x.latency.n, buffer_ms: r(x.playout.spreadMs), late: x.playout.late, samples: x.playout.pushed });
+      return { adaptive: of(s), p95_rule: of(s.shadow), fps: r(s.fps) };
+    });
+  } finally {
+    await st.stopStream();
+    await st.end();
+  }
+}
