@@ -249,6 +249,21 @@ async function main() {
       await shot(page, '02b-patients-es');
       const v = await axeViolations(page);
       assert(v.length === 0, `axe on the Spanish patient list: ${v.join('; ')}`);
+      // the live view and a session page speak it too
+      await page.goto(`${base}/#/patients/${patient.id}/live`);
+      await ready(page);
+      await page.waitForFunction(() => document.querySelector('.live-state')?.dataset.state === 'offline', null, { timeout: 10000 });
+      const banner = await page.textContent('.live-state');
+      assert(banner.startsWith('Paciente desconectado'), `live banner: ${banner}`);
+      assert((await page.textContent('table.readouts caption')) === 'Ángulos articulares ahora', 'live readouts caption');
+      await shot(page, '05b-live-es');
+      const sess = await a.req('GET', `/api/v1/patients/${patient.id}/sessions`);
+      await page.goto(`${base}/#/sessions/${(sess.sessions || sess)[0].id}`);
+      await ready(page);
+      assert((await page.textContent('#h-sets')) === 'Series', 'session page sets heading');
+      assert((await page.textContent('tr[data-joint="elbow_flexion"] th')) === 'Flexión de codo', 'session ROM joint name');
+      await page.goto(`${base}/#/patients`);
+      await ready(page);
       await page.click('button[data-ui-lang="en"]');
       await page.waitForFunction(() => document.querySelector('main h1')?.textContent === 'Patients', null, { timeout: 10000 });
       assert(await page.evaluate(() => document.documentElement.lang) === 'en', 'html lang is not en again');
