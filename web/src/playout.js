@@ -13,8 +13,9 @@
 //               speeds up a little until the latency is back down)
 //   show     = the newest sample with t <= now - delay
 //
-// So the delay is sized to the jitter measured on this connection: about the batch
-// interval plus a few ms with the agent's 20 ms batches, more on a bursty link, and never
+// So the delay is sized to the jitter measured on this connection: on a steady link the
+// batch interval less one sample period, plus 5 ms (15 ms for the agent's 20 ms batches,
+// 95 ms for 100 ms ones), more on a bursty link (fewer late samples for more latency), never
 // more than `maxJitterMs` (a spool resend after an outage is shown late rather than
 // making the live view lag by a second for the next seconds). The high percentile, not
 // the maximum, keeps one stalled frame or GC pause from adding its length to the latency.
