@@ -192,7 +192,9 @@ export async function comparePlayout(page, { base, patientId, agent, batchMs, se
     await page.evaluate(() => {
       const s = window.__telearm.live.stats;
       for (const x of [s, s.shadow]) {
+        // empty the window: its percentile reads the first n slots, so the write index too
         x.latency.n = 0;
+        x.latency.i = 0;
         x.playout.late = 0;
         x.playout.pushed = 0;
       }

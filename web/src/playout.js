@@ -7,7 +7,7 @@
 //   lag_i    = arrival_i - t_i        (local ms minus stream ms, per sample: the constant
 //                                      offset between the two clocks plus the transport)
 //   jitter_i = lag_i - min(lag)       (over the window: what the fastest sample did not wait)
-//   target   = min(lag) + min(q99(jitter), maxJitterMs) + marginMs
+//   target   = min(lag) + min(q95(jitter), maxJitterMs) + marginMs
 //   delay    -> target, smoothly: rising at most `riseRate` ms per ms (the arm slows
 //               down, never steps back), falling exponentially with `fallTauMs` (the arm
 //               speeds up a little until the latency is back down)
@@ -19,6 +19,10 @@
 // more than `maxJitterMs` (a spool resend after an outage is shown late rather than
 // making the live view lag by a second for the next seconds). The high percentile, not
 // the maximum, keeps one stalled frame or GC pause from adding its length to the latency.
+// The 95th, not the 99th: the live view's goal is its latency at the 99th percentile
+// (issue 14), and a delay that covers the jitter's 99th percentile puts that tail into
+// every frame's latency (measured: docs/benchmarks.md); `quantile: 0.99` leaves no sample
+// late on a bursty link for that price.
 // Samples of the relay's catch-up (`measure = false`) are old by design and are not
 // jitter. `mode: 'p95'` is the earlier rule (delay = 95th percentile of the lag, recomputed
 // at every sample, unsmoothed), kept for the side-by-side measurement
@@ -28,8 +32,8 @@
 
 export const PLAYOUT_DEFAULTS = Object.freeze({
   mode: 'adaptive',
-  /** The jitter percentile the delay covers. */
-  quantile: 0.99,
+  /** The jitter percentile the delay covers (0.95: about 5 % of a bursty link's samples come late). */
+  quantile: 0.95,
   /** Added to the percentile: the scheduling noise of the page's own frames. */
   marginMs: 5,
   /** Upper bound of the jitter allowance. */
