@@ -10,7 +10,7 @@ import { createRequire } from 'node:module';
 import fs from 'node:fs';
 import path from 'node:path';
 import { launchBrowser, makeRunner } from './lib.mjs';
-import { ART, PASSWORD, assert, demoServer, exerciseAngles, sleep, startStream } from './setup.mjs';
+import { ART, PASSWORD, assert, comparePlayout, demoServer, exerciseAngles, sleep, startStream } from './setup.mjs';
 import { formatDeg, parseDeg, signed, JOINT_KEYS } from '../src/joints.js';
 
 const metrics = {};
@@ -182,11 +182,93 @@ async function main() {
       assert(notes.length === 1 && notes[0].author_name === 'Dr. Alvarez', JSON.stringify(notes));
     });
 
-    await test('device pairing shows a one-time code', async () => {
+    await test('device pairing shows a one-time code, a pairing link and what to read to the patient', async () => {
       await page.click('text=Pair a device');
       await page.waitForSelector('.code[data-code]');
       const c = await page.getAttribute('.code', 'data-code');
       assert(/^[0-9A-Z]{4}-[0-9A-Z]{4}$/.test(c), `code ${c}`);
+      // the link the patient's app opens (telearm-agent app --pair-link URL): this server and the code
+      const link = await page.getAttribute('a.pair-link', 'href');
+      assert(link === `telearm://pair?server=${encodeURIComponent(base)}&code=${c}`, `pairing link ${link}`);
+      const q = new URLSearchParams(link.slice(link.indexOf('?') + 1));
+      assert(q.get('server') === base && q.get('code') === c, `link fields ${[...q]}`);
+      const steps = await page.textContent('ol.pair-steps');
+      assert(steps.includes('Install telearm') && steps.includes(base) && steps.includes(c), `instructions: ${steps}`);
+      // the code really pairs: the server takes it once
+      const paired = await fetch(`${base}/api/v1/pair`, { method: 'POST', headers: { 'Content-Type': 'application/json' }, body: JSON.stringify({ code: q.get('code'), device_name: 'e2e pairing link' }) });
+      assert(paired.ok, `pairing with the link's code: HTTP ${paired.status}`);
+      await shot(page, '03b-pairing');
+    });
+
+    await test('the physician sets the patient\'s language: shown on the list and the page, the patient view follows', async () => {
+      await page.selectOption('#cl-language', 'es');
+      await page.click('text=Save clinical context');
+      await page.waitForFunction(() => document.querySelector('[data-patient-language]')?.dataset.patientLanguage === 'es', null, { timeout: 10000 });
+      const pt = await a.req('GET', `/api/v1/patients/${patient.id}`);
+      assert(pt.language === 'es', `server language ${pt.language}`);
+      assert((await page.textContent('[data-patient-language]')).includes('Spanish'), 'the page does not say Spanish');
+      await page.goto(`${base}/#/patients/${patient.id}/tablet`);
+      await ready(page);
+      await page.waitForFunction(() => document.querySelector('main h1')?.textContent === 'Hola, Demo Patient', null, { timeout: 10000 });
+      assert(await page.evaluate(() => document.documentElement.lang) === 'es', 'the patient view is not lang=es');
+      await page.goto(`${base}/#/patients`);
+      await ready(page);
+      assert((await page.getAttribute(`tr[data-patient="${patient.id}"] td[data-language]`, 'data-language')) === 'es', 'the list does not show es');
+      assert(await page.evaluate(() => document.documentElement.lang) === 'en', 'the physician\'s pages are not lang=en again');
+      // back to English for the rest of the run, through the same form
+      await page.goto(`${base}/#/patients/${patient.id}`);
+      await ready(page);
+      await page.selectOption('#cl-language', 'en');
+      await page.click('text=Save clinical context');
+      await page.waitForFunction(() => document.querySelector('[data-patient-language]')?.dataset.patientLanguage === 'en', null, { timeout: 10000 });
+      assert((await a.req('GET', `/api/v1/patients/${patient.id}`)).language === 'en', 'language not back to en');
+    });
+
+    await test('the physician\'s app in Spanish: the header switch, remembered in the browser, <html lang>', async () => {
+      await page.goto(`${base}/#/patients/${patient.id}`);
+      await ready(page);
+      await page.click('button[data-ui-lang="es"]');
+      await page.waitForFunction(() => document.querySelector('#h-progress')?.textContent === 'Evolución por ejercicio', null, { timeout: 10000 });
+      assert(await page.evaluate(() => document.documentElement.lang) === 'es', 'html lang is not es');
+      assert((await page.getAttribute('button[data-ui-lang="es"]', 'aria-pressed')) === 'true', 'the switch does not show Spanish pressed');
+      const nav = await page.textContent('#nav');
+      assert(nav.includes('Pacientes') && nav.includes('Cerrar sesión'), `nav: ${nav}`);
+      for (const [sel, want] of [['#h-clinical', 'Contexto clínico'], ['#h-rx', 'Plan de ejercicios'], ['#h-pair', 'Vincular el dispositivo'], ['tr[data-exercise="elbow_flexion"] th', 'Flexión de codo']]) {
+        const got = await page.textContent(sel);
+        assert(got.startsWith(want), `${sel}: "${got}", want "${want}"`);
+      }
+      await shot(page, '03c-patient-es');
+      // remembered in this browser: a reload and another page stay Spanish
+      await page.reload();
+      await ready(page);
+      await page.goto(`${base}/#/patients`);
+      await ready(page);
+      assert((await page.textContent('main h1')) === 'Pacientes', 'the list is not in Spanish after a reload');
+      const head = await page.textContent('table.patients thead');
+      assert(head.includes('Adherencia esta semana'), `list header: ${head}`);
+      await shot(page, '02b-patients-es');
+      const v = await axeViolations(page);
+      assert(v.length === 0, `axe on the Spanish patient list: ${v.join('; ')}`);
+      // the live view and a session page speak it too
+      await page.goto(`${base}/#/patients/${patient.id}/live`);
+      await ready(page);
+      await page.waitForFunction(() => document.querySelector('.live-state')?.dataset.state === 'offline', null, { timeout: 10000 });
+      const banner = await page.textContent('.live-state');
+      assert(banner.startsWith('Paciente desconectado'), `live banner: ${banner}`);
+      assert((await page.textContent('table.readouts caption')) === 'Ángulos articulares ahora', 'live readouts caption');
+      await shot(page, '05b-live-es');
+      const sess = await a.req('GET', `/api/v1/patients/${patient.id}/sessions`);
+      await page.goto(`${base}/#/sessions/${(sess.sessions || sess)[0].id}`);
+      await ready(page);
+      assert((await page.textContent('#h-sets')) === 'Series', 'session page sets heading');
+      assert((await page.textContent('tr[data-joint="elbow_flexion"] th')) === 'Flexión de codo', 'session ROM joint name');
+      await page.goto(`${base}/#/patients`);
+      await ready(page);
+      await page.click('button[data-ui-lang="en"]');
+      await page.waitForFunction(() => document.querySelector('main h1')?.textContent === 'Patients', null, { timeout: 10000 });
+      assert(await page.evaluate(() => document.documentElement.lang) === 'en', 'html lang is not en again');
+      await page.goto(`${base}/#/patients/${patient.id}`);
+      await ready(page);
     });
 
     await test('plan editor saves items the server returns', async () => {
@@ -274,7 +356,9 @@ async function main() {
       const cdp = await page.context().newCDPSession(page);
       await page.evaluate(() => {
         const s = window.__telearm.live.stats;
+        // empty the windows: a percentile reads the first n slots, so the write index too
         s.latency.n = 0;
+        s.latency.i = 0;
         s.frames = 0;
         window.__e2eStart = performance.now();
       });
@@ -373,6 +457,23 @@ async function main() {
       }
     });
 
+    await test('live view latency: the adaptive play-out delay against the earlier p95 rule, same stream, same frames', async () => {
+      // e2e/setup.mjs comparePlayout: the earlier rule runs beside the shown one on the same
+      // arrivals and is measured at the same frames; on the real agent's 20 ms batches, then
+      // on the 100 ms ones of the other tests (e2e/latency.mjs repeats it alone)
+      const seconds = Number(process.env.E2E_LATENCY_S || 10);
+      const out = {};
+      for (const batchMs of [20, 100]) out[`batch_${batchMs}ms`] = await comparePlayout(page, { base, patientId: patient.id, agent, batchMs, seconds });
+      metrics.live_latency_playout = out;
+      metrics.live_latency_playout_load1 = Number(fs.readFileSync('/proc/loadavg', 'utf8').split(' ')[0]);
+      const j = JSON.stringify(out);
+      for (const v of Object.values(out)) for (const x of [v.adaptive, v.p95_rule]) assert(x.n > 100 && x.samples > 500, `too few samples: ${j}`);
+      // the delay covers the jitter about as the p95 rule does on the same arrivals (the
+      // adaptive one rises at half speed, so a burst's start can cost it a few more), and a
+      // broken rule would leave most samples late
+      for (const v of Object.values(out)) assert(v.adaptive.late <= 1.25 * v.p95_rule.late + 10 && v.adaptive.late < 0.2 * v.adaptive.samples, `late samples: ${j}`);
+    });
+
     await test('live view frame rate and per-frame work: lean rendering vs full quality, same stream', async () => {
       const s2 = await startStream(agent, (t) => exerciseAngles(t, 100));
       const measure = async (query) => {
@@ -383,8 +484,10 @@ async function main() {
         await page.evaluate(() => {
           const s = window.__telearm.live.stats;
           s.frames = 0;
-          s.frameMs.n = 0;
-          for (const w of Object.values(s.spans)) w.n = 0;
+          for (const w of [s.frameMs, ...Object.values(s.spans)]) {
+            w.n = 0;
+            w.i = 0;
+          }
           window.__e2eStart = performance.now();
         });
         await sleep(8000);

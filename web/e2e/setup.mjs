@@ -90,11 +90,12 @@ export async function uploadSession(agent, startedAtMs, seconds, anglesAt, { exe
 }
 
 /**
- * Streams a new live session like an agent: 100 Hz samples in 100 ms batches (the real
- * agent sends 20 ms ones while online), t from the wall clock. `live.pose` (an angles object, or a function of stream time in s) may be
- * changed while it runs. Returns {sid, startedAt, sent:[[t_ms, angles]], pose, stopStream}.
+ * Streams a new live session like an agent: 100 Hz samples in `batchMs` batches (100 ms by
+ * default; the real agent sends 20 ms ones while online), t from the wall clock. `live.pose`
+ * (an angles object, or a function of stream time in s) may be changed while it runs.
+ * Returns {sid, startedAt, sent:[[t_ms, angles]], pose, stopStream}.
  */
-export async function startStream(agent, pose, { exercise = 'elbow_flexion', plan = null } = {}) {
+export async function startStream(agent, pose, { exercise = 'elbow_flexion', plan = null, batchMs = 100 } = {}) {
   const sid = crypto.randomUUID();
   const startedAt = Date.now();
   await agent.startSession({ session_id: sid, side: 'right', exercise, started_at_unix_ms: startedAt });
@@ -114,7 +115,7 @@ export async function startStream(agent, pose, { exercise = 'elbow_flexion', pla
         k++;
       }
       if (samples.length) await agent.batch(samples, false);
-      await sleep(100 - ((Date.now() - startedAt) % 100));
+      await sleep(batchMs - ((Date.now() - startedAt) % batchMs));
     }
   })();
   live.stopStream = async () => { stop = true; await pump; };
@@ -170,5 +171,43 @@ export async function demoServer({ sessions = [[15, 70], [8, 85], [2, 100]] } = 
   } catch (e) {
     await close();
     throw e;
+  }
+}
+
+/**
+ * The live view's latency (the sample's wall time at the agent -> the end of the render
+ * call of the frame that first shows it, src/live.js stats.latency) with the adaptive
+ * play-out delay, and with the earlier p95 rule on the same arrivals and frames
+ * (`?playout=compare`, stats.shadow), on a stream of `batchMs` batches. `page` is a
+ * logged-in physician's page. Returns {adaptive, p95_rule, fps} with p50/p99 (ms), the
+ * number of frames measured, the buffer above the fastest sample (ms) and the samples
+ * that arrived after their play-out time.
+ */
+export async function comparePlayout(page, { base, patientId, agent, batchMs, seconds = 10 }) {
+  const st = await startStream(agent, (t) => exerciseAngles(t, 100), { batchMs });
+  try {
+    await page.goto(`${base}/#/patients/${patientId}/live?playout=compare`);
+    await page.waitForFunction(() => document.querySelector('.live-state')?.dataset.state === 'live', null, { timeout: 20000 });
+    await sleep(3000); // the delays settle (they start from the first lag)
+    await page.evaluate(() => {
+      const s = window.__telearm.live.stats;
+      for (const x of [s, s.shadow]) {
+        // empty the window: its percentile reads the first n slots, so the write index too
+        x.latency.n = 0;
+        x.latency.i = 0;
+        x.playout.late = 0;
+        x.playout.pushed = 0;
+      }
+    });
+    await sleep(seconds * 1000);
+    return await page.evaluate(() => {
+      const s = window.__telearm.live.stats;
+      const r = (x) => Math.round(x * 10) / 10;
+      const of = (x) => ({ p50_ms: r(x.latency.percentile(50)), p99_ms: r(x.latency.percentile(99)), n: x.latency.n, buffer_ms: r(x.playout.spreadMs), late: x.playout.late, samples: x.playout.pushed });
+      return { adaptive: of(s), p95_rule: of(s.shadow), fps: r(s.fps) };
+    });
+  } finally {
+    await st.stopStream();
+    await st.end();
   }
 }
