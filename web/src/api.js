@@ -356,7 +356,7 @@ export async function getPrescription(patientId) {
 
 /**
  * Writes a new plan (in force from now on): p = {items:[{exercise, side, sets, repetitions,
- * goalDeg, toleranceDeg, holdS|null, restS}], sessionsPerWeek, startDate?}. The older shape
+ * goalDeg, toleranceDeg, holdS|null, restS, trunkThresholdDeg?}], sessionsPerWeek, startDate?}. The older shape
  * {exercises, targets, targetRepetitions, sessionsPerWeek} is still accepted.
  */
 export async function putPrescription(patientId, p) {
@@ -365,6 +365,7 @@ export async function putPrescription(patientId, p) {
       items: p.items.map((it) => ({
         exercise: it.exercise, side: it.side, sets: it.sets, repetitions: it.repetitions,
         goal_deg: it.goalDeg, tolerance_deg: it.toleranceDeg, hold_s: it.holdS ?? null, rest_s: it.restS,
+        ...(it.trunkThresholdDeg == null ? {} : { trunk_threshold_deg: it.trunkThresholdDeg }),
       })),
       sessions_per_week: p.sessionsPerWeek,
     };
@@ -393,6 +394,7 @@ function normalisePrescription(d) {
     items: (d.items || []).map((it) => ({
       exercise: it.exercise, side: it.side, sets: it.sets, repetitions: it.repetitions,
       goalDeg: it.goal_deg, toleranceDeg: it.tolerance_deg, holdS: it.hold_s ?? null, restS: it.rest_s ?? 0,
+      trunkThresholdDeg: it.trunk_threshold_deg ?? null,
     })),
   };
 }

@@ -234,7 +234,7 @@ function adherenceLine(a) {
     a.ratio !== null ? ` · ${pt('patient.adherence.since', { pct: formatPercent(a.ratio) })}` : '');
 }
 
-/** The plan editor: ordered items (exercise, side, sets, repetitions, goal, tolerance, hold, rest), sessions per week. */
+/** The plan editor: ordered items (exercise, side, sets, repetitions, goal, tolerance, hold, rest, trunk threshold), sessions per week. */
 function prescriptionEditor(patientId, pres) {
   const card = h('section.card', { 'aria-labelledby': 'h-rx' }, h('h2', { id: 'h-rx' }, pt('plan.title')));
   if (pres instanceof Error) {
@@ -260,6 +260,8 @@ function prescriptionEditor(patientId, pres) {
     const tol = num('rx-tol', it.toleranceDeg, item(pt('plan.label.tolerance')), 0, 90);
     const hold = num('rx-hold', it.holdS ?? '', item(pt('plan.label.hold')), 0, 120, 0.5);
     const rest = num('rx-rest', it.restS, item(pt('plan.label.rest')), 0, 600);
+    const trunk = num('rx-trunk', it.trunkThresholdDeg ?? '', item(pt('plan.label.trunk')), 3, 45);
+    trunk.placeholder = '10';
     ex.addEventListener('change', () => {
       const d = exerciseDef(ex.value);
       if (d) {
@@ -267,9 +269,9 @@ function prescriptionEditor(patientId, pres) {
         tol.value = d.defaultToleranceDeg ?? '';
       }
     });
-    const row = { ex, side, sets, reps, goal, tol, hold, rest };
+    const row = { ex, side, sets, reps, goal, tol, hold, rest, trunk };
     const remove = h('button.link', { type: 'button', 'aria-label': pt('plan.remove.label', { n: k + 1 }), onclick: () => { rows.splice(rows.indexOf(row), 1); row.el.remove(); } }, pt('plan.remove'));
-    row.el = h('tr', { 'data-item': k }, h('td', ex), h('td', side), h('td', sets), h('td', reps), h('td', goal), h('td', tol), h('td', hold), h('td', rest), h('td', remove));
+    row.el = h('tr', { 'data-item': k }, h('td', ex), h('td', side), h('td', sets), h('td', reps), h('td', goal), h('td', tol), h('td', hold), h('td', rest), h('td', trunk), h('td', remove));
     rows.push(row);
     tbody.append(row.el);
   };
@@ -299,6 +301,7 @@ function prescriptionEditor(patientId, pres) {
         out.push({
           exercise: r.ex.value, side: r.side.value, sets: v(r.sets), repetitions: v(r.reps), goalDeg: v(r.goal),
           toleranceDeg: r.tol.value === '' ? 0 : v(r.tol), holdS: r.hold.value === '' ? null : v(r.hold), restS: r.rest.value === '' ? 0 : v(r.rest),
+          trunkThresholdDeg: r.trunk.value === '' ? null : v(r.trunk),
         });
       }
       try {
@@ -312,7 +315,7 @@ function prescriptionEditor(patientId, pres) {
     },
   },
   h('div.table-scroll', h('table.plan',
-    h('thead', h('tr', ['plan.col.exercise', 'plan.col.side', 'plan.col.sets', 'plan.col.reps', 'plan.col.goal', 'plan.col.tolerance', 'plan.col.hold', 'plan.col.rest'].map((c) => h('th', { scope: 'col' }, pt(c))), h('th', { scope: 'col' }, h('span.sr-only', pt('plan.col.action'))))),
+    h('thead', h('tr', ['plan.col.exercise', 'plan.col.side', 'plan.col.sets', 'plan.col.reps', 'plan.col.goal', 'plan.col.tolerance', 'plan.col.hold', 'plan.col.rest', 'plan.col.trunk'].map((c) => h('th', { scope: 'col' }, pt(c))), h('th', { scope: 'col' }, h('span.sr-only', pt('plan.col.action'))))),
     tbody)),
   h('div', h('button.secondary', { type: 'button', onclick: () => addRow(defaultItem()) }, pt('plan.addexercise'))),
   h('div.row', h('label', { for: 'rx-per-week' }, pt('plan.perweek')), perWeekIn, h('label', { for: 'rx-start' }, pt('plan.startdate')), start),
