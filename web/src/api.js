@@ -283,6 +283,9 @@ function normaliseExerciseProgress(e) {
     sessions: (e.sessions || []).map((x) => ({
       sessionId: String(x.session_id), t: x.started_at_ms / 1000, value: x.value_deg ?? null,
       sets: x.sets, setsReachingGoal: x.sets_reaching_goal, repetitions: x.repetitions,
+      sparc: x.median_sparc ?? null,
+      compensationShare: x.compensation_share ?? null,
+      peakTrunkDeg: x.peak_trunk_deg ?? null,
     })),
     first: tr.first_deg ?? null,
     latest: tr.latest_deg ?? null,

@@ -329,4 +329,13 @@ export default {
   'time.yesterday': 'yesterday',
   'time.daysago': '{n} days ago',
   'time.perweek': '{sign}{n}°/week',
+  'quality.title': 'Movement quality',
+  'quality.caption': '{name}: movement quality',
+  'quality.sparc': 'smoothness (SPARC) {first} → {latest}',
+  'quality.trunk': 'trunk compensation {first} → {latest} of repetitions',
+  'quality.series.sparc': 'smoothness (SPARC)',
+  'quality.series.trunk': 'repetitions with trunk compensation',
+  'quality.axis.sparc': 'SPARC',
+  'quality.axis.trunk': '%',
+  'quality.explain': 'Smoothness: SPARC, the median over the repetitions of each session; closer to 0 is smoother (a single smooth movement is about −1.4; below −2 the movement was jerky or broken into pieces). Trunk compensation: the share of repetitions in which the trunk leaned or turned beyond the threshold set in the plan (10° unless set).',
 };

@@ -326,4 +326,13 @@ export default {
   'time.yesterday': 'ayer',
   'time.daysago': 'hace {n} días',
   'time.perweek': '{sign}{n}°/semana',
+  'quality.title': 'Calidad del movimiento',
+  'quality.caption': '{name}: calidad del movimiento',
+  'quality.sparc': 'suavidad (SPARC) {first} → {latest}',
+  'quality.trunk': 'compensación de tronco {first} → {latest} de las repeticiones',
+  'quality.series.sparc': 'suavidad (SPARC)',
+  'quality.series.trunk': 'repeticiones con compensación de tronco',
+  'quality.axis.sparc': 'SPARC',
+  'quality.axis.trunk': '%',
+  'quality.explain': 'Suavidad: SPARC, la mediana de las repeticiones de cada sesión; más cerca de 0 es más suave (un movimiento único y suave da alrededor de −1,4; por debajo de −2 el movimiento fue brusco o en varios tramos). Compensación de tronco: la proporción de repeticiones en las que el tronco se inclinó o giró más allá del umbral del plan (10° si no se fijó otro).',
 };

@@ -92,7 +92,13 @@ export async function patientPage(main, { id }) {
           ` · ${pt('patient.chart.caption', { latest: formatDeg(e.latest), best: formatDeg(e.best), change: signed(e.change) })}`));
         grid.append(fig);
         charts.push(valueChart(fig, { t: e.sessions.map((x) => x.t), series: [{ label: pt('patient.chart.peak'), values: e.sessions.map((x) => x.value), stroke: '#1d4ed8' }], goal: e.goal, tolerance: e.tolerance, yLabel: pt('patient.chart.deg') }));
+        const quality = qualityFigure(e);
+        if (quality) {
+          grid.append(quality[0]);
+          charts.push(...quality[1]());
+        }
       }
+      prog.append(h('p.muted', pt('quality.explain')));
     } else prog.append(h('p', pt('patient.progress.noexercise')));
   }
 
@@ -132,6 +138,35 @@ export async function patientPage(main, { id }) {
 }
 
 /** Pain (0-10 before and after each ended session) and QuickDASH (0-100) over time. */
+/**
+ * Movement quality over time for one exercise (issue 16): a caption with the first and the
+ * latest session's median SPARC and share of repetitions with trunk compensation, and two
+ * small charts per session: SPARC (closer to 0 = smoother; a smooth single movement is
+ * about -1.4) and the share of repetitions flagged for trunk compensation (%). Returns
+ * [figure, draw(width) -> charts] or null when no session has either number.
+ */
+export function qualityFigure(e) {
+  const pts = e.sessions.filter((x) => Number.isFinite(x.sparc) || Number.isFinite(x.compensationShare));
+  if (!pts.length) return null;
+  const first = pts[0];
+  const last = pts[pts.length - 1];
+  const num = (v, d) => (Number.isFinite(v) ? v.toFixed(d) : '–');
+  const pct = (v) => (Number.isFinite(v) ? `${Math.round(v * 100)} %` : '–');
+  const sparcEl = h('div.quality-sparc');
+  const trunkEl = h('div.quality-trunk');
+  const fig = h('figure.chart.quality', { 'data-exercise': e.exercise },
+    h('figcaption', h('b', pt('quality.caption', { name: exName(e.exercise) })),
+      ` · ${pt('quality.sparc', { first: num(first.sparc, 2), latest: num(last.sparc, 2) })}`,
+      ` · ${pt('quality.trunk', { first: pct(first.compensationShare), latest: pct(last.compensationShare) })}`),
+    sparcEl, trunkEl);
+  const t = pts.map((x) => x.t);
+  const draw = (width) => [
+    valueChart(sparcEl, { t, series: [{ label: pt('quality.series.sparc'), values: pts.map((x) => x.sparc), stroke: '#7c3aed' }], y: [-4, -1], width, height: 120, yLabel: pt('quality.axis.sparc') }),
+    valueChart(trunkEl, { t, series: [{ label: pt('quality.series.trunk'), values: pts.map((x) => (Number.isFinite(x.compensationShare) ? x.compensationShare * 100 : null)), stroke: '#b45309' }], y: [0, 100], width, height: 120, yLabel: pt('quality.axis.trunk') }),
+  ];
+  return [fig, draw];
+}
+
 export function outcomesCard(progress, charts, { width } = {}) {
   const card = h('section.card.outcomes', { 'aria-labelledby': 'h-outcomes' }, h('h2', { id: 'h-outcomes' }, pt('outcomes.title')));
   const grid = h('div.chart-grid.small');

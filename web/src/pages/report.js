@@ -6,7 +6,7 @@ import { h } from '../dom.js';
 import { formatDeg, formatPercent } from '../joints.js';
 import { valueChart } from '../charts.js';
 import { exerciseName } from '../exercises.js';
-import { patientHeader, signed, perWeek, goalShareText, shownExercises, outcomesCard } from './patient.js';
+import { patientHeader, signed, perWeek, goalShareText, shownExercises, outcomesCard, qualityFigure } from './patient.js';
 import { pt, ptDate as fmtDate, ptSide, physicianLanguage } from '../i18n.js';
 
 /** Weeks of adherence the report shows. */
@@ -27,6 +27,7 @@ export async function reportPage(main, { id }) {
   // the running header and footer of every printed page (CSS @page margin boxes read these)
   const pageSheet = runningHeads(pt('report.head', { name: p.name }), pt('report.printed', { date: printed }), pt('report.page'), pt('report.of'));
   const charts = [];
+  const qualityDraws = [];
   const sheet = h('article.report',
     h('header.report-head',
       h('p.clinic', me && me.name ? me.name : pt('report.clinic')),
@@ -53,9 +54,16 @@ export async function reportPage(main, { id }) {
       charts.push([fig, e]);
       return fig;
     }))),
+    h('section.report-quality', h('h2', pt('quality.title')), h('p.muted', pt('quality.explain')), h('div.chart-grid.print-grid', ...list.map((e) => {
+      const q = qualityFigure(e);
+      if (!q) return '';
+      qualityDraws.push(q[1]);
+      return q[0];
+    }))),
     h('section.report-outcomes', outcomesCard(progress, charts, { width: 320 })),
     h('section', h('h2', pt('report.adherence', { n: REPORT_WEEKS })), adherenceBlock(progress.adherence)));
   main.append(sheet);
+  for (const draw of qualityDraws) charts.push(...draw(320));
   for (const [fig, e] of charts.filter((c) => Array.isArray(c))) {
     fig.chart = valueChart(fig, { t: e.sessions.map((x) => x.t), series: [{ label: pt('patient.chart.peak'), values: e.sessions.map((x) => x.value), stroke: '#1d4ed8' }], goal: e.goal, tolerance: e.tolerance, width: 320, yLabel: pt('patient.chart.deg') });
   }
