@@ -1,28 +1,11 @@
 //! `telearm-agent`: the patient-side program.
 //!
-//! Each subcommand lives in its own module; this file only parses the command line.
+//! Each subcommand lives in its own module of the library (lib.rs); this file only parses
+//! the command line.
 
 use clap::{Parser, Subcommand};
 
-mod angles;
-mod board;
-mod calibrate;
-mod config;
-mod csv_input;
-mod fuse;
-mod guide;
-mod pair;
-mod pipeline;
-mod plan;
-mod ports;
-mod resume;
-mod run;
-mod sensor_calibration;
-mod serial;
-mod simulate;
-mod spool;
-mod tls;
-mod upload;
+use telearm_agent::{angles, calibrate, fuse, pair, run};
 
 #[derive(Parser)]
 #[command(

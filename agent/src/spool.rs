@@ -112,6 +112,11 @@ impl Spool {
         self.entries
     }
 
+    /// True when nothing is queued.
+    pub fn is_empty(&self) -> bool {
+        self.entries == 0
+    }
+
     /// True when the queue holds more than 80 % of its limit: time to warn the patient.
     pub fn nearly_full(&self) -> bool {
         self.used_bytes.saturating_mul(5) > self.limit_bytes.saturating_mul(4)
