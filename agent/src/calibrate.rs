@@ -106,7 +106,7 @@ pub fn run(args: &CalibrateArgs) -> anyhow::Result<()> {
     } else {
         let path = match &args.port {
             Some(p) => p.clone(),
-            None => crate::run::detect_port()?,
+            None => crate::ports::detect_port(crate::ports::Advice::Calibrate)?,
         };
         (None, path)
     };

@@ -3,20 +3,26 @@
 //!
 //! For each item of the plan and each of its sets: announce the exercise (its name and
 //! instructions in the patient's language), wait ([`GET_READY_S`] before the first set,
-//! the item's rest between sets), start the set, count its repetitions live and end it when
-//! the planned number is reached or after [`set_timeout_s`]. The plan done, the session
-//! ends. All times are on the session clock (the samples' `t_us`), so a simulated board
-//! running faster than real time rests faster too.
+//! the item's rest between sets; [`Guide::skip_rest`] ends the wait early), start the set,
+//! count its repetitions live and end it when the planned number is reached or after
+//! [`set_timeout_s`]. The plan done (or [`Guide::finish`]), the guide is done. All times
+//! are on the session clock (the samples' `t_us`), so a simulated board running faster
+//! than real time rests faster too.
 //!
 //! The count is telearm-exercise's [`count_repetitions`] on the set's samples as the
 //! server stores them (the angles sent, rounded to 0.01 deg: [`telearm_wire::stored_angle`],
 //! from the set start's sample to the set end's), the same values and the same function
 //! the server counts with, so the patient's count and the stored one agree.
+//!
+//! What the guide says is a [`Msg`] (messages.rs), rendered in the patient's language by
+//! whoever says it, so the language can change mid-session.
 
 use telearm_exercise::sets::count_repetitions;
-use telearm_exercise::{ExerciseId, Language};
+use telearm_exercise::{Direction, ExerciseId};
 use telearm_wire::{AgentMessage, DevicePlan, SetEnd, SetPlan, SetStart, Side};
 use uuid::Uuid;
+
+use crate::messages::Msg;
 
 /// Seconds between the session's start (the calibration done) and the first set.
 pub const GET_READY_S: f64 = 5.0;
@@ -31,21 +37,37 @@ const RECOUNT_EVERY: usize = 25;
 
 /// One set to do.
 #[derive(Debug, Clone, PartialEq)]
-struct PlannedSet {
-    item_index: u32,
-    set_number: u32,
-    sets: u32,
-    exercise: ExerciseId,
-    repetitions: u32,
-    goal_deg: f64,
-    tolerance_deg: f64,
-    rest_s: f64,
+pub struct PlannedSet {
+    /// Index of the plan item (in the whole plan, both arms).
+    pub item_index: u32,
+    /// 1-based number of the set within its item.
+    pub set_number: u32,
+    /// Sets of the item.
+    pub sets: u32,
+    pub exercise: ExerciseId,
+    pub repetitions: u32,
+    pub goal_deg: f64,
+    pub tolerance_deg: f64,
+    pub rest_s: f64,
+}
+
+/// A set that ended: what was planned and what was done.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DoneSet {
+    pub set: PlannedSet,
+    /// Repetitions counted.
+    pub count: usize,
+    /// The set's amplitude in the exercise's direction, degrees (the highest angle; minus
+    /// the lowest for a negative-direction exercise; the arc for a two-sided one), as
+    /// stored; `None` for a set without samples.
+    pub peak_deg: Option<f64>,
 }
 
 #[derive(Debug, Clone, PartialEq)]
 enum State {
-    /// Waiting until this session time (us) to start set `next`.
-    Waiting { until_us: i64 },
+    /// Waiting until this session time (us) to start the next set; `rest`: after a set
+    /// (else: getting ready for the first).
+    Waiting { until_us: i64, rest: bool },
     /// A set runs.
     InSet {
         set_index: u32,
@@ -55,7 +77,7 @@ enum State {
         count: usize,
         counted_len: usize,
     },
-    /// Every set is done.
+    /// Every set is done (or the plan was stopped).
     Done,
 }
 
@@ -63,11 +85,28 @@ enum State {
 #[derive(Debug, Clone, PartialEq)]
 pub enum GuideEvent {
     /// Tell the patient.
-    Say(String),
+    Say(Msg),
     /// Spool this mark (after the batch holding the samples before it).
     Mark(AgentMessage),
-    /// The plan is done: end the session.
+    /// The plan is done.
     Finished,
+}
+
+/// Where the guide stands, for the patient's screen.
+#[derive(Debug, Clone, PartialEq)]
+pub enum GuidePhase {
+    /// Before the first sample.
+    NotStarted,
+    /// Waiting before the first set (`rest` false) or between sets.
+    Waiting {
+        rest: bool,
+        seconds_left: f64,
+        next: PlannedSet,
+    },
+    /// A set runs, with its count so far.
+    InSet { set: PlannedSet, count: usize },
+    /// Every set is done or the plan was stopped.
+    Done,
 }
 
 /// The guide of one session.
@@ -76,27 +115,21 @@ pub struct Guide {
     session_id: Uuid,
     prescription_id: Uuid,
     side: Side,
-    language: Language,
     sets: Vec<PlannedSet>,
     /// Index into `sets` of the next or current set.
     pos: usize,
     next_set_index: u32,
     state: Option<State>,
     finished_said: bool,
-    /// Ended sets: (exercise, repetitions counted).
-    done: Vec<(ExerciseId, usize)>,
+    /// Session time of the last sample pushed.
+    last_t_us: i64,
+    done: Vec<DoneSet>,
 }
 
 impl Guide {
     /// A guide for `plan`'s items on `side` (items for the other arm are skipped); set
     /// indices start at `first_set_index` (after the sets of a resumed session).
-    pub fn new(
-        plan: &DevicePlan,
-        side: Side,
-        language: Language,
-        session_id: Uuid,
-        first_set_index: u32,
-    ) -> Guide {
+    pub fn new(plan: &DevicePlan, side: Side, session_id: Uuid, first_set_index: u32) -> Guide {
         let mut sets = Vec::new();
         for (k, item) in plan.items.iter().enumerate() {
             if item.side != side {
@@ -119,12 +152,12 @@ impl Guide {
             session_id,
             prescription_id: plan.prescription_id,
             side,
-            language,
             sets,
             pos: 0,
             next_set_index: first_set_index,
             state: None,
             finished_said: false,
+            last_t_us: 0,
             done: Vec::new(),
         }
     }
@@ -134,41 +167,48 @@ impl Guide {
         self.sets.len()
     }
 
-    fn announce(&self, set: &PlannedSet, wait_s: f64) -> String {
-        let e = set.exercise.exercise();
-        let name = e.name.get(self.language);
-        match self.language {
-            Language::En => format!(
-                "Next: {name}, set {} of {}, {} repetitions (in {wait_s:.0} s). {} {}",
-                set.set_number,
-                set.sets,
-                set.repetitions,
-                e.start_position.text().en,
-                e.instructions.en
-            ),
-            Language::Es => format!(
-                "Siguiente: {name}, serie {} de {}, {} repeticiones (en {wait_s:.0} s). {} {}",
-                set.set_number,
-                set.sets,
-                set.repetitions,
-                e.start_position.text().es,
-                e.instructions.es
-            ),
+    /// The sets ended so far, in order.
+    pub fn done_sets(&self) -> &[DoneSet] {
+        &self.done
+    }
+
+    /// Every planned set, in order.
+    pub fn sets(&self) -> &[PlannedSet] {
+        &self.sets
+    }
+
+    fn announce(set: &PlannedSet, wait_s: f64) -> Msg {
+        Msg::NextSet {
+            exercise: set.exercise,
+            set_number: set.set_number,
+            sets: set.sets,
+            repetitions: set.repetitions,
+            wait_s,
+        }
+    }
+
+    /// Ends the wait before the next set ("I'm ready"): the set starts with the next
+    /// sample. Nothing happens outside a wait.
+    pub fn skip_rest(&mut self) {
+        if let Some(State::Waiting { until_us, .. }) = &mut self.state {
+            *until_us = i64::MIN;
         }
     }
 
     /// Feeds one sample as sent (session time `t_us`, the seven angles as `f32`).
     pub fn push(&mut self, t_us: i64, angles_deg: &[f32; 7]) -> Vec<GuideEvent> {
         let mut out = Vec::new();
+        self.last_t_us = t_us;
         let state = match self.state.take() {
             Some(s) => s,
             None => {
                 // The session's first sample: get ready for the first set.
                 match self.sets.first() {
                     Some(first) => {
-                        out.push(GuideEvent::Say(self.announce(first, GET_READY_S)));
+                        out.push(GuideEvent::Say(Self::announce(first, GET_READY_S)));
                         State::Waiting {
                             until_us: t_us + (GET_READY_S * 1e6) as i64,
+                            rest: false,
                         }
                     }
                     None => State::Done,
@@ -176,7 +216,7 @@ impl Guide {
             }
         };
         let state = match state {
-            State::Waiting { until_us } if t_us >= until_us => {
+            State::Waiting { until_us, .. } if t_us >= until_us => {
                 let set = self.sets[self.pos].clone();
                 let set_index = self.next_set_index;
                 self.next_set_index += 1;
@@ -196,10 +236,7 @@ impl Guide {
                         tolerance_deg: set.tolerance_deg as f32,
                     }),
                 })));
-                out.push(GuideEvent::Say(match self.language {
-                    Language::En => "Start now.".into(),
-                    Language::Es => "Empiece ahora.".into(),
-                }));
+                out.push(GuideEvent::Say(Msg::StartNow));
                 State::InSet {
                     set_index,
                     start_us: t_us,
@@ -233,7 +270,10 @@ impl Guide {
                     count = count_repetitions(primary.direction, &t_s, &values).len();
                     counted_len = t_s.len();
                     if count > before && count < set.repetitions as usize {
-                        out.push(GuideEvent::Say(format!("{count} / {}", set.repetitions)));
+                        out.push(GuideEvent::Say(Msg::Count {
+                            count,
+                            of: set.repetitions,
+                        }));
                     }
                 }
                 if count >= set.repetitions as usize || timed_out {
@@ -243,14 +283,32 @@ impl Guide {
                         t_us,
                         repetitions: count as u32,
                     })));
-                    out.push(GuideEvent::Say(self.set_done_words(&set, count, timed_out)));
-                    self.done.push((set.exercise, count));
+                    out.push(GuideEvent::Say(if timed_out {
+                        Msg::SetTimedOut {
+                            exercise: set.exercise,
+                            set_number: set.set_number,
+                            count,
+                            of: set.repetitions,
+                        }
+                    } else {
+                        Msg::SetDone {
+                            exercise: set.exercise,
+                            set_number: set.set_number,
+                            count,
+                        }
+                    }));
+                    self.done.push(DoneSet {
+                        peak_deg: amplitude(primary.direction, &values),
+                        set: set.clone(),
+                        count,
+                    });
                     self.pos += 1;
                     match self.sets.get(self.pos) {
                         Some(next) => {
-                            out.push(GuideEvent::Say(self.announce(next, set.rest_s)));
+                            out.push(GuideEvent::Say(Self::announce(next, set.rest_s)));
                             State::Waiting {
                                 until_us: t_us + (set.rest_s * 1e6) as i64,
+                                rest: true,
                             }
                         }
                         None => State::Done,
@@ -270,52 +328,34 @@ impl Guide {
         };
         if state == State::Done && !self.finished_said {
             self.finished_said = true;
-            out.push(GuideEvent::Say(match self.language {
-                Language::En => "Well done: every exercise of today's plan is done.".into(),
-                Language::Es => "Muy bien: terminó todos los ejercicios de hoy.".into(),
-            }));
+            out.push(GuideEvent::Say(Msg::PlanDone));
             out.push(GuideEvent::Finished);
         }
         self.state = Some(state);
         out
     }
 
-    fn set_done_words(&self, set: &PlannedSet, count: usize, timed_out: bool) -> String {
-        let name = set.exercise.exercise().name.get(self.language);
-        match (self.language, timed_out) {
-            (Language::En, false) => {
-                format!("{name}: set {} done, {count} repetitions.", set.set_number)
-            }
-            (Language::En, true) => format!(
-                "{name}: set {} ended after {count} of {} repetitions; that is fine, go on when ready.",
-                set.set_number, set.repetitions
-            ),
-            (Language::Es, false) => format!(
-                "{name}: serie {} terminada, {count} repeticiones.",
-                set.set_number
-            ),
-            (Language::Es, true) => format!(
-                "{name}: la serie {} terminó con {count} de {} repeticiones; está bien, siga cuando pueda.",
-                set.set_number, set.repetitions
-            ),
-        }
-    }
-
-    /// The session ends (Ctrl-C, `--duration`): a set that runs is ended where it is, with
-    /// its count so far (it happened; the server stores it with that count).
+    /// The session ends or the plan is stopped (Ctrl-C, `--duration`, the patient's
+    /// "stop"): a set that runs is ended where it is, with its count so far (it happened;
+    /// the server stores it with that count), and no further set starts.
     pub fn finish(&mut self, last_t_us: i64) -> Vec<GuideEvent> {
-        match self.state.take() {
+        self.finished_said = true;
+        match self.state.replace(State::Done) {
             Some(State::InSet {
                 set_index,
-                t_s,
                 values,
+                t_s,
                 ..
             }) => {
-                let set = &self.sets[self.pos];
+                let set = self.sets[self.pos].clone();
                 let p = set.exercise.exercise().primary();
                 let count = count_repetitions(p.direction, &t_s, &values).len();
-                self.state = Some(State::Done);
-                self.done.push((set.exercise, count));
+                self.done.push(DoneSet {
+                    peak_deg: amplitude(p.direction, &values),
+                    set,
+                    count,
+                });
+                self.pos += 1;
                 vec![GuideEvent::Mark(AgentMessage::SetEnd(SetEnd {
                     session_id: self.session_id,
                     set_index,
@@ -323,67 +363,85 @@ impl Guide {
                     repetitions: count as u32,
                 }))]
             }
-            other => {
-                self.state = other;
-                Vec::new()
-            }
+            _ => Vec::new(),
         }
     }
 
-    /// The sets done, per exercise in order: "Shoulder flexion 5+5, Elbow flexion 5+4"
-    /// (repetitions of each set), and how many of the planned sets that is.
-    pub fn summary(&self) -> String {
+    /// The sets done, per exercise in order ("Shoulder flexion 5+5, Elbow flexion 5+4":
+    /// repetitions of each set), and how many of the planned sets that is.
+    pub fn summary(&self) -> Msg {
         let mut parts: Vec<(ExerciseId, Vec<usize>)> = Vec::new();
-        for (e, n) in &self.done {
+        for d in &self.done {
             match parts.last_mut() {
-                Some((last, counts)) if last == e => counts.push(*n),
-                _ => parts.push((*e, vec![*n])),
+                Some((last, counts)) if *last == d.set.exercise => counts.push(d.count),
+                _ => parts.push((d.set.exercise, vec![d.count])),
             }
         }
-        let list = parts
-            .iter()
-            .map(|(e, c)| {
-                let counts: Vec<String> = c.iter().map(usize::to_string).collect();
-                format!(
-                    "{} {}",
-                    e.exercise().name.get(self.language),
-                    counts.join("+")
-                )
-            })
-            .collect::<Vec<_>>()
-            .join(", ");
-        match self.language {
-            Language::En => format!("{} of {} sets: {list}", self.done.len(), self.sets.len()),
-            Language::Es => format!("{} de {} series: {list}", self.done.len(), self.sets.len()),
+        Msg::SetsSummary {
+            done: self.done.len(),
+            planned: self.sets.len(),
+            per_exercise: parts,
+        }
+    }
+
+    /// Where the guide stands now.
+    pub fn phase(&self) -> GuidePhase {
+        match (&self.state, self.sets.get(self.pos)) {
+            (None, _) => GuidePhase::NotStarted,
+            (Some(State::InSet { count, .. }), Some(s)) => GuidePhase::InSet {
+                set: s.clone(),
+                count: *count,
+            },
+            (Some(State::Waiting { until_us, rest }), Some(s)) => GuidePhase::Waiting {
+                rest: *rest,
+                seconds_left: (until_us.saturating_sub(self.last_t_us)).max(0) as f64 * 1e-6,
+                next: s.clone(),
+            },
+            _ => GuidePhase::Done,
         }
     }
 
     /// One line for the status: the set in progress and its count, or what comes next.
-    pub fn status(&self) -> String {
-        let name = |s: &PlannedSet| s.exercise.exercise().name.get(self.language);
-        match (&self.state, self.sets.get(self.pos)) {
-            (Some(State::InSet { count, .. }), Some(s)) => format!(
-                "{} {}/{}: {count} {} {}",
-                name(s),
-                s.set_number,
-                s.sets,
-                match self.language {
-                    Language::En => "of",
-                    Language::Es => "de",
-                },
-                s.repetitions
-            ),
-            (Some(State::Waiting { .. }) | None, Some(s)) => {
-                format!("next: {} {}/{}", name(s), s.set_number, s.sets)
-            }
-            _ => "plan done".into(),
+    pub fn status(&self) -> Option<Msg> {
+        match self.phase() {
+            GuidePhase::InSet { set, count } => Some(Msg::StatusSet {
+                exercise: set.exercise,
+                set_number: set.set_number,
+                sets: set.sets,
+                count,
+                of: set.repetitions,
+            }),
+            GuidePhase::Waiting {
+                seconds_left, next, ..
+            } => Some(Msg::StatusNextSet {
+                exercise: next.exercise,
+                set_number: next.set_number,
+                sets: next.sets,
+                seconds_left,
+            }),
+            GuidePhase::NotStarted | GuidePhase::Done => None,
         }
     }
+}
+
+/// A set's amplitude in `direction` over its stored values (see [`DoneSet::peak_deg`]).
+fn amplitude(direction: Direction, values: &[f64]) -> Option<f64> {
+    let finite = values.iter().copied().filter(|v| v.is_finite());
+    let (lo, hi) = finite.fold(None, |acc: Option<(f64, f64)>, v| match acc {
+        None => Some((v, v)),
+        Some((lo, hi)) => Some((lo.min(v), hi.max(v))),
+    })?;
+    Some(match direction {
+        Direction::Positive => hi,
+        Direction::Negative => -lo,
+        Direction::Both => hi - lo,
+    })
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use telearm_exercise::Language;
     use telearm_wire::PlanItem;
 
     fn plan() -> DevicePlan {
@@ -421,7 +479,7 @@ mod tests {
     /// ends them at the third repetition, skips the other arm's item and finishes.
     #[test]
     fn runs_the_plan_set_by_set_with_marks() {
-        let mut g = Guide::new(&plan(), Side::Right, Language::En, Uuid::nil(), 0);
+        let mut g = Guide::new(&plan(), Side::Right, Uuid::nil(), 0);
         assert_eq!(g.planned_sets(), 2);
         let mut marks = Vec::new();
         let mut finished_at = None;
@@ -476,15 +534,24 @@ mod tests {
         };
         assert_eq!(e1.repetitions, 3);
         assert!(finished_at.is_some_and(|t| (t - e1.t_us as f64 * 1e-6).abs() < 0.02));
-        assert_eq!(g.status(), "plan done");
-        assert_eq!(g.summary(), "2 of 2 sets: Elbow flexion 3+3");
+        assert_eq!(g.phase(), GuidePhase::Done);
+        assert_eq!(
+            g.summary().text(Language::En),
+            "2 of 2 sets: Elbow flexion 3+3"
+        );
+        let peaks: Vec<f64> = g.done_sets().iter().filter_map(|d| d.peak_deg).collect();
+        // The bumps top at 100 deg (stored to 0.01 deg, sampled at 100 Hz).
+        assert!(
+            peaks.len() == 2 && peaks.iter().all(|p| (99.9..=100.0).contains(p)),
+            "{peaks:?}"
+        );
     }
 
     /// A patient who cannot do the repetitions: the set ends at its timeout with what was
     /// counted; Ctrl-C inside a set ends it with its count so far.
     #[test]
     fn a_set_times_out_and_an_interrupted_set_is_ended() {
-        let mut g = Guide::new(&plan(), Side::Right, Language::Es, Uuid::nil(), 4);
+        let mut g = Guide::new(&plan(), Side::Right, Uuid::nil(), 4);
         let mut ends = Vec::new();
         let n = ((GET_READY_S + set_timeout_s(3) + 1.0) * 100.0) as i64;
         for i in 0..n {
@@ -502,7 +569,10 @@ mod tests {
         for i in n..n + 1200 {
             let _ = g.push(i * 10_000, &[0.0; 7]);
         }
-        assert_eq!(g.status(), "Flexión de codo 2/2: 0 de 3");
+        assert_eq!(
+            g.status().map(|m| m.text(Language::Es)).as_deref(),
+            Some("Flexión de codo 2/2: 0 de 3")
+        );
         let last = g.finish((n + 1199) * 10_000);
         assert!(
             matches!(

@@ -71,8 +71,24 @@ pub enum StepOutput {
     },
 }
 
+/// Where the segment calibration (pose, forward raise) stands, for the patient's screen.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum PoseStage {
+    /// Not every sensor delivers yet.
+    WaitingForSensors,
+    /// Hold the calibration pose still for this many more seconds.
+    HoldStill { remaining_s: f64 },
+    /// Pose accepted: raise the arm forward (this many seconds left to start).
+    RaiseArm { remaining_s: f64 },
+    /// The raise is under way; its largest rotation so far.
+    Raising { peak_deg: f64 },
+}
+
 pub struct LivePipeline<C: SensorCorrection> {
     correction: C,
+    /// The calibration stage of the last step (`None` once angles flow, or after a
+    /// failure until the next step).
+    pose_stage: Option<PoseStage>,
     filters: Vec<OrientationFilter>,
     last_t_s: [Option<f64>; SEGMENT_COUNT],
     fresh: [bool; SEGMENT_COUNT],
@@ -86,6 +102,7 @@ impl<C: SensorCorrection> LivePipeline<C> {
     pub fn new(side: Side, settings: FilterSettings, correction: C) -> Self {
         LivePipeline {
             correction,
+            pose_stage: None,
             filters: (0..SEGMENT_COUNT)
                 .map(|_| OrientationFilter::new(settings))
                 .collect(),
@@ -164,11 +181,16 @@ impl<C: SensorCorrection> LivePipeline<C> {
         self.fresh = [false; SEGMENT_COUNT];
         let sensors: [UnitQuaternion<f64>; SEGMENT_COUNT] =
             std::array::from_fn(|j| self.filters[j].orientation());
+        self.pose_stage = None;
         let output = if out.iter().any(|&o| o) && self.angles.mounting().is_none() {
+            self.pose_stage = Some(PoseStage::WaitingForSensors);
             StepOutput::Calibrating("waiting for all four sensors".into())
         } else {
             match self.angles.push(reading.t_s, &sensors) {
-                PipelineOutput::Calibrating(p) => StepOutput::Calibrating(describe_progress(&p)),
+                PipelineOutput::Calibrating(p) => {
+                    self.pose_stage = pose_stage(&p);
+                    StepOutput::Calibrating(describe_progress(&p))
+                }
                 PipelineOutput::CalibrationFailed(e) => {
                     self.angles.restart_calibration();
                     StepOutput::CalibrationFailed(e.to_string())
@@ -201,6 +223,30 @@ impl<C: SensorCorrection> LivePipeline<C> {
             sensors,
             output,
         })
+    }
+}
+
+impl<C: SensorCorrection> LivePipeline<C> {
+    /// The calibration stage of the last step: `None` while angles flow (and on the step
+    /// of a failed calibration).
+    pub fn pose_stage(&self) -> Option<PoseStage> {
+        self.pose_stage
+    }
+}
+
+fn pose_stage(p: &telearm_motion::segment::CalibrationProgress) -> Option<PoseStage> {
+    use telearm_motion::segment::CalibrationProgress as P;
+    match p {
+        P::HoldStill { remaining_s } => Some(PoseStage::HoldStill {
+            remaining_s: *remaining_s,
+        }),
+        P::RaiseArm { remaining_s } => Some(PoseStage::RaiseArm {
+            remaining_s: *remaining_s,
+        }),
+        P::Raising { peak_deg } => Some(PoseStage::Raising {
+            peak_deg: *peak_deg,
+        }),
+        P::Done(_) | P::Failed(_) => None,
     }
 }
 

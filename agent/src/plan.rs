@@ -9,6 +9,7 @@ use anyhow::Context;
 use telearm_wire::DevicePlan;
 
 use crate::config::Pairing;
+pub use crate::messages::PlanSource;
 
 /// Where the last plan fetched from the server is kept.
 pub fn cache_path(dir: &Path) -> PathBuf {
@@ -62,9 +63,12 @@ pub fn resolve(
     file: Option<&Path>,
     dir: &Path,
     pairing: Option<&Pairing>,
-) -> anyhow::Result<Option<(DevicePlan, String)>> {
+) -> anyhow::Result<Option<(DevicePlan, PlanSource)>> {
     if let Some(path) = file {
-        return Ok(Some((load_file(path)?, format!("from {}", path.display()))));
+        return Ok(Some((
+            load_file(path)?,
+            PlanSource::File(path.to_path_buf()),
+        )));
     }
     let cache = cache_path(dir);
     if let Some(p) = pairing {
@@ -76,7 +80,7 @@ pub fn resolve(
                         tracing::warn!(error = %e, "cannot keep the plan in {}", cache.display());
                     }
                 }
-                return Ok(Some((plan, "from your clinic".into())));
+                return Ok(Some((plan, PlanSource::Clinic)));
             }
             Ok(None) => {
                 let _ = std::fs::remove_file(&cache);
@@ -87,7 +91,7 @@ pub fn resolve(
     }
     if cache.exists() {
         let plan = load_file(&cache)?;
-        return Ok(Some((plan, "kept from the last connection".into())));
+        return Ok(Some((plan, PlanSource::Kept)));
     }
     Ok(None)
 }

@@ -407,26 +407,7 @@ impl WallClockWatch {
     }
 }
 
-/// `5 h 03 min`, `12 min`: a duration for the patient, to the nearest minute (a jump
-/// measured a millisecond short of 6 h is 6 h).
-pub fn hours_minutes(ms: i64) -> String {
-    let minutes = (ms.abs() + 30_000) / 60_000;
-    match (minutes / 60, minutes % 60) {
-        (0, m) => format!("{m} min"),
-        (h, m) => format!("{h} h {m:02} min"),
-    }
-}
-
-/// What the patient is told when the wall clock jumped during a run.
-pub fn clock_jump_message(step_ms: i64) -> String {
-    let direction = if step_ms > 0 { "forward" } else { "back" };
-    format!(
-        "The computer's clock jumped {direction} by {} (time synchronisation, a changed date or \
-         time, or waking from sleep). Recording goes on unaffected: sample times come from the \
-         board, nothing is lost.",
-        hours_minutes(step_ms)
-    )
-}
+pub use crate::messages::hours_minutes;
 
 /// `HH:MM` of a Unix time in the local time zone (UTC, marked, when it is not known).
 pub fn clock_time(unix_ms: i64, local_offset_s: Option<i32>) -> String {
@@ -739,14 +720,9 @@ mod tests {
         );
         assert_eq!(hours_minutes(12 * 60_000), "12 min");
         assert_eq!(hours_minutes(59 * 60_000 + 45_000), "1 h 00 min");
-        assert!(
-            clock_jump_message(21_600_000)
-                .starts_with("The computer's clock jumped forward by 6 h 00 min")
-        );
-        assert!(
-            clock_jump_message(-18_000_000)
-                .starts_with("The computer's clock jumped back by 5 h 00 min")
-        );
+        let jump = |step_ms| crate::messages::Msg::ClockJumped { step_ms }.to_string();
+        assert!(jump(21_600_000).starts_with("The computer's clock jumped forward by 6 h 00 min"));
+        assert!(jump(-18_000_000).starts_with("The computer's clock jumped back by 5 h 00 min"));
     }
 
     #[test]

@@ -1,0 +1,294 @@
+//! One session being recorded: the joint-angle steps become wire samples on the session
+//! clock, grouped into batches for the spool, with what a restarted agent needs to continue
+//! the session (the journal, resume.rs).
+
+use std::time::{Duration, Instant};
+
+use telearm_motion::joints::{Joint, Side};
+use telearm_motion::repetitions::{RepetitionConfig, detect_repetitions};
+use telearm_wire::{AgentMessage, Batch, SessionStart};
+use uuid::Uuid;
+
+use crate::pipeline::{Step, StepOutput};
+use crate::resume::{self, Anchor, OpenSession, Unfinished};
+
+/// Samples per upload batch: one second at 100 Hz.
+pub const BATCH_SAMPLES: usize = 100;
+/// Longest a partial batch waits before it is spooled anyway while offline: few, large
+/// spool files for a queue that may grow for days.
+pub const BATCH_MAX_AGE: Duration = Duration::from_secs(1);
+
+/// Now on the computer's wall clock, ms since the Unix epoch (0 before 1970).
+pub fn unix_ms_now() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_millis() as i64)
+        .unwrap_or(0)
+}
+
+/// The joint whose repetitions are counted for an exercise name.
+pub fn counted_joint(exercise: &str) -> Joint {
+    match exercise {
+        "shoulder_extension" => Joint::ShoulderFlexion,
+        "reach" => Joint::ShoulderFlexion,
+        "drink" => Joint::ElbowFlexion,
+        "comb_hair" => Joint::ShoulderAbduction,
+        name => Joint::from_name(name).unwrap_or(Joint::ShoulderFlexion),
+    }
+}
+
+/// One session being recorded: batches of wire samples with session-relative times.
+pub struct SessionRecorder {
+    pub(crate) id: Uuid,
+    pub(crate) side: Side,
+    /// Sent in the session start ([`super::quality::CALIBRATION_QUALITY_FRESH`] and the others).
+    pub(crate) calibration_quality: f32,
+    pub(crate) exercise: String,
+    pub(crate) sample_rate_hz: f32,
+    pub(crate) started_at_unix_ms: i64,
+    pub(crate) board_device_id: u64,
+    /// The session clock (wall time since the session's time zero, us) is
+    /// `clock_offset_us + clock_origin.elapsed()`: it measures pauses in the stream.
+    pub(crate) clock_origin: Instant,
+    pub(crate) clock_offset_us: i64,
+    /// Board time of the first step since the board (re)connected, and the session time
+    /// (us) it corresponds to: the board clock restarts when it is re-plugged.
+    pub(crate) board_t0_s: Option<f64>,
+    pub(crate) session_t0_us: i64,
+    /// Where the stream stopped, for placing the first sample after a pause
+    /// (re-plug, resume); `None` for a new session (its first sample is at 0).
+    pub(crate) pending_anchor: Option<Anchor>,
+    pub(crate) last_t_us: i64,
+    /// The angles of the last sample sent (as sent, f32).
+    pub(crate) last_angles: [f32; 7],
+    pub(crate) last_board_t_us: Option<u32>,
+    pub(crate) last_clock_us: i64,
+    pub(crate) next_seq: u64,
+    pub(crate) batch: Vec<telearm_wire::Sample>,
+    pub(crate) batch_started: Instant,
+    pub(crate) samples: u64,
+    pub(crate) joint: Joint,
+    pub(crate) series_t: Vec<f64>,
+    pub(crate) series_deg: Vec<f64>,
+    pub(crate) reps_cache: (usize, usize),
+}
+
+impl SessionRecorder {
+    pub fn start(
+        side: Side,
+        exercise: &str,
+        sample_rate_hz: f32,
+        backdate_ms: i64,
+        board_device_id: u64,
+        calibration_quality: f32,
+    ) -> Self {
+        SessionRecorder {
+            id: Uuid::new_v4(),
+            side,
+            calibration_quality,
+            exercise: exercise.to_string(),
+            sample_rate_hz,
+            started_at_unix_ms: unix_ms_now() - backdate_ms,
+            board_device_id,
+            clock_origin: Instant::now(),
+            clock_offset_us: 0,
+            board_t0_s: None,
+            session_t0_us: 0,
+            pending_anchor: None,
+            last_t_us: -1,
+            last_angles: [0.0; 7],
+            last_board_t_us: None,
+            last_clock_us: 0,
+            next_seq: 0,
+            batch: Vec::new(),
+            batch_started: Instant::now(),
+            samples: 0,
+            joint: counted_joint(exercise),
+            series_t: Vec::new(),
+            series_deg: Vec::new(),
+            reps_cache: (0, 0),
+        }
+    }
+
+    /// Continues an unfinished session of an earlier run: same id and start, seq after
+    /// the last spooled batch, time after its last sample (resume.rs).
+    pub fn resume(u: &Unfinished, side: Side, board_device_id: u64) -> Self {
+        let mut s = Self::start(
+            side,
+            &u.start.exercise,
+            u.start.sample_rate_hz,
+            0,
+            board_device_id,
+            // As first sent: a session start is re-sent with the same fields.
+            u.start.calibration_quality,
+        );
+        s.id = u.start.session_id;
+        s.started_at_unix_ms = u.start.started_at_unix_ms;
+        s.next_seq = u.next_seq();
+        s.last_t_us = u.last_t_us();
+        let journal = u.journal.as_ref();
+        // The board counter of the journal belongs to its last sample only if no later
+        // batch was spooled after it (a crash between the two writes).
+        let board_anchor = journal
+            .filter(|j| j.last_t_us >= s.last_t_us)
+            .and_then(|j| j.last_board_t_us);
+        let paused_ms = journal.map_or(0, |j| (unix_ms_now() - j.last_sample_unix_ms).max(0));
+        s.last_clock_us = s.last_t_us.max(0);
+        s.clock_offset_us = s.last_clock_us + paused_ms * 1000;
+        s.pending_anchor = Some(Anchor {
+            last_t_us: s.last_t_us,
+            last_board_t_us: board_anchor,
+            clock_us: s.last_clock_us,
+        });
+        s
+    }
+
+    pub fn clock_us(&self) -> i64 {
+        self.clock_offset_us + self.clock_origin.elapsed().as_micros() as i64
+    }
+
+    /// What a restarted agent needs to continue this session.
+    pub fn journal(&self) -> OpenSession {
+        OpenSession {
+            session_id: self.id,
+            board_device_id: self.board_device_id,
+            side: self.side.name().into(),
+            exercise: self.exercise.clone(),
+            started_at_unix_ms: self.started_at_unix_ms,
+            sample_rate_hz: self.sample_rate_hz,
+            next_seq: self.next_seq,
+            last_t_us: self.last_t_us,
+            last_board_t_us: self.last_board_t_us,
+            // The last sample's emit time on the wall clock (it was spooled just now, but
+            // may have been read late).
+            last_sample_unix_ms: unix_ms_now() - (self.clock_us() - self.last_clock_us) / 1000,
+        }
+    }
+
+    pub fn start_message(&self) -> AgentMessage {
+        AgentMessage::SessionStart(SessionStart {
+            session_id: self.id,
+            side: self.side,
+            exercise: self.exercise.clone(),
+            started_at_unix_ms: self.started_at_unix_ms,
+            sample_rate_hz: self.sample_rate_hz,
+            calibration_quality: self.calibration_quality,
+        })
+    }
+
+    pub fn end_message(&self) -> AgentMessage {
+        AgentMessage::SessionEnd {
+            session_id: self.id,
+            ended_at_unix_ms: self.started_at_unix_ms + (self.last_t_us.max(0) / 1000),
+            last_seq: self.next_seq.checked_sub(1),
+        }
+    }
+
+    pub fn duration_s(&self) -> f64 {
+        self.last_t_us.max(0) as f64 * 1e-6
+    }
+
+    pub fn board_reconnected(&mut self) {
+        self.board_t0_s = None;
+        if self.last_t_us >= 0 {
+            self.pending_anchor = Some(Anchor {
+                last_t_us: self.last_t_us,
+                last_board_t_us: self.last_board_t_us,
+                clock_us: self.last_clock_us,
+            });
+        }
+    }
+
+    /// Adds a step (`board_t_us`: the board's counter of the reading that completed it,
+    /// `lag_us`: how late that reading was read, [`resume::ReadLag`]); returns a full
+    /// batch to spool.
+    pub fn push(&mut self, step: &Step, board_t_us: u32, lag_us: i64) -> Option<AgentMessage> {
+        let StepOutput::Angles { pose, segments } = &step.output else {
+            return None;
+        };
+        let angles = pose.angles.to_array();
+        let t0 = match self.board_t0_s {
+            Some(t0) => t0,
+            None => {
+                self.session_t0_us = match self.pending_anchor.take() {
+                    Some(anchor) => {
+                        resume::continuation_t_us(&anchor, board_t_us, self.clock_us() - lag_us)
+                    }
+                    None => (self.last_t_us + 1).max(0),
+                };
+                self.board_t0_s = Some(step.t_s);
+                step.t_s
+            }
+        };
+        let t_us = self.session_t0_us + ((step.t_s - t0) * 1e6).round() as i64;
+        self.series_t.push(t_us as f64 * 1e-6);
+        self.series_deg.push(angles[self.joint.index()]);
+        // Samples with a joint missing (a sensor out) are not sent: the gap in time marks
+        // them, and the server flags the session's data quality.
+        if t_us <= self.last_t_us || angles.iter().any(|a| !a.is_finite()) {
+            return None;
+        }
+        self.last_t_us = t_us;
+        self.last_angles = angles.map(|a| a as f32);
+        self.last_board_t_us = Some(board_t_us);
+        // When the board sent it, on the session clock.
+        self.last_clock_us = self.clock_us() - lag_us;
+        if self.batch.is_empty() {
+            self.batch_started = Instant::now();
+        }
+        let q =
+            |q: &nalgebra::UnitQuaternion<f64>| [q.w as f32, q.i as f32, q.j as f32, q.k as f32];
+        self.batch.push(telearm_wire::Sample {
+            t_us,
+            angles_deg: angles.map(|a| a as f32),
+            orientations: [
+                q(&segments[0]),
+                q(&segments[1]),
+                q(&segments[2]),
+                q(&segments[3]),
+            ],
+        });
+        self.samples += 1;
+        if self.batch.len() >= BATCH_SAMPLES {
+            self.flush()
+        } else {
+            None
+        }
+    }
+
+    pub fn flush_if_old(&mut self, max_age: Duration) -> Option<AgentMessage> {
+        if !self.batch.is_empty() && self.batch_started.elapsed() >= max_age {
+            self.flush()
+        } else {
+            None
+        }
+    }
+
+    pub fn flush(&mut self) -> Option<AgentMessage> {
+        if self.batch.is_empty() {
+            return None;
+        }
+        let samples = std::mem::take(&mut self.batch);
+        let seq = self.next_seq;
+        self.next_seq += 1;
+        Some(AgentMessage::Batch(Batch {
+            session_id: self.id,
+            seq,
+            samples,
+        }))
+    }
+
+    /// Repetitions of the counted joint so far (recomputed at most every second).
+    pub fn repetitions(&mut self) -> usize {
+        let n = self.series_t.len();
+        if n >= self.reps_cache.0 + 100 || (n > 0 && self.reps_cache.0 == 0) {
+            let reps = detect_repetitions(
+                &self.series_t,
+                &self.series_deg,
+                &RepetitionConfig::default(),
+            );
+            self.reps_cache = (n, reps.len());
+        }
+        self.reps_cache.1
+    }
+}

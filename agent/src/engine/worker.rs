@@ -1,0 +1,1303 @@
+//! The engine's thread: its setup (plan, board, spool, unfinished sessions, uploader) and
+//! its event loop (board events -> pipeline -> session recorder and guide -> spool), then
+//! the session's end (pain after, end entry, upload drain, summary).
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::mpsc::{Receiver, RecvTimeoutError};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use telearm_exercise::Language;
+use telearm_motion::joints::{Joint, Side};
+use telearm_protocol::StatusEvent;
+use telearm_wire::{AgentMessage, DevicePlan, PainPhase, PainReport, PainScore};
+use tokio::sync::{broadcast, mpsc, watch};
+use uuid::Uuid;
+
+use super::events::{
+    Activity, Cue, EngineEvent, LastTime, ProblemKey, SessionActivity, SessionPhase, SetInfo,
+    Summary, SummarySet,
+};
+use super::pose::StillnessMeter;
+use super::quality::{CALIBRATION_QUALITY_FRESH, Correction, pipeline_for_board};
+use super::recorder::{BATCH_MAX_AGE, SessionRecorder, unix_ms_now};
+use super::{
+    BoardSource, Command, EngineConfig, EngineError, PlanChoice, SessionOutcome, Shared,
+    SimulatedPatient,
+};
+use crate::board::BoardEvent;
+use crate::config::Pairing;
+use crate::guide::{Guide, GuideEvent, GuidePhase};
+use crate::messages::Msg;
+use crate::pipeline::{LivePipeline, PoseStage, Step, StepOutput};
+use crate::ports::{self, Advice};
+use crate::resume::{self, Journal, Unfinished, Wanted};
+use crate::serial::{LinkEvent, SerialLink};
+use crate::simulate::SimulatedBoard;
+use crate::spool::{Spool, SpooledBatch};
+use crate::upload::{self, LinkState, UploadStatus, UploadTarget};
+
+/// How often the activity snapshot is rebuilt at most (a phase change rebuilds at once).
+const ACTIVITY_EVERY: Duration = Duration::from_millis(100);
+/// The forward raise counts as complete at this peak (shoulder height), deg.
+const RAISE_FULL_DEG: f64 = 90.0;
+
+/// Where the session stands beyond what the recorder and the guide know.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Stage {
+    /// Before the session (board, pose, raise) or recording it.
+    Running,
+    /// The plan is done or stopped: no more recording, waiting for the pain after.
+    PainAfter,
+    /// The end is queued; the upload drains.
+    Finishing,
+}
+
+pub(super) struct Worker {
+    dir: PathBuf,
+    side: Side,
+    language: Language,
+    pain_before: Option<PainScore>,
+    pain_after: Option<PainScore>,
+    wait_for_pain_after: bool,
+    duration_s: Option<f64>,
+    live_batch: Duration,
+    drain_timeout: Duration,
+    backdate_ms: i64,
+    local_offset_s: Option<i32>,
+    json_lines: bool,
+    exercise: String,
+    plan: Option<DevicePlan>,
+
+    events: broadcast::Sender<EngineEvent>,
+    messages: broadcast::Sender<EngineEvent>,
+    commands: Receiver<Command>,
+    shared: Arc<Mutex<Shared>>,
+
+    runtime: tokio::runtime::Runtime,
+    sim_board: Option<SimulatedBoard>,
+    port: PathBuf,
+    link: Option<SerialLink>,
+    link_events: Receiver<LinkEvent>,
+    spool: Arc<Mutex<Spool>>,
+    entry_tx: mpsc::UnboundedSender<SpooledBatch>,
+    journal: Journal,
+    unfinished: Vec<Unfinished>,
+    status_rx: watch::Receiver<UploadStatus>,
+    stop_upload_tx: watch::Sender<bool>,
+    uploader: Option<tokio::task::JoinHandle<()>>,
+
+    pipeline: Option<LivePipeline<Correction>>,
+    /// What the board's sensor calibration lets the sessions' angles be worth (sent with
+    /// every new session).
+    calibration_quality: f32,
+    session: Option<SessionRecorder>,
+    resumed: bool,
+    guide: Option<Guide>,
+    stage: Stage,
+    finish: Option<Option<PainScore>>,
+    sample_rate_hz: f32,
+    board_samples_lost: u64,
+    link_stats: telearm_protocol::DecoderStats,
+    warned_full: bool,
+    board_device_id: Option<u64>,
+    announced_resume: bool,
+    connected: bool,
+    /// The pose stage last told (each instruction is said once, not its countdown).
+    told_stage: Option<std::mem::Discriminant<PoseStage>>,
+    pose_stage: Option<PoseStage>,
+    stillness: StillnessMeter,
+    last_stillness: f64,
+    was_offline: bool,
+    activity_at: Instant,
+    /// Rebuild the activity at the next refresh (a cue was said, a stage changed).
+    activity_due: bool,
+    paired: bool,
+    /// Wall-clock jumps are told to the patient; they change nothing in the recording
+    /// (sample times are board time; resume.rs, clock jumps).
+    monotonic_origin: Instant,
+    wall_clock: resume::WallClockWatch,
+    read_lag: resume::ReadLag,
+}
+
+impl Worker {
+    pub(super) fn setup(
+        cfg: EngineConfig,
+        events: broadcast::Sender<EngineEvent>,
+        messages: broadcast::Sender<EngineEvent>,
+        commands: Receiver<Command>,
+        shared: Arc<Mutex<Shared>>,
+    ) -> Result<Worker, EngineError> {
+        let dir = cfg.config_dir.clone();
+        let language = cfg.language;
+        let side = cfg.side;
+        let say = |msg: Msg, cue: Cue| {
+            let event = EngineEvent::Say {
+                key: msg.key(),
+                text: msg.text(language),
+                cue,
+            };
+            let _ = messages.send(event.clone());
+            let _ = events.send(event);
+        };
+        let pairing = if cfg.offline {
+            None
+        } else {
+            Pairing::load(&dir)?
+        };
+        // The plan to follow (plan.rs): a file, the clinic's, or the copy kept offline.
+        let plan = match &cfg.plan {
+            PlanChoice::Free => None,
+            PlanChoice::File(path) => crate::plan::resolve(Some(path), &dir, pairing.as_ref())?,
+            PlanChoice::Prescribed => crate::plan::resolve(None, &dir, pairing.as_ref())?,
+        };
+        let plan = match plan {
+            Some((p, source)) => {
+                let probe = Guide::new(&p, side, Uuid::nil(), 0);
+                if probe.planned_sets() == 0 {
+                    say(
+                        Msg::PlanNothingForArm {
+                            source,
+                            side: side.name().into(),
+                        },
+                        Cue::Info,
+                    );
+                    None
+                } else {
+                    say(
+                        Msg::PlanToday {
+                            source,
+                            sets: probe.planned_sets(),
+                            items: p
+                                .items
+                                .iter()
+                                .filter(|i| i.side == side)
+                                .map(|i| (i.exercise, i.sets, i.repetitions))
+                                .collect(),
+                        },
+                        Cue::Info,
+                    );
+                    Some(p)
+                }
+            }
+            None => None,
+        };
+
+        // The board: simulated (kept alive for the whole run) or real.
+        let (sim_board, port, default_exercise) = match &cfg.board {
+            BoardSource::Simulated(sim) => {
+                let board = match (&sim.patient, &plan) {
+                    (SimulatedPatient::Plan, Some(p)) => {
+                        crate::simulate::spawn_planned(p, side, sim.seed, sim.speed, sim.rom_scale)?
+                    }
+                    (SimulatedPatient::Plan, None) => return Err(EngineError::NoPlan),
+                    (SimulatedPatient::Exercises(list), _) => crate::simulate::spawn_scaled(
+                        list,
+                        side,
+                        sim.seed,
+                        sim.speed,
+                        sim.rom_scale,
+                    )?,
+                };
+                let path = PathBuf::from(board.board.port_path());
+                say(
+                    Msg::SimulatedBoard {
+                        port: path.display().to_string(),
+                        exercises: board.exercises.clone(),
+                    },
+                    Cue::Info,
+                );
+                let first = board.first_exercise.clone();
+                (Some(board), path, first)
+            }
+            BoardSource::Port(path) => {
+                ports::check_port(
+                    path,
+                    std::path::Path::new(ports::SYSFS_TTY),
+                    std::path::Path::new("/dev"),
+                )?;
+                (None, path.clone(), "free".to_string())
+            }
+            BoardSource::Detect => {
+                let found = ports::find_board(
+                    std::path::Path::new(ports::SYSFS_TTY),
+                    std::path::Path::new("/dev"),
+                    Advice::Run,
+                )?;
+                say(
+                    Msg::BoardFound {
+                        name: found.board.name.into(),
+                        port: found.path.display().to_string(),
+                    },
+                    Cue::Info,
+                );
+                (None, found.path, "free".to_string())
+            }
+        };
+        // The session's label (what servers before protocol 3 show): the plan's first
+        // exercise.
+        let plan_label = plan.as_ref().and_then(|p| {
+            p.items
+                .iter()
+                .find(|i| i.side == side)
+                .map(|i| i.exercise.name().to_string())
+        });
+        let exercise = cfg
+            .exercise
+            .clone()
+            .or(plan_label)
+            .unwrap_or(default_exercise);
+
+        let spool_dir = dir.join("spool");
+        let (spool, report) = Spool::open(&spool_dir, cfg.spool_limit_bytes)
+            .with_context(|| format!("cannot open the upload queue in {}", spool_dir.display()))?;
+        if !report.corrupt.is_empty() {
+            say(
+                Msg::SpoolDamaged {
+                    corrupt: report.corrupt.len(),
+                    dir: spool_dir.display().to_string(),
+                    intact: report.intact,
+                },
+                Cue::Warning,
+            );
+        } else if report.intact > 0 {
+            say(
+                Msg::SpoolQueuedEarlier {
+                    entries: report.intact,
+                },
+                Cue::Info,
+            );
+        }
+        // Unfinished sessions of an earlier run (crash, kill, reboot): close those that
+        // can no longer be resumed now; the others wait for the first session start
+        // (resume.rs).
+        let journal = Journal::new(&spool_dir);
+        let pending = spool.pending().map_err(anyhow::Error::from)?;
+        let unfinished = resume::unfinished_sessions(&pending, &journal.load_all());
+        let spool = Arc::new(Mutex::new(spool));
+        let (entry_tx, entry_rx) = mpsc::unbounded_channel();
+        let startup = resume::decide(unfinished, unix_ms_now(), None);
+        for msg in close_unfinished(&startup.close, &spool, &entry_tx, &journal)? {
+            say(msg, Cue::Info);
+        }
+
+        let runtime = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(1)
+            .enable_all()
+            .build()
+            .context("cannot start the async runtime")?;
+        let (status_tx, status_rx) = watch::channel(UploadStatus {
+            state: LinkState::Connecting,
+            queued: 0,
+            queued_bytes: 0,
+            acked_batches: 0,
+        });
+        let (stop_upload_tx, stop_upload_rx) = watch::channel(false);
+        let uploader = match &pairing {
+            Some(p) => {
+                let target = UploadTarget {
+                    ingest_url: p.ingest_url()?,
+                    device_token: p.device_token.clone(),
+                    ca_cert_pem: p.ca_cert_pem.clone(),
+                };
+                Some(runtime.spawn(upload::run(
+                    target,
+                    Arc::clone(&spool),
+                    entry_rx,
+                    status_tx,
+                    stop_upload_rx,
+                )))
+            }
+            None => {
+                if !cfg.offline {
+                    say(Msg::NotPaired, Cue::Info);
+                }
+                None
+            }
+        };
+
+        let (link, link_events) = SerialLink::spawn(port.clone(), Duration::from_millis(500));
+        let monotonic_origin = Instant::now();
+        let worker = Worker {
+            dir,
+            side,
+            language,
+            pain_before: cfg.pain_before,
+            pain_after: cfg.pain_after,
+            wait_for_pain_after: cfg.wait_for_pain_after,
+            duration_s: cfg.duration_s,
+            live_batch: cfg.live_batch,
+            drain_timeout: cfg.drain_timeout,
+            backdate_ms: (cfg.backdate_days * 86_400_000.0) as i64,
+            local_offset_s: cfg.local_offset_s,
+            json_lines: cfg.json_lines,
+            exercise,
+            plan,
+            events,
+            messages,
+            commands,
+            shared,
+            runtime,
+            sim_board,
+            port,
+            link: Some(link),
+            link_events,
+            spool,
+            entry_tx,
+            journal,
+            unfinished: startup.keep,
+            status_rx,
+            stop_upload_tx,
+            uploader,
+            pipeline: None,
+            calibration_quality: CALIBRATION_QUALITY_FRESH,
+            session: None,
+            resumed: false,
+            guide: None,
+            stage: Stage::Running,
+            finish: None,
+            sample_rate_hz: 100.0,
+            board_samples_lost: 0,
+            link_stats: telearm_protocol::DecoderStats::default(),
+            warned_full: false,
+            board_device_id: None,
+            announced_resume: false,
+            connected: false,
+            told_stage: None,
+            pose_stage: None,
+            stillness: StillnessMeter::default(),
+            last_stillness: 0.0,
+            was_offline: false,
+            activity_at: Instant::now(),
+            activity_due: false,
+            paired: pairing.is_some(),
+            monotonic_origin,
+            wall_clock: resume::WallClockWatch::new(unix_ms_now(), 0),
+            read_lag: resume::ReadLag::default(),
+        };
+        {
+            let mut s = worker.lock_shared();
+            s.board.port = Some(worker.port.display().to_string());
+        }
+        Ok(worker)
+    }
+
+    fn lock_shared(&self) -> std::sync::MutexGuard<'_, Shared> {
+        self.shared.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    fn emit(&self, event: EngineEvent) {
+        // No subscriber is fine: the engine runs on.
+        if !matches!(event, EngineEvent::Angles { .. }) {
+            let _ = self.messages.send(event.clone());
+        }
+        let _ = self.events.send(event);
+    }
+
+    fn say(&self, msg: Msg, cue: Cue) {
+        self.emit(EngineEvent::Say {
+            key: msg.key(),
+            text: msg.text(self.language),
+            cue,
+        });
+    }
+
+    fn problem(&self, key: ProblemKey, msg: Msg, sensor: Option<u8>, queued: Option<usize>) {
+        self.emit(EngineEvent::Problem {
+            key,
+            text: msg.text(self.language),
+            sensor,
+            queued,
+        });
+    }
+
+    fn monotonic_ms(&self) -> i64 {
+        self.monotonic_origin.elapsed().as_millis() as i64
+    }
+
+    /// Runs the session to its end.
+    pub(super) fn run(mut self) -> anyhow::Result<SessionOutcome> {
+        self.refresh_activity(true);
+        let pain_after = loop {
+            while let Ok(command) = self.commands.try_recv() {
+                self.command(command)?;
+            }
+            if let Some(pain_after) = self.finish.take() {
+                break pain_after;
+            }
+            if let Some(step_ms) = self.wall_clock.observe(unix_ms_now(), self.monotonic_ms()) {
+                self.say(Msg::ClockJumped { step_ms }, Cue::Warning);
+            }
+            if let (Some(s), Some(limit)) = (&self.session, self.duration_s)
+                && self.stage == Stage::Running
+                && s.duration_s() >= limit
+            {
+                self.stop_plan(false)?;
+                continue;
+            }
+            let event = match self.link_events.recv_timeout(Duration::from_millis(50)) {
+                Ok(e) => Some(e),
+                Err(RecvTimeoutError::Timeout) => None,
+                Err(RecvTimeoutError::Disconnected) => {
+                    anyhow::bail!("the serial reader stopped unexpectedly");
+                }
+            };
+            if let Some(event) = event {
+                self.link_event(event)?;
+            }
+            let max_age = if self.status_rx.borrow().state == LinkState::Online {
+                self.live_batch.min(BATCH_MAX_AGE)
+            } else {
+                BATCH_MAX_AGE
+            };
+            if let Some(s) = &mut self.session
+                && let Some(batch) = s.flush_if_old(max_age)
+            {
+                self.spool_batch(&batch);
+            }
+            self.watch_upload();
+            self.refresh_activity(false);
+        };
+        self.finish_session(pain_after)
+    }
+
+    fn command(&mut self, command: Command) -> anyhow::Result<()> {
+        match command {
+            Command::SkipRest => {
+                if let Some(g) = &mut self.guide {
+                    g.skip_rest();
+                }
+            }
+            Command::Stop => {
+                if self.stage == Stage::Running {
+                    self.stop_plan(true)?;
+                }
+            }
+            Command::Finish { pain_after } => {
+                if self.stage != Stage::Finishing {
+                    if self.stage == Stage::Running {
+                        self.end_recording();
+                    }
+                    self.finish = Some(pain_after);
+                }
+            }
+            Command::SetLanguage(lang) => {
+                self.language = lang;
+                self.refresh_activity(true);
+            }
+        }
+        Ok(())
+    }
+
+    /// The plan is done (`asked` false) or the patient stops it (`asked` true), or the
+    /// time is up: the set that runs ends, recording stops, and the pain after is asked
+    /// for (or the session finishes at once, per `wait_for_pain_after`).
+    fn stop_plan(&mut self, asked: bool) -> anyhow::Result<()> {
+        if self.session.is_none() {
+            // Nothing recorded yet: nothing to ask about.
+            self.finish = Some(None);
+            return Ok(());
+        }
+        self.end_recording();
+        if self.wait_for_pain_after {
+            self.stage = Stage::PainAfter;
+            if asked {
+                self.say(Msg::PlanStopped, Cue::Info);
+            }
+            self.say(Msg::AskPainAfter, Cue::Info);
+            self.refresh_activity(true);
+        } else {
+            self.finish = Some(self.pain_after);
+        }
+        Ok(())
+    }
+
+    /// No more samples go into the session: the partial batch is spooled, then the end of
+    /// a set that runs (after the batch holding its last samples).
+    fn end_recording(&mut self) {
+        let Some(s) = &mut self.session else {
+            return;
+        };
+        if let Some(batch) = s.flush() {
+            self.spool_batch(&batch);
+        }
+        let last_t_us = self.session.as_ref().map_or(0, |s| s.last_t_us.max(0));
+        if let Some(g) = self.guide.as_mut() {
+            let events = g.finish(last_t_us);
+            self.follow_guide(events);
+        }
+        self.stage = Stage::PainAfter;
+    }
+
+    fn link_event(&mut self, event: LinkEvent) -> anyhow::Result<()> {
+        match event {
+            LinkEvent::Connected { path } => {
+                self.connected = true;
+                self.say(
+                    Msg::BoardConnected {
+                        port: path.display().to_string(),
+                    },
+                    Cue::Info,
+                );
+                self.publish_board();
+            }
+            LinkEvent::Disconnected { path, reason } => {
+                self.connected = false;
+                self.read_lag.reset();
+                self.stillness.reset();
+                self.problem(
+                    ProblemKey::BoardUnplugged,
+                    Msg::BoardUnplugged {
+                        port: path.display().to_string(),
+                        reason,
+                    },
+                    None,
+                    None,
+                );
+                if let Some(p) = &mut self.pipeline
+                    && p.restart_filters()
+                {
+                    self.say(Msg::PoseAgainAfterReplug, Cue::Warning);
+                }
+                if let Some(s) = &mut self.session {
+                    s.board_reconnected();
+                }
+                self.publish_board();
+            }
+            LinkEvent::Board(BoardEvent::Hello(hello)) => {
+                self.sample_rate_hz = f32::from(hello.sample_rate_hz);
+                self.board_device_id = Some(hello.device_id);
+                let wanted = Wanted {
+                    board_device_id: hello.device_id,
+                    side: self.side.name(),
+                    exercise: &self.exercise,
+                };
+                if self.session.is_none()
+                    && !self.announced_resume
+                    && let Some(u) =
+                        resume::decide(self.unfinished.clone(), unix_ms_now(), Some(&wanted)).resume
+                {
+                    self.announced_resume = true;
+                    self.problem(
+                        ProblemKey::Resumed,
+                        Msg::Resuming {
+                            started_at: resume::clock_time(
+                                u.start.started_at_unix_ms,
+                                self.local_offset_s,
+                            ),
+                            exercise: u.start.exercise.clone(),
+                        },
+                        None,
+                        None,
+                    );
+                }
+                if self.pipeline.is_none() {
+                    let setup = pipeline_for_board(&self.dir, hello.device_id, self.side)?;
+                    match setup.notice {
+                        Some(m @ Msg::CalibrationOld { .. }) => {
+                            self.problem(ProblemKey::CalibrationOld, m, None, None)
+                        }
+                        Some(m) => self.problem(ProblemKey::CalibrationMissing, m, None, None),
+                        None => {}
+                    }
+                    self.pipeline = Some(setup.pipeline);
+                    self.calibration_quality = setup.quality;
+                }
+                let reported = usize::from(hello.sensor_count);
+                if reported < crate::pipeline::SEGMENT_COUNT {
+                    self.say(Msg::TooFewSensors { reported }, Cue::Warning);
+                }
+            }
+            LinkEvent::Board(BoardEvent::Status(status)) => {
+                let sensor = status.sensor_index.saturating_add(1);
+                match status.event {
+                    StatusEvent::SensorLost => self.problem(
+                        ProblemKey::SensorLost,
+                        Msg::SensorLost { sensor },
+                        Some(sensor),
+                        None,
+                    ),
+                    StatusEvent::SensorRecovered => self.problem(
+                        ProblemKey::SensorBack,
+                        Msg::SensorBack { sensor },
+                        Some(sensor),
+                        None,
+                    ),
+                    StatusEvent::Periodic => {}
+                }
+            }
+            LinkEvent::Board(BoardEvent::SamplesLost { count }) => self.board_samples_lost += count,
+            LinkEvent::Stats(stats) => self.link_stats = stats,
+            LinkEvent::Board(BoardEvent::Reading(reading)) => {
+                let lag_us = self.read_lag.observe(
+                    (reading.t_s * 1e6).round() as i64,
+                    self.monotonic_origin.elapsed().as_micros() as i64,
+                );
+                let Some(pipeline) = &mut self.pipeline else {
+                    return Ok(());
+                };
+                if let Some(step) = pipeline.push(&reading) {
+                    let stage = pipeline.pose_stage();
+                    self.step(&step, stage, reading.raw.t_us, lag_us)?;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn step(
+        &mut self,
+        step: &Step,
+        stage: Option<PoseStage>,
+        board_t_us: u32,
+        lag_us: i64,
+    ) -> anyhow::Result<()> {
+        let board_time_us = (step.t_s * 1e6).round() as i64;
+        match &step.output {
+            StepOutput::Calibrating(_) => {
+                if let Some(stage) = stage {
+                    let kind = std::mem::discriminant(&stage);
+                    if self.told_stage != Some(kind) {
+                        self.told_stage = Some(kind);
+                        match stage {
+                            PoseStage::WaitingForSensors => {
+                                self.say(Msg::WaitingForSensors, Cue::Info)
+                            }
+                            PoseStage::HoldStill { .. } => self.say(Msg::HoldPose, Cue::Info),
+                            PoseStage::RaiseArm { .. } => self.say(Msg::RaiseArm, Cue::Info),
+                            PoseStage::Raising { .. } => {}
+                        }
+                        self.activity_due = true;
+                    }
+                }
+                self.pose_stage = stage;
+                self.last_stillness = self.stillness.push(step.t_s, &step.sensors);
+                self.emit(EngineEvent::Angles {
+                    t_us: board_time_us,
+                    angles_deg: [None; 7],
+                    segments: step.sensors.each_ref().map(quaternion),
+                });
+            }
+            StepOutput::CalibrationFailed(reason) => {
+                self.say(
+                    Msg::CalibrationFailed {
+                        reason: reason.clone(),
+                    },
+                    Cue::Warning,
+                );
+                self.told_stage = None;
+                self.pose_stage = None;
+            }
+            StepOutput::Angles { pose, segments } => {
+                self.pose_stage = None;
+                if self.session.is_none() && self.stage == Stage::Running {
+                    self.start_session()?;
+                }
+                let mut t_us = board_time_us;
+                if self.stage == Stage::Running
+                    && let Some(s) = self.session.as_mut()
+                {
+                    let sent_before = s.samples;
+                    let batch = s.push(step, board_t_us, lag_us);
+                    let sent = s.samples > sent_before;
+                    if sent {
+                        t_us = s.last_t_us;
+                    }
+                    if self.json_lines
+                        && let Some(line) = json_line(step, sent.then_some(t_us), board_t_us)
+                    {
+                        println!("{line}");
+                    }
+                    if let Some(batch) = batch {
+                        self.spool_batch(&batch);
+                        self.warn_if_spool_nearly_full();
+                    }
+                    if sent
+                        && let Some(s) = self.session.as_ref()
+                        && let Some(g) = self.guide.as_mut()
+                    {
+                        let events = g.push(s.last_t_us, &s.last_angles);
+                        self.follow_guide(events);
+                    }
+                }
+                let angles = pose.angles.to_array();
+                self.emit(EngineEvent::Angles {
+                    t_us,
+                    angles_deg: angles.map(|a| a.is_finite().then_some(a as f32)),
+                    segments: segments.each_ref().map(quaternion),
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// The calibration is done: a new session starts, or the unfinished one of a crashed
+    /// run continues (resume.rs).
+    fn start_session(&mut self) -> anyhow::Result<()> {
+        let device = self.board_device_id.unwrap_or(0);
+        let wanted = Wanted {
+            board_device_id: device,
+            side: self.side.name(),
+            exercise: &self.exercise,
+        };
+        let decision = resume::decide(
+            std::mem::take(&mut self.unfinished),
+            unix_ms_now(),
+            Some(&wanted),
+        );
+        for msg in close_unfinished(&decision.close, &self.spool, &self.entry_tx, &self.journal)? {
+            self.say(msg, Cue::Info);
+        }
+        let first_start = decision.resume.is_none();
+        let s = match decision.resume {
+            Some(u) => {
+                let s = SessionRecorder::resume(&u, self.side, device);
+                self.say(
+                    Msg::SessionResumed {
+                        exercise: self.exercise.clone(),
+                        started_at: resume::clock_time(
+                            u.start.started_at_unix_ms,
+                            self.local_offset_s,
+                        ),
+                        batch: s.next_seq,
+                    },
+                    Cue::Info,
+                );
+                self.resumed = true;
+                s
+            }
+            None => {
+                let s = SessionRecorder::start(
+                    self.side,
+                    &self.exercise,
+                    self.sample_rate_hz,
+                    self.backdate_ms,
+                    device,
+                    self.calibration_quality,
+                );
+                self.say(
+                    Msg::SessionStarted {
+                        exercise: self.exercise.clone(),
+                    },
+                    Cue::Info,
+                );
+                if let Err(e) = upload::enqueue(&self.spool, &self.entry_tx, &s.start_message()) {
+                    self.say(
+                        Msg::CannotQueue {
+                            error: e.to_string(),
+                        },
+                        Cue::Warning,
+                    );
+                }
+                s
+            }
+        };
+        if let Err(e) = self.journal.save(&s.journal()) {
+            self.say(
+                Msg::CannotQueue {
+                    error: e.to_string(),
+                },
+                Cue::Warning,
+            );
+        }
+        if let Some(p) = &self.plan {
+            let first = resume::next_set_index(&self.spool, s.id);
+            self.guide = Some(Guide::new(p, self.side, s.id, first));
+        }
+        if first_start
+            && let Some(score) = self.pain_before
+            && let Err(e) = upload::enqueue(
+                &self.spool,
+                &self.entry_tx,
+                &AgentMessage::Pain(PainReport {
+                    session_id: s.id,
+                    phase: PainPhase::Before,
+                    score,
+                }),
+            )
+        {
+            self.say(
+                Msg::CannotQueue {
+                    error: e.to_string(),
+                },
+                Cue::Warning,
+            );
+        }
+        self.session = Some(s);
+        self.refresh_activity(true);
+        Ok(())
+    }
+
+    /// Spools a batch, then records in the session journal how far the session got (after
+    /// the batch, so that a crash in between leaves the batch ahead of the journal, which
+    /// a resume takes into account, and never a journal claiming a batch that is not
+    /// stored).
+    fn spool_batch(&self, batch: &AgentMessage) {
+        if let Err(e) = upload::enqueue(&self.spool, &self.entry_tx, batch) {
+            self.say(
+                Msg::CannotQueue {
+                    error: e.to_string(),
+                },
+                Cue::Warning,
+            );
+            return;
+        }
+        if let Some(s) = &self.session
+            && let Err(e) = self.journal.save(&s.journal())
+        {
+            self.say(
+                Msg::CannotQueue {
+                    error: e.to_string(),
+                },
+                Cue::Warning,
+            );
+        }
+    }
+
+    /// Does what the guide asks: says its words; spools its marks, a set's end after the
+    /// batch that holds the set's last samples (so the server counts all of them when it
+    /// tells the live viewers); the plan done, stops it.
+    fn follow_guide(&mut self, events: Vec<GuideEvent>) {
+        let mut done = false;
+        for e in events {
+            match e {
+                GuideEvent::Say(msg) => {
+                    let cue = if matches!(msg, Msg::Count { .. }) {
+                        Cue::Count
+                    } else {
+                        Cue::Info
+                    };
+                    self.say(msg, cue);
+                    self.activity_due = true;
+                }
+                GuideEvent::Mark(m) => {
+                    if matches!(m, AgentMessage::SetEnd(_))
+                        && let Some(batch) = self.session.as_mut().and_then(|s| s.flush())
+                    {
+                        self.spool_batch(&batch);
+                    }
+                    if let Err(e) = upload::enqueue(&self.spool, &self.entry_tx, &m) {
+                        self.say(
+                            Msg::CannotQueue {
+                                error: e.to_string(),
+                            },
+                            Cue::Warning,
+                        );
+                    }
+                }
+                GuideEvent::Finished => done = true,
+            }
+        }
+        if done && self.stage == Stage::Running && self.finish.is_none() {
+            // Cannot fail: the session exists (the guide runs inside it).
+            let _ = self.stop_plan(false);
+        }
+    }
+
+    /// Tells the patient once when the offline queue passes 80 % of its limit.
+    fn warn_if_spool_nearly_full(&mut self) {
+        let (nearly_full, megabytes, queued) = {
+            let spool = self.spool.lock().unwrap_or_else(|e| e.into_inner());
+            (spool.nearly_full(), spool.used_bytes() >> 20, spool.len())
+        };
+        if nearly_full && !self.warned_full {
+            self.warned_full = true;
+            self.problem(
+                ProblemKey::SpoolNearlyFull,
+                Msg::SpoolNearlyFull { megabytes },
+                None,
+                Some(queued),
+            );
+        } else if !nearly_full {
+            self.warned_full = false;
+        }
+    }
+
+    /// Offline and back online, told once per change; the upload snapshot.
+    fn watch_upload(&mut self) {
+        if self.uploader.is_none() {
+            let queued = {
+                let spool = self.spool.lock().unwrap_or_else(|e| e.into_inner());
+                (spool.len(), spool.used_bytes())
+            };
+            let mut s = self.lock_shared();
+            s.upload.state = "not_paired";
+            (s.upload.queued, s.upload.queued_bytes) = queued;
+            return;
+        }
+        let status = self.status_rx.borrow().clone();
+        match status.state {
+            LinkState::Offline { .. } if !self.was_offline => {
+                self.was_offline = true;
+                self.problem(
+                    ProblemKey::Offline,
+                    Msg::Offline {
+                        queued: status.queued,
+                    },
+                    None,
+                    Some(status.queued),
+                );
+            }
+            LinkState::Online if self.was_offline => {
+                self.was_offline = false;
+                self.problem(
+                    ProblemKey::BackOnline,
+                    Msg::BackOnline {
+                        queued: status.queued,
+                    },
+                    None,
+                    Some(status.queued),
+                );
+            }
+            _ => {}
+        }
+        let state = match status.state {
+            LinkState::Online => "online",
+            LinkState::Connecting => "connecting",
+            LinkState::Offline { .. } => "offline",
+        };
+        let changed = {
+            let mut s = self.lock_shared();
+            let before = (s.upload.state, s.upload.queued);
+            s.upload.state = state;
+            s.upload.queued = status.queued;
+            s.upload.queued_bytes = status.queued_bytes;
+            before != (state, status.queued)
+        };
+        if changed {
+            self.emit(EngineEvent::StateChanged);
+        }
+    }
+
+    fn publish_board(&self) {
+        let sensors = match &self.pipeline {
+            Some(p) if self.connected => {
+                let out = p.sensors_out(p.last_time_s());
+                out.map(|o| !o)
+            }
+            _ => [false; 4],
+        };
+        let changed = {
+            let mut s = self.lock_shared();
+            let before = (s.board.connected, s.board.sensors);
+            s.board.connected = self.connected;
+            s.board.sensors = sensors;
+            before != (self.connected, sensors)
+        };
+        if changed {
+            self.emit(EngineEvent::StateChanged);
+        }
+    }
+
+    /// Rebuilds the activity snapshot (at most every [`ACTIVITY_EVERY`] unless `force`)
+    /// and tells the subscribers when it changed.
+    fn refresh_activity(&mut self, force: bool) {
+        if !force && !self.activity_due && self.activity_at.elapsed() < ACTIVITY_EVERY {
+            return;
+        }
+        self.activity_at = Instant::now();
+        self.activity_due = false;
+        self.publish_board();
+        let activity = Activity::Session(self.session_activity());
+        let changed = {
+            let mut s = self.lock_shared();
+            let changed = s.activity.as_ref() != Some(&activity);
+            s.activity = Some(activity);
+            changed
+        };
+        if changed {
+            self.emit(EngineEvent::StateChanged);
+        }
+    }
+
+    fn session_activity(&mut self) -> SessionActivity {
+        let lang = self.language;
+        let tenth = |v: f64| (v * 10.0).round() / 10.0;
+        let phase = match (self.stage, &mut self.session) {
+            (Stage::Finishing, _) => SessionPhase::Finishing,
+            (Stage::PainAfter, _) => SessionPhase::PainAfter,
+            (Stage::Running, None) => match self.pose_stage {
+                None | Some(PoseStage::WaitingForSensors) => SessionPhase::Connecting,
+                Some(PoseStage::HoldStill { remaining_s }) => SessionPhase::Pose {
+                    remaining_s: tenth(remaining_s),
+                    stillness: (self.last_stillness * 20.0).round() / 20.0,
+                },
+                Some(PoseStage::RaiseArm { remaining_s }) => SessionPhase::Raise {
+                    progress: 0.0,
+                    remaining_s: Some(tenth(remaining_s)),
+                },
+                Some(PoseStage::Raising { peak_deg }) => SessionPhase::Raise {
+                    progress: tenth((peak_deg / RAISE_FULL_DEG).clamp(0.0, 1.0)),
+                    remaining_s: None,
+                },
+            },
+            (Stage::Running, Some(s)) => match &self.guide {
+                Some(g) => match g.phase() {
+                    GuidePhase::NotStarted => match g.sets().first() {
+                        Some(first) => SessionPhase::GetReady {
+                            seconds_left: crate::guide::GET_READY_S,
+                            next: SetInfo::new(first, lang),
+                        },
+                        None => SessionPhase::PainAfter,
+                    },
+                    GuidePhase::Waiting {
+                        rest,
+                        seconds_left,
+                        next,
+                    } => {
+                        let seconds_left = seconds_left.ceil();
+                        let next = SetInfo::new(&next, lang);
+                        if rest {
+                            SessionPhase::Rest { seconds_left, next }
+                        } else {
+                            SessionPhase::GetReady { seconds_left, next }
+                        }
+                    }
+                    GuidePhase::InSet { set, count } => SessionPhase::Set {
+                        set: SetInfo::new(&set, lang),
+                        count,
+                    },
+                    GuidePhase::Done => SessionPhase::PainAfter,
+                },
+                None => {
+                    let repetitions = s.repetitions();
+                    SessionPhase::Recording {
+                        exercise: self.exercise.clone(),
+                        joint: s.joint.name().to_string(),
+                        repetitions,
+                        angle_deg: s
+                            .series_deg
+                            .last()
+                            .copied()
+                            .filter(|a| a.is_finite())
+                            .map(|a| a.round()),
+                    }
+                }
+            },
+        };
+        SessionActivity {
+            phase,
+            session_id: self.session.as_ref().map(|s| s.id),
+            resumed: self.resumed,
+            done_sets: self.guide.as_ref().map_or(0, |g| g.done_sets().len()),
+            planned_sets: self.guide.as_ref().map_or_else(
+                || {
+                    self.plan.as_ref().map_or(0, |p| {
+                        Guide::new(p, self.side, Uuid::nil(), 0).planned_sets()
+                    })
+                },
+                Guide::planned_sets,
+            ),
+        }
+    }
+
+    /// End of the session: last partial batch, pain after, the end marker, then the
+    /// upload drain and the summary.
+    fn finish_session(mut self, pain_after: Option<PainScore>) -> anyhow::Result<SessionOutcome> {
+        self.stage = Stage::Finishing;
+        self.refresh_activity(true);
+        let (mut session_id, mut samples, mut duration_s) = (None, 0, 0.0);
+        if let Some(mut s) = self.session.take() {
+            if let Some(batch) = s.flush() {
+                upload::enqueue(&self.spool, &self.entry_tx, &batch)?;
+            }
+            if let Some(g) = self.guide.as_mut() {
+                for e in g.finish(s.last_t_us.max(0)) {
+                    if let GuideEvent::Mark(m) = e {
+                        upload::enqueue(&self.spool, &self.entry_tx, &m)?;
+                    }
+                }
+            }
+            if let Some(score) = pain_after {
+                upload::enqueue(
+                    &self.spool,
+                    &self.entry_tx,
+                    &AgentMessage::Pain(PainReport {
+                        session_id: s.id,
+                        phase: PainPhase::After,
+                        score,
+                    }),
+                )?;
+            }
+            upload::enqueue(&self.spool, &self.entry_tx, &s.end_message())?;
+            self.journal.remove(s.id)?;
+            match &self.guide {
+                Some(g) => self.say(
+                    Msg::SessionEndedGuided {
+                        seconds: s.duration_s(),
+                        samples: s.samples,
+                        summary: Box::new(g.summary()),
+                    },
+                    Cue::Info,
+                ),
+                None => {
+                    let repetitions = s.repetitions();
+                    self.say(
+                        Msg::SessionEndedFree {
+                            seconds: s.duration_s(),
+                            samples: s.samples,
+                            repetitions,
+                            joint: s.joint.name().to_string(),
+                        },
+                        Cue::Info,
+                    );
+                }
+            }
+            (session_id, samples, duration_s) = (Some(s.id), s.samples, s.duration_s());
+        } else {
+            self.say(Msg::StoppedBeforeCalibration, Cue::Info);
+        }
+        drop(self.link.take());
+        let board_summary = self.sim_board.take().map(|b| b.board.stop());
+        let _ = self.stop_upload_tx.send(true);
+        if let Some(handle) = self.uploader.take() {
+            let timeout = self.drain_timeout;
+            let drained = self
+                .runtime
+                .block_on(async { tokio::time::timeout(timeout, handle).await });
+            let status = self.status_rx.borrow().clone();
+            if drained.is_err() || status.queued > 0 {
+                self.say(
+                    Msg::StillQueued {
+                        entries: status.queued,
+                        kilobytes: status.queued_bytes / 1024,
+                    },
+                    Cue::Info,
+                );
+            } else {
+                self.say(Msg::AllUploaded, Cue::Info);
+            }
+        }
+        if self.board_samples_lost > 0 || self.link_stats.rejected() > 0 {
+            self.say(
+                Msg::SamplesLost {
+                    samples: self.board_samples_lost,
+                    frames: self.link_stats.rejected(),
+                },
+                Cue::Info,
+            );
+        }
+        if let Some(summary) = board_summary
+            && let Some(error) = summary.error
+        {
+            self.say(Msg::SimulatedBoardError { error }, Cue::Warning);
+        }
+        let summary = self.summary();
+        {
+            let mut s = self.lock_shared();
+            s.activity = Some(Activity::Summary(summary.clone()));
+            s.board.connected = false;
+            s.board.sensors = [false; 4];
+        }
+        self.emit(EngineEvent::StateChanged);
+        let Worker { runtime, .. } = self;
+        runtime.shutdown_timeout(Duration::from_secs(1));
+        Ok(SessionOutcome {
+            session_id,
+            summary,
+            samples,
+            duration_s,
+        })
+    }
+
+    /// The summary, against the peaks kept from the last session; keeps this session's.
+    fn summary(&self) -> Summary {
+        let lang = self.language;
+        let done = self.guide.as_ref().map_or(&[][..], |g| g.done_sets());
+        let sets: Vec<SummarySet> = done
+            .iter()
+            .map(|d| SummarySet {
+                exercise: d.set.exercise,
+                name: d.set.exercise.exercise().name.get(lang).to_string(),
+                set_number: d.set.set_number,
+                planned: d.set.repetitions,
+                done: d.count,
+                peak_deg: d.peak_deg,
+            })
+            .collect();
+        let mut peaks: BTreeMap<String, LastTime> = BTreeMap::new();
+        for d in done {
+            if let Some(p) = d.peak_deg {
+                let e = peaks
+                    .entry(d.set.exercise.name().to_string())
+                    .or_insert(LastTime { peak_deg: p });
+                e.peak_deg = e.peak_deg.max(p);
+            }
+        }
+        let mut last_time = super::last_time::load(&self.dir);
+        last_time.retain(|k, _| peaks.contains_key(k));
+        if !peaks.is_empty()
+            && let Err(e) = super::last_time::save(&self.dir, &peaks)
+        {
+            tracing::warn!(error = %e, "cannot keep the session's peaks for the next summary");
+        }
+        // What is still on disk after the drain is what the server has not acknowledged.
+        let queued = self.spool.lock().unwrap_or_else(|e| e.into_inner()).len();
+        Summary {
+            planned_sets: self.guide.as_ref().map_or(0, Guide::planned_sets),
+            done_sets: sets.len(),
+            sets,
+            last_time,
+            uploaded: self.paired && queued == 0,
+            queued,
+        }
+    }
+}
+
+/// `[w, x, y, z]` as `f32`.
+fn quaternion(q: &nalgebra::UnitQuaternion<f64>) -> [f32; 4] {
+    [q.w as f32, q.i as f32, q.j as f32, q.k as f32]
+}
+
+/// Spools the end entries of unfinished sessions that will not be resumed; returns what
+/// to tell the patient.
+fn close_unfinished(
+    sessions: &[Unfinished],
+    spool: &Mutex<Spool>,
+    entry_tx: &mpsc::UnboundedSender<SpooledBatch>,
+    journal: &Journal,
+) -> anyhow::Result<Vec<Msg>> {
+    let now_unix_ms = unix_ms_now();
+    let mut said = Vec::new();
+    for u in sessions {
+        upload::enqueue(spool, entry_tx, &u.end_message())?;
+        journal.remove(u.start.session_id)?;
+        // A clock set back since the session would make its age negative ("started -180
+        // min ago"): say what happened instead (resume.rs, clock jumps).
+        said.push(match resume::clock_set_back_ms(u, now_unix_ms) {
+            Some(behind_ms) => Msg::UnfinishedClosedClockBack {
+                exercise: u.start.exercise.clone(),
+                behind_ms,
+            },
+            None => Msg::UnfinishedClosed {
+                exercise: u.start.exercise.clone(),
+                minutes_ago: (now_unix_ms - u.start.started_at_unix_ms) / 60_000,
+            },
+        });
+    }
+    Ok(said)
+}
+
+/// One JSON line per joint-angle step: `t` (board time since the first sample, s),
+/// `board_t_us` (the board's own counter), `t_us` (session time as uploaded, null when the
+/// sample is not uploaded because a joint is missing), then the seven angles.
+fn json_line(step: &Step, t_us: Option<i64>, board_t_us: u32) -> Option<String> {
+    let StepOutput::Angles { pose, .. } = &step.output else {
+        return None;
+    };
+    let mut obj = serde_json::Map::new();
+    obj.insert("t".into(), serde_json::json!(step.t_s));
+    obj.insert("board_t_us".into(), serde_json::json!(board_t_us));
+    obj.insert("t_us".into(), serde_json::json!(t_us));
+    for (joint, value) in Joint::ALL.iter().zip(pose.angles.to_array()) {
+        let v = if value.is_finite() {
+            serde_json::json!(value)
+        } else {
+            serde_json::Value::Null
+        };
+        obj.insert(joint.name().into(), v);
+    }
+    Some(serde_json::Value::Object(obj).to_string())
+}
