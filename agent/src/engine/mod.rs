@@ -27,6 +27,7 @@
 //! [`EngineEvent::Problem`]) in the session's language (messages.rs); it prints nothing
 //! itself, except the `--json` angle lines on standard output when asked.
 
+mod compose;
 pub mod events;
 pub mod last_time;
 pub mod pose;

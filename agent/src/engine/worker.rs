@@ -1,6 +1,6 @@
-//! The engine's thread: its setup (plan, board, spool, unfinished sessions, uploader) and
-//! its event loop (board events -> pipeline -> session recorder and guide -> spool), then
-//! the session's end (pain after, end entry, upload drain, summary).
+//! The engine's thread, once composed (compose.rs): its event loop (board events ->
+//! pipeline -> session recorder and guide -> spool), then the session's end (pain after,
+//! end entry, upload drain, summary).
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -8,7 +8,6 @@ use std::sync::mpsc::{Receiver, RecvTimeoutError};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use anyhow::Context;
 use telearm_exercise::Language;
 use telearm_motion::joints::{Joint, Side};
 use telearm_protocol::StatusEvent;
@@ -16,28 +15,24 @@ use telearm_wire::{AgentMessage, DevicePlan, PainPhase, PainReport, PainScore};
 use tokio::sync::{broadcast, mpsc, watch};
 use uuid::Uuid;
 
+use super::compose::close_unfinished;
 use super::events::{
     Activity, Cue, EngineEvent, LastTime, ProblemKey, SessionActivity, SessionPhase, SetInfo,
     Summary, SummarySet,
 };
 use super::pose::StillnessMeter;
-use super::quality::{CALIBRATION_QUALITY_FRESH, Correction, pipeline_for_board};
+use super::quality::{Correction, pipeline_for_board};
 use super::recorder::{BATCH_MAX_AGE, SessionRecorder, unix_ms_now};
-use super::{
-    BoardSource, Command, EngineConfig, EngineError, PlanChoice, SessionOutcome, Shared,
-    SimulatedPatient,
-};
+use super::{Command, SessionOutcome, Shared};
 use crate::board::BoardEvent;
-use crate::config::Pairing;
 use crate::guide::{Guide, GuideEvent, GuidePhase};
 use crate::messages::Msg;
 use crate::pipeline::{LivePipeline, PoseStage, Step, StepOutput};
-use crate::ports::{self, Advice};
 use crate::resume::{self, Journal, Unfinished, Wanted};
 use crate::serial::{LinkEvent, SerialLink};
 use crate::simulate::SimulatedBoard;
 use crate::spool::{Spool, SpooledBatch};
-use crate::upload::{self, LinkState, UploadStatus, UploadTarget};
+use crate::upload::{self, LinkState, UploadStatus};
 
 /// How often the activity snapshot is rebuilt at most (a phase change rebuilds at once).
 const ACTIVITY_EVERY: Duration = Duration::from_millis(100);
@@ -46,7 +41,7 @@ const RAISE_FULL_DEG: f64 = 90.0;
 
 /// Where the session stands beyond what the recorder and the guide know.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Stage {
+pub(super) enum Stage {
     /// Before the session (board, pose, raise) or recording it.
     Running,
     /// The plan is done or stopped: no more recording, waiting for the pain after.
@@ -56,335 +51,74 @@ enum Stage {
 }
 
 pub(super) struct Worker {
-    dir: PathBuf,
-    side: Side,
-    language: Language,
-    pain_before: Option<PainScore>,
-    pain_after: Option<PainScore>,
-    wait_for_pain_after: bool,
-    duration_s: Option<f64>,
-    live_batch: Duration,
-    drain_timeout: Duration,
-    backdate_ms: i64,
-    local_offset_s: Option<i32>,
-    json_lines: bool,
-    exercise: String,
-    plan: Option<DevicePlan>,
+    pub(super) dir: PathBuf,
+    pub(super) side: Side,
+    pub(super) language: Language,
+    pub(super) pain_before: Option<PainScore>,
+    pub(super) pain_after: Option<PainScore>,
+    pub(super) wait_for_pain_after: bool,
+    pub(super) duration_s: Option<f64>,
+    pub(super) live_batch: Duration,
+    pub(super) drain_timeout: Duration,
+    pub(super) backdate_ms: i64,
+    pub(super) local_offset_s: Option<i32>,
+    pub(super) json_lines: bool,
+    pub(super) exercise: String,
+    pub(super) plan: Option<DevicePlan>,
 
-    events: broadcast::Sender<EngineEvent>,
-    messages: broadcast::Sender<EngineEvent>,
-    commands: Receiver<Command>,
-    shared: Arc<Mutex<Shared>>,
+    pub(super) events: broadcast::Sender<EngineEvent>,
+    pub(super) messages: broadcast::Sender<EngineEvent>,
+    pub(super) commands: Receiver<Command>,
+    pub(super) shared: Arc<Mutex<Shared>>,
 
-    runtime: tokio::runtime::Runtime,
-    sim_board: Option<SimulatedBoard>,
-    port: PathBuf,
-    link: Option<SerialLink>,
-    link_events: Receiver<LinkEvent>,
-    spool: Arc<Mutex<Spool>>,
-    entry_tx: mpsc::UnboundedSender<SpooledBatch>,
-    journal: Journal,
-    unfinished: Vec<Unfinished>,
-    status_rx: watch::Receiver<UploadStatus>,
-    stop_upload_tx: watch::Sender<bool>,
-    uploader: Option<tokio::task::JoinHandle<()>>,
+    pub(super) runtime: tokio::runtime::Runtime,
+    pub(super) sim_board: Option<SimulatedBoard>,
+    pub(super) port: PathBuf,
+    pub(super) link: Option<SerialLink>,
+    pub(super) link_events: Receiver<LinkEvent>,
+    pub(super) spool: Arc<Mutex<Spool>>,
+    pub(super) entry_tx: mpsc::UnboundedSender<SpooledBatch>,
+    pub(super) journal: Journal,
+    pub(super) unfinished: Vec<Unfinished>,
+    pub(super) status_rx: watch::Receiver<UploadStatus>,
+    pub(super) stop_upload_tx: watch::Sender<bool>,
+    pub(super) uploader: Option<tokio::task::JoinHandle<()>>,
 
-    pipeline: Option<LivePipeline<Correction>>,
+    pub(super) pipeline: Option<LivePipeline<Correction>>,
     /// What the board's sensor calibration lets the sessions' angles be worth (sent with
     /// every new session).
-    calibration_quality: f32,
-    session: Option<SessionRecorder>,
-    resumed: bool,
-    guide: Option<Guide>,
-    stage: Stage,
-    finish: Option<Option<PainScore>>,
-    sample_rate_hz: f32,
-    board_samples_lost: u64,
-    link_stats: telearm_protocol::DecoderStats,
-    warned_full: bool,
-    board_device_id: Option<u64>,
-    announced_resume: bool,
-    connected: bool,
+    pub(super) calibration_quality: f32,
+    pub(super) session: Option<SessionRecorder>,
+    pub(super) resumed: bool,
+    pub(super) guide: Option<Guide>,
+    pub(super) stage: Stage,
+    pub(super) finish: Option<Option<PainScore>>,
+    pub(super) sample_rate_hz: f32,
+    pub(super) board_samples_lost: u64,
+    pub(super) link_stats: telearm_protocol::DecoderStats,
+    pub(super) warned_full: bool,
+    pub(super) board_device_id: Option<u64>,
+    pub(super) announced_resume: bool,
+    pub(super) connected: bool,
     /// The pose stage last told (each instruction is said once, not its countdown).
-    told_stage: Option<std::mem::Discriminant<PoseStage>>,
-    pose_stage: Option<PoseStage>,
-    stillness: StillnessMeter,
-    last_stillness: f64,
-    was_offline: bool,
-    activity_at: Instant,
+    pub(super) told_stage: Option<std::mem::Discriminant<PoseStage>>,
+    pub(super) pose_stage: Option<PoseStage>,
+    pub(super) stillness: StillnessMeter,
+    pub(super) last_stillness: f64,
+    pub(super) was_offline: bool,
+    pub(super) activity_at: Instant,
     /// Rebuild the activity at the next refresh (a cue was said, a stage changed).
-    activity_due: bool,
-    paired: bool,
+    pub(super) activity_due: bool,
+    pub(super) paired: bool,
     /// Wall-clock jumps are told to the patient; they change nothing in the recording
     /// (sample times are board time; resume.rs, clock jumps).
-    monotonic_origin: Instant,
-    wall_clock: resume::WallClockWatch,
-    read_lag: resume::ReadLag,
+    pub(super) monotonic_origin: Instant,
+    pub(super) wall_clock: resume::WallClockWatch,
+    pub(super) read_lag: resume::ReadLag,
 }
 
 impl Worker {
-    pub(super) fn setup(
-        cfg: EngineConfig,
-        events: broadcast::Sender<EngineEvent>,
-        messages: broadcast::Sender<EngineEvent>,
-        commands: Receiver<Command>,
-        shared: Arc<Mutex<Shared>>,
-    ) -> Result<Worker, EngineError> {
-        let dir = cfg.config_dir.clone();
-        let language = cfg.language;
-        let side = cfg.side;
-        let say = |msg: Msg, cue: Cue| {
-            let event = EngineEvent::Say {
-                key: msg.key(),
-                text: msg.text(language),
-                cue,
-            };
-            let _ = messages.send(event.clone());
-            let _ = events.send(event);
-        };
-        let pairing = if cfg.offline {
-            None
-        } else {
-            Pairing::load(&dir)?
-        };
-        // The plan to follow (plan.rs): a file, the clinic's, or the copy kept offline.
-        let plan = match &cfg.plan {
-            PlanChoice::Free => None,
-            PlanChoice::File(path) => crate::plan::resolve(Some(path), &dir, pairing.as_ref())?,
-            PlanChoice::Prescribed => crate::plan::resolve(None, &dir, pairing.as_ref())?,
-        };
-        let plan = match plan {
-            Some((p, source)) => {
-                let probe = Guide::new(&p, side, Uuid::nil(), 0);
-                if probe.planned_sets() == 0 {
-                    say(
-                        Msg::PlanNothingForArm {
-                            source,
-                            side: side.name().into(),
-                        },
-                        Cue::Info,
-                    );
-                    None
-                } else {
-                    say(
-                        Msg::PlanToday {
-                            source,
-                            sets: probe.planned_sets(),
-                            items: p
-                                .items
-                                .iter()
-                                .filter(|i| i.side == side)
-                                .map(|i| (i.exercise, i.sets, i.repetitions))
-                                .collect(),
-                        },
-                        Cue::Info,
-                    );
-                    Some(p)
-                }
-            }
-            None => None,
-        };
-
-        // The board: simulated (kept alive for the whole run) or real.
-        let (sim_board, port, default_exercise) = match &cfg.board {
-            BoardSource::Simulated(sim) => {
-                let board = match (&sim.patient, &plan) {
-                    (SimulatedPatient::Plan, Some(p)) => {
-                        crate::simulate::spawn_planned(p, side, sim.seed, sim.speed, sim.rom_scale)?
-                    }
-                    (SimulatedPatient::Plan, None) => return Err(EngineError::NoPlan),
-                    (SimulatedPatient::Exercises(list), _) => crate::simulate::spawn_scaled(
-                        list,
-                        side,
-                        sim.seed,
-                        sim.speed,
-                        sim.rom_scale,
-                    )?,
-                };
-                let path = PathBuf::from(board.board.port_path());
-                say(
-                    Msg::SimulatedBoard {
-                        port: path.display().to_string(),
-                        exercises: board.exercises.clone(),
-                    },
-                    Cue::Info,
-                );
-                let first = board.first_exercise.clone();
-                (Some(board), path, first)
-            }
-            BoardSource::Port(path) => {
-                ports::check_port(
-                    path,
-                    std::path::Path::new(ports::SYSFS_TTY),
-                    std::path::Path::new("/dev"),
-                )?;
-                (None, path.clone(), "free".to_string())
-            }
-            BoardSource::Detect => {
-                let found = ports::find_board(
-                    std::path::Path::new(ports::SYSFS_TTY),
-                    std::path::Path::new("/dev"),
-                    Advice::Run,
-                )?;
-                say(
-                    Msg::BoardFound {
-                        name: found.board.name.into(),
-                        port: found.path.display().to_string(),
-                    },
-                    Cue::Info,
-                );
-                (None, found.path, "free".to_string())
-            }
-        };
-        // The session's label (what servers before protocol 3 show): the plan's first
-        // exercise.
-        let plan_label = plan.as_ref().and_then(|p| {
-            p.items
-                .iter()
-                .find(|i| i.side == side)
-                .map(|i| i.exercise.name().to_string())
-        });
-        let exercise = cfg
-            .exercise
-            .clone()
-            .or(plan_label)
-            .unwrap_or(default_exercise);
-
-        let spool_dir = dir.join("spool");
-        let (spool, report) = Spool::open(&spool_dir, cfg.spool_limit_bytes)
-            .with_context(|| format!("cannot open the upload queue in {}", spool_dir.display()))?;
-        if !report.corrupt.is_empty() {
-            say(
-                Msg::SpoolDamaged {
-                    corrupt: report.corrupt.len(),
-                    dir: spool_dir.display().to_string(),
-                    intact: report.intact,
-                },
-                Cue::Warning,
-            );
-        } else if report.intact > 0 {
-            say(
-                Msg::SpoolQueuedEarlier {
-                    entries: report.intact,
-                },
-                Cue::Info,
-            );
-        }
-        // Unfinished sessions of an earlier run (crash, kill, reboot): close those that
-        // can no longer be resumed now; the others wait for the first session start
-        // (resume.rs).
-        let journal = Journal::new(&spool_dir);
-        let pending = spool.pending().map_err(anyhow::Error::from)?;
-        let unfinished = resume::unfinished_sessions(&pending, &journal.load_all());
-        let spool = Arc::new(Mutex::new(spool));
-        let (entry_tx, entry_rx) = mpsc::unbounded_channel();
-        let startup = resume::decide(unfinished, unix_ms_now(), None);
-        for msg in close_unfinished(&startup.close, &spool, &entry_tx, &journal)? {
-            say(msg, Cue::Info);
-        }
-
-        let runtime = tokio::runtime::Builder::new_multi_thread()
-            .worker_threads(1)
-            .enable_all()
-            .build()
-            .context("cannot start the async runtime")?;
-        let (status_tx, status_rx) = watch::channel(UploadStatus {
-            state: LinkState::Connecting,
-            queued: 0,
-            queued_bytes: 0,
-            acked_batches: 0,
-        });
-        let (stop_upload_tx, stop_upload_rx) = watch::channel(false);
-        let uploader = match &pairing {
-            Some(p) => {
-                let target = UploadTarget {
-                    ingest_url: p.ingest_url()?,
-                    device_token: p.device_token.clone(),
-                    ca_cert_pem: p.ca_cert_pem.clone(),
-                };
-                Some(runtime.spawn(upload::run(
-                    target,
-                    Arc::clone(&spool),
-                    entry_rx,
-                    status_tx,
-                    stop_upload_rx,
-                )))
-            }
-            None => {
-                if !cfg.offline {
-                    say(Msg::NotPaired, Cue::Info);
-                }
-                None
-            }
-        };
-
-        let (link, link_events) = SerialLink::spawn(port.clone(), Duration::from_millis(500));
-        let monotonic_origin = Instant::now();
-        let worker = Worker {
-            dir,
-            side,
-            language,
-            pain_before: cfg.pain_before,
-            pain_after: cfg.pain_after,
-            wait_for_pain_after: cfg.wait_for_pain_after,
-            duration_s: cfg.duration_s,
-            live_batch: cfg.live_batch,
-            drain_timeout: cfg.drain_timeout,
-            backdate_ms: (cfg.backdate_days * 86_400_000.0) as i64,
-            local_offset_s: cfg.local_offset_s,
-            json_lines: cfg.json_lines,
-            exercise,
-            plan,
-            events,
-            messages,
-            commands,
-            shared,
-            runtime,
-            sim_board,
-            port,
-            link: Some(link),
-            link_events,
-            spool,
-            entry_tx,
-            journal,
-            unfinished: startup.keep,
-            status_rx,
-            stop_upload_tx,
-            uploader,
-            pipeline: None,
-            calibration_quality: CALIBRATION_QUALITY_FRESH,
-            session: None,
-            resumed: false,
-            guide: None,
-            stage: Stage::Running,
-            finish: None,
-            sample_rate_hz: 100.0,
-            board_samples_lost: 0,
-            link_stats: telearm_protocol::DecoderStats::default(),
-            warned_full: false,
-            board_device_id: None,
-            announced_resume: false,
-            connected: false,
-            told_stage: None,
-            pose_stage: None,
-            stillness: StillnessMeter::default(),
-            last_stillness: 0.0,
-            was_offline: false,
-            activity_at: Instant::now(),
-            activity_due: false,
-            paired: pairing.is_some(),
-            monotonic_origin,
-            wall_clock: resume::WallClockWatch::new(unix_ms_now(), 0),
-            read_lag: resume::ReadLag::default(),
-        };
-        {
-            let mut s = worker.lock_shared();
-            s.board.port = Some(worker.port.display().to_string());
-        }
-        Ok(worker)
-    }
-
-    fn lock_shared(&self) -> std::sync::MutexGuard<'_, Shared> {
+    pub(super) fn lock_shared(&self) -> std::sync::MutexGuard<'_, Shared> {
         self.shared.lock().unwrap_or_else(|e| e.into_inner())
     }
 
@@ -1249,35 +983,6 @@ impl Worker {
 /// `[w, x, y, z]` as `f32`.
 fn quaternion(q: &nalgebra::UnitQuaternion<f64>) -> [f32; 4] {
     [q.w as f32, q.i as f32, q.j as f32, q.k as f32]
-}
-
-/// Spools the end entries of unfinished sessions that will not be resumed; returns what
-/// to tell the patient.
-fn close_unfinished(
-    sessions: &[Unfinished],
-    spool: &Mutex<Spool>,
-    entry_tx: &mpsc::UnboundedSender<SpooledBatch>,
-    journal: &Journal,
-) -> anyhow::Result<Vec<Msg>> {
-    let now_unix_ms = unix_ms_now();
-    let mut said = Vec::new();
-    for u in sessions {
-        upload::enqueue(spool, entry_tx, &u.end_message())?;
-        journal.remove(u.start.session_id)?;
-        // A clock set back since the session would make its age negative ("started -180
-        // min ago"): say what happened instead (resume.rs, clock jumps).
-        said.push(match resume::clock_set_back_ms(u, now_unix_ms) {
-            Some(behind_ms) => Msg::UnfinishedClosedClockBack {
-                exercise: u.start.exercise.clone(),
-                behind_ms,
-            },
-            None => Msg::UnfinishedClosed {
-                exercise: u.start.exercise.clone(),
-                minutes_ago: (now_unix_ms - u.start.started_at_unix_ms) / 60_000,
-            },
-        });
-    }
-    Ok(said)
 }
 
 /// One JSON line per joint-angle step: `t` (board time since the first sample, s),
