@@ -547,6 +547,45 @@ mod tests {
         );
     }
 
+    /// "I'm ready": a skipped wait starts the set at the next sample; the phases say
+    /// where the guide is (get ready, the set and its count, rest, done).
+    #[test]
+    fn a_skipped_rest_starts_the_set_at_once() {
+        let mut g = Guide::new(&plan(), Side::Right, Uuid::nil(), 0);
+        assert_eq!(g.phase(), GuidePhase::NotStarted);
+        let _ = g.push(0, &[0.0; 7]);
+        let _ = g.push(1_000_000, &[0.0; 7]);
+        match g.phase() {
+            GuidePhase::Waiting {
+                rest,
+                seconds_left,
+                next,
+            } => {
+                assert!(!rest);
+                assert!((seconds_left - 4.0).abs() < 1e-9, "{seconds_left}");
+                assert_eq!((next.set_number, next.repetitions), (1, 3));
+            }
+            other => panic!("{other:?}"),
+        }
+        g.skip_rest();
+        let events = g.push(1_010_000, &[0.0; 7]);
+        assert!(
+            matches!(&events[0], GuideEvent::Mark(AgentMessage::SetStart(s)) if s.t_us == 1_010_000),
+            "{events:?}"
+        );
+        assert!(matches!(g.phase(), GuidePhase::InSet { count: 0, .. }));
+        // Stopped in the set: it ends with its count, no other set starts.
+        let end = g.finish(1_020_000);
+        assert!(matches!(
+            &end[..],
+            [GuideEvent::Mark(AgentMessage::SetEnd(_))]
+        ));
+        assert_eq!(g.phase(), GuidePhase::Done);
+        assert!(g.push(60_000_000, &[0.0; 7]).is_empty());
+        assert_eq!(g.done_sets().len(), 1);
+        assert_eq!(g.done_sets()[0].peak_deg, Some(0.0));
+    }
+
     /// A patient who cannot do the repetitions: the set ends at its timeout with what was
     /// counted; Ctrl-C inside a set ends it with its count so far.
     #[test]

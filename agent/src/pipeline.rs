@@ -497,7 +497,7 @@ mod restart_tests {
             created_unix_s: 0,
             sensors: cal.sensors.clone(),
         });
-        // As the live agent builds it for a calibrated board (run.rs).
+        // As the live agent builds it for a calibrated board (engine/quality.rs).
         let mut p = LivePipeline::new(Side::Right, FilterSettings::calibrated(), correction);
         let (mut origin_s, mut next_origin_s) = (0.0, None);
         let (mut prompted, mut failures) = (false, 0);
@@ -585,7 +585,7 @@ mod restart_tests {
 
     /// Per-joint RMSE (deg) over `SCORED_S` of angles, for a pipeline that runs the
     /// recording from its start and, when `replug` is `Some((at_s, gap_s))`, sees the
-    /// board unplugged at `at_s` (the filters restart, as run.rs does on a disconnect) and
+    /// board unplugged at `at_s` (the filters restart, as the engine does on a disconnect) and
     /// plugged back `gap_s` later while the arm went on moving. Whenever the pipeline asks
     /// for the pose (after a failed calibration, or after a re-plug that dropped the
     /// segment calibration), the patient starts over at the recording's start (pose,

@@ -175,6 +175,35 @@ pub fn local_offset_s() -> Option<i32> {
         .map(|o| o.whole_seconds())
 }
 
+/// An unfinished session of an earlier run (a crash, a kill) that a session started now
+/// would continue (`resumable` in the app's State).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Resumable {
+    pub started_at_unix_ms: i64,
+    pub exercise: String,
+}
+
+/// The most recent unfinished session in the agent's folder that can still be resumed
+/// (resume.rs: its last sample at most 10 minutes ago), if any. Reads the spool and the
+/// journals; call it while no engine runs (a running one owns the spool).
+pub fn resumable(config_dir: &std::path::Path) -> Option<Resumable> {
+    let spool_dir = config_dir.join("spool");
+    if !spool_dir.exists() {
+        return None;
+    }
+    let (spool, _) = crate::spool::Spool::open(&spool_dir, u64::MAX).ok()?;
+    let journals = crate::resume::Journal::new(&spool_dir).load_all();
+    let unfinished = crate::resume::unfinished_sessions(&spool.pending().ok()?, &journals);
+    crate::resume::decide(unfinished, recorder::unix_ms_now(), None)
+        .keep
+        .into_iter()
+        .max_by_key(|u| u.start.started_at_unix_ms)
+        .map(|u| Resumable {
+            started_at_unix_ms: u.start.started_at_unix_ms,
+            exercise: u.start.exercise,
+        })
+}
+
 /// What the patient (or the command line) asks of a running session.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Command {
