@@ -36,7 +36,7 @@ use serde::{Deserialize, Serialize};
 use telearm_wire::{AgentMessage, SessionStart};
 use uuid::Uuid;
 
-use crate::spool::SpooledBatch;
+use crate::spool::{EntryKey, SpooledBatch, decode_entry};
 
 /// Longest pause (from the last spooled sample to the next session start) after which a
 /// session is resumed rather than closed and a new one started.
@@ -185,12 +185,21 @@ impl Unfinished {
 /// spool (a session's marks stay there until its end is acknowledged, upload.rs), else 0.
 pub fn next_set_index(spool: &std::sync::Mutex<crate::spool::Spool>, session: Uuid) -> u32 {
     let spool = spool.lock().unwrap_or_else(|e| e.into_inner());
-    let prefix = format!("{session}-m");
     spool
         .pending()
         .unwrap_or_default()
         .iter()
-        .filter_map(|e| e.label.strip_prefix(&prefix)?.get(..5)?.parse::<u32>().ok())
+        .filter_map(|e| match e.key? {
+            EntryKey::SetStart {
+                session: s,
+                set_index,
+            }
+            | EntryKey::SetEnd {
+                session: s,
+                set_index,
+            } if s == session => Some(set_index),
+            _ => None,
+        })
         .max()
         .map_or(0, |m| m + 1)
 }
@@ -201,27 +210,21 @@ pub fn unfinished_sessions(pending: &[SpooledBatch], journals: &[OpenSession]) -
     let mut ended: Vec<Uuid> = Vec::new();
     let mut last_batch: Vec<(Uuid, u64, &SpooledBatch)> = Vec::new();
     for entry in pending {
-        // Labels are `{uuid}-a-start`, `{uuid}-b{seq:010}`, `{uuid}-z-end` (upload.rs).
-        let (Some(id), Some(kind)) = (
-            entry.label.get(..36).and_then(|s| Uuid::parse_str(s).ok()),
-            entry.label.get(37..),
-        ) else {
-            continue;
-        };
-        if kind == "a-start" {
-            if let Ok(AgentMessage::SessionStart(s)) =
-                AgentMessage::parse(&String::from_utf8_lossy(&entry.payload))
-            {
-                starts.push(s);
+        match entry.key {
+            Some(EntryKey::SessionStart(_)) => {
+                if let Ok(AgentMessage::SessionStart(s)) = decode_entry(&entry.payload) {
+                    starts.push(s);
+                }
             }
-        } else if kind == "z-end" {
-            ended.push(id);
-        } else if let Some(seq) = kind.strip_prefix('b').and_then(|s| s.parse::<u64>().ok()) {
-            match last_batch.iter_mut().find(|(i, _, _)| *i == id) {
-                Some(slot) if slot.1 < seq => *slot = (id, seq, entry),
-                Some(_) => {}
-                None => last_batch.push((id, seq, entry)),
+            Some(EntryKey::SessionEnd(id)) => ended.push(id),
+            Some(EntryKey::Batch { session: id, seq }) => {
+                match last_batch.iter_mut().find(|(i, _, _)| *i == id) {
+                    Some(slot) if slot.1 < seq => *slot = (id, seq, entry),
+                    Some(_) => {}
+                    None => last_batch.push((id, seq, entry)),
+                }
             }
+            _ => {}
         }
     }
     starts
@@ -231,13 +234,9 @@ pub fn unfinished_sessions(pending: &[SpooledBatch], journals: &[OpenSession]) -
             let spooled_last = last_batch
                 .iter()
                 .find(|(i, _, _)| *i == start.session_id)
-                .and_then(|(_, seq, entry)| {
-                    match AgentMessage::parse(&String::from_utf8_lossy(&entry.payload)) {
-                        Ok(AgentMessage::Batch(b)) => {
-                            b.samples.last().map(|last| (*seq, last.t_us))
-                        }
-                        _ => None,
-                    }
+                .and_then(|(_, seq, entry)| match decode_entry(&entry.payload) {
+                    Ok(AgentMessage::Batch(b)) => b.samples.last().map(|last| (*seq, last.t_us)),
+                    _ => None,
                 });
             Unfinished {
                 journal: journals

@@ -6,14 +6,23 @@
 //!
 //! Layout: one file per entry in the spool directory, named `{order:016}-{label}.batch`;
 //! `order` is a spool-wide counter, so sorting the names gives the sending order across
-//! sessions, and `label` (e.g. `SESSION-b000042`) is for humans and logs. A file is
-//! `MAGIC (8 bytes) | payload length (u32 LE) | CRC-32 of the payload (u32 LE) | payload`.
+//! sessions, and `label` is an [`EntryKey`] written out (`SESSION-a-start`,
+//! `SESSION-b0000000042`, `SESSION-m00003-a-set-start`, ..., `SESSION-z-end`): the spool's
+//! readers (the uploader, resume.rs) use the typed key, never the label's characters. A
+//! file is `MAGIC (8 bytes) | payload length (u32 LE) | CRC-32 of the payload (u32 LE) |
+//! payload`. The payload is what is sent ([`encode_entry`]): a batch as its binary frame
+//! (telearm-wire, docs/ingest-protocol.md "Binary batch frames"), everything else as its
+//! JSON message; batches spooled as JSON by earlier versions stay readable
+//! ([`decode_entry`]).
 //! Files are written to a `.tmp` name, fsync'ed, renamed, and the directory fsync'ed, so a
 //! file either exists whole or not at all; a `.tmp` left by a crash is deleted on open.
 
 use std::fs::{self, File};
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
+
+use telearm_wire::{AgentMessage, Batch, PainPhase, WireError};
+use uuid::Uuid;
 
 const MAGIC: &[u8; 8] = b"TLSPOOL1";
 const HEADER_LEN: usize = 16;
@@ -30,12 +39,150 @@ pub enum SpoolError {
          connect to the internet so the queue can drain, or raise --spool-limit-mb"
     )]
     Full { used_bytes: u64, limit_bytes: u64 },
+    #[error(
+        "a message could not be encoded for the queue ({0}); it was not stored (this is a bug \
+         in the agent: please report it with agent.log)"
+    )]
+    Encode(#[from] WireError),
+}
+
+/// What a spool entry is: its session and kind (and its place among the session's
+/// entries). The label of its file is this key written out ([`EntryKey::label`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum EntryKey {
+    SessionStart(Uuid),
+    Batch { session: Uuid, seq: u64 },
+    SetStart { session: Uuid, set_index: u32 },
+    SetEnd { session: Uuid, set_index: u32 },
+    Pain { session: Uuid, phase: PainPhase },
+    SessionEnd(Uuid),
+}
+
+impl EntryKey {
+    /// The key of a message to spool (`None` for the hello, which is never spooled).
+    pub fn of(msg: &AgentMessage) -> Option<EntryKey> {
+        Some(match msg {
+            AgentMessage::SessionStart(s) => EntryKey::SessionStart(s.session_id),
+            AgentMessage::Batch(b) => EntryKey::Batch {
+                session: b.session_id,
+                seq: b.seq,
+            },
+            AgentMessage::SetStart(m) => EntryKey::SetStart {
+                session: m.session_id,
+                set_index: m.set_index,
+            },
+            AgentMessage::SetEnd(m) => EntryKey::SetEnd {
+                session: m.session_id,
+                set_index: m.set_index,
+            },
+            AgentMessage::Pain(p) => EntryKey::Pain {
+                session: p.session_id,
+                phase: p.phase,
+            },
+            AgentMessage::SessionEnd { session_id, .. } => EntryKey::SessionEnd(*session_id),
+            AgentMessage::Hello { .. } => return None,
+        })
+    }
+
+    /// The session the entry belongs to.
+    pub fn session(&self) -> Uuid {
+        match *self {
+            EntryKey::SessionStart(s) | EntryKey::SessionEnd(s) => s,
+            EntryKey::Batch { session, .. }
+            | EntryKey::SetStart { session, .. }
+            | EntryKey::SetEnd { session, .. }
+            | EntryKey::Pain { session, .. } => session,
+        }
+    }
+
+    /// The file-name label: start and end sort around the batches of their session, set
+    /// marks in set order (the format of every agent version, so old spools read).
+    pub fn label(&self) -> String {
+        match *self {
+            EntryKey::SessionStart(s) => format!("{s}-a-start"),
+            EntryKey::Batch { session, seq } => format!("{session}-b{seq:010}"),
+            EntryKey::SetStart { session, set_index } => {
+                format!("{session}-m{set_index:05}-a-set-start")
+            }
+            EntryKey::SetEnd { session, set_index } => {
+                format!("{session}-m{set_index:05}-b-set-end")
+            }
+            EntryKey::Pain { session, phase } => format!("{session}-p-pain-{}", phase.name()),
+            EntryKey::SessionEnd(s) => format!("{s}-z-end"),
+        }
+    }
+
+    /// The key a label names, if it is one ([`EntryKey::label`]'s inverse).
+    pub fn parse(label: &str) -> Option<EntryKey> {
+        let session = Uuid::parse_str(label.get(..36)?).ok()?;
+        let kind = label.get(36..)?.strip_prefix('-')?;
+        Some(match kind {
+            "a-start" => EntryKey::SessionStart(session),
+            "z-end" => EntryKey::SessionEnd(session),
+            "p-pain-before" => EntryKey::Pain {
+                session,
+                phase: PainPhase::Before,
+            },
+            "p-pain-after" => EntryKey::Pain {
+                session,
+                phase: PainPhase::After,
+            },
+            _ => {
+                if let Some(seq) = kind.strip_prefix('b') {
+                    if seq.len() != 10 || !seq.bytes().all(|b| b.is_ascii_digit()) {
+                        return None;
+                    }
+                    EntryKey::Batch {
+                        session,
+                        seq: seq.parse().ok()?,
+                    }
+                } else {
+                    let rest = kind.strip_prefix('m')?;
+                    let (index, mark) = rest.split_at_checked(5)?;
+                    if !index.bytes().all(|b| b.is_ascii_digit()) {
+                        return None;
+                    }
+                    let set_index = index.parse().ok()?;
+                    match mark {
+                        "-a-set-start" => EntryKey::SetStart { session, set_index },
+                        "-b-set-end" => EntryKey::SetEnd { session, set_index },
+                        _ => return None,
+                    }
+                }
+            }
+        })
+    }
+}
+
+/// A spooled message as stored: a batch as the binary frame it is sent as, anything else
+/// as its JSON text.
+pub fn encode_entry(msg: &AgentMessage) -> Result<Vec<u8>, WireError> {
+    match msg {
+        AgentMessage::Batch(b) => b.to_binary(),
+        other => Ok(other.to_json().into_bytes()),
+    }
+}
+
+/// True for a payload holding a binary batch frame (it starts with the frame's magic,
+/// which no JSON text does).
+pub fn is_binary_batch(payload: &[u8]) -> bool {
+    payload.starts_with(&telearm_wire::binary::MAGIC)
+}
+
+/// The message of a payload, binary batch or JSON (older agents spooled batches as JSON).
+pub fn decode_entry(payload: &[u8]) -> Result<AgentMessage, WireError> {
+    if is_binary_batch(payload) {
+        return Batch::from_binary(payload).map(AgentMessage::Batch);
+    }
+    AgentMessage::parse(&String::from_utf8_lossy(payload))
 }
 
 /// A batch waiting in the spool.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct SpooledBatch {
     pub label: String,
+    /// What the entry is, from its label (`None`: a file this agent did not name).
+    pub key: Option<EntryKey>,
     pub payload: Vec<u8>,
     file: PathBuf,
 }
@@ -152,8 +299,10 @@ impl Spool {
         self.next_order += 1;
         self.used_bytes += size;
         self.entries += 1;
+        let label = sanitize(label);
         Ok(SpooledBatch {
-            label: sanitize(label),
+            key: EntryKey::parse(&label),
+            label,
             payload: payload.to_vec(),
             file: path,
         })
@@ -170,6 +319,7 @@ impl Spool {
             // A file that went bad since open() is skipped here and set aside at next open.
             if let Ok(payload) = read_batch_file(&file) {
                 out.push(SpooledBatch {
+                    key: EntryKey::parse(&label),
                     label,
                     payload,
                     file,
@@ -338,6 +488,85 @@ mod tests {
         assert_eq!(kept, vec![0, 3]);
         assert!(!tmp_file.exists());
         assert_eq!(spool.used_bytes(), 2 * (100 + HEADER_LEN as u64));
+    }
+
+    /// Every kind of entry's key survives its label; labels that are not keys are not.
+    #[test]
+    fn entry_keys_round_trip_through_their_labels() {
+        let session = Uuid::parse_str(SESSION).unwrap();
+        let keys = [
+            EntryKey::SessionStart(session),
+            EntryKey::Batch { session, seq: 42 },
+            EntryKey::SetStart {
+                session,
+                set_index: 3,
+            },
+            EntryKey::SetEnd {
+                session,
+                set_index: 3,
+            },
+            EntryKey::Pain {
+                session,
+                phase: PainPhase::After,
+            },
+            EntryKey::SessionEnd(session),
+        ];
+        for k in keys {
+            assert_eq!(EntryKey::parse(&k.label()), Some(k), "{}", k.label());
+            assert_eq!(k.session(), session);
+        }
+        assert_eq!(
+            EntryKey::Batch { session, seq: 42 }.label(),
+            format!("{SESSION}-b0000000042")
+        );
+        for bad in [
+            "second-session-b0",
+            &format!("{SESSION}-b42"),
+            &format!("{SESSION}-m3-a-set-start"),
+            &format!("{SESSION}-q"),
+            SESSION,
+        ] {
+            assert_eq!(EntryKey::parse(bad), None, "{bad}");
+        }
+    }
+
+    /// A batch is stored as its binary frame (smaller than its JSON: 10032 against 15434
+    /// bytes here, more with real angles; and sent as is); a batch
+    /// spooled as JSON by an older agent decodes the same.
+    #[test]
+    fn batches_are_stored_binary_and_old_json_ones_still_read() {
+        let batch = Batch {
+            session_id: Uuid::parse_str(SESSION).unwrap(),
+            seq: 7,
+            samples: (0..100)
+                .map(|i| telearm_wire::Sample {
+                    t_us: i * 10_000,
+                    angles_deg: [i as f32 * 0.5; 7],
+                    orientations: [[1.0, 0.0, 0.0, 0.0]; 4],
+                })
+                .collect(),
+        };
+        let msg = AgentMessage::Batch(batch.clone());
+        let stored = encode_entry(&msg).unwrap();
+        assert!(is_binary_batch(&stored));
+        let json = msg.to_json().into_bytes();
+        assert!(
+            stored.len() < json.len(),
+            "{} vs {}",
+            stored.len(),
+            json.len()
+        );
+        assert_eq!(decode_entry(&stored).unwrap(), msg);
+        assert_eq!(decode_entry(&json).unwrap(), msg);
+        let end = AgentMessage::SessionEnd {
+            session_id: batch.session_id,
+            ended_at_unix_ms: 5,
+            last_seq: Some(7),
+        };
+        let stored_end = encode_entry(&end).unwrap();
+        assert!(!is_binary_batch(&stored_end));
+        assert_eq!(decode_entry(&stored_end).unwrap(), end);
+        assert!(decode_entry(b"TB garbage").is_err());
     }
 
     #[test]

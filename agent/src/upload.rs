@@ -18,7 +18,7 @@ use tokio_tungstenite::tungstenite::Message;
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 use uuid::Uuid;
 
-use crate::spool::{Spool, SpooledBatch};
+use crate::spool::{EntryKey, Spool, SpooledBatch, decode_entry, encode_entry, is_binary_batch};
 
 /// Messages sent but not yet acknowledged on one connection, at most.
 const WINDOW: usize = 32;
@@ -26,17 +26,10 @@ const WINDOW: usize = 32;
 const BACKOFF_FIRST: Duration = Duration::from_millis(250);
 const BACKOFF_MAX: Duration = Duration::from_secs(15);
 
-/// Label of a spool entry: start and end sort around the batches of their session.
+/// Label of a spool entry ([`EntryKey::label`]): start and end sort around the batches of
+/// their session.
 pub fn entry_label(msg: &AgentMessage) -> String {
-    match msg {
-        AgentMessage::SessionStart(s) => format!("{}-a-start", s.session_id),
-        AgentMessage::Batch(b) => format!("{}-b{:010}", b.session_id, b.seq),
-        AgentMessage::SetStart(m) => format!("{}-m{:05}-a-set-start", m.session_id, m.set_index),
-        AgentMessage::SetEnd(m) => format!("{}-m{:05}-b-set-end", m.session_id, m.set_index),
-        AgentMessage::Pain(p) => format!("{}-p-pain-{}", p.session_id, p.phase.name()),
-        AgentMessage::SessionEnd { session_id, .. } => format!("{session_id}-z-end"),
-        AgentMessage::Hello { .. } => "hello".into(),
-    }
+    EntryKey::of(msg).map_or_else(|| "hello".into(), |k| k.label())
 }
 
 /// Where to upload.
@@ -74,9 +67,10 @@ pub fn enqueue(
     notify: &mpsc::UnboundedSender<SpooledBatch>,
     msg: &AgentMessage,
 ) -> Result<(), crate::spool::SpoolError> {
+    let payload = encode_entry(msg)?;
     let entry = {
         let mut spool = spool.lock().unwrap_or_else(|e| e.into_inner());
-        spool.push(&entry_label(msg), msg.to_json().as_bytes())?
+        spool.push(&entry_label(msg), &payload)?
     };
     // The uploader may have stopped (shutting down); the entry is on disk for next time.
     let _ = notify.send(entry);
@@ -214,8 +208,18 @@ async fn connection(
         let spool = spool.lock().unwrap_or_else(|e| e.into_inner());
         spool.pending().map_err(|e| failed(e, true))?.into()
     };
-    let mut known: HashSet<String> = queue.iter().map(|e| e.label.clone()).collect();
-    let mut in_flight: HashMap<String, SpooledBatch> = HashMap::new();
+    // Entries by their key (spool.rs): what is queued or in flight, so that one announced
+    // again is not sent twice.
+    let key_of = |e: &SpooledBatch| {
+        e.key.or_else(|| {
+            decode_entry(&e.payload)
+                .ok()
+                .as_ref()
+                .and_then(EntryKey::of)
+        })
+    };
+    let mut known: HashSet<EntryKey> = queue.iter().filter_map(key_of).collect();
+    let mut in_flight: HashMap<EntryKey, SpooledBatch> = HashMap::new();
     // Start, set mark, pain and end entries wait for SessionEnded.
     let mut session_entries: HashMap<Uuid, Vec<SpooledBatch>> = HashMap::new();
 
@@ -224,42 +228,42 @@ async fn connection(
             let Some(entry) = queue.pop_front() else {
                 break;
             };
-            let text = String::from_utf8_lossy(&entry.payload).into_owned();
-            match AgentMessage::parse(&text) {
-                Ok(AgentMessage::SessionStart(s)) => {
-                    session_entries
-                        .entry(s.session_id)
-                        .or_default()
-                        .push(entry.clone());
-                }
-                Ok(
-                    AgentMessage::SessionEnd { session_id, .. }
-                    | AgentMessage::SetStart(telearm_wire::SetStart { session_id, .. })
-                    | AgentMessage::SetEnd(telearm_wire::SetEnd { session_id, .. })
-                    | AgentMessage::Pain(telearm_wire::PainReport { session_id, .. }),
-                ) => {
-                    session_entries
-                        .entry(session_id)
-                        .or_default()
-                        .push(entry.clone());
-                }
-                Ok(AgentMessage::Batch(b)) => {
-                    in_flight.insert(entry.label.clone(), entry.clone());
+            let decoded = decode_entry(&entry.payload);
+            let key = match &decoded {
+                Ok(msg) => EntryKey::of(msg),
+                Err(_) => None,
+            };
+            let text = match (decoded, key) {
+                (Ok(AgentMessage::Batch(b)), Some(key)) => {
+                    in_flight.insert(key, entry.clone());
                     if binary_batches {
-                        // The spooled JSON parsed and validated, so it encodes.
-                        let frame = b.to_binary().map_err(|e| failed(e, true))?;
+                        // Stored as the frame it is sent as; a JSON one of an older agent
+                        // parsed and validated, so it encodes.
+                        let frame = if is_binary_batch(&entry.payload) {
+                            entry.payload.clone()
+                        } else {
+                            b.to_binary().map_err(|e| failed(e, true))?
+                        };
                         ws.send(Message::Binary(frame.into()))
                             .await
                             .map_err(|e| failed(e, true))?;
                         continue;
                     }
+                    AgentMessage::Batch(b).to_json()
                 }
-                Ok(AgentMessage::Hello { .. }) | Err(_) => {
+                (Ok(msg), Some(key)) => {
+                    session_entries
+                        .entry(key.session())
+                        .or_default()
+                        .push(entry.clone());
+                    msg.to_json()
+                }
+                (Ok(_) | Err(_), _) => {
                     tracing::error!(label = %entry.label, "unreadable spool entry set aside");
                     remove(spool, &entry);
                     continue;
                 }
-            }
+            };
             ws.send(Message::Text(text.into()))
                 .await
                 .map_err(|e| failed(e, true))?;
@@ -274,16 +278,18 @@ async fn connection(
             msg = next_server_message(&mut ws) => {
                 match msg.map_err(|e| failed(e, true))? {
                     ServerMessage::BatchAck { session_id, seq, .. } => {
-                        let label = format!("{session_id}-b{seq:010}");
-                        if let Some(entry) = in_flight.remove(&label) {
+                        let key = EntryKey::Batch { session: session_id, seq };
+                        if let Some(entry) = in_flight.remove(&key) {
                             remove(spool, &entry);
-                            known.remove(&label);
+                            known.remove(&key);
                             *acked_batches += 1;
                         }
                     }
                     ServerMessage::SessionEnded { session_id } => {
                         for entry in session_entries.remove(&session_id).unwrap_or_default() {
-                            known.remove(&entry.label);
+                            if let Some(key) = key_of(&entry) {
+                                known.remove(&key);
+                            }
                             remove(spool, &entry);
                         }
                     }
@@ -295,12 +301,12 @@ async fn connection(
                         // skips the server's completeness check; its quality flags count
                         // the gap) instead of asking forever.
                         let held = |seq: &u64| {
-                            let label = format!("{session_id}-b{seq:010}");
-                            in_flight.contains_key(&label) || queue.iter().any(|e| e.label == label)
+                            let key = EntryKey::Batch { session: session_id, seq: *seq };
+                            in_flight.contains_key(&key) || queue.iter().any(|e| key_of(e) == Some(key))
                         };
                         let end_at = session_entries.get(&session_id).and_then(|entries| {
                             entries.iter().find_map(|e| {
-                                match AgentMessage::parse(&String::from_utf8_lossy(&e.payload)) {
+                                match decode_entry(&e.payload) {
                                     Ok(AgentMessage::SessionEnd { ended_at_unix_ms, .. }) => {
                                         Some(ended_at_unix_ms)
                                     }
@@ -336,8 +342,11 @@ async fn connection(
                         if let Some(seq) = seq {
                             // A batch the server will never take (conflicting content):
                             // set it aside so the queue is not stuck on it forever.
-                            let found = in_flight.keys().find(|l| l.ends_with(&format!("-b{seq:010}"))).cloned();
-                            if let Some(label) = found && let Some(entry) = in_flight.remove(&label) {
+                            let found = in_flight
+                                .keys()
+                                .find(|k| matches!(k, EntryKey::Batch { seq: s, .. } if *s == seq))
+                                .copied();
+                            if let Some(key) = found && let Some(entry) = in_flight.remove(&key) {
                                 remove(spool, &entry);
                             }
                         }
@@ -346,8 +355,11 @@ async fn connection(
                 }
             }
             entry = new_entries.recv() => {
-                if let Some(entry) = entry && known.insert(entry.label.clone()) {
-                    queue.push_back(entry);
+                if let Some(entry) = entry {
+                    match key_of(&entry) {
+                        Some(key) if !known.insert(key) => {}
+                        _ => queue.push_back(entry),
+                    }
                 }
             }
             _ = stop.changed() => {}

@@ -129,3 +129,63 @@ fn a_damaged_queue_is_reported_the_intact_part_is_sent_and_the_session_closes_wi
     );
     assert!(sessions[1]["ended_at_ms"].is_i64(), "{}", sessions[1]);
 }
+
+/// A queue left by an older agent, which spooled its batches as JSON (this one stores the
+/// binary frame it sends): the next run reads those files, sends every batch, and the
+/// server holds exactly their samples.
+#[test]
+fn a_queue_of_json_batches_from_an_older_agent_is_sent_whole() {
+    let clinic = Clinic::start(11);
+    let (http, patient, config) = (&clinic.http, &clinic.patient, &clinic.config);
+    let (ok, said) = run_agent(config, &["--offline", "--duration", "10"]);
+    assert!(ok, "{said}");
+    let spool = config.join("spool");
+    let batches = spool_batches(&spool);
+    assert!(batches.len() >= 10, "{} batches queued", batches.len());
+    // As the older agent wrote them: MAGIC | length | CRC-32 | the batch's JSON message.
+    for (path, b) in &batches {
+        let before = std::fs::read(path).unwrap();
+        assert!(before[16..].starts_with(b"TB"), "stored as a binary frame");
+        let json = telearm_wire::AgentMessage::Batch(b.clone()).to_json();
+        let mut bytes = b"TLSPOOL1".to_vec();
+        bytes.extend_from_slice(&(json.len() as u32).to_le_bytes());
+        bytes.extend_from_slice(&crc32fast::hash(json.as_bytes()).to_le_bytes());
+        bytes.extend_from_slice(json.as_bytes());
+        std::fs::write(path, bytes).unwrap();
+    }
+    let session = batches[0].1.session_id.to_string();
+    let queued: Vec<i64> = {
+        let mut b: Vec<&telearm_wire::Batch> = batches.iter().map(|(_, b)| b).collect();
+        b.sort_by_key(|b| b.seq);
+        b.iter()
+            .flat_map(|b| b.samples.iter().map(|s| s.t_us))
+            .collect()
+    };
+
+    let (ok, said) = run_agent(config, &["--duration", "3"]);
+    assert!(ok, "{said}");
+    assert!(!said.contains("damaged"), "{said}");
+    assert!(said.contains("Everything is uploaded"), "{said}");
+    let sessions = http.get(&format!("/patients/{patient}/sessions"));
+    let old = sessions
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["id"] == session.as_str())
+        .unwrap_or_else(|| panic!("{session} not on the server: {sessions}"))
+        .clone();
+    assert!(old["ended_at_ms"].is_i64(), "{old}");
+    let stored: Vec<i64> = http
+        .get(&format!("/sessions/{session}/samples"))
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["t_us"].as_i64().unwrap())
+        .collect();
+    assert_eq!(stored.len(), queued.len(), "count");
+    assert_eq!(
+        crc_of(stored.iter().copied()),
+        crc_of(queued.iter().copied()),
+        "checksum of the sample times"
+    );
+}

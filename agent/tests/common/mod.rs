@@ -531,10 +531,18 @@ pub fn spool_batches(spool_dir: &Path) -> Vec<(PathBuf, telearm_wire::Batch)> {
             continue;
         }
         let bytes = std::fs::read(&path).unwrap();
-        // MAGIC (8) | length (4) | CRC-32 (4) | payload (spool.rs).
-        let payload = std::str::from_utf8(&bytes[16..]).unwrap();
-        if let Ok(telearm_wire::AgentMessage::Batch(b)) = telearm_wire::AgentMessage::parse(payload)
-        {
+        // MAGIC (8) | length (4) | CRC-32 (4) | payload (spool.rs): a batch's binary frame
+        // (telearm-wire), or JSON (other entries, and batches of older agents).
+        let payload = &bytes[16..];
+        let batch = if payload.starts_with(&telearm_wire::binary::MAGIC) {
+            telearm_wire::Batch::from_binary(payload).ok()
+        } else {
+            match telearm_wire::AgentMessage::parse(&String::from_utf8_lossy(payload)) {
+                Ok(telearm_wire::AgentMessage::Batch(b)) => Some(b),
+                _ => None,
+            }
+        };
+        if let Some(b) = batch {
             out.push((path, b));
         }
     }
