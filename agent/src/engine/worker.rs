@@ -191,7 +191,6 @@ impl Worker {
             {
                 self.spool_batch(&batch);
             }
-            self.watch_upload();
             self.refresh_activity(false);
         };
         self.finish_session(pain_after)
@@ -725,14 +724,16 @@ impl Worker {
         }
     }
 
-    /// Rebuilds the activity snapshot (at most every [`ACTIVITY_EVERY`] unless `force`)
-    /// and tells the subscribers when it changed.
+    /// Rebuilds the activity, board and upload snapshots (at most every
+    /// [`ACTIVITY_EVERY`] unless `force`: the loop runs for every reading, 400 a second)
+    /// and tells the subscribers when they changed.
     fn refresh_activity(&mut self, force: bool) {
         if !force && !self.activity_due && self.activity_at.elapsed() < ACTIVITY_EVERY {
             return;
         }
         self.activity_at = Instant::now();
         self.activity_due = false;
+        self.watch_upload();
         self.publish_board();
         let activity = Activity::Session(self.session_activity());
         let changed = {
