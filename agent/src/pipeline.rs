@@ -186,6 +186,13 @@ impl<C: SensorCorrection> LivePipeline<C> {
             self.pose_stage = Some(PoseStage::WaitingForSensors);
             StepOutput::Calibrating("waiting for all four sensors".into())
         } else {
+            // The joints' heading constraint follows what each filter did on its
+            // magnetometer (telearm_motion::heading).
+            self.angles.set_filter_corrections(std::array::from_fn(|j| {
+                self.filters[j].heading_corrections_rad()
+            }));
+            self.angles
+                .set_heading_learning(!(out[1] || out[2] || out[3]));
             match self.angles.push(reading.t_s, &sensors) {
                 PipelineOutput::Calibrating(p) => {
                     self.pose_stage = pose_stage(&p);
@@ -207,11 +214,10 @@ impl<C: SensorCorrection> LivePipeline<C> {
                         }
                     }
                     pose.angles = telearm_motion::joints::JointAngles::from_array(a);
-                    let segments = match self.angles.mounting() {
-                        Some(m) => {
-                            let s = m.segments(&sensors);
-                            [s.thorax, s.upper_arm, s.forearm, s.hand]
-                        }
+                    // The segments the angles came from (forearm and hand headings
+                    // corrected by the joints), so the 3D arm shows what the angles say.
+                    let segments = match self.angles.last_segments() {
+                        Some(s) => [s.thorax, s.upper_arm, s.forearm, s.hand],
                         None => sensors,
                     };
                     StepOutput::Angles { pose, segments }

@@ -96,6 +96,9 @@ pub struct JointHeading {
     /// [`OrientationFilter::heading_corrections_rad`]: crate::ekf::OrientationFilter::heading_corrections_rad
     corrections: Option<[f64; 4]>,
     applied_corrections: Option<[f64; 4]>,
+    /// False while a sensor of the arm is out: its orientation is a stale copy, whose
+    /// carrying angle says nothing; the offsets are then held (applied, not learned).
+    learning: bool,
 }
 
 /// Slope step for the numerical derivative, rad.
@@ -115,7 +118,14 @@ impl JointHeading {
             last_t_s: None,
             corrections: None,
             applied_corrections: None,
+            learning: true,
         }
+    }
+
+    /// Hold the offsets (`false`, e.g. while a sensor of the arm is out and its
+    /// orientation is stale) or learn them again (`true`, the default).
+    pub fn set_learning(&mut self, learning: bool) {
+        self.learning = learning;
     }
 
     /// The orientation filters' heading corrections so far (rad, thorax, upper arm,
@@ -188,7 +198,15 @@ impl JointHeading {
         }
         let side = self.side;
         let s = *segments;
-        let settings = self.settings;
+        let settings = HeadingSettings {
+            // Held: no residual counts.
+            min_slope: if self.learning {
+                self.settings.min_slope
+            } else {
+                f64::INFINITY
+            },
+            ..self.settings
+        };
         // Elbow: the carrying angle of the upper arm and the corrected forearm.
         Self::update(&settings, &mut self.forearm, dt, |d| {
             let seg = SegmentOrientations {

@@ -676,6 +676,12 @@ impl AnglePipeline {
         self.heading.set_filter_corrections(corrections);
     }
 
+    /// Hold the joint-constraint offsets while a sensor of the arm is out (`false`) or
+    /// learn them (`true`): [`JointHeading::set_learning`].
+    pub fn set_heading_learning(&mut self, learning: bool) {
+        self.heading.set_learning(learning);
+    }
+
     /// The joint-constraint heading offsets (forearm, hand), deg.
     pub fn heading_offsets_deg(&self) -> (f64, f64) {
         self.heading.offsets_deg()
