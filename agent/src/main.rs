@@ -5,6 +5,7 @@
 use clap::{Parser, Subcommand};
 
 mod angles;
+mod app;
 mod board;
 mod calibrate;
 mod config;
@@ -31,12 +32,15 @@ mod upload;
     about = "telearm patient-side agent: reads the sensor board, computes joint angles and uploads sessions"
 )]
 struct Cli {
+    /// Without a command: the patient's app (`app`).
     #[command(subcommand)]
-    command: Command,
+    command: Option<Command>,
 }
 
 #[derive(Subcommand)]
 enum Command {
+    /// The patient's app: opens a guided session in the web browser (the default).
+    App(app::AppArgs),
     /// Offline orientation of one sensor from an IMU CSV (the live agent's filter).
     Fuse(fuse::FuseArgs),
     /// Offline joint angles from a four-sensor recording CSV (the live agent's code).
@@ -52,11 +56,13 @@ enum Command {
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Fuse(args) => fuse::run(&args),
-        Command::Angles(args) => angles::run(&args),
-        Command::Calibrate(args) => calibrate::run(&args),
-        Command::Pair(args) => pair::run(&args),
-        Command::Run(args) => run::run(&args),
+        None => app::run(&app::default_args()),
+        Some(Command::App(args)) => app::run(&args),
+        Some(Command::Fuse(args)) => fuse::run(&args),
+        Some(Command::Angles(args)) => angles::run(&args),
+        Some(Command::Calibrate(args)) => calibrate::run(&args),
+        Some(Command::Pair(args)) => pair::run(&args),
+        Some(Command::Run(args)) => run::run(&args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

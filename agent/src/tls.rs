@@ -276,8 +276,9 @@ mod server_tests {
 
     fn pair_args(server: &str, code: &str, ca_cert: Option<&Path>, dir: &Path) -> PairArgs {
         PairArgs {
-            server: server.into(),
-            code: code.into(),
+            server: Some(server.into()),
+            code: Some(code.into()),
+            link: None,
             device_name: Some("test laptop".into()),
             ca_cert: ca_cert.map(Path::to_path_buf),
             config_dir: Some(dir.to_path_buf()),
