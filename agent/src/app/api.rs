@@ -239,18 +239,24 @@ pub async fn calibration_start(State(app): State<Arc<App>>) -> Answer {
         }
     };
     let cancel = Arc::new(AtomicBool::new(false));
-    {
+    let started = {
         let mut inner = app.lock();
-        if matches!(
+        let busy = matches!(
             inner.activity,
             Some(Activity::Session(_))
-                | Some(Activity::Calibration(CalibrationActivity::Starting))
-                | Some(Activity::Calibration(CalibrationActivity::Running { .. }))
-        ) {
-            return Err(error(&app, StatusCode::CONFLICT, "busy"));
+                | Some(Activity::Calibration(
+                    CalibrationActivity::Starting | CalibrationActivity::Running { .. }
+                ))
+        );
+        if !busy {
+            inner.activity = Some(Activity::Calibration(CalibrationActivity::Starting));
+            inner.calibration_cancel = Some(Arc::clone(&cancel));
         }
-        inner.activity = Some(Activity::Calibration(CalibrationActivity::Starting));
-        inner.calibration_cancel = Some(Arc::clone(&cancel));
+        !busy
+    };
+    // (The error's words need the lock: taken again after it is released.)
+    if !started {
+        return Err(error(&app, StatusCode::CONFLICT, "busy"));
     }
     tracing::info!(?source, "calibration started");
     let runner = Arc::clone(&app);
@@ -342,6 +348,7 @@ pub async fn events(State(app): State<Arc<App>>, ws: WebSocketUpgrade) -> Respon
 
 async fn forward_events(app: Arc<App>, mut socket: WebSocket) {
     let mut rx = app.events.subscribe();
+    let mut stopping = app.stopping.subscribe();
     if socket
         .send(Message::Text(app.state_event().as_ref().into()))
         .await
@@ -364,6 +371,10 @@ async fn forward_events(app: Arc<App>, mut socket: WebSocket) {
                 if socket.send(Message::Text(text.as_ref().into())).await.is_err() {
                     break;
                 }
+            }
+            _ = async { let _ = stopping.wait_for(|s| *s).await; } => {
+                let _ = socket.send(Message::Close(None)).await;
+                break;
             }
             incoming = socket.recv() => match incoming {
                 // The page sends nothing but pings (answered by axum) and the close.

@@ -190,7 +190,8 @@ async fn serve(
     if !args.no_browser {
         open_browser(&url);
     }
-    let shutdown = async {
+    let stopping = Arc::clone(&app);
+    let shutdown = async move {
         let mut term =
             tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
         tokio::select! {
@@ -203,6 +204,7 @@ async fn serve(
             } => {}
         }
         tracing::info!("stopping the app");
+        stopping.stopping.send_replace(true);
     };
     axum::serve(listener, router(Arc::clone(&app)))
         .with_graceful_shutdown(shutdown)

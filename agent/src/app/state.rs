@@ -83,6 +83,8 @@ pub struct App {
     inner: Mutex<Inner>,
     /// Event messages (JSON text) for every open `/api/events`.
     pub events: broadcast::Sender<Arc<str>>,
+    /// Set when the app stops: open event streams close, so the server can.
+    pub stopping: tokio::sync::watch::Sender<bool>,
 }
 
 /// `app.json`: the app's own settings in the agent's folder.
@@ -261,6 +263,7 @@ impl App {
                 server_reachable: None,
             }),
             events,
+            stopping: tokio::sync::watch::Sender::new(false),
         }
     }
 
