@@ -82,6 +82,10 @@ fn encode(value: &str) -> String {
 }
 
 /// The router: the page, its assets and the API, behind the security guard.
+// clippy.toml sends routes through the server's `Routes` (each declares who may call it);
+// this is the agent's own server, where one rule covers every route: the guard layered
+// below (token, Origin, Host), applied to all of them.
+#[allow(clippy::disallowed_methods)]
 pub fn router(app: Arc<App>) -> Router {
     Router::new()
         .route("/", get(assets::index))

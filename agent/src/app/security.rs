@@ -57,7 +57,7 @@ fn query_token(uri: &axum::http::Uri) -> Option<String> {
     })
 }
 
-fn header_str<'a>(headers: &'a HeaderMap, name: header::HeaderName) -> Option<&'a str> {
+fn header_str(headers: &HeaderMap, name: header::HeaderName) -> Option<&str> {
     headers.get(name).and_then(|v| v.to_str().ok())
 }
 
@@ -72,11 +72,10 @@ fn refusal(app: &App, req: &Request) -> Option<(StatusCode, &'static str)> {
     let path = req.uri().path();
     let is_events = path == "/api/events";
     match header_str(headers, header::ORIGIN) {
-        Some(origin) => {
-            if !hosts.iter().any(|h| origin == format!("http://{h}")) {
-                return Some((StatusCode::FORBIDDEN, "bad_origin"));
-            }
+        Some(origin) if !hosts.iter().any(|h| origin == format!("http://{h}")) => {
+            return Some((StatusCode::FORBIDDEN, "bad_origin"));
         }
+        Some(_) => {}
         // Browsers always send Origin on a WebSocket upgrade: one without it is not the
         // app's page.
         None if is_events => return Some((StatusCode::FORBIDDEN, "bad_origin")),
