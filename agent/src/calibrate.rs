@@ -434,7 +434,7 @@ pub fn run(args: &CalibrateArgs) -> anyhow::Result<()> {
     } else {
         BoardSource::Port(match &args.port {
             Some(p) => p.clone(),
-            None => crate::run::detect_port()?,
+            None => crate::ports::detect_port(crate::ports::Advice::Calibrate)?,
         })
     };
     let bar = indicatif::ProgressBar::new_spinner();

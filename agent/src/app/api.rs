@@ -61,6 +61,8 @@ fn message(code: &str, lang: Language) -> &'static str {
         ("not_paired", Es) => "Este ordenador aún no está vinculado con su clínica.",
         ("no_plan", En) => "Your clinic has not prescribed exercises yet. Ask your physician.",
         ("no_plan", Es) => "Su clínica aún no le ha indicado ejercicios. Pregunte a su médico.",
+        ("no_session", En) => "No session is running.",
+        ("no_session", Es) => "No hay ninguna sesión en marcha.",
         ("bad_pain", En) => "Choose a number from 0 (no pain) to 10 (worst pain).",
         ("bad_pain", Es) => "Elija un número de 0 (sin dolor) a 10 (el peor dolor).",
         (_, En) => "Something went wrong in the agent. Close the app and open it again.",
@@ -101,7 +103,7 @@ where
     }
 }
 
-type Answer = Result<Json<super::state::State>, ApiError>;
+pub type Answer = Result<Json<super::state::State>, ApiError>;
 
 fn state(app: &App) -> Answer {
     Ok(Json(app.state()))
@@ -129,7 +131,15 @@ pub async fn set_language(State(app): State<Arc<App>>, Body(body): Body<Language
     AppSettings { language }
         .save(&app.options.dir)
         .map_err(|e| internal(&app, &e))?;
-    app.lock().language = language;
+    let engine = {
+        let mut inner = app.lock();
+        inner.language = language;
+        inner.engine.clone()
+    };
+    // A session that runs says its cues in the new language from now on.
+    if let Some(engine) = engine {
+        engine.send(crate::engine::Command::SetLanguage(language));
+    }
     tracing::info!(language = language.code(), "language set");
     app.changed();
     state(&app)
@@ -143,7 +153,8 @@ pub struct PairBody {
 
 /// `POST /api/pair`.
 pub async fn pair(State(app): State<Arc<App>>, Body(body): Body<PairBody>) -> Answer {
-    if app.lock().activity.is_some() {
+    let busy = app.lock().busy();
+    if busy {
         return Err(error(&app, StatusCode::CONFLICT, "busy"));
     }
     let dir = app.options.dir.clone();
@@ -241,13 +252,7 @@ pub async fn calibration_start(State(app): State<Arc<App>>) -> Answer {
     let cancel = Arc::new(AtomicBool::new(false));
     let started = {
         let mut inner = app.lock();
-        let busy = matches!(
-            inner.activity,
-            Some(Activity::Session(_))
-                | Some(Activity::Calibration(
-                    CalibrationActivity::Starting | CalibrationActivity::Running { .. }
-                ))
-        );
+        let busy = inner.busy();
         if !busy {
             inner.activity = Some(Activity::Calibration(CalibrationActivity::Starting));
             inner.calibration_cancel = Some(Arc::clone(&cancel));

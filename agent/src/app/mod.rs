@@ -9,6 +9,7 @@
 pub mod api;
 pub mod assets;
 pub mod security;
+pub mod session;
 pub mod state;
 
 use std::net::{Ipv4Addr, SocketAddr};
@@ -96,6 +97,11 @@ pub fn router(app: Arc<App>) -> Router {
         .route("/api/pair", post(api::pair))
         .route("/api/calibration/start", post(api::calibration_start))
         .route("/api/calibration/cancel", post(api::calibration_cancel))
+        .route("/api/session/start", post(session::start))
+        .route("/api/session/skip", post(session::skip))
+        .route("/api/session/stop", post(session::stop))
+        .route("/api/session/finish", post(session::finish))
+        .route("/api/summary/close", post(session::close_summary))
         .route("/api/events", get(api::events))
         .layer(axum::middleware::from_fn_with_state(
             Arc::clone(&app),
@@ -147,17 +153,20 @@ pub fn run(args: &AppArgs) -> anyhow::Result<()> {
             args.speed
         );
     }
+    // Asked while the process has one thread (the time crate refuses once others run).
+    let local_offset_s = crate::engine::local_offset_s();
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
         .build()?;
-    runtime.block_on(serve(args, dir, prefill))
+    runtime.block_on(serve(args, dir, prefill, local_offset_s))
 }
 
 async fn serve(
     args: &AppArgs,
     dir: PathBuf,
     prefill: Option<(String, String)>,
+    local_offset_s: Option<i32>,
 ) -> anyhow::Result<()> {
     // 127.0.0.1 only: the app is for this computer's user, never the network.
     let listener =
@@ -178,6 +187,7 @@ async fn serve(
         speed: args.speed,
         calibration_speed: args.calibration_speed.unwrap_or(args.speed),
         port: args.port.clone(),
+        local_offset_s,
     };
     let token = security::new_token()?;
     let app = Arc::new(App::new(options, token.clone(), port));

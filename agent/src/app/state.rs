@@ -26,6 +26,8 @@ pub struct Options {
     pub calibration_speed: f64,
     /// `--port`: the board's serial port (default: found by its USB IDs).
     pub port: Option<PathBuf>,
+    /// The local time zone's offset, read at start ([`crate::engine::local_offset_s`]).
+    pub local_offset_s: Option<i32>,
 }
 
 /// What runs now, as stored (turned into JSON by [`App::state`], in the language of the
@@ -33,9 +35,8 @@ pub struct Options {
 #[derive(Debug, Clone)]
 pub enum Activity {
     Calibration(CalibrationActivity),
-    /// A session: the engine's own activity JSON (`{"phase": ...}`), `kind` added.
-    Session(serde_json::Value),
-    /// The session's summary (`kind` added).
+    /// The last session's summary (the engine's JSON, `kind` added). While a session
+    /// runs, the activity is the engine's ([`Inner::engine`]).
     Summary(serde_json::Value),
 }
 
@@ -60,7 +61,6 @@ pub struct KnownPlan {
 }
 
 /// The mutable part of the app.
-#[derive(Debug)]
 pub struct Inner {
     pub language: Language,
     pub activity: Option<Activity>,
@@ -73,6 +73,21 @@ pub struct Inner {
     pub plan: Option<KnownPlan>,
     /// The last contact with the server worked (plan fetched); None: not tried yet.
     pub server_reachable: Option<bool>,
+    /// The session engine while a session runs (src/app/session.rs).
+    pub engine: Option<crate::engine::EngineHandle>,
+}
+
+impl Inner {
+    /// A calibration or a session runs (only one activity at a time).
+    pub fn busy(&self) -> bool {
+        self.engine.is_some()
+            || matches!(
+                self.activity,
+                Some(Activity::Calibration(
+                    CalibrationActivity::Starting | CalibrationActivity::Running { .. }
+                ))
+            )
+    }
 }
 
 /// The app: options, mutable state, the event stream.
@@ -128,7 +143,7 @@ pub struct State {
     pub version: &'static str,
     pub language: &'static str,
     pub paired: Option<PairedJson>,
-    pub board: BoardJson,
+    pub board: serde_json::Value,
     pub calibration: CalibrationJson,
     pub plan: Option<PlanJson>,
     pub upload: UploadJson,
@@ -166,8 +181,8 @@ pub struct PlanItemJson {
     pub exercise: String,
     pub name: &'static str,
     pub instructions: &'static str,
-    pub start_position: String,
-    pub joint: String,
+    pub start_position: &'static str,
+    pub joint: &'static str,
     pub direction: String,
     pub side: &'static str,
     pub sets: u32,
@@ -192,8 +207,8 @@ pub fn plan_item_json(item: &telearm_wire::PlanItem, lang: Language) -> PlanItem
         exercise: item.exercise.to_string(),
         name: e.name.get(lang),
         instructions: e.instructions.get(lang),
-        start_position: json_name(&e.start_position),
-        joint: json_name(&primary.joint),
+        start_position: e.start_position.text().get(lang),
+        joint: primary.joint.name(),
         direction: json_name(&primary.direction),
         side: item.side.name(),
         sets: item.sets,
@@ -248,7 +263,8 @@ impl App {
                 plan,
                 from_clinic: false,
             });
-        let (events, _) = broadcast::channel(256);
+        // About 10 s of angles at 100 Hz for a page that is behind.
+        let (events, _) = broadcast::channel(1024);
         App {
             options,
             token,
@@ -261,6 +277,7 @@ impl App {
                 sensors: Vec::new(),
                 plan,
                 server_reachable: None,
+                engine: None,
             }),
             events,
             stopping: tokio::sync::watch::Sender::new(false),
@@ -337,27 +354,48 @@ impl App {
             (Some(_), Some(false)) => "offline",
             (Some(_), None) => "connecting",
         };
-        let activity = inner.activity.as_ref().map(|a| activity_json(a, lang));
+        let mut activity = inner.activity.as_ref().map(|a| activity_json(a, lang));
+        let mut board = serde_json::to_value(BoardJson {
+            connected,
+            port,
+            simulated: self.options.simulate,
+            sensors: inner.sensors.clone(),
+        })
+        .unwrap_or_default();
+        let mut upload = UploadJson {
+            state: upload_state,
+            queued,
+            queued_bytes,
+        };
+        let mut resumable = None;
+        match &inner.engine {
+            Some(engine) => {
+                activity = engine.activity().and_then(|a| serde_json::to_value(a).ok());
+                board = serde_json::to_value(engine.board_status()).unwrap_or_default();
+                let u = engine.upload_status();
+                upload = UploadJson {
+                    state: u.state,
+                    queued: u.queued,
+                    queued_bytes: u.queued_bytes,
+                };
+            }
+            // The spool is the engine's while it runs: read only when idle.
+            None => {
+                resumable =
+                    crate::engine::resumable(dir).and_then(|r| serde_json::to_value(r).ok());
+            }
+        }
         State {
             version: env!("CARGO_PKG_VERSION"),
             language: lang.code(),
             paired: pairing.map(|p| PairedJson {
                 server: p.server_url,
             }),
-            board: BoardJson {
-                connected,
-                port,
-                simulated: self.options.simulate,
-                sensors: inner.sensors.clone(),
-            },
+            board,
             calibration,
             plan,
-            upload: UploadJson {
-                state: upload_state,
-                queued,
-                queued_bytes,
-            },
-            resumable: None,
+            upload,
+            resumable,
             activity,
         }
     }
@@ -400,7 +438,6 @@ fn activity_json(activity: &Activity, lang: Language) -> serde_json::Value {
                 "reason": failure.message(lang),
             }),
         },
-        Activity::Session(v) => with_kind(v, "session"),
         Activity::Summary(v) => with_kind(v, "summary"),
     }
 }
