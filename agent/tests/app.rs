@@ -535,3 +535,229 @@ fn a_pairing_link_prefills_the_page_address() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("not a telearm pairing link"), "{err}");
 }
+
+/// A whole guided session driven as the page drives it: HTTP for the patient's answers,
+/// the event stream for everything shown. The simulated patient does a prescribed
+/// two-exercise plan; the set marks and both pain ratings arrive at the server.
+#[test]
+fn a_guided_session_over_http_and_the_event_stream() {
+    let clinic = Clinic::start(5);
+    let plan = clinic.http.post(
+        &format!("/patients/{}/prescriptions", clinic.patient),
+        json!({"sessions_per_week": 3, "items": [
+            {"exercise": "shoulder_flexion", "side": "right", "sets": 2, "repetitions": 3,
+             "goal_deg": 85.0, "tolerance_deg": 5.0, "rest_s": 4.0},
+            {"exercise": "elbow_flexion", "side": "right", "sets": 1, "repetitions": 3,
+             "goal_deg": 130.0, "tolerance_deg": 5.0, "rest_s": 4.0}
+        ]}),
+    );
+    assert_eq!(plan["items"].as_array().unwrap().len(), 2, "{plan}");
+    let app = App::start(&clinic.config, &["--speed", "4"]);
+
+    // The plan arrives from the clinic in the background.
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let state = loop {
+        let (_, state) = app.get("/api/state");
+        if !state["plan"].is_null() {
+            break state;
+        }
+        assert!(Instant::now() < deadline, "no plan: {state}");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    assert_eq!(state["plan"]["source"], "the clinic");
+    let items = state["plan"]["items"].as_array().unwrap();
+    assert_eq!(items.len(), 2);
+    assert_eq!(items[0]["name"], "Shoulder flexion");
+    assert_eq!(items[1]["exercise"], "elbow_flexion");
+    assert_eq!(state["calibration"]["status"], "fresh");
+    assert_eq!(state["upload"]["state"], "online");
+
+    let (status, body) = app.post("/api/session/skip", json!({}));
+    assert_eq!((status, error_code(&body)), (409, "no_session"));
+    let (status, body) = app.post("/api/session/start", json!({"pain_before": 11}));
+    assert_eq!((status, error_code(&body)), (400, "bad_pain"));
+
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    struct Seen {
+        phases: Vec<String>,
+        counts: Vec<(String, u64, u64)>,
+        said: Vec<String>,
+        angles: usize,
+        summary: Value,
+    }
+    let seen = rt.block_on(async {
+        let (mut ws, _) =
+            tokio_tungstenite::connect_async(app.ws_request(&app.token, Some(&app.origin())))
+                .await
+                .unwrap();
+        let first = next_json(&mut ws).await;
+        assert_eq!(first["type"], "state");
+        let (status, state) = app.post("/api/session/start", json!({"pain_before": 3}));
+        assert_eq!(status, 200, "{state}");
+        assert_eq!(state["activity"]["kind"], "session", "{state}");
+        let (status, body) = app.post("/api/calibration/start", json!({}));
+        assert_eq!((status, error_code(&body)), (409, "busy"));
+        let mut seen = Seen {
+            phases: Vec::new(),
+            counts: Vec::new(),
+            said: Vec::new(),
+            angles: 0,
+            summary: Value::Null,
+        };
+        let deadline = Instant::now() + Duration::from_secs(300);
+        let mut finished = false;
+        loop {
+            assert!(
+                Instant::now() < deadline,
+                "no summary: {:?} {:?}\n{}",
+                seen.phases,
+                seen.said,
+                app.stderr()
+            );
+            let event = tokio::time::timeout(Duration::from_secs(60), next_json(&mut ws))
+                .await
+                .unwrap_or_else(|_| panic!("no event; the app said:\n{}", app.stderr()));
+            match event["type"].as_str().unwrap() {
+                "angles" => {
+                    assert_eq!(event["angles_deg"].as_array().unwrap().len(), 7);
+                    assert_eq!(event["segments"].as_array().unwrap().len(), 4);
+                    seen.angles += 1;
+                }
+                "say" | "problem" => seen.said.push(event["key"].as_str().unwrap().into()),
+                "state" => {
+                    let a = &event["state"]["activity"];
+                    if a["kind"] == "summary" {
+                        seen.summary = a.clone();
+                        break;
+                    }
+                    let Some(phase) = a["phase"].as_str() else {
+                        continue;
+                    };
+                    if seen.phases.last().map(String::as_str) != Some(phase) {
+                        seen.phases.push(phase.to_string());
+                    }
+                    if phase == "set" {
+                        let c = (
+                            a["set"]["exercise"].as_str().unwrap().to_string(),
+                            a["set"]["set_number"].as_u64().unwrap(),
+                            a["count"].as_u64().unwrap(),
+                        );
+                        if seen.counts.last() != Some(&c) {
+                            seen.counts.push(c);
+                        }
+                    }
+                    if phase == "pain_after" && !finished {
+                        finished = true;
+                        let (status, body) =
+                            app.post("/api/session/finish", json!({"pain_after": 12}));
+                        assert_eq!((status, error_code(&body)), (400, "bad_pain"));
+                        let (status, state) =
+                            app.post("/api/session/finish", json!({"pain_after": 2}));
+                        assert_eq!(status, 200, "{state}");
+                    }
+                }
+                other => panic!("unknown event type {other}"),
+            }
+        }
+        seen
+    });
+    // The phases in order (the raise may show or not between pose and get_ready).
+    let from_pose: Vec<&str> = seen
+        .phases
+        .iter()
+        .map(String::as_str)
+        .skip_while(|p| *p != "pose")
+        .filter(|p| *p != "raise")
+        .collect();
+    assert_eq!(
+        &from_pose[..8],
+        &[
+            "pose",
+            "get_ready",
+            "set",
+            "rest",
+            "set",
+            "rest",
+            "set",
+            "pain_after"
+        ],
+        "{:?}",
+        seen.phases
+    );
+    // Each set's count rises to its 3 repetitions ("1 of 3", "2 of 3", ...).
+    for (exercise, n) in [
+        ("shoulder_flexion", 1),
+        ("shoulder_flexion", 2),
+        ("elbow_flexion", 1),
+    ] {
+        let counts: Vec<u64> = seen
+            .counts
+            .iter()
+            .filter(|(e, s, _)| e == exercise && *s == n)
+            .map(|(_, _, c)| *c)
+            .collect();
+        assert_eq!(counts.first(), Some(&0), "{exercise} {n}: {counts:?}");
+        assert!(counts.windows(2).all(|w| w[1] >= w[0]), "{counts:?}");
+        assert!(
+            counts.last().is_some_and(|c| *c >= 2),
+            "{exercise} {n}: {counts:?}"
+        );
+    }
+    for key in [
+        "plan_today",
+        "hold_pose",
+        "start_now",
+        "set_done",
+        "ask_pain_after",
+    ] {
+        assert!(seen.said.iter().any(|k| k == key), "{key}: {:?}", seen.said);
+    }
+    assert!(seen.angles > 1000, "{} angle events", seen.angles);
+    let s = &seen.summary;
+    assert_eq!(
+        (s["planned_sets"].as_u64(), s["done_sets"].as_u64()),
+        (Some(3), Some(3)),
+        "{s}"
+    );
+    assert_eq!(s["uploaded"], true, "{s}");
+    // A reload shows the summary too, until it is closed.
+    let (_, state) = app.get("/api/state");
+    assert_eq!(state["activity"]["kind"], "summary");
+    let (_, state) = app.post("/api/summary/close", json!({}));
+    assert_eq!(state["activity"], Value::Null);
+
+    // At the server: the session with both pains and its three marked sets.
+    let sessions = clinic
+        .http
+        .get(&format!("/patients/{}/sessions", clinic.patient));
+    let sessions = sessions.as_array().unwrap();
+    assert_eq!(sessions.len(), 1, "{sessions:?}");
+    assert_eq!(
+        (
+            sessions[0]["pain_before"].as_i64(),
+            sessions[0]["pain_after"].as_i64()
+        ),
+        (Some(3), Some(2))
+    );
+    let rom = clinic.http.get(&format!(
+        "/sessions/{}/rom",
+        sessions[0]["id"].as_str().unwrap()
+    ));
+    let sets = rom["rom"]["sets"].as_array().unwrap();
+    let names: Vec<&str> = sets
+        .iter()
+        .map(|x| x["exercise"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        names,
+        ["shoulder_flexion", "shoulder_flexion", "elbow_flexion"]
+    );
+    for set in sets {
+        assert_eq!(set["source"], "marked", "{set}");
+        assert_eq!(set["agent_repetitions"], 3, "{set}");
+        assert_eq!(set["repetition_count"], 3, "{set}");
+    }
+}
