@@ -532,6 +532,53 @@ mod tests {
     use nalgebra::Vector3;
     use telearm_sim::{Exercise, RecordConfig, Side, record};
 
+    /// The progress the app shows follows the simulated patient: no side at first, all
+    /// six of every sensor when step 2 starts, the turning's coverage rising to 100 %.
+    #[test]
+    fn progress_reports_follow_the_simulated_patient() {
+        let mut p = Procedure::new(4);
+        let start = progress(&p);
+        assert_eq!(start.phase, Phase::SixFaces);
+        assert!(start.sensors.iter().all(|s| s.faces == [false; 6]));
+        let mut turning_at = None;
+        let mut coverage = Vec::new();
+        'outer: for exercise in [Exercise::SensorSixFace, Exercise::SensorTumble] {
+            let rec = record(&RecordConfig::new(exercise, Side::Right, 7));
+            for (i, (t, row)) in rec.t_s.iter().zip(&rec.readings).enumerate() {
+                for (k, r) in row.iter().enumerate() {
+                    p.push(k, *t, &r.gyro_rad_s, &r.accel_mps2, r.mag_ut.as_ref());
+                }
+                if i % 20 != 0 {
+                    continue;
+                }
+                let before = progress(&p);
+                match p.check() {
+                    Check::Continue => {
+                        if before.phase == Phase::Turning {
+                            coverage.push(before.sensors[0].coverage_pct);
+                        }
+                    }
+                    Check::StartTurning => {
+                        turning_at = Some(before);
+                        p.restart_clock();
+                        continue 'outer;
+                    }
+                    Check::Done(_) => break 'outer,
+                }
+            }
+        }
+        let at = turning_at.unwrap();
+        assert!(at.sensors.iter().all(|s| s.faces == [true; 6]), "{at:?}");
+        assert!(at.sensors.iter().all(|s| s.coverage_pct == 0.0));
+        assert!(at.line().starts_with("S1 [######]"), "{}", at.line());
+        assert!(
+            coverage.windows(2).all(|w| w[1] >= w[0] - 1e-9),
+            "{coverage:?}"
+        );
+        assert_eq!(coverage.last().copied(), Some(100.0), "{coverage:?}");
+        assert_eq!(face_label("z_down"), "-Z up");
+    }
+
     /// The procedure on the simulator's calibration motions recovers the distortions the
     /// simulator drew for each sensor.
     #[test]

@@ -34,6 +34,10 @@ pub struct AppArgs {
     /// opens with the address and the code filled in
     #[arg(long, value_name = "LINK")]
     pub pair_link: Option<String>,
+    /// The same link as a bare argument: what the desktop entry's `telearm-agent app %u`
+    /// passes when the system opens a `telearm:` link
+    #[arg(value_name = "LINK", hide = true, conflicts_with = "pair_link")]
+    pub link: Option<String>,
     /// Serial port of the board (default: found by its USB IDs)
     #[arg(long, conflicts_with = "simulate")]
     pub port: Option<PathBuf>,
@@ -143,7 +147,7 @@ fn init_log() {
 pub fn run(args: &AppArgs) -> anyhow::Result<()> {
     init_log();
     let dir = config_dir(args.config_dir.as_deref())?;
-    let prefill = match &args.pair_link {
+    let prefill = match args.pair_link.as_ref().or(args.link.as_ref()) {
         Some(link) => Some(crate::pair::parse_link(link)?),
         None => None,
     };

@@ -112,7 +112,8 @@ pub fn refusal_message(code: &str, lang: Language) -> &'static str {
     }
 }
 
-/// The middleware: refuses what [`refusal`] finds, and sets the caching and CSP headers.
+/// The middleware: refuses a foreign Host or Origin and a missing or wrong token (see the
+/// module docs), and sets the caching and CSP headers.
 pub async fn guard(State(app): State<Arc<App>>, req: Request, next: Next) -> Response {
     if let Some((status, code)) = refusal(&app, &req) {
         tracing::warn!(
