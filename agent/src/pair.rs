@@ -245,6 +245,10 @@ fn classify(server: &str, err: &ureq::Error) -> PairError {
         ureq::Error::HostNotFound => no_connection("the server name was not found"),
         ureq::Error::Timeout(_) => no_connection("the server did not answer in time"),
         ureq::Error::ConnectionFailed => no_connection("the connection failed"),
+        // A failed name lookup (getaddrinfo) has no kind of its own, only its words.
+        ureq::Error::Io(io) if io.to_string().contains("lookup address") => {
+            no_connection("the server name was not found")
+        }
         ureq::Error::Io(io) => no_connection(match io.kind() {
             std::io::ErrorKind::ConnectionRefused => "nothing answers at that address",
             std::io::ErrorKind::TimedOut => "the server did not answer in time",
