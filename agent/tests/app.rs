@@ -761,3 +761,56 @@ fn a_guided_session_over_http_and_the_event_stream() {
         assert_eq!(set["repetition_count"], 3, "{set}");
     }
 }
+
+/// Offline: the clinic's server cannot be reached, so the app shows the plan kept from the
+/// last connection and says it is offline.
+#[test]
+fn offline_the_app_shows_the_kept_plan() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let pairing = json!({
+        "server_url": format!("http://127.0.0.1:{}", closed_port()),
+        "device_id": "00000000-0000-4000-8000-000000000001",
+        "patient_id": "00000000-0000-4000-8000-000000000002",
+        "device_token": "t",
+    });
+    std::fs::write(dir.join("agent.json"), pairing.to_string()).unwrap();
+    let plan = json!({
+        "prescription_id": "00000000-0000-4000-8000-000000000003",
+        "created_at_ms": 1_760_000_000_000_i64,
+        "sessions_per_week": 3,
+        "items": [{"exercise": "elbow_flexion", "side": "left", "sets": 2, "repetitions": 8,
+                   "goal_deg": 120.0, "tolerance_deg": 5.0, "rest_s": 30.0}],
+    });
+    std::fs::write(dir.join("plan.json"), plan.to_string()).unwrap();
+    std::fs::write(dir.join("app.json"), r#"{"language":"es"}"#).unwrap();
+    let app = App::start(dir, &[]);
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let state = loop {
+        let (_, state) = app.get("/api/state");
+        if state["upload"]["state"] == "offline" {
+            break state;
+        }
+        assert_eq!(state["upload"]["state"], "connecting", "{state}");
+        assert!(Instant::now() < deadline, "{state}");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    assert_eq!(state["language"], "es");
+    assert!(
+        state["paired"]["server"]
+            .as_str()
+            .unwrap()
+            .starts_with("http://127.0.0.1:")
+    );
+    assert_eq!(state["plan"]["source"], "the copy kept offline", "{state}");
+    let item = &state["plan"]["items"][0];
+    assert_eq!(item["exercise"], "elbow_flexion");
+    assert_eq!(item["name"], "Flexión de codo", "{item}");
+    assert_eq!(item["side"], "left");
+    assert_eq!(
+        (item["sets"].as_u64(), item["repetitions"].as_u64()),
+        (Some(2), Some(8))
+    );
+    // The kept copy stays (it is what the next offline session follows).
+    assert!(dir.join("plan.json").exists());
+}
