@@ -1,9 +1,10 @@
 //! telearm's patient-side agent as a library: the board link, calibration, orientation
 //! filters, joint angles, the live session engine and the upload queue. The
 //! `telearm-agent` binary (main.rs) only parses its command line and calls in here; the
-//! patient's app (helper module `app`, docs/patient-app-api.md) drives the same engine.
+//! patient's app ([`app`], docs/patient-app-api.md) drives the same engine.
 
 pub mod angles;
+pub mod app;
 pub mod board;
 pub mod calibrate;
 pub mod config;
