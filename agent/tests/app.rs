@@ -814,3 +814,43 @@ fn offline_the_app_shows_the_kept_plan() {
     // The kept copy stays (it is what the next offline session follows).
     assert!(dir.join("plan.json").exists());
 }
+
+/// The patient's language goes between the clinic and the app: the physician's choice
+/// (the clinical context) is what the app starts in, and the patient's own choice in the
+/// app reaches the clinic.
+#[test]
+fn the_patients_language_follows_the_physician_and_goes_back() {
+    let clinic = Clinic::start(6);
+    let set = clinic.http.post(
+        &format!("/patients/{}/clinical", clinic.patient),
+        json!({"diagnosis": "", "language": "es"}),
+    );
+    assert_eq!(set["language"], "es", "{set}");
+    let app = App::start(&clinic.config, &[]);
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        let (_, state) = app.get("/api/state");
+        if state["language"] == "es" {
+            break;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the app did not take the physician's language: {state}"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let (status, _) = app.post("/api/language", json!({"language": "en"}));
+    assert_eq!(status, 200);
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        let p = clinic.http.get(&format!("/patients/{}", clinic.patient));
+        if p["language"] == "en" {
+            break;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the clinic did not get the patient's choice: {p}"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}

@@ -141,6 +141,16 @@ pub async fn set_language(State(app): State<Arc<App>>, Body(body): Body<Language
         engine.send(crate::engine::Command::SetLanguage(language));
     }
     tracing::info!(language = language.code(), "language set");
+    // The clinic keeps the patient's language too (the physician sees it, the patient
+    // view follows it): told in the background; offline, the next start reads the
+    // server's again.
+    if let Ok(Some(pairing)) = crate::config::Pairing::load(&app.options.dir) {
+        tokio::task::spawn_blocking(move || {
+            if let Err(e) = super::language::send(&pairing, language) {
+                tracing::warn!(error = %format!("{e:#}"), "language not sent to the clinic");
+            }
+        });
+    }
     app.changed();
     state(&app)
 }
@@ -187,10 +197,30 @@ pub async fn pair(State(app): State<Arc<App>>, Body(body): Body<PairBody>) -> An
     }
 }
 
-/// Fetches the plan from the clinic in the background (kept in `plan.json` for offline
+/// Fetches the patient's language and the plan from the clinic in the background (kept in `plan.json` for offline
 /// sessions by plan.rs) and tells the pages when it is known.
 pub fn refresh_plan(app: Arc<App>, pairing: crate::config::Pairing) {
     tokio::task::spawn_blocking(move || {
+        // The patient's language as the clinic has it (set by the physician or by the
+        // patient last time): it wins over the copy saved here.
+        match super::language::fetch(&pairing) {
+            Ok(language) if language != app.language() => {
+                if let Err(e) = (AppSettings { language }).save(&app.options.dir) {
+                    tracing::warn!(error = %format!("{e:#}"), "cannot save the language");
+                }
+                let engine = {
+                    let mut inner = app.lock();
+                    inner.language = language;
+                    inner.engine.clone()
+                };
+                if let Some(engine) = engine {
+                    engine.send(crate::engine::Command::SetLanguage(language));
+                }
+                tracing::info!(language = language.code(), "language from the clinic");
+            }
+            Ok(_) => {}
+            Err(e) => tracing::warn!(error = %format!("{e:#}"), "language not fetched"),
+        }
         let fetched = crate::plan::fetch(&pairing);
         {
             let mut inner = app.lock();

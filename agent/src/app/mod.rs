@@ -8,6 +8,7 @@
 
 pub mod api;
 pub mod assets;
+pub mod language;
 pub mod security;
 pub mod session;
 pub mod state;
