@@ -5,21 +5,34 @@
 //! that answers in message order: it waits for each queued write's commit before sending
 //! its ack, so an ack always means "on disk". Reading continues while earlier batches are
 //! being committed (pipelining, at most [`MAX_IN_FLIGHT`] messages ahead).
+//!
+//! The upgrade is done here rather than by axum's `WebSocketUpgrade`, whose socket hides
+//! the connection under it: after a frame the WebSocket layer refuses (too big, broken
+//! RFC 6455 framing) that layer reads no more, and the rest of the agent's input must be
+//! drained from the connection itself, or closing it with unread input would reset it and
+//! destroy the error and the close frame just sent ([`drain_connection`]).
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use axum::extract::State;
-use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
-use axum::http::{HeaderMap, header};
-use axum::response::Response;
+use axum::extract::{FromRequestParts, State};
+use axum::http::request::Parts;
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
 use futures_util::stream::{SplitSink, SplitStream};
 use futures_util::{SinkExt, StreamExt};
+use hyper_util::rt::TokioIo;
 use telearm_wire::{
     AgentMessage, BINARY_BATCHES_SINCE, ErrorCode, SUPPORTED_VERSIONS, Sample, ServerMessage,
     SessionStart, binary_batches_allowed, close_code, limits,
 };
+use tokio::io::AsyncReadExt;
 use tokio::sync::{mpsc, oneshot};
+use tokio_tungstenite::WebSocketStream;
+use tokio_tungstenite::tungstenite::Message;
+use tokio_tungstenite::tungstenite::error::{Error as WsError, ProtocolError};
+use tokio_tungstenite::tungstenite::handshake::derive_accept_key;
+use tokio_tungstenite::tungstenite::protocol::{CloseFrame, Role, WebSocketConfig};
 use uuid::Uuid;
 
 use crate::AppState;
@@ -53,7 +66,7 @@ pub(crate) fn bearer(headers: &HeaderMap) -> Option<&str> {
 pub async fn ingest_ws(
     State(state): State<AppState>,
     headers: HeaderMap,
-    ws: WebSocketUpgrade,
+    upgrade: Upgrade,
 ) -> Result<Response> {
     let token = bearer(&headers).ok_or(Error::DeviceUnauthorized)?;
     let device = state
@@ -62,14 +75,110 @@ pub async fn ingest_ws(
         .await?
         .ok_or(Error::DeviceUnauthorized)?;
     let conn_token = state.connections.clone();
-    Ok(ws
-        .read_buffer_size(READ_BUFFER_BYTES)
-        .max_message_size(limits::MAX_MESSAGE_BYTES)
-        .max_frame_size(limits::MAX_MESSAGE_BYTES)
-        .on_upgrade(move |socket| async move {
-            run(state, device, socket).await;
-            drop(conn_token);
-        }))
+    Ok(upgrade.on_upgrade(move |socket| async move {
+        run(state, device, socket).await;
+        drop(conn_token);
+    }))
+}
+
+/// The ingest WebSocket over the upgraded HTTP/1.1 connection.
+type Socket = WebSocketStream<TokioIo<hyper::upgrade::Upgraded>>;
+
+/// A valid WebSocket upgrade request (RFC 6455 section 4.2.1), checked as axum's
+/// `WebSocketUpgrade` checks it and refused with the same statuses (400, or 426 on a
+/// connection that cannot be upgraded).
+pub struct Upgrade {
+    key: HeaderValue,
+    on_upgrade: hyper::upgrade::OnUpgrade,
+}
+
+fn header_has(headers: &HeaderMap, name: header::HeaderName, token: &str) -> bool {
+    headers
+        .get(name)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| {
+            v.split(',')
+                .any(|part| part.trim().eq_ignore_ascii_case(token))
+        })
+}
+
+impl<S: Send + Sync> FromRequestParts<S> for Upgrade {
+    type Rejection = Response;
+
+    async fn from_request_parts(parts: &mut Parts, _state: &S) -> Result<Self, Response> {
+        let bad = |what: &str| Error::BadRequest(what.to_owned()).into_response();
+        if !header_has(&parts.headers, header::CONNECTION, "upgrade") {
+            return Err(bad(
+                "the Connection header does not include 'upgrade': open a WebSocket",
+            ));
+        }
+        if !header_has(&parts.headers, header::UPGRADE, "websocket") {
+            return Err(bad(
+                "the Upgrade header is not 'websocket': open a WebSocket",
+            ));
+        }
+        if !header_has(&parts.headers, header::SEC_WEBSOCKET_VERSION, "13") {
+            return Err(bad("Sec-WebSocket-Version must be 13 (RFC 6455)"));
+        }
+        let key = parts
+            .headers
+            .get(header::SEC_WEBSOCKET_KEY)
+            .cloned()
+            .ok_or_else(|| bad("the Sec-WebSocket-Key header is missing"))?;
+        let on_upgrade = parts
+            .extensions
+            .remove::<hyper::upgrade::OnUpgrade>()
+            .ok_or_else(|| {
+                (
+                    StatusCode::UPGRADE_REQUIRED,
+                    axum::Json(serde_json::json!({
+                        "error": "this connection cannot be upgraded: use HTTP/1.1"
+                    })),
+                )
+                    .into_response()
+            })?;
+        Ok(Upgrade { key, on_upgrade })
+    }
+}
+
+impl Upgrade {
+    /// The `101 Switching Protocols` answer; `run` gets the socket once the client has
+    /// read it. Messages and frames are limited to [`limits::MAX_MESSAGE_BYTES`].
+    fn on_upgrade<F, Fut>(self, run: F) -> Response
+    where
+        F: FnOnce(Socket) -> Fut + Send + 'static,
+        Fut: Future<Output = ()> + Send + 'static,
+    {
+        let on_upgrade = self.on_upgrade;
+        tokio::spawn(async move {
+            let upgraded = match on_upgrade.await {
+                Ok(u) => u,
+                Err(e) => {
+                    tracing::debug!(error = %e, "ingest upgrade failed");
+                    return;
+                }
+            };
+            let config = WebSocketConfig::default()
+                .read_buffer_size(READ_BUFFER_BYTES)
+                .max_message_size(Some(limits::MAX_MESSAGE_BYTES))
+                .max_frame_size(Some(limits::MAX_MESSAGE_BYTES));
+            let socket = WebSocketStream::from_raw_socket(
+                TokioIo::new(upgraded),
+                Role::Server,
+                Some(config),
+            )
+            .await;
+            run(socket).await;
+        });
+        let mut response = StatusCode::SWITCHING_PROTOCOLS.into_response();
+        let headers = response.headers_mut();
+        headers.insert(header::CONNECTION, HeaderValue::from_static("upgrade"));
+        headers.insert(header::UPGRADE, HeaderValue::from_static("websocket"));
+        if let Ok(accept) = HeaderValue::from_str(&derive_accept_key(self.key.as_bytes())) {
+            headers.insert(header::SEC_WEBSOCKET_ACCEPT, accept);
+        }
+        response
+    }
 }
 
 enum Out {
@@ -124,49 +233,125 @@ impl Bucket {
     }
 }
 
-async fn run(state: AppState, device: Device, socket: WebSocket) {
-    let (sink, mut stream) = socket.split();
+async fn run(state: AppState, device: Device, socket: Socket) {
+    let (mut sink, mut stream) = socket.split();
     let (out_tx, out_rx) = mpsc::channel::<Out>(MAX_IN_FLIGHT);
-    let sender = tokio::spawn(send_loop(state.clone(), device.clone(), sink, out_rx));
-    read_loop(&state, &device, &mut stream, &out_tx).await;
+    let (s, d) = (state.clone(), device.clone());
+    let sender = tokio::spawn(async move {
+        send_loop(s, d, &mut sink, out_rx).await;
+        sink
+    });
+    let mut failed = read_loop(&state, &device, &mut stream, &out_tx).await;
     drop(out_tx);
-    let _ = sender.await;
+    let Ok(sink) = sender.await else {
+        return;
+    };
     // Closing handshake: keep reading (and discarding) until the agent's close frame, so
     // that unread input does not make the kernel reset the connection and destroy the
     // error message just sent. Bounded in time and count.
-    let _ = tokio::time::timeout(CLOSE_DRAIN, async {
-        for _ in 0..100_000 {
-            match stream.next().await {
-                Some(Ok(Message::Close(_))) | Some(Err(_)) | None => break,
-                Some(Ok(_)) => {}
+    let deadline = tokio::time::Instant::now() + CLOSE_DRAIN;
+    if !failed {
+        let _ = tokio::time::timeout_at(deadline, async {
+            for _ in 0..100_000 {
+                match stream.next().await {
+                    Some(Ok(Message::Close(_))) | None => break,
+                    Some(Err(e)) => {
+                        failed = is_frame_error(&e);
+                        break;
+                    }
+                    Some(Ok(_)) => {}
+                }
             }
-        }
-    })
-    .await;
+        })
+        .await;
+    }
+    // After a frame error the WebSocket layer reads no more: drain the connection itself.
+    if failed && let Ok(mut socket) = stream.reunite(sink) {
+        drain_connection(socket.get_mut(), deadline).await;
+    }
 }
 
 /// Longest wait for the agent's close frame after the server closed.
 pub const CLOSE_DRAIN: Duration = Duration::from_secs(2);
 
-fn is_too_big(e: &axum::Error) -> bool {
-    // axum wraps the tungstenite error; walk the source chain for the capacity error.
-    let mut src: Option<&(dyn std::error::Error + 'static)> = Some(e);
-    while let Some(s) = src {
-        if let Some(t) = s.downcast_ref::<tokio_tungstenite::tungstenite::Error>() {
-            return matches!(t, tokio_tungstenite::tungstenite::Error::Capacity(_));
+/// After a frame error, the connection is closed once the agent has sent nothing for this
+/// long (its close frame, if it sends one, has then arrived and been read), or at its end.
+pub const DRAIN_QUIET: Duration = Duration::from_millis(500);
+
+/// Reads and discards the agent's bytes until the end of its stream, [`DRAIN_QUIET`] of
+/// silence or `deadline`, so that closing the connection sends a FIN after the error and
+/// the close frame, not a reset that destroys them before the agent reads them.
+async fn drain_connection<R: tokio::io::AsyncRead + Unpin>(
+    io: &mut R,
+    deadline: tokio::time::Instant,
+) {
+    let mut buf = vec![0u8; 64 * 1024];
+    loop {
+        let quiet = tokio::time::Instant::now() + DRAIN_QUIET;
+        match tokio::time::timeout_at(quiet.min(deadline), io.read(&mut buf)).await {
+            Ok(Ok(n)) if n > 0 => {}
+            _ => return,
         }
-        src = s.source();
     }
-    let text = e.to_string();
-    text.contains("Space limit exceeded") || text.contains("too long") || text.contains("too big")
 }
 
+/// Whether the WebSocket layer refused a frame (after which it reads no more), as opposed
+/// to the agent being gone.
+fn is_frame_error(e: &WsError) -> bool {
+    frame_refusal(e).is_some()
+}
+
+/// The answer to a frame the WebSocket layer refused: a message over the limit (1009), a
+/// text frame that is not UTF-8 (1007), or framing that breaks RFC 6455 (1002). None when
+/// the agent is gone (reset, end of stream) and there is no one to answer.
+fn frame_refusal(e: &WsError) -> Option<Out> {
+    match e {
+        WsError::Capacity(_) => Some(Out::Close(
+            close_code::TOO_BIG,
+            Some(error(
+                ErrorCode::TooBig,
+                format!(
+                    "message larger than {} bytes; send smaller batches",
+                    limits::MAX_MESSAGE_BYTES
+                ),
+                None,
+            )),
+        )),
+        WsError::Utf8(_) => Some(Out::Close(
+            close_code::MALFORMED,
+            Some(error(
+                ErrorCode::Malformed,
+                "a text frame is not valid UTF-8; send JSON text in UTF-8",
+                None,
+            )),
+        )),
+        WsError::Protocol(p) => match p {
+            ProtocolError::ResetWithoutClosingHandshake
+            | ProtocolError::SendAfterClosing
+            | ProtocolError::ReceivedAfterClosing => None,
+            p => Some(Out::Close(
+                close_code::WEBSOCKET_PROTOCOL_ERROR,
+                Some(error(
+                    ErrorCode::ProtocolViolation,
+                    format!(
+                        "WebSocket protocol error (RFC 6455): {p}; use a conforming WebSocket client"
+                    ),
+                    None,
+                )),
+            )),
+        },
+        _ => None,
+    }
+}
+
+/// Reads the agent's messages until the connection ends or a refusal is queued. True when
+/// it ended with a frame the WebSocket layer refused ([`frame_refusal`]).
 async fn read_loop(
     state: &AppState,
     device: &Device,
-    stream: &mut SplitStream<WebSocket>,
+    stream: &mut SplitStream<Socket>,
     out: &mpsc::Sender<Out>,
-) {
+) -> bool {
     let mut shutdown = state.shutdown.clone();
     // Protocol version of this connection's hello (None before the hello).
     let mut version: Option<u32> = None;
@@ -179,35 +364,30 @@ async fn read_loop(
             m = tokio::time::timeout(IDLE_TIMEOUT, stream.next()) => m,
             _ = crate::until_shutdown(&mut shutdown) => {
                 let _ = out.send(Out::Close(close_code::GOING_AWAY, None)).await;
-                return;
+                return false;
             }
-            _ = out.closed() => return,
+            _ = out.closed() => return false,
         };
         let msg = match next {
             Err(_) => {
                 let _ = out.send(Out::Close(close_code::NORMAL, None)).await;
-                return;
+                return false;
             }
-            Ok(None) => return,
+            Ok(None) => return false,
             Ok(Some(Err(e))) => {
-                if is_too_big(&e) {
-                    let m = error(
-                        ErrorCode::TooBig,
-                        format!(
-                            "message larger than {} bytes; send smaller batches",
-                            limits::MAX_MESSAGE_BYTES
-                        ),
-                        None,
-                    );
-                    let _ = out.send(Out::Close(close_code::TOO_BIG, Some(m))).await;
-                }
-                return;
+                tracing::debug!(device = %device.id, error = %e, "ingest read ended");
+                let Some(refusal) = frame_refusal(&e) else {
+                    return false;
+                };
+                let _ = out.send(refusal).await;
+                return true;
             }
             Ok(Some(Ok(m))) => m,
         };
         let frame = match msg {
-            Message::Close(_) => return,
-            Message::Ping(_) | Message::Pong(_) => continue,
+            // tungstenite answers the close frame itself (with 1002 if its code is invalid).
+            Message::Close(_) => return false,
+            Message::Ping(_) | Message::Pong(_) | Message::Frame(_) => continue,
             data => data,
         };
         if !bucket.take() {
@@ -222,7 +402,7 @@ async fn read_loop(
             let _ = out
                 .send(Out::Close(close_code::RATE_LIMITED, Some(m)))
                 .await;
-            return;
+            return false;
         }
         let parsed = match frame {
             Message::Text(t) => AgentMessage::parse(t.as_str()),
@@ -230,7 +410,7 @@ async fn read_loop(
                 Some(v) if binary_batches_allowed(v) => AgentMessage::parse_binary(&b),
                 None => {
                     let _ = out.send(violation("send hello first")).await;
-                    return;
+                    return false;
                 }
                 Some(v) => {
                     let m = error(
@@ -241,7 +421,7 @@ async fn read_loop(
                         None,
                     );
                     let _ = out.send(Out::Close(close_code::MALFORMED, Some(m))).await;
-                    return;
+                    return false;
                 }
             },
             // Control frames were handled above.
@@ -252,7 +432,7 @@ async fn read_loop(
             Err(e) => {
                 let m = error(ErrorCode::Malformed, e.to_string(), None);
                 let _ = out.send(Out::Close(close_code::MALFORMED, Some(m))).await;
-                return;
+                return false;
             }
         };
         let item = match parsed {
@@ -298,11 +478,11 @@ async fn read_loop(
                         let _ = out
                             .send(Out::Close(close_code::UNAUTHORIZED, Some(m)))
                             .await;
-                        return;
+                        return false;
                     }
                     Err(e) => {
                         let _ = out.send(internal(e)).await;
-                        return;
+                        return false;
                     }
                 }
                 match state
@@ -344,7 +524,7 @@ async fn read_loop(
         };
         let closing = matches!(item, Out::Close(..));
         if out.send(item).await.is_err() || closing {
-            return;
+            return false;
         }
     }
 }
@@ -382,7 +562,7 @@ fn internal(e: impl std::fmt::Display) -> Out {
     )
 }
 
-type Sink = SplitSink<WebSocket, Message>;
+type Sink = SplitSink<Socket, Message>;
 
 async fn send(sink: &mut Sink, m: &ServerMessage) -> bool {
     sink.send(Message::Text(m.to_json().into())).await.is_ok()
@@ -394,18 +574,36 @@ async fn close(sink: &mut Sink, code: u16, m: Option<ServerMessage>) {
     }
     let _ = sink
         .send(Message::Close(Some(CloseFrame {
-            code,
-            reason: "".into(),
+            code: code.into(),
+            reason: close_reason(code).into(),
         })))
         .await;
 }
 
-async fn send_loop(state: AppState, device: Device, mut sink: Sink, mut rx: mpsc::Receiver<Out>) {
+/// The close frame's reason: a few words for clients that show it (the error message
+/// before the close frame says what to do).
+fn close_reason(code: u16) -> &'static str {
+    match code {
+        close_code::GOING_AWAY => "server shutting down",
+        close_code::WEBSOCKET_PROTOCOL_ERROR => "WebSocket protocol error",
+        close_code::MALFORMED => "malformed message",
+        close_code::TOO_BIG => "message too big",
+        close_code::INTERNAL => "server failure",
+        close_code::UNSUPPORTED_VERSION => "unsupported protocol version",
+        close_code::PROTOCOL_VIOLATION => "protocol violation",
+        close_code::UNAUTHORIZED => "device revoked",
+        close_code::RATE_LIMITED => "rate limited",
+        close_code::STORAGE_FULL => "storage full",
+        _ => "",
+    }
+}
+
+async fn send_loop(state: AppState, device: Device, sink: &mut Sink, mut rx: mpsc::Receiver<Out>) {
     while let Some(item) = rx.recv().await {
         let reply = match item {
             Out::Msg(m) => m,
             Out::Close(code, m) => {
-                close(&mut sink, code, m).await;
+                close(sink, code, m).await;
                 return;
             }
             Out::Start(done, start) => match done.await {
@@ -425,19 +623,19 @@ async fn send_loop(state: AppState, device: Device, mut sink: Sink, mut rx: mpsc
                     else {
                         return;
                     };
-                    close(&mut sink, c, m).await;
+                    close(sink, c, m).await;
                     return;
                 }
                 Ok(Err(e)) if e.is_storage_full() => {
                     let (c, m) = storage_full(None);
-                    close(&mut sink, c, Some(m)).await;
+                    close(sink, c, Some(m)).await;
                     return;
                 }
                 _ => {
                     let Out::Close(c, m) = internal("session start not committed") else {
                         return;
                     };
-                    close(&mut sink, c, m).await;
+                    close(sink, c, m).await;
                     return;
                 }
             },
@@ -472,19 +670,19 @@ async fn send_loop(state: AppState, device: Device, mut sink: Sink, mut rx: mpsc
                         format!("session {session_id} was not started by this device or has ended"),
                         Some(seq),
                     );
-                    close(&mut sink, close_code::PROTOCOL_VIOLATION, Some(m)).await;
+                    close(sink, close_code::PROTOCOL_VIOLATION, Some(m)).await;
                     return;
                 }
                 Ok(Err(e)) if e.is_storage_full() => {
                     let (c, m) = storage_full(Some(seq));
-                    close(&mut sink, c, Some(m)).await;
+                    close(sink, c, Some(m)).await;
                     return;
                 }
                 _ => {
                     let Out::Close(c, m) = internal("batch not committed") else {
                         return;
                     };
-                    close(&mut sink, c, m).await;
+                    close(sink, c, m).await;
                     return;
                 }
             },
@@ -502,19 +700,19 @@ async fn send_loop(state: AppState, device: Device, mut sink: Sink, mut rx: mpsc
                     ) else {
                         return;
                     };
-                    close(&mut sink, c, m).await;
+                    close(sink, c, m).await;
                     return;
                 }
                 Err(e) if e.is_storage_full() => {
                     let (c, m) = storage_full(None);
-                    close(&mut sink, c, Some(m)).await;
+                    close(sink, c, Some(m)).await;
                     return;
                 }
                 Err(e) => {
                     let Out::Close(c, m) = internal(e) else {
                         return;
                     };
-                    close(&mut sink, c, m).await;
+                    close(sink, c, m).await;
                     return;
                 }
             },
@@ -529,24 +727,24 @@ async fn send_loop(state: AppState, device: Device, mut sink: Sink, mut rx: mpsc
                     else {
                         return;
                     };
-                    close(&mut sink, c, m).await;
+                    close(sink, c, m).await;
                     return;
                 }
                 Err(EndError::Store(e)) if e.is_storage_full() => {
                     let (c, m) = storage_full(None);
-                    close(&mut sink, c, Some(m)).await;
+                    close(sink, c, Some(m)).await;
                     return;
                 }
                 Err(EndError::Store(e)) => {
                     let Out::Close(c, m) = internal(e) else {
                         return;
                     };
-                    close(&mut sink, c, m).await;
+                    close(sink, c, m).await;
                     return;
                 }
             },
         };
-        if !send(&mut sink, &reply).await {
+        if !send(sink, &reply).await {
             return;
         }
     }

@@ -467,6 +467,18 @@ mod tests {
     #[test]
     fn invalid_values_are_refused_like_json() {
         let good = two_samples_bytes();
+        // seq (offset 24) 2^53, one above limits::MAX_SEQ, and 2^63: refused by name.
+        for seq in [limits::MAX_SEQ + 1, 1 << 63] {
+            let mut big = good.clone();
+            big[24..32].copy_from_slice(&seq.to_le_bytes());
+            assert_eq!(
+                Batch::from_binary(&big),
+                Err(WireError::SeqTooLarge {
+                    field: "batch seq",
+                    seq
+                })
+            );
+        }
         // Sample 1's elbow angle (offset 32 + 100 + 8 + 3 * 4) set to a quiet NaN 0x7fc00000.
         let mut nan = good.clone();
         nan[152..156].copy_from_slice(&[0x00, 0x00, 0xc0, 0x7f]);
@@ -526,7 +538,7 @@ mod tests {
         );
         (
             any::<[u8; 16]>(),
-            any::<u64>(),
+            0..=limits::MAX_SEQ,
             0i64..i64::MAX / 2,
             prop::collection::vec(sample, 1..=40),
         )

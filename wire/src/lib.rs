@@ -73,6 +73,11 @@ pub mod limits {
     pub const MAX_MESSAGE_BYTES: usize = 1 << 20;
     /// Most samples in one batch (10 s at 100 Hz).
     pub const MAX_SAMPLES_PER_BATCH: usize = 1000;
+    /// Largest batch `seq` (and `session_end` `last_seq`): 2^53 - 1, the largest integer a
+    /// JSON number carries exactly in every parser (JavaScript's `Number.MAX_SAFE_INTEGER`;
+    /// many tools read JSON numbers as doubles), and within the server's signed 64-bit
+    /// database integers. At 50 batches a second it lasts 5.7 million years.
+    pub const MAX_SEQ: u64 = (1 << 53) - 1;
     /// Most messages per second per connection, averaged over a token bucket of
     /// [`RATE_BURST`] messages. 100 Hz sampling in 100 ms batches needs 10/s.
     pub const MAX_MESSAGES_PER_SECOND: u32 = 200;
@@ -98,7 +103,11 @@ pub mod close_code {
     pub const NORMAL: u16 = 1000;
     /// Server is shutting down; reconnect later and resend unacknowledged batches.
     pub const GOING_AWAY: u16 = 1001;
-    /// A message was not valid JSON or not a valid message ([`super::ErrorCode::Malformed`]).
+    /// A frame broke RFC 6455 (unmasked, reserved bits set, unknown opcode, a bad control
+    /// frame, a continuation of nothing): the standard protocol-error code.
+    pub const WEBSOCKET_PROTOCOL_ERROR: u16 = 1002;
+    /// A message was not valid JSON or not a valid message ([`super::ErrorCode::Malformed`]),
+    /// or a text frame was not UTF-8.
     pub const MALFORMED: u16 = 1007;
     /// A message was larger than [`super::limits::MAX_MESSAGE_BYTES`].
     pub const TOO_BIG: u16 = 1009;
@@ -142,6 +151,7 @@ pub fn stored_angle(deg: f32) -> f32 {
 /// quaternions `[w, x, y, z]` (Hamilton, scalar first, segment frame -> world frame), used
 /// for 3D replay.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Sample {
     /// Microseconds since session start.
     pub t_us: i64,
@@ -211,7 +221,8 @@ pub struct SessionStart {
 pub struct Batch {
     /// Session the samples belong to (must have been started on this device).
     pub session_id: Uuid,
-    /// Sequence number, 0, 1, 2, ... per session. Batches may arrive out of order.
+    /// Sequence number, 0, 1, 2, ... per session, at most [`limits::MAX_SEQ`]. Batches may
+    /// arrive out of order.
     pub seq: u64,
     /// 1..=[`limits::MAX_SAMPLES_PER_BATCH`] samples with strictly increasing `t_us`.
     pub samples: Vec<Sample>,
@@ -298,7 +309,8 @@ pub enum ErrorCode {
     Malformed,
     /// Hello version not supported. Connection closed (4001).
     UnsupportedVersion,
-    /// Message out of sequence or about another device's session. Connection closed (4002).
+    /// Message out of sequence or about another device's session. Connection closed (4002;
+    /// 1002 when the WebSocket framing itself broke RFC 6455).
     ProtocolViolation,
     /// A batch with this `(session, seq)` is stored with different content. Not closed.
     ConflictingBatch,
@@ -350,6 +362,17 @@ pub enum WireError {
         /// What is wrong.
         what: String,
     },
+    /// A `seq` or `last_seq` above [`limits::MAX_SEQ`].
+    #[error(
+        "{field} {seq} is above the largest allowed, {max} (2^53 - 1): number batches 0, 1, 2, ... per session",
+        max = limits::MAX_SEQ
+    )]
+    SeqTooLarge {
+        /// Which number: `batch seq` or `session_end last_seq`.
+        field: &'static str,
+        /// The number sent.
+        seq: u64,
+    },
     /// A binary frame with a wrong header or length ([`binary::BinaryError`]).
     #[error("malformed binary batch: {0}")]
     Binary(#[from] binary::BinaryError),
@@ -382,6 +405,15 @@ impl AgentMessage {
             AgentMessage::SessionStart(s) => s.validate()?,
             AgentMessage::SetStart(s) => s.validate()?,
             AgentMessage::SetEnd(e) => e.validate()?,
+            AgentMessage::SessionEnd {
+                last_seq: Some(seq),
+                ..
+            } if *seq > limits::MAX_SEQ => {
+                return Err(WireError::SeqTooLarge {
+                    field: "session_end last_seq",
+                    seq: *seq,
+                });
+            }
             AgentMessage::Hello { .. }
             | AgentMessage::SessionEnd { .. }
             | AgentMessage::Pain(_) => {}
@@ -442,9 +474,16 @@ impl SessionStart {
 }
 
 impl Batch {
-    /// Checks size, finiteness, angle range, quaternion norms and increasing time.
+    /// Checks the seq bound, size, finiteness, angle range, quaternion norms and increasing
+    /// time.
     pub fn validate(&self) -> Result<(), WireError> {
         let seq = self.seq;
+        if seq > limits::MAX_SEQ {
+            return Err(WireError::SeqTooLarge {
+                field: "batch seq",
+                seq,
+            });
+        }
         let count = self.samples.len();
         if count == 0 || count > limits::MAX_SAMPLES_PER_BATCH {
             return Err(WireError::BatchSize {
@@ -645,6 +684,50 @@ mod tests {
         assert!(matches!(
             AgentMessage::parse(&extra),
             Err(WireError::Json(_))
+        ));
+        // An unknown field inside a sample too, by both paths.
+        for json in [&fast, &late] {
+            let extra = json.replacen(r#""t_us":0,"#, r#""t_us":0,"extra":1,"#, 1);
+            assert_ne!(&extra, json);
+            match AgentMessage::parse(&extra) {
+                Err(WireError::Json(m)) => assert!(m.contains("unknown field `extra`"), "{m}"),
+                other => panic!("{extra}: {other:?}"),
+            }
+        }
+    }
+
+    #[test]
+    fn seq_is_bounded_by_max_seq() {
+        let batch = |seq| {
+            AgentMessage::Batch(Batch {
+                session_id: Uuid::nil(),
+                seq,
+                samples: vec![sample(0)],
+            })
+        };
+        assert_eq!(limits::MAX_SEQ, 9_007_199_254_740_991);
+        let ok = batch(limits::MAX_SEQ);
+        assert_eq!(AgentMessage::parse(&ok.to_json()), Ok(ok));
+        for seq in [limits::MAX_SEQ + 1, 1 << 63, u64::MAX] {
+            let err = AgentMessage::parse(&batch(seq).to_json()).unwrap_err();
+            assert_eq!(
+                err,
+                WireError::SeqTooLarge {
+                    field: "batch seq",
+                    seq
+                }
+            );
+            assert!(err.to_string().contains("9007199254740991"), "{err}");
+        }
+        let end = |last_seq| AgentMessage::SessionEnd {
+            session_id: Uuid::nil(),
+            ended_at_unix_ms: 0,
+            last_seq: Some(last_seq),
+        };
+        assert!(AgentMessage::parse(&end(limits::MAX_SEQ).to_json()).is_ok());
+        assert!(matches!(
+            AgentMessage::parse(&end(limits::MAX_SEQ + 1).to_json()),
+            Err(WireError::SeqTooLarge { .. })
         ));
     }
 
