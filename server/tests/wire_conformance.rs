@@ -239,9 +239,11 @@ impl RawWs {
                         let code = u16::from_be_bytes([p[0], p[1]]);
                         let reason = String::from_utf8(p[2..].to_vec()).unwrap();
                         close = Some((code, reason));
-                        if reply {
-                            // A write error here shows in the end of the stream below.
-                            let _ = self.tcp.write_all(&client(CLOSE, &p[..2])).await;
+                        // The reply must reach an open connection: a reset before it
+                        // (the server closed with unread input) fails it, and then the
+                        // read below would only see the end of the stream.
+                        if reply && let Err(e) = self.tcp.write_all(&client(CLOSE, &p[..2])).await {
+                            return Err(e.kind());
                         }
                         break;
                     }
