@@ -702,3 +702,42 @@ async fn valid_control_frames_keep_the_connection() {
     assert!(ending.messages.is_empty(), "{ending:?}");
     app.server.shutdown().await.unwrap();
 }
+
+#[tokio::test]
+async fn upgrade_requests_are_checked_before_the_socket_opens() {
+    let (app, token) = device().await;
+    let addr = app.addr();
+    let auth = format!("Authorization: Bearer {token}\r\n");
+    let key = "Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n";
+    let upgrade = "Upgrade: websocket\r\nConnection: keep-alive, Upgrade\r\n";
+    let version = "Sec-WebSocket-Version: 13\r\n";
+    for (what, headers, status) in [
+        ("a plain GET", auth.clone(), 400),
+        ("no key", format!("{auth}{upgrade}{version}"), 400),
+        (
+            "version 8",
+            format!("{auth}{upgrade}Sec-WebSocket-Version: 8\r\n{key}"),
+            400,
+        ),
+        ("no token", format!("{upgrade}{version}{key}"), 401),
+        (
+            "an unknown token",
+            format!("Authorization: Bearer nope\r\n{upgrade}{version}{key}"),
+            401,
+        ),
+        // A Connection header listing more than "upgrade" is a valid upgrade.
+        ("valid", format!("{auth}{upgrade}{version}{key}"), 101),
+    ] {
+        let head = format!("GET /api/v1/ingest HTTP/1.1\r\n{headers}");
+        let (got, text) = common::raw_request(addr, &head, b"").await;
+        assert_eq!(got, status, "{what}: {text}");
+        if status == 101 {
+            assert!(
+                text.to_lowercase()
+                    .contains("sec-websocket-accept: s3pplmbitxaq9kygzzhzrbk+xoo="),
+                "{text}"
+            );
+        }
+    }
+    app.server.shutdown().await.unwrap();
+}
