@@ -10,7 +10,8 @@
 //! the connection under it: after a frame the WebSocket layer refuses (too big, broken
 //! RFC 6455 framing) that layer reads no more, and the rest of the agent's input must be
 //! drained from the connection itself, or closing it with unread input would reset it and
-//! destroy the error and the close frame just sent ([`drain_connection`]).
+//! destroy the error and the close frame just sent (`drain_connection`, after at most
+//! [`CLOSE_DRAIN`]).
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
