@@ -49,6 +49,9 @@ pub struct PlannedSet {
     pub goal_deg: f64,
     pub tolerance_deg: f64,
     pub rest_s: f64,
+    /// Trunk angle from which a repetition counts as compensated, degrees (the plan
+    /// item's, else telearm-exercise's default).
+    pub trunk_threshold_deg: f64,
 }
 
 /// A set that ended: what was planned and what was done.
@@ -145,6 +148,9 @@ impl Guide {
                     goal_deg: item.goal_deg,
                     tolerance_deg: item.tolerance_deg,
                     rest_s: item.rest_s,
+                    trunk_threshold_deg: item.trunk_threshold_deg.unwrap_or(
+                        telearm_exercise::quality::QualityConfig::default().trunk_threshold_deg,
+                    ),
                 });
             }
         }

@@ -116,6 +116,8 @@ pub enum Msg {
     },
     /// Guide: a set starts.
     StartNow,
+    /// A set runs and the trunk leans or turns beyond the set's threshold (engine/trunk.rs).
+    KeepBackStraight,
     /// Guide: the live count.
     Count { count: usize, of: u32 },
     /// Guide: a set reached its repetitions.
@@ -246,6 +248,7 @@ pub const KEYS: &[&str] = &[
     "back_online",
     "next_set",
     "start_now",
+    "keep_back_straight",
     "count",
     "set_done",
     "set_timed_out",
@@ -312,6 +315,7 @@ impl Msg {
             Msg::BackOnline { .. } => "back_online",
             Msg::NextSet { .. } => "next_set",
             Msg::StartNow => "start_now",
+            Msg::KeepBackStraight => "keep_back_straight",
             Msg::Count { .. } => "count",
             Msg::SetDone { .. } => "set_done",
             Msg::SetTimedOut { .. } => "set_timed_out",
@@ -570,6 +574,7 @@ pub fn english(msg: &Msg) -> String {
             )
         }
         Msg::StartNow => "Start now.".into(),
+        Msg::KeepBackStraight => "Keep your back straight.".into(),
         Msg::Count { count, of } => format!("{count} / {of}"),
         Msg::SetDone {
             exercise,
@@ -879,6 +884,7 @@ pub fn spanish(msg: &Msg) -> String {
             )
         }
         Msg::StartNow => "Empiece ahora.".into(),
+        Msg::KeepBackStraight => "Mantenga la espalda recta.".into(),
         Msg::Count { count, of } => format!("{count} de {of}"),
         Msg::SetDone {
             exercise,
@@ -1087,6 +1093,7 @@ mod tests {
                 wait_s: 5.0,
             },
             Msg::StartNow,
+            Msg::KeepBackStraight,
             Msg::Count { count: 4, of: 10 },
             Msg::SetDone {
                 exercise: e,

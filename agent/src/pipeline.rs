@@ -128,6 +128,7 @@ impl<C: SensorCorrection> LivePipeline<C> {
         self.last_t_s = [None; SEGMENT_COUNT];
         self.fresh = [false; SEGMENT_COUNT];
         self.first_t_s = None;
+        self.angles.reset_heading();
         let pose_needed = !self.uses_magnetometer() && self.angles.mounting().is_some();
         if pose_needed {
             self.angles.restart_calibration();
@@ -649,6 +650,7 @@ mod restart_tests {
                         break;
                     }
                     let truth = rec.truth[idx].angles.deg;
+
                     for (j, a) in pose.angles.to_array().iter().enumerate() {
                         sq[j] += (a - truth[j]).powi(2);
                     }

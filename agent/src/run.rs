@@ -93,6 +93,10 @@ pub struct RunArgs {
     /// share of the exercises' full range of motion (0.6 = 60 %; a recovery history)
     #[arg(long, default_value_t = 1.0, requires = "simulate", hide = true)]
     pub simulate_rom_scale: f64,
+    /// For demos and tests with the simulated board: the simulated patient leans back by
+    /// this many degrees in every repetition (trunk compensation; 0 = upright)
+    #[arg(long, default_value_t = 0.0, requires = "simulate", hide = true)]
+    pub simulate_trunk_lean: f64,
 }
 
 pub fn run(args: &RunArgs) -> anyhow::Result<()> {
@@ -155,6 +159,7 @@ fn engine_config(args: &RunArgs, local_offset_s: Option<i32>) -> anyhow::Result<
             seed: args.seed,
             speed: args.speed,
             rom_scale: args.simulate_rom_scale,
+            trunk_lean_deg: args.simulate_trunk_lean,
         }),
         (None, Some(port)) => BoardSource::Port(port.clone()),
         (None, None) => BoardSource::Detect,

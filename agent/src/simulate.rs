@@ -14,7 +14,17 @@ pub struct SimulatedBoard {
 /// Starts the simulated board doing `list` (comma-separated exercise names) at `speed`
 /// times real time (0: as fast as the agent reads).
 pub fn spawn(list: &str, side: Side, seed: u64, speed: f64) -> anyhow::Result<SimulatedBoard> {
-    spawn_scaled(list, side, seed, speed, 1.0)
+    spawn_scaled(
+        list,
+        side,
+        &crate::engine::SimulatedBoardConfig {
+            patient: crate::engine::SimulatedPatient::Exercises(list.to_string()),
+            seed,
+            speed,
+            rom_scale: 1.0,
+            trunk_lean_deg: 0.0,
+        },
+    )
 }
 
 /// The simulated board with a patient who follows `plan` on `side`: each set of each item
@@ -25,9 +35,7 @@ pub fn spawn(list: &str, side: Side, seed: u64, speed: f64) -> anyhow::Result<Si
 pub fn spawn_planned(
     plan: &telearm_wire::DevicePlan,
     side: Side,
-    seed: u64,
-    speed: f64,
-    rom_scale: f64,
+    patient: &crate::engine::SimulatedBoardConfig,
 ) -> anyhow::Result<SimulatedBoard> {
     let mut blocks = Vec::new();
     let mut pause = 8.0;
@@ -51,7 +59,7 @@ pub fn spawn_planned(
     let Some(first) = blocks.first().map(|b| b.exercise) else {
         anyhow::bail!("the plan has nothing for the {} arm", side.name());
     };
-    let mut config = board_config(first, side, seed, speed, rom_scale)?;
+    let mut config = board_config(first, side, patient)?;
     config.planned = Some(blocks);
     let board = SimBoard::spawn(config)
         .map_err(|e| anyhow::anyhow!("cannot start the simulated board: {e}"))?;
@@ -69,10 +77,13 @@ pub fn spawn_planned(
 fn board_config(
     first: Exercise,
     side: Side,
-    seed: u64,
-    speed: f64,
-    rom_scale: f64,
+    patient: &crate::engine::SimulatedBoardConfig,
 ) -> anyhow::Result<BoardConfig> {
+    let (seed, speed, rom_scale) = (patient.seed, patient.speed, patient.rom_scale);
+    let lean = patient.trunk_lean_deg;
+    if !(lean.is_finite() && (0.0..=45.0).contains(&lean)) {
+        anyhow::bail!("--simulate-trunk-lean must be 0..=45 degrees, got {lean}");
+    }
     if !(speed.is_finite() && speed >= 0.0) {
         anyhow::bail!("--speed must be 0 (as fast as possible) or a positive number, got {speed}");
     }
@@ -81,6 +92,12 @@ fn board_config(
     }
     let mut config = BoardConfig::new(first, side, seed);
     config.amplitude_scale = rom_scale;
+    if lean > 0.0 {
+        config.trunk_lean = Some(telearm_sim::TrunkLean {
+            flexion_deg: -lean,
+            ..Default::default()
+        });
+    }
     // 0: as fast as the agent reads, with the pty's back-pressure (`Pace::Speed(0)` would
     // run free and drop what a slow reader has not taken: a loaded machine lost a whole
     // face of the sensor calibration's six that way).
@@ -99,9 +116,7 @@ fn board_config(
 pub fn spawn_scaled(
     list: &str,
     side: Side,
-    seed: u64,
-    speed: f64,
-    rom_scale: f64,
+    patient: &crate::engine::SimulatedBoardConfig,
 ) -> anyhow::Result<SimulatedBoard> {
     let mut exercises = Vec::new();
     for name in list.split(',').map(str::trim).filter(|s| !s.is_empty()) {
@@ -113,7 +128,7 @@ pub fn spawn_scaled(
     let Some((&first, rest)) = exercises.split_first() else {
         anyhow::bail!("--simulate needs at least one exercise, e.g. --simulate shoulder_flexion");
     };
-    let mut config = board_config(first, side, seed, speed, rom_scale)?;
+    let mut config = board_config(first, side, patient)?;
     config.more_exercises = rest.to_vec();
     let board = SimBoard::spawn(config)
         .map_err(|e| anyhow::anyhow!("cannot start the simulated board: {e}"))?;

@@ -21,6 +21,7 @@ fn simulated(dir: &std::path::Path) -> EngineConfig {
             seed: 3,
             speed: 4.0,
             rom_scale: 1.0,
+            trunk_lean_deg: 0.0,
         }),
     );
     c.plan = PlanChoice::Free;

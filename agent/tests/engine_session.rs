@@ -131,6 +131,7 @@ fn config(clinic: &Clinic, seed: u64) -> EngineConfig {
             seed,
             speed: 4.0,
             rom_scale: 1.0,
+            trunk_lean_deg: 0.0,
         }),
     );
     c.pain_before = Some(PainScore::new(3).unwrap());
@@ -165,6 +166,12 @@ fn the_engine_runs_the_plan_waits_for_the_pain_after_and_summarises() {
     };
     let outcome = engine.wait().unwrap();
     assert_eq!(shown, outcome.summary);
+    // Upright (only the natural sway): never told to straighten up.
+    assert!(
+        !run.said.iter().any(|(k, _)| k == "keep_back_straight"),
+        "{:?}",
+        run.said
+    );
 
     // The phases in order, with the counts rising to 3 in each set.
     let phases: Vec<&str> = run
@@ -333,4 +340,42 @@ fn the_engine_runs_the_plan_waits_for_the_pain_after_and_summarises() {
         .http
         .get(&format!("/patients/{}/sessions", clinic.patient));
     assert_eq!(sessions.as_array().unwrap().len(), 2);
+}
+
+/// The live trunk cue: the simulated patient leans back 15 deg in every repetition of a
+/// two-set plan, and the engine tells them to keep their back straight during the sets
+/// (at least once a set: a lean that lasts is repeated every 4 s at most); the upright
+/// patient of the other tests never hears it.
+#[test]
+fn a_patient_who_leans_back_is_told_to_keep_the_back_straight() {
+    let clinic = Clinic::start(7);
+    let plan = clinic.http.post(
+        &format!("/patients/{}/prescriptions", clinic.patient),
+        serde_json::json!({"sessions_per_week": 3, "items": [
+            {"exercise": "shoulder_flexion", "side": "right", "sets": 2, "repetitions": 3,
+             "goal_deg": 85.0, "tolerance_deg": 5.0, "rest_s": 4.0}
+        ]}),
+    );
+    assert_eq!(plan["items"].as_array().unwrap().len(), 1, "{plan}");
+    let mut c = config(&clinic, 7);
+    if let BoardSource::Simulated(sim) = &mut c.board {
+        sim.trunk_lean_deg = 15.0;
+    }
+    let engine = Engine::start(c).unwrap();
+    let run = drive(&engine, Duration::from_secs(240));
+    engine.wait().unwrap();
+    let cues = run
+        .said
+        .iter()
+        .filter(|(k, _)| k == "keep_back_straight")
+        .count();
+    eprintln!("keep_back_straight said {cues} times in 2 sets of 3 leaning repetitions");
+    assert!(cues >= 2, "{:?}", run.said);
+    assert!(
+        run.said
+            .iter()
+            .any(|(k, t)| k == "keep_back_straight" && t == "Keep your back straight."),
+        "{:?}",
+        run.said
+    );
 }

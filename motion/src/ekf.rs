@@ -43,6 +43,10 @@ pub struct ImuSample {
     pub mag: Option<Vector3<f64>>,
 }
 
+/// Heading standard deviation under which a correction counts in
+/// [`OrientationFilter::heading_corrections_rad`], rad (2 deg).
+const HEADING_SETTLED_SIGMA_RAD: f64 = 2.0 * std::f64::consts::PI / 180.0;
+
 /// Tuning of the filter. Every field has a physical unit; [`FilterSettings::default`]
 /// is the one set used for every recording (no per-trial tuning).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -625,10 +629,12 @@ impl OrientationFilter {
         self.realignments
     }
 
-    /// The heading the measurement updates (magnetometer, accelerometer, realignments,
-    /// the first magnetic heading) have turned the estimate by since the start, rad:
+    /// The heading the measurement updates (magnetometer, accelerometer, realignments)
+    /// have turned the estimate by since the start, rad, once the heading had settled:
     /// the sum of each applied correction's component about the world's vertical
-    /// (`(q dtheta) . z_W` for a body-frame correction `dtheta`). Between two instants its
+    /// (`(q dtheta) . z_W` for a body-frame correction `dtheta`), counted while the
+    /// heading's standard deviation is under 2 deg (the first heading and the corrections
+    /// that only remove a start's own error are not). Between two instants its
     /// change is how far the filter moved its heading on the measurements' word rather
     /// than the gyroscope's, so the difference of two sensors' changes is how their
     /// relative heading changed when one trusted a field the other did not see
@@ -944,7 +950,15 @@ impl OrientationFilter {
     /// Injects an error-state correction into the nominal state and resets it (eq. 8).
     fn inject(&mut self, dx: &Vector6<f64>) {
         let dtheta = Vector3::new(dx[0], dx[1], dx[2]);
-        self.heading_corrections_rad += (self.q * dtheta).z;
+        // Counted only once the heading has converged (its standard deviation under
+        // HEADING_SETTLED_SIGMA_RAD): a correction then moves an established heading (on
+        // a field that may be wrong), while the first corrections after a start only
+        // remove the start's own error and say nothing about a neighbour.
+        let up = self.q.inverse() * Vector3::z();
+        let p11 = self.p.fixed_view::<3, 3>(0, 0);
+        if (up.transpose() * p11 * up)[(0, 0)] < HEADING_SETTLED_SIGMA_RAD.powi(2) {
+            self.heading_corrections_rad += (self.q * dtheta).z;
+        }
         self.q *= small_rotation(&dtheta);
         let clip = self.settings.gyro_bias_clip_rad_s;
         for i in 0..3 {
@@ -1253,7 +1267,6 @@ impl OrientationFilter {
         if !self.heading_initialised {
             // First usable reading (the first samples had none): set the heading directly.
             self.q = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), nu) * self.q;
-            self.heading_corrections_rad += nu;
             self.heading_initialised = true;
             return;
         }

@@ -96,10 +96,22 @@ pub struct JointHeading {
     /// [`OrientationFilter::heading_corrections_rad`]: crate::ekf::OrientationFilter::heading_corrections_rad
     corrections: Option<[f64; 4]>,
     applied_corrections: Option<[f64; 4]>,
+    /// After [`JointHeading::reset`] (the filters restarted): the time of the first step,
+    /// from which for [`RESTART_SETTLE_S`] the filters' corrections are not predicted
+    /// with (they remove the restart's own heading error, which the offsets do not have).
+    settling_from_s: Option<f64>,
+    settling: bool,
     /// False while a sensor of the arm is out: its orientation is a stale copy, whose
     /// carrying angle says nothing; the offsets are then held (applied, not learned).
     learning: bool,
 }
+
+/// After a restart of the filters, how long their corrections are taken as removing
+/// their own start-up error rather than moving an established heading, s. Measured: a
+/// re-plug mid-exercise, the restarted filters' corrections over the next seconds turned
+/// the predicted offsets by 4-5 deg that the headings never had
+/// (agent/src/pipeline.rs, re-plug test).
+pub const RESTART_SETTLE_S: f64 = 10.0;
 
 /// Slope step for the numerical derivative, rad.
 const SLOPE_STEP_RAD: f64 = 1e-3;
@@ -118,6 +130,8 @@ impl JointHeading {
             last_t_s: None,
             corrections: None,
             applied_corrections: None,
+            settling_from_s: None,
+            settling: false,
             learning: true,
         }
     }
@@ -150,6 +164,8 @@ impl JointHeading {
         self.hand = Offset::default();
         self.last_t_s = None;
         self.applied_corrections = None;
+        self.settling_from_s = None;
+        self.settling = true;
     }
 
     /// One Kalman step of `offset` on `residual(delta)`.
@@ -188,8 +204,14 @@ impl JointHeading {
         self.last_t_s = Some(t_s);
         // Prediction: a filter that turned its heading on its measurements moved its
         // segment's heading relative to its neighbour's by as much (the gyroscopes agree).
+        if self.settling {
+            let from = *self.settling_from_s.get_or_insert(t_s);
+            self.settling = t_s - from < RESTART_SETTLE_S;
+        }
         if let Some(now) = self.corrections {
-            if let Some(before) = self.applied_corrections {
+            if let Some(before) = self.applied_corrections
+                && !self.settling
+            {
                 let moved = |k: usize| now[k] - before[k];
                 self.forearm.delta_rad += moved(2) - moved(1);
                 self.hand.delta_rad += moved(3) - moved(2);

@@ -676,6 +676,13 @@ impl AnglePipeline {
         self.heading.set_filter_corrections(corrections);
     }
 
+    /// Forget the joint-constraint offsets (the orientation filters restarted: in 9D each
+    /// finds the magnetic heading again, so their relative headings are the field's again
+    /// and the filters' correction sums start from 0).
+    pub fn reset_heading(&mut self) {
+        self.heading.reset();
+    }
+
     /// Hold the joint-constraint offsets while a sensor of the arm is out (`false`) or
     /// learn them (`true`): [`JointHeading::set_learning`].
     pub fn set_heading_learning(&mut self, learning: bool) {

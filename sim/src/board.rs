@@ -53,6 +53,9 @@ pub struct BoardConfig {
     /// Share of the exercises' range of motion the patient reaches (1 = the full
     /// amplitudes; see [`Trajectory::with_amplitude_scale`]).
     pub amplitude_scale: f64,
+    /// A trunk compensation in every repetition ([`crate::exercise::TrunkLean`]; None:
+    /// the trunk only sways).
+    pub trunk_lean: Option<crate::exercise::TrunkLean>,
     /// Length of the motion (s); after it the patient stands still. Default 1 h.
     pub motion_s: f64,
     /// The motion (calibration prefix, then the exercises) starts at this virtual time;
@@ -101,6 +104,7 @@ impl BoardConfig {
             sensors: 4,
             repetitions: None,
             amplitude_scale: 1.0,
+            trunk_lean: None,
             motion_s: 3600.0,
             motion_delay_s: 0.0,
             errors: ErrorModel::mpu9250(),
@@ -256,6 +260,10 @@ impl SimBoard {
             ),
         }
         .with_amplitude_scale(config.amplitude_scale);
+        let trajectory = match config.trunk_lean {
+            Some(lean) => trajectory.with_trunk_lean(lean),
+            None => trajectory,
+        };
         let arm = Arm::with_trajectory(trajectory, config.side, config.seed, config.sensors);
         let log: Option<PhysicalLog> = config
             .log_physical

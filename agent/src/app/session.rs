@@ -51,6 +51,7 @@ fn engine_config(app: &App, pain_before: Option<PainScore>) -> EngineConfig {
             seed: o.seed,
             speed: o.speed,
             rom_scale: 1.0,
+            trunk_lean_deg: 0.0,
         })
     } else {
         match &o.port {

@@ -96,16 +96,12 @@ impl Worker {
             BoardSource::Simulated(sim) => {
                 let board = match (&sim.patient, &plan) {
                     (SimulatedPatient::Plan, Some(p)) => {
-                        crate::simulate::spawn_planned(p, side, sim.seed, sim.speed, sim.rom_scale)?
+                        crate::simulate::spawn_planned(p, side, sim)?
                     }
                     (SimulatedPatient::Plan, None) => return Err(EngineError::NoPlan),
-                    (SimulatedPatient::Exercises(list), _) => crate::simulate::spawn_scaled(
-                        list,
-                        side,
-                        sim.seed,
-                        sim.speed,
-                        sim.rom_scale,
-                    )?,
+                    (SimulatedPatient::Exercises(list), _) => {
+                        crate::simulate::spawn_scaled(list, side, sim)?
+                    }
                 };
                 let path = PathBuf::from(board.board.port_path());
                 say(
@@ -262,6 +258,7 @@ impl Worker {
             session: None,
             resumed: false,
             guide: None,
+            trunk: None,
             stage: Stage::Running,
             finish: None,
             sample_rate_hz: 100.0,

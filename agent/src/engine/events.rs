@@ -240,6 +240,7 @@ mod tests {
                 goal_deg: 120.0,
                 tolerance_deg: 5.0,
                 rest_s: 30.0,
+                trunk_threshold_deg: 10.0,
             },
             Language::Es,
         )

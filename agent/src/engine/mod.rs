@@ -33,6 +33,7 @@ pub mod last_time;
 pub mod pose;
 pub mod quality;
 pub mod recorder;
+pub mod trunk;
 mod worker;
 
 use std::path::PathBuf;
@@ -79,6 +80,9 @@ pub struct SimulatedBoardConfig {
     pub speed: f64,
     /// Share of the exercises' full range of motion the patient reaches.
     pub rom_scale: f64,
+    /// The patient leans back by this much (deg) in every repetition (trunk
+    /// compensation; 0: upright, only the natural sway).
+    pub trunk_lean_deg: f64,
 }
 
 /// Where the board is.

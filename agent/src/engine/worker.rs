@@ -91,6 +91,8 @@ pub(super) struct Worker {
     pub(super) session: Option<SessionRecorder>,
     pub(super) resumed: bool,
     pub(super) guide: Option<Guide>,
+    /// The set being watched for trunk compensation ((item, set number), its watch).
+    pub(super) trunk: Option<((u32, u32), super::trunk::TrunkWatch)>,
     pub(super) stage: Stage,
     pub(super) finish: Option<Option<PainScore>>,
     pub(super) sample_rate_hz: f32,
@@ -451,8 +453,10 @@ impl Worker {
                         && let Some(s) = self.session.as_ref()
                         && let Some(g) = self.guide.as_mut()
                     {
-                        let events = g.push(s.last_t_us, &s.last_angles);
+                        let last_t_us = s.last_t_us;
+                        let events = g.push(last_t_us, &s.last_angles);
                         self.follow_guide(events);
+                        self.watch_trunk(last_t_us, quaternion(&segments[0]).map(f64::from));
                     }
                 }
                 let angles = pose.angles.to_array();
@@ -586,6 +590,35 @@ impl Worker {
                 },
                 Cue::Warning,
             );
+        }
+    }
+
+    /// The live trunk-compensation cue (engine/trunk.rs): a watch per set, fed with the
+    /// thorax segment of every sample sent while the set runs.
+    fn watch_trunk(&mut self, t_us: i64, thorax: [f64; 4]) {
+        let set = match self.guide.as_ref().map(Guide::phase) {
+            Some(GuidePhase::InSet { set, .. }) => set,
+            _ => {
+                self.trunk = None;
+                return;
+            }
+        };
+        let key = (set.item_index, set.set_number);
+        let watch = match &mut self.trunk {
+            Some((k, w)) if *k == key => w,
+            other => {
+                *other = Some((
+                    key,
+                    super::trunk::TrunkWatch::new(self.side, set.trunk_threshold_deg),
+                ));
+                match other {
+                    Some((_, w)) => w,
+                    None => return,
+                }
+            }
+        };
+        if watch.push(t_us, thorax) {
+            self.say(Msg::KeepBackStraight, Cue::Warning);
         }
     }
 
