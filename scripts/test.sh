@@ -23,6 +23,9 @@ RUSTDOCFLAGS="-D warnings" cargo doc -q --workspace --no-deps
 echo "== cargo test (workspace: unit, property, pseudo-terminal and end-to-end tests)"
 cargo test --workspace
 
+echo "== the patient's package (.deb of the agent: files, control, desktop entry, udev rule)"
+bash scripts/test-package-deb.sh --profile dev && echo "package: 1 passed, 0 failed"
+
 echo "== firmware boards (Pico and Nano builds, Nano boot in simavr)"
 bash firmware/boards/build.sh
 
