@@ -107,11 +107,42 @@ echo "$progress" | node -e '
 
 [ "${TELEARM_DEMO_HISTORY_ONLY:-0}" = 1 ] && exit 0
 
+# The patient's app (what a patient uses instead of a terminal), on a second computer of
+# the same patient: its own pairing code and folder, the sensor calibration copied (the
+# same simulated board), a simulated patient who does the plan's sets when the session is
+# started from the app.
+APP_DIR="$DIR/app"
+mkdir -p "$APP_DIR"
+cp -r "$AGENT_DIR/calibration" "$APP_DIR/"
+code=$(post "/api/v1/patients/$PATIENT_ID/pairing-codes" '{}')
+APP_CODE=$(echo "$code" | sed -n 's/.*"code":"\([^"]*\)".*/\1/p')
+"$AGENT" pair --server "$URL" --code "$APP_CODE" --config-dir "$APP_DIR" --device-name "demo tablet" >/dev/null
+"$AGENT" app --simulate --no-browser --config-dir "$APP_DIR" >"$DIR/app.out" 2>"$DIR/app.log" &
+APP_PID=$!
+cleanup() {
+  kill "$APP_PID" 2>/dev/null || true
+  kill "$SERVER_PID" 2>/dev/null || true
+  wait "$APP_PID" "$SERVER_PID" 2>/dev/null || true
+}
+trap cleanup EXIT
+APP_URL=""
+for _ in $(seq 1 50); do
+  APP_URL=$(sed -n 's/^telearm app: //p' "$DIR/app.out" | head -1)
+  [ -n "$APP_URL" ] && break
+  sleep 0.2
+done
+[ -n "$APP_URL" ] || { echo "the patient's app did not start: see $DIR/app.log" >&2; exit 1; }
+command -v xdg-open >/dev/null 2>&1 && [ -n "${DISPLAY:-}${WAYLAND_DISPLAY:-}" ] && xdg-open "$APP_URL" >/dev/null 2>&1 || true
+
 cat <<MSG
 
 telearm demo is running.
-  Open $URL in a browser and log in as "$DEMO_USER" with password "$DEMO_PASSWORD".
-  The patient "Ana Demo" is exercising now: open her page and choose Live.
+  Physician: open $URL in a browser and log in as "$DEMO_USER" with password
+    "$DEMO_PASSWORD". The patient "Ana Demo" is exercising now: open her page and
+    choose Live.
+  Patient's app: $APP_URL
+    (press "Start today's session": the simulated patient does the plan's sets, in
+    English or Spanish)
 Press Ctrl-C to stop.
 
 MSG
@@ -120,5 +151,8 @@ trap 'cleanup; exit 130' INT TERM
 while true; do
   # Ctrl-C reaches the agent (in the foreground): it ends the set and the session and
   # uploads the rest within --drain-timeout; then the trap stops the server.
-  "$AGENT" run --simulate plan --pain-before 2 --pain-after 1 --drain-timeout 10 --config-dir "$AGENT_DIR"
+  # Its words are for the (simulated) patient: marked as such. sed ignores Ctrl-C, so the
+  # agent can still write its last lines after the interrupt.
+  "$AGENT" run --simulate plan --pain-before 2 --pain-after 1 --drain-timeout 10 --config-dir "$AGENT_DIR" 2>&1 \
+    | (trap '' INT; sed -u 's/^/  [told to the simulated patient] /')
 done
