@@ -10,6 +10,7 @@ import { JOINTS, formatDeg, describeAngle, jointLabel } from './joints.js';
 import { h } from './dom.js';
 import { LiveConnection } from './live-connection.js';
 import { segmentsFromAngles } from './fk.js';
+import { trunkWatch } from './trunk.js';
 import { setCounter, orientedAngle } from './reps.js';
 import { exerciseName, primaryMeasure } from './exercises.js';
 import { inGoalZone } from './plainwords.js';
@@ -64,6 +65,8 @@ export function mountLive(root, opts) {
   // the physician's words (pt, src/i18n/physician-*.js) or the patient's (t, src/i18n/{en,es}.js)
   const banner = h('p.live-state', { role: 'status', 'aria-live': 'polite', 'data-state': 'connecting' }, mode === 'patient' ? t('state.connecting') : pt('liveview.state.connecting'));
   const setEl = h('p.set-now', { 'data-set': '' }, '');
+  // the live trunk cue (physician's view; the patient's app hears the agent's own cue)
+  const cueEl = h('p.live-cue', { role: 'alert', hidden: true }, '');
   const stage = h('div.arm-stage');
   const repsEl = h('output.reps', { 'aria-label': mode === 'patient' ? t('reps.label') : pt('liveview.reps') }, '0');
   const repsGoal = opts.repetitionGoal ? h('span.reps-goal', opts.repetitionGoal) : null;
@@ -86,6 +89,7 @@ export function mountLive(root, opts) {
         h('section.live-3d', { 'aria-label': pt('liveview.arm3d') }, banner, stage, h('p.hint', pt('liveview.hint'), ' ', faceBtn)),
         h('section.live-side', { 'aria-label': pt('liveview.readouts') },
           setEl,
+          cueEl,
           h('div.counter', h('span', pt('liveview.reps'), ' '), repsEl),
           h('p', pt('liveview.goal'), ' ', targetEl),
           readoutTables[readoutTables.push(h('table.readouts', h('caption', pt('liveview.anglesnow')), h('tbody', rows))) - 1])),
@@ -154,6 +158,9 @@ export function mountLive(root, opts) {
     state.hadSets = true;
     const measure = primaryMeasure(m.exercise) || { joint: m.exercise, direction: 'positive' };
     state.set = { index: m.setIndex, exercise: m.exercise, plan: m.plan, startT: m.t, ended: false, finalReps: null, measure };
+    // the default threshold (10 deg): the live set marks do not carry the plan's own
+    state.trunk = mode === 'physician' ? trunkWatch({ threshold: 10, side: opts.side || 'right' }) : null;
+    showCue(null);
     reps = setCounter(measure.direction);
     state.finalReps = null;
     arc.t.length = 0;
@@ -170,10 +177,26 @@ export function mountLive(root, opts) {
     showSet();
   }
 
+  /** Shows (a trunk watch's answer while active) or hides the trunk cue. */
+  let cueOffAt = 0;
+  function showCue(r) {
+    if (r && r.active) {
+      const deg = Math.round(Math.abs(r.angles[r.largest]));
+      const key = { flexion: 'liveview.cue.flexion', lateral: 'liveview.cue.lateral', axial: 'liveview.cue.axial' }[r.largest];
+      cueEl.textContent = pt(key, { deg });
+      cueEl.hidden = false;
+      cueOffAt = performance.now() + 1000;
+    } else if (!r || performance.now() > cueOffAt) {
+      cueEl.hidden = true;
+    }
+  }
+
   function setEnded(m) {
     const st = state.set;
     if (!st || st.index !== m.setIndex || m.sessionId !== state.sessionId) return;
     st.ended = true;
+    state.trunk = null;
+    showCue(null);
     // the server's count on the stored samples: the number every page shows for this set
     st.finalReps = m.repetitions ?? reps.finish();
     state.finalReps = st.finalReps;
@@ -235,6 +258,7 @@ export function mountLive(root, opts) {
         stats.samples++;
         smp.wallMs = state.startedAtMs === null ? null : state.startedAtMs + smp.t * 1000;
         smp.reps = countSample(smp);
+        if (state.trunk && state.set && !state.set.ended && smp.t >= state.set.startT && smp.segments) showCue(state.trunk.push(smp.t, smp.segments.thorax));
         playout.push(smp.t * 1000, smp, arrival, !m.catchUp);
         if (shadow) shadow.playout.push(smp.t * 1000, smp, arrival, !m.catchUp);
         state.lastSampleAt = arrival;

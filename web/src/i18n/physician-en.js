@@ -338,4 +338,7 @@ export default {
   'quality.axis.sparc': 'SPARC',
   'quality.axis.trunk': '%',
   'quality.explain': 'Smoothness: SPARC, the median over the repetitions of each session; closer to 0 is smoother (a single smooth movement is about −1.4; below −2 the movement was jerky or broken into pieces). Trunk compensation: the share of repetitions in which the trunk leaned or turned beyond the threshold set in the plan (10° unless set).',
+  'liveview.cue.flexion': 'Trunk compensation: the trunk moves {deg}° forward or back; ask the patient to keep the back straight',
+  'liveview.cue.lateral': 'Trunk compensation: the trunk leans {deg}° sideways; ask the patient to keep the back straight',
+  'liveview.cue.axial': 'Trunk compensation: the trunk turns {deg}°; ask the patient to keep the back straight',
 };

@@ -335,4 +335,7 @@ export default {
   'quality.axis.sparc': 'SPARC',
   'quality.axis.trunk': '%',
   'quality.explain': 'Suavidad: SPARC, la mediana de las repeticiones de cada sesión; más cerca de 0 es más suave (un movimiento único y suave da alrededor de −1,4; por debajo de −2 el movimiento fue brusco o en varios tramos). Compensación de tronco: la proporción de repeticiones en las que el tronco se inclinó o giró más allá del umbral del plan (10° si no se fijó otro).',
+  'liveview.cue.flexion': 'Compensación de tronco: el tronco se mueve {deg}° hacia delante o atrás; pida al paciente que mantenga la espalda recta',
+  'liveview.cue.lateral': 'Compensación de tronco: el tronco se inclina {deg}° hacia un lado; pida al paciente que mantenga la espalda recta',
+  'liveview.cue.axial': 'Compensación de tronco: el tronco gira {deg}°; pida al paciente que mantenga la espalda recta',
 };
