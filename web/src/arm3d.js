@@ -1,14 +1,12 @@
-// The 3D upper body: thorax, head, the resting arm, and the sensed arm (upper arm,
-// forearm, hand) driven by the streamed segment orientations. See src/frames.js for the
-// frame conversion; this file only builds meshes and renders.
+// The 3D view of the patient: the figure of src/figure.js (head, torso, the resting arm,
+// and the sensed arm's upper arm, forearm and hand driven by the streamed segment
+// orientations), an orbit camera that starts at the view showing the exercise's plane.
+// See src/frames.js for the frame conversion; this file places the meshes and renders.
 import * as THREE from 'three';
 import { OrbitControls } from 'three/addons/controls/OrbitControls.js';
 import { segmentsFromAngles } from './fk.js';
-import { armPose, BODY, enuToThreeQuat, headingCorrection, quatNormalize } from './frames.js';
-
-const SKIN = 0xe8b894;
-const SHIRT = 0x3b6ea5;
-const ARM = 0xf28c28; // the sensed arm stands out from the body
+import { armPose, enuToThreeQuat, headingCorrection, quatNormalize } from './frames.js';
+import { buildFigure, cameraFor, viewForExercise, VIEWS } from './figure.js';
 
 let software = null;
 /**
@@ -40,8 +38,10 @@ export function isSoftwareRenderer() {
 export class ArmView {
   /**
    * @param {HTMLElement} container element the canvas fills
-   * @param {{side?: 'right'|'left', label?: string, quality?: 'auto'|'full'}} opts
-   *   quality 'auto' (default) drops MSAA and high-DPI on a software renderer; 'full' keeps them
+   * @param {{side?: 'right'|'left', label?: string, quality?: 'auto'|'full',
+   *   view?: 'three_quarter'|'front'|'side'|'above', background?: number}} opts
+   *   quality 'auto' (default) drops MSAA and high-DPI on a software renderer; 'full' keeps them;
+   *   view: the camera's start (figure.js cameraFor; `three_quarter` by default)
    */
   constructor(container, opts = {}) {
     this.side = opts.side === 'left' ? 'left' : 'right';
@@ -51,7 +51,8 @@ export class ArmView {
     this.renderer = new THREE.WebGLRenderer({ antialias: !lean, powerPreference: 'high-performance' });
     this.renderer.setPixelRatio(lean ? 1 : Math.min(window.devicePixelRatio || 1, 2));
     this.lean = lean;
-    this.renderer.setClearColor(0x10151c);
+    this.background = opts.background ?? 0x10151c;
+    this.renderer.setClearColor(this.background);
     const canvas = this.renderer.domElement;
     canvas.setAttribute('role', 'img');
     canvas.setAttribute('aria-label', opts.label || `3D view of the patient's ${this.side} arm`);
@@ -68,11 +69,10 @@ export class ArmView {
     this.scene.add(grid);
 
     this.camera = new THREE.PerspectiveCamera(40, 1, 0.05, 20);
-    this.camera.position.set(0.3, 1.35, 1.9);
     this.controls = new OrbitControls(this.camera, canvas);
-    this.controls.target.set(0, 1.1, 0);
     this.controls.enableDamping = false;
-    this.controls.update();
+    this.view = VIEWS.includes(opts.view) ? opts.view : 'three_quarter';
+    this.#placeCamera();
     // keyboard orbit (WCAG 2.1.1): arrows turn the view around the body, +/- zoom
     canvas.addEventListener('keydown', (ev) => {
       const step = Math.PI / 24;
@@ -103,53 +103,9 @@ export class ArmView {
   }
 
   #buildBody() {
-    const mat = (c) => new THREE.MeshStandardMaterial({ color: c, roughness: 0.7 });
-    const skin = mat(SKIN), shirt = mat(SHIRT), arm = mat(ARM);
-    const sideSign = this.side === 'left' ? -1 : 1;
-    // Thorax group: origin between the shoulders, segment frame axes (X anterior, Y up, Z right).
-    const thorax = new THREE.Group();
-    const torso = new THREE.Mesh(new THREE.BoxGeometry(0.2, BODY.thoraxHeight, 0.34), shirt);
-    torso.position.set(0, -BODY.thoraxHeight / 2 + 0.02, 0);
-    thorax.add(torso);
-    const head = new THREE.Mesh(new THREE.SphereGeometry(0.1, 24, 16), skin);
-    head.position.set(0.01, 0.22, 0);
-    thorax.add(head);
-    const neck = new THREE.Mesh(new THREE.CylinderGeometry(0.045, 0.05, 0.1, 12), skin);
-    neck.position.set(0, 0.08, 0);
-    thorax.add(neck);
-    // the other arm, resting along the body (not sensed)
-    const rest = this.#limb(BODY.upperArm + BODY.forearm, 0.04, mat(0x8a9bb0));
-    rest.position.set(0, 0, -sideSign * BODY.shoulderHalfWidth);
-    thorax.add(rest);
-    const shoulderBall = new THREE.Mesh(new THREE.SphereGeometry(0.055, 16, 12), shirt);
-    shoulderBall.position.set(0, 0, sideSign * BODY.shoulderHalfWidth);
-    thorax.add(shoulderBall);
-    this.body.add(thorax);
-
-    const upper = this.#limb(BODY.upperArm, 0.045, arm);
-    const fore = this.#limb(BODY.forearm, 0.038, arm);
-    const hand = new THREE.Group();
-    const palm = new THREE.Mesh(new THREE.BoxGeometry(0.03, BODY.hand * 0.6, 0.08), skin);
-    palm.position.y = -BODY.hand * 0.3;
-    hand.add(palm);
-    // the thumb points anterior (+X) in the calibration pose: shows pronation/supination
-    const thumb = new THREE.Mesh(new THREE.BoxGeometry(0.06, 0.02, 0.02), skin);
-    thumb.position.set(0.035, -BODY.hand * 0.18, 0);
-    hand.add(thumb);
-    const fingers = new THREE.Mesh(new THREE.BoxGeometry(0.025, BODY.hand * 0.4, 0.075), skin);
-    fingers.position.y = -BODY.hand * 0.8;
-    hand.add(fingers);
-    for (const g of [upper, fore, hand]) this.body.add(g);
-    return { thorax, upper_arm: upper, forearm: fore, hand };
-  }
-
-  /** A limb along its -Y axis from the group's origin (the proximal joint). */
-  #limb(length, radius, material) {
-    const g = new THREE.Group();
-    const m = new THREE.Mesh(new THREE.CapsuleGeometry(radius, Math.max(0.01, length - 2 * radius), 6, 14), material);
-    m.position.y = -length / 2;
-    g.add(m);
-    return g;
+    const figure = buildFigure(this.side);
+    for (const g of Object.values(figure)) this.body.add(g);
+    return figure;
   }
 
   /**
@@ -176,13 +132,30 @@ export class ArmView {
   /** Turn the body so the patient faces the default camera again (next sample). */
   faceCamera() {
     this.heading = null;
-    this.camera.position.set(0.3, 1.35, 1.9);
-    this.controls.target.set(0, 1.1, 0);
+    this.#placeCamera();
+  }
+
+  /** Moves the camera to a named view (figure.js cameraFor). */
+  setView(view) {
+    this.view = VIEWS.includes(view) ? view : 'three_quarter';
+    this.#placeCamera();
+  }
+
+  /** Moves the camera to the view that shows the exercise's plane of movement. */
+  showExercise(exercise) {
+    this.setView(viewForExercise(exercise));
+  }
+
+  #placeCamera() {
+    const { position, target } = cameraFor(this.view, this.side);
+    this.camera.position.set(...position);
+    this.controls.target.set(...target);
     this.controls.update();
+    this.dirty = true;
   }
 
   setOffline(offline) {
-    this.renderer.setClearColor(offline ? 0x2a2a2a : 0x10151c);
+    this.renderer.setClearColor(offline ? 0x2a2a2a : this.background);
     this.dirty = true;
   }
 
