@@ -64,11 +64,11 @@ export function cameraFor(view, side = 'right') {
   const out = side === 'left' ? 1 : -1; // x of the measured arm's side (right = -x)
   switch (view) {
     case 'front':
-      return { position: [0, 1.4, 2.9], target: [0, 1.3, 0] };
+      return { position: [0, 1.35, 2.3], target: [0, 1.25, 0] };
     case 'side':
-      return { position: [out * 2.9, 1.45, 0.35], target: [0, 1.3, 0.2] };
+      return { position: [out * 2.3, 1.4, 0.3], target: [0, 1.25, 0.2] };
     case 'above':
-      return { position: [out * 0.3, 3.3, 1.35], target: [out * 0.1, 1.15, 0.15] };
+      return { position: [out * 0.25, 2.8, 1.15], target: [out * 0.1, 1.15, 0.15] };
     default:
       return { position: [0.3, 1.35, 1.9], target: [0, 1.1, 0] };
   }
