@@ -68,7 +68,7 @@ export function cameraFor(view, side = 'right') {
     case 'side':
       return { position: [out * 2.3, 1.4, 0.3], target: [0, 1.25, 0.2] };
     case 'above':
-      return { position: [out * 0.25, 2.8, 1.15], target: [out * 0.1, 1.15, 0.15] };
+      return { position: [out * 0.2, 3.0, 1.0], target: [out * 0.1, 1.15, 0.15] };
     default:
       return { position: [0.3, 1.35, 1.9], target: [0, 1.1, 0] };
   }
