@@ -615,7 +615,7 @@ function summary(state) {
   return {
     el: h('section', h('h1', t('summary.title')),
       h('p.lead', { 'data-summary-sets': '' }, t('summary.sets', { done: a.done_sets ?? 0, planned: a.planned_sets ?? 0 })),
-      h('div.table-scroll', h('table.summary',
+      h('div.table-scroll', { tabindex: '0', role: 'region', 'aria-label': t('summary.caption') }, h('table.summary',
         h('caption.sr-only', t('summary.caption')),
         h('thead', h('tr', h('th', { scope: 'col' }, t('summary.col.exercise')), h('th', { scope: 'col' }, t('summary.col.reps')), h('th', { scope: 'col' }, t('summary.col.peak')), h('th', { scope: 'col' }, t('summary.col.last')))),
         h('tbody', rows.map((r) => {
