@@ -2,10 +2,11 @@
 # The web app's tests: npm ci, production build, unit tests (node --test) and the
 # end-to-end tests in headless Chromium (playwright-core) and in Firefox ESR
 # (puppeteer-core over WebDriver BiDi, under Xvfb for Mesa's software WebGL) against the
-# real telearm-server binary.
+# real telearm-server binary, and the patient's app journey (e2e/app.mjs) against the real
+# server and the real telearm-agent (`app --simulate`).
 # Prints one closing line "web: N passed, M failed". Called from scripts/test.sh.
-# Env: TELEARM_SERVER_BIN (skip the cargo build), CARGO_TARGET_DIR, CHROMIUM, FIREFOX,
-# E2E_FIREFOX=0 (skip the Firefox run).
+# Env: TELEARM_SERVER_BIN, TELEARM_AGENT_BIN (skip the cargo builds), CARGO_TARGET_DIR,
+# CHROMIUM, FIREFOX, E2E_FIREFOX=0 (skip the Firefox run).
 set -uo pipefail
 cd "$(dirname "$0")"
 
@@ -61,6 +62,29 @@ e2e_fail=$(echo "$e2e_out" | sed -n 's/^e2e: \([0-9]*\) passed, \([0-9]*\) faile
 e2e_pass=${e2e_pass:-0}
 e2e_fail=${e2e_fail:-1}
 
+echo "== agent binary"
+agent_build_fail=0
+if [ -z "${TELEARM_AGENT_BIN:-}" ]; then
+  # built after `npm run build` too: the agent embeds web/dist (app.html) and serves it
+  if (cd .. && cargo build -q -p telearm-agent); then
+    export TELEARM_AGENT_BIN="${CARGO_TARGET_DIR:-$(cd .. && pwd)/target}/debug/telearm-agent"
+  else
+    agent_build_fail=1
+  fi
+fi
+
+app_pass=0
+app_fail=1
+if [ "$agent_build_fail" = 0 ]; then
+  echo "== end-to-end test of the patient's app (headless Chromium, real server and agent)"
+  app_out=$(node e2e/app.mjs 2>&1)
+  echo "$app_out"
+  app_pass=$(echo "$app_out" | sed -n 's/^e2e-app: \([0-9]*\) passed, \([0-9]*\) failed$/\1/p' | tail -1)
+  app_fail=$(echo "$app_out" | sed -n 's/^e2e-app: \([0-9]*\) passed, \([0-9]*\) failed$/\2/p' | tail -1)
+  app_pass=${app_pass:-0}
+  app_fail=${app_fail:-1}
+fi
+
 ff_pass=0
 ff_fail=0
 if [ "${E2E_FIREFOX:-1}" != 0 ]; then
@@ -73,8 +97,8 @@ if [ "${E2E_FIREFOX:-1}" != 0 ]; then
   ff_fail=${ff_fail:-1}
 fi
 
-passed=$((unit_pass + e2e_pass + ff_pass))
-failed=$((unit_fail + e2e_fail + ff_fail))
-echo "screenshots, report.pdf, metrics.json and firefox-metrics.json: web/test-artifacts/"
+passed=$((unit_pass + e2e_pass + app_pass + ff_pass))
+failed=$((unit_fail + e2e_fail + app_fail + ff_fail))
+echo "screenshots, report.pdf, metrics.json, app-metrics.json and firefox-metrics.json: web/test-artifacts/"
 echo "web: $passed passed, $failed failed"
 [ "$failed" -eq 0 ]
