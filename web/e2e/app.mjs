@@ -46,7 +46,9 @@ function agentBinary() {
 async function startAgent(configDir) {
   const bin = agentBinary();
   assert(fs.existsSync(bin), `agent binary ${bin} missing`);
-  const proc = spawn(bin, ['app', '--simulate', '--no-browser', '--config-dir', configDir], { stdio: ['ignore', 'pipe', 'pipe'], env: { ...process.env, RUST_LOG: process.env.RUST_LOG || 'warn' } });
+  // E2E_AGENT_ARGS: extra options for a development run (e.g. a faster simulated patient)
+  const extra = (process.env.E2E_AGENT_ARGS || '').split(/\s+/).filter(Boolean);
+  const proc = spawn(bin, ['app', '--simulate', '--no-browser', '--config-dir', configDir, ...extra], { stdio: ['ignore', 'pipe', 'pipe'], env: { ...process.env, RUST_LOG: process.env.RUST_LOG || 'warn' } });
   let stderr = '';
   proc.stderr.on('data', (d) => { stderr += d; });
   const url = await new Promise((resolve, reject) => {

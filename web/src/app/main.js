@@ -200,9 +200,14 @@ function renderProblems() {
   }));
 }
 
-// the one animation loop: the views draw their 3D figures here
+// the one animation loop: the views draw their 3D figures here, at most 30 times a
+// second (a patient's laptop often has no GPU; 30 fps is smooth for arm movements)
+let lastFrame = 0;
 function frame(now) {
-  app.view?.frame?.(now);
+  if (now - lastFrame >= 32) {
+    lastFrame = now;
+    app.view?.frame?.(now);
+  }
   requestAnimationFrame(frame);
 }
 
