@@ -300,10 +300,14 @@ async function main() {
       const shotSets = new Set();
       seen.sets = observed.sets;
       seen.shown = [];
+      let away = null; // since when the page shows no session screen (a stalled agent)
       while (Date.now() < deadline) {
         const screen = await screenOf(page);
         const a = await activity(page);
         if (screen === 'pain_after') break;
+        if (['pose', 'raise', 'get_ready', 'rest', 'set'].includes(screen)) away = null;
+        else if (away === null) away = Date.now();
+        else if (Date.now() - away > 30000) throw new Error(`the session left its screens: the page shows ${screen} for 30 s (activity ${JSON.stringify(a)})`);
         if (screen === 'set' && a && a.set) {
           const k = `${a.set.item_index}/${a.set.set_number}`;
           const text = await page.textContent('[data-count]').catch(() => '');
