@@ -70,7 +70,7 @@ export function cameraFor(view, side = 'right') {
     case 'above':
       return { position: [out * 0.2, 3.0, 1.0], target: [out * 0.1, 1.15, 0.15] };
     default:
-      return { position: [0.3, 1.35, 1.9], target: [0, 1.1, 0] };
+      return { position: [0.55, 1.45, 2.5], target: [0, 1.2, 0] };
   }
 }
 
