@@ -305,7 +305,7 @@ async function main() {
         const screen = await screenOf(page);
         const a = await activity(page);
         if (screen === 'pain_after') break;
-        if (['pose', 'raise', 'get_ready', 'rest', 'set'].includes(screen)) away = null;
+        if (['connecting', 'pose', 'raise', 'get_ready', 'rest', 'set'].includes(screen)) away = null;
         else if (away === null) away = Date.now();
         else if (Date.now() - away > 30000) throw new Error(`the session left its screens: the page shows ${screen} for 30 s (activity ${JSON.stringify(a)})`);
         if (screen === 'set' && a && a.set) {

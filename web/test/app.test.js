@@ -12,13 +12,14 @@ const base = { version: '0.1.0', language: 'en', paired: { server: 'https://c' }
 const st = (over) => ({ ...base, ...over });
 
 test('state -> screen, for every activity of the contract', () => {
-  assert.equal(L.screenFor(null), 'connecting');
+  assert.equal(L.screenFor(null), 'loading');
   assert.equal(L.screenFor(st({ paired: null })), 'pairing');
   assert.equal(L.screenFor(st({})), 'home');
   assert.equal(L.screenFor(st({}), { step: 'pain_before' }), 'pain_before');
   assert.equal(L.screenFor(st({}), { step: 'placement' }), 'placement');
   for (const phase of ['six_faces', 'turning', 'done', 'failed']) assert.equal(L.screenFor(st({ activity: { kind: 'calibration', phase } })), 'calibration');
-  for (const phase of ['pose', 'raise', 'get_ready', 'rest', 'set', 'pain_after']) assert.equal(L.screenFor(st({ activity: { kind: 'session', phase } })), phase);
+  for (const phase of ['connecting', 'pose', 'raise', 'get_ready', 'rest', 'set', 'recording', 'pain_after', 'finishing']) assert.equal(L.screenFor(st({ activity: { kind: 'session', phase } })), phase);
+  assert.equal(L.screenFor(st({ activity: { kind: 'session', phase: 'a_new_one' } })), 'finishing', 'an unknown phase: a neutral wait screen');
   assert.equal(L.screenFor(st({ activity: { kind: 'summary', sets: [] } })), 'summary');
   // a running activity wins over the app's own steps (and over not being paired: a
   // simulated calibration runs before pairing)

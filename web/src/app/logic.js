@@ -2,20 +2,25 @@
 // the problems list, the summary's rows. No DOM (test/app.test.js).
 import { JOINT_KEYS } from '../joints.js';
 
+export const SESSION_PHASES = Object.freeze(['connecting', 'pose', 'raise', 'get_ready', 'rest', 'set', 'recording', 'pain_after', 'finishing']);
+
 /**
  * The screen for the agent's State and the app's own steps before a session starts
  * (`local.step`: 'pain_before' then 'placement'; the agent knows nothing of them).
- * @returns {string} one of connecting, pairing, home, pain_before, placement,
- *   calibration, pose, raise, get_ready, rest, set, pain_after, summary
+ * @returns {string} 'loading' (no State yet), pairing, home, pain_before, placement,
+ *   calibration, summary, or a session phase (SESSION_PHASES; an unknown one shows as
+ *   finishing, a neutral "please wait")
  */
 export function screenFor(state, local = {}) {
-  if (!state) return 'connecting';
+  if (!state) return 'loading';
   const a = state.activity;
   if (a && a.kind === 'calibration') return 'calibration';
   if (a && a.kind === 'summary') return 'summary';
   if (a && a.kind === 'session') {
-    if (['pose', 'raise', 'get_ready', 'rest', 'set', 'pain_after'].includes(a.phase)) return a.phase;
-    return 'pose';
+    // the contract's phases, and the engine's own: waiting for the board (connecting), a
+    // session without a plan (recording), the end being saved (finishing)
+    if (SESSION_PHASES.includes(a.phase)) return a.phase;
+    return 'finishing';
   }
   if (!state.paired) return 'pairing';
   if (local.step === 'pain_before' || local.step === 'placement') return local.step;

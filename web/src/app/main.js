@@ -224,8 +224,37 @@ function errorLine() {
   return h('p.error', { role: 'alert', 'data-error': '' });
 }
 
-function connecting() {
+function loading() {
   return { el: h('section', h('h1', t('connecting.title')), h('p.lead', t('connecting.body'))) };
+}
+
+/** The session waits for the sensor box and its four sensors (engine phase `connecting`). */
+function sessionConnecting() {
+  return {
+    el: h('section', h('h1', t('wait.board.title')),
+      h('div.two', P.problemPicture('board_unplugged', t('wait.board.picture')), h('p.lead', t('wait.board.body'))),
+      stopButton()),
+  };
+}
+
+/** The session's end is being saved (engine phase `finishing`, or a phase this app does not know). */
+function finishing() {
+  return { el: h('section', h('h1', t('pain.saving')), h('p.lead', t('finishing.body'))) };
+}
+
+/** A session without a plan: the count of the counted joint and the patient's arm. */
+function recording(state) {
+  const a = state.activity;
+  const count = h('p.count', { role: 'status', 'aria-live': 'polite', 'aria-atomic': 'true', 'data-count': '' });
+  const own = stage3d(t('own.label'), { exercise: a.exercise, side: 'right' }, 'own');
+  return {
+    el: h('section.exercise', h('h1', t('recording.title')), count,
+      h('figure.view', own.box, h('figcaption', t('own.caption'))), stopButton()),
+    update(s) { count.textContent = t('recording.count', { n: s.activity.repetitions ?? 0 }); },
+    onAngles(ev) { const seg = L.segmentsOf(ev); if (seg) own.show(seg); },
+    frame: (now) => own.frame(now),
+    dispose: () => own.dispose(),
+  };
 }
 
 function pairing() {
@@ -469,12 +498,18 @@ function poseScreen() {
 
 function raiseScreen() {
   const bar = h('progress', { id: 'raise', max: '100', value: '0' });
+  const wait = h('p.hint', { 'aria-live': 'polite' });
   return {
     el: h('section', h('h1', t('raise.title')),
       h('div.two', P.raise(t('raise.picture')),
-        h('div', h('p.lead', t('raise.body')), h('div.bar-row', h('label', { for: 'raise' }, t('raise.progress')), bar))),
+        h('div', h('p.lead', t('raise.body')), h('div.bar-row', h('label', { for: 'raise' }, t('raise.progress')), bar), wait)),
       stopButton()),
-    update(s) { bar.value = L.percent(s.activity.progress); },
+    update(s) {
+      bar.value = L.percent(s.activity.progress);
+      // while waiting for the raise to begin, the agent gives the seconds left to start it
+      const r = s.activity.remaining_s;
+      wait.textContent = Number.isFinite(r) && r > 0 ? t('raise.start_within', { n: L.wholeSeconds(r) }) : '';
+    },
   };
 }
 
@@ -510,13 +545,19 @@ function stage3d(label, set, kind) {
   return holder;
 }
 
+/** The arm of a set: SetInfo has no side; the plan's item has. */
+function withSide(state, set) {
+  const item = state.plan && state.plan.items && state.plan.items[set.item_index];
+  return { ...set, side: set.side || (item && item.side) || 'right' };
+}
+
 function setLabel(set) {
   return h('p.setof', { 'data-setof': '' }, L.setOfText(app.t, set));
 }
 
 function restScreen(state) {
   const a = state.activity;
-  const next = a.next;
+  const next = withSide(state, a.next);
   const firstOfExercise = next.set_number === 1;
   const timer = h('p.countdown', { 'data-timer': '' });
   const demo = stage3d(t('demo.label', { name: next.name }), next, 'demo');
@@ -542,7 +583,7 @@ function restScreen(state) {
 }
 
 function setScreen(state) {
-  const set = state.activity.set;
+  const set = withSide(state, state.activity.set);
   const count = h('p.count', { role: 'status', 'aria-live': 'polite', 'aria-atomic': 'true', 'data-count': '' });
   const cueEl = h('p.cue', { 'aria-live': 'polite', 'data-cue': '' });
   const demo = stage3d(t('demo.label', { name: set.name }), set, 'demo');
@@ -638,7 +679,10 @@ function summary(state) {
 }
 
 const SCREENS = {
-  connecting,
+  loading,
+  connecting: sessionConnecting,
+  recording,
+  finishing,
   pairing,
   home,
   calibration,

@@ -121,6 +121,13 @@ export default {
   'raise.body': 'Raise your straight arm forward to shoulder height, then lower it again.',
   'raise.progress': 'Progress',
 
+  'wait.board.title': 'Waiting for the sensors',
+  'wait.board.picture': 'The sensor box and its cable',
+  'wait.board.body': 'Plug the sensor box into the computer and check that the four sensors are connected to it. The session starts by itself when they answer.',
+  'finishing.body': 'Sending your session to the clinic. This takes a few seconds.',
+  'recording.title': 'Recording your exercise',
+  'recording.count': 'Repetitions: {n}',
+  'raise.start_within': 'Start raising your arm now ({n} s).',
   'ready.title': 'Get ready',
   'rest.title': 'Rest',
   'rest.next_exercise': 'Next exercise: {name}.',

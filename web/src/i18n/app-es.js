@@ -121,6 +121,13 @@ export default {
   'raise.body': 'Levante el brazo estirado hacia adelante hasta la altura del hombro y bájelo otra vez.',
   'raise.progress': 'Avance',
 
+  'wait.board.title': 'Esperando los sensores',
+  'wait.board.picture': 'La caja de sensores y su cable',
+  'wait.board.body': 'Conecte la caja de sensores a la computadora y compruebe que los cuatro sensores estén conectados a ella. La sesión empieza sola cuando respondan.',
+  'finishing.body': 'Enviando su sesión a la clínica. Tarda unos segundos.',
+  'recording.title': 'Grabando su ejercicio',
+  'recording.count': 'Repeticiones: {n}',
+  'raise.start_within': 'Empiece a levantar el brazo ahora ({n} s).',
   'ready.title': 'Prepárese',
   'rest.title': 'Descanse',
   'rest.next_exercise': 'Siguiente ejercicio: {name}.',
