@@ -252,10 +252,21 @@ async function main() {
     });
 
     await test('home: board, sensors, calibration missing, the clinic\'s two-exercise plan', async () => {
-      await page.waitForFunction(() => document.querySelectorAll('.plan-list li').length === 2, null, { timeout: 60000 });
-      const st = await page.evaluate(() => window.__telearmApp.state);
+      // the agent fetches the plan after pairing: wait for it in the agent's own State
+      const seenPlans = [];
+      let st = null;
+      for (let i = 0; i < 300; i++) {
+        st = (await api('GET', '/api/state')).body;
+        const n = st && st.plan && st.plan.items ? st.plan.items.length : null;
+        if (seenPlans[seenPlans.length - 1] !== n) seenPlans.push(n);
+        if (n === 2) break;
+        await sleep(200);
+      }
+      assert(st.plan && st.plan.items.length === 2, `the agent's plan never had the two items; plan item counts seen: ${JSON.stringify(seenPlans)}; State: ${JSON.stringify(st)}`);
       assert(st.paired && st.paired.server, 'not paired');
       assert(st.plan.items.map((i) => i.exercise).join() === 'elbow_flexion,shoulder_flexion', `plan ${JSON.stringify(st.plan.items.map((i) => i.exercise))}`);
+      await page.waitForFunction(() => document.querySelectorAll('.plan-list li').length === 2, null, { timeout: 10000 })
+        .catch(async () => { throw new Error(`the page does not show the plan; page State plan: ${JSON.stringify(await page.evaluate(() => window.__telearmApp.state.plan))}`); });
       assert((await page.isDisabled('[data-action=start]')) === (st.calibration.status === 'missing'), 'start enabled without a calibration');
       await check(pages, 'home');
     });
@@ -364,7 +375,9 @@ async function main() {
       await onScreen(page, 'summary', 30000);
       const rows = await page.$$eval('table.summary tbody tr', (trs) => trs.map((tr) => ({ exercise: tr.dataset.exercise, set: Number(tr.dataset.set), done: Number(tr.querySelector('[data-done]').dataset.done) })));
       assert(rows.length === seen.sets.length, `${rows.length} summary rows, ${seen.sets.length} sets seen`);
-      for (const [i, r] of rows.entries()) assert(r.done === seen.sets[i].count, `summary ${r.exercise} set ${r.set}: ${r.done} done, the set screen showed ${seen.sets[i].count}`);
+      // the count the patient saw last on each set screen is the set's count in the summary
+      // (the agent must send the set's final count before it ends the set)
+      for (const [i, r] of rows.entries()) assert(r.done === seen.sets[i].count, `summary ${r.exercise} set ${r.set}: ${r.done} done, but the agent's last State of that set (what the screen showed) had ${seen.sets[i].count}`);
       metrics.summary = rows;
       metrics.summary_upload = await page.getAttribute('[data-upload]', 'data-upload');
       await check(pages, 'summary');
@@ -378,9 +391,10 @@ async function main() {
         assert(s.ended_at_ms !== null, 'the session has not ended on the server');
         assert(s.pain_before === 3 && s.pain_after === 2, `pain ${s.pain_before}/${s.pain_after}`);
         const rom = await c.a.req('GET', `/api/v1/sessions/${s.id}/rom`);
-        const marked = (rom.sets || []).filter((x) => x.source === 'marked');
+        const serverSets = (rom.rom && rom.rom.sets) || [];
+        const marked = serverSets.filter((x) => x.source === 'marked');
         metrics.server_sets = marked.map((x) => ({ exercise: x.exercise, set: x.set_number, agent_repetitions: x.agent_repetitions, repetitions: x.repetitions }));
-        assert(marked.length === seen.sets.length, `${marked.length} marked sets on the server, ${seen.sets.length} in the app`);
+        assert(marked.length === seen.sets.length, `${marked.length} marked sets on the server, ${seen.sets.length} in the app; the server's sets: ${JSON.stringify(serverSets.map((x) => ({ source: x.source, exercise: x.exercise, set_number: x.set_number, agent_repetitions: x.agent_repetitions })))}`);
         for (const [i, x] of marked.entries()) {
           const app = seen.sets[i];
           assert(x.exercise === app.exercise && x.set_number === app.set_number, `set ${i}: server ${x.exercise}#${x.set_number}, app ${app.exercise}#${app.set_number}`);
