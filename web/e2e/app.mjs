@@ -368,12 +368,13 @@ async function main() {
       assert(seen.cues > 0, 'no cue arrived');
     });
 
+    const summary = { rows: [] };
     await test('pain after, summary: done vs planned per set, uploaded', async () => {
       await check(pages, 'pain-after');
       await press(page, '[data-pain="2"]');
       await press(page, '[data-action=finish]');
       await onScreen(page, 'summary', 30000);
-      const rows = await page.$$eval('table.summary tbody tr', (trs) => trs.map((tr) => ({ exercise: tr.dataset.exercise, set: Number(tr.dataset.set), done: Number(tr.querySelector('[data-done]').dataset.done) })));
+      const rows = summary.rows = await page.$$eval('table.summary tbody tr', (trs) => trs.map((tr) => ({ exercise: tr.dataset.exercise, set: Number(tr.dataset.set), done: Number(tr.querySelector('[data-done]').dataset.done) })));
       assert(rows.length === seen.sets.length, `${rows.length} summary rows, ${seen.sets.length} sets seen`);
       // the count the patient saw last on each set screen is the set's count in the summary
       // (the agent must send the set's final count before it ends the set)
@@ -384,7 +385,7 @@ async function main() {
     });
 
     if (!MOCK) {
-      await test('the server has the session: its sets marked with the counts the app showed, pain before and after', async () => {
+      await test('the server has the session: its sets marked with the agent\'s counts of the summary, pain before and after', async () => {
         const sessions = await c.a.req('GET', `/api/v1/patients/${c.patient.id}/sessions`);
         assert(sessions.length === 1, `${sessions.length} sessions on the server`);
         const s = sessions[0];
@@ -397,8 +398,10 @@ async function main() {
         assert(marked.length === seen.sets.length, `${marked.length} marked sets on the server, ${seen.sets.length} in the app; the server's sets: ${JSON.stringify(serverSets.map((x) => ({ source: x.source, exercise: x.exercise, set_number: x.set_number, agent_repetitions: x.agent_repetitions })))}`);
         for (const [i, x] of marked.entries()) {
           const app = seen.sets[i];
+          const row = summary.rows[i];
           assert(x.exercise === app.exercise && x.set_number === app.set_number, `set ${i}: server ${x.exercise}#${x.set_number}, app ${app.exercise}#${app.set_number}`);
-          assert(x.agent_repetitions === app.count, `set ${i} (${x.exercise}#${x.set_number}): server has ${x.agent_repetitions} repetitions from the agent, the app showed ${app.count}`);
+          assert(row && x.agent_repetitions === row.done, `set ${i} (${x.exercise}#${x.set_number}): server has ${x.agent_repetitions} repetitions from the agent, the app's summary ${row && row.done}`);
+          assert(x.completed === true, `set ${i}: not completed on the server`);
         }
       });
     }

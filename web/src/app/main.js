@@ -27,6 +27,7 @@ const app = {
   speaker: new Speaker(window),
   prefill: pairingPrefill(location.search),
   cueLog: [], // every cue shown (window.__telearmApp, read by the e2e)
+  eventStates: 0, // State messages received on the event stream
 };
 window.__telearmApp = app;
 
@@ -66,7 +67,10 @@ function showNoToken() {
 // ---- events ---------------------------------------------------------------------------------
 
 function onEvent(m) {
-  if (m.type === 'state') setState(m.state);
+  if (m.type === 'state') {
+    app.eventStates += 1;
+    setState(m.state);
+  }
   else if (m.type === 'angles') app.view?.onAngles?.(m);
   else if (m.type === 'say') cue(m);
   else if (m.type === 'problem') {
@@ -106,9 +110,12 @@ async function act(call, { errorEl = null } = {}) {
   app.busy = true;
   document.body.dataset.busy = 'yes';
   if (errorEl) errorEl.textContent = '';
+  const before = app.eventStates;
   try {
     const state = await call();
-    setState(state);
+    // The answer's State is older than one the event stream brought meanwhile (pairing
+    // answers after the plan fetched behind it was announced): keep the newer one.
+    if (app.eventStates === before || app.link !== 'open') setState(state);
     return true;
   } catch (e) {
     const msg = e.code === 'agent_gone' ? app.t('error.agent_gone') : e.message || app.t('error.generic');
