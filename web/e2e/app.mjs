@@ -357,6 +357,7 @@ async function main() {
       seen.cues = await page.evaluate(() => window.__telearmApp.cueLog.length);
       metrics.sets_seen = seen.sets.map((s) => ({ exercise: s.exercise, set: s.set_number, count: s.count }));
       metrics.cues = seen.cues;
+      metrics.cue_log = await page.evaluate(() => window.__telearmApp.cueLog.map((c) => `${c.cue}:${c.text}`));
       metrics.spoken = await page.evaluate(() => window.__telearmApp.speaker.spoken.length);
       metrics.speech_available = await page.evaluate(() => window.__telearmApp.speaker.available);
       const planned = PLAN.flatMap((p) => Array.from({ length: p.sets }, (_, i) => `${p.exercise}#${i + 1}`));

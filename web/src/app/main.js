@@ -98,7 +98,8 @@ function cue(m) {
   app.cueLog.push({ key: m.key, text, cue: m.cue });
   if (app.cueLog.length > 200) app.cueLog.shift();
   // counts are shown (and announced) by the counter itself; the rest on the cue line
-  if (m.cue !== 'count') app.view?.onCue?.(text, m.cue);
+  if (m.cue === 'count') app.view?.onCount?.(text);
+  else app.view?.onCue?.(text, m.cue);
   app.speaker.say(text, app.lang, { urgent: m.cue === 'count' });
 }
 
@@ -601,6 +602,7 @@ function setScreen(state) {
   const gaugeText = h('p.gauge-text');
   let lastGaugeAt = 0;
   let lastReached = null;
+  let shownCount = 0;
   const gz = L.gauge(null, set);
   zoneBox.replaceChildren(...gz.zones.map(([a, b]) => h('div.zone', { style: `left:${a * 100}%;width:${(b - a) * 100}%` })));
   return {
@@ -615,7 +617,16 @@ function setScreen(state) {
       stopButton()),
     update(s) {
       const a = s.activity;
-      count.textContent = L.countText(app.t, a.count, a.set.repetitions);
+      shownCount = Math.max(shownCount, a.count || 0);
+      count.textContent = L.countText(app.t, shownCount, a.set.repetitions);
+    },
+    // a spoken count ("3") can arrive before the State that carries it (the last one of a
+    // set may come with the set's end): the counter never lags what was just said
+    onCount(text) {
+      const n = /^\d+$/.test(text.trim()) ? Number(text.trim()) : null;
+      if (n === null || n <= shownCount) return;
+      shownCount = n;
+      count.textContent = L.countText(app.t, shownCount, set.repetitions);
     },
     onAngles(ev) {
       const seg = L.segmentsOf(ev);
