@@ -623,7 +623,8 @@ function setScreen(state) {
     // a spoken count ("3") can arrive before the State that carries it (the last one of a
     // set may come with the set's end): the counter never lags what was just said
     onCount(text) {
-      const n = /^\d+$/.test(text.trim()) ? Number(text.trim()) : null;
+      const m = /^\s*(\d+)\b/.exec(text); // "3" or "3 / 10"
+      const n = m ? Number(m[1]) : null;
       if (n === null || n <= shownCount) return;
       shownCount = n;
       count.textContent = L.countText(app.t, shownCount, set.repetitions);
