@@ -321,7 +321,8 @@ async function main() {
         else if (Date.now() - away > 30000) throw new Error(`the session left its screens: the page shows ${screen} for 30 s (activity ${JSON.stringify(a)})`);
         if (screen === 'set' && a && a.set) {
           const k = `${a.set.item_index}/${a.set.set_number}`;
-          const text = await page.textContent('[data-count]').catch(() => '');
+          // read without waiting: the set may just have ended (a waiting read would sit out the rest)
+          const text = await page.evaluate(() => (document.querySelector('[data-count]') || {}).textContent || '');
           if (text && !seen.shown.includes(text)) seen.shown.push(text);
           if (a.count >= 1 && !shotSets.has(k)) {
             shotSets.add(k);
