@@ -275,7 +275,9 @@ impl Guide {
                     let before = count;
                     count = count_repetitions(primary.direction, &t_s, &values).len();
                     counted_len = t_s.len();
-                    if count > before && count < set.repetitions as usize {
+                    // Every new count, the last one too ("3 / 3" before "set done"), so the
+                    // app's counter and voice reach the planned number.
+                    if count > before {
                         out.push(GuideEvent::Say(Msg::Count {
                             count,
                             of: set.repetitions,

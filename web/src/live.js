@@ -131,6 +131,8 @@ export function mountLive(root, opts) {
       chart.setRange(...r);
       chartBox.dataset.yTicks = ticks(r).join(','); // the axis' ticks (drawn on the canvas), for tests
     }
+    // the camera across the exercise's plane (a forward raise from the side), as the app
+    if (ex && ex.exercise && typeof arm.showExercise === 'function') arm.showExercise(ex.exercise);
   };
   setExercise(exercise);
 
