@@ -192,6 +192,14 @@ async function main() {
       let m;
       try { m = JSON.parse(String(data)); } catch { return; }
       observed.events += 1;
+      // the set's last count comes as a spoken count ("3 / 3") right before the set ends
+      // (the next State is already the rest): the app's counter takes it, so does this
+      if (m.type === 'say' && m.key === 'count') {
+        const s = observed.sets[observed.sets.length - 1];
+        const n = parseInt(String(m.text), 10);
+        if (s && Number.isFinite(n)) s.count = Math.max(s.count, n);
+        return;
+      }
       const a = m.type === 'state' && m.state && m.state.activity;
       if (!a || a.kind !== 'session' || a.phase !== 'set' || !a.set) return;
       const k = `${a.set.item_index}/${a.set.set_number}`;
@@ -380,7 +388,7 @@ async function main() {
       assert(rows.length === seen.sets.length, `${rows.length} summary rows, ${seen.sets.length} sets seen`);
       // the count the patient saw last on each set screen is the set's count in the summary
       // (the agent must send the set's final count before it ends the set)
-      for (const [i, r] of rows.entries()) assert(r.done === seen.sets[i].count, `summary ${r.exercise} set ${r.set}: ${r.done} done, but the agent's last State of that set (what the screen showed) had ${seen.sets[i].count}`);
+      for (const [i, r] of rows.entries()) assert(r.done === seen.sets[i].count, `summary ${r.exercise} set ${r.set}: ${r.done} done, but the agent's last count of that set (State or spoken, what the screen showed) had ${seen.sets[i].count}`);
       metrics.summary = rows;
       metrics.summary_upload = await page.getAttribute('[data-upload]', 'data-upload');
       await check(pages, 'summary');
