@@ -171,12 +171,17 @@ impl JointHeading {
     /// One Kalman step of `offset` on `residual(delta)`.
     fn update(
         settings: &HeadingSettings,
+        learning: bool,
         offset: &mut Offset,
         dt_s: f64,
         residual: impl Fn(f64) -> f64,
     ) {
         let walk = settings.offset_walk_deg_sqrt_s.to_radians();
         offset.var_rad2 += walk * walk * dt_s;
+        // Held (a sensor of the arm out): the variance grows, no residual counts.
+        if !learning {
+            return;
+        }
         let r0 = residual(offset.delta_rad);
         let slope = (residual(offset.delta_rad + SLOPE_STEP_RAD) - r0) / SLOPE_STEP_RAD;
         if !r0.is_finite() || !slope.is_finite() || slope.abs() < settings.min_slope {
@@ -196,11 +201,9 @@ impl JointHeading {
         if !self.settings.enabled {
             return *segments;
         }
-        let dt = match self.last_t_s {
-            Some(last) if t_s > last => (t_s - last).min(1.0),
-            Some(_) => 0.0,
-            None => 0.0,
-        };
+        let dt = self
+            .last_t_s
+            .map_or(0.0, |last| (t_s - last).clamp(0.0, 1.0));
         self.last_t_s = Some(t_s);
         // Prediction: a filter that turned its heading on its measurements moved its
         // segment's heading relative to its neighbour's by as much (the gyroscopes agree).
@@ -220,17 +223,10 @@ impl JointHeading {
         }
         let side = self.side;
         let s = *segments;
-        let settings = HeadingSettings {
-            // Held: no residual counts.
-            min_slope: if self.learning {
-                self.settings.min_slope
-            } else {
-                f64::INFINITY
-            },
-            ..self.settings
-        };
+        let settings = self.settings;
+        let learning = self.learning;
         // Elbow: the carrying angle of the upper arm and the corrected forearm.
-        Self::update(&settings, &mut self.forearm, dt, |d| {
+        Self::update(&settings, learning, &mut self.forearm, dt, |d| {
             let seg = SegmentOrientations {
                 forearm: yaw(-d) * s.forearm,
                 ..s
@@ -241,7 +237,7 @@ impl JointHeading {
         let d_fa = self.forearm.delta_rad;
         // Wrist: the twist between the corrected forearm and the hand, which moves with the
         // forearm's correction (forearm and hand usually lie in the same disturbed field).
-        Self::update(&settings, &mut self.hand, dt, |d| {
+        Self::update(&settings, learning, &mut self.hand, dt, |d| {
             let seg = SegmentOrientations {
                 forearm,
                 hand: yaw(-(d_fa + d)) * s.hand,
