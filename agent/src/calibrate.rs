@@ -86,7 +86,8 @@ pub struct Progress {
 /// What the runner reports while it runs.
 #[derive(Debug, Clone)]
 pub enum Notice {
-    /// About four times a second.
+    /// At once when the sensors are found, a side is ticked or the step changes; about
+    /// four times a second otherwise.
     Progress(Progress),
     /// Step 1 is done: the patient now turns the sensors.
     StartTurning,
@@ -131,6 +132,11 @@ pub fn progress(procedure: &Procedure) -> Progress {
 }
 
 impl Progress {
+    /// The parts a patient sees change step by step: the step, and every sensor's sides.
+    fn milestone(&self) -> (Phase, Vec<[bool; 6]>) {
+        (self.phase, self.sensors.iter().map(|s| s.faces).collect())
+    }
+
     /// One line for every sensor, for the command line's spinner.
     pub fn line(&self) -> String {
         let parts: Vec<String> = self
@@ -319,6 +325,7 @@ pub fn run_procedure(
     let mut device_id = None;
     let mut procedure = Procedure::new(0);
     let mut last_report = Instant::now();
+    let mut last_milestone = None;
     let mut since_check = 0u32;
     let mut lost = 0u64;
     let outcome = loop {
@@ -388,9 +395,20 @@ pub fn run_procedure(
                 Check::Done(out) => break Ok(out),
             }
         }
-        if last_report.elapsed() > Duration::from_millis(250) {
-            last_report = Instant::now();
-            on(Notice::Progress(progress(&procedure)));
+        // What the patient sees move (the sensors found, a side ticked, the step) is shown
+        // at once, however fast the board runs; the rest (the stillness meter, the
+        // turning's coverage) about four times a second.
+        let checked = since_check == 0 && procedure.sensor_count() > 0;
+        if checked || last_report.elapsed() > Duration::from_millis(250) {
+            let now = progress(&procedure);
+            let milestone = now.milestone();
+            if last_milestone.as_ref() != Some(&milestone)
+                || last_report.elapsed() > Duration::from_millis(250)
+            {
+                last_report = Instant::now();
+                last_milestone = Some(milestone);
+                on(Notice::Progress(now));
+            }
         }
     };
     drop(link);
