@@ -20,8 +20,8 @@ cargo clippy --workspace --all-targets -- -D warnings
 echo "== cargo doc (API docs of every crate, warnings are errors: broken links fail)"
 RUSTDOCFLAGS="-D warnings" cargo doc -q --workspace --no-deps
 
-echo "== cargo test (workspace: unit, property, pseudo-terminal and end-to-end tests)"
-cargo test --workspace
+echo "== cargo test (workspace: unit, property, pseudo-terminal and end-to-end tests; every failing binary reported)"
+cargo test --workspace --no-fail-fast
 
 echo "== the patient's package (.deb of the agent: files, control, desktop entry, udev rule)"
 bash scripts/test-package-deb.sh --profile dev && echo "package: 1 passed, 0 failed"
