@@ -1,4 +1,5 @@
-// Migrations are embedded with `sqlx::migrate!("../migrations")`; rebuild when they change.
+// Migrations are embedded with `sqlx::migrate!("../migrations/sqlite")` and
+// `("../migrations/postgres")`; rebuild when they change.
 //
 // The built web app (`web/dist`, made by `npm run build` in web/) is embedded too when it
 // exists at build time, so a release binary is the whole deployment; `--web-dir` still
@@ -24,7 +25,8 @@ fn collect(dir: &Path, root: &Path, out: &mut Vec<(String, PathBuf)>) {
 }
 
 fn main() {
-    println!("cargo:rerun-if-changed=../migrations");
+    println!("cargo:rerun-if-changed=../migrations/sqlite");
+    println!("cargo:rerun-if-changed=../migrations/postgres");
     let manifest = PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").unwrap_or_default());
     let dist = manifest.join("../web/dist");
     println!("cargo:rerun-if-changed=../web/dist");

@@ -41,8 +41,8 @@ use crate::writer::IngestWriter;
 pub struct Config {
     /// Address to listen on.
     pub listen: SocketAddr,
-    /// SQLite database file.
-    pub database: PathBuf,
+    /// The database: a SQLite file (the default) or a PostgreSQL URL.
+    pub database: store::Location,
     /// URL under which browsers reach the server (decides `Secure` cookies when https).
     pub public_url: Option<String>,
     /// TLS certificate chain (PEM) and private key (PEM), both or neither.
@@ -60,11 +60,11 @@ pub struct Config {
 }
 
 impl Config {
-    /// Defaults: 127.0.0.1:8080, `telearm.db` in the working directory.
-    pub fn new(database: PathBuf) -> Config {
+    /// Defaults: 127.0.0.1:8080; `database` a SQLite path or a [`store::Location`].
+    pub fn new(database: impl Into<store::Location>) -> Config {
         Config {
             listen: SocketAddr::from(([127, 0, 0, 1], 8080)),
-            database,
+            database: database.into(),
             public_url: None,
             tls: None,
             web_dir: None,
@@ -427,9 +427,9 @@ pub async fn spawn(config: Config) -> anyhow::Result<RunningServer> {
         Some((cert, key)) => Some(tls::load_server_config(cert, key)?),
         None => None,
     };
-    let db = Db::open_with_limit(&config.database, config.max_db_bytes)
+    let db = Db::open_with_limit(config.database.clone(), config.max_db_bytes)
         .await
-        .map_err(|e| anyhow::anyhow!("cannot open database {}: {e}", config.database.display()))?;
+        .map_err(|e| anyhow::anyhow!("cannot open database {}: {e}", config.database))?;
     let listener = TcpListener::bind(config.listen)
         .await
         .map_err(|e| anyhow::anyhow!("cannot listen on {}: {e}", config.listen))?;

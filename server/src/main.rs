@@ -6,7 +6,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, bail};
 use clap::{Parser, Subcommand};
-use telearm_server::store::{Db, Role};
+use telearm_server::store::{Db, Location, Role};
 use telearm_server::{Config, admin};
 
 #[derive(Parser, Debug)]
@@ -16,14 +16,15 @@ use telearm_server::{Config, admin};
     about = "telearm server: sessions, range of motion, progress, live relay"
 )]
 struct Cli {
-    /// SQLite database file (created if missing).
+    /// The database: a SQLite file (created if missing), or a PostgreSQL database as
+    /// postgres://USER:PASSWORD@HOST:PORT/NAME (it must exist; the tables are created).
     #[arg(
         long,
         env = "TELEARM_DATABASE",
         default_value = "telearm.db",
         global = true
     )]
-    database: PathBuf,
+    database: Location,
     /// Log filter (tracing env-filter syntax, e.g. `info` or `telearm_server=debug`).
     #[arg(long, env = "TELEARM_LOG", default_value = "info", global = true)]
     log: String,
@@ -116,10 +117,10 @@ fn read_password() -> anyhow::Result<String> {
     }
 }
 
-async fn open(path: &std::path::Path) -> anyhow::Result<Db> {
-    Db::open(path)
+async fn open(location: &Location) -> anyhow::Result<Db> {
+    Db::open(location.clone())
         .await
-        .with_context(|| format!("cannot open database {}", path.display()))
+        .with_context(|| format!("cannot open database {location}"))
 }
 
 #[tokio::main]

@@ -1,36 +1,30 @@
 //! The storage layer: every SQL statement of the server lives in this module.
 //!
-//! SQLite in WAL mode with foreign keys on and `synchronous = FULL` (a commit is on disk
-//! before it returns, which is what "acknowledged only after it is durably committed"
-//! needs). Two pools: many readers, and exactly one writer connection so that writers queue
-//! in the pool instead of failing with SQLITE_BUSY. The SQL itself is portable (no SQLite
-//! functions; `ON CONFLICT DO NOTHING` exists in PostgreSQL too) so that a PostgreSQL
-//! backend can be added behind the same functions; the pool types are the only SQLite
-//! specific part of the interface.
+//! Two backends behind the same functions ([`backend`]): a SQLite file (the embedded
+//! default: WAL, `synchronous = FULL`, so a commit is on disk before it returns, which is
+//! what "acknowledged only after it is durably committed" needs) and PostgreSQL (clinics
+//! with several server instances). Two pools: readers, and the writer (on SQLite exactly
+//! one connection, so that writers queue in the pool instead of failing with SQLITE_BUSY).
+//! The SQL is written once, in the dialect both read.
 //!
 //! Ingestion's statements are in [`crate::writer`]: one task that groups the batches of all
 //! connections into one transaction ("group commit") through a staging table.
 
 use std::path::Path;
 use std::str::FromStr;
-use std::time::Duration;
 
 use serde::Serialize;
-use sqlx::Row;
-use sqlx::sqlite::{
-    SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteRow,
-    SqliteSynchronous,
-};
+use sqlx::any::AnyRow;
+use sqlx::{AnyPool, Row};
 use telearm_wire::{Joint, Sample, Side};
 use uuid::Uuid;
 
 use crate::chunk;
 
+pub mod backend;
 mod exercise;
+pub use backend::{Backend, Location};
 pub use exercise::{ClinicalContext, MarkOutcome, Note, PlanItem, QuickDashRow, SetRow, SetSource};
-
-/// Embedded migrations (top-level `migrations/`).
-pub static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrations");
 
 /// Storage failures.
 #[derive(Debug, thiserror::Error)]
@@ -56,18 +50,20 @@ pub enum StoreError {
     /// The disk or the configured size limit (`--max-db-mib`) is full (SQLITE_FULL).
     #[error("the database storage is full; free disk space or raise --max-db-mib")]
     Full,
+    /// Asked of a backend that does not do it.
+    #[error("not with this database: {0}")]
+    Unsupported(&'static str),
 }
 
 impl StoreError {
-    /// Whether SQLite refused the write for lack of space (`SQLITE_FULL`, result code 13,
-    /// also the low byte of its extended codes): the disk or `max_page_count` is full.
+    /// Whether the backend refused the write for lack of space: the disk, SQLite's
+    /// `max_page_count` or PostgreSQL's `disk_full` ([`Backend::is_storage_full`]).
     pub fn is_storage_full(&self) -> bool {
         match self {
             StoreError::Full => true,
-            StoreError::Db(sqlx::Error::Database(e)) => e
-                .code()
-                .and_then(|c| c.parse::<i32>().ok())
-                .is_some_and(|c| c & 0xff == 13),
+            StoreError::Db(e) => {
+                Backend::Sqlite.is_storage_full(e) || Backend::Postgres.is_storage_full(e)
+            }
             _ => false,
         }
     }
@@ -132,7 +128,7 @@ pub struct User {
     pub created_at_ms: i64,
 }
 
-fn user_from_row(r: &SqliteRow) -> Result<User> {
+fn user_from_row(r: &AnyRow) -> Result<User> {
     Ok(User {
         id: parse_uuid(r.try_get("id")?, "users.id")?,
         username: r.try_get("username")?,
@@ -161,7 +157,7 @@ pub struct Patient {
     pub clinical: ClinicalContext,
 }
 
-fn patient_from_row(r: &SqliteRow) -> Result<Patient> {
+fn patient_from_row(r: &AnyRow) -> Result<Patient> {
     let side = |col: &'static str| -> Result<Option<Side>> {
         let v: Option<String> = r.try_get(col)?;
         v.map(|v| Side::from_str(&v).map_err(|_| StoreError::Corrupt(col)))
@@ -201,7 +197,7 @@ pub struct Device {
     pub revoked_at_ms: Option<i64>,
 }
 
-fn device_from_row(r: &SqliteRow) -> Result<Device> {
+fn device_from_row(r: &AnyRow) -> Result<Device> {
     Ok(Device {
         id: parse_uuid(r.try_get("id")?, "devices.id")?,
         patient_id: parse_uuid(r.try_get("patient_id")?, "devices.patient_id")?,
@@ -312,7 +308,7 @@ impl SessionRow {
     }
 }
 
-fn session_from_row(r: &SqliteRow) -> Result<SessionRow> {
+fn session_from_row(r: &AnyRow) -> Result<SessionRow> {
     let side: String = r.try_get("side")?;
     Ok(SessionRow {
         id: parse_uuid(r.try_get("id")?, "sessions.id")?,
@@ -355,87 +351,80 @@ const SESSION_COLS: &str = "id, patient_id, device_id, side, exercise, started_a
 /// Handle to the database (cheap to clone).
 #[derive(Clone, Debug)]
 pub struct Db {
-    pub(crate) read: SqlitePool,
-    pub(crate) write: SqlitePool,
-    /// One connection for WAL checkpoints only.
-    checkpointer: SqlitePool,
+    pub(crate) backend: Backend,
+    pub(crate) read: AnyPool,
+    pub(crate) write: AnyPool,
+    /// SQLite only: one connection for WAL checkpoints.
+    checkpointer: Option<AnyPool>,
 }
 
 impl Db {
-    /// Opens (creating if missing) the database file and applies the migrations.
-    pub async fn open(path: &Path) -> Result<Db> {
-        Db::open_with_limit(path, None).await
+    /// Opens the database (a SQLite file is created if missing; a PostgreSQL database must
+    /// exist) and applies the migrations.
+    pub async fn open(location: impl Into<Location>) -> Result<Db> {
+        Db::open_with_limit(location, None).await
     }
 
-    /// [`Db::open`] with a size limit: SQLite then fails writes with `SQLITE_FULL`
-    /// exactly as on a full disk, which is how the fault suite tests "disk full".
-    pub async fn open_with_limit(path: &Path, max_bytes: Option<u64>) -> Result<Db> {
-        let mut opts = SqliteConnectOptions::new()
-            .filename(path)
-            .create_if_missing(true)
-            .journal_mode(SqliteJournalMode::Wal)
-            .synchronous(SqliteSynchronous::Full)
-            .foreign_keys(true)
-            .busy_timeout(Duration::from_secs(10))
-            // 64 MiB page cache per connection (negative = KiB): the default 2 MiB makes
-            // the ingest writer re-read index pages from the OS on every group.
-            .pragma("cache_size", "-65536")
-            // Checkpoints copy WAL pages back into the database file (with an fsync). The
-            // server's checkpoint task (`Db::checkpoint`, a connection of its own, PASSIVE)
-            // does most of that copying beside the writer, several times a second. The
-            // writer's own automatic checkpoint at 10 000 WAL pages (about 40 MiB) is still
-            // needed: only a writer that finds the WAL fully copied when it begins can
-            // restart it from the top, and with the task ahead of it that checkpoint has
-            // little left to copy. (Measured at 1000 agents: with the automatic checkpoint
-            // alone, a commit that ran it took 70 ms more; with the task alone the WAL never
-            // restarted and grew by 300 MiB in 10 s.)
-            .pragma("wal_autocheckpoint", "10000");
-        if let Some(bytes) = max_bytes {
-            // 4096-byte pages (the SQLite default, never changed by the migrations).
-            opts = opts.pragma("max_page_count", (bytes / 4096).max(16).to_string());
-        }
-        let write = SqlitePoolOptions::new()
-            .max_connections(1)
-            .connect_with(opts.clone())
-            .await?;
-        MIGRATOR.run(&write).await?;
-        exercise::carry_forward_prescriptions(&write).await?;
-        let checkpointer = SqlitePoolOptions::new()
-            .max_connections(1)
-            .connect_with(opts.clone())
-            .await?;
-        let read = SqlitePoolOptions::new()
-            .max_connections(8)
-            .connect_with(opts.read_only(true))
-            .await?;
+    /// [`Db::open`] with a size limit (SQLite only): SQLite then fails writes with
+    /// `SQLITE_FULL` exactly as on a full disk, which is how the fault suite tests "disk
+    /// full".
+    pub async fn open_with_limit(
+        location: impl Into<Location>,
+        max_bytes: Option<u64>,
+    ) -> Result<Db> {
+        let location = location.into();
+        let pools = backend::open(&location, max_bytes).await?;
+        exercise::carry_forward_prescriptions(&pools.write).await?;
         Ok(Db {
-            read,
-            write,
-            checkpointer,
+            backend: location.backend(),
+            read: pools.read,
+            write: pools.write,
+            checkpointer: pools.checkpointer,
         })
+    }
+
+    /// Which backend this is.
+    pub fn backend(&self) -> Backend {
+        self.backend
+    }
+
+    /// Begins a write transaction the way the backend wants ([`Backend::begin_write`]).
+    pub(crate) async fn begin_write(&self) -> Result<sqlx::Transaction<'static, sqlx::Any>> {
+        Ok(self.write.begin_with(self.backend.begin_write()).await?)
     }
 
     /// Copies what it can of the WAL back into the database file without waiting for the
     /// writer or readers (`PRAGMA wal_checkpoint(PASSIVE)`); returns the WAL's frames and
-    /// the frames now checkpointed.
+    /// the frames now checkpointed. PostgreSQL checkpoints by itself: `(0, 0)`.
     pub async fn checkpoint(&self) -> Result<(i64, i64)> {
+        let Some(checkpointer) = &self.checkpointer else {
+            return Ok((0, 0));
+        };
         let row = sqlx::query("PRAGMA wal_checkpoint(PASSIVE)")
-            .fetch_one(&self.checkpointer)
+            .fetch_one(checkpointer)
             .await?;
         Ok((row.try_get(1)?, row.try_get(2)?))
     }
 
     /// Closes both pools (waits for connections to be returned).
     pub async fn close(&self) {
-        self.checkpointer.close().await;
+        if let Some(c) = &self.checkpointer {
+            c.close().await;
+        }
         self.write.close().await;
         self.read.close().await;
     }
 
     /// Online backup into a new file (`VACUUM INTO`): consistent while the server runs.
+    /// SQLite only: a PostgreSQL database is backed up with `pg_dump` (docs/operations.md).
     pub async fn backup(&self, dest: &Path) -> Result<()> {
+        if self.backend == Backend::Postgres {
+            return Err(StoreError::Unsupported(
+                "`backup` copies a SQLite file; back up PostgreSQL with pg_dump",
+            ));
+        }
         let dest = dest.to_string_lossy().into_owned();
-        sqlx::query("VACUUM INTO ?")
+        sqlx::query("VACUUM INTO $1")
             .bind(dest)
             .execute(&self.read)
             .await?;
@@ -455,7 +444,7 @@ impl Db {
         let id = Uuid::new_v4();
         let res = sqlx::query(
             "INSERT INTO users (id, username, display_name, role, password_hash, created_at_ms)
-             VALUES (?, ?, ?, ?, ?, ?) ON CONFLICT (username) DO NOTHING",
+             VALUES ($1, $2, $3, $4, $5, $6) ON CONFLICT (username) DO NOTHING",
         )
         .bind(id.to_string())
         .bind(username)
@@ -473,7 +462,7 @@ impl Db {
 
     /// Looks a user up by login name.
     pub async fn user_by_username(&self, username: &str) -> Result<Option<User>> {
-        let row = sqlx::query("SELECT * FROM users WHERE username = ?")
+        let row = sqlx::query("SELECT * FROM users WHERE username = $1")
             .bind(username)
             .fetch_optional(&self.read)
             .await?;
@@ -491,13 +480,13 @@ impl Db {
     /// Replaces a password hash and ends all the user's login sessions. False if no such user.
     pub async fn set_password_hash(&self, username: &str, hash: &str) -> Result<bool> {
         let mut tx = self.write.begin().await?;
-        let res = sqlx::query("UPDATE users SET password_hash = ? WHERE username = ?")
+        let res = sqlx::query("UPDATE users SET password_hash = $1 WHERE username = $2")
             .bind(hash)
             .bind(username)
             .execute(&mut *tx)
             .await?;
         sqlx::query(
-            "DELETE FROM web_sessions WHERE user_id IN (SELECT id FROM users WHERE username = ?)",
+            "DELETE FROM web_sessions WHERE user_id IN (SELECT id FROM users WHERE username = $1)",
         )
         .bind(username)
         .execute(&mut *tx)
@@ -517,13 +506,13 @@ impl Db {
         expires_at_ms: i64,
     ) -> Result<()> {
         let now = now_ms();
-        sqlx::query("DELETE FROM web_sessions WHERE expires_at_ms < ?")
+        sqlx::query("DELETE FROM web_sessions WHERE expires_at_ms < $1")
             .bind(now)
             .execute(&self.write)
             .await?;
         sqlx::query(
             "INSERT INTO web_sessions (token_hash, user_id, csrf_token, created_at_ms, expires_at_ms)
-             VALUES (?, ?, ?, ?, ?)",
+             VALUES ($1, $2, $3, $4, $5)",
         )
         .bind(token_hash)
         .bind(user_id.to_string())
@@ -539,7 +528,7 @@ impl Db {
     pub async fn web_session(&self, token_hash: &str) -> Result<Option<(User, String)>> {
         let row = sqlx::query(
             "SELECT u.*, s.csrf_token FROM web_sessions s JOIN users u ON u.id = s.user_id
-             WHERE s.token_hash = ? AND s.expires_at_ms > ?",
+             WHERE s.token_hash = $1 AND s.expires_at_ms > $2",
         )
         .bind(token_hash)
         .bind(now_ms())
@@ -553,7 +542,7 @@ impl Db {
 
     /// Ends a login session.
     pub async fn delete_web_session(&self, token_hash: &str) -> Result<()> {
-        sqlx::query("DELETE FROM web_sessions WHERE token_hash = ?")
+        sqlx::query("DELETE FROM web_sessions WHERE token_hash = $1")
             .bind(token_hash)
             .execute(&self.write)
             .await?;
@@ -580,7 +569,7 @@ impl Db {
         };
         let mut tx = self.write.begin().await?;
         sqlx::query(
-            "INSERT INTO patients (id, display_name, birth_year, notes, created_at_ms) VALUES (?, ?, ?, ?, ?)",
+            "INSERT INTO patients (id, display_name, birth_year, notes, created_at_ms) VALUES ($1, $2, $3, $4, $5)",
         )
         .bind(p.id.to_string())
         .bind(&p.display_name)
@@ -589,7 +578,7 @@ impl Db {
         .bind(p.created_at_ms)
         .execute(&mut *tx)
         .await?;
-        sqlx::query("INSERT INTO care_team (patient_id, user_id) VALUES (?, ?)")
+        sqlx::query("INSERT INTO care_team (patient_id, user_id) VALUES ($1, $2)")
             .bind(p.id.to_string())
             .bind(physician.to_string())
             .execute(&mut *tx)
@@ -602,7 +591,7 @@ impl Db {
     pub async fn patients_of(&self, user: Uuid) -> Result<Vec<Patient>> {
         let rows = sqlx::query(
             "SELECT p.* FROM patients p JOIN care_team c ON c.patient_id = p.id
-             WHERE c.user_id = ? ORDER BY p.display_name",
+             WHERE c.user_id = $1 ORDER BY p.display_name",
         )
         .bind(user.to_string())
         .fetch_all(&self.read)
@@ -614,7 +603,7 @@ impl Db {
     pub async fn patient_of(&self, user: Uuid, patient: Uuid) -> Result<Option<Patient>> {
         let row = sqlx::query(
             "SELECT p.* FROM patients p JOIN care_team c ON c.patient_id = p.id
-             WHERE c.user_id = ? AND p.id = ?",
+             WHERE c.user_id = $1 AND p.id = $2",
         )
         .bind(user.to_string())
         .bind(patient.to_string())
@@ -626,7 +615,7 @@ impl Db {
     /// Adds a physician to a patient's care team (idempotent).
     pub async fn add_to_care_team(&self, patient: Uuid, user: Uuid) -> Result<()> {
         sqlx::query(
-            "INSERT INTO care_team (patient_id, user_id) VALUES (?, ?) ON CONFLICT DO NOTHING",
+            "INSERT INTO care_team (patient_id, user_id) VALUES ($1, $2) ON CONFLICT DO NOTHING",
         )
         .bind(patient.to_string())
         .bind(user.to_string())
@@ -647,7 +636,7 @@ impl Db {
     ) -> Result<()> {
         sqlx::query(
             "INSERT INTO pairing_codes (code_hash, patient_id, created_by, created_at_ms, expires_at_ms)
-             VALUES (?, ?, ?, ?, ?)",
+             VALUES ($1, $2, $3, $4, $5)",
         )
         .bind(code_hash)
         .bind(patient.to_string())
@@ -670,8 +659,8 @@ impl Db {
         let now = now_ms();
         let mut tx = self.write.begin().await?;
         let row = sqlx::query(
-            "UPDATE pairing_codes SET used_at_ms = ?
-             WHERE code_hash = ? AND used_at_ms IS NULL AND expires_at_ms > ?
+            "UPDATE pairing_codes SET used_at_ms = $1
+             WHERE code_hash = $2 AND used_at_ms IS NULL AND expires_at_ms > $3
              RETURNING patient_id",
         )
         .bind(now)
@@ -691,7 +680,7 @@ impl Db {
             revoked_at_ms: None,
         };
         sqlx::query(
-            "INSERT INTO devices (id, patient_id, name, token_hash, created_at_ms) VALUES (?, ?, ?, ?, ?)",
+            "INSERT INTO devices (id, patient_id, name, token_hash, created_at_ms) VALUES ($1, $2, $3, $4, $5)",
         )
         .bind(dev.id.to_string())
         .bind(patient_id.to_string())
@@ -707,7 +696,7 @@ impl Db {
     /// The unrevoked device holding this token.
     pub async fn device_by_token_hash(&self, token_hash: &str) -> Result<Option<Device>> {
         let row =
-            sqlx::query("SELECT * FROM devices WHERE token_hash = ? AND revoked_at_ms IS NULL")
+            sqlx::query("SELECT * FROM devices WHERE token_hash = $1 AND revoked_at_ms IS NULL")
                 .bind(token_hash)
                 .fetch_optional(&self.read)
                 .await?;
@@ -718,7 +707,7 @@ impl Db {
     /// group so a revocation takes effect on live connections).
     pub async fn device_active(&self, device: Uuid) -> Result<bool> {
         let row =
-            sqlx::query("SELECT 1 AS one FROM devices WHERE id = ? AND revoked_at_ms IS NULL")
+            sqlx::query("SELECT 1 AS one FROM devices WHERE id = $1 AND revoked_at_ms IS NULL")
                 .bind(device.to_string())
                 .fetch_optional(&self.read)
                 .await?;
@@ -727,17 +716,18 @@ impl Db {
 
     /// Devices of a patient.
     pub async fn devices_of(&self, patient: Uuid) -> Result<Vec<Device>> {
-        let rows = sqlx::query("SELECT * FROM devices WHERE patient_id = ? ORDER BY created_at_ms")
-            .bind(patient.to_string())
-            .fetch_all(&self.read)
-            .await?;
+        let rows =
+            sqlx::query("SELECT * FROM devices WHERE patient_id = $1 ORDER BY created_at_ms")
+                .bind(patient.to_string())
+                .fetch_all(&self.read)
+                .await?;
         rows.iter().map(device_from_row).collect()
     }
 
     /// Revokes a device of this patient. False if no such device.
     pub async fn revoke_device(&self, patient: Uuid, device: Uuid) -> Result<bool> {
         let res = sqlx::query(
-            "UPDATE devices SET revoked_at_ms = ? WHERE id = ? AND patient_id = ? AND revoked_at_ms IS NULL",
+            "UPDATE devices SET revoked_at_ms = $1 WHERE id = $2 AND patient_id = $3 AND revoked_at_ms IS NULL",
         )
         .bind(now_ms())
         .bind(device.to_string())
@@ -756,7 +746,7 @@ impl Db {
         let mut tx = self.write.begin().await?;
         sqlx::query(
             "INSERT INTO prescriptions (id, patient_id, created_by, created_at_ms, exercises, target_repetitions, sessions_per_week, start_date)
-             VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8)",
         )
         .bind(p.id.to_string())
         .bind(p.patient_id.to_string())
@@ -771,7 +761,7 @@ impl Db {
         exercise::insert_items(&mut tx, p.id, &p.items).await?;
         for t in &p.targets {
             sqlx::query(
-                "INSERT INTO prescription_targets (prescription_id, joint, min_deg, max_deg) VALUES (?, ?, ?, ?)",
+                "INSERT INTO prescription_targets (prescription_id, joint, min_deg, max_deg) VALUES ($1, $2, $3, $4)",
             )
             .bind(p.id.to_string())
             .bind(t.joint.name())
@@ -787,7 +777,7 @@ impl Db {
     /// All prescriptions of a patient, oldest first.
     pub async fn prescriptions_of(&self, patient: Uuid) -> Result<Vec<Prescription>> {
         let rows = sqlx::query(
-            "SELECT * FROM prescriptions WHERE patient_id = ? ORDER BY created_at_ms, id",
+            "SELECT * FROM prescriptions WHERE patient_id = $1 ORDER BY created_at_ms, id",
         )
         .bind(patient.to_string())
         .fetch_all(&self.read)
@@ -797,7 +787,7 @@ impl Db {
             let id: String = r.try_get("id")?;
             let exercises: String = r.try_get("exercises")?;
             let targets = sqlx::query(
-                "SELECT joint, min_deg, max_deg FROM prescription_targets WHERE prescription_id = ? ORDER BY joint",
+                "SELECT joint, min_deg, max_deg FROM prescription_targets WHERE prescription_id = $1 ORDER BY joint",
             )
             .bind(&id)
             .fetch_all(&self.read)
@@ -836,7 +826,7 @@ impl Db {
     /// Sessions of a patient, oldest first.
     pub async fn sessions_of(&self, patient: Uuid) -> Result<Vec<SessionRow>> {
         let sql = format!(
-            "SELECT {SESSION_COLS} FROM sessions WHERE patient_id = ? ORDER BY started_at_ms, id"
+            "SELECT {SESSION_COLS} FROM sessions WHERE patient_id = $1 ORDER BY started_at_ms, id"
         );
         let rows = sqlx::query(sqlx::AssertSqlSafe(sql))
             .bind(patient.to_string())
@@ -848,8 +838,8 @@ impl Db {
     /// The session if `user` cares for its patient.
     pub async fn session_of(&self, user: Uuid, session: Uuid) -> Result<Option<SessionRow>> {
         let sql = format!(
-            "SELECT {SESSION_COLS} FROM sessions s WHERE s.id = ? AND EXISTS
-             (SELECT 1 FROM care_team c WHERE c.patient_id = s.patient_id AND c.user_id = ?)"
+            "SELECT {SESSION_COLS} FROM sessions s WHERE s.id = $1 AND EXISTS
+             (SELECT 1 FROM care_team c WHERE c.patient_id = s.patient_id AND c.user_id = $2)"
         );
         let row = sqlx::query(sqlx::AssertSqlSafe(sql))
             .bind(session.to_string())
@@ -861,7 +851,7 @@ impl Db {
 
     /// A session by id (no authorisation; internal use).
     pub async fn session(&self, session: Uuid) -> Result<Option<SessionRow>> {
-        let sql = format!("SELECT {SESSION_COLS} FROM sessions WHERE id = ?");
+        let sql = format!("SELECT {SESSION_COLS} FROM sessions WHERE id = $1");
         let row = sqlx::query(sqlx::AssertSqlSafe(sql))
             .bind(session.to_string())
             .fetch_optional(&self.read)
@@ -876,7 +866,7 @@ impl Db {
         // `session_chunks` between the queries would otherwise hide or double them.
         let mut tx = self.read.begin().await?;
         let chunks = sqlx::query(
-            "SELECT seq_first, data, n_samples FROM session_chunks WHERE session_id = ? ORDER BY seq_first",
+            "SELECT seq_first, data, n_samples FROM session_chunks WHERE session_id = $1 ORDER BY seq_first",
         )
         .bind(&sid)
         .fetch_all(&mut *tx)
@@ -886,7 +876,7 @@ impl Db {
         for table in crate::writer::STAGE {
             // The table name is a constant.
             let sql = format!(
-                "SELECT seq AS seq_first, data, n_samples FROM {table} WHERE session_id = ?"
+                "SELECT seq AS seq_first, data, n_samples FROM {table} WHERE session_id = $1"
             );
             rows.extend(
                 sqlx::query(sqlx::AssertSqlSafe(sql))
@@ -929,7 +919,7 @@ impl Db {
 
     /// Cached results JSON of a session.
     pub async fn session_result(&self, session: Uuid) -> Result<Option<String>> {
-        let row = sqlx::query("SELECT result_json FROM session_results WHERE session_id = ?")
+        let row = sqlx::query("SELECT result_json FROM session_results WHERE session_id = $1")
             .bind(session.to_string())
             .fetch_optional(&self.read)
             .await?;
@@ -939,7 +929,7 @@ impl Db {
     /// Stores (replaces) a session's results JSON.
     pub async fn put_session_result(&self, session: Uuid, json: &str) -> Result<()> {
         sqlx::query(
-            "INSERT INTO session_results (session_id, computed_at_ms, result_json) VALUES (?, ?, ?)
+            "INSERT INTO session_results (session_id, computed_at_ms, result_json) VALUES ($1, $2, $3)
              ON CONFLICT (session_id) DO UPDATE SET computed_at_ms = excluded.computed_at_ms, result_json = excluded.result_json",
         )
         .bind(session.to_string())
@@ -950,8 +940,16 @@ impl Db {
         Ok(())
     }
 
-    /// Bytes the database file uses (page_count * page_size), for the load benchmark.
+    /// Bytes the database uses (SQLite: page_count * page_size; PostgreSQL:
+    /// `pg_database_size`), for the load benchmark.
     pub async fn size_bytes(&self) -> Result<i64> {
+        if self.backend == Backend::Postgres {
+            return Ok(
+                sqlx::query_scalar("SELECT pg_database_size(current_database())")
+                    .fetch_one(&self.read)
+                    .await?,
+            );
+        }
         let pages: i64 = sqlx::query_scalar("PRAGMA page_count")
             .fetch_one(&self.read)
             .await?;
@@ -964,9 +962,9 @@ impl Db {
     /// Bytes of chunk payload of one session (for the benchmark's bytes/sample).
     pub async fn chunk_bytes(&self, session: Uuid) -> Result<i64> {
         let n: Option<i64> =
-            sqlx::query_scalar("SELECT (SELECT COALESCE(SUM(LENGTH(data)), 0) FROM session_chunks WHERE session_id = ?)
-                + (SELECT COALESCE(SUM(LENGTH(data)), 0) FROM live_batches_a WHERE session_id = ?)
-                + (SELECT COALESCE(SUM(LENGTH(data)), 0) FROM live_batches_b WHERE session_id = ?)")
+            sqlx::query_scalar("SELECT (SELECT COALESCE(SUM(LENGTH(data)), 0) FROM session_chunks WHERE session_id = $1)
+                + (SELECT COALESCE(SUM(LENGTH(data)), 0) FROM live_batches_a WHERE session_id = $2)
+                + (SELECT COALESCE(SUM(LENGTH(data)), 0) FROM live_batches_b WHERE session_id = $3)")
                 .bind(session.to_string())
                 .bind(session.to_string())
                 .bind(session.to_string())
@@ -975,8 +973,12 @@ impl Db {
         Ok(n.unwrap_or(0))
     }
 
-    /// Bytes of pages in use (file size minus free pages).
+    /// Bytes in use (SQLite: file size minus free pages; PostgreSQL: the database's size,
+    /// which counts the space its autovacuum will reuse).
     pub async fn used_bytes(&self) -> Result<i64> {
+        if self.backend == Backend::Postgres {
+            return self.size_bytes().await;
+        }
         let free: i64 = sqlx::query_scalar("PRAGMA freelist_count")
             .fetch_one(&self.read)
             .await?;
@@ -998,7 +1000,7 @@ impl Db {
         detail: &str,
     ) -> Result<()> {
         sqlx::query(
-            "INSERT INTO audit_log (at_ms, user_id, action, patient_id, session_id, detail) VALUES (?, ?, ?, ?, ?, ?)",
+            "INSERT INTO audit_log (at_ms, user_id, action, patient_id, session_id, detail) VALUES ($1, $2, $3, $4, $5, $6)",
         )
         .bind(now_ms())
         .bind(user.to_string())
@@ -1015,7 +1017,7 @@ impl Db {
     pub async fn audit_log(&self, limit: i64) -> Result<Vec<AuditEntry>> {
         let rows = sqlx::query(
             "SELECT a.*, u.username FROM audit_log a LEFT JOIN users u ON u.id = a.user_id
-             ORDER BY a.id DESC LIMIT ?",
+             ORDER BY a.id DESC LIMIT $1",
         )
         .bind(limit)
         .fetch_all(&self.read)
@@ -1058,7 +1060,7 @@ pub struct PatientViewLink {
     pub last_used_at_ms: Option<i64>,
 }
 
-fn patient_view_link_from_row(r: &SqliteRow) -> Result<PatientViewLink> {
+fn patient_view_link_from_row(r: &AnyRow) -> Result<PatientViewLink> {
     Ok(PatientViewLink {
         id: parse_uuid(r.try_get("id")?, "patient_view_links.id")?,
         patient_id: parse_uuid(r.try_get("patient_id")?, "patient_view_links.patient_id")?,
@@ -1073,7 +1075,7 @@ fn patient_view_link_from_row(r: &SqliteRow) -> Result<PatientViewLink> {
 impl Db {
     /// A patient by id, without any authorisation check (callers have done it).
     pub async fn patient_by_id(&self, patient: Uuid) -> Result<Option<Patient>> {
-        let row = sqlx::query("SELECT * FROM patients WHERE id = ?")
+        let row = sqlx::query("SELECT * FROM patients WHERE id = $1")
             .bind(patient.to_string())
             .fetch_optional(&self.read)
             .await?;
@@ -1088,7 +1090,7 @@ impl Db {
     ) -> Result<()> {
         sqlx::query(
             "INSERT INTO patient_view_links (id, patient_id, token_hash, created_by, created_at_ms, expires_at_ms)
-             VALUES (?, ?, ?, ?, ?, ?)",
+             VALUES ($1, $2, $3, $4, $5, $6)",
         )
         .bind(link.id.to_string())
         .bind(link.patient_id.to_string())
@@ -1104,7 +1106,7 @@ impl Db {
     /// All links of a patient, newest first.
     pub async fn patient_view_links_of(&self, patient: Uuid) -> Result<Vec<PatientViewLink>> {
         let rows = sqlx::query(
-            "SELECT * FROM patient_view_links WHERE patient_id = ? ORDER BY created_at_ms DESC",
+            "SELECT * FROM patient_view_links WHERE patient_id = $1 ORDER BY created_at_ms DESC",
         )
         .bind(patient.to_string())
         .fetch_all(&self.read)
@@ -1117,15 +1119,15 @@ impl Db {
     pub async fn revoke_patient_view_link(&self, patient: Uuid, link: Uuid) -> Result<bool> {
         let mut tx = self.write.begin().await?;
         let res = sqlx::query(
-            "UPDATE patient_view_links SET revoked_at_ms = ?
-             WHERE id = ? AND patient_id = ? AND revoked_at_ms IS NULL",
+            "UPDATE patient_view_links SET revoked_at_ms = $1
+             WHERE id = $2 AND patient_id = $3 AND revoked_at_ms IS NULL",
         )
         .bind(now_ms())
         .bind(link.to_string())
         .bind(patient.to_string())
         .execute(&mut *tx)
         .await?;
-        sqlx::query("DELETE FROM patient_view_sessions WHERE link_id = ?")
+        sqlx::query("DELETE FROM patient_view_sessions WHERE link_id = $1")
             .bind(link.to_string())
             .execute(&mut *tx)
             .await?;
@@ -1145,8 +1147,8 @@ impl Db {
         let now = now_ms();
         let mut tx = self.write.begin().await?;
         let row = sqlx::query(
-            "UPDATE patient_view_links SET last_used_at_ms = ?
-             WHERE token_hash = ? AND revoked_at_ms IS NULL AND expires_at_ms > ?
+            "UPDATE patient_view_links SET last_used_at_ms = $1
+             WHERE token_hash = $2 AND revoked_at_ms IS NULL AND expires_at_ms > $3
              RETURNING *",
         )
         .bind(now)
@@ -1159,13 +1161,13 @@ impl Db {
         };
         let link = patient_view_link_from_row(&row)?;
         let expires = session_expires_at_ms.min(link.expires_at_ms);
-        sqlx::query("DELETE FROM patient_view_sessions WHERE expires_at_ms < ?")
+        sqlx::query("DELETE FROM patient_view_sessions WHERE expires_at_ms < $1")
             .bind(now)
             .execute(&mut *tx)
             .await?;
         sqlx::query(
             "INSERT INTO patient_view_sessions (token_hash, link_id, created_at_ms, expires_at_ms)
-             VALUES (?, ?, ?, ?)",
+             VALUES ($1, $2, $3, $4)",
         )
         .bind(session_token_hash)
         .bind(link.id.to_string())
@@ -1187,8 +1189,8 @@ impl Db {
         let row = sqlx::query(
             "SELECT l.*, s.expires_at_ms AS session_expires_at_ms
              FROM patient_view_sessions s JOIN patient_view_links l ON l.id = s.link_id
-             WHERE s.token_hash = ? AND s.expires_at_ms > ? AND l.revoked_at_ms IS NULL
-               AND l.expires_at_ms > ?",
+             WHERE s.token_hash = $1 AND s.expires_at_ms > $2 AND l.revoked_at_ms IS NULL
+               AND l.expires_at_ms > $3",
         )
         .bind(session_token_hash)
         .bind(now)
@@ -1206,7 +1208,7 @@ impl Db {
 
     /// Ends a patient-view session.
     pub async fn delete_patient_view_session(&self, session_token_hash: &str) -> Result<()> {
-        sqlx::query("DELETE FROM patient_view_sessions WHERE token_hash = ?")
+        sqlx::query("DELETE FROM patient_view_sessions WHERE token_hash = $1")
             .bind(session_token_hash)
             .execute(&self.write)
             .await?;

@@ -343,7 +343,7 @@ struct LiveSession {
     touched: Instant,
 }
 
-type Tx = sqlx::Transaction<'static, sqlx::Sqlite>;
+type Tx = sqlx::Transaction<'static, sqlx::Any>;
 
 enum Reply {
     Start(oneshot::Sender<Result<StartOutcome>>, StartOutcome),
@@ -507,7 +507,7 @@ impl Writer {
     async fn commit_group(&mut self, group: Vec<WriteOp>) {
         let mut replies = Vec::with_capacity(group.len());
         let (t, ops) = (Instant::now(), group.len());
-        let mut tx = match self.db.write.begin_with("BEGIN IMMEDIATE").await {
+        let mut tx = match self.db.begin_write().await {
             Ok(tx) => tx,
             Err(e) => {
                 let e = StoreError::from(e);
@@ -773,7 +773,7 @@ impl Writer {
         if s.ended {
             return Ok((EndOutcome::Ended, false));
         }
-        sqlx::query("UPDATE sessions SET ended_at_ms = ? WHERE id = ? AND ended_at_ms IS NULL")
+        sqlx::query("UPDATE sessions SET ended_at_ms = $1 WHERE id = $2 AND ended_at_ms IS NULL")
             .bind(ended_at_ms)
             .bind(session.to_string())
             .execute(&mut **tx)
@@ -915,10 +915,21 @@ struct StagedRow {
 /// Rows per multi-row insert (6 bound values each, far below SQLite's 32766 limit).
 const INSERT_ROWS: usize = 1000;
 
-/// `head VALUES (?, ..), (?, ..), ...`: `rows` rows of `columns` placeholders.
+/// `head VALUES ($1, ..), ($k, ..), ...`: `rows` rows of `columns` numbered placeholders
+/// (the form both SQLite and PostgreSQL read).
 fn multi_row_insert(head: &str, columns: usize, rows: usize) -> String {
-    let row = format!("({})", vec!["?"; columns].join(", "));
-    format!("{head} VALUES {}", vec![row; rows].join(", "))
+    use std::fmt::Write;
+    let mut sql = format!("{head} VALUES ");
+    for r in 0..rows {
+        sql.push_str(if r == 0 { "(" } else { ", (" });
+        for c in 0..columns {
+            let sep = if c == 0 { "" } else { ", " };
+            // Writing to a String cannot fail.
+            let _ = write!(sql, "{sep}${}", r * columns + c + 1);
+        }
+        sql.push(')');
+    }
+    sql
 }
 
 /// Inserts chunk rows into `session_chunks`, [`INSERT_ROWS`] per statement (the
@@ -1129,7 +1140,7 @@ async fn prepare_compaction(db: Db, table: usize) -> Result<Prepared> {
 /// One transaction: the prepared chunks into `session_chunks`, their staging table
 /// emptied (all of it is what was read: nothing was added to it since).
 async fn apply_compaction(db: &Db, p: &Prepared) -> Result<()> {
-    let mut tx = db.write.begin_with("BEGIN IMMEDIATE").await?;
+    let mut tx = db.begin_write().await?;
     insert_chunks(&mut tx, &p.chunks).await?;
     let sql = format!("DELETE FROM {}", STAGE[p.table]);
     let deleted = sqlx::query(sqlx::AssertSqlSafe(sql))
@@ -1148,7 +1159,7 @@ async fn apply_compaction(db: &Db, p: &Prepared) -> Result<()> {
 
 async fn load_session(tx: &mut Tx, session: Uuid) -> Result<Option<LiveSession>> {
     let sid = session.to_string();
-    let Some(row) = sqlx::query("SELECT device_id, ended_at_ms FROM sessions WHERE id = ?")
+    let Some(row) = sqlx::query("SELECT device_id, ended_at_ms FROM sessions WHERE id = $1")
         .bind(&sid)
         .fetch_optional(&mut **tx)
         .await?
@@ -1160,7 +1171,7 @@ async fn load_session(tx: &mut Tx, session: Uuid) -> Result<Option<LiveSession>>
     let ended: Option<i64> = row.try_get("ended_at_ms")?;
     let mut stored = SeqRanges::default();
     let chunks = sqlx::query(
-        "SELECT seq_first, seq_last FROM session_chunks WHERE session_id = ? ORDER BY seq_first",
+        "SELECT seq_first, seq_last FROM session_chunks WHERE session_id = $1 ORDER BY seq_first",
     )
     .bind(&sid)
     .fetch_all(&mut **tx)
@@ -1179,7 +1190,7 @@ async fn load_session(tx: &mut Tx, session: Uuid) -> Result<Option<LiveSession>>
     for (table, name) in STAGE.iter().enumerate() {
         // A full scan, but of a table holding about a second of batches.
         let sql = format!(
-            "SELECT seq, n_samples, t_first_us, t_last_us FROM {name} WHERE session_id = ?"
+            "SELECT seq, n_samples, t_first_us, t_last_us FROM {name} WHERE session_id = $1"
         );
         let rows = sqlx::query(sqlx::AssertSqlSafe(sql))
             .bind(&sid)
@@ -1216,7 +1227,7 @@ async fn stored_outcome(
 ) -> Result<BatchOutcome> {
     let existing = sqlx::query(
         "SELECT seq_first, seq_last, n_samples, t_first_us, t_last_us, data, batch_sizes
-         FROM session_chunks WHERE session_id = ? AND seq_first <= ? ORDER BY seq_first DESC LIMIT 1",
+         FROM session_chunks WHERE session_id = $1 AND seq_first <= $2 ORDER BY seq_first DESC LIMIT 1",
     )
     .bind(session.to_string())
     .bind(seq)
@@ -1285,7 +1296,7 @@ async fn apply_start(
     device: Uuid,
     patient: Uuid,
 ) -> Result<(StartOutcome, bool)> {
-    let row = sqlx::query("SELECT device_id, patient_id FROM sessions WHERE id = ?")
+    let row = sqlx::query("SELECT device_id, patient_id FROM sessions WHERE id = $1")
         .bind(s.session_id.to_string())
         .fetch_optional(&mut **tx)
         .await?;
@@ -1304,7 +1315,7 @@ async fn apply_start(
     }
     sqlx::query(
         "INSERT INTO sessions (id, patient_id, device_id, side, exercise, started_at_ms, sample_rate_hz, calibration_quality)
-         VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8)",
     )
     .bind(s.session_id.to_string())
     .bind(patient.to_string())
@@ -1391,7 +1402,7 @@ async fn merge_session(db: &Db, session: Uuid) -> Result<usize> {
     // milliseconds to re-encode; ingestion must not wait for that).
     let rows = sqlx::query(
         "SELECT seq_first, seq_last, n_samples, data, batch_sizes FROM session_chunks
-         WHERE session_id = ? ORDER BY seq_first",
+         WHERE session_id = $1 ORDER BY seq_first",
     )
     .bind(&sid)
     .fetch_all(&db.read)
@@ -1427,10 +1438,10 @@ async fn merge_session(db: &Db, session: Uuid) -> Result<usize> {
     })
     .await
     .map_err(|_| StoreError::Corrupt("chunk encoding panicked"))?;
-    let mut tx = db.write.begin_with("BEGIN IMMEDIATE").await?;
+    let mut tx = db.begin_write().await?;
     for (m, parts) in merged.iter().zip(parts) {
         let deleted = sqlx::query(
-            "DELETE FROM session_chunks WHERE session_id = ? AND seq_first >= ? AND seq_first <= ?",
+            "DELETE FROM session_chunks WHERE session_id = $1 AND seq_first >= $2 AND seq_first <= $3",
         )
         .bind(&sid)
         .bind(m.seq_first)
@@ -1448,7 +1459,7 @@ async fn merge_session(db: &Db, session: Uuid) -> Result<usize> {
         }
     }
     insert_chunks(&mut tx, &merged).await?;
-    sqlx::query("UPDATE sessions SET chunks_merged_at_ms = ? WHERE id = ?")
+    sqlx::query("UPDATE sessions SET chunks_merged_at_ms = $1 WHERE id = $2")
         .bind(now_ms())
         .bind(&sid)
         .execute(&mut *tx)
@@ -1469,7 +1480,7 @@ mod tests {
     fn multi_row_insert_has_one_placeholder_per_value() {
         assert_eq!(
             multi_row_insert("INSERT INTO t (a, b)", 2, 3),
-            "INSERT INTO t (a, b) VALUES (?, ?), (?, ?), (?, ?)"
+            "INSERT INTO t (a, b) VALUES ($1, $2), ($3, $4), ($5, $6)"
         );
     }
 
@@ -1602,8 +1613,8 @@ mod tests {
             .unwrap()
     }
 
-    const STAGED: &str = "SELECT (SELECT COUNT(*) FROM live_batches_a WHERE session_id = ?1) + (SELECT COUNT(*) FROM live_batches_b WHERE session_id = ?1)";
-    const CHUNKS: &str = "SELECT COUNT(*) FROM session_chunks WHERE session_id = ?";
+    const STAGED: &str = "SELECT (SELECT COUNT(*) FROM live_batches_a WHERE session_id = $1) + (SELECT COUNT(*) FROM live_batches_b WHERE session_id = $1)";
+    const CHUNKS: &str = "SELECT COUNT(*) FROM session_chunks WHERE session_id = $1";
 
     #[tokio::test]
     async fn duplicates_and_conflicts_are_told_apart_staged_and_compacted() {
@@ -1647,7 +1658,7 @@ mod tests {
         // The three consecutive batches became one chunk that records their sizes.
         assert_eq!(count(&f.db, CHUNKS, sid).await, 1);
         let sizes: Vec<u8> =
-            sqlx::query_scalar("SELECT batch_sizes FROM session_chunks WHERE session_id = ?")
+            sqlx::query_scalar("SELECT batch_sizes FROM session_chunks WHERE session_id = $1")
                 .bind(sid.to_string())
                 .fetch_one(&f.db.read)
                 .await
@@ -1706,7 +1717,7 @@ mod tests {
         // batches became one plain chunk at the compaction; the merge deflates it.)
         assert_eq!(count(&f.db, CHUNKS, sid).await, 1);
         let data: Vec<u8> =
-            sqlx::query_scalar("SELECT data FROM session_chunks WHERE session_id = ?")
+            sqlx::query_scalar("SELECT data FROM session_chunks WHERE session_id = $1")
                 .bind(sid.to_string())
                 .fetch_one(&f.db.read)
                 .await

@@ -28,7 +28,7 @@ async fn a_database_of_the_previous_release_is_carried_forward() {
     ] {
         std::fs::copy(
             std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-                .join("../migrations")
+                .join("../migrations/sqlite")
                 .join(name),
             migs.join(name),
         )

@@ -4,8 +4,9 @@
 use std::str::FromStr;
 
 use serde::{Deserialize, Serialize};
-use sqlx::sqlite::{SqlitePool, SqliteRow};
-use sqlx::{Row, Sqlite, Transaction};
+use sqlx::AnyPool;
+use sqlx::any::AnyRow;
+use sqlx::{Any, Row, Transaction};
 use telearm_exercise::{ExerciseId, Language, catalogue::from_legacy_name};
 pub use telearm_wire::PlanItem;
 use telearm_wire::{PainPhase, PainReport, SetEnd, SetStart, Side};
@@ -124,18 +125,18 @@ pub struct QuickDashRow {
     pub answers: Vec<Option<u8>>,
 }
 
-fn side_col(r: &SqliteRow, col: &'static str) -> Result<Side> {
+fn side_col(r: &AnyRow, col: &'static str) -> Result<Side> {
     let v: String = r.try_get(col)?;
     Side::from_str(&v).map_err(|_| StoreError::Corrupt(col))
 }
 
-fn opt_u32(r: &SqliteRow, col: &'static str) -> Result<Option<u32>> {
+fn opt_u32(r: &AnyRow, col: &'static str) -> Result<Option<u32>> {
     let v: Option<i64> = r.try_get(col)?;
     v.map(|v| u32::try_from(v).map_err(|_| StoreError::Corrupt(col)))
         .transpose()
 }
 
-fn set_from_row(r: &SqliteRow) -> Result<SetRow> {
+fn set_from_row(r: &AnyRow) -> Result<SetRow> {
     let exercise: String = r.try_get("exercise")?;
     let source: String = r.try_get("source")?;
     let pid: Option<String> = r.try_get("prescription_id")?;
@@ -162,14 +163,14 @@ fn set_from_row(r: &SqliteRow) -> Result<SetRow> {
 
 /// Inserts a plan's items (inside the prescription's transaction).
 pub(super) async fn insert_items(
-    tx: &mut Transaction<'static, Sqlite>,
+    tx: &mut Transaction<'static, Any>,
     prescription: Uuid,
     items: &[PlanItem],
 ) -> Result<()> {
     for (k, it) in items.iter().enumerate() {
         sqlx::query(
             "INSERT INTO prescription_items (prescription_id, position, exercise, side, sets, repetitions, goal_deg, tolerance_deg, hold_s, rest_s, trunk_threshold_deg)
-             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11)",
         )
         .bind(prescription.to_string())
         .bind(k as i64)
@@ -193,7 +194,7 @@ pub(super) async fn insert_items(
 /// the old target's upper end for the exercise's joint when there was one (else the
 /// catalogue default), the catalogue's tolerance, 30 s rest, the side of the patient's
 /// latest session (else right). Idempotent: prescriptions that have items are left alone.
-pub(super) async fn carry_forward_prescriptions(pool: &SqlitePool) -> Result<()> {
+pub(super) async fn carry_forward_prescriptions(pool: &AnyPool) -> Result<()> {
     let rows = sqlx::query(
         "SELECT p.id, p.patient_id, p.exercises, p.target_repetitions FROM prescriptions p
          WHERE NOT EXISTS (SELECT 1 FROM prescription_items i WHERE i.prescription_id = p.id)",
@@ -208,7 +209,7 @@ pub(super) async fn carry_forward_prescriptions(pool: &SqlitePool) -> Result<()>
         let names: Vec<String> = serde_json::from_str(&names)
             .map_err(|_| StoreError::Corrupt("prescriptions.exercises"))?;
         let side: Option<String> = sqlx::query_scalar(
-            "SELECT side FROM sessions WHERE patient_id = ? ORDER BY started_at_ms DESC LIMIT 1",
+            "SELECT side FROM sessions WHERE patient_id = $1 ORDER BY started_at_ms DESC LIMIT 1",
         )
         .bind(&patient)
         .fetch_optional(pool)
@@ -217,7 +218,7 @@ pub(super) async fn carry_forward_prescriptions(pool: &SqlitePool) -> Result<()>
             .and_then(|s| Side::from_str(&s).ok())
             .unwrap_or_default();
         let targets = sqlx::query(
-            "SELECT joint, max_deg FROM prescription_targets WHERE prescription_id = ?",
+            "SELECT joint, max_deg FROM prescription_targets WHERE prescription_id = $1",
         )
         .bind(&id)
         .fetch_all(pool)
@@ -261,7 +262,7 @@ impl Db {
     /// The items of a prescription in order.
     pub(super) async fn items_of(&self, prescription: &str) -> Result<Vec<PlanItem>> {
         let rows = sqlx::query(
-            "SELECT * FROM prescription_items WHERE prescription_id = ? ORDER BY position",
+            "SELECT * FROM prescription_items WHERE prescription_id = $1 ORDER BY position",
         )
         .bind(prescription)
         .fetch_all(&self.read)
@@ -288,7 +289,7 @@ impl Db {
     /// The sets of a session in order.
     pub async fn sets_of(&self, session: Uuid) -> Result<Vec<SetRow>> {
         let rows =
-            sqlx::query("SELECT * FROM session_sets WHERE session_id = ? ORDER BY set_index")
+            sqlx::query("SELECT * FROM session_sets WHERE session_id = $1 ORDER BY set_index")
                 .bind(session.to_string())
                 .fetch_all(&self.read)
                 .await?;
@@ -298,7 +299,7 @@ impl Db {
     /// Whether `device` recorded `session`, and whether the session has ended.
     async fn session_of_device(&self, device: Uuid, session: Uuid) -> Result<Option<bool>> {
         let row: Option<(String, Option<i64>)> =
-            sqlx::query_as("SELECT device_id, ended_at_ms FROM sessions WHERE id = ?")
+            sqlx::query_as("SELECT device_id, ended_at_ms FROM sessions WHERE id = $1")
                 .bind(session.to_string())
                 .fetch_optional(&self.write)
                 .await?;
@@ -309,7 +310,7 @@ impl Db {
 
     /// Forgets a session's cached results (a mark arrived after they were computed).
     async fn invalidate_results(&self, session: Uuid) -> Result<()> {
-        sqlx::query("DELETE FROM session_results WHERE session_id = ?")
+        sqlx::query("DELETE FROM session_results WHERE session_id = $1")
             .bind(session.to_string())
             .execute(&self.write)
             .await?;
@@ -324,7 +325,7 @@ impl Db {
         let plan = m.plan.as_ref();
         let done = sqlx::query(
             "INSERT INTO session_sets (session_id, set_index, exercise, side, source, start_us, prescription_id, item_index, set_number, planned_sets, planned_repetitions, goal_deg, tolerance_deg)
-             VALUES (?, ?, ?, ?, 'marked', ?, ?, ?, ?, ?, ?, ?, ?) ON CONFLICT DO NOTHING",
+             VALUES ($1, $2, $3, $4, 'marked', $5, $6, $7, $8, $9, $10, $11, $12) ON CONFLICT DO NOTHING",
         )
         .bind(m.session_id.to_string())
         .bind(i64::from(m.set_index))
@@ -365,8 +366,8 @@ impl Db {
             return Ok(MarkOutcome::NotYours);
         };
         let done = sqlx::query(
-            "UPDATE session_sets SET end_us = ?, agent_repetitions = ?
-             WHERE session_id = ? AND set_index = ? AND end_us IS NULL AND start_us <= ?",
+            "UPDATE session_sets SET end_us = $1, agent_repetitions = $2
+             WHERE session_id = $3 AND set_index = $4 AND end_us IS NULL AND start_us <= $5",
         )
         .bind(m.t_us)
         .bind(i64::from(m.repetitions))
@@ -418,7 +419,7 @@ impl Db {
             PainPhase::Before => "pain_before",
             PainPhase::After => "pain_after",
         };
-        let sql = format!("UPDATE sessions SET {col} = ? WHERE id = ? AND {col} IS NULL");
+        let sql = format!("UPDATE sessions SET {col} = $1 WHERE id = $2 AND {col} IS NULL");
         let done = sqlx::query(sqlx::AssertSqlSafe(sql))
             .bind(score)
             .bind(session.to_string())
@@ -427,7 +428,7 @@ impl Db {
         if done.rows_affected() == 1 {
             return Ok(MarkOutcome::Stored);
         }
-        let sql = format!("SELECT {col} FROM sessions WHERE id = ?");
+        let sql = format!("SELECT {col} FROM sessions WHERE id = $1");
         let stored: Option<Option<i64>> = sqlx::query_scalar(sqlx::AssertSqlSafe(sql))
             .bind(session.to_string())
             .fetch_optional(&self.write)
@@ -442,7 +443,7 @@ impl Db {
     /// Replaces a patient's clinical context.
     pub async fn set_clinical_context(&self, patient: Uuid, c: &ClinicalContext) -> Result<()> {
         sqlx::query(
-            "UPDATE patients SET diagnosis = ?, icd10 = ?, affected_side = ?, dominant_side = ?, language = ? WHERE id = ?",
+            "UPDATE patients SET diagnosis = $1, icd10 = $2, affected_side = $3, dominant_side = $4, language = $5 WHERE id = $6",
         )
         .bind(&c.diagnosis)
         .bind(&c.icd10)
@@ -457,7 +458,7 @@ impl Db {
 
     /// Sets only the patient's language (the patient may change it).
     pub async fn set_language(&self, patient: Uuid, language: Language) -> Result<()> {
-        sqlx::query("UPDATE patients SET language = ? WHERE id = ?")
+        sqlx::query("UPDATE patients SET language = $1 WHERE id = $2")
             .bind(language.code())
             .bind(patient.to_string())
             .execute(&self.write)
@@ -469,7 +470,7 @@ impl Db {
     pub async fn add_note(&self, patient: Uuid, author: Uuid, body: &str) -> Result<Uuid> {
         let id = Uuid::new_v4();
         sqlx::query(
-            "INSERT INTO patient_notes (id, patient_id, author_id, created_at_ms, body) VALUES (?, ?, ?, ?, ?)",
+            "INSERT INTO patient_notes (id, patient_id, author_id, created_at_ms, body) VALUES ($1, $2, $3, $4, $5)",
         )
         .bind(id.to_string())
         .bind(patient.to_string())
@@ -485,7 +486,7 @@ impl Db {
     pub async fn notes_of(&self, patient: Uuid) -> Result<Vec<Note>> {
         let rows = sqlx::query(
             "SELECT n.id, n.author_id, u.display_name, n.created_at_ms, n.body FROM patient_notes n
-             JOIN users u ON u.id = n.author_id WHERE n.patient_id = ? ORDER BY n.created_at_ms DESC, n.id",
+             JOIN users u ON u.id = n.author_id WHERE n.patient_id = $1 ORDER BY n.created_at_ms DESC, n.id",
         )
         .bind(patient.to_string())
         .fetch_all(&self.read)
@@ -513,7 +514,7 @@ impl Db {
         let answers = serde_json::to_string(q.answers())
             .map_err(|_| StoreError::Corrupt("quickdash answers"))?;
         sqlx::query(
-            "INSERT INTO quickdash_responses (id, patient_id, answered_at_ms, answers, score) VALUES (?, ?, ?, ?, ?)",
+            "INSERT INTO quickdash_responses (id, patient_id, answered_at_ms, answers, score) VALUES ($1, $2, $3, $4, $5)",
         )
         .bind(Uuid::new_v4().to_string())
         .bind(patient.to_string())
@@ -528,7 +529,7 @@ impl Db {
     /// A patient's QuickDASH scores, oldest first.
     pub async fn quickdash_of(&self, patient: Uuid) -> Result<Vec<QuickDashRow>> {
         let rows = sqlx::query(
-            "SELECT answered_at_ms, answers, score FROM quickdash_responses WHERE patient_id = ? ORDER BY answered_at_ms",
+            "SELECT answered_at_ms, answers, score FROM quickdash_responses WHERE patient_id = $1 ORDER BY answered_at_ms",
         )
         .bind(patient.to_string())
         .fetch_all(&self.read)
