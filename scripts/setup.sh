@@ -14,6 +14,7 @@ command -v firefox-esr >/dev/null 2>&1 || need_apt+=(firefox-esr xvfb) # web e2e
 command -v pdftotext >/dev/null 2>&1 || need_apt+=(poppler-utils)
 command -v curl >/dev/null 2>&1 || need_apt+=(curl)
 [ -f /usr/lib/x86_64-linux-gnu/faketime/libfaketime.so.1 ] || need_apt+=(faketime) # agent clock-jump fault test
+ls /usr/lib/postgresql/*/bin/pg_ctl >/dev/null 2>&1 || need_apt+=(postgresql) # the server suites on PostgreSQL (scripts/pg-cluster.sh)
 if [ ${#need_apt[@]} -gt 0 ]; then
   if [ "$(id -u)" = 0 ]; then
     echo "== apt-get install ${need_apt[*]}"

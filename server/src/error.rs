@@ -88,7 +88,9 @@ pub type Result<T, E = Error> = std::result::Result<T, E>;
 
 /// JSON request body and response, like `axum::Json`, except that a body that does not
 /// parse is answered in the API's error format (`{"error": "..."}`) instead of axum's
-/// plain-text rejection, so clients can rely on one error shape.
+/// plain-text rejection, so clients can rely on one error shape; and that text holding the
+/// NUL character is refused (400) on every route: no field means it, and PostgreSQL cannot
+/// store it in text (SQLite can: both backends answer the same).
 #[derive(Debug, Clone, Copy, Default)]
 pub struct Json<T>(pub T);
 
@@ -100,16 +102,45 @@ where
     type Rejection = Error;
 
     async fn from_request(req: axum::extract::Request, state: &S) -> Result<Self> {
-        match <Json_<T> as FromRequest<S>>::from_request(req, state).await {
-            Ok(Json_(v)) => Ok(Json(v)),
-            Err(rejection) => Err(Error::BadBody {
-                status: rejection.status(),
-                message: format!(
-                    "{}; send a JSON body as described in docs/api.md",
-                    rejection.body_text()
-                ),
-            }),
+        let value =
+            match <Json_<serde_json::Value> as FromRequest<S>>::from_request(req, state).await {
+                Ok(Json_(v)) => v,
+                Err(rejection) => {
+                    return Err(Error::BadBody {
+                        status: rejection.status(),
+                        message: format!(
+                            "{}; send a JSON body as described in docs/api.md",
+                            rejection.body_text()
+                        ),
+                    });
+                }
+            };
+        if holds_nul(&value) {
+            return Err(Error::BadRequest(
+                "text may not contain the NUL character (\\u0000); remove it and send again"
+                    .to_owned(),
+            ));
         }
+        // What axum's own extractor answers for a body of the wrong shape: 422.
+        serde_json::from_value(value)
+            .map(Json)
+            .map_err(|e| Error::BadBody {
+                status: StatusCode::UNPROCESSABLE_ENTITY,
+                message: format!(
+                    "Failed to deserialize the JSON body into the target type: {e}; send a JSON \
+                 body as described in docs/api.md"
+                ),
+            })
+    }
+}
+
+/// Whether any string (or object key) in `v` holds U+0000.
+fn holds_nul(v: &serde_json::Value) -> bool {
+    match v {
+        serde_json::Value::String(s) => s.contains('\0'),
+        serde_json::Value::Array(items) => items.iter().any(holds_nul),
+        serde_json::Value::Object(map) => map.iter().any(|(k, v)| k.contains('\0') || holds_nul(v)),
+        _ => false,
     }
 }
 

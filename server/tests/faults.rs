@@ -381,6 +381,11 @@ async fn a_full_database_refuses_batches_without_acknowledging_and_recovers() {
 #[tokio::test]
 async fn a_database_locked_by_another_process_delays_acknowledgements_but_loses_nothing() {
     use sqlx::{ConnectOptions, Connection};
+    if common::postgres_server().is_some() {
+        // A file lock is SQLite's; PostgreSQL locks rows and its restart is tested apart.
+        eprintln!("SQLite only: skipped on PostgreSQL");
+        return;
+    }
     let app = TestApp::spawn().await;
     let mut doc = app.user("doc", Role::Physician).await;
     let patient = doc.create_patient("Ana").await;

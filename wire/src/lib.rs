@@ -469,6 +469,13 @@ impl SessionStart {
                 limits::MAX_EXERCISE_BYTES
             )));
         }
+        // A name is text to show: control characters (NUL among them, which PostgreSQL
+        // cannot store) mean a broken or hostile agent.
+        if self.exercise.chars().any(char::is_control) {
+            return Err(WireError::BadSessionStart(
+                "exercise name must not contain control characters".to_owned(),
+            ));
+        }
         Ok(())
     }
 }
@@ -889,8 +896,13 @@ mod tests {
         let mut bad = ok.clone();
         bad.calibration_quality = 1.5;
         assert!(bad.validate().is_err());
-        let mut bad = ok;
+        let mut bad = ok.clone();
         bad.exercise = String::new();
         assert!(bad.validate().is_err());
+        let mut bad = ok;
+        bad.exercise = "elbow\u{0}flexion".into();
+        assert!(
+            matches!(bad.validate(), Err(WireError::BadSessionStart(m)) if m.contains("control"))
+        );
     }
 }

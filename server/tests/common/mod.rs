@@ -1,12 +1,14 @@
-//! Test harness: the real server on a random loopback port against a fresh SQLite file,
-//! a minimal HTTP/1.1 client (no extra dependency) and a WebSocket agent.
+//! Test harness: the real server on a random loopback port against a fresh database (a
+//! SQLite file, or a new PostgreSQL database when `TELEARM_TEST_POSTGRES` names a server:
+//! scripts/test.sh runs the server's suites a second time so), a minimal HTTP/1.1 client (no
+//! extra dependency) and a WebSocket agent.
 #![allow(clippy::unwrap_used, clippy::expect_used, dead_code)]
 
 use std::net::SocketAddr;
 use std::time::Duration;
 
 use futures_util::{SinkExt, StreamExt};
-use telearm_server::store::Role;
+use telearm_server::store::{Location, Role};
 use telearm_server::{Config, RunningServer, admin};
 use telearm_wire::{AgentMessage, Batch, Sample, ServerMessage, SessionStart, Side};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
@@ -22,10 +24,39 @@ pub struct TestApp {
     pub dir: tempfile::TempDir,
 }
 
+/// The PostgreSQL server the suites run against instead of SQLite (a URL of a database on
+/// it that the tests may connect to, to create their own), if any.
+pub fn postgres_server() -> Option<String> {
+    std::env::var("TELEARM_TEST_POSTGRES")
+        .ok()
+        .filter(|u| !u.is_empty())
+}
+
+/// A fresh database for one test: a new, empty PostgreSQL database when
+/// [`postgres_server`] names one, else `name` in `dir` (SQLite).
+pub async fn fresh_database(dir: &std::path::Path, name: &str) -> Location {
+    use sqlx::Connection;
+    let Some(server) = postgres_server() else {
+        return Location::Sqlite(dir.join(name));
+    };
+    let db = format!("t_{}", Uuid::new_v4().simple());
+    let mut admin = sqlx::postgres::PgConnection::connect(&server)
+        .await
+        .unwrap_or_else(|e| panic!("TELEARM_TEST_POSTGRES={server}: {e}"));
+    // The name is made here from a UUID.
+    sqlx::query(sqlx::AssertSqlSafe(format!("CREATE DATABASE {db}")))
+        .execute(&mut admin)
+        .await
+        .unwrap();
+    admin.close().await.ok();
+    let (prefix, _) = server.rsplit_once('/').unwrap();
+    Location::Postgres(format!("{prefix}/{db}"))
+}
+
 impl TestApp {
     pub async fn spawn() -> TestApp {
         let dir = tempfile::tempdir().unwrap();
-        let mut config = Config::new(dir.path().join("test.db"));
+        let mut config = Config::new(fresh_database(dir.path(), "test.db").await);
         config.listen = SocketAddr::from(([127, 0, 0, 1], 0));
         let server = telearm_server::spawn(config).await.unwrap();
         TestApp { server, dir }
