@@ -43,7 +43,7 @@ use tokio::sync::{mpsc, oneshot};
 use uuid::Uuid;
 
 use crate::chunk;
-use crate::store::{Db, Result, StoreError, now_ms};
+use crate::store::{Backend, Db, Result, StoreError, now_ms};
 
 /// Samples per merged chunk (30 s at 100 Hz): large enough that per-row overhead is small,
 /// small enough that a live read of part of a session stays cheap.
@@ -602,8 +602,38 @@ impl Writer {
                 return Err(e);
             }
         }
-        insert_staged(tx, self.active, &rows).await?;
-        *staged_now += rows.len();
+        match self.db.backend() {
+            Backend::Sqlite => {
+                insert_staged(tx, self.active, &rows).await?;
+                *staged_now += rows.len();
+            }
+            // PostgreSQL: straight into `session_chunks`, one chunk per batch. Its B-tree
+            // costs no page rewrite per session as SQLite's does, and the primary key is a
+            // duplicate record every instance shares: a batch that another instance stored
+            // (an agent that moved there and back) stays stored once. The staging tables
+            // stay empty, so compactions find nothing; merges at a session's end still run.
+            Backend::Postgres => {
+                let chunks: Vec<ChunkRow> = rows
+                    .into_iter()
+                    .map(|r| ChunkRow {
+                        session: r.session,
+                        seq_first: r.seq,
+                        seq_last: r.seq,
+                        t_first_us: r.meta.t_first_us,
+                        t_last_us: r.meta.t_last_us,
+                        n: r.meta.n,
+                        data: r.data,
+                        batch_sizes: None,
+                    })
+                    .collect();
+                insert_chunks_with(
+                    tx,
+                    &chunks,
+                    " ON CONFLICT (session_id, seq_first) DO NOTHING",
+                )
+                .await?;
+            }
+        }
         Ok(())
     }
 
@@ -623,6 +653,16 @@ impl Writer {
                 reply,
             } => match apply_start(tx, &start, device, patient).await {
                 Ok((o, created)) => {
+                    // A session started again is an agent that reconnected, perhaps after
+                    // sending to another instance meanwhile: what this one cached of it may
+                    // be behind the database; it is loaded afresh at its next batch (unless
+                    // this group already holds batches of it, which the cache then knows).
+                    if !created {
+                        let sid = start.session_id.to_string();
+                        if !rows.iter().any(|r| r.session == sid) {
+                            self.sessions.remove(&start.session_id);
+                        }
+                    }
                     if created {
                         self.sessions.insert(
                             start.session_id,
@@ -798,7 +838,12 @@ impl Writer {
             self.active = inactive;
             1 - inactive
         } else {
-            // Both tables are empty: everything ever staged is in session_chunks.
+            // Both tables are empty: everything ever staged is in session_chunks (on
+            // PostgreSQL, where batches go there directly, what the cache holds as staged
+            // was committed there by now).
+            for s in self.sessions.values_mut() {
+                s.staged.clear();
+            }
             for (_, done) in &mut self.ended {
                 *done = 2;
             }
@@ -935,12 +980,18 @@ fn multi_row_insert(head: &str, columns: usize, rows: usize) -> String {
 /// Inserts chunk rows into `session_chunks`, [`INSERT_ROWS`] per statement (the
 /// compaction's chunks and an ended session's merged ones).
 async fn insert_chunks(tx: &mut Tx, chunks: &[ChunkRow]) -> Result<()> {
+    insert_chunks_with(tx, chunks, "").await
+}
+
+/// [`insert_chunks`] with `tail` after the values (a constant `ON CONFLICT` clause).
+async fn insert_chunks_with(tx: &mut Tx, chunks: &[ChunkRow], tail: &'static str) -> Result<()> {
     for part in chunks.chunks(INSERT_ROWS) {
-        let sql = multi_row_insert(
+        let mut sql = multi_row_insert(
             "INSERT INTO session_chunks (session_id, seq_first, seq_last, t_first_us, t_last_us, n_samples, data, batch_sizes)",
             8,
             part.len(),
         );
+        sql.push_str(tail);
         // The SQL text contains only placeholders generated here.
         let mut q = sqlx::query(sqlx::AssertSqlSafe(sql));
         for c in part {
