@@ -403,6 +403,8 @@ pub struct RunningServer {
     pub addr: SocketAddr,
     /// Storage handle (for direct inspection).
     pub db: Db,
+    /// Where the storage is (another instance can be started on the same).
+    pub database: store::Location,
     /// The ingest writer (tests and the load benchmark call [`IngestWriter::settle`]).
     pub writer: IngestWriter,
     shutdown: watch::Sender<bool>,
@@ -438,6 +440,7 @@ pub async fn spawn(config: Config) -> anyhow::Result<RunningServer> {
     let (shutdown_tx, shutdown_rx) = watch::channel(false);
     let (writer, writer_task) = IngestWriter::start(db.clone());
     let state_writer = writer.clone();
+    let database = config.database.clone();
     let (conn_tx, mut conn_rx) = mpsc::channel::<()>(1);
     let state = AppState {
         db: db.clone(),
@@ -467,6 +470,7 @@ pub async fn spawn(config: Config) -> anyhow::Result<RunningServer> {
     Ok(RunningServer {
         addr,
         db,
+        database,
         writer: state_writer,
         shutdown: shutdown_tx,
         join,

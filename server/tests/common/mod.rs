@@ -56,7 +56,18 @@ pub async fn fresh_database(dir: &std::path::Path, name: &str) -> Location {
 impl TestApp {
     pub async fn spawn() -> TestApp {
         let dir = tempfile::tempdir().unwrap();
-        let mut config = Config::new(fresh_database(dir.path(), "test.db").await);
+        let location = fresh_database(dir.path(), "test.db").await;
+        TestApp::spawn_with(dir, Config::new(location)).await
+    }
+
+    /// Another instance on the same database as `self` (PostgreSQL: several instances).
+    pub async fn spawn_beside(&self) -> TestApp {
+        let dir = tempfile::tempdir().unwrap();
+        TestApp::spawn_with(dir, Config::new(self.server.database.clone())).await
+    }
+
+    /// The server with `config`, listening on a free loopback port.
+    pub async fn spawn_with(dir: tempfile::TempDir, mut config: Config) -> TestApp {
         config.listen = SocketAddr::from(([127, 0, 0, 1], 0));
         let server = telearm_server::spawn(config).await.unwrap();
         TestApp { server, dir }
