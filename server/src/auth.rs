@@ -13,10 +13,8 @@
 //!   error text never says whether the user exists, and an unknown user still costs one
 //!   argon2 verification so timing does not tell either.
 
-use std::collections::HashMap;
 use std::net::{IpAddr, SocketAddr};
-use std::sync::Mutex;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use crate::error::Json;
 use argon2::{Argon2, PasswordHasher, PasswordVerifier};
@@ -30,7 +28,7 @@ use uuid::Uuid;
 
 use crate::AppState;
 use crate::error::{Error, Result};
-use crate::store::{Role, User, now_ms};
+use crate::store::{Db, Role, User, now_ms};
 
 /// Name of the session cookie.
 pub const COOKIE_NAME: &str = "telearm_session";
@@ -156,11 +154,11 @@ impl FromRequestParts<AppState> for CurrentUser {
     }
 }
 
-/// Sliding-window counter of failed logins.
+/// Sliding-window limit of failed logins, counted in the database (`login_failures`) so
+/// that every instance of a clinic sees the same count: a guesser who is spread over
+/// several instances by the load balancer is stopped as soon as on one.
 #[derive(Debug, Default)]
-pub struct LoginLimiter {
-    failures: Mutex<HashMap<String, Vec<Instant>>>,
-}
+pub struct LoginLimiter;
 
 /// Failed logins allowed per user name per window.
 pub const MAX_FAILURES_PER_USER: usize = 5;
@@ -168,61 +166,58 @@ pub const MAX_FAILURES_PER_USER: usize = 5;
 pub const MAX_FAILURES_PER_ADDR: usize = 20;
 /// Window length.
 pub const FAILURE_WINDOW: Duration = Duration::from_secs(15 * 60);
-/// Most keys tracked (memory bound); the oldest half is dropped beyond it.
-const MAX_TRACKED: usize = 100_000;
+
+fn window_ms() -> i64 {
+    FAILURE_WINDOW.as_millis() as i64
+}
 
 impl LoginLimiter {
+    fn user_key(username: &str) -> String {
+        format!("u:{}", username.to_lowercase())
+    }
+
     fn keys(username: &str, addr: IpAddr) -> [(String, usize); 2] {
         [
-            (
-                format!("u:{}", username.to_lowercase()),
-                MAX_FAILURES_PER_USER,
-            ),
+            (Self::user_key(username), MAX_FAILURES_PER_USER),
             (format!("a:{addr}"), MAX_FAILURES_PER_ADDR),
         ]
     }
 
-    /// Seconds to wait if blocked.
-    pub fn blocked(&self, username: &str, addr: IpAddr) -> Option<u64> {
-        let now = Instant::now();
-        let map = self.failures.lock().unwrap_or_else(|p| p.into_inner());
+    /// Seconds to wait if blocked: the `max`-th most recent failure of a key leaves the
+    /// window then.
+    pub async fn blocked(
+        &self,
+        db: &Db,
+        username: &str,
+        addr: IpAddr,
+    ) -> crate::store::Result<Option<u64>> {
+        let now = now_ms();
         let mut wait = None;
         for (key, max) in Self::keys(username, addr) {
-            if let Some(v) = map.get(&key) {
-                let recent: Vec<&Instant> =
-                    v.iter().filter(|t| now - **t < FAILURE_WINDOW).collect();
-                if recent.len() >= max
-                    && let Some(oldest) = recent.first()
-                {
-                    let s = (FAILURE_WINDOW - (now - **oldest)).as_secs().max(1);
-                    wait = Some(wait.map_or(s, |w: u64| w.max(s)));
-                }
+            let recent = db.login_failures(&key, now - window_ms(), max).await?;
+            if recent.len() >= max
+                && let Some(oldest) = recent.iter().min()
+            {
+                let s = ((window_ms() - (now - oldest)).max(0) as u64)
+                    .div_ceil(1000)
+                    .max(1);
+                wait = Some(wait.map_or(s, |w: u64| w.max(s)));
             }
         }
-        wait
+        Ok(wait)
     }
 
-    /// Records a failure.
-    pub fn fail(&self, username: &str, addr: IpAddr) {
-        let now = Instant::now();
-        let mut map = self.failures.lock().unwrap_or_else(|p| p.into_inner());
-        if map.len() > MAX_TRACKED {
-            map.retain(|_, v| v.last().is_some_and(|t| now - *t < FAILURE_WINDOW));
-        }
-        for (key, max) in Self::keys(username, addr) {
-            let v = map.entry(key).or_default();
-            v.retain(|t| now - *t < FAILURE_WINDOW);
-            v.push(now);
-            if v.len() > max {
-                v.remove(0);
-            }
-        }
+    /// Records a failure (and forgets those older than the window).
+    pub async fn fail(&self, db: &Db, username: &str, addr: IpAddr) -> crate::store::Result<()> {
+        let keys = Self::keys(username, addr);
+        let now = now_ms();
+        db.record_login_failure(&[&keys[0].0, &keys[1].0], now, now - window_ms())
+            .await
     }
 
     /// Forgets a user's failures after a successful login.
-    pub fn succeed(&self, username: &str) {
-        let mut map = self.failures.lock().unwrap_or_else(|p| p.into_inner());
-        map.remove(&format!("u:{}", username.to_lowercase()));
+    pub async fn succeed(&self, db: &Db, username: &str) -> crate::store::Result<()> {
+        db.clear_login_failures(&Self::user_key(username)).await
     }
 }
 
@@ -261,7 +256,11 @@ pub async fn login(
     Json(req): Json<LoginRequest>,
 ) -> Result<Response> {
     let ip = addr.ip();
-    if let Some(wait) = state.login_limiter.blocked(&req.username, ip) {
+    if let Some(wait) = state
+        .login_limiter
+        .blocked(&state.db, &req.username, ip)
+        .await?
+    {
         return Err(Error::TooManyRequests(wait));
     }
     let user = state.db.user_by_username(&req.username).await?;
@@ -276,12 +275,18 @@ pub async fn login(
     let user = match (ok, user) {
         (true, Some(u)) => u,
         _ => {
-            state.login_limiter.fail(&req.username, ip);
+            state
+                .login_limiter
+                .fail(&state.db, &req.username, ip)
+                .await?;
             tracing::info!(username = %req.username, %ip, "login failed");
             return Err(Error::BadCredentials);
         }
     };
-    state.login_limiter.succeed(&req.username);
+    state
+        .login_limiter
+        .succeed(&state.db, &req.username)
+        .await?;
     let token = random_hex(32)?;
     let csrf_token = random_hex(32)?;
     let ttl = state.config.session_ttl;
@@ -365,18 +370,29 @@ mod tests {
         assert_eq!(cookie(&h, "c"), None);
     }
 
-    #[test]
-    fn limiter_blocks_after_limit_per_user() {
-        let l = LoginLimiter::default();
+    #[tokio::test]
+    async fn limiter_blocks_after_limit_per_user() {
+        let dir = tempfile::tempdir().unwrap();
+        let db = Db::open(dir.path().join("l.db")).await.unwrap();
+        let l = LoginLimiter;
         let ip: IpAddr = [127, 0, 0, 1].into();
         for _ in 0..MAX_FAILURES_PER_USER - 1 {
-            l.fail("Alice", ip);
+            l.fail(&db, "Alice", ip).await.unwrap();
         }
-        assert_eq!(l.blocked("alice", ip), None);
-        l.fail("alice", ip);
-        assert!(l.blocked("ALICE", ip).is_some());
-        assert_eq!(l.blocked("bob", ip), None);
-        l.succeed("alice");
-        assert_eq!(l.blocked("alice", ip), None);
+        assert_eq!(l.blocked(&db, "alice", ip).await.unwrap(), None);
+        l.fail(&db, "alice", ip).await.unwrap();
+        let wait = l.blocked(&db, "ALICE", ip).await.unwrap();
+        // The window is 15 minutes and the failures are a moment old.
+        assert!(wait.is_some_and(|w| (890..=900).contains(&w)), "{wait:?}");
+        assert_eq!(l.blocked(&db, "bob", ip).await.unwrap(), None);
+        l.succeed(&db, "alice").await.unwrap();
+        assert_eq!(l.blocked(&db, "alice", ip).await.unwrap(), None);
+        // The address still counts its failures: 20 in all block every name from it.
+        for k in 0..MAX_FAILURES_PER_ADDR - MAX_FAILURES_PER_USER {
+            l.fail(&db, &format!("user{k}"), ip).await.unwrap();
+        }
+        assert!(l.blocked(&db, "carol", ip).await.unwrap().is_some());
+        let other: IpAddr = [127, 0, 0, 2].into();
+        assert_eq!(l.blocked(&db, "carol", other).await.unwrap(), None);
     }
 }

@@ -447,7 +447,7 @@ pub async fn spawn(config: Config) -> anyhow::Result<RunningServer> {
         writer: writer.clone(),
         live: Arc::new(live::LiveHub::default()),
         config: Arc::new(config),
-        login_limiter: Arc::new(auth::LoginLimiter::default()),
+        login_limiter: Arc::new(auth::LoginLimiter),
         shutdown: shutdown_rx.clone(),
         connections: conn_tx,
     };

@@ -988,6 +988,53 @@ impl Db {
         Ok(self.size_bytes().await? - free * size)
     }
 
+    // ----- failed logins (migrations/0006, auth::LoginLimiter) -----
+
+    /// Times of the latest `max` failures of `key` after `since_ms`, newest first.
+    pub async fn login_failures(&self, key: &str, since_ms: i64, max: usize) -> Result<Vec<i64>> {
+        Ok(sqlx::query_scalar(
+            "SELECT at_ms FROM login_failures WHERE key = $1 AND at_ms > $2 ORDER BY at_ms DESC LIMIT $3",
+        )
+        .bind(key)
+        .bind(since_ms)
+        .bind(i64::try_from(max).unwrap_or(i64::MAX))
+        .fetch_all(&self.read)
+        .await?)
+    }
+
+    /// Records a failure of each of `keys` at `at_ms` and forgets every failure at or
+    /// before `forget_until_ms` (they are outside every window).
+    pub async fn record_login_failure(
+        &self,
+        keys: &[&str],
+        at_ms: i64,
+        forget_until_ms: i64,
+    ) -> Result<()> {
+        let mut tx = self.write.begin().await?;
+        sqlx::query("DELETE FROM login_failures WHERE at_ms <= $1")
+            .bind(forget_until_ms)
+            .execute(&mut *tx)
+            .await?;
+        for key in keys {
+            sqlx::query("INSERT INTO login_failures (key, at_ms) VALUES ($1, $2)")
+                .bind(*key)
+                .bind(at_ms)
+                .execute(&mut *tx)
+                .await?;
+        }
+        tx.commit().await?;
+        Ok(())
+    }
+
+    /// Forgets the failures of `key`.
+    pub async fn clear_login_failures(&self, key: &str) -> Result<()> {
+        sqlx::query("DELETE FROM login_failures WHERE key = $1")
+            .bind(key)
+            .execute(&self.write)
+            .await?;
+        Ok(())
+    }
+
     // ----- audit -----
 
     /// Appends to the audit log.
