@@ -91,11 +91,20 @@ enum Command {
     },
     /// List accounts.
     ListUsers,
-    /// Online backup of the database into a new file (safe while the server runs).
+    /// Online backup of the database into a new file (safe while the server runs; SQLite:
+    /// for PostgreSQL use pg_dump, docs/server.md).
     Backup {
         /// Destination file (must not exist).
         #[arg(long)]
         output: PathBuf,
+    },
+    /// Move the clinic's SQLite database (--database) into an empty PostgreSQL database,
+    /// with a count and a checksum per table on both sides. Stop the server first.
+    MigrateToPostgres {
+        /// The PostgreSQL database: postgres://USER:PASSWORD@HOST:PORT/NAME (it must exist
+        /// and be empty; its tables are created).
+        #[arg(long)]
+        to: Location,
     },
 }
 
@@ -209,7 +218,68 @@ async fn main() -> anyhow::Result<()> {
             db.close().await;
             println!("backup written to {}", output.display());
         }
+        Command::MigrateToPostgres { to } => migrate_to_postgres(&cli.database, &to).await?,
     }
+    Ok(())
+}
+
+async fn migrate_to_postgres(from: &Location, to: &Location) -> anyhow::Result<()> {
+    let Location::Sqlite(path) = from else {
+        bail!("--database must be the SQLite file to move (it is {from})");
+    };
+    if !path.exists() {
+        bail!(
+            "{} does not exist; give the clinic's database with --database",
+            path.display()
+        );
+    }
+    if !matches!(to, Location::Postgres(_)) {
+        bail!("--to must be a postgres:// URL (it is {to})");
+    }
+    let source = open(from).await?;
+    // Staged batches into chunks first, as a server at rest leaves them.
+    let (writer, task) = telearm_server::writer::IngestWriter::start(source.clone());
+    writer
+        .settle()
+        .await
+        .context("cannot compact the staged batches")?;
+    writer.stop().await;
+    let _ = task.await;
+    let target = open(to).await?;
+    let bar = indicatif::ProgressBar::new(0);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{msg:24} [{bar:40}] {pos}/{len} rows")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let report = telearm_server::store::copy::sqlite_to_postgres(
+        &source,
+        &target,
+        &mut |table, done, total| {
+            bar.set_message(table.to_owned());
+            bar.set_length(total);
+            bar.set_position(done);
+        },
+    )
+    .await
+    .with_context(|| {
+        format!(
+            "cannot move {} into {to}; nothing was committed unless every table copied",
+            path.display()
+        )
+    })?;
+    bar.finish_and_clear();
+    println!("{:<24} {:>10}  checksum (source = target)", "table", "rows");
+    for t in &report {
+        println!("{:<24} {:>10}  {:016x}", t.table, t.rows, t.checksum);
+    }
+    let rows: u64 = report.iter().map(|t| t.rows).sum();
+    println!(
+        "moved {rows} rows in {} tables from {} to {to}; start the server with --database {to}",
+        report.len(),
+        path.display()
+    );
+    source.close().await;
+    target.close().await;
     Ok(())
 }
 

@@ -22,6 +22,7 @@ use uuid::Uuid;
 use crate::chunk;
 
 pub mod backend;
+pub mod copy;
 mod exercise;
 pub use backend::{Backend, Location};
 pub use exercise::{ClinicalContext, MarkOutcome, Note, PlanItem, QuickDashRow, SetRow, SetSource};

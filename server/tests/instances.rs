@@ -116,7 +116,7 @@ async fn an_agent_moving_between_instances_has_every_batch_stored_once() {
 
     // Stored once: count and checksum against what the agent sent, read through both.
     for app in [&a, &b] {
-        app.server.writer.settle().await;
+        app.server.writer.settle().await.unwrap();
         let stored = app.server.db.samples(sid).await.unwrap();
         assert_eq!(stored.len(), 2500);
         assert_eq!(checksum(&stored), checksum(&stream));
@@ -182,4 +182,83 @@ async fn logins_pairing_codes_and_failed_logins_are_shared_by_the_instances() {
         assert_eq!(r.status, 429, "{}", r.body);
         assert!(r.header("retry-after").is_some());
     }
+}
+
+#[tokio::test]
+async fn a_clinics_sqlite_database_moves_into_postgresql_whole() {
+    if !on_postgres("a_clinics_sqlite_database_moves_into_postgresql_whole") {
+        return;
+    }
+    // A clinic on SQLite: a physician, a patient, a paired device, two ended sessions.
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("clinic.db");
+    let clinic = TestApp::spawn_with(
+        tempfile::tempdir().unwrap(),
+        telearm_server::Config::new(file.clone()),
+    )
+    .await;
+    let mut doc = clinic.user("doc", Role::Physician).await;
+    let patient = doc.create_patient("Ana").await;
+    let (_, token) = doc.pair(patient).await;
+    let stream = elbow_stream(3000, 80.0);
+    let now = 1_797_120_000_000;
+    let s1 = stream_session(clinic.addr(), &token, &stream, now - 86_400_000).await;
+    let s2 = stream_session(clinic.addr(), &token, &stream[..1500], now).await;
+    clinic.server.writer.settle().await.unwrap();
+    let progress_before = doc
+        .get(&format!("/api/v1/patients/{patient}/progress"))
+        .await;
+    assert_eq!(progress_before.status, 200, "{}", progress_before.body);
+    clinic.server.shutdown().await.unwrap();
+
+    let target = fresh_database(dir.path(), "unused").await;
+    let telearm_server::store::Location::Postgres(url) = &target else {
+        unreachable!("on PostgreSQL")
+    };
+    let out = admin(&file, &["migrate-to-postgres", "--to", url], "");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(stdout.contains("session_chunks"), "{stdout}");
+    assert!(stdout.contains("moved "), "{stdout}");
+    eprintln!("{stdout}");
+    // Again into the same, now full, database: refused, nothing changed.
+    let again = admin(&file, &["migrate-to-postgres", "--to", url], "");
+    assert!(!again.status.success());
+    assert!(
+        String::from_utf8_lossy(&again.stderr).contains("already holds data"),
+        "{}",
+        String::from_utf8_lossy(&again.stderr)
+    );
+
+    // The server on PostgreSQL: the same login, patient, samples and progress.
+    let moved = TestApp::spawn_with(
+        tempfile::tempdir().unwrap(),
+        telearm_server::Config::new(target),
+    )
+    .await;
+    let mut doc = Client::new(moved.addr());
+    let r = doc
+        .post_json(
+            "/api/v1/auth/login",
+            &serde_json::json!({"username": "doc", "password": PASSWORD}),
+        )
+        .await;
+    assert_eq!(r.status, 200, "{}", r.body);
+    for (sid, n) in [(s1, 3000), (s2, 1500)] {
+        let stored = moved.server.db.samples(sid).await.unwrap();
+        assert_eq!(stored.len(), n);
+        assert_eq!(checksum(&stored), checksum(&stream[..n]));
+    }
+    let progress_after = doc
+        .get(&format!("/api/v1/patients/{patient}/progress"))
+        .await;
+    assert_eq!(progress_after.status, 200, "{}", progress_after.body);
+    assert_eq!(progress_after.json(), progress_before.json());
+    // New audit entries go on after the copied ones.
+    let r = doc.get(&format!("/api/v1/patients/{patient}")).await;
+    assert_eq!(r.status, 200, "{}", r.body);
 }
