@@ -59,6 +59,10 @@ struct Args {
     /// one level and a long --seconds, e.g. `--levels 250 --seconds 1800 --report-every-s 60`.
     #[arg(long, default_value_t = 0)]
     report_every_s: u64,
+    /// The server's database: a new SQLite file in a temporary folder (the default), or a
+    /// PostgreSQL URL (an empty database: scripts/pg-cluster.sh makes a server).
+    #[arg(long)]
+    database: Option<telearm_server::store::Location>,
 }
 
 /// Acknowledgement latencies of the current soak interval, shared by all agents' readers.
@@ -676,7 +680,12 @@ fn main() -> anyhow::Result<()> {
         .thread_name("load-rt")
         .enable_all()
         .build()?;
-    let mut config = Config::new(db_path.clone());
+    let location = args
+        .database
+        .clone()
+        .unwrap_or_else(|| telearm_server::store::Location::Sqlite(db_path.clone()));
+    println!("database: {location}");
+    let mut config = Config::new(location);
     config.listen = std::net::SocketAddr::from(([127, 0, 0, 1], 0));
     let server = server_rt.block_on(telearm_server::spawn(config))?;
     let addr = server.addr;
