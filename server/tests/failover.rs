@@ -1,0 +1,315 @@
+//! Failover, end to end (issue 17): two `telearm-server` processes on one PostgreSQL behind a
+//! real HAProxy (Debian's, WebSocket-aware, health-checked on `/healthz`), 100 agents
+//! uploading through it at 100 Hz; one instance is killed with SIGKILL half-way. Every
+//! agent reconnects through the balancer within 5 s, resends what it had not seen
+//! acknowledged, and at the end the database holds exactly what each agent sent: count and
+//! checksum against the agent's own record (nothing acknowledged lost, nothing stored
+//! twice). Runs in the PostgreSQL pass of scripts/test.sh; says it is skipped otherwise.
+
+mod common;
+
+use std::net::SocketAddr;
+use std::time::{Duration, Instant};
+
+use common::*;
+use futures_util::{SinkExt, StreamExt};
+use sha2::{Digest, Sha256};
+use telearm_server::store::{Db, Location, Role};
+use telearm_wire::{AgentMessage, Sample, ServerMessage};
+use tokio_tungstenite::tungstenite::Message;
+use uuid::Uuid;
+
+const AGENTS: usize = 100;
+/// Batches per agent: 100 ms each, so 8 s of 100 Hz.
+const BATCHES: u64 = 80;
+const KILL_AFTER: Duration = Duration::from_secs(3);
+
+/// HAProxy as a child process (foreground), killed when dropped.
+struct Haproxy(std::process::Child);
+
+impl Drop for Haproxy {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// The example configuration of deploy/haproxy.cfg with this test's ports.
+fn start_haproxy(dir: &std::path::Path, port: u16, servers: &[SocketAddr]) -> Haproxy {
+    let example = std::fs::read_to_string(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/haproxy.cfg"),
+    )
+    .unwrap();
+    let backends: Vec<String> = servers
+        .iter()
+        .enumerate()
+        .map(|(i, a)| format!("    server telearm{} {a} check", i + 1))
+        .collect();
+    let mut cfg = String::new();
+    for line in example.lines() {
+        if line.trim_start().starts_with("bind ") {
+            cfg.push_str(&format!("    bind 127.0.0.1:{port}\n"));
+        } else if line.trim_start().starts_with("server ") {
+            continue;
+        } else if line.trim_start().starts_with("# the instances") {
+            cfg.push_str(line);
+            cfg.push('\n');
+            for b in &backends {
+                cfg.push_str(b);
+                cfg.push('\n');
+            }
+        } else {
+            cfg.push_str(line);
+            cfg.push('\n');
+        }
+    }
+    let path = dir.join("haproxy.cfg");
+    std::fs::write(&path, cfg).unwrap();
+    let child = std::process::Command::new("haproxy")
+        .arg("-db")
+        .arg("-f")
+        .arg(&path)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap_or_else(|e| panic!("haproxy (Debian package haproxy, scripts/setup.sh): {e}"));
+    Haproxy(child)
+}
+
+fn checksum(samples: &[Sample]) -> String {
+    let mut h = Sha256::new();
+    for s in samples {
+        h.update(s.t_us.to_le_bytes());
+        for a in s.angles_deg {
+            h.update(((a * telearm_wire::STORED_ANGLE_SCALE).round() as i64).to_le_bytes());
+        }
+    }
+    h.finalize().iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// What one agent saw.
+#[derive(Debug, Default)]
+struct Record {
+    sid: Uuid,
+    acked: u64,
+    duplicates: u64,
+    reconnects: u32,
+    /// Longest time from a failure to the session being started again.
+    worst_outage: Duration,
+    ack_ms: Vec<f64>,
+}
+
+async fn next_server_message(ws: &mut Ws, within: Duration) -> Option<ServerMessage> {
+    loop {
+        match tokio::time::timeout(within, ws.next()).await {
+            Ok(Some(Ok(Message::Text(t)))) => return ServerMessage::parse(t.as_str()).ok(),
+            Ok(Some(Ok(Message::Close(_)))) | Ok(Some(Err(_))) | Ok(None) | Err(_) => {
+                return None;
+            }
+            Ok(Some(Ok(_))) => continue,
+        }
+    }
+}
+
+/// Connects through the balancer, says hello and (re)starts the session; retries until it
+/// works or `deadline`.
+async fn connect(lb: SocketAddr, token: &str, sid: Uuid, deadline: Instant) -> Ws {
+    loop {
+        assert!(
+            Instant::now() < deadline,
+            "agent could not reconnect in time"
+        );
+        if let Ok(mut ws) = connect_agent(lb, token).await {
+            let ok = ws
+                .send(Message::Text(hello().to_json().into()))
+                .await
+                .is_ok()
+                && matches!(
+                    next_server_message(&mut ws, Duration::from_secs(2)).await,
+                    Some(ServerMessage::Welcome { .. })
+                )
+                && ws
+                    .send(Message::Text(
+                        start(sid, 1_797_120_000_000).to_json().into(),
+                    ))
+                    .await
+                    .is_ok()
+                && matches!(
+                    next_server_message(&mut ws, Duration::from_secs(2)).await,
+                    Some(ServerMessage::SessionStarted { .. })
+                );
+            if ok {
+                return ws;
+            }
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+/// One agent: a batch every 100 ms, one in flight; on any failure it reconnects and resends
+/// the batch it had not seen acknowledged; then it ends the session.
+async fn run_agent(lb: SocketAddr, token: String, stream: Vec<Sample>, t0: Instant) -> Record {
+    let sid = Uuid::new_v4();
+    let deadline = t0 + Duration::from_secs(120);
+    let mut rec = Record {
+        sid,
+        ..Record::default()
+    };
+    let mut ws = connect(lb, &token, sid, deadline).await;
+    for seq in 0..BATCHES {
+        let due = t0 + Duration::from_millis(seq * 100);
+        tokio::time::sleep_until(due.into()).await;
+        let from = seq as usize * 10;
+        let msg = AgentMessage::Batch(telearm_wire::Batch {
+            session_id: sid,
+            seq,
+            samples: stream[from..from + 10].to_vec(),
+        })
+        .to_json();
+        let mut failed_at: Option<Instant> = None;
+        loop {
+            let sent = Instant::now();
+            let acked = ws.send(Message::Text(msg.clone().into())).await.is_ok()
+                && match next_server_message(&mut ws, Duration::from_secs(3)).await {
+                    Some(ServerMessage::BatchAck {
+                        seq: s, duplicate, ..
+                    }) if s == seq => {
+                        rec.duplicates += u64::from(duplicate);
+                        true
+                    }
+                    _ => false,
+                };
+            if acked {
+                rec.acked += 1;
+                rec.ack_ms.push(sent.elapsed().as_secs_f64() * 1e3);
+                if let Some(at) = failed_at {
+                    rec.worst_outage = rec.worst_outage.max(at.elapsed());
+                }
+                break;
+            }
+            let at = *failed_at.get_or_insert_with(Instant::now);
+            rec.reconnects += 1;
+            ws = connect(lb, &token, sid, deadline).await;
+            rec.worst_outage = rec.worst_outage.max(at.elapsed());
+        }
+    }
+    loop {
+        let ended = ws
+            .send(Message::Text(end(sid, Some(BATCHES - 1)).to_json().into()))
+            .await
+            .is_ok()
+            && matches!(
+                next_server_message(&mut ws, Duration::from_secs(3)).await,
+                Some(ServerMessage::SessionEnded { .. })
+            );
+        if ended {
+            break;
+        }
+        ws = connect(lb, &token, sid, deadline).await;
+    }
+    rec
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn killing_an_instance_under_load_loses_nothing_and_stores_nothing_twice() {
+    if postgres_server().is_none() {
+        eprintln!("failover: needs PostgreSQL (TELEARM_TEST_POSTGRES); skipped on SQLite");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let location = fresh_database(dir.path(), "unused").await;
+    let Location::Postgres(url) = &location else {
+        unreachable!()
+    };
+    // Accounts and devices through one instance started in-process.
+    let setup = TestApp::spawn_with(
+        tempfile::tempdir().unwrap(),
+        telearm_server::Config::new(location.clone()),
+    )
+    .await;
+    let mut doc = setup.user("doc", Role::Physician).await;
+    let mut tokens = Vec::new();
+    for k in 0..AGENTS {
+        let patient = doc.create_patient(&format!("P{k}")).await;
+        tokens.push(doc.pair(patient).await.1);
+    }
+    setup.server.shutdown().await.unwrap();
+
+    let db_arg = std::path::PathBuf::from(url);
+    let (mut a, addr_a) = start_server(&db_arg, 0);
+    let (_b, addr_b) = start_server(&db_arg, 0);
+    let lb_port = free_port();
+    let _lb = start_haproxy(dir.path(), lb_port, &[addr_a, addr_b]);
+    let lb = SocketAddr::from(([127, 0, 0, 1], lb_port));
+    // Until the balancer answers (its health checks mark the instances up).
+    let t = Instant::now();
+    loop {
+        assert!(
+            t.elapsed() < Duration::from_secs(10),
+            "haproxy did not come up"
+        );
+        if let Ok(s) = tokio::net::TcpStream::connect(lb).await {
+            drop(s);
+            if Client::new(lb).get("/healthz").await.status == 200 {
+                break;
+            }
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+
+    let stream = elbow_stream(BATCHES as usize * 10, 90.0);
+    let t0 = Instant::now() + Duration::from_millis(500);
+    let agents: Vec<_> = tokens
+        .iter()
+        .map(|token| tokio::spawn(run_agent(lb, token.clone(), stream.clone(), t0)))
+        .collect();
+    tokio::time::sleep_until((t0 + KILL_AFTER).into()).await;
+    a.kill().unwrap();
+    let killed_at = Instant::now();
+    let mut records = Vec::new();
+    for h in agents {
+        records.push(h.await.unwrap());
+    }
+    eprintln!(
+        "all agents done {:.1} s after the kill",
+        killed_at.elapsed().as_secs_f64()
+    );
+
+    let moved = records.iter().filter(|r| r.reconnects > 0).count();
+    let worst = records
+        .iter()
+        .map(|r| r.worst_outage)
+        .max()
+        .unwrap_or_default();
+    let duplicates: u64 = records.iter().map(|r| r.duplicates).sum();
+    let mut acks: Vec<f64> = records.iter().flat_map(|r| r.ack_ms.clone()).collect();
+    acks.sort_by(f64::total_cmp);
+    let p99 = acks[(acks.len() * 99 / 100).min(acks.len() - 1)];
+    eprintln!(
+        "{AGENTS} agents, {} batches acknowledged, {moved} moved to the other instance, worst outage {:.2} s, {duplicates} resends acknowledged as duplicates, ack p50 {:.1} ms p99 {p99:.1} ms (through HAProxy, the kill included)",
+        acks.len(),
+        worst.as_secs_f64(),
+        acks[acks.len() / 2],
+    );
+    assert!(moved > 0, "no agent was on the killed instance");
+    assert!(worst <= Duration::from_secs(5), "worst outage {worst:?}");
+    assert!(records.iter().all(|r| r.acked == BATCHES));
+
+    // What each agent sent, against what is stored: count and checksum.
+    let db = Db::open(location).await.unwrap();
+    let sent = checksum(&stream);
+    for r in &records {
+        let stored = db.samples(r.sid).await.unwrap();
+        assert_eq!(stored.len(), stream.len(), "session {}", r.sid);
+        assert_eq!(checksum(&stored), sent, "session {}", r.sid);
+    }
+    db.close().await;
+}
