@@ -4,6 +4,7 @@
 # mean it). Nothing outside the folder is touched.
 #
 #   bash scripts/pg-cluster.sh start DIR   # prints the URL of the `postgres` database
+#   bash scripts/pg-cluster.sh restart DIR # fast shutdown and start again, same port
 #   bash scripts/pg-cluster.sh stop DIR
 #
 # PostgreSQL refuses to run as root: as root, the cluster runs as the `postgres` user
@@ -13,7 +14,7 @@ set -euo pipefail
 cmd="${1:-}"
 dir="${2:-}"
 if [[ -z "$cmd" || -z "$dir" ]]; then
-    echo "usage: $0 start|stop DIR" >&2
+    echo "usage: $0 start|restart|stop DIR" >&2
     exit 2
 fi
 
@@ -58,13 +59,17 @@ start)
     echo "$port" >"$dir/port"
     echo "postgres://postgres@127.0.0.1:$port/postgres"
     ;;
+restart)
+    as_owner "$bin/pg_ctl" -D "$dir/data" -l "$dir/postgres.log" -m fast -w -t 60 restart >/dev/null \
+        || { cat "$dir/postgres.log" >&2; exit 1; }
+    ;;
 stop)
     if [[ -d "$dir/data" ]]; then
         as_owner "$bin/pg_ctl" -D "$dir/data" -m fast -w stop >/dev/null 2>&1 || true
     fi
     ;;
 *)
-    echo "usage: $0 start|stop DIR" >&2
+    echo "usage: $0 start|restart|stop DIR" >&2
     exit 2
     ;;
 esac

@@ -27,7 +27,7 @@ echo "== the server's suites again on PostgreSQL (a throwaway cluster: scripts/p
 pg_dir="$(mktemp -d /tmp/telearm-pg.XXXXXX)"
 trap 'bash scripts/pg-cluster.sh stop "$pg_dir"; rm -rf "$pg_dir"' EXIT
 pg_url="$(bash scripts/pg-cluster.sh start "$pg_dir")"
-TELEARM_TEST_POSTGRES="$pg_url" cargo test -p telearm-server --no-fail-fast 2>&1 \
+TELEARM_TEST_POSTGRES="$pg_url" TELEARM_TEST_PG_DIR="$pg_dir" cargo test -p telearm-server --no-fail-fast 2>&1 \
   | tee "$pg_dir/cargo-test.log" | grep -E "^test result|FAILED|panicked" || true
 pg_counts="$(grep -E "^test result" "$pg_dir/cargo-test.log" | sed -E 's/.* ([0-9]+) passed; ([0-9]+) failed.*/\1 \2/' | awk '{p+=$1; f+=$2} END {print p+0, f+0}')"
 read -r pg_passed pg_failed <<<"$pg_counts"

@@ -313,3 +313,74 @@ async fn killing_an_instance_under_load_loses_nothing_and_stores_nothing_twice()
     }
     db.close().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_postgresql_restart_holds_ingestion_up_and_loses_nothing() {
+    let Some(cluster) = std::env::var_os("TELEARM_TEST_PG_DIR") else {
+        eprintln!(
+            "postgres restart: needs the test cluster's folder (TELEARM_TEST_PG_DIR, set by scripts/test.sh); skipped"
+        );
+        return;
+    };
+    if postgres_server().is_none() {
+        eprintln!("postgres restart: needs TELEARM_TEST_POSTGRES; skipped");
+        return;
+    }
+    let app = TestApp::spawn().await;
+    let mut doc = app.user("doc", Role::Physician).await;
+    let mut tokens = Vec::new();
+    for k in 0..10 {
+        let patient = doc.create_patient(&format!("P{k}")).await;
+        tokens.push(doc.pair(patient).await.1);
+    }
+    let stream = elbow_stream(BATCHES as usize * 10, 90.0);
+    let t0 = Instant::now() + Duration::from_millis(300);
+    let agents: Vec<_> = tokens
+        .iter()
+        .map(|token| tokio::spawn(run_agent(app.addr(), token.clone(), stream.clone(), t0)))
+        .collect();
+    tokio::time::sleep_until((t0 + KILL_AFTER).into()).await;
+    let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scripts/pg-cluster.sh");
+    let restart_began = Instant::now();
+    let restart = tokio::task::spawn_blocking(move || {
+        std::process::Command::new("bash")
+            .arg(script)
+            .arg("restart")
+            .arg(cluster)
+            .status()
+    })
+    .await
+    .unwrap()
+    .unwrap();
+    assert!(restart.success(), "pg-cluster.sh restart failed");
+    let restart_s = restart_began.elapsed().as_secs_f64();
+    let mut records = Vec::new();
+    for h in agents {
+        records.push(h.await.unwrap());
+    }
+    let worst = records
+        .iter()
+        .map(|r| r.worst_outage)
+        .max()
+        .unwrap_or_default();
+    let reconnects: u32 = records.iter().map(|r| r.reconnects).sum();
+    let slowest_ack = records
+        .iter()
+        .flat_map(|r| r.ack_ms.iter().copied())
+        .fold(0.0, f64::max);
+    eprintln!(
+        "postgres restart: took {restart_s:.2} s; {} agents, {reconnects} reconnects, worst outage {:.2} s, slowest acknowledgement {slowest_ack:.0} ms (ingestion waited for the database)",
+        records.len(),
+        worst.as_secs_f64()
+    );
+    assert!(records.iter().all(|r| r.acked == BATCHES));
+    app.server.writer.settle().await.unwrap();
+    let sent = checksum(&stream);
+    for r in &records {
+        let stored = app.server.db.samples(r.sid).await.unwrap();
+        assert_eq!(stored.len(), stream.len(), "session {}", r.sid);
+        assert_eq!(checksum(&stored), sent, "session {}", r.sid);
+    }
+    // The server answers again as before.
+    assert_eq!(Client::new(app.addr()).get("/healthz").await.status, 200);
+}
