@@ -6,6 +6,8 @@
 //! checksum against the agent's own record (nothing acknowledged lost, nothing stored
 //! twice). Runs in the PostgreSQL pass of scripts/test.sh; says it is skipped otherwise.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 mod common;
 
 use std::net::SocketAddr;

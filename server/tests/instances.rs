@@ -6,6 +6,8 @@
 //! whichever instance gets them. SQLite is one process's file: these tests run in the
 //! PostgreSQL pass of scripts/test.sh (TELEARM_TEST_POSTGRES) and say so otherwise.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 mod common;
 
 use common::*;
