@@ -63,6 +63,80 @@ struct Args {
     /// PostgreSQL URL (an empty database: scripts/pg-cluster.sh makes a server).
     #[arg(long)]
     database: Option<telearm_server::store::Location>,
+    /// Server instances on the database (more than one needs PostgreSQL).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=8))]
+    instances: u16,
+    /// Agents connect through HAProxy (deploy/haproxy.cfg with this run's ports) instead of
+    /// straight to the first instance.
+    #[arg(long)]
+    balancer: bool,
+}
+
+/// CPU seconds of the other processes named `names` (PostgreSQL's, HAProxy's).
+fn process_cpu_seconds(names: &[&str]) -> f64 {
+    let ticks = 100.0; // USER_HZ on Linux
+    let Ok(dir) = std::fs::read_dir("/proc") else {
+        return 0.0;
+    };
+    let mut total = 0.0;
+    for e in dir.flatten() {
+        let p = e.path();
+        let comm = std::fs::read_to_string(p.join("comm")).unwrap_or_default();
+        if !names.contains(&comm.trim()) {
+            continue;
+        }
+        let stat = std::fs::read_to_string(p.join("stat")).unwrap_or_default();
+        if let Some(rest) = stat.rsplit(')').next() {
+            let f: Vec<&str> = rest.split_whitespace().collect();
+            let ut: f64 = f.get(11).and_then(|v| v.parse().ok()).unwrap_or(0.0);
+            let st: f64 = f.get(12).and_then(|v| v.parse().ok()).unwrap_or(0.0);
+            total += (ut + st) / ticks;
+        }
+    }
+    total
+}
+
+/// HAProxy in front of `servers` on a free port, with deploy/haproxy.cfg's settings.
+fn start_balancer(
+    dir: &std::path::Path,
+    servers: &[std::net::SocketAddr],
+) -> anyhow::Result<(std::process::Child, std::net::SocketAddr)> {
+    let example = std::fs::read_to_string(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/haproxy.cfg"),
+    )?;
+    let port = std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port();
+    let mut cfg = String::new();
+    for line in example.lines() {
+        let t = line.trim_start();
+        if t.starts_with("bind ") {
+            cfg.push_str(&format!("    bind 127.0.0.1:{port}\n"));
+        } else if t.starts_with("server ") {
+            continue;
+        } else {
+            cfg.push_str(line);
+            cfg.push('\n');
+            if t.starts_with("# the instances") {
+                for (i, a) in servers.iter().enumerate() {
+                    cfg.push_str(&format!("    server telearm{} {a} check\n", i + 1));
+                }
+            }
+        }
+    }
+    let path = dir.join("haproxy.cfg");
+    std::fs::write(&path, cfg)?;
+    let child = std::process::Command::new("haproxy")
+        .arg("-db")
+        .arg("-f")
+        .arg(&path)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .map_err(|e| anyhow::anyhow!("cannot start haproxy (apt-get install haproxy): {e}"))?;
+    // Until its health checks see the instances (2 successes, 500 ms apart).
+    std::thread::sleep(Duration::from_millis(1500));
+    Ok((child, std::net::SocketAddr::from(([127, 0, 0, 1], port))))
 }
 
 /// Acknowledgement latencies of the current soak interval, shared by all agents' readers.
@@ -578,6 +652,7 @@ fn run_level(
     });
     let server_cpu0 = cpu_seconds(&["server-rt", "sqlx-sqlite"]);
     let load_cpu0 = cpu_seconds(&["load-rt"]);
+    let other_cpu0 = process_cpu_seconds(&["postgres", "haproxy"]);
     let t0 = Instant::now();
     let results: Vec<AgentResult> = load_rt.block_on(async {
         let mut handles = Vec::with_capacity(n);
@@ -606,6 +681,7 @@ fn run_level(
     }
     let server_cpu = cpu_seconds(&["server-rt", "sqlx-sqlite"]) - server_cpu0;
     let load_cpu = cpu_seconds(&["load-rt"]) - load_cpu0;
+    let other_cpu = process_cpu_seconds(&["postgres", "haproxy"]) - other_cpu0;
     let sent: u64 = results.iter().map(|r| r.sent_batches).sum();
     let acked: u64 = results.iter().map(|r| r.acked_batches).sum();
     let acked_samples: u64 = results.iter().map(|r| r.acked_samples).sum();
@@ -640,7 +716,7 @@ fn run_level(
         *b = (*b).max(n);
     }
     println!(
-        "{:>7} {:>6} {:>12} {:>12.0} {:>6} {:>8.1} {:>8.1} {:>10.1} {:>8.1} {:>9.0}% {:>8.0}% {:>5} {:>5}",
+        "{:>7} {:>6} {:>12} {:>12.0} {:>6} {:>8.1} {:>8.1} {:>10.1} {:>8.1} {:>9.0}% {:>9.0}% {:>8.0}% {:>5} {:>5}",
         n,
         format.name(),
         n as u64 * u64::from(args.rate_hz),
@@ -651,6 +727,7 @@ fn run_level(
         steady.percentile(99.0),
         lat.percentile(100.0),
         100.0 * server_cpu / wall,
+        100.0 * other_cpu / wall,
         100.0 * load_cpu / wall,
         if ok { "yes" } else { "no" },
         load_average().split(' ').next().unwrap_or("?")
@@ -685,10 +762,33 @@ fn main() -> anyhow::Result<()> {
         .clone()
         .unwrap_or_else(|| telearm_server::store::Location::Sqlite(db_path.clone()));
     println!("database: {location}");
+    if args.instances > 1 && !matches!(location, telearm_server::store::Location::Postgres(_)) {
+        anyhow::bail!(
+            "--instances above 1 needs --database postgres://... (one SQLite file serves one instance)"
+        );
+    }
     let mut config = Config::new(location);
     config.listen = std::net::SocketAddr::from(([127, 0, 0, 1], 0));
-    let server = server_rt.block_on(telearm_server::spawn(config))?;
-    let addr = server.addr;
+    let server = server_rt.block_on(telearm_server::spawn(config.clone()))?;
+    let mut others = Vec::new();
+    for _ in 1..args.instances {
+        others.push(server_rt.block_on(telearm_server::spawn(config.clone()))?);
+    }
+    let mut balancer = None;
+    let addr = if args.balancer {
+        let mut all = vec![server.addr];
+        all.extend(others.iter().map(|o| o.addr));
+        let (child, lb) = start_balancer(&dir, &all)?;
+        balancer = Some(child);
+        lb
+    } else {
+        server.addr
+    };
+    println!(
+        "{} instance(s){}",
+        args.instances,
+        if args.balancer { " behind HAProxy" } else { "" }
+    );
     let max_agents = args.levels.iter().copied().max().unwrap_or(0);
     let tokens = server_rt.block_on(make_devices(&server.db, max_agents))?;
     let formats: &[Format] = if args.compare {
@@ -707,7 +807,7 @@ fn main() -> anyhow::Result<()> {
         load_average()
     );
     println!(
-        "{:>7} {:>6} {:>12} {:>12} {:>6} {:>8} {:>8} {:>10} {:>8} {:>10} {:>9} {:>5} {:>5}",
+        "{:>7} {:>6} {:>12} {:>12} {:>6} {:>8} {:>8} {:>10} {:>8} {:>10} {:>10} {:>9} {:>5} {:>5}",
         "agents",
         "format",
         "target sps",
@@ -718,6 +818,7 @@ fn main() -> anyhow::Result<()> {
         "p99 steady",
         "max ms",
         "server CPU",
+        "db+lb CPU",
         "load CPU",
         "goal",
         "load1"
@@ -780,7 +881,16 @@ fn main() -> anyhow::Result<()> {
         }
     }
     println!("load average at the end: {}", load_average());
-    println!("CPU: percent of one core over the level's wall time (200% = both cores)");
+    println!(
+        "CPU: percent of one core over the level's wall time (200% = both cores); db+lb: PostgreSQL's and HAProxy's processes"
+    );
+    if let Some(mut b) = balancer {
+        let _ = b.kill();
+        let _ = b.wait();
+    }
+    for o in others {
+        server_rt.block_on(o.shutdown())?;
+    }
     server_rt.block_on(server.shutdown())?;
     let _ = std::fs::remove_dir_all(&dir);
     Ok(())
