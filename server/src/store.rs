@@ -974,8 +974,19 @@ impl Db {
         Ok(n.unwrap_or(0))
     }
 
+    /// Gives back the space of deleted rows now (PostgreSQL: `VACUUM FULL`, which rewrites
+    /// every table; its autovacuum otherwise marks that space for reuse in time). SQLite's
+    /// free pages are reused as they are and [`Db::used_bytes`] leaves them out: nothing to
+    /// do. For measurements (the load benchmark), not for a serving clinic.
+    pub async fn reclaim_space(&self) -> Result<()> {
+        if self.backend == Backend::Postgres {
+            sqlx::query("VACUUM FULL").execute(&self.write).await?;
+        }
+        Ok(())
+    }
+
     /// Bytes in use (SQLite: file size minus free pages; PostgreSQL: the database's size,
-    /// which counts the space its autovacuum will reuse).
+    /// which counts the space its autovacuum will reuse; see [`Db::reclaim_space`]).
     pub async fn used_bytes(&self) -> Result<i64> {
         if self.backend == Backend::Postgres {
             return self.size_bytes().await;

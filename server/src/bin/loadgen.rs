@@ -789,6 +789,12 @@ fn main() -> anyhow::Result<()> {
         args.instances,
         if args.balancer { " behind HAProxy" } else { "" }
     );
+    // What the empty schema takes (PostgreSQL's catalogue is several MiB): left out of
+    // the bytes per sample.
+    let used0 = server_rt.block_on(async {
+        let _ = server.db.reclaim_space().await;
+        server.db.used_bytes().await.unwrap_or(0)
+    });
     let max_agents = args.levels.iter().copied().max().unwrap_or(0);
     let tokens = server_rt.block_on(make_devices(&server.db, max_agents))?;
     let formats: &[Format] = if args.compare {
@@ -838,12 +844,15 @@ fn main() -> anyhow::Result<()> {
         if let Err(e) = server.writer.settle().await {
             eprintln!("warning: storage not settled before measuring: {e}");
         }
-        let used = server.db.used_bytes().await.unwrap_or(-1);
-        let file = server.db.size_bytes().await.unwrap_or(-1);
+        let file = server.db.size_bytes().await.unwrap_or(-1) - used0;
+        if let Err(e) = server.db.reclaim_space().await {
+            eprintln!("warning: space of deleted rows not reclaimed: {e}");
+        }
+        let used = server.db.used_bytes().await.unwrap_or(-1) - used0;
         (used, file)
     });
     println!(
-        "disk: {:.1} bytes/sample used ({:.1} incl. free pages), {} samples stored",
+        "disk: {:.1} bytes/sample used ({:.1} incl. free space: SQLite's free pages, PostgreSQL's rows deleted by the merges before VACUUM), {} samples stored; the empty schema ({used0} bytes) left out",
         used as f64 / total_samples.max(1) as f64,
         file as f64 / total_samples.max(1) as f64,
         total_samples
