@@ -275,6 +275,7 @@ pub(super) async fn open(location: &Location, max_bytes: Option<u64>) -> Result<
 #[cfg(test)]
 mod tests {
     use super::*;
+    use sqlx::Row;
 
     #[test]
     fn locations_parse_from_what_users_type() {
@@ -298,6 +299,42 @@ mod tests {
             Location::Postgres("postgresql://h/db".into()).to_string(),
             "postgresql://h/db"
         );
+    }
+
+    /// The durability and locking settings are what every connection runs with (they are
+    /// sent as one multi-statement string at connect: each must have taken effect).
+    #[tokio::test]
+    async fn every_sqlite_connection_has_the_settings() {
+        let dir = tempfile::tempdir().unwrap();
+        let pools = open(&Location::Sqlite(dir.path().join("a b.db")), Some(1 << 20))
+            .await
+            .unwrap();
+        let checkpointer = pools.checkpointer.clone().unwrap();
+        for (pool, writes) in [
+            (&pools.write, true),
+            (&checkpointer, true),
+            (&pools.read, false),
+        ] {
+            let pragma = |name: &'static str| async move {
+                let row = sqlx::query(sqlx::AssertSqlSafe(format!("PRAGMA {name}")))
+                    .fetch_one(pool)
+                    .await
+                    .unwrap();
+                row.try_get::<i64, _>(0)
+                    .map(|v| v.to_string())
+                    .or_else(|_| row.try_get::<String, _>(0))
+                    .unwrap()
+            };
+            assert_eq!(pragma("journal_mode").await, "wal");
+            assert_eq!(pragma("synchronous").await, "2", "FULL");
+            assert_eq!(pragma("foreign_keys").await, "1");
+            assert_eq!(pragma("busy_timeout").await, "10000");
+            assert_eq!(pragma("cache_size").await, "-65536");
+            if writes {
+                assert_eq!(pragma("max_page_count").await, "256");
+                assert_eq!(pragma("wal_autocheckpoint").await, "10000");
+            }
+        }
     }
 
     #[test]
