@@ -15,6 +15,7 @@ pub mod live;
 pub mod patient_view;
 pub mod patients;
 pub mod progress;
+pub mod relay;
 pub mod reports;
 pub mod rom;
 pub mod sessions;
@@ -57,6 +58,9 @@ pub struct Config {
     /// When it is reached, ingestion refuses new batches with `storage_full` (nothing is
     /// acknowledged that is not stored) and agents keep them until there is room.
     pub max_db_bytes: Option<u64>,
+    /// NATS server for the live relay between instances (`nats://host:port`), or none: a
+    /// single instance, live fan-out in process only (see [`relay`]).
+    pub nats: Option<String>,
 }
 
 impl Config {
@@ -71,6 +75,7 @@ impl Config {
             session_ttl: Duration::from_secs(12 * 3600),
             pairing_ttl: Duration::from_secs(15 * 60),
             max_db_bytes: None,
+            nats: None,
         }
     }
 
@@ -389,7 +394,12 @@ async fn healthz(
     axum::extract::State(state): axum::extract::State<AppState>,
 ) -> error::Result<axum::Json<serde_json::Value>> {
     state.db.size_bytes().await?;
-    Ok(axum::Json(serde_json::json!({"status": "ok"})))
+    // The relay's state is reported, never a failure: ingestion works without NATS.
+    let body = match state.live.relay() {
+        Some(relay) => serde_json::json!({"status": "ok", "relay": relay.health()}),
+        None => serde_json::json!({"status": "ok"}),
+    };
+    Ok(axum::Json(body))
 }
 
 /// Resolves once shutdown has been requested (the watch value became true).
@@ -438,6 +448,11 @@ pub async fn spawn(config: Config) -> anyhow::Result<RunningServer> {
     let addr = listener.local_addr()?;
     let incoming = tls::Incoming::new(listener, tls_config)?;
     let (shutdown_tx, shutdown_rx) = watch::channel(false);
+    // Connects in the background: the server starts whether NATS is up or not.
+    let relay = match &config.nats {
+        Some(url) => Some(relay::Relay::start(url, shutdown_rx.clone()).await?),
+        None => None,
+    };
     let (writer, writer_task) = IngestWriter::start(db.clone());
     let state_writer = writer.clone();
     let database = config.database.clone();
@@ -445,7 +460,7 @@ pub async fn spawn(config: Config) -> anyhow::Result<RunningServer> {
     let state = AppState {
         db: db.clone(),
         writer: writer.clone(),
-        live: Arc::new(live::LiveHub::default()),
+        live: Arc::new(live::LiveHub::new(relay)),
         config: Arc::new(config),
         login_limiter: Arc::new(auth::LoginLimiter::default()),
         shutdown: shutdown_rx.clone(),

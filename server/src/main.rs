@@ -65,6 +65,12 @@ struct ServeArgs {
     /// reached, agents are told the storage is full and keep their data until there is room.
     #[arg(long, global = true, env = "TELEARM_MAX_DB_MIB", value_parser = clap::value_parser!(u64).range(1..))]
     max_db_mib: Option<u64>,
+    /// NATS server for the live relay between several instances on one PostgreSQL
+    /// database (e.g. nats://127.0.0.1:4222): a physician on any instance sees a patient
+    /// whose agent uploads to another. Without it, live fan-out stays in this process. The
+    /// server starts and ingests whether NATS is up or not (it reconnects by itself).
+    #[arg(long, global = true, env = "TELEARM_NATS")]
+    nats: Option<String>,
 }
 
 #[derive(Subcommand, Debug)]
@@ -142,6 +148,7 @@ async fn main() -> anyhow::Result<()> {
             config.web_dir = cli.serve.web_dir;
             config.max_db_bytes = cli.serve.max_db_mib.map(|m| m * 1024 * 1024);
             config.tls = cli.serve.tls_cert.zip(cli.serve.tls_key);
+            config.nats = cli.serve.nats;
             let scheme = if config.tls.is_some() {
                 "https"
             } else {

@@ -25,11 +25,10 @@
 //! No rate limit on `open`: a token has 256 bits, guessing is hopeless, and a per-address
 //! limit would let one patient lock out a clinic behind one NAT address.
 
-use std::sync::Arc;
 use std::time::Duration;
 
 use crate::error::Json;
-use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
+use axum::extract::ws::{CloseFrame, WebSocketUpgrade};
 use axum::extract::{FromRequestParts, Path, State};
 use axum::http::request::Parts;
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
@@ -38,7 +37,6 @@ use serde::{Deserialize, Serialize};
 use telearm_exercise::clinical::QuickDash;
 use telearm_exercise::{Direction, ExerciseId, Language};
 use telearm_wire::{Joint, PainPhase, PainScore, Side};
-use tokio::sync::broadcast;
 use uuid::Uuid;
 
 use crate::AppState;
@@ -629,76 +627,34 @@ pub async fn live_ws(
         .db
         .audit(viewer.link.id, "patient_view_live", Some(pid), None, "")
         .await?;
-    let rx = state.live.subscribe(pid);
+    let mut live = state.live.subscribe(pid);
+    live.ready(crate::live::READY_WAIT).await;
     let first = crate::live::catch_up(&state.db, pid).await;
     let token = state.connections.clone();
+    let shutdown = state.shutdown.clone();
+    let db = state.db.clone();
+    let session_hash = viewer.token_hash;
+    // A revoked or expired link stops the stream within RECHECK_INTERVAL.
+    let recheck = crate::live::Recheck {
+        every: RECHECK_INTERVAL,
+        check: Box::new(move || {
+            let db = db.clone();
+            let hash = session_hash.clone();
+            Box::pin(async move {
+                if matches!(db.patient_view_session(&hash).await, Ok(Some(_))) {
+                    None
+                } else {
+                    Some(CloseFrame {
+                        code: CLOSE_ACCESS_ENDED,
+                        reason: "patient-view link revoked or expired; ask the clinic for a new link"
+                            .into(),
+                    })
+                }
+            })
+        }),
+    };
     Ok(ws.on_upgrade(move |socket| async move {
-        relay(socket, first, rx, state, viewer.token_hash).await;
+        crate::live::forward(socket, first, live, shutdown, Some(recheck)).await;
         drop(token);
     }))
-}
-
-/// Forwards the patient's live messages (as [`crate::live`] does for physicians) and
-/// re-checks the session every [`RECHECK_INTERVAL`], so a revoked or expired link stops
-/// the stream.
-async fn relay(
-    mut socket: WebSocket,
-    first: Vec<String>,
-    mut rx: broadcast::Receiver<Arc<str>>,
-    state: AppState,
-    session_hash: String,
-) {
-    for text in first {
-        match tokio::time::timeout(
-            crate::live::SEND_TIMEOUT,
-            socket.send(Message::Text(text.into())),
-        )
-        .await
-        {
-            Ok(Ok(())) => {}
-            _ => return,
-        }
-    }
-    let mut shutdown = state.shutdown.clone();
-    let mut recheck = tokio::time::interval(RECHECK_INTERVAL);
-    recheck.tick().await; // the first tick is immediate; the extractor has just checked
-    let mut close = None;
-    loop {
-        tokio::select! {
-            msg = rx.recv() => {
-                let text: String = match msg {
-                    Ok(t) => t.to_string(),
-                    Err(broadcast::error::RecvError::Lagged(n)) => {
-                        format!(r#"{{"type":"skipped","messages":{n}}}"#)
-                    }
-                    Err(broadcast::error::RecvError::Closed) => break,
-                };
-                match tokio::time::timeout(crate::live::SEND_TIMEOUT, socket.send(Message::Text(text.into()))).await {
-                    Ok(Ok(())) => {}
-                    _ => break,
-                }
-            }
-            incoming = socket.recv() => {
-                match incoming {
-                    Some(Ok(Message::Close(_))) | None | Some(Err(_)) => break,
-                    Some(Ok(_)) => {}
-                }
-            }
-            _ = recheck.tick() => {
-                if !matches!(state.db.patient_view_session(&session_hash).await, Ok(Some(_))) {
-                    close = Some(CloseFrame {
-                        code: CLOSE_ACCESS_ENDED,
-                        reason: "patient-view link revoked or expired; ask the clinic for a new link".into(),
-                    });
-                    break;
-                }
-            }
-            _ = crate::until_shutdown(&mut shutdown) => break,
-        }
-    }
-    let _ = tokio::time::timeout(
-        crate::live::SEND_TIMEOUT,
-        socket.send(Message::Close(close)),
-    )
-    .await;
 }

@@ -660,6 +660,8 @@ export function liveUrl(patientId) {
  *   {type:'session_started', sessionId, side, exercise, startedAtMs|null}
  *   {type:'session_ended', sessionId}
  *   {type:'skipped', messages}
+ *   {type:'relay', state:'reconnecting'|'connected'} (several server instances: the
+ *     server lost / regained its connection to the relay between them)
  * or null for anything else.
  */
 export function parseLiveMessage(text) {
@@ -700,6 +702,8 @@ export function parseLiveMessage(text) {
       return { type: 'session_ended', sessionId: String(m.session_id) };
     case 'skipped':
       return { type: 'skipped', messages: m.messages };
+    case 'relay':
+      return { type: 'relay', state: m.state === 'connected' ? 'connected' : 'reconnecting' };
     default:
       return null;
   }

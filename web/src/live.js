@@ -46,7 +46,7 @@ export function mountLive(root, opts) {
   const mode = opts.mode || 'physician';
   const t = translator(opts.lang || 'en');
   let exercise = opts.exercise || null;
-  const state = { conn: 'connecting', lastSampleAt: 0, applied: null, sessionId: null, startedAtMs: null, ended: null, finalReps: null, lastTUs: -Infinity, set: null, hadSets: false };
+  const state = { conn: 'connecting', lastSampleAt: 0, applied: null, sessionId: null, startedAtMs: null, ended: null, finalReps: null, lastTUs: -Infinity, set: null, hadSets: false, relay: null };
   let reps = setCounter(exercise && exercise.direction);
   const arc = { t: [], x: [] };
   // 2.5 s of 100 Hz kept: far more than the play-out delay; its lag window 3 s.
@@ -210,6 +210,8 @@ export function mountLive(root, opts) {
   const conn = new LiveConnection(opts.liveUrl || liveUrl(opts.patientId), {
     onState: (s) => {
       state.conn = s;
+      // a new socket is told the relay's state by the server if it is not connected
+      if (s === 'open') state.relay = null;
       updateBanner(performance.now());
       if (s === 'denied') accessEnded();
       // a patient-view socket that keeps failing: is the link still valid at all?
@@ -222,6 +224,11 @@ export function mountLive(root, opts) {
       const t0 = performance.now();
       const m = parseLiveMessage(text);
       if (!m) return;
+      if (m.type === 'relay') {
+        state.relay = m.state;
+        updateBanner(performance.now());
+        return;
+      }
       if (m.type === 'session_started') {
         startSession(m.sessionId, m);
         return;
@@ -340,7 +347,7 @@ export function mountLive(root, opts) {
   }
 
   const patientStateText = (s) => ({
-    connecting: t('state.connecting'), reconnecting: t('state.reconnecting'), offline: t('state.offline'), live: t('state.live'),
+    connecting: t('state.connecting'), reconnecting: t('state.reconnecting'), relay: t('state.relay'), offline: t('state.offline'), live: t('state.live'),
     closed: t('state.closed'), denied: t('state.denied'), ended: t('state.ended'),
   })[s];
 
@@ -350,6 +357,7 @@ export function mountLive(root, opts) {
     if (state.conn === 'reconnecting') s = 'reconnecting';
     else if (state.conn === 'connecting') s = 'connecting';
     else if (state.conn === 'closed') s = 'closed';
+    else if (state.relay === 'reconnecting') s = 'relay';
     else if (state.ended && now - state.lastSampleAt > OFFLINE_AFTER_MS) s = 'ended';
     else if (!state.lastSampleAt || now - state.lastSampleAt > OFFLINE_AFTER_MS) s = 'offline';
     else s = 'live';
@@ -359,6 +367,7 @@ export function mountLive(root, opts) {
     banner.textContent = mode === 'patient' ? patientStateText(s) : {
       connecting: pt('liveview.state.connecting'),
       reconnecting: pt('liveview.state.reconnecting'),
+      relay: pt('liveview.state.relay'),
       offline: pt('liveview.state.offline'),
       live: pt('liveview.state.live'),
       closed: pt('liveview.state.closed'),

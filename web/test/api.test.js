@@ -113,6 +113,8 @@ test('live samples message: angles by name, orientations by segment, t in second
   assert.deepEqual(st.plan, { setNumber: 2, sets: 3, repetitions: 10, goal: 120, tolerance: 5, itemIndex: 0 });
   assert.deepEqual(parseLiveMessage('{"type":"set_ended","session_id":"x","set_index":1,"t_us":9000000,"repetitions":7,"agent_repetitions":8}'),
     { type: 'set_ended', sessionId: 'x', setIndex: 1, t: 9, repetitions: 7, agentRepetitions: 8 });
+  assert.deepEqual(parseLiveMessage('{"type":"relay","state":"reconnecting"}'), { type: 'relay', state: 'reconnecting' });
+  assert.deepEqual(parseLiveMessage('{"type":"relay","state":"connected"}'), { type: 'relay', state: 'connected' });
   assert.equal(parseLiveMessage('not json'), null);
   assert.equal(parseLiveMessage('{"type":"other"}'), null);
 });

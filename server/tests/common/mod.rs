@@ -17,6 +17,8 @@ use tokio_tungstenite::tungstenite::Message;
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 use uuid::Uuid;
 
+pub mod nats;
+
 pub const PASSWORD: &str = "correct horse battery staple";
 
 pub struct TestApp {

@@ -49,6 +49,7 @@ export default {
   'set.done': 'Set finished: {reps} repetitions.',
   'state.connecting': 'Connecting…',
   'state.reconnecting': 'Connection lost: reconnecting…',
+  'state.relay': 'Reconnecting to the live relay…',
   'state.offline': 'Waiting for your sensors… Is the telearm program running?',
   'state.live': 'Live',
   'state.closed': 'Stopped',

@@ -47,6 +47,7 @@ export default {
   'set.done': 'Serie terminada: {reps} repeticiones.',
   'state.connecting': 'Conectando…',
   'state.reconnecting': 'Se perdió la conexión: reconectando…',
+  'state.relay': 'Reconectando con la transmisión en directo…',
   'state.offline': 'Esperando sus sensores… ¿Está abierto el programa telearm?',
   'state.live': 'En vivo',
   'state.closed': 'Detenido',

@@ -263,6 +263,7 @@ export default {
   'liveview.doctitle': 'Live: {name} · telearm',
   'liveview.state.connecting': 'Connecting…',
   'liveview.state.reconnecting': 'Connection lost: reconnecting…',
+  'liveview.state.relay': 'Reconnecting to the live relay…',
   'liveview.state.offline': 'Patient offline: no data from the patient’s computer.',
   'liveview.state.live': 'Live: receiving data',
   'liveview.state.closed': 'Stopped',

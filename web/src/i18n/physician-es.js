@@ -260,6 +260,7 @@ export default {
   'liveview.doctitle': 'En directo: {name} · telearm',
   'liveview.state.connecting': 'Conectando…',
   'liveview.state.reconnecting': 'Conexión perdida: reconectando…',
+  'liveview.state.relay': 'Reconectando con la transmisión en directo…',
   'liveview.state.offline': 'Paciente desconectado: no llegan datos del ordenador del paciente.',
   'liveview.state.live': 'En directo: recibiendo datos',
   'liveview.state.closed': 'Detenido',
