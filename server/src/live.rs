@@ -301,13 +301,16 @@ pub async fn live_ws(
     }))
 }
 
+/// What a [`Recheck`] returns.
+pub type CheckFuture = Pin<Box<dyn Future<Output = Option<CloseFrame>> + Send>>;
+
 /// A periodic check that a live socket's viewer may still watch: `None` = yes, `Some` =
 /// close with this frame (the patient view re-checks its link).
 pub struct Recheck {
     /// How often.
     pub every: Duration,
     /// The check.
-    pub check: Box<dyn FnMut() -> Pin<Box<dyn Future<Output = Option<CloseFrame>> + Send>> + Send>,
+    pub check: Box<dyn FnMut() -> CheckFuture + Send>,
 }
 
 fn relay_text(state: RelayState) -> String {

@@ -646,8 +646,9 @@ pub async fn live_ws(
                 } else {
                     Some(CloseFrame {
                         code: CLOSE_ACCESS_ENDED,
-                        reason: "patient-view link revoked or expired; ask the clinic for a new link"
-                            .into(),
+                        reason:
+                            "patient-view link revoked or expired; ask the clinic for a new link"
+                                .into(),
                     })
                 }
             })

@@ -102,10 +102,7 @@ impl Relay {
     /// Connects to `url` in the background (retrying until NATS is up) and starts the
     /// publishing, interest and announcement tasks, which end at `shutdown`. Fails only on
     /// a URL that cannot be used.
-    pub async fn start(
-        url: &str,
-        shutdown: watch::Receiver<bool>,
-    ) -> anyhow::Result<Arc<Relay>> {
+    pub async fn start(url: &str, shutdown: watch::Receiver<bool>) -> anyhow::Result<Arc<Relay>> {
         let instance = Uuid::new_v4();
         let (state_tx, state) = watch::channel(RelayState::Connecting);
         let url_for_log = url.to_owned();
@@ -345,7 +342,11 @@ async fn publish_task(
             relay.count_dropped();
             continue;
         }
-        match relay.client.publish(live_subject(patient), text.into()).await {
+        match relay
+            .client
+            .publish(live_subject(patient), text.into())
+            .await
+        {
             Ok(()) => {
                 relay.published.fetch_add(1, Ordering::Relaxed);
             }

@@ -510,7 +510,6 @@ impl Writer {
         let mut tx = match self.db.begin_write().await {
             Ok(tx) => tx,
             Err(e) => {
-                let e = StoreError::from(e);
                 tracing::error!(error = %e, "ingest transaction not started; nothing acknowledged");
                 for op in group {
                     if let Some(r) = unanswered(op) {

@@ -226,12 +226,19 @@ async fn server_starts_without_nats_and_tells_viewers_when_it_comes() {
     assert_eq!(h["status"], "ok");
     assert_eq!(h["relay"]["state"], "connecting", "{h}");
     let mut viewer = live_socket(a.addr(), &s.doc_a, s.patient).await;
-    let m = next_json(&mut viewer, Duration::from_secs(5)).await.unwrap();
-    assert_eq!(m, serde_json::json!({"type": "relay", "state": "reconnecting"}));
+    let m = next_json(&mut viewer, Duration::from_secs(5))
+        .await
+        .unwrap();
+    assert_eq!(
+        m,
+        serde_json::json!({"type": "relay", "state": "reconnecting"})
+    );
     upload(a.addr(), &s.token, 5).await;
     let mut seqs = Vec::new();
     loop {
-        let m = next_json(&mut viewer, Duration::from_secs(10)).await.unwrap();
+        let m = next_json(&mut viewer, Duration::from_secs(10))
+            .await
+            .unwrap();
         match m["type"].as_str().unwrap() {
             "samples" => seqs.push(m["seq"].as_u64().unwrap()),
             "session_ended" => break,
@@ -240,8 +247,13 @@ async fn server_starts_without_nats_and_tells_viewers_when_it_comes() {
     }
     assert_eq!(seqs, (0..5).collect::<Vec<_>>());
     let _nats = NatsServer::start_on(port);
-    let m = next_json(&mut viewer, Duration::from_secs(10)).await.unwrap();
-    assert_eq!(m, serde_json::json!({"type": "relay", "state": "connected"}));
+    let m = next_json(&mut viewer, Duration::from_secs(10))
+        .await
+        .unwrap();
+    assert_eq!(
+        m,
+        serde_json::json!({"type": "relay", "state": "connected"})
+    );
     assert_eq!(health(a.addr()).await["relay"]["state"], "connected");
 }
 
@@ -417,7 +429,10 @@ async fn nats_down_ingestion_goes_on_and_the_stream_resumes() {
             break;
         }
     }
-    eprintln!("relay reconnecting on B {:?} after NATS died", t_kill.elapsed());
+    eprintln!(
+        "relay reconnecting on B {:?} after NATS died",
+        t_kill.elapsed()
+    );
     assert_eq!(health(a.addr()).await["status"], "ok");
     // Ingestion goes on without NATS.
     tokio::time::sleep(Duration::from_millis(1500)).await;
@@ -489,7 +504,10 @@ async fn latency_across_instances() {
 
     fn samples_seq(text: &str) -> Option<usize> {
         let v: serde_json::Value = serde_json::from_str(text).ok()?;
-        (v["type"] == "samples").then(|| v["seq"].as_u64()).flatten().map(|s| s as usize)
+        (v["type"] == "samples")
+            .then(|| v["seq"].as_u64())
+            .flatten()
+            .map(|s| s as usize)
     }
     async fn collect(mut ws: Ws, ms: impl Fn() -> f64) -> Vec<f64> {
         let mut at = vec![f64::NAN; N];
