@@ -629,6 +629,7 @@ impl Writer {
                     tx,
                     &chunks,
                     " ON CONFLICT (session_id, seq_first) DO NOTHING",
+                    Backend::Postgres,
                 )
                 .await?;
             }
@@ -959,9 +960,12 @@ struct StagedRow {
 /// Rows per multi-row insert (6 bound values each, far below SQLite's 32766 limit).
 const INSERT_ROWS: usize = 1000;
 
-/// `head VALUES ($1, ..), ($k, ..), ...`: `rows` rows of `columns` numbered placeholders
-/// (the form both SQLite and PostgreSQL read).
-fn multi_row_insert(head: &str, columns: usize, rows: usize) -> String {
+/// `head VALUES (?, ..), (?, ..), ...` (SQLite) or `head VALUES ($1, ..), ($k, ..), ...`
+/// (PostgreSQL, which has no `?`): `rows` rows of `columns` placeholders. SQLite is given
+/// anonymous `?`: binding a numbered `$N` makes sqlx ask SQLite for each parameter's name,
+/// a linear search, so a 6000-parameter insert cost O(n^2) (a third of the server's CPU at
+/// 1000 agents, measured with perf).
+fn multi_row_insert(head: &str, columns: usize, rows: usize, backend: Backend) -> String {
     use std::fmt::Write;
     let mut sql = format!("{head} VALUES ");
     for r in 0..rows {
@@ -969,7 +973,10 @@ fn multi_row_insert(head: &str, columns: usize, rows: usize) -> String {
         for c in 0..columns {
             let sep = if c == 0 { "" } else { ", " };
             // Writing to a String cannot fail.
-            let _ = write!(sql, "{sep}${}", r * columns + c + 1);
+            let _ = match backend {
+                Backend::Sqlite => write!(sql, "{sep}?"),
+                Backend::Postgres => write!(sql, "{sep}${}", r * columns + c + 1),
+            };
         }
         sql.push(')');
     }
@@ -978,17 +985,23 @@ fn multi_row_insert(head: &str, columns: usize, rows: usize) -> String {
 
 /// Inserts chunk rows into `session_chunks`, [`INSERT_ROWS`] per statement (the
 /// compaction's chunks and an ended session's merged ones).
-async fn insert_chunks(tx: &mut Tx, chunks: &[ChunkRow]) -> Result<()> {
-    insert_chunks_with(tx, chunks, "").await
+async fn insert_chunks(tx: &mut Tx, chunks: &[ChunkRow], backend: Backend) -> Result<()> {
+    insert_chunks_with(tx, chunks, "", backend).await
 }
 
 /// [`insert_chunks`] with `tail` after the values (a constant `ON CONFLICT` clause).
-async fn insert_chunks_with(tx: &mut Tx, chunks: &[ChunkRow], tail: &'static str) -> Result<()> {
+async fn insert_chunks_with(
+    tx: &mut Tx,
+    chunks: &[ChunkRow],
+    tail: &'static str,
+    backend: Backend,
+) -> Result<()> {
     for part in chunks.chunks(INSERT_ROWS) {
         let mut sql = multi_row_insert(
             "INSERT INTO session_chunks (session_id, seq_first, seq_last, t_first_us, t_last_us, n_samples, data, batch_sizes)",
             8,
             part.len(),
+            backend,
         );
         sql.push_str(tail);
         // The SQL text contains only placeholders generated here.
@@ -1018,6 +1031,8 @@ async fn insert_staged(tx: &mut Tx, table: usize, rows: &[StagedRow]) -> Result<
             ),
             6,
             part.len(),
+            // The staging tables are SQLite's only.
+            Backend::Sqlite,
         );
         // The SQL text contains only a constant table name and placeholders made here.
         let mut q = sqlx::query(sqlx::AssertSqlSafe(sql));
@@ -1191,7 +1206,7 @@ async fn prepare_compaction(db: Db, table: usize) -> Result<Prepared> {
 /// emptied (all of it is what was read: nothing was added to it since).
 async fn apply_compaction(db: &Db, p: &Prepared) -> Result<()> {
     let mut tx = db.begin_write().await?;
-    insert_chunks(&mut tx, &p.chunks).await?;
+    insert_chunks(&mut tx, &p.chunks, db.backend()).await?;
     let sql = format!("DELETE FROM {}", STAGE[p.table]);
     let deleted = sqlx::query(sqlx::AssertSqlSafe(sql))
         .execute(&mut *tx)
@@ -1508,7 +1523,7 @@ async fn merge_session(db: &Db, session: Uuid) -> Result<usize> {
             ));
         }
     }
-    insert_chunks(&mut tx, &merged).await?;
+    insert_chunks(&mut tx, &merged, db.backend()).await?;
     sqlx::query("UPDATE sessions SET chunks_merged_at_ms = $1 WHERE id = $2")
         .bind(now_ms())
         .bind(&sid)
@@ -1529,8 +1544,12 @@ mod tests {
     #[test]
     fn multi_row_insert_has_one_placeholder_per_value() {
         assert_eq!(
-            multi_row_insert("INSERT INTO t (a, b)", 2, 3),
+            multi_row_insert("INSERT INTO t (a, b)", 2, 3, Backend::Postgres),
             "INSERT INTO t (a, b) VALUES ($1, $2), ($3, $4), ($5, $6)"
+        );
+        assert_eq!(
+            multi_row_insert("INSERT INTO t (a, b)", 2, 3, Backend::Sqlite),
+            "INSERT INTO t (a, b) VALUES (?, ?), (?, ?), (?, ?)"
         );
     }
 

@@ -209,6 +209,9 @@ async fn sqlite_pool(
 ) -> Result<AnyPool> {
     Ok(AnyPoolOptions::new()
         .max_connections(connections)
+        // A file's connection does not go stale as a network one does: no ping through
+        // the connection's worker thread before every use.
+        .test_before_acquire(false)
         .after_connect(move |conn: &mut AnyConnection, _| {
             let pragmas = pragmas.clone();
             Box::pin(async move {
