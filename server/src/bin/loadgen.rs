@@ -9,6 +9,9 @@
 //! both ways, JSON first, so one table compares the two on the same machine load.
 //!
 //! `cargo run --release -p telearm-server --bin telearm-loadgen -- --levels 100,500,1000 --compare`
+//!
+//! Size: over 800 lines for one benchmark binary (agents, histogram, CPU accounting,
+//! table); the next split is the simulated agent into a module of its own.
 
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -74,26 +77,7 @@ struct Args {
 
 /// CPU seconds of the other processes named `names` (PostgreSQL's, HAProxy's).
 fn process_cpu_seconds(names: &[&str]) -> f64 {
-    let ticks = 100.0; // USER_HZ on Linux
-    let Ok(dir) = std::fs::read_dir("/proc") else {
-        return 0.0;
-    };
-    let mut total = 0.0;
-    for e in dir.flatten() {
-        let p = e.path();
-        let comm = std::fs::read_to_string(p.join("comm")).unwrap_or_default();
-        if !names.contains(&comm.trim()) {
-            continue;
-        }
-        let stat = std::fs::read_to_string(p.join("stat")).unwrap_or_default();
-        if let Some(rest) = stat.rsplit(')').next() {
-            let f: Vec<&str> = rest.split_whitespace().collect();
-            let ut: f64 = f.get(11).and_then(|v| v.parse().ok()).unwrap_or(0.0);
-            let st: f64 = f.get(12).and_then(|v| v.parse().ok()).unwrap_or(0.0);
-            total += (ut + st) / ticks;
-        }
-    }
-    total
+    cpu_seconds_of("/proc", |comm| names.contains(&comm))
 }
 
 /// HAProxy in front of `servers` on a free port, with deploy/haproxy.cfg's settings.
@@ -323,15 +307,23 @@ async fn connect(
 
 /// CPU seconds used by threads whose name starts with one of the prefixes (Linux /proc).
 fn cpu_seconds(prefixes: &[&str]) -> f64 {
+    cpu_seconds_of("/proc/self/task", |comm| {
+        prefixes.iter().any(|x| comm.starts_with(x))
+    })
+}
+
+/// User + system CPU seconds of the entries of `dir` (`/proc` or `/proc/self/task`) whose
+/// command name `matches`; NaN if `dir` cannot be read.
+fn cpu_seconds_of(dir: &str, matches: impl Fn(&str) -> bool) -> f64 {
     let ticks = 100.0; // USER_HZ on Linux
-    let mut total = 0.0;
-    let Ok(dir) = std::fs::read_dir("/proc/self/task") else {
+    let Ok(entries) = std::fs::read_dir(dir) else {
         return f64::NAN;
     };
-    for e in dir.flatten() {
+    let mut total = 0.0;
+    for e in entries.flatten() {
         let p = e.path();
         let comm = std::fs::read_to_string(p.join("comm")).unwrap_or_default();
-        if !prefixes.iter().any(|x| comm.trim().starts_with(x)) {
+        if !matches(comm.trim()) {
             continue;
         }
         let stat = std::fs::read_to_string(p.join("stat")).unwrap_or_default();
