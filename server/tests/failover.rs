@@ -15,7 +15,6 @@ use std::time::{Duration, Instant};
 
 use common::*;
 use futures_util::{SinkExt, StreamExt};
-use sha2::{Digest, Sha256};
 use telearm_server::store::{Db, Location, Role};
 use telearm_wire::{AgentMessage, Sample, ServerMessage};
 use tokio_tungstenite::tungstenite::Message;
@@ -84,17 +83,6 @@ fn start_haproxy(dir: &std::path::Path, port: u16, servers: &[SocketAddr]) -> Ha
         .spawn()
         .unwrap_or_else(|e| panic!("haproxy (Debian package haproxy, scripts/setup.sh): {e}"));
     Haproxy(child)
-}
-
-fn checksum(samples: &[Sample]) -> String {
-    let mut h = Sha256::new();
-    for s in samples {
-        h.update(s.t_us.to_le_bytes());
-        for a in s.angles_deg {
-            h.update(((a * telearm_wire::STORED_ANGLE_SCALE).round() as i64).to_le_bytes());
-        }
-    }
-    h.finalize().iter().map(|b| format!("{b:02x}")).collect()
 }
 
 /// What one agent saw.
@@ -307,11 +295,11 @@ async fn killing_an_instance_under_load_loses_nothing_and_stores_nothing_twice()
 
     // What each agent sent, against what is stored: count and checksum.
     let db = Db::open(location).await.unwrap();
-    let sent = checksum(&stream);
+    let sent = stored_checksum(&stream);
     for r in &records {
         let stored = db.samples(r.sid).await.unwrap();
         assert_eq!(stored.len(), stream.len(), "session {}", r.sid);
-        assert_eq!(checksum(&stored), sent, "session {}", r.sid);
+        assert_eq!(stored_checksum(&stored), sent, "session {}", r.sid);
     }
     db.close().await;
 }
@@ -377,11 +365,11 @@ async fn a_postgresql_restart_holds_ingestion_up_and_loses_nothing() {
     );
     assert!(records.iter().all(|r| r.acked == BATCHES));
     app.server.writer.settle().await.unwrap();
-    let sent = checksum(&stream);
+    let sent = stored_checksum(&stream);
     for r in &records {
         let stored = app.server.db.samples(r.sid).await.unwrap();
         assert_eq!(stored.len(), stream.len(), "session {}", r.sid);
-        assert_eq!(checksum(&stored), sent, "session {}", r.sid);
+        assert_eq!(stored_checksum(&stored), sent, "session {}", r.sid);
     }
     // The server answers again as before.
     assert_eq!(Client::new(app.addr()).get("/healthz").await.status, 200);

@@ -11,7 +11,6 @@
 mod common;
 
 use common::*;
-use sha2::{Digest, Sha256};
 use telearm_server::store::Role;
 use telearm_wire::{Sample, ServerMessage};
 use uuid::Uuid;
@@ -22,24 +21,6 @@ fn on_postgres(test: &str) -> bool {
         return false;
     }
     true
-}
-
-/// SHA-256 over every sample's time and angles at the stored precision (centidegrees,
-/// server/src/chunk.rs), in order: what the agent sent against what was stored.
-fn checksum(samples: &[Sample]) -> String {
-    let mut h = Sha256::new();
-    for s in samples {
-        h.update(s.t_us.to_le_bytes());
-        for a in s.angles_deg {
-            let centi = (a * telearm_wire::STORED_ANGLE_SCALE).round() as i64;
-            h.update(centi.to_le_bytes());
-        }
-    }
-    hex(&h.finalize())
-}
-
-fn hex(b: &[u8]) -> String {
-    b.iter().map(|x| format!("{x:02x}")).collect()
 }
 
 /// Sends batches `seqs` of `stream` (100 samples each) and returns, per batch, whether it
@@ -121,7 +102,7 @@ async fn an_agent_moving_between_instances_has_every_batch_stored_once() {
         app.server.writer.settle().await.unwrap();
         let stored = app.server.db.samples(sid).await.unwrap();
         assert_eq!(stored.len(), 2500);
-        assert_eq!(checksum(&stored), checksum(&stream));
+        assert_eq!(stored_checksum(&stored), stored_checksum(&stream));
     }
 }
 
@@ -253,7 +234,7 @@ async fn a_clinics_sqlite_database_moves_into_postgresql_whole() {
     for (sid, n) in [(s1, 3000), (s2, 1500)] {
         let stored = moved.server.db.samples(sid).await.unwrap();
         assert_eq!(stored.len(), n);
-        assert_eq!(checksum(&stored), checksum(&stream[..n]));
+        assert_eq!(stored_checksum(&stored), stored_checksum(&stream[..n]));
     }
     let progress_after = doc
         .get(&format!("/api/v1/patients/{patient}/progress"))

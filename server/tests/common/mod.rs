@@ -610,3 +610,17 @@ pub async fn raw_request(addr: SocketAddr, head: &str, body: &[u8]) -> (u16, Str
         .unwrap_or_else(|| panic!("no status line in {text:?}"));
     (status, text)
 }
+
+/// SHA-256 over every sample's time and angles at the stored precision (centidegrees,
+/// server/src/chunk.rs), in order: what an agent sent against what was stored.
+pub fn stored_checksum(samples: &[Sample]) -> String {
+    use sha2::{Digest, Sha256};
+    let mut h = Sha256::new();
+    for s in samples {
+        h.update(s.t_us.to_le_bytes());
+        for a in s.angles_deg {
+            h.update(((a * telearm_wire::STORED_ANGLE_SCALE).round() as i64).to_le_bytes());
+        }
+    }
+    h.finalize().iter().map(|b| format!("{b:02x}")).collect()
+}
