@@ -48,7 +48,8 @@ pub struct TableCopy {
     pub table: &'static str,
     /// Rows in the source, and in the target after the copy.
     pub rows: u64,
-    /// The checksum of the source's rows (equal to the target's, or the copy failed).
+    /// The checksum of the source's rows as they were copied (equal to the target's read
+    /// back after the commit, or the copy failed).
     pub checksum: u64,
 }
 
@@ -163,7 +164,7 @@ fn select_sql(table: &str, cols: &[(String, Kind)]) -> String {
     format!("SELECT {} FROM {table}", names.join(", "))
 }
 
-/// Count and checksum of `table` in `db`.
+/// Count and checksum of `table` in `db` (the target, read back after the commit).
 async fn summarise(db: &Db, table: &str, cols: &[(String, Kind)]) -> Result<(u64, u64)> {
     // Table and column names come from the fixed list and the target's own schema.
     let sql = select_sql(table, cols);
@@ -268,24 +269,31 @@ pub async fn sqlite_to_postgres(
                 "the PostgreSQL database already holds data; copy into a new, empty database",
             ));
         }
-        let (rows, checksum) = summarise(from, table, &cols).await?;
-        plan.push((table, cols, rows, checksum));
+        // The count is the progress bar's length; the checksum is taken as the rows
+        // are copied (the source is read once).
+        let rows: i64 =
+            sqlx::query_scalar(sqlx::AssertSqlSafe(format!("SELECT COUNT(*) FROM {table}")))
+                .fetch_one(&from.read)
+                .await?;
+        plan.push((table, cols, u64::try_from(rows).unwrap_or(0)));
     }
+    let mut copied = Vec::with_capacity(plan.len());
     let mut tx = to.write.begin().await?;
-    for (table, cols, total, _) in &plan {
+    for (table, cols, total) in &plan {
         progress(table, 0, *total);
         let sql = select_sql(table, cols);
         let mut rows = sqlx::query(sqlx::AssertSqlSafe(sql)).fetch(&from.read);
         let per = rows_per_insert(cols.len());
         let mut pending = Vec::with_capacity(per);
-        let mut done = 0u64;
+        let (mut done, mut checksum) = (0u64, 0u64);
         while let Some(row) = rows.try_next().await? {
-            pending.push(
-                cols.iter()
-                    .enumerate()
-                    .map(|(i, (_, k))| read(&row, i, *k))
-                    .collect::<Result<Vec<_>>>()?,
-            );
+            let values = cols
+                .iter()
+                .enumerate()
+                .map(|(i, (_, k))| read(&row, i, *k))
+                .collect::<Result<Vec<_>>>()?;
+            checksum = checksum.wrapping_add(row_hash(&values));
+            pending.push(values);
             if pending.len() == per {
                 insert_rows(&mut tx, table, cols, &pending).await?;
                 done += pending.len() as u64;
@@ -296,6 +304,7 @@ pub async fn sqlite_to_postgres(
         insert_rows(&mut tx, table, cols, &pending).await?;
         done += pending.len() as u64;
         progress(table, done, *total);
+        copied.push((done, checksum));
     }
     // The audit log's ids were copied: its identity goes on after the largest.
     sqlx::query(
@@ -306,7 +315,7 @@ pub async fn sqlite_to_postgres(
     .await?;
     tx.commit().await?;
     let mut report = Vec::with_capacity(plan.len());
-    for (table, cols, rows, checksum) in plan {
+    for ((table, cols, _), (rows, checksum)) in plan.into_iter().zip(copied) {
         let (n, sum) = summarise(to, table, &cols).await?;
         if (n, sum) != (rows, checksum) {
             tracing::error!(
