@@ -11,6 +11,9 @@
 //! Texts that come from elsewhere stay as they are: an exercise's name and instructions
 //! come from telearm-exercise's catalogue (both languages), while an operating-system
 //! error or a calibration failure's reason (telearm-motion) is English only.
+//!
+//! Size: over 800 lines on purpose: the whole catalogue of both languages in one file, so a
+//! missing or unused key is one test over one list.
 
 use std::path::PathBuf;
 

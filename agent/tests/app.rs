@@ -7,6 +7,9 @@
 //! English and in Spanish) and a pairing that works; the calibration with the simulated
 //! board reaching "done" with per-sensor progress on the event stream and the file stored;
 //! a clean stop with an event stream open.
+//!
+//! Size: over 800 lines; the harness (starting the app and server binaries, the HTTP and
+//! WebSocket clients) belongs in tests/common, which is the next split.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 mod common;

@@ -14,6 +14,9 @@
 //!
 //! Equations, Jacobians, the noise model and the disturbance logic are written out in
 //! docs/orientation-filter.md; the comments below cite the numbered equations there.
+//!
+//! Size: over 800 lines, half of it the tests against hand-computed vectors and recordings;
+//! the filter's settings, step and corrections are one struct that is read as a whole.
 
 use nalgebra::{
     Matrix3, Matrix6, Quaternion, Rotation3, RowVector6, UnitQuaternion, Vector3, Vector6,

@@ -37,6 +37,9 @@
 //! missing, too small or too large raise, a raise that leaves its plane (the swing axis
 //! wanders: e.g. forward then sideways, or diagonally across the body), and a bent elbow
 //! or wrist. A twist of the arm during the raise is harmless and accepted.
+//!
+//! Size: over 800 lines; calibration and the streaming pipeline are two concepts and are
+//! the next split (segment calibration here, the pipeline in a module of its own).
 
 use crate::heading::{HeadingSettings, JointHeading};
 use crate::joints::{ArmPose, SegmentOrientations, Side, arm_pose};

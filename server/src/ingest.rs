@@ -12,6 +12,9 @@
 //! drained from the connection itself, or closing it with unread input would reset it and
 //! destroy the error and the close frame just sent (`drain_connection`, after at most
 //! [`CLOSE_DRAIN`]).
+//!
+//! Size: over 800 lines because it does its own WebSocket upgrade and frame reading (wire
+//! conformance) beside the protocol; the frame layer is the next split.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};

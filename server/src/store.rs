@@ -9,6 +9,9 @@
 //!
 //! Ingestion's statements are in [`crate::writer`]: one task that groups the batches of all
 //! connections into one transaction ("group commit") through a staging table.
+//!
+//! Size: over 800 lines, one section per table group; issue 17's layering (http -> domain
+//! -> storage) is where it splits, per resource, as store/exercise.rs already is.
 
 use std::path::Path;
 use std::str::FromStr;

@@ -31,6 +31,9 @@
 //! so that many sessions ending in the same second cost the agents nothing; the column
 //! `sessions.chunks_merged_at_ms` says which sessions are done, and a restart resumes the
 //! rest.
+//!
+//! Size: over 800 lines holding five concerns (group commit, duplicate cache, compaction,
+//! ends, merges); splitting them is issue 17 part 1, still open.
 
 use std::collections::HashMap;
 use std::sync::Arc;

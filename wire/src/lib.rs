@@ -26,6 +26,9 @@
 //! protocol version 2 on, a batch may instead be sent as one binary frame ([`binary`]:
 //! [`Batch::to_binary`], [`AgentMessage::parse_binary`]), about 2.5 times smaller and
 //! several times cheaper to decode; JSON batches stay valid in every version.
+//!
+//! Size: over 800 lines: every message type of the protocol in one place on purpose (the
+//! one definition both sides compile against); binary frames are already apart (binary.rs).
 
 pub mod binary;
 pub mod sets;

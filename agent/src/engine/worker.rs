@@ -1,6 +1,9 @@
 //! The engine's thread, once composed (compose.rs): its event loop (board events ->
 //! pipeline -> session recorder and guide -> spool), then the session's end (pain after,
 //! end entry, upload drain, summary).
+//!
+//! Size: over 800 lines because the event loop and the session's end share the loop's
+//! state; the next split is the end (pain after, drain, summary) into a module of its own.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
