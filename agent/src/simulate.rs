@@ -9,6 +9,34 @@ pub struct SimulatedBoard {
     /// The exercises, for messages.
     pub exercises: String,
     pub first_exercise: String,
+    /// Holds the board's port link (`BoardConfig::port_link`): the agent reads the board
+    /// through it, so its cable can be pulled and plugged back ([`SimulatedBoard::set_cable`]).
+    /// Declared after `board`: the board is dropped (and removes the link) first.
+    _link_dir: tempfile::TempDir,
+}
+
+impl SimulatedBoard {
+    /// Pulls the simulated board's USB cable (`plugged` false) or plugs it back in: the
+    /// agent's serial reader sees what an unplugged real board does (an I/O error, then
+    /// a port that does not open) and, once plugged, the same port again.
+    pub fn set_cable(&self, plugged: bool) -> anyhow::Result<()> {
+        let r = if plugged {
+            self.board.plug_cable()
+        } else {
+            self.board.pull_cable()
+        };
+        r.map_err(|e| anyhow::anyhow!("the simulated cable: {e}"))
+    }
+}
+
+/// A folder for the board's port link, and the link's path in it.
+fn link_dir() -> anyhow::Result<(tempfile::TempDir, std::path::PathBuf)> {
+    let dir = tempfile::Builder::new()
+        .prefix("telearm-simulated-board-")
+        .tempdir()
+        .map_err(|e| anyhow::anyhow!("cannot make a folder for the simulated board: {e}"))?;
+    let link = dir.path().join("board");
+    Ok((dir, link))
 }
 
 /// Starts the simulated board doing `list` (comma-separated exercise names) at `speed`
@@ -59,7 +87,7 @@ pub fn spawn_planned(
     let Some(first) = blocks.first().map(|b| b.exercise) else {
         anyhow::bail!("the plan has nothing for the {} arm", side.name());
     };
-    let mut config = board_config(first, side, patient)?;
+    let (mut config, link_dir) = board_config(first, side, patient)?;
     config.planned = Some(blocks);
     let board = SimBoard::spawn(config)
         .map_err(|e| anyhow::anyhow!("cannot start the simulated board: {e}"))?;
@@ -70,15 +98,17 @@ pub fn spawn_planned(
             names.join(", ")
         ),
         first_exercise: first.name().to_string(),
+        _link_dir: link_dir,
     })
 }
 
-/// The board's configuration for a patient starting with `first`.
+/// The board's configuration for a patient starting with `first`, and the folder of its
+/// port link.
 fn board_config(
     first: Exercise,
     side: Side,
     patient: &crate::engine::SimulatedBoardConfig,
-) -> anyhow::Result<BoardConfig> {
+) -> anyhow::Result<(BoardConfig, tempfile::TempDir)> {
     let (seed, speed, rom_scale) = (patient.seed, patient.speed, patient.rom_scale);
     let lean = patient.trunk_lean_deg;
     if !(lean.is_finite() && (0.0..=45.0).contains(&lean)) {
@@ -108,7 +138,9 @@ fn board_config(
     } else {
         Pace::Speed(speed)
     };
-    Ok(config)
+    let (dir, link) = link_dir()?;
+    config.port_link = Some(link);
+    Ok((config, dir))
 }
 
 /// [`spawn`] with a simulated patient reaching `rom_scale` of the exercises' full range
@@ -128,7 +160,7 @@ pub fn spawn_scaled(
     let Some((&first, rest)) = exercises.split_first() else {
         anyhow::bail!("--simulate needs at least one exercise, e.g. --simulate shoulder_flexion");
     };
-    let mut config = board_config(first, side, patient)?;
+    let (mut config, link_dir) = board_config(first, side, patient)?;
     config.more_exercises = rest.to_vec();
     let board = SimBoard::spawn(config)
         .map_err(|e| anyhow::anyhow!("cannot start the simulated board: {e}"))?;
@@ -140,5 +172,6 @@ pub fn spawn_scaled(
             .collect::<Vec<_>>()
             .join(", "),
         first_exercise: first.name().to_string(),
+        _link_dir: link_dir,
     })
 }

@@ -92,6 +92,12 @@ pub struct BoardConfig {
     pub stop_after_s: Option<f64>,
     /// Follow a plan instead of `exercise`/`more_exercises` ([`Trajectory::planned`]).
     pub planned: Option<Vec<crate::exercise::PlannedBlock>>,
+    /// Reach the pseudo-terminal through this symbolic link (created, replaced if it
+    /// exists) instead of its `/dev/pts/N` name, as a real board is reached through
+    /// `/dev/serial/by-id/...`: [`RunningBoard::port_path`] is then the link, and the
+    /// USB cable can be pulled and plugged back ([`RunningBoard::pull_cable`]), the link
+    /// following the new pseudo-terminal.
+    pub port_link: Option<std::path::PathBuf>,
 }
 
 impl BoardConfig {
@@ -120,6 +126,7 @@ impl BoardConfig {
             log_frames: false,
             clock_offset_us: 0,
             stop_after_s: None,
+            port_link: None,
             planned: None,
         }
     }
@@ -141,6 +148,13 @@ pub enum BoardError {
     SensorCount(usize),
     #[error("cannot start the board thread: {0}")]
     Thread(#[from] std::io::Error),
+    #[error("cannot point {link} at the pseudo-terminal: {error}")]
+    PortLink {
+        link: std::path::PathBuf,
+        error: std::io::Error,
+    },
+    #[error("the board has no cable to pull: start it with BoardConfig::port_link")]
+    NoPortLink,
 }
 
 /// The firmware's clock: virtual time plus an offset, wrapping at 2^32 us.
@@ -210,6 +224,11 @@ pub struct WrittenFrame {
 /// Shared between the caller and the board's threads.
 struct Control {
     frame_log: Option<Mutex<Vec<WrittenFrame>>>,
+    /// The board's end of the pseudo-terminal, written by the writer thread; `None`
+    /// while the cable is pulled (frames then go nowhere). Held here until the board is
+    /// dropped so that a reader still gets the tail of the stream after the firmware
+    /// stopped (a closed master hangs the slave up at once).
+    master: Mutex<Option<TTYPort>>,
     stop: AtomicBool,
     finished: AtomicBool,
     writer_done: AtomicBool,
@@ -247,7 +266,13 @@ impl SimBoard {
             .validate()
             .map_err(|e| BoardError::Firmware(e.to_string()))?;
         let (master, slave) = TTYPort::pair()?;
-        let port_path = slave.name().unwrap_or_default();
+        let port_path = match &config.port_link {
+            Some(link) => {
+                point_link(link, &slave)?;
+                link.display().to_string()
+            }
+            None => slave.name().unwrap_or_default(),
+        };
         let mut exercises = vec![config.exercise];
         exercises.extend_from_slice(&config.more_exercises);
         let trajectory = match &config.planned {
@@ -295,6 +320,7 @@ impl SimBoard {
         }
         let control = Arc::new(Control {
             frame_log: config.log_frames.then(|| Mutex::new(Vec::new())),
+            master: Mutex::new(Some(master)),
             stop: AtomicBool::new(false),
             finished: AtomicBool::new(false),
             writer_done: AtomicBool::new(false),
@@ -306,17 +332,13 @@ impl SimBoard {
         });
         let blocking = config.pace == Pace::AsFastAsPossible;
         let (tx, rx) = sync_channel::<Vec<u8>>(if blocking { 1024 } else { 64 });
-        // The writer gets its own handle; `master` stays open until the board is dropped so
-        // that a reader still gets the tail of the stream after the firmware stopped (a
-        // closed master hangs the slave up at once).
-        let mut writer_master = master.try_clone_native()?;
         let writer = {
             let control = control.clone();
             let seed = config.seed;
             std::thread::Builder::new()
                 .name("telearm-sim-pty".into())
                 .spawn(move || {
-                    writer_loop(&mut writer_master, rx, &control, seed);
+                    writer_loop(rx, &control, seed);
                     control.writer_done.store(true, Ordering::SeqCst);
                 })?
         };
@@ -361,8 +383,8 @@ impl SimBoard {
             control,
             board: Some(board),
             writer: Some(writer),
-            slave,
-            _master: master,
+            slave: Mutex::new(Some(slave)),
+            port_link: config.port_link.clone(),
             motion_origin_us,
             log,
         })
@@ -428,14 +450,48 @@ fn board_loop(
     control.finished.store(true, Ordering::SeqCst);
 }
 
-fn writer_loop(master: &mut TTYPort, rx: Receiver<Vec<u8>>, control: &Control, seed: u64) {
+/// Points `link` at the slave end of a new pseudo-terminal (replacing what it pointed at
+/// in one rename, as udev does).
+fn point_link(link: &std::path::Path, slave: &TTYPort) -> Result<(), BoardError> {
+    let fail = |error| BoardError::PortLink {
+        link: link.to_path_buf(),
+        error,
+    };
+    let target = slave
+        .name()
+        .ok_or_else(|| fail(std::io::Error::other("the pseudo-terminal has no name")))?;
+    let tmp = link.with_extension("new");
+    let _ = std::fs::remove_file(&tmp);
+    std::os::unix::fs::symlink(&target, &tmp).map_err(fail)?;
+    std::fs::rename(&tmp, link).map_err(fail)
+}
+
+/// What a write into the pty did.
+enum Written {
+    /// Into the pseudo-terminal: the frame left the board.
+    Yes,
+    /// Nowhere: the cable is pulled.
+    NoCable,
+    /// The board is stopping, or the pty failed (recorded in `Control::error`).
+    Stop,
+}
+
+fn writer_loop(rx: Receiver<Vec<u8>>, control: &Control, seed: u64) {
     let mut rng = SimRng::new(seed, 0x6761_7262);
     // A full pty (nobody reading) makes the write time out: keep trying until stopped,
-    // like a USB device whose host is not polling.
-    let mut write = |bytes: &[u8]| -> bool {
+    // like a USB device whose host is not polling. The lock is taken per attempt, so a
+    // cable pull does not wait for a reader.
+    let write = |bytes: &[u8]| -> Written {
         let mut off = 0;
         while off < bytes.len() {
-            match master.write(&bytes[off..]) {
+            let result = {
+                let mut master = control.master.lock().unwrap_or_else(|e| e.into_inner());
+                match master.as_mut() {
+                    None => return Written::NoCable,
+                    Some(m) => m.write(&bytes[off..]),
+                }
+            };
+            match result {
                 Ok(n) => {
                     off += n;
                     control.bytes_written.fetch_add(n as u64, Ordering::Relaxed);
@@ -449,17 +505,17 @@ fn writer_loop(master: &mut TTYPort, rx: Receiver<Vec<u8>>, control: &Control, s
                     ) =>
                 {
                     if control.stop.load(Ordering::SeqCst) {
-                        return false;
+                        return Written::Stop;
                     }
                 }
                 Err(e) => {
                     *control.error.lock().unwrap_or_else(|e| e.into_inner()) =
                         Some(format!("writing to the pseudo-terminal failed: {e}"));
-                    return false;
+                    return Written::Stop;
                 }
             }
         }
-        true
+        Written::Yes
     };
     loop {
         let garbage = control.garbage_bytes.swap(0, Ordering::SeqCst);
@@ -467,22 +523,23 @@ fn writer_loop(master: &mut TTYPort, rx: Receiver<Vec<u8>>, control: &Control, s
             let junk: Vec<u8> = (0..garbage)
                 .map(|_| (rng.next_u64() & 0xFF) as u8)
                 .collect();
-            if !write(&junk) {
+            if matches!(write(&junk), Written::Stop) {
                 return;
             }
         }
         match rx.recv_timeout(Duration::from_millis(20)) {
-            Ok(frame) => {
-                if !write(&frame) {
-                    return;
+            Ok(frame) => match write(&frame) {
+                Written::Stop => return,
+                Written::NoCable => {}
+                Written::Yes => {
+                    if let Some(log) = &control.frame_log {
+                        let at = Instant::now();
+                        log.lock()
+                            .unwrap_or_else(|e| e.into_inner())
+                            .push(WrittenFrame { at, bytes: frame });
+                    }
                 }
-                if let Some(log) = &control.frame_log {
-                    let at = Instant::now();
-                    log.lock()
-                        .unwrap_or_else(|e| e.into_inner())
-                        .push(WrittenFrame { at, bytes: frame });
-                }
-            }
+            },
             Err(RecvTimeoutError::Timeout) => {
                 if control.finished.load(Ordering::SeqCst) {
                     return;
@@ -505,9 +562,10 @@ pub struct RunningBoard {
     control: Arc<Control>,
     board: Option<JoinHandle<()>>,
     writer: Option<JoinHandle<()>>,
-    /// Kept open so the pty stays usable while no client has it open.
-    slave: TTYPort,
-    _master: TTYPort,
+    /// Kept open so the pty stays usable while no client has it open; `None` while the
+    /// cable is pulled.
+    slave: Mutex<Option<TTYPort>>,
+    port_link: Option<std::path::PathBuf>,
     motion_origin_us: Arc<AtomicU64>,
     log: Option<PhysicalLog>,
 }
@@ -653,6 +711,61 @@ impl RunningBoard {
         }
     }
 
+    /// Pulls the USB cable: the pseudo-terminal closes (a reader gets an I/O error, as
+    /// from an unplugged board) and its link disappears. The firmware goes on (its
+    /// frames go nowhere, the simulated patient keeps moving): on [`Self::plug_cable`]
+    /// the host sees the next hello within [`telearm_protocol::HELLO_PERIOD_US`].
+    /// Needs [`BoardConfig::port_link`]. Pulling a pulled cable does nothing.
+    pub fn pull_cable(&self) -> Result<(), BoardError> {
+        let link = self.port_link.as_ref().ok_or(BoardError::NoPortLink)?;
+        match std::fs::remove_file(link) {
+            Ok(()) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(error) => {
+                return Err(BoardError::PortLink {
+                    link: link.clone(),
+                    error,
+                });
+            }
+        }
+        drop(
+            self.control
+                .master
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .take(),
+        );
+        drop(self.slave.lock().unwrap_or_else(|e| e.into_inner()).take());
+        Ok(())
+    }
+
+    /// Plugs the cable back in: a new pseudo-terminal behind [`Self::port_path`]. Plugging
+    /// a plugged cable does nothing.
+    pub fn plug_cable(&self) -> Result<(), BoardError> {
+        let link = self.port_link.as_ref().ok_or(BoardError::NoPortLink)?;
+        let mut slave_slot = self.slave.lock().unwrap_or_else(|e| e.into_inner());
+        if slave_slot.is_some() {
+            return Ok(());
+        }
+        let (master, slave) = TTYPort::pair()?;
+        point_link(link, &slave)?;
+        *self
+            .control
+            .master
+            .lock()
+            .unwrap_or_else(|e| e.into_inner()) = Some(master);
+        *slave_slot = Some(slave);
+        Ok(())
+    }
+
+    /// The cable is plugged in (always, for a board without [`BoardConfig::port_link`]).
+    pub fn cable_plugged(&self) -> bool {
+        self.slave
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .is_some()
+    }
+
     /// Stops the firmware and the writer and returns what they did.
     pub fn stop(mut self) -> BoardSummary {
         self.shutdown()
@@ -663,11 +776,23 @@ impl RunningBoard {
         // The writer may be blocked on a full pty nobody reads: drain it through our own
         // slave handle until both threads are done.
         let mut buf = [0u8; 4096];
-        let _ = self.slave.set_timeout(Duration::from_millis(10));
+        let mut slave = self.slave.lock().unwrap_or_else(|e| e.into_inner()).take();
+        if let Some(s) = slave.as_mut() {
+            let _ = s.set_timeout(Duration::from_millis(10));
+        }
         while self.board.as_ref().is_some_and(|h| !h.is_finished())
             || self.writer.as_ref().is_some_and(|h| !h.is_finished())
         {
-            let _ = self.slave.read(&mut buf);
+            match slave.as_mut() {
+                Some(s) => {
+                    let _ = s.read(&mut buf);
+                }
+                // cable pulled: the writer drops its frames, nothing blocks
+                None => std::thread::sleep(Duration::from_millis(5)),
+            }
+        }
+        if let Some(link) = &self.port_link {
+            let _ = std::fs::remove_file(link);
         }
         if let Some(h) = self.board.take() {
             let _ = h.join();

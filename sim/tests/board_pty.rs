@@ -325,3 +325,95 @@ fn delayed_motion_keeps_signals_and_truth_on_one_time_axis() {
     assert!(checked >= 80, "{checked}");
     drop(board);
 }
+
+/// Reads `port` for `wall` and decodes what arrives; stops at the first read error.
+fn read_for(
+    port: &mut serialport::TTYPort,
+    wall: Duration,
+) -> (Vec<Frame>, Option<std::io::Error>) {
+    let mut dec = Decoder::new();
+    let mut frames = Vec::new();
+    let mut buf = [0u8; 8192];
+    let t0 = Instant::now();
+    while t0.elapsed() < wall {
+        match port.read(&mut buf) {
+            Ok(n) => dec.push(&buf[..n], |f| {
+                if let Ok(f) = f {
+                    frames.push(f)
+                }
+            }),
+            Err(e) if e.kind() == std::io::ErrorKind::TimedOut => {}
+            Err(e) => return (frames, Some(e)),
+        }
+    }
+    (frames, None)
+}
+
+#[test]
+fn a_pulled_cable_closes_the_port_and_a_plugged_one_comes_back_behind_the_same_link() {
+    let dir = tempfile::tempdir().unwrap();
+    let link = dir.path().join("telearm-board");
+    let mut cfg = BoardConfig::new(Exercise::ElbowFlexion, Side::Right, 5);
+    cfg.pace = Pace::RealTime;
+    cfg.port_link = Some(link.clone());
+    let board = SimBoard::spawn(cfg).unwrap();
+    assert_eq!(board.port_path(), link.display().to_string());
+    let open = || {
+        serialport::new(board.port_path(), 115_200)
+            .timeout(Duration::from_millis(50))
+            .open_native()
+    };
+    let mut port = open().unwrap();
+    let (before, err) = read_for(&mut port, Duration::from_millis(1500));
+    assert!(err.is_none(), "{err:?}");
+    let times = |frames: &[Frame]| -> Vec<u32> {
+        frames
+            .iter()
+            .filter_map(|f| match f {
+                Frame::Sample(s) if s.sensor_index == 0 => Some(s.t_us),
+                _ => None,
+            })
+            .collect()
+    };
+    assert!(
+        times(&before).len() > 100,
+        "{} samples",
+        times(&before).len()
+    );
+
+    // Pulled: the open port fails like an unplugged USB device, the link is gone.
+    board.pull_cable().unwrap();
+    assert!(!board.cable_plugged());
+    let (_, err) = read_for(&mut port, Duration::from_secs(2));
+    assert!(err.is_some(), "a read on a pulled cable must fail");
+    assert!(!link.exists(), "the link outlived the cable");
+    assert!(open().is_err());
+    std::thread::sleep(Duration::from_millis(500));
+
+    // Plugged back: the same path opens a new pty; a hello within its period; the
+    // firmware ran on meanwhile (its clock did not restart), the pulled time is a gap.
+    board.plug_cable().unwrap();
+    let mut port = open().unwrap();
+    let (after, err) = read_for(&mut port, Duration::from_millis(1500));
+    assert!(err.is_none(), "{err:?}");
+    assert!(
+        after.iter().any(|f| matches!(f, Frame::Hello(_))),
+        "no hello after the re-plug"
+    );
+    let after_t = times(&after);
+    let (last_before, first_after) = (*times(&before).last().unwrap(), after_t[0]);
+    let gap_s = f64::from(first_after.wrapping_sub(last_before)) * 1e-6;
+    assert!(
+        gap_s > 0.4,
+        "gap {gap_s} s: frames of the pulled time arrived"
+    );
+    assert!(
+        after_t
+            .windows(2)
+            .all(|w| w[1].wrapping_sub(w[0]) == 10_000),
+        "the re-plugged stream has gaps"
+    );
+    let summary = board.stop();
+    assert!(summary.error.is_none(), "{:?}", summary.error);
+    assert!(!link.exists(), "the link outlived the board");
+}

@@ -65,6 +65,8 @@ fn message(code: &str, lang: Language) -> &'static str {
         ("no_session", Es) => "No hay ninguna sesión en marcha.",
         ("bad_pain", En) => "Choose a number from 0 (no pain) to 10 (worst pain).",
         ("bad_pain", Es) => "Elija un número de 0 (sin dolor) a 10 (el peor dolor).",
+        ("not_simulated", En) => "This is not a simulated board.",
+        ("not_simulated", Es) => "Esta no es una placa simulada.",
         (_, En) => "Something went wrong in the agent. Close the app and open it again.",
         (_, Es) => "Algo falló en el agente. Cierre la aplicación y vuelva a abrirla.",
     }

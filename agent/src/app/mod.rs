@@ -107,6 +107,7 @@ pub fn router(app: Arc<App>) -> Router {
         .route("/api/session/stop", post(session::stop))
         .route("/api/session/finish", post(session::finish))
         .route("/api/summary/close", post(session::close_summary))
+        .route("/api/simulate/cable", post(session::simulated_cable))
         .route("/api/events", get(api::events))
         .layer(axum::middleware::from_fn_with_state(
             Arc::clone(&app),

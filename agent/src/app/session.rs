@@ -212,6 +212,25 @@ pub async fn finish(State(app): State<Arc<App>>, Body(body): Body<FinishBody>) -
     command(&app, Command::Finish { pain_after })
 }
 
+#[derive(Deserialize)]
+pub struct CableBody {
+    plugged: bool,
+}
+
+/// `POST /api/simulate/cable` (`--simulate` only): pulls the simulated board's cable or
+/// plugs it back in, as a patient would with a real one.
+pub async fn simulated_cable(State(app): State<Arc<App>>, Body(body): Body<CableBody>) -> Answer {
+    if !app.options.simulate {
+        return Err(error(&app, StatusCode::NOT_FOUND, "not_simulated"));
+    }
+    command(
+        &app,
+        Command::SimulatedCable {
+            plugged: body.plugged,
+        },
+    )
+}
+
 /// `POST /api/summary/close`.
 pub async fn close_summary(State(app): State<Arc<App>>) -> Answer {
     {

@@ -220,6 +220,9 @@ pub enum Command {
     Finish { pain_after: Option<PainScore> },
     /// Say everything from now on in this language.
     SetLanguage(Language),
+    /// The simulated board only: pull its USB cable (`plugged` false) or plug it back in
+    /// (the app's `POST /api/simulate/cable`, for the demo and the end-to-end test).
+    SimulatedCable { plugged: bool },
 }
 
 /// Why the engine did not start or stopped early.

@@ -225,6 +225,16 @@ impl Worker {
                 self.language = lang;
                 self.refresh_activity(true);
             }
+            Command::SimulatedCable { plugged } => match &self.sim_board {
+                Some(b) => {
+                    if let Err(e) = b.set_cable(plugged) {
+                        tracing::warn!(error = %format!("{e:#}"), plugged, "simulated cable");
+                    } else {
+                        tracing::info!(plugged, "simulated cable");
+                    }
+                }
+                None => tracing::warn!(plugged, "no simulated board: the cable stays as it is"),
+            },
         }
         Ok(())
     }
