@@ -13,6 +13,8 @@ pub struct SimulatedBoard {
     /// through it, so its cable can be pulled and plugged back ([`SimulatedBoard::set_cable`]).
     /// Declared after `board`: the board is dropped (and removes the link) first.
     _link_dir: tempfile::TempDir,
+    /// [`crate::engine::SimulatedBoardConfig::frame_log`].
+    frame_log: Option<std::path::PathBuf>,
 }
 
 impl SimulatedBoard {
@@ -26,6 +28,43 @@ impl SimulatedBoard {
             self.board.pull_cable()
         };
         r.map_err(|e| anyhow::anyhow!("the simulated cable: {e}"))
+    }
+
+    /// Writes when each sample of the burst's last sensor (the reading that completes a
+    /// step of the agent's pipeline) left the board: `board_t_us wall_unix_us` lines, to
+    /// [`crate::engine::SimulatedBoardConfig::frame_log`] (nothing without one). The wall
+    /// time is the frame's `Instant` moved onto the system clock by one reading of both.
+    pub fn write_frame_log(&self) -> anyhow::Result<()> {
+        use std::io::Write as _;
+        let Some(path) = &self.frame_log else {
+            return Ok(());
+        };
+        let frames = self.board.written_frames();
+        let (now, wall_now) = (std::time::Instant::now(), std::time::SystemTime::now());
+        let wall_now_us = wall_now
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_err(|e| anyhow::anyhow!("the system clock is before 1970: {e}"))?
+            .as_micros() as i64;
+        let mut samples = Vec::new();
+        let mut decoder = telearm_protocol::Decoder::new();
+        for f in &frames {
+            decoder.push(&f.bytes, |r| {
+                if let Ok(telearm_protocol::Frame::Sample(s)) = r {
+                    samples.push((s.sensor_index, s.t_us, f.at));
+                }
+            });
+        }
+        let last_sensor = samples.iter().map(|s| s.0).max().unwrap_or(0);
+        let mut out =
+            std::io::BufWriter::new(std::fs::File::create(path).map_err(|e| {
+                anyhow::anyhow!("cannot write the frame log {}: {e}", path.display())
+            })?);
+        for (_, t_us, at) in samples.iter().filter(|s| s.0 == last_sensor) {
+            let wall_us = wall_now_us - now.duration_since(*at).as_micros() as i64;
+            writeln!(out, "{t_us} {wall_us}")?;
+        }
+        out.flush()
+            .map_err(|e| anyhow::anyhow!("cannot write the frame log {}: {e}", path.display()))
     }
 }
 
@@ -51,6 +90,7 @@ pub fn spawn(list: &str, side: Side, seed: u64, speed: f64) -> anyhow::Result<Si
             speed,
             rom_scale: 1.0,
             trunk_lean_deg: 0.0,
+            frame_log: None,
         },
     )
 }
@@ -99,6 +139,7 @@ pub fn spawn_planned(
         ),
         first_exercise: first.name().to_string(),
         _link_dir: link_dir,
+        frame_log: patient.frame_log.clone(),
     })
 }
 
@@ -138,6 +179,7 @@ fn board_config(
     } else {
         Pace::Speed(speed)
     };
+    config.log_frames = patient.frame_log.is_some();
     let (dir, link) = link_dir()?;
     config.port_link = Some(link);
     Ok((config, dir))
@@ -173,5 +215,6 @@ pub fn spawn_scaled(
             .join(", "),
         first_exercise: first.name().to_string(),
         _link_dir: link_dir,
+        frame_log: patient.frame_log.clone(),
     })
 }

@@ -22,6 +22,7 @@ fn simulated(dir: &std::path::Path) -> EngineConfig {
             speed: 4.0,
             rom_scale: 1.0,
             trunk_lean_deg: 0.0,
+            frame_log: None,
         }),
     );
     c.plan = PlanChoice::Free;

@@ -132,6 +132,7 @@ fn config(clinic: &Clinic, seed: u64) -> EngineConfig {
             speed: 4.0,
             rom_scale: 1.0,
             trunk_lean_deg: 0.0,
+            frame_log: None,
         }),
     );
     c.pain_before = Some(PainScore::new(3).unwrap());

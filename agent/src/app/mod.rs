@@ -54,6 +54,11 @@ pub struct AppArgs {
     /// Speed of the simulated board during the calibration (default: --speed)
     #[arg(long, hide = true)]
     pub calibration_speed: Option<f64>,
+    /// After each session, write when each of the simulated board's hand-sensor samples
+    /// left the board (`board_t_us wall_unix_us` lines) to this file: the benchmark of
+    /// the latency from the board to the app's own arm (web/e2e/app.mjs)
+    #[arg(long, hide = true, requires = "simulate", value_name = "FILE")]
+    pub simulate_frame_log: Option<PathBuf>,
     /// Directory for the agent's files (default: ~/.config/telearm)
     #[arg(long, env = "TELEARM_CONFIG_DIR")]
     pub config_dir: Option<PathBuf>,
@@ -193,6 +198,7 @@ async fn serve(
         speed: args.speed,
         calibration_speed: args.calibration_speed.unwrap_or(args.speed),
         port: args.port.clone(),
+        frame_log: args.simulate_frame_log.clone(),
         local_offset_s,
     };
     let token = security::new_token()?;

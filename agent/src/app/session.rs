@@ -52,6 +52,7 @@ fn engine_config(app: &App, pain_before: Option<PainScore>) -> EngineConfig {
             speed: o.speed,
             rom_scale: 1.0,
             trunk_lean_deg: 0.0,
+            frame_log: o.frame_log.clone(),
         })
     } else {
         match &o.port {

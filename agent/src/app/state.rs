@@ -26,6 +26,9 @@ pub struct Options {
     pub calibration_speed: f64,
     /// `--port`: the board's serial port (default: found by its USB IDs).
     pub port: Option<PathBuf>,
+    /// `--simulate-frame-log`: where a session's simulated board writes when its frames
+    /// left it (the own-arm latency benchmark).
+    pub frame_log: Option<PathBuf>,
     /// The local time zone's offset, read at start ([`crate::engine::local_offset_s`]).
     pub local_offset_s: Option<i32>,
 }

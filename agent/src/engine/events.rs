@@ -50,6 +50,10 @@ pub enum EngineEvent {
         /// Thorax, upper arm, forearm, hand as `[w, x, y, z]` in the room frame: the
         /// segments once calibrated, the sensors themselves before.
         segments: [[f32; 4]; 4],
+        /// The board's own clock (us, wrapping at 2^32) of the reading that completed
+        /// the step, as in its sample frames: where a sample shown can be traced to the
+        /// board (diagnostics, the own-arm latency benchmark).
+        board_t_us: u32,
     },
     /// A cue to speak and show (`key`: [`crate::messages::Msg::key`]).
     Say {
@@ -272,12 +276,14 @@ mod tests {
             t_us: 10,
             angles_deg: [Some(1.5), None, None, None, None, None, None],
             segments: [[1.0, 0.0, 0.0, 0.0]; 4],
+            board_t_us: 7,
         };
         let v = serde_json::to_value(&angles).unwrap();
         assert_eq!(v["type"], "angles");
         assert_eq!(v["angles_deg"][0], 1.5);
         assert!(v["angles_deg"][1].is_null());
         assert_eq!(v["segments"][3], serde_json::json!([1.0, 0.0, 0.0, 0.0]));
+        assert_eq!(v["board_t_us"], 7);
 
         let a = Activity::Session(SessionActivity {
             phase: SessionPhase::Set {

@@ -83,6 +83,10 @@ pub struct SimulatedBoardConfig {
     /// The patient leans back by this much (deg) in every repetition (trunk
     /// compensation; 0: upright, only the natural sway).
     pub trunk_lean_deg: f64,
+    /// Keep every frame the board writes and, when the session ends, write the hand
+    /// sensor's sample frames to this file as `board_t_us wall_unix_us` lines (when each
+    /// left the board): the latency benchmark of the app's own arm (`--simulate-frame-log`).
+    pub frame_log: Option<PathBuf>,
 }
 
 /// Where the board is.

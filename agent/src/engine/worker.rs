@@ -426,6 +426,7 @@ impl Worker {
                     t_us: board_time_us,
                     angles_deg: [None; 7],
                     segments: step.sensors.each_ref().map(quaternion),
+                    board_t_us,
                 });
             }
             StepOutput::CalibrationFailed(reason) => {
@@ -477,6 +478,7 @@ impl Worker {
                     t_us,
                     angles_deg: angles.map(|a| a.is_finite().then_some(a as f32)),
                     segments: segments.each_ref().map(quaternion),
+                    board_t_us,
                 });
             }
         }
@@ -931,6 +933,9 @@ impl Worker {
             self.say(Msg::StoppedBeforeCalibration, Cue::Info);
         }
         drop(self.link.take());
+        if let Some(Err(e)) = self.sim_board.as_ref().map(|b| b.write_frame_log()) {
+            tracing::warn!(error = %format!("{e:#}"), "simulated board's frame log");
+        }
         let board_summary = self.sim_board.take().map(|b| b.board.stop());
         let _ = self.stop_upload_tx.send(true);
         if let Some(handle) = self.uploader.take() {

@@ -27,6 +27,9 @@ const app = {
   speaker: new Speaker(window),
   prefill: pairingPrefill(location.search),
   cueLog: [], // every cue shown (window.__telearmApp, read by the e2e)
+  // the own arm's frames during the sets: [board_t_us of the reading drawn, wall time (ms)
+  // the frame was drawn], the latest 20000 (e2e/app.mjs: the board -> own arm latency)
+  ownArmFrames: [],
   eventStates: 0, // State messages received on the event stream
 };
 window.__telearmApp = app;
@@ -544,10 +547,18 @@ function stage3d(label, set, kind) {
       holder.arm.setSegments(segmentsFromAngles(angles, holder.arm.side));
     }
     holder.arm.render();
+    if (kind === 'own' && holder.arm && holder.newest !== undefined && holder.newest !== holder.drawn) {
+      holder.drawn = holder.newest;
+      app.ownArmFrames.push([holder.newest, performance.timeOrigin + performance.now()]);
+      if (app.ownArmFrames.length > 20000) app.ownArmFrames.splice(0, 5000);
+    }
   };
-  holder.show = (segments) => {
+  // boardT: the board's clock of the reading shown (the event's board_t_us), traced to
+  // the frame that draws it
+  holder.show = (segments, boardT) => {
     if (holder.arm) holder.arm.setSegments(segments);
     else holder.pending = segments;
+    holder.newest = boardT;
   };
   holder.dispose = () => { holder.disposed = true; holder.arm?.dispose(); };
   return holder;
@@ -631,7 +642,7 @@ function setScreen(state) {
     },
     onAngles(ev) {
       const seg = L.segmentsOf(ev);
-      if (seg) own.show(seg);
+      if (seg) own.show(seg, ev.board_t_us);
       const now = performance.now();
       if (now - lastGaugeAt < 100) return; // the gauge at 10 Hz is plenty
       lastGaugeAt = now;
