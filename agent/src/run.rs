@@ -104,7 +104,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     // the local time zone once other threads run.
     let local_offset_s = crate::engine::local_offset_s();
     let config = engine_config(args, local_offset_s)?;
-    init_log(&config.config_dir);
+    init_log(&config.config_dir, false);
     tracing::info!(
         version = env!("CARGO_PKG_VERSION"),
         "telearm-agent run started"
@@ -215,8 +215,10 @@ fn watch_ctrl_c(engine: Arc<OnceLock<EngineHandle>>, interrupted: Arc<AtomicBool
 /// The agent's log: `agent.log` in its folder, appended to (the terminal belongs to the
 /// patient's status line), filtered by `TELEARM_LOG` (tracing env-filter syntax, default
 /// `info`). What it records: connection losses and retries, server errors, queue entries
-/// set aside. Without a writable file the log goes to the terminal.
-pub fn init_log(dir: &std::path::Path) {
+/// set aside. Without a writable file the log goes to the terminal. `also_stderr`: to
+/// standard error as well (the app, whose terminal, if any, has no status line).
+pub fn init_log(dir: &std::path::Path, also_stderr: bool) {
+    use tracing_subscriber::fmt::writer::MakeWriterExt as _;
     let filter = tracing_subscriber::EnvFilter::try_from_env("TELEARM_LOG")
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
     let path = dir.join("agent.log");
@@ -228,6 +230,12 @@ pub fn init_log(dir: &std::path::Path) {
     });
     let builder = tracing_subscriber::fmt().with_env_filter(filter);
     match file {
+        Ok(f) if also_stderr => {
+            let _ = builder
+                .with_ansi(false)
+                .with_writer(std::sync::Mutex::new(f).and(std::io::stderr))
+                .try_init();
+        }
         Ok(f) => {
             let _ = builder
                 .with_ansi(false)

@@ -478,6 +478,13 @@ fn the_app_is_private_pairs_in_plain_words_and_calibrates() {
         std::thread::sleep(Duration::from_millis(50));
     }
     drop(ws);
+    // Started from the desktop, nobody reads standard error: the log is in the agent's
+    // folder too, beside what it printed.
+    let log = std::fs::read_to_string(dir.join("agent.log")).unwrap_or_default();
+    for line in ["pairing refused", "calibration started"] {
+        assert!(log.contains(line), "agent.log has no {line:?}:\n{log}");
+        assert!(app.stderr().contains(line), "stderr has no {line:?}");
+    }
 }
 
 async fn next_json<S>(ws: &mut S) -> Value

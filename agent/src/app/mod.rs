@@ -141,19 +141,12 @@ fn open_browser(url: &str) {
     }
 }
 
-fn init_log() {
-    let filter = tracing_subscriber::EnvFilter::try_from_env("TELEARM_LOG")
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .try_init();
-}
-
 /// `telearm-agent app`.
 pub fn run(args: &AppArgs) -> anyhow::Result<()> {
-    init_log();
     let dir = config_dir(args.config_dir.as_deref())?;
+    // The app is started from the desktop, where nobody reads standard error: its log
+    // goes to agent.log in the agent's folder (as `run`'s), and to standard error too.
+    crate::run::init_log(&dir, true);
     let prefill = match args.pair_link.as_ref().or(args.link.as_ref()) {
         Some(link) => Some(crate::pair::parse_link(link)?),
         None => None,
