@@ -863,4 +863,41 @@ fn the_patients_language_follows_the_physician_and_goes_back() {
         );
         std::thread::sleep(Duration::from_millis(100));
     }
+    drop(app);
+
+    // Offline (the clinic's address answers nothing), the patient switches to Spanish;
+    // back online, the next start tells the clinic instead of taking its older "en".
+    let pairing_file = clinic.config.join("agent.json");
+    let online = std::fs::read_to_string(&pairing_file).unwrap();
+    let mut offline: Value = serde_json::from_str(&online).unwrap();
+    offline["server_url"] = json!(format!("http://127.0.0.1:{}", closed_port()));
+    std::fs::write(&pairing_file, offline.to_string()).unwrap();
+    let app = App::start(&clinic.config, &[]);
+    let (status, state) = app.post("/api/language", json!({"language": "es"}));
+    assert_eq!((status, &state["language"]), (200, &json!("es")), "{state}");
+    std::thread::sleep(Duration::from_millis(500));
+    drop(app);
+    std::fs::write(&pairing_file, online).unwrap();
+    let app = App::start(&clinic.config, &[]);
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        let p = clinic.http.get(&format!("/patients/{}", clinic.patient));
+        if p["language"] == "es" {
+            break;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the choice made offline did not reach the clinic: {p}\n{}",
+            app.stderr()
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    let (_, state) = app.get("/api/state");
+    assert_eq!(
+        state["language"], "es",
+        "the clinic's older value won: {state}"
+    );
+    let saved = std::fs::read_to_string(clinic.config.join("app.json")).unwrap();
+    assert!(!saved.contains("language_unsent"), "{saved}");
 }

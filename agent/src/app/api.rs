@@ -130,9 +130,15 @@ pub async fn set_language(State(app): State<Arc<App>>, Body(body): Body<Language
         .language
         .parse()
         .map_err(|_| error(&app, StatusCode::BAD_REQUEST, "bad_request"))?;
-    AppSettings { language }
-        .save(&app.options.dir)
-        .map_err(|e| internal(&app, &e))?;
+    let pairing = crate::config::Pairing::load(&app.options.dir)
+        .ok()
+        .flatten();
+    AppSettings {
+        language,
+        language_unsent: pairing.is_some(),
+    }
+    .save(&app.options.dir)
+    .map_err(|e| internal(&app, &e))?;
     let engine = {
         let mut inner = app.lock();
         inner.language = language;
@@ -144,14 +150,11 @@ pub async fn set_language(State(app): State<Arc<App>>, Body(body): Body<Language
     }
     tracing::info!(language = language.code(), "language set");
     // The clinic keeps the patient's language too (the physician sees it, the patient
-    // view follows it): told in the background; offline, the next start reads the
-    // server's again.
-    if let Ok(Some(pairing)) = crate::config::Pairing::load(&app.options.dir) {
-        tokio::task::spawn_blocking(move || {
-            if let Err(e) = super::language::send(&pairing, language) {
-                tracing::warn!(error = %format!("{e:#}"), "language not sent to the clinic");
-            }
-        });
+    // view follows it): told in the background; offline, the next start tells it
+    // (`language_unsent`) instead of taking the clinic's older value.
+    if let Some(pairing) = pairing {
+        let dir = app.options.dir.clone();
+        tokio::task::spawn_blocking(move || send_language(&dir, &pairing, language));
     }
     app.changed();
     state(&app)
@@ -199,15 +202,43 @@ pub async fn pair(State(app): State<Arc<App>>, Body(body): Body<PairBody>) -> An
     }
 }
 
+/// Tells the clinic the patient's choice of `language`; once it has it, `app.json` says so.
+fn send_language(dir: &std::path::Path, pairing: &crate::config::Pairing, language: Language) {
+    match super::language::send(pairing, language) {
+        Ok(()) => {
+            if let Err(e) = AppSettings::language_sent(dir, language) {
+                tracing::warn!(error = %format!("{e:#}"), "cannot save the language");
+            }
+            tracing::info!(language = language.code(), "language sent to the clinic");
+        }
+        Err(e) => tracing::warn!(
+            error = %format!("{e:#}"),
+            "language not sent to the clinic; the next start sends it"
+        ),
+    }
+}
+
 /// Fetches the patient's language and the plan from the clinic in the background (kept in `plan.json` for offline
 /// sessions by plan.rs) and tells the pages when it is known.
 pub fn refresh_plan(app: Arc<App>, pairing: crate::config::Pairing) {
     tokio::task::spawn_blocking(move || {
         // The patient's language as the clinic has it (set by the physician or by the
-        // patient last time): it wins over the copy saved here.
-        match super::language::fetch(&pairing) {
+        // patient last time): it wins over the copy saved here, unless the patient's
+        // own choice here has not reached the clinic yet (chosen offline).
+        let saved = AppSettings::load(&app.options.dir);
+        let fetched = if saved.language_unsent {
+            send_language(&app.options.dir, &pairing, saved.language);
+            Ok(saved.language)
+        } else {
+            super::language::fetch(&pairing)
+        };
+        match fetched {
             Ok(language) if language != app.language() => {
-                if let Err(e) = (AppSettings { language }).save(&app.options.dir) {
+                let settings = AppSettings {
+                    language,
+                    language_unsent: false,
+                };
+                if let Err(e) = settings.save(&app.options.dir) {
                     tracing::warn!(error = %format!("{e:#}"), "cannot save the language");
                 }
                 let engine = {

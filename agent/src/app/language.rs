@@ -1,8 +1,9 @@
 //! The patient's language between the app and the clinic: the server keeps one value per
 //! patient (`GET`/`POST /api/v1/device/language`, device token), which the physician sets
 //! in the clinical context and the patient changes in the app. The app reads it when it
-//! starts (and after pairing) and sends the patient's own choice; offline, the app keeps
-//! its saved choice (`app.json`) and the next start takes the server's again.
+//! starts (and after pairing) and sends the patient's own choice; a choice made offline
+//! is kept in `app.json` as not yet sent, and the next start sends it instead of taking
+//! the server's older value.
 
 use std::time::Duration;
 

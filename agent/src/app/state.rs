@@ -110,6 +110,10 @@ pub struct App {
 pub struct AppSettings {
     #[serde(default)]
     pub language: Language,
+    /// The patient chose `language` here and the clinic has not been told yet (offline,
+    /// or the server refused): the next start sends it instead of taking the clinic's.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub language_unsent: bool,
 }
 
 impl AppSettings {
@@ -126,6 +130,17 @@ impl AppSettings {
             }),
             Err(_) => AppSettings::default(),
         }
+    }
+
+    /// The clinic has `language` now: clears [`Self::language_unsent`] unless the
+    /// patient chose another language meanwhile.
+    pub fn language_sent(dir: &Path, language: Language) -> anyhow::Result<()> {
+        let mut settings = AppSettings::load(dir);
+        if settings.language == language && settings.language_unsent {
+            settings.language_unsent = false;
+            settings.save(dir)?;
+        }
+        Ok(())
     }
 
     pub fn save(&self, dir: &Path) -> anyhow::Result<()> {
