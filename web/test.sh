@@ -3,10 +3,12 @@
 # end-to-end tests in headless Chromium (playwright-core) and in Firefox ESR
 # (puppeteer-core over WebDriver BiDi, under Xvfb for Mesa's software WebGL) against the
 # real telearm-server binary, and the patient's app journey (e2e/app.mjs) against the real
-# server and the real telearm-agent (`app --simulate`).
-# Prints one closing line "web: N passed, M failed". Called from scripts/test.sh.
+# server and the real telearm-agent (`app --simulate`) in Chromium, then the same journey in
+# Firefox ESR (`e2e/app.mjs --browser firefox`, under Xvfb).
+# Prints one closing line "web: N passed, M failed" (every part's counts added up). Called
+# from scripts/test.sh.
 # Env: TELEARM_SERVER_BIN, TELEARM_AGENT_BIN (skip the cargo builds), CARGO_TARGET_DIR,
-# CHROMIUM, FIREFOX, E2E_FIREFOX=0 (skip the Firefox run).
+# CHROMIUM, FIREFOX, E2E_FIREFOX=0 (skip both Firefox runs).
 set -uo pipefail
 cd "$(dirname "$0")"
 
@@ -85,6 +87,21 @@ if [ "$agent_build_fail" = 0 ]; then
   app_fail=${app_fail:-1}
 fi
 
+appff_pass=0
+appff_fail=0
+if [ "${E2E_FIREFOX:-1}" != 0 ]; then
+  appff_fail=1
+  if [ "$agent_build_fail" = 0 ]; then
+    echo "== end-to-end test of the patient's app (Firefox ESR over WebDriver BiDi, real server and agent)"
+    appff_out=$(xvfb-run -a -s "-screen 0 1280x1024x24" node e2e/app.mjs --browser firefox 2>&1)
+    echo "$appff_out"
+    appff_pass=$(echo "$appff_out" | sed -n 's/^e2e-app-firefox: \([0-9]*\) passed, \([0-9]*\) failed$/\1/p' | tail -1)
+    appff_fail=$(echo "$appff_out" | sed -n 's/^e2e-app-firefox: \([0-9]*\) passed, \([0-9]*\) failed$/\2/p' | tail -1)
+    appff_pass=${appff_pass:-0}
+    appff_fail=${appff_fail:-1}
+  fi
+fi
+
 ff_pass=0
 ff_fail=0
 if [ "${E2E_FIREFOX:-1}" != 0 ]; then
@@ -97,8 +114,8 @@ if [ "${E2E_FIREFOX:-1}" != 0 ]; then
   ff_fail=${ff_fail:-1}
 fi
 
-passed=$((unit_pass + e2e_pass + app_pass + ff_pass))
-failed=$((unit_fail + e2e_fail + app_fail + ff_fail))
-echo "screenshots, report.pdf, metrics.json, app-metrics.json and firefox-metrics.json: web/test-artifacts/"
+passed=$((unit_pass + e2e_pass + app_pass + appff_pass + ff_pass))
+failed=$((unit_fail + e2e_fail + app_fail + appff_fail + ff_fail))
+echo "screenshots, report.pdf, metrics.json, app-metrics.json, app-firefox-metrics.json and firefox-metrics.json: web/test-artifacts/"
 echo "web: $passed passed, $failed failed"
 [ "$failed" -eq 0 ]

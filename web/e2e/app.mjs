@@ -1,4 +1,5 @@
-// End-to-end journey of the patient's app (app.html) in headless Chromium against the REAL
+// End-to-end journey of the patient's app (app.html) in headless Chromium (or, with
+// `--browser firefox`, in Firefox ESR over WebDriver BiDi, e2e/browsers.mjs) against the REAL
 // binaries: a fresh telearm-server (a physician, a patient, a two-exercise plan and a
 // pairing code made through its API, as the physician's app does) and
 // `telearm-agent app --simulate --no-browser` (its simulated board and patient). The page
@@ -6,9 +7,13 @@
 // sensor picture, pose, raise, every set of the plan (with "I'm ready" in a rest and a
 // reload in the middle), pain after, summary, then a switch to Spanish. The counts and
 // set marks are checked where they arrive: the server's API. axe-core on every screen,
-// a 390 px phone page following the same State, screenshots web/test-artifacts/app-*.png.
+// a 390 px phone page following the same State, screenshots web/test-artifacts/app-NN-*.png
+// (Firefox: app-firefox-NN-*.png, app-firefox-metrics.json, line `e2e-app-firefox: ...`).
 //
 //   node e2e/app.mjs          the real agent (TELEARM_AGENT_BIN, else built with cargo)
+//   node e2e/app.mjs --browser firefox
+//                             the same journey and checks in Firefox ESR (FIREFOX); run it
+//                             under xvfb-run -a -s "-screen 0 1280x1024x24" (WebGL needs a display)
 //   node e2e/app.mjs --mock   the app against e2e/mock-agent.mjs: a development run, NOT the
 //                             real e2e; its summary line says MOCK and test.sh does not count it
 import { spawn, spawnSync } from 'node:child_process';
@@ -17,20 +22,23 @@ import fs from 'node:fs';
 import os from 'node:os';
 import path from 'node:path';
 import WebSocket from 'ws';
-import { Http, launchBrowser, makeRunner } from './lib.mjs';
+import { Http, makeRunner } from './lib.mjs';
+import { browserArg, launchBrowser } from './browsers.mjs';
 import { ART, BIN, DIST, PASSWORD, REPO, assert, createUser, sleep, startServer } from './setup.mjs';
 import { startMock } from './mock-agent.mjs';
 
 const MOCK = process.argv.includes('--mock');
-const LABEL = MOCK ? 'e2e-app (MOCK agent, not the real e2e)' : 'e2e-app';
-const metrics = { mock: MOCK };
+const BROWSER = browserArg();
+const NAME = BROWSER === 'chromium' ? 'app' : `app-${BROWSER}`; // e2e-app, app-*.png; e2e-app-firefox, app-firefox-*.png
+const LABEL = MOCK ? `e2e-${NAME} (MOCK agent, not the real e2e)` : `e2e-${NAME}`;
+const metrics = { mock: MOCK, browser: BROWSER };
 const problems = [];
 fs.mkdirSync(ART, { recursive: true });
 const { test, results } = makeRunner();
 const AXE_SOURCE = fs.readFileSync(createRequire(import.meta.url).resolve('axe-core/axe.min.js'), 'utf8');
-const PREFIX = MOCK ? 'app-mock' : 'app';
-// this run's screenshots only (a real run's never match the mock's prefix and back)
-for (const f of fs.readdirSync(ART)) if (f.startsWith(`${PREFIX}-`) && f.endsWith('.png') && (MOCK || !f.startsWith('app-mock-'))) fs.rmSync(path.join(ART, f));
+const PREFIX = MOCK ? `${NAME}-mock` : NAME;
+// this run's screenshots only, PREFIX-NN-*.png (never the other browser's or the mock's)
+for (const f of fs.readdirSync(ART)) if (new RegExp(`^${PREFIX}-\\d{2}-.*\\.png$`).test(f)) fs.rmSync(path.join(ART, f));
 
 // ---- the agent ----------------------------------------------------------------------------
 
@@ -212,7 +220,8 @@ async function main() {
     });
     await new Promise((r, j) => { observer.once('open', r); observer.once('error', j); });
 
-    ({ browser } = await launchBrowser());
+    ({ browser } = await launchBrowser(BROWSER));
+    metrics.browser_version = await browser.version();
     const tabletCtx = await browser.newContext({ viewport: { width: 1024, height: 768 } });
     const phoneCtx = await browser.newContext({ viewport: { width: 390, height: 844 }, deviceScaleFactor: 1, isMobile: true, hasTouch: true });
     const page = await tabletCtx.newPage();
@@ -461,7 +470,7 @@ async function main() {
     }
     fs.rmSync(tmp, { recursive: true, force: true });
   }
-  fs.writeFileSync(path.join(ART, MOCK ? 'app-mock-metrics.json' : 'app-metrics.json'), JSON.stringify(metrics, null, 2));
+  fs.writeFileSync(path.join(ART, `${PREFIX}-metrics.json`), JSON.stringify(metrics, null, 2));
   const passed = results.filter((r) => r.ok).length;
   const failed = results.length - passed;
   console.log(`${LABEL}: ${passed} passed, ${failed} failed`);
