@@ -901,3 +901,61 @@ fn the_patients_language_follows_the_physician_and_goes_back() {
     let saved = std::fs::read_to_string(clinic.config.join("app.json")).unwrap();
     assert!(!saved.contains("language_unsent"), "{saved}");
 }
+
+/// Started twice for one folder (the desktop icon clicked twice, a pairing link opened
+/// while the app runs), the second start gives the running app's page and exits; once
+/// the app is gone, even killed, the next start is a new app.
+#[test]
+fn a_second_start_opens_the_running_app() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let first = App::start(dir, &[]);
+    let second = |extra: &[&str]| {
+        let t0 = Instant::now();
+        let out = Command::new(AGENT)
+            .args(["app", "--simulate", "--no-browser"])
+            .args(extra)
+            .arg("--config-dir")
+            .arg(dir)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert!(t0.elapsed() < Duration::from_secs(15));
+        String::from_utf8(out.stdout).unwrap()
+    };
+    let line = second(&[]);
+    let want = format!("telearm app: {}/?token={}\n", first.base(), first.token);
+    assert_eq!(line, want);
+    // A pairing link opened meanwhile: the running app's page with its address and code.
+    let line = second(&[
+        "--pair-link",
+        "telearm://pair?server=https%3A%2F%2Fc.example&code=K7QM-2XPA",
+    ]);
+    assert_eq!(
+        line,
+        format!(
+            "telearm app: {}/?token={}&server=https%3A%2F%2Fc.example&code=K7QM-2XPA\n",
+            first.base(),
+            first.token
+        )
+    );
+    let (status, _) = first.get("/api/state");
+    assert_eq!(status, 200, "the first app stopped answering");
+    let first_token = first.token.clone();
+    drop(first); // SIGKILL: no clean exit, the lock goes with the process
+    assert!(
+        dir.join("app.url").exists(),
+        "a killed app leaves its address"
+    );
+    let next = App::start(dir, &[]);
+    let (status, _) = next.get("/api/state");
+    assert_eq!(status, 200);
+    assert_ne!(
+        next.token, first_token,
+        "the killed app's stale address was followed instead of starting a new app"
+    );
+}

@@ -8,6 +8,7 @@
 
 pub mod api;
 pub mod assets;
+pub mod instance;
 pub mod language;
 pub mod security;
 pub mod session;
@@ -172,6 +173,24 @@ async fn serve(
     prefill: Option<(String, String)>,
     local_offset_s: Option<i32>,
 ) -> anyhow::Result<()> {
+    let query = match &prefill {
+        Some((server, code)) => format!("&server={}&code={}", encode(server), encode(code)),
+        None => String::new(),
+    };
+    let instance = match instance::claim(&dir)? {
+        instance::Start::First(instance) => instance,
+        instance::Start::Running { url } => {
+            // Already open (the icon clicked twice, a pairing link while it runs): its
+            // page again, with the link's address and code if there is one.
+            let url = format!("{url}{query}");
+            println!("telearm app: {url}");
+            tracing::info!(dir = %dir.display(), "the app already runs: opening its page");
+            if !args.no_browser {
+                open_browser(&url);
+            }
+            return Ok(());
+        }
+    };
     // 127.0.0.1 only: the app is for this computer's user, never the network.
     let listener =
         tokio::net::TcpListener::bind(SocketAddr::from((Ipv4Addr::LOCALHOST, args.listen_port)))
@@ -196,10 +215,9 @@ async fn serve(
     };
     let token = security::new_token()?;
     let app = Arc::new(App::new(options, token.clone(), port));
-    let mut url = format!("http://127.0.0.1:{port}/?token={token}");
-    if let Some((server, code)) = &prefill {
-        url.push_str(&format!("&server={}&code={}", encode(server), encode(code)));
-    }
+    let page = format!("http://127.0.0.1:{port}/?token={token}");
+    instance.publish(&page)?;
+    let url = format!("{page}{query}");
     // The first line of standard output, for whoever started the app (tests, scripts).
     println!("telearm app: {url}");
     tracing::info!(port, dir = %dir.display(), simulate = args.simulate, "app listening on 127.0.0.1");
