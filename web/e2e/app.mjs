@@ -4,9 +4,13 @@
 // pairing code made through its API, as the physician's app does) and
 // `telearm-agent app --simulate --no-browser` (its simulated board and patient). The page
 // is driven like a patient would: pairing (a wrong code first), calibration, pain, the
-// sensor picture, pose, raise, every set of the plan (with "I'm ready" in a rest and a
-// reload in the middle), pain after, summary, then a switch to Spanish. The counts and
-// set marks are checked where they arrive: the server's API. axe-core on every screen,
+// sensor picture, pose, raise, every set of the plan (with "I'm ready" in a rest, a
+// reload in the middle, the clinic's network down for 12 s during a set and the board's
+// cable pulled for 4 s in a rest), pain after, summary, then a switch to Spanish. The
+// counts and set marks are checked where they arrive: the server's API, which must hold
+// every sample the board made at 100 Hz except the 4 s without a cable (e2e/faults.mjs).
+// The own arm's latency (the sample leaving the simulated board -> the frame that draws
+// it) goes to the metrics (`own_arm_latency_ms`). axe-core on every screen,
 // a 390 px phone page following the same State, screenshots web/test-artifacts/app-NN-*.png
 // (Firefox: app-firefox-NN-*.png, app-firefox-metrics.json, line `e2e-app-firefox: ...`).
 //
@@ -14,6 +18,10 @@
 //   node e2e/app.mjs --browser firefox
 //                             the same journey and checks in Firefox ESR (FIREFOX); run it
 //                             under xvfb-run -a -s "-screen 0 1280x1024x24" (WebGL needs a display)
+//   node e2e/app.mjs --bench  the own arm's latency benchmark: the same journey and checks
+//                             of counts, sets and samples, but one page (the phone page
+//                             closes once paired) and no screenshots or axe audits, which
+//                             stall the page; line `e2e-app-bench: ...` (not counted by test.sh)
 //   node e2e/app.mjs --mock   the app against e2e/mock-agent.mjs: a development run, NOT the
 //                             real e2e; its summary line says MOCK and test.sh does not count it
 import { spawn, spawnSync } from 'node:child_process';
@@ -26,10 +34,12 @@ import { Http, makeRunner } from './lib.mjs';
 import { browserArg, launchBrowser } from './browsers.mjs';
 import { ART, BIN, DIST, PASSWORD, REPO, assert, createUser, sleep, startServer } from './setup.mjs';
 import { startMock } from './mock-agent.mjs';
+import { sampleGaps, startProxy } from './faults.mjs';
 
 const MOCK = process.argv.includes('--mock');
 const BROWSER = browserArg();
-const NAME = BROWSER === 'chromium' ? 'app' : `app-${BROWSER}`; // e2e-app, app-*.png; e2e-app-firefox, app-firefox-*.png
+const BENCH = process.argv.includes('--bench');
+const NAME = (BROWSER === 'chromium' ? 'app' : `app-${BROWSER}`) + (BENCH ? '-bench' : ''); // e2e-app, app-*.png; e2e-app-firefox, app-firefox-*.png
 const LABEL = MOCK ? `e2e-${NAME} (MOCK agent, not the real e2e)` : `e2e-${NAME}`;
 const metrics = { mock: MOCK, browser: BROWSER };
 const problems = [];
@@ -51,12 +61,12 @@ function agentBinary() {
 }
 
 /** Starts `telearm-agent app --simulate --no-browser`; resolves with its URL from the first stdout line. */
-async function startAgent(configDir) {
+async function startAgent(configDir, frameLog) {
   const bin = agentBinary();
   assert(fs.existsSync(bin), `agent binary ${bin} missing`);
   // E2E_AGENT_ARGS: extra options for a development run (e.g. a faster simulated patient)
   const extra = (process.env.E2E_AGENT_ARGS || '').split(/\s+/).filter(Boolean);
-  const proc = spawn(bin, ['app', '--simulate', '--no-browser', '--config-dir', configDir, ...extra], { stdio: ['ignore', 'pipe', 'pipe'], env: { ...process.env, RUST_LOG: process.env.RUST_LOG || 'warn' } });
+  const proc = spawn(bin, ['app', '--simulate', '--no-browser', '--config-dir', configDir, '--simulate-frame-log', frameLog, ...extra], { stdio: ['ignore', 'pipe', 'pipe'], env: { ...process.env, RUST_LOG: process.env.RUST_LOG || 'warn' } });
   let stderr = '';
   proc.stderr.on('data', (d) => { stderr += d; });
   const url = await new Promise((resolve, reject) => {
@@ -140,15 +150,31 @@ async function layoutCheck(page, where) {
     const small = [...document.querySelectorAll('button')].filter((b) => b.offsetParent !== null).map((b) => b.getBoundingClientRect()).filter((x) => x.width < 48 || x.height < 48).length;
     const texts = [...document.querySelectorAll('main p, main li, main label, main td, main th, main span')].filter((e) => e.offsetParent !== null && e.textContent.trim() && !e.closest('.sr-only'));
     const tiny = texts.filter((e) => parseFloat(getComputedStyle(e).fontSize) < 19.5).map((e) => `${e.tagName}.${e.className}: ${getComputedStyle(e).fontSize}`);
-    return { small, tiny: tiny.slice(0, 5), overflow: document.documentElement.scrollWidth - window.innerWidth };
+    // clientWidth, not innerWidth: Chromium's mobile emulation widens innerWidth to the
+    // content, and Firefox's innerWidth includes the scroll bar
+    return { small, tiny: tiny.slice(0, 5), overflow: document.documentElement.scrollWidth - document.documentElement.clientWidth };
   });
   assert(r.small === 0, `${where}: ${r.small} buttons smaller than 48 px`);
   assert(r.tiny.length === 0, `${where}: text under 20 px: ${r.tiny.join(', ')}`);
   assert(r.overflow <= 0, `${where}: page ${r.overflow} px wider than the ${await page.evaluate(() => window.innerWidth)} px window`);
 }
 
+// when the checks ran (wall ms): the own-arm latency is also given outside them (a
+// screenshot and an axe audit stall the page for a moment)
+const checkWindows = [];
+
 /** Screenshot, axe and layout on the tablet page and (when it shows the same screen) the phone page. */
 async function check(pages, name) {
+  if (BENCH) return;
+  const started = Date.now();
+  try {
+    await checkPages(pages, name);
+  } finally {
+    checkWindows.push([started, Date.now()]);
+  }
+}
+
+async function checkPages(pages, name) {
   const [tablet, phone] = pages;
   await shot(tablet, name);
   await axe(tablet, `${name} (tablet)`);
@@ -178,11 +204,15 @@ async function main() {
       console.log('MOCK RUN: the app against e2e/mock-agent.mjs, not telearm-agent; nothing here is checked against the real agent or server');
       const m = await startMock({ speed: 1 });
       agent = { url: m.url, close: m.close, stderr: () => '' };
-      c = { code: 'K7QM-2XPA', server: { base: 'http://127.0.0.1:9' } };
+      c = { code: 'K7QM-2XPA', server: { base: 'http://127.0.0.1:9' }, clinicBase: 'http://127.0.0.1:9' };
     } else {
       assert(fs.existsSync(BIN), `server binary ${BIN} missing: cargo build -p telearm-server`);
       c = await clinic(tmp);
-      agent = await startAgent(path.join(tmp, 'agent'));
+      // the agent reaches the clinic through a proxy the test can cut (the network down)
+      c.proxy = await startProxy(c.server.base);
+      c.clinicBase = c.proxy.base;
+      c.frameLog = path.join(tmp, 'frames.log');
+      agent = await startAgent(path.join(tmp, 'agent'), c.frameLog);
     }
     const token = new URL(agent.url).searchParams.get('token');
     const origin = new URL(agent.url).origin;
@@ -194,12 +224,21 @@ async function main() {
     // an observer of the agent's event stream beside the page: every set and its count as
     // the agent announced them (the page's screenshots and checks take time, a set can
     // pass meanwhile)
-    const observed = { sets: [], events: 0 };
+    // lastT: the newest session time (us) of a sample with all seven angles while the
+    // session records (where the cable pull's gap must start)
+    // angleArrivals: board_t_us -> when the angles event reached this client (wall ms):
+    // the agent's part of the own arm's latency, without the browser
+    const observed = { sets: [], events: 0, recording: false, lastT: null, angleArrivals: new Map() };
     const observer = new WebSocket(`${origin.replace('http', 'ws')}/api/events?token=${token}`, { origin });
     observer.on('message', (data) => {
       let m;
       try { m = JSON.parse(String(data)); } catch { return; }
       observed.events += 1;
+      if (m.type === 'angles') {
+        if (observed.recording && m.angles_deg.every((x) => x !== null)) observed.lastT = m.t_us;
+        if (observed.recording) observed.angleArrivals.set(m.board_t_us, performance.timeOrigin + performance.now());
+        return;
+      }
       // the set's last count comes as a spoken count ("3 / 3") right before the set ends
       // (the next State is already the rest): the app's counter takes it, so does this
       if (m.type === 'say' && m.key === 'count') {
@@ -209,6 +248,7 @@ async function main() {
         return;
       }
       const a = m.type === 'state' && m.state && m.state.activity;
+      if (a && a.kind === 'session' && ['set', 'rest', 'get_ready'].includes(a.phase)) observed.recording = true;
       if (!a || a.kind !== 'session' || a.phase !== 'set' || !a.set) return;
       const k = `${a.set.item_index}/${a.set.set_number}`;
       let s = observed.sets[observed.sets.length - 1];
@@ -239,19 +279,19 @@ async function main() {
       const bad = await fetch(`${origin}/api/state`, { headers: { 'X-Telearm-Token': 'nope' } });
       assert(bad.status === 401, `wrong token: ${bad.status}`);
       // the phone page comes from a pairing link: server and code prefilled
-      await phone.goto(`${agent.url}&server=${encodeURIComponent(c.server.base)}&code=${c.code}`);
+      await phone.goto(`${agent.url}&server=${encodeURIComponent(c.clinicBase)}&code=${c.code}`);
       await onScreen(phone, 'pairing', 20000);
       const pre = await phone.evaluate(() => [document.getElementById('server').value, document.getElementById('code').value]);
-      assert(pre[0] === c.server.base && pre[1] === c.code, `prefill ${pre}`);
+      assert(pre[0] === c.clinicBase && pre[1] === c.code, `prefill ${pre}`);
       await check(pages, 'pairing');
     });
 
     await test('pairing: a wrong code is refused in the agent\'s plain words; the right one pairs', async () => {
       // the words the API gives for a wrong code, asked directly, must be what the page shows
-      const wrong = await api('POST', '/api/pair', { server: c.server.base, code: 'AAAA-AAAA' });
+      const wrong = await api('POST', '/api/pair', { server: c.clinicBase, code: 'AAAA-AAAA' });
       assert(wrong.status >= 400 && wrong.body && wrong.body.error && wrong.body.error.code === 'wrong_code', `wrong code: ${JSON.stringify(wrong)}`);
       await page.focus('#server');
-      await page.keyboard.type(c.server.base);
+      await page.keyboard.type(c.clinicBase);
       await page.keyboard.press('Tab');
       await page.keyboard.type('aaaa aaaa');
       expect400 = true;
@@ -266,6 +306,11 @@ async function main() {
       await page.keyboard.press('Enter');
       await onScreen(page, 'home', 60000);
       await onScreen(phone, 'home', 20000);
+      if (BENCH) {
+        // one page draws from now on (the phone page's two 3D views would share the CPU)
+        await phone.close();
+        pages.pop();
+      }
     });
 
     await test('home: board, sensors, calibration missing, the clinic\'s two-exercise plan', async () => {
@@ -323,7 +368,62 @@ async function main() {
       await check(pages, 'raise');
     });
 
-    await test('every set of the plan: demonstration and own arm, the count, rest with "I\'m ready", a reload mid-set', async () => {
+    const faults = { offline: null, cable: null };
+    /** Problem boxes the page shows now. */
+    const problemsShown = (p) => p.evaluate(() => [...document.querySelectorAll('[data-problem]')].map((e) => e.dataset.problem));
+    /**
+     * One step of the faults, between the loop's other work: the clinic's network goes down
+     * during the first set (after the reload) and comes back 12 s later, once the page has
+     * said so; the board's cable is pulled at the start of the rest before the second
+     * exercise (the simulated patient waits out the rest: no repetition is lost) and
+     * plugged back 4 s later, once the page has said so.
+     */
+    async function faultStep(screen, a) {
+      const now = Date.now();
+      if (!faults.offline && screen === 'set' && seen.reloads === 1) {
+        c.proxy.cut();
+        faults.offline = { cut_at: now, shown_at: null, restored_at: null, queued_max: 0 };
+      }
+      const off = faults.offline;
+      if (off && off.restored_at === null) {
+        const st = await page.evaluate(() => window.__telearmApp.state && window.__telearmApp.state.upload);
+        if (st && st.state === 'offline') off.queued_max = Math.max(off.queued_max, st.queued || 0);
+        if (off.shown_at === null && (await problemsShown(page)).includes('offline')) {
+          off.shown_at = Date.now();
+          await check(pages, 'offline');
+        }
+        if (off.shown_at !== null && Date.now() - off.cut_at >= 12000) {
+          c.proxy.restore();
+          off.restored_at = Date.now();
+        } else if (Date.now() - off.cut_at > 60000) {
+          throw new Error('the page never said the clinic cannot be reached (60 s offline)');
+        }
+      }
+      if (!faults.cable && off && off.restored_at !== null && screen === 'rest' && a && a.next && a.next.exercise === 'shoulder_flexion') {
+        const r = await api('POST', '/api/simulate/cable', { plugged: false });
+        assert(r.status === 200, `cable pull: ${JSON.stringify(r)}`);
+        faults.cable = { pulled_at: Date.now(), last_t_us: observed.lastT, shown_at: null, plugged_at: null, back_at: null };
+      }
+      const cab = faults.cable;
+      if (cab && cab.plugged_at === null) {
+        if (cab.shown_at === null && (await problemsShown(page)).includes('board_unplugged')) {
+          cab.shown_at = Date.now();
+          await check(pages, 'cable-pulled');
+        }
+        if (cab.shown_at !== null && Date.now() - cab.pulled_at >= 4000) {
+          const r = await api('POST', '/api/simulate/cable', { plugged: true });
+          assert(r.status === 200, `cable plug: ${JSON.stringify(r)}`);
+          cab.plugged_at = Date.now();
+        } else if (Date.now() - cab.pulled_at > 20000) {
+          throw new Error('the page never said the board is unplugged (20 s)');
+        }
+      } else if (cab && cab.back_at === null) {
+        const st = await page.evaluate(() => window.__telearmApp.state && window.__telearmApp.state.board);
+        if (st && st.connected && !(await problemsShown(page)).includes('board_unplugged')) cab.back_at = Date.now();
+      }
+    }
+
+    await test('every set of the plan: demonstration and own arm, the count, rest with "I\'m ready", a reload mid-set, the network down, the cable pulled', async () => {
       const deadline = Date.now() + 600000;
       const shotSets = new Set();
       seen.sets = observed.sets;
@@ -369,6 +469,7 @@ async function main() {
             }
           }
         }
+        if (!MOCK) await faultStep(screen, a);
         await sleep(150);
       }
       await onScreen(page, 'pain_after', 5000);
@@ -385,6 +486,19 @@ async function main() {
       for (const s of seen.sets) assert(s.count >= 1, `${s.exercise} set ${s.set_number}: no repetition counted`);
       assert(seen.shown.length > 0 && seen.shown.every((x) => /^\d+ of \d+$/.test(x)), `count texts ${seen.shown}`);
       assert(seen.cues > 0, 'no cue arrived');
+      if (!MOCK) {
+        const rel = (x, t0) => (x === null ? null : (x - t0) / 1000);
+        const off = faults.offline;
+        const cab = faults.cable;
+        metrics.faults = {
+          offline: off && { shown_after_s: rel(off.shown_at, off.cut_at), restored_after_s: rel(off.restored_at, off.cut_at), queued_max: off.queued_max },
+          cable: cab && { shown_after_s: rel(cab.shown_at, cab.pulled_at), plugged_after_s: rel(cab.plugged_at, cab.pulled_at), back_after_plug_s: rel(cab.back_at, cab.plugged_at) },
+        };
+        assert(off && off.restored_at !== null, `the network was not cut and restored during the sets: ${JSON.stringify(metrics.faults)}`);
+        assert(off.queued_max > 0, `offline, the page never showed anything queued: ${JSON.stringify(metrics.faults)}`);
+        assert(cab && cab.plugged_at !== null, `the cable was not pulled and plugged back during the rest: ${JSON.stringify(metrics.faults)}`);
+        assert(cab.back_at !== null, `after the cable was plugged back the page never showed the board connected again: ${JSON.stringify(metrics.faults)}`);
+      }
     });
 
     const summary = { rows: [] };
@@ -400,8 +514,54 @@ async function main() {
       for (const [i, r] of rows.entries()) assert(r.done === seen.sets[i].count, `summary ${r.exercise} set ${r.set}: ${r.done} done, but the agent's last count of that set (State or spoken, what the screen showed) had ${seen.sets[i].count}`);
       metrics.summary = rows;
       metrics.summary_upload = await page.getAttribute('[data-upload]', 'data-upload');
+      // the network came back during the sets: everything queued offline has gone
+      if (!MOCK) assert(metrics.summary_upload === 'uploaded', `summary says ${metrics.summary_upload}`);
       await check(pages, 'summary');
     });
+
+    if (!MOCK) {
+      await test("the own arm's latency: the sample leaving the board -> the frame that draws it", async () => {
+        // written by the agent when the session ended (--simulate-frame-log)
+        for (let i = 0; i < 100 && !fs.existsSync(c.frameLog); i++) await sleep(100);
+        const left = new Map();
+        for (const line of fs.readFileSync(c.frameLog, 'utf8').split('\n')) {
+          const [b, w] = line.split(' ').map(Number);
+          if (Number.isFinite(b) && Number.isFinite(w)) left.set(b, w / 1000);
+        }
+        const drawn = await page.evaluate(() => window.__telearmApp.ownArmFrames);
+        const all = [];
+        const quiet = [];
+        const toPage = []; // the sample leaving the board -> its event in the page
+        const inPage = []; // its event in the page -> the frame that draws it
+        let unknown = 0;
+        for (const [b, at, arrived] of drawn) {
+          const t = left.get(b);
+          if (t === undefined) { unknown += 1; continue; }
+          const ms = at - t;
+          all.push(ms);
+          toPage.push(arrived - t);
+          inPage.push(at - arrived);
+          if (!checkWindows.some(([s, e]) => at >= s && at <= e + 500)) quiet.push(ms);
+        }
+        const stats = (v) => {
+          const s = [...v].sort((x, y) => x - y);
+          const q = (p) => (s.length ? Math.round(s[Math.min(s.length - 1, Math.round((s.length - 1) * p))] * 10) / 10 : null);
+          return { n: s.length, p50: q(0.5), p95: q(0.95), p99: q(0.99), max: q(1), min: q(0) };
+        };
+        // the agent alone: the sample leaving the board -> its event at a node client
+        const toClient = [];
+        for (const [b, at] of observed.angleArrivals) if (left.has(b)) toClient.push(at - left.get(b));
+        const cost = await page.evaluate(() => window.__telearmApp.frameCostMs);
+        metrics.own_arm_latency_ms = { all: stats(all), outside_checks: stats(quiet), board_to_page: stats(toPage), page_to_frame: stats(inPage), board_to_event_client: stats(toClient), frame_cost: stats(cost), frames_not_in_the_board_log: unknown, frame_log_samples: left.size };
+        const o = metrics.own_arm_latency_ms;
+        console.log(`  own arm latency, board -> drawn frame (ms): ${JSON.stringify(o.all)}; outside the screenshot/axe checks ${JSON.stringify(o.outside_checks)}`);
+        console.log(`    parts: board -> page ${JSON.stringify(o.board_to_page)}; page -> frame ${JSON.stringify(o.page_to_frame)}; board -> a node client of the event stream ${JSON.stringify(o.board_to_event_client)}; a frame's drawing ${JSON.stringify(o.frame_cost)}`);
+        assert(all.length >= 200, `only ${all.length} own-arm frames traced to the board (${unknown} not in its log of ${left.size})`);
+        // the two clocks agree (the board's log and the page's are the same wall clock; a
+        // frame cannot be drawn before its sample left the board)
+        assert(stats(all).min >= -2, `a frame drawn ${-stats(all).min} ms before its sample left the board: the mapping is wrong`);
+      });
+    }
 
     if (!MOCK) {
       await test('the server has the session: its sets marked with the agent\'s counts of the summary, pain before and after', async () => {
@@ -423,6 +583,21 @@ async function main() {
           assert(x.completed === true, `set ${i}: not completed on the server`);
         }
       });
+
+      await test('nothing lost: the server holds every 100 Hz sample but those of the 4 s without a cable, the offline ones too', async () => {
+        const [s] = await c.a.req('GET', `/api/v1/patients/${c.patient.id}/sessions`);
+        const stored = await c.a.req('GET', `/api/v1/sessions/${s.id}/samples`);
+        const g = sampleGaps(stored.map((x) => x.t_us));
+        const cab = faults.cable;
+        metrics.stored = { samples: g.samples, gaps: g.gaps, bad_steps: g.badSteps, cable_pulled_s: (cab.plugged_at - cab.pulled_at) / 1000, last_t_us_before_pull: cab.last_t_us };
+        assert(g.badSteps === 0, `${g.badSteps} steps that are neither 10 ms nor a gap (a duplicate or a step back): ${JSON.stringify(metrics.stored)}`);
+        assert(g.gaps.length === 1, `${g.gaps.length} gaps in the stored samples, only the cable pull's expected: ${JSON.stringify(metrics.stored)}`);
+        const [gap] = g.gaps;
+        const pulledS = (cab.plugged_at - cab.pulled_at) / 1000;
+        const gapS = (gap.to_us - gap.from_us) / 1e6;
+        assert(cab.last_t_us !== null && gap.from_us >= cab.last_t_us - 100000 && gap.from_us <= cab.last_t_us + 2e6, `the gap starts at ${gap.from_us} us, the cable was pulled after ${cab.last_t_us} us`);
+        assert(gapS >= pulledS - 1 && gapS <= pulledS + 5, `the gap is ${gapS} s, the cable was out ${pulledS} s`);
+      });
     }
 
     await test('back home, switch to Spanish: the app speaks Spanish and the agent keeps it', async () => {
@@ -433,7 +608,7 @@ async function main() {
       const st = await api('GET', '/api/state');
       assert(st.body.language === 'es', `agent language ${st.body.language}`);
       await page.waitForFunction(() => document.querySelector('[data-action=start]').textContent === 'Empezar la sesión de hoy', null, { timeout: 10000 });
-      await phone.waitForFunction(() => document.documentElement.lang === 'es', null, { timeout: 10000 });
+      if (!BENCH) await phone.waitForFunction(() => document.documentElement.lang === 'es', null, { timeout: 10000 });
       await check(pages, 'home-es');
       // Spanish from the start: the pain question
       await press(page, '[data-action=start]');
@@ -464,6 +639,7 @@ async function main() {
   } finally {
     if (browser) await browser.close().catch(() => {});
     if (agent) await agent.close().catch(() => {});
+    if (c && c.proxy) await c.proxy.close().catch(() => {});
     if (c && c.server && c.server.proc) {
       c.server.proc.kill('SIGTERM');
       await new Promise((r) => (c.server.proc.exitCode !== null ? r() : c.server.proc.once('exit', r)));

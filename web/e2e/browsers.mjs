@@ -176,6 +176,10 @@ class FirefoxPage {
   screenshot({ path: file, fullPage = false } = {}) {
     return this.p.screenshot({ path: file, fullPage });
   }
+  close() {
+    if (this.browser.front === this) this.browser.front = null;
+    return this.p.close();
+  }
   /** 'console' (message.type(), message.text()) and 'pageerror' (an Error) as in playwright. */
   on(event, fn) {
     if (event !== 'console' && event !== 'pageerror') throw new Error(`page.on('${event}') not adapted for Firefox`);

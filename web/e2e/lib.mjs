@@ -8,8 +8,11 @@ import { chromium } from 'playwright-core';
 import { segmentsFromAngles } from '../src/fk.js';
 import { JOINT_KEYS } from '../src/joints.js';
 
+// E2E_GPU_ARGS (space-separated) replaces `--disable-gpu`, e.g. "--use-angle=swiftshader
+// --enable-unsafe-swiftshader" for Chromium's GPU process on SwiftShader (the own-arm
+// latency comparison in docs/benchmarks.md)
 export const CHROMIUM_ARGS = [
-  '--headless', '--no-sandbox', '--disable-gpu', '--disable-quic', '--no-first-run',
+  '--headless', '--no-sandbox', ...(process.env.E2E_GPU_ARGS ? process.env.E2E_GPU_ARGS.split(' ') : ['--disable-gpu']), '--disable-quic', '--no-first-run',
   '--disable-background-networking', '--disable-component-update', '--disable-sync',
 ];
 

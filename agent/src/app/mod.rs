@@ -243,6 +243,13 @@ async fn serve(
         tracing::info!("stopping the app");
         stopping.stopping.send_replace(true);
     };
+    // No Nagle: the angles events are small writes at 100 Hz, and Nagle's algorithm
+    // holds each behind the browser's delayed ACK (measured: the own arm 64 ms behind
+    // a client that ACKs at once, p50; web/e2e/app.mjs --bench). The server does the same.
+    use axum::serve::ListenerExt as _;
+    let listener = listener.tap_io(|s| {
+        let _ = s.set_nodelay(true);
+    });
     axum::serve(listener, router(Arc::clone(&app)))
         .with_graceful_shutdown(shutdown)
         .await?;

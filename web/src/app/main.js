@@ -28,8 +28,10 @@ const app = {
   prefill: pairingPrefill(location.search),
   cueLog: [], // every cue shown (window.__telearmApp, read by the e2e)
   // the own arm's frames during the sets: [board_t_us of the reading drawn, wall time (ms)
-  // the frame was drawn], the latest 20000 (e2e/app.mjs: the board -> own arm latency)
+  // the frame was drawn, wall time its event arrived], the latest 20000 (e2e/app.mjs:
+  // the board -> own arm latency)
   ownArmFrames: [],
+  frameCostMs: [], // how long each drawn frame took (ms), the latest 5000
   eventStates: 0, // State messages received on the event stream
 };
 window.__telearmApp = app;
@@ -217,7 +219,12 @@ let lastFrame = 0;
 function frame(now) {
   if (now - lastFrame >= 32) {
     lastFrame = now;
-    app.view?.frame?.(now);
+    if (app.view?.frame) {
+      const t0 = performance.now();
+      app.view.frame(now);
+      app.frameCostMs.push(performance.now() - t0);
+      if (app.frameCostMs.length > 5000) app.frameCostMs.splice(0, 1000);
+    }
   }
   requestAnimationFrame(frame);
 }
@@ -549,7 +556,7 @@ function stage3d(label, set, kind) {
     holder.arm.render();
     if (kind === 'own' && holder.arm && holder.newest !== undefined && holder.newest !== holder.drawn) {
       holder.drawn = holder.newest;
-      app.ownArmFrames.push([holder.newest, performance.timeOrigin + performance.now()]);
+      app.ownArmFrames.push([holder.newest, performance.timeOrigin + performance.now(), holder.arrived]);
       if (app.ownArmFrames.length > 20000) app.ownArmFrames.splice(0, 5000);
     }
   };
@@ -559,6 +566,7 @@ function stage3d(label, set, kind) {
     if (holder.arm) holder.arm.setSegments(segments);
     else holder.pending = segments;
     holder.newest = boardT;
+    holder.arrived = performance.timeOrigin + performance.now();
   };
   holder.dispose = () => { holder.disposed = true; holder.arm?.dispose(); };
   return holder;
