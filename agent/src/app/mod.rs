@@ -243,9 +243,10 @@ async fn serve(
         tracing::info!("stopping the app");
         stopping.stopping.send_replace(true);
     };
-    // No Nagle: the angles events are small writes at 100 Hz, and Nagle's algorithm
-    // holds each behind the browser's delayed ACK (measured: the own arm 64 ms behind
-    // a client that ACKs at once, p50; web/e2e/app.mjs --bench). The server does the same.
+    // No Nagle: the angles events are small writes at 100 Hz, which Nagle's algorithm
+    // may hold behind a client's delayed ACK (~40 ms), as the server does for its live
+    // samples. (Not what made the own arm lag in headless Chromium: that is the browser's
+    // software compositing, docs/benchmarks.md; this changed nothing measurable there.)
     use axum::serve::ListenerExt as _;
     let listener = listener.tap_io(|s| {
         let _ = s.set_nodelay(true);
