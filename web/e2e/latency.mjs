@@ -3,10 +3,11 @@
 // server, a demo patient, headless Chromium, `--rounds N` of 20 ms and 100 ms batches.
 // Prints one JSON line per round and writes test-artifacts/latency.json.
 //
-// Usage: node e2e/latency.mjs [--rounds 3] [--seconds 10]   (env as e2e/run.mjs)
+// Usage: node e2e/latency.mjs [--rounds 3] [--seconds 10] [--browser firefox]   (env as
+// e2e/run.mjs; Firefox under xvfb-run -a -s "-screen 0 1280x1024x24", as in web/test.sh)
 import fs from 'node:fs';
 import path from 'node:path';
-import { launchBrowser } from './lib.mjs';
+import { browserArg, launchBrowser } from './browsers.mjs';
 import { ART, PASSWORD, comparePlayout, demoServer } from './setup.mjs';
 
 const arg = (name, dflt) => {
@@ -20,17 +21,19 @@ const demo = await demoServer({ sessions: [] });
 let browser;
 const out = [];
 try {
-  ({ browser } = await launchBrowser());
+  const name = browserArg();
+  ({ browser } = await launchBrowser(name));
   const page = await (await browser.newContext({ viewport: { width: 1280, height: 900 } })).newPage();
   await page.goto(`${demo.base}/#/login`);
   await page.fill('#username', 'dr_alvarez');
   await page.fill('#password', PASSWORD);
-  await page.press('#password', 'Enter');
+  await page.focus('#password');
+  await page.keyboard.press('Enter');
   await page.waitForFunction(() => location.hash.startsWith('#/patients') && document.body.dataset.ready === 'yes', null, { timeout: 20000 });
   for (let r = 0; r < rounds; r++) {
     for (const batchMs of [20, 100]) {
       const res = await comparePlayout(page, { base: demo.base, patientId: demo.patient.id, agent: demo.agent, batchMs, seconds });
-      const row = { round: r + 1, batch_ms: batchMs, load1: Number(fs.readFileSync('/proc/loadavg', 'utf8').split(' ')[0]), ...res };
+      const row = { browser: name, round: r + 1, batch_ms: batchMs, load1: Number(fs.readFileSync('/proc/loadavg', 'utf8').split(' ')[0]), ...res };
       out.push(row);
       console.log(JSON.stringify(row));
     }
@@ -40,4 +43,4 @@ try {
   await demo.close();
 }
 fs.mkdirSync(ART, { recursive: true });
-fs.writeFileSync(path.join(ART, 'latency.json'), JSON.stringify(out, null, 2));
+fs.writeFileSync(path.join(ART, browserArg() === 'chromium' ? 'latency.json' : `latency-${browserArg()}.json`), JSON.stringify(out, null, 2));
