@@ -558,8 +558,9 @@ async function main() {
         console.log(`    parts: board -> page ${JSON.stringify(o.board_to_page)}; page -> frame ${JSON.stringify(o.page_to_frame)}; board -> a node client of the event stream ${JSON.stringify(o.board_to_event_client)}; a frame's drawing ${JSON.stringify(o.frame_cost)}`);
         assert(all.length >= 200, `only ${all.length} own-arm frames traced to the board (${unknown} not in its log of ${left.size})`);
         // the two clocks agree (the board's log and the page's are the same wall clock; a
-        // frame cannot be drawn before its sample left the board)
-        assert(stats(all).min >= -2, `a frame drawn ${-stats(all).min} ms before its sample left the board: the mapping is wrong`);
+        // frame cannot be drawn before its sample left the board). 20 ms of slack: Firefox's
+        // performance.timeOrigin was seen 10 ms off; a wrong mapping is off by seconds
+        assert(stats(all).min >= -20, `a frame drawn ${-stats(all).min} ms before its sample left the board: the mapping is wrong`);
       });
     }
 
