@@ -851,18 +851,7 @@ fn the_patients_language_follows_the_physician_and_goes_back() {
     }
     let (status, _) = app.post("/api/language", json!({"language": "en"}));
     assert_eq!(status, 200);
-    let deadline = Instant::now() + Duration::from_secs(30);
-    loop {
-        let p = clinic.http.get(&format!("/patients/{}", clinic.patient));
-        if p["language"] == "en" {
-            break;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "the clinic did not get the patient's choice: {p}"
-        );
-        std::thread::sleep(Duration::from_millis(100));
-    }
+    clinic_gets_language(&clinic, &app, "en", "the patient's choice");
     drop(app);
 
     // Offline (the clinic's address answers nothing), the patient switches to Spanish;
@@ -879,19 +868,7 @@ fn the_patients_language_follows_the_physician_and_goes_back() {
     drop(app);
     std::fs::write(&pairing_file, online).unwrap();
     let app = App::start(&clinic.config, &[]);
-    let deadline = Instant::now() + Duration::from_secs(30);
-    loop {
-        let p = clinic.http.get(&format!("/patients/{}", clinic.patient));
-        if p["language"] == "es" {
-            break;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "the choice made offline did not reach the clinic: {p}\n{}",
-            app.stderr()
-        );
-        std::thread::sleep(Duration::from_millis(100));
-    }
+    clinic_gets_language(&clinic, &app, "es", "the choice made offline");
     std::thread::sleep(Duration::from_millis(500));
     let (_, state) = app.get("/api/state");
     assert_eq!(
@@ -900,6 +877,23 @@ fn the_patients_language_follows_the_physician_and_goes_back() {
     );
     let saved = std::fs::read_to_string(clinic.config.join("app.json")).unwrap();
     assert!(!saved.contains("language_unsent"), "{saved}");
+}
+
+/// Waits (30 s at most) until the clinic has `language` for the patient.
+fn clinic_gets_language(clinic: &Clinic, app: &App, language: &str, what: &str) {
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        let p = clinic.http.get(&format!("/patients/{}", clinic.patient));
+        if p["language"] == language {
+            return;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "{what} ({language}) did not reach the clinic: {p}\n{}",
+            app.stderr()
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
 }
 
 /// Started twice for one folder (the desktop icon clicked twice, a pairing link opened
