@@ -16,8 +16,8 @@
 # Usage: bash scripts/package-deb.sh [--profile release|dev] [--binary PATH]
 #   --profile  cargo profile to build (default release)
 #   --binary   package this telearm-agent instead of building one
-# The app's page is embedded at build time from web/dist: build it first
-# (`npm ci && npm run build` in web/), or the package's app says how to.
+# The app's page is embedded at build time from web/dist: built here first (npm ci and
+# vite build in web/, Node.js needed) when web/dist/app.html is missing.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -38,7 +38,12 @@ version="$(sed -n '/^\[workspace.package\]/,/^\[/s/^version = "\(.*\)"/\1/p' Car
 target="${CARGO_TARGET_DIR:-target}"
 
 if [ -z "$binary" ]; then
-    [ -f web/dist/app.html ] || echo "package-deb.sh: warning: web/dist/app.html is missing: the packaged app will only say to build it (npm run build in web/)" >&2
+    if [ ! -f web/dist/app.html ]; then
+        # a package without the page would only tell the patient to build it
+        command -v npm >/dev/null || { echo "package-deb.sh: web/dist/app.html is missing and npm is not installed: install Node.js 20.19+ (the patient's app page is built from web/)" >&2; exit 1; }
+        echo "package-deb.sh: building the patient's app page (web/dist: npm ci, vite build)" >&2
+        (cd web && npm ci --no-audit --no-fund --loglevel=error && npm run build --silent)
+    fi
     cargo build --profile "$profile" -p telearm-agent --bin telearm-agent
     dir="$profile"; [ "$profile" = dev ] && dir=debug
     binary="$target/$dir/telearm-agent"

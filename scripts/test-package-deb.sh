@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Builds the .deb (scripts/package-deb.sh) and checks it against independent truths:
-# its file list (dpkg-deb -c) and control fields (dpkg-deb -I), the packaged binary runs,
+# its file list (dpkg-deb -c) and control fields (dpkg-deb -I), the packaged binary runs
+# and its app serves the built page,
 # the desktop entry opens the app and handles telearm: links, and the udev rule names
 # every board of agent/src/ports.rs (KNOWN_BOARDS) with TAG+="uaccess".
 # Usage: bash scripts/test-package-deb.sh [options of package-deb.sh, e.g. --profile dev]
@@ -36,6 +37,21 @@ trap 'rm -rf "$tmp"' EXIT
 dpkg-deb -x "$deb" "$tmp"
 "$tmp/usr/bin/telearm-agent" --version | grep -q "telearm-agent $version" || fail "the packaged binary does not run"
 "$tmp/usr/bin/telearm-agent" app --help | grep -q -- '--no-browser' || fail "no app command"
+
+# The packaged app serves the built page (web/dist embedded), not the "build it first" one.
+"$tmp/usr/bin/telearm-agent" app --no-browser --config-dir "$tmp/config" >"$tmp/app.out" 2>"$tmp/app.err" &
+app_pid=$!
+url=
+for _ in $(seq 1 100); do
+    url="$(sed -n '1s/^telearm app: //p' "$tmp/app.out")"
+    [ -n "$url" ] && break
+    sleep 0.1
+done
+page="$( [ -n "$url" ] && curl -s --max-time 10 "$url" || true)"
+kill "$app_pid" 2>/dev/null || true
+wait "$app_pid" 2>/dev/null || true
+[ -n "$url" ] || fail "the packaged app printed no address: $(cat "$tmp/app.err")"
+echo "$page" | grep -q '<script type="module"' || fail "the packaged app does not serve the built page (web/dist was not embedded): $(echo "$page" | head -c 300)"
 
 desktop="$tmp/usr/share/applications/telearm.desktop"
 grep -qx 'Exec=telearm-agent app %u' "$desktop" || fail "desktop entry does not run the app"
