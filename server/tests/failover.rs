@@ -4,7 +4,11 @@
 //! agent reconnects through the balancer within 5 s, resends what it had not seen
 //! acknowledged, and at the end the database holds exactly what each agent sent: count and
 //! checksum against the agent's own record (nothing acknowledged lost, nothing stored
-//! twice). Runs in the PostgreSQL pass of scripts/test.sh; says it is skipped otherwise.
+//! twice). A physician watches one of the patients live through the balancer the whole
+//! time, the instances relaying through a real `nats-server`; the instance killed is the one
+//! holding the physician's socket, and the view reconnects as the web app's does
+//! (web/src/live-connection.js) and must show the stream again within 5 s, to its end.
+//! Runs in the PostgreSQL pass of scripts/test.sh; says it is skipped otherwise.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
@@ -13,11 +17,13 @@ mod common;
 use std::net::SocketAddr;
 use std::time::{Duration, Instant};
 
+use common::nats::{NatsServer, free_port};
 use common::*;
 use futures_util::{SinkExt, StreamExt};
 use telearm_server::store::{Db, Location, Role};
 use telearm_wire::{AgentMessage, Sample, ServerMessage};
 use tokio_tungstenite::tungstenite::Message;
+use tokio_tungstenite::tungstenite::client::IntoClientRequest as _;
 use uuid::Uuid;
 
 const AGENTS: usize = 100;
@@ -33,14 +39,6 @@ impl Drop for Haproxy {
         let _ = self.0.kill();
         let _ = self.0.wait();
     }
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
 }
 
 /// The example configuration of deploy/haproxy.cfg with this test's ports.
@@ -208,6 +206,87 @@ async fn run_agent(lb: SocketAddr, token: String, stream: Vec<Sample>, t0: Insta
     rec
 }
 
+/// What the physician's live view saw.
+#[derive(Debug, Default)]
+struct View {
+    /// Arrival and seq of every `samples` message.
+    samples: Vec<(Instant, u64)>,
+    /// When a live socket was lost.
+    losses: Vec<Instant>,
+    ended: bool,
+}
+
+/// Reconnect delay after the n-th failed attempt, as web/src/live-connection.js
+/// `backoffMs`: 0.5 s doubling, capped at 5 s.
+fn backoff(attempt: u32) -> Duration {
+    Duration::from_millis((500u64 << attempt.min(4)).min(5000))
+}
+
+/// A physician's live view of `patient` through the balancer, reconnecting by itself the
+/// way the web app's live connection does, until the session ends or `until`.
+async fn watch(lb: SocketAddr, cookie: String, patient: Uuid, until: Instant) -> View {
+    let mut view = View::default();
+    let mut attempt = 0;
+    while Instant::now() < until {
+        let mut req = format!("ws://{lb}/api/v1/patients/{patient}/live")
+            .into_client_request()
+            .unwrap();
+        req.headers_mut().insert("cookie", cookie.parse().unwrap());
+        let connected = tokio::time::timeout(
+            Duration::from_secs(2),
+            tokio_tungstenite::connect_async(req),
+        )
+        .await;
+        if let Ok(Ok((mut ws, _))) = connected {
+            attempt = 0;
+            loop {
+                match tokio::time::timeout_at(until.into(), ws.next()).await {
+                    Ok(Some(Ok(Message::Text(t)))) => {
+                        let m: serde_json::Value = serde_json::from_str(&t).unwrap();
+                        match m["type"].as_str() {
+                            Some("samples") => view
+                                .samples
+                                .push((Instant::now(), m["seq"].as_u64().unwrap())),
+                            Some("session_ended") => {
+                                view.ended = true;
+                                return view;
+                            }
+                            _ => {}
+                        }
+                    }
+                    Ok(Some(Ok(Message::Close(_)) | Err(_)) | None) => {
+                        view.losses.push(Instant::now());
+                        break;
+                    }
+                    Ok(Some(Ok(_))) => {}
+                    Err(_) => return view,
+                }
+            }
+        }
+        tokio::time::sleep(backoff(attempt)).await;
+        attempt += 1;
+    }
+    view
+}
+
+/// The instance whose relay has the physician's socket (`watched_here`), waiting for it.
+async fn watching_instance(instances: &[SocketAddr]) -> usize {
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        for (i, addr) in instances.iter().enumerate() {
+            let h = Client::new(*addr).get("/healthz").await;
+            if h.status == 200 && h.json()["relay"]["watched_here"] == 1 {
+                return i;
+            }
+        }
+        assert!(
+            Instant::now() < deadline,
+            "neither instance reports the live viewer"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn killing_an_instance_under_load_loses_nothing_and_stores_nothing_twice() {
     if postgres_server().is_none() {
@@ -227,15 +306,23 @@ async fn killing_an_instance_under_load_loses_nothing_and_stores_nothing_twice()
     .await;
     let mut doc = setup.user("doc", Role::Physician).await;
     let mut tokens = Vec::new();
+    let mut watched = None;
     for k in 0..AGENTS {
         let patient = doc.create_patient(&format!("P{k}")).await;
+        watched.get_or_insert(patient);
         tokens.push(doc.pair(patient).await.1);
     }
+    let cookie = doc.cookie.clone().unwrap();
     setup.server.shutdown().await.unwrap();
 
+    let nats = NatsServer::start();
     let db_arg = std::path::PathBuf::from(url);
-    let (mut a, addr_a) = start_server(&db_arg, 0);
-    let (_b, addr_b) = start_server(&db_arg, 0);
+    let nats_url = nats.url();
+    let mut instances = [
+        start_server_with(&db_arg, 0, &["--nats", &nats_url]),
+        start_server_with(&db_arg, 0, &["--nats", &nats_url]),
+    ];
+    let (addr_a, addr_b) = (instances[0].1, instances[1].1);
     let lb_port = free_port();
     let _lb = start_haproxy(dir.path(), lb_port, &[addr_a, addr_b]);
     let lb = SocketAddr::from(([127, 0, 0, 1], lb_port));
@@ -255,6 +342,15 @@ async fn killing_an_instance_under_load_loses_nothing_and_stores_nothing_twice()
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
 
+    // The physician watches the first patient; the instance with that socket is killed.
+    let viewer = tokio::spawn(watch(
+        lb,
+        cookie,
+        watched.unwrap(),
+        Instant::now() + Duration::from_secs(60),
+    ));
+    let victim = watching_instance(&[addr_a, addr_b]).await;
+
     let stream = elbow_stream(BATCHES as usize * 10, 90.0);
     let t0 = Instant::now() + Duration::from_millis(500);
     let agents: Vec<_> = tokens
@@ -262,7 +358,7 @@ async fn killing_an_instance_under_load_loses_nothing_and_stores_nothing_twice()
         .map(|token| tokio::spawn(run_agent(lb, token.clone(), stream.clone(), t0)))
         .collect();
     tokio::time::sleep_until((t0 + KILL_AFTER).into()).await;
-    a.kill().unwrap();
+    instances[victim].0.kill().unwrap();
     let killed_at = Instant::now();
     let mut records = Vec::new();
     for h in agents {
@@ -292,6 +388,42 @@ async fn killing_an_instance_under_load_loses_nothing_and_stores_nothing_twice()
     assert!(moved > 0, "no agent was on the killed instance");
     assert!(worst <= Duration::from_secs(5), "worst outage {worst:?}");
     assert!(records.iter().all(|r| r.acked == BATCHES));
+
+    // The live view: lost with its instance, back by itself through the balancer and the
+    // relay, to the session's end.
+    let view = viewer.await.unwrap();
+    let before = view.samples.iter().filter(|(t, _)| *t < killed_at).count();
+    let resumed = view
+        .samples
+        .iter()
+        .find(|(t, _)| *t > killed_at)
+        .map(|(t, _)| *t - killed_at);
+    let seqs: std::collections::BTreeSet<u64> = view.samples.iter().map(|(_, s)| *s).collect();
+    eprintln!(
+        "live view: {} sample messages ({before} before the kill), socket lost {} time(s), samples again {:.2} s after the kill, {} of {BATCHES} batches shown, session end shown: {}",
+        view.samples.len(),
+        view.losses.len(),
+        resumed.map_or(f64::NAN, |d| d.as_secs_f64()),
+        seqs.len(),
+        view.ended,
+    );
+    assert!(before > 0, "the live view showed nothing before the kill");
+    assert!(
+        view.losses.first().is_some_and(|t| *t >= killed_at),
+        "the killed instance held the live view, so its socket must be lost at the kill: {:?}",
+        view.losses
+    );
+    let resumed = resumed.expect("the live view never showed samples again after the kill");
+    assert!(
+        resumed <= Duration::from_secs(5),
+        "the live view resumed {resumed:?} after the kill"
+    );
+    assert!(view.ended, "the live view did not show the session's end");
+    assert_eq!(
+        seqs.last(),
+        Some(&(BATCHES - 1)),
+        "the live view did not reach the last batch"
+    );
 
     // What each agent sent, against what is stored: count and checksum.
     let db = Db::open(location).await.unwrap();

@@ -548,11 +548,21 @@ impl Drop for ServerProc {
 /// Starts the binary on `db`, listening on 127.0.0.1:`port` (0 = a free port), and
 /// returns it with its address (read from its first line of stdout).
 pub fn start_server(db: &std::path::Path, port: u16) -> (ServerProc, SocketAddr) {
+    start_server_with(db, port, &[])
+}
+
+/// [`start_server`] with more command-line options (e.g. `["--nats", url]`).
+pub fn start_server_with(
+    db: &std::path::Path,
+    port: u16,
+    options: &[&str],
+) -> (ServerProc, SocketAddr) {
     use std::io::BufRead as _;
     let mut child = std::process::Command::new(SERVER_BIN)
         .arg("--database")
         .arg(db)
         .args(["--listen", &format!("127.0.0.1:{port}"), "--log", "warn"])
+        .args(options)
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::null())
         .spawn()
