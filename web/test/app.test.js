@@ -93,6 +93,24 @@ test('problems: shown until their end event or a State that settles them', () =>
   assert.deepEqual(L.settleProblems(q, st({ board: { connected: false }, upload: { state: 'online' } })).map((x) => x.key), ['resumed']);
 });
 
+test('problems: during a session a State shows the offline and unplugged boxes whose events the page missed', () => {
+  const session = (phase, board, upload) => st({ activity: { kind: 'session', phase }, board: { connected: board }, upload });
+  // a page that connects while the clinic is unreachable and the cable is out
+  let p = L.settleProblems([], session('set', false, { state: 'offline', queued: 7 }));
+  assert.deepEqual(p.map((x) => [x.key, x.queued]), [['offline', 7], ['board_unplugged', null]]);
+  // the count of waiting items follows the State; the agent's own text is kept
+  p = L.settleProblems(L.applyProblem([], { key: 'offline', queued: 3, text: 'No connection' }), session('rest', true, { state: 'offline', queued: 12 }));
+  assert.deepEqual(p.map((x) => [x.key, x.queued, x.text]), [['offline', 12, 'No connection']]);
+  // and both end with the condition
+  assert.deepEqual(L.settleProblems(p, session('rest', true, { state: 'online', queued: 0 })), []);
+  // no board box while the session waits for the board (its own screen says so) or after the sets
+  for (const phase of ['connecting', 'pain_after', 'finishing']) {
+    assert.deepEqual(L.settleProblems([], session(phase, false, { state: 'online', queued: 0 })), [], phase);
+  }
+  // outside a session nothing is added (home shows the upload state itself)
+  assert.deepEqual(L.settleProblems([], st({ board: { connected: false }, upload: { state: 'offline', queued: 2 } })), []);
+});
+
 test('summary rows: done vs planned and the change against last time', () => {
   const rows = L.summaryRows({
     sets: [

@@ -709,6 +709,22 @@ impl Worker {
             return;
         }
         let status = self.status_rx.borrow().clone();
+        let state = match status.state {
+            LinkState::Online => "online",
+            LinkState::Connecting => "connecting",
+            LinkState::Offline { .. } => "offline",
+        };
+        // The shared state first, then the problem: a State built from it while the problem
+        // event is on its way says the same thing (offline), and a page never drops the
+        // box for a stale "online".
+        let changed = {
+            let mut s = self.lock_shared();
+            let before = (s.upload.state, s.upload.queued);
+            s.upload.state = state;
+            s.upload.queued = status.queued;
+            s.upload.queued_bytes = status.queued_bytes;
+            before != (state, status.queued)
+        };
         match status.state {
             LinkState::Offline { .. } if !self.was_offline => {
                 self.was_offline = true;
@@ -734,19 +750,6 @@ impl Worker {
             }
             _ => {}
         }
-        let state = match status.state {
-            LinkState::Online => "online",
-            LinkState::Connecting => "connecting",
-            LinkState::Offline { .. } => "offline",
-        };
-        let changed = {
-            let mut s = self.lock_shared();
-            let before = (s.upload.state, s.upload.queued);
-            s.upload.state = state;
-            s.upload.queued = status.queued;
-            s.upload.queued_bytes = status.queued_bytes;
-            before != (state, status.queued)
-        };
         if changed {
             self.emit(EngineEvent::StateChanged);
         }

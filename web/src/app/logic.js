@@ -117,15 +117,38 @@ export function applyProblem(list, ev) {
   return [...list.filter((p) => !same(p)), { key: ev.key, text: ev.text || '', sensor: ev.sensor ?? null, queued: ev.queued ?? null }];
 }
 
-/** Problems the State itself settles: a connected board ends board_unplugged. */
+/** Session phases in which the board must be connected (a problem box says when it is not). */
+const BOARD_PHASES = ['pose', 'raise', 'get_ready', 'rest', 'set', 'recording'];
+
+/**
+ * Problems the State itself settles or shows. It settles: a connected board ends
+ * board_unplugged, the clinic reachable again ends offline, a fresh calibration ends the
+ * calibration ones. During a session it also shows the two conditions it reports when no
+ * event did (the clinic unreachable; the board unplugged while the session needs it): a
+ * page that (re)connects while they last has missed the one event that announced them.
+ * An offline box's count of waiting items follows the State.
+ */
 export function settleProblems(list, state) {
   if (!state) return list;
-  return list.filter((p) => {
+  const kept = list.filter((p) => {
     if (p.key === 'board_unplugged') return !(state.board && state.board.connected);
     if (p.key === 'offline') return !(state.upload && state.upload.state === 'online');
     if (p.key === 'calibration_missing' || p.key === 'calibration_old') return !(state.calibration && state.calibration.status === 'fresh');
     return true;
   });
+  const a = state.activity;
+  if (!a || a.kind !== 'session') return kept;
+  const out = [...kept];
+  if (state.upload && state.upload.state === 'offline') {
+    const queued = Number.isFinite(state.upload.queued) ? state.upload.queued : null;
+    const i = out.findIndex((p) => p.key === 'offline');
+    if (i < 0) out.push({ key: 'offline', text: '', sensor: null, queued });
+    else if (queued !== null && out[i].queued !== queued) out[i] = { ...out[i], queued };
+  }
+  if (BOARD_PHASES.includes(a.phase) && state.board && state.board.connected === false && !out.some((p) => p.key === 'board_unplugged')) {
+    out.push({ key: 'board_unplugged', text: '', sensor: null, queued: null });
+  }
+  return out;
 }
 
 /**
