@@ -400,11 +400,14 @@ async fn killing_an_instance_under_load_loses_nothing_and_stores_nothing_twice()
         .map(|(t, _)| *t - killed_at);
     let seqs: std::collections::BTreeSet<u64> = view.samples.iter().map(|(_, s)| *s).collect();
     eprintln!(
-        "live view: {} sample messages ({before} before the kill), socket lost {} time(s), samples again {:.2} s after the kill, {} of {BATCHES} batches shown, session end shown: {}",
+        "live view: {} sample messages ({before} before the kill), socket lost {} time(s), samples again {:.2} s after the kill, {} of {BATCHES} batches shown (not shown: {:?}), session end shown: {}",
         view.samples.len(),
         view.losses.len(),
         resumed.map_or(f64::NAN, |d| d.as_secs_f64()),
         seqs.len(),
+        (0..BATCHES)
+            .filter(|s| !seqs.contains(s))
+            .collect::<Vec<_>>(),
         view.ended,
     );
     assert!(before > 0, "the live view showed nothing before the kill");
