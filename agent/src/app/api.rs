@@ -139,15 +139,7 @@ pub async fn set_language(State(app): State<Arc<App>>, Body(body): Body<Language
     }
     .save(&app.options.dir)
     .map_err(|e| internal(&app, &e))?;
-    let engine = {
-        let mut inner = app.lock();
-        inner.language = language;
-        inner.engine.clone()
-    };
-    // A session that runs says its cues in the new language from now on.
-    if let Some(engine) = engine {
-        engine.send(crate::engine::Command::SetLanguage(language));
-    }
+    app.use_language(language);
     tracing::info!(language = language.code(), "language set");
     // The clinic keeps the patient's language too (the physician sees it, the patient
     // view follows it): told in the background; offline, the next start tells it
@@ -241,14 +233,7 @@ pub fn refresh_plan(app: Arc<App>, pairing: crate::config::Pairing) {
                 if let Err(e) = settings.save(&app.options.dir) {
                     tracing::warn!(error = %format!("{e:#}"), "cannot save the language");
                 }
-                let engine = {
-                    let mut inner = app.lock();
-                    inner.language = language;
-                    inner.engine.clone()
-                };
-                if let Some(engine) = engine {
-                    engine.send(crate::engine::Command::SetLanguage(language));
-                }
+                app.use_language(language);
                 tracing::info!(language = language.code(), "language from the clinic");
             }
             Ok(_) => {}

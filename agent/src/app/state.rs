@@ -314,6 +314,19 @@ impl App {
         self.lock().language
     }
 
+    /// Speaks `language` from now on: the pages' texts and the cues of a running session
+    /// (whoever chose it: the patient here or the clinic).
+    pub fn use_language(&self, language: Language) {
+        let engine = {
+            let mut inner = self.lock();
+            inner.language = language;
+            inner.engine.clone()
+        };
+        if let Some(engine) = engine {
+            engine.send(crate::engine::Command::SetLanguage(language));
+        }
+    }
+
     /// The State object now.
     pub fn state(&self) -> State {
         let dir = &self.options.dir;
