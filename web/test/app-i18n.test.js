@@ -28,7 +28,10 @@ test('English and Spanish have the same keys, none empty', () => {
 test('every key the app uses exists, and every key is used', () => {
   const keys = new Set(Object.keys(APP_CATALOGUES.en));
   assert.deepEqual([...used].filter((k) => !keys.has(k)), [], 'keys used by src/app but not in the catalogues');
-  assert.deepEqual([...keys].filter((k) => !used.has(k)), [], 'keys in the catalogues that src/app never uses');
+  // a singular (KEY.one) is used wherever its key is; it has no key of its own
+  const usedKey = (k) => used.has(k) || (k.endsWith('.one') && used.has(k.slice(0, -4)));
+  assert.deepEqual([...keys].filter((k) => !usedKey(k)), [], 'keys in the catalogues that src/app never uses');
+  assert.deepEqual([...keys].filter((k) => k.endsWith('.one') && !keys.has(k.slice(0, -4))), [], 'a singular without its plural');
 });
 
 test('placeholders match between the languages and get filled', () => {
@@ -38,6 +41,13 @@ test('placeholders match between the languages and get filled', () => {
   assert.equal(appTranslator('en')('set.count', { count: 4, reps: 10 }), '4 of 10');
   assert.equal(appTranslator('fr')('set.of', { n: 1, total: 2 }), 'Set 1 of 2', 'unknown language: English');
   assert.throws(() => appTranslator('en')('no.such.key'));
+  // one item is one, in both languages; other counts take the plural
+  assert.equal(appTranslator('en')('upload.offline', { n: 1 }), 'no connection right now; 1 item is saved and will be sent later');
+  assert.equal(appTranslator('en')('upload.offline', { n: 0 }), 'no connection right now; 0 items are saved and will be sent later');
+  assert.equal(appTranslator('es')('problem.queued', { n: 1 }), 'Su ejercicio continúa. 1 elemento está guardado en esta computadora y se enviará más tarde.');
+  assert.equal(appTranslator('en')('home.item', { n: 1, reps: 3, goal: 80 }), '1 set of 3 · goal 80°');
+  assert.equal(appTranslator('es')('home.item', { n: 2, reps: 3, goal: 80 }), '2 series de 3 · meta 80°');
+  assert.equal(appTranslator('es')('summary.queued', { n: 3 }), 'Quedan 3 elementos por enviar. Se enviarán solos cuando vuelva la conexión.');
 });
 
 test('Spanish speaks to the patient as usted, not tú', () => {

@@ -6,11 +6,16 @@ import es from '../i18n/app-es.js';
 export const APP_CATALOGUES = Object.freeze({ en, es });
 export const APP_LANGUAGES = Object.freeze(['en', 'es']);
 
-/** t(key, vars) for the language (English for an unknown one); a missing key throws. */
+/**
+ * t(key, vars) for the language (English for an unknown one); a missing key throws. With
+ * `vars.n === 1` the key's singular, `KEY.one`, is used where the catalogue has one
+ * ("1 item is saved", not "1 items are saved").
+ */
 export function appTranslator(lang) {
   const cat = APP_CATALOGUES[lang] || en;
   return (key, vars = {}) => {
-    const s = cat[key] ?? en[key];
+    const one = vars.n === 1 ? cat[`${key}.one`] ?? en[`${key}.one`] : undefined;
+    const s = one ?? cat[key] ?? en[key];
     if (s === undefined) throw new Error(`no text for ${key}`);
     return s.replace(/\{(\w+)\}/g, (m, k) => (vars[k] === undefined ? m : String(vars[k])));
   };

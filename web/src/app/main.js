@@ -353,7 +353,7 @@ function home(state) {
       );
       const items = (s.plan && s.plan.items) || [];
       planBox.replaceChildren(items.length
-        ? h('ol.plan-list', items.map((it) => h('li', h('strong', it.name), ' — ', t('home.item', { sets: it.sets, reps: it.repetitions, goal: Math.round(it.goal_deg) }))))
+        ? h('ol.plan-list', items.map((it) => h('li', h('strong', it.name), ' — ', t('home.item', { n: it.sets, reps: it.repetitions, goal: Math.round(it.goal_deg) }))))
         : h('p', t('home.no_plan')));
       if (s.plan && s.plan.source && items.length) planBox.append(h('p.hint', t('home.plan_source', { source: s.plan.source })));
       resumeBox.replaceChildren(s.resumable
