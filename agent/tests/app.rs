@@ -906,20 +906,13 @@ fn a_second_start_opens_the_running_app() {
     let first = App::start(dir, &[]);
     let second = |extra: &[&str]| {
         let t0 = Instant::now();
-        let out = Command::new(AGENT)
-            .args(["app", "--simulate", "--no-browser"])
-            .args(extra)
-            .arg("--config-dir")
-            .arg(dir)
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+        let args: Vec<&str> = ["app", "--simulate", "--no-browser"]
+            .into_iter()
+            .chain(extra.iter().copied())
+            .collect();
+        let stdout = agent_succeeds(&args, dir);
         assert!(t0.elapsed() < Duration::from_secs(15));
-        String::from_utf8(out.stdout).unwrap()
+        stdout
     };
     let line = second(&[]);
     let want = format!("telearm app: {}/?token={}\n", first.base(), first.token);

@@ -4,7 +4,13 @@
 //! computer; stopping before the calibration records nothing.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+mod common;
+
 use std::time::{Duration, Instant};
+
+// The sensor calibration the patient makes first (`calibrate --simulate`, the same
+// simulated sensors): without it the 6D filters of some seeds never pass the pose.
+use common::calibrate_sensors;
 
 use telearm_agent::engine::{
     Activity, BoardSource, Command, Engine, EngineConfig, EngineError, EngineEvent, PlanChoice,
@@ -43,29 +49,6 @@ fn a_port_that_does_not_exist_is_refused_at_start() {
         Err(e) => panic!("{e}"),
         Ok(_) => panic!("started on a port that does not exist"),
     }
-}
-
-/// The sensor calibration the patient makes first (`calibrate --simulate`, the same
-/// simulated sensors): without it the 6D filters of some seeds never pass the pose.
-fn calibrate_sensors(seed: u64, dir: &std::path::Path) {
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_telearm-agent"))
-        .args([
-            "calibrate",
-            "--simulate",
-            "--seed",
-            &seed.to_string(),
-            "--speed",
-            "0",
-        ])
-        .arg("--config-dir")
-        .arg(dir)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
 }
 
 #[test]

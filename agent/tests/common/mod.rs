@@ -463,15 +463,24 @@ pub fn motion_origin_s(board: &telearm_sim::RunningBoard) -> f64 {
 /// `--speed 10` a loaded machine (two busy-loops beside the test on 2 cores) lost 20686
 /// samples and with them every sensor's +X face: the calibration timed out.
 pub fn calibrate_sensors(seed: u64, config_dir: &Path) {
-    let out = Command::new(AGENT)
-        .args([
+    agent_succeeds(
+        &[
             "calibrate",
             "--simulate",
             "--seed",
             &seed.to_string(),
             "--speed",
             "0",
-        ])
+        ],
+        config_dir,
+    );
+}
+
+/// Runs the agent binary with `args` and `--config-dir config_dir` to its end; it must
+/// succeed (else its stderr is the failure). Returns its stdout.
+pub fn agent_succeeds(args: &[&str], config_dir: &Path) -> String {
+    let out = Command::new(AGENT)
+        .args(args)
         .arg("--config-dir")
         .arg(config_dir)
         .output()
@@ -481,6 +490,7 @@ pub fn calibrate_sensors(seed: u64, config_dir: &Path) {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
+    String::from_utf8(out.stdout).unwrap()
 }
 
 /// The usual world of a test: the server binary on a fresh database, a logged-in
