@@ -43,6 +43,20 @@ export async function launchBrowser(name = 'chromium') {
 
 const TIMEOUT = 30000; // playwright's default for actions and waits
 
+/**
+ * puppeteer-core's launch options for headless Firefox ESR with a fresh profile: software
+ * WebGL (no GPU here), no first-run pages, no updates. Used here and by e2e/firefox.mjs.
+ */
+export function firefoxLaunchOptions(executablePath, userDataDir) {
+  return {
+    browser: 'firefox',
+    executablePath,
+    headless: true,
+    userDataDir,
+    extraPrefsFirefox: { 'webgl.force-enabled': true, 'browser.shell.checkDefaultBrowser': false, 'app.update.enabled': false },
+  };
+}
+
 async function launchFirefox() {
   const exe = process.env.FIREFOX || '/usr/bin/firefox-esr';
   if (!fs.existsSync(exe)) throw new Error(`${exe} not found: apt-get install -y firefox-esr`);
@@ -50,15 +64,7 @@ async function launchFirefox() {
   const profile = fs.mkdtempSync(path.join(os.tmpdir(), 'telearm-firefox-'));
   let browser;
   try {
-    browser = await puppeteer.launch({
-      browser: 'firefox',
-      executablePath: exe,
-      headless: true,
-      userDataDir: profile,
-      defaultViewport: null,
-      // as e2e/firefox.mjs: software WebGL, no first-run pages, no updates
-      extraPrefsFirefox: { 'webgl.force-enabled': true, 'browser.shell.checkDefaultBrowser': false, 'app.update.enabled': false },
-    });
+    browser = await puppeteer.launch({ ...firefoxLaunchOptions(exe, profile), defaultViewport: null });
   } catch (e) {
     fs.rmSync(profile, { recursive: true, force: true });
     throw e;

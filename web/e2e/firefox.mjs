@@ -10,6 +10,7 @@ import fs from 'node:fs';
 import os from 'node:os';
 import path from 'node:path';
 import puppeteer from 'puppeteer-core';
+import { firefoxLaunchOptions } from './browsers.mjs';
 import { makeRunner } from './lib.mjs';
 import { ART, PASSWORD, assert, demoServer, exerciseAngles, sleep, startStream } from './setup.mjs';
 import { formatDeg, JOINT_KEYS } from '../src/joints.js';
@@ -49,14 +50,7 @@ async function main() {
   const profile = fs.mkdtempSync(path.join(os.tmpdir(), 'telearm-firefox-'));
   let browser;
   try {
-    browser = await puppeteer.launch({
-      browser: 'firefox',
-      executablePath: FIREFOX,
-      headless: true,
-      userDataDir: profile,
-      // headless Firefox without a GPU: software WebGL, no first-run pages, no network
-      extraPrefsFirefox: { 'webgl.force-enabled': true, 'browser.shell.checkDefaultBrowser': false, 'app.update.enabled': false },
-    });
+    browser = await puppeteer.launch(firefoxLaunchOptions(FIREFOX, profile));
     metrics.firefox_version = await browser.version();
     const page = await browser.newPage();
     await page.setViewport({ width: 1280, height: 900 });
