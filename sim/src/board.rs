@@ -6,6 +6,11 @@
 //! multiplexer 0x70 + k / 8, channel k % 8, MPU-9250 at 0x68, and on segment k % 4
 //! (0 thorax, 1 upper arm, 2 forearm, 3 hand; sensors 4.. repeat the cycle with their own
 //! mounts).
+//!
+//! Size: over 800 lines because the board's three threads (firmware loop, pty writer, the
+//! cable's control) share `Control` and `RunningBoard`'s fields; the next split is the
+//! serial side (`PtySink`, `writer_loop`, the port link and the cable pull / plug) into a
+//! module of its own.
 
 use crate::arm::Arm;
 use crate::bus::{BusStats, Fault, SimBus, SimClock};

@@ -245,8 +245,8 @@ async fn serve(
     };
     // No Nagle: the angles events are small writes at 100 Hz, which Nagle's algorithm
     // may hold behind a client's delayed ACK (~40 ms), as the server does for its live
-    // samples. (Not what made the own arm lag in headless Chromium: that is the browser's
-    // software compositing, docs/benchmarks.md; this changed nothing measurable there.)
+    // samples. (Measured: it changed nothing in the own arm's latency, docs/benchmarks.md;
+    // the lag once seen in headless Chromium was its software compositor on busy cores.)
     use axum::serve::ListenerExt as _;
     let listener = listener.tap_io(|s| {
         let _ = s.set_nodelay(true);
