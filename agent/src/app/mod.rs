@@ -160,23 +160,11 @@ pub fn run(args: &AppArgs) -> anyhow::Result<()> {
     }
     // Asked while the process has one thread (the time crate refuses once others run).
     let local_offset_s = crate::engine::local_offset_s();
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()?;
-    runtime.block_on(serve(args, dir, prefill, local_offset_s))
-}
-
-async fn serve(
-    args: &AppArgs,
-    dir: PathBuf,
-    prefill: Option<(String, String)>,
-    local_offset_s: Option<i32>,
-) -> anyhow::Result<()> {
     let query = match &prefill {
         Some((server, code)) => format!("&server={}&code={}", encode(server), encode(code)),
         None => String::new(),
     };
+    // Before the runtime: finding the running app may wait for it (blocking, up to 10 s).
     let instance = match instance::claim(&dir)? {
         instance::Start::First(instance) => instance,
         instance::Start::Running { url } => {
@@ -191,6 +179,22 @@ async fn serve(
             return Ok(());
         }
     };
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    runtime.block_on(serve(args, dir, instance, query, local_offset_s))
+}
+
+/// The app itself, once this process holds the folder (`instance`); `query` is the
+/// pairing link's part of the page address (empty without one).
+async fn serve(
+    args: &AppArgs,
+    dir: PathBuf,
+    instance: instance::Instance,
+    query: String,
+    local_offset_s: Option<i32>,
+) -> anyhow::Result<()> {
     // 127.0.0.1 only: the app is for this computer's user, never the network.
     let listener =
         tokio::net::TcpListener::bind(SocketAddr::from((Ipv4Addr::LOCALHOST, args.listen_port)))
