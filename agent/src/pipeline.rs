@@ -20,14 +20,11 @@ pub const STALE_AFTER_S: f64 = 0.1;
 
 /// Which joints depend on which sensors: a joint angle is missing (NaN) while one of its
 /// two segments' sensors is out. Index = sensor, value = mask over the seven joints in
-/// `Joint::ALL` order (shoulder x3 need thorax + upper arm; elbow and forearm need upper
-/// arm + forearm; wrist x2 need forearm + hand).
-const JOINTS_USING_SENSOR: [[bool; 7]; SEGMENT_COUNT] = [
-    [true, true, true, false, false, false, false],
-    [true, true, true, true, true, false, false],
-    [false, false, false, true, true, true, true],
-    [false, false, false, false, false, true, true],
-];
+/// `Joint::ALL` order (telearm-body's [`telearm_wire::Joint::uses`]).
+fn joints_using_sensor(sensor: usize) -> [bool; 7] {
+    let segment = telearm_wire::Segment::ALL[sensor];
+    telearm_wire::Joint::ALL.map(|j| j.uses(segment))
+}
 
 /// Maps a reading (SI, uncalibrated) to the filter's input. The per-sensor calibration
 /// (gyro bias, accel offsets/scale, mag hard/soft iron) plugs in here.
@@ -205,10 +202,10 @@ impl<C: SensorCorrection> LivePipeline<C> {
                 }
                 PipelineOutput::Angles(mut pose) => {
                     let mut a = pose.angles.to_array();
-                    for (sensor, joints) in JOINTS_USING_SENSOR.iter().enumerate() {
-                        if out[sensor] {
-                            for (angle, used) in a.iter_mut().zip(joints) {
-                                if *used {
+                    for (sensor, &is_out) in out.iter().enumerate() {
+                        if is_out {
+                            for (angle, used) in a.iter_mut().zip(joints_using_sensor(sensor)) {
+                                if used {
                                     *angle = f64::NAN;
                                 }
                             }

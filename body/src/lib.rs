@@ -83,6 +83,26 @@ impl Joint {
     pub fn from_name(name: &str) -> Option<Joint> {
         Joint::ALL.into_iter().find(|j| j.name() == name)
     }
+
+    /// The two segments whose relative orientation gives this angle (proximal, distal):
+    /// the shoulder's three are the upper arm relative to the thorax; elbow flexion and
+    /// pronation the forearm relative to the upper arm; the wrist's two the hand relative
+    /// to the forearm (docs/joint-angles.md). An angle is only as good as both sensors.
+    pub const fn segments(self) -> [Segment; 2] {
+        match self {
+            Joint::ShoulderFlexion | Joint::ShoulderAbduction | Joint::ShoulderRotation => {
+                [Segment::Thorax, Segment::UpperArm]
+            }
+            Joint::ElbowFlexion | Joint::ForearmPronation => [Segment::UpperArm, Segment::Forearm],
+            Joint::WristFlexion | Joint::WristDeviation => [Segment::Forearm, Segment::Hand],
+        }
+    }
+
+    /// Whether this angle is computed from `segment`'s sensor.
+    pub fn uses(self, segment: Segment) -> bool {
+        let [a, b] = self.segments();
+        a == segment || b == segment
+    }
 }
 
 impl fmt::Display for Joint {
@@ -205,6 +225,12 @@ impl Segment {
     pub fn from_name(name: &str) -> Option<Segment> {
         Segment::ALL.into_iter().find(|s| s.name() == name)
     }
+
+    /// The angles computed from this segment's sensor ([`Joint::segments`]), in
+    /// [`Joint::ALL`] order.
+    pub fn joints(self) -> impl Iterator<Item = Joint> {
+        Joint::ALL.into_iter().filter(move |j| j.uses(self))
+    }
 }
 
 impl fmt::Display for Segment {
@@ -227,6 +253,38 @@ impl FromStr for Segment {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Which sensors each angle needs, written out by hand from BRIEF.md's definitions
+    /// (shoulder: humerus relative to thorax; elbow and pronation: forearm relative to
+    /// humerus; wrist: hand relative to forearm).
+    #[test]
+    fn angles_need_the_two_segments_of_their_joint() {
+        let names = |s: Segment| s.joints().map(Joint::name).collect::<Vec<_>>();
+        assert_eq!(
+            names(Segment::Thorax),
+            ["shoulder_flexion", "shoulder_abduction", "shoulder_rotation"]
+        );
+        assert_eq!(
+            names(Segment::UpperArm),
+            [
+                "shoulder_flexion",
+                "shoulder_abduction",
+                "shoulder_rotation",
+                "elbow_flexion",
+                "forearm_pronation"
+            ]
+        );
+        assert_eq!(
+            names(Segment::Forearm),
+            [
+                "elbow_flexion",
+                "forearm_pronation",
+                "wrist_flexion",
+                "wrist_deviation"
+            ]
+        );
+        assert_eq!(names(Segment::Hand), ["wrist_flexion", "wrist_deviation"]);
+    }
 
     /// The names and their order are fixed by BRIEF.md (the `angles` CSV header): written
     /// out here by hand, not derived from the code under test.

@@ -605,6 +605,18 @@ impl OrientationFilter {
         )
     }
 
+    /// 1-sigma uncertainty of the heading, the rotation about the world's vertical (rad):
+    /// `sqrt(z_S^T P_att z_S)` with `z_S = q^-1 z_W`, the vertical in the sensor frame,
+    /// since the attitude error `dtheta` is a sensor-frame rotation (`q <- q exp(dtheta)`).
+    /// It grows by the gyroscope's noise and bias uncertainty while nothing corrects the
+    /// heading (6D, or a rejected field) and shrinks when the magnetometer is used
+    /// (telearm_motion::trust reports it per disturbance).
+    pub fn heading_sigma_rad(&self) -> f64 {
+        let z_s = self.q.inverse() * Vector3::z();
+        let p_att = self.p.fixed_view::<3, 3>(0, 0);
+        (z_s.transpose() * p_att * z_s)[(0, 0)].max(0.0).sqrt()
+    }
+
     /// How many times the filter started over from a quasi-static reading (slow
     /// rotation, |a| near g: the accelerometer measures gravity alone), keeping its
     /// gyroscope bias estimate, as if it had been started at that moment:

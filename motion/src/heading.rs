@@ -158,6 +158,15 @@ impl JointHeading {
         )
     }
 
+    /// The offsets' 1-sigma uncertainties (forearm, hand), deg: how well the joints know
+    /// the relative heading they correct.
+    pub fn offset_sigmas_deg(&self) -> (f64, f64) {
+        (
+            self.forearm.var_rad2.max(0.0).sqrt().to_degrees(),
+            self.hand.var_rad2.max(0.0).sqrt().to_degrees(),
+        )
+    }
+
     /// Forget the offsets (a new segment calibration: the filters agree again).
     pub fn reset(&mut self) {
         self.forearm = Offset::default();

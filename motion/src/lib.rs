@@ -13,3 +13,4 @@ pub mod repetitions;
 pub mod segment;
 #[cfg(test)]
 mod test_rng;
+pub mod trust;

@@ -697,6 +697,11 @@ impl AnglePipeline {
         self.heading.offsets_deg()
     }
 
+    /// Their 1-sigma uncertainties (forearm, hand), deg: [`JointHeading::offset_sigmas_deg`].
+    pub fn heading_offset_sigmas_deg(&self) -> (f64, f64) {
+        self.heading.offset_sigmas_deg()
+    }
+
     fn angles(
         &mut self,
         t_s: f64,

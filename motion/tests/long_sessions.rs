@@ -17,10 +17,12 @@
 mod sim_support;
 
 use nalgebra::{UnitQuaternion, Vector3};
+use telearm_motion::ekf::MagState;
 use telearm_motion::ekf::{FilterSettings, ImuSample, OrientationFilter};
 use telearm_motion::heading::HeadingSettings;
 use telearm_motion::joints::{Joint, Side};
 use telearm_motion::segment::{AnglePipeline, PipelineOutput};
+use telearm_motion::trust::{FieldKind, FieldSpan, FieldTrust, TrustInput};
 use telearm_sim::exercise::EXERCISE_START_S;
 use telearm_sim::kinematics::Segment;
 use telearm_sim::{Exercise, MagDisturbance, RecordConfig, record};
@@ -29,6 +31,9 @@ use telearm_sim::{Exercise, MagDisturbance, RecordConfig, record};
 enum Mode {
     NineD,
     NineDTable,
+    /// A magnet-like steady field at the upper arm (norm and dip change): the filter must
+    /// reject it; the joints cannot help the shoulder (3 degrees of freedom).
+    NineDMagnet,
     SixD,
 }
 
@@ -37,6 +42,7 @@ impl Mode {
         match self {
             Mode::NineD => "9D",
             Mode::NineDTable => "9D table",
+            Mode::NineDMagnet => "9D magnet",
             Mode::SixD => "6D",
         }
     }
@@ -61,6 +67,12 @@ struct Outcome {
     others_worst_deg: f64,
     /// Why the segment calibration failed, if it did.
     failure: Option<String>,
+    /// The magnetic-trust spans the session reported (telearm_motion::trust).
+    spans: Vec<FieldSpan>,
+    /// Largest joint heading offset magnitude (forearm, hand) after the calibration, deg.
+    peak_offsets_deg: (f64, f64),
+    /// The disturbance's full-strength window (after the ramp), s; None undisturbed.
+    disturbed_s: Option<(f64, f64)>,
 }
 
 const EXERCISES: [Exercise; 5] = [
@@ -96,6 +108,23 @@ fn run(case: Case) -> Outcome {
             segments: vec![Segment::Forearm, Segment::Hand],
         }];
     }
+    if case.mode == Mode::NineDMagnet {
+        let quarter = 0.25 * case.duration_s;
+        cfg.environment.disturbances = vec![MagDisturbance {
+            start_s: quarter,
+            duration_s: 2.0 * quarter,
+            ramp_s: 3.0,
+            // 20 uT upwards: the norm falls and the dip flattens, beyond the filter's
+            // rejection thresholds.
+            field_world_ut: Vector3::new(0.0, 0.0, 20.0),
+            segments: vec![Segment::UpperArm],
+        }];
+    }
+    let disturbed_s = cfg
+        .environment
+        .disturbances
+        .first()
+        .map(|d| (d.start_s + d.ramp_s, d.start_s + d.duration_s - d.ramp_s));
     let rec = record(&cfg);
     let calibration = sim_support::sensor_calibration(case.seed).expect("sensor calibration");
     let settings = FilterSettings {
@@ -124,6 +153,9 @@ fn run(case: Case) -> Outcome {
         .collect();
     let mut per_block = vec![([0.0f64; 7], 0usize); blocks.len()];
     let mut all = ([0.0f64; 7], 0usize);
+    let mut trust = FieldTrust::default();
+    let mut spans = Vec::new();
+    let mut peak_offsets_deg = (0.0f64, 0.0f64);
     for (i, (t, row)) in rec.t_s.iter().zip(&rec.readings).enumerate() {
         let q: [UnitQuaternion<f64>; 4] = std::array::from_fn(|k| {
             let raw = ImuSample {
@@ -147,13 +179,33 @@ fn run(case: Case) -> Outcome {
                     exercised_worst_deg: f64::NAN,
                     others_worst_deg: f64::NAN,
                     failure: Some(format!("segment calibration failed at {t:.1} s: {e}")),
+                    spans,
+                    peak_offsets_deg,
+                    disturbed_s,
                 };
             }
             PipelineOutput::Calibrating(_) => continue,
         };
+        let offsets = pipeline.heading_offsets_deg();
+        spans.extend(trust.step(&TrustInput {
+            t_s: *t,
+            rejected: std::array::from_fn(|k| {
+                matches!(
+                    filters[k].mag_state(),
+                    MagState::Disturbed | MagState::DisturbedLong
+                )
+            }),
+            heading_sigma_deg: std::array::from_fn(|k| filters[k].heading_sigma_rad().to_degrees()),
+            joint_offsets_deg: offsets,
+            joint_offset_sigmas_deg: pipeline.heading_offset_sigmas_deg(),
+        }));
         if *t < EXERCISE_START_S {
             continue;
         }
+        peak_offsets_deg = (
+            peak_offsets_deg.0.max(offsets.0.abs()),
+            peak_offsets_deg.1.max(offsets.1.abs()),
+        );
         let got = pose.angles.to_array();
         let truth = rec.truth[i].angles.deg;
         let err: [f64; 7] = std::array::from_fn(|j| wrap_deg(got[j] - truth[j]).powi(2));
@@ -183,12 +235,16 @@ fn run(case: Case) -> Outcome {
             }
         }
     }
+    spans.extend(trust.finish());
     Outcome {
         case,
         rmse_deg,
         exercised_worst_deg,
         others_worst_deg,
         failure: None,
+        spans,
+        peak_offsets_deg,
+        disturbed_s,
     }
 }
 
@@ -248,8 +304,11 @@ const HELD_OUT_SEEDS: [u64; 3] = [3, 4, 5];
 #[test]
 fn long_sessions_per_angle() {
     let mut cases = Vec::new();
-    for mode in [Mode::NineD, Mode::NineDTable, Mode::SixD] {
+    for mode in [Mode::NineD, Mode::NineDTable, Mode::NineDMagnet, Mode::SixD] {
         for constraint in [false, true] {
+            if mode == Mode::NineDMagnet && !constraint {
+                continue;
+            }
             for seed in HELD_OUT_SEEDS {
                 cases.push(Case {
                     mode,
@@ -262,6 +321,7 @@ fn long_sessions_per_angle() {
     }
     let outcomes = run_all(&cases);
     print(&outcomes);
+    print_trust(&outcomes);
     // Issue 15's bounds for long sessions with a steady local disturbance at the forearm
     // and hand: the exercised angle <= 3 deg RMSE, every other angle <= 4 deg; and the
     // undisturbed sessions within the same bounds.
@@ -277,6 +337,38 @@ fn long_sessions_per_angle() {
             o.others_worst_deg
         );
     }
+    // The magnetic trust (telearm_motion::trust, TrustSettings::default chosen on seeds 1
+    // and 2): nothing reported in undisturbed sessions; a bent field at the forearm and
+    // hand, a rejected one at the upper arm, each over at least 90 % of the disturbance's
+    // full-strength window, and nothing at the segments the field was not disturbed at.
+    use telearm_body::Segment as S;
+    for o in outcomes
+        .iter()
+        .filter(|o| o.case.constraint && o.case.mode != Mode::SixD)
+    {
+        let expected: &[(S, FieldKind)] = match o.case.mode {
+            Mode::NineD | Mode::SixD => &[],
+            Mode::NineDTable => &[(S::Forearm, FieldKind::Bent), (S::Hand, FieldKind::Bent)],
+            Mode::NineDMagnet => &[(S::UpperArm, FieldKind::Rejected)],
+        };
+        for span in &o.spans {
+            assert!(
+                expected.contains(&(span.segment, span.kind)),
+                "{:?}: unexpected {span:?}",
+                o.case
+            );
+        }
+        if let Some(window) = o.disturbed_s {
+            for &(segment, kind) in expected {
+                let covered = covered_s(&o.spans, segment, kind, window);
+                assert!(
+                    covered >= 0.9 * (window.1 - window.0),
+                    "{:?}: {segment:?} {kind:?} covers {covered:.1} s of {window:?}",
+                    o.case
+                );
+            }
+        }
+    }
     // Without the constraint the disturbance breaks the forearm (the case it exists for).
     assert!(
         outcomes
@@ -285,4 +377,65 @@ fn long_sessions_per_angle() {
             .all(|o| o.others_worst_deg > 8.0),
         "the table scenario no longer disturbs the unconstrained chain: it tests nothing"
     );
+}
+
+/// Seconds of `span`s of `kind` at `segment` inside `window`.
+fn covered_s(
+    spans: &[FieldSpan],
+    segment: telearm_body::Segment,
+    kind: FieldKind,
+    window: (f64, f64),
+) -> f64 {
+    spans
+        .iter()
+        .filter(|s| s.segment == segment && s.kind == kind)
+        .map(|s| (s.end_s.min(window.1) - s.start_s.max(window.0)).max(0.0))
+        .sum()
+}
+
+fn print_trust(outcomes: &[Outcome]) {
+    println!(
+        "\nmode       seed  peak offset fa/h   spans (segment kind start-end peak sigma/offset)"
+    );
+    for o in outcomes {
+        print!(
+            "{:<10} {:>4}  {:>6.1} {:>6.1}   ",
+            o.case.mode.label(),
+            o.case.seed,
+            o.peak_offsets_deg.0,
+            o.peak_offsets_deg.1
+        );
+        for s in &o.spans {
+            print!(
+                "[{} {} {:.0}-{:.0} {:.1}/{:.1}] ",
+                s.segment.name(),
+                s.kind.name(),
+                s.start_s,
+                s.end_s,
+                s.peak_sigma_deg,
+                s.peak_offset_deg.unwrap_or(f64::NAN)
+            );
+        }
+        println!();
+    }
+}
+
+/// The trust thresholds' tuning runs (seeds 1 and 2, which chose `TrustSettings::default`):
+/// `cargo test --release -p telearm-motion --test long_sessions -- --ignored --nocapture
+/// trust_tuning` prints each session's peak joint offsets and its spans.
+#[test]
+#[ignore = "tuning aid: prints, asserts nothing"]
+fn trust_tuning() {
+    let mut cases = Vec::new();
+    for mode in [Mode::NineD, Mode::NineDTable, Mode::NineDMagnet] {
+        for seed in [1, 2] {
+            cases.push(Case {
+                mode,
+                seed,
+                duration_s: 180.0,
+                constraint: true,
+            });
+        }
+    }
+    print_trust(&run_all(&cases));
 }
