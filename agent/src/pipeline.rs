@@ -4,9 +4,11 @@
 //! offline `angles` command).
 
 use nalgebra::UnitQuaternion;
+use telearm_motion::ekf::MagState;
 use telearm_motion::ekf::{FilterSettings, ImuSample, OrientationFilter};
 use telearm_motion::joints::{ArmPose, Side};
 use telearm_motion::segment::{AnglePipeline, PipelineOutput, SegmentCalibrationConfig};
+use telearm_motion::trust::TrustInput;
 
 use crate::board::Reading;
 
@@ -55,6 +57,9 @@ pub struct Step {
     /// is out).
     pub sensors: [UnitQuaternion<f64>; SEGMENT_COUNT],
     pub output: StepOutput,
+    /// What the magnetic trust needs of this step (telearm_motion::trust), with angles in
+    /// 9D; `None` in 6D (no field is used, so none is distrusted) and while calibrating.
+    pub trust: Option<TrustInput>,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -222,10 +227,28 @@ impl<C: SensorCorrection> LivePipeline<C> {
                 }
             }
         };
+        let trust =
+            (matches!(output, StepOutput::Angles { .. }) && self.uses_magnetometer()).then(|| {
+                TrustInput {
+                    t_s: reading.t_s,
+                    rejected: std::array::from_fn(|k| {
+                        matches!(
+                            self.filters[k].mag_state(),
+                            MagState::Disturbed | MagState::DisturbedLong
+                        )
+                    }),
+                    heading_sigma_deg: std::array::from_fn(|k| {
+                        self.filters[k].heading_sigma_rad().to_degrees()
+                    }),
+                    joint_offsets_deg: self.angles.heading_offsets_deg(),
+                    joint_offset_sigmas_deg: self.angles.heading_offset_sigmas_deg(),
+                }
+            });
         Some(Step {
             t_s: reading.t_s,
             sensors,
             output,
+            trust,
         })
     }
 }

@@ -204,6 +204,25 @@ pub fn next_set_index(spool: &std::sync::Mutex<crate::spool::Spool>, session: Uu
         .map_or(0, |m| m + 1)
 }
 
+/// The next field span index of a session: one past the highest of it still in the
+/// spool (kept there until the session's end is acknowledged, like set marks), else 0.
+pub fn next_field_span_index(spool: &std::sync::Mutex<crate::spool::Spool>, session: Uuid) -> u32 {
+    let spool = spool.lock().unwrap_or_else(|e| e.into_inner());
+    spool
+        .pending()
+        .unwrap_or_default()
+        .iter()
+        .filter_map(|e| match e.key? {
+            EntryKey::Field {
+                session: s,
+                span_index,
+            } if s == session => Some(span_index),
+            _ => None,
+        })
+        .max()
+        .map_or(0, |m| m + 1)
+}
+
 /// Finds the unfinished sessions among the spool's entries (in sending order).
 pub fn unfinished_sessions(pending: &[SpooledBatch], journals: &[OpenSession]) -> Vec<Unfinished> {
     let mut starts: Vec<SessionStart> = Vec::new();

@@ -55,6 +55,7 @@ pub enum EntryKey {
     SetStart { session: Uuid, set_index: u32 },
     SetEnd { session: Uuid, set_index: u32 },
     Pain { session: Uuid, phase: PainPhase },
+    Field { session: Uuid, span_index: u32 },
     SessionEnd(Uuid),
 }
 
@@ -79,6 +80,10 @@ impl EntryKey {
                 session: p.session_id,
                 phase: p.phase,
             },
+            AgentMessage::Field(f) => EntryKey::Field {
+                session: f.session_id,
+                span_index: f.span_index,
+            },
             AgentMessage::SessionEnd { session_id, .. } => EntryKey::SessionEnd(*session_id),
             AgentMessage::Hello { .. } => return None,
         })
@@ -91,12 +96,14 @@ impl EntryKey {
             EntryKey::Batch { session, .. }
             | EntryKey::SetStart { session, .. }
             | EntryKey::SetEnd { session, .. }
-            | EntryKey::Pain { session, .. } => session,
+            | EntryKey::Pain { session, .. }
+            | EntryKey::Field { session, .. } => session,
         }
     }
 
     /// The file-name label: start and end sort around the batches of their session, set
-    /// marks in set order (the format of every agent version, so old spools read).
+    /// marks in set order, field spans in span order (the format of every agent version,
+    /// so old spools read).
     pub fn label(&self) -> String {
         match *self {
             EntryKey::SessionStart(s) => format!("{s}-a-start"),
@@ -108,6 +115,10 @@ impl EntryKey {
                 format!("{session}-m{set_index:05}-b-set-end")
             }
             EntryKey::Pain { session, phase } => format!("{session}-p-pain-{}", phase.name()),
+            EntryKey::Field {
+                session,
+                span_index,
+            } => format!("{session}-f{span_index:05}"),
             EntryKey::SessionEnd(s) => format!("{s}-z-end"),
         }
     }
@@ -128,7 +139,15 @@ impl EntryKey {
                 phase: PainPhase::After,
             },
             _ => {
-                if let Some(seq) = kind.strip_prefix('b') {
+                if let Some(index) = kind.strip_prefix('f') {
+                    if index.len() != 5 || !index.bytes().all(|b| b.is_ascii_digit()) {
+                        return None;
+                    }
+                    EntryKey::Field {
+                        session,
+                        span_index: index.parse().ok()?,
+                    }
+                } else if let Some(seq) = kind.strip_prefix('b') {
                     if seq.len() != 10 || !seq.bytes().all(|b| b.is_ascii_digit()) {
                         return None;
                     }
@@ -509,6 +528,10 @@ mod tests {
                 session,
                 phase: PainPhase::After,
             },
+            EntryKey::Field {
+                session,
+                span_index: 7,
+            },
             EntryKey::SessionEnd(session),
         ];
         for k in keys {
@@ -519,10 +542,19 @@ mod tests {
             EntryKey::Batch { session, seq: 42 }.label(),
             format!("{SESSION}-b0000000042")
         );
+        assert_eq!(
+            EntryKey::Field {
+                session,
+                span_index: 7
+            }
+            .label(),
+            format!("{SESSION}-f00007")
+        );
         for bad in [
             "second-session-b0",
             &format!("{SESSION}-b42"),
             &format!("{SESSION}-m3-a-set-start"),
+            &format!("{SESSION}-f7"),
             &format!("{SESSION}-q"),
             SESSION,
         ] {

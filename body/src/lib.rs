@@ -262,7 +262,11 @@ mod tests {
         let names = |s: Segment| s.joints().map(Joint::name).collect::<Vec<_>>();
         assert_eq!(
             names(Segment::Thorax),
-            ["shoulder_flexion", "shoulder_abduction", "shoulder_rotation"]
+            [
+                "shoulder_flexion",
+                "shoulder_abduction",
+                "shoulder_rotation"
+            ]
         );
         assert_eq!(
             names(Segment::UpperArm),

@@ -202,7 +202,7 @@ enum Out {
         ended_at_ms: i64,
         last_seq: Option<u64>,
     },
-    /// A set mark or pain rating: stored in the send loop, after everything before it on
+    /// A set mark, pain rating or field span: stored in the send loop, after everything before it on
     /// the connection is committed (so its session exists and its set's samples are in).
     Mark(AgentMessage),
     Close(u16, Option<ServerMessage>),
@@ -525,6 +525,13 @@ async fn read_loop(
                     Out::Mark(m)
                 }
             }
+            m @ AgentMessage::Field(_) => {
+                if version.is_some_and(|v| v < telearm_wire::FIELD_SPANS_SINCE) {
+                    violation("magnetic-trust spans need protocol version 4")
+                } else {
+                    Out::Mark(m)
+                }
+            }
         };
         let closing = matches!(item, Out::Close(..));
         if out.send(item).await.is_err() || closing {
@@ -694,13 +701,14 @@ async fn send_loop(state: AppState, device: Device, sink: &mut Sink, mut rx: mps
                 Ok(MarkOutcome::Stored | MarkOutcome::Duplicate) => continue,
                 Ok(MarkOutcome::Conflict) => error(
                     ErrorCode::Malformed,
-                    "a different set mark or pain rating is already stored for this session; \
-                     this one was not stored",
+                    "a different set mark, pain rating or field span is already stored for \
+                     this session; this one was not stored",
                     None,
                 ),
                 Ok(MarkOutcome::NotYours) => {
                     let Out::Close(c, m) = violation(
-                        "set mark or pain rating for a session (or set) this device has not started",
+                        "set mark, pain rating or field span for a session (or set) this device \
+                         has not started",
                     ) else {
                         return;
                     };
@@ -759,7 +767,7 @@ enum EndError {
     Store(StoreError),
 }
 
-/// Stores a set mark or pain rating and tells the live viewers: a set's start with its
+/// Stores a set mark, pain rating or field span and tells the live viewers: a set's start with its
 /// exercise and plan, a set's end with the server's count of its stored samples (the
 /// number every page shows for the set).
 async fn store_mark(
@@ -801,6 +809,7 @@ async fn store_mark(
             Ok(outcome)
         }
         AgentMessage::Pain(p) => state.db.put_pain(device.id, p).await,
+        AgentMessage::Field(f) => state.db.put_field_span(device.id, f).await,
         AgentMessage::Hello { .. }
         | AgentMessage::SessionStart(_)
         | AgentMessage::Batch(_)
@@ -1087,12 +1096,12 @@ mod tests {
 
         // Versions this server does not speak are refused with 4001 as before.
         let mut ws = connect(&app).await;
-        match hello(&mut ws, 4).await {
+        match hello(&mut ws, 5).await {
             Ok(ServerMessage::Error {
                 code: ErrorCode::UnsupportedVersion,
                 message,
                 ..
-            }) => assert!(message.contains("[1, 2, 3]"), "{message}"),
+            }) => assert!(message.contains("[1, 2, 3, 4]"), "{message}"),
             other => panic!("expected unsupported_version, got {other:?}"),
         }
         assert_eq!(

@@ -46,11 +46,18 @@
 //!   ([`telearm_exercise::quality::analyse_quality`] on the set's primary joint angle and
 //!   thorax orientation; docs/server.md, "Movement quality and compensation").
 //!
+//! - Magnetic trust (`field`): the spans in which a sensor's field was not trusted and the
+//!   angles they touched; a heading that became too uncertain lowers the quality
+//!   ([`crate::field`]).
+//!
 //! Results are cached per ended session (`session_results`); a cached result without
-//! `repetition_list` (written by a server before this detector) or without
-//! `sets[].movement` (before movement quality) does not parse and is computed afresh.
+//! `repetition_list` (written by a server before this detector), without
+//! `sets[].movement` (before movement quality) or without `field` does not parse and is
+//! computed afresh.
 
 use serde::{Deserialize, Serialize};
+
+use crate::field::FieldReport;
 use telearm_exercise::ExerciseId;
 use telearm_exercise::quality::{QualityConfig, Quat, SetQuality, analyse_quality};
 use telearm_exercise::repetitions::{RepetitionConfig, detect_repetitions};
@@ -134,6 +141,19 @@ pub struct Quality {
     pub reasons: Vec<String>,
 }
 
+impl Quality {
+    /// Lowers the flag to `flag` (never raises it) and records why.
+    pub fn lower(&mut self, flag: QualityFlag, why: String) {
+        self.reasons.push(why);
+        if matches!(
+            (self.flag, flag),
+            (QualityFlag::Good, _) | (QualityFlag::Fair, QualityFlag::Poor)
+        ) {
+            self.flag = flag;
+        }
+    }
+}
+
 /// Results of one session.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SessionRom {
@@ -147,6 +167,9 @@ pub struct SessionRom {
     pub quality: Quality,
     /// The session's sets, in order ([`add_sets`]).
     pub sets: Vec<SetResult>,
+    /// Where and when the magnetic field was not trusted, and which angles that touched
+    /// ([`crate::field::add_field`]).
+    pub field: FieldReport,
 }
 
 /// One set of a session with its analysis.
@@ -455,17 +478,15 @@ pub fn compute(
     } else {
         0.0
     };
-    let mut reasons = Vec::new();
-    let mut flag = QualityFlag::Good;
-    let mut lower = |f: QualityFlag, why: String| {
-        reasons.push(why);
-        if matches!(
-            (flag, f),
-            (QualityFlag::Good, _) | (QualityFlag::Fair, QualityFlag::Poor)
-        ) {
-            flag = f;
-        }
+    let mut quality = Quality {
+        flag: QualityFlag::Good,
+        calibration_quality,
+        gap_count,
+        gap_total_s,
+        longest_gap_s,
+        reasons: Vec::new(),
     };
+    let mut lower = |f: QualityFlag, why: String| quality.lower(f, why);
     if n < 2 {
         lower(QualityFlag::Poor, "fewer than 2 samples".into());
     }
@@ -501,15 +522,9 @@ pub fn compute(
         sample_count: n,
         duration_s,
         joints,
-        quality: Quality {
-            flag,
-            calibration_quality,
-            gap_count,
-            gap_total_s,
-            longest_gap_s,
-            reasons,
-        },
+        quality,
         sets: Vec::new(),
+        field: FieldReport::default(),
     }
 }
 

@@ -56,6 +56,7 @@ pub async fn session_rom(db: &Db, s: &SessionRow) -> Result<SessionRom, StoreErr
     }
     let samples = db.samples(s.id).await?;
     let sets = db.sets_of(s.id).await?;
+    let field_spans = db.field_spans_of(s.id).await?;
     let prescriptions = db.prescriptions_of(s.patient_id).await?;
     let plan = plan_at(&prescriptions, s.started_at_ms).cloned();
     let targets = plan.as_ref().map(|p| p.targets.clone()).unwrap_or_default();
@@ -66,6 +67,11 @@ pub async fn session_rom(db: &Db, s: &SessionRow) -> Result<SessionRom, StoreErr
     let r = tokio::task::spawn_blocking(move || {
         let mut r = rom::compute(&samples, rate, cal, &targets);
         rom::add_sets(&mut r, &samples, side, &sets, plan.as_ref(), ended);
+        let range = samples
+            .first()
+            .zip(samples.last())
+            .map(|(a, b)| (a.t_us as f64 / 1e6, b.t_us as f64 / 1e6));
+        crate::field::add_field(&mut r, &field_spans, range);
         r
     })
     .await

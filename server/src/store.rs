@@ -27,6 +27,7 @@ use crate::chunk;
 pub mod backend;
 pub mod copy;
 mod exercise;
+mod field;
 pub use backend::{Backend, Location};
 pub use exercise::{ClinicalContext, MarkOutcome, Note, PlanItem, QuickDashRow, SetRow, SetSource};
 

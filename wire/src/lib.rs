@@ -14,8 +14,10 @@
 //!    then [`AgentMessage::SessionEnd`]. From protocol version 3 on, the agent also marks
 //!    where each set of an exercise starts and ends ([`AgentMessage::SetStart`],
 //!    [`AgentMessage::SetEnd`]) and sends the patient's pain before and after the session
-//!    ([`AgentMessage::Pain`]); these are kept by the agent until the session's end is
-//!    acknowledged and are idempotent like everything else.
+//!    ([`AgentMessage::Pain`]); from version 4 on, each period in which a sensor's
+//!    magnetic field was not trusted ([`AgentMessage::Field`]). These are kept by the
+//!    agent until the session's end is acknowledged and are idempotent like everything
+//!    else.
 //!
 //! Identity and idempotency: a session is a UUID made by the agent, a batch is
 //! `(session_id, seq)`. Re-sending a batch that is already stored gets an ack with
@@ -31,8 +33,10 @@
 //! one definition both sides compile against); binary frames are already apart (binary.rs).
 
 pub mod binary;
+pub mod field;
 pub mod sets;
 
+pub use field::{FieldKind, FieldSpan};
 pub use sets::{DevicePlan, PainPhase, PainReport, PlanItem, SetEnd, SetPlan, SetStart};
 
 use std::fmt;
@@ -49,16 +53,21 @@ use uuid::Uuid;
 /// - 3: as 2, plus set marks ([`AgentMessage::SetStart`], [`AgentMessage::SetEnd`]) and
 ///   pain ratings ([`AgentMessage::Pain`]). Sessions of version 1 and 2 agents have no set
 ///   marks: the server stores them as unguided (docs/server.md, "Sets").
-pub const PROTOCOL_VERSION: u32 = 3;
+/// - 4: as 3, plus magnetic-trust spans ([`AgentMessage::Field`]). Sessions of older
+///   agents have none: their reports say that the field was not tracked.
+pub const PROTOCOL_VERSION: u32 = 4;
 
 /// First protocol version with set marks and pain ratings.
 pub const SET_MARKS_SINCE: u32 = 3;
+
+/// First protocol version with magnetic-trust spans.
+pub const FIELD_SPANS_SINCE: u32 = 4;
 
 /// First protocol version in which batches may be sent as binary frames.
 pub const BINARY_BATCHES_SINCE: u32 = 2;
 
 /// Versions this build of the server accepts (it answers in the version of the hello).
-pub const SUPPORTED_VERSIONS: &[u32] = &[1, 2, 3];
+pub const SUPPORTED_VERSIONS: &[u32] = &[1, 2, 3, 4];
 
 /// Whether a connection whose hello announced `protocol_version` may send binary batch
 /// frames ([`Batch::to_binary`]). An agent should also check the welcome's
@@ -94,6 +103,9 @@ pub mod limits {
     pub const MAX_EXERCISE_BYTES: usize = 64;
     /// Most sets in one session.
     pub const MAX_SETS_PER_SESSION: u32 = 1000;
+    /// Magnetic-trust spans per session (`span_index` below this); a session reports a
+    /// few (each lasts at least 2 s).
+    pub const MAX_FIELD_SPANS_PER_SESSION: u32 = 10_000;
     /// Joint angles outside +-this many degrees are rejected as malformed.
     pub const MAX_ABS_ANGLE_DEG: f32 = 360.0;
     /// Quaternions whose norm differs from 1 by more than this are rejected.
@@ -197,6 +209,8 @@ pub enum AgentMessage {
     SetEnd(SetEnd),
     /// The patient's pain before or after the session (protocol version 3 on).
     Pain(PainReport),
+    /// A period of an untrusted magnetic field at one sensor (protocol version 4 on).
+    Field(FieldSpan),
 }
 
 /// Session metadata sent once at the beginning.
@@ -357,6 +371,14 @@ pub enum WireError {
     /// Invalid session metadata.
     #[error("session start: {0}")]
     BadSessionStart(String),
+    /// An invalid magnetic-trust span.
+    #[error("field span {span_index}: {what}")]
+    BadFieldSpan {
+        /// The span.
+        span_index: u32,
+        /// What is wrong.
+        what: String,
+    },
     /// An invalid set mark.
     #[error("set {set_index}: {what}")]
     BadSetMark {
@@ -408,6 +430,7 @@ impl AgentMessage {
             AgentMessage::SessionStart(s) => s.validate()?,
             AgentMessage::SetStart(s) => s.validate()?,
             AgentMessage::SetEnd(e) => e.validate()?,
+            AgentMessage::Field(f) => f.validate()?,
             AgentMessage::SessionEnd {
                 last_seq: Some(seq),
                 ..
@@ -841,13 +864,14 @@ mod tests {
 
     #[test]
     fn versions_and_binary_negotiation() {
-        assert_eq!(PROTOCOL_VERSION, 3);
-        assert_eq!(SUPPORTED_VERSIONS, &[1, 2, 3]);
+        assert_eq!(PROTOCOL_VERSION, 4);
+        assert_eq!(SUPPORTED_VERSIONS, &[1, 2, 3, 4]);
         assert!(!binary_batches_allowed(0));
         assert!(!binary_batches_allowed(1));
         assert!(binary_batches_allowed(2));
         assert!(binary_batches_allowed(3));
-        assert!(!binary_batches_allowed(4));
+        assert!(binary_batches_allowed(4));
+        assert!(!binary_batches_allowed(5));
         // A binary frame that is not a batch at all gets a typed error, not a JSON one.
         assert_eq!(
             AgentMessage::parse_binary(br#"{"type":"hello"}"#),

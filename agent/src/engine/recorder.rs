@@ -6,7 +6,8 @@ use std::time::{Duration, Instant};
 
 use telearm_motion::joints::{Joint, Side};
 use telearm_motion::repetitions::{RepetitionConfig, detect_repetitions};
-use telearm_wire::{AgentMessage, Batch, SessionStart};
+use telearm_motion::trust::{self, FieldTrust, TrustInput};
+use telearm_wire::{AgentMessage, Batch, FieldKind, FieldSpan, SessionStart};
 use uuid::Uuid;
 
 use crate::pipeline::{Step, StepOutput};
@@ -71,6 +72,13 @@ pub struct SessionRecorder {
     pub(crate) series_t: Vec<f64>,
     pub(crate) series_deg: Vec<f64>,
     pub(crate) reps_cache: (usize, usize),
+    /// The magnetic trust of the session's steps (on the session clock).
+    pub(crate) trust: FieldTrust,
+    /// Index of the next field span: after those of an earlier run still in the spool
+    /// ([`resume::next_field_span_index`]).
+    pub(crate) next_span_index: u32,
+    /// Field spans ended and not yet taken ([`SessionRecorder::take_field_spans`]).
+    pub(crate) ended_spans: Vec<AgentMessage>,
 }
 
 impl SessionRecorder {
@@ -107,6 +115,9 @@ impl SessionRecorder {
             series_t: Vec::new(),
             series_deg: Vec::new(),
             reps_cache: (0, 0),
+            trust: FieldTrust::default(),
+            next_span_index: 0,
+            ended_spans: Vec::new(),
         }
     }
 
@@ -189,6 +200,8 @@ impl SessionRecorder {
     }
 
     pub fn board_reconnected(&mut self) {
+        // The filters restart: their fields' spans end where the board went.
+        self.finish_field();
         self.board_t0_s = None;
         if self.last_t_us >= 0 {
             self.pending_anchor = Some(Anchor {
@@ -227,6 +240,13 @@ impl SessionRecorder {
         // them, and the server flags the session's data quality.
         if t_us <= self.last_t_us || angles.iter().any(|a| !a.is_finite()) {
             return None;
+        }
+        if let Some(input) = &step.trust {
+            let ended = self.trust.step(&TrustInput {
+                t_s: t_us as f64 * 1e-6,
+                ..*input
+            });
+            self.keep_spans(ended);
         }
         self.last_t_us = t_us;
         self.last_angles = angles.map(|a| a as f32);
@@ -276,6 +296,40 @@ impl SessionRecorder {
             seq,
             samples,
         }))
+    }
+
+    /// Closes the field spans still open (the session or the board's stream ended).
+    pub fn finish_field(&mut self) {
+        let ended = self.trust.finish();
+        self.keep_spans(ended);
+    }
+
+    /// The field spans ended since the last call, as messages to spool.
+    pub fn take_field_spans(&mut self) -> Vec<AgentMessage> {
+        std::mem::take(&mut self.ended_spans)
+    }
+
+    fn keep_spans(&mut self, spans: Vec<trust::FieldSpan>) {
+        for span in spans {
+            if self.next_span_index >= telearm_wire::limits::MAX_FIELD_SPANS_PER_SESSION {
+                return; // more than a session can mean: the first ones tell the story
+            }
+            let to_us = |s: f64| (s * 1e6).round() as i64;
+            self.ended_spans.push(AgentMessage::Field(FieldSpan {
+                session_id: self.id,
+                span_index: self.next_span_index,
+                segment: span.segment,
+                kind: match span.kind {
+                    trust::FieldKind::Rejected => FieldKind::Rejected,
+                    trust::FieldKind::Bent => FieldKind::Bent,
+                },
+                start_t_us: to_us(span.start_s),
+                end_t_us: to_us(span.end_s),
+                peak_heading_sigma_deg: span.peak_sigma_deg.clamp(0.0, 180.0) as f32,
+                peak_correction_deg: span.peak_offset_deg.map(|c| c.clamp(0.0, 180.0) as f32),
+            }));
+            self.next_span_index += 1;
+        }
     }
 
     /// Repetitions of the counted joint so far (recomputed at most every second).

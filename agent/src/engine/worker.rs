@@ -271,6 +271,10 @@ impl Worker {
         if let Some(batch) = s.flush() {
             self.spool_batch(&batch);
         }
+        if let Some(s) = &mut self.session {
+            s.finish_field();
+        }
+        self.spool_field_spans();
         let last_t_us = self.session.as_ref().map_or(0, |s| s.last_t_us.max(0));
         if let Some(g) = self.guide.as_mut() {
             let events = g.finish(last_t_us);
@@ -312,6 +316,7 @@ impl Worker {
                 if let Some(s) = &mut self.session {
                     s.board_reconnected();
                 }
+                self.spool_field_spans();
                 self.publish_board();
             }
             LinkEvent::Board(BoardEvent::Hello(hello)) => {
@@ -463,6 +468,7 @@ impl Worker {
                         self.spool_batch(&batch);
                         self.warn_if_spool_nearly_full();
                     }
+                    self.spool_field_spans();
                     if sent
                         && let Some(s) = self.session.as_ref()
                         && let Some(g) = self.guide.as_mut()
@@ -503,7 +509,7 @@ impl Worker {
             self.say(msg, Cue::Info);
         }
         let first_start = decision.resume.is_none();
-        let s = match decision.resume {
+        let mut s = match decision.resume {
             Some(u) => {
                 let s = SessionRecorder::resume(&u, self.side, device);
                 self.say(
@@ -554,6 +560,7 @@ impl Worker {
                 Cue::Warning,
             );
         }
+        s.next_span_index = resume::next_field_span_index(&self.spool, s.id);
         if let Some(p) = &self.plan {
             let first = resume::next_set_index(&self.spool, s.id);
             self.guide = Some(Guide::new(p, self.side, s.id, first));
@@ -580,6 +587,24 @@ impl Worker {
         self.session = Some(s);
         self.refresh_activity(true);
         Ok(())
+    }
+
+    /// Spools the field spans the session ended (telearm_motion::trust): kept, like set
+    /// marks, until the session's end is acknowledged.
+    fn spool_field_spans(&mut self) {
+        let Some(s) = &mut self.session else {
+            return;
+        };
+        for span in s.take_field_spans() {
+            if let Err(e) = upload::enqueue(&self.spool, &self.entry_tx, &span) {
+                self.say(
+                    Msg::CannotQueue {
+                        error: e.to_string(),
+                    },
+                    Cue::Warning,
+                );
+            }
+        }
     }
 
     /// Spools a batch, then records in the session journal how far the session got (after
@@ -888,6 +913,10 @@ impl Worker {
         if let Some(mut s) = self.session.take() {
             if let Some(batch) = s.flush() {
                 upload::enqueue(&self.spool, &self.entry_tx, &batch)?;
+            }
+            s.finish_field();
+            for span in s.take_field_spans() {
+                upload::enqueue(&self.spool, &self.entry_tx, &span)?;
             }
             if let Some(g) = self.guide.as_mut() {
                 for e in g.finish(s.last_t_us.max(0)) {

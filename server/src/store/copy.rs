@@ -17,7 +17,7 @@ use sqlx::any::AnyRow;
 use super::{Backend, Db, Result, StoreError};
 
 /// Tables in the order their foreign keys need (parents first).
-pub const TABLES: [&str; 21] = [
+pub const TABLES: [&str; 22] = [
     "users",
     "patients",
     "web_sessions",
@@ -33,6 +33,7 @@ pub const TABLES: [&str; 21] = [
     "live_batches_b",
     "session_results",
     "session_sets",
+    "session_field_spans",
     "audit_log",
     "patient_view_links",
     "patient_view_sessions",

@@ -297,7 +297,11 @@ impl Db {
     }
 
     /// Whether `device` recorded `session`, and whether the session has ended.
-    async fn session_of_device(&self, device: Uuid, session: Uuid) -> Result<Option<bool>> {
+    pub(super) async fn session_of_device(
+        &self,
+        device: Uuid,
+        session: Uuid,
+    ) -> Result<Option<bool>> {
         let row: Option<(String, Option<i64>)> =
             sqlx::query_as("SELECT device_id, ended_at_ms FROM sessions WHERE id = $1")
                 .bind(session.to_string())
@@ -309,7 +313,7 @@ impl Db {
     }
 
     /// Forgets a session's cached results (a mark arrived after they were computed).
-    async fn invalidate_results(&self, session: Uuid) -> Result<()> {
+    pub(super) async fn invalidate_results(&self, session: Uuid) -> Result<()> {
         sqlx::query("DELETE FROM session_results WHERE session_id = $1")
             .bind(session.to_string())
             .execute(&self.write)
