@@ -298,6 +298,11 @@ async function main() {
       const setRow = await page.textContent(`tr[data-set="${sets[0].set_index}"]`);
       assert(setRow.includes('Elbow flexion') && setRow.includes('set 1 of 3'), `set row "${setRow}"`);
       assert(Number(await page.getAttribute(`tr[data-set="${sets[0].set_index}"] b[data-reps]`, 'data-reps')) === sets[0].repetition_count, 'set repetitions differ from the server');
+      // the magnetic field: one row per span the server reports, or the sentence that none was
+      const fieldSpans = rom.rom.field.spans;
+      assert((await page.textContent('#h-field')) === 'Magnetic field', 'field heading');
+      if (fieldSpans.length) assert((await page.locator('table.field tbody tr').count()) === fieldSpans.length, `field rows vs ${JSON.stringify(fieldSpans)}`);
+      else assert(await page.locator('p[data-field="none"]').count() === 1, 'no "no disturbance" sentence');
       assert(setRow.includes(formatDeg(sets[0].analysis.peak_deg)), `set row "${setRow}" lacks the peak`);
       assert(setRow.includes(sets[0].analysis.goal.reached ? 'reached' : 'not reached'), `set row "${setRow}"`);
       const h1 = await page.textContent('main h1');

@@ -410,7 +410,7 @@ export async function createPairing(patientId) {
 
 /**
  * A session with its ROM (GET /sessions/{id}/rom):
- * {...session, durationS, sampleCount, quality:{flag, reasons[]},
+ * {...session, durationS, sampleCount, quality:{flag, reasons[]}, field (normaliseField),
  *  rom:{joint:{min, max, range, rawMin, rawMax, reps, peaks[], repList[], target, timeInTargetS}}}
  */
 export async function getSession(sessionId) {
@@ -439,7 +439,23 @@ export function normaliseSessionRom(d) {
     sampleCount: d.rom.sample_count,
     quality: { flag: d.rom.quality.flag, reasons: d.rom.quality.reasons || [], calibration: d.rom.quality.calibration_quality },
     rom,
+    field: normaliseField(d.rom.field),
   };
+}
+
+/**
+ * The magnetic-trust report (server/src/field.rs): spans [{segment, kind, startS, endS,
+ * sigmaDeg, correctionDeg|null, joints[]}] in time order, and per angle touched
+ * {joint: {rejectedS, bentS, worstSigmaDeg}}.
+ */
+export function normaliseField(f) {
+  const spans = ((f && f.spans) || []).map((x) => ({
+    segment: x.segment, kind: x.kind, startS: x.start_s, endS: x.end_s,
+    sigmaDeg: x.peak_heading_sigma_deg, correctionDeg: x.peak_correction_deg ?? null, joints: x.joints || [],
+  }));
+  const joints = {};
+  for (const j of (f && f.joints) || []) joints[j.joint] = { rejectedS: j.rejected_s, bentS: j.bent_s, worstSigmaDeg: j.worst_heading_sigma_deg };
+  return { spans, joints };
 }
 
 /** One set of a session (server/src/rom.rs SetResult). */

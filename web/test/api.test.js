@@ -2,7 +2,7 @@
 // (server/src/progress.rs Progress, live.rs messages, wire Sample).
 import test from 'node:test';
 import assert from 'node:assert/strict';
-import { normaliseProgress, normaliseSessionRom, summarise, parseLiveMessage, samplesToColumns, RANGE_DROP_FLAG_DEG_PER_WEEK } from '../src/api.js';
+import { normaliseProgress, normaliseSessionRom, normaliseField, summarise, parseLiveMessage, samplesToColumns, RANGE_DROP_FLAG_DEG_PER_WEEK } from '../src/api.js';
 
 const DAY = 86400000;
 const NOW = Date.parse('2026-12-13T12:00:00Z');
@@ -153,4 +153,18 @@ test('session ROM: the server\'s repetition list becomes the chart marks\' times
   // a joint without the field (never from this server) has no marks rather than failing
   delete d.rom.joints[0].repetition_list;
   assert.deepEqual(normaliseSessionRom(d).rom.shoulder_flexion.repList, []);
+});
+
+test('session ROM: the magnetic-trust report in the app\'s names; none from an older server', () => {
+  // shaped like server/src/field.rs FieldReport (as server/tests/field.rs reads it)
+  const f = {
+    spans: [{ segment: 'forearm', kind: 'bent', start_s: 5, end_s: 20, peak_heading_sigma_deg: 2.3, peak_correction_deg: 30, joints: ['elbow_flexion', 'forearm_pronation', 'wrist_flexion', 'wrist_deviation'] },
+      { segment: 'upper_arm', kind: 'rejected', start_s: 10, end_s: 15, peak_heading_sigma_deg: 7, peak_correction_deg: null, joints: ['shoulder_flexion'] }],
+    joints: [{ joint: 'elbow_flexion', rejected_s: 5, bent_s: 15, worst_heading_sigma_deg: 7 }],
+  };
+  const n = normaliseField(f);
+  assert.deepEqual(n.spans[0], { segment: 'forearm', kind: 'bent', startS: 5, endS: 20, sigmaDeg: 2.3, correctionDeg: 30, joints: ['elbow_flexion', 'forearm_pronation', 'wrist_flexion', 'wrist_deviation'] });
+  assert.equal(n.spans[1].correctionDeg, null);
+  assert.deepEqual(n.joints.elbow_flexion, { rejectedS: 5, bentS: 15, worstSigmaDeg: 7 });
+  assert.deepEqual(normaliseField(undefined), { spans: [], joints: {} });
 });

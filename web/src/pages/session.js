@@ -27,6 +27,29 @@ function setLabel(x, ordinal) {
 const QUALITY = { good: 'session.quality.good', fair: 'session.quality.fair', poor: 'session.quality.poor' };
 const SOURCE = { marked: 'session.source.marked', migrated: 'session.source.migrated' };
 
+const FIELD_KIND = { rejected: 'session.field.rejected', bent: 'session.field.bent' };
+const SEGMENT = {
+  thorax: 'session.field.segment.thorax', upper_arm: 'session.field.segment.upper_arm',
+  forearm: 'session.field.segment.forearm', hand: 'session.field.segment.hand',
+};
+
+/** Where and when the magnetic field was not trusted, and which angles that touched (server/src/field.rs). */
+export function fieldSection(field) {
+  const spans = (field && field.spans) || [];
+  return h('section.card', { 'aria-labelledby': 'h-field' }, h('h2', { id: 'h-field' }, pt('session.field.title')),
+    h('p.muted', pt('session.field.explain')),
+    spans.length ? h('div.table-scroll', h('table.field',
+      h('thead', h('tr', ['session.field.col.sensor', 'session.field.col.what', 'session.field.col.time', 'session.field.col.sigma', 'session.field.col.correction', 'session.field.col.angles'].map((c) => h('th', { scope: 'col' }, pt(c))))),
+      h('tbody', spans.map((x) => h('tr', { 'data-segment': x.segment, 'data-kind': x.kind },
+        h('th', { scope: 'row' }, SEGMENT[x.segment] ? pt(SEGMENT[x.segment]) : x.segment),
+        h('td', FIELD_KIND[x.kind] ? pt(FIELD_KIND[x.kind]) : x.kind),
+        h('td.num', `${Math.round(x.startS)}–${Math.round(x.endS)} s`),
+        h(x.sigmaDeg > 5 ? 'td.num.q-fair' : 'td.num', `±${formatDeg(x.sigmaDeg, 1)}`),
+        h('td.num', x.correctionDeg === null ? '–' : formatDeg(x.correctionDeg)),
+        h('td', x.joints.map((j) => ptJoint(j)).join(', ')))))))
+      : h('p', { 'data-field': 'none' }, pt('session.field.none')));
+}
+
 export async function sessionPage(main, { id }) {
   const [s] = await Promise.all([api.getSession(id), api2.getExercises().catch(() => null)]);
   document.title = pt('session.doctitle', { when: fmtDateTime(s.startedAt) });
@@ -57,6 +80,8 @@ export async function sessionPage(main, { id }) {
           h('td', pt(SOURCE[x.source] || 'session.source.server')));
       }))))
       : h('p', pt('session.nosets'))));
+
+  main.append(fieldSection(s.field));
 
   main.append(h('section.card', { 'aria-labelledby': 'h-rom' }, h('h2', { id: 'h-rom' }, pt('session.rom.title')),
     h('p.muted', pt('session.rom.explain')),
