@@ -346,3 +346,83 @@ impl SessionRecorder {
         self.reps_cache.1
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::UnitQuaternion;
+    use telearm_motion::joints::ArmPose;
+    use telearm_wire::Segment;
+
+    /// A 9D step at board time `t_s` whose forearm joint offset is `offset_deg`.
+    fn step(t_s: f64, offset_deg: f64) -> Step {
+        let id = UnitQuaternion::identity();
+        Step {
+            t_s,
+            sensors: [id; 4],
+            output: StepOutput::Angles {
+                pose: ArmPose::default(),
+                segments: [id; 4],
+            },
+            trust: Some(TrustInput {
+                t_s,
+                rejected: [false; 4],
+                heading_sigma_deg: [0.5; 4],
+                joint_offsets_deg: (offset_deg, 0.0),
+                joint_offset_sigmas_deg: (1.2, 0.5),
+            }),
+        }
+    }
+
+    /// The board's clock starts at 1000 s; the session's at 0. A forearm offset of 12 deg
+    /// from 3 s to 9 s of the session gives a bent span at the forearm and the hand (whose
+    /// heading the joints correct by both offsets) on the session clock, numbered from
+    /// the index the spool said; a second one still open when the board is unplugged is
+    /// closed there, with the next index.
+    #[test]
+    fn field_spans_on_the_session_clock_with_their_indices() {
+        let mut r = SessionRecorder::start(Side::Right, "elbow_flexion", 100.0, 0, 7, 1.0);
+        r.next_span_index = 4;
+        for i in 0..1200 {
+            let t = f64::from(i) * 0.01;
+            let offset = if (3.0..9.0).contains(&t) { 12.0 } else { 0.0 };
+            r.push(&step(1000.0 + t, offset), i, 0);
+        }
+        let spans = r.take_field_spans();
+        let got: Vec<(Segment, u32, i64, i64)> = spans
+            .iter()
+            .map(|m| match m {
+                AgentMessage::Field(f) => {
+                    assert_eq!(f.session_id, r.id);
+                    assert_eq!(f.kind, FieldKind::Bent);
+                    assert_eq!(f.peak_correction_deg, Some(12.0));
+                    (f.segment, f.span_index, f.start_t_us, f.end_t_us)
+                }
+                other => panic!("{other:?}"),
+            })
+            .collect();
+        assert_eq!(
+            got,
+            [
+                (Segment::Forearm, 4, 3_000_000, 8_990_000),
+                (Segment::Hand, 5, 3_000_000, 8_990_000)
+            ]
+        );
+        assert!(r.take_field_spans().is_empty());
+        for i in 1200..1500 {
+            r.push(&step(1000.0 + f64::from(i) * 0.01, 20.0), i, 0);
+        }
+        r.board_reconnected();
+        let spans = r.take_field_spans();
+        assert_eq!(spans.len(), 2);
+        match &spans[0] {
+            AgentMessage::Field(f) => {
+                assert_eq!(
+                    (f.span_index, f.start_t_us, f.end_t_us),
+                    (6, 12_000_000, 14_990_000)
+                );
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+}
