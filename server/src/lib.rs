@@ -9,7 +9,6 @@ pub mod auth;
 pub mod chunk;
 pub mod error;
 pub mod exercises;
-pub mod field;
 pub mod headers;
 pub mod ingest;
 pub mod live;

@@ -48,7 +48,7 @@
 //!
 //! - Magnetic trust (`field`): the spans in which a sensor's field was not trusted and the
 //!   angles they touched; a heading that became too uncertain lowers the quality
-//!   ([`crate::field`]).
+//!   ([`field`]).
 //!
 //! Results are cached per ended session (`session_results`); a cached result without
 //! `repetition_list` (written by a server before this detector), without
@@ -57,7 +57,9 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::field::FieldReport;
+pub mod field;
+
+use field::FieldReport;
 use telearm_exercise::ExerciseId;
 use telearm_exercise::quality::{QualityConfig, Quat, SetQuality, analyse_quality};
 use telearm_exercise::repetitions::{RepetitionConfig, detect_repetitions};
@@ -168,7 +170,7 @@ pub struct SessionRom {
     /// The session's sets, in order ([`add_sets`]).
     pub sets: Vec<SetResult>,
     /// Where and when the magnetic field was not trusted, and which angles that touched
-    /// ([`crate::field::add_field`]).
+    /// ([`field::add_field`]).
     pub field: FieldReport,
 }
 

@@ -71,7 +71,7 @@ pub async fn session_rom(db: &Db, s: &SessionRow) -> Result<SessionRom, StoreErr
             .first()
             .zip(samples.last())
             .map(|(a, b)| (a.t_us as f64 / 1e6, b.t_us as f64 / 1e6));
-        crate::field::add_field(&mut r, &field_spans, range);
+        rom::field::add_field(&mut r, &field_spans, range);
         r
     })
     .await

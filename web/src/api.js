@@ -444,7 +444,7 @@ export function normaliseSessionRom(d) {
 }
 
 /**
- * The magnetic-trust report (server/src/field.rs): spans [{segment, kind, startS, endS,
+ * The magnetic-trust report (server/src/rom/field.rs): spans [{segment, kind, startS, endS,
  * sigmaDeg, correctionDeg|null, joints[]}] in time order, and per angle touched
  * {joint: {rejectedS, bentS, worstSigmaDeg}}.
  */

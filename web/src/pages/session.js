@@ -33,7 +33,7 @@ const SEGMENT = {
   forearm: 'session.field.segment.forearm', hand: 'session.field.segment.hand',
 };
 
-/** Where and when the magnetic field was not trusted, and which angles that touched (server/src/field.rs). */
+/** Where and when the magnetic field was not trusted, and which angles that touched (server/src/rom/field.rs). */
 export function fieldSection(field) {
   const spans = (field && field.spans) || [];
   return h('section.card', { 'aria-labelledby': 'h-field' }, h('h2', { id: 'h-field' }, pt('session.field.title')),
