@@ -196,7 +196,7 @@ mod tests {
     /// shoulder by the upper arm. Sigmas of 2.4 deg leave the quality good.
     #[test]
     fn angles_touched_and_their_times() {
-        let mut r = super::compute(&[], 100.0, 1.0, &[]);
+        let mut r = crate::rom::compute(&[], 100.0, 1.0, &[]);
         let before = r.quality.clone();
         let spans = [
             span(1, Segment::Hand, FieldKind::Bent, (51.0, 170.0), 2.4),
@@ -235,8 +235,8 @@ mod tests {
     /// deg lowers the session to fair, one of 20 to poor, with the segment and angles named.
     #[test]
     fn clipped_and_the_quality_lowered() {
-        let mut r = super::compute(&[], 100.0, 1.0, &[]);
-        r.quality = super::Quality {
+        let mut r = crate::rom::compute(&[], 100.0, 1.0, &[]);
+        r.quality = crate::rom::Quality {
             flag: QualityFlag::Good,
             reasons: vec![],
             ..r.quality
