@@ -161,6 +161,7 @@ fn engine_config(args: &RunArgs, local_offset_s: Option<i32>) -> anyhow::Result<
             rom_scale: args.simulate_rom_scale,
             trunk_lean_deg: args.simulate_trunk_lean,
             frame_log: None,
+            steel_table_s: None,
         }),
         (None, Some(port)) => BoardSource::Port(port.clone()),
         (None, None) => BoardSource::Detect,

@@ -91,6 +91,7 @@ pub fn spawn(list: &str, side: Side, seed: u64, speed: f64) -> anyhow::Result<Si
             rom_scale: 1.0,
             trunk_lean_deg: 0.0,
             frame_log: None,
+            steel_table_s: None,
         },
     )
 }
@@ -179,6 +180,20 @@ fn board_config(
     } else {
         Pace::Speed(speed)
     };
+    if let Some((from, to)) = patient.steel_table_s {
+        if !(from.is_finite() && to.is_finite() && 0.0 <= from && from < to) {
+            anyhow::bail!("the steel table needs 0 <= start < end seconds, got {from}..{to}");
+        }
+        let earth = config.environment.earth_field_ut();
+        config
+            .environment
+            .disturbances
+            .push(telearm_sim::MagDisturbance::steel_table(
+                earth,
+                from,
+                to - from,
+            ));
+    }
     config.log_frames = patient.frame_log.is_some();
     let (dir, link) = link_dir()?;
     config.port_link = Some(link);

@@ -29,6 +29,7 @@ fn simulated(dir: &std::path::Path) -> EngineConfig {
             rom_scale: 1.0,
             trunk_lean_deg: 0.0,
             frame_log: None,
+            steel_table_s: None,
         }),
     );
     c.plan = PlanChoice::Free;

@@ -133,6 +133,7 @@ fn config(clinic: &Clinic, seed: u64) -> EngineConfig {
             rom_scale: 1.0,
             trunk_lean_deg: 0.0,
             frame_log: None,
+            steel_table_s: None,
         }),
     );
     c.pain_before = Some(PainScore::new(3).unwrap());

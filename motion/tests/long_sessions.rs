@@ -93,20 +93,11 @@ fn run(case: Case) -> Outcome {
     cfg.duration_s = Some(case.duration_s);
     if case.mode == Mode::NineDTable {
         let quarter = 0.25 * case.duration_s;
-        cfg.environment.disturbances = vec![MagDisturbance {
-            start_s: quarter,
-            duration_s: 2.0 * quarter,
-            ramp_s: 3.0,
-            // The horizontal field turned by 40 deg about the vertical, norm and dip kept (a
-            // soft-iron table bends the field's direction): nothing in the field's
-            // magnitude or inclination tells a filter that it is disturbed.
-            field_world_ut: {
-                let earth = cfg.environment.earth_field_ut();
-                UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 40f64.to_radians()) * earth
-                    - earth
-            },
-            segments: vec![Segment::Forearm, Segment::Hand],
-        }];
+        cfg.environment.disturbances = vec![MagDisturbance::steel_table(
+            cfg.environment.earth_field_ut(),
+            quarter,
+            2.0 * quarter,
+        )];
     }
     if case.mode == Mode::NineDMagnet {
         let quarter = 0.25 * case.duration_s;

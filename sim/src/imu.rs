@@ -44,6 +44,26 @@ impl MagDisturbance {
         0.5 * (1.0 - (core::f64::consts::PI * edge).cos())
     }
 
+    /// A steel table under the forearm and hand from `start_s` for `duration_s`: the
+    /// field there is `earth_ut` turned by 40 deg about the vertical, norm and dip kept (a
+    /// soft-iron table bends the field's direction: nothing in its magnitude or
+    /// inclination tells a filter that it is disturbed), with 3 s ramps.
+    pub fn steel_table(earth_ut: Vector3<f64>, start_s: f64, duration_s: f64) -> Self {
+        let turned =
+            nalgebra::UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 40f64.to_radians())
+                * earth_ut;
+        MagDisturbance {
+            start_s,
+            duration_s,
+            ramp_s: 3.0,
+            field_world_ut: turned - earth_ut,
+            segments: vec![
+                crate::kinematics::Segment::Forearm,
+                crate::kinematics::Segment::Hand,
+            ],
+        }
+    }
+
     /// `count` random episodes of 2-6 s and 15-40 uT inside [t_from, t_to].
     pub fn random_episodes(seed: u64, count: usize, t_from: f64, t_to: f64) -> Vec<Self> {
         let mut rng = SimRng::new(seed, 0x6469_7374);

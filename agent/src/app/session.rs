@@ -53,6 +53,7 @@ fn engine_config(app: &App, pain_before: Option<PainScore>) -> EngineConfig {
             rom_scale: 1.0,
             trunk_lean_deg: 0.0,
             frame_log: o.frame_log.clone(),
+            steel_table_s: None,
         })
     } else {
         match &o.port {

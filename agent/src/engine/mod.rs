@@ -87,6 +87,11 @@ pub struct SimulatedBoardConfig {
     /// sensor's sample frames to this file as `board_t_us wall_unix_us` lines (when each
     /// left the board): the latency benchmark of the app's own arm (`--simulate-frame-log`).
     pub frame_log: Option<PathBuf>,
+    /// A steel table under the forearm and hand from the first to the second time (s of
+    /// the simulated patient's motion, which begins with the calibration pose): the field
+    /// there turned by 40 deg, norm and dip kept (`MagDisturbance::steel_table`). None:
+    /// the Earth's field everywhere.
+    pub steel_table_s: Option<(f64, f64)>,
 }
 
 /// Where the board is.
