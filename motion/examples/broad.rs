@@ -4,11 +4,15 @@
 //! `cargo run --release -p telearm-motion --example broad [-- --mpu]`
 //! (`--mpu`: also the MPU-9250-like downsampled run: 142.9 Hz gyro/accel, 100 Hz mag).
 //!
-//! `cargo run --release -p telearm-motion --example broad -- --kfold [--folds K]`: the
+//! `cargo run --release -p telearm-motion --example broad -- --kfold [--folds K] [--trust]`: the
 //! tuning protocol (docs/orientation-filter.md, "Held-out evaluation"): the trials are
 //! grouped by motion (the A/B/C/D variants of one motion and the attached magnets at every
 //! distance form one group), the groups are dealt into K folds (default 5), and for each
-//! fold the free parameters are chosen on the other folds only and scored on it.
+//! fold the free parameters are chosen on the other folds only and scored on it. Without
+//! `--trust` the grid is the earlier one with the magnetometer trust off (gyro noise,
+//! accelerometer and magnetometer noise, undisturbed time); with `--trust` it searches the
+//! accelerometer and magnetometer noise and `mag_trust_tau_s` (docs/orientation-filter.md,
+//! "Trust in a field that keeps matching").
 //!
 //! `... --example broad -- --scenarios`: robustness by scenario, a magnet attached to the
 //! sensor (constant sensor-frame offset, 5-300 uT) added to four undisturbed trials.
@@ -81,7 +85,7 @@ fn main() {
             .find(|w| w[0] == "--folds")
             .and_then(|w| w[1].parse().ok())
             .unwrap_or(5);
-        kfold(&dir, &names, k.max(2));
+        kfold(&dir, &names, k.max(2), args.iter().any(|a| a == "--trust"));
         return;
     }
     if args.iter().any(|a| a == "--scenarios") {
@@ -220,6 +224,8 @@ fn set_field(s: &mut FilterSettings, k: &str, v: f64) {
         "accel_gate" => s.accel_gate_chi2 = v,
         "accel_max_norm" => s.accel_max_norm_error_m_s2 = v,
         "mag_noise" => s.mag_heading_noise_rad_sqrt_s = v,
+        "trust_tau" => s.mag_trust_tau_s = v,
+        "trust_floor" => s.mag_trust_floor = v,
         "mag_gate" => s.mag_gate_chi2 = v,
         "mag_norm_tol" => s.mag_norm_tolerance = v,
         "mag_dip_tol" => s.mag_dip_tolerance_rad = v,
@@ -303,6 +309,7 @@ struct Candidate {
     accel_noise: f64,
     mag_noise: f64,
     min_undisturbed_s: f64,
+    trust_tau_s: f64,
 }
 
 impl Candidate {
@@ -312,13 +319,18 @@ impl Candidate {
             accel_direction_noise_rad_sqrt_s: self.accel_noise,
             mag_heading_noise_rad_sqrt_s: self.mag_noise,
             mag_min_undisturbed_s: self.min_undisturbed_s,
+            mag_trust_tau_s: self.trust_tau_s,
             ..FilterSettings::default()
         }
     }
     fn label(&self) -> String {
         format!(
-            "gyro {:.2e}, acc {:.0e}, mag {:.3}, undist {:.1} s",
-            self.gyro_noise, self.accel_noise, self.mag_noise, self.min_undisturbed_s
+            "gyro {:.2e}, acc {:.0e}, mag {:.3}, undist {:.1} s, trust {:.0} s",
+            self.gyro_noise,
+            self.accel_noise,
+            self.mag_noise,
+            self.min_undisturbed_s,
+            self.trust_tau_s
         )
     }
 }
@@ -329,7 +341,7 @@ struct Procedure {
     candidates: Vec<usize>,
 }
 
-fn kfold(dir: &std::path::Path, names: &[String], k: usize) {
+fn kfold(dir: &std::path::Path, names: &[String], k: usize, trust: bool) {
     // The grid. Fixed from physics or the datasheet (not searched): everything else in
     // FilterSettings. Searched: the two measurement noise densities (their ratio to the
     // gyro noise sets the accelerometer and magnetometer correction time constants), the
@@ -338,7 +350,27 @@ fn kfold(dir: &std::path::Path, names: &[String], k: usize) {
     // match for VQF's 0.5 s before a disturbance ends.
     let datasheet_gyro = 0.01 * std::f64::consts::PI / 180.0;
     let mut grid = Vec::new();
-    for &gyro_noise in &[datasheet_gyro, 1e-3] {
+    if trust {
+        // `--trust`: the magnetometer trust time (0 = off) searched with the two
+        // measurement noise densities; the gyro noise at 1e-3 and the undisturbed time at
+        // VQF's 0.5 s, which every fold of the full grid chose (18 December run).
+        for &accel_noise in &[1e-5, 2e-5, 5e-5] {
+            for &mag_noise in &[0.01, 0.03, 0.1] {
+                for &trust_tau_s in &[0.0, 15.0, 30.0, 60.0, 120.0] {
+                    grid.push(Candidate {
+                        gyro_noise: 1e-3,
+                        accel_noise,
+                        mag_noise,
+                        min_undisturbed_s: 0.5,
+                        trust_tau_s,
+                    });
+                }
+            }
+        }
+    }
+    let gyro_values = [datasheet_gyro, 1e-3];
+    let gyro_values: &[f64] = if trust { &[] } else { &gyro_values };
+    for &gyro_noise in gyro_values {
         for &accel_noise in &[1e-5, 2e-5, 5e-5, 1e-4, 2e-4] {
             for &mag_noise in &[0.01, 0.03, 0.1] {
                 for &min_undisturbed_s in &[0.0, 0.25, 0.5] {
@@ -347,6 +379,7 @@ fn kfold(dir: &std::path::Path, names: &[String], k: usize) {
                         accel_noise,
                         mag_noise,
                         min_undisturbed_s,
+                        trust_tau_s: 0.0,
                     });
                 }
             }
@@ -358,41 +391,69 @@ fn kfold(dir: &std::path::Path, names: &[String], k: usize) {
             && (c.accel_noise - def.accel_direction_noise_rad_sqrt_s).abs() < 1e-12
             && (c.mag_noise - def.mag_heading_noise_rad_sqrt_s).abs() < 1e-12
             && (c.min_undisturbed_s - def.mag_min_undisturbed_s).abs() < 1e-12
+            // The grid without `--trust` is the older protocol's, all with the trust off:
+            // its "defaults" are the defaults with the trust off.
+            && (!trust || (c.trust_tau_s - def.mag_trust_tau_s).abs() < 1e-12)
     };
     let all: Vec<usize> = (0..grid.len()).collect();
-    let procedures = vec![
-        Procedure {
-            name: "defaults (no tuning)",
-            candidates: all
-                .iter()
-                .copied()
-                .filter(|&i| is_default(&grid[i]))
-                .collect(),
-        },
-        Procedure {
-            name: "datasheet gyro noise, tune acc/mag noise and the undisturbed time",
-            candidates: all
-                .iter()
-                .copied()
-                .filter(|&i| (grid[i].gyro_noise - datasheet_gyro).abs() < 1e-12)
-                .collect(),
-        },
-        Procedure {
-            name: "tune all four",
-            candidates: all.clone(),
-        },
-        Procedure {
-            // The undisturbed time is a published constant (VQF's 0.5 s), not a fit: when it
-            // is searched, the folds without stationary magnets pick 0 s, and that choice
-            // costs the held-out stationary-magnet trials.
-            name: "tune the three noise densities, undisturbed time fixed at VQF's 0.5 s",
-            candidates: all
-                .iter()
-                .copied()
-                .filter(|&i| (grid[i].min_undisturbed_s - 0.5).abs() < 1e-12)
-                .collect(),
-        },
-    ];
+    let procedures = if trust {
+        vec![
+            Procedure {
+                name: "defaults (no tuning)",
+                candidates: all
+                    .iter()
+                    .copied()
+                    .filter(|&i| is_default(&grid[i]))
+                    .collect(),
+            },
+            Procedure {
+                name: "tune acc/mag noise, no trust (gyro 1e-3, undisturbed 0.5 s)",
+                candidates: all
+                    .iter()
+                    .copied()
+                    .filter(|&i| grid[i].trust_tau_s == 0.0)
+                    .collect(),
+            },
+            Procedure {
+                name: "tune acc/mag noise and the trust time (gyro 1e-3, undisturbed 0.5 s)",
+                candidates: all.clone(),
+            },
+        ]
+    } else {
+        vec![
+            Procedure {
+                name: "defaults with the trust off (no tuning)",
+                candidates: all
+                    .iter()
+                    .copied()
+                    .filter(|&i| is_default(&grid[i]))
+                    .collect(),
+            },
+            Procedure {
+                name: "datasheet gyro noise, tune acc/mag noise and the undisturbed time",
+                candidates: all
+                    .iter()
+                    .copied()
+                    .filter(|&i| (grid[i].gyro_noise - datasheet_gyro).abs() < 1e-12)
+                    .collect(),
+            },
+            Procedure {
+                name: "tune all four",
+                candidates: all.clone(),
+            },
+            Procedure {
+                // The undisturbed time is a published constant (VQF's 0.5 s), not a fit: when it
+                // is searched, the folds without stationary magnets pick 0 s, and that choice
+                // costs the held-out stationary-magnet trials.
+                name: "tune the three noise densities, undisturbed time fixed at VQF's 0.5 s",
+                candidates: all
+                    .iter()
+                    .copied()
+                    .filter(|&i| (grid[i].min_undisturbed_s - 0.5).abs() < 1e-12)
+                    .collect(),
+            },
+        ]
+    };
 
     // Score every candidate on every trial once (ours 9D); VQF once per trial.
     eprintln!(

@@ -106,6 +106,23 @@ pub struct FilterSettings {
     /// small field inhomogeneity, which dominate the AK8963's 0.15-0.6 uT LSB noise.
     /// Default 0.03: searched by the held-out protocol (0.01-0.1), every fold picks it.
     pub mag_heading_noise_rad_sqrt_s: f64,
+    /// How fast the magnetometer earns trust while its field keeps matching the
+    /// reference (s; 0: never, the heading noise stays `mag_heading_noise_rad_sqrt_s`):
+    /// the heading noise is multiplied by `max(mag_trust_floor, 1 / sqrt(1 + m / tau))`,
+    /// `m` the time the field has matched the reference without a break (norm and dip
+    /// within tolerance). Why: a field that has matched for minutes is the Earth's with
+    /// growing likelihood, while the gyroscope's heading error in motion (scale factor,
+    /// misalignment: larger than its noise model on slow rotations) grows; a constant
+    /// noise must be high enough for the first seconds after a disturbance and is then
+    /// too cautious (BROAD 04, slow rotation with breaks, 1.42x VQF without). Any mismatch
+    /// restarts `m`, and a rejected or inflated (`DisturbedLong`) field never earns it.
+    /// Default chosen by the held-out protocol (docs/orientation-filter.md, "Trust in a
+    /// field that keeps matching").
+    pub mag_trust_tau_s: f64,
+    /// The least factor the trust may bring the heading noise to. Default 0.3: with the
+    /// default noise densities the magnetometer then corrects the heading with a time
+    /// constant of `0.3 * 0.03 / 1e-3 = 9 s`, VQF's published `tauMag` (not searched).
+    pub mag_trust_floor: f64,
     /// Innovation gate of the magnetometer heading update (chi-squared, 1 dof).
     pub mag_gate_chi2: f64,
     /// Relative field-norm tolerance against the learned reference. Default 0.1.
@@ -234,6 +251,8 @@ impl Default for FilterSettings {
             accel_gate_chi2: 16.0,
             accel_max_norm_error_m_s2: 100.0,
             mag_heading_noise_rad_sqrt_s: 0.03,
+            mag_trust_tau_s: 60.0,
+            mag_trust_floor: 0.3,
             mag_gate_chi2: 25.0,
             mag_norm_tolerance: 0.1,
             mag_dip_tolerance_rad: 10.0 * DEG,
@@ -1291,7 +1310,17 @@ impl OrientationFilter {
         } else {
             self.dt_nominal_s.max(1e-3)
         };
-        let r = (st.mag_heading_noise_rad_sqrt_s * noise_factor).powi(2) / dt_reading;
+        // Trust earned by a field that keeps matching (`mag_trust_tau_s`); not for an
+        // inflated DisturbedLong update (noise_factor > 1).
+        let trust = if st.mag_trust_tau_s > 0.0 && noise_factor == 1.0 {
+            (1.0 + self.mag_match_s / st.mag_trust_tau_s)
+                .sqrt()
+                .recip()
+                .max(st.mag_trust_floor)
+        } else {
+            1.0
+        };
+        let r = (st.mag_heading_noise_rad_sqrt_s * noise_factor * trust).powi(2) / dt_reading;
         let mut dx = Vector6::zeros();
         self.update_scalar(&mut dx, &hrow, nu, r, st.mag_gate_chi2);
         self.inject(&dx);
