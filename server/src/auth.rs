@@ -28,7 +28,28 @@ use uuid::Uuid;
 
 use crate::AppState;
 use crate::error::{Error, Result};
-use crate::store::{Db, Role, User, now_ms};
+use crate::store::{Db, Device, Role, User, now_ms};
+
+/// The token of `Authorization: Bearer <token>`, if the header has that form.
+pub fn bearer(headers: &HeaderMap) -> Option<&str> {
+    headers
+        .get(header::AUTHORIZATION)?
+        .to_str()
+        .ok()?
+        .strip_prefix("Bearer ")
+        .map(str::trim)
+}
+
+/// The paired, unrevoked device of `Authorization: Bearer <device token>`, else 401
+/// (the agents' WebSocket and their device routes).
+pub async fn bearer_device(state: &AppState, headers: &HeaderMap) -> Result<Device> {
+    let token = bearer(headers).ok_or(Error::DeviceUnauthorized)?;
+    state
+        .db
+        .device_by_token_hash(&token_hash(token))
+        .await?
+        .ok_or(Error::DeviceUnauthorized)
+}
 
 /// Name of the session cookie.
 pub const COOKIE_NAME: &str = "telearm_session";

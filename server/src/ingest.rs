@@ -40,10 +40,10 @@ use tokio_tungstenite::tungstenite::protocol::{CloseFrame, Role, WebSocketConfig
 use uuid::Uuid;
 
 use crate::AppState;
-use crate::auth::token_hash;
+use crate::auth::bearer_device;
 use crate::error::{Error, Result};
+use crate::store::writer::{BatchOutcome, EndOutcome, StartOutcome};
 use crate::store::{Device, MarkOutcome, StoreError};
-use crate::writer::{BatchOutcome, EndOutcome, StartOutcome};
 
 /// Messages read ahead of their acknowledgement.
 pub const MAX_IN_FLIGHT: usize = 256;
@@ -56,28 +56,13 @@ pub const IDLE_TIMEOUT: Duration = Duration::from_secs(300);
 /// frame's length once its header is read), in more reads.
 pub const READ_BUFFER_BYTES: usize = 8 * 1024;
 
-/// Extracts the bearer token.
-pub(crate) fn bearer(headers: &HeaderMap) -> Option<&str> {
-    headers
-        .get(header::AUTHORIZATION)?
-        .to_str()
-        .ok()?
-        .strip_prefix("Bearer ")
-        .map(str::trim)
-}
-
 /// `GET /api/v1/ingest`: authenticates the device before the upgrade (401 otherwise).
 pub async fn ingest_ws(
     State(state): State<AppState>,
     headers: HeaderMap,
     upgrade: Upgrade,
 ) -> Result<Response> {
-    let token = bearer(&headers).ok_or(Error::DeviceUnauthorized)?;
-    let device = state
-        .db
-        .device_by_token_hash(&token_hash(token))
-        .await?
-        .ok_or(Error::DeviceUnauthorized)?;
+    let device = bearer_device(&state, &headers).await?;
     let conn_token = state.connections.clone();
     Ok(upgrade.on_upgrade(move |socket| async move {
         run(state, device, socket).await;
@@ -793,7 +778,7 @@ async fn store_mark(
         AgentMessage::SetEnd(end) => {
             let outcome = state.db.put_set_end(device.id, end).await?;
             if outcome == MarkOutcome::Stored && state.live.has_viewers(device.patient_id) {
-                let count = crate::sessions::set_count(&state.db, end.session_id, end.set_index)
+                let count = crate::results::set_count(&state.db, end.session_id, end.set_index)
                     .await
                     .ok()
                     .flatten();
@@ -1056,6 +1041,11 @@ mod tests {
             );
         }
         assert_eq!(app.server.db.samples(a).await.unwrap(), from_json);
+        // The server's merge hook cached each ended session's ROM report.
+        app.server.writer.settle().await.unwrap();
+        for sid in [a, b] {
+            assert!(app.server.db.session_result(sid).await.unwrap().is_some());
+        }
         app.server.shutdown().await.unwrap();
     }
 

@@ -17,12 +17,12 @@ pub mod patients;
 pub mod progress;
 pub mod relay;
 pub mod reports;
+pub mod results;
 pub mod rom;
 pub mod sessions;
 pub mod store;
 pub mod tls;
 pub mod web;
-pub mod writer;
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -35,7 +35,7 @@ use tokio::net::TcpListener;
 use tokio::sync::{mpsc, watch};
 
 use crate::store::Db;
-use crate::writer::IngestWriter;
+use crate::store::writer::{IngestWriter, OnMerged};
 
 /// Runtime configuration (from CLI flags and environment in `main.rs`).
 #[derive(Debug, Clone)]
@@ -453,7 +453,8 @@ pub async fn spawn(config: Config) -> anyhow::Result<RunningServer> {
         Some(url) => Some(relay::Relay::start(url, shutdown_rx.clone()).await?),
         None => None,
     };
-    let (writer, writer_task) = IngestWriter::start(db.clone());
+    let on_merged: OnMerged = Arc::new(|db, id| Box::pin(results::after_merge(db, id)));
+    let (writer, writer_task) = IngestWriter::start(db.clone(), Some(on_merged));
     let state_writer = writer.clone();
     let database = config.database.clone();
     let (conn_tx, mut conn_rx) = mpsc::channel::<()>(1);

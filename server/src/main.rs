@@ -245,7 +245,7 @@ async fn migrate_to_postgres(from: &Location, to: &Location) -> anyhow::Result<(
     }
     let source = open(from).await?;
     // Staged batches into chunks first, as a server at rest leaves them.
-    let (writer, task) = telearm_server::writer::IngestWriter::start(source.clone());
+    let (writer, task) = telearm_server::store::writer::IngestWriter::start(source.clone(), None);
     writer
         .settle()
         .await

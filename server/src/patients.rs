@@ -8,7 +8,7 @@ use telearm_wire::{DevicePlan, PairRequest, PairResponse, PairingCode};
 use uuid::Uuid;
 
 use crate::AppState;
-use crate::auth::{CurrentUser, random_hex, token_hash};
+use crate::auth::{CurrentUser, bearer_device, random_hex, token_hash};
 use crate::error::{Error, Result};
 use crate::store::{
     ClinicalContext, Device, JointTarget, Note, Patient, PlanItem, Prescription, now_ms,
@@ -188,16 +188,6 @@ pub async fn device_plan(
             items: p.items,
         });
     Ok(Json(plan))
-}
-
-/// The paired, unrevoked device of `Authorization: Bearer <device token>`, else 401.
-async fn bearer_device(state: &AppState, headers: &axum::http::HeaderMap) -> Result<Device> {
-    let token = crate::ingest::bearer(headers).ok_or(Error::DeviceUnauthorized)?;
-    state
-        .db
-        .device_by_token_hash(&token_hash(token))
-        .await?
-        .ok_or(Error::DeviceUnauthorized)
 }
 
 /// The patient's language, as `GET` and `POST /api/v1/device/language` carry it.

@@ -39,8 +39,8 @@ use crate::AppState;
 use crate::auth::CurrentUser;
 use crate::error::Result;
 use crate::patients::authorized_patient;
+use crate::results::{plan_at, session_rom};
 use crate::rom::{QualityFlag, SessionRom, SetResult, plan_goal};
-use crate::sessions::{plan_at, session_rom};
 use crate::store::{Prescription, QuickDashRow, SessionRow, now_ms};
 
 /// Normal active range of a joint, by direction (AAOS).

@@ -32,8 +32,9 @@ use crate::auth::CurrentUser;
 use crate::error::{Error, Result};
 use crate::patients::authorized_patient;
 use crate::progress::date_string;
+use crate::results::session_rom;
 use crate::rom::SessionRom;
-use crate::sessions::{authorized_session, session_rom};
+use crate::sessions::authorized_session;
 use crate::store::SessionRow;
 
 /// Code system of the local ROM codes.

@@ -779,7 +779,7 @@ mod tests {
     }
 
     /// A report cached by a server before `repetition_list` (old detector, old counts)
-    /// must not parse, so that `sessions::session_rom` computes it afresh.
+    /// must not parse, so that `results::session_rom` computes it afresh.
     #[test]
     fn cached_report_without_repetition_list_is_refused() {
         let r = compute(&session(20.0, 0.2), 100.0, 0.95, &[]);

@@ -7,7 +7,7 @@
 //! one connection, so that writers queue in the pool instead of failing with SQLITE_BUSY).
 //! The SQL is written once, in the dialect both read.
 //!
-//! Ingestion's statements are in [`crate::writer`]: one task that groups the batches of all
+//! Ingestion's statements are in [`writer`]: one task that groups the batches of all
 //! connections into one transaction ("group commit") through a staging table.
 //!
 //! Size: over 800 lines, one section per table group; issue 17's layering (http -> domain
@@ -28,6 +28,7 @@ pub mod backend;
 pub mod copy;
 mod exercise;
 mod field;
+pub mod writer;
 pub use backend::{Backend, Location};
 pub use exercise::{ClinicalContext, MarkOutcome, Note, PlanItem, QuickDashRow, SetRow, SetSource};
 
@@ -878,7 +879,7 @@ impl Db {
         .await?;
         // Batches of the last second or two, not yet compacted (scans of small tables).
         let mut rows = chunks;
-        for table in crate::writer::STAGE {
+        for table in writer::STAGE {
             // The table name is a constant.
             let sql = format!(
                 "SELECT seq AS seq_first, data, n_samples FROM {table} WHERE session_id = $1"

@@ -32,21 +32,33 @@
 //! `sessions.chunks_merged_at_ms` says which sessions are done, and a restart resumes the
 //! rest.
 //!
-//! Size: over 800 lines holding five concerns (group commit, duplicate cache, compaction,
-//! ends, merges); splitting them is issue 17 part 1, still open.
+//! This module is the group-commit task and the duplicate decisions; the other concerns
+//! are its submodules: [`seq_ranges`] (the stored sequence numbers), [`session_state`]
+//! (a session loaded into the cache, starts), [`compaction`], [`merge`] (and the hook the
+//! server gives it, [`OnMerged`]), [`checkpoint`].
 
 use std::collections::HashMap;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use sqlx::Row;
 use telearm_wire::{Sample, SessionStart};
 use tokio::sync::{mpsc, oneshot};
 use uuid::Uuid;
 
 use crate::chunk;
-use crate::store::{Backend, Db, Result, StoreError, now_ms};
+use crate::store::{Backend, Db, Result, StoreError};
+
+mod checkpoint;
+mod compaction;
+mod merge;
+mod seq_ranges;
+mod session_state;
+
+use compaction::{ChunkRow, Prepared, StagedRow, insert_chunks_with, insert_staged};
+pub use merge::OnMerged;
+use seq_ranges::SeqRanges;
+use session_state::{apply_start, load_session, stored_outcome};
 
 /// Samples per merged chunk (30 s at 100 Hz): large enough that per-row overhead is small,
 /// small enough that a live read of part of a session stays cheap.
@@ -148,9 +160,13 @@ pub struct IngestWriter {
 impl IngestWriter {
     /// Starts the writer task (and its merge task) on `db`'s write connection. The task
     /// first moves batches staged before a crash into `session_chunks` and queues the
-    /// ended sessions whose merge had not happened.
-    pub fn start(db: Db) -> (IngestWriter, tokio::task::JoinHandle<()>) {
-        IngestWriter::start_with(db, COMPACT_EVERY)
+    /// ended sessions whose merge had not happened. `on_merged` is called after each merge
+    /// (the server caches the session's ROM there; `None`: nothing).
+    pub fn start(
+        db: Db,
+        on_merged: Option<OnMerged>,
+    ) -> (IngestWriter, tokio::task::JoinHandle<()>) {
+        IngestWriter::start_with(db, COMPACT_EVERY, on_merged)
     }
 
     /// [`IngestWriter::start`] compacting every `compact_every` instead of
@@ -158,9 +174,10 @@ impl IngestWriter {
     pub fn start_with(
         db: Db,
         compact_every: Duration,
+        on_merged: Option<OnMerged>,
     ) -> (IngestWriter, tokio::task::JoinHandle<()>) {
         let (tx, rx) = mpsc::channel(4 * MAX_GROUP);
-        let handle = tokio::spawn(writer_task(db, rx, compact_every));
+        let handle = tokio::spawn(writer_task(db, rx, compact_every, on_merged));
         (IngestWriter { tx }, handle)
     }
 
@@ -252,83 +269,6 @@ impl IngestWriter {
     /// the next start).
     pub async fn stop(&self) {
         let _ = self.tx.send(WriteOp::Stop).await;
-    }
-}
-
-// ----- stored sequence numbers -----
-
-/// A set of sequence numbers as sorted, disjoint, non-adjacent inclusive ranges: a session
-/// streamed without loss is one range whatever its length.
-#[derive(Debug, Clone, Default, PartialEq, Eq)]
-struct SeqRanges(Vec<(u64, u64)>);
-
-impl SeqRanges {
-    /// Index of the first range whose end is >= `seq`.
-    fn find(&self, seq: u64) -> usize {
-        self.0.partition_point(|&(_, last)| last < seq)
-    }
-
-    fn contains(&self, seq: u64) -> bool {
-        self.0.get(self.find(seq)).is_some_and(|&(f, _)| f <= seq)
-    }
-
-    /// Adds `first..=last` (may overlap or touch existing ranges).
-    fn insert_range(&mut self, first: u64, last: u64) {
-        // Fast path: appending right after (or beyond) the last range.
-        if let Some(end) = self.0.last_mut() {
-            if end.1.checked_add(1) == Some(first) {
-                end.1 = last.max(end.1);
-                return;
-            }
-            if end.1 < first {
-                self.0.push((first, last));
-                return;
-            }
-        } else {
-            self.0.push((first, last));
-            return;
-        }
-        // General case: merge every range that overlaps or touches [first, last].
-        let lo = self
-            .0
-            .partition_point(|&(_, l)| l.saturating_add(1) < first);
-        let hi = self
-            .0
-            .partition_point(|&(f, _)| f <= last.saturating_add(1));
-        let (mut f, mut l) = (first, last);
-        for &(a, b) in &self.0[lo..hi] {
-            f = f.min(a);
-            l = l.max(b);
-        }
-        self.0.splice(lo..hi, [(f, l)]);
-    }
-
-    fn insert(&mut self, seq: u64) {
-        self.insert_range(seq, seq);
-    }
-
-    /// The numbers of `0..=last_seq` not in the set, lowest first, at most `limit`.
-    fn missing(&self, last_seq: u64, limit: usize) -> Vec<u64> {
-        let mut out = Vec::new();
-        let mut next: u64 = 0;
-        for &(f, l) in &self.0 {
-            while next < f && next <= last_seq {
-                if out.len() == limit {
-                    return out;
-                }
-                out.push(next);
-                next += 1;
-            }
-            if next > last_seq {
-                return out;
-            }
-            next = next.max(l.saturating_add(1));
-        }
-        while next <= last_seq && out.len() < limit {
-            out.push(next);
-            next += 1;
-        }
-        out
     }
 }
 
@@ -424,11 +364,21 @@ async fn in_flight(h: &mut Option<tokio::task::JoinHandle<Result<Prepared>>>) ->
     }
 }
 
-async fn writer_task(db: Db, mut rx: mpsc::Receiver<WriteOp>, compact_every: Duration) {
+async fn writer_task(
+    db: Db,
+    mut rx: mpsc::Receiver<WriteOp>,
+    compact_every: Duration,
+    on_merged: Option<OnMerged>,
+) {
     let (merge_tx, merge_rx) = mpsc::unbounded_channel();
     let stop_merging = Arc::new(AtomicBool::new(false));
-    let merger = tokio::spawn(merge_task(db.clone(), merge_rx, stop_merging.clone()));
-    let checkpointer = tokio::spawn(checkpoint_task(db.clone()));
+    let merger = tokio::spawn(merge::merge_task(
+        db.clone(),
+        merge_rx,
+        stop_merging.clone(),
+        on_merged,
+    ));
+    let checkpointer = tokio::spawn(checkpoint::checkpoint_task(db.clone()));
     let mut w = Writer {
         db,
         sessions: HashMap::new(),
@@ -825,108 +775,6 @@ impl Writer {
         Ok((EndOutcome::Ended, true))
     }
 
-    /// Starts preparing a compaction unless one is in flight: the active staging table is
-    /// switched (new batches go to the other, which is empty) and the previous one is read
-    /// and encoded into per-session chunks in a task of its own. A table whose compaction
-    /// failed is retried before switching again.
-    fn start_compaction(&mut self) {
-        self.last_compaction = Instant::now();
-        if self.in_flight.is_some() {
-            return;
-        }
-        let inactive = 1 - self.active;
-        let table = if self.staged_rows[inactive] > 0 {
-            inactive
-        } else if self.staged_rows[self.active] > 0 {
-            self.active = inactive;
-            1 - inactive
-        } else {
-            // Both tables are empty: everything ever staged is in session_chunks (on
-            // PostgreSQL, where batches go there directly, what the cache holds as staged
-            // was committed there by now).
-            for s in self.sessions.values_mut() {
-                s.staged.clear();
-            }
-            for (_, done) in &mut self.ended {
-                *done = 2;
-            }
-            self.after_compaction();
-            return;
-        };
-        self.in_flight = Some(tokio::spawn(prepare_compaction(self.db.clone(), table)));
-    }
-
-    /// Applies a prepared compaction: its chunks into `session_chunks` and its staging
-    /// table emptied, in one transaction. On failure the rows stay staged (durable, found by
-    /// reads and by duplicate checks) and the next compaction tries again.
-    async fn finish_compaction(&mut self, prepared: Result<Prepared>) {
-        let t = Instant::now();
-        let applied = match prepared {
-            Ok(p) => apply_compaction(&self.db, &p).await.map(|()| p),
-            Err(e) => Err(e),
-        };
-        match applied {
-            Ok(p) => {
-                tracing::debug!(
-                    table = STAGE[p.table],
-                    rows = p.rows,
-                    chunks = p.chunks.len(),
-                    ms = t.elapsed().as_secs_f64() * 1e3,
-                    "staged batches compacted"
-                );
-                self.staged_rows[p.table] = 0;
-                for s in self.sessions.values_mut() {
-                    s.staged.retain(|_, (_, table)| *table != p.table);
-                }
-                for (_, done) in &mut self.ended {
-                    *done = done.saturating_add(1);
-                }
-                self.after_compaction();
-            }
-            Err(e) => {
-                tracing::error!(error = %e, "compaction of staged batches failed; will retry");
-            }
-        }
-    }
-
-    /// Compacts both staging tables now (at start, and for [`IngestWriter::settle`]).
-    async fn compact_all(&mut self) {
-        if let Some(h) = self.in_flight.take() {
-            let r = in_flight(&mut Some(h)).await;
-            self.finish_compaction(r).await;
-        }
-        for _ in 0..2 {
-            self.start_compaction();
-            if let Some(h) = self.in_flight.take() {
-                let r = in_flight(&mut Some(h)).await;
-                self.finish_compaction(r).await;
-            }
-        }
-    }
-
-    /// Drops ended and idle sessions with nothing staged from the cache and hands the ended
-    /// ones whose batches are all in `session_chunks` to the merge task.
-    fn after_compaction(&mut self) {
-        let now = Instant::now();
-        let sessions = &self.sessions;
-        let merge = &self.merge;
-        self.ended.retain(|(id, done)| {
-            // The cache says so for a cached session; for one dropped from the cache (after
-            // a failed commit) two compactions say so.
-            let compacted = match sessions.get(id) {
-                Some(s) => s.staged.is_empty(),
-                None => *done >= 2,
-            };
-            if compacted {
-                let _ = merge.send(MergeMsg::Session(*id));
-            }
-            !compacted
-        });
-        self.sessions.retain(|_, s| {
-            !s.staged.is_empty() || (!s.ended && now.duration_since(s.touched) < IDLE_EVICT)
-        });
-    }
-
     /// Queues the ended sessions whose chunks were never merged (the server stopped first).
     async fn queue_unmerged(&mut self) {
         match self.db.unmerged_sessions().await {
@@ -953,642 +801,10 @@ fn unanswered(op: WriteOp) -> Option<Reply> {
     }
 }
 
-struct StagedRow {
-    session: String,
-    seq: i64,
-    meta: BatchMeta,
-    data: Vec<u8>,
-}
-
-/// Rows per multi-row insert (6 bound values each, far below SQLite's 32766 limit).
-const INSERT_ROWS: usize = 1000;
-
-/// `head VALUES (?, ..), (?, ..), ...` (SQLite) or `head VALUES ($1, ..), ($k, ..), ...`
-/// (PostgreSQL, which has no `?`): `rows` rows of `columns` placeholders. SQLite is given
-/// anonymous `?`: binding a numbered `$N` makes sqlx ask SQLite for each parameter's name,
-/// a linear search, so a 6000-parameter insert cost O(n^2) (a third of the server's CPU at
-/// 1000 agents, measured with perf).
-fn multi_row_insert(head: &str, columns: usize, rows: usize, backend: Backend) -> String {
-    use std::fmt::Write;
-    let mut sql = format!("{head} VALUES ");
-    for r in 0..rows {
-        sql.push_str(if r == 0 { "(" } else { ", (" });
-        for c in 0..columns {
-            let sep = if c == 0 { "" } else { ", " };
-            // Writing to a String cannot fail.
-            let _ = match backend {
-                Backend::Sqlite => write!(sql, "{sep}?"),
-                Backend::Postgres => write!(sql, "{sep}${}", r * columns + c + 1),
-            };
-        }
-        sql.push(')');
-    }
-    sql
-}
-
-/// Inserts chunk rows into `session_chunks`, [`INSERT_ROWS`] per statement (the
-/// compaction's chunks and an ended session's merged ones).
-async fn insert_chunks(tx: &mut Tx, chunks: &[ChunkRow], backend: Backend) -> Result<()> {
-    insert_chunks_with(tx, chunks, "", backend).await
-}
-
-/// [`insert_chunks`] with `tail` after the values (a constant `ON CONFLICT` clause).
-async fn insert_chunks_with(
-    tx: &mut Tx,
-    chunks: &[ChunkRow],
-    tail: &'static str,
-    backend: Backend,
-) -> Result<()> {
-    for part in chunks.chunks(INSERT_ROWS) {
-        let mut sql = multi_row_insert(
-            "INSERT INTO session_chunks (session_id, seq_first, seq_last, t_first_us, t_last_us, n_samples, data, batch_sizes)",
-            8,
-            part.len(),
-            backend,
-        );
-        sql.push_str(tail);
-        // The SQL text contains only placeholders generated here.
-        let mut q = sqlx::query(sqlx::AssertSqlSafe(sql));
-        for c in part {
-            q = q
-                .bind(c.session.as_str())
-                .bind(c.seq_first)
-                .bind(c.seq_last)
-                .bind(c.t_first_us)
-                .bind(c.t_last_us)
-                .bind(c.n)
-                .bind(c.data.as_slice())
-                .bind(c.batch_sizes.as_deref());
-        }
-        q.execute(&mut **tx).await?;
-    }
-    Ok(())
-}
-
-async fn insert_staged(tx: &mut Tx, table: usize, rows: &[StagedRow]) -> Result<()> {
-    for part in rows.chunks(INSERT_ROWS) {
-        let sql = multi_row_insert(
-            &format!(
-                "INSERT INTO {} (session_id, seq, t_first_us, t_last_us, n_samples, data)",
-                STAGE[table]
-            ),
-            6,
-            part.len(),
-            // The staging tables are SQLite's only.
-            Backend::Sqlite,
-        );
-        // The SQL text contains only a constant table name and placeholders made here.
-        let mut q = sqlx::query(sqlx::AssertSqlSafe(sql));
-        for r in part {
-            q = q
-                .bind(r.session.as_str())
-                .bind(r.seq)
-                .bind(r.meta.t_first_us)
-                .bind(r.meta.t_last_us)
-                .bind(r.meta.n)
-                .bind(r.data.as_slice());
-        }
-        q.execute(&mut **tx).await?;
-    }
-    Ok(())
-}
-
-/// A staging table read and encoded, ready to apply.
-struct Prepared {
-    table: usize,
-    rows: u64,
-    chunks: Vec<ChunkRow>,
-}
-
-/// One row of `session_chunks`.
-struct ChunkRow {
-    session: String,
-    seq_first: i64,
-    seq_last: i64,
-    t_first_us: i64,
-    t_last_us: i64,
-    n: i64,
-    data: Vec<u8>,
-    /// [`chunk::encode_batch_sizes`] of the batches it holds (`None`: one batch).
-    batch_sizes: Option<Vec<u8>>,
-}
-
-/// Consecutive batches of one session gathered into one chunk. The compaction (staged
-/// batches -> per-second chunks) and the merge of an ended session (those chunks ->
-/// chunks of [`MERGED_CHUNK_SAMPLES`]) build their chunks by the same rule: a part joins
-/// the run before it when it is the same session's next seq and the run stays within
-/// [`MERGED_CHUNK_SAMPLES`]; a gap in the seqs always starts a new run, so a missing batch
-/// can never be mistaken for stored.
-struct Run {
-    session: String,
-    seq_first: i64,
-    seq_last: i64,
-    /// Parts (staged batches or stored chunks) gathered.
-    parts: u64,
-    samples: Vec<Sample>,
-    /// Sample count per batch; `None` once a part without that record joined.
-    sizes: Option<Vec<u64>>,
-    /// Whether every part was already deflated.
-    deflated: bool,
-}
-
-/// One part of a run: a staged batch, or a stored chunk of several batches.
-struct Part {
-    seq_first: i64,
-    seq_last: i64,
-    samples: Vec<Sample>,
-    sizes: Option<Vec<u64>>,
-    deflated: bool,
-}
-
-/// Appends `part` of `session` (parts come in (session, seq) order) to the last run, or
-/// starts a new one (see [`Run`]).
-fn push_part(runs: &mut Vec<Run>, session: &str, part: Part) {
-    if let Some(run) = runs.last_mut()
-        && run.session == session
-        && run.seq_last + 1 == part.seq_first
-        && run.samples.len() + part.samples.len() <= MERGED_CHUNK_SAMPLES
-    {
-        run.seq_last = part.seq_last;
-        run.parts += 1;
-        run.deflated &= part.deflated;
-        run.samples.extend(part.samples);
-        run.sizes = match (run.sizes.take(), part.sizes) {
-            (Some(mut a), Some(b)) => {
-                a.extend(b);
-                Some(a)
-            }
-            _ => None,
-        };
-        return;
-    }
-    runs.push(Run {
-        session: session.to_owned(),
-        seq_first: part.seq_first,
-        seq_last: part.seq_last,
-        parts: 1,
-        samples: part.samples,
-        sizes: part.sizes,
-        deflated: part.deflated,
-    });
-}
-
-impl ChunkRow {
-    /// The run as one deflated chunk (deflated even for the compaction, which runs beside
-    /// the writer: at 1000 agents the database grew by 5 bytes per sample instead of 40
-    /// with plain chunks), with its batches' sample counts when it holds more than one.
-    fn from_run(run: &Run) -> Option<ChunkRow> {
-        let (first, last) = (run.samples.first()?, run.samples.last()?);
-        Some(ChunkRow {
-            session: run.session.clone(),
-            seq_first: run.seq_first,
-            seq_last: run.seq_last,
-            t_first_us: first.t_us,
-            t_last_us: last.t_us,
-            n: run.samples.len() as i64,
-            data: chunk::encode(&run.samples, true),
-            batch_sizes: run
-                .sizes
-                .as_deref()
-                .filter(|s| s.len() > 1)
-                .map(chunk::encode_batch_sizes),
-        })
-    }
-}
-
-/// Reads staging table `table` (no batch is added to it any more) and encodes each run of
-/// consecutive batches of a session into one plain chunk: a second of 10 batches becomes
-/// one row, so `session_chunks` grows by one index entry per session per compaction.
-async fn prepare_compaction(db: Db, table: usize) -> Result<Prepared> {
-    struct Staged {
-        session: String,
-        seq: i64,
-        data: Vec<u8>,
-    }
-    // The table name is a constant.
-    let sql = format!("SELECT session_id, seq, data FROM {}", STAGE[table]);
-    let rows = sqlx::query(sqlx::AssertSqlSafe(sql))
-        .fetch_all(&db.read)
-        .await?;
-    let mut staged = Vec::with_capacity(rows.len());
-    for r in &rows {
-        staged.push(Staged {
-            session: r.try_get("session_id")?,
-            seq: r.try_get("seq")?,
-            data: r.try_get("data")?,
-        });
-    }
-    drop(rows);
-    let n_rows = staged.len() as u64;
-    let chunks = tokio::task::spawn_blocking(move || -> Result<Vec<ChunkRow>> {
-        staged.sort_unstable_by(|a, b| (&a.session, a.seq).cmp(&(&b.session, b.seq)));
-        let mut runs: Vec<Run> = Vec::new();
-        for b in staged {
-            let samples = chunk::decode(&b.data)?;
-            let part = Part {
-                seq_first: b.seq,
-                seq_last: b.seq,
-                sizes: Some(vec![samples.len() as u64]),
-                samples,
-                deflated: false,
-            };
-            push_part(&mut runs, &b.session, part);
-        }
-        Ok(runs.iter().filter_map(ChunkRow::from_run).collect())
-    })
-    .await
-    .map_err(|_| StoreError::Corrupt("chunk encoding panicked"))??;
-    Ok(Prepared {
-        table,
-        rows: n_rows,
-        chunks,
-    })
-}
-
-/// One transaction: the prepared chunks into `session_chunks`, their staging table
-/// emptied (all of it is what was read: nothing was added to it since).
-async fn apply_compaction(db: &Db, p: &Prepared) -> Result<()> {
-    let mut tx = db.begin_write().await?;
-    insert_chunks(&mut tx, &p.chunks, db.backend()).await?;
-    let sql = format!("DELETE FROM {}", STAGE[p.table]);
-    let deleted = sqlx::query(sqlx::AssertSqlSafe(sql))
-        .execute(&mut *tx)
-        .await?
-        .rows_affected();
-    if deleted != p.rows {
-        let _ = tx.rollback().await;
-        return Err(StoreError::Corrupt(
-            "a staging table changed while it was being compacted",
-        ));
-    }
-    tx.commit().await?;
-    Ok(())
-}
-
-async fn load_session(tx: &mut Tx, session: Uuid) -> Result<Option<LiveSession>> {
-    let sid = session.to_string();
-    let Some(row) = sqlx::query("SELECT device_id, ended_at_ms FROM sessions WHERE id = $1")
-        .bind(&sid)
-        .fetch_optional(&mut **tx)
-        .await?
-    else {
-        return Ok(None);
-    };
-    let device: String = row.try_get("device_id")?;
-    let device = Uuid::parse_str(&device).map_err(|_| StoreError::Corrupt("sessions.device_id"))?;
-    let ended: Option<i64> = row.try_get("ended_at_ms")?;
-    let mut stored = SeqRanges::default();
-    let chunks = sqlx::query(
-        "SELECT seq_first, seq_last FROM session_chunks WHERE session_id = $1 ORDER BY seq_first",
-    )
-    .bind(&sid)
-    .fetch_all(&mut **tx)
-    .await?;
-    for r in &chunks {
-        let (f, l) = (
-            r.try_get::<i64, _>("seq_first")?,
-            r.try_get::<i64, _>("seq_last")?,
-        );
-        let (Ok(f), Ok(l)) = (u64::try_from(f), u64::try_from(l)) else {
-            return Err(StoreError::Corrupt("session_chunks.seq_first"));
-        };
-        stored.insert_range(f, l);
-    }
-    let mut staged = HashMap::new();
-    for (table, name) in STAGE.iter().enumerate() {
-        // A full scan, but of a table holding about a second of batches.
-        let sql = format!(
-            "SELECT seq, n_samples, t_first_us, t_last_us FROM {name} WHERE session_id = $1"
-        );
-        let rows = sqlx::query(sqlx::AssertSqlSafe(sql))
-            .bind(&sid)
-            .fetch_all(&mut **tx)
-            .await?;
-        for r in &rows {
-            let seq = u64::try_from(r.try_get::<i64, _>("seq")?)
-                .map_err(|_| StoreError::Corrupt("staged seq"))?;
-            stored.insert(seq);
-            let meta = BatchMeta {
-                n: r.try_get("n_samples")?,
-                t_first_us: r.try_get("t_first_us")?,
-                t_last_us: r.try_get("t_last_us")?,
-            };
-            staged.insert(seq, (meta, table));
-        }
-    }
-    Ok(Some(LiveSession {
-        device,
-        ended: ended.is_some(),
-        stored,
-        staged,
-        touched: Instant::now(),
-    }))
-}
-
-/// Duplicate or conflict for a batch whose seq lies in a stored chunk: the same sample
-/// count and first and last time as the batch stored under that seq.
-async fn stored_outcome(
-    tx: &mut Tx,
-    session: Uuid,
-    seq: i64,
-    meta: BatchMeta,
-) -> Result<BatchOutcome> {
-    let existing = sqlx::query(
-        "SELECT seq_first, seq_last, n_samples, t_first_us, t_last_us, data, batch_sizes
-         FROM session_chunks WHERE session_id = $1 AND seq_first <= $2 ORDER BY seq_first DESC LIMIT 1",
-    )
-    .bind(session.to_string())
-    .bind(seq)
-    .fetch_optional(&mut **tx)
-    .await?;
-    let Some(e) = existing else {
-        return Err(StoreError::Corrupt(
-            "session_chunks (a stored seq has no chunk)",
-        ));
-    };
-    let first: i64 = e.try_get("seq_first")?;
-    let last: i64 = e.try_get("seq_last")?;
-    let cf: i64 = e.try_get("t_first_us")?;
-    let cl: i64 = e.try_get("t_last_us")?;
-    if seq > last {
-        return Err(StoreError::Corrupt(
-            "session_chunks (a stored seq has no chunk)",
-        ));
-    }
-    let stored = if first == last {
-        Some(BatchMeta {
-            n: e.try_get("n_samples")?,
-            t_first_us: cf,
-            t_last_us: cl,
-        })
-    } else if let Some(sizes) = e.try_get::<Option<Vec<u8>>, _>("batch_sizes")? {
-        // The batch's slice of the chunk: after the samples of the batches before it.
-        let sizes = chunk::decode_batch_sizes(&sizes)?;
-        let k = usize::try_from(seq - first).map_err(|_| StoreError::Corrupt("seq"))?;
-        let (Some(&n), Some(before)) = (sizes.get(k), sizes.get(..k)) else {
-            return Err(StoreError::Corrupt("session_chunks.batch_sizes"));
-        };
-        let from = usize::try_from(before.iter().sum::<u64>())
-            .map_err(|_| StoreError::Corrupt("session_chunks.batch_sizes"))?;
-        let n = usize::try_from(n).map_err(|_| StoreError::Corrupt("batch_sizes"))?;
-        let data: Vec<u8> = e.try_get("data")?;
-        let samples = chunk::decode(&data)?;
-        match (samples.get(from), samples.get(from + n.max(1) - 1)) {
-            (Some(a), Some(b)) if n > 0 => Some(BatchMeta {
-                n: n as i64,
-                t_first_us: a.t_us,
-                t_last_us: b.t_us,
-            }),
-            _ => return Err(StoreError::Corrupt("session_chunks.batch_sizes")),
-        }
-    } else {
-        None
-    };
-    let same = match stored {
-        Some(m) => m == meta,
-        // A chunk merged before schema version 3 (no batch sizes): the batch was stored
-        // before merging when its time range lies within the chunk's.
-        None => meta.t_first_us >= cf && meta.t_last_us <= cl,
-    };
-    Ok(if same {
-        BatchOutcome::Duplicate
-    } else {
-        BatchOutcome::Conflict
-    })
-}
-
-/// Inserts the session row; `(outcome, created)`.
-async fn apply_start(
-    tx: &mut Tx,
-    s: &SessionStart,
-    device: Uuid,
-    patient: Uuid,
-) -> Result<(StartOutcome, bool)> {
-    let row = sqlx::query("SELECT device_id, patient_id FROM sessions WHERE id = $1")
-        .bind(s.session_id.to_string())
-        .fetch_optional(&mut **tx)
-        .await?;
-    if let Some(r) = row {
-        let d: String = r.try_get("device_id")?;
-        let p: String = r.try_get("patient_id")?;
-        let same = d == device.to_string() && p == patient.to_string();
-        return Ok((
-            if same {
-                StartOutcome::Open
-            } else {
-                StartOutcome::Foreign
-            },
-            false,
-        ));
-    }
-    sqlx::query(
-        "INSERT INTO sessions (id, patient_id, device_id, side, exercise, started_at_ms, sample_rate_hz, calibration_quality)
-         VALUES ($1, $2, $3, $4, $5, $6, $7, $8)",
-    )
-    .bind(s.session_id.to_string())
-    .bind(patient.to_string())
-    .bind(device.to_string())
-    .bind(s.side.name())
-    .bind(&s.exercise)
-    .bind(s.started_at_unix_ms)
-    .bind(f64::from(s.sample_rate_hz))
-    .bind(f64::from(s.calibration_quality))
-    .execute(&mut **tx)
-    .await?;
-    Ok((StartOutcome::Open, true))
-}
-
-// ----- the checkpoint task -----
-
-/// How often the checkpoint task copies the WAL back into the database file.
-const CHECKPOINT_EVERY: Duration = Duration::from_millis(250);
-
-/// Copies the WAL back beside the writer, so that the checkpoint the writer runs itself
-/// (which restarts the WAL) finds little left to copy (see `Db::open_with_limit`).
-async fn checkpoint_task(db: Db) {
-    let mut tick = tokio::time::interval(CHECKPOINT_EVERY);
-    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-    loop {
-        tick.tick().await;
-        match db.checkpoint().await {
-            Ok((frames, done)) => {
-                tracing::trace!(frames, done, "WAL checkpoint");
-            }
-            Err(e) => tracing::warn!(error = %e, "WAL checkpoint failed; retrying"),
-        }
-    }
-}
-
-// ----- the merge task -----
-
-async fn merge_task(db: Db, mut rx: mpsc::UnboundedReceiver<MergeMsg>, stop: Arc<AtomicBool>) {
-    while let Some(msg) = rx.recv().await {
-        match msg {
-            MergeMsg::Settle(reply) => {
-                let _ = reply.send(());
-            }
-            MergeMsg::Session(id) => {
-                if stop.load(Ordering::Relaxed) {
-                    // Left for the next start (`chunks_merged_at_ms` is still NULL).
-                    continue;
-                }
-                let t = Instant::now();
-                match merge_session(&db, id).await {
-                    Ok(chunks) => {
-                        tracing::debug!(session = %id, chunks, ms = t.elapsed().as_millis() as u64, "session merged");
-                    }
-                    Err(e) => {
-                        tracing::error!(session = %id, error = %e, "merging an ended session failed; it stays stored as batches and is retried at the next start");
-                        continue;
-                    }
-                }
-                // The ROM report is a cache (recomputed on demand); computing it here
-                // makes the physician's first look at the session immediate.
-                match db.session(id).await {
-                    Ok(Some(s)) => {
-                        if let Err(e) = crate::sessions::session_rom(&db, &s).await {
-                            tracing::warn!(session = %id, error = %e, "ROM not computed after session end");
-                        }
-                    }
-                    Ok(None) => {}
-                    Err(e) => {
-                        tracing::warn!(session = %id, error = %e, "ROM not computed after session end")
-                    }
-                }
-            }
-        }
-    }
-}
-
-/// Merges runs of consecutive batch chunks of an ended session into deflated chunks of at
-/// most [`MERGED_CHUNK_SAMPLES`] samples (a gap stays a gap, so a batch missing at the end
-/// can never be mistaken for stored), then marks the session merged. Returns the number of
-/// merged chunks written.
-async fn merge_session(db: &Db, session: Uuid) -> Result<usize> {
-    let sid = session.to_string();
-    // Read and encode outside the write transaction (a 30-minute session takes tens of
-    // milliseconds to re-encode; ingestion must not wait for that).
-    let rows = sqlx::query(
-        "SELECT seq_first, seq_last, n_samples, data, batch_sizes FROM session_chunks
-         WHERE session_id = $1 ORDER BY seq_first",
-    )
-    .bind(&sid)
-    .fetch_all(&db.read)
-    .await?;
-    let mut runs: Vec<Run> = Vec::new();
-    for r in &rows {
-        let seq_first: i64 = r.try_get("seq_first")?;
-        let seq_last: i64 = r.try_get("seq_last")?;
-        let n: i64 = r.try_get("n_samples")?;
-        let data: &[u8] = r.try_get("data")?;
-        let sizes = match r.try_get::<Option<Vec<u8>>, _>("batch_sizes")? {
-            Some(b) => Some(chunk::decode_batch_sizes(&b)?),
-            None if seq_first == seq_last => Some(vec![u64::try_from(n).unwrap_or(0)]),
-            None => None,
-        };
-        let part = Part {
-            seq_first,
-            seq_last,
-            samples: chunk::decode(data)?,
-            sizes,
-            deflated: chunk::is_compressed(data),
-        };
-        push_part(&mut runs, &sid, part);
-    }
-    drop(rows);
-    // Runs of several chunks are merged; a lone chunk only if it is not deflated yet (a
-    // compaction chunk of a session sent in large batches).
-    let (parts, merged): (Vec<u64>, Vec<ChunkRow>) = tokio::task::spawn_blocking(move || {
-        runs.iter()
-            .filter(|m| m.parts > 1 || !m.deflated)
-            .filter_map(|m| Some((m.parts, ChunkRow::from_run(m)?)))
-            .unzip()
-    })
-    .await
-    .map_err(|_| StoreError::Corrupt("chunk encoding panicked"))?;
-    let mut tx = db.begin_write().await?;
-    for (m, parts) in merged.iter().zip(parts) {
-        let deleted = sqlx::query(
-            "DELETE FROM session_chunks WHERE session_id = $1 AND seq_first >= $2 AND seq_first <= $3",
-        )
-        .bind(&sid)
-        .bind(m.seq_first)
-        .bind(m.seq_last)
-        .execute(&mut *tx)
-        .await?
-        .rows_affected();
-        if deleted != parts {
-            // Only the writer adds chunks, and not to an ended session; if that ever
-            // changes, refuse rather than lose the rows merged meanwhile.
-            let _ = tx.rollback().await;
-            return Err(StoreError::Corrupt(
-                "session_chunks changed while the session was being merged",
-            ));
-        }
-    }
-    insert_chunks(&mut tx, &merged, db.backend()).await?;
-    sqlx::query("UPDATE sessions SET chunks_merged_at_ms = $1 WHERE id = $2")
-        .bind(now_ms())
-        .bind(&sid)
-        .execute(&mut *tx)
-        .await?;
-    tx.commit().await?;
-    Ok(merged.len())
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn ranges(v: &[(u64, u64)]) -> SeqRanges {
-        SeqRanges(v.to_vec())
-    }
-
-    #[test]
-    fn multi_row_insert_has_one_placeholder_per_value() {
-        assert_eq!(
-            multi_row_insert("INSERT INTO t (a, b)", 2, 3, Backend::Postgres),
-            "INSERT INTO t (a, b) VALUES ($1, $2), ($3, $4), ($5, $6)"
-        );
-        assert_eq!(
-            multi_row_insert("INSERT INTO t (a, b)", 2, 3, Backend::Sqlite),
-            "INSERT INTO t (a, b) VALUES (?, ?), (?, ?), (?, ?)"
-        );
-    }
-
-    #[test]
-    fn seq_ranges_merge_inserts_in_any_order() {
-        let mut r = SeqRanges::default();
-        for s in [0, 1, 2, 5, 7, 6, 3] {
-            r.insert(s);
-        }
-        assert_eq!(r, ranges(&[(0, 3), (5, 7)]));
-        r.insert(4);
-        assert_eq!(r, ranges(&[(0, 7)]));
-        r.insert(7);
-        assert_eq!(r, ranges(&[(0, 7)]));
-        r.insert_range(20, 30);
-        r.insert_range(10, 12);
-        r.insert_range(11, 21);
-        assert_eq!(r, ranges(&[(0, 7), (10, 30)]));
-        r.insert_range(8, 9);
-        assert_eq!(r, ranges(&[(0, 30)]));
-        r.insert(u64::MAX);
-        assert_eq!(r, ranges(&[(0, 30), (u64::MAX, u64::MAX)]));
-    }
-
-    #[test]
-    fn seq_ranges_contains_and_missing() {
-        let r = ranges(&[(0, 3), (5, 7), (10, 10)]);
-        let inside: Vec<u64> = (0..12).filter(|&s| r.contains(s)).collect();
-        assert_eq!(inside, vec![0, 1, 2, 3, 5, 6, 7, 10]);
-        assert_eq!(r.missing(11, 100), vec![4, 8, 9, 11]);
-        assert_eq!(r.missing(11, 2), vec![4, 8]);
-        assert_eq!(r.missing(7, 100), vec![4]);
-        assert_eq!(r.missing(3, 100), Vec::<u64>::new());
-        assert_eq!(SeqRanges::default().missing(2, 100), vec![0, 1, 2]);
-        assert_eq!(ranges(&[(2, 4)]).missing(6, 100), vec![0, 1, 5, 6]);
-    }
+    use crate::store::now_ms;
 
     // ----- the writer on a real SQLite file -----
 
@@ -1691,7 +907,7 @@ mod tests {
     #[tokio::test]
     async fn duplicates_and_conflicts_are_told_apart_staged_and_compacted() {
         let f = fixture(None).await;
-        let (w, task) = IngestWriter::start_with(f.db.clone(), LONG);
+        let (w, task) = IngestWriter::start_with(f.db.clone(), LONG, None);
         let sid = start(&w, &f).await;
         for seq in 0..3 {
             assert_eq!(
@@ -1751,7 +967,17 @@ mod tests {
     #[tokio::test]
     async fn an_end_lists_the_gaps_then_ends_and_the_session_is_merged() {
         let f = fixture(None).await;
-        let (w, task) = IngestWriter::start_with(f.db.clone(), LONG);
+        // The hook records the sessions it is called with, after their merge.
+        let merged = Arc::new(std::sync::Mutex::new(Vec::new()));
+        let seen = merged.clone();
+        let hook: OnMerged = Arc::new(move |db: Db, id| {
+            let seen = seen.clone();
+            Box::pin(async move {
+                let unmerged = db.unmerged_sessions().await.unwrap();
+                seen.lock().unwrap().push((id, unmerged.contains(&id)));
+            })
+        });
+        let (w, task) = IngestWriter::start_with(f.db.clone(), LONG, Some(hook));
         let sid = start(&w, &f).await;
         for seq in [0, 1, 3, 5] {
             put(&w, &f, sid, seq, &batch(seq)).await.unwrap();
@@ -1785,7 +1011,7 @@ mod tests {
             BatchOutcome::NotWritable
         );
         w.settle().await.unwrap();
-        // One deflated chunk of 70 samples, the same samples, the ROM cached. (The staged
+        // One deflated chunk of 70 samples, the same samples, the hook called. (The staged
         // batches became one plain chunk at the compaction; the merge deflates it.)
         assert_eq!(count(&f.db, CHUNKS, sid).await, 1);
         let data: Vec<u8> =
@@ -1797,7 +1023,8 @@ mod tests {
         assert!(chunk::is_compressed(&data));
         assert_eq!(f.db.samples(sid).await.unwrap(), before);
         assert!(f.db.unmerged_sessions().await.unwrap().is_empty());
-        assert!(f.db.session_result(sid).await.unwrap().is_some());
+        // The hook ran once, after the merge, and before settle returned.
+        assert_eq!(*merged.lock().unwrap(), [(sid, false)]);
         // A resend of an acknowledged batch is still a duplicate inside the merged chunk.
         assert_eq!(
             put(&w, &f, sid, 4, &batch(4)).await.unwrap(),
@@ -1816,7 +1043,7 @@ mod tests {
     #[tokio::test]
     async fn a_restarted_writer_compacts_what_was_staged_and_resumes_merges() {
         let f = fixture(None).await;
-        let (w, task) = IngestWriter::start_with(f.db.clone(), LONG);
+        let (w, task) = IngestWriter::start_with(f.db.clone(), LONG, None);
         let sid = start(&w, &f).await;
         for seq in 0..4 {
             put(&w, &f, sid, seq, &batch(seq)).await.unwrap();
@@ -1831,7 +1058,7 @@ mod tests {
         assert_eq!(count(&f.db, STAGED, sid).await, 4);
         assert_eq!(f.db.unmerged_sessions().await.unwrap(), vec![sid]);
 
-        let (w, task) = IngestWriter::start_with(f.db.clone(), LONG);
+        let (w, task) = IngestWriter::start_with(f.db.clone(), LONG, None);
         w.settle().await.unwrap();
         assert_eq!(count(&f.db, STAGED, sid).await, 0);
         assert_eq!(count(&f.db, CHUNKS, sid).await, 1);
@@ -1855,7 +1082,7 @@ mod tests {
     async fn a_failed_commit_acknowledges_nothing_and_the_writer_still_knows_what_is_stored() {
         // A database limited to 256 KiB fills after a few hundred batches (SQLITE_FULL).
         let f = fixture(Some(256 * 1024)).await;
-        let (w, task) = IngestWriter::start_with(f.db.clone(), LONG);
+        let (w, task) = IngestWriter::start_with(f.db.clone(), LONG, None);
         let sid = start(&w, &f).await;
         let mut acked = Vec::new();
         let mut full_at = None;

@@ -1,0 +1,187 @@
+//! A session as the writer needs it: its state loaded from the database into the
+//! duplicate cache, the outcome of a batch already stored, and session starts.
+
+use std::collections::HashMap;
+use std::time::Instant;
+
+use sqlx::Row;
+use telearm_wire::SessionStart;
+use uuid::Uuid;
+
+use super::seq_ranges::SeqRanges;
+use super::{BatchMeta, BatchOutcome, LiveSession, STAGE, StartOutcome, Tx};
+use crate::chunk;
+use crate::store::{Result, StoreError};
+
+pub(super) async fn load_session(tx: &mut Tx, session: Uuid) -> Result<Option<LiveSession>> {
+    let sid = session.to_string();
+    let Some(row) = sqlx::query("SELECT device_id, ended_at_ms FROM sessions WHERE id = $1")
+        .bind(&sid)
+        .fetch_optional(&mut **tx)
+        .await?
+    else {
+        return Ok(None);
+    };
+    let device: String = row.try_get("device_id")?;
+    let device = Uuid::parse_str(&device).map_err(|_| StoreError::Corrupt("sessions.device_id"))?;
+    let ended: Option<i64> = row.try_get("ended_at_ms")?;
+    let mut stored = SeqRanges::default();
+    let chunks = sqlx::query(
+        "SELECT seq_first, seq_last FROM session_chunks WHERE session_id = $1 ORDER BY seq_first",
+    )
+    .bind(&sid)
+    .fetch_all(&mut **tx)
+    .await?;
+    for r in &chunks {
+        let (f, l) = (
+            r.try_get::<i64, _>("seq_first")?,
+            r.try_get::<i64, _>("seq_last")?,
+        );
+        let (Ok(f), Ok(l)) = (u64::try_from(f), u64::try_from(l)) else {
+            return Err(StoreError::Corrupt("session_chunks.seq_first"));
+        };
+        stored.insert_range(f, l);
+    }
+    let mut staged = HashMap::new();
+    for (table, name) in STAGE.iter().enumerate() {
+        // A full scan, but of a table holding about a second of batches.
+        let sql = format!(
+            "SELECT seq, n_samples, t_first_us, t_last_us FROM {name} WHERE session_id = $1"
+        );
+        let rows = sqlx::query(sqlx::AssertSqlSafe(sql))
+            .bind(&sid)
+            .fetch_all(&mut **tx)
+            .await?;
+        for r in &rows {
+            let seq = u64::try_from(r.try_get::<i64, _>("seq")?)
+                .map_err(|_| StoreError::Corrupt("staged seq"))?;
+            stored.insert(seq);
+            let meta = BatchMeta {
+                n: r.try_get("n_samples")?,
+                t_first_us: r.try_get("t_first_us")?,
+                t_last_us: r.try_get("t_last_us")?,
+            };
+            staged.insert(seq, (meta, table));
+        }
+    }
+    Ok(Some(LiveSession {
+        device,
+        ended: ended.is_some(),
+        stored,
+        staged,
+        touched: Instant::now(),
+    }))
+}
+
+/// Duplicate or conflict for a batch whose seq lies in a stored chunk: the same sample
+/// count and first and last time as the batch stored under that seq.
+pub(super) async fn stored_outcome(
+    tx: &mut Tx,
+    session: Uuid,
+    seq: i64,
+    meta: BatchMeta,
+) -> Result<BatchOutcome> {
+    let existing = sqlx::query(
+        "SELECT seq_first, seq_last, n_samples, t_first_us, t_last_us, data, batch_sizes
+         FROM session_chunks WHERE session_id = $1 AND seq_first <= $2 ORDER BY seq_first DESC LIMIT 1",
+    )
+    .bind(session.to_string())
+    .bind(seq)
+    .fetch_optional(&mut **tx)
+    .await?;
+    let Some(e) = existing else {
+        return Err(StoreError::Corrupt(
+            "session_chunks (a stored seq has no chunk)",
+        ));
+    };
+    let first: i64 = e.try_get("seq_first")?;
+    let last: i64 = e.try_get("seq_last")?;
+    let cf: i64 = e.try_get("t_first_us")?;
+    let cl: i64 = e.try_get("t_last_us")?;
+    if seq > last {
+        return Err(StoreError::Corrupt(
+            "session_chunks (a stored seq has no chunk)",
+        ));
+    }
+    let stored = if first == last {
+        Some(BatchMeta {
+            n: e.try_get("n_samples")?,
+            t_first_us: cf,
+            t_last_us: cl,
+        })
+    } else if let Some(sizes) = e.try_get::<Option<Vec<u8>>, _>("batch_sizes")? {
+        // The batch's slice of the chunk: after the samples of the batches before it.
+        let sizes = chunk::decode_batch_sizes(&sizes)?;
+        let k = usize::try_from(seq - first).map_err(|_| StoreError::Corrupt("seq"))?;
+        let (Some(&n), Some(before)) = (sizes.get(k), sizes.get(..k)) else {
+            return Err(StoreError::Corrupt("session_chunks.batch_sizes"));
+        };
+        let from = usize::try_from(before.iter().sum::<u64>())
+            .map_err(|_| StoreError::Corrupt("session_chunks.batch_sizes"))?;
+        let n = usize::try_from(n).map_err(|_| StoreError::Corrupt("batch_sizes"))?;
+        let data: Vec<u8> = e.try_get("data")?;
+        let samples = chunk::decode(&data)?;
+        match (samples.get(from), samples.get(from + n.max(1) - 1)) {
+            (Some(a), Some(b)) if n > 0 => Some(BatchMeta {
+                n: n as i64,
+                t_first_us: a.t_us,
+                t_last_us: b.t_us,
+            }),
+            _ => return Err(StoreError::Corrupt("session_chunks.batch_sizes")),
+        }
+    } else {
+        None
+    };
+    let same = match stored {
+        Some(m) => m == meta,
+        // A chunk merged before schema version 3 (no batch sizes): the batch was stored
+        // before merging when its time range lies within the chunk's.
+        None => meta.t_first_us >= cf && meta.t_last_us <= cl,
+    };
+    Ok(if same {
+        BatchOutcome::Duplicate
+    } else {
+        BatchOutcome::Conflict
+    })
+}
+
+/// Inserts the session row; `(outcome, created)`.
+pub(super) async fn apply_start(
+    tx: &mut Tx,
+    s: &SessionStart,
+    device: Uuid,
+    patient: Uuid,
+) -> Result<(StartOutcome, bool)> {
+    let row = sqlx::query("SELECT device_id, patient_id FROM sessions WHERE id = $1")
+        .bind(s.session_id.to_string())
+        .fetch_optional(&mut **tx)
+        .await?;
+    if let Some(r) = row {
+        let d: String = r.try_get("device_id")?;
+        let p: String = r.try_get("patient_id")?;
+        let same = d == device.to_string() && p == patient.to_string();
+        return Ok((
+            if same {
+                StartOutcome::Open
+            } else {
+                StartOutcome::Foreign
+            },
+            false,
+        ));
+    }
+    sqlx::query(
+        "INSERT INTO sessions (id, patient_id, device_id, side, exercise, started_at_ms, sample_rate_hz, calibration_quality)
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8)",
+    )
+    .bind(s.session_id.to_string())
+    .bind(patient.to_string())
+    .bind(device.to_string())
+    .bind(s.side.name())
+    .bind(&s.exercise)
+    .bind(s.started_at_unix_ms)
+    .bind(f64::from(s.sample_rate_hz))
+    .bind(f64::from(s.calibration_quality))
+    .execute(&mut **tx)
+    .await?;
+    Ok((StartOutcome::Open, true))
+}
