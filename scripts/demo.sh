@@ -88,9 +88,14 @@ for days in 42 40 37 35 33 30 28 26 23 21 19 16 14 12 9 7 5 2; do
   # Pain eases over the weeks: 6 before / 4 after at the start, 2 / 1 at the end.
   before=$(awk -v d="$days" 'BEGIN { printf "%d", 2 + 4 * (d - 2) / 40 + 0.5 }')
   after=$(awk -v d="$days" 'BEGIN { printf "%d", 1 + 3 * (d - 2) / 40 + 0.5 }')
+  # 9 days ago she exercised at a steel table: the field at the forearm and hand turned
+  # for a minute (that session's Magnetic field section shows it).
+  table=()
+  where=""
+  if [ "$days" = 9 ]; then table=(--simulate-steel-table 30-90); where=", at a steel table from 30 to 90 s"; fi
   "$AGENT" run --simulate plan --speed 0 --pain-before "$before" --pain-after "$after" \
-    --backdate-days "$days" --simulate-rom-scale "$scale" --config-dir "$AGENT_DIR" 2>&1 \
-    | grep -E "Session ended|still queued" | sed "s/^/  $days days ago, range $scale: /" || true
+    --backdate-days "$days" --simulate-rom-scale "$scale" "${table[@]}" --config-dir "$AGENT_DIR" 2>&1 \
+    | grep -E "Session ended|still queued" | sed "s/^/  $days days ago, range $scale$where: /" || true
   n=$((n + 1))
 done
 echo "   $n sessions in $(( $(date +%s) - HISTORY_START )) s"

@@ -97,6 +97,32 @@ pub struct RunArgs {
     /// this many degrees in every repetition (trunk compensation; 0 = upright)
     #[arg(long, default_value_t = 0.0, requires = "simulate", hide = true)]
     pub simulate_trunk_lean: f64,
+    /// For demos and tests with the simulated board: a steel table under the forearm and
+    /// hand from FROM to TO seconds of the simulated patient's motion (`40-110`): the
+    /// field there turned by 40 deg, what the session's Magnetic field section reports
+    #[arg(long, value_name = "FROM-TO", value_parser = parse_span_s, requires = "simulate", hide = true)]
+    pub simulate_steel_table: Option<(f64, f64)>,
+}
+
+/// `FROM-TO` in seconds (`40-110`, `12.5-60`): 0 <= FROM < TO.
+fn parse_span_s(text: &str) -> Result<(f64, f64), String> {
+    let (from, to) = text
+        .split_once('-')
+        .ok_or_else(|| format!("expected FROM-TO in seconds, like 40-110; got {text:?}"))?;
+    let num = |s: &str| {
+        s.trim()
+            .parse::<f64>()
+            .ok()
+            .filter(|v| v.is_finite())
+            .ok_or_else(|| format!("{s:?} is not a number of seconds (in {text:?})"))
+    };
+    let (from, to) = (num(from)?, num(to)?);
+    if !(0.0 <= from && from < to) {
+        return Err(format!(
+            "the span must start at 0 s or later and end after it; got {text:?}"
+        ));
+    }
+    Ok((from, to))
 }
 
 pub fn run(args: &RunArgs) -> anyhow::Result<()> {
@@ -161,7 +187,7 @@ fn engine_config(args: &RunArgs, local_offset_s: Option<i32>) -> anyhow::Result<
             rom_scale: args.simulate_rom_scale,
             trunk_lean_deg: args.simulate_trunk_lean,
             frame_log: None,
-            steel_table_s: None,
+            steel_table_s: args.simulate_steel_table,
         }),
         (None, Some(port)) => BoardSource::Port(port.clone()),
         (None, None) => BoardSource::Detect,
@@ -359,4 +385,25 @@ fn activity_msg(phase: &SessionPhase) -> Option<Msg> {
         SessionPhase::PainAfter => Msg::StatusPainAfter,
         SessionPhase::Finishing => return None,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::parse_span_s;
+
+    #[test]
+    fn a_steel_table_span_parses_and_bad_ones_say_why() {
+        assert_eq!(parse_span_s("40-110"), Ok((40.0, 110.0)));
+        assert_eq!(parse_span_s(" 12.5 - 60 "), Ok((12.5, 60.0)));
+        for (bad, says) in [
+            ("40", "expected FROM-TO"),
+            ("a-110", "not a number"),
+            ("40-inf", "not a number"),
+            ("110-40", "end after it"),
+            ("40-40", "end after it"),
+        ] {
+            let e = parse_span_s(bad).unwrap_err();
+            assert!(e.contains(says), "{bad}: {e}");
+        }
+    }
 }

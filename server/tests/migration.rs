@@ -162,9 +162,7 @@ async fn a_database_of_the_previous_release_is_carried_forward() {
     assert!(db.sets_of(ids[2]).await.unwrap().is_empty());
     // The old cached result is gone; the session's results are computed with sets.
     let s = db.session(ids[0]).await.unwrap().unwrap();
-    let rom = telearm_server::results::session_rom(&db, &s)
-        .await
-        .unwrap();
+    let rom = telearm_server::results::session_rom(&db, &s).await.unwrap();
     assert_eq!(rom.sets.len(), 1);
     assert!(rom.sets[0].completed);
     assert_eq!(rom.sets[0].repetition_count, 6);
@@ -172,8 +170,6 @@ async fn a_database_of_the_previous_release_is_carried_forward() {
     // The unlabelled ("free") session is not attributed: its elbow repetitions could be
     // elbow flexion or hand to mouth (both prescribed, both counted on the elbow).
     let s = db.session(ids[2]).await.unwrap().unwrap();
-    let rom = telearm_server::results::session_rom(&db, &s)
-        .await
-        .unwrap();
+    let rom = telearm_server::results::session_rom(&db, &s).await.unwrap();
     assert!(rom.sets.is_empty(), "{:?}", rom.sets);
 }

@@ -101,13 +101,16 @@ export function progressChart(el, d) {
 }
 
 /**
- * A session's seven angle curves, repetitions marked as vertical lines.
+ * A session's seven angle curves, repetitions marked as vertical lines, the sets as shaded
+ * bands, the magnetic-field spans as hatched strips along the bottom (one lane per sensor).
  * @param {HTMLElement} el
- * @param {{t:number[] (s from start), series:{label:string, values:number[]}[], reps:number[] (s), cursor?:(t:number)=>void}} d
+ * @param {{t:number[] (s from start), series:{label:string, values:number[]}[], reps:number[] (s), spans?:object[],
+ *   field?:{start:number, end:number, lane:number, kind:string, label:string}[] (timeline.js fieldMarks), cursor?:(t:number)=>void}} d
  */
 export function sessionChart(el, d) {
   const reps = d.reps || [];
   const extra = d.spans && d.spans.length ? [spansPlugin(d.spans)] : [];
+  if (d.field && d.field.length) extra.push(fieldPlugin(d.field));
   const marker = {
     hooks: {
       draw: [
@@ -202,6 +205,61 @@ export function spansPlugin(spans) {
             ctx.fillStyle = '#1f2933';
             ctx.fillText(s.label, x0 + 4 * devicePixelRatio, top + 14 * devicePixelRatio);
           });
+          ctx.restore();
+        },
+      ],
+    },
+  };
+}
+
+/**
+ * The magnetic-field spans (timeline.js fieldMarks) as strips along the bottom of a session
+ * chart, one lane per sensor (thorax lowest): red hatching where the field was rejected,
+ * amber where it was bent, each labelled, so that the curves above a strip read as angles
+ * the disturbance may have touched (the Magnetic field section gives the figures).
+ */
+export function fieldPlugin(marks) {
+  const LANE_PX = 15;
+  return {
+    hooks: {
+      draw: [
+        (u) => {
+          const { ctx } = u;
+          const { top, height } = u.bbox;
+          const dpr = devicePixelRatio;
+          ctx.save();
+          ctx.font = `${10 * dpr}px system-ui, sans-serif`;
+          ctx.textBaseline = 'middle';
+          ctx.textAlign = 'left';
+          for (const m of marks) {
+            const x0 = u.valToPos(m.start, 'x', true), x1 = u.valToPos(m.end, 'x', true);
+            const hgt = (LANE_PX - 2) * dpr;
+            const y = top + height - (m.lane + 1) * LANE_PX * dpr;
+            const w = Math.max(1, x1 - x0);
+            const colour = m.kind === 'rejected' ? '180, 35, 24' : '179, 92, 0';
+            ctx.fillStyle = `rgba(${colour}, 0.18)`;
+            ctx.fillRect(x0, y, w, hgt);
+            // hatching: the strip stays legible where curves cross it and in grey print
+            ctx.strokeStyle = `rgba(${colour}, 0.55)`;
+            ctx.lineWidth = 1 * dpr;
+            ctx.beginPath();
+            ctx.rect(x0, y, w, hgt);
+            ctx.save();
+            ctx.clip();
+            for (let x = x0 - hgt; x < x0 + w; x += 7 * dpr) {
+              ctx.moveTo(x, y + hgt);
+              ctx.lineTo(x + hgt, y);
+            }
+            ctx.stroke();
+            ctx.restore();
+            // the label inside the strip, on a light box, squeezed to the strip's length
+            const text = m.label;
+            const tw = Math.min(ctx.measureText(text).width + 6 * dpr, w);
+            ctx.fillStyle = 'rgba(255, 255, 255, 0.85)';
+            ctx.fillRect(x0, y + 1 * dpr, tw, hgt - 2 * dpr);
+            ctx.fillStyle = `rgb(${colour})`;
+            ctx.fillText(text, x0 + 3 * dpr, y + hgt / 2, tw - 6 * dpr);
+          }
           ctx.restore();
         },
       ],

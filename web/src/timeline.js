@@ -13,3 +13,17 @@ export function indexAt(ts, t) {
   return lo;
 }
 
+
+/**
+ * The magnetic-field spans (normaliseField's spans, session clock) as marks on the session
+ * chart, whose x is seconds from the first sample t0: each {start, end, lane, kind, label},
+ * clipped to [0, lastT] (a span the samples do not reach is left out), one lane per
+ * sensor (thorax 0 .. hand 3) so that overlapping spans of two sensors stay apart.
+ * `label(span)` words it ("Forearm: field bent").
+ */
+export function fieldMarks(spans, t0, lastT, label) {
+  const LANE = { thorax: 0, upper_arm: 1, forearm: 2, hand: 3 };
+  return (spans || [])
+    .map((s) => ({ start: Math.max(0, s.startS - t0), end: Math.min(lastT, s.endS - t0), lane: LANE[s.segment] ?? 0, kind: s.kind, label: label(s) }))
+    .filter((m) => Number.isFinite(m.start) && Number.isFinite(m.end) && m.end > m.start);
+}

@@ -4,7 +4,7 @@ import { JOINTS, formatDeg } from '../joints.js';
 import { sessionChart } from '../charts.js';
 import { ArmView } from '../arm3d.js';
 import { segmentsFromAngles } from '../fk.js';
-import { indexAt } from '../timeline.js';
+import { indexAt, fieldMarks } from '../timeline.js';
 import * as api2 from '../api.js';
 import { exerciseName } from '../exercises.js';
 import { pt, ptErrorBox, ptDateTime as fmtDateTime, ptJoint, ptSide, physicianLanguage } from '../i18n.js';
@@ -28,6 +28,7 @@ const QUALITY = { good: 'session.quality.good', fair: 'session.quality.fair', po
 const SOURCE = { marked: 'session.source.marked', migrated: 'session.source.migrated' };
 
 const FIELD_KIND = { rejected: 'session.field.rejected', bent: 'session.field.bent' };
+const FIELD_MARK = { rejected: 'session.field.mark.rejected', bent: 'session.field.mark.bent' };
 const SEGMENT = {
   thorax: 'session.field.segment.thorax', upper_arm: 'session.field.segment.upper_arm',
   forearm: 'session.field.segment.forearm', hand: 'session.field.segment.hand',
@@ -128,6 +129,10 @@ export async function sessionPage(main, { id }) {
     series: JOINTS.map((j) => ({ label: ptJoint(j.key), values: Array.from(samples.angles[j.key]) })),
     reps: repTimes,
     spans,
+    field: fieldMarks(s.field.spans, t0, lastT, (x) => pt('session.field.mark', {
+      sensor: SEGMENT[x.segment] ? pt(SEGMENT[x.segment]) : x.segment,
+      what: FIELD_MARK[x.kind] ? pt(FIELD_MARK[x.kind]) : x.kind,
+    })),
   });
   const arm = new ArmView(stage, { side: s.side, label: pt('session.replay.label') });
   const show = (i) => {
