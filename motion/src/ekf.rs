@@ -18,9 +18,7 @@
 //! Size: over 800 lines, half of it the tests against hand-computed vectors and recordings;
 //! the filter's settings, step and corrections are one struct that is read as a whole.
 
-use nalgebra::{
-    Matrix3, Matrix6, Quaternion, Rotation3, RowVector6, UnitQuaternion, Vector3, Vector6,
-};
+use nalgebra::{Matrix3, Matrix6, Quaternion, Rotation3, UnitQuaternion, Vector3, Vector6};
 
 /// Standard gravity (m/s^2), used to normalise accelerometer noise to direction noise.
 pub const GRAVITY_M_S2: f64 = 9.80665;
@@ -1023,17 +1021,50 @@ impl OrientationFilter {
     /// Scalar measurements of one sensor reading are processed sequentially on the same
     /// linearisation point: `dx` accumulates the correction (the innovation is reduced by
     /// `H dx` of the earlier ones) and is injected once by the caller.
-    fn update_scalar(
+    ///
+    /// This entry point is for a row that touches only the attitude, `h = [h_theta, 0]`
+    /// (the accelerometer's and magnetometer's): `P h^T = P[:, 0..3] h_theta^T` takes 18
+    /// products instead of 36.
+    fn update_attitude(
         &mut self,
         dx: &mut Vector6<f64>,
-        h: &RowVector6<f64>,
+        h_theta: &Vector3<f64>,
         nu: f64,
         r: f64,
         gate_chi2: f64,
     ) {
-        let ph = self.p * h.transpose();
-        let hph = (h * ph)[0];
-        let nu = nu - (h * *dx)[0];
+        let ph: Vector6<f64> = self.p.fixed_columns::<3>(0) * h_theta;
+        let hph = h_theta.dot(&ph.fixed_rows::<3>(0));
+        let hdx = h_theta.dot(&dx.fixed_rows::<3>(0));
+        self.apply_scalar(dx, &ph, hph, nu - hdx, r, gate_chi2);
+    }
+
+    /// [`Self::update_attitude`] for the row `h = e_(3+i)` (bias component `i` measured
+    /// directly): `P h^T` is P's column.
+    fn update_bias_component(
+        &mut self,
+        dx: &mut Vector6<f64>,
+        i: usize,
+        nu: f64,
+        r: f64,
+        gate_chi2: f64,
+    ) {
+        let ph: Vector6<f64> = self.p.column(3 + i).into_owned();
+        let (hph, hdx) = (ph[3 + i], dx[3 + i]);
+        self.apply_scalar(dx, &ph, hph, nu - hdx, r, gate_chi2);
+    }
+
+    /// The common part of the scalar updates, given `ph = P h^T`, `hph = h P h^T` and the
+    /// innovation already reduced by `h dx`.
+    fn apply_scalar(
+        &mut self,
+        dx: &mut Vector6<f64>,
+        ph: &Vector6<f64>,
+        hph: f64,
+        nu: f64,
+        r: f64,
+        gate_chi2: f64,
+    ) {
         let mut s = hph + r;
         if s.is_nan() || s <= 0.0 || !nu.is_finite() {
             return;
@@ -1044,9 +1075,19 @@ impl OrientationFilter {
         }
         // For the gain that is optimal for this (possibly inflated) r, the Joseph form
         // (I - K H) P (I - K H)^T + K r K^T equals P - (P H^T)(P H^T)^T / S exactly; the
-        // latter costs 36 products instead of ~500 and is symmetric by construction.
-        *dx += ph * (nu / s);
-        self.p -= ph * ph.transpose() / s;
+        // latter costs 21 products on the upper triangle (mirrored, so P stays exactly
+        // symmetric) instead of ~500.
+        let k = ph / s;
+        *dx += k * nu;
+        for a in 0..6 {
+            for b in a..6 {
+                let d = k[a] * ph[b];
+                self.p[(a, b)] -= d;
+                if a != b {
+                    self.p[(b, a)] -= d;
+                }
+            }
+        }
     }
 
     /// Bias measurement at rest, eq. (11): the low-passed gyroscope reads the bias.
@@ -1055,10 +1096,8 @@ impl OrientationFilter {
         let r = self.settings.rest_bias_noise_rad_s.powi(2);
         let mut dx = Vector6::zeros();
         for i in 0..3 {
-            let mut h = RowVector6::zeros();
-            h[3 + i] = 1.0;
             let nu = z[i] - self.bias[i];
-            self.update_scalar(&mut dx, &h, nu, r, f64::INFINITY);
+            self.update_bias_component(&mut dx, i, nu, r, f64::INFINITY);
         }
         self.inject(&dx);
     }
@@ -1102,10 +1141,9 @@ impl OrientationFilter {
         let (u1, u2) = orthonormal_pair(&h);
         let mut dx = Vector6::zeros();
         for u in [u1, u2] {
-            let row3 = u.transpose() * hm;
-            let hrow = RowVector6::new(row3[0], row3[1], row3[2], 0.0, 0.0, 0.0);
+            let row3 = (u.transpose() * hm).transpose();
             let innov = u.dot(&nu);
-            self.update_scalar(&mut dx, &hrow, innov, sigma2, st.accel_gate_chi2);
+            self.update_attitude(&mut dx, &row3, innov, sigma2, st.accel_gate_chi2);
         }
         self.inject(&dx);
     }
@@ -1304,7 +1342,6 @@ impl OrientationFilter {
             self.heading_initialised = true;
             return;
         }
-        let hrow = RowVector6::new(up.x, up.y, up.z, 0.0, 0.0, 0.0);
         let dt_reading = if dt > 0.0 {
             dt
         } else {
@@ -1322,7 +1359,7 @@ impl OrientationFilter {
         };
         let r = (st.mag_heading_noise_rad_sqrt_s * noise_factor * trust).powi(2) / dt_reading;
         let mut dx = Vector6::zeros();
-        self.update_scalar(&mut dx, &hrow, nu, r, st.mag_gate_chi2);
+        self.update_attitude(&mut dx, &up, nu, r, st.mag_gate_chi2);
         self.inject(&dx);
     }
 }
