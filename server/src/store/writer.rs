@@ -27,15 +27,16 @@
 //!
 //! Ending a session is a commit of its own here (the end is answered once `ended_at_ms` is
 //! durable). Merging an ended session's batch chunks into deflated chunks of
-//! [`MERGED_CHUNK_SAMPLES`] and computing its ROM happen afterwards in a background task,
-//! so that many sessions ending in the same second cost the agents nothing; the column
+//! [`MERGED_CHUNK_SAMPLES`] and the server's hook after it (its ROM computed and cached)
+//! happen afterwards in a background task, so that many sessions ending in the same second
+//! cost the agents nothing; the column
 //! `sessions.chunks_merged_at_ms` says which sessions are done, and a restart resumes the
 //! rest.
 //!
 //! This module is the group-commit task and the duplicate decisions; the other concerns
-//! are its submodules: [`seq_ranges`] (the stored sequence numbers), [`session_state`]
-//! (a session loaded into the cache, starts), [`compaction`], [`merge`] (and the hook the
-//! server gives it, [`OnMerged`]), [`checkpoint`].
+//! are its private submodules: `seq_ranges` (the stored sequence numbers), `session_state`
+//! (a session loaded into the cache, starts), `compaction`, `merge` (and the hook the
+//! server gives it, [`OnMerged`]), `checkpoint`.
 
 use std::collections::HashMap;
 use std::sync::Arc;
