@@ -250,6 +250,44 @@ impl FromStr for Segment {
     }
 }
 
+/// What was wrong with the magnetic field at a segment's sensor: computed by
+/// telearm-motion's `trust` module, sent by the agent (telearm-wire's `FieldSpan`), stored
+/// and reported by the server. One definition for all three.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FieldKind {
+    /// Its norm or dip left the learned reference: the sensor's filter stopped using it and
+    /// held the heading on the gyroscope (its uncertainty grows with time).
+    Rejected,
+    /// Its direction turned with norm and dip unchanged (a steel table): the filter
+    /// followed it, and the elbow's and wrist's constraint held the forearm's and hand's
+    /// heading instead.
+    Bent,
+}
+
+impl FieldKind {
+    /// Both, in index order.
+    pub const ALL: [FieldKind; 2] = [FieldKind::Rejected, FieldKind::Bent];
+
+    /// The snake_case name (`rejected`, `bent`), on the wire and in storage.
+    pub fn name(self) -> &'static str {
+        match self {
+            FieldKind::Rejected => "rejected",
+            FieldKind::Bent => "bent",
+        }
+    }
+
+    /// Position in [`FieldKind::ALL`].
+    pub const fn index(self) -> usize {
+        self as usize
+    }
+
+    /// The kind named `name` (as printed by [`FieldKind::name`]).
+    pub fn from_name(name: &str) -> Option<FieldKind> {
+        FieldKind::ALL.into_iter().find(|k| k.name() == name)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -28,6 +28,7 @@
 //! correction the joints applied. Which angles a span touches is the segment's
 //! ([`telearm_body::Segment::joints`]).
 
+pub use telearm_body::FieldKind;
 use telearm_body::{SEGMENT_COUNT, Segment};
 
 /// Thresholds of [`FieldTrust`]. The defaults were chosen on the simulator's long
@@ -52,25 +53,6 @@ impl Default for TrustSettings {
             bent_from_deg: 8.0,
             bent_until_deg: 5.0,
             min_span_s: 2.0,
-        }
-    }
-}
-
-/// What was wrong with a segment's field.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum FieldKind {
-    /// Norm or dip off the reference: the filter held the heading on the gyroscope.
-    Rejected,
-    /// The direction turned unseen by the filter: the joints held the heading.
-    Bent,
-}
-
-impl FieldKind {
-    /// Wire and storage name.
-    pub fn name(self) -> &'static str {
-        match self {
-            FieldKind::Rejected => "rejected",
-            FieldKind::Bent => "bent",
         }
     }
 }
@@ -117,7 +99,7 @@ struct Open {
 #[derive(Debug, Clone, PartialEq)]
 pub struct FieldTrust {
     settings: TrustSettings,
-    /// Open span per segment and kind (index: [`FieldKind`] as 0 rejected, 1 bent).
+    /// Open span per segment and kind ([`FieldKind::index`]).
     open: [[Option<Open>; 2]; SEGMENT_COUNT],
 }
 
@@ -193,11 +175,8 @@ impl FieldTrust {
     pub fn finish(&mut self) -> Vec<FieldSpan> {
         let mut ended = Vec::new();
         for segment in Segment::ALL {
-            for (slot, kind) in [FieldKind::Rejected, FieldKind::Bent]
-                .into_iter()
-                .enumerate()
-            {
-                if let Some(open) = self.open[segment.index()][slot].take() {
+            for kind in FieldKind::ALL {
+                if let Some(open) = self.open[segment.index()][kind.index()].take() {
                     self.emit(segment, kind, open, &mut ended);
                 }
             }
@@ -216,11 +195,7 @@ impl FieldTrust {
         offset_deg: f64,
         ended: &mut Vec<FieldSpan>,
     ) {
-        let slot = match kind {
-            FieldKind::Rejected => 0,
-            FieldKind::Bent => 1,
-        };
-        let open = &mut self.open[segment.index()][slot];
+        let open = &mut self.open[segment.index()][kind.index()];
         match (active, open.as_mut()) {
             (true, Some(o)) => {
                 o.last_s = t_s;

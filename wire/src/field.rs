@@ -7,37 +7,7 @@
 use serde::{Deserialize, Serialize};
 use uuid::Uuid;
 
-use super::{Segment, WireError, limits};
-
-/// What was wrong with the field at a sensor.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum FieldKind {
-    /// Its norm or dip left the learned reference: the sensor's filter stopped using it and
-    /// held the heading on the gyroscope (its uncertainty grows with time).
-    Rejected,
-    /// Its direction turned with norm and dip unchanged (a steel table): the filter
-    /// followed it, and the elbow's and wrist's constraint held the forearm's and hand's
-    /// heading instead.
-    Bent,
-}
-
-impl FieldKind {
-    /// The snake_case name (`rejected`, `bent`).
-    pub fn name(self) -> &'static str {
-        match self {
-            FieldKind::Rejected => "rejected",
-            FieldKind::Bent => "bent",
-        }
-    }
-
-    /// The kind named `name`.
-    pub fn from_name(name: &str) -> Option<FieldKind> {
-        [FieldKind::Rejected, FieldKind::Bent]
-            .into_iter()
-            .find(|k| k.name() == name)
-    }
-}
+use super::{FieldKind, Segment, WireError, limits};
 
 /// One period of an untrusted field at one sensor.
 ///

@@ -36,7 +36,7 @@ pub mod binary;
 pub mod field;
 pub mod sets;
 
-pub use field::{FieldKind, FieldSpan};
+pub use field::FieldSpan;
 pub use sets::{DevicePlan, PainPhase, PainReport, PlanItem, SetEnd, SetPlan, SetStart};
 
 use std::fmt;
@@ -143,7 +143,7 @@ pub mod close_code {
 
 /// The joints, sides and segments named in these messages: one definition for the whole
 /// project (the `telearm-body` crate), re-exported so both sides of the wire name them here.
-pub use telearm_body::{JOINT_COUNT, Joint, SEGMENT_COUNT, Segment, Side, UnknownName};
+pub use telearm_body::{FieldKind, JOINT_COUNT, Joint, SEGMENT_COUNT, Segment, Side, UnknownName};
 /// The exercises and the pain scale: one definition (the `telearm-exercise` crate).
 pub use telearm_exercise::{ExerciseId, clinical::PainScore};
 

@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 use telearm_motion::joints::{Joint, Side};
 use telearm_motion::repetitions::{RepetitionConfig, detect_repetitions};
 use telearm_motion::trust::{self, FieldTrust, TrustInput};
-use telearm_wire::{AgentMessage, Batch, FieldKind, FieldSpan, SessionStart};
+use telearm_wire::{AgentMessage, Batch, FieldSpan, SessionStart};
 use uuid::Uuid;
 
 use crate::pipeline::{Step, StepOutput};
@@ -319,10 +319,7 @@ impl SessionRecorder {
                 session_id: self.id,
                 span_index: self.next_span_index,
                 segment: span.segment,
-                kind: match span.kind {
-                    trust::FieldKind::Rejected => FieldKind::Rejected,
-                    trust::FieldKind::Bent => FieldKind::Bent,
-                },
+                kind: span.kind,
                 start_t_us: to_us(span.start_s),
                 end_t_us: to_us(span.end_s),
                 peak_heading_sigma_deg: span.peak_sigma_deg.clamp(0.0, 180.0) as f32,
@@ -352,6 +349,7 @@ mod tests {
     use super::*;
     use nalgebra::UnitQuaternion;
     use telearm_motion::joints::ArmPose;
+    use telearm_wire::FieldKind;
     use telearm_wire::Segment;
 
     /// A 9D step at board time `t_s` whose forearm joint offset is `offset_deg`.
