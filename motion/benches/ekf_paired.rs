@@ -9,71 +9,12 @@
 //! table of median times, updates per second and the median and quartiles of the ratios.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-#[path = "../tests/broad_support/mod.rs"]
-mod broad_support;
+mod filters;
 
 use std::hint::black_box;
 use std::time::Instant;
 
-use nalgebra::Vector3;
-use telearm_motion::ekf::{FilterSettings, ImuSample, OrientationFilter};
-
-fn samples() -> (Vec<ImuSample>, f64, &'static str) {
-    if let Some(dir) = broad_support::broad_dir() {
-        let t = broad_support::load_trial(&dir, "06_undisturbed_fast_rotation_A");
-        let n = t.imu.len().min(50_000);
-        return (t.imu[..n].to_vec(), t.dt_s, "BROAD 06");
-    }
-    let dt = 0.0035;
-    let v = (0..50_000)
-        .map(|i| {
-            let t = i as f64 * dt;
-            ImuSample {
-                t_s: t,
-                gyro_rad_s: Vector3::new((t * 1.3).sin(), (t * 0.7).cos(), 0.3),
-                accel_m_s2: Vector3::new(0.5 * t.sin(), 0.2, 9.8),
-                mag: Some(Vector3::new(20.0, 5.0 * t.cos(), -35.0)),
-            }
-        })
-        .collect();
-    (v, dt, "synthetic (BROAD not found)")
-}
-
-fn ours(data: &[ImuSample], use_mag: bool) -> f64 {
-    let mut f = OrientationFilter::new(FilterSettings {
-        use_magnetometer: use_mag,
-        ..FilterSettings::default()
-    });
-    let mut acc = 0.0;
-    for s in data {
-        acc += f.update(black_box(s)).w;
-    }
-    acc
-}
-
-fn vqf(data: &[ImuSample], dt: f64, use_mag: bool) -> f64 {
-    let mut v = vqf_rs::VQF::new(dt, None, None, None);
-    let mut acc = 0.0;
-    for s in data {
-        let s = black_box(s);
-        let m = if use_mag {
-            s.mag.map(|m| [m.x, m.y, m.z])
-        } else {
-            None
-        };
-        v.update(
-            [s.gyro_rad_s.x, s.gyro_rad_s.y, s.gyro_rad_s.z],
-            [s.accel_m_s2.x, s.accel_m_s2.y, s.accel_m_s2.z],
-            m,
-        );
-        acc += if use_mag {
-            v.quat_9d().0
-        } else {
-            v.quat_6d().0
-        };
-    }
-    acc
-}
+use filters::{ours, samples, vqf};
 
 fn time_s(f: impl FnOnce() -> f64) -> f64 {
     let t = Instant::now();
