@@ -396,23 +396,19 @@ fn kfold(dir: &std::path::Path, names: &[String], k: usize, trust: bool) {
             && (!trust || (c.trust_tau_s - def.mag_trust_tau_s).abs() < 1e-12)
     };
     let all: Vec<usize> = (0..grid.len()).collect();
+    // The grid's candidates that `keep` accepts.
+    let pick = |keep: &dyn Fn(&Candidate) -> bool| -> Vec<usize> {
+        (0..grid.len()).filter(|&i| keep(&grid[i])).collect()
+    };
     let procedures = if trust {
         vec![
             Procedure {
                 name: "defaults (no tuning)",
-                candidates: all
-                    .iter()
-                    .copied()
-                    .filter(|&i| is_default(&grid[i]))
-                    .collect(),
+                candidates: pick(&|c| is_default(c)),
             },
             Procedure {
                 name: "tune acc/mag noise, no trust (gyro 1e-3, undisturbed 0.5 s)",
-                candidates: all
-                    .iter()
-                    .copied()
-                    .filter(|&i| grid[i].trust_tau_s == 0.0)
-                    .collect(),
+                candidates: pick(&|c| c.trust_tau_s == 0.0),
             },
             Procedure {
                 name: "tune acc/mag noise and the trust time (gyro 1e-3, undisturbed 0.5 s)",
@@ -423,19 +419,11 @@ fn kfold(dir: &std::path::Path, names: &[String], k: usize, trust: bool) {
         vec![
             Procedure {
                 name: "defaults with the trust off (no tuning)",
-                candidates: all
-                    .iter()
-                    .copied()
-                    .filter(|&i| is_default(&grid[i]))
-                    .collect(),
+                candidates: pick(&|c| is_default(c)),
             },
             Procedure {
                 name: "datasheet gyro noise, tune acc/mag noise and the undisturbed time",
-                candidates: all
-                    .iter()
-                    .copied()
-                    .filter(|&i| (grid[i].gyro_noise - datasheet_gyro).abs() < 1e-12)
-                    .collect(),
+                candidates: pick(&|c| (c.gyro_noise - datasheet_gyro).abs() < 1e-12),
             },
             Procedure {
                 name: "tune all four",
@@ -446,11 +434,7 @@ fn kfold(dir: &std::path::Path, names: &[String], k: usize, trust: bool) {
                 // is searched, the folds without stationary magnets pick 0 s, and that choice
                 // costs the held-out stationary-magnet trials.
                 name: "tune the three noise densities, undisturbed time fixed at VQF's 0.5 s",
-                candidates: all
-                    .iter()
-                    .copied()
-                    .filter(|&i| (grid[i].min_undisturbed_s - 0.5).abs() < 1e-12)
-                    .collect(),
+                candidates: pick(&|c| (c.min_undisturbed_s - 0.5).abs() < 1e-12),
             },
         ]
     };
