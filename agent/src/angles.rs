@@ -222,6 +222,14 @@ fn write_angles<W: Write>(
                 )
                 .into());
         }
+        if rows == 0 && sample.mag.is_none() {
+            // A recording without magnetometer columns runs 6D: the sensors share no
+            // heading, and the forward raise aligns them (shared_heading).
+            sink.calibrator = SegmentCalibrator::new(SegmentCalibrationConfig {
+                shared_heading: false,
+                ..sink.calibrator.config().clone()
+            });
+        }
         *slot = Some(filters[segment.index()].update(&sample));
         step.line = line;
         rows += 1;

@@ -111,7 +111,15 @@ impl<C: SensorCorrection> LivePipeline<C> {
             last_t_s: [None; SEGMENT_COUNT],
             fresh: [false; SEGMENT_COUNT],
             first_t_s: None,
-            angles: AnglePipeline::new(side, SegmentCalibrationConfig::default()),
+            // 6D: each filter has its own heading; the forward raise aligns the forearm's
+            // and hand's with the upper arm's (SegmentCalibrationConfig::shared_heading).
+            angles: AnglePipeline::new(
+                side,
+                SegmentCalibrationConfig {
+                    shared_heading: settings.use_magnetometer,
+                    ..SegmentCalibrationConfig::default()
+                },
+            ),
         }
     }
 

@@ -78,6 +78,12 @@ pub struct SegmentCalibrationConfig {
     /// Largest disagreement of forearm and hand with the upper arm (rotation angle; for
     /// the forearm also the axis), deg: elbow and wrist straight.
     pub max_bend_deg: f64,
+    /// Whether the orientation filters share one heading. True in 9D (the magnetic north:
+    /// every sensor's world frame is the same). False in 6D: each filter starts from its
+    /// own arbitrary heading, so each sensor's world frame is turned about the vertical
+    /// by its own unknown angle; the raise then gives the forearm's and hand's turn
+    /// relative to the upper arm's ([`SegmentMounting::heading_alignment_rad`]). Default true.
+    pub shared_heading: bool,
 }
 
 impl Default for SegmentCalibrationConfig {
@@ -95,6 +101,7 @@ impl Default for SegmentCalibrationConfig {
             lowered_deg: 20.0,
             max_axis_wander_deg: 15.0,
             max_bend_deg: 25.0,
+            shared_heading: true,
         }
     }
 }
@@ -149,21 +156,34 @@ pub enum CalibrationError {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SegmentMounting {
     pub sensor_to_segment: [UnitQuaternion<f64>; 4],
+    /// Each sensor's world frame turned into the upper arm's: a rotation `A = Rz(psi)`
+    /// about the vertical, `q_W,S = A q_W',S`; `psi` in rad (0 with `shared_heading`, and
+    /// always for the thorax and upper arm). Without a common heading (6D) the forward raise gives it for
+    /// the forearm and hand: the straight arm swings all three about one horizontal axis,
+    /// and each sensor sees that axis in its own world frame turned by its own heading.
+    pub heading_alignment_rad: [f64; 4],
     /// Peak upper-arm rotation of the forward raise, deg (for the calibration report).
     pub raise_peak_deg: f64,
 }
 
 impl SegmentMounting {
-    /// Segment orientations `q_W,seg = q_W,S q_S,seg` from the four sensor orientations.
+    /// Segment orientations `q_W,seg = A q_W',S q_S,seg` from the four sensor
+    /// orientations (`A`: [`SegmentMounting::heading_alignment_rad`]).
     pub fn segments(&self, sensors: &[UnitQuaternion<f64>; 4]) -> SegmentOrientations {
         let m = &self.sensor_to_segment;
+        let a = self.heading_alignment_rad.map(yaw);
         SegmentOrientations {
-            thorax: sensors[0] * m[0],
-            upper_arm: sensors[1] * m[1],
-            forearm: sensors[2] * m[2],
-            hand: sensors[3] * m[3],
+            thorax: a[0] * sensors[0] * m[0],
+            upper_arm: a[1] * sensors[1] * m[1],
+            forearm: a[2] * sensors[2] * m[2],
+            hand: a[3] * sensors[3] * m[3],
         }
     }
+}
+
+/// A rotation about the world's vertical by `rad`.
+fn yaw(rad: f64) -> UnitQuaternion<f64> {
+    UnitQuaternion::from_axis_angle(&Vector3::z_axis(), rad)
 }
 
 /// Where the calibration stands after a sample.
@@ -211,9 +231,15 @@ enum State {
     },
     Raise {
         reference: PoseReference,
+        /// The pose's reference window (raw `q_W,S`) and its time span, s: the reference
+        /// is computed again from it once the raise has given the headings (6D).
+        pose_window: Vec<[UnitQuaternion<f64>; 4]>,
+        pose_span_s: (f64, f64),
         onset_s: f64,
         peak_rad: f64,
         samples: Vec<RaiseSample>,
+        /// The raise's raw `q_W,S`, one per entry of `samples`.
+        raw: Vec<[UnitQuaternion<f64>; 4]>,
     },
     Finished(Result<SegmentMounting, CalibrationError>),
 }
@@ -408,9 +434,12 @@ impl SegmentCalibrator {
                         let peak_rad = sample.angle_rad[0];
                         self.state = State::Raise {
                             reference,
+                            pose_window: window.into_iter().copied().collect(),
+                            pose_span_s: (begin_s, end_s),
                             onset_s: t,
                             peak_rad,
                             samples: vec![sample],
+                            raw: vec![*sensors],
                         };
                         CalibrationProgress::Raising {
                             peak_deg: peak_rad.to_degrees(),
@@ -424,17 +453,20 @@ impl SegmentCalibrator {
                 onset_s,
                 peak_rad,
                 samples,
+                raw,
+                ..
             } => {
                 let sample = raise_sample(reference, sensors);
                 let angle = sample.angle_rad[0];
                 let peak_deg = peak_rad.to_degrees();
                 let lowered = peak_deg >= cfg.min_raise_deg && angle.to_degrees() < cfg.lowered_deg;
                 if lowered || t > *onset_s + cfg.raise_window_s {
-                    let result = evaluate_raise(reference, *peak_rad, samples, &cfg);
+                    let result = self.evaluate();
                     return self.finish(result);
                 }
                 *peak_rad = peak_rad.max(angle);
                 samples.push(sample);
+                raw.push(*sensors);
                 CalibrationProgress::Raising {
                     peak_deg: peak_rad.to_degrees(),
                 }
@@ -451,17 +483,94 @@ impl SegmentCalibrator {
         };
         let result = match &self.state {
             State::Finished(result) => result.clone(),
-            State::Raise {
-                reference,
-                peak_rad,
-                samples,
-                ..
-            } => evaluate_raise(reference, *peak_rad, samples, &self.config),
+            State::Raise { .. } => self.evaluate(),
             _ => Err(CalibrationError::EndedDuringCalibration { duration_s }),
         };
         self.state = State::Finished(result.clone());
         result
     }
+
+    /// The mounting from the pose and the raise seen so far (in the `Raise` state). With
+    /// `shared_heading` off, the forearm's and hand's world frames are first turned into
+    /// the upper arm's (`heading_alignment`) and the pose and raise are read again
+    /// through that turn; then the same checks and frames as with a common heading.
+    fn evaluate(&self) -> Result<SegmentMounting, CalibrationError> {
+        let State::Raise {
+            reference,
+            pose_window,
+            pose_span_s,
+            peak_rad,
+            samples,
+            raw,
+            ..
+        } = &self.state
+        else {
+            return Err(CalibrationError::EndedDuringCalibration {
+                duration_s: self.last_t_s.unwrap_or(0.0) - self.t0_s.unwrap_or(0.0),
+            });
+        };
+        let cfg = &self.config;
+        if cfg.shared_heading {
+            return evaluate_raise(reference, *peak_rad, samples, cfg);
+        }
+        let alignment_rad = heading_alignment(reference, *peak_rad, samples, raw);
+        let alignment = alignment_rad.map(yaw);
+        let align = |q: &[UnitQuaternion<f64>; 4]| -> [UnitQuaternion<f64>; 4] {
+            std::array::from_fn(|i| alignment[i] * q[i])
+        };
+        let window: Vec<[UnitQuaternion<f64>; 4]> = pose_window.iter().map(align).collect();
+        let window: Vec<&[UnitQuaternion<f64>; 4]> = window.iter().collect();
+        let reference = pose_reference(&window, pose_span_s.0, pose_span_s.1, cfg)?;
+        let samples: Vec<RaiseSample> = raw
+            .iter()
+            .map(|q| raise_sample(&reference, &align(q)))
+            .collect();
+        let mounting = evaluate_raise(&reference, *peak_rad, &samples, cfg)?;
+        Ok(SegmentMounting {
+            heading_alignment_rad: alignment_rad,
+            ..mounting
+        })
+    }
+}
+
+/// Without a common heading (6D): the turn about the vertical that takes each arm
+/// sensor's world frame into the upper arm's, from the forward raise. The straight arm
+/// swings about one horizontal axis `a`; a sensor whose world frame is turned by `psi`
+/// sees the swing of its segment's long axis `d` (vertical in the pose: `d0 = z`) about
+/// `Rz(-psi) a`. So over the raise's upper half (well-defined swings) the mean swing axis
+/// `a_i = mean(z x d_i)` of each sensor gives `psi_i = atan2(z . (a_i x a_ua), a_i . a_ua)`,
+/// and `Rz(psi_i) a_i = a_ua`. The thorax does not move in the raise and the upper arm is
+/// the reference: theirs stay identity (the thorax's turn is absorbed by its mounting,
+/// exact while the trunk keeps the pose's lean; docs/joint-angles.md, 6D).
+fn heading_alignment(
+    reference: &PoseReference,
+    peak_rad: f64,
+    samples: &[RaiseSample],
+    raw: &[[UnitQuaternion<f64>; 4]],
+) -> [f64; 4] {
+    let mut axes = [Vector3::zeros(); 4];
+    for (sample, q) in samples.iter().zip(raw) {
+        if sample.angle_rad[0] < 0.5 * peak_rad {
+            continue;
+        }
+        for i in 1..4 {
+            let d = q[i] * reference.vertical_s[i];
+            axes[i] += Vector3::z()
+                .cross(&d)
+                .try_normalize(1e-6)
+                .unwrap_or_default();
+        }
+    }
+    let mut alignment = [0.0; 4];
+    let reference_axis = axes[1];
+    for (psi, axis) in alignment.iter_mut().zip(&axes).skip(2) {
+        if axis.norm() > 1e-9 && reference_axis.norm() > 1e-9 {
+            *psi = Vector3::z()
+                .dot(&axis.cross(&reference_axis))
+                .atan2(axis.dot(&reference_axis));
+        }
+    }
+    alignment
 }
 
 fn relative_to_thorax(sensors: &[UnitQuaternion<f64>; 4], i: usize) -> UnitQuaternion<f64> {
@@ -615,6 +724,7 @@ fn evaluate_raise(
     }
     Ok(SegmentMounting {
         sensor_to_segment,
+        heading_alignment_rad: [0.0; 4],
         raise_peak_deg: peak_deg,
     })
 }
@@ -927,6 +1037,69 @@ mod tests {
         }
     }
 
+    /// 6D: every sensor's world frame turned about the vertical by its own angle (each
+    /// filter starts from its own heading). With `shared_heading` off the raise aligns
+    /// the forearm and hand with the upper arm, the thorax's turn goes into its mounting,
+    /// and with the trunk still the angles are exact; with a common heading assumed the
+    /// same recording is refused as a bent arm.
+    #[test]
+    fn six_d_headings_are_aligned_by_the_raise() {
+        let mut rng = Rng(11);
+        for case in 0..12 {
+            let side = if case % 2 == 0 {
+                Side::Right
+            } else {
+                Side::Left
+            };
+            let mounts: [UnitQuaternion<f64>; 4] = std::array::from_fn(|_| rng.rotation());
+            let facing = rng.uniform(-3.1, 3.1);
+            let mut turns: [f64; 4] = std::array::from_fn(|_| rng.uniform(-3.1, 3.1));
+            // Far enough from the upper arm's that a common heading cannot pass.
+            turns[2] = turns[1] + rng.uniform(0.6, 2.5);
+            let angles = protocol(90.0, elbow_and_shoulder_exercise);
+            let mut rec = record(15.0, side, facing, &mounts, |t| {
+                (ArmPose::from_angles(angles(t)), UnitQuaternion::identity())
+            });
+            for q in &mut rec.sensors {
+                for (q, turn) in q.iter_mut().zip(turns) {
+                    *q = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), turn) * *q;
+                }
+            }
+            let six_d = SegmentCalibrationConfig {
+                shared_heading: false,
+                ..SegmentCalibrationConfig::default()
+            };
+            let (mounting, poses) = offline_arm_poses(&rec.t, &rec.sensors, side, six_d).unwrap();
+            for i in 1..4 {
+                let err = mounting.sensor_to_segment[i]
+                    .angle_to(&mounts[i])
+                    .to_degrees();
+                assert!(
+                    err < 1e-6,
+                    "case {case} segment {i}: mounting off by {err} deg"
+                );
+                // The alignment undoes the turn relative to the upper arm's.
+                let want = yaw(turns[1] - turns[i]);
+                let err = yaw(mounting.heading_alignment_rad[i])
+                    .angle_to(&want)
+                    .to_degrees();
+                assert!(
+                    err < 1e-6,
+                    "case {case} segment {i}: alignment off by {err} deg"
+                );
+            }
+            let err = max_error_deg(&rec, &poses);
+            assert!(err < 1e-6, "case {case}: angle error {err} deg");
+            assert!(
+                matches!(
+                    offline_arm_poses(&rec.t, &rec.sensors, side, Default::default()),
+                    Err(CalibrationError::ArmNotStraight { .. })
+                ),
+                "case {case}: a common heading was assumed and passed"
+            );
+        }
+    }
+
     /// The live pipeline reports progress through the protocol, then angles from the
     /// sample that completes the calibration, equal to the offline ones.
     #[test]
@@ -977,18 +1150,20 @@ mod tests {
         angles: impl Fn(f64) -> JointAngles,
         duration_s: f64,
     ) -> Result<SegmentMounting, CalibrationError> {
+        calibrate_with(angles, duration_s, SegmentCalibrationConfig::default())
+    }
+
+    fn calibrate_with(
+        angles: impl Fn(f64) -> JointAngles,
+        duration_s: f64,
+        config: SegmentCalibrationConfig,
+    ) -> Result<SegmentMounting, CalibrationError> {
         let mut rng = Rng(3);
         let mounts: [UnitQuaternion<f64>; 4] = std::array::from_fn(|_| rng.rotation());
         let rec = record(duration_s, Side::Right, 0.3, &mounts, |t| {
             (ArmPose::from_angles(angles(t)), UnitQuaternion::identity())
         });
-        offline_arm_poses(
-            &rec.t,
-            &rec.sensors,
-            Side::Right,
-            SegmentCalibrationConfig::default(),
-        )
-        .map(|(m, _)| m)
+        offline_arm_poses(&rec.t, &rec.sensors, Side::Right, config).map(|(m, _)| m)
     }
 
     fn still(_: f64) -> JointAngles {
@@ -1118,30 +1293,41 @@ mod tests {
 
     #[test]
     fn bent_elbow_or_wrist_is_reported() {
-        let elbow = |t: f64| {
-            let mut a = protocol(90.0, still)(t);
-            a.elbow_flexion_deg = a.shoulder_flexion_deg * 0.5;
-            a
-        };
-        match calibrate(elbow, 10.0) {
-            Err(CalibrationError::ArmNotStraight { segment, bend_deg }) => {
-                assert_eq!(segment, Segment::Forearm);
-                assert!(bend_deg > 40.0, "{bend_deg}");
+        // With a common heading and without (6D: the raise's heading alignment must not
+        // hide a bend).
+        for shared_heading in [true, false] {
+            let config = SegmentCalibrationConfig {
+                shared_heading,
+                ..SegmentCalibrationConfig::default()
+            };
+            let elbow = |t: f64| {
+                let mut a = protocol(90.0, still)(t);
+                a.elbow_flexion_deg = a.shoulder_flexion_deg * 0.5;
+                a
+            };
+            match calibrate_with(elbow, 10.0, config.clone()) {
+                Err(CalibrationError::ArmNotStraight { segment, bend_deg }) => {
+                    assert_eq!(segment, Segment::Forearm);
+                    assert!(bend_deg > 40.0, "{bend_deg}");
+                }
+                other => panic!("shared heading {shared_heading}: {other:?}"),
             }
-            other => panic!("{other:?}"),
+            let wrist = |t: f64| {
+                let mut a = protocol(90.0, still)(t);
+                a.wrist_flexion_deg = a.shoulder_flexion_deg * 0.6;
+                a
+            };
+            assert!(
+                matches!(
+                    calibrate_with(wrist, 10.0, config),
+                    Err(CalibrationError::ArmNotStraight {
+                        segment: Segment::Hand,
+                        ..
+                    })
+                ),
+                "shared heading {shared_heading}"
+            );
         }
-        let wrist = |t: f64| {
-            let mut a = protocol(90.0, still)(t);
-            a.wrist_flexion_deg = a.shoulder_flexion_deg * 0.6;
-            a
-        };
-        assert!(matches!(
-            calibrate(wrist, 10.0),
-            Err(CalibrationError::ArmNotStraight {
-                segment: Segment::Hand,
-                ..
-            })
-        ));
     }
 
     #[test]

@@ -55,9 +55,10 @@ pub struct BoardSetup {
 /// The board's calibration decides the filter mode: with a magnetometer calibration the
 /// filters use the magnetometer (9D, common heading); without one the raw field is
 /// dominated by hard iron (up to +-75 uT against the Earth's ~50 uT) and would mislead
-/// the heading, so the filters run 6D: the segment calibration makes every angle 0 in
-/// the pose, but the sensors share no heading, and in motion several angles are off
-/// (docs/joint-angles.md).
+/// the heading, so the filters run 6D: the sensors share no heading; the segment
+/// calibration's raise aligns the forearm's and hand's with the upper arm's, but the
+/// thorax's and the gyroscopes' drift are left, and in motion several angles are off
+/// (docs/joint-angles.md, 6D).
 pub fn pipeline_for_board(
     dir: &std::path::Path,
     device_id: u64,
