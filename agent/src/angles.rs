@@ -12,6 +12,10 @@
 //! the final calibration applied retroactively (the rows are held until the calibration
 //! completes, then written); every complete t gets a row. The live pipeline outputs
 //! angles only from the sample that completes the calibration.
+//!
+//! A recording whose first row has empty magnetometer cells runs 6D: the filters share no
+//! heading, and the forward raise aligns the forearm's and hand's with the upper arm's
+//! (`SegmentCalibrationConfig::shared_heading`; docs/joint-angles.md, 6D).
 
 use std::io::{BufWriter, Write};
 use std::path::Path;
@@ -29,7 +33,8 @@ use crate::fuse::read_imu_sample;
 
 #[derive(clap::Args)]
 pub struct AnglesArgs {
-    /// Input recording CSV: t,segment,gx,gy,gz,ax,ay,az,mx,my,mz
+    /// Input recording CSV: t,segment,gx,gy,gz,ax,ay,az,mx,my,mz (leave mx,my,mz empty
+    /// for a recording without magnetometer: 6D)
     #[arg(long)]
     pub input: std::path::PathBuf,
     /// Output joint-angle CSV (degrees)
@@ -384,6 +389,43 @@ mod tests {
             // The peaks are there.
             let peak_elbow = rows.iter().map(|r| r[4]).fold(f64::MIN, f64::max);
             assert!((peak_elbow - 100.0).abs() < 2.0, "{peak_elbow}");
+        }
+    }
+
+    /// Without magnetometer columns the filters run 6D, each from its own heading (the
+    /// mountings here differ by tens of degrees about the vertical): the forward raise
+    /// aligns them. Without the alignment the calibration refuses the raise ("the forearm
+    /// did not move with the upper arm"). What is left is the gyroscopes' drift about the
+    /// vertical (a 0.5-0.9 dps bias here, learned only in the 2 s pose): measured RMSE
+    /// shoulder rotation 2.75 and pronation 3.48 deg against 1.49 and 1.31 with the
+    /// magnetometer, every other angle within 0.4.
+    #[test]
+    fn recording_without_magnetometer_is_aligned_by_the_raise() {
+        for side in [Side::Right, Side::Left] {
+            let csv: String = synthetic_csv(side)
+                .lines()
+                .enumerate()
+                .map(|(i, l)| {
+                    if i == 0 {
+                        format!("{l}\n")
+                    } else {
+                        let cells: Vec<&str> = l.split(',').collect();
+                        format!("{},,,\n", cells[..8].join(","))
+                    }
+                })
+                .collect();
+            let rows = parse(&run_on(&csv, side).unwrap());
+            assert_eq!(rows.len(), 1400);
+            let mut sum_sq = [0.0f64; 7];
+            for row in &rows {
+                let want = truth(row[0]).to_array();
+                for j in 0..7 {
+                    sum_sq[j] += (row[1 + j] - want[j]).powi(2);
+                }
+            }
+            let rmse = sum_sq.map(|s| (s / rows.len() as f64).sqrt());
+            println!("{side} 6D: RMSE {rmse:.2?}");
+            assert!(rmse.iter().all(|e| *e < 5.0), "{side} 6D: RMSE {rmse:?}");
         }
     }
 
