@@ -476,7 +476,12 @@ async fn read_loop(
                 }
                 match state
                     .writer
-                    .start_session(start.clone(), device.id, device.patient_id)
+                    .start_session(
+                        start.clone(),
+                        device.id,
+                        device.patient_id,
+                        version.unwrap_or(telearm_wire::PROTOCOL_VERSION),
+                    )
                     .await
                 {
                     Ok(rx) => Out::Start(rx, start),

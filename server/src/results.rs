@@ -39,6 +39,7 @@ pub async fn session_rom(db: &Db, s: &SessionRow) -> Result<SessionRom, StoreErr
     let targets = plan.as_ref().map(|p| p.targets.clone()).unwrap_or_default();
     let rate = s.sample_rate_hz;
     let cal = s.calibration_quality;
+    let measured = rom::field::FieldMeasured::of(s.agent_protocol, cal);
     let side = s.side;
     let ended = s.ended_at_ms.is_some();
     let r = tokio::task::spawn_blocking(move || {
@@ -48,7 +49,7 @@ pub async fn session_rom(db: &Db, s: &SessionRow) -> Result<SessionRom, StoreErr
             .first()
             .zip(samples.last())
             .map(|(a, b)| (a.t_us as f64 / 1e6, b.t_us as f64 / 1e6));
-        rom::field::add_field(&mut r, &field_spans, range);
+        rom::field::add_field(&mut r, measured, &field_spans, range);
         r
     })
     .await

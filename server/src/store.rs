@@ -270,6 +270,9 @@ pub struct SessionRow {
     pub sample_rate_hz: f64,
     /// Agent's calibration quality 0..1.
     pub calibration_quality: f64,
+    /// The protocol version of the agent that started it (None: stored before schema
+    /// version 8 kept it).
+    pub agent_protocol: Option<u32>,
     /// Pain before the session (0-10), as the patient rated it.
     pub pain_before: Option<i64>,
     /// Pain after the session (0-10).
@@ -326,6 +329,10 @@ fn session_from_row(r: &AnyRow) -> Result<SessionRow> {
         ended_at_ms: r.try_get("ended_at_ms")?,
         sample_rate_hz: r.try_get("sample_rate_hz")?,
         calibration_quality: r.try_get("calibration_quality")?,
+        agent_protocol: r
+            .try_get::<Option<i64>, _>("agent_protocol")?
+            .map(|v| u32::try_from(v).map_err(|_| StoreError::Corrupt("sessions.agent_protocol")))
+            .transpose()?,
         pain_before: r.try_get("pain_before")?,
         pain_after: r.try_get("pain_after")?,
     })
@@ -352,7 +359,7 @@ pub struct AuditEntry {
     pub detail: String,
 }
 
-const SESSION_COLS: &str = "id, patient_id, device_id, side, exercise, started_at_ms, ended_at_ms, sample_rate_hz, calibration_quality, pain_before, pain_after";
+const SESSION_COLS: &str = "id, patient_id, device_id, side, exercise, started_at_ms, ended_at_ms, sample_rate_hz, calibration_quality, agent_protocol, pain_before, pain_after";
 
 /// Handle to the database (cheap to clone).
 #[derive(Clone, Debug)]

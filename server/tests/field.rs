@@ -223,3 +223,64 @@ async fn field_spans_need_protocol_version_4() {
         Err(Some(close_code::PROTOCOL_VIOLATION))
     );
 }
+
+/// Whether "no span" means "no disturbance": the field report says what the agent could
+/// measure, from the protocol version its hello announced (stored with the session) and
+/// the calibration quality it sent (below 0.5: no sensor calibration, 6D).
+#[tokio::test]
+async fn the_report_says_whether_the_field_was_measured() {
+    let app = TestApp::spawn().await;
+    let mut doc = app.user("doc", Role::Physician).await;
+    let patient = doc.create_patient("P").await;
+    let (_, token) = doc.pair(patient).await;
+    let samples = elbow_stream(500, 90.0);
+    let mut cases = Vec::new();
+    for (protocol_version, quality, want) in [
+        (telearm_wire::PROTOCOL_VERSION, 0.95, "reported"),
+        (telearm_wire::PROTOCOL_VERSION, 0.4, "no_magnetometer"),
+        (3, 0.95, "older_agent"),
+    ] {
+        let mut ws = connect_agent(app.addr(), &token).await.unwrap();
+        send(
+            &mut ws,
+            &AgentMessage::Hello {
+                protocol_version,
+                agent_version: "test".into(),
+            },
+        )
+        .await;
+        assert!(matches!(
+            recv(&mut ws).await,
+            Ok(ServerMessage::Welcome { .. })
+        ));
+        let sid = Uuid::new_v4();
+        let AgentMessage::SessionStart(mut s) = start(sid, 1_700_000_000_000) else {
+            unreachable!()
+        };
+        s.calibration_quality = quality;
+        send(&mut ws, &AgentMessage::SessionStart(s)).await;
+        assert!(matches!(
+            recv(&mut ws).await,
+            Ok(ServerMessage::SessionStarted { .. })
+        ));
+        for (i, c) in samples.chunks(100).enumerate() {
+            send(&mut ws, &batch(sid, i as u64, c)).await;
+            assert!(matches!(
+                recv(&mut ws).await,
+                Ok(ServerMessage::BatchAck { .. })
+            ));
+        }
+        send(&mut ws, &end(sid, Some(4))).await;
+        assert!(matches!(
+            recv(&mut ws).await,
+            Ok(ServerMessage::SessionEnded { .. })
+        ));
+        cases.push((sid, want));
+    }
+    for (sid, want) in cases {
+        let rom = doc.get(&format!("/api/v1/sessions/{sid}/rom")).await;
+        let field = &rom.json()["rom"]["field"];
+        assert_eq!(field["measured"], want, "{field}");
+        assert_eq!(field["spans"].as_array().map(Vec::len), Some(0));
+    }
+}

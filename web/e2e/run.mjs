@@ -302,7 +302,11 @@ async function main() {
       const fieldSpans = rom.rom.field.spans;
       assert((await page.textContent('#h-field')) === 'Magnetic field', 'field heading');
       if (fieldSpans.length) assert((await page.locator('table.field tbody tr').count()) === fieldSpans.length, `field rows vs ${JSON.stringify(fieldSpans)}`);
-      else assert(await page.locator('p[data-field="none"]').count() === 1, 'no "no disturbance" sentence');
+      else {
+        // "none" only where the agent could have reported a span (server/src/rom/field.rs)
+        const said = rom.rom.field.measured === 'reported' ? 'none' : rom.rom.field.measured;
+        assert(await page.locator(`p[data-field="${said}"]`).count() === 1, `no "${said}" sentence`);
+      }
       assert(setRow.includes(formatDeg(sets[0].analysis.peak_deg)), `set row "${setRow}" lacks the peak`);
       assert(setRow.includes(sets[0].analysis.goal.reached ? 'reached' : 'not reached'), `set row "${setRow}"`);
       const h1 = await page.textContent('main h1');

@@ -444,8 +444,9 @@ export function normaliseSessionRom(d) {
 }
 
 /**
- * The magnetic-trust report (server/src/rom/field.rs): spans [{segment, kind, startS, endS,
- * sigmaDeg, correctionDeg|null, joints[]}] in time order, and per angle touched
+ * The magnetic-trust report (server/src/rom/field.rs): whether the agent could measure it
+ * (measured: 'reported' | 'no_magnetometer' | 'older_agent'), spans [{segment, kind, startS,
+ * endS, sigmaDeg, correctionDeg|null, joints[]}] in time order, and per angle touched
  * {joint: {rejectedS, bentS, worstSigmaDeg}}.
  */
 export function normaliseField(f) {
@@ -455,7 +456,7 @@ export function normaliseField(f) {
   }));
   const joints = {};
   for (const j of (f && f.joints) || []) joints[j.joint] = { rejectedS: j.rejected_s, bentS: j.bent_s, worstSigmaDeg: j.worst_heading_sigma_deg };
-  return { spans, joints };
+  return { measured: (f && f.measured) || 'reported', spans, joints };
 }
 
 /** One set of a session (server/src/rom.rs SetResult). */

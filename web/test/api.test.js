@@ -166,5 +166,7 @@ test('session ROM: the magnetic-trust report in the app\'s names; none from an o
   assert.deepEqual(n.spans[0], { segment: 'forearm', kind: 'bent', startS: 5, endS: 20, sigmaDeg: 2.3, correctionDeg: 30, joints: ['elbow_flexion', 'forearm_pronation', 'wrist_flexion', 'wrist_deviation'] });
   assert.equal(n.spans[1].correctionDeg, null);
   assert.deepEqual(n.joints.elbow_flexion, { rejectedS: 5, bentS: 15, worstSigmaDeg: 7 });
-  assert.deepEqual(normaliseField(undefined), { spans: [], joints: {} });
+  assert.equal(n.measured, 'reported');
+  assert.equal(normaliseField({ measured: 'older_agent', spans: [], joints: [] }).measured, 'older_agent');
+  assert.deepEqual(normaliseField(undefined), { measured: 'reported', spans: [], joints: {} });
 });

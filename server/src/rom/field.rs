@@ -21,7 +21,9 @@
 //!   within 3.5 deg RMSE (motion/tests/long_sessions.rs): those sessions stay `good`, and
 //!   the spans tell the physician where to look.
 //! - A session of an agent older than protocol version 4, or one recorded without the
-//!   magnetometer (6D: its calibration quality already says so), has no spans.
+//!   magnetometer (6D: its calibration quality already says so), has no spans; `measured`
+//!   says which ([`FieldMeasured`]), so that "no span" is read as "none happened" only
+//!   when the agent could have reported one.
 
 use serde::{Deserialize, Serialize};
 use telearm_wire::{FieldKind, FieldSpan, Joint, Segment};
@@ -33,9 +35,44 @@ pub const FAIR_ABOVE_SIGMA_DEG: f64 = 5.0;
 /// ... and above this to `poor`, deg.
 pub const POOR_ABOVE_SIGMA_DEG: f64 = 15.0;
 
+/// Whether a session's agent could report spans at all.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FieldMeasured {
+    /// The agent reports spans (protocol version [`telearm_wire::FIELD_SPANS_SINCE`] or
+    /// later, magnetometers in use): no span means no disturbance was detected.
+    #[default]
+    Reported,
+    /// Recorded without the magnetometers: `calibration_quality` below 0.5, which the
+    /// protocol gives a session recorded without sensor calibration, in 6D
+    /// (docs/ingest-protocol.md, session start).
+    NoMagnetometer,
+    /// The agent's protocol is older than version 4, or the session was stored before the
+    /// server kept the version (schema version 8): nothing was measured.
+    OlderAgent,
+}
+
+impl FieldMeasured {
+    /// From the session's stored agent protocol version and calibration quality.
+    pub fn of(agent_protocol: Option<u32>, calibration_quality: f64) -> Self {
+        match agent_protocol {
+            Some(v) if v >= telearm_wire::FIELD_SPANS_SINCE => {
+                if calibration_quality < 0.5 {
+                    FieldMeasured::NoMagnetometer
+                } else {
+                    FieldMeasured::Reported
+                }
+            }
+            _ => FieldMeasured::OlderAgent,
+        }
+    }
+}
+
 /// The field part of a session's results.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct FieldReport {
+    /// Whether the agent could report spans: without it no span says nothing.
+    pub measured: FieldMeasured,
     /// The spans in time order.
     pub spans: Vec<SpanReport>,
     /// The angles touched by at least one span, in [`Joint::ALL`] order.
@@ -93,7 +130,12 @@ fn union_s(mut intervals: Vec<(f64, f64)>) -> f64 {
 
 /// Fills `r.field` from the session's stored spans, clipped to `[first, last]` sample
 /// time (s), and lowers its quality where a heading became too uncertain.
-pub fn add_field(r: &mut SessionRom, spans: &[FieldSpan], samples_s: Option<(f64, f64)>) {
+pub fn add_field(
+    r: &mut SessionRom,
+    measured: FieldMeasured,
+    spans: &[FieldSpan],
+    samples_s: Option<(f64, f64)>,
+) {
     let (first, last) = samples_s.unwrap_or((0.0, 0.0));
     let mut reports: Vec<SpanReport> = spans
         .iter()
@@ -166,6 +208,7 @@ pub fn add_field(r: &mut SessionRom, spans: &[FieldSpan], samples_s: Option<(f64
         );
     }
     r.field = FieldReport {
+        measured,
         spans: reports,
         joints,
     };
@@ -209,7 +252,7 @@ mod tests {
                 1.6,
             ),
         ];
-        add_field(&mut r, &spans, Some((0.0, 180.0)));
+        add_field(&mut r, FieldMeasured::Reported, &spans, Some((0.0, 180.0)));
         assert_eq!(r.quality, before);
         let order: Vec<Segment> = r.field.spans.iter().map(|s| s.segment).collect();
         assert_eq!(order, [Segment::UpperArm, Segment::Forearm, Segment::Hand]);
@@ -243,6 +286,7 @@ mod tests {
         };
         add_field(
             &mut r,
+            FieldMeasured::Reported,
             &[span(
                 0,
                 Segment::Thorax,
@@ -264,10 +308,29 @@ mod tests {
         );
         add_field(
             &mut r,
+            FieldMeasured::Reported,
             &[span(0, Segment::Hand, FieldKind::Bent, (10.0, 20.0), 20.0)],
             Some((0.0, 180.0)),
         );
         assert_eq!(r.quality.flag, QualityFlag::Poor);
         assert_eq!(r.field.spans.len(), 1, "replaced, not appended");
+    }
+
+    /// "No span" means "none detected" only for an agent that could report one: protocol
+    /// version 4 or later with the magnetometers in use.
+    #[test]
+    fn whether_spans_were_measured() {
+        use FieldMeasured::*;
+        assert_eq!(FieldMeasured::of(Some(4), 1.0), Reported);
+        assert_eq!(FieldMeasured::of(Some(5), 0.7), Reported);
+        // The agent's quality without sensor calibration (6D).
+        assert_eq!(FieldMeasured::of(Some(4), 0.4), NoMagnetometer);
+        assert_eq!(FieldMeasured::of(Some(3), 1.0), OlderAgent);
+        assert_eq!(FieldMeasured::of(Some(3), 0.4), OlderAgent);
+        assert_eq!(FieldMeasured::of(None, 1.0), OlderAgent);
+        assert_eq!(
+            serde_json::to_value(NoMagnetometer).unwrap(),
+            serde_json::json!("no_magnetometer")
+        );
     }
 }

@@ -131,6 +131,7 @@ enum WriteOp {
         start: SessionStart,
         device: Uuid,
         patient: Uuid,
+        protocol_version: u32,
         reply: oneshot::Sender<Result<StartOutcome>>,
     },
     Batch {
@@ -189,18 +190,21 @@ impl IngestWriter {
             .map_err(|_| StoreError::WriterStopped)
     }
 
-    /// Opens a session (idempotent for the same device).
+    /// Opens a session (idempotent for the same device); `protocol_version` is the one
+    /// the agent's hello announced (stored with a new session).
     pub async fn start_session(
         &self,
         start: SessionStart,
         device: Uuid,
         patient: Uuid,
+        protocol_version: u32,
     ) -> Result<oneshot::Receiver<Result<StartOutcome>>> {
         let (reply, rx) = oneshot::channel();
         self.send(WriteOp::Start {
             start,
             device,
             patient,
+            protocol_version,
             reply,
         })
         .await?;
@@ -604,8 +608,9 @@ impl Writer {
                 start,
                 device,
                 patient,
+                protocol_version,
                 reply,
-            } => match apply_start(tx, &start, device, patient).await {
+            } => match apply_start(tx, &start, device, patient, protocol_version).await {
                 Ok((o, created)) => {
                     // A session started again is an agent that reconnected, perhaps after
                     // sending to another instance meanwhile: what this one cached of it may
@@ -870,7 +875,10 @@ mod tests {
             sample_rate_hz: 100.0,
             calibration_quality: 0.9,
         };
-        let o = w.start_session(s, f.device, f.patient).await.unwrap();
+        let o = w
+            .start_session(s, f.device, f.patient, telearm_wire::PROTOCOL_VERSION)
+            .await
+            .unwrap();
         assert_eq!(o.await.unwrap().unwrap(), StartOutcome::Open);
         id
     }

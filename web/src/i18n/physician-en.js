@@ -253,6 +253,8 @@ export default {
   'session.field.title': 'Magnetic field',
   'session.field.explain': 'Each sensor takes its heading from the magnetic field. Where the field was disturbed, the heading came from the gyroscope (field rejected) or from the elbow and wrist (field bent, e.g. a steel table); the uncertainty is one standard deviation of that heading. Above 5° the session\'s data quality is lowered.',
   'session.field.none': 'No disturbance of the magnetic field was reported for this session.',
+  'session.field.no_magnetometer': 'Not measured: this session was recorded without a sensor calibration, so the magnetometers were not used and a disturbed field could not be detected. The headings came from the gyroscopes alone (see the data quality).',
+  'session.field.older_agent': 'Not measured: the patient\'s program is older than the version that reports the magnetic field (protocol version 4). Update it on the patient\'s computer.',
   'session.field.col.sensor': 'Sensor',
   'session.field.col.what': 'What happened',
   'session.field.col.time': 'Time',

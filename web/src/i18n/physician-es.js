@@ -250,6 +250,8 @@ export default {
   'session.field.title': 'Campo magnético',
   'session.field.explain': 'Cada sensor toma su orientación horizontal del campo magnético. Donde el campo estuvo alterado, esa orientación vino del giroscopio (campo rechazado) o del codo y la muñeca (campo desviado, p. ej. por una mesa de acero); la incertidumbre es una desviación típica de esa orientación. Por encima de 5° baja la calidad de los datos de la sesión.',
   'session.field.none': 'No se informó de ninguna alteración del campo magnético en esta sesión.',
+  'session.field.no_magnetometer': 'No medido: esta sesión se registró sin calibración de los sensores, así que no se usaron los magnetómetros y no se podía detectar un campo alterado. Las orientaciones vinieron solo de los giroscopios (véase la calidad de los datos).',
+  'session.field.older_agent': 'No medido: el programa del paciente es anterior a la versión que informa del campo magnético (versión 4 del protocolo). Actualícelo en el ordenador del paciente.',
   'session.field.col.sensor': 'Sensor',
   'session.field.col.what': 'Qué ocurrió',
   'session.field.col.time': 'Tiempo',

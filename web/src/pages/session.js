@@ -28,6 +28,8 @@ const QUALITY = { good: 'session.quality.good', fair: 'session.quality.fair', po
 const SOURCE = { marked: 'session.source.marked', migrated: 'session.source.migrated' };
 
 const FIELD_KIND = { rejected: 'session.field.rejected', bent: 'session.field.bent' };
+/** Why a session has no spans when the agent could not have reported any (FieldMeasured). */
+const FIELD_NOT_MEASURED = { no_magnetometer: 'session.field.no_magnetometer', older_agent: 'session.field.older_agent' };
 const FIELD_MARK = { rejected: 'session.field.mark.rejected', bent: 'session.field.mark.bent' };
 const SEGMENT = {
   thorax: 'session.field.segment.thorax', upper_arm: 'session.field.segment.upper_arm',
@@ -48,7 +50,9 @@ export function fieldSection(field) {
         h(x.sigmaDeg > 5 ? 'td.num.q-fair' : 'td.num', `±${formatDeg(x.sigmaDeg, 1)}`),
         h('td.num', x.correctionDeg === null ? '–' : formatDeg(x.correctionDeg)),
         h('td', x.joints.map((j) => ptJoint(j)).join(', ')))))))
-      : h('p', { 'data-field': 'none' }, pt('session.field.none')));
+      : FIELD_NOT_MEASURED[field && field.measured]
+        ? h('p', { 'data-field': field.measured }, pt(FIELD_NOT_MEASURED[field.measured]))
+        : h('p', { 'data-field': 'none' }, pt('session.field.none')));
 }
 
 export async function sessionPage(main, { id }) {

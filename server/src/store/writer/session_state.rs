@@ -145,12 +145,13 @@ pub(super) async fn stored_outcome(
     })
 }
 
-/// Inserts the session row; `(outcome, created)`.
+/// Inserts the session row with the agent's protocol version; `(outcome, created)`.
 pub(super) async fn apply_start(
     tx: &mut Tx,
     s: &SessionStart,
     device: Uuid,
     patient: Uuid,
+    protocol_version: u32,
 ) -> Result<(StartOutcome, bool)> {
     let row = sqlx::query("SELECT device_id, patient_id FROM sessions WHERE id = $1")
         .bind(s.session_id.to_string())
@@ -170,8 +171,8 @@ pub(super) async fn apply_start(
         ));
     }
     sqlx::query(
-        "INSERT INTO sessions (id, patient_id, device_id, side, exercise, started_at_ms, sample_rate_hz, calibration_quality)
-         VALUES ($1, $2, $3, $4, $5, $6, $7, $8)",
+        "INSERT INTO sessions (id, patient_id, device_id, side, exercise, started_at_ms, sample_rate_hz, calibration_quality, agent_protocol)
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9)",
     )
     .bind(s.session_id.to_string())
     .bind(patient.to_string())
@@ -181,6 +182,7 @@ pub(super) async fn apply_start(
     .bind(s.started_at_unix_ms)
     .bind(f64::from(s.sample_rate_hz))
     .bind(f64::from(s.calibration_quality))
+    .bind(i64::from(protocol_version))
     .execute(&mut **tx)
     .await?;
     Ok((StartOutcome::Open, true))
