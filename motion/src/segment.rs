@@ -31,6 +31,13 @@
 //! (every angle exactly 0 there) and absorbs constant heading offsets between sensors into
 //! the mounting.
 //!
+//! Without a common heading (6D, `shared_heading: false`) a heading offset between two
+//! sensors' world frames is a turn about the vertical, which no constant mounting absorbs
+//! once the segments move (and which makes the raise axes disagree, so the raise would be
+//! refused as a bent arm). The raise gives the forearm's and hand's turn relative to the
+//! upper arm's ([`SegmentMounting::heading_alignment_rad`]); the pose and the raise are
+//! read again through it before the steps above.
+//!
 //! What cannot be detected: the pose and the raise are the only anatomical references, so
 //! a straight raise in any vertical plane (sideways, or backward) is indistinguishable from
 //! a forward raise by a patient facing another way. Detected: movement during the pose, a
@@ -158,9 +165,10 @@ pub struct SegmentMounting {
     pub sensor_to_segment: [UnitQuaternion<f64>; 4],
     /// Each sensor's world frame turned into the upper arm's: a rotation `A = Rz(psi)`
     /// about the vertical, `q_W,S = A q_W',S`; `psi` in rad (0 with `shared_heading`, and
-    /// always for the thorax and upper arm). Without a common heading (6D) the forward raise gives it for
-    /// the forearm and hand: the straight arm swings all three about one horizontal axis,
-    /// and each sensor sees that axis in its own world frame turned by its own heading.
+    /// always for the thorax and upper arm). Without a common heading (6D) the forward
+    /// raise gives it for the forearm and hand: the straight arm swings all three about
+    /// one horizontal axis, and each sensor sees that axis in its own world frame turned
+    /// by its own heading.
     pub heading_alignment_rad: [f64; 4],
     /// Peak upper-arm rotation of the forward raise, deg (for the calibration report).
     pub raise_peak_deg: f64,
@@ -540,7 +548,7 @@ impl SegmentCalibrator {
 /// `Rz(-psi) a`. So over the raise's upper half (well-defined swings) the mean swing axis
 /// `a_i = mean(z x d_i)` of each sensor gives `psi_i = atan2(z . (a_i x a_ua), a_i . a_ua)`,
 /// and `Rz(psi_i) a_i = a_ua`. The thorax does not move in the raise and the upper arm is
-/// the reference: theirs stay identity (the thorax's turn is absorbed by its mounting,
+/// the reference: theirs stay 0 (the thorax's turn is absorbed by its mounting,
 /// exact while the trunk keeps the pose's lean; docs/joint-angles.md, 6D).
 fn heading_alignment(
     reference: &PoseReference,
