@@ -16,10 +16,11 @@ use crate::sensor_calibration::{BoardCalibration, Calibrated, STALE_AFTER_DAYS};
 pub const CALIBRATION_QUALITY_FRESH: f32 = 1.0;
 /// An older calibration: offsets and the magnetometer fit drift with time and temperature.
 pub const CALIBRATION_QUALITY_STALE: f32 = 0.7;
-/// No calibration: the filters run 6D, each sensor with its own heading. Even with
-/// ideal sensors that leaves several angles off by up to 10-18 deg RMSE in motion
-/// (shoulder rotation, pronation, wrist flexion; pipeline.rs, re-plug test), and the
-/// gyroscope offsets are learned on the way.
+/// No calibration: the filters run 6D, each sensor with its own heading (the segment
+/// calibration's raise aligns the forearm's and hand's with the upper arm's). Even with
+/// ideal sensors the gyroscopes' drift leaves shoulder rotation off by 4-15 deg RMSE and
+/// pronation by 3-9 in motion (pipeline.rs, re-plug test), and the gyroscope offsets
+/// are learned on the way.
 pub const CALIBRATION_QUALITY_NONE: f32 = 0.4;
 // The server's flags (server/src/rom.rs): fresh "good", stale "fair", none "poor".
 const _: () = assert!(
