@@ -183,18 +183,24 @@ fn run(case: Case) -> Outcome {
             PipelineOutput::Calibrating(_) => continue,
         };
         let offsets = pipeline.heading_offsets_deg();
-        spans.extend(trust.step(&TrustInput {
-            t_s: *t,
-            rejected: std::array::from_fn(|k| {
-                matches!(
-                    filters[k].mag_state(),
-                    MagState::Disturbed | MagState::DisturbedLong
-                )
-            }),
-            heading_sigma_deg: std::array::from_fn(|k| filters[k].heading_sigma_rad().to_degrees()),
-            joint_offsets_deg: offsets,
-            joint_offset_sigmas_deg: pipeline.heading_offset_sigmas_deg(),
-        }));
+        // As the agent: the trust runs in 9D only (in 6D the joints' corrections are the
+        // gyroscopes' drift, not a bent field).
+        if case.mode != Mode::SixD {
+            spans.extend(trust.step(&TrustInput {
+                t_s: *t,
+                rejected: std::array::from_fn(|k| {
+                    matches!(
+                        filters[k].mag_state(),
+                        MagState::Disturbed | MagState::DisturbedLong
+                    )
+                }),
+                heading_sigma_deg: std::array::from_fn(|k| {
+                    filters[k].heading_sigma_rad().to_degrees()
+                }),
+                joint_offsets_deg: offsets,
+                joint_offset_sigmas_deg: pipeline.heading_offset_sigmas_deg(),
+            }));
+        }
         if *t < EXERCISE_START_S {
             continue;
         }
