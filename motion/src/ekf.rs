@@ -542,6 +542,13 @@ pub struct OrientationFilter {
     quasi_static_s: f64,
     realign_disagree_s: f64,
     realignments: u32,
+    /// `tan^2` of `settle_max_error_rad` and of `realign_min_error_rad` (the settings
+    /// are fixed at construction): [`angle_exceeds`] without an atan2 per sample.
+    realign_tan2: [f64; 2],
+    /// The reference field as a world vector and the (norm, dip, heading) it was made
+    /// from: the offset estimate (14) needs it on every disturbed reading, while the
+    /// reference changes only on undisturbed ones.
+    mag_ref_world: ([f64; 3], Vector3<f64>),
 }
 
 impl OrientationFilter {
@@ -586,6 +593,11 @@ impl OrientationFilter {
             quasi_static_s: 0.0,
             realign_disagree_s: 0.0,
             realignments: 0,
+            realign_tan2: [
+                settings.settle_max_error_rad.tan().powi(2),
+                settings.realign_min_error_rad.tan().powi(2),
+            ],
+            mag_ref_world: ([f64::NAN; 3], Vector3::zeros()),
         }
     }
 
@@ -698,10 +710,11 @@ impl OrientationFilter {
     /// estimate is held); a time that does not advance skips the prediction.
     pub fn update(&mut self, s: &ImuSample) -> UnitQuaternion<f64> {
         let gyro_ok = s.gyro_rad_s.iter().all(|v| v.is_finite());
-        let accel_ok = s.accel_m_s2.iter().all(|v| v.is_finite()) && s.accel_m_s2.norm() > 1e-6;
+        let accel_ok =
+            s.accel_m_s2.iter().all(|v| v.is_finite()) && s.accel_m_s2.norm_squared() > 1e-12;
         let mag = if self.settings.use_magnetometer {
             s.mag
-                .filter(|m| m.iter().all(|v| v.is_finite()) && m.norm() > 0.0)
+                .filter(|m| m.iter().all(|v| v.is_finite()) && m.norm_squared() > 0.0)
         } else {
             None
         };
@@ -724,21 +737,31 @@ impl OrientationFilter {
             self.last_t_s = Some(s.t_s);
         }
 
+        // The sample's measurements (bias at rest, accelerometer, magnetometer) are one
+        // EKF update on one linearisation point: their scalar rows are processed in turn
+        // (each innovation reduced by `h dx` of the rows before it, `apply_scalar`) and
+        // the correction is injected once (eq. 8), not once per sensor.
+        let mut dx = Vector6::zeros();
         if gyro_ok && dt > 0.0 {
             self.detect_rest(&s.gyro_rad_s, accel_ok.then_some(&s.accel_m_s2), dt);
             self.predict(&s.gyro_rad_s, dt);
             if self.at_rest {
-                self.update_bias_at_rest();
+                self.update_bias_at_rest(&mut dx);
             }
         }
         if accel_ok && gyro_ok && dt > 0.0 && self.should_realign(s, dt) {
+            self.inject(&dx);
+            dx = Vector6::zeros();
             self.realign(&s.accel_m_s2);
         }
         if accel_ok && dt > 0.0 {
-            self.update_accel(&s.accel_m_s2, dt);
+            self.update_accel(&mut dx, &s.accel_m_s2, dt);
         }
         if let Some(m) = mag {
-            self.update_mag(&m, s.t_s);
+            self.update_mag(&mut dx, &m, s.t_s);
+        }
+        if dx != Vector6::zeros() {
+            self.inject(&dx);
         }
         self.q
     }
@@ -807,7 +830,7 @@ impl OrientationFilter {
     /// has measured the bias.)
     fn is_quasi_static(&self, gyro: &Vector3<f64>, accel: &Vector3<f64>) -> bool {
         let st = &self.settings;
-        (gyro - self.bias).norm() < st.realign_max_rate_rad_s
+        (gyro - self.bias).norm_squared() < st.realign_max_rate_rad_s.powi(2)
             && (accel.norm() - GRAVITY_M_S2).abs() < st.realign_max_norm_error_m_s2
     }
 
@@ -828,16 +851,27 @@ impl OrientationFilter {
             return false;
         }
         self.quasi_static_s += dt;
-        let error_rad = angle_between(&s.accel_m_s2, &up_in_sensor(&self.q));
+        let up = up_in_sensor(&self.q);
         if !self.settled {
             if self.quasi_static_s < st.realign_after_s {
                 return false;
             }
             self.settled = true;
             self.quasi_static_s = 0.0;
-            return !self.initialised_quasi_static || error_rad > st.settle_max_error_rad;
+            return !self.initialised_quasi_static
+                || angle_exceeds(
+                    &s.accel_m_s2,
+                    &up,
+                    st.settle_max_error_rad,
+                    self.realign_tan2[0],
+                );
         }
-        if error_rad > st.realign_min_error_rad {
+        if angle_exceeds(
+            &s.accel_m_s2,
+            &up,
+            st.realign_min_error_rad,
+            self.realign_tan2[1],
+        ) {
             self.realign_disagree_s += dt;
         } else {
             self.realign_disagree_s = 0.0;
@@ -894,11 +928,12 @@ impl OrientationFilter {
     fn detect_rest(&mut self, gyro: &Vector3<f64>, accel: Option<&Vector3<f64>>, dt: f64) {
         let st = &self.settings;
         let g_lp = self.rest_gyro_lp.update(gyro, dt, st.rest_filter_tau_s);
-        let mut still = (gyro - g_lp).norm() < st.rest_gyro_threshold_rad_s
-            && g_lp.norm() < st.gyro_bias_clip_rad_s;
+        // Squared norms against squared thresholds: the same test without a sqrt.
+        let mut still = (gyro - g_lp).norm_squared() < st.rest_gyro_threshold_rad_s.powi(2)
+            && g_lp.norm_squared() < st.gyro_bias_clip_rad_s.powi(2);
         if let Some(a) = accel {
             let a_lp = self.rest_accel_lp.update(a, dt, st.rest_filter_tau_s);
-            still &= (a - a_lp).norm() < st.rest_accel_threshold_m_s2;
+            still &= (a - a_lp).norm_squared() < st.rest_accel_threshold_m_s2.powi(2);
         }
         if still {
             // The low-passed rate must stay constant (it is the bias): a slowly changing
@@ -933,7 +968,7 @@ impl OrientationFilter {
         let st = &self.settings;
         let omega = gyro - self.bias;
         let angle = omega * dt;
-        let dq = UnitQuaternion::from_scaled_axis(angle);
+        let dq = exp_rotation(&angle);
         self.q *= dq;
         self.q_inertial *= dq;
         self.q_inertial.renormalize_fast();
@@ -963,8 +998,8 @@ impl OrientationFilter {
 
         // Q: white rate noise, scale-factor error proportional to the step's angle,
         // bias random walk (eq. 4).
-        let q_theta =
-            st.gyro_noise_rad_s_sqrt_hz.powi(2) * dt + (st.gyro_scale_error * angle.norm()).powi(2);
+        let q_theta = st.gyro_noise_rad_s_sqrt_hz.powi(2) * dt
+            + st.gyro_scale_error.powi(2) * angle.norm_squared();
         let q_bias = st.gyro_bias_random_walk_rad_s_sqrt_s.powi(2) * dt;
 
         self.p
@@ -986,12 +1021,14 @@ impl OrientationFilter {
         // HEADING_SETTLED_SIGMA_RAD): a correction then moves an established heading (on
         // a field that may be wrong), while the first corrections after a start only
         // remove the start's own error and say nothing about a neighbour.
-        let up = self.q.inverse() * Vector3::z();
+        // World up in the sensor frame; the correction's world z component is
+        // `(R dtheta)_z = (R^T e_z) . dtheta`.
+        let up = up_in_sensor(&self.q);
         let p11 = self.p.fixed_view::<3, 3>(0, 0);
         if (up.transpose() * p11 * up)[(0, 0)] < HEADING_SETTLED_SIGMA_RAD.powi(2) {
-            self.heading_corrections_rad += (self.q * dtheta).z;
+            self.heading_corrections_rad += up.dot(&dtheta);
         }
-        self.q *= small_rotation(&dtheta);
+        self.q *= exp_rotation(&dtheta);
         let clip = self.settings.gyro_bias_clip_rad_s;
         for i in 0..3 {
             self.bias[i] = (self.bias[i] + dx[3 + i]).clamp(-clip, clip);
@@ -1069,7 +1106,7 @@ impl OrientationFilter {
         if s.is_nan() || s <= 0.0 || !nu.is_finite() {
             return;
         }
-        if nu * nu / s > gate_chi2 {
+        if nu * nu > gate_chi2 * s {
             // r inflated to s - hph: the innovation then sits exactly on the gate.
             s = nu * nu / gate_chi2;
         }
@@ -1077,7 +1114,7 @@ impl OrientationFilter {
         // (I - K H) P (I - K H)^T + K r K^T equals P - (P H^T)(P H^T)^T / S exactly; the
         // latter costs 21 products on the upper triangle (mirrored, so P stays exactly
         // symmetric) instead of ~500.
-        let k = ph / s;
+        let k = ph * s.recip();
         *dx += k * nu;
         for a in 0..6 {
             for b in a..6 {
@@ -1091,20 +1128,18 @@ impl OrientationFilter {
     }
 
     /// Bias measurement at rest, eq. (11): the low-passed gyroscope reads the bias.
-    fn update_bias_at_rest(&mut self) {
+    fn update_bias_at_rest(&mut self, dx: &mut Vector6<f64>) {
         let z = self.rest_gyro_lp.value;
         let r = self.settings.rest_bias_noise_rad_s.powi(2);
-        let mut dx = Vector6::zeros();
         for i in 0..3 {
             let nu = z[i] - self.bias[i];
-            self.update_bias_component(&mut dx, i, nu, r, f64::INFINITY);
+            self.update_bias_component(dx, i, nu, r, f64::INFINITY);
         }
-        self.inject(&dx);
     }
 
     /// Accelerometer update, eqs. (5)-(6): measured up direction y = a/|a| against the
     /// predicted h = R^T e_z; H = [[h]x, 0].
-    fn update_accel(&mut self, accel: &Vector3<f64>, dt: f64) {
+    fn update_accel(&mut self, dx: &mut Vector6<f64>, accel: &Vector3<f64>, dt: f64) {
         let st = self.settings;
         let norm_err = (accel.norm() - GRAVITY_M_S2).abs();
         if norm_err > st.accel_max_norm_error_m_s2 && !self.at_rest {
@@ -1129,23 +1164,22 @@ impl OrientationFilter {
             self.accel_inertial_lp
                 .update(&a_inertial, self.dt_nominal_s, st.accel_tau_s)
         };
-        let y = (self.q_inertial.inverse() * lp).normalize();
+        let y_raw = self.q_inertial.inverse() * lp;
+        let y = y_raw * y_raw.norm().recip();
         let h = up_in_sensor(&self.q);
         let nu = y - h;
-        let hm = skew(&h);
         let sigma2 = (st.accel_direction_noise_rad_sqrt_s.powi(2)
             + (st.accel_norm_noise_rad_sqrt_s_per_m_s2 * norm_err).powi(2))
             / dt;
         // Two independent directions orthogonal to h carry the information; update along
         // them as two scalar measurements (the component along h is second order).
+        // The row of direction u is `u^T [h]x`, i.e. `(h x u)` negated; with
+        // `u2 = h x u1` (h a unit vector) the rows are `-u2` for u1 and `u1` for u2.
         let (u1, u2) = orthonormal_pair(&h);
-        let mut dx = Vector6::zeros();
-        for u in [u1, u2] {
-            let row3 = (u.transpose() * hm).transpose();
+        for (u, row3) in [(u1, -u2), (u2, u1)] {
             let innov = u.dot(&nu);
-            self.update_attitude(&mut dx, &row3, innov, sigma2, st.accel_gate_chi2);
+            self.update_attitude(dx, &row3, innov, sigma2, st.accel_gate_chi2);
         }
-        self.inject(&dx);
     }
 
     /// Sensor-fixed offset, docs (14): while the raw field is disturbed, the residual
@@ -1165,9 +1199,17 @@ impl OrientationFilter {
         if st.mag_offset_max_scatter <= 0.0 || !self.heading_initialised {
             return None;
         }
-        let (sd, cd) = self.mag_ref_dip_rad.sin_cos();
-        let (sh, ch) = self.mag_ref_heading_rad.sin_cos();
-        let m_ref_world = self.mag_ref_norm * Vector3::new(cd * sh, cd * ch, -sd);
+        let key = [
+            self.mag_ref_norm,
+            self.mag_ref_dip_rad,
+            self.mag_ref_heading_rad,
+        ];
+        if key != self.mag_ref_world.0 {
+            let (sd, cd) = self.mag_ref_dip_rad.sin_cos();
+            let (sh, ch) = self.mag_ref_heading_rad.sin_cos();
+            self.mag_ref_world = (key, self.mag_ref_norm * Vector3::new(cd * sh, cd * ch, -sd));
+        }
+        let m_ref_world = self.mag_ref_world.1;
         let e = raw - self.q.inverse() * m_ref_world;
         self.offset
             .update(&e, &self.q, dt, self.last_omega.norm(), st.mag_offset_tau_s);
@@ -1184,7 +1226,7 @@ impl OrientationFilter {
     /// Magnetometer heading update, eqs. (9)-(10): the field rotated to the world frame
     /// should have no east component; innovation = atan2(m_e, m_n), H = [h^T, 0]
     /// (heading error about world z, expressed in the sensor frame).
-    fn update_mag(&mut self, raw: &Vector3<f64>, t_s: f64) {
+    fn update_mag(&mut self, dx: &mut Vector6<f64>, raw: &Vector3<f64>, t_s: f64) {
         let st = self.settings;
         let dt = match self.last_mag_t_s {
             Some(t0) => (t_s - t0).clamp(0.0, st.max_dt_s.max(1.0)),
@@ -1260,7 +1302,7 @@ impl OrientationFilter {
             let mag = raw;
             let (norm, dip) = (raw_norm, raw_dip);
             let m_world = self.q * mag;
-            let horizontal = (m_world.x * m_world.x + m_world.y * m_world.y).sqrt();
+            let horizontal2 = m_world.x * m_world.x + m_world.y * m_world.y;
             let field_heading = m_world.x.atan2(m_world.y);
             let matches = |ref_norm: f64, ref_dip: f64| {
                 (norm - ref_norm).abs() < st.mag_norm_tolerance * ref_norm
@@ -1274,7 +1316,7 @@ impl OrientationFilter {
             // the sensor fails one of the two (see `mag_new_min_rate_rad_s`).
             let consistent = self.mag_candidate_s > 0.0
                 && matches(self.mag_candidate_norm, self.mag_candidate_dip_rad)
-                && horizontal > 0.05 * norm
+                && horizontal2 > (0.05 * norm).powi(2)
                 && wrap_pi(field_heading - self.mag_candidate_heading_rad).abs()
                     < st.mag_dip_tolerance_rad;
             if consistent {
@@ -1330,9 +1372,9 @@ impl OrientationFilter {
             raw_norm
         };
         let m_world = self.q * mag;
-        let horizontal = (m_world.x * m_world.x + m_world.y * m_world.y).sqrt();
+        let horizontal2 = m_world.x * m_world.x + m_world.y * m_world.y;
         let field_heading = m_world.x.atan2(m_world.y);
-        if horizontal < 0.05 * norm {
+        if horizontal2 < (0.05 * norm).powi(2) {
             return; // field nearly vertical: heading unobservable
         }
         let nu = wrap_pi(field_heading - self.mag_ref_heading_rad);
@@ -1349,30 +1391,51 @@ impl OrientationFilter {
         };
         // Trust earned by a field that keeps matching (`mag_trust_tau_s`); not for an
         // inflated DisturbedLong update (noise_factor > 1).
-        let trust = if st.mag_trust_tau_s > 0.0 && noise_factor == 1.0 {
+        // trust = max(1 / sqrt(1 + t / tau), floor), used squared (no sqrt).
+        let trust2 = if st.mag_trust_tau_s > 0.0 && noise_factor == 1.0 {
             (1.0 + self.mag_match_s / st.mag_trust_tau_s)
-                .sqrt()
                 .recip()
-                .max(st.mag_trust_floor)
+                .max(st.mag_trust_floor.max(0.0).powi(2))
         } else {
             1.0
         };
-        let r = (st.mag_heading_noise_rad_sqrt_s * noise_factor * trust).powi(2) / dt_reading;
-        let mut dx = Vector6::zeros();
-        self.update_attitude(&mut dx, &up, nu, r, st.mag_gate_chi2);
-        self.inject(&dx);
+        let r = (st.mag_heading_noise_rad_sqrt_s * noise_factor).powi(2) * trust2 / dt_reading;
+        self.update_attitude(dx, &up, nu, r, st.mag_gate_chi2);
     }
 }
 
 /// Angle wrapped to (-pi, pi].
 fn wrap_pi(a: f64) -> f64 {
-    let two_pi = 2.0 * std::f64::consts::PI;
+    use std::f64::consts::PI;
+    // The filter's differences of two wrapped angles lie in (-2 pi, 2 pi]: one add, no
+    // division (rem_euclid) on that path.
+    if a > -PI && a <= PI {
+        return a;
+    }
+    if a > PI && a <= 3.0 * PI {
+        return a - 2.0 * PI;
+    }
+    if a <= -PI && a > -3.0 * PI {
+        return a + 2.0 * PI;
+    }
+    let two_pi = 2.0 * PI;
     let r = a.rem_euclid(two_pi);
     if r > std::f64::consts::PI {
         r - two_pi
     } else {
         r
     }
+}
+
+/// Whether the angle between `a` and `b` exceeds `theta`, given `tan2 = tan(theta)^2`:
+/// `atan2(|a x b|, a . b) > theta` is, for theta under 90 deg, `a . b <= 0` or
+/// `|a x b|^2 > (a . b)^2 tan^2(theta)`, with no atan2 or sqrt.
+fn angle_exceeds(a: &Vector3<f64>, b: &Vector3<f64>, theta: f64, tan2: f64) -> bool {
+    if !(0.0..std::f64::consts::FRAC_PI_2).contains(&theta) {
+        return angle_between(a, b) > theta;
+    }
+    let d = a.dot(b);
+    d <= 0.0 || a.cross(b).norm_squared() > d * d * tan2
 }
 
 /// Angle between two vectors (rad), robust near 0 and pi.
@@ -1390,19 +1453,22 @@ fn up_in_sensor(q: &UnitQuaternion<f64>) -> Vector3<f64> {
     )
 }
 
-/// Exp(dtheta) for the small corrections of an update: (1, dtheta/2) normalised is exact
-/// to O(|dtheta|^3) (1e-15 for a 1e-5 rad correction) and needs no sin/cos; larger
-/// angles take the exact map.
-fn small_rotation(dtheta: &Vector3<f64>) -> UnitQuaternion<f64> {
-    if dtheta.norm_squared() < 1e-6 {
-        UnitQuaternion::new_normalize(Quaternion::new(
-            1.0,
-            0.5 * dtheta.x,
-            0.5 * dtheta.y,
-            0.5 * dtheta.z,
-        ))
+/// Exp(theta) = (cos(|theta|/2), sin(|theta|/2) theta/|theta|), for a gyroscope step
+/// and for an update's correction. Below 0.05 rad (a step at 820 dps and 285 Hz, or
+/// 2860 dps at 1 kHz: every arm movement) by the Taylor series of both factors in
+/// `t = |theta|^2`, whose first omitted terms are `t^4 / 10 321 920` (cos) and
+/// `t^4 / 185 794 560` (sin / |theta|): under 4e-18 at 0.05 rad, below double precision,
+/// with no sqrt, sin or cos. Larger angles take the exact map.
+fn exp_rotation(theta: &Vector3<f64>) -> UnitQuaternion<f64> {
+    let t = theta.norm_squared();
+    if t < 0.05 * 0.05 {
+        // cos(x/2) = 1 - t/8 + t^2/384 - t^3/46080, sin(x/2)/x = 1/2 - t/48 + t^2/3840
+        // - t^3/645120 (x = |theta|, t = x^2).
+        let c = 1.0 + t * (-1.0 / 8.0 + t * (1.0 / 384.0 - t / 46_080.0));
+        let s = 0.5 + t * (-1.0 / 48.0 + t * (1.0 / 3840.0 - t / 645_120.0));
+        UnitQuaternion::new_unchecked(Quaternion::new(c, s * theta.x, s * theta.y, s * theta.z))
     } else {
-        UnitQuaternion::from_scaled_axis(*dtheta)
+        UnitQuaternion::from_scaled_axis(*theta)
     }
 }
 
@@ -1413,7 +1479,8 @@ fn orthonormal_pair(h: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
     } else {
         Vector3::y()
     };
-    let u1 = h.cross(&seed).normalize();
+    let c = h.cross(&seed);
+    let u1 = c * c.norm().recip();
     let u2 = h.cross(&u1);
     (u1, u2)
 }
@@ -1430,6 +1497,68 @@ mod tests {
 
     const G: f64 = 9.81;
     const DT: f64 = 0.01;
+
+    #[test]
+    fn the_series_exponential_is_the_exact_map() {
+        // Against nalgebra's sin/cos map, for angles from 1e-9 rad to past the 0.05 rad
+        // switch, on several axes.
+        for axis in [
+            Vector3::new(1.0, 0.0, 0.0),
+            Vector3::new(0.3, -0.5, 0.8).normalize(),
+            Vector3::new(-0.7, 0.7, 0.1).normalize(),
+        ] {
+            for angle in [1e-9, 1e-5, 1e-3, 0.01, 0.03, 0.049_999, 0.05, 0.2, 3.0] {
+                let theta = axis * angle;
+                let ours = exp_rotation(&theta);
+                let exact = UnitQuaternion::from_scaled_axis(theta);
+                let d = (ours.into_inner().coords - exact.into_inner().coords).amax();
+                assert!(d < 2e-16, "angle {angle}: components differ by {d:e}");
+                assert!((ours.into_inner().norm() - 1.0).abs() < 2e-16);
+            }
+        }
+    }
+
+    #[test]
+    fn the_angle_test_without_atan2_agrees_with_the_angle() {
+        let b = Vector3::new(0.1, -0.2, 0.97);
+        for theta_deg in [0.0, 0.5, 1.0, 1.5, 10.0, 89.0, 120.0] {
+            let theta = theta_deg * DEG;
+            let tan2 = theta.tan().powi(2);
+            // Vectors at known angles from b, away from the threshold by 1e-6 rad.
+            let (u, _) = orthonormal_pair(&b.normalize());
+            for delta in [-1e-6, 1e-6] {
+                let phi = theta + delta;
+                if phi < 0.0 {
+                    continue;
+                }
+                let a = 9.8 * (b.normalize() * phi.cos() + u * phi.sin());
+                assert_eq!(
+                    angle_exceeds(&a, &b, theta, tan2),
+                    delta > 0.0,
+                    "theta {theta_deg} deg, delta {delta}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn angles_wrap_to_the_half_open_interval() {
+        use std::f64::consts::PI;
+        for (a, want) in [
+            (0.0, 0.0),
+            (PI, PI),
+            (-PI, PI),
+            (1.5 * PI, -0.5 * PI),
+            (-1.5 * PI, 0.5 * PI),
+            (3.0 * PI, PI),
+            (7.5 * PI, -0.5 * PI),
+            (-7.5 * PI, 0.5 * PI),
+        ] {
+            let w = wrap_pi(a);
+            assert!((w - want).abs() < 1e-12, "wrap_pi({a}) = {w}, want {want}");
+            assert!(w > -PI && w <= PI);
+        }
+    }
 
     fn field_world() -> Vector3<f64> {
         Vector3::new(0.0, 20.0, -44.0)
