@@ -1068,3 +1068,56 @@ async fn the_patients_language_reaches_the_device_and_back() {
     assert_eq!(device_get(token.clone()).await.0, 401);
     assert_eq!(device_post(token, r#"{"language":"es"}"#).await, 401);
 }
+
+/// Deleting a session by hand (an operator's `DELETE FROM sessions`) deletes its stored
+/// chunks with it on both backends: SQLite through the foreign key's ON DELETE CASCADE,
+/// PostgreSQL (schema 9, no foreign key on `session_chunks`) through the
+/// `sessions_delete_chunks` trigger. Another session's chunks stay.
+#[tokio::test]
+async fn deleting_a_session_deletes_its_chunks_and_only_its() {
+    use sqlx::Connection;
+    let app = TestApp::spawn().await;
+    let mut doc = app.user("dora", Role::Physician).await;
+    let patient = doc.create_patient("Chunk Owner").await;
+    let (_, token) = doc.pair(patient).await;
+    let samples = elbow_stream(1000, 60.0);
+    let gone = stream_session(app.addr(), &token, &samples, 1_700_000_000_000).await;
+    let kept = stream_session(app.addr(), &token, &samples, 1_700_000_100_000).await;
+
+    async fn chunks_of(conn: &mut sqlx::AnyConnection, sid: Uuid) -> i64 {
+        sqlx::query_scalar::<_, i64>(
+            "SELECT CAST(COUNT(*) AS BIGINT) FROM session_chunks WHERE session_id = $1",
+        )
+        .bind(sid.to_string())
+        .fetch_one(conn)
+        .await
+        .unwrap()
+    }
+    sqlx::any::install_default_drivers();
+    let url = match &app.server.database {
+        telearm_server::store::Location::Sqlite(p) => format!("sqlite://{}", p.display()),
+        telearm_server::store::Location::Postgres(u) => u.clone(),
+    };
+    let mut conn = sqlx::AnyConnection::connect(&url).await.unwrap();
+    // SQLite checks foreign keys only when asked to, per connection.
+    if url.starts_with("sqlite:") {
+        sqlx::query("PRAGMA foreign_keys = ON")
+            .execute(&mut conn)
+            .await
+            .unwrap();
+    }
+    // The end is acknowledged before the session's batches are merged (in the background):
+    // wait until both sessions' samples are in session_chunks.
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(20);
+    while chunks_of(&mut conn, gone).await == 0 || chunks_of(&mut conn, kept).await == 0 {
+        assert!(std::time::Instant::now() < deadline, "no chunks stored");
+        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+    }
+    sqlx::query("DELETE FROM sessions WHERE id = $1")
+        .bind(gone.to_string())
+        .execute(&mut conn)
+        .await
+        .unwrap();
+    assert_eq!(chunks_of(&mut conn, gone).await, 0);
+    assert!(chunks_of(&mut conn, kept).await > 0);
+}

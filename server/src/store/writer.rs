@@ -59,7 +59,7 @@ mod session_state;
 use compaction::{ChunkRow, Prepared, StagedRow, insert_chunks_with, insert_staged};
 pub use merge::OnMerged;
 use seq_ranges::SeqRanges;
-use session_state::{apply_start, load_session, stored_outcome};
+use session_state::{StartRequest, apply_starts, load_session, stored_outcome};
 
 /// Samples per merged chunk (30 s at 100 Hz): large enough that per-row overhead is small,
 /// small enough that a live read of part of a session stays cheap.
@@ -545,8 +545,18 @@ impl Writer {
                 WriteOp::Settle(_) | WriteOp::Stop => {}
             }
         }
-        let mut ops = starts.into_iter().chain(batches).chain(ends);
         let mut rows: Vec<StagedRow> = Vec::new();
+        if !starts.is_empty()
+            && let Err(e) = self.apply_starts(tx, starts, replies).await
+        {
+            for op in batches.into_iter().chain(ends) {
+                if let Some(r) = unanswered(op) {
+                    replies.push(r);
+                }
+            }
+            return Err(e);
+        }
+        let mut ops = batches.into_iter().chain(ends);
         while let Some(op) = ops.next() {
             let step = self.apply_one(tx, op, replies, &mut rows, ended_now).await;
             if let Err(e) = step {
@@ -595,6 +605,75 @@ impl Writer {
         Ok(())
     }
 
+    /// A group's session starts (all of its `Start` ops), in two statements
+    /// ([`apply_starts`]); every op gets its reply, also on error.
+    async fn apply_starts(
+        &mut self,
+        tx: &mut Tx,
+        starts: Vec<WriteOp>,
+        replies: &mut Vec<Reply>,
+    ) -> Result<()> {
+        let reqs: Vec<StartRequest<'_>> = starts
+            .iter()
+            .filter_map(|op| match op {
+                WriteOp::Start {
+                    start,
+                    device,
+                    patient,
+                    protocol_version,
+                    ..
+                } => Some(StartRequest {
+                    start,
+                    device: *device,
+                    patient: *patient,
+                    protocol_version: *protocol_version,
+                }),
+                _ => None,
+            })
+            .collect();
+        let outcomes = apply_starts(tx, &reqs, self.db.backend()).await;
+        drop(reqs);
+        let outcomes = match outcomes {
+            Ok(o) => o,
+            Err(e) => {
+                replies.extend(starts.into_iter().filter_map(unanswered));
+                return Err(e);
+            }
+        };
+        let starts = starts.into_iter().filter_map(|op| match op {
+            WriteOp::Start {
+                start,
+                device,
+                reply,
+                ..
+            } => Some((start, device, reply)),
+            _ => None,
+        });
+        for ((start, device, reply), (o, created)) in starts.zip(outcomes) {
+            if created {
+                self.sessions.insert(
+                    start.session_id,
+                    LiveSession {
+                        device,
+                        ended: false,
+                        stored: SeqRanges::default(),
+                        staged: HashMap::new(),
+                        touched: Instant::now(),
+                    },
+                );
+            } else {
+                // A session started again is an agent that reconnected, perhaps after
+                // sending to another instance meanwhile: what this one cached of it may
+                // be behind the database; it is loaded afresh at its next batch. (The
+                // starts of a group are applied before its batches, so no batch of it is
+                // in the group's rows yet.)
+                self.sessions.remove(&start.session_id);
+            }
+            replies.push(Reply::Start(reply, o));
+        }
+        Ok(())
+    }
+
     async fn apply_one(
         &mut self,
         tx: &mut Tx,
@@ -604,44 +683,7 @@ impl Writer {
         ended_now: &mut Vec<Uuid>,
     ) -> Result<()> {
         match op {
-            WriteOp::Start {
-                start,
-                device,
-                patient,
-                protocol_version,
-                reply,
-            } => match apply_start(tx, &start, device, patient, protocol_version).await {
-                Ok((o, created)) => {
-                    // A session started again is an agent that reconnected, perhaps after
-                    // sending to another instance meanwhile: what this one cached of it may
-                    // be behind the database; it is loaded afresh at its next batch (unless
-                    // this group already holds batches of it, which the cache then knows).
-                    if !created {
-                        let sid = start.session_id.to_string();
-                        if !rows.iter().any(|r| r.session == sid) {
-                            self.sessions.remove(&start.session_id);
-                        }
-                    }
-                    if created {
-                        self.sessions.insert(
-                            start.session_id,
-                            LiveSession {
-                                device,
-                                ended: false,
-                                stored: SeqRanges::default(),
-                                staged: HashMap::new(),
-                                touched: Instant::now(),
-                            },
-                        );
-                    }
-                    replies.push(Reply::Start(reply, o));
-                    Ok(())
-                }
-                Err(e) => {
-                    replies.push(Reply::Start(reply, StartOutcome::Foreign));
-                    Err(e)
-                }
-            },
+            WriteOp::Start { .. } => self.apply_starts(tx, vec![op], replies).await,
             WriteOp::Batch {
                 session,
                 device,

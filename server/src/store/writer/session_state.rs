@@ -8,10 +8,11 @@ use sqlx::Row;
 use telearm_wire::SessionStart;
 use uuid::Uuid;
 
+use super::compaction::{INSERT_ROWS, multi_row_insert};
 use super::seq_ranges::SeqRanges;
 use super::{BatchMeta, BatchOutcome, LiveSession, STAGE, StartOutcome, Tx};
 use crate::chunk;
-use crate::store::{Result, StoreError};
+use crate::store::{Backend, Result, StoreError};
 
 pub(super) async fn load_session(tx: &mut Tx, session: Uuid) -> Result<Option<LiveSession>> {
     let sid = session.to_string();
@@ -145,45 +146,102 @@ pub(super) async fn stored_outcome(
     })
 }
 
-/// Inserts the session row with the agent's protocol version; `(outcome, created)`.
-pub(super) async fn apply_start(
+/// One session start of a group: the agent's message and who sent it.
+pub(super) struct StartRequest<'a> {
+    pub(super) start: &'a SessionStart,
+    pub(super) device: Uuid,
+    pub(super) patient: Uuid,
+    pub(super) protocol_version: u32,
+}
+
+/// Applies a group's session starts in two statements per [`INSERT_ROWS`] of them (a
+/// look-up of their ids, a multi-row insert of the new ones) rather than two per start:
+/// on PostgreSQL every statement is a round trip, and a thousand agents starting at once
+/// (a restart, a failover) queued their first batches behind 2000 of them. Returns
+/// `(outcome, created)` per request, in order: an id already stored (or started earlier
+/// in the same group) is `Open` for the same device and patient, `Foreign` otherwise.
+pub(super) async fn apply_starts(
     tx: &mut Tx,
-    s: &SessionStart,
-    device: Uuid,
-    patient: Uuid,
-    protocol_version: u32,
-) -> Result<(StartOutcome, bool)> {
-    let row = sqlx::query("SELECT device_id, patient_id FROM sessions WHERE id = $1")
-        .bind(s.session_id.to_string())
-        .fetch_optional(&mut **tx)
-        .await?;
-    if let Some(r) = row {
-        let d: String = r.try_get("device_id")?;
-        let p: String = r.try_get("patient_id")?;
-        let same = d == device.to_string() && p == patient.to_string();
-        return Ok((
-            if same {
-                StartOutcome::Open
-            } else {
-                StartOutcome::Foreign
-            },
-            false,
-        ));
+    reqs: &[StartRequest<'_>],
+    backend: Backend,
+) -> Result<Vec<(StartOutcome, bool)>> {
+    let mut known: HashMap<String, (String, String)> = HashMap::new();
+    for part in reqs.chunks(INSERT_ROWS) {
+        let sql = format!(
+            "SELECT id, device_id, patient_id FROM sessions WHERE id IN ({})",
+            placeholders(part.len(), backend)
+        );
+        // The SQL text contains only placeholders generated here.
+        let mut q = sqlx::query(sqlx::AssertSqlSafe(sql));
+        for r in part {
+            q = q.bind(r.start.session_id.to_string());
+        }
+        for row in q.fetch_all(&mut **tx).await? {
+            known.insert(
+                row.try_get("id")?,
+                (row.try_get("device_id")?, row.try_get("patient_id")?),
+            );
+        }
     }
-    sqlx::query(
-        "INSERT INTO sessions (id, patient_id, device_id, side, exercise, started_at_ms, sample_rate_hz, calibration_quality, agent_protocol)
-         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9)",
-    )
-    .bind(s.session_id.to_string())
-    .bind(patient.to_string())
-    .bind(device.to_string())
-    .bind(s.side.name())
-    .bind(&s.exercise)
-    .bind(s.started_at_unix_ms)
-    .bind(f64::from(s.sample_rate_hz))
-    .bind(f64::from(s.calibration_quality))
-    .bind(i64::from(protocol_version))
-    .execute(&mut **tx)
-    .await?;
-    Ok((StartOutcome::Open, true))
+    let mut out = Vec::with_capacity(reqs.len());
+    let mut new = Vec::new();
+    for r in reqs {
+        let id = r.start.session_id.to_string();
+        let (device, patient) = (r.device.to_string(), r.patient.to_string());
+        match known.get(&id) {
+            Some((d, p)) => {
+                let same = *d == device && *p == patient;
+                out.push((
+                    if same {
+                        StartOutcome::Open
+                    } else {
+                        StartOutcome::Foreign
+                    },
+                    false,
+                ));
+            }
+            None => {
+                known.insert(id, (device, patient));
+                new.push(r);
+                out.push((StartOutcome::Open, true));
+            }
+        }
+    }
+    for part in new.chunks(INSERT_ROWS) {
+        let sql = multi_row_insert(
+            "INSERT INTO sessions (id, patient_id, device_id, side, exercise, started_at_ms, sample_rate_hz, calibration_quality, agent_protocol)",
+            9,
+            part.len(),
+            backend,
+        );
+        // The SQL text contains only placeholders generated here.
+        let mut q = sqlx::query(sqlx::AssertSqlSafe(sql));
+        for r in part {
+            let s = r.start;
+            q = q
+                .bind(s.session_id.to_string())
+                .bind(r.patient.to_string())
+                .bind(r.device.to_string())
+                .bind(s.side.name())
+                .bind(s.exercise.as_str())
+                .bind(s.started_at_unix_ms)
+                .bind(f64::from(s.sample_rate_hz))
+                .bind(f64::from(s.calibration_quality))
+                .bind(i64::from(r.protocol_version));
+        }
+        q.execute(&mut **tx).await?;
+    }
+    Ok(out)
+}
+
+/// `n` comma-separated placeholders: `?` on SQLite (see [`multi_row_insert`] for why not
+/// `$N` there), `$1 .. $n` on PostgreSQL.
+fn placeholders(n: usize, backend: Backend) -> String {
+    (1..=n)
+        .map(|i| match backend {
+            Backend::Sqlite => "?".to_string(),
+            Backend::Postgres => format!("${i}"),
+        })
+        .collect::<Vec<_>>()
+        .join(", ")
 }
