@@ -613,43 +613,44 @@ impl Writer {
         starts: Vec<WriteOp>,
         replies: &mut Vec<Reply>,
     ) -> Result<()> {
-        let reqs: Vec<StartRequest<'_>> = starts
-            .iter()
+        let starts: Vec<_> = starts
+            .into_iter()
             .filter_map(|op| match op {
                 WriteOp::Start {
                     start,
                     device,
                     patient,
                     protocol_version,
-                    ..
-                } => Some(StartRequest {
+                    reply,
+                } => Some((start, device, patient, protocol_version, reply)),
+                _ => None,
+            })
+            .collect();
+        let reqs: Vec<StartRequest<'_>> = starts
+            .iter()
+            .map(
+                |(start, device, patient, protocol_version, _)| StartRequest {
                     start,
                     device: *device,
                     patient: *patient,
                     protocol_version: *protocol_version,
-                }),
-                _ => None,
-            })
+                },
+            )
             .collect();
         let outcomes = apply_starts(tx, &reqs, self.db.backend()).await;
         drop(reqs);
         let outcomes = match outcomes {
             Ok(o) => o,
             Err(e) => {
-                replies.extend(starts.into_iter().filter_map(unanswered));
+                replies.extend(
+                    starts
+                        .into_iter()
+                        .map(|(.., reply)| Reply::Start(reply, StartOutcome::Foreign)),
+                );
                 return Err(e);
             }
         };
-        let starts = starts.into_iter().filter_map(|op| match op {
-            WriteOp::Start {
-                start,
-                device,
-                reply,
-                ..
-            } => Some((start, device, reply)),
-            _ => None,
-        });
-        for ((start, device, reply), (o, created)) in starts.zip(outcomes) {
+        for ((start, device, _, _, reply), (o, created)) in starts.into_iter().zip(outcomes) {
             if created {
                 self.sessions.insert(
                     start.session_id,

@@ -123,7 +123,8 @@ pub(super) struct StagedRow {
     pub(super) data: Vec<u8>,
 }
 
-/// Rows per multi-row insert (6 bound values each, far below SQLite's 32766 limit).
+/// Rows per multi-row insert (at most 9 bound values each: 9000 per statement, below
+/// SQLite's limit of 32 766 and PostgreSQL's of 65 535).
 pub(super) const INSERT_ROWS: usize = 1000;
 
 /// `head VALUES (?, ..), (?, ..), ...` (SQLite) or `head VALUES ($1, ..), ($k, ..), ...`
@@ -137,21 +138,27 @@ pub(super) fn multi_row_insert(
     rows: usize,
     backend: Backend,
 ) -> String {
-    use std::fmt::Write;
     let mut sql = format!("{head} VALUES ");
     for r in 0..rows {
         sql.push_str(if r == 0 { "(" } else { ", (" });
-        for c in 0..columns {
-            let sep = if c == 0 { "" } else { ", " };
-            // Writing to a String cannot fail.
-            let _ = match backend {
-                Backend::Sqlite => write!(sql, "{sep}?"),
-                Backend::Postgres => write!(sql, "{sep}${}", r * columns + c + 1),
-            };
-        }
+        push_placeholders(&mut sql, r * columns, columns, backend);
         sql.push(')');
     }
     sql
+}
+
+/// Appends `n` comma-separated placeholders for the parameters after the first `before`
+/// of a statement: `?` on SQLite (see [`multi_row_insert`]), `$before+1 ..` on PostgreSQL.
+pub(super) fn push_placeholders(sql: &mut String, before: usize, n: usize, backend: Backend) {
+    use std::fmt::Write;
+    for c in 0..n {
+        let sep = if c == 0 { "" } else { ", " };
+        // Writing to a String cannot fail.
+        let _ = match backend {
+            Backend::Sqlite => write!(sql, "{sep}?"),
+            Backend::Postgres => write!(sql, "{sep}${}", before + c + 1),
+        };
+    }
 }
 
 /// Inserts chunk rows into `session_chunks`, [`INSERT_ROWS`] per statement (the

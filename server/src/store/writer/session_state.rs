@@ -8,7 +8,7 @@ use sqlx::Row;
 use telearm_wire::SessionStart;
 use uuid::Uuid;
 
-use super::compaction::{INSERT_ROWS, multi_row_insert};
+use super::compaction::{INSERT_ROWS, multi_row_insert, push_placeholders};
 use super::seq_ranges::SeqRanges;
 use super::{BatchMeta, BatchOutcome, LiveSession, STAGE, StartOutcome, Tx};
 use crate::chunk;
@@ -167,10 +167,9 @@ pub(super) async fn apply_starts(
 ) -> Result<Vec<(StartOutcome, bool)>> {
     let mut known: HashMap<String, (String, String)> = HashMap::new();
     for part in reqs.chunks(INSERT_ROWS) {
-        let sql = format!(
-            "SELECT id, device_id, patient_id FROM sessions WHERE id IN ({})",
-            placeholders(part.len(), backend)
-        );
+        let mut sql = "SELECT id, device_id, patient_id FROM sessions WHERE id IN (".to_string();
+        push_placeholders(&mut sql, 0, part.len(), backend);
+        sql.push(')');
         // The SQL text contains only placeholders generated here.
         let mut q = sqlx::query(sqlx::AssertSqlSafe(sql));
         for r in part {
@@ -232,16 +231,4 @@ pub(super) async fn apply_starts(
         q.execute(&mut **tx).await?;
     }
     Ok(out)
-}
-
-/// `n` comma-separated placeholders: `?` on SQLite (see [`multi_row_insert`] for why not
-/// `$N` there), `$1 .. $n` on PostgreSQL.
-fn placeholders(n: usize, backend: Backend) -> String {
-    (1..=n)
-        .map(|i| match backend {
-            Backend::Sqlite => "?".to_string(),
-            Backend::Postgres => format!("${i}"),
-        })
-        .collect::<Vec<_>>()
-        .join(", ")
 }
