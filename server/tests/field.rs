@@ -8,7 +8,7 @@ mod common;
 use common::*;
 use telearm_server::store::Role;
 use telearm_wire::{
-    AgentMessage, ErrorCode, FieldKind, FieldSpan, Segment, ServerMessage, close_code,
+    AgentMessage, ErrorCode, FieldKind, FieldSpan, Sample, Segment, ServerMessage, close_code,
 };
 use uuid::Uuid;
 
@@ -32,6 +32,14 @@ fn span(
     })
 }
 
+/// Sends `samples` as batches of 100 (seq 0, 1, ...), each acknowledged before the next.
+async fn send_acked(ws: &mut Ws, sid: Uuid, samples: &[Sample]) {
+    for (i, c) in samples.chunks(100).enumerate() {
+        send(ws, &batch(sid, i as u64, c)).await;
+        assert!(matches!(recv(ws).await, Ok(ServerMessage::BatchAck { .. })));
+    }
+}
+
 #[tokio::test]
 async fn field_spans_are_stored_once_and_reported_per_angle() {
     let app = TestApp::spawn().await;
@@ -46,13 +54,7 @@ async fn field_spans_are_stored_once_and_reported_per_angle() {
         recv(&mut ws).await,
         Ok(ServerMessage::SessionStarted { .. })
     ));
-    for (i, c) in samples.chunks(100).enumerate() {
-        send(&mut ws, &batch(sid, i as u64, c)).await;
-        assert!(matches!(
-            recv(&mut ws).await,
-            Ok(ServerMessage::BatchAck { .. })
-        ));
-    }
+    send_acked(&mut ws, sid, &samples).await;
     // A bent field at the forearm 5-20 s, a rejected one at the upper arm 10-15 s whose
     // heading 1-sigma reached 7 deg (above the 5 deg that make a session fair).
     let bent = span(sid, 0, Segment::Forearm, FieldKind::Bent, (5, 20), 2.3);
@@ -263,13 +265,7 @@ async fn the_report_says_whether_the_field_was_measured() {
             recv(&mut ws).await,
             Ok(ServerMessage::SessionStarted { .. })
         ));
-        for (i, c) in samples.chunks(100).enumerate() {
-            send(&mut ws, &batch(sid, i as u64, c)).await;
-            assert!(matches!(
-                recv(&mut ws).await,
-                Ok(ServerMessage::BatchAck { .. })
-            ));
-        }
+        send_acked(&mut ws, sid, &samples).await;
         send(&mut ws, &end(sid, Some(4))).await;
         assert!(matches!(
             recv(&mut ws).await,

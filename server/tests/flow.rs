@@ -1107,12 +1107,23 @@ async fn deleting_a_session_deletes_its_chunks_and_only_its() {
             .unwrap();
     }
     // The end is acknowledged before the session's batches are merged (in the background):
-    // wait until both sessions' samples are in session_chunks.
+    // wait until both sessions are merged, so that the delete does not meet a merge.
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(20);
-    while chunks_of(&mut conn, gone).await == 0 || chunks_of(&mut conn, kept).await == 0 {
-        assert!(std::time::Instant::now() < deadline, "no chunks stored");
+    loop {
+        let unmerged = sqlx::query_scalar::<_, i64>(
+            "SELECT CAST(COUNT(*) AS BIGINT) FROM sessions WHERE chunks_merged_at_ms IS NULL",
+        )
+        .fetch_one(&mut conn)
+        .await
+        .unwrap();
+        if unmerged == 0 {
+            break;
+        }
+        assert!(std::time::Instant::now() < deadline, "sessions not merged");
         tokio::time::sleep(std::time::Duration::from_millis(100)).await;
     }
+    assert!(chunks_of(&mut conn, gone).await > 0, "no chunks stored");
+    assert!(chunks_of(&mut conn, kept).await > 0, "no chunks stored");
     sqlx::query("DELETE FROM sessions WHERE id = $1")
         .bind(gone.to_string())
         .execute(&mut conn)
