@@ -64,7 +64,9 @@ use telearm_exercise::ExerciseId;
 use telearm_exercise::quality::{QualityConfig, Quat, SetQuality, analyse_quality};
 use telearm_exercise::repetitions::{RepetitionConfig, detect_repetitions};
 use telearm_exercise::sets::{SetAnalysis, analyse_set, attribute_unmarked};
-use telearm_wire::{JOINT_COUNT, Joint, Sample, Side};
+use telearm_wire::{
+    CALIBRATION_FAIR_BELOW, CALIBRATION_POOR_BELOW, JOINT_COUNT, Joint, Sample, Side,
+};
 use uuid::Uuid;
 
 use crate::store::{JointTarget, Prescription, SetRow, SetSource};
@@ -492,15 +494,15 @@ pub fn compute(
     if n < 2 {
         lower(QualityFlag::Poor, "fewer than 2 samples".into());
     }
-    if calibration_quality < 0.5 {
+    if calibration_quality < CALIBRATION_POOR_BELOW {
         lower(
             QualityFlag::Poor,
-            format!("calibration quality {calibration_quality:.2} < 0.5"),
+            format!("calibration quality {calibration_quality:.2} < {CALIBRATION_POOR_BELOW}"),
         );
-    } else if calibration_quality < 0.8 {
+    } else if calibration_quality < CALIBRATION_FAIR_BELOW {
         lower(
             QualityFlag::Fair,
-            format!("calibration quality {calibration_quality:.2} < 0.8"),
+            format!("calibration quality {calibration_quality:.2} < {CALIBRATION_FAIR_BELOW}"),
         );
     }
     if gap_fraction > 0.05 {

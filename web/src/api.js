@@ -445,7 +445,7 @@ export function normaliseSessionRom(d) {
 
 /**
  * The magnetic-trust report (server/src/rom/field.rs): whether the agent could measure it
- * (measured: 'reported' | 'no_magnetometer' | 'older_agent'), spans [{segment, kind, startS,
+ * (measured: 'reported' | 'no_magnetometer' | 'older_agent' | 'unknown'), spans [{segment, kind, startS,
  * endS, sigmaDeg, correctionDeg|null, joints[]}] in time order, and per angle touched
  * {joint: {rejectedS, bentS, worstSigmaDeg}}.
  */

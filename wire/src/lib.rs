@@ -63,6 +63,14 @@ pub const SET_MARKS_SINCE: u32 = 3;
 /// First protocol version with magnetic-trust spans.
 pub const FIELD_SPANS_SINCE: u32 = 4;
 
+/// A session's `calibration_quality` below this is flagged `fair` by the server
+/// (docs/ingest-protocol.md, session start).
+pub const CALIBRATION_FAIR_BELOW: f64 = 0.8;
+
+/// ... and below this `poor`: the quality an agent sends for a session recorded without
+/// sensor calibration, whose filters ran 6D (no magnetometer, so no field spans either).
+pub const CALIBRATION_POOR_BELOW: f64 = 0.5;
+
 /// First protocol version in which batches may be sent as binary frames.
 pub const BINARY_BATCHES_SINCE: u32 = 2;
 

@@ -8,9 +8,11 @@ use crate::board::Reading;
 use crate::messages::Msg;
 use crate::pipeline::{LivePipeline, SensorCorrection, Uncorrected};
 use crate::sensor_calibration::{BoardCalibration, Calibrated, STALE_AFTER_DAYS};
+use telearm_wire::{CALIBRATION_FAIR_BELOW, CALIBRATION_POOR_BELOW};
 
 /// A session's `calibration_quality` (0..1) from the board's sensor calibration; the
-/// server flags a session "fair" below 0.8 and "poor" below 0.5 (docs/server.md, ROM).
+/// server flags a session "fair" below [`CALIBRATION_FAIR_BELOW`] (0.8) and "poor" below
+/// [`CALIBRATION_POOR_BELOW`] (0.5) (docs/server.md, ROM).
 /// With a calibration of at most [`STALE_AFTER_DAYS`]: the accuracy measured on the
 /// simulator (docs/joint-angles.md, within 1-2.5 deg).
 pub const CALIBRATION_QUALITY_FRESH: f32 = 1.0;
@@ -22,12 +24,12 @@ pub const CALIBRATION_QUALITY_STALE: f32 = 0.7;
 /// pronation by 3-9 in motion (pipeline.rs, re-plug test), and the gyroscope offsets
 /// are learned on the way.
 pub const CALIBRATION_QUALITY_NONE: f32 = 0.4;
-// The server's flags (server/src/rom.rs): fresh "good", stale "fair", none "poor".
+// The server's flags (the protocol's thresholds): fresh "good", stale "fair", none "poor".
 const _: () = assert!(
-    CALIBRATION_QUALITY_FRESH >= 0.8
-        && CALIBRATION_QUALITY_STALE >= 0.5
-        && CALIBRATION_QUALITY_STALE < 0.8
-        && CALIBRATION_QUALITY_NONE < 0.5
+    CALIBRATION_QUALITY_FRESH as f64 >= CALIBRATION_FAIR_BELOW
+        && CALIBRATION_QUALITY_STALE as f64 >= CALIBRATION_POOR_BELOW
+        && (CALIBRATION_QUALITY_STALE as f64) < CALIBRATION_FAIR_BELOW
+        && (CALIBRATION_QUALITY_NONE as f64) < CALIBRATION_POOR_BELOW
 );
 
 /// Stored sensor calibration when there is one, else nothing.

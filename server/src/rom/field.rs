@@ -43,13 +43,17 @@ pub enum FieldMeasured {
     /// later, magnetometers in use): no span means no disturbance was detected.
     #[default]
     Reported,
-    /// Recorded without the magnetometers: `calibration_quality` below 0.5, which the
-    /// protocol gives a session recorded without sensor calibration, in 6D
+    /// Recorded without the magnetometers: `calibration_quality` below
+    /// [`telearm_wire::CALIBRATION_POOR_BELOW`], which the protocol gives a session
+    /// recorded without sensor calibration, in 6D
     /// (docs/ingest-protocol.md, session start).
     NoMagnetometer,
-    /// The agent's protocol is older than version 4, or the session was stored before the
-    /// server kept the version (schema version 8): nothing was measured.
+    /// The agent's protocol is older than version 4: nothing was measured.
     OlderAgent,
+    /// Stored before the server kept the agent's protocol version (schema version 8): a
+    /// session without spans may or may not have been watched, and the report must not
+    /// tell the physician to update a program that may have been current.
+    Unknown,
 }
 
 impl FieldMeasured {
@@ -57,13 +61,14 @@ impl FieldMeasured {
     pub fn of(agent_protocol: Option<u32>, calibration_quality: f64) -> Self {
         match agent_protocol {
             Some(v) if v >= telearm_wire::FIELD_SPANS_SINCE => {
-                if calibration_quality < 0.5 {
+                if calibration_quality < telearm_wire::CALIBRATION_POOR_BELOW {
                     FieldMeasured::NoMagnetometer
                 } else {
                     FieldMeasured::Reported
                 }
             }
-            _ => FieldMeasured::OlderAgent,
+            Some(_) => FieldMeasured::OlderAgent,
+            None => FieldMeasured::Unknown,
         }
     }
 }
@@ -327,7 +332,9 @@ mod tests {
         assert_eq!(FieldMeasured::of(Some(4), 0.4), NoMagnetometer);
         assert_eq!(FieldMeasured::of(Some(3), 1.0), OlderAgent);
         assert_eq!(FieldMeasured::of(Some(3), 0.4), OlderAgent);
-        assert_eq!(FieldMeasured::of(None, 1.0), OlderAgent);
+        // Stored before the version was kept: not known, not "older".
+        assert_eq!(FieldMeasured::of(None, 1.0), Unknown);
+        assert_eq!(FieldMeasured::of(None, 0.4), Unknown);
         assert_eq!(
             serde_json::to_value(NoMagnetometer).unwrap(),
             serde_json::json!("no_magnetometer")

@@ -255,6 +255,7 @@ export default {
   'session.field.none': 'No disturbance of the magnetic field was reported for this session.',
   'session.field.no_magnetometer': 'Not measured: this session was recorded without a sensor calibration, so the magnetometers were not used and a disturbed field could not be detected. The headings came from the gyroscopes alone (see the data quality).',
   'session.field.older_agent': 'Not measured: the patient\'s program is older than the version that reports the magnetic field (protocol version 4). Update it on the patient\'s computer.',
+  'session.field.unknown': 'Not known: this session was stored before the server recorded which version of the patient\'s program sent it, so no entry here does not mean that the field was undisturbed.',
   'session.field.col.sensor': 'Sensor',
   'session.field.col.what': 'What happened',
   'session.field.col.time': 'Time',

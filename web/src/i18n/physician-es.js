@@ -252,6 +252,7 @@ export default {
   'session.field.none': 'No se informó de ninguna alteración del campo magnético en esta sesión.',
   'session.field.no_magnetometer': 'No medido: esta sesión se registró sin calibración de los sensores, así que no se usaron los magnetómetros y no se podía detectar un campo alterado. Las orientaciones vinieron solo de los giroscopios (véase la calidad de los datos).',
   'session.field.older_agent': 'No medido: el programa del paciente es anterior a la versión que informa del campo magnético (versión 4 del protocolo). Actualícelo en el ordenador del paciente.',
+  'session.field.unknown': 'Se desconoce: esta sesión se guardó antes de que el servidor registrara qué versión del programa del paciente la envió, así que la ausencia de entradas aquí no significa que el campo no estuviera alterado.',
   'session.field.col.sensor': 'Sensor',
   'session.field.col.what': 'Qué ocurrió',
   'session.field.col.time': 'Tiempo',

@@ -29,7 +29,9 @@ const SOURCE = { marked: 'session.source.marked', migrated: 'session.source.migr
 
 const FIELD_KIND = { rejected: 'session.field.rejected', bent: 'session.field.bent' };
 /** Why a session has no spans when the agent could not have reported any (FieldMeasured). */
-const FIELD_NOT_MEASURED = { no_magnetometer: 'session.field.no_magnetometer', older_agent: 'session.field.older_agent' };
+const FIELD_NOT_MEASURED = {
+  no_magnetometer: 'session.field.no_magnetometer', older_agent: 'session.field.older_agent', unknown: 'session.field.unknown',
+};
 const FIELD_MARK = { rejected: 'session.field.mark.rejected', bent: 'session.field.mark.bent' };
 const SEGMENT = {
   thorax: 'session.field.segment.thorax', upper_arm: 'session.field.segment.upper_arm',
