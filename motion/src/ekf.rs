@@ -542,9 +542,11 @@ pub struct OrientationFilter {
     quasi_static_s: f64,
     realign_disagree_s: f64,
     realignments: u32,
-    /// `tan^2` of `settle_max_error_rad` and of `realign_min_error_rad` (the settings
-    /// are fixed at construction): [`angle_exceeds`] without an atan2 per sample.
-    realign_tan2: [f64; 2],
+    /// `tan^2` of `settle_max_error_rad` (the settings are fixed at construction):
+    /// [`angle_exceeds`] without an atan2 per sample.
+    settle_tan2: f64,
+    /// `tan^2` of `realign_min_error_rad`, likewise.
+    realign_tan2: f64,
     /// The reference field as a world vector and the (norm, dip, heading) it was made
     /// from: the offset estimate (14) needs it on every disturbed reading, while the
     /// reference changes only on undisturbed ones.
@@ -593,10 +595,8 @@ impl OrientationFilter {
             quasi_static_s: 0.0,
             realign_disagree_s: 0.0,
             realignments: 0,
-            realign_tan2: [
-                settings.settle_max_error_rad.tan().powi(2),
-                settings.realign_min_error_rad.tan().powi(2),
-            ],
+            settle_tan2: settings.settle_max_error_rad.tan().powi(2),
+            realign_tan2: settings.realign_min_error_rad.tan().powi(2),
             mag_ref_world: ([f64::NAN; 3], Vector3::zeros()),
         }
     }
@@ -863,14 +863,14 @@ impl OrientationFilter {
                     &s.accel_m_s2,
                     &up,
                     st.settle_max_error_rad,
-                    self.realign_tan2[0],
+                    self.settle_tan2,
                 );
         }
         if angle_exceeds(
             &s.accel_m_s2,
             &up,
             st.realign_min_error_rad,
-            self.realign_tan2[1],
+            self.realign_tan2,
         ) {
             self.realign_disagree_s += dt;
         } else {
@@ -1420,11 +1420,7 @@ fn wrap_pi(a: f64) -> f64 {
     }
     let two_pi = 2.0 * PI;
     let r = a.rem_euclid(two_pi);
-    if r > std::f64::consts::PI {
-        r - two_pi
-    } else {
-        r
-    }
+    if r > PI { r - two_pi } else { r }
 }
 
 /// Whether the angle between `a` and `b` exceeds `theta`, given `tan2 = tan(theta)^2`:
