@@ -7,7 +7,8 @@
 //! entry without an end entry" marks an unfinished session. The batches themselves leave
 //! the spool once acknowledged, so the state needed to continue (next seq, last sample
 //! time, the board and its clock) is kept in a small journal file per open session,
-//! `spool/open/{session_id}.json`, rewritten atomically after every spooled batch.
+//! `spool/open/{session_id}.json`, rewritten atomically after every spooled batch and at a
+//! re-plug of the board.
 //!
 //! The rule (documented for patients in docs/patient-guide.md):
 //! - an unfinished session is **resumed** when the same board (device id from its hello)
@@ -72,6 +73,14 @@ pub struct OpenSession {
     pub last_t_us: i64,
     /// The board's own microsecond counter at that sample (wraps at 2^32).
     pub last_board_t_us: Option<u32>,
+    /// No re-plug since that sample: any later sample of the session is on the same board
+    /// clock, its counter `last_board_t_us` plus the session time since. A batch spooled
+    /// after this journal (a crash between the spool write and the journal's) is then
+    /// still placed on the board's time axis on resume. False after a re-plug until the
+    /// next batch is journaled, and in journals written before this field existed (the
+    /// pause is then measured by the wall clock).
+    #[serde(default)]
+    pub board_clock_continues: bool,
     /// Wall clock (real, not backdated) when that sample was spooled.
     pub last_sample_unix_ms: i64,
 }
@@ -472,6 +481,7 @@ mod tests {
             next_seq: 7,
             last_t_us: 69_990_000,
             last_board_t_us: Some(80_000_000),
+            board_clock_continues: true,
             last_sample_unix_ms: NOW - age_ms,
         }
     }

@@ -38,6 +38,23 @@ pub fn counted_joint(exercise: &str) -> Joint {
     }
 }
 
+/// The board's counter at session time `t_us` (the resumed session's last sample), from a
+/// journal: its own if the journal reaches that sample, else (a batch spooled after the
+/// journal was written, by a crash between the two writes) derived along the board clock,
+/// which within one connection advances exactly as the session time does
+/// ([`SessionRecorder::push`]), unless the board was re-plugged since the journal's sample.
+fn board_counter_at(j: &OpenSession, t_us: i64) -> Option<u32> {
+    let board = j.last_board_t_us?;
+    if j.last_t_us >= t_us {
+        return Some(board);
+    }
+    if !j.board_clock_continues {
+        return None;
+    }
+    let ahead = u32::try_from(t_us - j.last_t_us).ok()?;
+    Some(board.wrapping_add(ahead))
+}
+
 /// One session being recorded: batches of wire samples with session-relative times.
 pub struct SessionRecorder {
     pub(crate) id: Uuid,
@@ -63,6 +80,8 @@ pub struct SessionRecorder {
     /// The angles of the last sample sent (as sent, f32).
     pub(crate) last_angles: [f32; 7],
     pub(crate) last_board_t_us: Option<u32>,
+    /// The board was re-plugged after the last sample (its clock may have restarted).
+    pub(crate) replugged_since_last: bool,
     pub(crate) last_clock_us: i64,
     pub(crate) next_seq: u64,
     pub(crate) batch: Vec<telearm_wire::Sample>,
@@ -106,6 +125,7 @@ impl SessionRecorder {
             last_t_us: -1,
             last_angles: [0.0; 7],
             last_board_t_us: None,
+            replugged_since_last: false,
             last_clock_us: 0,
             next_seq: 0,
             batch: Vec::new(),
@@ -138,14 +158,13 @@ impl SessionRecorder {
         s.next_seq = u.next_seq();
         s.last_t_us = u.last_t_us();
         let journal = u.journal.as_ref();
-        // The board counter of the journal belongs to its last sample only if no later
-        // batch was spooled after it (a crash between the two writes).
-        let board_anchor = journal
-            .filter(|j| j.last_t_us >= s.last_t_us)
-            .and_then(|j| j.last_board_t_us);
+        let board_anchor = journal.and_then(|j| board_counter_at(j, s.last_t_us));
+        // The session clock now: the journal's sample was sent at its session time, and
+        // the wall clock has run since.
         let paused_ms = journal.map_or(0, |j| (unix_ms_now() - j.last_sample_unix_ms).max(0));
+        let journal_t_us = journal.map_or(s.last_t_us, |j| j.last_t_us).max(0);
         s.last_clock_us = s.last_t_us.max(0);
-        s.clock_offset_us = s.last_clock_us + paused_ms * 1000;
+        s.clock_offset_us = journal_t_us + paused_ms * 1000;
         s.pending_anchor = Some(Anchor {
             last_t_us: s.last_t_us,
             last_board_t_us: board_anchor,
@@ -170,6 +189,7 @@ impl SessionRecorder {
             next_seq: self.next_seq,
             last_t_us: self.last_t_us,
             last_board_t_us: self.last_board_t_us,
+            board_clock_continues: self.last_board_t_us.is_some() && !self.replugged_since_last,
             // The last sample's emit time on the wall clock (it was spooled just now, but
             // may have been read late).
             last_sample_unix_ms: unix_ms_now() - (self.clock_us() - self.last_clock_us) / 1000,
@@ -203,6 +223,7 @@ impl SessionRecorder {
         // The filters restart: their fields' spans end where the board went.
         self.finish_field();
         self.board_t0_s = None;
+        self.replugged_since_last = true;
         if self.last_t_us >= 0 {
             self.pending_anchor = Some(Anchor {
                 last_t_us: self.last_t_us,
@@ -251,6 +272,7 @@ impl SessionRecorder {
         self.last_t_us = t_us;
         self.last_angles = angles.map(|a| a as f32);
         self.last_board_t_us = Some(board_t_us);
+        self.replugged_since_last = false;
         // When the board sent it, on the session clock.
         self.last_clock_us = self.clock_us() - lag_us;
         if self.batch.is_empty() {
@@ -422,5 +444,86 @@ mod tests {
             }
             other => panic!("{other:?}"),
         }
+    }
+
+    /// 200 samples at 100 Hz from board time 5 s: two full batches (seq 0 and 1), the
+    /// journal as written after batch 0, and the session start.
+    fn two_batches(replug_after_first: bool) -> (SessionRecorder, OpenSession, SessionStart) {
+        let mut r = SessionRecorder::start(Side::Right, "elbow_flexion", 100.0, 0, 7, 1.0);
+        let mut journal = None;
+        for i in 0..200u32 {
+            let board_us = 5_000_000 + i * 10_000;
+            if let Some(AgentMessage::Batch(b)) =
+                r.push(&step(f64::from(board_us) * 1e-6, 0.0), board_us, 0)
+                && b.seq == 0
+            {
+                if replug_after_first {
+                    r.board_reconnected();
+                }
+                journal = Some(r.journal());
+            }
+        }
+        let AgentMessage::SessionStart(start) = r.start_message() else {
+            panic!("a session start");
+        };
+        (r, journal.expect("batch 0"), start)
+    }
+
+    /// Killed between spooling batch 1 and writing its journal: the spool is one batch
+    /// ahead of the journal. The restarted agent still continues on the board's time axis
+    /// (the CI failure of 25 Dec: the resumed run was 31.8 ms off the first run's).
+    #[test]
+    fn a_batch_spooled_after_the_journal_keeps_the_board_time_axis() {
+        let (r, journal, start) = two_batches(false);
+        assert!(journal.board_clock_continues);
+        assert_eq!(journal.last_t_us, 990_000);
+        assert_eq!(r.last_t_us, 1_990_000);
+        let u = Unfinished {
+            start,
+            journal: Some(journal),
+            spooled_last: Some((1, r.last_t_us)),
+        };
+        let mut resumed = SessionRecorder::resume(&u, Side::Right, 7);
+        assert_eq!(resumed.next_seq, 2);
+        assert_eq!(
+            resumed.pending_anchor.and_then(|a| a.last_board_t_us),
+            Some(5_000_000 + 199 * 10_000),
+            "the board counter of the spool's last sample"
+        );
+        // The board ran on for half a second while the agent was down.
+        let board_us = 5_000_000 + 250 * 10_000;
+        resumed.push(&step(f64::from(board_us) * 1e-6, 0.0), board_us, 0);
+        let offset = |t_us: i64, board_us: u32| t_us - i64::from(board_us);
+        assert_eq!(
+            offset(resumed.last_t_us, board_us),
+            offset(r.last_t_us, 5_000_000 + 199 * 10_000),
+            "session time = board time + the first run's offset"
+        );
+    }
+
+    /// A re-plug after the journal's sample (the journal rewritten then): the board's clock
+    /// may have restarted, so a batch spooled after the journal says nothing about it and
+    /// the wall clock measures the pause.
+    #[test]
+    fn after_a_replug_the_journal_does_not_vouch_for_the_board_clock() {
+        let (r, journal, start) = two_batches(true);
+        assert!(!journal.board_clock_continues);
+        let u = Unfinished {
+            start,
+            journal: Some(journal),
+            spooled_last: Some((1, r.last_t_us)),
+        };
+        let resumed = SessionRecorder::resume(&u, Side::Right, 7);
+        assert_eq!(resumed.pending_anchor.and_then(|a| a.last_board_t_us), None);
+        // With the journal at the last sample the counter is its own, re-plug or not.
+        let mut at_last = u.clone();
+        if let Some(j) = &mut at_last.journal {
+            j.last_t_us = r.last_t_us;
+        }
+        let resumed = SessionRecorder::resume(&at_last, Side::Right, 7);
+        assert_eq!(
+            resumed.pending_anchor.and_then(|a| a.last_board_t_us),
+            Some(5_000_000 + 99 * 10_000)
+        );
     }
 }

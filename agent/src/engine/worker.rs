@@ -313,8 +313,19 @@ impl Worker {
                 {
                     self.say(Msg::PoseAgainAfterReplug, Cue::Warning);
                 }
-                if let Some(s) = &mut self.session {
+                // The journal says the board clock may restart, before any sample of the
+                // new connection is spooled (SessionRecorder::resume).
+                let journaled = self.session.as_mut().map(|s| {
                     s.board_reconnected();
+                    self.journal.save(&s.journal())
+                });
+                if let Some(Err(e)) = journaled {
+                    self.say(
+                        Msg::CannotQueue {
+                            error: e.to_string(),
+                        },
+                        Cue::Warning,
+                    );
                 }
                 self.spool_field_spans();
                 self.publish_board();
