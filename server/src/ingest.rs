@@ -455,25 +455,9 @@ async fn read_loop(
                 }
             }
             _ if version.is_none() => violation("send hello first"),
+            // A device revoked since the connection was authenticated: the writer refuses
+            // the start (StartOutcome::Revoked) in the transaction that would store it.
             AgentMessage::SessionStart(start) => {
-                match state.db.device_active(device.id).await {
-                    Ok(true) => {}
-                    Ok(false) => {
-                        let m = error(
-                            ErrorCode::ProtocolViolation,
-                            "device revoked; pair it again",
-                            None,
-                        );
-                        let _ = out
-                            .send(Out::Close(close_code::UNAUTHORIZED, Some(m)))
-                            .await;
-                        return false;
-                    }
-                    Err(e) => {
-                        let _ = out.send(internal(e)).await;
-                        return false;
-                    }
-                }
                 match state
                     .writer
                     .start_session(
@@ -618,6 +602,15 @@ async fn send_loop(state: AppState, device: Device, sink: &mut Sink, mut rx: mps
                         .to_string()
                     });
                     ServerMessage::SessionStarted { session_id: sid }
+                }
+                Ok(Ok(StartOutcome::Revoked)) => {
+                    let m = error(
+                        ErrorCode::ProtocolViolation,
+                        "device revoked; pair it again",
+                        None,
+                    );
+                    close(sink, close_code::UNAUTHORIZED, Some(m)).await;
+                    return;
                 }
                 Ok(Ok(StartOutcome::Foreign)) => {
                     let Out::Close(c, m) = violation("this session id belongs to another device")
@@ -980,6 +973,54 @@ mod tests {
             seq,
             duplicate,
         })
+    }
+
+    /// A device revoked while connected: its next session start gets the reason and close
+    /// 4003, and nothing of that session is stored (the writer checks the device in the
+    /// transaction that would store it); a batch sent right behind the start is not
+    /// acknowledged.
+    #[tokio::test]
+    async fn a_device_revoked_while_connected_cannot_start_a_session() {
+        let app = app().await;
+        let mut ws = connect(&app).await;
+        hello(&mut ws, 2).await.unwrap();
+        let first = start(&mut ws).await;
+        let db = &app.server.db;
+        let device = db
+            .device_by_token_hash(&token_hash(&app.token))
+            .await
+            .unwrap()
+            .unwrap();
+        assert!(
+            db.revoke_device(device.patient_id, device.id)
+                .await
+                .unwrap()
+        );
+        let session_id = Uuid::new_v4();
+        let m = AgentMessage::SessionStart(SessionStart {
+            session_id,
+            side: Side::Right,
+            exercise: "elbow_flexion".into(),
+            started_at_unix_ms: now_ms(),
+            sample_rate_hz: 100.0,
+            calibration_quality: 0.9,
+        });
+        send(&mut ws, &m).await;
+        let batch = Batch {
+            session_id,
+            seq: 0,
+            samples: samples(0, 10),
+        };
+        send_binary(&mut ws, batch.to_binary().unwrap()).await;
+        match recv(&mut ws).await {
+            Ok(ServerMessage::Error { message, .. }) => {
+                assert!(message.contains("revoked"), "{message}");
+            }
+            other => panic!("expected the reason, got {other:?}"),
+        }
+        assert_eq!(recv(&mut ws).await, Err(Some(close_code::UNAUTHORIZED)));
+        assert!(db.session(session_id).await.unwrap().is_none());
+        assert!(db.session(first).await.unwrap().is_some());
     }
 
     #[tokio::test]

@@ -716,17 +716,6 @@ impl Db {
         row.as_ref().map(device_from_row).transpose()
     }
 
-    /// Whether the device is still unrevoked (checked on each ingest connection message
-    /// group so a revocation takes effect on live connections).
-    pub async fn device_active(&self, device: Uuid) -> Result<bool> {
-        let row =
-            sqlx::query("SELECT 1 AS one FROM devices WHERE id = $1 AND revoked_at_ms IS NULL")
-                .bind(device.to_string())
-                .fetch_optional(&self.read)
-                .await?;
-        Ok(row.is_some())
-    }
-
     /// Devices of a patient.
     pub async fn devices_of(&self, patient: Uuid) -> Result<Vec<Device>> {
         let rows =

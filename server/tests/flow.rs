@@ -476,7 +476,9 @@ async fn another_physicians_data_is_refused_everywhere() {
     .unwrap();
     assert_eq!(back.len(), 1000);
 
-    // A revoked device can no longer connect.
+    // A revoked device can no longer connect, and one still connected cannot start a
+    // session (close 4003, nothing stored: checked in the writer's transaction).
+    let mut still_connected = agent(app.addr(), &token_a).await;
     let devices = alice
         .get(&format!("/api/v1/patients/{pa}/devices"))
         .await
@@ -490,6 +492,26 @@ async fn another_physicians_data_is_refused_everywhere() {
         .await;
     assert_eq!(r.status, 200);
     assert!(connect_agent(app.addr(), &token_a).await.is_err());
+    let refused = Uuid::new_v4();
+    send(&mut still_connected, &start(refused, 0)).await;
+    assert!(matches!(
+        recv(&mut still_connected).await,
+        Ok(ServerMessage::Error {
+            code: ErrorCode::ProtocolViolation,
+            ..
+        })
+    ));
+    assert_eq!(
+        recv(&mut still_connected).await,
+        Err(Some(close_code::UNAUTHORIZED))
+    );
+    assert_eq!(
+        alice
+            .get(&format!("/api/v1/sessions/{refused}/samples"))
+            .await
+            .status,
+        404
+    );
 
     // Audit log: admins only; it shows Alice's views and exports of her patient.
     assert_eq!(alice.get("/api/v1/admin/audit").await.status, 403);

@@ -104,6 +104,8 @@ pub enum StartOutcome {
     Open,
     /// The id belongs to another device's session (or differs in patient).
     Foreign,
+    /// The device was revoked (after its connection was authenticated): nothing stored.
+    Revoked,
 }
 
 /// Result of a session end.
@@ -605,7 +607,7 @@ impl Writer {
         Ok(())
     }
 
-    /// A group's session starts (all of its `Start` ops), in two statements
+    /// A group's session starts (all of its `Start` ops), in three statements
     /// ([`apply_starts`]); every op gets its reply, also on error.
     async fn apply_starts(
         &mut self,

@@ -1,7 +1,7 @@
 //! A session as the writer needs it: its state loaded from the database into the
 //! duplicate cache, the outcome of a batch already stored, and session starts.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::time::Instant;
 
 use sqlx::Row;
@@ -154,17 +154,39 @@ pub(super) struct StartRequest<'a> {
     pub(super) protocol_version: u32,
 }
 
-/// Applies a group's session starts in two statements per [`INSERT_ROWS`] of them (a
-/// look-up of their ids, a multi-row insert of the new ones) rather than two per start:
-/// on PostgreSQL every statement is a round trip, and a thousand agents starting at once
-/// (a restart, a failover) queued their first batches behind 2000 of them. Returns
-/// `(outcome, created)` per request, in order: an id already stored (or started earlier
-/// in the same group) is `Open` for the same device and patient, `Foreign` otherwise.
+/// Applies a group's session starts in three statements per [`INSERT_ROWS`] of them (a
+/// look-up of their devices, of their ids, a multi-row insert of the new ones) rather
+/// than three per start: on PostgreSQL every statement is a round trip, and a thousand
+/// agents starting at once (a restart, a failover) queued their first batches behind
+/// 3000 of them. Returns `(outcome, created)` per request, in order: a start of a revoked
+/// device is `Revoked`; an id already stored (or started earlier in the same group) is
+/// `Open` for the same device and patient, `Foreign` otherwise.
 pub(super) async fn apply_starts(
     tx: &mut Tx,
     reqs: &[StartRequest<'_>],
     backend: Backend,
 ) -> Result<Vec<(StartOutcome, bool)>> {
+    // The devices still paired. Checked here, in the transaction that stores the
+    // session, rather than by a query per start before it is queued: at a clinic's
+    // start-up burst (1000 agents connecting at once) those queries were half of the
+    // first batch's acknowledgement time (docs/server.md "Start-up burst").
+    let mut devices: Vec<String> = reqs.iter().map(|r| r.device.to_string()).collect();
+    devices.sort_unstable();
+    devices.dedup();
+    let mut active: HashSet<String> = HashSet::new();
+    for part in devices.chunks(INSERT_ROWS) {
+        let mut sql = "SELECT id FROM devices WHERE revoked_at_ms IS NULL AND id IN (".to_string();
+        push_placeholders(&mut sql, 0, part.len(), backend);
+        sql.push(')');
+        // The SQL text contains only placeholders generated here.
+        let mut q = sqlx::query(sqlx::AssertSqlSafe(sql));
+        for d in part {
+            q = q.bind(d.as_str());
+        }
+        for row in q.fetch_all(&mut **tx).await? {
+            active.insert(row.try_get("id")?);
+        }
+    }
     let mut known: HashMap<String, (String, String)> = HashMap::new();
     for part in reqs.chunks(INSERT_ROWS) {
         let mut sql = "SELECT id, device_id, patient_id FROM sessions WHERE id IN (".to_string();
@@ -187,6 +209,10 @@ pub(super) async fn apply_starts(
     for r in reqs {
         let id = r.start.session_id.to_string();
         let (device, patient) = (r.device.to_string(), r.patient.to_string());
+        if !active.contains(&device) {
+            out.push((StartOutcome::Revoked, false));
+            continue;
+        }
         match known.get(&id) {
             Some((d, p)) => {
                 let same = *d == device && *p == patient;
