@@ -59,6 +59,16 @@ pub struct HeadingSettings {
     /// Largest offset, deg: an estimate beyond it is clamped (the constraint never turns
     /// a segment around). Default 90.
     pub max_offset_deg: f64,
+    /// How much of the filters' relative heading corrections passes into the angles, deg.
+    /// A child's filter that corrects its heading relative to its parent's by up to this
+    /// much in all is believed: that is the magnetometers removing the calibrated
+    /// gyroscopes' relative drift (a residual bias of about 0.04 dps: 1-2 deg over a
+    /// 30-60 s exercise). Beyond it the offset takes the correction up, as a field bent at
+    /// the child (a 40 deg turn of the field at the forearm) would otherwise turn the
+    /// segment. 0: every correction is taken up. Default 2, chosen on the tuning seeds
+    /// (docs/joint-angles.md, "Heading from the joints": 1 and 2 helped the short
+    /// sessions alike, 3 and more let the bent field through).
+    pub correction_passband_deg: f64,
 }
 
 impl Default for HeadingSettings {
@@ -70,6 +80,7 @@ impl Default for HeadingSettings {
             residual_correlation_s: 1.0,
             min_slope: 0.25,
             max_offset_deg: 90.0,
+            correction_passband_deg: 2.0,
         }
     }
 }
@@ -79,6 +90,19 @@ impl Default for HeadingSettings {
 struct Offset {
     delta_rad: f64,
     var_rad2: f64,
+    /// The part of the filters' relative corrections let through (rad, within the
+    /// passband).
+    passed_rad: f64,
+}
+
+impl Offset {
+    /// Takes up the part of a relative filter correction `moved` (rad) that would carry
+    /// the corrections let through so far beyond the passband `band` (rad).
+    fn take_up(&mut self, moved: f64, band: f64) {
+        let passed = (self.passed_rad + moved).clamp(-band, band);
+        self.delta_rad += moved - (passed - self.passed_rad);
+        self.passed_rad = passed;
+    }
 }
 
 /// The heading offsets of the forearm (relative to the upper arm) and of the hand
@@ -215,7 +239,9 @@ impl JointHeading {
             .map_or(0.0, |last| (t_s - last).clamp(0.0, 1.0));
         self.last_t_s = Some(t_s);
         // Prediction: a filter that turned its heading on its measurements moved its
-        // segment's heading relative to its neighbour's by as much (the gyroscopes agree).
+        // segment's heading relative to its neighbour's by as much (the gyroscopes agree);
+        // the offset takes that up beyond the passband (`correction_passband_deg`: the
+        // gyroscopes' own drift, which the correction rightly removes).
         if self.settling {
             let from = *self.settling_from_s.get_or_insert(t_s);
             self.settling = t_s - from < RESTART_SETTLE_S;
@@ -225,8 +251,9 @@ impl JointHeading {
                 && !self.settling
             {
                 let moved = |k: usize| now[k] - before[k];
-                self.forearm.delta_rad += moved(2) - moved(1);
-                self.hand.delta_rad += moved(3) - moved(2);
+                let band = self.settings.correction_passband_deg.max(0.0).to_radians();
+                self.forearm.take_up(moved(2) - moved(1), band);
+                self.hand.take_up(moved(3) - moved(2), band);
             }
             self.applied_corrections = Some(now);
         }
@@ -272,6 +299,25 @@ mod tests {
     fn upright(facing_rad: f64) -> UnitQuaternion<f64> {
         yaw(facing_rad)
             * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::FRAC_PI_2)
+    }
+
+    /// The passband, by hand (deg): 1 and 1.5 of relative correction pass (the second
+    /// only up to the 2 deg band, 0.5 taken up), -4 passes whole (it brings the passed
+    /// amount from +2 to -2), the next -1 is taken up whole.
+    #[test]
+    fn corrections_pass_up_to_the_band_and_the_rest_is_taken_up() {
+        let band = 2f64.to_radians();
+        let mut o = Offset::default();
+        let mut taken = Vec::new();
+        for moved in [1.0, 1.5, -4.0, -1.0] {
+            let before = o.delta_rad;
+            o.take_up(f64::to_radians(moved), band);
+            taken.push((o.delta_rad - before).to_degrees());
+        }
+        for (got, want) in taken.iter().zip([0.0, 0.5, 0.0, -1.0]) {
+            assert!((got - want).abs() < 1e-9, "{taken:?}");
+        }
+        assert!((o.passed_rad.to_degrees() + 2.0).abs() < 1e-9);
     }
 
     /// A forearm and hand turned 30 deg about the vertical (their filters' wrong north)
