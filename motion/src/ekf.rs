@@ -73,6 +73,7 @@ pub enum MagState {
 }
 
 /// Skew-symmetric cross-product matrix, `skew(a) b = a x b`.
+#[inline]
 fn skew(a: &Vector3<f64>) -> Matrix3<f64> {
     Matrix3::new(0.0, -a.z, a.y, a.z, 0.0, -a.x, -a.y, a.x, 0.0)
 }
@@ -635,6 +636,7 @@ impl OrientationFilter {
 }
 
 /// Angle wrapped to (-pi, pi].
+#[inline]
 fn wrap_pi(a: f64) -> f64 {
     use std::f64::consts::PI;
     // The filter's differences of two wrapped angles lie in (-2 pi, 2 pi]: one add, no
@@ -656,6 +658,7 @@ fn wrap_pi(a: f64) -> f64 {
 /// Whether the angle between `a` and `b` exceeds `theta`, given `tan2 = tan(theta)^2`:
 /// `atan2(|a x b|, a . b) > theta` is, for theta under 90 deg, `a . b <= 0` or
 /// `|a x b|^2 > (a . b)^2 tan^2(theta)`, with no atan2 or sqrt.
+#[inline]
 fn angle_exceeds(a: &Vector3<f64>, b: &Vector3<f64>, theta: f64, tan2: f64) -> bool {
     if !(0.0..std::f64::consts::FRAC_PI_2).contains(&theta) {
         return angle_between(a, b) > theta;
@@ -665,11 +668,13 @@ fn angle_exceeds(a: &Vector3<f64>, b: &Vector3<f64>, theta: f64, tan2: f64) -> b
 }
 
 /// Angle between two vectors (rad), robust near 0 and pi.
+#[inline]
 fn angle_between(a: &Vector3<f64>, b: &Vector3<f64>) -> f64 {
     a.cross(b).norm().atan2(a.dot(b))
 }
 
 /// World up (e_z) in sensor coordinates, R(q)^T e_z: the third row of R(q).
+#[inline]
 fn up_in_sensor(q: &UnitQuaternion<f64>) -> Vector3<f64> {
     let (w, x, y, z) = (q.w, q.i, q.j, q.k);
     Vector3::new(
@@ -685,6 +690,7 @@ fn up_in_sensor(q: &UnitQuaternion<f64>) -> Vector3<f64> {
 /// `t = |theta|^2`, whose first omitted terms are `t^4 / 10 321 920` (cos) and
 /// `t^4 / 185 794 560` (sin / |theta|): under 4e-18 at 0.05 rad, below double precision,
 /// with no sqrt, sin or cos. Larger angles take the exact map.
+#[inline]
 fn exp_rotation(theta: &Vector3<f64>) -> UnitQuaternion<f64> {
     let t = theta.norm_squared();
     if t < 0.05 * 0.05 {
@@ -699,6 +705,7 @@ fn exp_rotation(theta: &Vector3<f64>) -> UnitQuaternion<f64> {
 }
 
 /// Two unit vectors orthogonal to unit `h` and to each other.
+#[inline]
 fn orthonormal_pair(h: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
     let seed = if h.x.abs() < 0.9 {
         Vector3::x()

@@ -11,12 +11,14 @@ pub(super) struct LowPass3 {
 }
 
 impl LowPass3 {
+    #[inline]
     pub(super) fn new() -> Self {
         LowPass3 {
             value: Vector3::zeros(),
             initialised: false,
         }
     }
+    #[inline]
     pub(super) fn update(&mut self, x: &Vector3<f64>, dt: f64, tau: f64) -> Vector3<f64> {
         if !self.initialised {
             self.value = *x;
@@ -45,6 +47,7 @@ pub(super) struct Butterworth3 {
 }
 
 impl Butterworth3 {
+    #[inline]
     pub(super) fn new() -> Self {
         Butterworth3 {
             b: [0.0; 3],
@@ -57,6 +60,7 @@ impl Butterworth3 {
         }
     }
 
+    #[inline]
     pub(super) fn set_coefficients(&mut self, dt: f64, tau: f64) {
         let fc = std::f64::consts::SQRT_2 / (2.0 * std::f64::consts::PI * tau);
         let c = (std::f64::consts::PI * fc * dt).tan();
@@ -72,6 +76,7 @@ impl Butterworth3 {
     }
 
     /// Steady state at `x` (output = input = x).
+    #[inline]
     pub(super) fn reset(&mut self, x: &Vector3<f64>) {
         for i in 0..3 {
             self.state[i] = [x[i] * (1.0 - self.b[0]), x[i] * (self.b[2] - self.a[1])];
@@ -80,6 +85,7 @@ impl Butterworth3 {
         self.initialised = true;
     }
 
+    #[inline]
     pub(super) fn update(&mut self, x: &Vector3<f64>, dt: f64, tau: f64) -> Vector3<f64> {
         if tau <= 0.0 || dt <= 0.0 {
             self.last = *x;

@@ -36,6 +36,7 @@ pub(super) struct OffsetTracker {
 }
 
 impl OffsetTracker {
+    #[inline]
     fn update(
         &mut self,
         e: &Vector3<f64>,
@@ -60,6 +61,7 @@ impl OffsetTracker {
     }
 
     /// Sensor-fixed beyond doubt: turned enough, and `e` stayed put in the sensor frame.
+    #[inline]
     fn verified(&self, max_scatter: f64) -> bool {
         self.rotation_rad >= OFFSET_MIN_ROTATION_RAD
             && self.scatter2 < max_scatter * max_scatter
@@ -75,6 +77,7 @@ impl OrientationFilter {
     /// sensor has turned `OFFSET_MIN_ROTATION_RAD` with `e` constant in the sensor frame
     /// (scatter below `mag_offset_max_scatter`), the corrected field `m - b` is returned
     /// if it passes the reference's norm and dip tests.
+    #[inline]
     fn offset_corrected(
         &mut self,
         raw: &Vector3<f64>,
@@ -112,6 +115,7 @@ impl OrientationFilter {
     /// Magnetometer heading update, eqs. (9)-(10): the field rotated to the world frame
     /// should have no east component; innovation = atan2(m_e, m_n), H = [h^T, 0]
     /// (heading error about world z, expressed in the sensor frame).
+    #[inline]
     pub(super) fn update_mag(&mut self, dx: &mut Vector6<f64>, raw: &Vector3<f64>, t_s: f64) {
         let st = self.settings;
         let dt = match self.last_mag_t_s {

@@ -8,6 +8,7 @@ use super::*;
 impl OrientationFilter {
     /// The initial bias uncertainty is that of a calibrated gyroscope (below the level at
     /// which the rest detector, too, treats the bias as known).
+    #[inline]
     pub(super) fn bias_known_at_start(&self) -> bool {
         self.settings.gyro_bias_sigma_init_rad_s
             < self.settings.rest_bias_stability_below_sigma_rad_s
@@ -17,6 +18,7 @@ impl OrientationFilter {
     /// uncalibrated gyroscope whose bias is not known yet may read more than
     /// `realign_max_rate_rad_s` at rest: it becomes quasi-static once the rest detector
     /// has measured the bias.)
+    #[inline]
     pub(super) fn is_quasi_static(&self, gyro: &Vector3<f64>, accel: &Vector3<f64>) -> bool {
         let st = &self.settings;
         (gyro - self.bias).norm_squared() < st.realign_max_rate_rad_s.powi(2)
@@ -28,6 +30,7 @@ impl OrientationFilter {
     /// when the accelerometer disagrees by more than `settle_max_error_rad` (else the
     /// filter settles as it is), or later when it disagrees by more than
     /// `realign_min_error_rad` for that long.
+    #[inline]
     pub(super) fn should_realign(&mut self, s: &ImuSample, dt: f64) -> bool {
         let st = self.settings;
         self.since_initialised_s += dt;
@@ -75,6 +78,7 @@ impl OrientationFilter {
     /// uncertainty is the initial one, the accelerometer low-pass restarts from this
     /// reading, and with the magnetometer the heading and the field reference are taken
     /// again from the next reading.
+    #[inline]
     pub(super) fn realign(&mut self, accel: &Vector3<f64>) {
         let measured_up = accel.normalize();
         let estimated_up = up_in_sensor(&self.q);
@@ -114,6 +118,7 @@ impl OrientationFilter {
 
     /// VQF-style rest detection (Laidig & Seel 2023, sec. IV-B): gyroscope and
     /// accelerometer stay close to their low-pass values for `rest_min_duration_s`.
+    #[inline]
     pub(super) fn detect_rest(
         &mut self,
         gyro: &Vector3<f64>,
