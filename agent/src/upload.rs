@@ -22,7 +22,8 @@ use crate::spool::{EntryKey, Spool, SpooledBatch, decode_entry, encode_entry, is
 
 /// Messages sent but not yet acknowledged on one connection, at most.
 const WINDOW: usize = 32;
-/// Reconnect delay: doubles from the first to the last value, with full jitter.
+/// Reconnect delay: doubles from the first to the last value, with "equal jitter"
+/// ([`backoff`]).
 const BACKOFF_FIRST: Duration = Duration::from_millis(250);
 const BACKOFF_MAX: Duration = Duration::from_secs(15);
 
@@ -416,7 +417,8 @@ fn publish(
     });
 }
 
-/// Exponential backoff with full jitter (delay uniform in [d/2, d], d doubling).
+/// Exponential backoff with "equal jitter": the delay is uniform in [d/2, d], d doubling; the
+/// agents of a failed instance come back spread over d/2 (125 ms at the first attempt).
 fn backoff(attempt: u32) -> Duration {
     let d = BACKOFF_FIRST
         .saturating_mul(1u32 << attempt.min(16))
