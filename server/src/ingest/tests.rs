@@ -91,17 +91,21 @@ async fn hello(ws: &mut Ws, protocol_version: u32) -> Result<ServerMessage, Opti
     recv(ws).await
 }
 
-async fn start(ws: &mut Ws) -> Uuid {
-    let session_id = Uuid::new_v4();
-    let m = AgentMessage::SessionStart(SessionStart {
+/// The session start of a right-arm elbow flexion at 100 Hz.
+fn start_message(session_id: Uuid) -> AgentMessage {
+    AgentMessage::SessionStart(SessionStart {
         session_id,
         side: Side::Right,
         exercise: "elbow_flexion".into(),
         started_at_unix_ms: now_ms(),
         sample_rate_hz: 100.0,
         calibration_quality: 0.9,
-    });
-    send(ws, &m).await;
+    })
+}
+
+async fn start(ws: &mut Ws) -> Uuid {
+    let session_id = Uuid::new_v4();
+    send(ws, &start_message(session_id)).await;
     assert_eq!(
         recv(ws).await,
         Ok(ServerMessage::SessionStarted { session_id })
@@ -159,15 +163,7 @@ async fn a_device_revoked_while_connected_cannot_start_a_session() {
             .unwrap()
     );
     let session_id = Uuid::new_v4();
-    let m = AgentMessage::SessionStart(SessionStart {
-        session_id,
-        side: Side::Right,
-        exercise: "elbow_flexion".into(),
-        started_at_unix_ms: now_ms(),
-        sample_rate_hz: 100.0,
-        calibration_quality: 0.9,
-    });
-    send(&mut ws, &m).await;
+    send(&mut ws, &start_message(session_id)).await;
     let batch = Batch {
         session_id,
         seq: 0,

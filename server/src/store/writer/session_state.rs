@@ -174,35 +174,33 @@ pub(super) async fn apply_starts(
     devices.sort_unstable();
     devices.dedup();
     let mut active: HashSet<String> = HashSet::new();
-    for part in devices.chunks(INSERT_ROWS) {
-        let mut sql = "SELECT id FROM devices WHERE revoked_at_ms IS NULL AND id IN (".to_string();
-        push_placeholders(&mut sql, 0, part.len(), backend);
-        sql.push(')');
-        // The SQL text contains only placeholders generated here.
-        let mut q = sqlx::query(sqlx::AssertSqlSafe(sql));
-        for d in part {
-            q = q.bind(d.as_str());
-        }
-        for row in q.fetch_all(&mut **tx).await? {
-            active.insert(row.try_get("id")?);
-        }
+    for row in select_in(
+        tx,
+        "SELECT id FROM devices WHERE revoked_at_ms IS NULL AND id IN",
+        &devices,
+        backend,
+    )
+    .await?
+    {
+        active.insert(row.try_get("id")?);
     }
+    let ids: Vec<String> = reqs
+        .iter()
+        .map(|r| r.start.session_id.to_string())
+        .collect();
     let mut known: HashMap<String, (String, String)> = HashMap::new();
-    for part in reqs.chunks(INSERT_ROWS) {
-        let mut sql = "SELECT id, device_id, patient_id FROM sessions WHERE id IN (".to_string();
-        push_placeholders(&mut sql, 0, part.len(), backend);
-        sql.push(')');
-        // The SQL text contains only placeholders generated here.
-        let mut q = sqlx::query(sqlx::AssertSqlSafe(sql));
-        for r in part {
-            q = q.bind(r.start.session_id.to_string());
-        }
-        for row in q.fetch_all(&mut **tx).await? {
-            known.insert(
-                row.try_get("id")?,
-                (row.try_get("device_id")?, row.try_get("patient_id")?),
-            );
-        }
+    for row in select_in(
+        tx,
+        "SELECT id, device_id, patient_id FROM sessions WHERE id IN",
+        &ids,
+        backend,
+    )
+    .await?
+    {
+        known.insert(
+            row.try_get("id")?,
+            (row.try_get("device_id")?, row.try_get("patient_id")?),
+        );
     }
     let mut out = Vec::with_capacity(reqs.len());
     let mut new = Vec::new();
@@ -257,4 +255,27 @@ pub(super) async fn apply_starts(
         q.execute(&mut **tx).await?;
     }
     Ok(out)
+}
+
+/// The rows of `head (?, ?, ...)` for every value of `values`, [`INSERT_ROWS`] values per
+/// statement (`head` ends with `IN`).
+async fn select_in(
+    tx: &mut Tx,
+    head: &str,
+    values: &[String],
+    backend: Backend,
+) -> Result<Vec<sqlx::any::AnyRow>> {
+    let mut rows = Vec::new();
+    for part in values.chunks(INSERT_ROWS) {
+        let mut sql = format!("{head} (");
+        push_placeholders(&mut sql, 0, part.len(), backend);
+        sql.push(')');
+        // The SQL text contains only `head` (a constant of this module) and placeholders.
+        let mut q = sqlx::query(sqlx::AssertSqlSafe(sql));
+        for v in part {
+            q = q.bind(v.as_str());
+        }
+        rows.extend(q.fetch_all(&mut **tx).await?);
+    }
+    Ok(rows)
 }
