@@ -28,6 +28,9 @@
 //! time (board time), not the wall clock. At worst one session is split in two. Sample
 //! times never come from the wall clock, so a jump during a session changes nothing in its
 //! data; the patient is told about the jump ([`WallClockWatch`]).
+//!
+//! Size: over 800 lines, of which 400 are the tests (from `mod tests`); the rule above and
+//! its clock arithmetic are one concept, not split further.
 
 use std::fs::{self, File};
 use std::io::Write;

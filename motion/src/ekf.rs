@@ -19,6 +19,8 @@
 //! prediction and the accelerometer update; `settings.rs` the settings and their
 //! defaults, `mag.rs` the magnetometer's heading update and disturbance handling,
 //! `rest.rs` rest detection and realignment, `lowpass.rs` the two low-pass filters.
+//!
+//! Size: over 800 lines, of which 225 are the tests (from `mod tests`).
 
 use nalgebra::{Matrix3, Matrix6, Quaternion, Rotation3, UnitQuaternion, Vector3, Vector6};
 

@@ -54,6 +54,9 @@
 //! `repetition_list` (written by a server before this detector), without
 //! `sets[].movement` (before movement quality) or without `field` does not parse and is
 //! computed afresh.
+//!
+//! Size: over 800 lines, of which 300 are the tests (from `mod tests`); the set, field and
+//! movement-quality parts are already in `rom/`; what is left is one report's computation.
 
 use serde::{Deserialize, Serialize};
 

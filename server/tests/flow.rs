@@ -1,4 +1,9 @@
 //! End-to-end flow against the real server on a random port with a fresh database.
+//!
+//! Size: over 800 lines: ten flows (login, pairing and ingestion, malformed input,
+//! authorisation, progress and exports, unfinished sessions, live stream, language,
+//! deletion), each a script against its own server. Not split yet: the next split is one
+//! file per flow, sharing `common`.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 mod common;

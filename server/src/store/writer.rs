@@ -37,6 +37,10 @@
 //! are its private submodules: `seq_ranges` (the stored sequence numbers), `session_state`
 //! (a session loaded into the cache, starts), `compaction`, `merge` (and the hook the
 //! server gives it, [`OnMerged`]), `checkpoint`.
+//!
+//! Size: over 800 lines, of which 330 are the tests (from `mod tests`); the group commit
+//! and its duplicate decisions are one loop over one transaction, its other concerns are in
+//! `writer/`.
 
 use std::collections::HashMap;
 use std::sync::Arc;
