@@ -106,7 +106,7 @@ impl<C: SensorCorrection> LivePipeline<C> {
             correction,
             pose_stage: None,
             filters: (0..SEGMENT_COUNT)
-                .map(|_| OrientationFilter::new(settings))
+                .map(|k| OrientationFilter::new(settings.for_segment(k)))
                 .collect(),
             last_t_s: [None; SEGMENT_COUNT],
             fresh: [false; SEGMENT_COUNT],

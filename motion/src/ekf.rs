@@ -345,7 +345,7 @@ impl OrientationFilter {
             self.detect_rest(&s.gyro_rad_s, accel_ok.then_some(&s.accel_m_s2), dt);
             self.predict(&s.gyro_rad_s, dt);
             if self.at_rest {
-                self.update_bias_at_rest(&mut dx);
+                self.update_bias_at_rest(&mut dx, dt);
             }
         }
         if accel_ok && gyro_ok && dt > 0.0 && self.should_realign(s, dt) {
@@ -530,21 +530,6 @@ impl OrientationFilter {
         self.apply_scalar(dx, &ph, hph, nu - hdx, r, gate_chi2);
     }
 
-    /// [`Self::update_attitude`] for the row `h = e_(3+i)` (bias component `i` measured
-    /// directly): `P h^T` is P's column.
-    fn update_bias_component(
-        &mut self,
-        dx: &mut Vector6<f64>,
-        i: usize,
-        nu: f64,
-        r: f64,
-        gate_chi2: f64,
-    ) {
-        let ph: Vector6<f64> = self.p.column(3 + i).into_owned();
-        let (hph, hdx) = (ph[3 + i], dx[3 + i]);
-        self.apply_scalar(dx, &ph, hph, nu - hdx, r, gate_chi2);
-    }
-
     /// The common part of the scalar updates, given `ph = P h^T`, `hph = h P h^T` and the
     /// innovation already reduced by `h dx`.
     fn apply_scalar(
@@ -581,13 +566,78 @@ impl OrientationFilter {
         }
     }
 
-    /// Bias measurement at rest, eq. (11): the low-passed gyroscope reads the bias.
-    fn update_bias_at_rest(&mut self, dx: &mut Vector6<f64>) {
+    /// [`Self::apply_scalar`] with a gain that `restrict` changes (rows set to 0 or
+    /// projected): the state it leaves out is not corrected by this measurement. The
+    /// covariance then takes the Joseph form for a non-optimal gain,
+    /// `(I - k h) P (I - k h)^T + k r k^T = P - k ph^T - ph k^T + s k k^T`
+    /// (Simon 2006, "Optimal State Estimation", eq. 5.19), which stays exact and
+    /// positive semi-definite where the short form of the optimal gain would not.
+    #[allow(clippy::too_many_arguments)]
+    #[inline]
+    fn apply_scalar_restricted(
+        &mut self,
+        dx: &mut Vector6<f64>,
+        ph: &Vector6<f64>,
+        hph: f64,
+        nu: f64,
+        r: f64,
+        gate_chi2: f64,
+        restrict: impl Fn(&mut Vector6<f64>),
+    ) {
+        let mut s = hph + r;
+        if s.is_nan() || s <= 0.0 || !nu.is_finite() {
+            return;
+        }
+        if nu * nu > gate_chi2 * s {
+            s = nu * nu / gate_chi2;
+        }
+        let mut k = ph * s.recip();
+        restrict(&mut k);
+        *dx += k * nu;
+        for a in 0..6 {
+            for b in a..6 {
+                let d = k[a] * ph[b] + ph[a] * k[b] - s * k[a] * k[b];
+                self.p[(a, b)] -= d;
+                if a != b {
+                    self.p[(b, a)] -= d;
+                }
+            }
+        }
+    }
+
+    /// Bias measurement at rest, eq. (11): the low-passed gyroscope reads the bias. For a
+    /// worn sensor in 6D (`rest_bias_sway_rad_s_sqrt_s > 0`) it corrects the bias only, never
+    /// the orientation (the gain's attitude rows are 0): its error is the body's slow
+    /// motion, and through the attitude-bias correlation the innovation would turn the
+    /// heading by what that wrong bias would have integrated to since the last rest
+    /// (measured in 6D: a trunk's sway taken for rest turned its heading by 25 deg in one
+    /// step). The accelerometer, which measures the inclination at rest, runs in the same
+    /// step. A sensor truly at rest (on a table, an uncalibrated gyroscope whose bias the
+    /// rest reveals) keeps the full gain: there the correlation is right, and removes what
+    /// the unknown bias turned the orientation by before the rest was detected.
+    fn update_bias_at_rest(&mut self, dx: &mut Vector6<f64>, dt: f64) {
         let z = self.rest_gyro_lp.value;
-        let r = self.settings.rest_bias_noise_rad_s.powi(2);
+        let st = &self.settings;
+        let sway = if st.use_magnetometer {
+            0.0
+        } else {
+            st.rest_bias_sway_rad_s_sqrt_s
+        };
+        let worn = sway > 0.0;
+        let r = st.rest_bias_noise_rad_s.powi(2) + sway.powi(2) / dt;
         for i in 0..3 {
             let nu = z[i] - self.bias[i];
-            self.update_bias_component(dx, i, nu, r, f64::INFINITY);
+            let ph: Vector6<f64> = self.p.column(3 + i).into_owned();
+            let (hph, hdx) = (ph[3 + i], dx[3 + i]);
+            if worn {
+                self.apply_scalar_restricted(dx, &ph, hph, nu - hdx, r, f64::INFINITY, |k| {
+                    k[0] = 0.0;
+                    k[1] = 0.0;
+                    k[2] = 0.0;
+                });
+            } else {
+                self.apply_scalar(dx, &ph, hph, nu - hdx, r, f64::INFINITY);
+            }
         }
     }
 
@@ -632,8 +682,51 @@ impl OrientationFilter {
         let (u1, u2) = orthonormal_pair(&h);
         for (u, row3) in [(u1, -u2), (u2, u1)] {
             let innov = u.dot(&nu);
-            self.update_attitude(dx, &row3, innov, sigma2, st.accel_gate_chi2);
+            if st.use_magnetometer {
+                self.update_attitude(dx, &row3, innov, sigma2, st.accel_gate_chi2);
+            } else {
+                self.update_tilt_only(dx, &row3, &h, innov, sigma2, st.accel_gate_chi2);
+            }
         }
+    }
+
+    /// [`Self::update_attitude`] for the accelerometer in 6D (eq. 6b): the gain has no
+    /// component along the vertical `up` (sensor frame) in the bias, and none in the
+    /// attitude (the heading) unless `accel_heading_6d`. The accelerometer measures the
+    /// inclination; what it says about the heading and the vertical bias comes only
+    /// through their correlation with it, and with nothing else measuring the heading the
+    /// heading's variance grows without bound (15 deg after 3 minutes), so that a small
+    /// correlation turns a 0.1 deg inclination innovation (an accelerometer error, a
+    /// linear acceleration) into a heading correction of most of a degree, and a bias
+    /// correction along the vertical that nothing checks. Measured on the simulator (6D,
+    /// 5 minutes, seed 3): the thorax's heading turned 86 deg, 80 of them by the
+    /// accelerometer, and its vertical bias estimate went 0.25 dps the wrong way while
+    /// the true bias walked 0.1 dps.
+    fn update_tilt_only(
+        &mut self,
+        dx: &mut Vector6<f64>,
+        h_theta: &Vector3<f64>,
+        up: &Vector3<f64>,
+        nu: f64,
+        r: f64,
+        gate_chi2: f64,
+    ) {
+        let ph: Vector6<f64> = self.p.fixed_columns::<3>(0) * h_theta;
+        let hph = h_theta.dot(&ph.fixed_rows::<3>(0));
+        let hdx = h_theta.dot(&dx.fixed_rows::<3>(0));
+        let heading = self.settings.accel_heading_6d;
+        self.apply_scalar_restricted(dx, &ph, hph, nu - hdx, r, gate_chi2, |k| {
+            let ka = if heading {
+                0.0
+            } else {
+                up.dot(&k.fixed_rows::<3>(0))
+            };
+            let kb = up.dot(&k.fixed_rows::<3>(3));
+            for i in 0..3 {
+                k[i] -= up[i] * ka;
+                k[3 + i] -= up[i] * kb;
+            }
+        });
     }
 }
 

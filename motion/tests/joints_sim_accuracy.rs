@@ -151,7 +151,7 @@ fn run(case: Case, source: Source) -> Outcome {
                 Err(e) => return failed(case, &rec, e),
             };
             let mut filters: Vec<OrientationFilter> = (0..4)
-                .map(|_| OrientationFilter::new(FilterSettings::calibrated()))
+                .map(|k| OrientationFilter::new(FilterSettings::calibrated().for_segment(k)))
                 .collect();
             let mut pipeline = AnglePipeline::new(case.side, Default::default());
             for (i, (t, row)) in rec.t_s.iter().zip(&rec.readings).enumerate() {

@@ -26,6 +26,7 @@ use telearm_motion::joints::{Joint, Side};
 use telearm_motion::segment::{AnglePipeline, PipelineOutput, SegmentCalibrationConfig};
 use telearm_motion::trust::{FieldKind, FieldSpan, FieldTrust, TrustInput};
 use telearm_sim::exercise::EXERCISE_START_S;
+use telearm_sim::imu::ErrorModel;
 use telearm_sim::kinematics::Segment;
 use telearm_sim::{Exercise, MagDisturbance, RecordConfig, record};
 
@@ -37,15 +38,23 @@ enum Mode {
     /// reject it; the joints cannot help the shoulder (3 degrees of freedom).
     NineDMagnet,
     SixD,
+    /// 6D with ideal sensors (no bias, noise or scale error; quantisation remains): what
+    /// the chain itself adds to 6D, without the gyroscopes' drift.
+    SixDIdeal,
 }
 
 impl Mode {
+    fn six_d(self) -> bool {
+        matches!(self, Mode::SixD | Mode::SixDIdeal)
+    }
+
     fn label(self) -> &'static str {
         match self {
             Mode::NineD => "9D",
             Mode::NineDTable => "9D table",
             Mode::NineDMagnet => "9D magnet",
             Mode::SixD => "6D",
+            Mode::SixDIdeal => "6D ideal",
         }
     }
 }
@@ -118,18 +127,23 @@ fn run(case: Case) -> Outcome {
         .disturbances
         .first()
         .map(|d| (d.start_s + d.ramp_s, d.start_s + d.duration_s - d.ramp_s));
+    if case.mode == Mode::SixDIdeal {
+        cfg.errors = ErrorModel::ideal();
+    }
     let rec = record(&cfg);
-    let calibration = sim_support::sensor_calibration(case.seed).expect("sensor calibration");
+    let calibration =
+        sim_support::sensor_calibration_with(case.seed, &cfg.errors).expect("sensor calibration");
     let settings = FilterSettings {
-        use_magnetometer: case.mode != Mode::SixD,
+        use_magnetometer: !case.mode.six_d(),
         ..FilterSettings::calibrated()
     };
-    let mut filters: Vec<OrientationFilter> =
-        (0..4).map(|_| OrientationFilter::new(settings)).collect();
+    let mut filters: Vec<OrientationFilter> = (0..4)
+        .map(|k| OrientationFilter::new(settings.for_segment(k)))
+        .collect();
     let mut pipeline = AnglePipeline::with_heading(
         Side::Right,
         SegmentCalibrationConfig {
-            shared_heading: case.mode != Mode::SixD,
+            shared_heading: !case.mode.six_d(),
             ..Default::default()
         },
         HeadingSettings {
@@ -185,7 +199,7 @@ fn run(case: Case) -> Outcome {
         let offsets = pipeline.heading_offsets_deg();
         // As the agent: the trust runs in 9D only (in 6D the joints' corrections are the
         // gyroscopes' drift, not a bent field).
-        if case.mode != Mode::SixD {
+        if !case.mode.six_d() {
             spans.extend(trust.step(&TrustInput {
                 t_s: *t,
                 rejected: std::array::from_fn(|k| {
@@ -331,6 +345,17 @@ fn long_sessions_per_angle() {
             constraint: true,
         });
     }
+    // The same with ideal sensors: what the chain adds to 6D by itself.
+    for duration_s in [180.0, 300.0] {
+        for seed in HELD_OUT_SEEDS {
+            cases.push(Case {
+                mode: Mode::SixDIdeal,
+                seed,
+                duration_s,
+                constraint: true,
+            });
+        }
+    }
     let outcomes = run_all(&cases);
     print(&outcomes);
     print_trust(&outcomes);
@@ -339,7 +364,7 @@ fn long_sessions_per_angle() {
     // undisturbed sessions within the same bounds.
     for o in outcomes
         .iter()
-        .filter(|o| o.case.constraint && o.case.mode != Mode::SixD)
+        .filter(|o| o.case.constraint && !o.case.mode.six_d())
     {
         assert!(
             o.exercised_worst_deg <= 3.0 && o.others_worst_deg <= 4.0,
@@ -356,10 +381,10 @@ fn long_sessions_per_angle() {
     use telearm_body::Segment as S;
     for o in outcomes
         .iter()
-        .filter(|o| o.case.constraint && o.case.mode != Mode::SixD)
+        .filter(|o| o.case.constraint && !o.case.mode.six_d())
     {
         let expected: &[(S, FieldKind)] = match o.case.mode {
-            Mode::NineD | Mode::SixD => &[],
+            Mode::NineD | Mode::SixD | Mode::SixDIdeal => &[],
             Mode::NineDTable => &[(S::Forearm, FieldKind::Bent), (S::Hand, FieldKind::Bent)],
             Mode::NineDMagnet => &[(S::UpperArm, FieldKind::Rejected)],
         };
@@ -384,12 +409,25 @@ fn long_sessions_per_angle() {
     // 6D: every session calibrates (before the forward raise aligned the headings, every
     // one was refused: "the forearm did not move with the upper arm"). Three minutes with
     // the constraint: the exercised angle within issue 15's 3 deg. The other angles are
-    // NOT within its 4 deg (measured 4.76-5.72, shoulder rotation: the thorax's and upper
-    // arm's headings drift apart with their gyroscopes' vertical bias, which no joint
-    // constrains): 6.5 deg guards what is measured. Five minutes is not bounded: the
-    // thorax's filter can learn a wrong vertical bias (docs/joint-angles.md, 6D).
-    for o in outcomes.iter().filter(|o| o.case.mode == Mode::SixD) {
+    // NOT within its 4 deg (measured 3.43-4.95, shoulder rotation: the thorax's and upper
+    // arm's headings drift apart with what their gyroscopes' vertical bias does after the
+    // sensor calibration, 0.005 dps/sqrt(s) of random walk, which no joint constrains):
+    // 6.5 deg guards what is measured. Five minutes with these gyroscopes is not bounded
+    // (docs/joint-angles.md, 6D).
+    for o in outcomes.iter().filter(|o| o.case.mode.six_d()) {
         assert!(o.failure.is_none(), "{:?}: {:?}", o.case, o.failure);
+    }
+    // With ideal sensors, 6D holds issue 15's bounds for 3 and 5 minutes (before the
+    // tilt-only accelerometer of the thorax and the rest measurement's sway, seed 5's five
+    // minutes reached 25.7 deg: the chain itself drifted).
+    for o in outcomes.iter().filter(|o| o.case.mode == Mode::SixDIdeal) {
+        assert!(
+            o.exercised_worst_deg <= 3.0 && o.others_worst_deg <= 4.0,
+            "{:?}: exercised {:.2}, others {:.2}",
+            o.case,
+            o.exercised_worst_deg,
+            o.others_worst_deg
+        );
     }
     for o in outcomes
         .iter()

@@ -96,7 +96,7 @@ fn run(case: Case) -> Scores {
     let rec = record(&cfg);
     let calibration = sim_support::sensor_calibration(case.seed).expect("sensor calibration");
     let mut filters: Vec<OrientationFilter> = (0..4)
-        .map(|_| OrientationFilter::new(FilterSettings::calibrated()))
+        .map(|k| OrientationFilter::new(FilterSettings::calibrated().for_segment(k)))
         .collect();
     let mut pipeline = AnglePipeline::new(Side::Right, Default::default());
     let id = exercise_id(case.exercise);

@@ -133,8 +133,34 @@ pub struct FilterSettings {
     pub rest_min_duration_s: f64,
     /// Time constant of the rest-detection low-pass filters (s). Default 0.5 s.
     pub rest_filter_tau_s: f64,
-    /// Noise of the bias measurement at rest, 1 sigma (rad/s). Default 0.03 dps.
+    /// Noise of the bias measurement at rest, 1 sigma per sample (rad/s). Default 0.03
+    /// dps.
     pub rest_bias_noise_rad_s: f64,
+    /// Slow motion a worn sensor makes while it is detected at rest (postural sway,
+    /// breathing), as an error of the rest measurement that is the same over the whole
+    /// rest period: 1 sigma of the mean rate over one second of rest, falling with the
+    /// square root of the rest's length (rad/s * sqrt(s); eq. 11 adds `(this)^2 / dt` to
+    /// each sample's variance, so that `T` seconds of rest are worth one measurement of
+    /// sigma `this / sqrt(T)`, whatever the sample rate). 6D only: in 9D the rest
+    /// measurement is what holds the bias against the errors the motion teaches it (a
+    /// unit test of swings and pauses learned 0.77 dps of bias that was not there, and
+    /// drifted 8 deg, with it on in 9D). Default 0: a sensor at rest on a table (BROAD).
+    /// [`FilterSettings::calibrated`] (a worn sensor): 1 dps * sqrt(s).
+    /// Without it, a trunk that swayed slowly enough for 1.5 s to pass the rest detector
+    /// was measured as a bias 0.1-0.3 dps off, 100 times more confidently than that (the
+    /// samples of one rest are not independent): in 6D the thorax's heading then drifted
+    /// at that rate (26 deg in 5 minutes with ideal simulated sensors).
+    pub rest_bias_sway_rad_s_sqrt_s: f64,
+    /// 6D only: whether the accelerometer may correct the heading through the heading's
+    /// correlation with the inclination (eq. 6b). Default true: a segment that turns
+    /// through many orientations (upper arm, forearm, hand) tilts its vertical bias into
+    /// the accelerometer's view, and the correlation carries real information about its
+    /// heading (without it, the exercised angle of a 3-minute 6D session reached 4.5 deg
+    /// instead of 2.1). [`FilterSettings::for_segment`] sets it false for the thorax,
+    /// which barely tilts: its heading and vertical bias are not observable, and the
+    /// correlation carried only the accelerometer's errors into the heading (86 deg in
+    /// 5 minutes on the simulator, 10 deg without).
+    pub accel_heading_6d: bool,
     /// Rest detection: largest change of the low-passed gyroscope (per axis, over the
     /// rest period so far) that still counts as rest (rad/s). Default 0.2 dps. At true
     /// rest the low-passed rate is the bias, constant within its noise (0.01 dps/sqrt(Hz)
@@ -222,6 +248,8 @@ impl Default for FilterSettings {
             rest_min_duration_s: 1.5,
             rest_filter_tau_s: 0.5,
             rest_bias_noise_rad_s: 0.03 * DEG,
+            rest_bias_sway_rad_s_sqrt_s: 0.0,
+            accel_heading_6d: true,
             rest_bias_stability_rad_s: 0.2 * DEG,
             rest_bias_stability_below_sigma_rad_s: 0.5 * DEG,
             max_dt_s: 0.1,
@@ -242,10 +270,24 @@ impl FilterSettings {
     /// within 0.04 dps of the simulator's true bias; the MPU-9250 bias then wanders),
     /// instead of the 3 dps of an uncalibrated part. With it the filter does not take the
     /// postural sway of the calibration pose for bias (`rest_bias_stability_rad_s`).
+    /// A worn sensor is never still: its rest measurements carry the body's sway
+    /// (`rest_bias_sway_rad_s_sqrt_s`, 1 dps * sqrt(s): a second of rest is worth a
+    /// tenth of what the calibration already knows).
     pub fn calibrated() -> Self {
         FilterSettings {
             gyro_bias_sigma_init_rad_s: 0.1 * DEG,
+            rest_bias_sway_rad_s_sqrt_s: 1.0 * DEG,
             ..FilterSettings::default()
+        }
+    }
+
+    /// These settings for the filter of segment `index` in the fixed sensor order
+    /// (0 thorax, 1 upper arm, 2 forearm, 3 hand; BRIEF.md): the thorax's accelerometer
+    /// does not correct its heading in 6D (`accel_heading_6d`).
+    pub fn for_segment(self, index: usize) -> Self {
+        FilterSettings {
+            accel_heading_6d: self.accel_heading_6d && index != 0,
+            ..self
         }
     }
 }
