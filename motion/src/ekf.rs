@@ -23,6 +23,7 @@
 //! Size: over 800 lines, of which 225 are the tests (from `mod tests`).
 
 use nalgebra::{Matrix3, Matrix6, Quaternion, Rotation3, UnitQuaternion, Vector3, Vector6};
+use std::ops::AddAssign;
 
 mod lowpass;
 mod mag;
@@ -531,7 +532,8 @@ impl OrientationFilter {
     }
 
     /// The common part of the scalar updates, given `ph = P h^T`, `hph = h P h^T` and the
-    /// innovation already reduced by `h dx`.
+    /// innovation already reduced by `h dx`. Returns the innovation variance `s` used (after
+    /// the gate), or None when the update was skipped.
     fn apply_scalar(
         &mut self,
         dx: &mut Vector6<f64>,
@@ -540,10 +542,10 @@ impl OrientationFilter {
         nu: f64,
         r: f64,
         gate_chi2: f64,
-    ) {
+    ) -> Option<f64> {
         let mut s = hph + r;
         if s.is_nan() || s <= 0.0 || !nu.is_finite() {
-            return;
+            return None;
         }
         if nu * nu > gate_chi2 * s {
             // r inflated to s - hph: the innovation then sits exactly on the gate.
@@ -564,42 +566,34 @@ impl OrientationFilter {
                 }
             }
         }
+        Some(s)
     }
 
-    /// [`Self::apply_scalar`] with a gain that `restrict` changes (rows set to 0 or
-    /// projected): the state it leaves out is not corrected by this measurement. The
-    /// covariance then takes the Joseph form for a non-optimal gain,
-    /// `(I - k h) P (I - k h)^T + k r k^T = P - k ph^T - ph k^T + s k k^T`
-    /// (Simon 2006, "Optimal State Estimation", eq. 5.19), which stays exact and
-    /// positive semi-definite where the short form of the optimal gain would not.
-    #[allow(clippy::too_many_arguments)]
-    #[inline]
-    fn apply_scalar_restricted(
-        &mut self,
-        dx: &mut Vector6<f64>,
-        ph: &Vector6<f64>,
-        hph: f64,
-        nu: f64,
-        r: f64,
-        gate_chi2: f64,
-        restrict: impl Fn(&mut Vector6<f64>),
-    ) {
-        let mut s = hph + r;
+    /// A direct measurement of bias component `i` (row `h = e_(3+i)`, so `P h^T` is P's
+    /// column) that corrects the bias only: the gain's attitude rows are 0. For a gain
+    /// that is not the optimal one the covariance takes the Joseph form,
+    /// `(I - k h) P (I - k h)^T + k r k^T = P - k ph^T - ph k^T + s k k^T` (Simon 2006,
+    /// "Optimal State Estimation", eq. 5.19); with `k = (ph - d) / s`, `d` the part of
+    /// `ph` the restriction removed (here its attitude part), that is
+    /// `P - (ph ph^T - d d^T) / s`: the attitude block is left unchanged, the others take
+    /// the optimal update.
+    fn update_bias_only(&mut self, dx: &mut Vector6<f64>, i: usize, nu: f64, r: f64) {
+        let ph: Vector6<f64> = self.p.column(3 + i).into_owned();
+        let nu = nu - dx[3 + i];
+        let s = ph[3 + i] + r;
         if s.is_nan() || s <= 0.0 || !nu.is_finite() {
             return;
         }
-        if nu * nu > gate_chi2 * s {
-            s = nu * nu / gate_chi2;
+        let s_inv = s.recip();
+        for b in 0..3 {
+            dx[3 + b] += ph[3 + b] * s_inv * nu;
         }
-        let mut k = ph * s.recip();
-        restrict(&mut k);
-        *dx += k * nu;
         for a in 0..6 {
-            for b in a..6 {
-                let d = k[a] * ph[b] + ph[a] * k[b] - s * k[a] * k[b];
-                self.p[(a, b)] -= d;
+            for b in a.max(3)..6 {
+                let u = ph[a] * ph[b] * s_inv;
+                self.p[(a, b)] -= u;
                 if a != b {
-                    self.p[(b, a)] -= d;
+                    self.p[(b, a)] -= u;
                 }
             }
         }
@@ -627,15 +621,11 @@ impl OrientationFilter {
         let r = st.rest_bias_noise_rad_s.powi(2) + sway.powi(2) / dt;
         for i in 0..3 {
             let nu = z[i] - self.bias[i];
-            let ph: Vector6<f64> = self.p.column(3 + i).into_owned();
-            let (hph, hdx) = (ph[3 + i], dx[3 + i]);
             if worn {
-                self.apply_scalar_restricted(dx, &ph, hph, nu - hdx, r, f64::INFINITY, |k| {
-                    k[0] = 0.0;
-                    k[1] = 0.0;
-                    k[2] = 0.0;
-                });
+                self.update_bias_only(dx, i, nu, r);
             } else {
+                let ph: Vector6<f64> = self.p.column(3 + i).into_owned();
+                let (hph, hdx) = (ph[3 + i], dx[3 + i]);
                 self.apply_scalar(dx, &ph, hph, nu - hdx, r, f64::INFINITY);
             }
         }
@@ -644,7 +634,7 @@ impl OrientationFilter {
     /// Accelerometer update, eqs. (5)-(6): measured up direction y = a/|a| against the
     /// predicted h = R^T e_z; H = [[h]x, 0].
     fn update_accel(&mut self, dx: &mut Vector6<f64>, accel: &Vector3<f64>, dt: f64) {
-        let st = self.settings;
+        let st = &self.settings;
         let norm_err = (accel.norm() - GRAVITY_M_S2).abs();
         if norm_err > st.accel_max_norm_error_m_s2 && !self.at_rest {
             return;
@@ -679,13 +669,14 @@ impl OrientationFilter {
         // them as two scalar measurements (the component along h is second order).
         // The row of direction u is `u^T [h]x`, i.e. `(h x u)` negated; with
         // `u2 = h x u1` (h a unit vector) the rows are `-u2` for u1 and `u1` for u2.
+        let (gate, use_mag) = (st.accel_gate_chi2, st.use_magnetometer);
         let (u1, u2) = orthonormal_pair(&h);
         for (u, row3) in [(u1, -u2), (u2, u1)] {
             let innov = u.dot(&nu);
-            if st.use_magnetometer {
-                self.update_attitude(dx, &row3, innov, sigma2, st.accel_gate_chi2);
+            if use_mag {
+                self.update_attitude(dx, &row3, innov, sigma2, gate);
             } else {
-                self.update_tilt_only(dx, &row3, &h, innov, sigma2, st.accel_gate_chi2);
+                self.update_tilt_only(dx, &row3, &h, innov, sigma2, gate);
             }
         }
     }
@@ -713,20 +704,36 @@ impl OrientationFilter {
     ) {
         let ph: Vector6<f64> = self.p.fixed_columns::<3>(0) * h_theta;
         let hph = h_theta.dot(&ph.fixed_rows::<3>(0));
-        let hdx = h_theta.dot(&dx.fixed_rows::<3>(0));
-        let heading = self.settings.accel_heading_6d;
-        self.apply_scalar_restricted(dx, &ph, hph, nu - hdx, r, gate_chi2, |k| {
-            let ka = if heading {
-                0.0
-            } else {
-                up.dot(&k.fixed_rows::<3>(0))
-            };
-            let kb = up.dot(&k.fixed_rows::<3>(3));
-            for i in 0..3 {
-                k[i] -= up[i] * ka;
-                k[3 + i] -= up[i] * kb;
-            }
-        });
+        let nu = nu - h_theta.dot(&dx.fixed_rows::<3>(0));
+        // The optimal update, then the part of it along `up` taken back: with `d` the
+        // removed part of `P h^T` (`alpha up` in the attitude, `beta up` in the bias), the
+        // restricted gain is `(ph - d) / s` and its covariance `P - (ph ph^T - d d^T) / s`
+        // (see `update_bias_only`), i.e. the optimal one plus `d d^T / s`.
+        let alpha = if self.settings.accel_heading_6d {
+            0.0
+        } else {
+            up.dot(&ph.fixed_rows::<3>(0))
+        };
+        let beta = up.dot(&ph.fixed_rows::<3>(3));
+        let Some(s) = self.apply_scalar(dx, &ph, hph, nu, r, gate_chi2) else {
+            return;
+        };
+        let c = nu / s;
+        let uu = up * up.transpose() * s.recip();
+        for i in 0..3 {
+            dx[i] -= alpha * up[i] * c;
+            dx[3 + i] -= beta * up[i] * c;
+        }
+        let mut bb = self.p.fixed_view_mut::<3, 3>(3, 3);
+        bb += uu * (beta * beta);
+        if alpha != 0.0 {
+            let ab = uu * (alpha * beta);
+            self.p
+                .fixed_view_mut::<3, 3>(0, 0)
+                .add_assign(uu * (alpha * alpha));
+            self.p.fixed_view_mut::<3, 3>(0, 3).add_assign(ab);
+            self.p.fixed_view_mut::<3, 3>(3, 0).add_assign(ab);
+        }
     }
 }
 
@@ -825,6 +832,60 @@ mod tests {
 
     const G: f64 = 9.81;
     const DT: f64 = 0.01;
+
+    /// The restricted updates (6b) and (11) against the Joseph form written out with the
+    /// restricted gain, `(I - k h) P (I - k h)^T + k r k^T`, on a random covariance: the
+    /// same correction and covariance to 1e-15, the removed directions untouched.
+    #[test]
+    fn restricted_updates_are_the_joseph_form_of_their_gain() {
+        let mut rng = crate::test_rng::Rng(0x9E37_79B9_7F4A_7C15);
+        let a = Matrix6::from_fn(|_, _| rng.uniform(-1.0, 1.0));
+        let p0 = a * a.transpose() * 1e-3 + Matrix6::identity() * 1e-4;
+        let up = Vector3::new(0.3, -0.2, 0.93).normalize();
+        let row3 = up.cross(&Vector3::x()).normalize();
+        let (nu, r) = (0.01, 2e-4);
+        let joseph = |k: &Vector6<f64>, h: &Vector6<f64>| {
+            let ikh = Matrix6::identity() - k * h.transpose();
+            ikh * p0 * ikh.transpose() + k * k.transpose() * r
+        };
+        for heading in [true, false] {
+            let mut f = OrientationFilter::new(FilterSettings {
+                use_magnetometer: false,
+                accel_heading_6d: heading,
+                ..FilterSettings::default()
+            });
+            f.p = p0;
+            let mut dx = Vector6::zeros();
+            f.update_tilt_only(&mut dx, &row3, &up, nu, r, f64::INFINITY);
+            let h = Vector6::new(row3.x, row3.y, row3.z, 0.0, 0.0, 0.0);
+            let mut k = p0 * h / ((h.transpose() * p0 * h)[(0, 0)] + r);
+            let (ka, kb) = (up.dot(&k.fixed_rows::<3>(0)), up.dot(&k.fixed_rows::<3>(3)));
+            for i in 0..3 {
+                k[3 + i] -= up[i] * kb;
+                if !heading {
+                    k[i] -= up[i] * ka;
+                }
+            }
+            assert!((dx - k * nu).amax() < 1e-15, "{dx} {}", k * nu);
+            assert!((f.p - joseph(&k, &h)).amax() < 1e-15);
+            assert!(up.dot(&dx.fixed_rows::<3>(3)).abs() < 1e-17);
+            if !heading {
+                assert!(up.dot(&dx.fixed_rows::<3>(0)).abs() < 1e-17);
+            }
+        }
+        let mut f = OrientationFilter::new(FilterSettings::default());
+        f.p = p0;
+        let mut dx = Vector6::zeros();
+        f.update_bias_only(&mut dx, 1, nu, r);
+        let h = Vector6::new(0.0, 0.0, 0.0, 0.0, 1.0, 0.0);
+        let mut k = p0 * h / (p0[(4, 4)] + r);
+        k[0] = 0.0;
+        k[1] = 0.0;
+        k[2] = 0.0;
+        assert!((dx - k * nu).amax() < 1e-15);
+        assert!((f.p - joseph(&k, &h)).amax() < 1e-15);
+        assert_eq!(f.p.fixed_view::<3, 3>(0, 0), p0.fixed_view::<3, 3>(0, 0));
+    }
 
     #[test]
     fn the_series_exponential_is_the_exact_map() {

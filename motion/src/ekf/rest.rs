@@ -32,9 +32,8 @@ impl OrientationFilter {
     /// `realign_min_error_rad` for that long.
     #[inline]
     pub(super) fn should_realign(&mut self, s: &ImuSample, dt: f64) -> bool {
-        let st = self.settings;
         self.since_initialised_s += dt;
-        if !self.settled && self.since_initialised_s >= st.settle_after_s {
+        if !self.settled && self.since_initialised_s >= self.settings.settle_after_s {
             self.settled = true;
         }
         if !self.is_quasi_static(&s.gyro_rad_s, &s.accel_m_s2) {
@@ -45,7 +44,7 @@ impl OrientationFilter {
         self.quasi_static_s += dt;
         let up = up_in_sensor(&self.q);
         if !self.settled {
-            if self.quasi_static_s < st.realign_after_s {
+            if self.quasi_static_s < self.settings.realign_after_s {
                 return false;
             }
             self.settled = true;
@@ -54,21 +53,21 @@ impl OrientationFilter {
                 || angle_exceeds(
                     &s.accel_m_s2,
                     &up,
-                    st.settle_max_error_rad,
+                    self.settings.settle_max_error_rad,
                     self.settle_tan2,
                 );
         }
         if angle_exceeds(
             &s.accel_m_s2,
             &up,
-            st.realign_min_error_rad,
+            self.settings.realign_min_error_rad,
             self.realign_tan2,
         ) {
             self.realign_disagree_s += dt;
         } else {
             self.realign_disagree_s = 0.0;
         }
-        self.realign_disagree_s >= st.realign_after_s
+        self.realign_disagree_s >= self.settings.realign_after_s
     }
 
     /// Starts over from a quasi-static reading as [`Self::initialise`] does, keeping the
