@@ -7,10 +7,14 @@
 //! * `9D table`: a steady local disturbance at the forearm and hand only (a steel table:
 //!   25 uT added in a fixed direction, for the middle half of the session, 3 s ramps),
 //!   longer than any rejection timeout;
+//! * `9D magnet`: a steady 20 uT field upwards at the upper arm alone (norm and dip
+//!   change: the filter must reject it; the joints cannot help the shoulder);
 //! * `6D`: no magnetometer (`use_magnetometer = false`): every sensor's heading from the
 //!   gyroscope alone, each filter's from its own start; the segment calibration aligns
 //!   the forearm's and hand's with the upper arm's (`shared_heading: false`), three- and
-//!   five-minute sessions.
+//!   five-minute sessions;
+//! * `6D ideal`: the same with ideal sensors (no gyroscope bias, noise or scale error) for
+//!   the session and its sensor calibration: what the chain itself adds in 6D.
 //!
 //! `cargo test --release -p telearm-motion --test long_sessions -- --nocapture` prints the
 //! table of docs/joint-angles.md ("Long sessions").

@@ -156,7 +156,7 @@ pub struct FilterSettings {
     /// through many orientations (upper arm, forearm, hand) tilts its vertical bias into
     /// the accelerometer's view, and the correlation carries real information about its
     /// heading (without it, the exercised angle of a 3-minute 6D session reached 4.5 deg
-    /// instead of 2.1). [`FilterSettings::for_segment`] sets it false for the thorax,
+    /// instead of 1.9). [`FilterSettings::for_segment`] sets it false for the thorax,
     /// which barely tilts: its heading and vertical bias are not observable, and the
     /// correlation carried only the accelerometer's errors into the heading (86 deg in
     /// 5 minutes on the simulator, 10 deg without).
