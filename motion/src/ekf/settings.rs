@@ -271,8 +271,8 @@ impl FilterSettings {
     /// instead of the 3 dps of an uncalibrated part. With it the filter does not take the
     /// postural sway of the calibration pose for bias (`rest_bias_stability_rad_s`).
     /// A worn sensor is never still: its rest measurements carry the body's sway
-    /// (`rest_bias_sway_rad_s_sqrt_s`, 1 dps * sqrt(s): a second of rest is worth a
-    /// tenth of what the calibration already knows).
+    /// (`rest_bias_sway_rad_s_sqrt_s`, 1 dps * sqrt(s): a second of rest measures the
+    /// bias to 1 dps, ten times less precisely than the calibration; in 6D only).
     pub fn calibrated() -> Self {
         FilterSettings {
             gyro_bias_sigma_init_rad_s: 0.1 * DEG,
