@@ -189,7 +189,7 @@ fn write_angles<W: Write>(
         .with_context(|| format!("{}: write failed (disk full?)", output.display()))?;
 
     let mut filters: [OrientationFilter; 4] =
-        std::array::from_fn(|k| OrientationFilter::new(settings.for_segment(k)));
+        Segment::ALL.map(|segment| OrientationFilter::new(settings.for_segment(segment)));
     let mut current: Option<Step> = None;
     let mut previous_t = None;
     let mut rows: u64 = 0;

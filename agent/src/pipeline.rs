@@ -2,12 +2,15 @@
 //! orientation filter (one per sensor) -> time steps of four orientations -> segment
 //! calibration and joint angles (telearm-motion's `AnglePipeline`, the same code as the
 //! offline `angles` command).
+//!
+//! Size: over 800 lines, of which about 500 are the tests (from `mod tests`): the code is
+//! one concept, the chain of one board, and stays whole.
 
 use nalgebra::UnitQuaternion;
 use telearm_motion::ekf::MagState;
 use telearm_motion::ekf::{FilterSettings, ImuSample, OrientationFilter};
 use telearm_motion::joints::{ArmPose, Side};
-use telearm_motion::segment::{AnglePipeline, PipelineOutput, SegmentCalibrationConfig};
+use telearm_motion::segment::{AnglePipeline, PipelineOutput, Segment, SegmentCalibrationConfig};
 use telearm_motion::trust::TrustInput;
 
 use crate::board::Reading;
@@ -105,8 +108,9 @@ impl<C: SensorCorrection> LivePipeline<C> {
         LivePipeline {
             correction,
             pose_stage: None,
-            filters: (0..SEGMENT_COUNT)
-                .map(|k| OrientationFilter::new(settings.for_segment(k)))
+            filters: Segment::ALL
+                .into_iter()
+                .map(|segment| OrientationFilter::new(settings.for_segment(segment)))
                 .collect(),
             last_t_s: [None; SEGMENT_COUNT],
             fresh: [false; SEGMENT_COUNT],

@@ -150,8 +150,11 @@ fn run(case: Case, source: Source) -> Outcome {
                 Ok(c) => c,
                 Err(e) => return failed(case, &rec, e),
             };
-            let mut filters: Vec<OrientationFilter> = (0..4)
-                .map(|k| OrientationFilter::new(FilterSettings::calibrated().for_segment(k)))
+            let mut filters: Vec<OrientationFilter> = telearm_body::Segment::ALL
+                .into_iter()
+                .map(|segment| {
+                    OrientationFilter::new(FilterSettings::calibrated().for_segment(segment))
+                })
                 .collect();
             let mut pipeline = AnglePipeline::new(case.side, Default::default());
             for (i, (t, row)) in rec.t_s.iter().zip(&rec.readings).enumerate() {

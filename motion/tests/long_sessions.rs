@@ -141,8 +141,9 @@ fn run(case: Case) -> Outcome {
         use_magnetometer: !case.mode.six_d(),
         ..FilterSettings::calibrated()
     };
-    let mut filters: Vec<OrientationFilter> = (0..4)
-        .map(|k| OrientationFilter::new(settings.for_segment(k)))
+    let mut filters: Vec<OrientationFilter> = telearm_body::Segment::ALL
+        .into_iter()
+        .map(|segment| OrientationFilter::new(settings.for_segment(segment)))
         .collect();
     let mut pipeline = AnglePipeline::with_heading(
         Side::Right,
@@ -370,13 +371,7 @@ fn long_sessions_per_angle() {
         .iter()
         .filter(|o| o.case.constraint && !o.case.mode.six_d())
     {
-        assert!(
-            o.exercised_worst_deg <= 3.0 && o.others_worst_deg <= 4.0,
-            "{:?}: exercised {:.2}, others {:.2}",
-            o.case,
-            o.exercised_worst_deg,
-            o.others_worst_deg
-        );
+        assert_within(o, 3.0, 4.0);
     }
     // The magnetic trust (telearm_motion::trust, TrustSettings::default chosen on seeds 1
     // and 2): nothing reported in undisturbed sessions; a bent field at the forearm and
@@ -425,25 +420,13 @@ fn long_sessions_per_angle() {
     // tilt-only accelerometer of the thorax and the rest measurement's sway, seed 5's five
     // minutes reached 25.7 deg: the chain itself drifted).
     for o in outcomes.iter().filter(|o| o.case.mode == Mode::SixDIdeal) {
-        assert!(
-            o.exercised_worst_deg <= 3.0 && o.others_worst_deg <= 4.0,
-            "{:?}: exercised {:.2}, others {:.2}",
-            o.case,
-            o.exercised_worst_deg,
-            o.others_worst_deg
-        );
+        assert_within(o, 3.0, 4.0);
     }
     for o in outcomes
         .iter()
         .filter(|o| o.case.mode == Mode::SixD && o.case.constraint && o.case.duration_s <= 180.0)
     {
-        assert!(
-            o.exercised_worst_deg <= 3.0 && o.others_worst_deg <= 6.5,
-            "{:?}: exercised {:.2}, others {:.2}",
-            o.case,
-            o.exercised_worst_deg,
-            o.others_worst_deg
-        );
+        assert_within(o, 3.0, 6.5);
     }
     // Without the constraint the disturbance breaks the forearm (the case it exists for).
     assert!(
@@ -452,6 +435,18 @@ fn long_sessions_per_angle() {
             .filter(|o| !o.case.constraint && o.case.mode == Mode::NineDTable)
             .all(|o| o.others_worst_deg > 8.0),
         "the table scenario no longer disturbs the unconstrained chain: it tests nothing"
+    );
+}
+
+/// The session's worst exercised angle within `exercised` deg and every other angle within
+/// `others`.
+fn assert_within(o: &Outcome, exercised: f64, others: f64) {
+    assert!(
+        o.exercised_worst_deg <= exercised && o.others_worst_deg <= others,
+        "{:?}: exercised {:.2}, others {:.2}",
+        o.case,
+        o.exercised_worst_deg,
+        o.others_worst_deg
     );
 }
 

@@ -95,8 +95,9 @@ fn run(case: Case) -> Scores {
     cfg.trunk_lean = case.lean;
     let rec = record(&cfg);
     let calibration = sim_support::sensor_calibration(case.seed).expect("sensor calibration");
-    let mut filters: Vec<OrientationFilter> = (0..4)
-        .map(|k| OrientationFilter::new(FilterSettings::calibrated().for_segment(k)))
+    let mut filters: Vec<OrientationFilter> = telearm_body::Segment::ALL
+        .into_iter()
+        .map(|segment| OrientationFilter::new(FilterSettings::calibrated().for_segment(segment)))
         .collect();
     let mut pipeline = AnglePipeline::new(Side::Right, Default::default());
     let id = exercise_id(case.exercise);

@@ -281,12 +281,11 @@ impl FilterSettings {
         }
     }
 
-    /// These settings for the filter of segment `index` in the fixed sensor order
-    /// (0 thorax, 1 upper arm, 2 forearm, 3 hand; BRIEF.md): the thorax's accelerometer
-    /// does not correct its heading in 6D (`accel_heading_6d`).
-    pub fn for_segment(self, index: usize) -> Self {
+    /// These settings for the filter of the sensor on `segment`: the thorax's
+    /// accelerometer does not correct its heading in 6D (`accel_heading_6d`).
+    pub fn for_segment(self, segment: telearm_body::Segment) -> Self {
         FilterSettings {
-            accel_heading_6d: self.accel_heading_6d && index != 0,
+            accel_heading_6d: self.accel_heading_6d && segment != telearm_body::Segment::Thorax,
             ..self
         }
     }
