@@ -455,3 +455,30 @@ fn full_chain_sweep() {
     check(&clean, 2.0, 3.0);
     check(&disturbed, 4.0, 4.0);
 }
+
+/// The disturbed sweep on seed blocks it was not reported on (6000, 7000, 8000): the
+/// table "These disturbed figures do not hold on other seeds" of docs/joint-angles.md.
+/// Prints the worst other angle per block and every case over 2 deg; asserts nothing (5 of
+/// its 144 recordings break the 4 deg bound: the partial rejection described there).
+/// `cargo test --release -p telearm-motion --test joints_sim_accuracy -- --ignored --nocapture disturbed_sweep_other_seed_blocks`
+#[test]
+#[ignore = "measurement aid: prints, asserts nothing"]
+fn disturbed_sweep_other_seed_blocks() {
+    for block in [6000, 7000, 8000] {
+        let outcomes = run_all(&sweep(block, 3, true), Source::Filter);
+        let mut worst = 0.0f64;
+        let mut over = Vec::new();
+        for o in &outcomes {
+            for (j, r) in o.rmse_deg.iter().enumerate() {
+                if j == o.primary {
+                    continue;
+                }
+                worst = worst.max(*r);
+                if *r > 2.0 {
+                    over.push(format!("{:?} #{} {:.2}", o.case.exercise, o.case.seed, r));
+                }
+            }
+        }
+        println!("block {block}: worst other angle {worst:.2} deg; over 2 deg: {over:?}");
+    }
+}

@@ -510,3 +510,30 @@ fn trust_tuning() {
     }
     print_trust(&run_all(&cases));
 }
+
+/// The 6D sessions on seeds that chose nothing (6-8: never run while the 6D changes of
+/// docs/orientation-filter.md (6b) and (11) were made): the table of docs/joint-angles.md
+/// ("6D: no magnetometer", unseen rows), and issue 15's bounds with ideal sensors.
+/// `cargo test --release -p telearm-motion --test long_sessions -- --ignored --nocapture six_d_unseen_seeds`
+#[test]
+#[ignore = "the unseen seeds of the 6D table: run with --release --ignored"]
+fn six_d_unseen_seeds() {
+    let mut cases = Vec::new();
+    for mode in [Mode::SixD, Mode::SixDIdeal] {
+        for duration_s in [180.0, 300.0] {
+            for seed in [6, 7, 8] {
+                cases.push(Case {
+                    mode,
+                    seed,
+                    duration_s,
+                    constraint: true,
+                });
+            }
+        }
+    }
+    let outcomes = run_all(&cases);
+    print(&outcomes);
+    for o in outcomes.iter().filter(|o| o.case.mode == Mode::SixDIdeal) {
+        assert_within(o, 3.0, 4.0);
+    }
+}
