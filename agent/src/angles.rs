@@ -1,16 +1,18 @@
 //! `telearm-agent angles`: offline joint angles from a four-sensor recording.
 //!
 //! Reads `t,segment,gx,gy,gz,ax,ay,az,mx,my,mz` (BRIEF.md; `.csv.gz` accepted), runs one
-//! [`OrientationFilter`] per segment over that segment's rows, then the segment
-//! calibration ([`SegmentCalibrator`]: calibration pose + forward raise) and the joint
-//! angles ([`arm_pose`]), the same pieces the live agent runs through
-//! [`telearm_motion::segment::AnglePipeline`]. Writes
+//! [`OrientationFilter`] per segment over that segment's rows, then the chain the live
+//! agent runs after its filters ([`telearm_motion::segment::AnglePipeline`]: segment
+//! calibration from the pose and the forward raise, the joint-heading constraint fed with
+//! the filters' heading corrections, joint angles) in its offline form ([`OfflineAngles`]).
+//! Writes
 //! `t,shoulder_flexion,...,wrist_deviation` in degrees, one row per t at which all four
 //! segments have a sample.
 //!
 //! Rows of the calibration part: the whole file is available, so they are computed with
 //! the final calibration applied retroactively (the rows are held until the calibration
-//! completes, then written); every complete t gets a row. The live pipeline outputs
+//! completes, then written; they carry no joint-heading correction, which starts with the
+//! calibration as it does live); every complete t gets a row. The live pipeline outputs
 //! angles only from the sample that completes the calibration.
 //!
 //! A recording whose first row has empty magnetometer cells runs 6D: the filters share no
@@ -23,10 +25,9 @@ use std::path::Path;
 use anyhow::Context;
 use nalgebra::UnitQuaternion;
 use telearm_motion::ekf::{FilterSettings, OrientationFilter};
-use telearm_motion::joints::{Joint, Side, arm_pose};
-use telearm_motion::segment::{
-    CalibrationProgress, Segment, SegmentCalibrationConfig, SegmentCalibrator, SegmentMounting,
-};
+use telearm_motion::heading::HeadingSettings;
+use telearm_motion::joints::{Joint, Side};
+use telearm_motion::segment::{OfflineAngles, Segment, SegmentCalibrationConfig};
 
 use crate::csv_input::{CsvReader, check_time_order};
 use crate::fuse::read_imu_sample;
@@ -102,37 +103,25 @@ struct Step {
     sensors: [Option<UnitQuaternion<f64>>; 4],
 }
 
-/// Holds the rows of the calibration part until the calibration is known, then writes.
+/// Writes the rows [`OfflineAngles`] releases.
 struct AngleSink<W: Write> {
     out: W,
     output: std::path::PathBuf,
-    side: Side,
-    calibrator: SegmentCalibrator,
-    mounting: Option<SegmentMounting>,
-    pending: Vec<(f64, [UnitQuaternion<f64>; 4])>,
+    chain: OfflineAngles,
 }
 
 impl<W: Write> AngleSink<W> {
-    fn write_row(&mut self, t_s: f64, sensors: &[UnitQuaternion<f64>; 4]) -> anyhow::Result<()> {
-        let Some(mounting) = &self.mounting else {
-            return Ok(());
-        };
-        let angles = arm_pose(&mounting.segments(sensors), self.side).angles;
-        let write = |out: &mut W| -> std::io::Result<()> {
-            write!(out, "{t_s}")?;
-            for a in angles.to_array() {
-                write!(out, ",{a:.3}")?;
-            }
-            writeln!(out)
-        };
-        write(&mut self.out)
-            .with_context(|| format!("{}: write failed (disk full?)", self.output.display()))
-    }
-
-    fn flush_pending(&mut self) -> anyhow::Result<()> {
-        let pending = std::mem::take(&mut self.pending);
-        for (t, q) in &pending {
-            self.write_row(*t, q)?;
+    fn write_ready(&mut self) -> anyhow::Result<()> {
+        for (t_s, pose) in self.chain.take_ready() {
+            let write = |out: &mut W| -> std::io::Result<()> {
+                write!(out, "{t_s}")?;
+                for a in pose.angles.to_array() {
+                    write!(out, ",{a:.3}")?;
+                }
+                writeln!(out)
+            };
+            write(&mut self.out)
+                .with_context(|| format!("{}: write failed (disk full?)", self.output.display()))?;
         }
         Ok(())
     }
@@ -142,25 +131,22 @@ impl<W: Write> AngleSink<W> {
             // Not all four segments at this t: no output row (BRIEF.md).
             return Ok(());
         };
-        let sensors = [a, b, c, d];
-        if self.mounting.is_some() {
-            return self.write_row(step.t_s, &sensors);
-        }
-        self.pending.push((step.t_s, sensors));
-        match self.calibrator.push(step.t_s, &sensors) {
-            CalibrationProgress::Done(m) => {
-                self.mounting = Some(m);
-                self.flush_pending()
-            }
-            CalibrationProgress::Failed(e) => anyhow::bail!(
+        if let Err(e) = self.chain.push(step.t_s, &[a, b, c, d]) {
+            anyhow::bail!(
                 "{}:{}: calibration failed at t = {:.2} s: {e}",
                 input.display(),
                 step.line,
                 step.t_s
-            ),
-            _ => Ok(()),
+            );
         }
+        self.write_ready()
     }
+}
+
+/// Each filter's heading corrections so far, for the joint constraint
+/// ([`OfflineAngles::set_filter_corrections`]).
+fn corrections_rad(filters: &[OrientationFilter; 4]) -> [f64; 4] {
+    std::array::from_fn(|k| filters[k].heading_corrections_rad())
 }
 
 fn write_angles<W: Write>(
@@ -175,10 +161,7 @@ fn write_angles<W: Write>(
     let mut sink = AngleSink {
         out: BufWriter::with_capacity(1 << 16, out),
         output: output.to_path_buf(),
-        side,
-        calibrator: SegmentCalibrator::new(calibration),
-        mounting: None,
-        pending: Vec::new(),
+        chain: OfflineAngles::new(side, calibration.clone(), HeadingSettings::default()),
     };
     let mut header = String::from("t");
     for joint in Joint::ALL {
@@ -208,6 +191,8 @@ fn write_angles<W: Write>(
         if current.as_ref().is_some_and(|s| s.t_s != sample.t_s)
             && let Some(done) = current.take()
         {
+            // The filters are at `done`'s samples: this row is not filtered yet.
+            sink.chain.set_filter_corrections(corrections_rad(&filters));
             sink.step(input, &done)?;
         }
         let step = current.get_or_insert(Step {
@@ -229,11 +214,16 @@ fn write_angles<W: Write>(
         }
         if rows == 0 && sample.mag.is_none() {
             // A recording without magnetometer columns runs 6D: the sensors share no
-            // heading, and the forward raise aligns them (shared_heading).
-            sink.calibrator = SegmentCalibrator::new(SegmentCalibrationConfig {
-                shared_heading: false,
-                ..sink.calibrator.config().clone()
-            });
+            // heading, and the forward raise aligns them (shared_heading). Nothing has
+            // been pushed yet, so the chain starts again with that setting.
+            sink.chain = OfflineAngles::new(
+                side,
+                SegmentCalibrationConfig {
+                    shared_heading: false,
+                    ..calibration.clone()
+                },
+                HeadingSettings::default(),
+            );
         }
         *slot = Some(filters[segment.index()].update(&sample));
         step.line = line;
@@ -243,17 +233,13 @@ fn write_angles<W: Write>(
         anyhow::bail!("{}:2: no data rows after the header", input.display());
     }
     if let Some(done) = current.take() {
+        sink.chain.set_filter_corrections(corrections_rad(&filters));
         sink.step(input, &done)?;
     }
-    if sink.mounting.is_none() {
-        match sink.calibrator.finish_at_end() {
-            Ok(m) => {
-                sink.mounting = Some(m);
-                sink.flush_pending()?;
-            }
-            Err(e) => anyhow::bail!("{}: calibration failed: {e}", input.display()),
-        }
+    if let Err(e) = sink.chain.finish() {
+        anyhow::bail!("{}: calibration failed: {e}", input.display());
     }
+    sink.write_ready()?;
     sink.out
         .flush()
         .with_context(|| format!("{}: write failed (disk full?)", output.display()))?;

@@ -58,7 +58,7 @@ mod pipeline;
 #[cfg(test)]
 mod tests;
 
-pub use pipeline::{AnglePipeline, PipelineOutput, offline_arm_poses};
+pub use pipeline::{AnglePipeline, OfflineAngles, PipelineOutput, offline_arm_poses};
 
 /// Thresholds of the calibration protocol. Defaults follow BRIEF.md (>= 2 s pose, raise
 /// to about 90 deg within the next 5 s).

@@ -16,6 +16,12 @@
 //! * `6D ideal`: the same with ideal sensors (no gyroscope bias, noise or scale error) for
 //!   the session and its sensor calibration: what the chain itself adds in 6D.
 //!
+//! Most sessions run the live agent's chain (`Chain::Agent`); `Chain::Angles` runs
+//! `telearm-agent angles`' instead: raw readings with the gyroscopes' errors (bias
+//! estimated online), default filter settings, the offline pipeline ([`OfflineAngles`]).
+//! The test runs it undisturbed and with the table; `angles_chain` (ignored) prints it for
+//! every mode, with and without the joint constraint.
+//!
 //! `cargo test --release -p telearm-motion --test long_sessions -- --nocapture` prints the
 //! table of docs/joint-angles.md ("Long sessions").
 #![allow(clippy::unwrap_used, clippy::expect_used)]
@@ -27,7 +33,9 @@ use telearm_motion::ekf::MagState;
 use telearm_motion::ekf::{FilterSettings, ImuSample, OrientationFilter};
 use telearm_motion::heading::HeadingSettings;
 use telearm_motion::joints::{Joint, Side};
-use telearm_motion::segment::{AnglePipeline, PipelineOutput, SegmentCalibrationConfig};
+use telearm_motion::segment::{
+    AnglePipeline, OfflineAngles, PipelineOutput, SegmentCalibrationConfig,
+};
 use telearm_motion::trust::{FieldKind, FieldSpan, FieldTrust, TrustInput};
 use telearm_sim::exercise::EXERCISE_START_S;
 use telearm_sim::imu::ErrorModel;
@@ -63,8 +71,36 @@ impl Mode {
     }
 }
 
+/// Which of the product's chains the session runs through.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Chain {
+    /// The live agent's: `calibrate`'s sensor calibration applied to the raw readings,
+    /// `FilterSettings::calibrated()`, [`AnglePipeline`].
+    Agent,
+    /// `telearm-agent angles`' (BRIEF.md): the raw readings as they are (scaled, not
+    /// calibrated: the gyroscope bias is estimated online), `FilterSettings::default()`,
+    /// [`OfflineAngles`]; 6D as a recording without magnetometer cells.
+    Angles,
+}
+
+/// The simulated sensors' errors.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Sensors {
+    /// Datasheet MPU-9250 errors (`ErrorModel::mpu9250`), what the agent's sensor
+    /// calibration is for.
+    Datasheet,
+    /// The MPU-9250's gyroscope errors (bias up to 3 dps, its random walk, noise, 1 %
+    /// scale), accelerometer and magnetometer with noise only: the input BRIEF.md
+    /// describes for `angles` ("scaled but not calibrated: gyroscope bias is present").
+    GyroErrors,
+    /// No errors (quantisation remains).
+    Ideal,
+}
+
 #[derive(Clone, Copy, Debug)]
 struct Case {
+    chain: Chain,
+    sensors: Sensors,
     mode: Mode,
     seed: u64,
     duration_s: f64,
@@ -131,31 +167,52 @@ fn run(case: Case) -> Outcome {
         .disturbances
         .first()
         .map(|d| (d.start_s + d.ramp_s, d.start_s + d.duration_s - d.ramp_s));
+    match case.sensors {
+        Sensors::Datasheet => {}
+        Sensors::GyroErrors => {
+            cfg.errors = ErrorModel {
+                accel_offset_mg: [0.0; 3],
+                accel_scale_error: 0.0,
+                mag_hard_iron_lsb: 0.0,
+                mag_soft_iron_diag: 0.0,
+                mag_soft_iron_off_diag: 0.0,
+                ..ErrorModel::mpu9250()
+            }
+        }
+        Sensors::Ideal => cfg.errors = ErrorModel::ideal(),
+    }
     if case.mode == Mode::SixDIdeal {
         cfg.errors = ErrorModel::ideal();
     }
     let rec = record(&cfg);
-    let calibration =
-        sim_support::sensor_calibration_with(case.seed, &cfg.errors).expect("sensor calibration");
-    let settings = FilterSettings {
-        use_magnetometer: !case.mode.six_d(),
-        ..FilterSettings::calibrated()
+    let calibration = match case.chain {
+        Chain::Agent => Some(
+            sim_support::sensor_calibration_with(case.seed, &cfg.errors)
+                .expect("sensor calibration"),
+        ),
+        Chain::Angles => None,
+    };
+    let settings = match case.chain {
+        Chain::Agent => FilterSettings {
+            use_magnetometer: !case.mode.six_d(),
+            ..FilterSettings::calibrated()
+        },
+        Chain::Angles => FilterSettings::default(),
     };
     let mut filters: Vec<OrientationFilter> = telearm_body::Segment::ALL
         .into_iter()
         .map(|segment| OrientationFilter::new(settings.for_segment(segment)))
         .collect();
-    let mut pipeline = AnglePipeline::with_heading(
-        Side::Right,
-        SegmentCalibrationConfig {
-            shared_heading: !case.mode.six_d(),
-            ..Default::default()
-        },
-        HeadingSettings {
-            enabled: case.constraint,
-            ..HeadingSettings::default()
-        },
-    );
+    let segment_config = SegmentCalibrationConfig {
+        shared_heading: !case.mode.six_d(),
+        ..Default::default()
+    };
+    let heading = HeadingSettings {
+        enabled: case.constraint,
+        ..HeadingSettings::default()
+    };
+    let mut pipeline = AnglePipeline::with_heading(Side::Right, segment_config.clone(), heading);
+    let mut offline = OfflineAngles::new(Side::Right, segment_config, heading);
     // Per block (index into rec.exercises by time) and angle: sum of squares, count.
     let blocks: Vec<(f64, f64, Option<usize>)> = rec
         .exercises
@@ -171,37 +228,65 @@ fn run(case: Case) -> Outcome {
     let mut trust = FieldTrust::default();
     let mut spans = Vec::new();
     let mut peak_offsets_deg = (0.0f64, 0.0f64);
+    let failed =
+        |spans: Vec<FieldSpan>, peak_offsets_deg, t: f64, e: &dyn std::fmt::Display| Outcome {
+            case,
+            rmse_deg: [f64::NAN; 7],
+            exercised_worst_deg: f64::NAN,
+            others_worst_deg: f64::NAN,
+            failure: Some(format!("segment calibration failed at {t:.1} s: {e}")),
+            spans,
+            peak_offsets_deg,
+            disturbed_s,
+        };
     for (i, (t, row)) in rec.t_s.iter().zip(&rec.readings).enumerate() {
         let q: [UnitQuaternion<f64>; 4] = std::array::from_fn(|k| {
             let raw = ImuSample {
                 t_s: *t,
                 gyro_rad_s: row[k].gyro_rad_s,
                 accel_m_s2: row[k].accel_mps2,
-                mag: row[k].mag_ut,
+                mag: if case.chain == Chain::Angles && case.mode.six_d() {
+                    None
+                } else {
+                    row[k].mag_ut
+                },
             };
-            filters[k].update(&calibration[k].apply(&raw))
-        });
-        pipeline.set_filter_corrections(std::array::from_fn(|k| {
-            filters[k].heading_corrections_rad()
-        }));
-        let out = pipeline.push(*t, &q);
-        let pose = match out {
-            PipelineOutput::Angles(pose) => pose,
-            PipelineOutput::CalibrationFailed(e) => {
-                return Outcome {
-                    case,
-                    rmse_deg: [f64::NAN; 7],
-                    exercised_worst_deg: f64::NAN,
-                    others_worst_deg: f64::NAN,
-                    failure: Some(format!("segment calibration failed at {t:.1} s: {e}")),
-                    spans,
-                    peak_offsets_deg,
-                    disturbed_s,
-                };
+            match &calibration {
+                Some(c) => filters[k].update(&c[k].apply(&raw)),
+                None => filters[k].update(&raw),
             }
-            PipelineOutput::Calibrating(_) => continue,
+        });
+        let corrections = std::array::from_fn(|k| filters[k].heading_corrections_rad());
+        let pose = match case.chain {
+            Chain::Agent => {
+                pipeline.set_filter_corrections(corrections);
+                match pipeline.push(*t, &q) {
+                    PipelineOutput::Angles(pose) => pose,
+                    PipelineOutput::CalibrationFailed(e) => {
+                        return failed(spans, peak_offsets_deg, *t, &e);
+                    }
+                    PipelineOutput::Calibrating(_) => continue,
+                }
+            }
+            Chain::Angles => {
+                offline.set_filter_corrections(corrections);
+                if let Err(e) = offline.push(*t, &q) {
+                    return failed(spans, peak_offsets_deg, *t, &e);
+                }
+                // The held rows of the calibration part come out with the row that
+                // completes it; they are before the scored part.
+                let Some((t_row, pose)) = offline.take_ready().next_back() else {
+                    continue;
+                };
+                assert_eq!(t_row, *t);
+                pose
+            }
         };
-        let offsets = pipeline.heading_offsets_deg();
+        let live = match case.chain {
+            Chain::Agent => &pipeline,
+            Chain::Angles => offline.pipeline(),
+        };
+        let offsets = live.heading_offsets_deg();
         // As the agent: the trust runs in 9D only (in 6D the joints' corrections are the
         // gyroscopes' drift, not a bent field).
         if !case.mode.six_d() {
@@ -217,7 +302,7 @@ fn run(case: Case) -> Outcome {
                     filters[k].heading_sigma_rad().to_degrees()
                 }),
                 joint_offsets_deg: offsets,
-                joint_offset_sigmas_deg: pipeline.heading_offset_sigmas_deg(),
+                joint_offset_sigmas_deg: live.heading_offset_sigmas_deg(),
             }));
         }
         if *t < EXERCISE_START_S {
@@ -291,8 +376,8 @@ fn run_all(cases: &[Case]) -> Vec<Outcome> {
 
 fn print(outcomes: &[Outcome]) {
     print!(
-        "\n{:<10} {:>6} {:>5} {:>6}",
-        "mode", "joints", "seed", "min"
+        "\n{:<6} {:<10} {:>6} {:>5} {:>6}",
+        "chain", "mode", "joints", "seed", "min"
     );
     for j in Joint::ALL {
         print!(" {:>8}", &j.name()[..j.name().len().min(8)]);
@@ -300,7 +385,12 @@ fn print(outcomes: &[Outcome]) {
     println!(" {:>10} {:>10}", "exercised", "others");
     for o in outcomes {
         print!(
-            "{:<10} {:>6} {:>5} {:>6.1}",
+            "{:<6} {:<10} {:>6} {:>5} {:>6.1}",
+            match (o.case.chain, o.case.sensors) {
+                (Chain::Agent, _) => "agent",
+                (Chain::Angles, Sensors::Ideal) => "ang-id",
+                (Chain::Angles, _) => "ang-gy",
+            },
             o.case.mode.label(),
             if o.case.constraint { "on" } else { "off" },
             o.case.seed,
@@ -332,6 +422,8 @@ fn long_sessions_per_angle() {
             }
             for seed in HELD_OUT_SEEDS {
                 cases.push(Case {
+                    chain: Chain::Agent,
+                    sensors: Sensors::Datasheet,
                     mode,
                     seed,
                     duration_s: 180.0,
@@ -344,6 +436,8 @@ fn long_sessions_per_angle() {
     // time.
     for seed in HELD_OUT_SEEDS {
         cases.push(Case {
+            chain: Chain::Agent,
+            sensors: Sensors::Datasheet,
             mode: Mode::SixD,
             seed,
             duration_s: 300.0,
@@ -354,6 +448,8 @@ fn long_sessions_per_angle() {
     for duration_s in [180.0, 300.0] {
         for seed in HELD_OUT_SEEDS {
             cases.push(Case {
+                chain: Chain::Agent,
+                sensors: Sensors::Datasheet,
                 mode: Mode::SixDIdeal,
                 seed,
                 duration_s,
@@ -361,14 +457,37 @@ fn long_sessions_per_angle() {
             });
         }
     }
+    // `telearm-agent angles`' chain (raw readings with the gyroscopes' errors, default
+    // settings) with the table: what an outside check of the command measures.
+    for mode in [Mode::NineD, Mode::NineDTable] {
+        for seed in HELD_OUT_SEEDS {
+            cases.push(Case {
+                chain: Chain::Angles,
+                sensors: Sensors::GyroErrors,
+                mode,
+                seed,
+                duration_s: 180.0,
+                constraint: true,
+            });
+        }
+    }
     let outcomes = run_all(&cases);
     print(&outcomes);
     print_trust(&outcomes);
+    let agent = |o: &&Outcome| o.case.chain == Chain::Agent;
+    // The command's chain: the joint constraint holds the table's bent field there too
+    // (before `angles` ran it, 20.6-23.2 deg others: forearm pronation and elbow flexion).
+    // Not within issue 15's bounds (measured exercised up to 4.63, others up to 4.47: the
+    // uncalibrated gyroscopes' bias, docs/joint-angles.md); 6 deg guards what is measured.
+    for o in outcomes.iter().filter(|o| o.case.chain == Chain::Angles) {
+        assert_within(o, 6.0, 6.0);
+    }
     // Issue 15's bounds for long sessions with a steady local disturbance at the forearm
     // and hand: the exercised angle <= 3 deg RMSE, every other angle <= 4 deg; and the
     // undisturbed sessions within the same bounds.
     for o in outcomes
         .iter()
+        .filter(agent)
         .filter(|o| o.case.constraint && !o.case.mode.six_d())
     {
         assert_within(o, 3.0, 4.0);
@@ -380,6 +499,7 @@ fn long_sessions_per_angle() {
     use telearm_body::Segment as S;
     for o in outcomes
         .iter()
+        .filter(agent)
         .filter(|o| o.case.constraint && !o.case.mode.six_d())
     {
         let expected: &[(S, FieldKind)] = match o.case.mode {
@@ -501,6 +621,8 @@ fn trust_tuning() {
     for mode in [Mode::NineD, Mode::NineDTable, Mode::NineDMagnet] {
         for seed in [1, 2] {
             cases.push(Case {
+                chain: Chain::Agent,
+                sensors: Sensors::Datasheet,
                 mode,
                 seed,
                 duration_s: 180.0,
@@ -523,6 +645,8 @@ fn six_d_unseen_seeds() {
         for duration_s in [180.0, 300.0] {
             for seed in [6, 7, 8] {
                 cases.push(Case {
+                    chain: Chain::Agent,
+                    sensors: Sensors::Datasheet,
                     mode,
                     seed,
                     duration_s,
@@ -536,4 +660,39 @@ fn six_d_unseen_seeds() {
     for o in outcomes.iter().filter(|o| o.case.mode == Mode::SixDIdeal) {
         assert_within(o, 3.0, 4.0);
     }
+}
+
+/// The same sessions through `telearm-agent angles`' chain (raw readings, default
+/// settings, [`OfflineAngles`]): what an outside check of the command measures.
+/// `cargo test --release -p telearm-motion --test long_sessions -- --ignored --nocapture angles_chain`
+#[test]
+#[ignore = "the angles command's chain on long sessions: run with --release --ignored"]
+fn angles_chain() {
+    let mut cases = Vec::new();
+    for mode in [
+        Mode::NineD,
+        Mode::NineDTable,
+        Mode::NineDMagnet,
+        Mode::SixD,
+        Mode::SixDIdeal,
+    ] {
+        for sensors in [Sensors::Ideal, Sensors::GyroErrors] {
+            if mode == Mode::SixDIdeal && sensors == Sensors::GyroErrors {
+                continue;
+            }
+            for constraint in [false, true] {
+                for seed in HELD_OUT_SEEDS {
+                    cases.push(Case {
+                        chain: Chain::Angles,
+                        sensors,
+                        mode,
+                        seed,
+                        duration_s: 180.0,
+                        constraint,
+                    });
+                }
+            }
+        }
+    }
+    print(&run_all(&cases));
 }

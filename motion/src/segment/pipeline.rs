@@ -18,7 +18,7 @@ pub enum PipelineOutput {
 
 /// The live chain after the orientation filters: four sensor orientations per time step
 /// in, calibration state machine, then joint angles out. The offline `angles` command
-/// runs the same pieces through [`offline_arm_poses`].
+/// runs it through [`OfflineAngles`].
 #[derive(Debug, Clone)]
 pub struct AnglePipeline {
     side: Side,
@@ -132,7 +132,102 @@ impl AnglePipeline {
     }
 }
 
-/// Offline: calibrate on the start of a whole recording, then compute the posture of
+/// The offline form of [`AnglePipeline`] (`telearm-agent angles`): the same calibration,
+/// joint-heading constraint and angles, except that the rows of the calibration part are
+/// not lost. They are held until the calibration completes, then given the final
+/// calibration retroactively (the whole file is available); the constraint starts, as it
+/// does live, with the sample that completes the calibration, so those rows carry no
+/// heading correction (its offsets start at 0 there).
+#[derive(Debug, Clone)]
+pub struct OfflineAngles {
+    pipeline: AnglePipeline,
+    /// Steps of the calibration part, until the calibration is known.
+    held: Vec<(f64, [UnitQuaternion<f64>; 4])>,
+    /// Rows computed and not yet taken by [`OfflineAngles::take_ready`].
+    ready: Vec<(f64, ArmPose)>,
+}
+
+impl OfflineAngles {
+    pub fn new(side: Side, config: SegmentCalibrationConfig, heading: HeadingSettings) -> Self {
+        OfflineAngles {
+            pipeline: AnglePipeline::with_heading(side, config, heading),
+            held: Vec::new(),
+            ready: Vec::new(),
+        }
+    }
+
+    /// The filters' heading corrections so far, before each [`OfflineAngles::push`]:
+    /// [`AnglePipeline::set_filter_corrections`].
+    pub fn set_filter_corrections(&mut self, corrections: [f64; 4]) {
+        self.pipeline.set_filter_corrections(corrections);
+    }
+
+    /// The live chain inside (its calibration state and joint-heading offsets).
+    pub fn pipeline(&self) -> &AnglePipeline {
+        &self.pipeline
+    }
+
+    /// The calibration is known (rows come out with every push from now on).
+    pub fn calibrated(&self) -> bool {
+        self.pipeline.mounting().is_some()
+    }
+
+    /// One time step with all four sensors. A failed calibration is final: the recording
+    /// does not follow the protocol.
+    pub fn push(
+        &mut self,
+        t_s: f64,
+        sensors: &[UnitQuaternion<f64>; 4],
+    ) -> Result<(), CalibrationError> {
+        let was_calibrated = self.calibrated();
+        match self.pipeline.push(t_s, sensors) {
+            PipelineOutput::Angles(pose) => {
+                if !was_calibrated {
+                    self.release_held();
+                }
+                self.ready.push((t_s, pose));
+                Ok(())
+            }
+            PipelineOutput::CalibrationFailed(e) => Err(e),
+            PipelineOutput::Calibrating(_) => {
+                self.held.push((t_s, *sensors));
+                Ok(())
+            }
+        }
+    }
+
+    /// The end of the recording: a calibration still open is completed from what it
+    /// has ([`SegmentCalibrator::finish_at_end`]) and the held rows are released.
+    pub fn finish(&mut self) -> Result<(), CalibrationError> {
+        if !self.calibrated() {
+            let mounting = self.pipeline.calibrator.finish_at_end()?;
+            self.pipeline.mounting = Some(mounting);
+            self.release_held();
+        }
+        Ok(())
+    }
+
+    /// The rows computed so far, in time order, each once.
+    pub fn take_ready(&mut self) -> std::vec::Drain<'_, (f64, ArmPose)> {
+        self.ready.drain(..)
+    }
+
+    fn release_held(&mut self) {
+        let Some(mounting) = self.pipeline.mounting else {
+            return;
+        };
+        let side = self.pipeline.side;
+        self.ready.extend(
+            self.held
+                .drain(..)
+                .map(|(t, q)| (t, arm_pose(&mounting.segments(&q), side))),
+        );
+    }
+}
+
+/// Offline, segment calibration and angles only (no orientation filters, no joint-heading
+/// constraint: for orientations that are already true, e.g. a simulator's): calibrate on
+/// the start of a whole recording, then compute the posture of
 /// every time step with that calibration, the calibration part included (retroactively:
 /// the whole file is available, so every row gets angles). `sensors[k]` are the sensor
 /// orientations `q_W,S` at `t_s[k]` in [`Segment::ALL`] order.
