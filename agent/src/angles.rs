@@ -415,6 +415,60 @@ mod tests {
         }
     }
 
+    /// The command runs the joint-heading constraint: a simulated session (random
+    /// mounting and facing, trunk sway; the MPU-9250's gyroscope errors, bias estimated
+    /// online) with a steel table bending the field at the forearm and hand for a minute,
+    /// through the command on files. Measured from the table's full strength to the end
+    /// (33-120 s): pronation 5.02 and elbow flexion 0.52 deg RMSE; without the constraint
+    /// (what `angles` gave before it ran it) 18.95 and 4.99. Shoulder rotation is 4.57
+    /// either way: the uncalibrated gyroscopes' bias (docs/joint-angles.md, "What
+    /// `telearm-agent angles` sees").
+    #[test]
+    fn a_steady_table_at_forearm_and_hand_is_held_by_the_joints() {
+        use telearm_sim::{ErrorModel, Exercise, MagDisturbance, RecordConfig, record};
+        let mut cfg = RecordConfig::new(Exercise::ElbowFlexion, telearm_sim::Side::Right, 11);
+        cfg.more_exercises = vec![Exercise::ForearmPronation, Exercise::ShoulderFlexion];
+        cfg.duration_s = Some(120.0);
+        cfg.environment.disturbances = vec![MagDisturbance::steel_table(
+            cfg.environment.earth_field_ut(),
+            30.0,
+            60.0,
+        )];
+        cfg.errors = ErrorModel {
+            accel_offset_mg: [0.0; 3],
+            accel_scale_error: 0.0,
+            mag_hard_iron_lsb: 0.0,
+            mag_soft_iron_diag: 0.0,
+            mag_soft_iron_off_diag: 0.0,
+            ..ErrorModel::mpu9250()
+        };
+        let rec = record(&cfg);
+        let mut csv = Vec::new();
+        rec.write_csv(&mut csv).unwrap();
+        let rows = parse(&run_on(std::str::from_utf8(&csv).unwrap(), Side::Right).unwrap());
+        assert_eq!(rows.len(), rec.t_s.len());
+        let (mut sum_sq, mut n) = ([0.0f64; 7], 0);
+        for (row, truth) in rows.iter().zip(&rec.truth) {
+            if !(33.0..=120.0).contains(&row[0]) {
+                continue;
+            }
+            for j in 0..7 {
+                let e = (row[1 + j] - truth.angles.deg[j] + 180.0).rem_euclid(360.0) - 180.0;
+                sum_sq[j] += e * e;
+            }
+            n += 1;
+        }
+        let rmse = sum_sq.map(|s| (s / n as f64).sqrt());
+        println!("table: RMSE {rmse:.2?}");
+        let (elbow, pronation) = (Joint::ElbowFlexion.index(), Joint::ForearmPronation.index());
+        assert!(
+            rmse[elbow] < 2.0 && rmse[pronation] < 8.0,
+            "elbow {:.2}, pronation {:.2}",
+            rmse[elbow],
+            rmse[pronation]
+        );
+    }
+
     #[test]
     fn a_t_without_all_four_segments_gives_no_row() {
         let csv = synthetic_csv(Side::Right);
