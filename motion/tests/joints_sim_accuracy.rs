@@ -27,9 +27,11 @@ use nalgebra::UnitQuaternion;
 mod sim_support;
 use sim_support::sensor_calibration;
 use telearm_motion::ekf::{FilterSettings, ImuSample, OrientationFilter};
+use telearm_motion::heading::HeadingSettings;
 use telearm_motion::joints::{Joint, Side};
 use telearm_motion::repetitions::{RepetitionConfig, detect_repetitions, exercised_joint};
-use telearm_motion::segment::{AnglePipeline, PipelineOutput, offline_arm_poses};
+use telearm_motion::segment::{AnglePipeline, OfflineAngles, PipelineOutput, offline_arm_poses};
+use telearm_sim::ErrorModel;
 use telearm_sim::exercise::EXERCISE_START_S;
 use telearm_sim::{Exercise, MagDisturbance, RecordConfig, Recording, record};
 
@@ -54,6 +56,11 @@ enum Source {
     Truth,
     /// The product chain: sensor calibration -> orientation filter per sensor.
     Filter,
+    /// `telearm-agent angles`' chain (BRIEF.md: readings scaled but not calibrated, the
+    /// gyroscope bias estimated online): recordings with the MPU-9250's gyroscope errors
+    /// and an accelerometer and magnetometer with noise only, `FilterSettings::default()`
+    /// on the raw readings, [`OfflineAngles`] with the joint constraint on or off.
+    Angles { constraint: bool },
 }
 
 #[derive(Clone, Copy)]
@@ -102,9 +109,19 @@ fn wrap_deg(a: f64) -> f64 {
     (a + 180.0).rem_euclid(360.0) - 180.0
 }
 
-fn exercise_recording(case: &Case) -> Recording {
+fn exercise_recording(case: &Case, source: Source) -> Recording {
     let mut cfg = RecordConfig::new(case.exercise, sim_side(case.side), case.seed);
     cfg.duration_s = Some(DURATION_S);
+    if matches!(source, Source::Angles { .. }) {
+        cfg.errors = ErrorModel {
+            accel_offset_mg: [0.0; 3],
+            accel_scale_error: 0.0,
+            mag_hard_iron_lsb: 0.0,
+            mag_soft_iron_diag: 0.0,
+            mag_soft_iron_off_diag: 0.0,
+            ..ErrorModel::mpu9250()
+        };
+    }
     if case.disturbed {
         // One 2-6 s episode of 15-40 uT in a random direction (a steel table, a
         // loudspeaker) during the repetitions.
@@ -128,7 +145,7 @@ fn failed(case: Case, rec: &Recording, why: String) -> Outcome {
 }
 
 fn run(case: Case, source: Source) -> Outcome {
-    let rec = exercise_recording(&case);
+    let rec = exercise_recording(&case, source);
     // (t, estimated angles) of every step with angles, and their truth.
     let mut estimated: Vec<(usize, [f64; 7])> = Vec::new();
     match source {
@@ -178,6 +195,45 @@ fn run(case: Case, source: Source) -> Outcome {
                     PipelineOutput::Calibrating(_) => {}
                 }
             }
+        }
+        Source::Angles { constraint } => {
+            let mut filters: Vec<OrientationFilter> = telearm_body::Segment::ALL
+                .into_iter()
+                .map(|segment| {
+                    OrientationFilter::new(FilterSettings::default().for_segment(segment))
+                })
+                .collect();
+            let heading = HeadingSettings {
+                enabled: constraint,
+                ..HeadingSettings::default()
+            };
+            let mut chain = OfflineAngles::new(case.side, Default::default(), heading);
+            for (t, row) in rec.t_s.iter().zip(&rec.readings) {
+                let q: [UnitQuaternion<f64>; 4] = std::array::from_fn(|k| {
+                    filters[k].update(&ImuSample {
+                        t_s: *t,
+                        gyro_rad_s: row[k].gyro_rad_s,
+                        accel_m_s2: row[k].accel_mps2,
+                        mag: row[k].mag_ut,
+                    })
+                });
+                chain.set_filter_corrections(std::array::from_fn(|k| {
+                    filters[k].heading_corrections_rad()
+                }));
+                if let Err(e) = chain.push(*t, &q) {
+                    return failed(case, &rec, e.to_string());
+                }
+            }
+            if let Err(e) = chain.finish() {
+                return failed(case, &rec, e.to_string());
+            }
+            // Every step has a row, in order.
+            estimated.extend(
+                chain
+                    .take_ready()
+                    .enumerate()
+                    .map(|(i, (_, p))| (i, p.angles.to_array())),
+            );
         }
     }
     let primary = rec
@@ -480,5 +536,29 @@ fn disturbed_sweep_other_seed_blocks() {
             }
         }
         println!("block {block}: worst other angle {worst:.2} deg; over 2 deg: {over:?}");
+    }
+}
+
+/// The short sweep through `telearm-agent angles`' chain (raw readings with the
+/// gyroscopes' errors, default settings, [`OfflineAngles`]), with the joint constraint off
+/// (what the command ran before 25 December) and on (what it runs): what an outside check
+/// of the command on short recordings measures. Prints; asserts nothing.
+/// `cargo test --release -p telearm-motion --test joints_sim_accuracy -- --ignored --nocapture angles_chain_sweep`
+#[test]
+#[ignore = "measurement aid: prints, asserts nothing"]
+fn angles_chain_sweep() {
+    for constraint in [false, true] {
+        let source = Source::Angles { constraint };
+        let clean = run_all(&sweep(1000, 3, false), source);
+        let disturbed = run_all(&sweep(5000, 3, true), source);
+        let on = if constraint { "on" } else { "off" };
+        print_summary(
+            &format!("angles chain, constraint {on}, undisturbed"),
+            &clean,
+        );
+        print_summary(
+            &format!("angles chain, constraint {on}, disturbance episode"),
+            &disturbed,
+        );
     }
 }
