@@ -93,6 +93,9 @@ pub struct OrientationFilter {
     last_t_s: Option<f64>,
     initialised: bool,
     heading_initialised: bool,
+    /// The realignment about to run (if any) is the one that ends the settling after an
+    /// initialisation ([`OrientationFilter::realignments`]).
+    settling_realignment: bool,
     // rest detection
     rest_gyro_lp: LowPass3,
     rest_accel_lp: LowPass3,
@@ -166,6 +169,7 @@ impl OrientationFilter {
             last_t_s: None,
             initialised: false,
             heading_initialised: false,
+            settling_realignment: false,
             rest_gyro_lp: LowPass3::new(),
             rest_accel_lp: LowPass3::new(),
             rest_time_s: 0.0,
@@ -1080,6 +1084,52 @@ mod tests {
                 assert!(e.total_rad.to_degrees() < 1.0, "{e:?}");
             }
         }
+    }
+
+    /// The same gap inside a magnetic disturbance (a 30 uT magnet's field added in the
+    /// world, norm and dip off): the realignment levels the filter but does not take the
+    /// magnet's field as north; once the field is the Earth's again the heading is taken
+    /// from it. Before, the realignment restarted the reference from the disturbed field:
+    /// the heading followed the magnet, and the Earth's field was then rejected as a
+    /// disturbance.
+    #[test]
+    fn a_realignment_inside_a_disturbance_keeps_the_reference() {
+        let settings = FilterSettings::calibrated();
+        let mut f = OrientationFilter::new(settings);
+        let qa = UnitQuaternion::from_euler_angles(0.2, 0.1, -0.5);
+        let qb = qa * UnitQuaternion::from_scaled_axis(Vector3::new(0.0, 120f64.to_radians(), 0.0));
+        let magnet = Vector3::new(30.0, -10.0, 5.0);
+        let at = |t: f64, q: &UnitQuaternion<f64>, disturbed: bool| {
+            let mut r = reading(t, q, Vector3::zeros(), Vector3::zeros());
+            if disturbed {
+                r.mag = Some(q.inverse() * (field_world() + magnet));
+            }
+            r
+        };
+        for k in 0..200 {
+            f.update(&at(k as f64 * DT, &qa, false));
+        }
+        for k in 200..250 {
+            f.update(&at(k as f64 * DT, &qa, true));
+        }
+        assert_eq!(f.mag_state(), MagState::Disturbed);
+        // The gap (2.5 .. 3 s) while the sensor turns, then still in the disturbed field.
+        for k in 300..500 {
+            f.update(&at(k as f64 * DT, &qb, true));
+        }
+        assert_eq!(f.realignments(), 1);
+        assert!(matches!(
+            f.mag_state(),
+            MagState::Disturbed | MagState::DisturbedLong
+        ));
+        // The Earth's field again.
+        let mut last = UnitQuaternion::identity();
+        for k in 500..800 {
+            last = f.update(&at(k as f64 * DT, &qb, false));
+        }
+        let e = error_angles(&last, &qb);
+        assert_eq!(f.mag_state(), MagState::Undisturbed);
+        assert!(e.total_rad.to_degrees() < 1.0, "{e:?}");
     }
 
     /// A still start and ordinary motion with pauses: no realignment, ever.

@@ -542,23 +542,50 @@ fn disturbed_sweep_other_seed_blocks() {
 /// The short sweep through `telearm-agent angles`' chain (raw readings with the
 /// gyroscopes' errors, default settings, [`OfflineAngles`]), with the joint constraint off
 /// (what the command ran before 25 December) and on (what it runs): what an outside check
-/// of the command on short recordings measures. Prints; asserts nothing.
+/// of the command on short recordings measures. Prints the tables of the undisturbed
+/// sweep and of the disturbed one (block 5000), and the worst exercised and other angle
+/// of each disturbed seed block (5000-8000); asserts nothing.
 /// `cargo test --release -p telearm-motion --test joints_sim_accuracy -- --ignored --nocapture angles_chain_sweep`
 #[test]
 #[ignore = "measurement aid: prints, asserts nothing"]
 fn angles_chain_sweep() {
     for constraint in [false, true] {
         let source = Source::Angles { constraint };
-        let clean = run_all(&sweep(1000, 3, false), source);
-        let disturbed = run_all(&sweep(5000, 3, true), source);
         let on = if constraint { "on" } else { "off" };
+        let clean = run_all(&sweep(1000, 3, false), source);
         print_summary(
             &format!("angles chain, constraint {on}, undisturbed"),
             &clean,
         );
-        print_summary(
-            &format!("angles chain, constraint {on}, disturbance episode"),
-            &disturbed,
-        );
+        println!("{}", worst_line("undisturbed 1000", &clean));
+        for block in [5000, 6000, 7000, 8000] {
+            let disturbed = run_all(&sweep(block, 3, true), source);
+            if block == 5000 {
+                print_summary(
+                    &format!("angles chain, constraint {on}, disturbance episode"),
+                    &disturbed,
+                );
+            }
+            println!("{}", worst_line(&format!("disturbed {block}"), &disturbed));
+        }
     }
+}
+
+/// The worst exercised and other angle RMSE over `outcomes`, and how many failed.
+fn worst_line(label: &str, outcomes: &[Outcome]) -> String {
+    let (mut exercised, mut other) = (0.0f64, 0.0f64);
+    for o in outcomes.iter().filter(|o| o.failure.is_none()) {
+        for (j, r) in o.rmse_deg.iter().enumerate() {
+            if j == o.primary {
+                exercised = exercised.max(*r);
+            } else {
+                other = other.max(*r);
+            }
+        }
+    }
+    let failed = outcomes.iter().filter(|o| o.failure.is_some()).count();
+    format!(
+        "{label}: worst exercised {exercised:.2}, worst other {other:.2} deg; {failed} of {} failed",
+        outcomes.len()
+    )
 }

@@ -269,7 +269,11 @@ impl OrientationFilter {
         }
         let nu = wrap_pi(field_heading - self.mag_ref_heading_rad);
         if !self.heading_initialised {
-            // First usable reading (the first samples had none): set the heading directly.
+            if noise_factor != 1.0 {
+                return; // a long-rejected field (DisturbedLong) never sets the heading
+            }
+            // First usable reading (the first samples had none, or a realignment): set
+            // the heading directly.
             self.q = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), nu) * self.q;
             self.heading_initialised = true;
             return;

@@ -49,13 +49,15 @@ impl OrientationFilter {
             }
             self.settled = true;
             self.quasi_static_s = 0.0;
-            return !self.initialised_quasi_static
+            let realign = !self.initialised_quasi_static
                 || angle_exceeds(
                     &s.accel_m_s2,
                     &up,
                     self.settings.settle_max_error_rad,
                     self.settle_tan2,
                 );
+            self.settling_realignment = realign;
+            return realign;
         }
         if angle_exceeds(
             &s.accel_m_s2,
@@ -97,7 +99,7 @@ impl OrientationFilter {
             .copy_from(&(Matrix3::identity() * sa2));
         self.p.fixed_view_mut::<3, 3>(3, 3).copy_from(&p22);
         self.accel_inertial_lp.reset(&(self.q_inertial * accel));
-        if self.settings.use_magnetometer {
+        if self.settings.use_magnetometer && self.settling_realignment {
             // The heading and the field's reference dip were derived against the wrong
             // vertical: both are taken again from the next reading, as at the start (the
             // Kalman updates would shed a large heading error only as 1 / (1 + n P0 / R)
@@ -108,7 +110,20 @@ impl OrientationFilter {
             self.mag_candidate_s = 0.0;
             self.offset = OffsetTracker::default();
             self.offset_in_use = false;
+        } else if self.settings.use_magnetometer {
+            // Later (the gap case), the reference was learned while the filter was right:
+            // it is kept, and the heading is taken again from the first reading that
+            // matches it against the levelled vertical. A field rejected then (a magnet,
+            // a steel table: norm or dip off) never sets the heading; it is carried by the
+            // gyroscope until the field matches again. Measured on the simulator (ideal
+            // sensors, uncalibrated settings, a 33 uT episode at the hand, seed 5261):
+            // re-taking the reference during the episode took the bent field as north and
+            // left the hand 164 deg off, wrist flexion 83 deg RMSE.
+            self.heading_initialised = false;
+            self.offset = OffsetTracker::default();
+            self.offset_in_use = false;
         }
+        self.settling_realignment = false;
         self.settled = true;
         self.quasi_static_s = 0.0;
         self.realign_disagree_s = 0.0;
