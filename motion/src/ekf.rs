@@ -1132,6 +1132,25 @@ mod tests {
         assert!(e.total_rad.to_degrees() < 1.0, "{e:?}");
     }
 
+    /// The magnetometer's small-angle atan2 against the library's, inside its series
+    /// range, on its edge and outside it (where it is the library's).
+    #[test]
+    fn small_angle_atan2_is_the_library_s() {
+        let mut worst = 0.0f64;
+        for i in -1000..=1000 {
+            for x in [1e-9, 0.3, 1.0, 47.0] {
+                for scale in [0.1, 0.5, 3.0] {
+                    let y = x * scale * f64::from(i) / 1000.0;
+                    for x in [x, -x] {
+                        let d = (mag::atan2_small(y, x) - y.atan2(x)).abs();
+                        worst = worst.max(d);
+                    }
+                }
+            }
+        }
+        assert!(worst < 5e-16, "{worst:e}");
+    }
+
     /// A still start and ordinary motion with pauses: no realignment, ever.
     #[test]
     fn ordinary_motion_is_never_realigned() {
