@@ -24,7 +24,7 @@ use std::path::Path;
 
 use anyhow::Context;
 use nalgebra::UnitQuaternion;
-use telearm_motion::ekf::{FilterSettings, OrientationFilter};
+use telearm_motion::ekf::{FilterSettings, OrientationFilter, SharedRejection};
 use telearm_motion::heading::HeadingSettings;
 use telearm_motion::joints::{Joint, Side};
 use telearm_motion::segment::{OfflineAngles, Segment, SegmentCalibrationConfig};
@@ -194,6 +194,8 @@ fn write_angles<W: Write>(
             // The filters are at `done`'s samples: this row is not filtered yet.
             sink.chain.set_filter_corrections(corrections_rad(&filters));
             sink.step(input, &done)?;
+            // The body-level magnetometer rule, for this step's readings, as live.
+            SharedRejection::default().apply(&mut filters);
         }
         let step = current.get_or_insert(Step {
             t_s: sample.t_s,

@@ -8,7 +8,7 @@
 
 use nalgebra::UnitQuaternion;
 use telearm_motion::ekf::MagState;
-use telearm_motion::ekf::{FilterSettings, ImuSample, OrientationFilter};
+use telearm_motion::ekf::{FilterSettings, ImuSample, OrientationFilter, SharedRejection};
 use telearm_motion::joints::{ArmPose, Side};
 use telearm_motion::segment::{AnglePipeline, PipelineOutput, Segment, SegmentCalibrationConfig};
 use telearm_motion::trust::TrustInput;
@@ -194,6 +194,9 @@ impl<C: SensorCorrection> LivePipeline<C> {
             return None;
         }
         self.fresh = [false; SEGMENT_COUNT];
+        // The body-level magnetometer rule, for the next step's readings: a disturbance
+        // one sensor rejects is rejected by those whose field moved too (SharedRejection).
+        SharedRejection::default().apply(&mut self.filters);
         let sensors: [UnitQuaternion<f64>; SEGMENT_COUNT] =
             std::array::from_fn(|j| self.filters[j].orientation());
         self.pose_stage = None;

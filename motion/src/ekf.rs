@@ -31,10 +31,12 @@ mod lowpass;
 mod mag;
 mod rest;
 mod settings;
+mod shared;
 
 use lowpass::{Butterworth3, LowPass3};
 use mag::OffsetTracker;
 pub use settings::FilterSettings;
+pub use shared::SharedRejection;
 
 /// Standard gravity (m/s^2), used to normalise accelerometer noise to direction noise.
 pub const GRAVITY_M_S2: f64 = 9.80665;
@@ -93,6 +95,11 @@ pub struct OrientationFilter {
     last_t_s: Option<f64>,
     initialised: bool,
     heading_initialised: bool,
+    /// The body-level rule ([`SharedRejection`]) rejects this sensor's field for now.
+    mag_vetoed: bool,
+    /// The last reading's distance from the reference, as a fraction of the detector's
+    /// tolerances ([`OrientationFilter::mag_deviation`]).
+    mag_deviation: f64,
     /// The realignment about to run (if any) is the one that ends the settling after an
     /// initialisation ([`OrientationFilter::realignments`]).
     settling_realignment: bool,
@@ -169,6 +176,8 @@ impl OrientationFilter {
             last_t_s: None,
             initialised: false,
             heading_initialised: false,
+            mag_vetoed: false,
+            mag_deviation: 0.0,
             settling_realignment: false,
             rest_gyro_lp: LowPass3::new(),
             rest_accel_lp: LowPass3::new(),
@@ -301,6 +310,22 @@ impl OrientationFilter {
     /// State of the magnetic-disturbance detector.
     pub fn mag_state(&self) -> MagState {
         self.mag_state
+    }
+
+    /// How far the last magnetometer reading was from the reference, as a fraction of the
+    /// detector's tolerances: `max(|n - n_ref| / (tol_n n_ref), |dip - dip_ref| / tol_dip)`
+    /// (1 and more: the detector (10) calls it disturbed). 0 before any reference.
+    pub fn mag_deviation(&self) -> f64 {
+        self.mag_deviation
+    }
+
+    /// Reject the field from the next reading on whatever the detector says (`true`), or
+    /// leave it to the detector again (`false`): the body-level rule of
+    /// [`SharedRejection`]. A vetoed reading is a disturbed one: no heading update, no
+    /// reference learning, and the field must match again for `mag_min_undisturbed_s`
+    /// after the veto ends.
+    pub fn set_mag_veto(&mut self, vetoed: bool) {
+        self.mag_vetoed = vetoed;
     }
 
     /// The learned magnetic reference: (norm in input units, dip angle in rad, positive

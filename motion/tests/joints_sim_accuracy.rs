@@ -26,7 +26,7 @@
 use nalgebra::UnitQuaternion;
 mod sim_support;
 use sim_support::sensor_calibration;
-use telearm_motion::ekf::{FilterSettings, ImuSample, OrientationFilter};
+use telearm_motion::ekf::{FilterSettings, ImuSample, OrientationFilter, SharedRejection};
 use telearm_motion::heading::HeadingSettings;
 use telearm_motion::joints::{Joint, Side};
 use telearm_motion::repetitions::{RepetitionConfig, detect_repetitions, exercised_joint};
@@ -175,6 +175,7 @@ fn run(case: Case, source: Source) -> Outcome {
                 .collect();
             let mut pipeline = AnglePipeline::new(case.side, Default::default());
             for (i, (t, row)) in rec.t_s.iter().zip(&rec.readings).enumerate() {
+                SharedRejection::default().apply(&mut filters);
                 let q: [UnitQuaternion<f64>; 4] = std::array::from_fn(|k| {
                     let raw = ImuSample {
                         t_s: *t,
@@ -209,6 +210,7 @@ fn run(case: Case, source: Source) -> Outcome {
             };
             let mut chain = OfflineAngles::new(case.side, Default::default(), heading);
             for (t, row) in rec.t_s.iter().zip(&rec.readings) {
+                SharedRejection::default().apply(&mut filters);
                 let q: [UnitQuaternion<f64>; 4] = std::array::from_fn(|k| {
                     filters[k].update(&ImuSample {
                         t_s: *t,

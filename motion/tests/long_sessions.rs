@@ -30,7 +30,7 @@ mod sim_support;
 
 use nalgebra::{UnitQuaternion, Vector3};
 use telearm_motion::ekf::MagState;
-use telearm_motion::ekf::{FilterSettings, ImuSample, OrientationFilter};
+use telearm_motion::ekf::{FilterSettings, ImuSample, OrientationFilter, SharedRejection};
 use telearm_motion::heading::HeadingSettings;
 use telearm_motion::joints::{Joint, Side};
 use telearm_motion::segment::{
@@ -240,6 +240,7 @@ fn run(case: Case) -> Outcome {
             disturbed_s,
         };
     for (i, (t, row)) in rec.t_s.iter().zip(&rec.readings).enumerate() {
+        SharedRejection::default().apply(&mut filters);
         let q: [UnitQuaternion<f64>; 4] = std::array::from_fn(|k| {
             let raw = ImuSample {
                 t_s: *t,

@@ -147,8 +147,13 @@ impl OrientationFilter {
         // two tests), and the match must have lasted `mag_min_undisturbed_s` to end a
         // disturbance (also one that the offset estimate (14) was bridging).
         let (raw_norm, raw_dip) = norm_dip(raw);
-        let raw_matches = (raw_norm - self.mag_ref_norm).abs() < tol_norm * self.mag_ref_norm
-            && (raw_dip - self.mag_ref_dip_rad).abs() < tol_dip;
+        let (norm_off, dip_off) = (
+            (raw_norm - self.mag_ref_norm).abs(),
+            (raw_dip - self.mag_ref_dip_rad).abs(),
+        );
+        self.mag_deviation = (norm_off / (tol_norm * self.mag_ref_norm)).max(dip_off / tol_dip);
+        let raw_matches =
+            norm_off < tol_norm * self.mag_ref_norm && dip_off < tol_dip && !self.mag_vetoed;
         self.mag_match_s = if raw_matches {
             self.mag_match_s + dt
         } else {
@@ -180,7 +185,9 @@ impl OrientationFilter {
                 self.mag_ref_norm += alpha * (raw_norm - self.mag_ref_norm);
                 self.mag_ref_dip_rad += alpha * (raw_dip - self.mag_ref_dip_rad);
             }
-        } else if let Some(corrected) = self.offset_corrected(raw, dt, &matches) {
+        } else if !self.mag_vetoed
+            && let Some(corrected) = self.offset_corrected(raw, dt, &matches)
+        {
             mag = corrected;
             // (14): the field minus a verified sensor-fixed offset is the reference field.
             self.mag_state = MagState::Undisturbed;
