@@ -631,7 +631,8 @@ impl OrientationFilter {
     }
 
     /// Bias measurement at rest, eq. (11): the low-passed gyroscope reads the bias. For a
-    /// worn sensor in 6D (`rest_bias_sway_rad_s_sqrt_s > 0`) it corrects the bias only, never
+    /// worn sensor in 6D, or a worn thorax in 9D (`rest_bias_sway_rad_s_sqrt_s > 0`,
+    /// `rest_sway_9d`), it corrects the bias only, never
     /// the orientation (the gain's attitude rows are 0): its error is the body's slow
     /// motion, and through the attitude-bias correlation the innovation would turn the
     /// heading by what that wrong bias would have integrated to since the last rest
@@ -643,7 +644,7 @@ impl OrientationFilter {
     fn update_bias_at_rest(&mut self, dx: &mut Vector6<f64>, dt: f64) {
         let z = self.rest_gyro_lp.value;
         let st = &self.settings;
-        let sway = if st.use_magnetometer {
+        let sway = if st.use_magnetometer && !st.rest_sway_9d {
             0.0
         } else {
             st.rest_bias_sway_rad_s_sqrt_s

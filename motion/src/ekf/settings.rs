@@ -141,10 +141,10 @@ pub struct FilterSettings {
     /// rest period: 1 sigma of the mean rate over one second of rest, falling with the
     /// square root of the rest's length (rad/s * sqrt(s); eq. 11 adds `(this)^2 / dt` to
     /// each sample's variance, so that `T` seconds of rest are worth one measurement of
-    /// sigma `this / sqrt(T)`, whatever the sample rate). 6D only: in 9D the rest
-    /// measurement is what holds the bias against the errors the motion teaches it (a
-    /// unit test of swings and pauses learned 0.77 dps of bias that was not there, and
-    /// drifted 8 deg, with it on in 9D). Default 0: a sensor at rest on a table (BROAD).
+    /// sigma `this / sqrt(T)`, whatever the sample rate). 6D, and 9D with `rest_sway_9d`
+    /// (the thorax): for an arm sensor in 9D the rest measurement is what holds the bias
+    /// against the errors the motion teaches it (a unit test of swings and pauses learned
+    /// 0.77 dps of bias that was not there, and drifted 8 deg, with it on in 9D). Default 0: a sensor at rest on a table (BROAD).
     /// [`FilterSettings::calibrated`] (a worn sensor): 1 dps * sqrt(s).
     /// Without it, a trunk that swayed slowly enough for 1.5 s to pass the rest detector
     /// was measured as a bias 0.1-0.3 dps off, 100 times more confidently than that (the
@@ -161,6 +161,15 @@ pub struct FilterSettings {
     /// correlation carried only the accelerometer's errors into the heading (86 deg in
     /// 5 minutes on the simulator, 10 deg without).
     pub accel_heading_6d: bool,
+    /// Whether the rest measurement carries `rest_bias_sway_rad_s_sqrt_s` in 9D too (in
+    /// 6D it always does). Default false. [`FilterSettings::for_segment`] sets it for the
+    /// thorax: the trunk sways at every pause and moves too little for the motion to teach
+    /// its bias wrongly, and with the full-weight rest a sway taken for rest turned a
+    /// calibrated thorax's heading 4 deg in one step and left its vertical bias 0.3 dps
+    /// off, which the magnetometer (correcting the heading over minutes) had not removed
+    /// 20 s later (simulator, seed 7250: shoulder rotation 7.07 deg RMSE, under 2 with
+    /// this). With `FilterSettings::default()` (no sway) it changes nothing.
+    pub rest_sway_9d: bool,
     /// Rest detection: largest change of the low-passed gyroscope (per axis, over the
     /// rest period so far) that still counts as rest (rad/s). Default 0.2 dps. At true
     /// rest the low-passed rate is the bias, constant within its noise (0.01 dps/sqrt(Hz)
@@ -250,6 +259,7 @@ impl Default for FilterSettings {
             rest_bias_noise_rad_s: 0.03 * DEG,
             rest_bias_sway_rad_s_sqrt_s: 0.0,
             accel_heading_6d: true,
+            rest_sway_9d: false,
             rest_bias_stability_rad_s: 0.2 * DEG,
             rest_bias_stability_below_sigma_rad_s: 0.5 * DEG,
             max_dt_s: 0.1,
@@ -282,10 +292,12 @@ impl FilterSettings {
     }
 
     /// These settings for the filter of the sensor on `segment`: the thorax's
-    /// accelerometer does not correct its heading in 6D (`accel_heading_6d`).
+    /// accelerometer does not correct its heading in 6D (`accel_heading_6d`), and its rest
+    /// measurement carries the trunk's sway in 9D too (`rest_sway_9d`).
     pub fn for_segment(self, segment: telearm_body::Segment) -> Self {
         FilterSettings {
             accel_heading_6d: self.accel_heading_6d && segment != telearm_body::Segment::Thorax,
+            rest_sway_9d: self.rest_sway_9d || segment == telearm_body::Segment::Thorax,
             ..self
         }
     }
