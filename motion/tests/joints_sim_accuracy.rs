@@ -516,9 +516,9 @@ fn full_chain_sweep() {
 
 /// The disturbed sweep on seed blocks it was not reported on (6000, 7000, 8000): the
 /// table "These disturbed figures do not hold on other seeds" of docs/joint-angles.md.
-/// Prints the worst other angle per block and every case over 2 deg; asserts nothing (4 of
-/// its 144 recordings break the 4 deg bound, 5 before the body-level rejection rule: the
-/// causes described there).
+/// Prints the worst other angle per block and every case over 2 deg; asserts nothing (2 of
+/// its 144 recordings break the 4 deg bound, 5 before the body-level rejection rule and the
+/// thorax's rest sway in 9D: the causes described there).
 /// `cargo test --release -p telearm-motion --test joints_sim_accuracy -- --ignored --nocapture disturbed_sweep_other_seed_blocks`
 #[test]
 #[ignore = "measurement aid: prints, asserts nothing"]
