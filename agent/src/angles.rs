@@ -421,8 +421,8 @@ mod tests {
     /// mounting and facing, trunk sway; the MPU-9250's gyroscope errors, bias estimated
     /// online) with a steel table bending the field at the forearm and hand for a minute,
     /// through the command on files. Measured from the table's full strength to the end
-    /// (33-120 s): pronation 5.02 and elbow flexion 0.52 deg RMSE; without the constraint
-    /// (what `angles` gave before it ran it) 18.95 and 4.99. Shoulder rotation is 4.57
+    /// (33-120 s): pronation 5.01 and elbow flexion 0.52 deg RMSE; without the constraint
+    /// (what `angles` gave before it ran it) 18.94 and 4.99. Shoulder rotation is 4.55
     /// either way: the uncalibrated gyroscopes' bias (docs/joint-angles.md, "What
     /// `telearm-agent angles` sees").
     #[test]
