@@ -436,14 +436,7 @@ mod tests {
             30.0,
             60.0,
         )];
-        cfg.errors = ErrorModel {
-            accel_offset_mg: [0.0; 3],
-            accel_scale_error: 0.0,
-            mag_hard_iron_lsb: 0.0,
-            mag_soft_iron_diag: 0.0,
-            mag_soft_iron_off_diag: 0.0,
-            ..ErrorModel::mpu9250()
-        };
+        cfg.errors = ErrorModel::gyro_errors_only();
         let rec = record(&cfg);
         let mut csv = Vec::new();
         rec.write_csv(&mut csv).unwrap();

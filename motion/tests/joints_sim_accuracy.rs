@@ -113,14 +113,7 @@ fn exercise_recording(case: &Case, source: Source) -> Recording {
     let mut cfg = RecordConfig::new(case.exercise, sim_side(case.side), case.seed);
     cfg.duration_s = Some(DURATION_S);
     if matches!(source, Source::Angles { .. }) {
-        cfg.errors = ErrorModel {
-            accel_offset_mg: [0.0; 3],
-            accel_scale_error: 0.0,
-            mag_hard_iron_lsb: 0.0,
-            mag_soft_iron_diag: 0.0,
-            mag_soft_iron_off_diag: 0.0,
-            ..ErrorModel::mpu9250()
-        };
+        cfg.errors = ErrorModel::gyro_errors_only();
     }
     if case.disturbed {
         // One 2-6 s episode of 15-40 uT in a random direction (a steel table, a

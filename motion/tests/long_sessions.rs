@@ -169,16 +169,7 @@ fn run(case: Case) -> Outcome {
         .map(|d| (d.start_s + d.ramp_s, d.start_s + d.duration_s - d.ramp_s));
     match case.sensors {
         Sensors::Datasheet => {}
-        Sensors::GyroErrors => {
-            cfg.errors = ErrorModel {
-                accel_offset_mg: [0.0; 3],
-                accel_scale_error: 0.0,
-                mag_hard_iron_lsb: 0.0,
-                mag_soft_iron_diag: 0.0,
-                mag_soft_iron_off_diag: 0.0,
-                ..ErrorModel::mpu9250()
-            }
-        }
+        Sensors::GyroErrors => cfg.errors = ErrorModel::gyro_errors_only(),
         Sensors::Ideal => cfg.errors = ErrorModel::ideal(),
     }
     if case.mode == Mode::SixDIdeal {

@@ -192,6 +192,21 @@ impl ErrorModel {
         }
     }
 
+    /// The input BRIEF.md describes for `telearm-agent angles` and `fuse` ("scaled but
+    /// not calibrated: gyroscope bias is present"): the MPU-9250's gyroscope errors (bias,
+    /// its random walk, noise, scale), an accelerometer and a magnetometer with their noise
+    /// only (no offsets, scale errors, hard or soft iron).
+    pub fn gyro_errors_only() -> Self {
+        Self {
+            accel_offset_mg: [0.0; 3],
+            accel_scale_error: 0.0,
+            mag_hard_iron_lsb: 0.0,
+            mag_soft_iron_diag: 0.0,
+            mag_soft_iron_off_diag: 0.0,
+            ..Self::mpu9250()
+        }
+    }
+
     /// No errors and no noise (quantisation and clipping remain; ASA still varies).
     pub fn ideal() -> Self {
         Self {
