@@ -100,9 +100,6 @@ pub struct OrientationFilter {
     /// The last reading's distance from the reference, as a fraction of the detector's
     /// tolerances ([`OrientationFilter::mag_deviation`]).
     mag_deviation: f64,
-    /// The realignment about to run (if any) is the one that ends the settling after an
-    /// initialisation ([`OrientationFilter::realignments`]).
-    settling_realignment: bool,
     // rest detection
     rest_gyro_lp: LowPass3,
     rest_accel_lp: LowPass3,
@@ -178,7 +175,6 @@ impl OrientationFilter {
             heading_initialised: false,
             mag_vetoed: false,
             mag_deviation: 0.0,
-            settling_realignment: false,
             rest_gyro_lp: LowPass3::new(),
             rest_accel_lp: LowPass3::new(),
             rest_time_s: 0.0,
@@ -380,10 +376,14 @@ impl OrientationFilter {
                 self.update_bias_at_rest(&mut dx, dt);
             }
         }
-        if accel_ok && gyro_ok && dt > 0.0 && self.should_realign(s, dt) {
+        if accel_ok
+            && gyro_ok
+            && dt > 0.0
+            && let Some(kind) = self.should_realign(s, dt)
+        {
             self.inject(&dx);
             dx = Vector6::zeros();
-            self.realign(&s.accel_m_s2);
+            self.realign(&s.accel_m_s2, kind);
         }
         if accel_ok && dt > 0.0 {
             self.update_accel(&mut dx, &s.accel_m_s2, dt);

@@ -5,6 +5,16 @@
 
 use super::*;
 
+/// Which realignment [`OrientationFilter::should_realign`] found due
+/// ([`OrientationFilter::realignments`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum Realignment {
+    /// The start-up check's, at the end of the settling after an initialisation.
+    Settling,
+    /// A settled filter's (a gap while the sensor turned).
+    Later,
+}
+
 impl OrientationFilter {
     /// The initial bias uncertainty is that of a calibrated gyroscope (below the level at
     /// which the rest detector, too, treats the bias as known).
@@ -29,9 +39,9 @@ impl OrientationFilter {
     /// [`Self::realignments`]): at the end of the first quasi-static `realign_after_s`
     /// when the accelerometer disagrees by more than `settle_max_error_rad` (else the
     /// filter settles as it is), or later when it disagrees by more than
-    /// `realign_min_error_rad` for that long.
+    /// `realign_min_error_rad` for that long. Says which of the two it is.
     #[inline]
-    pub(super) fn should_realign(&mut self, s: &ImuSample, dt: f64) -> bool {
+    pub(super) fn should_realign(&mut self, s: &ImuSample, dt: f64) -> Option<Realignment> {
         self.since_initialised_s += dt;
         if !self.settled && self.since_initialised_s >= self.settings.settle_after_s {
             self.settled = true;
@@ -39,13 +49,13 @@ impl OrientationFilter {
         if !self.is_quasi_static(&s.gyro_rad_s, &s.accel_m_s2) {
             self.quasi_static_s = 0.0;
             self.realign_disagree_s = 0.0;
-            return false;
+            return None;
         }
         self.quasi_static_s += dt;
         let up = up_in_sensor(&self.q);
         if !self.settled {
             if self.quasi_static_s < self.settings.realign_after_s {
-                return false;
+                return None;
             }
             self.settled = true;
             self.quasi_static_s = 0.0;
@@ -56,8 +66,7 @@ impl OrientationFilter {
                     self.settings.settle_max_error_rad,
                     self.settle_tan2,
                 );
-            self.settling_realignment = realign;
-            return realign;
+            return realign.then_some(Realignment::Settling);
         }
         if angle_exceeds(
             &s.accel_m_s2,
@@ -69,7 +78,7 @@ impl OrientationFilter {
         } else {
             self.realign_disagree_s = 0.0;
         }
-        self.realign_disagree_s >= self.settings.realign_after_s
+        (self.realign_disagree_s >= self.settings.realign_after_s).then_some(Realignment::Later)
     }
 
     /// Starts over from a quasi-static reading as [`Self::initialise`] does, keeping the
@@ -80,7 +89,7 @@ impl OrientationFilter {
     /// reading, and with the magnetometer the heading and the field reference are taken
     /// again from the next reading.
     #[inline]
-    pub(super) fn realign(&mut self, accel: &Vector3<f64>) {
+    pub(super) fn realign(&mut self, accel: &Vector3<f64>, kind: Realignment) {
         let measured_up = accel.normalize();
         let estimated_up = up_in_sensor(&self.q);
         // q' measured_up = z_W = q estimated_up, so q' = q R with R measured -> estimated.
@@ -99,7 +108,7 @@ impl OrientationFilter {
             .copy_from(&(Matrix3::identity() * sa2));
         self.p.fixed_view_mut::<3, 3>(3, 3).copy_from(&p22);
         self.accel_inertial_lp.reset(&(self.q_inertial * accel));
-        if self.settings.use_magnetometer && self.settling_realignment {
+        if self.settings.use_magnetometer && kind == Realignment::Settling {
             // The heading and the field's reference dip were derived against the wrong
             // vertical: both are taken again from the next reading, as at the start (the
             // Kalman updates would shed a large heading error only as 1 / (1 + n P0 / R)
@@ -123,7 +132,6 @@ impl OrientationFilter {
             self.offset = OffsetTracker::default();
             self.offset_in_use = false;
         }
-        self.settling_realignment = false;
         self.settled = true;
         self.quasi_static_s = 0.0;
         self.realign_disagree_s = 0.0;
