@@ -20,7 +20,7 @@
 //! defaults, `mag.rs` the magnetometer's heading update and disturbance handling,
 //! `rest.rs` rest detection and realignment, `lowpass.rs` the two low-pass filters.
 //!
-//! Size: over 800 lines, of which 280 are the tests (from `mod tests`); the next split is
+//! Size: over 800 lines, of which 345 are the tests (from `mod tests`); the next split is
 //! the scalar updates and their restricted forms (`apply_scalar`, `update_bias_only`,
 //! `update_tilt_only`) into `ekf/update.rs`.
 

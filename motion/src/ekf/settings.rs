@@ -144,7 +144,8 @@ pub struct FilterSettings {
     /// sigma `this / sqrt(T)`, whatever the sample rate). 6D, and 9D with `rest_sway_9d`
     /// (the thorax): for an arm sensor in 9D the rest measurement is what holds the bias
     /// against the errors the motion teaches it (a unit test of swings and pauses learned
-    /// 0.77 dps of bias that was not there, and drifted 8 deg, with it on in 9D). Default 0: a sensor at rest on a table (BROAD).
+    /// 0.77 dps of bias that was not there, and drifted 8 deg, with it on in 9D).
+    /// Default 0: a sensor at rest on a table (BROAD).
     /// [`FilterSettings::calibrated`] (a worn sensor): 1 dps * sqrt(s).
     /// Without it, a trunk that swayed slowly enough for 1.5 s to pass the rest detector
     /// was measured as a bias 0.1-0.3 dps off, 100 times more confidently than that (the
