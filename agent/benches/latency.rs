@@ -8,6 +8,13 @@
 //! `cargo bench -p telearm-agent --bench latency -- [--seconds 60] [--batch-ms 1000,20]`
 //! (the server binary is built by the bench if needed, as in the tests). Goal: p99 <= 50 ms
 //! (the thesis' cited peer, Wittmann et al. 2019, reported 61 ms).
+//!
+//! `-- --across postgres://.../EMPTY_DB` measures the path across instances instead: two
+//! server processes on that (empty) PostgreSQL database relaying through a `nats-server`
+//! the bench starts on a free loopback port, the agent uploading to instance A, one live
+//! viewer logged in on A and one on B. The row of B is board -> a viewer on the other
+//! instance (issue 17's goal: p99 <= 50 ms); the row of A, in the same run, is the path
+//! without the relay.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 #[path = "../tests/common/mod.rs"]
@@ -78,15 +85,121 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[i]
 }
 
-fn measure(batch_ms: u64, seconds: f64, seed: u64) -> Figures {
-    let clinic = Clinic::start(seed);
-    let (server, http, patient, config) = (
-        &clinic.server,
-        &clinic.http,
-        &clinic.patient,
-        &clinic.config,
+/// A `nats-server` on a free loopback port (`$NATS_SERVER`, else on PATH, else Debian's
+/// /usr/sbin one), killed when dropped.
+struct Nats {
+    child: std::process::Child,
+    url: String,
+}
+
+impl Nats {
+    fn start() -> Nats {
+        let bin = std::env::var("NATS_SERVER")
+            .ok()
+            .filter(|b| !b.is_empty())
+            .or_else(|| {
+                std::env::var("PATH")
+                    .unwrap_or_default()
+                    .split(':')
+                    .chain(["/usr/sbin", "/usr/bin"])
+                    .map(|d| std::path::Path::new(d).join("nats-server"))
+                    .find(|p| p.is_file())
+                    .map(|p| p.display().to_string())
+            })
+            .expect("nats-server not found (apt-get install nats-server)");
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
+        let child = std::process::Command::new(bin)
+            .args(["-a", "127.0.0.1", "-p", &port.to_string()])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+            assert!(Instant::now() < deadline, "nats-server did not listen");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        Nats {
+            child,
+            url: format!("nats://127.0.0.1:{port}"),
+        }
+    }
+}
+
+impl Drop for Nats {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// What the agent uploads to and who watches: one server on SQLite ([`Clinic`]), or two
+/// instances on one PostgreSQL database with the NATS relay.
+struct World {
+    _clinic: Option<Clinic>,
+    _nats: Option<Nats>,
+    _servers: Vec<Server>,
+    _dir: Option<tempfile::TempDir>,
+    config: std::path::PathBuf,
+    /// (label, live viewer).
+    viewers: Vec<(&'static str, Received)>,
+}
+
+fn world(seed: u64, across: Option<&str>) -> World {
+    let Some(postgres) = across else {
+        let clinic = Clinic::start(seed);
+        let live = live_client(clinic.server.addr, &clinic.patient, &clinic.http.cookie);
+        return World {
+            config: clinic.config.clone(),
+            _clinic: Some(clinic),
+            _nats: None,
+            _servers: Vec::new(),
+            _dir: None,
+            viewers: vec![("viewer", live)],
+        };
+    };
+    let nats = Nats::start();
+    let bin = server_bin();
+    let db = std::path::Path::new(postgres);
+    create_physician(&bin, db, "dr");
+    let extra = ["--nats", nats.url.as_str()];
+    let a = Server::start_with(&bin, db, "127.0.0.1:0", &extra);
+    let b = Server::start_with(&bin, db, "127.0.0.1:0", &extra);
+    let http_a = Http::login(a.addr, "dr");
+    let patient = http_a.patient("P");
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("agent");
+    pair_agent(
+        &format!("http://{}", a.addr),
+        &http_a.pairing_code(&patient),
+        &config,
     );
-    let live = live_client(server.addr, patient, &http.cookie);
+    calibrate_sensors(seed, &config);
+    let http_b = Http::login(b.addr, "dr");
+    let on_a = live_client(a.addr, &patient, &http_a.cookie);
+    let on_b = live_client(b.addr, &patient, &http_b.cookie);
+    World {
+        _clinic: None,
+        _nats: Some(nats),
+        _servers: vec![a, b],
+        _dir: Some(dir),
+        config,
+        viewers: vec![("on A", on_a), ("on B", on_b)],
+    }
+}
+
+fn measure(
+    batch_ms: u64,
+    seconds: f64,
+    seed: u64,
+    across: Option<&str>,
+) -> Vec<(&'static str, Figures)> {
+    let world = world(seed, across);
+    let config = &world.config;
 
     let mut cfg = BoardConfig::new(Exercise::ElbowFlexion, telearm_sim::Side::Right, seed);
     cfg.pace = Pace::RealTime;
@@ -121,6 +234,23 @@ fn measure(batch_ms: u64, seconds: f64, seed: u64) -> Figures {
         .into_iter()
         .filter_map(|s| s.t_us.map(|t| (t, (s.board_t_us, s.read_at))))
         .collect();
+    let figures = world
+        .viewers
+        .iter()
+        .map(|(label, live)| (*label, figures(batch_ms, live, &written, &computed)))
+        .collect();
+    drop(board);
+    drop(world);
+    figures
+}
+
+/// The latencies of the samples one viewer received.
+fn figures(
+    batch_ms: u64,
+    live: &Received,
+    written: &HashMap<u32, Instant>,
+    computed: &HashMap<i64, (u32, Instant)>,
+) -> Figures {
     let mut f = Figures {
         batch_ms,
         samples: 0,
@@ -169,14 +299,13 @@ fn measure(batch_ms: u64, seconds: f64, seed: u64) -> Figures {
     ] {
         v.sort_by(f64::total_cmp);
     }
-    drop(board);
-    drop(clinic);
     f
 }
 
 fn main() {
     let mut seconds = 60.0;
     let mut batches: Vec<u64> = vec![1000, 20];
+    let mut across: Option<String> = None;
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
         match a.as_str() {
@@ -189,14 +318,28 @@ fn main() {
                     .filter_map(|s| s.parse().ok())
                     .collect()
             }
+            "--across" => across = args.next(),
             _ => {} // cargo bench passes --bench
         }
     }
+    if across.is_some() && batches.len() > 1 {
+        // One database per run: the second configuration would find the first's physician.
+        batches.truncate(1);
+        eprintln!(
+            "--across: one --batch-ms per run (the database must be empty); using {}",
+            batches[0]
+        );
+    }
+    let setup = match across {
+        Some(_) => "two instances on PostgreSQL relaying through NATS, agent -> A",
+        None => "one instance on SQLite",
+    };
     println!(
-        "live latency, board pty write -> live WebSocket client, {seconds:.0} s of elbow flexion at 100 Hz per row (ms)"
+        "live latency, board pty write -> live WebSocket client, {seconds:.0} s of elbow flexion at 100 Hz per row (ms); {setup}"
     );
     println!(
-        "{:>9} {:>7} {:>8} | {:>6} {:>6} {:>6} {:>6} | {:>12} {:>12} {:>12}",
+        "{:>9} {:>7} {:>7} {:>8} | {:>6} {:>6} {:>6} {:>6} | {:>12} {:>12} {:>12}",
+        "viewer",
         "batch_ms",
         "samples",
         "batches",
@@ -209,28 +352,31 @@ fn main() {
         "after p50"
     );
     for (i, &b) in batches.iter().enumerate() {
-        let f = measure(b, seconds, 21 + i as u64);
-        println!(
-            "{:>9} {:>7} {:>8} | {:>6.1} {:>6.1} {:>6.1} {:>6.1} | {:>12.1} {:>12.1} {:>12.1}",
-            f.batch_ms,
-            f.samples,
-            f.batches,
-            percentile(&f.total, 0.5),
-            percentile(&f.total, 0.95),
-            percentile(&f.total, 0.99),
-            f.total.last().copied().unwrap_or(f64::NAN),
-            percentile(&f.to_agent, 0.5),
-            percentile(&f.batching, 0.5),
-            percentile(&f.after_flush, 0.5),
-        );
-        println!(
-            "{:>9} {:>7} {:>8} | p99 parts: to_agent {:.1}, batching {:.1}, after flush {:.1}",
-            "",
-            "",
-            "",
-            percentile(&f.to_agent, 0.99),
-            percentile(&f.batching, 0.99),
-            percentile(&f.after_flush, 0.99),
-        );
+        for (label, f) in measure(b, seconds, 21 + i as u64, across.as_deref()) {
+            println!(
+                "{:>9} {:>7} {:>7} {:>8} | {:>6.1} {:>6.1} {:>6.1} {:>6.1} | {:>12.1} {:>12.1} {:>12.1}",
+                label,
+                f.batch_ms,
+                f.samples,
+                f.batches,
+                percentile(&f.total, 0.5),
+                percentile(&f.total, 0.95),
+                percentile(&f.total, 0.99),
+                f.total.last().copied().unwrap_or(f64::NAN),
+                percentile(&f.to_agent, 0.5),
+                percentile(&f.batching, 0.5),
+                percentile(&f.after_flush, 0.5),
+            );
+            println!(
+                "{:>9} {:>7} {:>7} {:>8} | p99 parts: to_agent {:.1}, batching {:.1}, after flush {:.1}",
+                "",
+                "",
+                "",
+                "",
+                percentile(&f.to_agent, 0.99),
+                percentile(&f.batching, 0.99),
+                percentile(&f.after_flush, 0.99),
+            );
+        }
     }
 }

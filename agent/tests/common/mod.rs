@@ -61,10 +61,16 @@ pub struct Server {
 impl Server {
     /// Starts the server on `listen` (port 0: any) and waits until it listens.
     pub fn start(bin: &Path, db: &Path, listen: &str) -> Server {
+        Server::start_with(bin, db, listen, &[])
+    }
+
+    /// [`Server::start`] with more options (e.g. `--nats URL`).
+    pub fn start_with(bin: &Path, db: &Path, listen: &str, extra: &[&str]) -> Server {
         let mut child = Command::new(bin)
             .arg("--database")
             .arg(db)
             .args(["--listen", listen, "--log", "warn"])
+            .args(extra)
             .stdout(Stdio::piped())
             .stderr(Stdio::null())
             .spawn()
