@@ -53,6 +53,12 @@ start)
     port="$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])')"
     as_owner "$bin/initdb" -D "$dir/data" -U postgres -A trust --no-instructions -E UTF8 >"$dir/initdb.log" 2>&1 \
         || { cat "$dir/initdb.log" >&2; exit 1; }
+    # The settings a clinic's PostgreSQL gets (deploy/postgresql.conf): the benchmarks
+    # measure what the docs recommend.
+    here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+    cp "$here/deploy/postgresql.conf" "$dir/data/telearm.conf"
+    if [[ "$(id -u)" == 0 ]]; then chown postgres: "$dir/data/telearm.conf"; fi
+    echo "include 'telearm.conf'" >>"$dir/data/postgresql.conf"
     as_owner "$bin/pg_ctl" -D "$dir/data" -l "$dir/postgres.log" -w -t 60 \
         -o "-c listen_addresses=127.0.0.1 -c port=$port -c unix_socket_directories='$dir' -c max_connections=300 -c shared_buffers=128MB" \
         start >/dev/null || { cat "$dir/postgres.log" >&2; exit 1; }
