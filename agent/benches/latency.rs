@@ -19,6 +19,9 @@
 
 #[path = "../tests/common/mod.rs"]
 mod common;
+// The server tests' `nats-server` starter (std only).
+#[path = "../../server/tests/common/nats.rs"]
+mod nats;
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -26,6 +29,7 @@ use std::time::{Duration, Instant};
 
 use common::*;
 use futures_util::StreamExt;
+use nats::NatsServer;
 use telearm_sim::{BoardConfig, Exercise, Pace, SimBoard};
 use tokio_tungstenite::tungstenite::Message;
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
@@ -85,66 +89,12 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[i]
 }
 
-/// A `nats-server` on a free loopback port (`$NATS_SERVER`, else on PATH, else Debian's
-/// /usr/sbin one), killed when dropped.
-struct Nats {
-    child: std::process::Child,
-    url: String,
-}
-
-impl Nats {
-    fn start() -> Nats {
-        let bin = std::env::var("NATS_SERVER")
-            .ok()
-            .filter(|b| !b.is_empty())
-            .or_else(|| {
-                std::env::var("PATH")
-                    .unwrap_or_default()
-                    .split(':')
-                    .chain(["/usr/sbin", "/usr/bin"])
-                    .map(|d| std::path::Path::new(d).join("nats-server"))
-                    .find(|p| p.is_file())
-                    .map(|p| p.display().to_string())
-            })
-            .expect("nats-server not found (apt-get install nats-server)");
-        let port = std::net::TcpListener::bind("127.0.0.1:0")
-            .unwrap()
-            .local_addr()
-            .unwrap()
-            .port();
-        let child = std::process::Command::new(bin)
-            .args(["-a", "127.0.0.1", "-p", &port.to_string()])
-            .stdout(std::process::Stdio::null())
-            .stderr(std::process::Stdio::null())
-            .spawn()
-            .unwrap();
-        let deadline = Instant::now() + Duration::from_secs(10);
-        while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
-            assert!(Instant::now() < deadline, "nats-server did not listen");
-            std::thread::sleep(Duration::from_millis(20));
-        }
-        Nats {
-            child,
-            url: format!("nats://127.0.0.1:{port}"),
-        }
-    }
-}
-
-impl Drop for Nats {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-/// What the agent uploads to and who watches: one server on SQLite ([`Clinic`]), or two
-/// instances on one PostgreSQL database with the NATS relay.
+/// What the agent uploads to and who watches: one server on SQLite, or (`across`) two
+/// instances on one PostgreSQL database with the NATS relay, the agent paired to the first.
 struct World {
-    _clinic: Option<Clinic>,
-    _nats: Option<Nats>,
-    _servers: Vec<Server>,
-    _dir: Option<tempfile::TempDir>,
-    config: std::path::PathBuf,
+    clinic: Clinic,
+    /// The second instance and the relay (`across` only).
+    _across: Option<(Server, NatsServer)>,
     /// (label, live viewer).
     viewers: Vec<(&'static str, Received)>,
 }
@@ -154,40 +104,23 @@ fn world(seed: u64, across: Option<&str>) -> World {
         let clinic = Clinic::start(seed);
         let live = live_client(clinic.server.addr, &clinic.patient, &clinic.http.cookie);
         return World {
-            config: clinic.config.clone(),
-            _clinic: Some(clinic),
-            _nats: None,
-            _servers: Vec::new(),
-            _dir: None,
+            clinic,
+            _across: None,
             viewers: vec![("viewer", live)],
         };
     };
-    let nats = Nats::start();
-    let bin = server_bin();
+    let nats = NatsServer::start();
+    let url = nats.url();
+    let extra = ["--nats", url.as_str()];
     let db = std::path::Path::new(postgres);
-    create_physician(&bin, db, "dr");
-    let extra = ["--nats", nats.url.as_str()];
-    let a = Server::start_with(&bin, db, "127.0.0.1:0", &extra);
-    let b = Server::start_with(&bin, db, "127.0.0.1:0", &extra);
-    let http_a = Http::login(a.addr, "dr");
-    let patient = http_a.patient("P");
-    let dir = tempfile::tempdir().unwrap();
-    let config = dir.path().join("agent");
-    pair_agent(
-        &format!("http://{}", a.addr),
-        &http_a.pairing_code(&patient),
-        &config,
-    );
-    calibrate_sensors(seed, &config);
+    let clinic = Clinic::start_in(tempfile::tempdir().unwrap(), db, seed, &extra);
+    let b = Server::start_with(&server_bin(), db, "127.0.0.1:0", &extra);
     let http_b = Http::login(b.addr, "dr");
-    let on_a = live_client(a.addr, &patient, &http_a.cookie);
-    let on_b = live_client(b.addr, &patient, &http_b.cookie);
+    let on_a = live_client(clinic.server.addr, &clinic.patient, &clinic.http.cookie);
+    let on_b = live_client(b.addr, &clinic.patient, &http_b.cookie);
     World {
-        _clinic: None,
-        _nats: Some(nats),
-        _servers: vec![a, b],
-        _dir: Some(dir),
-        config,
+        clinic,
+        _across: Some((b, nats)),
         viewers: vec![("on A", on_a), ("on B", on_b)],
     }
 }
@@ -199,7 +132,7 @@ fn measure(
     across: Option<&str>,
 ) -> Vec<(&'static str, Figures)> {
     let world = world(seed, across);
-    let config = &world.config;
+    let config = &world.clinic.config;
 
     let mut cfg = BoardConfig::new(Exercise::ElbowFlexion, telearm_sim::Side::Right, seed);
     cfg.pace = Pace::RealTime;

@@ -513,11 +513,17 @@ pub struct Clinic {
 
 impl Clinic {
     pub fn start(seed: u64) -> Clinic {
-        let bin = server_bin();
         let dir = tempfile::tempdir().unwrap();
         let db = dir.path().join("server.db");
-        create_physician(&bin, &db, "dr");
-        let server = Server::start(&bin, &db, "127.0.0.1:0");
+        Clinic::start_in(dir, &db, seed, &[])
+    }
+
+    /// [`Clinic::start`] on database `db` (a SQLite file or an empty PostgreSQL database),
+    /// the server started with the options `extra`; `dir` holds the agent's config dir.
+    pub fn start_in(dir: tempfile::TempDir, db: &Path, seed: u64, extra: &[&str]) -> Clinic {
+        let bin = server_bin();
+        create_physician(&bin, db, "dr");
+        let server = Server::start_with(&bin, db, "127.0.0.1:0", extra);
         let http = Http::login(server.addr, "dr");
         let patient = http.patient("P");
         let config = dir.path().join("agent");
